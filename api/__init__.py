@@ -1,0 +1,1 @@
+"""HTTP front end (FastAPI): routes, schemas, auth, upload validation. Arrives with the service issue."""

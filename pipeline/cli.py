@@ -1,0 +1,97 @@
+"""The ``pano3d`` command line. Subcommands live in ``pipeline.commands`` modules."""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+
+from pipeline import __version__
+from pipeline.errors import Pano3DError
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    from pipeline import registry
+
+    print(f"Pano3DComposer {__version__}  (Python {platform.python_version()}, {platform.machine()})")
+    print(_runtime_line())
+    print()
+    print("Backends per stage ([x] can run here, [ ] cannot, with the reason):")
+    by_stage: dict[str, list] = {}
+    for b in registry.backends():
+        by_stage.setdefault(b.stage, []).append(b)
+    for stage in registry.STAGES:
+        items = by_stage.get(stage, [])
+        print(f"  {stage}")
+        if not items:
+            print("      (no backend yet)")
+        for b in items:
+            av = b.available()
+            mark = "x" if av.ok else " "
+            reason = f"  -- {av.reason}" if av.reason else ""
+            print(f"    [{mark}] {b.name:<20} {b.description}{reason}")
+    return 0
+
+
+def _runtime_line() -> str:
+    parts = []
+    try:
+        import torch
+
+        dev = "CUDA " + torch.cuda.get_device_name(0) if torch.cuda.is_available() else "CPU only"
+        parts.append(f"torch {torch.__version__} ({dev}, {torch.get_num_threads()} threads)")
+    except Exception as exc:  # info must report, not crash, on a half-installed machine
+        parts.append(f"torch unavailable ({exc})")
+    try:
+        import cv2
+
+        parts.append(f"OpenCV {cv2.__version__}")
+    except Exception as exc:
+        parts.append(f"OpenCV unavailable ({exc})")
+    return "Runtime: " + ", ".join(parts)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="pano3d",
+        description="Pano3DComposer: a 360-degree panorama in, an editable metric 3D scene out.",
+    )
+    parser.add_argument("--version", action="version", version=f"pano3d {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    p = sub.add_parser("info", help="list the backends of every stage and whether each can run here")
+    p.set_defaults(func=_cmd_info)
+    for register in _subcommand_registrars():
+        register(sub)
+    return parser
+
+
+def _subcommand_registrars():
+    """Each command module exposes ``add_parser(subparsers)``; listed here in help order."""
+    import importlib
+
+    for name in COMMAND_MODULES:
+        yield importlib.import_module(name).add_parser
+
+
+#: Modules that add subcommands (kept light at import time).
+COMMAND_MODULES: tuple[str, ...] = ()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except Pano3DError as exc:
+        print(f"pano3d: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
