@@ -77,3 +77,19 @@ def test_dc_colour_round_trip():
     rgb = np.array([[0.0, 0.5, 1.0]])
     assert np.allclose(sh_dc_to_rgb(rgb_to_sh_dc(rgb)), rgb)
     assert np.allclose(eval_sh(rgb_to_sh_dc(rgb), None, np.array([[0, 0, 1.0]])), rgb)
+
+
+def test_similarity_fast_path_matches_general_decomposition():
+    rng = np.random.default_rng(5)
+    n = 200
+    q = rng.normal(size=(n, 4))
+    g = Gaussians(rng.normal(size=(n, 3)), rng.normal(size=(n, 3)) * 0.3 - 2, q / np.linalg.norm(q, axis=1)[:, None],
+                  rng.normal(size=n), rng.normal(size=(n, 3)), rng.normal(size=(n, 8, 3)))
+    T = X.affine_from_rts(X.euler_zyx(0.3, -1.0, 2.0), rng.normal(size=3), 1.7)  # uniform scale
+    g2 = transform_gaussians(g, T)
+    A = T[:3, :3]
+    assert np.allclose(g2.covariances(), A @ g.covariances() @ A.T, rtol=1e-9, atol=1e-14)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    R = A / 1.7
+    assert np.allclose(eval_sh(g.sh_dc, g.sh_rest, d), eval_sh(g2.sh_dc, g2.sh_rest, d @ R.T), atol=1e-9)

@@ -13,11 +13,12 @@ SH use the real basis and sign convention of the reference 3DGS rasterizer; colo
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from pipeline.geometry.transforms import matrix_to_quat, polar_rotation, quat_to_matrix
+from pipeline.geometry.transforms import matrix_to_quat, polar_rotation, quat_multiply, quat_to_matrix
 
 SH_C0 = 0.28209479177387814
 _C1 = 0.4886025119029199
@@ -173,6 +174,17 @@ def transform_gaussians(g: Gaussians, T: np.ndarray) -> Gaussians:
     if np.linalg.det(A) <= 0:
         raise ValueError("transform must preserve orientation (det > 0)")
     means = np.asarray(g.means, dtype=np.float64) @ A.T + T[:3, 3]
+    AtA = A.T @ A
+    c2 = float(np.trace(AtA)) / 3.0
+    if np.allclose(AtA, c2 * np.eye(3), rtol=0, atol=1e-12 * max(c2, 1.0)):
+        # Rotation times a uniform scale: no re-decomposition needed, q' = q_R * q.
+        c = math.sqrt(c2)
+        R = A / c
+        quats = quat_multiply(matrix_to_quat(R), np.asarray(g.quats, dtype=np.float64))
+        quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+        sh_rest = rotate_sh(g.sh_rest, R) if g.sh_rest.shape[1] else g.sh_rest.copy()
+        return replace(g, means=means, log_scales=np.asarray(g.log_scales, dtype=np.float64) + math.log(c),
+                       quats=quats, sh_rest=sh_rest)
     M = np.einsum("ij,njk->nik", A, quat_to_matrix(g.quats)) * np.exp(g.log_scales)[:, None, :]
     U, sv, _ = np.linalg.svd(M)
     # Sigma' = U diag(sv^2) U^T; flip one column where U is a reflection.
