@@ -1,0 +1,1 @@
+"""Subcommands of the ``pano3d`` CLI; each module exposes ``add_parser(subparsers)``."""

@@ -1,0 +1,92 @@
+"""``pano3d compose``: a panorama (+ masks, boxes, depth) or a scene folder in, the
+editable scene out."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from pipeline.progress import ProgressEvent
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("compose", help="reconstruct an editable 3D scene from a panorama or a scene folder",
+                       description="Reconstruct an editable 3D scene: one GLB node per object, Gaussian PLY, "
+                                   "transforms.json and previews in OUT.")
+    p.add_argument("source", help="a scene folder (panoramas/, masks/, depth/) or a panorama image")
+    p.add_argument("-o", "--out", required=True, help="output folder")
+    m = p.add_mutually_exclusive_group()
+    m.add_argument("--masks", help="folder of <instance>.png masks (label = name without a trailing _<n>)")
+    m.add_argument("--label-map", help="instance label map PNG (8/16-bit, 0 = background)")
+    m.add_argument("--coco", help="masks as COCO run-length-encoded JSON (SAM output, annotation tools)")
+    m.add_argument("--boxes", help="box prompts JSON {instance: [x0, y0, x1, y1]} in panorama pixels")
+    p.add_argument("--labels", help="labels JSON for --label-map")
+    p.add_argument("--depth", help="ray-length depth: 16-bit PNG in mm, .npy or .exr in metres")
+    p.add_argument("--config", help="YAML pipeline config")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. --set align.backend=icp (repeatable)")
+    p.add_argument("--workdir", help="checkpoint folder; rerun with the same one to resume (default: a temp dir)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=run)
+
+
+class ProgressPrinter:
+    """A one-line progress bar on a terminal; one line per stage event otherwise."""
+
+    def __init__(self, stream=sys.stderr, quiet: bool = False):
+        self.stream = stream
+        self.quiet = quiet
+        self.tty = stream.isatty()
+
+    def __call__(self, e: ProgressEvent) -> None:
+        if self.quiet:
+            return
+        if self.tty:
+            width = 30
+            done = int(round(e.fraction * width))
+            unit = f" {e.index + 1}/{e.total}" if e.index is not None and e.total else ""
+            line = f"\r[{'#' * done}{'.' * (width - done)}] {e.fraction * 100:5.1f}% {e.stage:<10} {e.status:<8}{unit} {e.message[:40]}"
+            self.stream.write(line.ljust(100)[:100])
+            if e.stage == "export" and e.status == "finished":
+                self.stream.write("\n")
+            self.stream.flush()
+        elif e.status != "progress":
+            self.stream.write(f"{e.elapsed:7.1f}s {e.fraction * 100:5.1f}% {e.stage:<10} {e.status:<8} {e.message}\n")
+            self.stream.flush()
+
+
+def run(args: argparse.Namespace) -> int:
+    from pipeline.config import load_config
+    from pipeline.io import load_inputs
+    from pipeline.runner import Pipeline
+
+    config = load_config(args.config, args.overrides)
+    inputs = load_inputs(args.source, masks=args.masks, label_map=args.label_map, labels=args.labels,
+                         coco=args.coco, boxes=args.boxes, depth=args.depth, config=config.inputs)
+    for w in inputs.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="pano3d-") as tmp:
+        workdir = Path(args.workdir) if args.workdir else Path(tmp)
+        result = Pipeline(config).run(inputs, workdir, ProgressPrinter(quiet=args.quiet), out_dir=out)
+    print(summary_table(result, time.perf_counter() - t0))
+    if not result.placed:
+        print("pano3d: error: no object could be placed (see the table above)", file=sys.stderr)
+        return 1
+    return 0
+
+
+def summary_table(result, total_seconds: float) -> str:
+    lines = [f"{'object':<24} {'label':<16} {'status':<8} {'seconds':>8}  note"]
+    for o in result.objects:
+        note = o.error or (o.asset.source if o.asset else "")
+        lines.append(f"{o.name:<24} {o.label:<16} {o.status:<8} {sum(o.seconds.values()):8.2f}  {note}")
+    lines.append("")
+    lines.append("  ".join(f"{s} {t:.2f}s" for s, t in result.seconds.items()))
+    lines.append(f"placed {len(result.placed)} / {len(result.objects)} objects in {total_seconds:.1f} s; "
+                 f"files in {result.outputs.get('transforms.json', '?').rsplit('/', 1)[0]}")
+    return "\n".join(lines)

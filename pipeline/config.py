@@ -1,0 +1,144 @@
+"""The pipeline's configuration: one pydantic model, one section per stage.
+
+Every field has a documented default that runs on a 2-core CPU without downloaded
+weights. Backends are chosen by name (see ``pano3d info``); unknown keys are errors,
+so a typo in a YAML file or a ``--set`` never passes silently.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from pipeline.errors import Pano3DError
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class InputConfig(_Section):
+    min_mask_pixels: int = Field(64, ge=1, description="masks with fewer pixels are skipped (they stay background)")
+    max_instances: int = Field(64, ge=1, description="more instances than this is an error")
+    aspect_tolerance: float = Field(0.01, ge=0, le=0.1, description="relative deviation from 2:1 that is resampled")
+
+
+class SegmentConfig(_Section):
+    backend: str = Field("grabcut", description="box prompts -> masks")
+    iterations: int = Field(5, ge=1, le=20, description="GrabCut iterations")
+
+
+class DepthConfig(_Section):
+    backend: str = Field("auto", description="auto: given when the input has depth, else the CPU prior")
+
+
+class CropConfig(_Section):
+    size: int = Field(518, ge=64, le=2048, description="crop side in pixels")
+    margin: float = Field(0.1, ge=0, le=1, description="extra field of view around the mask")
+    fill: float = Field(0.85, gt=0.1, le=1.0, description="share of the generator crop the object fills")
+
+
+class GenerateConfig(_Section):
+    backend: str = Field("library-label", description="object generator")
+    top_k: int = Field(1, ge=1, le=10, description="candidates tried by the aligner (keeps the best)")
+    library: str | None = Field(None, description="asset folder with catalogue.json (default: the shipped library)")
+
+
+class AlignConfig(_Section):
+    backend: str = Field("icp", description="object-to-world aligner")
+    upright: bool = Field(True, description="restrict rotations to yaw about world Z")
+
+
+class RefineConfig(_Section):
+    backend: str = Field("none", description="coarse-to-fine refinement")
+    max_steps: int = Field(5, ge=1, le=20, description="K_max")
+    tau: float = Field(0.001, ge=0, description="stop when the Chamfer improvement is below tau")
+
+
+class PhysicsConfig(_Section):
+    backend: str = Field("none", description="contact physics")
+    max_move: float = Field(0.3, ge=0, description="largest correction per object, metres")
+
+
+class BackgroundConfig(_Section):
+    backend: str = Field("none", description="empty-room reconstruction")
+
+
+class ExportConfig(_Section):
+    ply_axes: Literal["y-up", "z-up", "y-down"] = Field(
+        "y-up", description="axes of PLY files: y-up (glTF, overlays the GLB), z-up (world), y-down (3DGS/SuperSplat)")
+    object_gaussians_per_m2: float = Field(40000.0, gt=0, description="surface density of object Gaussians")
+    max_object_gaussians: int = Field(200_000, ge=100, description="cap per object")
+    previews: bool = Field(True, description="write preview/*.png")
+
+
+class PipelineConfig(_Section):
+    camera_height: float | None = Field(None, gt=0.3, lt=5.0, description="metres; None: input, estimate or 1.6")
+    default_camera_height: float = Field(1.6, gt=0.3, lt=5.0, description="used when nothing else gives one")
+    seed: int = Field(0, description="seed of every random choice, for reproducible runs")
+    inputs: InputConfig = InputConfig()
+    segment: SegmentConfig = SegmentConfig()
+    depth: DepthConfig = DepthConfig()
+    crops: CropConfig = CropConfig()
+    generate: GenerateConfig = GenerateConfig()
+    align: AlignConfig = AlignConfig()
+    refine: RefineConfig = RefineConfig()
+    physics: PhysicsConfig = PhysicsConfig()
+    background: BackgroundConfig = BackgroundConfig()
+    export: ExportConfig = ExportConfig()
+
+    def section(self, stage: str) -> dict:
+        """The config that affects one stage, for checkpoint fingerprints."""
+        part = getattr(self, stage, None)
+        base = {"seed": self.seed, "camera_height": self.camera_height,
+                "default_camera_height": self.default_camera_height}
+        return base | (part.model_dump() if isinstance(part, BaseModel) else {})
+
+
+def _explain(exc: ValidationError) -> str:
+    parts = []
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err["loc"]) or "config"
+        parts.append(f"{where}: {err['msg']}")
+    return "; ".join(parts)
+
+
+def config_from_dict(data: dict[str, Any] | None) -> PipelineConfig:
+    try:
+        return PipelineConfig.model_validate(data or {})
+    except ValidationError as exc:
+        raise Pano3DError(f"invalid pipeline config: {_explain(exc)}") from None
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """"align.backend=opt" -> (["align", "backend"], "opt"); values are parsed as YAML."""
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise Pano3DError(f"--set expects key=value (e.g. align.backend=icp), got {text!r}")
+    return key.strip().split("."), yaml.safe_load(value) if value.strip() else None
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] = ()) -> PipelineConfig:
+    """YAML file (optional) then `--set key=value` overrides, validated together."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        try:
+            data = yaml.safe_load(Path(path).read_text()) or {}
+        except FileNotFoundError:
+            raise Pano3DError(f"config file {path} does not exist") from None
+        except yaml.YAMLError as exc:
+            raise Pano3DError(f"config file {path} is not valid YAML: {exc}") from None
+        if not isinstance(data, dict):
+            raise Pano3DError(f"config file {path} must hold a mapping of sections, got {type(data).__name__}")
+    for text in overrides:
+        keys, value = parse_override(text)
+        node = data
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+            if not isinstance(node, dict):
+                raise Pano3DError(f"--set {text}: {k} is not a section")
+        node[keys[-1]] = value
+    return config_from_dict(data)

@@ -1,0 +1,130 @@
+"""`export_scene`: every file of a composed scene in one output folder.
+
+    scene.glb                  placed objects (one node each) + room node (glTF axes)
+    objects/<stem>.glb         one placed object, same node convention
+    objects/<stem>.ply         its Gaussians (export axes)
+    scene.ply                  all placed objects' Gaussians + background Gaussians
+    background.ply             background Gaussians, only when they exist
+    transforms.json            every object, placed and failed (docs/transforms.schema.json)
+    preview/overlay.png        input masks and re-rendered silhouettes, one colour per object
+    preview/render_panorama.png  the composed scene re-rendered from the panorama centre
+    preview/topdown.png        floor plan
+
+<stem> is the instance name with characters outside [A-Za-z0-9._-] replaced by "_"
+(names come from user files: this keeps every path inside objects/); transforms.json
+maps each instance to its files.
+
+Object Gaussians are the asset's own (moved by T) when the generator made some, else
+sampled from the placed mesh (`gaussians_from_mesh`, seed = the object's index, so
+re-exports are identical). Sets of different SH degrees are raised to the highest
+degree so scene.ply holds them all.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from pipeline.config import ExportConfig
+from pipeline.errors import Pano3DError
+from pipeline.export.glb import check_transform, write_object_glb, write_scene_glb
+from pipeline.export.ply import write_ply
+from pipeline.export.previews import (RENDER_HEIGHT, SceneCaster, mask_iou, overlay_image, shown_objects,
+                                      topdown_image)
+from pipeline.export.splats import empty_gaussians, gaussians_from_mesh, raise_degree
+from pipeline.export.transforms_file import write_transforms
+from pipeline.geometry.gaussians import Gaussians, transform_gaussians
+from pipeline.scene import ObjectResult, SceneInputs, SceneResult
+
+
+def file_stems(names: list[str]) -> dict[str, str]:
+    """Instance name -> a safe, unique file stem."""
+    stems: dict[str, str] = {}
+    used: set[str] = set()
+    for k, name in enumerate(names):
+        stem = re.sub(r"[^A-Za-z0-9._-]", "_", name).lstrip(".") or "object"
+        if stem in used:
+            stem = f"{stem}-{k}"
+        used.add(stem)
+        stems[name] = stem
+    return stems
+
+
+def object_gaussians(obj: ObjectResult, index: int, config: ExportConfig) -> Gaussians:
+    """World-frame Gaussians of a placed object (see the module docstring)."""
+    T = check_transform(obj.T, obj.name)
+    asset = obj.asset
+    if asset is not None and asset.gaussians is not None:
+        return transform_gaussians(asset.gaussians, T)
+    if asset is None or asset.mesh is None:
+        raise Pano3DError(f"object {obj.name!r} is placed but its asset has neither a mesh nor Gaussians")
+    return gaussians_from_mesh(asset.mesh, T, config.object_gaussians_per_m2, config.max_object_gaussians,
+                               seed=index)
+
+
+def merge_gaussians(parts: list[Gaussians]) -> Gaussians:
+    """One set from several, at the highest SH degree among them."""
+    if not parts:
+        return empty_gaussians()
+    degree = max(p.degree for p in parts)
+    return Gaussians.concatenate([raise_degree(p, degree) for p in parts])
+
+
+def _save_png(image: np.ndarray, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(image).save(path)
+    return path
+
+
+def export_scene(result: SceneResult, inputs: SceneInputs, out_dir: str | Path,
+                 config: ExportConfig) -> dict[str, str]:
+    """Write every file of the module docstring into out_dir and set each placed
+    object's `mask_iou` (input mask vs. its re-rendered visible silhouette at the
+    panorama's resolution). Returns {relative name: absolute path}."""
+    out = Path(out_dir).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    written: dict[str, str] = {}
+
+    def keep(path: Path) -> None:
+        written[path.relative_to(out).as_posix()] = str(path)
+
+    caster = SceneCaster.of(result)
+    instances = caster.instance_map(inputs.panorama.height)
+    masks = {i.name: i.mask for i in inputs.instances}
+    for k, obj in shown_objects(result):
+        if masks.get(obj.name) is not None:
+            obj.mask_iou = mask_iou(np.asarray(masks[obj.name], bool), instances == k)
+
+    placed = [(k, o) for k, o in enumerate(result.objects) if o.status == "placed"]
+    stems = file_stems([o.name for o in result.objects])
+    files: dict[str, dict[str, str]] = {}
+    splats = []
+    for k, obj in placed:
+        entry = files.setdefault(obj.name, {})
+        if obj.asset is not None and obj.asset.mesh is not None:
+            path = write_object_glb(obj, out / "objects" / f"{stems[obj.name]}.glb")
+            keep(path)
+            entry["glb"] = path.relative_to(out).as_posix()
+        g = object_gaussians(obj, k, config)
+        splats.append(g)
+        path = write_ply(g, out / "objects" / f"{stems[obj.name]}.ply", config.ply_axes)
+        keep(path)
+        entry["ply"] = path.relative_to(out).as_posix()
+
+    keep(write_scene_glb(result.objects, out / "scene.glb", result.background.mesh))
+    background = result.background.gaussians
+    if background is not None:
+        keep(write_ply(background, out / "background.ply", config.ply_axes))
+        splats.append(background)
+    keep(write_ply(merge_gaussians(splats), out / "scene.ply", config.ply_axes))
+    keep(write_transforms(result, out / "transforms.json", config.ply_axes, files))
+
+    if config.previews:
+        keep(_save_png(overlay_image(result, inputs, instances), out / "preview" / "overlay.png"))
+        render_height = min(inputs.panorama.height, RENDER_HEIGHT)
+        keep(_save_png(caster.render(render_height), out / "preview" / "render_panorama.png"))
+        keep(_save_png(topdown_image(result), out / "preview" / "topdown.png"))
+    return written

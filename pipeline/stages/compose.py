@@ -1,0 +1,14 @@
+"""Compose stage: gather placed objects and the background into the SceneResult."""
+
+from __future__ import annotations
+
+from pipeline.scene import SceneResult
+
+
+def run(state, ctx) -> dict:
+    objects = list(state.objects.values())
+    warnings = list(state.inputs.warnings)
+    warnings += [f"skipped instance {name}: {why}" for name, why in state.inputs.skipped]
+    result = SceneResult(objects=objects, background=state.background, camera_height=state.camera_height,
+                         warnings=warnings)
+    return {"result": result}

@@ -1,0 +1,50 @@
+"""Preprocessing stage (paper section 3.2.1): distortion-free crops of every instance,
+straight from the full-resolution panorama.
+
+Per instance: the aligner crop (the object on white, its mask, its camera and the crop
+of depth when there is depth) and the generator crop (RGBA, the object recentred to
+fill `fill` of the square).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.geometry import crop_for_mask, perspective_crop, ray_length_to_zdepth
+from pipeline.scene import CropView
+
+
+def crop_instance(rgb: np.ndarray, mask: np.ndarray, depth: np.ndarray | None, size: int, margin: float,
+                  fill: float) -> CropView:
+    """Crops of one instance; `rgb` (H, 2H, 3) uint8, `mask` (H, 2H) bool, `depth` ray length or None."""
+    lon, lat, fov = crop_for_mask(mask, margin=margin)
+    image, camera = perspective_crop(rgb, lon, lat, fov, size)
+    m, _ = perspective_crop(mask, lon, lat, fov, size, interp="nearest")
+    image = image.copy()
+    image[~m] = 255
+    crop_depth = None
+    if depth is not None:
+        # nearest: bilinear would blend foreground and background across object edges
+        ray, _ = perspective_crop(depth.astype(np.float32), lon, lat, fov, size, interp="nearest")
+        crop_depth = ray_length_to_zdepth(ray, camera).astype(np.float32)
+    # generator crop: the same object filling `fill` of the frame
+    glon, glat, gfov = crop_for_mask(mask, margin=1.0 / fill - 1.0)
+    g_rgb, g_cam = perspective_crop(rgb, glon, glat, gfov, size)
+    g_m, _ = perspective_crop(mask, glon, glat, gfov, size, interp="nearest")
+    rgba = np.concatenate([g_rgb, (g_m * 255).astype(np.uint8)[..., None]], axis=2)
+    return CropView(lon, lat, fov, camera, image, m, rgba, g_cam, crop_depth)
+
+
+def run(state, ctx) -> dict:
+    cfg = ctx.config.crops
+    pano = state.inputs.panorama
+    masks = {i.name: i.mask for i in state.inputs.instances}
+    crops = {}
+
+    def one(obj):
+        crops[obj.name] = crop_instance(pano.rgb, masks[obj.name], state.depth, cfg.size, cfg.margin, cfg.fill)
+
+    from pipeline.runner import run_per_object
+
+    run_per_object(ctx, state, one)
+    return {"crops": crops, "objects": state.objects}

@@ -1,0 +1,5 @@
+"""`none` backends: stages that leave the scene as it is (refine, physics, background)."""
+
+
+def none(state, ctx) -> dict:
+    return {}

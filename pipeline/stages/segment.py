@@ -1,0 +1,144 @@
+"""Segment stage: box prompts -> instance masks (instances that already have a mask
+pass through untouched).
+
+Interface: `segment(panorama, instances, config) -> instances`, the backend chosen by
+`config.backend`. CPU backend `grabcut`: OpenCV GrabCut on a distortion-free
+perspective crop around each box (so the object is not bent by the equirectangular
+projection and a box across the seam is one piece), initialised with the box's
+projection into the crop (retried with a seed at the box centre when the colour
+models find almost nothing), then pasted back into the panorama (nearest) and clipped to
+the box. A GPU SAM 2 backend will sit behind the same function signature.
+
+`run(state, ctx)` is the runner's stage function: it segments object by object, so one
+box that cannot be segmented fails that object only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from pipeline.config import SegmentConfig
+from pipeline.errors import Pano3DError
+from pipeline.geometry import crop_for_mask, paste_to_equirect, perspective_crop
+from pipeline.io.boxes import Box, box_region
+from pipeline.scene import Instance, Panorama
+
+#: Field of view added around the box so GrabCut sees background on every side.
+CONTEXT_MARGIN = 0.5
+#: Crop side bounds, pixels: at least enough for GrabCut's colour models; at most 768,
+#: where one box takes about 2 s on a 2-core CPU (GrabCut's time grows with the area).
+MIN_SIDE, MAX_SIDE = 96, 768
+#: When GrabCut keeps less than this share of the box, its colour models could not tell
+#: the object from its surroundings (a white sink on a white wall, a chair before a table
+#: of its wood); it is rerun with the box centre marked as certain foreground, since a
+#: tight box's centre is usually on the object (this lifts the synthetic-room mean IoU
+#: from 0.82 to 0.87 and removes the empty masks).
+RETRY_SHARE = 0.15
+#: Size of that certain-foreground ellipse, as a fraction of the box's width and height.
+SEED_FRACTION = 1.0 / 3.0
+#: GrabCut draws its colour-model initialisation at random; a fixed seed makes masks
+#: reproducible (and checkpoints meaningful).
+SEED = 0
+
+
+def _crop_side(fov_deg: float, pano_height: int) -> int:
+    """Square crop side that samples the panorama at its own resolution at the centre
+    (2H / (2 pi) pixels per radian), within [MIN_SIDE, MAX_SIDE]."""
+    side = 2 * pano_height / math.pi * math.tan(math.radians(fov_deg) / 2.0)
+    return int(min(max(round(side), MIN_SIDE), MAX_SIDE))
+
+
+def _run_grabcut(crop: np.ndarray, labels: np.ndarray, rect: tuple[int, int, int, int] | None,
+                 iterations: int) -> np.ndarray:
+    """One cv2.grabCut call (rect mode when `rect` is given, else mask mode on `labels`);
+    returns the (h, w) bool foreground."""
+    cv2.setRNGSeed(SEED)
+    mode = cv2.GC_INIT_WITH_RECT if rect is not None else cv2.GC_INIT_WITH_MASK
+    cv2.grabCut(crop, labels, rect, np.zeros((1, 65)), np.zeros((1, 65)), iterations, mode)
+    return (labels == cv2.GC_FGD) | (labels == cv2.GC_PR_FGD)
+
+
+def grabcut_box(rgb: np.ndarray, box: Box, iterations: int) -> np.ndarray:
+    """(H, 2H) bool mask of the object in `box` ((x0, y0, x1, y1) panorama pixels, x0 > x1
+    across the seam) of an (H, 2H, 3) uint8 panorama.
+
+    Raises Pano3DError when the box is too wide for one perspective crop.
+    """
+    H = rgb.shape[0]
+    region = box_region(box, H)
+    lon, lat, fov = crop_for_mask(region, margin=CONTEXT_MARGIN)
+    side = _crop_side(fov, H)
+    crop, camera = perspective_crop(rgb, lon, lat, fov, side)
+    inside, _ = perspective_crop(region, lon, lat, fov, side, interp="nearest")
+    x, y, w, h = cv2.boundingRect(inside.astype(np.uint8))
+    # GrabCut needs background pixels: keep a 1-pixel frame outside the rectangle even
+    # when the crop's fov hit its upper bound and the box fills it.
+    x0, y0 = max(x, 1), max(y, 1)
+    x1, y1 = min(x + w, side - 1), min(y + h, side - 1)
+    labels = np.zeros((side, side), np.uint8)
+    fg = _run_grabcut(crop, labels, (x0, y0, x1 - x0, y1 - y0), iterations)
+    if fg.sum() < RETRY_SHARE * inside.sum():
+        labels = np.full((side, side), cv2.GC_BGD, np.uint8)
+        labels[y0:y1, x0:x1][inside[y0:y1, x0:x1]] = cv2.GC_PR_FGD
+        jj, ii = np.mgrid[:side, :side] + 0.5
+        rx, ry = SEED_FRACTION * (x1 - x0) / 2, SEED_FRACTION * (y1 - y0) / 2
+        seed = ((ii - (x0 + x1) / 2) / rx) ** 2 + ((jj - (y0 + y1) / 2) / ry) ** 2 <= 1.0
+        labels[seed & inside] = cv2.GC_FGD
+        fg = _run_grabcut(crop, labels, None, iterations)
+    mask, _ = paste_to_equirect(fg, camera, pano_height=H, interp="nearest")
+    return mask & region
+
+
+def grabcut(panorama: Panorama, instances: list[Instance], config: SegmentConfig) -> list[Instance]:
+    """The `grabcut` backend: a mask for every box-prompt instance (mask None)."""
+    return [dataclasses.replace(inst, mask=grabcut_box(panorama.rgb, inst.box, config.iterations))
+            if inst.mask is None and inst.box is not None else inst for inst in instances]
+
+
+#: Box-to-mask backends by name; each takes and returns what `segment` does.
+SEGMENTERS: dict[str, Callable[[Panorama, list[Instance], SegmentConfig], list[Instance]]] = {"grabcut": grabcut}
+
+
+def segment(panorama: Panorama, instances: list[Instance], config: SegmentConfig) -> list[Instance]:
+    """Instances with masks: box prompts (mask None, box set) get an (H, 2H) bool mask
+    from the backend `config.backend`; the others are returned as they are. The input
+    list and instances are not modified."""
+    if all(inst.mask is not None or inst.box is None for inst in instances):
+        return list(instances)
+    try:
+        backend = SEGMENTERS[config.backend]
+    except KeyError:
+        raise Pano3DError(f"unknown segment backend {config.backend!r}; available: {', '.join(SEGMENTERS)} "
+                          "(set it with --set segment.backend=NAME)") from None
+    return backend(panorama, instances, config)
+
+
+def run(state, ctx) -> dict:
+    """Stage function: segment each box-prompt object; one that yields fewer than
+    inputs.min_mask_pixels pixels (or cannot be cropped) fails alone."""
+    from pipeline.runner import run_per_object
+
+    by_name = {inst.name: inst for inst in state.inputs.instances}
+    if all(inst.mask is not None or inst.box is None for inst in by_name.values()):
+        return {}
+    min_pixels = ctx.config.inputs.min_mask_pixels
+
+    def one(obj) -> None:
+        inst = by_name[obj.name]
+        if inst.mask is not None or inst.box is None:
+            return
+        done = segment(state.inputs.panorama, [inst], ctx.config.segment)[0]
+        n = int(done.mask.sum())
+        if n < min_pixels:
+            raise Pano3DError(f"{ctx.config.segment.backend} found {n} object pixel(s) in the box, fewer than "
+                              f"inputs.min_mask_pixels = {min_pixels}; draw a tighter box or give a mask")
+        by_name[obj.name] = done
+
+    run_per_object(ctx, state, one)
+    inputs = dataclasses.replace(state.inputs, instances=list(by_name.values()))
+    return {"inputs": inputs, "objects": state.objects}

@@ -1,0 +1,103 @@
+"""Segment stage: GrabCut masks from box prompts on synthetic rooms, across the seam too."""
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+from pipeline.config import PipelineConfig, SegmentConfig
+from pipeline.errors import Pano3DError
+from pipeline.io import load_inputs, load_scene_folder, mask_box
+from pipeline.runner import PipelineState, StageContext
+from pipeline.scene import Instance, ObjectResult, Panorama
+from pipeline.stages.segment import run, segment
+
+N_ROOMS = 10
+
+
+@pytest.fixture(scope="module")
+def rooms(tmp_path_factory) -> list[Path]:
+    out = tmp_path_factory.mktemp("rooms")
+    assert main(["synth", "--count", str(N_ROOMS), "--seed", "0", "--size", "256", "--jobs", "2",
+                 "--out", str(out)]) == 0
+    return [out / f"scene_{i:04d}" for i in range(N_ROOMS)]
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+def test_grabcut_from_ground_truth_boxes(rooms, tmp_path):
+    """Boxes from the ground-truth masks (wrapping across the seam where a mask does),
+    through boxes.json and load_inputs, then segment: mean IoU >= 0.7."""
+    ious, seam = [], []
+    for k, room in enumerate(rooms):
+        ref = load_scene_folder(room)
+        boxes = {i.name: list(mask_box(i.mask)) for i in ref.instances}
+        (tmp_path / f"boxes_{k}.json").write_text(json.dumps(boxes))
+        prompts = load_inputs(room / "panoramas" / "pano.png", boxes=tmp_path / f"boxes_{k}.json")
+        assert all(i.mask is None and i.box is not None for i in prompts.instances)
+        done = segment(prompts.panorama, prompts.instances, SegmentConfig())
+        for r, d in zip(ref.instances, done):
+            assert d.name == r.name and d.mask.shape == (256, 512) and d.mask.dtype == bool
+            ious.append(iou(d.mask, r.mask))
+            if d.box[0] > d.box[2]:
+                seam.append(ious[-1])
+    mean = float(np.mean(ious))
+    print(f"\nGrabCut box prompts: mean IoU {mean:.3f} over {len(ious)} objects in {N_ROOMS} rooms "
+          f"(min {min(ious):.3f}); {len(seam)} boxes across the seam, mean IoU "
+          f"{np.mean(seam) if seam else float('nan'):.3f}")
+    assert mean >= 0.7
+    assert seam and min(seam) > 0.4
+
+
+def test_box_across_the_seam(rooms):
+    """Turning the panorama so an object straddles the seam gives (nearly) the same mask."""
+    ref = load_scene_folder(rooms[0])
+    target = max(ref.instances, key=lambda i: i.mask.sum())
+    cols = np.flatnonzero(target.mask.any(axis=0))
+    shift = -int(np.median(cols))  # the object's middle column goes to column 0
+    rolled = Panorama(np.roll(ref.panorama.rgb, shift, axis=1))
+    mask = np.roll(target.mask, shift, axis=1)
+    box = mask_box(mask)
+    assert box[0] > box[2] and mask[:, :5].any() and mask[:, -5:].any()
+    across = segment(rolled, [Instance(target.name, target.label, None, box)], SegmentConfig())[0].mask
+    straight = segment(ref.panorama, [Instance(target.name, target.label, None, mask_box(target.mask))],
+                       SegmentConfig())[0].mask
+    assert across[:, :5].any() and across[:, -5:].any()
+    assert iou(across, mask) > 0.7
+    assert abs(iou(across, mask) - iou(straight, target.mask)) < 0.05
+
+
+def test_masks_pass_through_and_unknown_backend(rooms):
+    ref = load_scene_folder(rooms[0])
+    out = segment(ref.panorama, ref.instances, SegmentConfig(backend="sam2"))  # nothing to segment
+    assert all(a is b for a, b in zip(out, ref.instances))
+    prompt = [dataclasses.replace(ref.instances[0], mask=None, box=mask_box(ref.instances[0].mask))]
+    with pytest.raises(Pano3DError, match="unknown segment backend 'sam2'.*grabcut"):
+        segment(ref.panorama, prompt, SegmentConfig(backend="sam2"))
+    assert prompt[0].mask is None  # inputs are not modified
+
+
+def test_stage_fails_only_the_object_it_cannot_segment(rooms, tmp_path):
+    ref = load_scene_folder(rooms[0])
+    good, other = ref.instances[:2]
+    prompts = [dataclasses.replace(good, mask=None, box=mask_box(good.mask)),
+               Instance("blank", "object", None, (2.0, 2.0, 14.0, 12.0)),  # the ceiling: nothing to find
+               Instance("wide", "object", None, (0.0, 100.0, 300.0, 150.0)),  # 211 deg: no crop holds it
+               other]
+    inputs = dataclasses.replace(ref, instances=prompts)
+    state = PipelineState(inputs=inputs, objects={i.name: ObjectResult(i.name, i.label) for i in prompts})
+    config = PipelineConfig()
+    ctx = StageContext("segment", config, tmp_path, None, lambda *a: None, lambda: None)
+    delta = run(state, ctx)
+    got = {i.name: i for i in delta["inputs"].instances}
+    assert iou(got[good.name].mask, good.mask) > 0.5 and got[other.name] is other
+    assert delta["objects"]["blank"].status == "failed"
+    assert "draw a tighter box" in delta["objects"]["blank"].error
+    assert delta["objects"]["wide"].status == "failed" and "split it" in delta["objects"]["wide"].error
+    assert delta["objects"][good.name].status != "failed"
+    assert run(dataclasses.replace(state, inputs=ref), ctx) == {}  # masks only: nothing to do
