@@ -1,1 +1,2 @@
-"""HTTP front end (FastAPI): routes, schemas, auth, upload validation. Arrives with the service issue."""
+"""HTTP front end (FastAPI): routes, upload checks, idempotency, `pano3d serve` and
+`pano3d submit`. See docs/service.md."""

@@ -74,7 +74,7 @@ def _subcommand_registrars():
 
 
 #: Modules that add subcommands (kept light at import time).
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("pipeline.commands.compose", "pipeline.commands.synth", "api.cli")
 
 
 def main(argv: list[str] | None = None) -> int:

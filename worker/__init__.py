@@ -1,1 +1,2 @@
-"""Celery worker: tasks, job records, progress events, object storage. Arrives with the service issue."""
+"""Celery worker: the job task, job records and events in Redis, object storage, the
+embedded Redis. See docs/service.md."""

@@ -1,0 +1,44 @@
+"""The FastAPI application: `uvicorn --factory api.app:create_app` (settings from the
+PANO3D_* environment) or `pano3d serve`."""
+
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+from importlib.resources import files
+
+from fastapi import FastAPI
+from fastapi.responses import HTMLResponse
+
+from api import errors
+from api.routes import files as files_routes
+from api.routes import health, jobs
+from api.services import Services
+from pipeline import __version__
+from worker.settings import Settings
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings.from_env()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        app.state.services = Services.create(settings)
+        try:
+            yield
+        finally:
+            await app.state.services.close()
+
+    app = FastAPI(title="Pano3DComposer", version=__version__, lifespan=lifespan,
+                  description="A 360-degree panorama (with masks) or a text prompt in, an editable 3D scene "
+                              "(GLB + Gaussian PLY) out, as asynchronous jobs. See docs/service.md.")
+    errors.install(app)
+    app.include_router(jobs.router)
+    app.include_router(files_routes.router)
+    app.include_router(health.router)
+    page = files("api").joinpath("index.html").read_text()
+
+    @app.get("/", response_class=HTMLResponse, include_in_schema=False)
+    def index() -> str:
+        return page
+
+    return app

@@ -1,0 +1,62 @@
+"""`pano3d serve` and `pano3d submit` (registered in pipeline.cli.COMMAND_MODULES).
+
+Only argparse here: the service and client modules load when the command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from worker.settings import DEFAULT_DATA_DIR, ENV_PREFIX
+
+DEFAULT_SERVER = "http://127.0.0.1:8000"
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("serve", help="run the web service: API, a worker and (if needed) an embedded Redis",
+                       description="Run the API (uvicorn), a Celery worker process and - when no Redis URL is "
+                                   "given or it is not reachable - an embedded Redis, with local storage in the "
+                                   "data directory. Ctrl-C or SIGTERM stops everything.")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000, help="port (default 8000)")
+    p.add_argument("--data-dir", type=Path, default=Path(os.environ.get(ENV_PREFIX + "DATA_DIR", DEFAULT_DATA_DIR)),
+                   help=f"storage, work areas and embedded Redis (default ${ENV_PREFIX}DATA_DIR or {DEFAULT_DATA_DIR})")
+    p.add_argument("--redis-url", default=os.environ.get(ENV_PREFIX + "REDIS_URL"),
+                   help=f"Redis to use (default ${ENV_PREFIX}REDIS_URL; embedded when unset or unreachable)")
+    p.add_argument("--workers", type=int, default=1, help="worker processes, i.e. jobs run at once (default 1)")
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    p.set_defaults(func=_serve)
+
+    s = sub.add_parser("submit", help="send a panorama, scene or prompt to a running service",
+                       description="Submit a job to `pano3d serve` (or any deployment); --wait follows its progress.")
+    s.add_argument("source", nargs="?", help="panorama image, scene folder, or scene zip")
+    m = s.add_mutually_exclusive_group()
+    m.add_argument("--masks", help="folder of <instance>.png masks")
+    m.add_argument("--boxes", help="box prompts JSON {instance: [x0, y0, x1, y1]}")
+    m.add_argument("--label-map", dest="label_map", help="instance label map PNG")
+    m.add_argument("--coco", help="COCO RLE masks JSON")
+    s.add_argument("--labels", help="labels JSON for --label-map")
+    s.add_argument("--depth", help="ray-length depth (16-bit PNG mm, .npy, .exr)")
+    s.add_argument("--prompt", help="text to scene: an English room description instead of a panorama")
+    s.add_argument("--seed", type=int, default=0, help="seed of the text-to-scene room (default 0)")
+    s.add_argument("--size", type=int, default=512, help="text-to-scene panorama height (default 512)")
+    s.add_argument("--options", help='pipeline config overrides as JSON, e.g. \'{"seed": 1}\'')
+    s.add_argument("--server", default=os.environ.get(ENV_PREFIX + "SERVER", DEFAULT_SERVER),
+                   help=f"service URL (default ${ENV_PREFIX}SERVER or {DEFAULT_SERVER})")
+    s.add_argument("--wait", action="store_true", help="follow the progress until the job ends")
+    s.add_argument("--out", help="download the results into this folder (implies --wait)")
+    s.set_defaults(func=_submit)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from api.serve import serve
+
+    return serve(args.host, args.port, args.data_dir, args.redis_url, args.workers, args.log_level)
+
+
+def _submit(args: argparse.Namespace) -> int:
+    from api.client import submit
+
+    return submit(args)

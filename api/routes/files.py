@@ -1,0 +1,69 @@
+"""Downloading a job's outputs, with ETag and byte ranges.
+
+The name in the URL is only looked up in the job's list of outputs; the storage key
+comes from that entry, so no URL text ever reaches the storage layer.
+"""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, Request
+from fastapi.responses import RedirectResponse, Response, StreamingResponse
+
+from api.errors import ApiError, ErrorBody, not_found
+from api.ranges import parse_range
+from api.routes.jobs import existing_job
+from api.services import Services, services
+from worker.schemas import Job
+from worker.storage import NotFound, job_key
+
+router = APIRouter(prefix="/v1/jobs", tags=["files"])
+
+
+_PATH = "/{job_id}/files/{name:path}"
+
+
+@router.head(_PATH, include_in_schema=False)
+@router.get(_PATH, responses={404: {"model": ErrorBody}, 416: {"model": ErrorBody},
+                              200: {"content": {"application/octet-stream": {}}}},
+            summary="A stored output: scene.glb, scene.ply, transforms.json, objects/<name>.glb, preview/*.png, "
+                    "scene.zip (HEAD, Range, If-Range and If-None-Match supported)")
+def get_file(name: str, request: Request, job: Job = Depends(existing_job),
+             svc: Services = Depends(services)) -> Response:
+    output = next((o for o in job.outputs if o.name == name), None)
+    if output is None:
+        if job.status != "succeeded":
+            raise not_found(f"job {job.id} is {job.status}; its files appear when it has succeeded")
+        raise not_found(f"job {job.id} has no file {name!r}; it has {', '.join(o.name for o in job.outputs)}")
+    key = job_key(job.id, "outputs", output.name)
+    try:
+        info = svc.storage.stat(key)
+    except NotFound:
+        raise ApiError(404, "not_found", f"file {name!r} of job {job.id} is gone from storage") from None
+    filename = output.name.rsplit("/", 1)[-1]
+    direct = svc.storage.url(key, filename=filename)
+    if direct is not None:
+        return RedirectResponse(direct, status_code=307)
+    headers = {"ETag": info.etag, "Accept-Ranges": "bytes", "Cache-Control": "private, max-age=3600",
+               "Content-Disposition": f'attachment; filename="{filename}"'}
+    if {info.etag, "*"} & _etags(request.headers.get("if-none-match")):
+        return Response(status_code=304, headers=headers)
+    wanted = request.headers.get("range")
+    if request.headers.get("if-range") not in (None, info.etag):
+        wanted = None  # the client's copy is of another version: send it all
+    span = parse_range(wanted, info.size)
+    first, last = span if span is not None else (0, info.size - 1)
+    headers["Content-Length"] = str(last - first + 1)
+    status = 200
+    if span is not None:
+        status = 206
+        headers["Content-Range"] = f"bytes {first}-{last}/{info.size}"
+    if request.method == "HEAD":
+        return Response(status_code=status, headers=headers, media_type=output.content_type)
+    body = svc.storage.stream(key, first, last) if info.size else iter(())
+    return StreamingResponse(body, status_code=status, headers=headers, media_type=output.content_type)
+
+
+def _etags(header: str | None) -> set[str]:
+    if not header:
+        return set()
+    return {t.strip().removeprefix("W/") for t in header.split(",")}

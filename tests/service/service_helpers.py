@@ -1,0 +1,64 @@
+"""Helpers of the service tests: the example scene as form files, reading events."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from pathlib import Path
+
+import httpx
+
+from api.client import SseEvent, iter_sse
+
+REPO = Path(__file__).resolve().parents[2]
+EXAMPLE = REPO / "examples" / "bedroom"
+#: Pipeline options that keep a job to a few seconds on a CPU (no previews, small crops).
+FAST = {"crops": {"size": 128}, "export": {"previews": False, "max_object_gaussians": 1000}}
+READY_TIMEOUT = 120.0
+
+
+def example_files(masks: bool = True) -> list[tuple[str, tuple[str, bytes]]]:
+    files = [("panorama", ("pano.png", (EXAMPLE / "panoramas" / "pano.png").read_bytes())),
+             ("depth", ("pano.png", (EXAMPLE / "depth" / "pano.png").read_bytes()))]
+    if masks:
+        files += [("masks", (m.name, m.read_bytes())) for m in sorted((EXAMPLE / "masks" / "pano").glob("*.png"))]
+    return files
+
+
+def events(client: httpx.Client, job_id: str, last_event_id: str | None = None, limit: int | None = None,
+           timeout: float = 120.0) -> list[SseEvent]:
+    """The job's events from the start (or after last_event_id) until `done`, or the
+    first `limit` of them."""
+    headers = {"Last-Event-ID": last_event_id} if last_event_id else {}
+    got: list[SseEvent] = []
+    with client.stream("GET", f"/v1/jobs/{job_id}/events", headers=headers,
+                       timeout=httpx.Timeout(10.0, read=timeout)) as r:
+        assert r.status_code == 200, r.read()
+        assert r.headers["content-type"].startswith("text/event-stream")
+        assert r.headers["x-accel-buffering"] == "no"  # proxies must pass events on at once
+        for e in iter_sse(r.iter_lines()):
+            got.append(e)
+            if e.event == "done" or (limit is not None and len(got) >= limit):
+                break
+    return got
+
+
+def wait_job(client: httpx.Client, job_id: str) -> dict:
+    done = events(client, job_id)[-1]
+    assert done.event == "done"
+    return json.loads(done.data)
+
+
+def wait_ready(base_url: str, proc: subprocess.Popen, timeout: float = READY_TIMEOUT) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the service exited with {proc.returncode} before it was ready")
+        try:
+            if httpx.get(base_url + "/readyz", timeout=2).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    raise RuntimeError(f"the service at {base_url} was not ready after {timeout} s")

@@ -1,0 +1,108 @@
+"""Storage, byte ranges, scene zips and settings, without a server."""
+
+from __future__ import annotations
+
+import io
+import stat
+import zipfile
+
+import pytest
+
+from api.errors import ApiError
+from api.ranges import parse_range
+from pipeline.errors import Pano3DError
+from worker.scenezip import check_scene_zip, extract_scene_zip
+from worker.settings import Settings
+from worker.storage import LocalStorage, NotFound, check_key, job_key
+
+
+def test_local_storage_put_stat_stream_list_delete(tmp_path):
+    s = LocalStorage(tmp_path)
+    data = bytes(range(256)) * 2000
+    info = s.put("jobs/j1/outputs/scene.glb", data)
+    assert info.size == len(data) and info.etag.startswith('"')
+    s.put("jobs/j1/outputs/objects/a.glb", io.BytesIO(b"abc"))
+    assert s.get("jobs/j1/outputs/scene.glb") == data
+    assert b"".join(s.stream("jobs/j1/outputs/scene.glb", 1000, 300_000)) == data[1000:300_001]
+    assert b"".join(s.stream("jobs/j1/outputs/scene.glb", len(data) - 3)) == data[-3:]
+    assert [i.key for i in s.list("jobs/j1/")] == ["jobs/j1/outputs/objects/a.glb", "jobs/j1/outputs/scene.glb"]
+    assert s.url("jobs/j1/outputs/scene.glb") is None
+    s.check()
+    assert s.delete_prefix("jobs/j1/") == 2 and s.list("jobs/j1/") == []
+    with pytest.raises(NotFound):
+        s.stat("jobs/j1/outputs/scene.glb")
+    assert not any(p.name.startswith(".put-") for p in tmp_path.rglob("*"))
+
+
+@pytest.mark.parametrize("key", ["", "/etc/passwd", "jobs/../x", "jobs/./x", "jobs//x", "jobs/.hidden", "a\\b",
+                                 "jobs/x/", "jobs/a b"])
+def test_unsafe_keys_are_rejected(key):
+    with pytest.raises(ValueError):
+        check_key(key)
+
+
+def test_job_keys_only_use_known_areas():
+    assert job_key("j_1", "outputs", "objects/bed_0.glb") == "jobs/j_1/outputs/objects/bed_0.glb"
+    with pytest.raises(ValueError):
+        job_key("j_1", "work", "x")
+    with pytest.raises(ValueError):
+        job_key("j_1", "inputs", "../outputs/x")
+
+
+@pytest.mark.parametrize("header, expected", [
+    (None, None), ("bytes=0-9", (0, 9)), ("bytes=5-", (5, 99)), ("bytes=-10", (90, 99)), ("bytes=90-500", (90, 99)),
+    ("bytes=-500", (0, 99)), ("items=0-1", None), ("bytes=0-1,5-6", None), ("bytes=9-3", None), ("bytes=-", None),
+])
+def test_parse_range(header, expected):
+    assert parse_range(header, 100) == expected
+
+
+@pytest.mark.parametrize("header", ["bytes=100-", "bytes=100-200", "bytes=-0"])
+def test_unsatisfiable_ranges(header):
+    with pytest.raises(ApiError) as err:
+        parse_range(header, 100)
+    assert err.value.status == 416 and err.value.headers == {"Content-Range": "bytes */100"}
+
+
+def _zip(members: dict[str, bytes], symlink: str | None = None) -> io.BytesIO:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        for name, data in members.items():
+            zf.writestr(name, data)
+        if symlink:
+            info = zipfile.ZipInfo(symlink)
+            info.external_attr = (stat.S_IFLNK | 0o777) << 16
+            zf.writestr(info, "/etc/passwd")
+    buf.seek(0)
+    return buf
+
+
+def test_scene_zip_root_folder_or_contents(tmp_path):
+    nested = _zip({"room/panoramas/pano.png": b"x", "room/masks/pano/bed_0.png": b"y", "__MACOSX/room/._x": b""})
+    assert check_scene_zip(nested) is None
+    nested.seek(0)
+    (tmp_path / "z.zip").write_bytes(nested.read())
+    root = extract_scene_zip(tmp_path / "z.zip", tmp_path / "out")
+    assert root == tmp_path / "out" / "room" and (root / "masks" / "pano" / "bed_0.png").read_bytes() == b"y"
+    check_scene_zip(_zip({"panoramas/pano.jpg": b"x"}))
+
+
+@pytest.mark.parametrize("members, symlink, words", [
+    ({"/abs/panoramas/p.png": b""}, None, "absolute"),
+    ({"../panoramas/p.png": b""}, None, "parent"),
+    ({"panoramas/p.png": b""}, "panoramas/link.png", "symbolic link"),
+    ({"masks/pano/a.png": b""}, None, "no panoramas"),
+    ({"a/panoramas/p.png": b"", "b/panoramas/p.png": b""}, None, "several"),
+])
+def test_unsafe_or_wrong_scene_zips(members, symlink, words):
+    with pytest.raises(Pano3DError, match=words):
+        check_scene_zip(_zip(members, symlink))
+
+
+def test_settings_from_env_and_back():
+    s = Settings.from_env({"PANO3D_REDIS_URL": "redis://h:1/2", "PANO3D_JOB_TIME_LIMIT": "100"})
+    assert s.redis_url == "redis://h:1/2" and s.job_time_limit == 100
+    assert s.visibility_timeout > s.hard_time_limit > s.soft_time_limit > s.job_time_limit
+    assert Settings.from_env(s.to_env()) == s
+    with pytest.raises(Pano3DError, match="PANO3D_JOB_TIME_LIMIT"):
+        Settings.from_env({"PANO3D_JOB_TIME_LIMIT": "soon"})

@@ -1,0 +1,67 @@
+"""Turning a job's stored inputs back into files for `pipeline.io.load_inputs`.
+
+The API stores uploads under server-chosen names (`InputFile.stored_as`); here they are
+copied into the job's work area, masks under their instance names (checked again, so a
+record edited by hand cannot smuggle a path in). Text jobs render their scene folder
+from the prompt here instead.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable
+from pathlib import Path
+
+from pipeline.config import PipelineConfig
+from pipeline.errors import Pano3DError
+from worker.scenezip import extract_scene_zip
+from worker.schemas import Job, TextRequestInfo
+from worker.storage import Storage, job_key
+
+#: A mask upload's file name: the instance name + .png (conventions, scene folders).
+MASK_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}\.png$")
+#: load_inputs keyword of each single-file slot.
+FILE_SLOTS = ("label_map", "labels", "coco", "boxes", "depth")
+
+
+def prepare_inputs(job: Job, storage: Storage, folder: Path, config: PipelineConfig,
+                   on_text: Callable[[TextRequestInfo], None]):
+    """SceneInputs of `job`, its files copied (or, for text, rendered) into `folder`.
+
+    on_text: called with the text request once the prompt's layout is known.
+    """
+    from pipeline.io import load_inputs
+
+    kwargs: dict[str, str] = {}
+    if job.kind == "text":
+        source = render_prompt(job.text, folder / "scene", on_text)
+    else:
+        source = None
+        masks = folder / "masks"
+        for item in job.inputs:
+            local = storage.download(job_key(job.id, "inputs", item.stored_as), folder / item.stored_as)
+            if item.slot == "panorama":
+                source = local
+            elif item.slot == "scene":
+                source = extract_scene_zip(local, folder / "scene")
+            elif item.slot == "masks":
+                if not item.filename or not MASK_NAME.match(item.filename):
+                    raise Pano3DError(f"mask file name {item.filename!r} is not <instance>.png")
+                masks.mkdir(parents=True, exist_ok=True)
+                local.replace(masks / item.filename)
+                kwargs["masks"] = str(masks)
+            elif item.slot in FILE_SLOTS:
+                kwargs[item.slot] = str(local)
+        if source is None:
+            raise Pano3DError("the job has neither a panorama nor a scene zip")
+    return load_inputs(str(source), config=config.inputs, **kwargs)
+
+
+def render_prompt(text: TextRequestInfo, folder: Path, on_text: Callable[[TextRequestInfo], None]) -> Path:
+    """Text-to-scene on the CPU: the procedural room for the prompt, as a scene folder."""
+    from pipeline.synth.scene import scene_from_prompt, write_scene
+
+    scene, parsed = scene_from_prompt(text.prompt, text.seed, size=text.size)
+    write_scene(scene, folder, extra={"prompt": text.prompt, "parsed": parsed})
+    on_text(text.model_copy(update={"parsed": parsed}))
+    return folder

@@ -1,0 +1,175 @@
+"""Job records in Redis: one hash per job, a sorted set for listing, status counters.
+
+Layout (all under the `pano3d:` prefix):
+- `job:<id>`          hash; every field of `schemas.Job`, JSON-encoded
+- `jobs`              sorted set of job ids, all with score 0: ids start with their
+                      creation time in hex, so lexicographic order is time order and
+                      `ZREVRANGEBYLEX` pages newest-first with the last id as cursor
+- `job:<id>:events`   the job's event stream (worker.events)
+- `job:<id>:cancel`   set when cancellation was asked for (checked between stages)
+- `stats:status`      hash status -> number of jobs in it (for /metrics)
+- `stats:stage_seconds`, `stats:stage_count`   hashes stage -> sum / count
+- `worker:<node>`     a live worker's heartbeat, expiring after three missed beats
+
+Status changes go through `transition`, a WATCH/MULTI transaction that moves the
+counters and appends the event atomically with the new status, so a reader never
+sees a terminal status without its terminal event.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import secrets
+import time
+from datetime import datetime, timezone
+from typing import Any
+
+import redis
+
+from worker.schemas import TERMINAL, Job, job_urls
+
+PREFIX = "pano3d:"
+JOBS_INDEX = PREFIX + "jobs"
+STATUS_COUNTS = PREFIX + "stats:status"
+STAGE_SECONDS = PREFIX + "stats:stage_seconds"
+STAGE_COUNT = PREFIX + "stats:stage_count"
+#: `<prefix><worker node>`: a live worker's heartbeat (worker.lifecycle), read by /readyz.
+HEARTBEAT_PREFIX = PREFIX + "worker:"
+_JOB_ID = re.compile(r"^j_[0-9a-f]{12}_[0-9a-f]{10}$")
+
+
+def record_key(job_id: str) -> str:
+    return f"{PREFIX}job:{job_id}"
+
+
+def events_key(job_id: str) -> str:
+    return f"{PREFIX}job:{job_id}:events"
+
+
+def cancel_key(job_id: str) -> str:
+    return f"{PREFIX}job:{job_id}:cancel"
+
+
+def new_job_id() -> str:
+    """`j_<ms since epoch, 12 hex>_<10 random hex>`: unique, URL-safe, sorts by creation."""
+    return f"j_{int(time.time() * 1000):012x}_{secrets.token_hex(5)}"
+
+
+def is_job_id(text: str) -> bool:
+    return bool(_JOB_ID.match(text))
+
+
+def now_iso() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def _encode(fields: dict[str, Any]) -> dict[str, str]:
+    return {k: json.dumps(v, separators=(",", ":")) for k, v in fields.items()}
+
+
+class JobStore:
+    """Reads and writes job records. Thread-safe (redis-py pools connections)."""
+
+    def __init__(self, client: redis.Redis, stream_maxlen: int = 10_000, event_retention: int = 7 * 24 * 3600):
+        self.r = client
+        self.stream_maxlen = stream_maxlen
+        self.event_retention = event_retention
+
+    def create(self, job: Job) -> Job:
+        fields = _encode(job.model_dump(mode="json"))
+        with self.r.pipeline(transaction=True) as p:
+            p.hset(record_key(job.id), mapping=fields)
+            p.zadd(JOBS_INDEX, {job.id: 0})
+            p.hincrby(STATUS_COUNTS, job.status, 1)
+            self._append(p, job.id, "status", {"status": job.status, "attempt": job.attempts})
+            p.execute()
+        return job
+
+    def new(self, **fields: Any) -> Job:
+        """A queued job object (not stored yet) with a fresh id and timestamps."""
+        job_id = new_job_id()
+        stamp = now_iso()
+        return Job(id=job_id, status="queued", created_at=stamp, updated_at=stamp, urls=job_urls(job_id), **fields)
+
+    def get(self, job_id: str) -> Job | None:
+        raw = self.r.hgetall(record_key(job_id)) if is_job_id(job_id) else {}
+        if not raw:
+            return None
+        return Job.model_validate({k.decode(): json.loads(v) for k, v in raw.items()})
+
+    def list(self, limit: int = 20, cursor: str | None = None) -> tuple[list[Job], str | None]:
+        """Newest first; returns (jobs, cursor of the next page or None)."""
+        high = f"({cursor}" if cursor else "+"
+        ids = [i.decode() for i in self.r.zrevrangebylex(JOBS_INDEX, high, "-", start=0, num=limit + 1)]
+        page, more = ids[:limit], len(ids) > limit
+        jobs = [j for j in (self.get(i) for i in page) if j is not None]
+        return jobs, (page[-1] if more and page else None)
+
+    def update(self, job_id: str, **fields: Any) -> None:
+        """Set fields that are not the status (progress, stages, objects, ...)."""
+        fields["updated_at"] = now_iso()
+        self.r.hset(record_key(job_id), mapping=_encode(fields))
+
+    def transition(self, job_id: str, status: str, event: dict | None = None, **fields: Any) -> Job:
+        """Set the status (and other fields) and append a `status` event, atomically.
+
+        A terminal status appends the terminal `done` event carrying the final job
+        object instead, and starts the stream's retention clock.
+        """
+        key = record_key(job_id)
+        fields = {**fields, "status": status, "updated_at": now_iso()}
+        with self.r.pipeline(transaction=True) as p:
+            while True:
+                try:
+                    p.watch(key)
+                    raw = p.hgetall(key)
+                    if not raw:
+                        raise KeyError(f"job {job_id} does not exist")
+                    current = {k.decode(): json.loads(v) for k, v in raw.items()}
+                    job = Job.model_validate(current | json.loads(json.dumps(fields, default=_jsonable)))
+                    p.multi()
+                    p.hset(key, mapping=_encode(job.model_dump(mode="json", include=set(fields))))
+                    if current["status"] != status:
+                        p.hincrby(STATUS_COUNTS, current["status"], -1)
+                        p.hincrby(STATUS_COUNTS, status, 1)
+                    if status in TERMINAL:
+                        self._append(p, job_id, "done", job.model_dump(mode="json"))
+                        p.expire(events_key(job_id), self.event_retention)
+                    else:
+                        self._append(p, job_id, "status", {"status": status, "attempt": job.attempts, **(event or {})})
+                    p.execute()
+                    return job
+                except redis.WatchError:
+                    continue
+
+    def append_event(self, job_id: str, kind: str, data: dict) -> str:
+        """Append one event to the job's stream; returns its stream id."""
+        return self._append(self.r, job_id, kind, data).decode()
+
+    def _append(self, target, job_id: str, kind: str, data: dict):
+        return target.xadd(events_key(job_id), {"type": kind, "data": json.dumps(data, separators=(",", ":"))},
+                           maxlen=self.stream_maxlen, approximate=True)
+
+    def add_attempt(self, job_id: str) -> int:
+        """Count a worker start of the job (kept in the record as `attempts`)."""
+        # JSON encodes an integer as its digits, so HINCRBY works on the stored field.
+        return int(self.r.hincrby(record_key(job_id), "attempts", 1))
+
+    def record_stage_seconds(self, stage: str, seconds: float) -> None:
+        with self.r.pipeline(transaction=False) as p:
+            p.hincrbyfloat(STAGE_SECONDS, stage, seconds)
+            p.hincrby(STAGE_COUNT, stage, 1)
+            p.execute()
+
+    def request_cancel(self, job_id: str) -> None:
+        self.r.set(cancel_key(job_id), "1", ex=self.event_retention)
+
+    def cancel_requested(self, job_id: str) -> bool:
+        return bool(self.r.exists(cancel_key(job_id)))
+
+
+def _jsonable(value: Any) -> Any:
+    if hasattr(value, "model_dump"):
+        return value.model_dump(mode="json")
+    raise TypeError(f"cannot store {type(value).__name__} in a job record")

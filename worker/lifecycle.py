@@ -1,0 +1,89 @@
+"""Worker process hooks: load the heavy parts once per child process (after the fork),
+and keep a heartbeat key in Redis while the worker runs (`/readyz` looks for it)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+
+import redis
+from celery.signals import worker_process_init, worker_ready, worker_shutdown
+
+from worker.jobs import HEARTBEAT_PREFIX
+from worker.settings import Settings
+
+log = logging.getLogger("pano3d.worker")
+
+
+@worker_process_init.connect
+def _preload(**_) -> None:
+    """Import the pipeline and its default backends in each child, once, so the first
+    job does not pay for it and nothing CUDA-related exists before the fork."""
+    try:
+        import pipeline.io  # noqa: F401  (load_inputs and its decoders)
+        from pipeline import registry
+        from pipeline.assets import AssetLibrary
+        from pipeline.runner import STAGE_ORDER, Pipeline
+        from worker.context import context
+
+        pipe = Pipeline()
+        for stage in STAGE_ORDER:
+            backend = registry.get(stage, pipe.backend_name(stage))
+            if backend.available().ok:
+                backend.load()
+        AssetLibrary.default()
+        context()
+    except Exception:  # a job will report the same problem with its own error
+        log.exception("preloading the pipeline failed")
+
+
+class Heartbeat:
+    """`pano3d:worker:<node>` = JSON {node, pid, queues}, refreshed every interval and
+    expiring after three missed beats."""
+
+    def __init__(self, settings: Settings, node: str, queues: list[str]):
+        self.client = redis.Redis.from_url(settings.redis_url)
+        self.key = HEARTBEAT_PREFIX + node
+        self.value = json.dumps({"node": node, "pid": os.getpid(), "queues": queues})
+        self.interval = settings.heartbeat_interval
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, name="pano3d-heartbeat", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        try:
+            self.client.delete(self.key)
+        except redis.RedisError:
+            pass  # Redis already gone: the key expires by itself
+
+    def _beat(self) -> None:
+        ttl = max(1, int(self.interval * 3))
+        while not self._stop.is_set():
+            try:
+                self.client.set(self.key, self.value, ex=ttl)
+            except redis.RedisError as exc:  # Redis away for a moment: the key expires, /readyz says so
+                log.warning("heartbeat failed: %s", exc)
+            self._stop.wait(self.interval)
+
+
+_heartbeat: Heartbeat | None = None
+
+
+@worker_ready.connect
+def _start_heartbeat(sender, **_) -> None:
+    global _heartbeat
+    queues = sorted(q.name for q in sender.app.amqp.queues.consume_from.values())
+    _heartbeat = Heartbeat(Settings.from_env(), sender.hostname, queues)
+    _heartbeat.start()
+
+
+@worker_shutdown.connect
+def _stop_heartbeat(**_) -> None:
+    if _heartbeat is not None:
+        _heartbeat.stop()

@@ -1,0 +1,43 @@
+"""Child processes that cannot outlive their parent, and stopping them in steps."""
+
+from __future__ import annotations
+
+import ctypes
+import signal
+import subprocess
+import sys
+from collections.abc import Sequence
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    # Linux only: the kernel sends SIGTERM to the child when its parent dies, even by
+    # SIGKILL, so `pano3d serve` never leaves an orphaned Redis or worker behind.
+    ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def spawn(args: Sequence[str], **kwargs) -> subprocess.Popen:
+    """Start a child in its own session (a terminal's Ctrl-C reaches only the parent,
+    which then stops the children in order) that dies with its parent on Linux."""
+    preexec = _die_with_parent if sys.platform.startswith("linux") else None
+    return subprocess.Popen(list(args), start_new_session=True, preexec_fn=preexec, **kwargs)
+
+
+def stop(proc: subprocess.Popen, steps: Sequence[tuple[int, float]]) -> int | None:
+    """Send each (signal, seconds to wait) in turn until the process has exited, then
+    SIGKILL; returns its exit code."""
+    for sig, wait in steps:
+        if proc.poll() is not None:
+            break
+        try:
+            proc.send_signal(sig)
+            proc.wait(wait)
+        except subprocess.TimeoutExpired:
+            continue
+        except ProcessLookupError:
+            break
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+    return proc.returncode

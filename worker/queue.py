@@ -1,0 +1,77 @@
+"""Celery configuration: Redis broker and result backend, JSON only, settings for jobs
+that run for minutes, and the `cpu` / `gpu` queues.
+
+The worker's app is `worker.celery_app.app`; the API builds its own producer with
+`make_celery(settings)` and sends tasks by name, so it never loads the pipeline stages or their models.
+"""
+
+from __future__ import annotations
+
+from celery import Celery
+from kombu import Exchange, Queue
+
+from worker.settings import Settings
+
+#: The task that runs one job; the API sends it by this name.
+RUN_JOB = "pano3d.run_job"
+CPU_QUEUE, GPU_QUEUE = "cpu", "gpu"
+
+
+def make_celery(settings: Settings) -> Celery:
+    app = Celery("pano3d", broker=settings.redis_url, backend=settings.redis_url)
+    # Celery reads the visibility timeout in three places; they must agree
+    # (celery#7651, #9339) and exceed the hard time limit (see Settings).
+    transport = {"visibility_timeout": settings.visibility_timeout}
+    app.conf.update(
+        task_serializer="json",
+        result_serializer="json",
+        accept_content=["json"],
+        result_accept_content=["json"],
+        # A job is acked only when it has finished, and requeued when the process
+        # running it dies, so a killed worker's job is picked up again; the job
+        # record counts attempts and fails a job that keeps killing workers.
+        task_acks_late=True,
+        task_reject_on_worker_lost=True,
+        worker_prefetch_multiplier=1,
+        task_soft_time_limit=settings.soft_time_limit,
+        task_time_limit=settings.hard_time_limit,
+        worker_max_tasks_per_child=settings.worker_max_tasks_per_child,
+        worker_cancel_long_running_tasks_on_connection_loss=True,
+        broker_transport_options=transport,
+        result_backend_transport_options=transport,
+        visibility_timeout=settings.visibility_timeout,
+        broker_connection_retry_on_startup=True,
+        result_expires=settings.event_retention,
+        # Each queue needs its own exchange and key: bare Queue(name)s would all get the
+        # default queue's, and a message for one queue would land in both.
+        task_queues=tuple(Queue(q, Exchange(q), routing_key=q) for q in (CPU_QUEUE, GPU_QUEUE)),
+        task_default_queue=CPU_QUEUE,
+        # Job state lives in the job record; Celery's own events are not needed.
+        worker_send_task_events=False,
+        task_send_sent_event=False,
+    )
+    return app
+
+
+def queue_for(config) -> str:
+    """`gpu` when any backend the config selects needs CUDA, else `cpu`.
+
+    Raises Pano3DError naming the alternatives when a backend name is unknown, so a
+    typo in `options` is a 422 at submission instead of a failed job.
+    """
+    from pipeline import registry
+    from pipeline.errors import Pano3DError
+
+    queue = CPU_QUEUE
+    for stage in registry.STAGES:
+        name = getattr(getattr(config, stage, None), "backend", None)
+        if name is None:
+            continue
+        try:
+            backend = registry.get(stage, name)
+        except KeyError as exc:
+            raise Pano3DError(f"options: {exc.args[0]}") from None
+        # GPU backends register with the registry's CUDA probe (pipeline.registry).
+        if backend.probe is registry.requires_cuda:
+            queue = GPU_QUEUE
+    return queue

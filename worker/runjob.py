@@ -1,0 +1,132 @@
+"""Running one job: inputs from storage, `Pipeline.run` with progress and checkpoints in
+the job's work area, outputs to storage, the final status in the job record.
+
+Celery may deliver a job more than once (its worker died; acks_late). A delivery of a
+finished job does nothing; a redelivered running job resumes from the stage
+checkpoints of the earlier attempt, which stay in `work/<job id>/` until the job ends.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import time
+from pathlib import Path
+
+from celery.exceptions import SoftTimeLimitExceeded
+
+from pipeline.errors import Pano3DError
+from pipeline.progress import ProgressEvent
+from worker.context import WorkerContext
+from worker.jobs import now_iso
+from worker.outputs import publish_outputs
+from worker.reporter import ProgressReporter
+from worker.schemas import TERMINAL, Frame, Job, JobError, ObjectState, TextRequestInfo
+
+log = logging.getLogger("pano3d.worker")
+
+
+def execute(job_id: str, ctx: WorkerContext) -> str:
+    """Run the job to a terminal status; returns that status."""
+    job = ctx.jobs.get(job_id)
+    if job is None:
+        log.warning("job %s has no record; dropping its task", job_id)
+        return "missing"
+    if job.status in TERMINAL:
+        return job.status
+    attempt = ctx.jobs.add_attempt(job_id)
+    area = ctx.settings.work_dir / job_id
+    if attempt > ctx.settings.max_attempts:
+        return _finish(ctx, job_id, area, "failed", error=JobError(
+            code="worker_lost", retryable=True,
+            message=f"the job was started {attempt - 1} times and its worker stopped each time (killed, or out "
+                    "of memory?); submit it again, with fewer objects or a smaller panorama if it keeps failing"))
+    if ctx.jobs.cancel_requested(job_id):
+        return _finish(ctx, job_id, area, "canceled")
+    ctx.jobs.transition(job_id, "running", started_at=job.started_at or now_iso(),
+                        event={"message": f"attempt {attempt} of at most {ctx.settings.max_attempts}"})
+    try:
+        return _run(job, ctx, area)
+    except Exception as exc:  # the job record must always end terminal, whatever broke
+        log.exception("job %s failed", job_id)
+        return _finish(ctx, job_id, area, "failed", error=_error_for(exc, ctx.settings.job_time_limit))
+
+
+def _run(job: Job, ctx: WorkerContext, area: Path) -> str:
+    from pipeline.config import config_from_dict
+    from pipeline.runner import Cancelled, Pipeline
+
+    deadline = time.monotonic() + ctx.settings.job_time_limit
+    config = config_from_dict(job.options)
+    reporter = ProgressReporter(ctx.jobs, job.id, job.stages, job.progress)
+
+    def past_deadline() -> bool:
+        return time.monotonic() > deadline
+
+    # The pipeline polls this between stages and objects: the cooperative time limit.
+    def should_stop() -> bool:
+        return past_deadline() or ctx.jobs.cancel_requested(job.id)
+
+    inputs = _prepare(job, ctx, area, config, reporter)
+    ctx.jobs.update(job.id, warnings=list(inputs.warnings) + [f"{n}: {why}" for n, why in inputs.skipped])
+    try:
+        result = Pipeline(config).run(inputs, area / "checkpoints", progress=reporter, out_dir=area / "out",
+                                      cancel=should_stop)
+    except Cancelled:
+        if past_deadline():
+            return _finish(ctx, job.id, area, "failed", error=_timeout(ctx.settings.job_time_limit))
+        return _finish(ctx, job.id, area, "canceled")
+    files = dict(result.outputs)
+    if job.kind == "text":
+        files["panorama.png"] = str(area / "inputs" / "scene" / "panoramas" / "pano.png")
+    outputs = publish_outputs(job.id, files, ctx.storage, area / "archive")
+    objects = [ObjectState(name=o.name, label=o.label, status=o.status, error=o.error,
+                           source=o.asset.source if o.asset else None, seconds=o.seconds) for o in result.objects]
+    return _finish(ctx, job.id, area, "succeeded", outputs=outputs, objects=objects, progress=1.0,
+                   frame=Frame(ply_axes=config.export.ply_axes))
+
+
+def _prepare(job: Job, ctx: WorkerContext, area: Path, config, reporter: ProgressReporter):
+    """The SceneInputs; text jobs first render their panorama (reported as stage `text`)."""
+    from worker.inputs import prepare_inputs
+
+    folder = area / "inputs"
+    if job.kind != "text":
+        return prepare_inputs(job, ctx.storage, folder, config, on_text=lambda _: None)
+    t0 = time.perf_counter()
+    reporter(ProgressEvent("text", "started", 0.0, "procedural room from the prompt"))
+
+    def on_text(text: TextRequestInfo) -> None:
+        ctx.jobs.update(job.id, text=text.model_dump(mode="json"))
+        placed = len(text.parsed["labels"]) - len(text.parsed["not_placed"])
+        reporter(ProgressEvent("text", "finished", 0.0, f"{text.parsed['room_type']}, {placed} objects",
+                               elapsed=round(time.perf_counter() - t0, 3)))
+
+    return prepare_inputs(job, ctx.storage, folder, config, on_text=on_text)
+
+
+def _finish(ctx: WorkerContext, job_id: str, area: Path, status: str, **fields) -> str:
+    ctx.jobs.transition(job_id, status, finished_at=now_iso(), **fields)
+    # Outputs are in storage now; checkpoints only matter while a job can resume.
+    shutil.rmtree(area, ignore_errors=True)
+    return status
+
+
+def _error_for(exc: BaseException, limit: int) -> JobError:
+    from pipeline.runner import StageFailed
+
+    if isinstance(exc, SoftTimeLimitExceeded) or isinstance(exc.__cause__, SoftTimeLimitExceeded):
+        return _timeout(limit)
+    if isinstance(exc, StageFailed):
+        return JobError(code="stage_failed", message=str(exc), retryable=False)
+    if isinstance(exc, Pano3DError):
+        return JobError(code="invalid_input", message=str(exc), retryable=False)
+    return JobError(code="internal", retryable=True,
+                    message=f"the worker failed unexpectedly ({type(exc).__name__}: {exc}); the worker log has the "
+                            "details")
+
+
+def _timeout(limit: int) -> JobError:
+    return JobError(code="timeout", retryable=False,
+                    message=f"the job ran longer than its limit of {limit} s; use a smaller panorama or fewer "
+                            "objects, or raise PANO3D_JOB_TIME_LIMIT")

@@ -1,0 +1,215 @@
+"""Object storage for job inputs and outputs: one interface, a local-filesystem backend.
+
+Keys look like `jobs/<job id>/inputs/panorama.png` or `jobs/<job id>/outputs/scene.glb`.
+They are built only by `job_key`, from server-chosen input names and the pipeline's
+output names (instance names there are restricted to [A-Za-z0-9_.-]), never from a
+path in a request; `check_key` rejects anything that could leave the storage root. The S3 backend (hardening issue) implements the same `Storage` class.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import shutil
+import stat
+import tempfile
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO
+
+from worker.settings import Settings
+
+_SEGMENT = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,127}$")
+#: Bytes per chunk when streaming a file.
+CHUNK = 256 * 1024
+
+
+class StorageError(Exception):
+    """A storage operation failed (missing key, unreachable backend)."""
+
+
+class NotFound(StorageError):
+    """The key does not exist."""
+
+
+def check_key(key: str) -> str:
+    """`key` if every `/`-separated segment is a plain name (letters, digits, `_ . -`,
+    not starting with a dot); ValueError otherwise."""
+    parts = key.split("/")
+    if not key or any(not _SEGMENT.match(p) or p in (".", "..") for p in parts):
+        raise ValueError(f"unsafe storage key {key!r}")
+    return key
+
+
+def job_key(job_id: str, area: str, name: str) -> str:
+    """The key of file `name` (may contain `/`) in a job's `inputs` or `outputs` area."""
+    if area not in ("inputs", "outputs"):
+        raise ValueError(f"unknown job storage area {area!r}")
+    return check_key(f"jobs/{job_id}/{area}/{name}")
+
+
+@dataclass(frozen=True)
+class ObjectInfo:
+    key: str
+    size: int
+    etag: str          # quoted, as sent in the ETag header
+    modified: float    # POSIX seconds
+
+
+class Storage(ABC):
+    """Put, get, stream byte ranges, list, delete, and a direct URL where one exists."""
+
+    @abstractmethod
+    def put(self, key: str, data: bytes | BinaryIO) -> ObjectInfo:
+        """Store bytes or the rest of a binary file object under `key` (replacing it)."""
+
+    def put_file(self, key: str, path: str | Path) -> ObjectInfo:
+        with open(path, "rb") as f:
+            return self.put(key, f)
+
+    @abstractmethod
+    def stat(self, key: str) -> ObjectInfo:
+        """Size and ETag of `key`; NotFound when it does not exist."""
+
+    @abstractmethod
+    def stream(self, key: str, start: int = 0, end: int | None = None) -> Iterator[bytes]:
+        """Bytes start..end (inclusive; end None = the last byte) in chunks."""
+
+    def get(self, key: str) -> bytes:
+        return b"".join(self.stream(key))
+
+    def download(self, key: str, path: str | Path) -> Path:
+        """Copy `key` into a local file (the worker's work area)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "wb") as f:
+            for chunk in self.stream(key):
+                f.write(chunk)
+        return path
+
+    @abstractmethod
+    def list(self, prefix: str) -> list[ObjectInfo]:
+        """Every object whose key starts with `prefix`, sorted by key."""
+
+    @abstractmethod
+    def delete(self, key: str) -> None:
+        """Remove `key` (no error when it is already gone)."""
+
+    def delete_prefix(self, prefix: str) -> int:
+        items = self.list(prefix)
+        for item in items:
+            self.delete(item.key)
+        return len(items)
+
+    @abstractmethod
+    def url(self, key: str, filename: str | None = None, expires: int = 3600) -> str | None:
+        """A URL a client can download `key` from directly (S3: presigned), or None when
+        the API must stream it (local files)."""
+
+    @abstractmethod
+    def check(self) -> None:
+        """Raise StorageError unless the backend is reachable and writable (readiness)."""
+
+
+class LocalStorage(Storage):
+    """Files under a root folder; writes are atomic (temp file + rename)."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root).resolve()
+
+    def _path(self, key: str) -> Path:
+        return self.root / check_key(key)
+
+    def put(self, key: str, data: bytes | BinaryIO) -> ObjectInfo:
+        path = self._path(key)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".put-")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                if isinstance(data, (bytes, bytearray, memoryview)):
+                    f.write(data)
+                else:
+                    shutil.copyfileobj(data, f, CHUNK)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return self.stat(key)
+
+    def stat(self, key: str) -> ObjectInfo:
+        try:
+            st = self._path(key).stat()
+        except FileNotFoundError:
+            raise NotFound(key) from None
+        if not stat.S_ISREG(st.st_mode):
+            raise NotFound(key)
+        # Stored objects are never modified in place, so size + mtime identify a version.
+        return ObjectInfo(key, st.st_size, f'"{st.st_size:x}-{st.st_mtime_ns:x}"', st.st_mtime)
+
+    def stream(self, key: str, start: int = 0, end: int | None = None) -> Iterator[bytes]:
+        path = self._path(key)
+        try:
+            f = open(path, "rb")
+        except FileNotFoundError:
+            raise NotFound(key) from None
+        return _read_range(f, start, end)
+
+    def list(self, prefix: str) -> list[ObjectInfo]:
+        base = self.root / check_key(prefix.rstrip("/")) if prefix else self.root
+        if not base.is_dir():
+            return []
+        items = []
+        for path in base.rglob("*"):
+            if path.is_file() and not path.name.startswith(".put-"):
+                items.append(self.stat(path.relative_to(self.root).as_posix()))
+        return sorted(items, key=lambda i: i.key)
+
+    def delete(self, key: str) -> None:
+        self._path(key).unlink(missing_ok=True)
+
+    def delete_prefix(self, prefix: str) -> int:
+        n = super().delete_prefix(prefix)
+        shutil.rmtree(self.root / check_key(prefix.rstrip("/")), ignore_errors=True)
+        return n
+
+    def url(self, key: str, filename: str | None = None, expires: int = 3600) -> str | None:
+        return None
+
+    def check(self) -> None:
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            with tempfile.NamedTemporaryFile(dir=self.root, prefix=".put-"):
+                pass
+        except OSError as exc:
+            raise StorageError(f"storage folder {self.root} is not writable: {exc.strerror}") from None
+
+
+def _read_range(f: BinaryIO, start: int, end: int | None) -> Iterator[bytes]:
+    with f:
+        f.seek(start)
+        left = None if end is None else end - start + 1
+        while left is None or left > 0:
+            chunk = f.read(CHUNK if left is None else min(CHUNK, left))
+            if not chunk:
+                return
+            if left is not None:
+                left -= len(chunk)
+            yield chunk
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(CHUNK), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def make_storage(settings: Settings) -> Storage:
+    """The backend the settings name."""
+    if settings.storage == "local":
+        return LocalStorage(settings.storage_dir)
+    raise ValueError(f"unknown storage backend {settings.storage!r}")
