@@ -1,0 +1,91 @@
+"""``pano3d synth``: synthetic ground-truth rooms, one, a seeded set, or from a prompt."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import Pano3DError
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("synth", help="render synthetic furnished rooms with exact ground truth (scene folders)",
+                       description="Render seeded synthetic rooms as scene folders (panorama, masks, depth, gt.json). "
+                                   "The same seed and options give byte-identical files.")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--room", default=None, help="room type: bedroom, living room, office, dining room, kitchen, "
+                                                "bathroom (default: drawn from the seed)")
+    p.add_argument("--objects", type=int, default=8, help="objects to try to place (default 8)")
+    p.add_argument("--size", type=int, default=512, help="panorama height in pixels, width is twice (default 512)")
+    p.add_argument("--count", type=int, default=None, help="write N scenes to OUT/scene_0000 ... instead of one")
+    p.add_argument("--prompt", default=None, help="English description of the room, e.g. "
+                                                  "\"a bedroom with a double bed and two nightstands\"")
+    p.add_argument("--jobs", type=int, default=None, help="parallel processes for --count (default: CPU count)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=run)
+
+
+def scene_seed(seed: int, index: int) -> int:
+    """Seed of scene `index` of a set: independent streams, reproducible from (seed, index)."""
+    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+
+
+def _one(args: tuple) -> tuple[str, int, float]:
+    seed, room, objects, size, out = args
+    from pipeline.synth.scene import generate_scene, write_scene
+
+    t = time.perf_counter()
+    scene = generate_scene(seed, room_type=room, n_objects=objects, size=size)
+    write_scene(scene, out)
+    return str(out), len(scene.objects), time.perf_counter() - t
+
+
+def run(args: argparse.Namespace) -> int:
+    room = args.room.replace("_", " ").replace("-", " ") if args.room else None
+    if args.objects < 1:
+        raise Pano3DError("--objects must be at least 1")
+    out = Path(args.out)
+    if args.prompt is not None:
+        if args.count:
+            raise Pano3DError("--prompt makes one scene; drop --count")
+        return _from_prompt(args.prompt, args.seed, args.size, out)
+    if args.count is None:
+        path, n, secs = _one((args.seed, room, args.objects, args.size, out))
+        print(f"wrote {path} ({n} objects, {secs:.1f} s)")
+        return 0
+    if args.count < 1:
+        raise Pano3DError("--count must be at least 1")
+    jobs = max(1, min(args.jobs or os.cpu_count() or 1, args.count))
+    tasks = [(scene_seed(args.seed, i), room, args.objects, args.size, out / f"scene_{i:04d}") for i in range(args.count)]
+    t0 = time.perf_counter()
+    if jobs == 1:
+        results = map(_one, tasks)
+    else:
+        pool = ProcessPoolExecutor(max_workers=jobs)
+        results = pool.map(_one, tasks)
+    for k, (path, n, secs) in enumerate(results, start=1):
+        print(f"[{k}/{args.count}] {path}: {n} objects, {secs:.1f} s", flush=True)
+    print(f"wrote {args.count} scenes to {out} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _from_prompt(prompt: str, seed: int, size: int, out: Path) -> int:
+    from pipeline.synth.scene import scene_from_prompt, write_scene
+
+    scene, parsed = scene_from_prompt(prompt, seed, size)
+    write_scene(scene, out, extra={"prompt": prompt, "parsed": parsed})
+    placed = [p.label for p in scene.objects]
+    print(f"room: {parsed['room_type']}; placed {len(placed)} of {len(parsed['labels'])}: {', '.join(placed)}")
+    if parsed["unknown_words"]:
+        print(f"words not used: {', '.join(parsed['unknown_words'])}", file=sys.stderr)
+    missing = parsed["not_placed"]
+    if missing:
+        print(f"could not fit: {', '.join(missing)}", file=sys.stderr)
+    print(f"wrote {out}")
+    return 0
