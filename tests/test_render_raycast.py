@@ -3,8 +3,10 @@ import math
 import numpy as np
 import pytest
 import trimesh
+from PIL import Image
 from render_helpers import checker_image, checker_quad, kenney_path, slab_hits
 from scipy.ndimage import map_coordinates
+from trimesh.visual.texture import TextureVisuals
 
 from pipeline.assets.frame import rotation_to_local
 from pipeline.geometry.camera import EquirectCamera, PinholeCamera
@@ -165,6 +167,16 @@ def test_checker_quad_shows_the_texture_at_the_hit_uvs():
     ref = np.stack([map_coordinates(image[..., c].astype(np.float64), [rows, cols], order=1, mode="grid-wrap")
                     for c in range(3)], axis=-1) / 255.0
     assert np.abs(res.albedo[inside] - ref).max() < 2e-3
+
+
+def test_simple_material_textures_render_like_pbr():
+    image = checker_image(squares=4, texels=4)
+    pbr = checker_quad(image)
+    simple = pbr.copy()
+    simple.visual = TextureVisuals(uv=pbr.visual.uv, image=Image.fromarray(image))
+    cam = PinholeCamera.look(0.0, 0.0, 40.0, 48, 48, position=(0.0, -2.0, 0.0))
+    a, b = render_mesh(pbr, cam, light=UNLIT), render_mesh(simple, cam, light=UNLIT)
+    assert np.abs(a.albedo - b.albedo).max() < 1e-6
 
 
 def test_texture_sampling_is_bilinear_and_repeats():

@@ -35,8 +35,8 @@ plain albedo with light=None.
 
 Accuracy (bench/render_bench.py, docs/benchmarks.md): the 0.5-level of the silhouette
 against the ray-cast mask, 4 reference views at 128 x 128, over the 140 Kenney models:
-IoU per model mean 0.96, min 0.85 with 4096 samples (97 % of the models >= 0.9); mean
-0.98, min 0.92 with 16384 samples. The misses are structures one or two pixels thin
+IoU per model mean 0.96, min 0.86 with 4096 samples (97 % of the models >= 0.9); mean
+0.98, min 0.93 with 16384 samples. The misses are structures one or two pixels thin
 (stair treads, door frames seen edge-on), which the ~1 sample-spacing blur widens.
 """
 
@@ -59,7 +59,7 @@ from pipeline.render.torch_rotations import rotvec_matrix, yaw_matrix
 KERNEL_SCALE = 0.7
 SIGMA_MIN_PX = 0.5
 SIGMA_MAX_PX = 8.0
-CUT = 3.0
+CUT = 2.5
 BETA = math.log(2.0)
 DEPTH_SOFTNESS = 0.02
 NEAR = 1e-3
@@ -244,23 +244,24 @@ def soft_render(samples: SurfaceSamples, pose: SoftPose, camera: PinholeCamera, 
         color = color * (light.ambient + light.diffuse * lambert)[..., None]
     channels = torch.cat([mass[..., None], front[..., None], (front * z)[..., None], front[..., None] * color], dim=-1)
 
-    # Taps: the 2R x 2R pixel centres around each sample, enough for the largest kernel,
-    # accumulated on a canvas padded by R so no tap needs a bounds test. A sample off
-    # the image has its window clamped into the padding: its own kernel is zero there.
+    # Taps: the n x n pixel centres around each sample that its largest possible kernel
+    # can reach, accumulated on a canvas padded by n so no tap needs a bounds test. A
+    # window clamped into the padding belongs to a sample whose kernel misses the image.
     sigma_max = float(torch.where(visible, sigma, torch.zeros_like(sigma)).detach().max()) if N else 0.0
-    reach = max(1, int(math.ceil(CUT * sigma_max)))
-    taps = torch.arange(-reach + 1, reach + 1, dtype=dtype)
-    px = torch.floor(u.detach() - 0.5).clamp(-1, W - 1)[..., None] + taps      # (B, N, T) columns
-    py = torch.floor(v.detach() - 0.5).clamp(-1, H - 1)[..., None] + taps      # (B, N, T) rows
+    radius = CUT * max(sigma_max, SIGMA_MIN_PX)
+    n = int(math.floor(2.0 * radius)) + 1
+    taps = torch.arange(n, dtype=dtype)
+    px = torch.ceil(u.detach() - radius - 0.5).clamp(-n, W)[..., None] + taps      # (B, N, n) columns
+    py = torch.ceil(v.detach() - radius - 0.5).clamp(-n, H)[..., None] + taps      # (B, N, n) rows
     inv = 1.0 / (2.0 * sigma * sigma)
     gx = torch.exp(-((px + 0.5 - u[..., None]) ** 2) * inv[..., None])
     gy = torch.exp(-((py + 0.5 - v[..., None]) ** 2) * inv[..., None])
-    weight = (gy[..., :, None] * gx[..., None, :] - _TAIL).clamp_min(0.0)      # (B, N, T, T)
-    Hp, Wp = H + 2 * reach, W + 2 * reach
-    rows = (torch.arange(B)[:, None, None] * Hp + (py.long() + reach)) * Wp    # (B, N, T)
-    index = rows[..., :, None] + (px.long() + reach)[..., None, :]
+    weight = (gy[..., :, None] * gx[..., None, :] - _TAIL).clamp_min(0.0)         # (B, N, n, n)
+    Hp, Wp = H + 2 * n, W + 2 * n
+    rows = (torch.arange(B)[:, None, None] * Hp + (py.long() + n)) * Wp            # (B, N, n)
+    index = rows[..., :, None] + (px.long() + n)[..., None, :]
     acc = _Splat.apply(weight.reshape(B * N, -1), index.reshape(B * N, -1), channels.reshape(B * N, -1), B * Hp * Wp)
-    acc = acc.reshape(B, Hp, Wp, -1)[:, reach:reach + H, reach:reach + W]
+    acc = acc.reshape(B, Hp, Wp, -1)[:, n:n + H, n:n + W]
     coverage = acc[..., 0]
     silhouette = 1.0 - torch.exp(-BETA * coverage * coverage)
     norm = acc[..., 1]

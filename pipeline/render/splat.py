@@ -165,10 +165,12 @@ def _rasterize(world: _World, R_c2w: np.ndarray, K: np.ndarray, W: int, H: int, 
     ntx, nty = -(-W // tile), -(-H // tile)
     if sel.numel() == 0:
         return np.zeros((H, W, 3), np.float32), np.zeros((H, W), np.float32), np.zeros((H, W), np.float32)
-    mean2d = torch.stack([u[sel], v[sel]], 1)
-    conic = torch.stack([c[sel], -b[sel], a[sel]], 1) / det[sel, None]
-    log_o = log_o[sel]
-    feats = torch.cat([world.colors[idx[sel]], z[sel, None]], 1)   # rgb + z, composited together
+    # One row per Gaussian, gathered once per round: u, v, conic (3), log opacity, rgb, z.
+    # The extra last row is a sentinel with zero opacity for padding slots.
+    params = torch.cat([u[sel, None], v[sel, None], torch.stack([c[sel], -b[sel], a[sel]], 1) / det[sel, None],
+                        log_o[sel, None], world.colors[idx[sel]], z[sel, None]], 1)
+    params = torch.cat([params, params.new_zeros(1, params.shape[1])])
+    params[-1, 5] = -math.inf
     tx0 = (px0[sel].clamp(0, W - 1) // tile).long()
     tx1 = (px1[sel].clamp(0, W - 1) // tile).long()
     ty0 = (py0[sel].clamp(0, H - 1) // tile).long()
@@ -200,19 +202,17 @@ def _rasterize(world: _World, R_c2w: np.ndarray, K: np.ndarray, W: int, H: int, 
     while active.numel():
         for tb in torch.split(active, batch_tiles):
             k = r * _CHUNK + steps
-            valid = k[None, :] < per_tile[tb, None]                    # (nb, L)
-            g = sorted_gid[(start[tb, None] + k[None, :]).clamp_max(last)]
-            mu = mean2d[g]
-            con = conic[g]
-            lo = torch.where(valid, log_o[g], torch.full_like(log_o[g], -math.inf))
+            slot = (start[tb, None] + k[None, :]).clamp_max(last)
+            g = torch.where(k[None, :] < per_tile[tb, None], sorted_gid[slot], m)   # (nb, L), m: sentinel
+            q = params[g]                                              # (nb, L, 10)
             xs = (tb % ntx).to(f32)[:, None] * tile + offs            # (nb, T) pixel-centre columns
             ys = (tb // ntx).to(f32)[:, None] * tile + offs
-            dx = xs[:, None, :] - mu[..., 0, None]                     # (nb, L, T)
-            dy = ys[:, None, :] - mu[..., 1, None]
-            col_term = -0.5 * con[..., 0, None] * dx * dx
-            row_term = -0.5 * con[..., 2, None] * dy * dy + lo[..., None]
+            dx = xs[:, None, :] - q[..., 0, None]                      # (nb, L, T)
+            dy = ys[:, None, :] - q[..., 1, None]
+            col_term = -0.5 * q[..., 2, None] * dx * dx
+            row_term = -0.5 * q[..., 4, None] * dy * dy + q[..., 5, None]
             power = row_term[..., :, None] + col_term[..., None, :]    # (nb, L, T rows, T cols)
-            power.addcmul_(dy[..., :, None], (con[..., 1, None] * dx)[..., None, :], value=-1.0)
+            power.addcmul_(dy[..., :, None], (q[..., 3, None] * dx)[..., None, :], value=-1.0)
             # Below 1/255 -> exactly 0 (3DGS's skip rule); also keeps exp() from producing
             # denormals, which are 10-20x slower on x86.
             power.masked_fill_(power < _LOG_ALPHA_MIN, -math.inf)
@@ -221,7 +221,7 @@ def _rasterize(world: _World, R_c2w: np.ndarray, K: np.ndarray, W: int, H: int, 
             weight = alpha  # reuse the buffer: w_l = T_{l-1} - T_l (transmittance within the round)
             weight[:, 0] = 1.0 - t_incl[:, 0]
             torch.sub(t_incl[:, :-1], t_incl[:, 1:], out=weight[:, 1:])
-            contrib = torch.bmm(weight.transpose(1, 2), feats[g])     # (nb, P, 4)
+            contrib = torch.bmm(weight.transpose(1, 2), q[..., 6:])    # (nb, P, 4): rgb, z
             acc[tb] += trans[tb, :, None] * contrib
             trans[tb] = (trans[tb] * t_incl[:, -1]).clamp_min_(_T_FLOOR)
         r += 1
