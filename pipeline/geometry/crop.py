@@ -128,12 +128,20 @@ def crop_sample_map(camera: PinholeCamera, pano_height: int) -> tuple[np.ndarray
     lat_max = min(abs(math.degrees(phi)) + half_diag, 89.0)
     curvature = (W / TWO_PI) / K[0, 0] ** 2 * 2.0 / math.cos(math.radians(lat_max)) ** 2
     s = min(_MAP_STEP, int(math.sqrt(8.0 * _MAP_TOL_PX / curvature)))
-    if near_pole or rolled or s < 2 or min(w, h) < 4 * s:
+    if rolled:
         i = (np.arange(w, dtype=np.float64) + 0.5 - K[0, 2]) / K[0, 0]
         j = (np.arange(h, dtype=np.float64) + 0.5 - K[1, 2]) / K[1, 1]
         d = np.stack(np.broadcast_arrays(i[None, :], j[:, None], 1.0), axis=-1) @ R.T
         lon = np.arctan2(d[..., 0], d[..., 1])
         lat = np.arctan2(d[..., 2], np.hypot(d[..., 0], d[..., 1]))
+    elif near_pole or s < 2 or min(w, h) < 4 * s:
+        # exact, per pixel, in the separable no-roll form (float32: 1e-7 rad is far below a pixel)
+        x = ((np.arange(w, dtype=np.float64) + 0.5 - K[0, 2]) / K[0, 0]).astype(np.float32)[None, :]
+        j = (np.arange(h, dtype=np.float64) + 0.5 - K[1, 2]) / K[1, 1]
+        a = (j * math.sin(phi) + math.cos(phi)).astype(np.float32)[:, None]
+        b = (math.sin(phi) - j * math.cos(phi)).astype(np.float32)[:, None]
+        lon = np.arctan2(x, a) + np.float32(theta)
+        lat = np.arctan2(b, np.hypot(x, a))
     else:
         nx, ny = -(-w // s), -(-h // s)
         # coarse sample k sits at the centre of output block k: pixel k*s + (s-1)/2
@@ -149,9 +157,11 @@ def crop_sample_map(camera: PinholeCamera, pano_height: int) -> tuple[np.ndarray
         size = ((nx + 2) * s, (ny + 2) * s)
         lon = cv2.resize(lon_rel.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[s:s + h, s:s + w] + theta
         lat = cv2.resize(lat_c.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[s:s + h, s:s + w]
-    map_x = np.mod((lon * (1.0 / TWO_PI) + 0.5) * W - 0.5, W).astype(np.float32)
+    lon = lon.astype(np.float32, copy=False)
+    lat = lat.astype(np.float32, copy=False)
+    map_x = np.mod(lon * np.float32(W / TWO_PI) + np.float32(W / 2.0 - 0.5), np.float32(W))
     # Clamping rows to [0, H-1] is exactly replicate-border sampling at the poles.
-    map_y = np.clip((0.5 - lat * (1.0 / math.pi)) * H - 0.5, 0.0, H - 1).astype(np.float32)
+    map_y = np.clip(np.float32(H / 2.0 - 0.5) - lat * np.float32(H / math.pi), 0.0, np.float32(H - 1))
     return map_x, map_y
 
 
