@@ -1,4 +1,4 @@
-"""`pano3d serve` and `pano3d submit` (registered in pipeline.cli.COMMAND_MODULES).
+"""`pano3d serve`, `pano3d submit` and `pano3d keys` (registered in pipeline.cli.COMMAND_MODULES).
 
 Only argparse here: the service and client modules load when the command runs.
 """
@@ -26,8 +26,22 @@ def add_parser(sub) -> None:
     p.add_argument("--redis-url", default=os.environ.get(ENV_PREFIX + "REDIS_URL"),
                    help=f"Redis to use (default ${ENV_PREFIX}REDIS_URL; embedded when unset or unreachable)")
     p.add_argument("--workers", type=int, default=1, help="worker processes, i.e. jobs run at once (default 1)")
+    p.add_argument("--keys-file", type=Path, help=f"API keys file (default ${ENV_PREFIX}KEYS_FILE; without keys "
+                                                  "the service only listens on localhost)")
+    p.add_argument("--api-only", action="store_true", help="run the API alone, against the Redis of --redis-url "
+                                                           "(workers run elsewhere)")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.set_defaults(func=_serve)
+
+    k = sub.add_parser("keys", help="API keys for the service",
+                       description="`pano3d keys create` prints a new API key on its first line (give it to the "
+                                   "client; it is not stored anywhere) and on its second the line to append to the "
+                                   "keys file: `pano3d keys create --name alice | tee /dev/stderr | tail -n 1 "
+                                   ">> keys.txt` shows both and appends the second.")
+    ks = k.add_subparsers(dest="keys_command", required=True)
+    c = ks.add_parser("create", help="print a new key and its keys-file line")
+    c.add_argument("--name", help="who or what the key is for (letters, digits, _ . -; default key-<id>)")
+    c.set_defaults(func=_keys_create)
 
     s = sub.add_parser("submit", help="send a panorama, scene or prompt to a running service",
                        description="Submit a job to `pano3d serve` (or any deployment); --wait follows its progress.")
@@ -45,6 +59,8 @@ def add_parser(sub) -> None:
     s.add_argument("--options", help='pipeline config overrides as JSON, e.g. \'{"seed": 1}\'')
     s.add_argument("--server", default=os.environ.get(ENV_PREFIX + "SERVER", DEFAULT_SERVER),
                    help=f"service URL (default ${ENV_PREFIX}SERVER or {DEFAULT_SERVER})")
+    s.add_argument("--api-key", default=os.environ.get(ENV_PREFIX + "API_KEY"),
+                   help=f"API key, sent as 'Authorization: Bearer' (default ${ENV_PREFIX}API_KEY)")
     s.add_argument("--wait", action="store_true", help="follow the progress until the job ends")
     s.add_argument("--out", help="download the results into this folder (implies --wait)")
     s.set_defaults(func=_submit)
@@ -53,7 +69,18 @@ def add_parser(sub) -> None:
 def _serve(args: argparse.Namespace) -> int:
     from api.serve import serve
 
-    return serve(args.host, args.port, args.data_dir, args.redis_url, args.workers, args.log_level)
+    return serve(args.host, args.port, args.data_dir, args.redis_url, args.workers, args.log_level,
+                 args.keys_file, args.api_only)
+
+
+def _keys_create(args: argparse.Namespace) -> int:
+    from api.keys import hash_line, new_key
+
+    key = new_key()
+    line = hash_line(key, args.name or f"key-{key.split('_')[1]}")
+    print(key)
+    print(line)
+    return 0
 
 
 def _submit(args: argparse.Namespace) -> int:

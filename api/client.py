@@ -84,7 +84,11 @@ def _files(args) -> tuple[list[tuple[str, tuple[str, bytes]]], dict[str, str]]:
 
 def submit(args) -> int:
     server = args.server.rstrip("/")
-    with httpx.Client(base_url=server, timeout=httpx.Timeout(60.0, read=None)) as client:
+    headers = {"Authorization": f"Bearer {args.api_key}"} if args.api_key else {}
+    # Redirects are followed for S3 downloads (presigned URLs); httpx drops the
+    # Authorization header when a redirect leaves the server's origin.
+    with httpx.Client(base_url=server, headers=headers, follow_redirects=True,
+                      timeout=httpx.Timeout(60.0, read=None)) as client:
         try:
             if args.prompt is not None:
                 if args.source:

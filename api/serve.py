@@ -6,10 +6,16 @@ in this process. Ctrl-C or SIGTERM stops them in reverse order: uvicorn finishes
 requests, the worker is asked for a warm shutdown (a running job's message goes back to
 the queue when it has to be cut short; the job resumes from its checkpoints on the
 next start), then Redis flushes its append-only file and exits.
+
+`--api-only` runs uvicorn alone, against a Redis that must be reachable (a deployment
+runs its workers and Redis separately, e.g. docker compose). Without API keys the
+service only listens on a loopback address: anyone who can reach it could otherwise
+read every job.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import os
 import signal
@@ -21,6 +27,8 @@ from pathlib import Path
 
 import uvicorn
 
+from api.keys import KeyRing
+from pipeline.errors import Pano3DError
 from worker.processes import spawn, stop
 from worker.redis_server import EmbeddedRedis, reachable
 from worker.settings import Settings
@@ -38,11 +46,37 @@ def _raise_stop(signum, frame) -> None:
     raise _Stop(signal.Signals(signum).name)
 
 
-def serve(host: str, port: int, data_dir: Path, redis_url: str | None, workers: int, log_level: str = "info") -> int:
+def is_loopback(host: str) -> bool:
+    try:
+        return host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:  # another host name: it may resolve to anything
+        return False
+
+
+def check_bind(host: str, keys: KeyRing) -> None:
+    """Pano3DError unless `host` is a loopback address or API keys are configured."""
+    if is_loopback(host):
+        return
+    if not keys.enabled:
+        raise Pano3DError(f"refusing to listen on {host} without API keys: anyone who can reach it could read and "
+                          "submit every job. Create a key with `pano3d keys create | tee /dev/stderr | tail -n 1 "
+                          ">> keys.txt` and pass --keys-file keys.txt (or PANO3D_KEYS_FILE), or listen on 127.0.0.1")
+    if not len(keys):
+        raise Pano3DError(f"refusing to listen on {host}: the keys file {keys.path} holds no keys; add one with "
+                          f"`pano3d keys create | tee /dev/stderr | tail -n 1 >> {keys.path}`")
+
+
+def serve(host: str, port: int, data_dir: Path, redis_url: str | None, workers: int, log_level: str = "info",
+          keys_file: Path | None = None, api_only: bool = False) -> int:
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    data_dir = data_dir.resolve()
+    base = Settings.from_env(data_dir=data_dir, keys_file=keys_file)
+    check_bind(host, KeyRing(base.keys_file))
+    if api_only and not (redis_url and reachable(redis_url)):
+        raise Pano3DError(f"--api-only needs a reachable Redis; {redis_url or 'no --redis-url'} is not "
+                          "(start Redis, or drop --api-only to run an embedded one)")
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _raise_stop)
-    data_dir = data_dir.resolve()
     embedded: EmbeddedRedis | None = None
     worker: subprocess.Popen | None = None
     failed = threading.Event()
@@ -55,11 +89,12 @@ def serve(host: str, port: int, data_dir: Path, redis_url: str | None, workers: 
             embedded = EmbeddedRedis(data_dir / "redis")
             url = embedded.start()
             log.info("embedded Redis at %s (data in %s)", url, embedded.folder)
-        settings = Settings.from_env(redis_url=url, data_dir=data_dir)
-        worker = spawn([sys.executable, "-m", "celery", "-A", "worker.celery_app", "worker", "-Q", "cpu,gpu",
-                        "-c", str(workers), "--prefetch-multiplier", "1", "-n", f"pano3d-{os.getpid()}@%h",
-                        "--without-gossip", "--without-mingle", "-l", log_level.upper()],
-                       env={**os.environ, **settings.to_env()})
+        settings = base.model_copy(update={"redis_url": url})
+        if not api_only:
+            worker = spawn([sys.executable, "-m", "celery", "-A", "worker.celery_app", "worker", "-Q", "cpu,gpu",
+                            "-c", str(workers), "--prefetch-multiplier", "1", "-n", f"pano3d-{os.getpid()}@%h",
+                            "--without-gossip", "--without-mingle", "-l", log_level.upper()],
+                           env={**os.environ, **settings.to_env()})
         from api.app import create_app
 
         server = uvicorn.Server(uvicorn.Config(create_app(settings), host=host, port=port, log_level=log_level,

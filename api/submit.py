@@ -1,43 +1,45 @@
-"""Creating jobs: validate options, store inputs, write the record, queue the task."""
+"""Creating jobs: validate options, store inputs, write the record, queue the task.
+
+A job belongs to the caller's key (`owner`). Before anything is stored it takes one of
+the key's active-job slots (at most `max_active_jobs` queued or running, else 429); a
+job that is then not created gives its slot back.
+"""
 
 from __future__ import annotations
 
 import hashlib
 import json
 import logging
+from collections.abc import Callable
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from api.auth import Caller
 from api.errors import ApiError
 from api.idempotency import IdempotencyStore
+from api.options import checked_config
 from api.services import Services
 from api.uploads import SceneUpload
-from pipeline.config import PipelineConfig, config_from_dict
 from pipeline.errors import Pano3DError
-from worker.queue import RUN_JOB, queue_for
+from worker.queue import RUN_JOB
 from worker.schemas import InputFile, Job, JobError, TextRequestInfo
 from worker.storage import job_key
 
 log = logging.getLogger("pano3d.api")
+#: Retry-After (seconds) when a key has its maximum of active jobs: about a short job's run time.
+ACTIVE_RETRY_AFTER = 10
+#: Longest prompt, in characters.
+MAX_PROMPT = 2000
 
 
 class TextJobRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    prompt: str = Field(min_length=1, max_length=2000, description="English description of the room")
+    prompt: str = Field(min_length=1, max_length=MAX_PROMPT, description="English description of the room")
     seed: int = Field(0, ge=0, le=2**31 - 1, description="same prompt and seed, same room")
     size: int = Field(512, ge=128, le=2048, description="height of the generated panorama in pixels (width 2x)")
     options: dict[str, Any] = Field(default_factory=dict, description="pipeline config overrides")
-
-
-def checked_config(options: dict[str, Any]) -> tuple[PipelineConfig, str]:
-    """The pipeline config of `options` and the queue it needs, or a 422."""
-    try:
-        config = config_from_dict(options)
-        return config, queue_for(config)
-    except Pano3DError as exc:
-        raise ApiError(422, "invalid_options", str(exc)) from None
 
 
 def check_prompt(prompt: str) -> None:
@@ -54,38 +56,49 @@ def check_prompt(prompt: str) -> None:
                        "'a bedroom with a double bed and two nightstands'")
 
 
-def submit_scene(svc: Services, upload: SceneUpload, idempotency_key: str | None) -> tuple[Job, bool]:
+def submit_scene(svc: Services, who: Caller, upload: SceneUpload, idempotency_key: str | None) -> tuple[Job, bool]:
     """(job, created) for a panorama or scene-zip upload."""
-    _, queue = checked_config(upload.options)
-    fingerprint = "scene:" + upload.fingerprint
-    store = IdempotencyStore(svc.redis, svc.settings.idempotency_ttl)
-    with store.claim(idempotency_key, fingerprint) as existing:
-        if existing is not None:
-            return _existing(svc, existing), False
-        job = svc.jobs.new(kind="panorama", queue=queue, options=upload.options,
-                           inputs=[InputFile(slot=p.slot, filename=p.filename, stored_as=p.stored_as, size=p.size)
-                                   for p in upload.parts])
+    job = svc.jobs.new(kind="panorama", queue=upload.queue, options=upload.options, owner=who.owner,
+                       inputs=[InputFile(slot=p.slot, filename=p.filename, stored_as=p.stored_as, size=p.size)
+                               for p in upload.parts])
+
+    def store() -> None:
         for p in upload.parts:
             svc.storage.put(job_key(job.id, "inputs", p.stored_as), p.data)
-        _enqueue(svc, job)
-        store.remember(idempotency_key, fingerprint, job.id)
-        return job, True
+
+    return _submit(svc, who, job, "scene:" + upload.fingerprint, idempotency_key, store)
 
 
-def submit_text(svc: Services, request: TextJobRequest, idempotency_key: str | None) -> tuple[Job, bool]:
+def submit_text(svc: Services, who: Caller, request: TextJobRequest, idempotency_key: str | None) -> tuple[Job, bool]:
     """(job, created) for a text-to-scene request."""
     _, queue = checked_config(request.options)
     check_prompt(request.prompt)
     body = json.dumps(request.model_dump(mode="json"), sort_keys=True)
-    fingerprint = "text:" + hashlib.sha256(body.encode()).hexdigest()
-    store = IdempotencyStore(svc.redis, svc.settings.idempotency_ttl)
-    with store.claim(idempotency_key, fingerprint) as existing:
+    text = TextRequestInfo(prompt=request.prompt, seed=request.seed, size=request.size)
+    job = svc.jobs.new(kind="text", queue=queue, options=request.options, text=text, owner=who.owner)
+    return _submit(svc, who, job, "text:" + hashlib.sha256(body.encode()).hexdigest(), idempotency_key, lambda: None)
+
+
+def _submit(svc: Services, who: Caller, job: Job, fingerprint: str, idempotency_key: str | None,
+            store: Callable[[], None]) -> tuple[Job, bool]:
+    idempotency = IdempotencyStore(svc.redis, svc.settings.idempotency_ttl, who.owner)
+    with idempotency.claim(idempotency_key, fingerprint) as existing:
         if existing is not None:
             return _existing(svc, existing), False
-        text = TextRequestInfo(prompt=request.prompt, seed=request.seed, size=request.size)
-        job = svc.jobs.new(kind="text", queue=queue, options=request.options, text=text)
+        cap = svc.settings.max_active_jobs
+        if not svc.jobs.reserve_active(who.owner, job.id, cap):
+            raise ApiError(429, "too_many_active_jobs",
+                           f"this API key has {cap} jobs queued or running, the most it may; wait until one ends "
+                           "(follow its events) or cancel one (DELETE /v1/jobs/{id})",
+                           {"Retry-After": str(ACTIVE_RETRY_AFTER)})
+        try:
+            store()
+            svc.jobs.create(job)
+        except BaseException:
+            svc.jobs.release_active(who.owner, job.id)
+            raise
         _enqueue(svc, job)
-        store.remember(idempotency_key, fingerprint, job.id)
+        idempotency.remember(idempotency_key, fingerprint, job.id)
         return job, True
 
 
@@ -98,7 +111,6 @@ def _existing(svc: Services, job_id: str) -> Job:
 
 
 def _enqueue(svc: Services, job: Job) -> None:
-    svc.jobs.create(job)
     try:
         svc.celery.send_task(RUN_JOB, args=[job.id], queue=job.queue)
     except Exception as exc:  # broker down between the record and the message

@@ -3,6 +3,10 @@
 Every file is identified by its bytes (magic numbers), never by its name or declared
 content type, and gets a server-chosen name in the job's input area; only mask file
 names are kept, as instance names, after checking them against the scene-folder rule.
+Images are checked from their headers (api.images): format, pixel cap, and the 2:1
+shape of panoramas and masks (masks may be the panorama's size or the same shape
+scaled, as the pipeline resizes them); scene zips for unsafe members, their bounds
+and the same image checks on the panoramas, masks and depth maps inside.
 """
 
 from __future__ import annotations
@@ -13,21 +17,22 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, BinaryIO
 
-from PIL import Image, UnidentifiedImageError
 from starlette.datastructures import FormData, UploadFile
 
 from api.errors import ApiError
-from pipeline.errors import Pano3DError
+from api.images import PANORAMA_FORMATS, check_two_to_one, image_info
+from api.options import checked_config
 from worker.inputs import MASK_NAME
-from worker.scenezip import check_scene_zip
+from worker.scenezip import SceneZipError, ZipLimits, check_scene_zip
+from worker.settings import Settings
 
 #: Form fields and whether they may repeat.
 FIELDS = {"panorama": False, "masks": True, "label_map": False, "labels": False, "coco": False, "boxes": False,
           "depth": False, "scene": False, "options": False}
 JSON_FIELDS = ("labels", "coco", "boxes")
 MASK_SOURCES = ("masks", "label_map", "coco", "boxes")
-_RASTER = {b"\x89PNG\r\n\x1a\n": "png", b"\xff\xd8\xff": "jpg", b"II*\x00": "tif", b"MM\x00*": "tif"}
-_PILLOW_FORMATS = {"png": "PNG", "jpg": "JPEG", "webp": "WEBP", "tif": "TIFF"}
+_PANORAMA_RULE = "a panorama must be equirectangular, 2:1"
+_MASK_RULE = "a mask must cover the whole 2:1 panorama, at its size or the same shape scaled"
 
 
 @dataclass
@@ -43,6 +48,7 @@ class Part:
 @dataclass
 class SceneUpload:
     parts: list[Part]
+    queue: str
     options: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -59,22 +65,44 @@ def invalid(message: str, code: str = "invalid_request") -> ApiError:
     return ApiError(422, code, message)
 
 
-def sniff_image(head: bytes) -> str | None:
-    """File extension of a panorama/mask format the pipeline decodes, from its first bytes."""
-    for magic, ext in _RASTER.items():
-        if head.startswith(magic):
-            return ext
-    if head[:4] == b"RIFF" and head[8:12] == b"WEBP":
-        return "webp"
-    if head[:4] == b"\x76\x2f\x31\x01":
-        return "exr"
-    if head.startswith((b"#?RADIANCE", b"#?RGBE")):
-        return "hdr"
-    return None
+class _Checker:
+    """The image rules of one request (pixel cap and the config's aspect tolerance)."""
+
+    def __init__(self, settings: Settings, tolerance: float):
+        self.max_pixels = settings.max_image_pixels
+        self.zip_limits = ZipLimits.from_settings(settings)
+        self.tolerance = tolerance
+
+    def panorama(self, what: str, f: BinaryIO) -> str:
+        info = image_info(what, f, PANORAMA_FORMATS, self.max_pixels)
+        check_two_to_one(what, info, self.tolerance, "not_equirectangular", _PANORAMA_RULE)
+        return info.ext
+
+    def mask(self, what: str, f: BinaryIO) -> str:
+        info = image_info(what, f, ("png",), self.max_pixels)
+        check_two_to_one(what, info, self.tolerance, "mask_size", _MASK_RULE)
+        return info.ext
+
+    def depth(self, what: str, f: BinaryIO) -> str:
+        head = f.read(8)
+        f.seek(0)
+        if head.startswith(b"\x93NUMPY"):
+            return "npy"  # raw values, no larger than the upload itself
+        try:
+            return image_info(what, f, ("png", "exr"), self.max_pixels).ext
+        except ApiError as exc:
+            if exc.status != 415:
+                raise
+            raise ApiError(415, "unsupported_media_type", f"{what} must be a 16-bit PNG in millimetres, a .npy or "
+                                                          "an .exr in metres (ray length)") from None
+
+    def zipped(self, kind: str, name: str, f: BinaryIO) -> None:
+        check = {"panorama": self.panorama, "mask": self.mask, "depth": self.depth}[kind]
+        check(f"scene zip member {name!r}", f)
 
 
-def _read_part(value: UploadFile | str) -> tuple[BinaryIO, int, str, bytes]:
-    """(file object at 0, size, sha256, first 64 bytes) of an uploaded file or text field."""
+def _read_part(value: UploadFile | str) -> tuple[BinaryIO, int, str]:
+    """(file object at 0, size, sha256) of an uploaded file or text field."""
     f: BinaryIO = value.file if isinstance(value, UploadFile) else io.BytesIO(value.encode())
     f.seek(0)
     h, size = hashlib.sha256(), 0
@@ -82,27 +110,7 @@ def _read_part(value: UploadFile | str) -> tuple[BinaryIO, int, str, bytes]:
         h.update(chunk)
         size += len(chunk)
     f.seek(0)
-    head = f.read(64)
-    f.seek(0)
-    return f, size, h.hexdigest(), head
-
-
-def _check_image(slot: str, f: BinaryIO, head: bytes, allowed: tuple[str, ...]) -> str:
-    ext = sniff_image(head)
-    if ext is None or ext not in allowed:
-        kinds = ", ".join(e.upper() for e in allowed)
-        raise ApiError(415, "unsupported_media_type", f"{slot} is not an image of a supported format; send {kinds}")
-    if ext in _PILLOW_FORMATS:
-        try:
-            with Image.open(f, formats=[_PILLOW_FORMATS[ext]]) as im:
-                im.size  # noqa: B018  (the header parses: dimensions are readable)
-        except (UnidentifiedImageError, OSError, SyntaxError):
-            raise ApiError(415, "unsupported_media_type",
-                           f"{slot} starts like a {ext.upper()} image but its header cannot be read; "
-                           "the file is damaged or truncated") from None
-        finally:
-            f.seek(0)
-    return ext
+    return f, size, h.hexdigest()
 
 
 def _json_value(slot: str, f: BinaryIO) -> Any:
@@ -114,18 +122,7 @@ def _json_value(slot: str, f: BinaryIO) -> Any:
         f.seek(0)
 
 
-def _depth_ext(head: bytes) -> str:
-    if head.startswith(b"\x89PNG\r\n\x1a\n"):
-        return "png"
-    if head.startswith(b"\x93NUMPY"):
-        return "npy"
-    if head[:4] == b"\x76\x2f\x31\x01":
-        return "exr"
-    raise ApiError(415, "unsupported_media_type",
-                   "depth must be a 16-bit PNG in millimetres, a .npy or an .exr in metres (ray length)")
-
-
-def parse_scene_form(form: FormData) -> SceneUpload:
+def parse_scene_form(form: FormData, settings: Settings) -> SceneUpload:
     """The checked upload, or ApiError (422/415) saying what to fix."""
     values: dict[str, list[UploadFile | str]] = {}
     for name, value in form.multi_items():
@@ -137,16 +134,18 @@ def parse_scene_form(form: FormData) -> SceneUpload:
             raise invalid(f"form field {name!r} was given {len(items)} times; give it once")
     _check_combination(values)
     options = _options(values.get("options", [None])[0])
+    config, queue = checked_config(options)
+    checker = _Checker(settings, config.inputs.aspect_tolerance)
     parts = []
     for slot, items in values.items():
         if slot == "options":
             continue
         for k, value in enumerate(items):
-            parts.append(_part(slot, k, value))
+            parts.append(_part(slot, k, value, checker))
     names = [p.filename for p in parts if p.slot == "masks"]
     if len(set(names)) != len(names):
         raise invalid("two masks have the same file name; each instance needs its own <instance>.png")
-    return SceneUpload(parts, options)
+    return SceneUpload(parts, queue, options)
 
 
 def _check_combination(values: dict[str, list]) -> None:
@@ -164,7 +163,7 @@ def _check_combination(values: dict[str, list]) -> None:
 def _options(value: UploadFile | str | None) -> dict[str, Any]:
     if value is None:
         return {}
-    f, _, _, _ = _read_part(value)
+    f, _, _ = _read_part(value)
     options = _json_value("options", f)
     if not isinstance(options, dict):
         raise invalid('options must be a JSON object of pipeline config sections, e.g. {"align": {"upright": true}}',
@@ -172,31 +171,31 @@ def _options(value: UploadFile | str | None) -> dict[str, Any]:
     return options
 
 
-def _part(slot: str, index: int, value: UploadFile | str) -> Part:
+def _part(slot: str, index: int, value: UploadFile | str, checker: _Checker) -> Part:
     filename = value.filename if isinstance(value, UploadFile) else None
-    f, size, digest, head = _read_part(value)
+    f, size, digest = _read_part(value)
     if size == 0:
         raise invalid(f"{slot} is empty")
     if slot == "panorama":
-        stored = f"panorama.{_check_image(slot, f, head, ('png', 'jpg', 'webp', 'tif', 'exr', 'hdr'))}"
+        stored = f"panorama.{checker.panorama(slot, f)}"
     elif slot == "masks":
         if not filename or not MASK_NAME.match(filename):
             raise invalid(f"mask file name {filename!r} must be <instance>.png: letters, digits, _ . - "
                           "(the label is the name without a trailing _<n>)")
-        _check_image(f"mask {filename}", f, head, ("png",))
+        checker.mask(f"mask {filename}", f)
         stored = f"masks/{index}.png"
     elif slot == "label_map":
-        stored = f"label_map.{_check_image(slot, f, head, ('png',))}"
+        stored = f"label_map.{checker.mask(slot, f)}"
     elif slot in JSON_FIELDS:
         _json_value(slot, f)
         stored = f"{slot}.json"
     elif slot == "depth":
-        stored = f"depth.{_depth_ext(head)}"
+        stored = f"depth.{checker.depth(slot, f)}"
     else:  # scene
         try:
-            check_scene_zip(f)
-        except Pano3DError as exc:
-            raise invalid(str(exc)) from None
+            check_scene_zip(f, checker.zip_limits, checker.zipped)
+        except SceneZipError as exc:
+            raise invalid(str(exc), exc.code) from None
         finally:
             f.seek(0)
         stored = "scene.zip"

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from pipeline.config import PipelineConfig
 from pipeline.errors import Pano3DError
-from worker.scenezip import extract_scene_zip
+from worker.scenezip import ZipLimits, extract_scene_zip
 from worker.schemas import Job, TextRequestInfo
 from worker.storage import Storage, job_key
 
@@ -25,10 +25,12 @@ FILE_SLOTS = ("label_map", "labels", "coco", "boxes", "depth")
 
 
 def prepare_inputs(job: Job, storage: Storage, folder: Path, config: PipelineConfig,
-                   on_text: Callable[[TextRequestInfo], None]):
+                   on_text: Callable[[TextRequestInfo], None], zip_limits: ZipLimits):
     """SceneInputs of `job`, its files copied (or, for text, rendered) into `folder`.
 
     on_text: called with the text request once the prompt's layout is known.
+    zip_limits: bounds of a scene zip (checked by the API already; again here, since
+    the stored zip is the worker's input whatever wrote it).
     """
     from pipeline.io import load_inputs
 
@@ -43,7 +45,7 @@ def prepare_inputs(job: Job, storage: Storage, folder: Path, config: PipelineCon
             if item.slot == "panorama":
                 source = local
             elif item.slot == "scene":
-                source = extract_scene_zip(local, folder / "scene")
+                source = extract_scene_zip(local, folder / "scene", zip_limits)
             elif item.slot == "masks":
                 if not item.filename or not MASK_NAME.match(item.filename):
                     raise Pano3DError(f"mask file name {item.filename!r} is not <instance>.png")

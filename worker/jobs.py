@@ -7,13 +7,20 @@ Layout (all under the `pano3d:` prefix):
                       `ZREVRANGEBYLEX` pages newest-first with the last id as cursor
 - `job:<id>:events`   the job's event stream (worker.events)
 - `job:<id>:cancel`   set when cancellation was asked for (checked between stages)
+- `job:<id>:lease`    the worker running the job (worker.lease), expiring unless renewed
+- `owner:<key id>:jobs`    sorted set like `jobs`, of one API key's jobs
+- `owner:<key id>:active`  set of that key's queued and running jobs (the active-job cap)
+- `running`           set of running jobs (the sweeper looks for lapsed leases there)
 - `stats:status`      hash status -> number of jobs in it (for /metrics)
 - `stats:stage_seconds`, `stats:stage_count`   hashes stage -> sum / count
 - `worker:<node>`     a live worker's heartbeat, expiring after three missed beats
+- `rate:<key id>`     the key's rate-limit state (api.ratelimit)
 
 Status changes go through `transition`, a WATCH/MULTI transaction that moves the
-counters and appends the event atomically with the new status, so a reader never
-sees a terminal status without its terminal event.
+counters, the sets and appends the event atomically with the new status, so a reader
+never sees a terminal status without its terminal event. With `expect` it changes
+the status only from the given ones: that is how the API's cancel of a queued job and
+a worker's start of the same job can race safely (exactly one of them wins).
 """
 
 from __future__ import annotations
@@ -22,15 +29,18 @@ import json
 import re
 import secrets
 import time
+from collections.abc import Collection
 from datetime import datetime, timezone
 from typing import Any
 
 import redis
+import redis.asyncio as aioredis
 
 from worker.schemas import TERMINAL, Job, job_urls
 
 PREFIX = "pano3d:"
 JOBS_INDEX = PREFIX + "jobs"
+RUNNING = PREFIX + "running"
 STATUS_COUNTS = PREFIX + "stats:status"
 STAGE_SECONDS = PREFIX + "stats:stage_seconds"
 STAGE_COUNT = PREFIX + "stats:stage_count"
@@ -49,6 +59,30 @@ def events_key(job_id: str) -> str:
 
 def cancel_key(job_id: str) -> str:
     return f"{PREFIX}job:{job_id}:cancel"
+
+
+def lease_key(job_id: str) -> str:
+    return f"{PREFIX}job:{job_id}:lease"
+
+
+def owner_index(owner: str) -> str:
+    return f"{PREFIX}owner:{owner}:jobs"
+
+
+def active_key(owner: str) -> str:
+    return f"{PREFIX}owner:{owner}:active"
+
+
+# Adds the job to the owner's active set unless that holds `cap` others already
+# (cap 0: no limit); one script, so concurrent submissions cannot both pass the cap.
+_RESERVE = """
+local cap = tonumber(ARGV[2])
+if cap > 0 and redis.call('SISMEMBER', KEYS[1], ARGV[1]) == 0 and redis.call('SCARD', KEYS[1]) >= cap then
+  return 0
+end
+redis.call('SADD', KEYS[1], ARGV[1])
+return 1
+"""
 
 
 def new_job_id() -> str:
@@ -75,12 +109,16 @@ class JobStore:
         self.r = client
         self.stream_maxlen = stream_maxlen
         self.event_retention = event_retention
+        self._reserve = client.register_script(_RESERVE)
 
     def create(self, job: Job) -> Job:
         fields = _encode(job.model_dump(mode="json"))
         with self.r.pipeline(transaction=True) as p:
             p.hset(record_key(job.id), mapping=fields)
             p.zadd(JOBS_INDEX, {job.id: 0})
+            p.zadd(owner_index(job.owner), {job.id: 0})
+            if job.status not in TERMINAL:
+                p.sadd(active_key(job.owner), job.id)
             p.hincrby(STATUS_COUNTS, job.status, 1)
             self._append(p, job.id, "status", {"status": job.status, "attempt": job.attempts})
             p.execute()
@@ -93,15 +131,14 @@ class JobStore:
         return Job(id=job_id, status="queued", created_at=stamp, updated_at=stamp, urls=job_urls(job_id), **fields)
 
     def get(self, job_id: str) -> Job | None:
-        raw = self.r.hgetall(record_key(job_id)) if is_job_id(job_id) else {}
-        if not raw:
-            return None
-        return Job.model_validate({k.decode(): json.loads(v) for k, v in raw.items()})
+        return _decode(self.r.hgetall(record_key(job_id)) if is_job_id(job_id) else {})
 
-    def list(self, limit: int = 20, cursor: str | None = None) -> tuple[list[Job], str | None]:
-        """Newest first; returns (jobs, cursor of the next page or None)."""
+    def list(self, limit: int = 20, cursor: str | None = None, owner: str | None = None
+             ) -> tuple[list[Job], str | None]:
+        """Newest first (of one owner's jobs, or all); returns (jobs, cursor of the next page or None)."""
         high = f"({cursor}" if cursor else "+"
-        ids = [i.decode() for i in self.r.zrevrangebylex(JOBS_INDEX, high, "-", start=0, num=limit + 1)]
+        index = JOBS_INDEX if owner is None else owner_index(owner)
+        ids = [i.decode() for i in self.r.zrevrangebylex(index, high, "-", start=0, num=limit + 1)]
         page, more = ids[:limit], len(ids) > limit
         jobs = [j for j in (self.get(i) for i in page) if j is not None]
         return jobs, (page[-1] if more and page else None)
@@ -111,11 +148,21 @@ class JobStore:
         fields["updated_at"] = now_iso()
         self.r.hset(record_key(job_id), mapping=_encode(fields))
 
-    def transition(self, job_id: str, status: str, event: dict | None = None, **fields: Any) -> Job:
+    def reserve_active(self, owner: str, job_id: str, cap: int) -> bool:
+        """Count `job_id` among the owner's active jobs; False when `cap` are active already."""
+        return bool(self._reserve(keys=[active_key(owner)], args=[job_id, cap]))
+
+    def release_active(self, owner: str, job_id: str) -> None:
+        """Undo `reserve_active` for a job that was never created."""
+        self.r.srem(active_key(owner), job_id)
+
+    def transition(self, job_id: str, status: str, event: dict | None = None,
+                   expect: Collection[str] | None = None, **fields: Any) -> Job | None:
         """Set the status (and other fields) and append a `status` event, atomically.
 
         A terminal status appends the terminal `done` event carrying the final job
-        object instead, and starts the stream's retention clock.
+        object instead, and starts the stream's retention clock. With `expect`, only a
+        job whose status is one of those changes; otherwise it returns None.
         """
         key = record_key(job_id)
         fields = {**fields, "status": status, "updated_at": now_iso()}
@@ -127,13 +174,20 @@ class JobStore:
                     if not raw:
                         raise KeyError(f"job {job_id} does not exist")
                     current = {k.decode(): json.loads(v) for k, v in raw.items()}
+                    if expect is not None and current["status"] not in expect:
+                        return None  # leaving the block unwatches
                     job = Job.model_validate(current | json.loads(json.dumps(fields, default=_jsonable)))
                     p.multi()
                     p.hset(key, mapping=_encode(job.model_dump(mode="json", include=set(fields))))
                     if current["status"] != status:
                         p.hincrby(STATUS_COUNTS, current["status"], -1)
                         p.hincrby(STATUS_COUNTS, status, 1)
+                    if status == "running":
+                        p.sadd(RUNNING, job_id)
+                    else:
+                        p.srem(RUNNING, job_id)
                     if status in TERMINAL:
+                        p.srem(active_key(job.owner), job_id)
                         self._append(p, job_id, "done", job.model_dump(mode="json"))
                         p.expire(events_key(job_id), self.event_retention)
                     else:
@@ -167,6 +221,17 @@ class JobStore:
 
     def cancel_requested(self, job_id: str) -> bool:
         return bool(self.r.exists(cancel_key(job_id)))
+
+
+async def get_job_async(client: aioredis.Redis, job_id: str) -> Job | None:
+    """`JobStore.get` on an asyncio client: the API's most frequent read, without a thread."""
+    return _decode(await client.hgetall(record_key(job_id)) if is_job_id(job_id) else {})
+
+
+def _decode(raw: dict[bytes, bytes]) -> Job | None:
+    if not raw:
+        return None
+    return Job.model_validate({k.decode(): json.loads(v) for k, v in raw.items()})
 
 
 def _jsonable(value: Any) -> Any:

@@ -1,5 +1,6 @@
 """Worker process hooks: load the heavy parts once per child process (after the fork),
-and keep a heartbeat key in Redis while the worker runs (`/readyz` looks for it)."""
+keep a heartbeat key in Redis while the worker runs (`/readyz` looks for it), and run
+the sweeper that requeues jobs whose worker vanished (worker.sweeper)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from celery.signals import worker_process_init, worker_ready, worker_shutdown
 
 from worker.jobs import HEARTBEAT_PREFIX
 from worker.settings import Settings
+from worker.sweeper import Sweeper
 
 log = logging.getLogger("pano3d.worker")
 
@@ -73,17 +75,23 @@ class Heartbeat:
 
 
 _heartbeat: Heartbeat | None = None
+_sweeper: Sweeper | None = None
 
 
 @worker_ready.connect
 def _start_heartbeat(sender, **_) -> None:
-    global _heartbeat
+    global _heartbeat, _sweeper
+    settings = Settings.from_env()
     queues = sorted(q.name for q in sender.app.amqp.queues.consume_from.values())
-    _heartbeat = Heartbeat(Settings.from_env(), sender.hostname, queues)
+    _heartbeat = Heartbeat(settings, sender.hostname, queues)
     _heartbeat.start()
+    _sweeper = Sweeper(settings, sender.app)
+    _sweeper.start()
 
 
 @worker_shutdown.connect
 def _stop_heartbeat(**_) -> None:
+    if _sweeper is not None:
+        _sweeper.stop()
     if _heartbeat is not None:
         _heartbeat.stop()

@@ -1,9 +1,12 @@
 """Running one job: inputs from storage, `Pipeline.run` with progress and checkpoints in
 the job's work area, outputs to storage, the final status in the job record.
 
-Celery may deliver a job more than once (its worker died; acks_late). A delivery of a
-finished job does nothing; a redelivered running job resumes from the stage
-checkpoints of the earlier attempt, which stay in `work/<job id>/` until the job ends.
+Celery may deliver a job more than once (its worker died; acks_late), and the
+sweeper requeues a job whose worker vanished. A delivery first takes the job's lease
+(worker.lease): a delivery that finds it taken does nothing, so a job never runs twice
+at once. A delivery of a finished job does nothing either; a redelivered running job
+resumes from the stage checkpoints of the earlier attempt, which stay in
+`work/<job id>/` until the job ends. A canceled job's stored files are deleted.
 """
 
 from __future__ import annotations
@@ -19,19 +22,36 @@ from pipeline.errors import Pano3DError
 from pipeline.progress import ProgressEvent
 from worker.context import WorkerContext
 from worker.jobs import now_iso
+from worker.lease import Lease, holder_name
 from worker.outputs import publish_outputs
 from worker.reporter import ProgressReporter
+from worker.scenezip import ZipLimits
 from worker.schemas import TERMINAL, Frame, Job, JobError, ObjectState, TextRequestInfo
+from worker.storage import job_prefix
+
+#: What `execute` returns for a delivery it did not run.
+DUPLICATE, LEASE_LOST, MISSING = "duplicate", "lease_lost", "missing"
 
 log = logging.getLogger("pano3d.worker")
 
 
 def execute(job_id: str, ctx: WorkerContext) -> str:
-    """Run the job to a terminal status; returns that status."""
+    """Run the job to a terminal status; returns that status (or DUPLICATE, LEASE_LOST, MISSING)."""
+    lease = Lease(ctx.redis, job_id, ctx.settings.lease_ttl, holder_name())
+    if not lease.acquire():
+        log.info("job %s is held by another worker (its lease is taken); skipping this delivery", job_id)
+        return DUPLICATE
+    try:
+        return _execute(job_id, ctx, lease)
+    finally:
+        lease.release()
+
+
+def _execute(job_id: str, ctx: WorkerContext, lease: Lease) -> str:
     job = ctx.jobs.get(job_id)
     if job is None:
         log.warning("job %s has no record; dropping its task", job_id)
-        return "missing"
+        return MISSING
     if job.status in TERMINAL:
         return job.status
     attempt = ctx.jobs.add_attempt(job_id)
@@ -43,16 +63,19 @@ def execute(job_id: str, ctx: WorkerContext) -> str:
                     "of memory?); submit it again, with fewer objects or a smaller panorama if it keeps failing"))
     if ctx.jobs.cancel_requested(job_id):
         return _finish(ctx, job_id, area, "canceled")
-    ctx.jobs.transition(job_id, "running", started_at=job.started_at or now_iso(),
-                        event={"message": f"attempt {attempt} of at most {ctx.settings.max_attempts}"})
+    started = ctx.jobs.transition(job_id, "running", expect={"queued", "running"},
+                                  started_at=job.started_at or now_iso(),
+                                  event={"message": f"attempt {attempt} of at most {ctx.settings.max_attempts}"})
+    if started is None:  # canceled through the API while this delivery was starting
+        return ctx.jobs.get(job_id).status
     try:
-        return _run(job, ctx, area)
+        return _run(job, ctx, area, lease)
     except Exception as exc:  # the job record must always end terminal, whatever broke
         log.exception("job %s failed", job_id)
         return _finish(ctx, job_id, area, "failed", error=_error_for(exc, ctx.settings.job_time_limit))
 
 
-def _run(job: Job, ctx: WorkerContext, area: Path) -> str:
+def _run(job: Job, ctx: WorkerContext, area: Path, lease: Lease) -> str:
     from pipeline.config import config_from_dict
     from pipeline.runner import Cancelled, Pipeline
 
@@ -63,9 +86,10 @@ def _run(job: Job, ctx: WorkerContext, area: Path) -> str:
     def past_deadline() -> bool:
         return time.monotonic() > deadline
 
-    # The pipeline polls this between stages and objects: the cooperative time limit.
+    # The pipeline polls this between stages and objects: the cooperative time limit,
+    # cancellation, and a lease that lapsed (another worker may run the job now).
     def should_stop() -> bool:
-        return past_deadline() or ctx.jobs.cancel_requested(job.id)
+        return past_deadline() or lease.lost.is_set() or ctx.jobs.cancel_requested(job.id)
 
     inputs = _prepare(job, ctx, area, config, reporter)
     ctx.jobs.update(job.id, warnings=list(inputs.warnings) + [f"{n}: {why}" for n, why in inputs.skipped])
@@ -73,9 +97,14 @@ def _run(job: Job, ctx: WorkerContext, area: Path) -> str:
         result = Pipeline(config).run(inputs, area / "checkpoints", progress=reporter, out_dir=area / "out",
                                       cancel=should_stop)
     except Cancelled:
+        if lease.lost.is_set():
+            # The job and its work area belong to whoever holds the lease now.
+            return LEASE_LOST
         if past_deadline():
             return _finish(ctx, job.id, area, "failed", error=_timeout(ctx.settings.job_time_limit))
         return _finish(ctx, job.id, area, "canceled")
+    if lease.lost.is_set():
+        return LEASE_LOST
     files = dict(result.outputs)
     if job.kind == "text":
         files["panorama.png"] = str(area / "inputs" / "scene" / "panoramas" / "pano.png")
@@ -91,8 +120,9 @@ def _prepare(job: Job, ctx: WorkerContext, area: Path, config, reporter: Progres
     from worker.inputs import prepare_inputs
 
     folder = area / "inputs"
+    limits = ZipLimits.from_settings(ctx.settings)
     if job.kind != "text":
-        return prepare_inputs(job, ctx.storage, folder, config, on_text=lambda _: None)
+        return prepare_inputs(job, ctx.storage, folder, config, on_text=lambda _: None, zip_limits=limits)
     t0 = time.perf_counter()
     reporter(ProgressEvent("text", "started", 0.0, "procedural room from the prompt"))
 
@@ -102,11 +132,13 @@ def _prepare(job: Job, ctx: WorkerContext, area: Path, config, reporter: Progres
         reporter(ProgressEvent("text", "finished", 0.0, f"{text.parsed['room_type']}, {placed} objects",
                                elapsed=round(time.perf_counter() - t0, 3)))
 
-    return prepare_inputs(job, ctx.storage, folder, config, on_text=on_text)
+    return prepare_inputs(job, ctx.storage, folder, config, on_text=on_text, zip_limits=limits)
 
 
 def _finish(ctx: WorkerContext, job_id: str, area: Path, status: str, **fields) -> str:
-    ctx.jobs.transition(job_id, status, finished_at=now_iso(), **fields)
+    if status == "canceled":  # a canceled job keeps nothing: inputs and any outputs go
+        ctx.storage.delete_prefix(job_prefix(job_id))
+    ctx.jobs.transition(job_id, status, expect={"queued", "running"}, finished_at=now_iso(), **fields)
     # Outputs are in storage now; checkpoints only matter while a job can resume.
     shutil.rmtree(area, ignore_errors=True)
     return status

@@ -13,6 +13,8 @@ from pydantic import BaseModel, ConfigDict, Field
 JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
 TERMINAL: frozenset[str] = frozenset({"succeeded", "failed", "canceled"})
 JobKind = Literal["panorama", "text"]
+#: The owner of every job while the service runs without API keys.
+ANONYMOUS = "anonymous"
 
 
 class _Model(BaseModel):
@@ -96,6 +98,8 @@ class Job(_Model):
     text: TextRequestInfo | None = None
     warnings: list[str] = Field(default_factory=list, description="what input validation changed or skipped")
     attempts: int = Field(0, description="times a worker started this job")
+    owner: str = Field(ANONYMOUS, description="id of the API key that submitted the job (its files and events "
+                                              "are visible to that key only)")
     created_at: str
     started_at: str | None = None
     finished_at: str | None = None

@@ -11,12 +11,13 @@ import os
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from pipeline.errors import Pano3DError
 
 #: Default data directory (relative to the working directory), ignored by git.
 DEFAULT_DATA_DIR = ".pano3d-data"
+MIB = 1024 * 1024
 
 
 class Settings(BaseModel):
@@ -24,7 +25,7 @@ class Settings(BaseModel):
 
     redis_url: str = Field("redis://127.0.0.1:6379/0", description="broker, result backend, job records, events")
     data_dir: Path = Field(Path(DEFAULT_DATA_DIR), description="local storage, worker work areas, embedded Redis")
-    storage: Literal["local"] = Field("local", description="storage backend (S3 arrives with the hardening issue)")
+    storage: Literal["local", "s3"] = Field("local", description="storage backend: local files or an S3 bucket")
     job_time_limit: int = Field(3600, ge=10, description="seconds a job may run before it fails with 'timeout'")
     max_attempts: int = Field(3, ge=1, description="deliveries of one job (worker lost) before it is failed")
     worker_max_tasks_per_child: int = Field(50, ge=1, description="recycle a worker process after this many jobs")
@@ -33,6 +34,40 @@ class Settings(BaseModel):
     idempotency_ttl: int = Field(24 * 3600, ge=60, description="seconds an Idempotency-Key is remembered")
     sse_keepalive: float = Field(15.0, gt=0, le=120, description="seconds between SSE keep-alive comments")
     heartbeat_interval: float = Field(10.0, gt=0, description="seconds between worker heartbeats")
+    lease_ttl: float = Field(30.0, ge=1, description="seconds a running job's lease lasts without a refresh; "
+                                                     "a job whose lease lapsed has lost its worker and is requeued")
+    # Access and limits (API).
+    keys_file: Path | None = Field(None, description="API keys file (`pano3d keys create`); unset: no keys, "
+                                                     "localhost only")
+    max_body_bytes: int = Field(100 * MIB, ge=1024, description="largest request body, counted while it streams")
+    max_image_pixels: int = Field(16384 * 8192, ge=1, description="largest image (width x height) accepted")
+    max_zip_bytes: int = Field(1024 * MIB, ge=1, description="largest total uncompressed size of a scene zip")
+    max_zip_files: int = Field(2000, ge=1, description="most members of a scene zip")
+    rate_limit: float = Field(20.0, ge=0, description="requests per second per API key, sustained (0: no limit)")
+    rate_burst: int = Field(200, ge=1, description="requests per API key allowed at once above the sustained rate")
+    max_active_jobs: int = Field(8, ge=0, description="queued + running jobs per API key (0: no limit)")
+    cors_origins: list[str] = Field(default_factory=list, description="origins allowed by CORS (none: CORS off)")
+    # S3 storage (storage = s3); credentials come from boto3's usual chain (AWS_ACCESS_KEY_ID, ...).
+    s3_bucket: str | None = Field(None, description="bucket for job files")
+    s3_endpoint_url: str | None = Field(None, description="S3 API endpoint the service uses (unset: AWS)")
+    s3_public_endpoint_url: str | None = Field(None, description="endpoint presigned download URLs are signed "
+                                                                 "for, as clients reach it (unset: s3_endpoint_url)")
+    s3_region: str = Field("us-east-1", description="region the requests are signed for")
+    s3_addressing_style: Literal["path", "virtual", "auto"] = Field("path", description="path style suits "
+                                                                    "S3-compatible stores and local endpoints")
+    s3_checksums: Literal["when_required", "when_supported"] = Field(
+        "when_required", description="when boto3 adds CRC checksums; many S3-compatible stores reject them")
+    s3_presign_seconds: int = Field(600, ge=1, le=7 * 24 * 3600, description="lifetime of a download URL")
+    s3_multipart_bytes: int = Field(8 * MIB, ge=5 * MIB, description="files from this size upload in parts of it")
+    s3_create_bucket: bool = Field(False, description="create the bucket at API start when it is missing")
+
+    @field_validator("cors_origins", mode="before")
+    @classmethod
+    def _comma_separated(cls, value):
+        # The environment holds one string: "https://a.example,https://b.example".
+        if isinstance(value, str):
+            return [v.strip() for v in value.split(",") if v.strip()]
+        return value
 
     @model_validator(mode="after")
     def _limits_fit(self) -> "Settings":
@@ -40,6 +75,8 @@ class Settings(BaseModel):
         # it must outlast the hard limit or a long job would run twice.
         if self.visibility_timeout <= self.hard_time_limit:
             raise ValueError("visibility timeout must exceed the hard time limit")
+        if self.storage == "s3" and not self.s3_bucket:
+            raise ValueError("storage s3 needs PANO3D_S3_BUCKET")
         return self
 
     # The worker stops a job cooperatively at job_time_limit (between stages and
@@ -67,7 +104,11 @@ class Settings(BaseModel):
 
     def to_env(self) -> dict[str, str]:
         """The environment that makes `Settings.from_env()` in a child process equal self."""
-        return {ENV_PREFIX + name.upper(): str(value) for name, value in self.model_dump().items()}
+        env = {}
+        for name, value in self.model_dump().items():
+            if value is not None:  # unset stays unset (there is no "None" in the environment)
+                env[ENV_PREFIX + name.upper()] = ",".join(value) if isinstance(value, list) else str(value)
+        return env
 
     @classmethod
     def from_env(cls, environ: dict[str, str] | None = None, **overrides) -> "Settings":

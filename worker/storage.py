@@ -1,9 +1,10 @@
-"""Object storage for job inputs and outputs: one interface, a local-filesystem backend.
+"""Object storage for job inputs and outputs: one interface, a local-filesystem backend
+(here) and an S3 backend (worker.s3storage).
 
 Keys look like `jobs/<job id>/inputs/panorama.png` or `jobs/<job id>/outputs/scene.glb`.
 They are built only by `job_key`, from server-chosen input names and the pipeline's
 output names (instance names there are restricted to [A-Za-z0-9_.-]), never from a
-path in a request; `check_key` rejects anything that could leave the storage root. The S3 backend (hardening issue) implements the same `Storage` class.
+path in a request; `check_key` rejects anything that could leave the storage root.
 """
 
 from __future__ import annotations
@@ -42,6 +43,11 @@ def check_key(key: str) -> str:
     if not key or any(not _SEGMENT.match(p) or p in (".", "..") for p in parts):
         raise ValueError(f"unsafe storage key {key!r}")
     return key
+
+
+def job_prefix(job_id: str) -> str:
+    """The prefix of every stored file of a job."""
+    return check_key(f"jobs/{job_id}") + "/"
 
 
 def job_key(job_id: str, area: str, name: str) -> str:
@@ -105,9 +111,10 @@ class Storage(ABC):
         return len(items)
 
     @abstractmethod
-    def url(self, key: str, filename: str | None = None, expires: int = 3600) -> str | None:
-        """A URL a client can download `key` from directly (S3: presigned), or None when
-        the API must stream it (local files)."""
+    def url(self, key: str, filename: str, content_type: str) -> str | None:
+        """A short-lived URL a client can download `key` from directly, served as
+        `filename` with `content_type` (S3: presigned), or None when the API must
+        stream it (local files)."""
 
     @abstractmethod
     def check(self) -> None:
@@ -175,7 +182,7 @@ class LocalStorage(Storage):
         shutil.rmtree(self.root / check_key(prefix.rstrip("/")), ignore_errors=True)
         return n
 
-    def url(self, key: str, filename: str | None = None, expires: int = 3600) -> str | None:
+    def url(self, key: str, filename: str, content_type: str) -> str | None:
         return None
 
     def check(self) -> None:
@@ -210,6 +217,8 @@ def sha256_file(path: str | Path) -> str:
 
 def make_storage(settings: Settings) -> Storage:
     """The backend the settings name."""
-    if settings.storage == "local":
-        return LocalStorage(settings.storage_dir)
-    raise ValueError(f"unknown storage backend {settings.storage!r}")
+    if settings.storage == "s3":
+        from worker.s3storage import S3Storage  # boto3 loads only where S3 is used
+
+        return S3Storage.from_settings(settings)
+    return LocalStorage(settings.storage_dir)

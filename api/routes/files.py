@@ -9,6 +9,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import RedirectResponse, Response, StreamingResponse
 
+from api.auth import caller
 from api.errors import ApiError, ErrorBody, not_found
 from api.ranges import parse_range
 from api.routes.jobs import existing_job
@@ -16,15 +17,16 @@ from api.services import Services, services
 from worker.schemas import Job
 from worker.storage import NotFound, job_key
 
-router = APIRouter(prefix="/v1/jobs", tags=["files"])
+router = APIRouter(prefix="/v1/jobs", tags=["files"], dependencies=[Depends(caller)])
 
 
 _PATH = "/{job_id}/files/{name:path}"
 
 
 @router.head(_PATH, include_in_schema=False)
-@router.get(_PATH, responses={404: {"model": ErrorBody}, 416: {"model": ErrorBody},
-                              200: {"content": {"application/octet-stream": {}}}},
+@router.get(_PATH, responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}, 416: {"model": ErrorBody},
+                              429: {"model": ErrorBody}, 200: {"content": {"application/octet-stream": {}}},
+                              307: {"description": "S3 storage: a short-lived presigned URL of the file"}},
             summary="A stored output: scene.glb, scene.ply, transforms.json, objects/<name>.glb, preview/*.png, "
                     "scene.zip (HEAD, Range, If-Range and If-None-Match supported)")
 def get_file(name: str, request: Request, job: Job = Depends(existing_job),
@@ -40,7 +42,7 @@ def get_file(name: str, request: Request, job: Job = Depends(existing_job),
     except NotFound:
         raise ApiError(404, "not_found", f"file {name!r} of job {job.id} is gone from storage") from None
     filename = output.name.rsplit("/", 1)[-1]
-    direct = svc.storage.url(key, filename=filename)
+    direct = svc.storage.url(key, filename, output.content_type)
     if direct is not None:
         return RedirectResponse(direct, status_code=307)
     headers = {"ETag": info.etag, "Accept-Ranges": "bytes", "Cache-Control": "private, max-age=3600",

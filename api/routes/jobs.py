@@ -1,4 +1,8 @@
-"""Jobs: submit (panorama/scene upload or text), read, list, follow events."""
+"""Jobs: submit (panorama/scene upload or text), read, list, follow events, cancel.
+
+Every route needs the caller's key (api.auth) when keys are configured; a job of
+another key is answered exactly like a job that does not exist (404).
+"""
 
 from __future__ import annotations
 
@@ -10,24 +14,26 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
 
+from api.auth import Caller, caller
+from api.cancel import cancel_job
 from api.errors import ApiError, ErrorBody, not_found
 from api.services import Services, services
 from api.submit import TextJobRequest, submit_scene, submit_text
 from api.uploads import FIELDS, parse_scene_form
 from worker.events import START, is_stream_id
-from worker.jobs import is_job_id, record_key
+from worker.jobs import get_job_async, is_job_id, record_key
 from worker.schemas import TERMINAL, Job
 
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
-_ERRORS = {s: {"model": ErrorBody} for s in (400, 404, 409, 415, 422, 503)}
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(caller)])
+_ERRORS = {s: {"model": ErrorBody} for s in (400, 401, 404, 409, 413, 415, 422, 429, 503)}
 #: Most files one upload may carry (masks are one file per instance).
 MAX_FILES = 1000
 
 _FORM_SCHEMA = {
     "type": "object",
     "properties": {
-        "panorama": {"type": "string", "format": "binary", "description": "equirectangular 2:1 image (PNG, JPEG, "
-                     "WebP, TIFF, EXR, HDR)"},
+        "panorama": {"type": "string", "format": "binary", "description": "equirectangular 2:1 image (JPEG, PNG, "
+                     "WebP, OpenEXR), at most PANO3D_MAX_IMAGE_PIXELS"},
         "masks": {"type": "array", "items": {"type": "string", "format": "binary"},
                   "description": "one <instance>.png per object (white inside)"},
         "label_map": {"type": "string", "format": "binary", "description": "instance id map PNG, 0 = background"},
@@ -58,43 +64,52 @@ def _accepted(response: Response, job: Job, created: bool) -> Job:
              openapi_extra={"requestBody": {"required": True, "content": {
                  "multipart/form-data": {"schema": _FORM_SCHEMA}}}})
 async def create_job(request: Request, response: Response, svc: Services = Depends(services),
-                     idempotency_key: str | None = Header(None)) -> Job:
+                     who: Caller = Depends(caller), idempotency_key: str | None = Header(None)) -> Job:
     if not request.headers.get("content-type", "").startswith("multipart/form-data"):
         raise ApiError(415, "unsupported_media_type", "POST /v1/jobs takes multipart/form-data with the fields "
                        f"{', '.join(FIELDS)}; text-to-scene is POST /v1/jobs/text with JSON")
     async with request.form(max_files=MAX_FILES, max_fields=MAX_FILES + len(FIELDS)) as form:
-        upload = await run_in_threadpool(parse_scene_form, form)
-        job, created = await run_in_threadpool(submit_scene, svc, upload, idempotency_key)
+        upload = await run_in_threadpool(parse_scene_form, form, svc.settings)
+        job, created = await run_in_threadpool(submit_scene, svc, who, upload, idempotency_key)
     return _accepted(response, job, created)
 
 
 @router.post("/text", status_code=202, response_model=Job, responses=_ERRORS,
              summary="Text to scene: a procedural room from an English prompt, then the same pipeline")
 def create_text_job(body: TextJobRequest, response: Response, svc: Services = Depends(services),
-                    idempotency_key: str | None = Header(None)) -> Job:
-    job, created = submit_text(svc, body, idempotency_key)
+                    who: Caller = Depends(caller), idempotency_key: str | None = Header(None)) -> Job:
+    job, created = submit_text(svc, who, body, idempotency_key)
     return _accepted(response, job, created)
 
 
-@router.get("", response_model=JobList, summary="Jobs, newest first")
-def list_jobs(svc: Services = Depends(services), limit: int = Query(20, ge=1, le=100),
+@router.get("", response_model=JobList, responses=_ERRORS, summary="This key's jobs, newest first")
+def list_jobs(svc: Services = Depends(services), who: Caller = Depends(caller), limit: int = Query(20, ge=1, le=100),
               cursor: str | None = Query(None, description="next_cursor of the previous page")) -> JobList:
     if cursor is not None and not is_job_id(cursor):
         raise ApiError(422, "invalid_request", "cursor must be the next_cursor of a previous page")
-    jobs, next_cursor = svc.jobs.list(limit, cursor)
+    jobs, next_cursor = svc.jobs.list(limit, cursor, owner=who.owner)
     return JobList(jobs=jobs, next_cursor=next_cursor)
 
 
-def existing_job(job_id: str, svc: Services = Depends(services)) -> Job:
-    job = svc.jobs.get(job_id)
-    if job is None:
+async def existing_job(job_id: str, svc: Services = Depends(services), who: Caller = Depends(caller)) -> Job:
+    job = await get_job_async(svc.aredis, job_id)
+    if job is None or job.owner != who.owner:  # another key's job does not exist for this one
         raise not_found(f"no job {job_id!r}")
     return job
 
 
 @router.get("/{job_id}", response_model=Job, responses=_ERRORS, summary="One job")
-def get_job(job: Job = Depends(existing_job)) -> Job:
+async def get_job(job: Job = Depends(existing_job)) -> Job:
     return job
+
+
+@router.delete("/{job_id}", response_model=Job, responses={**_ERRORS, 200: {"description": "canceled"},
+                                                           202: {"description": "stopping (it was running)"}},
+               summary="Cancel a queued or running job; its stored files are deleted once it has stopped")
+def delete_job(response: Response, job: Job = Depends(existing_job), svc: Services = Depends(services)) -> Job:
+    current, stopped = cancel_job(svc, job)
+    response.status_code = 200 if stopped else 202
+    return current
 
 
 @router.get("/{job_id}/events", response_class=EventSourceResponse, responses=_ERRORS,

@@ -2,7 +2,9 @@
 
 One embedded Redis (a private redis-server on a free port, never the system one), one
 `pano3d serve --redis-url` process (uvicorn + a real Celery worker process) on a free
-port, and an httpx client talking real HTTP to it.
+port, and an httpx client talking real HTTP to it. The hardening tests add a second,
+deployment-shaped service (tests/service/deployment.py): API keys, small limits, S3
+storage on a moto server, and worker processes of its own.
 """
 
 from __future__ import annotations
@@ -16,8 +18,10 @@ from collections.abc import Iterator
 import httpx
 import pytest
 import redis
+from deployment import BUCKET, CORS_ORIGIN, KEY_NAMES, LIMITS, Deployment, MotoServer, WorkerPool
 from service_helpers import REPO, wait_ready
 
+from api.keys import hash_line, new_key
 from worker.jobs import JobStore
 from worker.processes import spawn, stop
 from worker.redis_server import EmbeddedRedis, free_port
@@ -74,3 +78,53 @@ def rclient(redis_url) -> Iterator[redis.Redis]:
 @pytest.fixture(scope="session")
 def jobs(rclient) -> JobStore:
     return JobStore(rclient)
+
+
+@pytest.fixture(scope="session")
+def moto(tmp_path_factory) -> Iterator[str]:
+    """Endpoint URL of an S3 server (moto) on 127.0.0.1."""
+    server = MotoServer(tmp_path_factory.mktemp("logs") / "moto.log")
+    try:
+        server.wait()
+        yield server.url
+    finally:
+        server.stop()
+
+
+@pytest.fixture(scope="session")
+def deployment(moto, tmp_path_factory) -> Iterator[Deployment]:
+    """`pano3d serve --api-only` with keys, limits and S3 storage, its own Redis, one worker."""
+    root = tmp_path_factory.mktemp("deployment")
+    keys = {name: new_key() for name in KEY_NAMES}
+    keys_file = root / "keys.txt"
+    keys_file.write_text("# test keys\n" + "".join(hash_line(k, name) + "\n" for name, k in keys.items()))
+    server = EmbeddedRedis(root / "redis", persistent=False)
+    url = server.start()
+    settings = Settings(redis_url=url, data_dir=root / "data", keys_file=keys_file, storage="s3", s3_bucket=BUCKET,
+                        s3_endpoint_url=moto, s3_public_endpoint_url=moto.replace("127.0.0.1", "localhost"),
+                        s3_create_bucket=True, cors_origins=[CORS_ORIGIN], sse_keepalive=KEEPALIVE,
+                        heartbeat_interval=1.0, **LIMITS)
+    credentials = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing"}
+    env = {**os.environ, **settings.to_env(), **credentials}
+    client = redis.Redis.from_url(url)
+    workers = WorkerPool(env, root, client)
+    port = free_port()
+    log = open(root / "api.log", "wb")
+    api = spawn([sys.executable, "-m", "pipeline.cli", "serve", "--api-only", "--port", str(port),
+                 "--redis-url", url, "--data-dir", str(settings.data_dir), "--log-level", "warning"],
+                env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        with pytest.MonkeyPatch.context() as mp:  # for the tests' own S3 client
+            for name, value in credentials.items():
+                mp.setenv(name, value)
+            workers.start()
+            wait_ready(base, api)
+            ids = {name: key.split("_")[1] for name, key in keys.items()}
+            yield Deployment(base, settings, keys, ids, keys_file, workers, client)
+    finally:
+        stop(api, [(signal.SIGTERM, 30.0)])
+        workers.stop_all()
+        client.close()
+        server.stop()
+        log.close()

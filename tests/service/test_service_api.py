@@ -95,13 +95,15 @@ def test_unknown_jobs_and_bad_stream_positions(client):
 
 
 def test_a_job_the_pipeline_rejects_fails_with_its_message(client):
-    wide = [("panorama", ("wide.png", png(64, 192)))] + mask_files()
-    job = client.post("/v1/jobs", files=wide, data={"options": json.dumps(FAST)}).json()
+    # The API checks a boxes field only as JSON; the pipeline finds the box outside the panorama.
+    boxes = {"bed_0": [0, 0, 5000, 5000]}
+    job = client.post("/v1/jobs", files=example_files(masks=False),
+                      data={"boxes": json.dumps(boxes), "options": json.dumps(FAST)}).json()
     assert_error(client.get(f"/v1/jobs/{job['id']}/files/scene.glb"), 404, "not_found")
     final = wait_job(client, job["id"])
     assert final["status"] == "failed" and final["outputs"] == []
     assert final["error"]["code"] == "invalid_input" and final["error"]["retryable"] is False
-    assert "2:1" in final["error"]["message"] or "aspect" in final["error"]["message"]
+    assert "outside" in final["error"]["message"]
     assert_error(client.get(f"/v1/jobs/{job['id']}/files/scene.glb"), 404, "not_found", "failed")
 
 

@@ -1,4 +1,9 @@
-"""End to end over real HTTP: submit the example room, follow its events, download."""
+"""End to end over real HTTP: submit the example room, follow its events, download.
+
+Twice: on the session's `pano3d serve` (local storage, no keys) and on the
+deployment-shaped service (S3 storage on a moto server, an API key, downloads by
+307 redirect to presigned URLs, which the client follows).
+"""
 
 from __future__ import annotations
 
@@ -6,19 +11,40 @@ import hashlib
 import io
 import json
 import zipfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from urllib.parse import parse_qs, urlsplit
 
+import httpx
 import numpy as np
 import pytest
 import trimesh
+from deployment import BUCKET
 from PIL import Image
 from service_helpers import EXAMPLE, FAST, events, example_files, wait_job
 
 STAGES = ["segment", "depth", "crops", "generate", "align", "refine", "physics", "background", "compose", "export"]
 
 
+@dataclass
+class Stack:
+    client: httpx.Client
+    s3: bool
+
+
+@pytest.fixture(scope="module", params=["local", "s3"])
+def stack(request) -> Iterator[Stack]:
+    if request.param == "local":
+        yield Stack(request.getfixturevalue("client"), s3=False)
+        return
+    with request.getfixturevalue("deployment").client("s3", follow_redirects=True) as c:
+        yield Stack(c, s3=True)
+
+
 @pytest.fixture(scope="module")
-def finished(client):
+def finished(stack):
     """(submitted job, its full event list) of one example-scene run."""
+    client = stack.client
     r = client.post("/v1/jobs", files=example_files(), data={"options": json.dumps(FAST)})
     assert r.status_code == 202, r.text
     job = r.json()
@@ -48,13 +74,15 @@ def test_events_arrive_in_order_and_end_with_the_job(finished):
     assert final["frame"]["units"] == "metres" and final["frame"]["ply_axes"] == "y-up"
 
 
-def test_job_object_matches_the_terminal_event(client, finished):
+def test_job_object_matches_the_terminal_event(stack, finished):
     job, evs = finished
+    client = stack.client
     assert client.get(f"/v1/jobs/{job['id']}").json() == json.loads(evs[-1].data)
 
 
-def test_reconnect_with_last_event_id_continues_without_gaps(client, finished):
+def test_reconnect_with_last_event_id_continues_without_gaps(stack, finished):
     job, evs = finished
+    client = stack.client
     for cut in (1, len(evs) // 2, len(evs) - 2):
         rest = events(client, job["id"], last_event_id=evs[cut - 1].id)
         assert [e.id for e in evs[:cut] + rest] == [e.id for e in evs]
@@ -66,8 +94,9 @@ def test_reconnect_with_last_event_id_continues_without_gaps(client, finished):
     assert r.status_code == 200 and "event:" not in r.text
 
 
-def test_scene_glb_downloads_and_parses(client, finished):
+def test_scene_glb_downloads_and_parses(stack, finished):
     job, evs = finished
+    client = stack.client
     final = json.loads(evs[-1].data)
     entry = next(o for o in final["outputs"] if o["name"] == "scene.glb")
     r = client.get(entry["url"])
@@ -79,8 +108,9 @@ def test_scene_glb_downloads_and_parses(client, finished):
     assert {o["name"] for o in final["objects"]} <= set(scene.graph.nodes)
 
 
-def test_scene_zip_holds_every_output(client, finished):
+def test_scene_zip_holds_every_output(stack, finished):
     job, evs = finished
+    client = stack.client
     outputs = {o["name"]: o for o in json.loads(evs[-1].data)["outputs"]}
     assert {"scene.glb", "scene.ply", "transforms.json", "scene.zip"} <= set(outputs)
     assert any(n.startswith("objects/") and n.endswith(".glb") for n in outputs)
@@ -92,8 +122,9 @@ def test_scene_zip_holds_every_output(client, finished):
             assert hashlib.sha256(zf.read(name)).hexdigest() == outputs[name]["sha256"]
 
 
-def test_range_requests(client, finished):
+def test_range_requests(stack, finished):
     job, _ = finished
+    client = stack.client
     url = f"/v1/jobs/{job['id']}/files/scene.ply"
     whole = client.get(url).content
     r = client.get(url, headers={"Range": "bytes=10-99"})
@@ -102,15 +133,18 @@ def test_range_requests(client, finished):
     assert client.get(url, headers={"Range": "bytes=-16"}).content == whole[-16:]
     assert client.get(url, headers={"Range": f"bytes={len(whole) - 5}-"}).content == whole[-5:]
     r = client.get(url, headers={"Range": f"bytes={len(whole)}-"})
-    assert r.status_code == 416 and r.headers["content-range"] == f"bytes */{len(whole)}"
-    assert r.json()["code"] == "range_not_satisfiable"
+    assert r.status_code == 416
+    if stack.s3:
+        return  # past this point S3 (here moto) answers for itself, in its own XML
+    assert r.headers["content-range"] == f"bytes */{len(whole)}" and r.json()["code"] == "range_not_satisfiable"
     # If-Range with another version's ETag: the whole file.
     r = client.get(url, headers={"Range": "bytes=0-9", "If-Range": '"other"'})
     assert r.status_code == 200 and r.content == whole
 
 
-def test_etag_head_and_not_modified(client, finished):
+def test_etag_head_and_not_modified(stack, finished):
     job, _ = finished
+    client = stack.client
     url = f"/v1/jobs/{job['id']}/files/transforms.json"
     r = client.get(url)
     assert r.headers["content-type"] == "application/json" and r.headers["accept-ranges"] == "bytes"
@@ -121,16 +155,18 @@ def test_etag_head_and_not_modified(client, finished):
     assert client.get(url, headers={"If-None-Match": r.headers["etag"]}).status_code == 304
 
 
-def test_unknown_file_names_list_the_existing_ones(client, finished):
+def test_unknown_file_names_list_the_existing_ones(stack, finished):
     job, _ = finished
+    client = stack.client
     for name in ("nope.glb", "..%2Finputs%2Fpanorama.png", "%2E%2E/%2E%2E/inputs/panorama.png"):
         r = client.get(f"/v1/jobs/{job['id']}/files/{name}")
         assert r.status_code == 404 and r.json()["code"] == "not_found"
     assert "scene.glb" in client.get(f"/v1/jobs/{job['id']}/files/nope.glb").json()["message"]
 
 
-def test_listing_pages_newest_first(client, finished):
+def test_listing_pages_newest_first(stack, finished):
     job, _ = finished
+    client = stack.client
     first = client.get("/v1/jobs", params={"limit": 1}).json()
     assert len(first["jobs"]) == 1
     seen, cursor = [], None
@@ -143,11 +179,31 @@ def test_listing_pages_newest_first(client, finished):
     assert job["id"] in seen and seen == sorted(seen, reverse=True) and len(set(seen)) == len(seen)
 
 
-def test_metrics_count_the_job_and_its_stages(client, finished):
-    text = client.get("/metrics").text
+def test_metrics_count_the_job_and_its_stages(stack, finished):
+    text = stack.client.get("/metrics").text
     assert 'pano3d_jobs{status="succeeded"}' in text and 'pano3d_queue_depth{queue="cpu"}' in text
     assert 'pano3d_stage_seconds_count{stage="align"}' in text
     assert int(text.split("\npano3d_workers ")[1].split()[0]) >= 1
+
+
+def test_downloads_redirect_to_presigned_urls_of_the_public_endpoint(stack, finished, request):
+    if not stack.s3:
+        pytest.skip("local files are streamed by the API itself")
+    deployment = request.getfixturevalue("deployment")
+    job, evs = finished
+    entry = next(o for o in json.loads(evs[-1].data)["outputs"] if o["name"] == "scene.glb")
+    r = stack.client.get(entry["url"], follow_redirects=False)
+    assert r.status_code == 307
+    location = urlsplit(r.headers["location"])
+    public = urlsplit(deployment.settings.s3_public_endpoint_url)
+    assert (location.scheme, location.netloc) == (public.scheme, public.netloc)  # not the internal endpoint
+    assert location.path == f"/{BUCKET}/jobs/{job['id']}/outputs/scene.glb"  # path-style addressing
+    query = parse_qs(location.query)
+    assert query["X-Amz-Expires"] == [str(deployment.settings.s3_presign_seconds)] and query["X-Amz-Signature"]
+    assert query["response-content-disposition"] == ['attachment; filename="scene.glb"']
+    # The redirect target needs no API key: the signature is the authorisation.
+    direct = httpx.get(r.headers["location"])
+    assert direct.status_code == 200 and hashlib.sha256(direct.content).hexdigest() == entry["sha256"]
 
 
 def test_box_prompts_sent_as_a_text_field(client):

@@ -11,7 +11,7 @@ import pytest
 from api.errors import ApiError
 from api.ranges import parse_range
 from pipeline.errors import Pano3DError
-from worker.scenezip import check_scene_zip, extract_scene_zip
+from worker.scenezip import ZipLimits, check_scene_zip, extract_scene_zip
 from worker.settings import Settings
 from worker.storage import LocalStorage, NotFound, check_key, job_key
 
@@ -26,7 +26,7 @@ def test_local_storage_put_stat_stream_list_delete(tmp_path):
     assert b"".join(s.stream("jobs/j1/outputs/scene.glb", 1000, 300_000)) == data[1000:300_001]
     assert b"".join(s.stream("jobs/j1/outputs/scene.glb", len(data) - 3)) == data[-3:]
     assert [i.key for i in s.list("jobs/j1/")] == ["jobs/j1/outputs/objects/a.glb", "jobs/j1/outputs/scene.glb"]
-    assert s.url("jobs/j1/outputs/scene.glb") is None
+    assert s.url("jobs/j1/outputs/scene.glb", "scene.glb", "model/gltf-binary") is None
     s.check()
     assert s.delete_prefix("jobs/j1/") == 2 and s.list("jobs/j1/") == []
     with pytest.raises(NotFound):
@@ -77,14 +77,20 @@ def _zip(members: dict[str, bytes], symlink: str | None = None) -> io.BytesIO:
     return buf
 
 
+LIMITS = ZipLimits(max_bytes=1 << 20, max_files=10)
+
+
 def test_scene_zip_root_folder_or_contents(tmp_path):
-    nested = _zip({"room/panoramas/pano.png": b"x", "room/masks/pano/bed_0.png": b"y", "__MACOSX/room/._x": b""})
-    assert check_scene_zip(nested) is None
+    nested = _zip({"room/panoramas/pano.png": b"x", "room/masks/pano/bed_0.png": b"y", "__MACOSX/room/._x": b"",
+                   "other/masks/x.png": b"z"})
+    seen = []
+    assert check_scene_zip(nested, LIMITS, lambda kind, name, f: seen.append((kind, name, f.read()))) is None
+    assert seen == [("panorama", "room/panoramas/pano.png", b"x"), ("mask", "room/masks/pano/bed_0.png", b"y")]
     nested.seek(0)
     (tmp_path / "z.zip").write_bytes(nested.read())
-    root = extract_scene_zip(tmp_path / "z.zip", tmp_path / "out")
+    root = extract_scene_zip(tmp_path / "z.zip", tmp_path / "out", LIMITS)
     assert root == tmp_path / "out" / "room" and (root / "masks" / "pano" / "bed_0.png").read_bytes() == b"y"
-    check_scene_zip(_zip({"panoramas/pano.jpg": b"x"}))
+    check_scene_zip(_zip({"panoramas/pano.jpg": b"x"}), LIMITS)
 
 
 @pytest.mark.parametrize("members, symlink, words", [
@@ -96,7 +102,7 @@ def test_scene_zip_root_folder_or_contents(tmp_path):
 ])
 def test_unsafe_or_wrong_scene_zips(members, symlink, words):
     with pytest.raises(Pano3DError, match=words):
-        check_scene_zip(_zip(members, symlink))
+        check_scene_zip(_zip(members, symlink), LIMITS)
 
 
 def test_settings_from_env_and_back():

@@ -1,0 +1,134 @@
+"""Checking uploaded images before anything is queued: the format (by magic number,
+never the name or declared type), the pixel count, the 2:1 shape of panoramas and
+masks, and that the file is complete - cheaply: a PNG's chunks and checksums are
+verified without inflating them, a JPEG is decoded at 1/8 scale (its DCT allows
+that), a WebP's RIFF size must match the file. A truncated upload is refused here
+instead of failing in the worker.
+
+Pillow's decompression-bomb check runs when it opens a header: above
+`Image.MAX_IMAGE_PIXELS` it warns, above twice that it refuses. `install_pillow_limits`
+sets that limit to the service's cap and turns the warning into an error, so an image
+over the cap is refused at its header instead of being decoded later by the worker.
+OpenEXR headers, which Pillow does not read, are parsed here for their data window.
+"""
+
+from __future__ import annotations
+
+import struct
+import warnings
+from dataclasses import dataclass
+from typing import BinaryIO
+
+from PIL import Image, UnidentifiedImageError
+
+from api.errors import ApiError
+
+_RASTER = {b"\x89PNG\r\n\x1a\n": "png", b"\xff\xd8\xff": "jpg", b"II*\x00": "tif", b"MM\x00*": "tif"}
+_EXR_MAGIC = b"\x76\x2f\x31\x01"
+_PILLOW_FORMATS = {"png": "PNG", "jpg": "JPEG", "webp": "WEBP"}
+#: What a panorama may be (the pipeline decodes more; these are the formats served).
+PANORAMA_FORMATS = ("jpg", "png", "webp", "exr")
+_NAMES = {"jpg": "JPEG", "png": "PNG", "webp": "WebP", "exr": "OpenEXR", "tif": "TIFF", "hdr": "Radiance HDR"}
+#: Bytes of an EXR file searched for its header.
+_EXR_HEADER = 1 << 16
+
+
+@dataclass(frozen=True)
+class ImageInfo:
+    ext: str
+    width: int
+    height: int
+
+
+def install_pillow_limits(max_pixels: int) -> None:
+    """Make Pillow refuse images over `max_pixels` at their header (process-wide)."""
+    Image.MAX_IMAGE_PIXELS = max_pixels
+    warnings.simplefilter("error", Image.DecompressionBombWarning)
+
+
+def sniff(head: bytes) -> str | None:
+    """File extension of an image format, from its first bytes."""
+    for magic, ext in _RASTER.items():
+        if head.startswith(magic):
+            return ext
+    if head[:4] == b"RIFF" and head[8:12] == b"WEBP":
+        return "webp"
+    if head[:4] == _EXR_MAGIC:
+        return "exr"
+    if head.startswith((b"#?RADIANCE", b"#?RGBE")):
+        return "hdr"
+    return None
+
+
+def image_info(what: str, f: BinaryIO, allowed: tuple[str, ...], max_pixels: int) -> ImageInfo:
+    """Format and size of the image in `f` (left at its start); 415 for another format or
+    a header that does not parse, 422 `image_too_large` over `max_pixels`."""
+    head = f.read(64)
+    f.seek(0)
+    ext = sniff(head)
+    if ext not in allowed:
+        kinds = ", ".join(_NAMES[e] for e in allowed)
+        found = f" (it is {_NAMES[ext]})" if ext else ""
+        raise ApiError(415, "unsupported_media_type", f"{what} is not an image of a supported format{found}; "
+                                                      f"send {kinds}")
+    try:
+        width, height = _exr_size(f) if ext == "exr" else _pillow_check(f, ext)
+    except (Image.DecompressionBombWarning, Image.DecompressionBombError):
+        raise _too_large(what, None, max_pixels) from None
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, struct.error):
+        raise ApiError(415, "unsupported_media_type", f"{what} starts like a {_NAMES[ext]} image but cannot be "
+                                                      "read to its end; the file is damaged or truncated") from None
+    finally:
+        f.seek(0)
+    if width * height > max_pixels:  # EXR, which Pillow does not check, or a cap other than Pillow's
+        raise _too_large(what, (width, height), max_pixels)
+    return ImageInfo(ext, width, height)
+
+
+def check_two_to_one(what: str, info: ImageInfo, tolerance: float, code: str, rule: str) -> None:
+    """422 `code` unless the image is 2:1 within `tolerance` (relative); `rule` says why it must be."""
+    if abs(info.width / (2.0 * info.height) - 1.0) > tolerance:
+        raise ApiError(422, code, f"{what} is {info.width} x {info.height} pixels; {rule} "
+                                                   f"(width = 2 x height, within {tolerance:.0%}), e.g. "
+                                                   f"{2 * info.height} x {info.height}")
+
+
+def _pillow_check(f: BinaryIO, ext: str) -> tuple[int, int]:
+    """(width, height) of a complete PNG, JPEG or WebP; raises on a damaged or truncated one."""
+    with Image.open(f, formats=[_PILLOW_FORMATS[ext]]) as im:
+        width, height = im.size
+        if ext == "png":
+            im.verify()
+        elif ext == "jpg":
+            im.draft(im.mode, (max(1, width // 8), max(1, height // 8)))
+            im.load()
+    if ext == "webp":
+        size = f.seek(0, 2)
+        f.seek(4)
+        (riff_size,) = struct.unpack("<I", f.read(4))
+        if riff_size + 8 > size:
+            raise ValueError("truncated WebP")
+    return width, height
+
+
+def _exr_size(f: BinaryIO) -> tuple[int, int]:
+    """(width, height) of the data window of an OpenEXR header; ValueError when there is none."""
+    data = f.read(_EXR_HEADER)
+    pos = 8  # magic and version
+    while True:
+        end = data.index(b"\0", pos)
+        if end == pos:  # an empty attribute name ends the header
+            raise ValueError("no dataWindow")
+        type_end = data.index(b"\0", end + 1)
+        (size,) = struct.unpack_from("<i", data, type_end + 1)
+        value = data[type_end + 5:type_end + 5 + size]
+        if data[pos:end] == b"dataWindow" and len(value) == 16:
+            x0, y0, x1, y1 = struct.unpack("<4i", value)
+            return x1 - x0 + 1, y1 - y0 + 1
+        pos = type_end + 5 + size
+
+
+def _too_large(what: str, size: tuple[int, int] | None, max_pixels: int) -> ApiError:
+    dims = f" ({size[0]} x {size[1]} pixels)" if size else ""
+    return ApiError(422, "image_too_large", f"{what} has more pixels{dims} than the limit of {max_pixels:,} "
+                                            "(PANO3D_MAX_IMAGE_PIXELS; 16384 x 8192 by default); send a smaller image")

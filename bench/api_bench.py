@@ -1,0 +1,267 @@
+"""API benchmark: submission latency and throughput, job-status and file-download
+requests per second, and the queue overhead, against a real service on 127.0.0.1.
+
+Starts its own deployment in a temporary folder: an embedded Redis, `pano3d serve
+--api-only` with one API key (the real auth path; the rate limit and the active-job
+cap off, since one key sends everything), local storage, and one Celery worker.
+
+1. queue overhead: after one warm-up job, with the worker idle, a text job is submitted and the time from
+   just before the POST to its first stage starting is taken from the Redis stream id
+   of that progress event (Redis's clock, the same machine's: no SSE delivery time in
+   it); each job is canceled after that and ended before the next, `--overhead-jobs`;
+2. the worker is stopped (so job runs do not share the 2 cores with the API), then
+   with `--clients` concurrent clients (asyncio + httpx, one keep-alive connection
+   each, closed loop): text submissions, panorama uploads (the example room, about 160 kB with its
+   masks and depth), `GET /v1/jobs/{id}` and `GET /v1/jobs/{id}/files/scene.glb`;
+   each phase runs `--requests` requests or `--seconds`, whichever comes first;
+3. the same text submissions with one client: the uncontended latency.
+
+    python bench/api_bench.py [--clients 50] [--requests 1000] [--seconds 20]
+
+Prints a markdown table (and JSON with --json). Load stays on 127.0.0.1 and stops by itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import redis
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from api.keys import hash_line, new_key  # noqa: E402
+from worker.jobs import HEARTBEAT_PREFIX  # noqa: E402
+from worker.processes import spawn, stop  # noqa: E402
+from worker.redis_server import EmbeddedRedis, free_port  # noqa: E402
+from worker.settings import Settings  # noqa: E402
+
+EXAMPLE = REPO / "examples" / "bedroom"
+#: Pipeline options of a job that runs in seconds (the ICP aligner, no refinement, no previews).
+QUICK = {"crops": {"size": 128}, "export": {"previews": False, "max_object_gaussians": 1000},
+         "align": {"backend": "icp"}, "refine": {"backend": "none"}}
+PROMPT = "a bedroom with a double bed and two nightstands"
+
+
+def example_files() -> list[tuple[str, tuple[str, bytes]]]:
+    files = [("panorama", ("pano.png", (EXAMPLE / "panoramas" / "pano.png").read_bytes())),
+             ("depth", ("pano.png", (EXAMPLE / "depth" / "pano.png").read_bytes()))]
+    files += [("masks", (m.name, m.read_bytes())) for m in sorted((EXAMPLE / "masks" / "pano").glob("*.png"))]
+    return files
+
+
+def wait_until(check, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            if check():
+                return
+        except (httpx.TransportError, redis.RedisError):
+            pass
+        time.sleep(0.1)
+    raise RuntimeError(f"{what} within {timeout} s failed")
+
+
+def until_done(client: httpx.Client, job_id: str) -> dict:
+    with client.stream("GET", f"/v1/jobs/{job_id}/events", timeout=httpx.Timeout(10, read=300)) as r:
+        event = None
+        for line in r.iter_lines():
+            if line.startswith("event: "):
+                event = line[7:]
+            elif line.startswith("data: ") and event == "done":
+                return json.loads(line[6:])
+    raise RuntimeError(f"job {job_id}: the event stream ended before done")
+
+
+def first_stage_ms(client: httpx.Client, job_id: str) -> int:
+    """Redis time (ms) of the job's first `started` progress event."""
+    with client.stream("GET", f"/v1/jobs/{job_id}/events", timeout=httpx.Timeout(10, read=120)) as r:
+        eid, event = None, None
+        for line in r.iter_lines():
+            if line.startswith("id: "):
+                eid = line[4:]
+            elif line.startswith("event: "):
+                event = line[7:]
+            elif line.startswith("data: ") and event == "progress" and json.loads(line[6:])["status"] == "started":
+                return int(eid.split("-")[0])
+    raise RuntimeError(f"job {job_id} never started a stage")
+
+
+def stats(latencies: list[float], wall: float, errors: int) -> dict:
+    ms = sorted(x * 1000 for x in latencies)
+
+    def pct(p: float) -> float:
+        return ms[min(len(ms) - 1, int(round(p / 100 * (len(ms) - 1))))]
+
+    return {"requests": len(ms), "errors": errors, "per_s": len(ms) / wall, "p50_ms": pct(50), "p90_ms": pct(90),
+            "p99_ms": pct(99), "max_ms": ms[-1], "mean_ms": statistics.fmean(ms)}
+
+
+async def load(base: str, headers: dict, clients: int, total: int, seconds: float, request) -> dict:
+    """`total` requests (or `seconds`) from `clients` concurrent clients, each a closed
+    loop on its own keep-alive connection; request(client, k) sends one."""
+    latencies: list[float] = []
+    errors = 0
+    issued = 0
+    deadline = time.perf_counter() + seconds
+    pool = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
+
+    async def one_client(c: httpx.AsyncClient) -> None:
+        nonlocal issued, errors
+        while issued < total and time.perf_counter() < deadline:
+            k = issued
+            issued += 1
+            t = time.perf_counter()
+            r = await request(c, k)
+            await r.aread()
+            if r.status_code >= 400:
+                errors += 1
+            latencies.append(time.perf_counter() - t)
+
+    async with httpx.AsyncClient(base_url=base, headers=headers, timeout=60, limits=pool) as c:
+        await asyncio.gather(*(c.get("/healthz") for _ in range(clients)))  # open the connections first
+        t0 = time.perf_counter()
+        await asyncio.gather(*(one_client(c) for _ in range(clients)))
+        return stats(latencies, time.perf_counter() - t0, errors)
+
+
+class Service:
+    """Redis, the API process and a worker process, in a temporary folder."""
+
+    def __init__(self, root: Path):
+        self.root = root
+        self.key = new_key()
+        (root / "keys.txt").write_text(hash_line(self.key, "bench") + "\n")
+        self.redis = EmbeddedRedis(root / "redis", persistent=False)
+        url = self.redis.start()
+        self.settings = Settings(redis_url=url, data_dir=root / "data", keys_file=root / "keys.txt", rate_limit=0,
+                                 max_active_jobs=0, sse_keepalive=1.0, heartbeat_interval=1.0)
+        self.env = {**os.environ, **self.settings.to_env()}
+        self.port = free_port()
+        self.base = f"http://127.0.0.1:{self.port}"
+        self.api = spawn([sys.executable, "-m", "pipeline.cli", "serve", "--api-only", "--port", str(self.port),
+                          "--redis-url", url, "--log-level", "warning"], env=self.env, cwd=REPO,
+                         stdout=subprocess.DEVNULL, stderr=open(root / "api.log", "wb"))
+        self.worker = spawn([sys.executable, "-m", "celery", "-A", "worker.celery_app", "worker", "-Q", "cpu,gpu",
+                             "-c", "1", "--prefetch-multiplier", "1", "-n", "bench@%h", "--without-gossip",
+                             "--without-mingle", "-l", "WARNING"], env=self.env, cwd=REPO,
+                            stdout=subprocess.DEVNULL, stderr=open(root / "worker.log", "wb"))
+        client = redis.Redis.from_url(url)
+        wait_until(lambda: any(client.scan_iter(match=HEARTBEAT_PREFIX + "bench@*")), 120, "the worker starting")
+        wait_until(lambda: httpx.get(self.base + "/readyz", timeout=2).status_code == 200, 120, "the API starting")
+
+    @property
+    def headers(self) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.key}"}
+
+    def stop_worker(self) -> None:
+        stop(self.worker, [(signal.SIGTERM, 30.0)])
+
+    def close(self) -> None:
+        stop(self.api, [(signal.SIGTERM, 15.0)])
+        if self.worker.poll() is None:
+            self.stop_worker()
+        self.redis.stop()
+
+
+def queue_overhead(svc: Service, n: int) -> dict:
+    """ms from submission to the first stage starting, with the worker idle."""
+    samples = []
+    with httpx.Client(base_url=svc.base, headers=svc.headers, timeout=60) as c:
+        for k in range(n):
+            t0 = time.time()
+            job = c.post("/v1/jobs/text", json={"prompt": PROMPT, "seed": k, "size": 128, "options": QUICK}).json()
+            samples.append(first_stage_ms(c, job["id"]) - t0 * 1000)
+            c.delete(f"/v1/jobs/{job['id']}")
+            until_done(c, job["id"])  # the worker is idle again before the next one
+    return {"jobs": n, "p50_ms": statistics.median(samples), "max_ms": max(samples), "min_ms": min(samples)}
+
+
+def run(args) -> dict:
+    results: dict = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
+                     "clients": args.clients}
+    with tempfile.TemporaryDirectory(prefix="pano3d-bench-") as tmp:
+        svc = Service(Path(tmp))
+        try:
+            results["load_before"] = os.getloadavg()[0]
+            # One job first: it leaves files to download and warms the worker up (its
+            # pool process loads the pipeline after it has reported ready).
+            with httpx.Client(base_url=svc.base, headers=svc.headers, timeout=60) as c:
+                r = c.post("/v1/jobs", files=example_files(), data={"options": json.dumps(QUICK)})
+                done = until_done(c, r.json()["id"])
+            assert done["status"] == "succeeded", done
+            results["queue_overhead"] = queue_overhead(svc, args.overhead_jobs)
+            glb = next(o for o in done["outputs"] if o["name"] == "scene.glb")
+            results["glb_bytes"] = glb["size"]
+            svc.stop_worker()
+            files = example_files()
+
+            async def submit_text(c, k):
+                return await c.post("/v1/jobs/text", json={"prompt": PROMPT, "seed": k, "size": 128})
+
+            async def submit_upload(c, k):
+                return await c.post("/v1/jobs", files=files)
+
+            async def status(c, k):
+                return await c.get(f"/v1/jobs/{done['id']}")
+
+            async def download(c, k):
+                return await c.get(glb["url"])
+
+            phases = {"submit text (JSON)": submit_text, "submit panorama upload (multipart)": submit_upload,
+                      "GET job status": status, "GET scene.glb": download}
+            for name, request in phases.items():
+                results[name] = asyncio.run(load(svc.base, svc.headers, args.clients, args.requests, args.seconds,
+                                                 request))
+            results["submit text, 1 client"] = asyncio.run(load(svc.base, svc.headers, 1, args.requests // 4,
+                                                                args.seconds, submit_text))
+            results["load_after"] = os.getloadavg()[0]
+        finally:
+            svc.close()
+    return results
+
+
+def table(results: dict) -> str:
+    lines = [f"{results['machine']}; load average {results['load_before']:.1f} before, "
+             f"{results['load_after']:.1f} after.", "",
+             "| what | clients | requests | per second | p50 | p90 | p99 | errors |", "|---|---|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        if isinstance(r, dict) and "per_s" in r:
+            clients = 1 if name.endswith("1 client") else results["clients"]
+            lines.append(f"| {name} | {clients} | {r['requests']} | {r['per_s']:.0f} | {r['p50_ms']:.1f} ms | "
+                         f"{r['p90_ms']:.1f} ms | {r['p99_ms']:.1f} ms | {r['errors']} |")
+    q = results["queue_overhead"]
+    lines += ["", f"Queue overhead (submit to first stage started, idle worker, {q['jobs']} jobs): median "
+                  f"{q['p50_ms']:.0f} ms, min {q['min_ms']:.0f} ms, max {q['max_ms']:.0f} ms. scene.glb: "
+                  f"{results['glb_bytes'] / 1024:.0f} KiB."]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--clients", type=int, default=50)
+    p.add_argument("--requests", type=int, default=1000, help="requests per phase (at most)")
+    p.add_argument("--seconds", type=float, default=20.0, help="seconds per phase (at most)")
+    p.add_argument("--overhead-jobs", type=int, default=10)
+    p.add_argument("--json", action="store_true", help="print the raw results as JSON too")
+    args = p.parse_args()
+    results = run(args)
+    if args.json:
+        print(json.dumps(results, indent=2))
+    print(table(results))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,209 @@
+"""Limits: a corpus of bad inputs, each refused with its documented 4xx JSON error before
+anything is stored or queued; the per-key rate limit and active-job cap (429 with
+Retry-After); CORS only for configured origins."""
+
+from __future__ import annotations
+
+import io
+import json
+import stat
+import zipfile
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+from deployment import CORS_ORIGIN, LIMITS
+from PIL import Image
+from service_helpers import EXAMPLE, FAST, example_files, wait_job
+
+from worker.jobs import is_job_id
+
+MIB = 1 << 20
+
+
+def image(h: int, w: int, fmt: str = "PNG", mode: str = "RGB") -> bytes:
+    buf = io.BytesIO()
+    noise = np.random.default_rng(h * w).integers(0, 255, (h, w, 3), dtype=np.uint8)
+    (Image.fromarray(noise) if mode == "RGB" else Image.new(mode, (w, h))).save(buf, fmt)
+    return buf.getvalue()
+
+
+def scene_zip(members: dict[str, bytes], symlink: str | None = None) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+        for name, data in members.items():
+            zf.writestr(name, data)
+        if symlink:
+            info = zipfile.ZipInfo(symlink)
+            info.external_attr = (stat.S_IFLNK | 0o777) << 16
+            zf.writestr(info, "/etc/passwd")
+    return buf.getvalue()
+
+
+PANO = (EXAMPLE / "panoramas" / "pano.png").read_bytes()
+MASK = (EXAMPLE / "masks" / "pano" / "bed_0.png").read_bytes()
+#: A real decompression bomb: 4 KB of PNG that decodes to 8192 x 4096 pixels, 64 times the deployment's cap.
+BOMB = image(4096, 8192, mode="1")
+JPEG = image(256, 512, "JPEG")
+SCENE = {"panoramas/pano.png": PANO, "masks/pano/bed_0.png": MASK}
+
+
+def upload(panorama: bytes = PANO, masks: tuple[tuple[str, bytes], ...] = (("bed_0.png", MASK),), **data) -> dict:
+    files = [("panorama", ("pano", panorama))] + [("masks", m) for m in masks]
+    return {"files": files, "data": data}
+
+
+def scene(members: dict[str, bytes], symlink: str | None = None) -> dict:
+    return {"files": [("scene", ("scene.zip", scene_zip(members, symlink)))]}
+
+
+def multipart_stream(size: int):
+    """A chunked multipart body of `size` bytes, sent without Content-Length."""
+    yield b'--b\r\nContent-Disposition: form-data; name="panorama"; filename="p.png"\r\n\r\n'
+    chunk = b"\0" * 65536
+    for _ in range(size // len(chunk)):
+        yield chunk
+    yield b"\r\n--b--\r\n"
+
+
+# (case, path, request arguments, status, code, words in the message)
+CORPUS = [
+    ("not an image", "/v1/jobs", upload(b"this is not an image at all"), 415, "unsupported_media_type",
+     ["panorama is not an image"]),
+    ("truncated JPEG", "/v1/jobs", upload(JPEG[: len(JPEG) * 3 // 5]), 415, "unsupported_media_type",
+     ["JPEG", "truncated"]),
+    ("truncated PNG", "/v1/jobs", upload(PANO[:-100]), 415, "unsupported_media_type", ["PNG", "truncated"]),
+    ("TIFF panorama", "/v1/jobs", upload(image(256, 512, "TIFF")), 415, "unsupported_media_type", ["it is TIFF"]),
+    ("decompression bomb", "/v1/jobs", upload(BOMB), 422, "image_too_large", ["524,288"]),
+    ("just over the pixel cap", "/v1/jobs", upload(image(550, 1100)), 422, "image_too_large", ["limit"]),
+    ("3:1 panorama", "/v1/jobs", upload(image(128, 384)), 422, "not_equirectangular", ["384 x 128", "2:1"]),
+    ("mask of another size", "/v1/jobs", upload(masks=(("bed_0.png", image(100, 100)),)), 422, "mask_size",
+     ["100 x 100"]),
+    ("mask named ../x.png", "/v1/jobs", upload(masks=(("../x.png", MASK),)), 422, "invalid_request",
+     ["<instance>.png"]),
+    ("zip with an absolute path", "/v1/jobs", scene({**SCENE, "/tmp/x.png": MASK}), 422, "unsafe_zip", ["absolute"]),
+    ("zip with a parent path", "/v1/jobs", scene({**SCENE, "masks/../../x.png": MASK}), 422, "unsafe_zip",
+     ["parent"]),
+    ("zip with a symlink", "/v1/jobs", scene(SCENE, symlink="masks/pano/link.png"), 422, "unsafe_zip",
+     ["symbolic link"]),
+    ("zip bomb", "/v1/jobs", scene({**SCENE, "depth/pano.npy": b"\0" * (8 * MIB)}), 422, "zip_too_large",
+     ["MiB"]),
+    ("zip of too many files", "/v1/jobs", scene({**SCENE, **{f"masks/pano/m{k}.png": MASK for k in range(60)}}),
+     422, "zip_too_large", ["members"]),
+    ("zip hiding a decompression bomb", "/v1/jobs", scene({"panoramas/pano.png": BOMB}), 422, "image_too_large",
+     ["panoramas/pano.png"]),
+    ("oversize body with Content-Length", "/v1/jobs", upload(b"\x89PNG\r\n\x1a\n" + b"\0" * (3 * MIB)), 413,
+     "too_large", ["2 MiB"]),
+    ("oversize body without Content-Length", "/v1/jobs",
+     {"content": multipart_stream(3 * MIB), "headers": {"Content-Type": "multipart/form-data; boundary=b"}}, 413,
+     "too_large", ["2 MiB"]),
+    ("oversize JSON without Content-Length", "/v1/jobs/text",
+     {"content": (b"x" * 65536 for _ in range(48)), "headers": {"Content-Type": "application/json"}}, 413,
+     "too_large", ["2 MiB"]),
+    ("malformed options", "/v1/jobs", upload(options="{not json"), 422, "invalid_request",
+     ["options is not valid JSON"]),
+    ("unknown option keys", "/v1/jobs", upload(options=json.dumps({"alignn": {"upright": True}})), 422,
+     "invalid_options", ["alignn"]),
+    ("unknown option keys (text)", "/v1/jobs/text", {"json": {"prompt": "a bed", "options": {"crops": {"sise": 1}}}},
+     422, "invalid_options", ["crops.sise"]),
+    ("empty prompt", "/v1/jobs/text", {"json": {"prompt": ""}}, 422, "invalid_request", ["prompt"]),
+    ("1 MB prompt", "/v1/jobs/text", {"json": {"prompt": "a bed " * 180_000}}, 422, "invalid_request",
+     ["prompt", "2000 characters"]),
+]
+
+
+def written_files(root: Path) -> set[Path]:
+    return {p for p in root.rglob("*") if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def corpus(deployment):
+    """Every corpus case sent once; then a valid job. Returns the answers, what the
+    bucket and the data folder hold afterwards, and the valid job's final state."""
+    answers = {}
+    with deployment.client("corpus") as c:
+        for case, path, kwargs, *_ in CORPUS:
+            answers[case] = c.post(path, **kwargs)
+        r = c.post("/v1/jobs", files=example_files(), data={"options": json.dumps(FAST)})
+        assert r.status_code == 202, r.text
+        final = wait_job(c, r.json()["id"])
+    keys = [o.key for o in deployment.storage().list("")]
+    return answers, keys, written_files(deployment.settings.data_dir.parent), final
+
+
+@pytest.mark.parametrize("case, path, kwargs, status, code, words", CORPUS, ids=[c[0] for c in CORPUS])
+def test_bad_input_gets_its_documented_error(corpus, case, path, kwargs, status, code, words):
+    r = corpus[0][case]
+    assert r.status_code == status, r.text
+    body = r.json()
+    assert set(body) == {"code", "message"} and body["code"] == code, body
+    assert "Traceback" not in body["message"]
+    for word in words:
+        assert word in body["message"], body["message"]
+
+
+def test_the_corpus_wrote_nothing_and_the_next_job_succeeds(corpus, deployment):
+    _, keys, files, final = corpus
+    assert final["status"] == "succeeded", final["error"]
+    assert len(CORPUS) >= 15
+    # Every stored object is inside a job's area, of a job that exists.
+    jobs = {k.split("/")[1] for k in keys}
+    assert all(k.startswith("jobs/") for k in keys) and final["id"] in jobs
+    assert all(is_job_id(j) and deployment.redis.exists(f"pano3d:job:{j}") for j in jobs)
+    data = deployment.settings.data_dir
+    for f in files:  # the data folder: only job work areas (S3 holds the files)
+        rel = f.relative_to(data.parent)
+        assert rel.parts[0] != "data" or (rel.parts[1] == "work" and is_job_id(rel.parts[2])), rel
+    assert not any(f.name == "x.png" for f in files) and not Path("/tmp/x.png").exists()
+
+
+def test_rate_limit_is_429_with_retry_after(deployment):
+    with deployment.client("rate") as c:
+        def one(_):
+            return c.get("/v1/jobs", params={"limit": 1})
+
+        with ThreadPoolExecutor(8) as pool:
+            answers = list(pool.map(one, range(LIMITS["rate_burst"] + 60)))
+        limited = [r for r in answers if r.status_code == 429]
+        assert limited and all(r.status_code in (200, 429) for r in answers)
+        assert sum(r.status_code == 200 for r in answers) >= LIMITS["rate_burst"]
+        r = limited[0]
+        assert r.json()["code"] == "rate_limited" and "per second" in r.json()["message"]
+        assert int(r.headers["retry-after"]) >= 1
+    # Another key is not affected.
+    with deployment.client("bob") as other:
+        assert other.get("/v1/jobs", params={"limit": 1}).status_code == 200
+
+
+def test_active_job_cap_is_429_with_retry_after(deployment):
+    body = {"prompt": "a bedroom with a double bed", "size": 128, "options": FAST}
+    with deployment.client("cap") as c:
+        first = [c.post("/v1/jobs/text", json={**body, "seed": k}) for k in range(LIMITS["max_active_jobs"])]
+        assert all(r.status_code == 202 for r in first), [r.text for r in first]
+        over = c.post("/v1/jobs/text", json={**body, "seed": 99})
+        assert over.status_code == 429 and over.json()["code"] == "too_many_active_jobs"
+        assert int(over.headers["retry-after"]) >= 1
+        for r in first:  # ending one frees its slot
+            assert c.delete(f"/v1/jobs/{r.json()['id']}").status_code in (200, 202)
+        for r in first:
+            assert wait_job(c, r.json()["id"])["status"] in ("canceled", "succeeded")
+        again = c.post("/v1/jobs/text", json={**body, "seed": 100})
+        assert again.status_code == 202, again.text
+        c.delete(f"/v1/jobs/{again.json()['id']}")
+        wait_job(c, again.json()["id"])
+
+
+def test_cors_only_for_configured_origins(deployment, client):
+    preflight = {"Access-Control-Request-Method": "POST", "Access-Control-Request-Headers": "authorization"}
+    with deployment.client(None) as c:
+        ok = c.options("/v1/jobs", headers={"Origin": CORS_ORIGIN, **preflight})
+        assert ok.status_code == 200 and ok.headers["access-control-allow-origin"] == CORS_ORIGIN
+        assert "authorization" in ok.headers["access-control-allow-headers"].lower()
+        other = c.options("/v1/jobs", headers={"Origin": "https://elsewhere.example", **preflight})
+        assert "access-control-allow-origin" not in other.headers
+        simple = c.get("/healthz", headers={"Origin": CORS_ORIGIN})
+        assert simple.headers["access-control-allow-origin"] == CORS_ORIGIN
+    # The session's service has no origins configured: no CORS headers at all.
+    r = client.options("/v1/jobs", headers={"Origin": CORS_ORIGIN, **preflight})
+    assert "access-control-allow-origin" not in r.headers

@@ -1,0 +1,169 @@
+"""Faults and cancellation on the deployment-shaped service: a worker SIGKILLed mid-job,
+a running job whose worker vanished for good, duplicate deliveries, cancelling queued
+and running jobs, and job records surviving a Redis restart (AOF)."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+
+import httpx
+import redis
+from deployment import wait_for
+from service_helpers import FAST, example_files, wait_job
+
+from api.client import SseEvent, iter_sse
+from worker.context import WorkerContext
+from worker.jobs import JobStore
+from worker.lease import Lease
+from worker.redis_server import EmbeddedRedis
+from worker.runjob import DUPLICATE, execute
+from worker.schemas import TextRequestInfo
+
+STAGES = ["segment", "depth", "crops", "generate", "align", "refine", "physics", "background", "compose", "export"]
+#: The stage during which the tests kill a worker or cancel a job: with FAST's ICP
+#: aligner it takes seconds, the stages before it a fraction of a second.
+SLOW = "align"
+
+
+def submit(c: httpx.Client, options: dict) -> dict:
+    r = c.post("/v1/jobs", files=example_files(), data={"options": json.dumps(options)})
+    assert r.status_code == 202, r.text
+    return r.json()
+
+
+def follow_until(c: httpx.Client, job_id: str, stage: str, status: str = "started") -> list[SseEvent]:
+    """The job's events up to the first progress event `stage` `status`."""
+    got = []
+    with c.stream("GET", f"/v1/jobs/{job_id}/events", timeout=httpx.Timeout(10.0, read=120.0)) as r:
+        for e in iter_sse(r.iter_lines()):
+            got.append(e)
+            data = json.loads(e.data)
+            if e.event == "progress" and (data["stage"], data["status"]) == (stage, status):
+                return got
+            assert e.event != "done", f"job ended before {stage} {status}: {e.data}"
+    raise AssertionError(f"the event stream ended before {stage} {status}")
+
+
+def all_events(c: httpx.Client, job_id: str) -> list[SseEvent]:
+    with c.stream("GET", f"/v1/jobs/{job_id}/events", timeout=httpx.Timeout(10.0, read=120.0)) as r:
+        return list(iter_sse(r.iter_lines()))
+
+
+def stored(deployment, job_id: str) -> list[str]:
+    return [o.key for o in deployment.storage().list(f"jobs/{job_id}/")]
+
+
+def test_a_killed_worker_s_job_is_finished_by_another_exactly_once(deployment):
+    with deployment.client("kill") as c:
+        job = submit(c, FAST)
+        follow_until(c, job["id"], SLOW)
+        victim = next(p for p in deployment.workers.procs if p.poll() is None)
+        deployment.workers.kill(victim)  # SIGKILL to the worker and its pool child, mid-stage
+        deployment.workers.start()
+        final = wait_job(c, job["id"])
+        evs = all_events(c, job["id"])
+    assert final["status"] == "succeeded", final["error"]
+    assert final["attempts"] == 2
+    statuses = [json.loads(e.data) for e in evs if e.event == "status"]
+    assert [s["status"] for s in statuses] == ["queued", "running", "queued", "running"]
+    assert "stopped answering" in statuses[2]["message"] and statuses[3]["attempt"] == 2
+    assert [e.event for e in evs].count("done") == 1 and evs[-1].event == "done"
+    # Each stage ran to its end once: the first attempt's finished stages were restored
+    # from their checkpoints by the second, which ran only the rest.
+    progress = [json.loads(e.data) for e in evs if e.event == "progress"]
+    finished = Counter(p["stage"] for p in progress if p["status"] == "finished")
+    assert sorted(finished) == sorted(STAGES) and set(finished.values()) == {1}, finished
+    second = progress[next(k for k, p in enumerate(progress) if p["status"] == "skipped"):]
+    assert {p["stage"] for p in second if p["status"] == "skipped"} == set(STAGES[:STAGES.index(SLOW)])
+    assert [s["name"] for s in final["stages"]] == STAGES
+    outputs = sorted(f"jobs/{job['id']}/outputs/{o['name']}" for o in final["outputs"])
+    assert [k for k in stored(deployment, job["id"]) if "/outputs/" in k] == outputs
+    assert not (deployment.settings.work_dir / job["id"]).exists()
+
+
+def test_a_running_job_whose_worker_never_returns_fails_after_its_attempts(deployment):
+    jobs = JobStore(deployment.redis)
+    text = TextRequestInfo(prompt="a bed", seed=0, size=128)
+    job = jobs.create(jobs.new(kind="text", queue="cpu", text=text, owner=deployment.key_ids["kill"],
+                               attempts=deployment.settings.max_attempts))
+    jobs.transition(job.id, "running")  # as if its worker had died holding it: no lease, no message
+    with deployment.client("kill") as c:
+        final = wait_job(c, job.id)
+    assert final["status"] == "failed" and final["error"]["code"] == "worker_lost"
+    assert "stopped answering" in final["error"]["message"] and final["error"]["retryable"] is True
+
+
+def test_a_second_delivery_does_not_run_a_job_while_its_lease_is_held(deployment):
+    ctx = WorkerContext.create(deployment.settings)
+    job = ctx.jobs.create(ctx.jobs.new(kind="text", queue="cpu", text=TextRequestInfo(prompt="a bed", seed=0, size=128),
+                                       owner=deployment.key_ids["kill"]))
+    lease = Lease(ctx.redis, job.id, deployment.settings.lease_ttl, "test")
+    assert lease.acquire()
+    try:
+        assert execute(job.id, ctx) == DUPLICATE
+        assert ctx.jobs.get(job.id).attempts == 0 and ctx.jobs.get(job.id).status == "queued"
+    finally:
+        lease.release()
+        ctx.jobs.transition(job.id, "canceled", expect={"queued"})
+
+
+def test_cancel_a_queued_and_a_running_job(deployment):
+    with deployment.client("cancel") as c:
+        running = submit(c, FAST)
+        queued = submit(c, FAST)  # behind it: the deployment has one worker process
+        follow_until(c, running["id"], SLOW)
+        r = c.delete(f"/v1/jobs/{queued['id']}")
+        assert r.status_code == 200 and r.json()["status"] == "canceled" and r.json()["finished_at"]
+        assert stored(deployment, queued["id"]) == []  # its inputs went at once
+        r = c.delete(f"/v1/jobs/{running['id']}")
+        assert r.status_code == 202 and r.json()["status"] == "running"
+        final = wait_job(c, running["id"])
+        evs = all_events(c, running["id"])
+        assert c.delete(f"/v1/jobs/{running['id']}").status_code == 200  # canceling again: the same job
+        assert wait_job(c, queued["id"])["status"] == "canceled"
+    assert final["status"] == "canceled" and final["outputs"] == [] and final["error"] is None
+    # It stopped within one stage: no stage started after the cancel request, but the
+    # one that may have been starting at that very moment.
+    cut = next(k for k, e in enumerate(evs) if e.event == "status" and "cancel requested" in e.data)
+    later = [json.loads(e.data) for e in evs[cut:] if e.event == "progress"]
+    assert sum(p["status"] == "started" for p in later) <= 1
+    assert not any(p["stage"] == "export" for p in later)
+    assert stored(deployment, running["id"]) == []
+    assert not (deployment.settings.work_dir / running["id"]).exists()
+
+
+def test_finished_jobs_cannot_be_canceled(deployment):
+    jobs = JobStore(deployment.redis)
+    job = jobs.create(jobs.new(kind="text", queue="cpu", text=TextRequestInfo(prompt="a bed", seed=0, size=128),
+                               owner=deployment.key_ids["cancel"]))
+    jobs.transition(job.id, "failed", error={"code": "internal", "message": "test", "retryable": False})
+    with deployment.client("cancel") as c:
+        r = c.delete(f"/v1/jobs/{job.id}")
+    assert r.status_code == 409 and r.json()["code"] == "not_cancelable" and "failed" in r.json()["message"]
+
+
+def test_job_records_and_events_survive_a_redis_restart(tmp_path):
+    server = EmbeddedRedis(tmp_path / "redis", persistent=True)  # appendonly yes, as in docker-compose.yml
+    server.start()
+    try:
+        jobs = JobStore(_client(server.url))
+        job = jobs.create(jobs.new(kind="panorama", queue="cpu"))
+        jobs.transition(job.id, "running")
+        jobs.append_event(job.id, "progress", {"stage": "segment"})
+        before = (jobs.get(job.id), jobs.r.xrange(f"pano3d:job:{job.id}:events"))
+        jobs.r.close()
+        server.stop()  # SIGTERM: Redis flushes the append-only file
+        server.start()
+        jobs = JobStore(_client(server.url))
+        assert (jobs.get(job.id), jobs.r.xrange(f"pano3d:job:{job.id}:events")) == before
+        assert jobs.r.sismember("pano3d:running", job.id)  # the sweeper still finds it
+        jobs.r.close()
+    finally:
+        server.stop()
+
+
+def _client(url: str) -> redis.Redis:
+    client = redis.Redis.from_url(url)
+    wait_for(lambda: client.ping(), 10, "Redis answering")
+    return client

@@ -1,0 +1,108 @@
+"""Finding jobs whose worker vanished.
+
+A running job's worker renews the job's lease (worker.lease). When a worker dies
+with its job - SIGKILL, out of memory, a lost machine - nothing acknowledges or
+requeues the Celery message before its visibility timeout (hours, longer than any
+job), so without this the job would stay `running` that long. Every worker's main
+process sweeps when it starts and then every `lease_ttl` seconds:
+- a running job whose lease lapsed goes back to `queued` with a new message (it
+  resumes from its checkpoints where the work area is shared), or fails with
+  `worker_lost` once it has used up `max_attempts`;
+- an owner's active-job set loses ids that have no job record (an API process that
+  died between reserving a slot and creating the job), so a key never stays locked out.
+The sweeper takes the job's lease while it does this, so two sweepers (or a worker
+picking up a redelivery) never recover the same job twice.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import threading
+
+import redis
+from celery import Celery
+
+from worker.jobs import PREFIX, RUNNING, JobStore, lease_key, now_iso, record_key
+from worker.lease import Lease, holder_name
+from worker.queue import RUN_JOB
+from worker.schemas import JobError
+from worker.settings import Settings
+
+log = logging.getLogger("pano3d.worker")
+
+
+class Sweeper:
+    def __init__(self, settings: Settings, app: Celery):
+        self.settings = settings
+        self.app = app
+        self.client = redis.Redis.from_url(settings.redis_url)
+        self.jobs = JobStore(self.client, settings.event_stream_maxlen, settings.event_retention)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="pano3d-sweeper", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+    def _loop(self) -> None:
+        # The first round runs at once: a worker started after a crash recovers the
+        # crashed one's jobs as soon as their leases have lapsed.
+        while True:
+            try:
+                self.sweep()
+            except redis.RedisError as exc:  # Redis away for a moment: the next round tries again
+                log.warning("sweeping for lost jobs failed: %s", exc)
+            if self._stop.wait(self.settings.lease_ttl):
+                return
+
+    def sweep(self) -> list[str]:
+        """Recover every running job without a lease; returns their ids."""
+        recovered = []
+        for raw in self.client.smembers(RUNNING):
+            job_id = raw.decode()
+            if self.client.exists(lease_key(job_id)):
+                continue
+            lease = Lease(self.client, job_id, self.settings.lease_ttl, holder_name("sweeper"))
+            if not lease.acquire():
+                continue  # a worker (or another sweeper) has it now
+            try:
+                if self._recover(job_id):
+                    recovered.append(job_id)
+            finally:
+                lease.release()
+        self._prune_active()
+        return recovered
+
+    def _recover(self, job_id: str) -> bool:
+        job = self.jobs.get(job_id)
+        if job is None:
+            self.client.srem(RUNNING, job_id)
+            return False
+        ttl = self.settings.lease_ttl
+        if job.attempts >= self.settings.max_attempts:
+            failed = self.jobs.transition(job_id, "failed", expect={"running"}, finished_at=now_iso(), error=JobError(
+                code="worker_lost", retryable=True,
+                message=f"the job's worker stopped answering (no lease renewal for {ttl:g} s) in each of its "
+                        f"{job.attempts} attempts (killed, or out of memory?); submit it again, with fewer "
+                        "objects or a smaller panorama if it keeps failing"))
+            if failed is not None:
+                shutil.rmtree(self.settings.work_dir / job_id, ignore_errors=True)
+                log.warning("job %s failed: its worker was lost %d times", job_id, job.attempts)
+            return failed is not None
+        queued = self.jobs.transition(job_id, "queued", expect={"running"}, event={
+            "message": f"its worker stopped answering (no lease renewal for {ttl:g} s); queued again"})
+        if queued is None:
+            return False
+        self.app.send_task(RUN_JOB, args=[job_id], queue=job.queue)
+        log.warning("job %s lost its worker; queued again (attempt %d was the last)", job_id, job.attempts)
+        return True
+
+    def _prune_active(self) -> None:
+        for key in self.client.scan_iter(match=f"{PREFIX}owner:*:active", count=100):
+            for raw in self.client.smembers(key):
+                if not self.client.exists(record_key(raw.decode())):
+                    self.client.srem(key, raw)
