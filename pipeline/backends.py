@@ -15,13 +15,20 @@ register(Backend(
 ))
 
 # --- depth -------------------------------------------------------------------------
-register(Backend("depth", "auto", "the input's depth when given, else none", "pipeline.stages.depth:auto"))
+register(Backend("depth", "auto", "the input's depth when given, else floor-prior", "pipeline.stages.depth:auto"))
 register(Backend("depth", "given", "the input depth file (ray length)", "pipeline.stages.depth:given"))
 register(Backend("depth", "none", "no depth", "pipeline.stages.depth:none"))
 
 # --- generate ----------------------------------------------------------------------
 register(Backend("generate", "library-label", "the library asset whose label or synonym matches the instance label",
                  "pipeline.stages.generate:library_label"))
+register(Backend("generate", "library", "library assets ranked by appearance against the crop (label matches "
+                 "first); depth-lift fallback below generate.lift_below", "pipeline.stages.generate:library",
+                 probe=requires_modules("embreex", "scipy")))
+register(Backend("generate", "depth-lift", "the crop's depth lifted to a closed, coloured mesh (needs depth)",
+                 "pipeline.stages.generate:depth_lift"))
+register(Backend("generate", "upload", "the user's mesh per instance (GLB/OBJ/PLY), library for the rest",
+                 "pipeline.stages.generate:upload"))
 
 # --- align -------------------------------------------------------------------------
 register(Backend("align", "icp", "the paper's ICP baseline: normalised point-to-point ICP on crop depth (small_gicp)",
@@ -50,3 +57,31 @@ register(Backend("render", "soft", "differentiable soft renderer (torch): splatt
                  "depth, colour with pose gradients", "pipeline.render.soft:soft_render", probe=requires_modules("torch")))
 register(Backend("render", "gaussians", "tile-based CPU Gaussian rasterizer (EWA, SH 0-3), pinhole and "
                  "equirectangular", "pipeline.render.splat:render_gaussians", probe=requires_modules("torch")))
+
+# --- alignment (issue 7): depth sources, oracle generator, aligners, C2F, physics -----
+register(Backend("depth", "gt", "the synthetic scene's ground-truth depth (benchmarks only: needs gt.json)",
+                 "pipeline.stages.depth:gt"))
+register(Backend("generate", "oracle", "benchmarks only, reads gt.json: the ground-truth asset with a seeded "
+                 "quarter turn and a 0.8-1.25 per-axis stretch (a generator's errors)",
+                 "pipeline.stages.oracle:oracle"))
+register(Backend("align", "render-compare", "multi-hypothesis render-and-compare: yaw x box hypotheses scored in "
+                 "one batched soft-render pass, the best refined by Adam; with or without depth",
+                 "pipeline.stages.align:render_compare", probe=requires_modules("torch")))
+register(Backend("depth", "floor-prior", "no depth: per-object floor contacts (h / tan(-lat)), hidden contacts, "
+                 "supports and size priors from the masks, with a sparse pseudo point cloud",
+                 "pipeline.stages.depth:floor_prior"))
+register(Backend("refine", "render-compare-step", "coarse-to-fine (paper section 4): rigid updates from a few "
+                 "gradient steps of the render-compare objective, kept while the Chamfer to the pseudo cloud improves",
+                 "pipeline.stages.refine:render_compare_step", probe=requires_modules("torch")))
+register(Backend("align", "opt", "the paper's OPT baseline (REPARO-style): Adam on R, t, S from a naive start, "
+                 "mask + one-way Chamfer + photometric loss, fixed budget", "pipeline.stages.align:opt",
+                 probe=requires_modules("torch")))
+register(Backend("physics", "contact", "set objects within 10 cm of the floor on it, separate interpenetrating "
+                 "boxes with minimal order-independent moves (bounded), keep them inside the room layout",
+                 "pipeline.stages.physics:contact", probe=requires_modules("shapely")))
+
+# --- background ----------------------------------------------------------------------
+register(Backend("background", "classical", "empty room on the CPU: seam-aware inpainting (OpenCV / per-surface "
+                 "fill), room layout from floor and ceiling boundaries, background Gaussians on a Fibonacci "
+                 "sphere, textured room mesh", "pipeline.stages.background:classical",
+                 probe=requires_modules("cv2", "scipy", "shapely")))

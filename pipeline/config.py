@@ -33,6 +33,8 @@ class SegmentConfig(_Section):
 
 class DepthConfig(_Section):
     backend: str = Field("auto", description="auto: given when the input has depth, else the CPU prior")
+    layout: bool = Field(True, description="floor-prior: estimate the room layout (camera height when not "
+                                           "given, walls for wall-mounted objects, the room for physics)")
 
 
 class CropConfig(_Section):
@@ -42,29 +44,58 @@ class CropConfig(_Section):
 
 
 class GenerateConfig(_Section):
-    backend: str = Field("library-label", description="object generator")
-    top_k: int = Field(1, ge=1, le=10, description="candidates tried by the aligner (keeps the best)")
+    backend: str = Field("library", description="object generator: library, depth-lift, upload, library-label")
+    top_k: int = Field(1, ge=1, le=10, description="candidates the aligner tries, keeping the best placement")
+    candidates: int = Field(3, ge=1, le=10, description="candidates a generator returns (the library's top k)")
     library: str | None = Field(None, description="asset folder with catalogue.json (default: the shipped library)")
+    cache_dir: str | None = Field(None, description="template cache folder (default $PANO3D_CACHE or ~/.cache/pano3d)")
+    lift_below: float = Field(0.2, ge=0, le=1, description="library: put a depth-lift first when the best score "
+                                                           "is below this and there is depth (0: never)")
+    lift_thickness: float = Field(0.5, gt=0, le=5, description="depth-lift: thickness as a share of the surface "
+                                                              "width when the label has no library prior")
+    upload_up: str = Field("+y", description="upload: up axis of OBJ/PLY/STL/OFF files (glTF is always +y)")
+    upload_front: str | None = Field(None, description="upload: front axis of those files (default: +z for +y up)")
 
 
 class AlignConfig(_Section):
-    backend: str = Field("icp", description="object-to-world aligner")
+    backend: str = Field("render-compare", description="object-to-world aligner")
     upright: bool = Field(True, description="restrict rotations to yaw about world Z")
+    resolution: int = Field(48, ge=16, le=512, description="side (pixels) of the view the aligners render and compare")
+    samples: int = Field(1024, ge=64, le=65536, description="surface samples of the asset the soft renderer splats")
+    yaws: int = Field(8, ge=1, le=72, description="render-compare: uniform yaw hypotheses (plus the generator's)")
+    keep: int = Field(2, ge=1, le=16, description="render-compare: best hypotheses refined by Adam")
+    iterations: int = Field(24, ge=1, le=500, description="render-compare: Adam steps on the kept hypotheses")
+    opt_iterations: int = Field(40, ge=1, le=2000, description="opt: the baseline's fixed Adam budget")
 
 
 class RefineConfig(_Section):
-    backend: str = Field("none", description="coarse-to-fine refinement")
+    backend: str = Field("render-compare-step", description="coarse-to-fine refinement (C2F)")
     max_steps: int = Field(5, ge=1, le=20, description="K_max")
     tau: float = Field(0.001, ge=0, description="stop when the Chamfer improvement is below tau")
+    resolution: int = Field(64, ge=16, le=512, description="side (pixels) of the view the refiner renders")
+    iterations: int = Field(4, ge=1, le=100, description="render-compare-step: gradient steps per C2F step")
 
 
 class PhysicsConfig(_Section):
-    backend: str = Field("none", description="contact physics")
+    backend: str = Field("contact", description="contact physics")
     max_move: float = Field(0.3, ge=0, description="largest correction per object, metres")
 
 
 class BackgroundConfig(_Section):
-    backend: str = Field("none", description="empty-room reconstruction")
+    backend: str = Field("classical", description="empty-room reconstruction")
+    layout: Literal["estimate", "given", "box"] = Field(
+        "estimate", description="room layout: estimate (from the image), given (from the depth map), box (around "
+                                "the camera and objects)")
+    manhattan: bool = Field(True, description="walls at right angles; false fits any polygon")
+    inpaint: Literal["structured", "opencv"] = Field(
+        "structured", description="object removal: structured (each room surface filled from itself), opencv")
+    inpaint_method: Literal["telea", "ns"] = Field("telea", description="OpenCV method of inpaint=opencv")
+    working_height: int = Field(256, ge=64, le=1024, description="panorama height for layout and inpainting")
+    gaussian_height: int = Field(512, ge=32, le=2048, description="background Gaussians: as many as the equator "
+                                                                   "pixels of a panorama this tall (capped by the input)")
+    mask_dilation: float = Field(0.006, ge=0, le=0.05, description="object masks grow by this share of the "
+                                                                    "panorama height before inpainting")
+    room_mesh: bool = Field(True, description="add the textured room mesh to scene.glb")
 
 
 class ExportConfig(_Section):

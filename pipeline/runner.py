@@ -28,7 +28,7 @@ from pipeline import __version__, registry
 from pipeline.config import PipelineConfig
 from pipeline.errors import Pano3DError
 from pipeline.progress import ProgressCallback, ProgressTracker
-from pipeline.scene import Background, CropView, ObjectResult, SceneInputs, SceneResult
+from pipeline.scene import Asset, Background, CropView, ObjectResult, SceneInputs, SceneResult
 
 #: Stage order and the share of a typical run's time each takes (for progress).
 STAGE_WEIGHTS: dict[str, float] = {
@@ -61,6 +61,7 @@ class PipelineState:
     constraints: dict = field(default_factory=dict)  # per-object depth priors (depth stage)
     crops: dict[str, CropView] = field(default_factory=dict)
     objects: dict[str, ObjectResult] = field(default_factory=dict)
+    candidates: dict[str, list[Asset]] = field(default_factory=dict)  # per object, best first (generate stage)
     background: Background = field(default_factory=Background)
     result: SceneResult | None = None
     outputs: dict[str, str] = field(default_factory=dict)

@@ -110,7 +110,8 @@ def test_one_failing_object_does_not_stop_the_scene(room, tmp_path):
     masks = sorted((broken / "masks" / "pano").glob("*.png"))
     masks[0].rename(masks[0].with_name("zzzunknownthing_0.png"))
     out = tmp_path / "out"
-    assert main(["compose", str(broken), "-o", str(out), "--quiet"]) == 0
+    # library-label fails objects whose label has no asset (the appearance generator would still find one)
+    assert main(["compose", str(broken), "-o", str(out), "--quiet", "--set", "generate.backend=library-label"]) == 0
     tf = json.loads((out / "transforms.json").read_text())
     status = {o["name"]: o for o in tf["objects"]}
     assert status["zzzunknownthing_0"]["status"] == "failed"

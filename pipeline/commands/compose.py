@@ -25,6 +25,8 @@ def add_parser(sub) -> None:
     m.add_argument("--boxes", help="box prompts JSON {instance: [x0, y0, x1, y1]} in panorama pixels")
     p.add_argument("--labels", help="labels JSON for --label-map")
     p.add_argument("--depth", help="ray-length depth: 16-bit PNG in mm, .npy or .exr in metres")
+    p.add_argument("--assets", help="folder of your own meshes, <instance>.glb|obj|ply (used with "
+                                    "--set generate.backend=upload)")
     p.add_argument("--config", help="YAML pipeline config")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set align.backend=icp (repeatable)")
@@ -66,6 +68,12 @@ def run(args: argparse.Namespace) -> int:
     config = load_config(args.config, args.overrides)
     inputs = load_inputs(args.source, masks=args.masks, label_map=args.label_map, labels=args.labels,
                          coco=args.coco, boxes=args.boxes, depth=args.depth, config=config.inputs)
+    if args.assets:
+        from pipeline.generators.upload import match_uploads
+
+        matched, unmatched = match_uploads(args.assets, [i.name for i in inputs.instances])
+        inputs.assets.update(matched)
+        inputs.warnings += [f"--assets: {f} matches no instance name" for f in unmatched]
     for w in inputs.warnings:
         print(f"warning: {w}", file=sys.stderr)
     out = Path(args.out)

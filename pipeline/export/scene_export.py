@@ -9,6 +9,10 @@
     preview/overlay.png        input masks and re-rendered silhouettes, one colour per object
     preview/render_panorama.png  the composed scene re-rendered from the panorama centre
     preview/topdown.png        floor plan
+    preview/background.png     the inpainted panorama, when there is one
+    preview/novel_view.png     scene.ply's Gaussians rendered from 1 m away from the panorama
+                               centre (`pipeline.background.preview`; objects thinned for speed),
+                               when there are background Gaussians
 
 <stem> is the instance name with characters outside [A-Za-z0-9._-] replaced by "_"
 (names come from user files: this keeps every path inside objects/); transforms.json
@@ -28,6 +32,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from pipeline.background.preview import novel_view
 from pipeline.config import ExportConfig
 from pipeline.errors import Pano3DError
 from pipeline.export.glb import check_transform, write_object_glb, write_scene_glb
@@ -71,6 +76,14 @@ def merge_gaussians(parts: list[Gaussians]) -> Gaussians:
         return empty_gaussians()
     degree = max(p.degree for p in parts)
     return Gaussians.concatenate([raise_degree(p, degree) for p in parts])
+
+
+def _same_degree(a: Gaussians, b: Gaussians | None) -> tuple[Gaussians, Gaussians | None]:
+    """Two sets raised to their common (highest) SH degree (b may be None)."""
+    if b is None:
+        return a, None
+    degree = max(a.degree, b.degree)
+    return raise_degree(a, degree), raise_degree(b, degree)
 
 
 def _save_png(image: np.ndarray, path: Path) -> Path:
@@ -127,4 +140,10 @@ def export_scene(result: SceneResult, inputs: SceneInputs, out_dir: str | Path,
         render_height = min(inputs.panorama.height, RENDER_HEIGHT)
         keep(_save_png(caster.render(render_height), out / "preview" / "render_panorama.png"))
         keep(_save_png(topdown_image(result), out / "preview" / "topdown.png"))
+        if result.background.inpainted is not None:
+            keep(_save_png(result.background.inpainted, out / "preview" / "background.png"))
+        if background is not None:
+            objects = merge_gaussians(splats[:-1]) if len(splats) > 1 else None
+            view = novel_view(*_same_degree(background, objects), result.background.layout)
+            keep(_save_png(view, out / "preview" / "novel_view.png"))
     return written

@@ -1,11 +1,12 @@
 """Aligner `icp`: the paper's ICP baseline (section 5, Table 1).
 
-Back-project the crop depth inside the mask to world points P, sample the asset
-surface to Q (local frame), normalise both by centroid and RMS radius, register Q to P
-with point-to-point ICP (small_gicp, as the authors' release does) from a few yaw
-starts, and compose T = [s R | t] with s = rms(P) / rms(Q). The visible surface is
-only part of the object, so the scale and centre are biased: that is the baseline's
-known weakness, kept on purpose.
+Back-project the crop depth inside the mask to world points P (without depth: the
+floor prior's pseudo point cloud), sample the asset surface to Q (local frame),
+normalise both by centroid and RMS radius, register Q to P with point-to-point ICP
+(small_gicp, as the authors' release does) from a few yaw starts, and compose
+T = [s R | t] with s = rms(P) / rms(Q). The visible surface is only part of the
+object, so the scale and centre are biased: that is the baseline's known weakness,
+kept on purpose.
 """
 
 from __future__ import annotations
@@ -64,6 +65,7 @@ def fit_icp(P: np.ndarray, Q: np.ndarray, upright: bool = True) -> tuple[np.ndar
 
 def icp(state, ctx) -> dict:
     from pipeline.runner import run_per_object
+    from pipeline.generators.placement import per_object_top_k
 
     upright = ctx.config.align.upright
 
@@ -71,11 +73,15 @@ def icp(state, ctx) -> dict:
         crop = state.crops.get(obj.name)
         if crop is None or obj.asset is None or obj.asset.mesh is None:
             raise Pano3DError("no crop or asset to align")
-        if crop.depth is None:
-            raise Pano3DError("the icp aligner needs depth: pass --depth FILE with the panorama, "
-                              "or choose an aligner that works without depth")
-        pts = backproject_pinhole(crop.depth, crop.camera)[crop.mask]
-        pts = pts[np.isfinite(pts).all(axis=1)]
+        prior = state.constraints.get(obj.name)
+        if crop.depth is not None:
+            pts = backproject_pinhole(crop.depth, crop.camera)[crop.mask]
+            pts = pts[np.isfinite(pts).all(axis=1)]
+        elif prior is not None and len(prior.points):
+            pts = prior.points  # without depth: the floor prior's pseudo point cloud
+        else:
+            raise Pano3DError("the icp aligner needs depth or the floor prior's points: pass --depth FILE with "
+                              "the panorama, use depth.backend=floor-prior, or choose align.backend=render-compare")
         if len(pts) < MIN_POINTS:
             raise Pano3DError(f"only {len(pts)} depth points inside the mask (need {MIN_POINTS}); "
                               "the depth map has no values on this object")
@@ -86,5 +92,5 @@ def icp(state, ctx) -> dict:
         T, scores = fit_icp(pts, Q, upright=upright)
         obj.place("align", T, **scores)
 
-    run_per_object(ctx, state, one)
+    run_per_object(ctx, state, per_object_top_k(state, ctx, one))  # generate.top_k candidates, best kept
     return {"objects": state.objects}

@@ -1,14 +1,21 @@
 """Depth stage: where the metric depth of the panorama comes from.
 
 `given`: the input's depth file (ray length, conventions section 2); an error without
-one. `none`: no depth (aligners that need it fail their objects with a message).
-`auto` (default): `given` when the input has depth, else `none` until the CPU depth
-prior arrives.
+one. `gt`: a synthetic scene's ground-truth depth (benchmarks only). `none`: no depth.
+`floor-prior`: no depth map, but per-object constraints and pseudo point clouds from
+the masks, the camera height and the floor (pipeline.priors.floor), in
+`state.constraints` (name -> ObjectPrior) and, readable, in workdir/depth/floor_prior.json.
+`auto` (default): `given` when the input has depth, else `floor-prior`.
 """
 
 from __future__ import annotations
 
+import json
+
+import numpy as np
+
 from pipeline.errors import Pano3DError
+from pipeline.scene import Background
 
 
 def given(state, ctx) -> dict:
@@ -23,7 +30,67 @@ def none(state, ctx) -> dict:
     return {"depth": None, "depth_source": "none"}
 
 
+def gt(state, ctx) -> dict:
+    if not state.inputs.gt:
+        raise Pano3DError("depth.backend=gt reads a synthetic scene's ground-truth depth and is for benchmarks; "
+                          "this input is not a synthetic scene folder (no gt.json) - use depth.backend=auto")
+    if state.inputs.panorama.depth is None:
+        raise Pano3DError("depth.backend=gt: the synthetic scene folder has no depth/ file; regenerate it with "
+                          "pano3d synth")
+    return {"depth": state.inputs.panorama.depth, "depth_source": "gt"}
+
+
+def _layout(state, ctx):
+    """(layout or None, why not): the background's room layout estimate (camera height,
+    walls) when enabled and a room can be fitted; the prior works without one."""
+    if not ctx.config.depth.layout:
+        return None, "depth.layout is off"
+    from pipeline.background import estimate_layout
+
+    masks = [i.mask for i in state.inputs.instances if i.mask is not None]
+    known = ctx.config.camera_height or state.inputs.camera_height
+    try:
+        return estimate_layout(state.inputs.panorama.rgb, masks, camera_height=known), ""
+    except Pano3DError as exc:
+        return None, str(exc)
+
+
+def floor_prior(state, ctx) -> dict:
+    from pipeline.assets import AssetLibrary
+    from pipeline.priors.floor import floor_prior as prior
+
+    layout, no_layout = _layout(state, ctx)
+    height = state.camera_height
+    if layout is not None and not (ctx.config.camera_height or state.inputs.camera_height):
+        height = float(layout.camera_height)
+    lib = AssetLibrary.default()
+    masks, placements, sizes = {}, {}, {}
+    for inst in state.inputs.instances:
+        if inst.mask is None or inst.name not in state.objects or state.objects[inst.name].status == "failed":
+            continue
+        ids = lib.find(inst.label)
+        entry = lib.entry(ids[0]) if ids else None
+        masks[inst.name] = np.asarray(inst.mask, bool)
+        placements[inst.name] = entry.placement if entry else None
+        sizes[inst.name] = np.asarray(entry.size, dtype=np.float64) if entry else None
+    polygon = layout.polygon if layout is not None else None
+    constraints = prior(masks, height, placements, sizes, polygon)
+    record = {name: {"kind": p.kind, "distance": p.distance, "bottom_z": p.bottom_z, "support": p.support,
+                     "contacts": len(p.contacts), "points": len(p.points), "reason": p.reason}
+              for name, p in constraints.items()}
+    folder = ctx.workdir / "depth"
+    folder.mkdir(parents=True, exist_ok=True)
+    summary = {"camera_height": height, "layout": "estimated" if layout is not None else f"none: {no_layout}",
+               "objects": record}
+    (folder / "floor_prior.json").write_text(json.dumps(summary, indent=1))
+    out = {"depth": None, "depth_source": "floor-prior", "constraints": constraints, "camera_height": height}
+    if layout is not None:
+        # The layout is the background's; physics reads it from there to keep objects in the room.
+        out["background"] = Background(layout=layout)
+    return out
+
+
 def auto(state, ctx) -> dict:
     if state.inputs.panorama.depth is not None:
         return given(state, ctx)
-    return none(state, ctx)
+    return floor_prior(state, ctx)

@@ -6,10 +6,11 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import trimesh
 from PIL import Image
 from shapely.geometry import Point
 
@@ -58,6 +59,7 @@ class SynthScene:
     instance: np.ndarray       # (H, W) int32 object index into `objects`, -1 for room surfaces
     amodal: list[np.ndarray]   # per object (H, W) bool: the full silhouette, occluders removed
     requested: list[str]       # labels asked for (some may not have fitted or been visible)
+    room_meshes: list[trimesh.Trimesh] = field(default_factory=list)  # floor, ceiling, walls, openings (world)
 
 
 def _object_instances(lib: AssetLibrary, objects: list[Placed]):
@@ -154,7 +156,20 @@ def generate_scene(seed: int, room_type: str | None = None, n_objects: int = 8, 
     rgb = np.clip(np.round(result.rgb * 255.0), 0, 255).astype(np.uint8)
     amodal = [_amodal_mask(lib, p, size) for p in objects]
     return SynthScene(seed, room_type, room, objects, rgb, result.depth.astype(np.float32), instance, amodal,
-                      requested)
+                      requested, [m for m, _, _ in room_parts])
+
+
+def render_empty_room(scene: SynthScene) -> tuple[np.ndarray, np.ndarray]:
+    """The scene's room without its furniture, rendered exactly as `generate_scene`
+    renders the furnished one (same camera, light and supersampling): (H, 2H, 3) uint8
+    panorama and (H, 2H) float32 ray-length depth. Ground truth for background
+    inpainting and background depth; pixels no object covers match `scene.rgb`."""
+    if not scene.room_meshes:
+        raise Pano3DError("this SynthScene carries no room meshes; regenerate it with generate_scene")
+    parts = [(m, np.eye(4), _ROOM_ID0 + k) for k, m in enumerate(scene.room_meshes)]
+    result = RayCaster(parts).render(EquirectCamera(np.eye(4), scene.rgb.shape[0]), supersample=2, light=ROOM_LIGHT)
+    rgb = np.clip(np.round(result.rgb * 255.0), 0, 255).astype(np.uint8)
+    return rgb, result.depth.astype(np.float32)
 
 
 def _placement_of(lib: AssetLibrary, label: str) -> str:
@@ -166,8 +181,13 @@ def _r(x, nd=6):
     return [round(float(v), nd) for v in np.asarray(x).ravel()]
 
 
-def write_scene(scene: SynthScene, out: str | Path, extra: dict | None = None) -> Path:
-    """Write the scene folder (conventions section 7) and gt.json; returns its path."""
+def write_scene(scene: SynthScene, out: str | Path, extra: dict | None = None, empty_room: bool = False) -> Path:
+    """Write the scene folder (conventions section 7) and gt.json; returns its path.
+
+    empty_room: also write `empty/pano.png` and `empty/depth.npy` (`render_empty_room`),
+    the furniture-free ground truth of the background benchmarks; the other files are
+    the same with or without it.
+    """
     out = Path(out)
     (out / "panoramas").mkdir(parents=True, exist_ok=True)
     (out / "masks" / "pano").mkdir(parents=True, exist_ok=True)
@@ -216,6 +236,11 @@ def write_scene(scene: SynthScene, out: str | Path, extra: dict | None = None) -
     if extra:
         gt.update(extra)
     (out / "gt.json").write_text(json.dumps(gt, indent=1) + "\n")
+    if empty_room:
+        (out / "empty").mkdir(exist_ok=True)
+        rgb, depth = render_empty_room(scene)
+        Image.fromarray(rgb).save(out / "empty" / "pano.png", optimize=False)
+        np.save(out / "empty" / "depth.npy", depth)
     return out
 
 

@@ -1,0 +1,64 @@
+"""Batched gradient fitting of placements: Adam on SoftPose parameters.
+
+All B hypotheses are optimised together in one soft-render pass per step; each keeps
+the best placement it reached (the objective is not monotonic under Adam), and
+parameters can be frozen (the C2F step fixes the scale).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from pipeline.align.objective import Terms, Weights, evaluate
+from pipeline.align.target import AlignTarget
+from pipeline.render.soft import SoftPose, SurfaceSamples
+
+
+@dataclass(frozen=True)
+class Steps:
+    """Adam settings: iterations and learning rates (radians, metres, log scale)."""
+
+    iterations: int = 24
+    lr_rotation: float = 0.05
+    lr_translation: float = 0.02
+    lr_scale: float = 0.03
+    fit_scale: bool = True
+
+
+def fit(samples: SurfaceSamples, extents: np.ndarray, T0: np.ndarray, target: AlignTarget, weights: Weights,
+        steps: Steps, upright: bool = True) -> tuple[np.ndarray, Terms]:
+    """Optimise B placements from T0 (B, 4, 4); returns the best T (B, 4, 4) each
+    reached and its Terms (evaluated at that T)."""
+    pose = SoftPose.around(T0, rotation="yaw" if upright else "full")
+    rot = pose.yaw if upright else pose.rotvec
+    groups = [{"params": [rot], "lr": steps.lr_rotation}, {"params": [pose.translation], "lr": steps.lr_translation}]
+    if steps.fit_scale:
+        groups.append({"params": [pose.log_scale], "lr": steps.lr_scale})
+    else:
+        pose.log_scale.requires_grad_(False)
+    opt = torch.optim.Adam(groups)
+    # Linear decay to a tenth: large first steps reach the basin, small last ones settle.
+    decay = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 1.0 - 0.9 * k / max(steps.iterations - 1, 1))
+    best_T = torch.as_tensor(np.asarray(T0, dtype=np.float32)).clone()
+    best: Terms | None = None
+    # iterations + 1 evaluations: the last update is scored too, and never stepped from.
+    for k in range(steps.iterations + 1):
+        terms = evaluate(samples, extents, pose, target, weights)
+        with torch.no_grad():
+            T = pose.matrix()
+            if best is None:
+                best, best_T = terms.detached(), T.clone()
+            else:
+                better = terms.total < best.total
+                best = best.where(better, terms.detached())
+                best_T[better] = T[better]
+        if k == steps.iterations:
+            break
+        opt.zero_grad()
+        terms.total.sum().backward()
+        opt.step()
+        decay.step()
+    return best_T.double().numpy(), best

@@ -1,0 +1,206 @@
+"""Room layout from one panorama (CPU, no learned weights): camera height, ceiling
+height and floor polygon, as a `pipeline.scene.Layout` in the world frame.
+
+Three ways, the `background.layout` backends:
+
+- `estimate_layout` (estimate): floor-wall and ceiling-wall boundaries traced in the
+  image (`boundaries`), walls and polygon fitted to them (`walls`). The image fixes
+  the room's shape and its ceiling-to-camera ratio but not its size: the metric scale
+  comes from the camera height when one is given, else from a depth map (the floor's
+  distance below the camera), else from priors on camera and ceiling heights combined
+  with the measured ratio.
+- `layout_from_depth` (given): the same wall fit on boundaries read off a ray-length
+  depth map: floor and ceiling planes from the depth's lowest and highest surfaces,
+  per column the farthest wall-height point.
+- `box_layout` (box): an axis-aligned box around the camera and the objects, the
+  fallback when neither works.
+
+Masks (H, 2H) bool of the objects: their pixels carry no wall evidence.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from pipeline.background.boundaries import Boundaries, detect_boundaries
+from pipeline.background.walls import Observation, fit_floor_polygon
+from pipeline.errors import Pano3DError
+from pipeline.geometry.equirect import pixel_grid_lonlat
+from pipeline.scene import Layout
+
+#: Working panorama height of the boundary tracing.
+WORKING_HEIGHT = 256
+#: Priors (mean, standard deviation), metres, for the scale when nothing measures it:
+#: a tripod or hand-held capture, and a residential ceiling.
+CAMERA_HEIGHT_PRIOR = (1.6, 0.15)
+CEILING_HEIGHT_PRIOR = (2.7, 0.3)
+#: Mask dilation, as a share of the panorama height (object edges bleed into the wall).
+MASK_DILATION = 0.006
+
+#: Depth layouts: floor and ceiling are sampled beyond this latitude (degrees); wall
+#: points keep this far (metres) from both.
+LAYOUT_CAP_DEG = 55.0
+WALL_CLEARANCE = 0.1
+#: Box fallback: the walls' least distance from the camera, and their margin around objects (metres).
+BOX_CLEARANCE = 1.0
+BOX_MARGIN = 0.3
+
+
+def occlusion_mask(masks: list[np.ndarray], shape: tuple[int, int], dilation: float = MASK_DILATION) -> np.ndarray:
+    """(H, W) bool union of the (H, W) bool object masks, dilated by `dilation` x H pixels
+    (wrapping across the seam)."""
+    union = np.zeros(shape, bool)
+    for m in masks:
+        m = np.asarray(m, bool)
+        if m.shape != shape:
+            raise Pano3DError(f"mask of shape {m.shape} does not match the panorama's {shape}; "
+                              "masks must have the panorama's size")
+        union |= m
+    r = max(1, int(round(dilation * shape[0])))
+    if not union.any():
+        return union
+    pad = np.concatenate([union[:, -r:], union, union[:, :r]], axis=1).astype(np.uint8)
+    grown = cv2.dilate(pad, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+    return grown[:, r:-r] > 0
+
+
+def _resize(image: np.ndarray, height: int) -> np.ndarray:
+    if image.shape[0] == height:
+        return image
+    interpolation = cv2.INTER_AREA if image.shape[0] > height else cv2.INTER_LINEAR
+    return cv2.resize(image, (2 * height, height), interpolation=interpolation)
+
+
+def _observations(b: Boundaries) -> list[Observation]:
+    return [Observation(-1.0, b.floor_lat, b.floor_weight), Observation(b.ratio, b.ceiling_lat, b.ceiling_weight)]
+
+
+def camera_height_from_depth(depth: np.ndarray, floor_lat: np.ndarray, occluded: np.ndarray) -> float | None:
+    """Camera height (metres) from a (H, 2H) ray-length depth map: the median depth of
+    the pixels below the floor boundary (floor_lat, (W',) radians per column of any
+    width), visible and with a valid depth, times -sin(lat). None with too few pixels."""
+    H, W = depth.shape
+    _, lat = pixel_grid_lonlat(H)
+    cols = np.clip((np.arange(W) * len(floor_lat)) // W, 0, len(floor_lat) - 1)
+    # Two degrees below the boundary: clear of the wall even where it is slightly off.
+    below = lat[:, None] < floor_lat[cols][None, :] - math.radians(2.0)
+    ok = below & ~occluded & np.isfinite(depth) & (depth > 0)
+    if ok.sum() < 0.001 * H * W:
+        return None
+    z = depth * np.sin(lat)[:, None]
+    return float(np.median(-z[ok]))
+
+
+def camera_height_from_priors(ratio: float) -> float:
+    """MAP camera height h given the measured ratio (ceiling z) / h = ratio, with Gaussian
+    priors on h and on the ceiling height (1 + ratio) h (CAMERA_HEIGHT_PRIOR,
+    CEILING_HEIGHT_PRIOR)."""
+    (mh, sh), (mc, sc) = CAMERA_HEIGHT_PRIOR, CEILING_HEIGHT_PRIOR
+    k = 1.0 + ratio
+    return (mh / sh ** 2 + k * mc / sc ** 2) / (1.0 / sh ** 2 + k * k / sc ** 2)
+
+
+def estimate_layout(pano_rgb: np.ndarray, masks: list[np.ndarray], camera_height: float | None = None, *,
+                    depth: np.ndarray | None = None, manhattan: bool = True,
+                    working_height: int = WORKING_HEIGHT) -> Layout:
+    """The room layout of an (H, 2H, 3) uint8 panorama (see the module docstring).
+
+    masks: (H, 2H) bool object masks (their pixels are ignored). camera_height: metres,
+    when known; otherwise from `depth` ((H, 2H) ray length, metres, NaN unknown) when
+    given, else from priors. manhattan: walls at right angles (default) or any polygon.
+    Pure function of its arguments: the alignment stage may call it before the
+    background stage runs, and the background stage reuses a layout it finds in the
+    pipeline state. Raises Pano3DError when no room can be fitted.
+    """
+    rgb = np.asarray(pano_rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[1] != 2 * rgb.shape[0]:
+        raise Pano3DError(f"panorama must be (H, 2H, 3), got shape {rgb.shape}")
+    occluded = occlusion_mask(masks, rgb.shape[:2])
+    h = min(working_height, rgb.shape[0])
+    small_occluded = _resize(occluded.astype(np.uint8), h) > 0
+    lon, _ = pixel_grid_lonlat(h)
+    # The boundary hypothesis whose walls fit it best (boundaries.detect_boundaries).
+    fits, failures = [], []
+    for b in detect_boundaries(_resize(rgb, h), small_occluded):
+        try:
+            fits.append((fit_floor_polygon(lon, _observations(b), math.pi / h, manhattan), b))
+        except Pano3DError as exc:
+            failures.append(exc)
+    if not fits:
+        raise failures[-1]
+    fit, b = min(fits, key=lambda f: f[0].misfit)
+    polygon = fit.polygon
+    source = "estimate"
+    if camera_height is None and depth is not None:
+        camera_height = camera_height_from_depth(np.asarray(depth, np.float64), b.floor_lat, occluded)
+        source = "estimate+depth"
+    if camera_height is None:
+        camera_height = camera_height_from_priors(b.ratio)
+        source = "estimate+priors"
+    return Layout(camera_height=float(camera_height), ceiling_height=float(camera_height * (1.0 + b.ratio)),
+                  polygon=polygon * camera_height, source=source)
+
+
+def layout_from_depth(depth: np.ndarray, masks: list[np.ndarray], *, manhattan: bool = True,
+                      working_height: int = WORKING_HEIGHT) -> Layout:
+    """The room layout read off an (H, 2H) ray-length depth map (metres, NaN unknown):
+    the floor and ceiling are the median heights of the visible depth near the nadir
+    and the zenith (LAYOUT_CAP_DEG), and in every column the farthest visible point
+    between them (objects masked out) is the wall; the same wall fit as the image
+    path then gives the polygon. Raises Pano3DError when the depth shows no floor or
+    ceiling."""
+    depth = np.asarray(depth, dtype=np.float64)
+    if depth.ndim != 2 or depth.shape[1] != 2 * depth.shape[0]:
+        raise Pano3DError(f"depth must be (H, 2H) ray length in metres, got shape {depth.shape}")
+    occluded = occlusion_mask(masks, depth.shape)
+    h = min(working_height, depth.shape[0])
+    # Nearest-neighbour resampling: averaging depths across an occluding edge would
+    # invent surfaces in between.
+    small = cv2.resize(depth, (2 * h, h), interpolation=cv2.INTER_NEAREST) if depth.shape[0] != h else depth
+    hidden = _resize(occluded.astype(np.uint8), h) > 0
+    lon, lat = pixel_grid_lonlat(h)
+    valid = np.isfinite(small) & (small > 0) & ~hidden
+    z = small * np.sin(lat)[:, None]
+    horizontal = small * np.cos(lat)[:, None]
+    cap = math.radians(LAYOUT_CAP_DEG)
+    floor_px = valid & (lat[:, None] < -cap)
+    ceiling_px = valid & (lat[:, None] > cap)
+    if floor_px.sum() < 16 or ceiling_px.sum() < 16:
+        raise Pano3DError("the depth map shows too little floor or ceiling to fit a room; use "
+                          "background.layout=estimate or box")
+    floor_z, ceiling_z = float(np.median(z[floor_px])), float(np.median(z[ceiling_px]))
+    if not floor_z < 0 < ceiling_z:
+        raise Pano3DError(f"depth gives a floor at z = {floor_z:.2f} m and a ceiling at {ceiling_z:.2f} m; the "
+                          "camera must be between them (is the depth ray length in metres?)")
+    on_wall = valid & (z > floor_z + WALL_CLEARANCE) & (z < ceiling_z - WALL_CLEARANCE)
+    r = np.where(on_wall, horizontal, -np.inf).max(axis=0)
+    seen = on_wall.sum(axis=0) >= 3
+    h_cam = -floor_z
+    with np.errstate(divide="ignore", invalid="ignore"):
+        weight = np.where(seen & np.isfinite(r) & (r > 0), 1.0, 0.0)
+        r_h = np.where(weight > 0, r / h_cam, 1.0)
+    ratio = ceiling_z / h_cam
+    observations = [Observation(-1.0, np.arctan2(-1.0, r_h), weight),
+                    Observation(ratio, np.arctan2(ratio, r_h), weight)]
+    polygon = fit_floor_polygon(lon, observations, math.pi / h, manhattan).polygon
+    return Layout(camera_height=h_cam, ceiling_height=ceiling_z - floor_z, polygon=polygon * h_cam, source="given")
+
+
+def box_layout(footprints: list[np.ndarray], camera_height: float, ceiling_height: float | None = None) -> Layout:
+    """The fallback room: the axis-aligned box around the camera (at least BOX_CLEARANCE
+    from it) and the objects' (K, 2) world x-y footprints, BOX_MARGIN beyond them;
+    ceiling_height defaults to CEILING_HEIGHT_PRIOR's mean (raised above the camera
+    when needed)."""
+    lo = np.full(2, -BOX_CLEARANCE)
+    hi = np.full(2, BOX_CLEARANCE)
+    for f in footprints:
+        f = np.asarray(f, dtype=np.float64).reshape(-1, 2)
+        lo = np.minimum(lo, f.min(axis=0) - BOX_MARGIN)
+        hi = np.maximum(hi, f.max(axis=0) + BOX_MARGIN)
+    polygon = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
+    ceiling = max(ceiling_height or CEILING_HEIGHT_PRIOR[0], camera_height + 0.5)
+    return Layout(camera_height=float(camera_height), ceiling_height=float(ceiling), polygon=polygon, source="box")
+

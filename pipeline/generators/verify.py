@@ -1,0 +1,66 @@
+"""Verification of a shortlisted asset: render it the way the crop saw it and score again.
+
+The cached templates look from 2.6 asset units at two fixed pitches; a crop sees its
+object from its own distance (often closer, so with stronger perspective) and
+latitude. For each shortlisted asset this renders a few views around the best
+template's yaw from the crop's latitude and from the distance at which the asset
+would subtend the crop's angular size, and scores them like templates (and, for an
+occluded instance, like `occlusion` says). That costs a few milliseconds per asset,
+so the shortlist stays short.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from pipeline.generators.appearance import describe
+from pipeline.generators.occlusion import occluded_score
+from pipeline.generators.query import Query
+from pipeline.generators.retrieval import Descriptors, Match, scores
+from pipeline.geometry.camera import PinholeCamera
+from pipeline.render.lighting import UNLIT
+from pipeline.render.raycast import RayCaster
+from pipeline.render.reference import reference_cameras
+
+#: Yaw offsets (deg) around the best template's yaw: the templates are 30 deg apart.
+YAW_OFFSETS = (-20.0, -10.0, 0.0, 10.0, 20.0)
+RESOLUTION = 80
+#: Half the diagonal of the local frame's unit cube: nearer cameras would be inside.
+_BOUNDING_RADIUS = math.sqrt(3.0) / 2.0
+
+
+def crop_distance(match: Match, query: Query) -> float:
+    """Distance (asset units) at which the asset's view subtends the crop's angular size."""
+    return max(match.side * query.focal_px / query.appearance.side_px, 1.05 * _BOUNDING_RADIUS)
+
+
+def verification_cameras(yaws_deg: Sequence[float], pitch_deg: float, distance: float,
+                         resolution: int = RESOLUTION) -> list[PinholeCamera]:
+    """Cameras looking at the local origin from `distance` at the given azimuths and
+    pitch (reference-camera convention), with a field of view that holds the asset."""
+    fov = 2.0 * math.degrees(math.asin(min(_BOUNDING_RADIUS / distance, 0.99)))
+    return reference_cameras(resolution, azimuths_deg=yaws_deg, pitch_deg=float(np.clip(pitch_deg, -85.0, 85.0)),
+                             fov_deg=min(fov * 1.05, 150.0), radius=distance)  # 5 % margin to the border
+
+
+def verify(caster: RayCaster, match: Match, scale: float, query: Query, pitch_deg: float) -> Match:
+    """The asset's best view from the crop's viewpoint (score and yaw replace the template's)."""
+    yaws = [match.yaw_deg + d for d in YAW_OFFSETS]
+    cameras = verification_cameras(yaws, pitch_deg, crop_distance(match, query), RESOLUTION)
+    best = Match(match.asset_id, 0.0, match.yaw_deg, match.side)
+    for yaw, cam, view in zip(yaws, cameras, caster.render_views(cameras, light=UNLIT)):
+        if not view.mask.any():
+            continue
+        d = describe(view.alpha, view.albedo, grid=query.appearance.silhouette.shape[0],
+                     colour_grid=query.appearance.cover.shape[0])
+        side = d.side_px * float(np.median(view.depth[view.mask])) / cam.K[0, 0]
+        s = float(scores(Descriptors(d.silhouette.reshape(-1), d.lab.reshape(-1, 3), d.cover.reshape(-1),
+                                     np.float32(side), np.float32(scale)), query.appearance, query.side_m))
+        if query.occluded:
+            s = max(s, occluded_score(query, d.silhouette, d.lab, d.cover, side, scale) or 0.0)
+        if s > best.score:
+            best = Match(match.asset_id, s, yaw % 360.0, side)
+    return best

@@ -1,0 +1,106 @@
+"""Align stage backends `render-compare` (default) and `opt` (the paper's OPT baseline).
+
+Both build one `AlignTarget` per instance from its crop, the panorama, the other
+instances' masks, measured depth (depth sources `given` / `gt`) or the depth prior's
+constraints (`floor-prior`), and place the asset with the resulting T.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.align.target import AlignTarget, build_target
+from pipeline.assets import AssetLibrary
+from pipeline.errors import Pano3DError
+from pipeline.priors.floor import ObjectPrior
+from pipeline.scene import ObjectResult
+
+#: Depth sources that are measurements (not priors).
+MEASURED_SOURCES = ("given", "gt")
+
+
+def size_prior(obj: ObjectResult) -> np.ndarray | None:
+    """(3,) typical (w, d, h) metres: the generator's size hint, else the library entry of the label."""
+    from pipeline.generators.base import HINT_SIZE
+
+    hint = obj.asset.hints.get(HINT_SIZE) if obj.asset is not None else None
+    if hint is not None:
+        return np.asarray(hint, dtype=np.float64)
+    lib = AssetLibrary.default()
+    ids = lib.find(obj.label)
+    return np.asarray(lib.entry(ids[0]).size, dtype=np.float64) if ids else None
+
+
+class Targets:
+    """Builds the AlignTarget of any instance of a state at one compare resolution."""
+
+    def __init__(self, state, resolution: int, samples: int, seed: int):
+        self.state = state
+        self.resolution = resolution
+        self.samples = samples
+        self.seed = seed
+        self.masks = {i.name: np.asarray(i.mask, bool) for i in state.inputs.instances if i.mask is not None}
+        self.union = np.logical_or.reduce(list(self.masks.values())) if self.masks else None
+        self.depth = state.depth if state.depth_source in MEASURED_SOURCES else None
+
+    def prior(self, name: str) -> ObjectPrior | None:
+        p = self.state.constraints.get(name)
+        return p if isinstance(p, ObjectPrior) else None
+
+    def __call__(self, obj: ObjectResult) -> AlignTarget:
+        crop = self.state.crops.get(obj.name)
+        if crop is None or obj.asset is None or obj.asset.mesh is None:
+            raise Pano3DError("no crop or asset to align (an earlier stage did not produce one)")
+        own = self.masks[obj.name]
+        return build_target(obj.name, crop, self.state.inputs.panorama.rgb, own, self.union & ~own, self.depth,
+                            self.prior(obj.name), self.state.camera_height, size_prior(obj), self.resolution,
+                            self.seed, self.samples)
+
+
+def hint_yaws(obj: ObjectResult, crop) -> list[float]:
+    """World yaws (radians) the generator suggests (its yaw_deg hint), if any."""
+    from pipeline.generators.base import HINT_YAW, object_yaw
+
+    hint = obj.asset.hints.get(HINT_YAW) if obj.asset is not None else None
+    return [] if hint is None else [object_yaw(crop, float(hint))]
+
+
+def render_compare(state, ctx) -> dict:
+    from pipeline.align.fit import Steps
+    from pipeline.align.render_compare import RenderCompareSettings, align_render_compare
+    from pipeline.generators.base import HINT_T
+    from pipeline.generators.placement import per_object_top_k
+    from pipeline.runner import run_per_object
+
+    cfg = ctx.config.align
+    targets = Targets(state, cfg.resolution, cfg.samples, ctx.config.seed)
+    settings = RenderCompareSettings(samples=cfg.samples, yaws=cfg.yaws, keep=cfg.keep,
+                                     steps=Steps(iterations=cfg.iterations))
+
+    def one(obj):
+        target = targets(obj)
+        T, scores = align_render_compare(obj.asset.mesh, target, hint_yaws(obj, state.crops[obj.name]),
+                                         obj.asset.hints.get(HINT_T), cfg.upright, settings, ctx.config.seed)
+        obj.mask_iou = scores["mask_iou"]
+        obj.place("align", T, **scores)
+
+    run_per_object(ctx, state, per_object_top_k(state, ctx, one))  # generate.top_k candidates, best kept
+    return {"objects": state.objects}
+
+
+def opt(state, ctx) -> dict:
+    from pipeline.align.opt import align_opt
+    from pipeline.generators.placement import per_object_top_k
+    from pipeline.runner import run_per_object
+
+    cfg = ctx.config.align
+    targets = Targets(state, cfg.resolution, cfg.samples, ctx.config.seed)
+
+    def one(obj):
+        T, scores = align_opt(obj.asset.mesh, targets(obj), cfg.opt_iterations, cfg.upright, cfg.samples,
+                              ctx.config.seed)
+        obj.mask_iou = scores["mask_iou"]
+        obj.place("align", T, **scores)
+
+    run_per_object(ctx, state, per_object_top_k(state, ctx, one))  # generate.top_k candidates, best kept
+    return {"objects": state.objects}

@@ -1,0 +1,98 @@
+"""Background stage, `classical` backend (CPU, no learned weights): the empty room.
+
+1. Layout (`background.layout`): a layout already in the state is reused (an earlier
+   stage, such as the depth stage's floor prior or an aligner, may compute one with
+   `pipeline.background.estimate_layout` and hand it on as
+   `{"background": Background(layout=...)}`); otherwise `estimate` (from the image),
+   `given` (from a measured depth map) or `box`. When estimation fails the stage falls
+   back to `box` and says so in a warning.
+2. Inpainting (`background.inpaint`): the objects' masks, dilated, are filled.
+3. Background Gaussians from the inpainted panorama placed on the layout, or on the
+   depth map with `given` (objects' pixels take the layout's depth).
+4. The room mesh (`background.room_mesh`), textured with the inpainted panorama.
+
+Its camera height is the layout's when none was given (config or input), so
+transforms.json and the layout agree.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from pipeline.background.inpaint import inpaint
+from pipeline.background.layout import box_layout, estimate_layout, layout_from_depth, occlusion_mask
+from pipeline.background.room_mesh import room_mesh
+from pipeline.background.splats import background_gaussians
+from pipeline.background.surfaces import layout_depth
+from pipeline.errors import Pano3DError
+from pipeline.metrics import oriented_box_of_mesh
+from pipeline.scene import Background, Layout
+
+#: Depth sources that measure the room (the input's depth file, a synthetic scene's
+#: ground truth). Only these fix the scale or carry a `given` layout: an estimated
+#: depth would bring back the camera height it assumed.
+MEASURED_DEPTH = ("given", "gt")
+
+
+def _footprints(state) -> list[np.ndarray]:
+    """World x-y footprint corners of the placed objects (for the box fallback)."""
+    out = []
+    for obj in state.objects.values():
+        if obj.status == "placed" and obj.T is not None and obj.asset is not None and obj.asset.mesh is not None:
+            out.append(np.asarray(oriented_box_of_mesh(obj.asset.mesh, obj.T).footprint().exterior.coords))
+    return out
+
+
+def choose_layout(state, ctx, masks: list[np.ndarray], camera_height: float | None) -> tuple[Layout, list[str]]:
+    """The layout this stage uses and any warnings (see the module docstring)."""
+    if state.background.layout is not None:
+        return state.background.layout, []
+    cfg = ctx.config.background
+    depth = state.depth if state.depth_source in MEASURED_DEPTH else None
+    if cfg.layout == "given":
+        if depth is None:
+            raise Pano3DError("background.layout=given needs a depth map; pass --depth FILE or use "
+                              "background.layout=estimate")
+        return layout_from_depth(depth, masks, manhattan=cfg.manhattan, working_height=cfg.working_height), []
+    height = camera_height or ctx.config.default_camera_height
+    if cfg.layout == "box":
+        return box_layout(_footprints(state), height), []
+    try:
+        return estimate_layout(state.inputs.panorama.rgb, masks, camera_height, depth=depth,
+                               manhattan=cfg.manhattan, working_height=cfg.working_height), []
+    except Pano3DError as exc:
+        return box_layout(_footprints(state), height), [
+            f"room layout estimation failed ({exc}); using a box around the camera and the objects instead"]
+
+
+def classical(state, ctx) -> dict:
+    """The `classical` background (module docstring): a `background` field, plus the
+    camera height when none was given and the inputs when there are warnings."""
+    cfg = ctx.config.background
+    pano = state.inputs.panorama
+    masks = [np.asarray(i.mask, bool) for i in state.inputs.instances if i.mask is not None]
+    given_height = ctx.config.camera_height or state.inputs.camera_height
+    ctx.report(0.0, "room layout")
+    layout, warnings = choose_layout(state, ctx, masks, given_height)
+    ctx.check_cancel()
+    ctx.report(0.3, "inpainting")
+    hole = occlusion_mask(masks, pano.rgb.shape[:2], cfg.mask_dilation)
+    _, surfaces = layout_depth(layout, pano.height)
+    inpainted = inpaint(pano.rgb, hole, surfaces, backend=cfg.inpaint, height=cfg.working_height,
+                        method=cfg.inpaint_method)
+    ctx.check_cancel()
+    ctx.report(0.5, "background Gaussians")
+    follow = state.depth if layout.source == "given" and state.depth_source in MEASURED_DEPTH else None
+    gaussians = background_gaussians(inpainted, layout, height=min(cfg.gaussian_height, pano.height), depth=follow,
+                                     hole=hole if follow is not None else None)
+    ctx.report(0.8, "room mesh")
+    mesh = room_mesh(layout, inpainted) if cfg.room_mesh else None
+    delta: dict = {"background": Background(inpainted=inpainted, layout=layout, gaussians=gaussians, mesh=mesh)}
+    if given_height is None:
+        delta["camera_height"] = float(layout.camera_height)
+    if warnings:
+        # Warnings travel with the inputs, where the compose stage collects them.
+        delta["inputs"] = replace(state.inputs, warnings=list(state.inputs.warnings) + warnings)
+    return delta

@@ -1,0 +1,35 @@
+"""Physics stage backend `contact` (pipeline.physics.contact): set near-floor objects
+on the floor, separate interpenetrating ones with minimal, order-independent,
+bounded moves, keep them inside the room polygon when a layout exists.
+
+Every move is recorded in the moved object's history (stage "physics": the move
+dx, dy, dz in metres, floor 1 when set on the floor, clamped 1 when bounded by
+physics.max_move, overlapping 1 when it still interpenetrates another object).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.metrics import oriented_box_of_mesh
+from pipeline.physics.contact import settle
+
+
+def contact(state, ctx) -> dict:
+    placed = [o for o in state.objects.values() if o.status == "placed" and o.T is not None and o.asset is not None]
+    if not placed:
+        return {}
+    layout = state.background.layout if state.background is not None else None
+    room = layout.polygon if layout is not None else None
+    boxes = [oriented_box_of_mesh(o.asset.mesh, o.T) for o in placed]
+    result = settle(boxes, -state.camera_height, ctx.config.physics.max_move, room)
+    still = {i for pair in result.overlaps for i in pair}
+    for k, obj in enumerate(placed):
+        move = result.moves[k]
+        if np.linalg.norm(move) < 1e-9 and k not in still:
+            continue
+        T = obj.T.copy()
+        T[:3, 3] += move
+        obj.place("physics", T, dx=move[0], dy=move[1], dz=move[2], floor=float(result.on_floor[k]),
+                  clamped=float(result.clamped[k]), overlapping=float(k in still))
+    return {"objects": state.objects}

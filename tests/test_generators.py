@@ -1,0 +1,315 @@
+"""Object generators (issue 6): the library's template cache and appearance retrieval,
+depth-lift, uploads, the generate stage backends and top-k placement.
+
+Scenes are real ray-cast panoramas of library assets cropped by the crops stage; the
+library is a six-asset copy of the shipped one with its own template cache in a temp
+folder, so the tests build the cache in a few seconds and never touch ~/.cache.
+"""
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import cKDTree
+
+from pipeline import registry
+from pipeline.assets import AssetLibrary
+from pipeline.config import PipelineConfig
+from pipeline.errors import Pano3DError
+from pipeline.generators import DepthLiftGenerator, LibraryGenerator, UploadGenerator, object_yaw
+from pipeline.generators import cache as template_cache
+from pipeline.generators.depth_lift import lift_surface
+from pipeline.generators.placement import align_top_k, placement_iou
+from pipeline.generators.query import crop_query
+from pipeline.generators.templates import TemplateSettings
+from pipeline.generators.upload import match_uploads
+from pipeline.geometry import affine_from_rts, yaw_matrix
+from pipeline.geometry.camera import EquirectCamera
+from pipeline.metrics import sample_surface
+from pipeline.render.lighting import Light
+from pipeline.render.raycast import RayCaster
+from pipeline.runner import PipelineState, StageContext
+from pipeline.scene import Asset, Instance, ObjectResult, Panorama, SceneInputs
+from pipeline.stages import generate as generate_stage
+from pipeline.stages.crops import crop_instance
+
+SUBSET = ("chair", "chairRounded", "loungeSofa", "tableCoffee", "pottedPlant", "bedDouble")
+PANO_H = 512
+CROP = 256
+
+
+@pytest.fixture(scope="module")
+def tiny_library(tmp_path_factory) -> AssetLibrary:
+    """Six shipped assets in their own folder and catalogue."""
+    shipped = AssetLibrary.default()
+    folder = tmp_path_factory.mktemp("library")
+    entries = []
+    for i in SUBSET:
+        entry = shipped.entry(i)
+        shutil.copy(shipped.folder / entry.file, folder / entry.file)
+        entries.append(json.loads(entry.model_dump_json()))
+    (folder / "catalogue.json").write_text(json.dumps({"format": "pano3d-asset-catalogue", "version": 1,
+                                                       "assets": entries}))
+    return AssetLibrary.from_folder(folder)
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("cache")
+
+
+@pytest.fixture(scope="module")
+def generator(tiny_library, cache_dir) -> LibraryGenerator:
+    return LibraryGenerator(tiny_library, cache_dir=cache_dir)
+
+
+def metric_T(lib: AssetLibrary, asset_id: str, centre, yaw: float) -> np.ndarray:
+    """Local -> world: uniform catalogue scale, yaw about Z, centre in metres (floor at z = -1.5)."""
+    s = max(lib.entry(asset_id).size)
+    height = lib.load(asset_id).extents[2] * s
+    return affine_from_rts(yaw_matrix(yaw), np.array([centre[0], centre[1], -1.5 + height / 2]), s)
+
+
+def render_pano(parts: list[tuple[trimesh.Trimesh, np.ndarray]]):
+    """A panorama of the parts (instance k = part k): rgb uint8, ray-length depth, instance ids."""
+    caster = RayCaster([(m, T, k) for k, (m, T) in enumerate(parts)])
+    r = caster.render(EquirectCamera(np.eye(4), PANO_H), supersample=2, light=Light(ambient=0.55, diffuse=0.45),
+                      background=(0.8, 0.8, 0.8))
+    rgb = np.clip(np.round(r.rgb * 255), 0, 255).astype(np.uint8)
+    return rgb, r.depth.astype(np.float32), r.instance
+
+
+def crop_of(lib, asset_id, centre, yaw, occluder=None):
+    """The crops stage's view of one asset (optionally behind an occluder box), and its T."""
+    T = metric_T(lib, asset_id, centre, yaw)
+    parts = [(lib.load(asset_id), T)] + ([occluder] if occluder is not None else [])
+    rgb, depth, instance = render_pano(parts)
+    return crop_instance(rgb, instance == 0, depth, CROP, 0.1, 0.85), T
+
+
+# -- template cache -------------------------------------------------------------------
+
+def test_templates_are_cached_per_asset_content_and_settings(tiny_library, tmp_path, monkeypatch):
+    settings = TemplateSettings(resolution=48, supersample=1)
+    first = template_cache.library_templates(tiny_library, settings, ids=["chair"], cache_dir=tmp_path)
+    files = list((tmp_path / "templates" / settings.key()).glob("*.npz"))
+    assert len(files) == 1 and files[0].stem == template_cache.asset_hash(tiny_library, "chair")
+    t = first["chair"]
+    assert t.silhouette.shape == (24, settings.grid, settings.grid) and t.side.shape == (24,)
+    assert (t.silhouette.max(axis=(1, 2)) > 0.9).all()  # every view sees the asset
+
+    def no_render(*_):
+        raise AssertionError("a cached asset was rendered again")
+
+    monkeypatch.setattr(template_cache, "render_templates", no_render)
+    again = template_cache.library_templates(tiny_library, settings, ids=["chair"], cache_dir=tmp_path)
+    np.testing.assert_array_equal(again["chair"].silhouette, t.silhouette)
+    assert TemplateSettings(resolution=64).key() != settings.key()
+
+
+def test_asset_hash_follows_the_mesh_bytes_and_the_entry(tiny_library, tmp_path):
+    folder = tmp_path / "lib"
+    shutil.copytree(tiny_library.folder, folder)
+    before = template_cache.asset_hash(AssetLibrary.from_folder(folder), "chair")
+    with open(folder / "chair.glb", "ab") as f:
+        f.write(b"\0\0\0\0")
+    assert template_cache.asset_hash(AssetLibrary.from_folder(folder), "chair") != before
+    assert template_cache.asset_hash(tiny_library, "chair") != template_cache.asset_hash(tiny_library, "chairRounded")
+
+
+def test_a_labelled_pool_renders_only_its_assets(tiny_library, tmp_path):
+    view, _ = crop_of(tiny_library, "loungeSofa", (0.0, 2.5), 3.0)
+    gen = LibraryGenerator(tiny_library, cache_dir=tmp_path)
+    assert gen.generate(view, "couch", 0)[0].hints["asset_id"] == "loungeSofa"
+    (folder,) = (tmp_path / "templates").iterdir()
+    assert [p.stem for p in folder.glob("*.npz")] == [template_cache.asset_hash(tiny_library, "loungeSofa")]
+
+
+def test_cache_root_honours_the_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv("PANO3D_CACHE", str(tmp_path))
+    assert template_cache.cache_root() == tmp_path
+    monkeypatch.delenv("PANO3D_CACHE")
+    assert template_cache.cache_root() == Path.home() / ".cache" / "pano3d"
+
+
+# -- library retrieval ----------------------------------------------------------------
+
+@pytest.mark.parametrize("asset_id, centre, yaw_deg", [
+    ("chairRounded", (1.2, 2.0), 150.0),
+    ("loungeSofa", (-2.5, 0.8), 75.0),
+    ("tableCoffee", (0.5, -2.2), 10.0),
+])
+def test_library_finds_the_asset_without_a_label_and_its_yaw(tiny_library, generator, asset_id, centre, yaw_deg):
+    view, _ = crop_of(tiny_library, asset_id, centre, math.radians(yaw_deg))
+    found = generator.generate(view, None, seed=0)
+    assert [a.hints["asset_id"] for a in found][0] == asset_id
+    assert len(found) == 3 and found[0].score >= found[1].score >= found[2].score
+    best = found[0]
+    assert best.source == f"library:{asset_id}" and 0.0 < best.score <= 1.0
+    lo, hi = best.mesh.bounds
+    assert abs((hi - lo).max() - 1.0) < 1e-6 and np.allclose(lo + hi, 0.0, atol=1e-6)
+    assert best.hints["size"] == tuple(tiny_library.entry(asset_id).size)
+    # The yaw hint turned into a world yaw is the placement's (the chair has no mirror symmetry).
+    err = math.degrees(abs(math.remainder(object_yaw(view, best.hints["yaw_deg"]) - math.radians(yaw_deg),
+                                          2 * math.pi)))
+    assert err < 15.0 or asset_id == "tableCoffee" and abs(err - 180.0) < 15.0
+
+
+def test_label_restricts_the_pool_and_no_match_ranks_everything(tiny_library, generator):
+    assert set(generator.pool("couch")) == {"loungeSofa"}
+    assert set(generator.pool("chair")) == {"chair", "chairRounded"}
+    assert set(generator.pool(None)) == set(SUBSET) == set(generator.pool("spaceship"))
+    view, _ = crop_of(tiny_library, "chair", (1.5, 1.5), 2.0)
+    assert {a.hints["asset_id"] for a in generator.generate(view, "dining chair", 0)} == {"chair", "chairRounded"}
+
+
+def test_structure_is_left_out_without_a_label():
+    lib = AssetLibrary.default()
+    gen = LibraryGenerator(lib)  # the pool needs no templates
+    pool = gen.pool(None)
+    assert "wallWindow" not in pool and "doorway" not in pool and "bedDouble" in pool
+    assert gen.pool("window") == lib.find("window")  # a label still reaches structure
+
+
+def test_occluded_instance_is_still_found(tiny_library, generator):
+    # A box in front hides the lower half of the sofa.
+    occluder = trimesh.creation.box((3.0, 0.3, 0.55))
+    occluder.visual.vertex_colors = [90, 90, 200, 255]
+    T_box = affine_from_rts(yaw_matrix(0.0), np.array([0.0, 1.7, -1.5 + 0.275]), 1.0)
+    view, _ = crop_of(tiny_library, "loungeSofa", (0.0, 2.6), math.pi, occluder=(occluder, T_box))
+    assert crop_query(view, generator.settings).occluded
+    assert generator.generate(view, None, 0)[0].hints["asset_id"] == "loungeSofa"
+
+
+# -- depth-lift -----------------------------------------------------------------------
+
+@pytest.mark.parametrize("asset_id, centre, yaw_deg", [("chair", (1.0, 1.6), 200.0), ("loungeSofa", (-2.0, -1.0), 40.0),
+                                                       ("bedDouble", (2.2, -0.8), 95.0)])
+def test_depth_lift_is_watertight_and_on_the_visible_surface(tiny_library, asset_id, centre, yaw_deg):
+    view, T = crop_of(tiny_library, asset_id, centre, math.radians(yaw_deg))
+    closed, n_front, coverage = lift_surface(view)
+    assert closed.is_watertight and closed.is_winding_consistent and closed.volume > 0
+    assert coverage > 0.95
+    (asset,) = DepthLiftGenerator(tiny_library).generate(view, tiny_library.entry(asset_id).label, 0)
+    lo, hi = asset.mesh.bounds
+    assert abs((hi - lo).max() - 1.0) < 1e-6 and np.allclose(lo + hi, 0.0, atol=1e-6)
+    assert asset.mesh.is_watertight and asset.hints["yaw_deg"] == 0.0
+    world = asset.mesh.copy()
+    world.apply_transform(asset.hints["T"])
+    n = len(closed.vertices) // 2  # the visible surface's vertices come first, then their copies
+    np.testing.assert_allclose(world.vertices[:n], closed.vertices[:n], atol=1e-6)
+    front = trimesh.Trimesh(world.vertices, world.faces[:n_front], process=False)
+    truth = tiny_library.load(asset_id)
+    truth.apply_transform(T)
+    d, _ = cKDTree(sample_surface(truth, 300_000)).query(sample_surface(front, 5000))
+    assert np.median(d) < 0.01
+    # The visible side faces -Y: the camera is on the -Y side of the local frame.
+    camera_local = np.linalg.solve(asset.hints["T"], np.r_[view.camera.center, 1.0])[:3]
+    assert camera_local[1] < -0.5
+
+
+def test_depth_lift_cuts_depth_discontinuities(tiny_library):
+    # Two chairs, one behind the other, in a single mask: two separate closed bodies.
+    a = (tiny_library.load("chair"), metric_T(tiny_library, "chair", (0.0, 1.5), math.pi))
+    b = (tiny_library.load("chair"), metric_T(tiny_library, "chair", (0.35, 3.5), math.pi))
+    rgb, depth, instance = render_pano([a, b])
+    view = crop_instance(rgb, instance >= 0, depth, CROP, 0.1, 0.85)
+    closed, _, _ = lift_surface(view)
+    assert closed.is_watertight
+    bodies = closed.split(only_watertight=False)
+    near = [m for m in bodies if m.bounds[0][1] < 2.4]
+    far = [m for m in bodies if m.bounds[0][1] > 2.4]
+    assert near and far and all(m.bounds[1][1] < 2.6 for m in near)
+
+
+def test_depth_lift_without_depth_says_what_to_do(tiny_library):
+    import dataclasses
+
+    view, _ = crop_of(tiny_library, "chair", (1.0, 1.6), 0.0)
+    with pytest.raises(Pano3DError, match="needs depth"):
+        DepthLiftGenerator().generate(dataclasses.replace(view, depth=None), "chair", 0)
+
+
+# -- upload and the stage backends ----------------------------------------------------
+
+def stage_state(tiny_library, names_assets: dict[str, str], assets: dict[str, str]) -> PipelineState:
+    crops = {}
+    for k, (name, asset_id) in enumerate(names_assets.items()):
+        crops[name], _ = crop_of(tiny_library, asset_id, (1.0 + k, 1.5), 0.5)
+    inputs = SceneInputs(Panorama(np.zeros((8, 16, 3), np.uint8)),
+                         [Instance(n, n.rsplit("_", 1)[0]) for n in names_assets], assets=assets)
+    state = PipelineState(inputs=inputs, crops=crops)
+    state.objects = {n: ObjectResult(n, n.rsplit("_", 1)[0]) for n in names_assets}
+    return state
+
+
+def stage_context(tmp_path, tiny_library, cache_dir, **generate) -> StageContext:
+    config = PipelineConfig.model_validate({"generate": {"library": str(tiny_library.folder),
+                                                         "cache_dir": str(cache_dir), **generate}})
+    return StageContext("generate", config, tmp_path, None, lambda *a, **k: None, lambda: None)
+
+
+def test_upload_uses_the_file_for_its_instance_and_fails_a_broken_one_alone(tiny_library, cache_dir, generator,
+                                                                             tmp_path):
+    box = trimesh.creation.box((0.4, 2.0, 0.8))      # glTF axes: tall along +Y
+    box.apply_translation((5.0, 1.0, -3.0))
+    box.export(tmp_path / "sculpture_0.glb")
+    (tmp_path / "crate_0.glb").write_bytes(b"glTF not really")
+    state = stage_state(tiny_library, {"sculpture_0": "chair", "crate_0": "chair", "chair_0": "chairRounded"},
+                        {"sculpture_0": str(tmp_path / "sculpture_0.glb"), "crate_0": str(tmp_path / "crate_0.glb")})
+    out = generate_stage.upload(state, stage_context(tmp_path, tiny_library, cache_dir))
+    objects = out["objects"]
+    sculpture = objects["sculpture_0"].asset
+    assert sculpture.source == "upload:sculpture_0.glb" and out["candidates"]["sculpture_0"] == [sculpture]
+    np.testing.assert_allclose(sculpture.mesh.extents, [0.2, 0.4, 1.0], atol=1e-6)  # +Y up became +Z
+    np.testing.assert_allclose(sculpture.mesh.bounds.sum(axis=0), 0.0, atol=1e-6)
+    assert objects["crate_0"].status == "failed" and "crate_0.glb" in objects["crate_0"].error
+    assert objects["chair_0"].asset.source.startswith("library:")  # no upload: the library
+
+
+def test_uploaded_obj_axes_come_from_the_config(tmp_path):
+    box = trimesh.creation.box((0.4, 0.6, 1.0))      # tall along +Z
+    box.export(tmp_path / "thing.obj")
+    (asset,) = UploadGenerator(tmp_path / "thing.obj", up="+z").generate(None, None, 0)
+    np.testing.assert_allclose(asset.mesh.extents, [0.4, 0.6, 1.0], atol=1e-6)
+
+
+def test_match_uploads_by_instance_name(tmp_path):
+    for name in ("Chair_0.GLB", "sofa_1.obj", "notes.txt", "lamp_9.ply"):
+        (tmp_path / name).write_bytes(b"")
+    matched, unmatched = match_uploads(tmp_path, ["chair_0", "sofa_1", "bed_0"])
+    assert matched == {"chair_0": str(tmp_path / "Chair_0.GLB"), "sofa_1": str(tmp_path / "sofa_1.obj")}
+    assert unmatched == ["lamp_9.ply"]
+
+
+def test_library_stage_stores_candidates_and_falls_back_to_depth_lift(tiny_library, cache_dir, generator, tmp_path):
+    state = stage_state(tiny_library, {"sofa_0": "loungeSofa"}, {})
+    out = generate_stage.library(state, stage_context(tmp_path, tiny_library, cache_dir))
+    assert [a.hints["asset_id"] for a in out["candidates"]["sofa_0"]][0] == "loungeSofa"
+    assert out["objects"]["sofa_0"].asset is out["candidates"]["sofa_0"][0]
+    state = stage_state(tiny_library, {"sofa_0": "loungeSofa"}, {})
+    out = generate_stage.library(state, stage_context(tmp_path, tiny_library, cache_dir, lift_below=1.0))
+    assert [a.source for a in out["candidates"]["sofa_0"]][:2] == ["depth-lift", "library:loungeSofa"]
+
+
+def test_generate_backends_are_registered_and_library_is_the_default():
+    names = {b.name for b in registry.backends("generate")}
+    assert {"library", "depth-lift", "upload", "library-label"} <= names
+    assert PipelineConfig().generate.backend == "library" and PipelineConfig().generate.top_k == 1
+
+
+# -- top-k placement ------------------------------------------------------------------
+
+def test_top_k_keeps_the_candidate_whose_silhouette_fits(tiny_library):
+    view, T = crop_of(tiny_library, "chairRounded", (1.2, 2.0), 1.0)
+    right = Asset("library:chairRounded", mesh=tiny_library.load("chairRounded"))
+    wrong = Asset("library:tableCoffee", mesh=tiny_library.load("tableCoffee"))
+    assert placement_iou(right.mesh, T, view) > 0.8 > placement_iou(wrong.mesh, T, view)
+    obj = ObjectResult("chair_0", "chair", asset=wrong)
+    align_top_k(obj, [wrong, right], 2, view, lambda o: o.place("align", T))
+    assert obj.asset is right and obj.status == "placed" and len(obj.history) == 1
+    assert obj.history[0].score["candidate_iou"] > 0.8

@@ -1,0 +1,117 @@
+"""Contact physics (issue 7): floor contact, order-independent minimal separation,
+bounded moves, room containment, and the stage's records."""
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from pipeline.config import PipelineConfig
+from pipeline.geometry.transforms import affine_from_rts, yaw_matrix
+from pipeline.metrics import OrientedBox, box_iou, oriented_box_of_mesh
+from pipeline.physics.contact import EPS, push, settle, shifted
+from pipeline.runner import PipelineState, StageContext
+from pipeline.scene import Asset, Background, Layout, ObjectResult, Panorama, SceneInputs
+from pipeline.stages.physics import contact
+
+FLOOR = -1.5
+
+
+def box(x, y, z0, ex, ey, ez, yaw=0.0) -> OrientedBox:
+    return OrientedBox((x, y, z0 + ez / 2), (ex, ey, ez), yaw)
+
+
+def _overlap(a: OrientedBox, b: OrientedBox) -> bool:
+    return box_iou(a, b) > 1e-9 and push(a, b) is not None
+
+
+def test_two_overlapping_boxes_end_separated_with_minimal_moves_in_any_order():
+    a = box(0.0, 2.0, FLOOR, 1.0, 1.0, 1.0)
+    b = box(0.8, 2.1, FLOOR, 1.0, 1.0, 1.0)          # 0.2 m into a along x
+    first = settle([a, b], FLOOR)
+    second = settle([b, a], FLOOR)
+    assert np.allclose(first.moves, second.moves[::-1], atol=1e-9)
+    moved = [shifted(x, m) for x, m in zip([a, b], first.moves)]
+    assert not _overlap(*moved) and not first.overlaps
+    # minimal: the 0.2 m overlap is undone along x only, half each
+    assert np.allclose(first.moves, [[-0.1, 0, 0], [0.1, 0, 0]], atol=EPS)
+    assert np.abs(first.moves).sum() == pytest.approx(0.2, abs=EPS)
+
+
+def test_many_boxes_are_separated_the_same_whatever_their_order():
+    rng = np.random.default_rng(0)
+    boxes = [box(*rng.uniform(-1, 1, 2), FLOOR, *rng.uniform(0.4, 0.9, 3), yaw=rng.uniform(0, math.pi))
+             for _ in range(6)]
+    ref = settle(boxes, FLOOR, max_move=1.0)
+    perm = rng.permutation(len(boxes))
+    other = settle([boxes[i] for i in perm], FLOOR, max_move=1.0)
+    assert np.allclose(ref.moves[perm], other.moves, atol=1e-9)
+
+
+def test_a_floating_object_lands_on_the_floor_and_a_raised_one_stays():
+    low = box(0.0, 2.0, FLOOR + 0.07, 0.5, 0.5, 0.5)     # 7 cm above: snapped
+    sunk = box(2.0, 0.0, FLOOR - 0.05, 0.5, 0.5, 0.5)    # 5 cm into the floor: lifted
+    high = box(-2.0, 0.0, FLOOR + 0.8, 0.5, 0.5, 0.5)    # on a wall, 80 cm up: left alone
+    r = settle([low, sunk, high], FLOOR)
+    assert r.moves[0] == pytest.approx([0, 0, -0.07]) and r.moves[1] == pytest.approx([0, 0, 0.05])
+    assert np.allclose(r.moves[2], 0.0) and list(r.on_floor) == [True, True, False]
+
+
+def test_moves_respect_the_bound():
+    a = box(0.0, 2.0, FLOOR, 1.0, 1.0, 1.0)
+    b = box(0.1, 2.0, FLOOR, 1.0, 1.0, 1.0)          # 0.9 m overlap: 0.45 m each wanted
+    r = settle([a, b], FLOOR, max_move=0.3)
+    assert np.all(np.linalg.norm(r.moves, axis=1) <= 0.3 + 1e-9)
+    assert r.clamped.all() and r.overlaps == [(0, 1)]
+
+
+def test_a_resting_object_is_lifted_out_of_its_support_never_pushed_down():
+    table = box(0.0, 2.0, FLOOR, 1.0, 1.0, 0.75)
+    lamp = box(0.0, 2.0, FLOOR + 0.72, 0.3, 0.3, 0.5)   # 3 cm into the table top
+    r = settle([table, lamp], FLOOR)
+    assert np.allclose(r.moves[0], 0.0)
+    assert r.moves[1] == pytest.approx([0, 0, 0.03], abs=1e-6)
+
+
+def test_objects_are_kept_inside_the_room():
+    room = np.array([[-2.0, -2.0], [2.0, -2.0], [2.0, 2.0], [-2.0, 2.0]])
+    through_wall = box(1.9, 0.0, FLOOR, 0.6, 0.6, 0.6)    # 0.2 m through the x = 2 wall
+    r = settle([through_wall], FLOOR, room=room)
+    assert r.moves[0] == pytest.approx([-0.2, 0, 0], abs=1e-6)
+
+
+def _state(objects: list[tuple[str, np.ndarray]], layout: Layout | None = None) -> PipelineState:
+    unit = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    inputs = SceneInputs(Panorama(np.zeros((8, 16, 3), np.uint8)), [])
+    state = PipelineState(inputs=inputs, camera_height=-FLOOR, background=Background(layout=layout))
+    for name, T in objects:
+        obj = ObjectResult(name, "box", asset=Asset("test", unit))
+        obj.place("align", T)
+        state.objects[name] = obj
+    return state
+
+
+def test_the_stage_records_every_move(tmp_path):
+    T_a = affine_from_rts(np.eye(3), [0.0, 2.0, FLOOR + 0.5 + 0.04], 1.0)     # floating 4 cm
+    T_b = affine_from_rts(yaw_matrix(0.0), [0.9, 2.0, FLOOR + 0.5], 1.0)        # 10 cm into a
+    T_c = affine_from_rts(np.eye(3), [-3.0, 0.0, FLOOR + 0.5], 1.0)            # untouched
+    state = _state([("a", T_a), ("b", T_b), ("c", T_c)])
+    ctx = StageContext("physics", PipelineConfig(), tmp_path, None, lambda *a, **k: None, lambda: None)
+    contact(state, ctx)
+    a, b, c = (state.objects[n] for n in "abc")
+    assert [h.stage for h in a.history] == ["align", "physics"] and a.history[-1].score["floor"] == 1.0
+    assert a.history[-1].score["dz"] == pytest.approx(-0.04)
+    assert [h.stage for h in c.history] == ["align"]
+    unit = a.asset.mesh
+    assert not _overlap(oriented_box_of_mesh(unit, a.T), oriented_box_of_mesh(unit, b.T))
+    move = np.array([b.history[-1].score[k] for k in ("dx", "dy", "dz")])
+    assert np.allclose(b.T[:3, 3] - T_b[:3, 3], move)
+
+
+def test_the_stage_uses_the_layout_when_there_is_one(tmp_path):
+    room = np.array([[-1.0, 0.0], [1.0, 0.0], [1.0, 3.0], [-1.0, 3.0]])
+    T = affine_from_rts(np.eye(3), [0.8, 2.0, FLOOR + 0.5], 1.0)     # 0.3 m through x = 1
+    state = _state([("a", T)], Layout(camera_height=-FLOOR, polygon=room))
+    contact(state, StageContext("physics", PipelineConfig(), tmp_path, None, lambda *a, **k: None, lambda: None))
+    assert state.objects["a"].T[0, 3] == pytest.approx(0.5, abs=1e-6)
