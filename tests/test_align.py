@@ -279,3 +279,19 @@ def test_compose_on_a_panorama_with_masks_and_nothing_else_uses_the_new_defaults
     config = PipelineConfig()
     assert (config.depth.backend, config.align.backend, config.refine.backend, config.physics.backend) == (
         "auto", "render-compare", "render-compare-step", "contact")
+
+
+def test_a_wrong_layout_is_not_trusted():
+    from pipeline.priors.floor import layout_agrees
+
+    H = 128
+    mirror = _pano_mask(H, slice(124, 132), slice(50, 60))           # 22 deg wide at most
+    size = np.array([0.47, 0.22, 0.68])
+    near_wall = np.array([[-1.0, 0.5], [1.0, 0.5], [1.0, 1.0], [-1.0, 1.0]])   # a wall 0.5 m ahead
+    p = floor_prior({"mirror_0": mirror}, 1.5, {"mirror_0": "wall-mounted"}, {"mirror_0": size}, near_wall)
+    alone = floor_prior({"mirror_0": mirror}, 1.5, {"mirror_0": "wall-mounted"}, {"mirror_0": size})
+    assert p["mirror_0"].distance == pytest.approx(alone["mirror_0"].distance)   # the wall disagrees with the size
+    box_mask = _pano_mask(H, slice(120, 136), slice(60, 90))
+    priors = floor_prior({"box_0": box_mask}, 1.5, {"box_0": None}, {"box_0": None})
+    assert layout_agrees(np.array([[-5.0, -5.0], [5.0, -5.0], [5.0, 5.0], [-5.0, 5.0]]), priors)
+    assert not layout_agrees(near_wall * 0.2, priors)

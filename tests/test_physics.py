@@ -111,7 +111,14 @@ def test_the_stage_records_every_move(tmp_path):
 
 def test_the_stage_uses_the_layout_when_there_is_one(tmp_path):
     room = np.array([[-1.0, 0.0], [1.0, 0.0], [1.0, 3.0], [-1.0, 3.0]])
-    T = affine_from_rts(np.eye(3), [0.8, 2.0, FLOOR + 0.5], 1.0)     # 0.3 m through x = 1
+    T = affine_from_rts(np.eye(3), [0.7, 2.0, FLOOR + 0.5], 1.0)     # 0.2 m through x = 1
     state = _state([("a", T)], Layout(camera_height=-FLOOR, polygon=room))
     contact(state, StageContext("physics", PipelineConfig(), tmp_path, None, lambda *a, **k: None, lambda: None))
     assert state.objects["a"].T[0, 3] == pytest.approx(0.5, abs=1e-6)
+
+
+def test_an_object_far_outside_the_room_leaves_the_layout_in_doubt_not_the_object():
+    room = np.array([[-2.0, -2.0], [2.0, -2.0], [2.0, 2.0], [-2.0, 2.0]])
+    far_out = box(3.0, 0.0, FLOOR, 0.6, 0.6, 0.6)         # 1.3 m beyond the wall
+    r = settle([far_out], FLOOR, max_move=0.3, room=room)
+    assert np.allclose(r.moves[0], 0.0)

@@ -12,7 +12,8 @@ Three corrections, computed as translations (n, 3) for all objects at once:
    (Jacobi iterations), so the result does not depend on the objects' order - unlike
    the authors' release, which resolves pairs one after another.
 3. Room: footprint corners outside the room polygon (when a layout gives one) are
-   pushed back to its boundary.
+   pushed back to its boundary - unless that takes more than max_move (the layout,
+   not the object, is wrong there).
 
 Each object's total move is bounded by max_move (its direction kept), so a badly
 placed object is never thrown across the room; what remains is reported.
@@ -133,7 +134,11 @@ def settle(boxes: list[OrientedBox], floor_z: float, max_move: float = 0.3,
                     delta[j] += v / 2
         if polygon is not None:
             for i, box in enumerate(current):
-                delta[i] += _inside_push(box, polygon)
+                wall = _inside_push(box, polygon)
+                # An object deeper in the wall than any allowed move says the layout is
+                # wrong there, not the object: it is left where it is.
+                if np.linalg.norm(wall) <= max_move:
+                    delta[i] += wall
         if not delta.any():
             break
         moves, over = _bounded(moves + delta, max_move)

@@ -44,6 +44,12 @@ OFF_FLOOR = ("wall-mounted", "ceiling")
 MIN_DISTANCE = 0.3
 #: An object hidden behind another is at least this far behind the occluder's front (m).
 BEHIND = 0.1
+#: A wall distance is trusted when within this factor of the size prior's distance.
+WALL_AGREEMENT = 1.5
+#: A layout agrees with the objects when this share of their floor contacts lies in
+#: its polygon grown by LAYOUT_MARGIN metres.
+LAYOUT_AGREEMENT = 0.8
+LAYOUT_MARGIN = 0.3
 
 
 @dataclass(frozen=True)
@@ -180,6 +186,19 @@ def wall_distance(mask: np.ndarray, polygon: np.ndarray) -> float | None:
     return float(min(math.hypot(*p.coords[0]) for p in getattr(hit, "geoms", [hit])))
 
 
+def layout_agrees(polygon: np.ndarray, priors: dict[str, ObjectPrior]) -> bool:
+    """Whether a room polygon (N, 2) holds the floor contacts of the objects (a layout
+    estimate that cuts through furniture standing on the floor is wrong there)."""
+    from shapely import contains_xy
+    from shapely.geometry import Polygon
+
+    contacts = [p.contacts[:, :2] for p in priors.values() if p.kind == "floor" and len(p.contacts)]
+    if not contacts:
+        return True
+    xy = np.concatenate(contacts)
+    return float(np.mean(contains_xy(Polygon(polygon).buffer(LAYOUT_MARGIN), xy[:, 0], xy[:, 1]))) >= LAYOUT_AGREEMENT
+
+
 def floor_prior(masks: dict[str, np.ndarray], camera_height: float, placements: dict[str, str | None],
                 size_priors: dict[str, np.ndarray | None],
                 wall_polygon: np.ndarray | None = None) -> dict[str, ObjectPrior]:
@@ -252,11 +271,14 @@ def floor_prior(masks: dict[str, np.ndarray], camera_height: float, placements: 
                 d = max(d, occluder.distance + BEHIND)
             out[name] = _at_distance(mask, "hidden-floor", d, floor_z, why)
             continue
-        d = wall_distance(mask, wall_polygon) if wall_polygon is not None else None
-        if d is not None and size is not None:
-            d = max(d - float(min(size[0], size[1])), MIN_DISTANCE)  # its front, a depth off the wall
-        if d is None:
-            d = _size_distance(mask, size)
+        d = _size_distance(mask, size)
+        wall = wall_distance(mask, wall_polygon) if wall_polygon is not None and size is not None else None
+        if wall is not None:
+            front = max(wall - float(min(size[0], size[1])), MIN_DISTANCE)  # a depth off the wall
+            # The wall is the better measure, unless it and the size prior disagree: then
+            # the layout is wrong here (a typical size is rarely off by half).
+            if d is None or 1.0 / WALL_AGREEMENT <= front / d <= WALL_AGREEMENT:
+                d, why = front, f"{why}, on the layout's wall"
         out[name] = _at_distance(mask, "free", d, None, why)
     return {name: out[name] for name in names}
 

@@ -58,6 +58,7 @@ def _layout(state, ctx):
 def floor_prior(state, ctx) -> dict:
     from pipeline.assets import AssetLibrary
     from pipeline.priors.floor import floor_prior as prior
+    from pipeline.priors.floor import layout_agrees
 
     layout, no_layout = _layout(state, ctx)
     height = state.camera_height
@@ -73,8 +74,12 @@ def floor_prior(state, ctx) -> dict:
         masks[inst.name] = np.asarray(inst.mask, bool)
         placements[inst.name] = entry.placement if entry else None
         sizes[inst.name] = np.asarray(entry.size, dtype=np.float64) if entry else None
-    polygon = layout.polygon if layout is not None else None
-    constraints = prior(masks, height, placements, sizes, polygon)
+    constraints = prior(masks, height, placements, sizes)
+    if layout is not None and layout.polygon is not None:
+        if layout_agrees(layout.polygon, constraints):
+            constraints = prior(masks, height, placements, sizes, layout.polygon)
+        else:
+            layout, no_layout = None, "the estimated room does not hold the objects' floor contacts"
     record = {name: {"kind": p.kind, "distance": p.distance, "bottom_z": p.bottom_z, "support": p.support,
                      "contacts": len(p.contacts), "points": len(p.points), "reason": p.reason}
               for name, p in constraints.items()}
