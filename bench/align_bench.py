@@ -12,8 +12,8 @@ stage off ("-") and on ("C2F", backend render-compare-step), physics on. Metrics
 conventions section 8 (pipeline.metrics): CD-O, CD-S (m^2), F-Score-O, F-Score-S
 (tau = 0.1 m), IoU-B, means over scenes, and the seconds per object of align
 (+ refine): wall (the stages' own per-object times) and CPU (this process; on a shared
-machine wall time also counts waiting for a core). --write-docs puts the table into the "## Alignment (issue 7)" section of
-docs/benchmarks.md (between its table markers).
+machine wall time also counts waiting for a core). --write-docs puts the table into
+the "## Alignment (issue 7)" section of docs/benchmarks.md (between its table markers).
 """
 
 from __future__ import annotations

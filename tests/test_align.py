@@ -295,3 +295,13 @@ def test_a_wrong_layout_is_not_trusted():
     priors = floor_prior({"box_0": box_mask}, 1.5, {"box_0": None}, {"box_0": None})
     assert layout_agrees(np.array([[-5.0, -5.0], [5.0, -5.0], [5.0, 5.0], [-5.0, 5.0]]), priors)
     assert not layout_agrees(near_wall * 0.2, priors)
+
+
+def test_floor_far_behind_a_hanging_object_is_not_its_contact():
+    # A small mask just below the horizon: its floor point would be ~10 m away, making a
+    # 0.5 m television several metres wide - it hangs (or stands on something unseen).
+    H = 128
+    tv = _pano_mask(H, slice(124, 132), slice(58, 63))
+    size = {"tv_0": np.array([0.5, 0.1, 0.4])}
+    p = floor_prior({"tv_0": tv}, 1.5, {"tv_0": "on-top-of"}, size)["tv_0"]
+    assert p.kind == "free" and p.distance < 3.0

@@ -51,7 +51,7 @@ class AlignTarget:
     (m) at pixels fully inside the mask, 0 elsewhere, or None without measured depth.
     points (N, 3): world surface points (measured, or the prior's pseudo cloud when
     `measured` is False), or None. contacts (K, 3): world contact points or None.
-    bottom_z: world z of the object's bottom, or None. floor_z: world z of the floor.
+    bottom_z: world z of the object's bottom (the floor, a support's top), or None.
     size_prior (3,): typical (w, d, h) metres of the label, or None.
     """
 
@@ -65,7 +65,6 @@ class AlignTarget:
     measured: bool
     contacts: torch.Tensor | None
     bottom_z: float | None
-    floor_z: float
     size_prior: np.ndarray | None
 
     @property
@@ -183,7 +182,7 @@ def build_target(name: str, crop: CropView, pano_rgb: np.ndarray, own_mask: np.n
         return None if a is None else torch.as_tensor(np.asarray(a), dtype=torch.float32)
 
     return AlignTarget(name, camera, tensor(mask), tensor(valid), tensor(image), depth_lr, tensor(pts), measured,
-                       contacts, bottom_z, -float(camera_height), size_prior)
+                       contacts, bottom_z, size_prior)
 
 
 def angular_size(target: AlignTarget) -> float:

@@ -97,6 +97,7 @@ def _inside_push(box: OrientedBox, polygon) -> np.ndarray:
 
 
 def _bounded(moves: np.ndarray, max_move: float) -> tuple[np.ndarray, np.ndarray]:
+    """Moves (n, 3) shortened to at most max_move each (direction kept), and which were."""
     norm = np.linalg.norm(moves, axis=1)
     over = norm > max_move
     scale = np.where(over, max_move / np.maximum(norm, 1e-12), 1.0)

@@ -11,11 +11,12 @@ object (its contacts). Per instance, on the H x 2H panorama:
    nothing the floor can explain.
 2. Contacts between legs are dropped: there the lowest pixel is the table top's edge,
    whose floor point lies behind the table (`lower_envelope`).
-3. The kind: "floor" (enough contacts), "support" (resting on the instance below it:
-   its bottom at that object's typical height, contacts on that plane),
-   "hidden-floor" (on the floor behind a nearer object: distance from the size prior,
-   beyond the occluder), "free" (wall-mounted or hanging, or nothing below it: the size
-   prior and the mask's angular size, or the room layout's wall when one is known).
+3. The kind: "floor" (enough contacts, at a distance the size prior does not rule
+   out), "support" (resting on the instance below it: its bottom at that object's
+   typical height, contacts on that plane), "hidden-floor" (on the floor behind a
+   nearer object: distance from the size prior, beyond the occluder), "free"
+   (wall-mounted or hanging, or nothing below it: the size prior and the mask's
+   angular size, or the room layout's wall when one is known and agrees).
 4. A sparse pseudo point cloud: every few mask pixels lifted onto a vertical surface
    through their column's contact (the front of a box-like object).
 
@@ -44,6 +45,9 @@ OFF_FLOOR = ("wall-mounted", "ceiling")
 MIN_DISTANCE = 0.3
 #: An object hidden behind another is at least this far behind the occluder's front (m).
 BEHIND = 0.1
+#: Floor contacts are trusted unless they put the object this many times farther than
+#: its typical size does (seen diagonally, a footprint looks up to 1.41 x its side).
+FLOOR_AGREEMENT = 2.0
 #: A wall distance is trusted when within this factor of the size prior's distance.
 WALL_AGREEMENT = 1.5
 #: A layout agrees with the objects when this share of their floor contacts lies in
@@ -159,6 +163,14 @@ def _size_distance(mask: np.ndarray, size: np.ndarray | None) -> float | None:
     return max(float(max(size[0], size[1])) / (2.0 * math.tan(min(angular_width(mask), 3.0) / 2.0)), MIN_DISTANCE)
 
 
+def _too_far(contacts: np.ndarray, mask: np.ndarray, size: np.ndarray | None) -> bool:
+    """Whether floor contacts put the object so far that it would be over
+    FLOOR_AGREEMENT times its typical size (its lowest pixels then see floor behind it:
+    it hangs on a wall, or a non-instance hides its bottom)."""
+    d_size = _size_distance(mask, size)
+    return d_size is not None and float(_horizontal(contacts).min()) > FLOOR_AGREEMENT * d_size
+
+
 def _hidden_distance(mask: np.ndarray, camera_height: float, size: np.ndarray | None) -> float | None:
     """Distance of a floor object with a hidden bottom: where its typical height meets the
     top of its mask, when that is well conditioned, else from its angular width."""
@@ -230,15 +242,18 @@ def floor_prior(masks: dict[str, np.ndarray], camera_height: float, placements: 
         placement = placements.get(name)
         keep = free & lower_envelope(cols, rows, W) if free.any() else free
         support_id = int(np.bincount(below[occluded]).argmax()) if occluded.any() else None
+        contacts = plane_points(cols[keep], rows[keep] + 1.0, H, floor_z) if keep.sum() >= MIN_CONTACTS else None
         if placement in OFF_FLOOR:
             pending.append((name, "free", f"its label is {placement}", None))
         elif placement == "on-top-of" and support_id is not None:
             pending.append((name, "support", f"it rests on {names[support_id]}", names[support_id]))
-        elif keep.sum() >= MIN_CONTACTS:
-            contacts = plane_points(cols[keep], rows[keep] + 1.0, H, floor_z)
+        elif contacts is not None and not _too_far(contacts, mask, size_priors.get(name)):
             d = _horizontal(contacts)
             out[name] = ObjectPrior("floor", float(d.min()), floor_z, contacts, billboard(mask, cols[keep], d),
                                     reason=f"{int(keep.sum())} floor contacts")
+        elif contacts is not None:
+            pending.append((name, "free", "below it is floor far behind it (the floor there would make it "
+                                          f"over {FLOOR_AGREEMENT:g} x its typical size): it hangs or is hidden", None))
         elif occluded.any() or at_edge.any():
             why = (f"its floor contact is hidden by {names[support_id]}" if support_id is not None
                    else "it runs off the bottom of the panorama")
