@@ -64,6 +64,9 @@ register(Backend("depth", "gt", "the synthetic scene's ground-truth depth (bench
 register(Backend("generate", "oracle", "benchmarks only, reads gt.json: the ground-truth asset with a seeded "
                  "quarter turn and a 0.8-1.25 per-axis stretch (a generator's errors)",
                  "pipeline.stages.oracle:oracle"))
+register(Backend("generate", "library-loo", "benchmarks only, reads gt.json: the library generator with each "
+                 "instance's ground-truth asset left out (shape discrepancy, like a real generator)",
+                 "pipeline.stages.oracle:library_loo", probe=requires_modules("embreex", "scipy")))
 register(Backend("align", "render-compare", "multi-hypothesis render-and-compare: yaw x box hypotheses scored in "
                  "one batched soft-render pass, the best refined by Adam; with or without depth",
                  "pipeline.stages.align:render_compare", probe=requires_modules("torch")))

@@ -74,7 +74,8 @@ def _subcommand_registrars():
 
 
 #: Modules that add subcommands (kept light at import time).
-COMMAND_MODULES: tuple[str, ...] = ("pipeline.commands.compose", "pipeline.commands.synth", "api.cli")
+COMMAND_MODULES: tuple[str, ...] = ("pipeline.commands.compose", "pipeline.commands.synth", "pipeline.commands.bench",
+                                     "api.cli")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -146,6 +146,25 @@ class Pipeline:
         export stage writes the deliverables (default workdir/out). cancel: polled
         between stages and objects; when it returns True the run raises Cancelled.
         """
+        state, seconds = self.run_stages(inputs, workdir, progress, out_dir, cancel)
+        result = state.result
+        if result is None:
+            raise StageFailed("the compose stage produced no result")
+        result.seconds = seconds
+        result.outputs = dict(state.outputs)
+        return result
+
+    def run_stages(self, inputs: SceneInputs, workdir: str | Path, progress: ProgressCallback | None = None,
+                   out_dir: str | Path | None = None, cancel: Callable[[], bool] | None = None,
+                   until: str | None = None) -> tuple[PipelineState, dict[str, float]]:
+        """Run the stages in order up to and including `until` (default: all); returns
+        the state and the wall seconds per stage (a restored stage reports the seconds
+        it took when it ran). Arguments as `run`. Runs that share a workdir and differ
+        only in later stages reuse the earlier stages' checkpoints (the benchmark runs
+        every method this way)."""
+        if until is not None and until not in STAGE_ORDER:
+            raise Pano3DError(f"unknown stage {until!r}; stages are {', '.join(STAGE_ORDER)}")
+        stages = STAGE_ORDER if until is None else STAGE_ORDER[: STAGE_ORDER.index(until) + 1]
         self.check_backends()
         workdir = Path(workdir)
         workdir.mkdir(parents=True, exist_ok=True)
@@ -165,7 +184,7 @@ class Pipeline:
             if cancel is not None and cancel():
                 raise Cancelled("the run was cancelled")
 
-        for stage in STAGE_ORDER:
+        for stage in stages:
             check_cancel()
             name = self.backend_name(stage)
             spec = json.dumps({"stage": stage, "backend": name, "config": self.config.section(stage),
@@ -199,12 +218,7 @@ class Pipeline:
             _apply(state, delta)
             _save(stage_dir, fingerprint, delta, seconds[stage])
             tracker.emit(stage, "finished", 1.0, f"{seconds[stage]:.2f} s")
-        result = state.result
-        if result is None:
-            raise StageFailed("the compose stage produced no result")
-        result.seconds = seconds
-        result.outputs = dict(state.outputs)
-        return result
+        return state, seconds
 
 
 def _apply(state: PipelineState, delta: dict) -> None:

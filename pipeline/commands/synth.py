@@ -61,18 +61,37 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.count < 1:
         raise Pano3DError("--count must be at least 1")
-    jobs = max(1, min(args.jobs or os.cpu_count() or 1, args.count))
-    tasks = [(scene_seed(args.seed, i), room, args.objects, args.size, out / f"scene_{i:04d}") for i in range(args.count)]
     t0 = time.perf_counter()
-    if jobs == 1:
-        results = map(_one, tasks)
-    else:
-        pool = ProcessPoolExecutor(max_workers=jobs)
-        results = pool.map(_one, tasks)
-    for k, (path, n, secs) in enumerate(results, start=1):
-        print(f"[{k}/{args.count}] {path}: {n} objects, {secs:.1f} s", flush=True)
+    write_scene_set(args.seed, args.count, out, jobs=args.jobs, room=room, objects=args.objects, size=args.size)
     print(f"wrote {args.count} scenes to {out} in {time.perf_counter() - t0:.1f} s")
     return 0
+
+
+def write_scene_set(seed: int, count: int, out: Path, *, jobs: int | None = None, room: str | None = None,
+                    objects: int = 8, size: int = 512, log=None) -> list[Path]:
+    """Write `count` seeded scenes to out/scene_0000 ... in parallel processes; returns
+    their folders. Scene i depends only on (seed, i): a set of 50 starts with the 20 of
+    a set of 20 with the same seed."""
+    jobs = max(1, min(jobs or os.cpu_count() or 1, count))
+    tasks = [(scene_seed(seed, i), room, objects, size, Path(out) / f"scene_{i:04d}") for i in range(count)]
+    log = log or (lambda line: print(line, flush=True))
+    with ProcessPoolExecutor(max_workers=jobs) if jobs > 1 else _Inline() as pool:
+        for k, (path, n, secs) in enumerate(pool.map(_one, tasks), start=1):
+            log(f"[{k}/{count}] {path}: {n} objects, {secs:.1f} s")
+    return [t[-1] for t in tasks]
+
+
+class _Inline:
+    """A one-process stand-in for ProcessPoolExecutor (no fork for a single job)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def map(self, fn, items):
+        return map(fn, items)
 
 
 def _from_prompt(prompt: str, seed: int, size: int, out: Path) -> int:

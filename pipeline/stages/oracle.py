@@ -1,4 +1,10 @@
-"""Generate backend `oracle` (benchmarks only; it reads the synthetic scene's gt.json).
+"""Generate backends for benchmarks only; both read the synthetic scene's gt.json.
+
+`library-loo`: the `library` generator (same ranking, same depth-lift fallback) with
+each instance's ground-truth asset left out of its pool - the realistic setting in
+which the generated shape differs from the true one, as the paper's TRELLIS outputs do.
+
+`oracle`:
 
 A fixed, reproducible stand-in for an image-to-3D generator, so that alignment can be
 measured apart from generation (issue 7, the alignment benchmark): each instance gets
@@ -65,3 +71,38 @@ def oracle(state, ctx) -> dict:
 
     run_per_object(ctx, state, one)
     return {"objects": state.objects}
+
+
+class _LeaveOut:
+    """The library generator with one asset removed from every pool."""
+
+    def __init__(self, gen, asset_id: str, candidates: int):
+        self.gen, self.asset_id, self.candidates = gen, asset_id, candidates
+
+    def generate(self, view, label, seed):
+        pool = [i for i in self.gen.pool(label) if i != self.asset_id]
+        # the ground-truth asset may be the only one with its label: rank the rest
+        pool = pool or [i for i in self.gen.pool(None) if i != self.asset_id]
+        return [self.gen._asset(m) for m in self.gen.rank(view, pool)[:self.candidates]]
+
+
+def library_loo(state, ctx) -> dict:
+    from pipeline.generators import DepthLiftGenerator
+    from pipeline.stages.generate import _run, _with_lift, library_generator
+
+    gt = state.inputs.gt
+    if not gt or "instances" not in gt:
+        raise Pano3DError("generate.backend=library-loo leaves out the ground-truth asset of each instance of a "
+                          "synthetic scene folder (gt.json); it is for benchmarks - use generate.backend=library")
+    assets = {i["name"]: i["asset"] for i in gt["instances"]}
+    cfg = ctx.config.generate
+    gen = library_generator(cfg.library, cfg.cache_dir, cfg.candidates)
+    lift = DepthLiftGenerator(gen.library, cfg.lift_thickness)
+
+    def pick(obj, view):
+        if obj.name not in assets:
+            raise Pano3DError(f"gt.json has no instance {obj.name!r}")
+        return _with_lift(_LeaveOut(gen, assets[obj.name], cfg.candidates), lift, cfg.lift_below,
+                          ctx.config.seed)(obj, view)
+
+    return _run(state, ctx, pick)
