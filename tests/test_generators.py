@@ -313,3 +313,55 @@ def test_top_k_keeps_the_candidate_whose_silhouette_fits(tiny_library):
     align_top_k(obj, [wrong, right], 2, view, lambda o: o.place("align", T))
     assert obj.asset is right and obj.status == "placed" and len(obj.history) == 1
     assert obj.history[0].score["candidate_iou"] > 0.8
+
+
+# -- depth relief -----------------------------------------------------------------------
+
+KITCHEN = ("kitchenSink", "kitchenCabinet", "kitchenStove")
+
+
+@pytest.fixture(scope="module")
+def kitchen_library(tmp_path_factory) -> AssetLibrary:
+    """Three kitchen units of one size and silhouette: a sink, a plain cabinet, a stove."""
+    shipped = AssetLibrary.default()
+    folder = tmp_path_factory.mktemp("kitchen")
+    entries = []
+    for i in KITCHEN:
+        entry = shipped.entry(i)
+        shutil.copy(shipped.folder / entry.file, folder / entry.file)
+        entries.append(json.loads(entry.model_dump_json()))
+    (folder / "catalogue.json").write_text(json.dumps({"format": "pano3d-asset-catalogue", "version": 1,
+                                                       "assets": entries}))
+    return AssetLibrary.from_folder(folder)
+
+
+def test_relief_maps_are_scale_free_and_compare_offset_free():
+    from pipeline.generators.appearance import relief
+    from pipeline.generators.retrieval import relief_similarity
+    mask = np.zeros((64, 64), bool)
+    mask[8:56, 8:56] = True
+    ramp = np.tile(np.linspace(2.0, 3.0, 64, dtype=np.float32), (64, 1))  # a plane receding to the right
+    rel, cover = relief(ramp, mask, (8, 8, 48), 1.0, 8)
+    rel10, _ = relief(10 * ramp, mask, (8, 8, 48), 10.0, 8)  # same shape ten times larger
+    np.testing.assert_allclose(rel, rel10, atol=1e-5)
+    assert rel[:, 0].mean() < 0 < rel[:, -1].mean() and (cover > 0.99).all()
+    assert relief_similarity(rel + 0.2, cover, rel, cover) == pytest.approx(1.0)  # a shifted median is no difference
+    flat = np.zeros_like(rel)
+    assert relief_similarity(flat, cover, rel, cover) < 0.6
+
+
+def test_depth_relief_tells_a_sink_from_a_cabinet_and_its_front_from_its_back(kitchen_library, tmp_path):
+    # Seen from above the sink's basin is a hollow in the crop depth; in the unlit albedo
+    # templates it has the counter's colour and the same outline as the plain cabinet.
+    gen = LibraryGenerator(kitchen_library, cache_dir=tmp_path)
+    view, _ = crop_of(kitchen_library, "kitchenSink", (1.2, 1.0), math.radians(200.0))
+    found = gen.rank(view, list(KITCHEN))
+    assert found[0].asset_id == "kitchenSink"
+    err = math.degrees(abs(math.remainder(object_yaw(view, found[0].yaw_deg) - math.radians(200.0), 2 * math.pi)))
+    assert err < 20.0
+    # Without depth nothing measures the basin: the sink's lead, if any, shrinks.
+    import dataclasses
+    flat = gen.rank(dataclasses.replace(view, depth=None), list(KITCHEN))
+    lead = {m.asset_id: m.score for m in found}
+    lead_flat = {m.asset_id: m.score for m in flat}
+    assert (lead["kitchenSink"] / lead["kitchenCabinet"]) > (lead_flat["kitchenSink"] / lead_flat["kitchenCabinet"])

@@ -113,3 +113,19 @@ def describe(alpha: np.ndarray, rgb: np.ndarray, known: np.ndarray | None = None
     lab, cover = mean_lab(a, region(unit_colour(rgb), x, y, side, side), colour_grid)
     return Appearance(resize(a, grid), weight, lab, cover, (x, y, side))
 
+
+
+def relief(depth: np.ndarray, mask: np.ndarray, square: tuple[int, int, int], side: float,
+           grid: int) -> tuple[np.ndarray, np.ndarray]:
+    """Depth relief of a view in its descriptor square: (grid, grid) mean of
+    (z - median z) / side over the mask's pixels in each cell (0 where empty), and the
+    (grid, grid) coverage. `side` is the square's side in the units of z, so the relief
+    is in units of the object's size: the same for an asset render and a metric crop."""
+    mask = np.asarray(mask, bool) & np.isfinite(depth)
+    z = np.where(mask, depth, 0.0).astype(np.float32)
+    rel = np.where(mask, (z - float(np.median(z[mask]))) / max(side, 1e-9), 0.0).astype(np.float32)
+    x, y, s = square
+    a = region(mask.astype(np.float32), x, y, s, s)
+    cover = resize(a, grid)
+    mean = resize(region(rel, x, y, s, s), grid) / np.maximum(cover, 1e-6)
+    return np.where(cover > 1e-3, mean, 0.0).astype(np.float32), cover

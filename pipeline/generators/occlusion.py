@@ -17,19 +17,21 @@ import math
 import numpy as np
 from scipy.signal import correlate
 
-from pipeline.generators.appearance import mask_box, mean_lab, region, resize
+from pipeline.generators.appearance import mask_box, mean_lab, region, relief, resize
 from pipeline.generators.query import Query
-from pipeline.generators.retrieval import colour_similarity
+from pipeline.generators.retrieval import colour_similarity, relief_similarity
 
 #: Free cells of slack around the visible box (absorbs the size prior's error).
 SLACK_CELLS = 2
 
 
 def occluded_score(query: Query, silhouette: np.ndarray, lab: np.ndarray, cover: np.ndarray, side: float,
-                   scale: float) -> float | None:
+                   scale: float, rel: np.ndarray | None = None, rel_cover: np.ndarray | None = None) -> float | None:
     """Score in [0, 1] of one view (silhouette (G, G), lab (Gc, Gc, 3), cover (Gc, Gc),
     side in asset units) against an occluded query; None when the view would not be
-    larger than the visible part (the bounding-box score applies then) or without depth."""
+    larger than the visible part (the bounding-box score applies then) or without depth.
+    rel, rel_cover: the view's depth relief (`appearance.relief`), compared with the
+    crop's in the same window when given."""
     if query.depth_m is None:
         return None
     G = silhouette.shape[0]
@@ -54,4 +56,10 @@ def occluded_score(query: Query, silhouette: np.ndarray, lab: np.ndarray, cover:
     q_lab, q_cover = mean_lab(region(query.mask.astype(np.float32), wx, wy, side_px, side_px),
                               region(query.image, wx, wy, side_px, side_px), lab.shape[0])
     colour = colour_similarity(lab.reshape(-1, 3), cover.reshape(-1), q_lab.reshape(-1, 3), q_cover.reshape(-1))
-    return float(iou[oy, ox] * colour)
+    out = float(iou[oy, ox] * colour)
+    if rel is not None and query.depth is not None:
+        inside = query.mask & np.isfinite(query.depth) & (query.depth > 0)
+        q_rel, q_cover = relief(query.depth, inside, (wx, wy, side_px), side_px * query.depth_m / query.focal_px,
+                                rel.shape[0])
+        out *= relief_similarity(rel, rel_cover, q_rel, q_cover)
+    return out

@@ -14,12 +14,15 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.generators.appearance import Appearance, describe, unit_colour
+from pipeline.generators.appearance import Appearance, describe, relief, unit_colour
 from pipeline.generators.templates import TemplateSettings
 from pipeline.scene import CropView
 
 OCCLUDER_MARGIN = 0.1
 OCCLUDED_SHARE = 0.05
+#: Cells per side of the depth-relief map (coarser than the silhouette: depth edges
+#: are where a pixel of misalignment costs most).
+RELIEF_GRID = 16
 
 
 @dataclass(frozen=True)
@@ -35,6 +38,9 @@ class Query:
     focal_px: float
     depth_m: float | None
     occluded: bool
+    relief: np.ndarray | None = None
+    relief_cover: np.ndarray | None = None
+    depth: np.ndarray | None = None
 
     @property
     def side_m(self) -> float | None:
@@ -67,4 +73,10 @@ def crop_query(view: CropView, settings: TemplateSettings) -> Query:
             known = ~occluder
             occluded = _outline_occluded(mask, occluder) > OCCLUDED_SHARE
     d = describe(mask, view.image, known, grid=settings.grid, colour_grid=settings.colour_grid)
-    return Query(d, mask, known, unit_colour(view.image), float(view.camera.K[0, 0]), depth_m, occluded)
+    focal = float(view.camera.K[0, 0])
+    rel = rel_cover = None
+    if depth_m is not None:
+        inside = mask & np.isfinite(view.depth) & (view.depth > 0)
+        rel, rel_cover = relief(view.depth, inside, d.square, d.side_px * depth_m / focal, RELIEF_GRID)
+    return Query(d, mask, known, unit_colour(view.image), focal, depth_m, occluded, rel, rel_cover,
+                 None if depth_m is None else np.asarray(view.depth, np.float32))

@@ -13,7 +13,9 @@ A template's score is the product of three terms, each in [0, 1]:
   size; the floor keeps a well-matching shape of another size ahead of a poor shape of
   the right size, which is what a library without the exact object should return.
 
-An asset's score is its best template's.
+An asset's score is its best template's. Verification (`verify`) adds a fourth term
+from crop depth, `relief_similarity`, which needs a render at the crop's pose and so is
+not part of the cached templates.
 """
 
 from __future__ import annotations
@@ -30,6 +32,13 @@ COLOUR_SCALE = 20.0
 LIGHTNESS_WEIGHT = 0.3
 SIZE_SIGMA = 0.3
 SIZE_FLOOR = 0.2
+#: Mean relief difference (in units of the object's size) that costs a factor e.
+RELIEF_SCALE = 0.1
+#: Lowest relief factor: depth is a cue, not a veto (estimated depth is smoother).
+RELIEF_FLOOR = 0.3
+#: Relief difference that costs nothing: what resampling, the 10-deg yaw steps and
+#: perspective leave between the right asset's render and its crop.
+RELIEF_TOLERANCE = 0.02
 
 
 @dataclass(frozen=True)
@@ -57,6 +66,23 @@ def colour_similarity(lab: np.ndarray, cover: np.ndarray, query_lab: np.ndarray,
     dist = np.sqrt((diff * diff).sum(-1))
     mean_de = (overlap * dist).sum(-1) / np.maximum(overlap.sum(-1), 1e-6)
     return np.exp(-mean_de / COLOUR_SCALE)
+
+
+def relief_similarity(rel: np.ndarray, cover: np.ndarray, query_rel: np.ndarray, query_cover: np.ndarray) -> float:
+    """RELIEF_FLOOR + (1 - RELIEF_FLOOR) exp(-max(d - RELIEF_TOLERANCE, 0) / RELIEF_SCALE),
+    d the mean absolute difference of two (G, G) relief maps (`appearance.relief`) over
+    the cells both cover by more than half, after removing their mean offset (an
+    occluded or partly seen object's median is not its centre's); 1 when they share
+    less than one cell."""
+    w = np.minimum(cover, query_cover)
+    w = np.where(w > 0.5, w, 0.0)
+    total = float(w.sum())
+    if total < 1.0:
+        return 1.0
+    diff = rel - query_rel
+    diff = diff - float((w * diff).sum()) / total
+    d = float((w * np.abs(diff)).sum()) / total
+    return float(RELIEF_FLOOR + (1.0 - RELIEF_FLOOR) * np.exp(-max(d - RELIEF_TOLERANCE, 0.0) / RELIEF_SCALE))
 
 
 def scores(d: Descriptors, query: Appearance, side_m: float | None = None) -> np.ndarray:

@@ -5,8 +5,12 @@ object from its own distance (often closer, so with stronger perspective) and
 latitude. For each shortlisted asset this renders a few views around the best
 template's yaw from the crop's latitude and from the distance at which the asset
 would subtend the crop's angular size, and scores them like templates (and, for an
-occluded instance, like `occlusion` says). That costs a few milliseconds per asset,
-so the shortlist stays short.
+occluded instance, like `occlusion` says). With crop depth a view's score is also
+multiplied by `retrieval.relief_similarity` of its depth relief against the crop's
+(what the unlit templates cannot see: a sink's basin, shelves' depth, a front's
+recesses), and views around the opposite yaw are tried as well, since a box's outline
+is the same from behind. That costs a few milliseconds per asset, so the shortlist
+stays short.
 """
 
 from __future__ import annotations
@@ -16,10 +20,11 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from pipeline.generators.appearance import describe
+from pipeline.generators.appearance import describe, relief
 from pipeline.generators.occlusion import occluded_score
 from pipeline.generators.query import Query
-from pipeline.generators.retrieval import Descriptors, Match, scores
+from pipeline.generators import retrieval
+from pipeline.generators.retrieval import Descriptors, Match, relief_similarity, scores
 from pipeline.geometry.camera import PinholeCamera
 from pipeline.render.lighting import UNLIT
 from pipeline.render.raycast import RayCaster
@@ -27,6 +32,9 @@ from pipeline.render.reference import reference_cameras
 
 #: Yaw offsets (deg) around the best template's yaw: the templates are 30 deg apart.
 YAW_OFFSETS = (-20.0, -10.0, 0.0, 10.0, 20.0)
+#: ... and around the opposite yaw: a box-like asset's silhouette is the same from
+#: behind, and its colours nearly so, but its depth relief is not.
+FLIP_OFFSETS = (-10.0, 0.0, 10.0)
 RESOLUTION = 80
 #: Half the diagonal of the local frame's unit cube: nearer cameras would be inside.
 _BOUNDING_RADIUS = math.sqrt(3.0) / 2.0
@@ -49,6 +57,8 @@ def verification_cameras(yaws_deg: Sequence[float], pitch_deg: float, distance: 
 def verify(caster: RayCaster, match: Match, scale: float, query: Query, pitch_deg: float) -> Match:
     """The asset's best view from the crop's viewpoint (score and yaw replace the template's)."""
     yaws = [match.yaw_deg + d for d in YAW_OFFSETS]
+    if query.relief is not None and retrieval.RELIEF_SCALE > 0:
+        yaws += [match.yaw_deg + 180.0 + d for d in FLIP_OFFSETS]
     cameras = verification_cameras(yaws, pitch_deg, crop_distance(match, query), RESOLUTION)
     best = Match(match.asset_id, 0.0, match.yaw_deg, match.side)
     for yaw, cam, view in zip(yaws, cameras, caster.render_views(cameras, light=UNLIT)):
@@ -59,8 +69,12 @@ def verify(caster: RayCaster, match: Match, scale: float, query: Query, pitch_de
         side = d.side_px * float(np.median(view.depth[view.mask])) / cam.K[0, 0]
         s = float(scores(Descriptors(d.silhouette.reshape(-1), d.lab.reshape(-1, 3), d.cover.reshape(-1),
                                      np.float32(side), np.float32(scale)), query.appearance, query.side_m))
+        rel = rel_cover = None
+        if query.relief is not None and retrieval.RELIEF_SCALE > 0:
+            rel, rel_cover = relief(view.depth, view.mask, d.square, side, query.relief.shape[0])
+            s *= relief_similarity(rel, rel_cover, query.relief, query.relief_cover)
         if query.occluded:
-            s = max(s, occluded_score(query, d.silhouette, d.lab, d.cover, side, scale) or 0.0)
+            s = max(s, occluded_score(query, d.silhouette, d.lab, d.cover, side, scale, rel, rel_cover) or 0.0)
         if s > best.score:
             best = Match(match.asset_id, s, yaw % 360.0, side)
     return best
