@@ -50,7 +50,8 @@ def test_glb_nodes_match_objects(composed):
         assert o.name in names
 
 
-def test_icp_with_gt_depth_overlaps_ground_truth(composed):
+def test_default_pipeline_with_given_depth_overlaps_ground_truth(composed):
+    # defaults: render-compare + C2F + contact physics; the depth is the scene's own file
     room, _, result, _ = composed
     gt = json.loads((room / "gt.json").read_text())
     by_name = {o.name: o for o in result.objects}
@@ -62,8 +63,8 @@ def test_icp_with_gt_depth_overlaps_ground_truth(composed):
         placed = o is not None and o.status == "placed"
         ious.append(box_iou(oriented_box_of_mesh(o.asset.mesh, o.T), g) if placed else 0.0)
     mean = float(np.mean(ious))
-    print(f"ICP + gt depth: mean IoU-B {mean:.3f} over {len(ious)} objects")
-    assert mean > 0.3
+    print(f"default pipeline + given depth: mean IoU-B {mean:.3f} over {len(ious)} objects")
+    assert mean > 0.5
 
 
 def test_progress_is_monotonic_and_complete(composed):
