@@ -274,10 +274,21 @@ def _message(exc: Exception) -> str:
 
 # --- the whole set -------------------------------------------------------------------
 
-def _worker_init(threads: int) -> None:
+def _worker_init(threads: int, parent: int | None = None) -> None:
+    """Per process: torch threads, and (in a worker) exit when the parent is gone, so a
+    killed `pano3d bench` leaves no orphans computing on."""
+    import threading
+
     import torch
 
     torch.set_num_threads(threads)
+    if parent is not None:
+        def watch() -> None:
+            while os.getppid() == parent:
+                time.sleep(1.0)
+            os._exit(1)
+
+        threading.Thread(target=watch, daemon=True, name="parent-watch").start()
 
 
 def _scene_task(args) -> dict:
@@ -312,7 +323,7 @@ def run_bench(scenes: list[Path], methods: list[Method], settings: BenchSettings
         # spawn: a forked torch process can hang in its thread pool
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init,
-                                 initargs=(settings.threads,)) as pool:
+                                 initargs=(settings.threads, os.getpid())) as pool:
             futures = {pool.submit(_scene_task, t): k for k, t in enumerate(tasks)}
             for done, fut in enumerate(as_completed(futures), start=1):
                 k = futures[fut]
