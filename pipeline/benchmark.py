@@ -296,10 +296,52 @@ def _scene_task(args) -> dict:
     return run_scene(scene, methods, settings)
 
 
+def _fingerprint(scene: Path, methods: list[Method], settings: BenchSettings) -> str:
+    """What a scene's result depends on: the package version, the settings and methods
+    (config files by content) and the scene's gt.json (which names its seed)."""
+    import hashlib
+
+    from pipeline import __version__
+
+    def text(path):
+        return Path(path).read_text() if path else None
+
+    spec = {"version": __version__, "depth": settings.depth, "generator": settings.generator,
+            "overrides": list(settings.overrides), "config": text(settings.config_file),
+            "methods": [[m.name, list(m.overrides), text(m.config_file)] for m in methods]}
+    h = hashlib.sha256(json.dumps(spec, sort_keys=True).encode())
+    try:
+        h.update((scene / "gt.json").read_bytes())
+    except OSError:
+        h.update(b"no gt.json")
+    return h.hexdigest()
+
+
+def _kept(parts: Path | None, scene: Path, fingerprint: str) -> dict | None:
+    if parts is None:
+        return None
+    try:
+        saved = json.loads((parts / f"{scene.name}.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return saved.get("result") if saved.get("fingerprint") == fingerprint else None
+
+
+def _keep(parts: Path | None, scene: Path, fingerprint: str, result: dict) -> None:
+    if parts is None or result.get("status") != "ok":
+        return  # failed scenes run again next time
+    parts.mkdir(parents=True, exist_ok=True)
+    write_json({"fingerprint": fingerprint, "result": result}, parts / f"{scene.name}.json")
+
+
 def run_bench(scenes: list[Path], methods: list[Method], settings: BenchSettings, jobs: int = 1,
-              progress: Callable[[int, int, dict], None] | None = None) -> dict:
+              progress: Callable[[int, int, dict, bool], None] | None = None,
+              parts: str | Path | None = None) -> dict:
     """Run every scene (in `jobs` processes) and summarise; `progress(done, total,
-    scene_result)` after each scene. Returns the results document (see `summarise`)."""
+    scene_result, kept)` after each scene. `parts`: a folder where each finished scene's
+    result is saved as it completes; a rerun with the same folder and settings keeps
+    those (kept=True) and runs only the rest, so an interrupted run loses at most the
+    scenes in flight. Returns the results document (see `summarise`)."""
     if not scenes:
         raise Pano3DError("no scene folders to benchmark")
     names = [m.name for m in methods]
@@ -307,15 +349,31 @@ def run_bench(scenes: list[Path], methods: list[Method], settings: BenchSettings
         raise Pano3DError(f"method names must be unique, got {', '.join(names)}")
     for m in methods:
         settings.config(m)  # a bad override fails now, not once per scene
+    parts = Path(parts) if parts is not None else None
     t0 = time.perf_counter()
-    tasks = [(str(s), methods, settings) for s in scenes]
-    results: list[dict] = [None] * len(tasks)  # type: ignore[list-item]
-    if jobs <= 1:
-        _worker_init(settings.threads)
-        for k, task in enumerate(tasks):
-            results[k] = _scene_task(task)
+    scenes = [Path(s) for s in scenes]
+    prints = [_fingerprint(s, methods, settings) for s in scenes]
+    results: list[dict] = [_kept(parts, s, f) for s, f in zip(scenes, prints)]  # type: ignore[misc]
+    todo = [k for k, r in enumerate(results) if r is None]
+    done = 0
+    for k, r in enumerate(results):
+        if r is not None:
+            done += 1
             if progress:
-                progress(k + 1, len(tasks), results[k])
+                progress(done, len(scenes), r, True)
+
+    def finished(k: int, result: dict) -> None:
+        nonlocal done
+        results[k] = result
+        _keep(parts, scenes[k], prints[k], result)
+        done += 1
+        if progress:
+            progress(done, len(scenes), result, False)
+
+    if jobs <= 1 or len(todo) <= 1:
+        _worker_init(settings.threads)
+        for k in todo:
+            finished(k, _scene_task((str(scenes[k]), methods, settings)))
     else:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -324,16 +382,15 @@ def run_bench(scenes: list[Path], methods: list[Method], settings: BenchSettings
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init,
                                  initargs=(settings.threads, os.getpid())) as pool:
-            futures = {pool.submit(_scene_task, t): k for k, t in enumerate(tasks)}
-            for done, fut in enumerate(as_completed(futures), start=1):
+            futures = {pool.submit(_scene_task, (str(scenes[k]), methods, settings)): k for k in todo}
+            for fut in as_completed(futures):
                 k = futures[fut]
                 try:
-                    results[k] = fut.result()
+                    result = fut.result()
                 except Exception as exc:  # the worker process itself died
-                    results[k] = {"scene": Path(tasks[k][0]).name, "path": tasks[k][0], "status": "failed",
-                                  "error": _message(exc), "methods": {}}
-                if progress:
-                    progress(done, len(tasks), results[k])
+                    result = {"scene": scenes[k].name, "path": str(scenes[k]), "status": "failed",
+                              "error": _message(exc), "methods": {}}
+                finished(k, result)
     return summarise(results, methods, settings, time.perf_counter() - t0, jobs)
 
 

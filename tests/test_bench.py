@@ -172,3 +172,19 @@ def test_pseudo_geometry_with_rgbd_places_the_object_near_its_depth(tmp_path, on
     _, _, s = decompose_affine(fit.T)
     _, _, s_true = decompose_affine(T)
     assert np.all(np.abs(s / s_true - 1) < 0.1)
+
+
+def test_a_rerun_keeps_finished_scenes_and_fresh_runs_them_again(rooms, tmp_path, capsys):
+    args = ["bench", "--scenes", str(rooms), "--methods", "icp", "--limit", "1", "--out", str(tmp_path / "r.json")]
+    assert main(args) == 0
+    first = json.loads((tmp_path / "r.json").read_text())
+    assert (tmp_path / "r.json.parts" / "scene_0000.json").is_file()
+    capsys.readouterr()
+    assert main(args) == 0  # nothing to run: the saved scene, seconds and all
+    assert "kept from the earlier run" in capsys.readouterr().err
+    assert json.loads((tmp_path / "r.json").read_text())["scenes"] == first["scenes"]
+    # other settings are another run: nothing kept
+    assert main([*args, "--depth", "given"]) == 0
+    assert "kept from the earlier run" not in capsys.readouterr().err
+    assert main([*args, "--fresh"]) == 0
+    assert "kept from the earlier run" not in capsys.readouterr().err

@@ -4,6 +4,7 @@ seeded synthetic rooms (``pipeline.benchmark``)."""
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -43,6 +44,8 @@ def add_parser(sub) -> None:
     p.add_argument("--out", required=True, help="results JSON")
     p.add_argument("--markdown", help="also write the tables as Markdown here")
     p.add_argument("--plots", help="also write PNG plots to this folder (matplotlib)")
+    p.add_argument("--fresh", action="store_true", help="run every scene again, ignoring the results an earlier "
+                                                        "run with the same --out and settings saved")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)
 
@@ -95,14 +98,21 @@ def synth_set(count: int, seed: int, folder: Path, jobs: int, quiet: bool = Fals
 class Progress:
     """One line per finished scene, with the elapsed time and an estimate of what is left."""
 
-    def __init__(self, quiet: bool = False, stream=sys.stderr):
-        self.quiet, self.stream, self.t0 = quiet, stream, time.perf_counter()
+    def __init__(self, quiet: bool = False, stream=None):
+        self.quiet, self.stream, self.t0 = quiet, stream or sys.stderr, time.perf_counter()
+        self.kept = 0
 
-    def __call__(self, done: int, total: int, scene: dict) -> None:
+    def __call__(self, done: int, total: int, scene: dict, kept: bool = False) -> None:
         if self.quiet:
             return
+        if kept:
+            self.kept += 1
+            self.stream.write(f"[{'#' * int(20 * done / total):<20}] {done}/{total} {scene['scene']}: "
+                              "kept from the earlier run (--fresh runs it again)\n")
+            self.stream.flush()
+            return
         elapsed = time.perf_counter() - self.t0
-        eta = elapsed / done * (total - done)
+        eta = elapsed / max(done - self.kept, 1) * (total - done)
         bar = "#" * int(20 * done / total)
         parts = []
         for name, r in scene.get("methods", {}).items():
@@ -124,7 +134,11 @@ def run(args: argparse.Namespace) -> int:
     for method in methods:
         settings.config(method)  # a bad override fails now, before any room is rendered or run
     scenes = scene_folders(args)
-    results = run_bench(scenes, methods, settings, jobs=args.jobs, progress=Progress(args.quiet))
+    # each finished scene is saved next to the results, so an interrupted run resumes
+    parts = Path(str(args.out) + ".parts")
+    if args.fresh and parts.is_dir():
+        shutil.rmtree(parts)
+    results = run_bench(scenes, methods, settings, jobs=args.jobs, progress=Progress(args.quiet), parts=parts)
     write_json(results, args.out)
     table = markdown(results)
     if args.markdown:
