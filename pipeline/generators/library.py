@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import threading
 from collections import OrderedDict
+from collections.abc import Collection
 from pathlib import Path
 
 from pipeline.assets import AssetLibrary
@@ -75,10 +76,12 @@ class LibraryGenerator:
                 self._indexes.popitem(last=False)
         return index
 
-    def pool(self, label: str | None) -> list[str]:
-        """The asset ids ranked for an instance label (see the module docstring)."""
-        ids = self.library.find(label) if label else []
-        return ids or [i for i in self.library.ids() if self.library.entry(i).category != STRUCTURE]
+    def pool(self, label: str | None, exclude: Collection[str] = ()) -> list[str]:
+        """The asset ids ranked for an instance label (see the module docstring), less
+        `exclude` (a benchmark's left-out asset)."""
+        ids = [i for i in self.library.find(label) if i not in exclude] if label else []
+        return ids or [i for i in self.library.ids()
+                       if self.library.entry(i).category != STRUCTURE and i not in exclude]
 
     def rank(self, view: CropView, ids: list[str]) -> list[Match]:
         """Appearance ranking of `ids` against the crop, best first (verified shortlist, then the rest)."""
@@ -89,9 +92,9 @@ class LibraryGenerator:
         verified.sort(key=lambda m: -m.score)
         return verified + coarse[self.shortlist:]
 
-    def generate(self, view: CropView, label: str | None, seed: int) -> list[Asset]:
-        """The best `candidates` assets (deterministic: seed is unused)."""
-        ids = self.pool(label)
+    def generate(self, view: CropView, label: str | None, seed: int, exclude: Collection[str] = ()) -> list[Asset]:
+        """The best `candidates` assets, never one of `exclude` (deterministic: seed is unused)."""
+        ids = self.pool(label, exclude)
         if not ids:
             raise Pano3DError(f"the library {self.library.folder} has no assets to choose from; "
                               "add assets to its catalogue.json (docs/assets.md)")

@@ -52,57 +52,61 @@ def distort(mesh: trimesh.Trimesh, rng: np.random.Generator) -> tuple[trimesh.Tr
     return normalize_to_local_frame(out, up="+z", front="-y"), {"stretch": stretch.tolist(), "turn_deg": turn}
 
 
+def gt_assets(state, backend: str, purpose: str, instead: str) -> dict[str, str]:
+    """Instance name -> ground-truth asset id from the scene's gt.json; a clear error
+    for an input that is not a synthetic scene folder."""
+    gt = state.inputs.gt
+    if not gt or "instances" not in gt:
+        raise Pano3DError(f"generate.backend={backend} {purpose} of a synthetic scene folder (gt.json); it is for "
+                          f"benchmarks - {instead}")
+    return {i["name"]: i["asset"] for i in gt["instances"]}
+
+
+def _asset_of(assets: dict[str, str], name: str) -> str:
+    if name not in assets:
+        raise Pano3DError(f"gt.json has no instance {name!r}; a benchmark generator only knows the scene's own "
+                          "instances")
+    return assets[name]
+
+
 def oracle(state, ctx) -> dict:
     from pipeline.runner import run_per_object
 
-    gt = state.inputs.gt
-    if not gt or "instances" not in gt:
-        raise Pano3DError("generate.backend=oracle reads the ground-truth assets of a synthetic scene folder "
-                          "(gt.json); it is for benchmarks - use another generator for real panoramas")
-    assets = {i["name"]: i["asset"] for i in gt["instances"]}
+    assets = gt_assets(state, "oracle", "reads the ground-truth assets", "use another generator for real panoramas")
     lib = AssetLibrary.default()
 
     def one(obj):
-        if obj.name not in assets:
-            raise Pano3DError(f"gt.json has no instance {obj.name!r}; the oracle only knows the scene's own instances")
+        asset_id = _asset_of(assets, obj.name)
         rng = np.random.default_rng([ctx.config.seed, zlib.crc32(obj.name.encode())])
-        mesh, drawn = distort(lib.load(assets[obj.name]), rng)
-        obj.asset = Asset(source=f"oracle:{assets[obj.name]}", mesh=mesh, score=1.0, hints={"oracle": drawn})
+        mesh, drawn = distort(lib.load(asset_id), rng)
+        obj.asset = Asset(source=f"oracle:{asset_id}", mesh=mesh, score=1.0, hints={"oracle": drawn})
 
     run_per_object(ctx, state, one)
     return {"objects": state.objects}
 
 
 class _LeaveOut:
-    """The library generator with one asset removed from every pool."""
+    """The library generator with one asset left out of every pool."""
 
-    def __init__(self, gen, asset_id: str, candidates: int):
-        self.gen, self.asset_id, self.candidates = gen, asset_id, candidates
+    def __init__(self, gen, asset_id: str):
+        self.gen, self.asset_id = gen, asset_id
 
     def generate(self, view, label, seed):
-        pool = [i for i in self.gen.pool(label) if i != self.asset_id]
-        # the ground-truth asset may be the only one with its label: rank the rest
-        pool = pool or [i for i in self.gen.pool(None) if i != self.asset_id]
-        return [self.gen._asset(m) for m in self.gen.rank(view, pool)[:self.candidates]]
+        return self.gen.generate(view, label, seed, exclude=(self.asset_id,))
 
 
 def library_loo(state, ctx) -> dict:
     from pipeline.generators import DepthLiftGenerator
     from pipeline.stages.generate import _run, _with_lift, library_generator
 
-    gt = state.inputs.gt
-    if not gt or "instances" not in gt:
-        raise Pano3DError("generate.backend=library-loo leaves out the ground-truth asset of each instance of a "
-                          "synthetic scene folder (gt.json); it is for benchmarks - use generate.backend=library")
-    assets = {i["name"]: i["asset"] for i in gt["instances"]}
+    assets = gt_assets(state, "library-loo", "leaves out the ground-truth asset of each instance",
+                       "use generate.backend=library")
     cfg = ctx.config.generate
     gen = library_generator(cfg.library, cfg.cache_dir, cfg.candidates)
     lift = DepthLiftGenerator(gen.library, cfg.lift_thickness)
 
     def pick(obj, view):
-        if obj.name not in assets:
-            raise Pano3DError(f"gt.json has no instance {obj.name!r}")
-        return _with_lift(_LeaveOut(gen, assets[obj.name], cfg.candidates), lift, cfg.lift_below,
-                          ctx.config.seed)(obj, view)
+        leave_out = _LeaveOut(gen, _asset_of(assets, obj.name))
+        return _with_lift(leave_out, lift, cfg.lift_below, ctx.config.seed)(obj, view)
 
     return _run(state, ctx, pick)
