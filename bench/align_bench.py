@@ -33,11 +33,10 @@ import numpy as np
 import torch
 
 from pipeline import registry
-from pipeline.assets import AssetLibrary
+from pipeline.benchmark import ground_truth, scene_metrics_of
 from pipeline.config import PipelineConfig, load_config
-from pipeline.geometry.transforms import transform_points
 from pipeline.io import load_inputs
-from pipeline.metrics import OrientedBox, mean_over_scenes, oriented_box_of_mesh, sample_surface, scene_metrics
+from pipeline.metrics import mean_over_scenes
 from pipeline.runner import PipelineState, StageContext
 from pipeline.scene import ObjectResult
 
@@ -72,30 +71,6 @@ def prepared_state(scene: Path, depth: str, config: PipelineConfig, work: Path) 
     return state
 
 
-def ground_truth(scene: Path, lib: AssetLibrary) -> tuple[list[str], list[np.ndarray], list[OrientedBox]]:
-    gt = json.loads((scene / "gt.json").read_text())
-    names, points, boxes = [], [], []
-    for inst in gt["instances"]:
-        names.append(inst["name"])
-        points.append(transform_points(np.asarray(inst["T"]), sample_surface(lib.load(inst["asset"]), seed=0)))
-        b = inst["box"]
-        boxes.append(OrientedBox(tuple(b["centre"]), tuple(b["extents"]), float(b["yaw"])))
-    return names, points, boxes
-
-
-def evaluate(state: PipelineState, names: list[str], gt_points, gt_boxes):
-    pred_points, pred_boxes = [], []
-    for name in names:
-        obj = state.objects.get(name)
-        if obj is None or obj.status != "placed" or obj.T is None:
-            pred_points.append(None)
-            pred_boxes.append(None)
-            continue
-        pred_points.append(transform_points(obj.T, sample_surface(obj.asset.mesh, seed=0)))
-        pred_boxes.append(oriented_box_of_mesh(obj.asset.mesh, obj.T))
-    return scene_metrics(pred_points, gt_points, pred_boxes, gt_boxes)
-
-
 def ensure_scenes(folder: Path, count: int, seed: int) -> list[Path]:
     scenes = sorted(p for p in folder.glob("scene_*") if (p / "gt.json").is_file())
     if len(scenes) < count:
@@ -107,12 +82,11 @@ def ensure_scenes(folder: Path, count: int, seed: int) -> list[Path]:
 
 def bench(scenes: list[Path], aligners: list[str], depths: list[str], config: PipelineConfig,
           log=print) -> list[dict]:
-    lib = AssetLibrary.default()
     rows: dict[tuple, dict] = {}
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         for scene in scenes:
-            names, gt_points, gt_boxes = ground_truth(scene, lib)
+            truth = ground_truth(json.loads((scene / "gt.json").read_text()))
             for depth in depths:
                 base = prepared_state(scene, depth, config, work)
                 for aligner in aligners:
@@ -122,7 +96,7 @@ def bench(scenes: list[Path], aligners: list[str], depths: list[str], config: Pi
                         s = copy.deepcopy(state)
                         cpu = cpu_align + (run_stage(s, "refine", "render-compare-step", config, work) if c2f else 0.0)
                         run_stage(s, "physics", config.physics.backend, config, work)
-                        m = evaluate(s, names, gt_points, gt_boxes)
+                        m = scene_metrics_of(s.objects, truth)
                         secs = [o.seconds.get("align", 0.0) + (o.seconds.get("refine", 0.0) if c2f else 0.0)
                                 for o in s.objects.values() if "align" in o.seconds]
                         key = (depth, aligner, c2f)

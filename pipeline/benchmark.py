@@ -163,9 +163,9 @@ def _finite(x):
     return x
 
 
-def score(objects: dict, truth: _Truth, skipped: dict[str, str] | None = None) -> dict:
-    """Scene and per-object metrics of placed ObjectResults (by name) against the truth;
-    `skipped`: instances input validation dropped, with the reason (they count as failed)."""
+def scene_metrics_of(objects: dict, truth: _Truth):
+    """pipeline.metrics.SceneMetrics of ObjectResults (by name) against the truth; an
+    object that is missing or not placed counts as failed."""
     from pipeline.metrics import oriented_box_of_mesh, sample_surface, scene_metrics
     from pipeline.geometry.transforms import transform_points
 
@@ -178,7 +178,13 @@ def score(objects: dict, truth: _Truth, skipped: dict[str, str] | None = None) -
             continue
         pred_points.append(transform_points(obj.T, sample_surface(obj.asset.mesh, seed=0)))
         pred_boxes.append(oriented_box_of_mesh(obj.asset.mesh, obj.T))
-    m = scene_metrics(pred_points, truth.points, pred_boxes, truth.boxes)
+    return scene_metrics(pred_points, truth.points, pred_boxes, truth.boxes)
+
+
+def score(objects: dict, truth: _Truth, skipped: dict[str, str] | None = None) -> dict:
+    """Scene and per-object metrics of placed ObjectResults (by name) against the truth;
+    `skipped`: instances input validation dropped, with the reason (they count as failed)."""
+    m = scene_metrics_of(objects, truth)
     per_object = []
     for name, info, om in zip(truth.names, truth.info, m.objects):
         obj = objects.get(name)
