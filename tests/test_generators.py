@@ -42,19 +42,23 @@ PANO_H = 512
 CROP = 256
 
 
-@pytest.fixture(scope="module")
-def tiny_library(tmp_path_factory) -> AssetLibrary:
-    """Six shipped assets in their own folder and catalogue."""
+def library_of(ids, folder) -> AssetLibrary:
+    """A library of some shipped assets, copied with their catalogue entries into folder."""
     shipped = AssetLibrary.default()
-    folder = tmp_path_factory.mktemp("library")
     entries = []
-    for i in SUBSET:
+    for i in ids:
         entry = shipped.entry(i)
         shutil.copy(shipped.folder / entry.file, folder / entry.file)
         entries.append(json.loads(entry.model_dump_json()))
     (folder / "catalogue.json").write_text(json.dumps({"format": "pano3d-asset-catalogue", "version": 1,
                                                        "assets": entries}))
     return AssetLibrary.from_folder(folder)
+
+
+@pytest.fixture(scope="module")
+def tiny_library(tmp_path_factory) -> AssetLibrary:
+    """Six shipped assets in their own folder and catalogue."""
+    return library_of(SUBSET, tmp_path_factory.mktemp("library"))
 
 
 @pytest.fixture(scope="module")
@@ -323,16 +327,7 @@ KITCHEN = ("kitchenSink", "kitchenCabinet", "kitchenStove")
 @pytest.fixture(scope="module")
 def kitchen_library(tmp_path_factory) -> AssetLibrary:
     """Three kitchen units of one size and silhouette: a sink, a plain cabinet, a stove."""
-    shipped = AssetLibrary.default()
-    folder = tmp_path_factory.mktemp("kitchen")
-    entries = []
-    for i in KITCHEN:
-        entry = shipped.entry(i)
-        shutil.copy(shipped.folder / entry.file, folder / entry.file)
-        entries.append(json.loads(entry.model_dump_json()))
-    (folder / "catalogue.json").write_text(json.dumps({"format": "pano3d-asset-catalogue", "version": 1,
-                                                       "assets": entries}))
-    return AssetLibrary.from_folder(folder)
+    return library_of(KITCHEN, tmp_path_factory.mktemp("kitchen"))
 
 
 def test_relief_maps_are_scale_free_and_compare_offset_free():

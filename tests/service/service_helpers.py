@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import io
 import json
+import stat
 import subprocess
 import time
+import zipfile
 from pathlib import Path
 
 import httpx
@@ -64,3 +67,27 @@ def wait_ready(base_url: str, proc: subprocess.Popen, timeout: float = READY_TIM
             pass
         time.sleep(0.2)
     raise RuntimeError(f"the service at {base_url} was not ready after {timeout} s")
+
+
+def scene_zip(members: dict[str, bytes], symlink: str | None = None) -> bytes:
+    """A zip of {name: data}, plus a symbolic link member (to /etc/passwd) when asked."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+        for name, data in members.items():
+            zf.writestr(name, data)
+        if symlink:
+            info = zipfile.ZipInfo(symlink)
+            info.external_attr = (stat.S_IFLNK | 0o777) << 16
+            zf.writestr(info, "/etc/passwd")
+    return buf.getvalue()
+
+
+def assert_error(r: httpx.Response, status: int, code: str, *words: str) -> str:
+    """The response is the documented JSON error {code, message} with these words; returns the message."""
+    assert r.status_code == status, r.text
+    body = r.json()
+    assert set(body) == {"code", "message"} and body["code"] == code, body
+    assert "Traceback" not in body["message"]
+    for w in words:
+        assert w in body["message"], body["message"]
+    return body["message"]

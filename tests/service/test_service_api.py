@@ -9,7 +9,7 @@ import httpx
 import numpy as np
 import pytest
 from PIL import Image
-from service_helpers import EXAMPLE, FAST, events, example_files, wait_job
+from service_helpers import EXAMPLE, FAST, assert_error, events, example_files, wait_job
 
 from worker.jobs import events_key
 from worker.queue import RUN_JOB, make_celery
@@ -23,16 +23,6 @@ def png(h: int, w: int) -> bytes:
 
 def mask_files():
     return [("masks", (m.name, m.read_bytes())) for m in sorted((EXAMPLE / "masks" / "pano").glob("*.png"))]
-
-
-def assert_error(r: httpx.Response, status: int, code: str, *words: str) -> str:
-    assert r.status_code == status, r.text
-    body = r.json()
-    assert set(body) == {"code", "message"} and body["code"] == code, body
-    assert "Traceback" not in body["message"]
-    for w in words:
-        assert w in body["message"], body["message"]
-    return body["message"]
 
 
 def test_health_ready_docs_and_page(client):

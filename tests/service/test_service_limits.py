@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import io
 import json
-import stat
-import zipfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -15,7 +13,7 @@ import numpy as np
 import pytest
 from deployment import CORS_ORIGIN, LIMITS
 from PIL import Image
-from service_helpers import EXAMPLE, FAST, example_files, wait_job
+from service_helpers import EXAMPLE, FAST, assert_error, example_files, scene_zip, wait_job
 
 from worker.jobs import is_job_id
 
@@ -26,18 +24,6 @@ def image(h: int, w: int, fmt: str = "PNG", mode: str = "RGB") -> bytes:
     buf = io.BytesIO()
     noise = np.random.default_rng(h * w).integers(0, 255, (h, w, 3), dtype=np.uint8)
     (Image.fromarray(noise) if mode == "RGB" else Image.new(mode, (w, h))).save(buf, fmt)
-    return buf.getvalue()
-
-
-def scene_zip(members: dict[str, bytes], symlink: str | None = None) -> bytes:
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
-        for name, data in members.items():
-            zf.writestr(name, data)
-        if symlink:
-            info = zipfile.ZipInfo(symlink)
-            info.external_attr = (stat.S_IFLNK | 0o777) << 16
-            zf.writestr(info, "/etc/passwd")
     return buf.getvalue()
 
 
@@ -134,13 +120,7 @@ def corpus(deployment):
 
 @pytest.mark.parametrize("case, path, kwargs, status, code, words", CORPUS, ids=[c[0] for c in CORPUS])
 def test_bad_input_gets_its_documented_error(corpus, case, path, kwargs, status, code, words):
-    r = corpus[0][case]
-    assert r.status_code == status, r.text
-    body = r.json()
-    assert set(body) == {"code", "message"} and body["code"] == code, body
-    assert "Traceback" not in body["message"]
-    for word in words:
-        assert word in body["message"], body["message"]
+    assert_error(corpus[0][case], status, code, *words)
 
 
 def test_the_corpus_wrote_nothing_and_the_next_job_succeeds(corpus, deployment):

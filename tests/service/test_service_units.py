@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import io
-import stat
-import zipfile
 
 import pytest
+from service_helpers import scene_zip
 
 from api.errors import ApiError
 from api.ranges import parse_range
@@ -65,16 +64,7 @@ def test_unsatisfiable_ranges(header):
 
 
 def _zip(members: dict[str, bytes], symlink: str | None = None) -> io.BytesIO:
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w") as zf:
-        for name, data in members.items():
-            zf.writestr(name, data)
-        if symlink:
-            info = zipfile.ZipInfo(symlink)
-            info.external_attr = (stat.S_IFLNK | 0o777) << 16
-            zf.writestr(info, "/etc/passwd")
-    buf.seek(0)
-    return buf
+    return io.BytesIO(scene_zip(members, symlink))
 
 
 LIMITS = ZipLimits(max_bytes=1 << 20, max_files=10)
