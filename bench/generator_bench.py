@@ -70,7 +70,8 @@ def instance_views(scene: Path, crops: CropConfig) -> tuple[list[tuple[dict, obj
     for inst in gt["instances"]:
         mask = np.asarray(Image.open(scene / inst["mask"])) > 127
         try:
-            views.append((inst, crop_instance(rgb, mask, depth, crops.size, crops.margin, crops.fill)))
+            views.append((inst, crop_instance(rgb, mask, depth, crops.size, crops.margin, crops.fill,
+                                              gt["camera_height"])))
         except Pano3DError:
             rejected += 1
     return views, rejected

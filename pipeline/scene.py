@@ -86,6 +86,8 @@ class CropView:
     rgba (h', w', 4) uint8 and rgba_camera: the object recentred to fill ~85 % of a
     square (generator input), with its own camera.
     depth (h, w) float32 z-depth in metres (NaN unknown), or None without depth.
+    camera_height: metres of the panorama camera above the floor (the floor is world
+    z = -camera_height) where the depth stage gave one with the depth; None otherwise.
     """
 
     lon_deg: float
@@ -97,6 +99,7 @@ class CropView:
     rgba: np.ndarray
     rgba_camera: PinholeCamera
     depth: np.ndarray | None = None
+    camera_height: float | None = None
 
 
 @dataclass

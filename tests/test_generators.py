@@ -6,6 +6,7 @@ library is a six-asset copy of the shipped one with its own template cache in a 
 folder, so the tests build the cache in a few seconds and never touch ~/.cache.
 """
 
+import dataclasses
 import json
 import math
 import shutil
@@ -360,3 +361,64 @@ def test_depth_relief_tells_a_sink_from_a_cabinet_and_its_front_from_its_back(ki
     lead = {m.asset_id: m.score for m in found}
     lead_flat = {m.asset_id: m.score for m in flat}
     assert (lead["kitchenSink"] / lead["kitchenCabinet"]) > (lead_flat["kitchenSink"] / lead_flat["kitchenCabinet"])
+
+
+# -- metric cues: elevation, height, placement ---------------------------------------
+
+SHELVES = ("bookcaseOpenLow", "kitchenCabinetUpper")
+
+
+@pytest.fixture(scope="module")
+def shelf_library(tmp_path_factory) -> AssetLibrary:
+    """A low shelving unit that stands on the floor and a wall cabinet of its size and outline."""
+    return library_of(SHELVES, tmp_path_factory.mktemp("shelves"))
+
+
+def raised_crop(lib, asset_id, centre, yaw, lift: float, camera_height: float | None = 1.5, occluder=None):
+    """crop_of with the asset `lift` metres above the floor and the camera height passed on."""
+    T = metric_T(lib, asset_id, centre, yaw)
+    T[2, 3] += lift
+    parts = [(lib.load(asset_id), T)] + ([occluder] if occluder is not None else [])
+    rgb, depth, instance = render_pano(parts)
+    return crop_instance(rgb, instance == 0, depth, CROP, 0.1, 0.85, camera_height)
+
+
+@pytest.mark.parametrize("asset_id, lift", [("bookcaseOpenLow", 0.0), ("kitchenCabinetUpper", 1.1)])
+def test_query_measures_elevation_and_height_from_depth_and_camera_height(shelf_library, asset_id, lift):
+    view = raised_crop(shelf_library, asset_id, (0.4, 2.2), math.radians(170.0), lift)
+    assert view.camera_height == 1.5
+    q = crop_query(view, TemplateSettings())
+    assert q.elevation_m == pytest.approx(lift, abs=0.03)
+    assert q.height_m == pytest.approx(shelf_library.entry(asset_id).size[2], rel=0.05)
+    # Without the camera height there is no floor to measure from, and no depth keeps none.
+    unknown = crop_query(raised_crop(shelf_library, asset_id, (0.4, 2.2), math.radians(170.0), lift, None),
+                         TemplateSettings())
+    assert unknown.elevation_m is None and unknown.height_m is None
+    rgb, _, instance = render_pano([(shelf_library.load(asset_id), metric_T(shelf_library, asset_id, (0.4, 2.2), 0.0))])
+    assert crop_instance(rgb, instance == 0, None, CROP, 0.1, 0.85, 1.5).camera_height is None
+
+
+def test_a_hidden_bottom_leaves_elevation_unknown(shelf_library):
+    occluder = trimesh.creation.box((2.0, 0.2, 0.5))
+    occluder.visual.vertex_colors = [90, 90, 200, 255]
+    box = (occluder, affine_from_rts(yaw_matrix(0.0), np.array([0.4, 1.6, -1.5 + 0.25]), 1.0))
+    view = raised_crop(shelf_library, "bookcaseOpenLow", (0.4, 2.2), math.radians(170.0), 0.0, occluder=box)
+    q = crop_query(view, TemplateSettings())
+    assert q.occluded and q.elevation_m is None and q.height_m is None
+
+
+@pytest.mark.parametrize("asset_id, lift", [("bookcaseOpenLow", 0.0), ("kitchenCabinetUpper", 1.1)])
+def test_placement_tells_a_wall_cabinet_from_a_floor_shelf(shelf_library, tmp_path, asset_id, lift):
+    from pipeline.generators.retrieval import placement_similarity
+    gen = LibraryGenerator(shelf_library, cache_dir=tmp_path)
+    view = raised_crop(shelf_library, asset_id, (-0.6, 2.0), math.radians(160.0), lift)
+    found = gen.rank(view, list(SHELVES))
+    assert found[0].asset_id == asset_id
+    other = found[1].asset_id
+    # The factor is what separates them: without the floor both would score alike.
+    blind = {m.asset_id: m.score for m in gen.rank(dataclasses.replace(view, camera_height=None), list(SHELVES))}
+    lead = {m.asset_id: m.score for m in found}
+    assert lead[asset_id] / lead[other] > blind[asset_id] / blind[other]
+    assert placement_similarity(np.array([0.0, 1.0]), 0.0).tolist() == pytest.approx([1.0, 0.3])
+    assert placement_similarity(np.array([0.0, 1.0]), 1.0).tolist() == pytest.approx([0.3, 1.0])
+    assert placement_similarity(np.array([0.0, 1.0]), None).tolist() == [1.0, 1.0]

@@ -5,6 +5,14 @@ With crop depth, a pixel outside the mask is an occluder when it is OCCLUDER_MAR
 nearer than the instance's nearest tenth: what hides the object rather than the floor
 in front of it. The instance counts as occluded when occluders touch more than
 OCCLUDED_SHARE of its outline, which is when its visible box is no longer its box.
+
+With depth and the camera height, the query also knows its elevation: the height above
+the floor of the lowest visible part (the BOTTOM_QUANTILE of the mask's points), which
+tells an upper cabinet from a low shelf of the same shape, and its visible height (up
+to the top quantile), which perspective cannot fake. Both are unknown (None) when the
+bottom may be hidden: the mask touches the crop's lower border, or occluders lie just
+below more than BOTTOM_HIDDEN of its lowest pixels; the height also when the mask
+touches the upper border.
 """
 
 from __future__ import annotations
@@ -15,6 +23,7 @@ import cv2
 import numpy as np
 
 from pipeline.generators.appearance import Appearance, describe, relief, unit_colour
+from pipeline.generators.retrieval import MetricCues
 from pipeline.generators.templates import TemplateSettings
 from pipeline.scene import CropView
 
@@ -23,6 +32,10 @@ OCCLUDED_SHARE = 0.05
 #: Cells per side of the depth-relief map (coarser than the silhouette: depth edges
 #: are where a pixel of misalignment costs most).
 RELIEF_GRID = 16
+BOTTOM_QUANTILE = 0.005
+BOTTOM_HIDDEN = 0.3
+#: Pixels below a column's lowest mask pixel searched for an occluder.
+BOTTOM_GAP_PX = 4
 
 
 @dataclass(frozen=True)
@@ -41,11 +54,17 @@ class Query:
     relief: np.ndarray | None = None
     relief_cover: np.ndarray | None = None
     depth: np.ndarray | None = None
+    elevation_m: float | None = None
+    height_m: float | None = None
 
     @property
     def side_m(self) -> float | None:
         """Side of the descriptor's square in metres at the median depth (None without depth)."""
         return None if self.depth_m is None else self.appearance.side_px * self.depth_m / self.focal_px
+
+    @property
+    def cues(self) -> MetricCues:
+        return MetricCues(self.side_m, self.elevation_m, self.height_m)
 
 
 def _outline_occluded(mask: np.ndarray, occluder: np.ndarray) -> float:
@@ -56,11 +75,35 @@ def _outline_occluded(mask: np.ndarray, occluder: np.ndarray) -> float:
     return float((outline & near).sum()) / max(int(outline.sum()), 1)
 
 
+def _bottom_hidden(mask: np.ndarray, occluder: np.ndarray) -> bool:
+    """Whether the lowest pixels of the (h, w) mask may hide the object's bottom."""
+    cols = np.flatnonzero(mask.any(axis=0))
+    h = mask.shape[0]
+    low = h - 1 - np.argmax(mask[::-1, cols], axis=0)  # lowest mask row per column
+    if low.max() >= h - 1:
+        return True  # cut by the crop's border
+    below = np.zeros(len(cols), bool)
+    for gap in range(1, BOTTOM_GAP_PX + 1):
+        rows = np.minimum(low + gap, h - 1)
+        below |= occluder[rows, cols]
+    return float(below.mean()) > BOTTOM_HIDDEN
+
+
+def vertical_extent(view: CropView, inside: np.ndarray) -> tuple[float, float]:
+    """(bottom, top) in metres above the floor of the visible object: the BOTTOM_QUANTILE
+    and 1 - BOTTOM_QUANTILE of the world z of the (h, w) `inside` pixels, lifted by the
+    crop depth."""
+    rays = view.camera.pixel_rays(np.float32)[inside] * view.depth[inside][:, None]
+    z = rays @ view.camera.c2w[2, :3].astype(np.float32) + float(view.camera.c2w[2, 3] + view.camera_height)
+    bottom, top = np.quantile(z, [BOTTOM_QUANTILE, 1.0 - BOTTOM_QUANTILE])
+    return float(bottom), float(top)
+
+
 def crop_query(view: CropView, settings: TemplateSettings) -> Query:
     """The query of a crop (mask, colours, and with depth: occluders and metric size)."""
     mask = np.asarray(view.mask, bool)
     known = np.ones_like(mask)
-    depth_m = None
+    depth_m = elevation_m = height_m = None
     occluded = False
     if view.depth is not None:
         inside = view.depth[mask]
@@ -72,6 +115,10 @@ def crop_query(view: CropView, settings: TemplateSettings) -> Query:
                 occluder = ~mask & (view.depth < near - OCCLUDER_MARGIN)
             known = ~occluder
             occluded = _outline_occluded(mask, occluder) > OCCLUDED_SHARE
+            if view.camera_height is not None and not _bottom_hidden(mask, occluder):
+                elevation_m, top = vertical_extent(view, mask & np.isfinite(view.depth) & (view.depth > 0))
+                if not mask[0].any():
+                    height_m = top - elevation_m
     d = describe(mask, view.image, known, grid=settings.grid, colour_grid=settings.colour_grid)
     focal = float(view.camera.K[0, 0])
     rel = rel_cover = None
@@ -79,4 +126,4 @@ def crop_query(view: CropView, settings: TemplateSettings) -> Query:
         inside = mask & np.isfinite(view.depth) & (view.depth > 0)
         rel, rel_cover = relief(view.depth, inside, d.square, d.side_px * depth_m / focal, RELIEF_GRID)
     return Query(d, mask, known, unit_colour(view.image), focal, depth_m, occluded, rel, rel_cover,
-                 None if depth_m is None else np.asarray(view.depth, np.float32))
+                 None if depth_m is None else np.asarray(view.depth, np.float32), elevation_m, height_m)

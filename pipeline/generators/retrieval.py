@@ -13,6 +13,18 @@ A template's score is the product of three terms, each in [0, 1]:
   size; the floor keeps a well-matching shape of another size ahead of a poor shape of
   the right size, which is what a library without the exact object should return.
 
+- when the query knows its elevation (`query.Query`), placement agreement
+  PLACEMENT_FLOOR + (1 - PLACEMENT_FLOOR) q, q the chance that the asset's catalogue
+  placement allows that elevation: 1 - p for an asset that stands on something other
+  than the floor (wall-mounted, on-top-of, ceiling), p for the others, p falling
+  linearly from 1 at ON_FLOOR_M to 0 at OFF_FLOOR_M. The floor keeps placement a cue:
+  estimated depth, a thick rug or a plinth move a bottom by a few centimetres;
+- when the query also knows its visible height, height agreement HEIGHT_FLOOR +
+  (1 - HEIGHT_FLOOR) exp(-log(r)^2 / (2 HEIGHT_SIGMA^2)), r the ratio of that height
+  to the asset's once the asset is scaled to the crop's square: its proportions in
+  metres, which the silhouette confuses with perspective (a rug seen from above has a
+  sofa's outline) and which hold for an asset of another size (unlike the size term).
+
 An asset's score is its best template's. Verification (`verify`) adds a fourth term
 from crop depth, `relief_similarity`, which needs a render at the crop's pose and so is
 not part of the cached templates.
@@ -39,6 +51,14 @@ RELIEF_FLOOR = 0.3
 #: Relief difference that costs nothing: what resampling, the 10-deg yaw steps and
 #: perspective leave between the right asset's render and its crop.
 RELIEF_TOLERANCE = 0.02
+PLACEMENT_FLOOR = 0.3
+#: Visible bottoms (metres above the floor) surely on the floor, and surely off it.
+ON_FLOOR_M = 0.1
+OFF_FLOOR_M = 0.3
+HEIGHT_SIGMA = 0.25
+HEIGHT_FLOOR = 0.3
+#: Catalogue placements of assets that do not stand on the floor.
+ELEVATED_PLACEMENTS = frozenset({"wall-mounted", "on-top-of", "ceiling"})
 
 
 @dataclass(frozen=True)
@@ -47,7 +67,9 @@ class Descriptors:
 
     silhouette (..., G*G) float32; lab (..., Gc*Gc, 3) float32; cover (..., Gc*Gc)
     float32; side (...) float32: square side in asset units at the median depth;
-    scale (...) metres per asset unit (the catalogue's largest typical side).
+    scale (...) metres per asset unit (the catalogue's largest typical side);
+    elevated (...) 1.0 for an asset whose placement is off the floor, else 0.0;
+    height (...) the asset's height in asset units (catalogue height over largest side).
     """
 
     silhouette: np.ndarray
@@ -55,6 +77,8 @@ class Descriptors:
     cover: np.ndarray
     side: np.ndarray
     scale: np.ndarray
+    elevated: np.ndarray
+    height: np.ndarray
 
 
 def colour_similarity(lab: np.ndarray, cover: np.ndarray, query_lab: np.ndarray, query_cover: np.ndarray) -> np.ndarray:
@@ -85,19 +109,58 @@ def relief_similarity(rel: np.ndarray, cover: np.ndarray, query_rel: np.ndarray,
     return float(RELIEF_FLOOR + (1.0 - RELIEF_FLOOR) * np.exp(-max(d - RELIEF_TOLERANCE, 0.0) / RELIEF_SCALE))
 
 
-def scores(d: Descriptors, query: Appearance, side_m: float | None = None) -> np.ndarray:
-    """(...) scores of the descriptors against the crop's; side_m: the crop's square
-    side in metres at its median depth (None without depth: no size term)."""
+@dataclass(frozen=True)
+class MetricCues:
+    """What crop depth says of the object, in metres (None: unknown): side_m, the side
+    of the descriptor's square at the median depth; elevation_m, the visible bottom
+    above the floor; height_m, the visible vertical extent (`query.Query`)."""
+
+    side_m: float | None = None
+    elevation_m: float | None = None
+    height_m: float | None = None
+
+
+NO_CUES = MetricCues()
+
+
+def placement_similarity(elevated: np.ndarray | float, elevation_m: float | None) -> np.ndarray | float:
+    """The placement factor (module docstring) of assets flagged `elevated` (1.0 / 0.0)
+    for a visible bottom `elevation_m` metres above the floor; 1 when that is unknown."""
+    if elevation_m is None:
+        return np.ones_like(elevated) if isinstance(elevated, np.ndarray) else 1.0
+    on_floor = float(np.clip((OFF_FLOOR_M - elevation_m) / (OFF_FLOOR_M - ON_FLOOR_M), 0.0, 1.0))
+    agree = elevated * (1.0 - on_floor) + (1.0 - elevated) * on_floor
+    return PLACEMENT_FLOOR + (1.0 - PLACEMENT_FLOOR) * agree
+
+
+def _gaussian_ratio(ratio: np.ndarray, sigma: float, floor: float) -> np.ndarray:
+    return floor + (1.0 - floor) * np.exp(-0.5 * (np.log(ratio) / sigma) ** 2)
+
+
+def shape_cues_similarity(d: Descriptors, cues: MetricCues) -> np.ndarray:
+    """(...) product of the placement and height factors (module docstring) of the
+    descriptors: the metric cues that hold however the view is framed."""
+    out = np.ones_like(d.side)
+    if cues.elevation_m is not None:
+        out = out * placement_similarity(d.elevated, cues.elevation_m)
+    if cues.height_m is not None and cues.side_m is not None and cues.side_m > 0:
+        predicted = d.height * cues.side_m / np.maximum(d.side, 1e-9)
+        out = out * _gaussian_ratio(cues.height_m / np.maximum(predicted, 1e-9), HEIGHT_SIGMA, HEIGHT_FLOOR)
+    return out
+
+
+def scores(d: Descriptors, query: Appearance, cues: MetricCues = NO_CUES) -> np.ndarray:
+    """(...) scores of the descriptors against the crop's appearance and metric cues
+    (without depth, NO_CUES: appearance alone)."""
     q = query.silhouette.reshape(-1)
     w = query.weight.reshape(-1)
     inter = (np.minimum(d.silhouette, q) * w).sum(-1)
     union = (np.maximum(d.silhouette, q) * w).sum(-1)
     out = inter / np.maximum(union, 1e-6)
     out = out * colour_similarity(d.lab, d.cover, query.lab.reshape(-1, 3), query.cover.reshape(-1))
-    if side_m is not None and side_m > 0:
-        ratio = np.log(side_m / np.maximum(d.side * d.scale, 1e-9))
-        out = out * (SIZE_FLOOR + (1.0 - SIZE_FLOOR) * np.exp(-0.5 * (ratio / SIZE_SIGMA) ** 2))
-    return out
+    if cues.side_m is not None and cues.side_m > 0:
+        out = out * _gaussian_ratio(cues.side_m / np.maximum(d.side * d.scale, 1e-9), SIZE_SIGMA, SIZE_FLOOR)
+    return out * shape_cues_similarity(d, cues)
 
 
 @dataclass(frozen=True)
@@ -117,11 +180,14 @@ class TemplateIndex:
         n, t = len(ids), len(views)
         items = [templates[i] for i in ids]
         scale = np.asarray([max(library.entry(i).size) for i in ids], np.float32)
+        elevated = np.asarray([is_elevated(library, i) for i in ids], np.float32)
+        height = np.asarray([library.entry(i).size[2] for i in ids], np.float32) / scale
         d = Descriptors(np.stack([x.silhouette for x in items]).reshape(n, t, -1).astype(np.float32),
                         np.stack([x.lab for x in items]).reshape(n, t, -1, 3).astype(np.float32),
                         np.stack([x.cover for x in items]).reshape(n, t, -1).astype(np.float32),
                         np.stack([x.side for x in items]).astype(np.float32),
-                        np.repeat(scale[:, None], t, axis=1))
+                        np.repeat(scale[:, None], t, axis=1), np.repeat(elevated[:, None], t, axis=1),
+                        np.repeat(height[:, None], t, axis=1))
         return cls(ids, views[:, 0], d)
 
 
@@ -136,9 +202,14 @@ class Match:
     side: float
 
 
-def coarse_rank(index: TemplateIndex, query: Appearance, side_m: float | None = None) -> list[Match]:
+def is_elevated(library: AssetLibrary, asset_id: str) -> bool:
+    """Whether the asset's catalogue placement is off the floor (ELEVATED_PLACEMENTS)."""
+    return library.entry(asset_id).placement in ELEVATED_PLACEMENTS
+
+
+def coarse_rank(index: TemplateIndex, query: Appearance, cues: MetricCues = NO_CUES) -> list[Match]:
     """Every asset's best template, best asset first."""
-    s = scores(index.descriptors, query, side_m)
+    s = scores(index.descriptors, query, cues)
     best = s.argmax(axis=1)
     rows = np.arange(len(best))
     top = s[rows, best]

@@ -24,7 +24,7 @@ from pipeline.generators.appearance import describe, relief
 from pipeline.generators.occlusion import occluded_score
 from pipeline.generators.query import Query
 from pipeline.generators import retrieval
-from pipeline.generators.retrieval import Descriptors, Match, relief_similarity, scores
+from pipeline.generators.retrieval import Descriptors, Match, relief_similarity, scores, shape_cues_similarity
 from pipeline.geometry.camera import PinholeCamera
 from pipeline.render.lighting import UNLIT
 from pipeline.render.raycast import RayCaster
@@ -54,8 +54,12 @@ def verification_cameras(yaws_deg: Sequence[float], pitch_deg: float, distance: 
                              fov_deg=min(fov * 1.05, 150.0), radius=distance)  # 5 % margin to the border
 
 
-def verify(caster: RayCaster, match: Match, scale: float, query: Query, pitch_deg: float) -> Match:
-    """The asset's best view from the crop's viewpoint (score and yaw replace the template's)."""
+def verify(caster: RayCaster, match: Match, size: tuple[float, float, float], elevated: bool, query: Query,
+           pitch_deg: float) -> Match:
+    """The asset's best view from the crop's viewpoint (score and yaw replace the template's);
+    size: its catalogue (w, d, h) in metres; elevated: whether its placement is off the floor."""
+    scale = max(size)
+    height = size[2] / scale
     yaws = [match.yaw_deg + d for d in YAW_OFFSETS]
     if query.relief is not None and retrieval.RELIEF_SCALE > 0:
         yaws += [match.yaw_deg + 180.0 + d for d in FLIP_OFFSETS]
@@ -67,14 +71,16 @@ def verify(caster: RayCaster, match: Match, scale: float, query: Query, pitch_de
         d = describe(view.alpha, view.albedo, grid=query.appearance.silhouette.shape[0],
                      colour_grid=query.appearance.cover.shape[0])
         side = d.side_px * float(np.median(view.depth[view.mask])) / cam.K[0, 0]
-        s = float(scores(Descriptors(d.silhouette.reshape(-1), d.lab.reshape(-1, 3), d.cover.reshape(-1),
-                                     np.float32(side), np.float32(scale)), query.appearance, query.side_m))
+        desc = Descriptors(d.silhouette.reshape(-1), d.lab.reshape(-1, 3), d.cover.reshape(-1), np.float32(side),
+                           np.float32(scale), np.float32(elevated), np.float32(height))
+        s = float(scores(desc, query.appearance, query.cues))
         rel = rel_cover = None
         if query.relief is not None and retrieval.RELIEF_SCALE > 0:
             rel, rel_cover = relief(view.depth, view.mask, d.square, side, query.relief.shape[0])
             s *= relief_similarity(rel, rel_cover, query.relief, query.relief_cover)
         if query.occluded:
-            s = max(s, occluded_score(query, d.silhouette, d.lab, d.cover, side, scale, rel, rel_cover) or 0.0)
+            occluded = occluded_score(query, d.silhouette, d.lab, d.cover, side, scale, rel, rel_cover) or 0.0
+            s = max(s, occluded * float(shape_cues_similarity(desc, query.cues)))
         if s > best.score:
             best = Match(match.asset_id, s, yaw % 360.0, side)
     return best
