@@ -398,13 +398,19 @@ def test_query_measures_elevation_and_height_from_depth_and_camera_height(shelf_
     assert crop_instance(rgb, instance == 0, None, CROP, 0.1, 0.85, 1.5).camera_height is None
 
 
-def test_a_hidden_bottom_leaves_elevation_unknown(shelf_library):
+@pytest.mark.parametrize("asset_id", ["bookcaseOpenLow", "lampRoundFloor"])
+def test_a_hidden_bottom_leaves_elevation_unknown(tmp_path, asset_id):
+    # A low box in front hides the shelf's lower half, or only the foot of the lamp's
+    # pole: most of the lamp's outline is free, its bottom is not.
+    lib = library_of((asset_id,), tmp_path)
     occluder = trimesh.creation.box((2.0, 0.2, 0.5))
     occluder.visual.vertex_colors = [90, 90, 200, 255]
     box = (occluder, affine_from_rts(yaw_matrix(0.0), np.array([0.4, 1.6, -1.5 + 0.25]), 1.0))
-    view = raised_crop(shelf_library, "bookcaseOpenLow", (0.4, 2.2), math.radians(170.0), 0.0, occluder=box)
+    view = raised_crop(lib, asset_id, (0.4, 2.2), math.radians(170.0), 0.0, occluder=box)
     q = crop_query(view, TemplateSettings())
-    assert q.occluded and q.elevation_m is None and q.height_m is None
+    assert q.elevation_m is None and q.height_m is None
+    free = crop_query(raised_crop(lib, asset_id, (0.4, 2.2), math.radians(170.0), 0.0), TemplateSettings())
+    assert free.elevation_m == pytest.approx(0.0, abs=0.03)
 
 
 @pytest.mark.parametrize("asset_id, lift", [("bookcaseOpenLow", 0.0), ("kitchenCabinetUpper", 1.1)])
@@ -419,6 +425,10 @@ def test_placement_tells_a_wall_cabinet_from_a_floor_shelf(shelf_library, tmp_pa
     blind = {m.asset_id: m.score for m in gen.rank(dataclasses.replace(view, camera_height=None), list(SHELVES))}
     lead = {m.asset_id: m.score for m in found}
     assert lead[asset_id] / lead[other] > blind[asset_id] / blind[other]
-    assert placement_similarity(np.array([0.0, 1.0]), 0.0).tolist() == pytest.approx([1.0, 0.3])
-    assert placement_similarity(np.array([0.0, 1.0]), 1.0).tolist() == pytest.approx([0.3, 1.0])
-    assert placement_similarity(np.array([0.0, 1.0]), None).tolist() == [1.0, 1.0]
+    # Hanging, standing, either: a bottom on the floor rules out hanging, a raised one
+    # (a stand, or a bottom hidden by something barely in front) only argues against standing.
+    codes = np.array([1.0, -1.0, 0.0])
+    assert placement_similarity(codes, 0.0).tolist() == pytest.approx([0.3, 1.0, 1.0])
+    assert placement_similarity(codes, 1.0).tolist() == pytest.approx([1.0, 0.6, 1.0])
+    assert placement_similarity(codes, 0.2).tolist() == pytest.approx([0.65, 0.8, 1.0])
+    assert placement_similarity(codes, None).tolist() == [1.0, 1.0, 1.0]

@@ -11,8 +11,9 @@ the floor of the lowest visible part (the BOTTOM_QUANTILE of the mask's points),
 tells an upper cabinet from a low shelf of the same shape, and its visible height (up
 to the top quantile), which perspective cannot fake. Both are unknown (None) when the
 bottom may be hidden: the mask touches the crop's lower border, or occluders lie just
-below more than BOTTOM_HIDDEN of its lowest pixels; the height also when the mask
-touches the upper border.
+below more than BOTTOM_HIDDEN of its bottom pixels (lower edge pixels within
+BOTTOM_BAND_M of its lowest visible point), as under a floor lamp's pole behind a sofa; the height also
+when the mask touches the upper border.
 """
 
 from __future__ import annotations
@@ -33,8 +34,10 @@ OCCLUDED_SHARE = 0.05
 #: are where a pixel of misalignment costs most).
 RELIEF_GRID = 16
 BOTTOM_QUANTILE = 0.005
+#: The object's bottom pixels: within BOTTOM_BAND_M of its lowest visible point.
+BOTTOM_BAND_M = 0.05
 BOTTOM_HIDDEN = 0.3
-#: Pixels below a column's lowest mask pixel searched for an occluder.
+#: Pixels below a bottom pixel searched for an occluder.
 BOTTOM_GAP_PX = 4
 
 
@@ -75,28 +78,34 @@ def _outline_occluded(mask: np.ndarray, occluder: np.ndarray) -> float:
     return float((outline & near).sum()) / max(int(outline.sum()), 1)
 
 
-def _bottom_hidden(mask: np.ndarray, occluder: np.ndarray) -> bool:
-    """Whether the lowest pixels of the (h, w) mask may hide the object's bottom."""
-    cols = np.flatnonzero(mask.any(axis=0))
-    h = mask.shape[0]
-    low = h - 1 - np.argmax(mask[::-1, cols], axis=0)  # lowest mask row per column
-    if low.max() >= h - 1:
-        return True  # cut by the crop's border
-    below = np.zeros(len(cols), bool)
-    for gap in range(1, BOTTOM_GAP_PX + 1):
-        rows = np.minimum(low + gap, h - 1)
-        below |= occluder[rows, cols]
-    return float(below.mean()) > BOTTOM_HIDDEN
-
-
-def vertical_extent(view: CropView, inside: np.ndarray) -> tuple[float, float]:
-    """(bottom, top) in metres above the floor of the visible object: the BOTTOM_QUANTILE
-    and 1 - BOTTOM_QUANTILE of the world z of the (h, w) `inside` pixels, lifted by the
-    crop depth."""
+def floor_heights(view: CropView, inside: np.ndarray) -> np.ndarray:
+    """(h, w) height above the floor (metres) of the `inside` pixels lifted by the crop
+    depth, NaN elsewhere."""
+    out = np.full(inside.shape, np.nan, np.float32)
     rays = view.camera.pixel_rays(np.float32)[inside] * view.depth[inside][:, None]
-    z = rays @ view.camera.c2w[2, :3].astype(np.float32) + float(view.camera.c2w[2, 3] + view.camera_height)
-    bottom, top = np.quantile(z, [BOTTOM_QUANTILE, 1.0 - BOTTOM_QUANTILE])
-    return float(bottom), float(top)
+    out[inside] = rays @ view.camera.c2w[2, :3].astype(np.float32) + float(view.camera.c2w[2, 3] + view.camera_height)
+    return out
+
+
+def vertical_extent(heights: np.ndarray, occluder: np.ndarray) -> tuple[float | None, float | None]:
+    """(bottom, top) of the visible object from its (h, w) `floor_heights`: their
+    BOTTOM_QUANTILE and 1 - BOTTOM_QUANTILE; (None, None) when the bottom may be hidden
+    (module docstring), the top None when the mask touches the upper border."""
+    inside = np.isfinite(heights)
+    bottom, top = (float(x) for x in np.quantile(heights[inside], [BOTTOM_QUANTILE, 1.0 - BOTTOM_QUANTILE]))
+    h = inside.shape[0]
+    if inside[-1].any():
+        return None, None  # cut by the crop's lower border
+    edge = inside & ~np.vstack([inside[1:], np.zeros_like(inside[:1])])  # nothing of it below
+    rows, cols = np.nonzero(edge & (heights <= bottom + BOTTOM_BAND_M))
+    if len(rows) == 0:
+        return None, None
+    below = np.zeros(len(rows), bool)
+    for gap in range(1, BOTTOM_GAP_PX + 1):
+        below |= occluder[np.minimum(rows + gap, h - 1), cols]
+    if float(below.mean()) > BOTTOM_HIDDEN:
+        return None, None
+    return bottom, None if inside[0].any() else top
 
 
 def crop_query(view: CropView, settings: TemplateSettings) -> Query:
@@ -115,10 +124,10 @@ def crop_query(view: CropView, settings: TemplateSettings) -> Query:
                 occluder = ~mask & (view.depth < near - OCCLUDER_MARGIN)
             known = ~occluder
             occluded = _outline_occluded(mask, occluder) > OCCLUDED_SHARE
-            if view.camera_height is not None and not _bottom_hidden(mask, occluder):
-                elevation_m, top = vertical_extent(view, mask & np.isfinite(view.depth) & (view.depth > 0))
-                if not mask[0].any():
-                    height_m = top - elevation_m
+            if view.camera_height is not None:
+                heights = floor_heights(view, mask & np.isfinite(view.depth) & (view.depth > 0))
+                elevation_m, top = vertical_extent(heights, occluder)
+                height_m = None if top is None else top - elevation_m
     d = describe(mask, view.image, known, grid=settings.grid, colour_grid=settings.colour_grid)
     focal = float(view.camera.K[0, 0])
     rel = rel_cover = None

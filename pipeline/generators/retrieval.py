@@ -13,12 +13,13 @@ A template's score is the product of three terms, each in [0, 1]:
   size; the floor keeps a well-matching shape of another size ahead of a poor shape of
   the right size, which is what a library without the exact object should return.
 
-- when the query knows its elevation (`query.Query`), placement agreement
-  PLACEMENT_FLOOR + (1 - PLACEMENT_FLOOR) q, q the chance that the asset's catalogue
-  placement allows that elevation: 1 - p for an asset that stands on something other
-  than the floor (wall-mounted, on-top-of, ceiling), p for the others, p falling
-  linearly from 1 at ON_FLOOR_M to 0 at OFF_FLOOR_M. The floor keeps placement a cue:
-  estimated depth, a thick rug or a plinth move a bottom by a few centimetres;
+- when the query knows its elevation (`query.Query`), placement agreement with the
+  asset's catalogue placement, from p, the chance that the visible bottom stands on
+  the floor (1 below ON_FLOOR_M, 0 above OFF_FLOOR_M, linear between): a wall-mounted
+  or ceiling asset gets 1 - (1 - MOUNTED_FLOOR) p, since an object whose bottom is on
+  the floor is not hanging; a floor or against-wall asset 1 - (1 - RAISED_FLOOR)(1 - p),
+  milder, because a bottom hidden by something barely in front, or a stand, also
+  raises it; an on-top-of asset 1, since it stands on furniture or on the floor;
 - when the query also knows its visible height, height agreement HEIGHT_FLOOR +
   (1 - HEIGHT_FLOOR) exp(-log(r)^2 / (2 HEIGHT_SIGMA^2)), r the ratio of that height
   to the asset's once the asset is scaled to the crop's square: its proportions in
@@ -51,14 +52,15 @@ RELIEF_FLOOR = 0.3
 #: Relief difference that costs nothing: what resampling, the 10-deg yaw steps and
 #: perspective leave between the right asset's render and its crop.
 RELIEF_TOLERANCE = 0.02
-PLACEMENT_FLOOR = 0.3
+MOUNTED_FLOOR = 0.3
+RAISED_FLOOR = 0.6
 #: Visible bottoms (metres above the floor) surely on the floor, and surely off it.
 ON_FLOOR_M = 0.1
 OFF_FLOOR_M = 0.3
 HEIGHT_SIGMA = 0.25
 HEIGHT_FLOOR = 0.3
-#: Catalogue placements of assets that do not stand on the floor.
-ELEVATED_PLACEMENTS = frozenset({"wall-mounted", "on-top-of", "ceiling"})
+#: Catalogue placement -> Descriptors.support code: +1 never on the floor, -1 on it, 0 either.
+SUPPORT = {"wall-mounted": 1.0, "ceiling": 1.0, "floor": -1.0, "against-wall": -1.0, "on-top-of": 0.0}
 
 
 @dataclass(frozen=True)
@@ -68,7 +70,8 @@ class Descriptors:
     silhouette (..., G*G) float32; lab (..., Gc*Gc, 3) float32; cover (..., Gc*Gc)
     float32; side (...) float32: square side in asset units at the median depth;
     scale (...) metres per asset unit (the catalogue's largest typical side);
-    elevated (...) 1.0 for an asset whose placement is off the floor, else 0.0;
+    support (...) the asset's placement code (SUPPORT: +1 hangs, -1 stands on the floor,
+    0 either);
     height (...) the asset's height in asset units (catalogue height over largest side).
     """
 
@@ -77,7 +80,7 @@ class Descriptors:
     cover: np.ndarray
     side: np.ndarray
     scale: np.ndarray
-    elevated: np.ndarray
+    support: np.ndarray
     height: np.ndarray
 
 
@@ -123,14 +126,16 @@ class MetricCues:
 NO_CUES = MetricCues()
 
 
-def placement_similarity(elevated: np.ndarray | float, elevation_m: float | None) -> np.ndarray | float:
-    """The placement factor (module docstring) of assets flagged `elevated` (1.0 / 0.0)
+def placement_similarity(support: np.ndarray | float, elevation_m: float | None) -> np.ndarray | float:
+    """The placement factor (module docstring) of assets with `support` codes (SUPPORT)
     for a visible bottom `elevation_m` metres above the floor; 1 when that is unknown."""
+    support = np.asarray(support, np.float32)
     if elevation_m is None:
-        return np.ones_like(elevated) if isinstance(elevated, np.ndarray) else 1.0
-    on_floor = float(np.clip((OFF_FLOOR_M - elevation_m) / (OFF_FLOOR_M - ON_FLOOR_M), 0.0, 1.0))
-    agree = elevated * (1.0 - on_floor) + (1.0 - elevated) * on_floor
-    return PLACEMENT_FLOOR + (1.0 - PLACEMENT_FLOOR) * agree
+        return np.ones_like(support)
+    p = float(np.clip((OFF_FLOOR_M - elevation_m) / (OFF_FLOOR_M - ON_FLOOR_M), 0.0, 1.0))
+    hangs = 1.0 - (1.0 - MOUNTED_FLOOR) * p
+    stands = 1.0 - (1.0 - RAISED_FLOOR) * (1.0 - p)
+    return np.where(support > 0, hangs, np.where(support < 0, stands, 1.0)).astype(np.float32)
 
 
 def _gaussian_ratio(ratio: np.ndarray, sigma: float, floor: float) -> np.ndarray:
@@ -142,7 +147,7 @@ def shape_cues_similarity(d: Descriptors, cues: MetricCues) -> np.ndarray:
     descriptors: the metric cues that hold however the view is framed."""
     out = np.ones_like(d.side)
     if cues.elevation_m is not None:
-        out = out * placement_similarity(d.elevated, cues.elevation_m)
+        out = out * placement_similarity(d.support, cues.elevation_m)
     if cues.height_m is not None and cues.side_m is not None and cues.side_m > 0:
         predicted = d.height * cues.side_m / np.maximum(d.side, 1e-9)
         out = out * _gaussian_ratio(cues.height_m / np.maximum(predicted, 1e-9), HEIGHT_SIGMA, HEIGHT_FLOOR)
@@ -180,13 +185,13 @@ class TemplateIndex:
         n, t = len(ids), len(views)
         items = [templates[i] for i in ids]
         scale = np.asarray([max(library.entry(i).size) for i in ids], np.float32)
-        elevated = np.asarray([is_elevated(library, i) for i in ids], np.float32)
+        support = np.asarray([support_of(library, i) for i in ids], np.float32)
         height = np.asarray([library.entry(i).size[2] for i in ids], np.float32) / scale
         d = Descriptors(np.stack([x.silhouette for x in items]).reshape(n, t, -1).astype(np.float32),
                         np.stack([x.lab for x in items]).reshape(n, t, -1, 3).astype(np.float32),
                         np.stack([x.cover for x in items]).reshape(n, t, -1).astype(np.float32),
                         np.stack([x.side for x in items]).astype(np.float32),
-                        np.repeat(scale[:, None], t, axis=1), np.repeat(elevated[:, None], t, axis=1),
+                        np.repeat(scale[:, None], t, axis=1), np.repeat(support[:, None], t, axis=1),
                         np.repeat(height[:, None], t, axis=1))
         return cls(ids, views[:, 0], d)
 
@@ -202,9 +207,9 @@ class Match:
     side: float
 
 
-def is_elevated(library: AssetLibrary, asset_id: str) -> bool:
-    """Whether the asset's catalogue placement is off the floor (ELEVATED_PLACEMENTS)."""
-    return library.entry(asset_id).placement in ELEVATED_PLACEMENTS
+def support_of(library: AssetLibrary, asset_id: str) -> float:
+    """The asset's placement code (SUPPORT)."""
+    return SUPPORT[library.entry(asset_id).placement]
 
 
 def coarse_rank(index: TemplateIndex, query: Appearance, cues: MetricCues = NO_CUES) -> list[Match]:

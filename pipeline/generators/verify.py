@@ -54,10 +54,10 @@ def verification_cameras(yaws_deg: Sequence[float], pitch_deg: float, distance: 
                              fov_deg=min(fov * 1.05, 150.0), radius=distance)  # 5 % margin to the border
 
 
-def verify(caster: RayCaster, match: Match, size: tuple[float, float, float], elevated: bool, query: Query,
+def verify(caster: RayCaster, match: Match, size: tuple[float, float, float], support: float, query: Query,
            pitch_deg: float) -> Match:
     """The asset's best view from the crop's viewpoint (score and yaw replace the template's);
-    size: its catalogue (w, d, h) in metres; elevated: whether its placement is off the floor."""
+    size: its catalogue (w, d, h) in metres; support: its placement code (`retrieval.SUPPORT`)."""
     scale = max(size)
     height = size[2] / scale
     yaws = [match.yaw_deg + d for d in YAW_OFFSETS]
@@ -72,7 +72,7 @@ def verify(caster: RayCaster, match: Match, size: tuple[float, float, float], el
                      colour_grid=query.appearance.cover.shape[0])
         side = d.side_px * float(np.median(view.depth[view.mask])) / cam.K[0, 0]
         desc = Descriptors(d.silhouette.reshape(-1), d.lab.reshape(-1, 3), d.cover.reshape(-1), np.float32(side),
-                           np.float32(scale), np.float32(elevated), np.float32(height))
+                           np.float32(scale), np.float32(support), np.float32(height))
         s = float(scores(desc, query.appearance, query.cues))
         rel = rel_cover = None
         if query.relief is not None and retrieval.RELIEF_SCALE > 0:
