@@ -12,8 +12,8 @@ tells an upper cabinet from a low shelf of the same shape, and its visible heigh
 to the top quantile), which perspective cannot fake. Both are unknown (None) when the
 bottom may be hidden: the mask touches the crop's lower border, or occluders lie just
 below more than BOTTOM_HIDDEN of its bottom pixels (lower edge pixels within
-BOTTOM_BAND_M of its lowest visible point), as under a floor lamp's pole behind a sofa; the height also
-when the mask touches the upper border.
+BOTTOM_BAND_M of its lowest visible point), as under a floor lamp's pole behind a
+sofa; the height also when the mask touches the upper border.
 """
 
 from __future__ import annotations
@@ -67,6 +67,7 @@ class Query:
 
     @property
     def cues(self) -> MetricCues:
+        """The metric cues retrieval scores (all None without depth)."""
         return MetricCues(self.side_m, self.elevation_m, self.height_m)
 
 
