@@ -127,3 +127,19 @@ def test_compose_cli_bad_input_is_one_line(tmp_path, capsys):
     assert len(err) == 1 and err[0].startswith("pano3d: error:")
     assert main(["compose", str(tmp_path), "-o", str(tmp_path / "o"), "--set", "align.nope=1"]) == 1
     assert "align.nope" in capsys.readouterr().err
+
+
+def test_given_depth_without_a_camera_height_measures_it_for_the_crops(room, tmp_path):
+    # A user's panorama with a depth file but no camera height: the floor in the depth
+    # gives it before the crops and the generator need it (not the 1.6 m default).
+    import dataclasses
+
+    inputs = load_inputs(str(room))
+    truth = inputs.camera_height
+    assert truth is not None and abs(truth - 1.6) > 0.03
+    inputs = dataclasses.replace(inputs, camera_height=None)
+    state, _ = Pipeline(PipelineConfig()).run_stages(inputs, tmp_path / "work", until="crops")
+    assert state.depth_source == "given"
+    assert state.camera_height == pytest.approx(truth, abs=0.03)
+    view = next(iter(state.crops.values()))
+    assert view.camera_height == state.camera_height

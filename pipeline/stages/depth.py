@@ -1,7 +1,7 @@
 """Depth stage: where the metric depth of the panorama comes from.
 
 `given`: the input's depth file (ray length, conventions section 2); an error without
-one. `gt`: a synthetic scene's ground-truth depth (benchmarks only). `none`: no depth.
+one. Without a given camera height it is measured from that depth's floor. `gt`: a synthetic scene's ground-truth depth (benchmarks only). `none`: no depth.
 `floor-prior`: no depth map, but per-object constraints and pseudo point clouds from
 the masks, the camera height and the floor (pipeline.priors.floor), in
 `state.constraints` (name -> ObjectPrior) and, readable, in workdir/depth/floor_prior.json.
@@ -18,12 +18,38 @@ from pipeline.errors import Pano3DError
 from pipeline.scene import Background
 
 
+#: Latitude below which a level panorama sees mostly floor (the nadir region).
+NADIR_LAT_DEG = -50.0
+
+
+def camera_height_of(state, ctx, depth: np.ndarray) -> float | None:
+    """The camera height: the config's or the input's, else measured from the depth map's
+    floor around the nadir (pixels of no instance below NADIR_LAT_DEG), so that the
+    stages before the background's layout (crops, generate, physics) stand objects on
+    the floor of this depth and not of the 1.6 m default. None when neither works."""
+    known = ctx.config.camera_height or state.inputs.camera_height
+    if known:
+        return float(known)
+    from pipeline.background.layout import camera_height_from_depth
+
+    occupied = np.zeros(depth.shape, bool)
+    for inst in state.inputs.instances:
+        if inst.mask is not None and inst.mask.shape == depth.shape:
+            occupied |= np.asarray(inst.mask, bool)
+    height = camera_height_from_depth(depth, np.full(1, np.radians(NADIR_LAT_DEG)), occupied)
+    return height if height is not None and 0.3 < height < 5.0 else None
+
+
 def given(state, ctx) -> dict:
     depth = state.inputs.panorama.depth
     if depth is None:
         raise Pano3DError("depth.backend=given needs a depth input; pass --depth FILE (16-bit PNG in mm, "
                           ".npy or .exr in metres) or use depth.backend=auto")
-    return {"depth": depth, "depth_source": "given"}
+    out = {"depth": depth, "depth_source": "given"}
+    height = camera_height_of(state, ctx, depth)
+    if height is not None:
+        out["camera_height"] = height
+    return out
 
 
 def none(state, ctx) -> dict:
