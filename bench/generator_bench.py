@@ -21,6 +21,10 @@ object: watertightness and the distance of its visible surface to the ground-tru
 mesh (5,000 points on the lifted surface against 300,000 on the truth).
 
     python bench/generator_bench.py [--scenes /tmp/pano3d-bench/synth200] [--no-depth] [--lift] [--json out.json]
+        [--rows rows.json]
+
+--rows writes every object's top 3 with the asset present and removed, to analyse the
+misses (on development rooms, not the rooms a figure is reported on).
 """
 
 from __future__ import annotations
@@ -70,14 +74,17 @@ def instance_views(scene: Path, crops: CropConfig) -> tuple[list[tuple[dict, obj
     for inst in gt["instances"]:
         mask = np.asarray(Image.open(scene / inst["mask"])) > 127
         try:
-            views.append((inst, crop_instance(rgb, mask, depth, crops.size, crops.margin, crops.fill,
-                                              gt["camera_height"])))
+            views.append(({**inst, "scene": scene.name},
+                          crop_instance(rgb, mask, depth, crops.size, crops.margin, crops.fill, gt["camera_height"])))
         except Pano3DError:
             rejected += 1
     return views, rejected
 
 
-def measure(gen: LibraryGenerator, items: list[tuple[dict, object]], use_depth: bool, lift_below: float) -> dict:
+def measure(gen: LibraryGenerator, items: list[tuple[dict, object]], use_depth: bool, lift_below: float,
+            rows: list[dict] | None = None) -> dict:
+    """The accuracies and times over `items`; with `rows`, one dict per object is appended
+    (ground truth, the top 3 with the asset present and removed, with scores)."""
     lib = gen.library
     exact = category = label = labelled = low_present = low_removed = 0
     seconds, cpu, yaw_errors = [], [], []
@@ -94,8 +101,17 @@ def measure(gen: LibraryGenerator, items: list[tuple[dict, object]], use_depth: 
             exact += 1
             yaw = object_yaw(view, best.hints["yaw_deg"]) - inst["box"]["yaw"]
             yaw_errors.append(abs(math.degrees(math.remainder(yaw, 2 * math.pi))))
-        other = gen.rank(view, [i for i in gen.pool(None) if i != asset])[0]
+        removed = gen.rank(view, gen.pool(None, exclude=[asset]))
+        other = removed[0]
         low_removed += other.score < lift_below
+        if rows is not None:
+            present = gen.rank(view, gen.pool(None))
+            rows.append({"scene": inst["scene"], "instance": inst["name"], "asset": asset,
+                         "category": lib.entry(asset).category,
+                         "present": [[m.asset_id, round(m.score, 4)] for m in present[:3]],
+                         "rank_present": [m.asset_id for m in present].index(asset),
+                         "removed": [[m.asset_id, lib.entry(m.asset_id).category, round(m.score, 4)]
+                                     for m in removed[:3]]})
         category += lib.entry(other.asset_id).category == lib.entry(asset).category
         label += lib.entry(other.asset_id).label == lib.entry(asset).label
         labelled += gen.generate(view, inst["label"], 0)[0].hints["asset_id"] == asset
@@ -137,6 +153,7 @@ def main() -> None:
     ap.add_argument("--no-depth", action="store_true", help="also measure without crop depth")
     ap.add_argument("--lift", action="store_true", help="also measure depth-lift on every object")
     ap.add_argument("--json", help="write the numbers to this file")
+    ap.add_argument("--rows", help="write every object's rankings (with depth) to this JSON file, for analysis")
     args = ap.parse_args()
 
     scenes = ensure_scenes(Path(args.scenes), args.count, args.seed)
@@ -150,7 +167,10 @@ def main() -> None:
     load_s = time.perf_counter() - t
     gen.generate(items[0][1], None, 0)  # warm-up: imports, first BVHs
     lift_below = GenerateConfig().lift_below
-    results: dict[str, dict] = {"with depth": measure(gen, items, True, lift_below)}
+    rows: list[dict] | None = [] if args.rows else None
+    results: dict[str, dict] = {"with depth": measure(gen, items, True, lift_below, rows)}
+    if rows is not None:
+        Path(args.rows).write_text(json.dumps(rows, indent=1))
     if args.no_depth:
         results["without depth"] = measure(gen, items, False, lift_below)
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average "
