@@ -49,9 +49,8 @@ BOX_CLEARANCE = 1.0
 BOX_MARGIN = 0.3
 
 
-def occlusion_mask(masks: list[np.ndarray], shape: tuple[int, int], dilation: float = MASK_DILATION) -> np.ndarray:
-    """(H, W) bool union of the (H, W) bool object masks, dilated by `dilation` x H pixels
-    (wrapping across the seam)."""
+def mask_union(masks: list[np.ndarray], shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) bool union of the (H, W) bool object masks."""
     union = np.zeros(shape, bool)
     for m in masks:
         m = np.asarray(m, bool)
@@ -59,6 +58,13 @@ def occlusion_mask(masks: list[np.ndarray], shape: tuple[int, int], dilation: fl
             raise Pano3DError(f"mask of shape {m.shape} does not match the panorama's {shape}; "
                               "masks must have the panorama's size")
         union |= m
+    return union
+
+
+def occlusion_mask(masks: list[np.ndarray], shape: tuple[int, int], dilation: float = MASK_DILATION) -> np.ndarray:
+    """(H, W) bool union of the (H, W) bool object masks, dilated by `dilation` x H pixels
+    (wrapping across the seam)."""
+    union = mask_union(masks, shape)
     r = max(1, int(round(dilation * shape[0])))
     if not union.any():
         return union

@@ -19,7 +19,7 @@ from pipeline.errors import Pano3DError
 from pipeline.generators.base import HINT_ASSET_ID, HINT_SIZE, HINT_YAW
 from pipeline.generators.cache import library_templates
 from pipeline.generators.query import crop_query
-from pipeline.generators.retrieval import Match, TemplateIndex, coarse_rank, support_of
+from pipeline.generators.retrieval import Match, TemplateIndex, asset_terms, coarse_rank
 from pipeline.generators.templates import AssetTemplates, TemplateSettings
 from pipeline.generators import verify as verification
 from pipeline.render.raycast import RayCaster
@@ -87,9 +87,8 @@ class LibraryGenerator:
         """Appearance ranking of `ids` against the crop, best first (verified shortlist, then the rest)."""
         query = crop_query(view, self.settings)
         coarse = coarse_rank(self.index(ids), query.appearance, query.cues)
-        verified = [verification.verify(self._caster(m.asset_id), m, self.library.entry(m.asset_id).size,
-                                        support_of(self.library, m.asset_id), query, view.lat_deg)
-                    for m in coarse[:self.shortlist]]
+        verified = [verification.verify(self._caster(m.asset_id), m, asset_terms(self.library, m.asset_id),
+                                        query, view.lat_deg) for m in coarse[:self.shortlist]]
         verified.sort(key=lambda m: -m.score)
         return verified + coarse[self.shortlist:]
 

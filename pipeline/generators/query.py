@@ -116,8 +116,8 @@ def crop_query(view: CropView, settings: TemplateSettings) -> Query:
     depth_m = elevation_m = height_m = None
     occluded = False
     if view.depth is not None:
-        inside = view.depth[mask]
-        inside = inside[np.isfinite(inside) & (inside > 0)]
+        measured = mask & np.isfinite(view.depth) & (view.depth > 0)
+        inside = view.depth[measured]
         if len(inside):
             depth_m = float(np.median(inside))
             near = float(np.quantile(inside, 0.1))
@@ -126,14 +126,13 @@ def crop_query(view: CropView, settings: TemplateSettings) -> Query:
             known = ~occluder
             occluded = _outline_occluded(mask, occluder) > OCCLUDED_SHARE
             if view.camera_height is not None:
-                heights = floor_heights(view, mask & np.isfinite(view.depth) & (view.depth > 0))
+                heights = floor_heights(view, measured)
                 elevation_m, top = vertical_extent(heights, occluder)
                 height_m = None if top is None else top - elevation_m
     d = describe(mask, view.image, known, grid=settings.grid, colour_grid=settings.colour_grid)
     focal = float(view.camera.K[0, 0])
     rel = rel_cover = None
     if depth_m is not None:
-        inside = mask & np.isfinite(view.depth) & (view.depth > 0)
-        rel, rel_cover = relief(view.depth, inside, d.square, d.side_px * depth_m / focal, RELIEF_GRID)
+        rel, rel_cover = relief(view.depth, measured, d.square, d.side_px * depth_m / focal, RELIEF_GRID)
     return Query(d, mask, known, unit_colour(view.image), focal, depth_m, occluded, rel, rel_cover,
                  None if depth_m is None else np.asarray(view.depth, np.float32), elevation_m, height_m)

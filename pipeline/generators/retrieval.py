@@ -184,9 +184,7 @@ class TemplateIndex:
         views = np.asarray(settings.views(), dtype=np.float64)
         n, t = len(ids), len(views)
         items = [templates[i] for i in ids]
-        scale = np.asarray([max(library.entry(i).size) for i in ids], np.float32)
-        support = np.asarray([support_of(library, i) for i in ids], np.float32)
-        height = np.asarray([library.entry(i).size[2] for i in ids], np.float32) / scale
+        scale, support, height = np.asarray([asset_terms(library, i) for i in ids], np.float32).reshape(n, 3).T
         d = Descriptors(np.stack([x.silhouette for x in items]).reshape(n, t, -1).astype(np.float32),
                         np.stack([x.lab for x in items]).reshape(n, t, -1, 3).astype(np.float32),
                         np.stack([x.cover for x in items]).reshape(n, t, -1).astype(np.float32),
@@ -207,9 +205,11 @@ class Match:
     side: float
 
 
-def support_of(library: AssetLibrary, asset_id: str) -> float:
-    """The asset's placement code (SUPPORT)."""
-    return SUPPORT[library.entry(asset_id).placement]
+def asset_terms(library: AssetLibrary, asset_id: str) -> tuple[float, float, float]:
+    """The catalogue's part of an asset's Descriptors: (scale, support, height)."""
+    entry = library.entry(asset_id)
+    scale = max(entry.size)
+    return scale, SUPPORT[entry.placement], entry.size[2] / scale
 
 
 def coarse_rank(index: TemplateIndex, query: Appearance, cues: MetricCues = NO_CUES) -> list[Match]:

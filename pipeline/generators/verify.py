@@ -54,12 +54,11 @@ def verification_cameras(yaws_deg: Sequence[float], pitch_deg: float, distance: 
                              fov_deg=min(fov * 1.05, 150.0), radius=distance)  # 5 % margin to the border
 
 
-def verify(caster: RayCaster, match: Match, size: tuple[float, float, float], support: float, query: Query,
+def verify(caster: RayCaster, match: Match, terms: tuple[float, float, float], query: Query,
            pitch_deg: float) -> Match:
     """The asset's best view from the crop's viewpoint (score and yaw replace the template's);
-    size: its catalogue (w, d, h) in metres; support: its placement code (`retrieval.SUPPORT`)."""
-    scale = max(size)
-    height = size[2] / scale
+    terms: its (scale, support, height) from the catalogue (`retrieval.asset_terms`)."""
+    scale, support, height = terms
     yaws = [match.yaw_deg + d for d in YAW_OFFSETS]
     if query.relief is not None and retrieval.RELIEF_SCALE > 0:
         yaws += [match.yaw_deg + 180.0 + d for d in FLIP_OFFSETS]

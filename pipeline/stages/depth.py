@@ -1,7 +1,8 @@
 """Depth stage: where the metric depth of the panorama comes from.
 
 `given`: the input's depth file (ray length, conventions section 2); an error without
-one. Without a given camera height it is measured from that depth's floor. `gt`: a synthetic scene's ground-truth depth (benchmarks only). `none`: no depth.
+one. Without a given camera height it is measured from that depth's floor. `gt`: a
+synthetic scene's ground-truth depth (benchmarks only). `none`: no depth.
 `floor-prior`: no depth map, but per-object constraints and pseudo point clouds from
 the masks, the camera height and the floor (pipeline.priors.floor), in
 `state.constraints` (name -> ObjectPrior) and, readable, in workdir/depth/floor_prior.json.
@@ -30,12 +31,9 @@ def camera_height_of(state, ctx, depth: np.ndarray) -> float | None:
     known = ctx.config.camera_height or state.inputs.camera_height
     if known:
         return float(known)
-    from pipeline.background.layout import camera_height_from_depth
+    from pipeline.background.layout import camera_height_from_depth, mask_union
 
-    occupied = np.zeros(depth.shape, bool)
-    for inst in state.inputs.instances:
-        if inst.mask is not None and inst.mask.shape == depth.shape:
-            occupied |= np.asarray(inst.mask, bool)
+    occupied = mask_union([i.mask for i in state.inputs.instances if i.mask is not None], depth.shape)
     height = camera_height_from_depth(depth, np.full(1, np.radians(NADIR_LAT_DEG)), occupied)
     return height if height is not None and 0.3 < height < 5.0 else None
 
