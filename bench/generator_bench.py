@@ -9,9 +9,12 @@ defaults) and ranked by the library generator with its label hidden:
   `category`) and, for information, top-1 label accuracy;
 - labelled: with the instance label, as `pano3d compose` runs -> exact accuracy.
 
-Time per object is the generator's call (rank + load the candidate meshes) with the
-template cache already on disk and loaded (warm), wall clock and CPU time (the CPU
-time of all threads, steadier than wall time on a shared machine). Also reported: the median world-yaw
+Rooms are run as the generate stage runs them: every object ranked, then each ordered
+with the room belief of the other objects' rankings (`pipeline.generators.context`);
+--no-context adds a row without it. Time per object is its ranking, its share of the
+room belief and the ordering and loading of its candidate meshes, with the template
+cache already on disk and loaded (warm), wall clock and CPU time (the CPU time of all
+threads, steadier than wall time on a shared machine). Also reported: the median world-yaw
 error of the yaw hint on exact matches (symmetric objects count their flip as an
 error), and the share of objects whose best score is below `generate.lift_below` (they
 would get a depth-lift first). Instances whose crop the crops stage
@@ -20,8 +23,8 @@ depth (no size prior, no occlusion reasoning). --lift measures depth-lift on eve
 object: watertightness and the distance of its visible surface to the ground-truth
 mesh (5,000 points on the lifted surface against 300,000 on the truth).
 
-    python bench/generator_bench.py [--scenes /tmp/pano3d-bench/synth200] [--no-depth] [--lift] [--json out.json]
-        [--rows rows.json]
+    python bench/generator_bench.py [--scenes /tmp/pano3d-bench/synth200] [--no-depth] [--no-context] [--lift]
+        [--json out.json] [--rows rows.json]
 
 --rows writes every object's top 3 with the asset present and removed, to analyse the
 misses (on development rooms, not the rooms a figure is reported on).
@@ -49,6 +52,7 @@ from scipy.spatial import cKDTree
 from pipeline.config import CropConfig, GenerateConfig
 from pipeline.errors import Pano3DError
 from pipeline.generators import LibraryGenerator, object_yaw
+from pipeline.generators.context import leave_one_out
 from pipeline.generators.depth_lift import lift_surface, thickness_prior
 from pipeline.metrics import sample_surface
 from pipeline.stages.crops import crop_instance
@@ -81,40 +85,71 @@ def instance_views(scene: Path, crops: CropConfig) -> tuple[list[tuple[dict, obj
     return views, rejected
 
 
+def _leave_one_out(gen: LibraryGenerator, ranked: dict[str, list], use_context: bool) -> dict:
+    """Each object's room belief from the other objects' rankings (empty without context)."""
+    if not use_context:
+        return {}
+    return leave_one_out({name: gen.vote(m) for name, m in ranked.items()}, gen.room_types())
+
+
 def measure(gen: LibraryGenerator, items: list[tuple[dict, object]], use_depth: bool, lift_below: float,
-            rows: list[dict] | None = None) -> dict:
+            rows: list[dict] | None = None, use_context: bool = True) -> dict:
     """The accuracies and times over `items`; with `rows`, one dict per object is appended
-    (ground truth, the top 3 with the asset present and removed, with scores)."""
+    (ground truth, the top 3 with the asset present and removed, with scores).
+
+    Scene by scene, like the generate stage: every object is ranked, then ordered with
+    the room belief of the other objects' rankings. With an object's asset removed, the
+    others are ranked against the same reduced library: only those whose best match was
+    that asset change, and they are ranked again without it."""
     lib = gen.library
     exact = category = label = labelled = low_present = low_removed = 0
     seconds, cpu, yaw_errors = [], [], []
+    scenes: dict[str, list[tuple[dict, object]]] = {}
     for inst, view in items:
-        if not use_depth:
-            view = dataclasses.replace(view, depth=None)
-        asset = inst["asset"]
+        scenes.setdefault(inst["scene"], []).append(
+            (inst, view if use_depth else dataclasses.replace(view, depth=None)))
+    for objects in scenes.values():
+        # present, timed as the stage runs it: rank all, then order and load each object's candidates
+        ranked, spent, spent_cpu = {}, {}, {}
+        for inst, view in objects:
+            t, c = time.perf_counter(), time.process_time()
+            ranked[inst["name"]] = gen.matches(view, None)
+            spent[inst["name"]], spent_cpu[inst["name"]] = time.perf_counter() - t, time.process_time() - c
         t, c = time.perf_counter(), time.process_time()
-        best = gen.generate(view, None, 0)[0]
-        seconds.append(time.perf_counter() - t)
-        cpu.append(time.process_time() - c)
-        low_present += best.score < lift_below
-        if best.hints["asset_id"] == asset:
-            exact += 1
-            yaw = object_yaw(view, best.hints["yaw_deg"]) - inst["box"]["yaw"]
-            yaw_errors.append(abs(math.degrees(math.remainder(yaw, 2 * math.pi))))
-        removed = gen.rank(view, gen.pool(None, exclude=[asset]))
-        other = removed[0]
-        low_removed += other.score < lift_below
-        if rows is not None:
-            present = gen.rank(view, gen.pool(None))
-            rows.append({"scene": inst["scene"], "instance": inst["name"], "asset": asset,
-                         "category": lib.entry(asset).category,
-                         "present": [[m.asset_id, round(m.score, 4)] for m in present[:3]],
-                         "rank_present": [m.asset_id for m in present].index(asset),
-                         "removed": [[m.asset_id, lib.entry(m.asset_id).category, round(m.score, 4)]
-                                     for m in removed[:3]]})
-        category += lib.entry(other.asset_id).category == lib.entry(asset).category
-        label += lib.entry(other.asset_id).label == lib.entry(asset).label
-        labelled += gen.generate(view, inst["label"], 0)[0].hints["asset_id"] == asset
+        beliefs = _leave_one_out(gen, ranked, use_context)
+        shared, shared_cpu = (time.perf_counter() - t) / len(objects), (time.process_time() - c) / len(objects)
+        labelled_ranked = {inst["name"]: gen.matches(view, inst["label"]) for inst, view in objects}
+        labelled_beliefs = _leave_one_out(gen, labelled_ranked, use_context)
+        for inst, view in objects:
+            name, asset = inst["name"], inst["asset"]
+            t, c = time.perf_counter(), time.process_time()
+            best = gen.assets(ranked[name], beliefs.get(name))[0]
+            seconds.append(spent[name] + shared + time.perf_counter() - t)
+            cpu.append(spent_cpu[name] + shared_cpu + time.process_time() - c)
+            low_present += best.score < lift_below
+            if best.hints["asset_id"] == asset:
+                exact += 1
+                yaw = object_yaw(view, best.hints["yaw_deg"]) - inst["box"]["yaw"]
+                yaw_errors.append(abs(math.degrees(math.remainder(yaw, 2 * math.pi))))
+            without = {other["name"]: (gen.matches(v, None, exclude=[asset])
+                                       if ranked[other["name"]][0].asset_id == asset else ranked[other["name"]])
+                       for other, v in objects}
+            removed = gen.assets(without[name], _leave_one_out(gen, without, use_context).get(name))
+            other = removed[0].hints["asset_id"]
+            low_removed += removed[0].score < lift_below
+            if rows is not None:
+                rows.append({"scene": inst["scene"], "instance": name, "asset": asset,
+                             "category": lib.entry(asset).category,
+                             "present": [[m.asset_id, round(m.score, 4)] for m in ranked[name][:3]],
+                             "rank_present": [m.asset_id for m in ranked[name]].index(asset),
+                             "chosen_present": best.hints["asset_id"],
+                             "removed": [[m.asset_id, lib.entry(m.asset_id).category, round(m.score, 4)]
+                                         for m in without[name][:3]],
+                             "chosen_removed": other})
+            category += lib.entry(other).category == lib.entry(asset).category
+            label += lib.entry(other).label == lib.entry(asset).label
+            chosen = gen.assets(labelled_ranked[name], labelled_beliefs.get(name))[0]
+            labelled += chosen.hints["asset_id"] == asset
     n = len(items)
     return {"objects": n, "exact_present": exact / n, "category_removed": category / n, "label_removed": label / n,
             "exact_labelled": labelled / n, "seconds_median": statistics.median(seconds),
@@ -151,6 +186,7 @@ def main() -> None:
     ap.add_argument("--count", type=int, default=30)
     ap.add_argument("--seed", type=int, default=200)
     ap.add_argument("--no-depth", action="store_true", help="also measure without crop depth")
+    ap.add_argument("--no-context", action="store_true", help="also measure without the room context")
     ap.add_argument("--lift", action="store_true", help="also measure depth-lift on every object")
     ap.add_argument("--json", help="write the numbers to this file")
     ap.add_argument("--rows", help="write every object's rankings (with depth) to this JSON file, for analysis")
@@ -169,6 +205,8 @@ def main() -> None:
     lift_below = GenerateConfig().lift_below
     rows: list[dict] | None = [] if args.rows else None
     results: dict[str, dict] = {"with depth": measure(gen, items, True, lift_below, rows)}
+    if args.no_context:
+        results["with depth, no room context"] = measure(gen, items, True, lift_below, use_context=False)
     if rows is not None:
         Path(args.rows).write_text(json.dumps(rows, indent=1))
     if args.no_depth:

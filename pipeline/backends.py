@@ -23,7 +23,8 @@ register(Backend("depth", "none", "no depth", "pipeline.stages.depth:none"))
 register(Backend("generate", "library-label", "the library asset whose label or synonym matches the instance label",
                  "pipeline.stages.generate:library_label"))
 register(Backend("generate", "library", "library assets ranked by appearance against the crop (label matches "
-                 "first); depth-lift fallback below generate.lift_below", "pipeline.stages.generate:library",
+                 "first), ordered with the room the other objects point to; depth-lift fallback below "
+                 "generate.lift_below", "pipeline.stages.generate:library",
                  probe=requires_modules("embreex", "scipy")))
 register(Backend("generate", "depth-lift", "the crop's depth lifted to a closed, coloured mesh (needs depth)",
                  "pipeline.stages.generate:depth_lift"))

@@ -49,6 +49,10 @@ class GenerateConfig(_Section):
     candidates: int = Field(3, ge=1, le=10, description="candidates a generator returns (the library's top k)")
     library: str | None = Field(None, description="asset folder with catalogue.json (default: the shipped library)")
     cache_dir: str | None = Field(None, description="template cache folder (default $PANO3D_CACHE or ~/.cache/pano3d)")
+    context: bool = Field(True, description="library: order each object's candidates with the room type the "
+                                            "other objects point to (docs/backends.md)")
+    room: str | None = Field(None, description="library: the room type, when known (e.g. kitchen); default: "
+                                               "inferred from the objects")
     lift_below: float = Field(0.2, ge=0, le=1, description="library: put a depth-lift first when the best score "
                                                            "is below this and there is depth (0: never)")
     lift_thickness: float = Field(0.5, gt=0, le=5, description="depth-lift: thickness as a share of the surface "

@@ -78,18 +78,22 @@ class StageContext:
     report: Callable[[float, str, int | None, int | None], None]
     check_cancel: Callable[[], None]
 
-    def objects(self, state: PipelineState, only_placeable: bool = True):
-        """Iterate (index, total, ObjectResult) with progress and cancellation checks."""
+    def objects(self, state: PipelineState, only_placeable: bool = True, span: tuple[float, float] = (0.0, 1.0)):
+        """Iterate (index, total, ObjectResult) with progress and cancellation checks;
+        span: the part of the stage's progress the loop covers (a stage of two passes)."""
         items = [o for o in state.objects.values() if not only_placeable or o.status != "failed"]
+        lo, hi = span
         for k, obj in enumerate(items):
             self.check_cancel()
-            self.report(k / max(len(items), 1), obj.name, k, len(items))
+            self.report(lo + (hi - lo) * k / max(len(items), 1), obj.name, k, len(items))
             yield k, len(items), obj
 
 
-def run_per_object(ctx: StageContext, state: PipelineState, fn: Callable[[ObjectResult], None]) -> None:
-    """Apply fn to every not-yet-failed object; an exception fails that object only."""
-    for _, _, obj in ctx.objects(state):
+def run_per_object(ctx: StageContext, state: PipelineState, fn: Callable[[ObjectResult], None],
+                   span: tuple[float, float] = (0.0, 1.0)) -> None:
+    """Apply fn to every not-yet-failed object; an exception fails that object only.
+    span: as in StageContext.objects."""
+    for _, _, obj in ctx.objects(state, span=span):
         t = time.perf_counter()
         try:
             fn(obj)

@@ -432,3 +432,107 @@ def test_placement_tells_a_wall_cabinet_from_a_floor_shelf(shelf_library, tmp_pa
     assert placement_similarity(codes, 1.0).tolist() == pytest.approx([1.0, 0.6, 1.0])
     assert placement_similarity(codes, 0.2).tolist() == pytest.approx([0.65, 0.8, 1.0])
     assert placement_similarity(codes, None).tolist() == [1.0, 1.0, 1.0]
+
+
+# -- room context ---------------------------------------------------------------------
+
+def test_room_belief_leaves_each_object_out_and_weighs_votes_by_score():
+    from pipeline.generators.context import ROOM_PRIOR, leave_one_out, room_votes
+
+    rooms = ("bathroom", "bedroom", "kitchen")
+    votes = {"toilet_0": room_votes(("bathroom",), 0.8), "sink_0": room_votes(("bathroom", "kitchen"), 0.6),
+             "bed_0": room_votes(("bedroom",), 0.2)}
+    assert votes["sink_0"] == {"bathroom": 0.3, "kitchen": 0.3}
+    beliefs = leave_one_out(votes, rooms)
+    toilet = beliefs["toilet_0"].probabilities  # the sink and the bed, not its own vote
+    total = 3 * ROOM_PRIOR + 0.6 + 0.2
+    assert toilet == pytest.approx({"bathroom": (ROOM_PRIOR + 0.3) / total, "bedroom": (ROOM_PRIOR + 0.2) / total,
+                                    "kitchen": (ROOM_PRIOR + 0.3) / total})
+    assert max(beliefs["bed_0"].probabilities, key=beliefs["bed_0"].probabilities.get) == "bathroom"
+    alone = leave_one_out({"chair_0": room_votes(("office",), 0.9)}, rooms)["chair_0"].probabilities
+    assert alone == pytest.approx({r: 1 / 3 for r in rooms})  # nobody else: no opinion
+
+
+def test_context_factor_is_one_in_the_likely_room_and_the_floor_in_none():
+    from pipeline.generators.context import CONTEXT_FLOOR, RoomBelief, known_room
+
+    belief = RoomBelief({"bathroom": 0.6, "living room": 0.3, "bedroom": 0.1})
+    assert belief.factor(("bathroom",)) == 1.0
+    assert belief.factor(("living room", "bathroom")) == 1.0   # its most likely room counts
+    assert belief.factor(("living room",)) == pytest.approx(CONTEXT_FLOOR + (1 - CONTEXT_FLOOR) * 0.5)
+    assert belief.factor(()) == 1.0                            # an asset that names no room type
+    certain = known_room(("bathroom", "kitchen"), " Kitchen ")
+    assert certain.factor(("bathroom",)) == CONTEXT_FLOOR and certain.factor(("kitchen",)) == 1.0
+    assert known_room(("living room",), "Living  Room").factor(("living room",)) == 1.0
+    with pytest.raises(Pano3DError, match="not a room type.*bathroom, kitchen"):
+        known_room(("bathroom", "kitchen"), "garage")
+    with pytest.raises(Pano3DError, match="entries list none"):
+        known_room((), "kitchen")
+
+
+CONTEXT_LIBRARY = ("tableCoffeeGlass", "bathtub", "toilet", "loungeSofa", "bedDouble")
+
+
+@pytest.fixture(scope="module")
+def context_library(tmp_path_factory) -> AssetLibrary:
+    """A glass coffee table (living room) and a bathtub (bathroom): look-alike outlines."""
+    return library_of(CONTEXT_LIBRARY, tmp_path_factory.mktemp("context"))
+
+
+def unlabelled_state(library, crops_of: dict[str, str]) -> PipelineState:
+    """A stage state of shipped assets' crops whose labels ("thing") match no asset."""
+    shipped = AssetLibrary.default()
+    crops = {name: crop_of(shipped, asset_id, (1.0 + k, 1.5), 0.5)[0] for k, (name, asset_id) in
+             enumerate(crops_of.items())}
+    inputs = SceneInputs(Panorama(np.zeros((8, 16, 3), np.uint8)), [Instance(n, "thing") for n in crops_of])
+    state = PipelineState(inputs=inputs, crops=crops)
+    state.objects = {n: ObjectResult(n, "thing") for n in crops_of}
+    return state
+
+
+def test_a_known_room_decides_between_look_alikes(context_library, cache_dir, tmp_path):
+    """A dining table (not in the library) is nearer the glass coffee table than the bathtub
+    by appearance; in a bathroom the bathtub comes first, and scores stay appearance scores."""
+    def first(**generate):
+        state = unlabelled_state(context_library, {"table_0": "tableGlass"})
+        out = generate_stage.library(state, stage_context(tmp_path, context_library, cache_dir, lift_below=0.0,
+                                                          **generate))
+        return [(a.hints["asset_id"], a.score) for a in out["candidates"]["table_0"]]
+
+    plain = first(context=False)
+    assert plain[0][0] == "tableCoffeeGlass"
+    assert first(room="living room") == plain
+    in_bathroom = first(room="bathroom")
+    assert in_bathroom[0][0] == "bathtub" and dict(in_bathroom)["bathtub"] == pytest.approx(dict(plain)["bathtub"])
+    with pytest.raises(Pano3DError, match="generate.room='garage' is not a room type"):  # before any ranking
+        generate_stage.library(unlabelled_state(context_library, {"table_0": "tableGlass"}),
+                               stage_context(tmp_path, context_library, cache_dir, room="garage"))
+
+
+def test_the_other_objects_point_to_the_room(context_library, cache_dir, tmp_path):
+    """With a toilet beside it and no room given, the dining-table crop is read as
+    bathroom furniture; each object's belief leaves its own vote out."""
+    from pipeline.stages.generate import library_generator, room_beliefs
+
+    state = unlabelled_state(context_library, {"table_0": "tableGlass", "toilet_0": "toilet", "toilet_1": "toilet"})
+    ctx = stage_context(tmp_path, context_library, cache_dir, lift_below=0.0)
+    out = generate_stage.library(state, ctx)
+    assert [a.hints["asset_id"] for a in out["candidates"]["table_0"]][0] == "bathtub"
+    assert out["objects"]["toilet_0"].asset.hints["asset_id"] == "toilet"
+    gen = library_generator(str(context_library.folder), str(cache_dir), 3)
+    ranked = {n: gen.matches(v, None) for n, v in state.crops.items()}
+    beliefs = room_beliefs(gen, ranked)
+    table = beliefs["table_0"].probabilities
+    assert max(table, key=table.get) == "bathroom"
+
+
+def test_the_two_passes_report_progress_forward(context_library, cache_dir, tmp_path):
+    from pipeline.stages.generate import RANK_SHARE
+
+    seen = []
+    state = unlabelled_state(context_library, {"table_0": "tableGlass", "toilet_0": "toilet"})
+    ctx = dataclasses.replace(stage_context(tmp_path, context_library, cache_dir),
+                              report=lambda f, name, k, n: seen.append((round(f, 6), name)))
+    generate_stage.library(state, ctx)
+    assert seen == [(0.0, "table_0"), (RANK_SHARE / 2, "toilet_0"), (RANK_SHARE, "table_0"),
+                    (RANK_SHARE + (1 - RANK_SHARE) / 2, "toilet_0")]

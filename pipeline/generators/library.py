@@ -4,7 +4,13 @@ Candidates are the assets whose label or synonym matches the instance label; wit
 label, or no match, every asset except room structure (walls, floors, doors, stairs:
 category "structure", which prompts never match either). They are ranked by their
 cached templates (`retrieval`), the best SHORTLIST are verified from the crop's own
-viewpoint (`verify`), and the best `candidates` are returned with their yaw hint.
+viewpoint (`verify`), and the best `candidates` are returned with their yaw hint. With
+a room belief (`context`: what the scene's other objects point to) the verified ones
+are ordered by score times context factor.
+
+A scene is two passes: `matches` for every object, then `assets` with each object's
+belief from the others' votes (`vote`, `context.leave_one_out`); `generate` is both
+for one object.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from pipeline.assets import AssetLibrary
 from pipeline.errors import Pano3DError
 from pipeline.generators.base import HINT_ASSET_ID, HINT_SIZE, HINT_YAW
 from pipeline.generators.cache import library_templates
+from pipeline.generators.context import RoomBelief, rerank, room_votes
 from pipeline.generators.query import crop_query
 from pipeline.generators.retrieval import Match, TemplateIndex, asset_terms, coarse_rank
 from pipeline.generators.templates import AssetTemplates, TemplateSettings
@@ -92,13 +99,35 @@ class LibraryGenerator:
         verified.sort(key=lambda m: -m.score)
         return verified + coarse[self.shortlist:]
 
-    def generate(self, view: CropView, label: str | None, seed: int, exclude: Collection[str] = ()) -> list[Asset]:
-        """The best `candidates` assets, never one of `exclude` (deterministic: seed is unused)."""
+    def matches(self, view: CropView, label: str | None, exclude: Collection[str] = ()) -> list[Match]:
+        """The ranking of the instance's pool (`pool`), best first (no context)."""
         ids = self.pool(label, exclude)
         if not ids:
             raise Pano3DError(f"the library {self.library.folder} has no assets to choose from; "
                               "add assets to its catalogue.json (docs/assets.md)")
-        return [self._asset(m) for m in self.rank(view, ids)[:self.candidates]]
+        return self.rank(view, ids)
+
+    def room_types(self) -> tuple[str, ...]:
+        """The room types the catalogue names, sorted."""
+        return tuple(sorted({r for i in self.library.ids() for r in self.library.entry(i).rooms}))
+
+    def rooms_of(self, asset_id: str) -> tuple[str, ...]:
+        return self.library.entry(asset_id).rooms
+
+    def vote(self, matches: list[Match]) -> dict[str, float]:
+        """The room-type vote of an object ranked `matches` (`context.room_votes` of its best)."""
+        if not matches or not self.rooms_of(matches[0].asset_id):
+            return {}
+        return room_votes(self.rooms_of(matches[0].asset_id), matches[0].score)
+
+    def assets(self, matches: list[Match], belief: RoomBelief | None = None) -> list[Asset]:
+        """The best `candidates` of a ranking, ordered with the room belief when given."""
+        return [self._asset(m) for m in rerank(matches, self.rooms_of, belief, self.shortlist)[:self.candidates]]
+
+    def generate(self, view: CropView, label: str | None, seed: int, exclude: Collection[str] = (),
+                 belief: RoomBelief | None = None) -> list[Asset]:
+        """The best `candidates` assets, never one of `exclude` (deterministic: seed is unused)."""
+        return self.assets(self.matches(view, label, exclude), belief)
 
     def _asset(self, m: Match) -> Asset:
         entry = self.library.entry(m.asset_id)

@@ -3,8 +3,11 @@ the asset local frame, through the generator interface of `pipeline.generators`.
 
 Backends:
 - `library`: catalogue assets ranked by appearance against the crop (label matches
-  first), with a depth-lift put first when the best score is below
-  `generate.lift_below` and the crop has depth;
+  first), in two passes: every object is ranked, then each object's verified
+  candidates are ordered with the room type the other objects point to
+  (`pipeline.generators.context`; `generate.context`, `generate.room`); a depth-lift
+  is put first when the best score is below `generate.lift_below` and the crop has
+  depth;
 - `depth-lift`: the crop's depth lifted to a closed mesh;
 - `upload`: the user's mesh for the instance (`SceneInputs.assets`, by instance
   name); instances without one use `library`;
@@ -15,13 +18,15 @@ Each object's candidates (best first) go to `state.candidates`; `obj.asset` is t
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from functools import lru_cache
 
 from pipeline.assets import AssetLibrary
 from pipeline.errors import Pano3DError
 from pipeline.generators import DepthLiftGenerator, LibraryGenerator, UploadGenerator
-from pipeline.generators.base import Generator
-from pipeline.scene import Asset, CropView
+from pipeline.generators.context import RoomBelief, known_room, leave_one_out
+from pipeline.generators.retrieval import Match
+from pipeline.scene import Asset, CropView, ObjectResult
 
 
 @lru_cache(maxsize=4)
@@ -36,46 +41,86 @@ def library_generator(folder: str | None, cache_dir: str | None, candidates: int
     return LibraryGenerator(library_for(folder), cache_dir=cache_dir, candidates=candidates)
 
 
-def _run(state, ctx, pick) -> dict:
+def _view(state, obj) -> CropView:
+    view = state.crops.get(obj.name)
+    if view is None:
+        raise Pano3DError("no crop of this instance (the crops stage failed for it)")
+    return view
+
+
+def _run(state, ctx, pick, span: tuple[float, float] = (0.0, 1.0)) -> dict:
     """Run pick(obj, view) -> list[Asset] for every object; store candidates and obj.asset."""
     from pipeline.runner import run_per_object
 
     candidates: dict[str, list[Asset]] = {}
 
     def one(obj):
-        view = state.crops.get(obj.name)
-        if view is None:
-            raise Pano3DError("no crop of this instance (the crops stage failed for it)")
-        found = pick(obj, view)
+        found = pick(obj, _view(state, obj))
         if not found:
             raise Pano3DError("the generator returned no candidate")
         candidates[obj.name] = found
         obj.asset = found[0]
 
-    run_per_object(ctx, state, one)
+    run_per_object(ctx, state, one, span)
     return {"objects": state.objects, "candidates": candidates}
 
 
-def _with_lift(generator: Generator, lift: DepthLiftGenerator, below: float, seed: int):
-    def pick(obj, view: CropView) -> list[Asset]:
-        found = generator.generate(view, obj.label, seed)
-        if view.depth is not None and found[0].score < below:
-            try:
-                return lift.generate(view, obj.label, seed) + found
-            except Pano3DError:
-                return found  # the depth is too poor to lift: the library's best guess stands
-        return found
-    return pick
+def _lift_first(found: list[Asset], view: CropView, label: str | None, lift: DepthLiftGenerator, below: float,
+                seed: int) -> list[Asset]:
+    """found, with a depth-lift put first when its best score is under `below` and there is depth."""
+    if view.depth is not None and found[0].score < below:
+        try:
+            return lift.generate(view, label, seed) + found
+        except Pano3DError:
+            return found  # the depth is too poor to lift: the library's best guess stands
+    return found
 
 
-def _library_pick(ctx):
+def room_beliefs(gen: LibraryGenerator, matches: dict[str, list[Match]], known: RoomBelief | None = None
+                 ) -> dict[str, RoomBelief]:
+    """Each ranked object's room belief: `known` when given, else from the other objects' votes."""
+    if known is not None:
+        return {name: known for name in matches}
+    return leave_one_out({name: gen.vote(m) for name, m in matches.items()}, gen.room_types())
+
+
+#: The share of the stage's progress of the ranking pass: nearly all of its time.
+RANK_SHARE = 0.9
+
+
+def run_library(state, ctx, exclude_of: Callable[[str], tuple[str, ...]] = lambda name: (),
+                own: Mapping[str, Callable[[ObjectResult, CropView], list[Asset]]] | None = None) -> dict:
+    """The library backend's two passes: rank every object (its pool less
+    exclude_of(name)), then order each with its room belief, load its candidates and
+    put a depth-lift first where the best score is low. Objects in `own` get their
+    candidates from own[name](obj, view) instead (uploads)."""
+    from pipeline.runner import run_per_object
+
     cfg = ctx.config.generate
     gen = library_generator(cfg.library, cfg.cache_dir, cfg.candidates)
-    return _with_lift(gen, DepthLiftGenerator(gen.library, cfg.lift_thickness), cfg.lift_below, ctx.config.seed)
+    own = own or {}
+    known = known_room(gen.room_types(), cfg.room) if cfg.context and cfg.room else None  # fails before ranking
+    ranked: dict[str, list[Match]] = {}
+
+    def rank(obj):
+        if obj.name not in own:
+            ranked[obj.name] = gen.matches(_view(state, obj), obj.label, exclude_of(obj.name))
+
+    run_per_object(ctx, state, rank, (0.0, RANK_SHARE))
+    beliefs = room_beliefs(gen, ranked, known) if cfg.context else {}
+    lift = DepthLiftGenerator(gen.library, cfg.lift_thickness)
+
+    def pick(obj, view: CropView) -> list[Asset]:
+        if obj.name in own:
+            return own[obj.name](obj, view)
+        found = gen.assets(ranked[obj.name], beliefs.get(obj.name))
+        return _lift_first(found, view, obj.label, lift, cfg.lift_below, ctx.config.seed)
+
+    return _run(state, ctx, pick, (RANK_SHARE, 1.0))
 
 
 def library(state, ctx) -> dict:
-    return _run(state, ctx, _library_pick(ctx))
+    return run_library(state, ctx)
 
 
 def depth_lift(state, ctx) -> dict:
@@ -86,18 +131,12 @@ def depth_lift(state, ctx) -> dict:
 
 def upload(state, ctx) -> dict:
     cfg = ctx.config.generate
-    files = state.inputs.assets
-    fallback = None
 
-    def pick(obj, view: CropView) -> list[Asset]:
-        nonlocal fallback
-        if obj.name in files:
-            return UploadGenerator(files[obj.name], cfg.upload_up, cfg.upload_front).generate(view, obj.label,
-                                                                                              ctx.config.seed)
-        fallback = fallback or _library_pick(ctx)
-        return fallback(obj, view)
+    def uploaded(path: str):
+        return lambda obj, view: UploadGenerator(path, cfg.upload_up, cfg.upload_front).generate(view, obj.label,
+                                                                                               ctx.config.seed)
 
-    return _run(state, ctx, pick)
+    return run_library(state, ctx, own={name: uploaded(path) for name, path in state.inputs.assets.items()})
 
 
 def library_label(state, ctx) -> dict:

@@ -85,28 +85,9 @@ def oracle(state, ctx) -> dict:
     return {"objects": state.objects}
 
 
-class _LeaveOut:
-    """The library generator with one asset left out of every pool."""
-
-    def __init__(self, gen, asset_id: str):
-        self.gen, self.asset_id = gen, asset_id
-
-    def generate(self, view, label, seed):
-        return self.gen.generate(view, label, seed, exclude=(self.asset_id,))
-
-
 def library_loo(state, ctx) -> dict:
-    from pipeline.generators import DepthLiftGenerator
-    from pipeline.stages.generate import _run, _with_lift, library_generator
+    from pipeline.stages.generate import run_library
 
     assets = gt_assets(state, "library-loo", "leaves out the ground-truth asset of each instance",
                        "use generate.backend=library")
-    cfg = ctx.config.generate
-    gen = library_generator(cfg.library, cfg.cache_dir, cfg.candidates)
-    lift = DepthLiftGenerator(gen.library, cfg.lift_thickness)
-
-    def pick(obj, view):
-        leave_out = _LeaveOut(gen, _asset_of(assets, obj.name))
-        return _with_lift(leave_out, lift, cfg.lift_below, ctx.config.seed)(obj, view)
-
-    return _run(state, ctx, pick)
+    return run_library(state, ctx, lambda name: (_asset_of(assets, name),))
