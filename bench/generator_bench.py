@@ -89,7 +89,7 @@ def _leave_one_out(gen: LibraryGenerator, ranked: dict[str, list], use_context: 
     """Each object's room belief from the other objects' rankings (empty without context)."""
     if not use_context:
         return {}
-    return leave_one_out({name: gen.vote(m) for name, m in ranked.items()}, gen.room_types())
+    return leave_one_out({name: gen.vote(m) for name, m in ranked.items()}, gen.library.room_types())
 
 
 def measure(gen: LibraryGenerator, items: list[tuple[dict, object]], use_depth: bool, lift_below: float,

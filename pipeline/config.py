@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from pipeline.errors import Pano3DError
 
@@ -59,6 +59,24 @@ class GenerateConfig(_Section):
                                                               "width when the label has no library prior")
     upload_up: str = Field("+y", description="upload: up axis of OBJ/PLY/STL/OFF files (glTF is always +y)")
     upload_front: str | None = Field(None, description="upload: front axis of those files (default: +z for +y up)")
+
+    @field_validator("room")
+    @classmethod
+    def _normalise_room(cls, v: str | None) -> str | None:
+        from pipeline.generators.context import room_key
+
+        return (room_key(v) or None) if v is not None else None
+
+    @model_validator(mode="after")
+    def _room_of_the_shipped_library(self) -> "GenerateConfig":
+        # Checked here for the shipped library, which every process has; another
+        # library's room types are checked by the stage, on the machine that has it.
+        if self.room is not None and self.library is None:
+            from pipeline.assets import AssetLibrary
+            from pipeline.generators.context import known_room
+
+            known_room(AssetLibrary.default().room_types(), self.room)
+        return self
 
 
 class AlignConfig(_Section):

@@ -470,6 +470,15 @@ def test_context_factor_is_one_in_the_likely_room_and_the_floor_in_none():
         known_room((), "kitchen")
 
 
+def test_the_config_checks_a_room_of_the_shipped_library():
+    from pipeline.config import config_from_dict
+
+    assert config_from_dict({"generate": {"room": " Living  Room "}}).generate.room == "living room"
+    assert config_from_dict({"generate": {"room": "dining_room"}}).generate.room == "dining room"
+    with pytest.raises(Pano3DError, match="generate.room='garage' is not a room type.*bathroom, bedroom"):
+        config_from_dict({"generate": {"room": "garage"}})
+
+
 CONTEXT_LIBRARY = ("tableCoffeeGlass", "bathtub", "toilet", "loungeSofa", "bedDouble")
 
 

@@ -56,6 +56,10 @@ class AssetLibrary:
         """Asset ids in catalogue order."""
         return list(self._entries)
 
+    def room_types(self) -> tuple[str, ...]:
+        """The room types the catalogue's entries name (`rooms`), sorted."""
+        return tuple(sorted({r for e in self.catalogue.assets for r in e.rooms}))
+
     def entry(self, asset_id: str) -> AssetEntry:
         try:
             return self._entries[asset_id]

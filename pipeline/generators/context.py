@@ -62,9 +62,15 @@ def belief_from_votes(room_types: Iterable[str], votes: Iterable[Mapping[str, fl
     return RoomBelief({r: v / norm for r, v in totals.items()} if norm > 0 else {})
 
 
+def room_key(room: str) -> str:
+    """A room type as catalogues write it: lower case, single spaces ("Dining_room" -> "dining room")."""
+    return " ".join(room.lower().replace("_", " ").replace("-", " ").split())
+
+
 def known_room(room_types: Sequence[str], room: str) -> RoomBelief:
-    """A certain belief in `room`; a clear error when the library knows no such room type."""
-    key = " ".join(room.lower().split())
+    """A certain belief in `room` (any spelling `room_key` reads); a clear error when the
+    library knows no such room type."""
+    key = room_key(room)
     if not room_types:
         raise Pano3DError(f"generate.room={room!r} needs room types in the asset library's catalogue, and its "
                           "entries list none (`rooms`, docs/assets.md); add them or leave generate.room unset")

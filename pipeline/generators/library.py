@@ -107,10 +107,6 @@ class LibraryGenerator:
                               "add assets to its catalogue.json (docs/assets.md)")
         return self.rank(view, ids)
 
-    def room_types(self) -> tuple[str, ...]:
-        """The room types the catalogue names, sorted."""
-        return tuple(sorted({r for i in self.library.ids() for r in self.library.entry(i).rooms}))
-
     def rooms_of(self, asset_id: str) -> tuple[str, ...]:
         return self.library.entry(asset_id).rooms
 

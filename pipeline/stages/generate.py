@@ -81,7 +81,7 @@ def room_beliefs(gen: LibraryGenerator, matches: dict[str, list[Match]], known: 
     """Each ranked object's room belief: `known` when given, else from the other objects' votes."""
     if known is not None:
         return {name: known for name in matches}
-    return leave_one_out({name: gen.vote(m) for name, m in matches.items()}, gen.room_types())
+    return leave_one_out({name: gen.vote(m) for name, m in matches.items()}, gen.library.room_types())
 
 
 #: The share of the stage's progress of the ranking pass: nearly all of its time.
@@ -99,7 +99,8 @@ def run_library(state, ctx, exclude_of: Callable[[str], tuple[str, ...]] = lambd
     cfg = ctx.config.generate
     gen = library_generator(cfg.library, cfg.cache_dir, cfg.candidates)
     own = own or {}
-    known = known_room(gen.room_types(), cfg.room) if cfg.context and cfg.room else None  # fails before ranking
+    # a room type the library does not name fails here, before the ranking
+    known = known_room(gen.library.room_types(), cfg.room) if cfg.context and cfg.room else None
     ranked: dict[str, list[Match]] = {}
 
     def rank(obj):
