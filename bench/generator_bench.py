@@ -98,9 +98,9 @@ def measure(gen: LibraryGenerator, items: list[tuple[dict, object]], use_depth: 
     (ground truth, the top 3 with the asset present and removed, with scores).
 
     Scene by scene, like the generate stage: every object is ranked, then ordered with
-    the room belief of the other objects' rankings. With an object's asset removed, the
-    others are ranked against the same reduced library: only those whose best match was
-    that asset change, and they are ranked again without it."""
+    the room belief of the other objects' rankings. With an object's asset removed, it
+    is ranked again without it, and so are the others whose best match was that asset
+    (the others' votes do not change)."""
     lib = gen.library
     exact = category = label = labelled = low_present = low_removed = 0
     seconds, cpu, yaw_errors = [], [], []
@@ -131,8 +131,11 @@ def measure(gen: LibraryGenerator, items: list[tuple[dict, object]], use_depth: 
                 exact += 1
                 yaw = object_yaw(view, best.hints["yaw_deg"]) - inst["box"]["yaw"]
                 yaw_errors.append(abs(math.degrees(math.remainder(yaw, 2 * math.pi))))
+            # the object itself always (its own ranking may hold the asset lower down, where the
+            # context could lift it), the others where the asset was their best match (their vote)
             without = {other["name"]: (gen.matches(v, None, exclude=[asset])
-                                       if ranked[other["name"]][0].asset_id == asset else ranked[other["name"]])
+                                       if other is inst or ranked[other["name"]][0].asset_id == asset
+                                       else ranked[other["name"]])
                        for other, v in objects}
             removed = gen.assets(without[name], _leave_one_out(gen, without, use_context).get(name))
             other = removed[0].hints["asset_id"]
