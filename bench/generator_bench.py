@@ -92,6 +92,18 @@ def _leave_one_out(gen: LibraryGenerator, ranked: dict[str, list], use_context: 
     return leave_one_out({name: gen.vote(m) for name, m in ranked.items()}, gen.library.room_types())
 
 
+def rankings_without(gen: LibraryGenerator, objects: list[tuple[dict, object]], ranked: dict[str, list],
+                     asset: str, name: str) -> dict[str, list]:
+    """The room's rankings with `asset` out of the library, for object `name`'s removed
+    condition: that object ranked again (its own ranking may hold the asset lower down,
+    where the room context could lift it), the others ranked again where the asset was
+    their best match (their vote), else as they were."""
+    return {other["name"]: (gen.matches(view, None, exclude=[asset])
+                            if other["name"] == name or ranked[other["name"]][0].asset_id == asset
+                            else ranked[other["name"]])
+            for other, view in objects}
+
+
 def measure(gen: LibraryGenerator, items: list[tuple[dict, object]], use_depth: bool, lift_below: float,
             rows: list[dict] | None = None, use_context: bool = True) -> dict:
     """The accuracies and times over `items`; with `rows`, one dict per object is appended
@@ -131,12 +143,7 @@ def measure(gen: LibraryGenerator, items: list[tuple[dict, object]], use_depth: 
                 exact += 1
                 yaw = object_yaw(view, best.hints["yaw_deg"]) - inst["box"]["yaw"]
                 yaw_errors.append(abs(math.degrees(math.remainder(yaw, 2 * math.pi))))
-            # the object itself always (its own ranking may hold the asset lower down, where the
-            # context could lift it), the others where the asset was their best match (their vote)
-            without = {other["name"]: (gen.matches(v, None, exclude=[asset])
-                                       if other is inst or ranked[other["name"]][0].asset_id == asset
-                                       else ranked[other["name"]])
-                       for other, v in objects}
+            without = rankings_without(gen, objects, ranked, asset, name)
             removed = gen.assets(without[name], _leave_one_out(gen, without, use_context).get(name))
             other = removed[0].hints["asset_id"]
             low_removed += removed[0].score < lift_below

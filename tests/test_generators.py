@@ -545,3 +545,42 @@ def test_the_two_passes_report_progress_forward(context_library, cache_dir, tmp_
     generate_stage.library(state, ctx)
     assert seen == [(0.0, "table_0"), (RANK_SHARE / 2, "toilet_0"), (RANK_SHARE, "table_0"),
                     (RANK_SHARE + (1 - RANK_SHARE) / 2, "toilet_0")]
+
+
+def test_generator_bench_runs_rooms_as_the_stage_and_never_offers_the_removed_asset(tmp_path):
+    """bench/generator_bench.py on two real rendered rooms and a library of their assets."""
+    import importlib.util
+
+    from pipeline.cli import main
+    from pipeline.config import CropConfig
+
+    spec = importlib.util.spec_from_file_location("generator_bench",
+                                                  Path(__file__).parents[1] / "bench" / "generator_bench.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    rooms = tmp_path / "rooms"
+    assert main(["synth", "--count", "2", "--seed", "21", "--objects", "4", "--jobs", "1", "--out", str(rooms)]) == 0
+    items = [item for scene in sorted(rooms.glob("scene_*")) for item in bench.instance_views(scene, CropConfig())[0]]
+    lib_dir = tmp_path / "library"
+    lib_dir.mkdir()
+    library = library_of(sorted({inst["asset"] for inst, _ in items}), lib_dir)
+    gen = LibraryGenerator(library, cache_dir=tmp_path / "cache")
+    rows: list[dict] = []
+    result = bench.measure(gen, items, True, 0.2, rows)
+    assert result["objects"] == len(items) == len(rows) >= 4
+    assert 0.0 <= result["category_removed"] <= 1.0 and result["seconds_median"] > 0
+    for row in rows:
+        assert row["chosen_removed"] != row["asset"]
+        assert row["asset"] not in [m[0] for m in row["removed"]]
+        assert row["present"][0][0] in library.ids()
+    plain = bench.measure(gen, items, True, 0.2, use_context=False)
+    assert plain["objects"] == result["objects"]
+    # an object whose best match is another asset still has its own asset lower down
+    scene = [(inst, view) for inst, view in items if inst["scene"] == items[0][0]["scene"]]
+    ranked = {inst["name"]: gen.matches(view, None) for inst, view in scene}
+    inst = scene[0][0]
+    right = next(m for m in ranked[inst["name"]] if m.asset_id == inst["asset"])
+    others = [m for m in ranked[inst["name"]] if m is not right]
+    ranked[inst["name"]] = [others[0], right] + others[1:]
+    without = bench.rankings_without(gen, scene, ranked, inst["asset"], inst["name"])
+    assert inst["asset"] not in [m.asset_id for m in without[inst["name"]]]
