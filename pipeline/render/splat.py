@@ -252,7 +252,7 @@ def _bilinear(images: np.ndarray, face: np.ndarray, x: np.ndarray, y: np.ndarray
 
 
 def _equirect(world: _World, camera: EquirectCamera, blur: float, antialiased: bool, tile: int):
-    H, W = camera.height, camera.width
+    W = camera.width
     side = int(math.ceil(W / math.pi))
     size = side + 2 * _FACE_PAD
     fov = math.degrees(2.0 * math.atan(size / side))
