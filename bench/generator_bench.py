@@ -52,11 +52,10 @@ from scipy.spatial import cKDTree
 from pipeline.config import CropConfig, GenerateConfig
 from pipeline.errors import Pano3DError
 from pipeline.generators import LibraryGenerator, object_yaw
-from pipeline.generators.context import leave_one_out
 from pipeline.generators.depth_lift import lift_surface, thickness_prior
 from pipeline.metrics import sample_surface
 from pipeline.stages.crops import crop_instance
-from pipeline.stages.generate import library_for
+from pipeline.stages.generate import library_for, room_beliefs
 
 
 def ensure_scenes(folder: Path, count: int, seed: int) -> list[Path]:
@@ -86,10 +85,9 @@ def instance_views(scene: Path, crops: CropConfig) -> tuple[list[tuple[dict, obj
 
 
 def _leave_one_out(gen: LibraryGenerator, ranked: dict[str, list], use_context: bool) -> dict:
-    """Each object's room belief from the other objects' rankings (empty without context)."""
-    if not use_context:
-        return {}
-    return leave_one_out({name: gen.vote(m) for name, m in ranked.items()}, gen.library.room_types())
+    """Each object's room belief from the other objects' rankings, as the stage forms it
+    (empty without context)."""
+    return room_beliefs(gen, ranked) if use_context else {}
 
 
 def rankings_without(gen: LibraryGenerator, objects: list[tuple[dict, object]], ranked: dict[str, list],

@@ -120,10 +120,10 @@ class LibraryGenerator:
         """The best `candidates` of a ranking, ordered with the room belief when given."""
         return [self._asset(m) for m in rerank(matches, self.rooms_of, belief, self.shortlist)[:self.candidates]]
 
-    def generate(self, view: CropView, label: str | None, seed: int, exclude: Collection[str] = (),
-                 belief: RoomBelief | None = None) -> list[Asset]:
-        """The best `candidates` assets, never one of `exclude` (deterministic: seed is unused)."""
-        return self.assets(self.matches(view, label, exclude), belief)
+    def generate(self, view: CropView, label: str | None, seed: int) -> list[Asset]:
+        """The best `candidates` assets of one object, without room context (deterministic:
+        seed is unused)."""
+        return self.assets(self.matches(view, label))
 
     def _asset(self, m: Match) -> Asset:
         entry = self.library.entry(m.asset_id)
