@@ -31,6 +31,9 @@ def add_parser(sub) -> None:
     p.add_argument("--api-only", action="store_true", help="run the API alone, against the Redis of --redis-url "
                                                            "(workers run elsewhere)")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    p.add_argument("--allow-root", action="store_true", default=os.environ.get(ENV_PREFIX + "ALLOW_ROOT") == "1",
+                   help=f"run even as root (default: refuse; also ${ENV_PREFIX}ALLOW_ROOT=1); the worker writes "
+                        "files for every job, so run it as an ordinary user where you can")
     p.set_defaults(func=_serve)
 
     k = sub.add_parser("keys", help="API keys for the service",
@@ -67,8 +70,9 @@ def add_parser(sub) -> None:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from api.serve import serve
+    from api.serve import check_user, serve
 
+    check_user(args.allow_root)
     return serve(args.host, args.port, args.data_dir, args.redis_url, args.workers, args.log_level,
                  args.keys_file, args.api_only)
 

@@ -31,7 +31,7 @@ from api.keys import KeyRing
 from pipeline.errors import Pano3DError
 from worker.processes import spawn, stop
 from worker.redis_server import EmbeddedRedis, reachable
-from worker.settings import Settings
+from worker.settings import ENV_PREFIX, Settings
 
 log = logging.getLogger("pano3d.serve")
 #: Seconds a running job gets to finish when the service stops, before it is requeued.
@@ -51,6 +51,17 @@ def is_loopback(host: str) -> bool:
         return host == "localhost" or ipaddress.ip_address(host).is_loopback
     except ValueError:  # another host name: it may resolve to anything
         return False
+
+
+def check_user(allow_root: bool, euid: int | None = None) -> None:
+    """Pano3DError when running as root without `allow_root`: the API and the worker handle
+    every client's files, so a flaw in either should not come with root's rights."""
+    euid = os.geteuid() if euid is None else euid
+    if euid == 0 and not allow_root:
+        raise Pano3DError("refusing to run the service as root: the worker writes every job's files, and a flaw "
+                          "should not come with root's rights. Run it as an ordinary user, or pass --allow-root "
+                          f"(`make run SERVE_ARGS=--allow-root`, or {ENV_PREFIX}ALLOW_ROOT=1) if this machine is "
+                          "yours alone")
 
 
 def check_bind(host: str, keys: KeyRing) -> None:

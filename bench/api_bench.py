@@ -151,7 +151,7 @@ class Service:
         self.env = {**os.environ, **self.settings.to_env()}
         self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}"
-        self.api = spawn([sys.executable, "-m", "pipeline.cli", "serve", "--api-only", "--port", str(self.port),
+        self.api = spawn([sys.executable, "-m", "pipeline.cli", "serve", "--api-only", "--allow-root", "--port", str(self.port),
                           "--redis-url", url, "--log-level", "warning"], env=self.env, cwd=REPO,
                          stdout=subprocess.DEVNULL, stderr=open(root / "api.log", "wb"))
         self.worker = spawn([sys.executable, "-m", "celery", "-A", "worker.celery_app", "worker", "-Q", "cpu,gpu",

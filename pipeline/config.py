@@ -20,6 +20,13 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
+#: Marks a setting that names a file or folder on the machine that runs the pipeline.
+#: The command line may set it; a service job may not (api.options refuses it, the
+#: worker takes it from the server's settings), since a client's path would make the
+#: worker read or write wherever the client likes.
+SERVER_PATH: dict[str, Any] = {"x-server-path": True}
+
+
 class InputConfig(_Section):
     min_mask_pixels: int = Field(64, ge=1, description="masks with fewer pixels are skipped (they stay background)")
     max_instances: int = Field(64, ge=1, description="more instances than this is an error")
@@ -47,8 +54,12 @@ class GenerateConfig(_Section):
     backend: str = Field("library", description="object generator: library, depth-lift, upload, library-label")
     top_k: int = Field(1, ge=1, le=10, description="candidates the aligner tries, keeping the best placement")
     candidates: int = Field(3, ge=1, le=10, description="candidates a generator returns (the library's top k)")
-    library: str | None = Field(None, description="asset folder with catalogue.json (default: the shipped library)")
-    cache_dir: str | None = Field(None, description="template cache folder (default $PANO3D_CACHE or ~/.cache/pano3d)")
+    library: str | None = Field(None, description="asset folder with catalogue.json (default: the shipped library); "
+                                                  "server setting PANO3D_ASSET_LIBRARY in the service",
+                                json_schema_extra=SERVER_PATH)
+    cache_dir: str | None = Field(None, description="template cache folder (default $PANO3D_CACHE or ~/.cache/pano3d); "
+                                                    "server setting PANO3D_CACHE in the service",
+                                  json_schema_extra=SERVER_PATH)
     context: bool = Field(True, description="library: order each object's candidates with the room type the "
                                             "other objects point to (docs/backends.md)")
     room: str | None = Field(None, description="library: the room type, when known (e.g. kitchen); default: "
@@ -149,6 +160,20 @@ class PipelineConfig(_Section):
         base = {"seed": self.seed, "camera_height": self.camera_height,
                 "default_camera_height": self.default_camera_height}
         return base | (part.model_dump() if isinstance(part, BaseModel) else {})
+
+
+def server_path_keys(data: dict[str, Any] | None, model: type[BaseModel] = PipelineConfig, prefix: str = "") -> list[str]:
+    """Dotted keys of `data` (a config mapping, as a job's options) that set a SERVER_PATH field."""
+    found: list[str] = []
+    for key, value in (data or {}).items():
+        info = model.model_fields.get(key) if isinstance(key, str) else None
+        if info is None:
+            continue  # unknown keys are the validator's to report
+        if isinstance(info.json_schema_extra, dict) and info.json_schema_extra.get("x-server-path"):
+            found.append(prefix + key)
+        elif isinstance(value, dict) and isinstance(info.annotation, type) and issubclass(info.annotation, BaseModel):
+            found += server_path_keys(value, info.annotation, f"{prefix}{key}.")
+    return found
 
 
 def _explain(exc: ValidationError) -> str:

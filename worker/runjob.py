@@ -76,11 +76,11 @@ def _execute(job_id: str, ctx: WorkerContext, lease: Lease) -> str:
 
 
 def _run(job: Job, ctx: WorkerContext, area: Path, lease: Lease) -> str:
-    from pipeline.config import config_from_dict
     from pipeline.runner import Cancelled, Pipeline
+    from worker.jobconfig import job_config
 
     deadline = time.monotonic() + ctx.settings.job_time_limit
-    config = config_from_dict(job.options)
+    config = job_config(job.options, ctx.settings.asset_library)
     reporter = ProgressReporter(ctx.jobs, job.id, job.stages, job.progress)
 
     def past_deadline() -> bool:

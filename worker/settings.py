@@ -36,6 +36,9 @@ class Settings(BaseModel):
     heartbeat_interval: float = Field(10.0, gt=0, description="seconds between worker heartbeats")
     lease_ttl: float = Field(30.0, ge=1, description="seconds a running job's lease lasts without a refresh; "
                                                      "a job whose lease lapsed has lost its worker and is requeued")
+    asset_library: Path | None = Field(None, description="asset folder with catalogue.json the worker's library "
+                                                         "generators use (unset: the shipped library); jobs cannot "
+                                                         "choose a folder")
     # Access and limits (API).
     keys_file: Path | None = Field(None, description="API keys file (`pano3d keys create`); unset: no keys, "
                                                      "localhost only")

@@ -27,6 +27,8 @@ from worker.processes import spawn, stop
 from worker.redis_server import EmbeddedRedis, free_port
 from worker.settings import Settings
 
+# The suite runs as root in CI; every `pano3d serve` it starts inherits this.
+os.environ.setdefault("PANO3D_ALLOW_ROOT", "1")
 #: Seconds between SSE keep-alives in the test service (short, so tests can see them).
 KEEPALIVE = 0.5
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import stat
 import subprocess
 import time
@@ -21,6 +22,13 @@ EXAMPLE = REPO / "examples" / "bedroom"
 FAST = {"crops": {"size": 128}, "export": {"previews": False, "max_object_gaussians": 1000},
         "align": {"backend": "icp"}, "refine": {"backend": "none"}}
 READY_TIMEOUT = 120.0
+
+
+def service_env() -> dict[str, str]:
+    """This process's environment without service settings (PANO3D_*), except the one
+    that lets `pano3d serve` start as root, as these tests do in CI."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PANO3D_")}
+    return env | {"PANO3D_ALLOW_ROOT": "1"}
 
 
 def example_files(masks: bool = True) -> list[tuple[str, tuple[str, bytes]]]:

@@ -9,13 +9,12 @@ import sys
 
 import pytest
 from deployment import wait_for
-from service_helpers import FAST, REPO, wait_job
+from service_helpers import FAST, REPO, service_env, wait_job
 
 from api.keys import KeyRing, hash_line, new_key
 from api.serve import check_bind
 from pipeline.errors import Pano3DError
 from worker.redis_server import free_port
-from worker.settings import ENV_PREFIX
 
 TEXT = {"prompt": "a bedroom with a double bed", "seed": 4, "size": 128, "options": FAST}
 
@@ -108,7 +107,7 @@ def test_keys_create_prints_the_key_then_its_line(tmp_path):
 
 
 def test_a_public_bind_needs_keys(tmp_path):
-    env = {k: v for k, v in os.environ.items() if not k.startswith(ENV_PREFIX)}
+    env = service_env()
     command = [sys.executable, "-m", "pipeline.cli", "serve", "--host", "0.0.0.0", "--port", str(free_port()),
                "--data-dir", str(tmp_path / "data")]
     r = subprocess.run(command, capture_output=True, text=True, timeout=60, cwd=REPO, env=env)

@@ -9,10 +9,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from service_helpers import REPO, wait_ready
+from service_helpers import REPO, service_env, wait_ready
 
 from worker.redis_server import free_port
-from worker.settings import ENV_PREFIX
 
 
 def descendants(pid: int) -> set[int]:
@@ -47,7 +46,7 @@ def alive(pid: int) -> bool:
 def test_serve_starts_clean_and_stops_without_leftovers(tmp_path, stop_signal):
     data = tmp_path / "data"
     port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith(ENV_PREFIX)}
+    env = service_env()
     log = open(tmp_path / "serve.log", "wb")
     proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "serve", "--port", str(port), "--data-dir",
                              str(data), "--log-level", "warning"], cwd=REPO, env=env, stdout=log,
