@@ -4,14 +4,14 @@ Each entry names its factory as "module:attribute" so that importing this file l
 nothing heavy. Later modules add their backends here, one block per stage.
 """
 
-from pipeline.registry import Backend, register, requires_modules
+from pipeline.registry import Backend, register
 
 register(Backend(
     stage="crops",
     name="perspective",
     description="distortion-free pinhole crops straight from the full-resolution panorama (OpenCV remap, seam-safe)",
     factory="pipeline.stages.crops:run",
-    probe=requires_modules("cv2", "numpy"),
+    modules=("cv2", "numpy"),
 ))
 
 # --- depth -------------------------------------------------------------------------
@@ -25,7 +25,7 @@ register(Backend("generate", "library-label", "the library asset whose label or 
 register(Backend("generate", "library", "library assets ranked by appearance against the crop (label matches "
                  "first), ordered with the room the other objects point to; depth-lift fallback below "
                  "generate.lift_below", "pipeline.stages.generate:library",
-                 probe=requires_modules("embreex", "scipy")))
+                 modules=("embreex", "scipy")))
 register(Backend("generate", "depth-lift", "the crop's depth lifted to a closed, coloured mesh (needs depth)",
                  "pipeline.stages.generate:depth_lift"))
 register(Backend("generate", "upload", "the user's mesh per instance (GLB/OBJ/PLY), library for the rest",
@@ -33,7 +33,7 @@ register(Backend("generate", "upload", "the user's mesh per instance (GLB/OBJ/PL
 
 # --- align -------------------------------------------------------------------------
 register(Backend("align", "icp", "the paper's ICP baseline: normalised point-to-point ICP on crop depth (small_gicp)",
-                 "pipeline.stages.align_icp:icp", probe=requires_modules("small_gicp")))
+                 "pipeline.stages.align_icp:icp", modules=("small_gicp",)))
 
 # --- refine, physics, background: pass-through defaults ------------------------------
 for _stage in ("refine", "physics", "background"):
@@ -48,16 +48,7 @@ register(Backend("export", "files", "scene.glb, objects/*.glb|ply, scene.ply, tr
 # --- segment -------------------------------------------------------------------------
 register(Backend("segment", "grabcut", "box prompts -> masks: OpenCV GrabCut on a perspective crop around each box "
                  "(seam-safe); masks given as input pass through", "pipeline.stages.segment:run",
-                 probe=requires_modules("cv2")))
-
-# --- render --------------------------------------------------------------------------
-register(Backend("render", "raycast", "mesh ray caster on Embree: pinhole and equirectangular RGB, albedo, depth, "
-                 "instance ids, normals, alpha; reference views", "pipeline.render.raycast:render_mesh",
-                 probe=requires_modules("embreex", "trimesh")))
-register(Backend("render", "soft", "differentiable soft renderer (torch): splatted surface samples -> silhouette, "
-                 "depth, colour with pose gradients", "pipeline.render.soft:soft_render", probe=requires_modules("torch")))
-register(Backend("render", "gaussians", "tile-based CPU Gaussian rasterizer (EWA, SH 0-3), pinhole and "
-                 "equirectangular", "pipeline.render.splat:render_gaussians", probe=requires_modules("torch")))
+                 modules=("cv2",)))
 
 # --- alignment (issue 7): depth sources, oracle generator, aligners, C2F, physics -----
 register(Backend("depth", "gt", "the synthetic scene's ground-truth depth (benchmarks only: needs gt.json)",
@@ -67,25 +58,25 @@ register(Backend("generate", "oracle", "benchmarks only, reads gt.json: the grou
                  "pipeline.stages.oracle:oracle"))
 register(Backend("generate", "library-loo", "benchmarks only, reads gt.json: the library generator with each "
                  "instance's ground-truth asset left out (shape discrepancy, like a real generator)",
-                 "pipeline.stages.oracle:library_loo", probe=requires_modules("embreex", "scipy")))
+                 "pipeline.stages.oracle:library_loo", modules=("embreex", "scipy")))
 register(Backend("align", "render-compare", "multi-hypothesis render-and-compare: yaw x box hypotheses scored in "
                  "one batched soft-render pass, the best refined by Adam; with or without depth",
-                 "pipeline.stages.align:render_compare", probe=requires_modules("torch")))
+                 "pipeline.stages.align:render_compare", modules=("torch",)))
 register(Backend("depth", "floor-prior", "no depth: per-object floor contacts (h / tan(-lat)), hidden contacts, "
                  "supports and size priors from the masks, with a sparse pseudo point cloud",
                  "pipeline.stages.depth:floor_prior"))
 register(Backend("refine", "render-compare-step", "coarse-to-fine (paper section 4): rigid updates from a few "
                  "gradient steps of the render-compare objective, kept while the Chamfer to the pseudo cloud improves",
-                 "pipeline.stages.refine:render_compare_step", probe=requires_modules("torch")))
+                 "pipeline.stages.refine:render_compare_step", modules=("torch",)))
 register(Backend("align", "opt", "the paper's OPT baseline (REPARO-style): Adam on R, t, S from a naive start, "
                  "mask + one-way Chamfer + photometric loss, fixed budget", "pipeline.stages.align:opt",
-                 probe=requires_modules("torch")))
+                 modules=("torch",)))
 register(Backend("physics", "contact", "set objects within 10 cm of the floor on it, separate interpenetrating "
                  "boxes with minimal order-independent moves (bounded), keep them inside the room layout",
-                 "pipeline.stages.physics:contact", probe=requires_modules("shapely")))
+                 "pipeline.stages.physics:contact", modules=("shapely",)))
 
 # --- background ----------------------------------------------------------------------
 register(Backend("background", "classical", "empty room on the CPU: seam-aware inpainting (OpenCV / per-surface "
                  "fill), room layout from floor and ceiling boundaries, background Gaussians on a Fibonacci "
                  "sphere, textured room mesh", "pipeline.stages.background:classical",
-                 probe=requires_modules("cv2", "scipy", "shapely")))
+                 modules=("cv2", "scipy", "shapely")))

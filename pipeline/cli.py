@@ -66,16 +66,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _subcommand_registrars():
-    """Each command module exposes ``add_parser(subparsers)``; listed here in help order."""
+    """The library's command modules (each exposes ``add_parser(subparsers)``), in help
+    order, then the ``add_parser`` functions of the entry-point group ``pano3d.commands``:
+    the service's commands come from there, so the library never imports the web package."""
     import importlib
+    import importlib.metadata
 
     for name in COMMAND_MODULES:
         yield importlib.import_module(name).add_parser
+    for entry in sorted(importlib.metadata.entry_points(group=COMMAND_ENTRY_POINTS), key=lambda e: e.name):
+        yield entry.load()
 
 
-#: Modules that add subcommands (kept light at import time).
-COMMAND_MODULES: tuple[str, ...] = ("pipeline.commands.compose", "pipeline.commands.synth", "pipeline.commands.bench",
-                                     "api.cli")
+#: The library's modules that add subcommands (kept light at import time).
+COMMAND_MODULES: tuple[str, ...] = ("pipeline.commands.compose", "pipeline.commands.synth", "pipeline.commands.bench")
+#: Entry-point group of ``add_parser(subparsers)`` functions of other packages.
+COMMAND_ENTRY_POINTS = "pano3d.commands"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,18 +1,26 @@
 """Backends chosen by name, per stage.
 
 Every stage of the pipeline has one or more backends. A backend registers itself
-with a name, a one-line description and an availability probe (can it run on this
-machine: are its packages importable, its weights present, a GPU there?). The
-pipeline picks backends by the names in its config; ``pano3d info`` prints this
-table. Backend factories are imported lazily so nothing heavy loads unless selected.
+with a name, a one-line description, the device it runs on and what it needs (Python
+modules, weight files), plus an optional probe for anything else. The pipeline picks
+backends by the names in its config; ``pano3d info`` prints this table; the service
+routes a job to the gpu queue when a backend it selects declares ``device="cuda"``.
+Backend factories are imported lazily so nothing heavy loads unless selected.
+
+Backends come from ``pipeline.backends`` (the built-in ones) and from every module
+named by an entry point of the group ``pano3d.backends``, so a model package can
+register its own by being installed.
 """
 
 from __future__ import annotations
 
 import importlib
+import importlib.metadata
 import importlib.util
+import os
 from dataclasses import dataclass, field
-from typing import Callable
+from pathlib import Path
+from typing import Callable, Literal
 
 #: Stage order of the pipeline (paper section 3.1, plus the product's extra stages).
 STAGES: tuple[str, ...] = (
@@ -26,8 +34,12 @@ STAGES: tuple[str, ...] = (
     "background",
     "compose",
     "export",
-    "render",
 )
+#: Entry-point group of modules that register backends when imported.
+ENTRY_POINT_GROUP = "pano3d.backends"
+#: Where relative weight paths of a backend are looked up.
+MODELS_DIR_ENV = "PANO3D_MODELS_DIR"
+Device = Literal["cpu", "cuda", "any"]
 
 
 @dataclass(frozen=True)
@@ -36,19 +48,57 @@ class Availability:
     reason: str = ""
 
 
+def _always() -> Availability:
+    return Availability(True)
+
+
+def models_dir() -> Path:
+    """The folder relative weight paths are resolved in: $PANO3D_MODELS_DIR, else ~/.cache/pano3d/models."""
+    return Path(os.environ.get(MODELS_DIR_ENV) or Path.home() / ".cache" / "pano3d" / "models")
+
+
 @dataclass(frozen=True)
 class Backend:
+    """One backend of one stage.
+
+    device: where it runs; "cuda" backends send their jobs to the gpu queue, "any" ones
+    run wherever the job runs.
+    modules: Python packages it imports (checked without importing them).
+    weights: files or folders it loads, absolute or relative to `models_dir()`.
+    probe: any further check; the declarations above are checked first.
+    """
+
     stage: str
     name: str
     description: str
     factory: str  # "module:attribute", imported only when the backend is built
-    probe: Callable[[], Availability] = field(default=lambda: Availability(True))
+    probe: Callable[[], Availability] = field(default=_always)
+    device: Device = "cpu"
+    modules: tuple[str, ...] = ()
+    weights: tuple[str, ...] = ()
 
     def available(self) -> Availability:
         try:
-            return self.probe()
+            for check in (requires_modules(*self.modules), self._device_check, self._weights_check, self.probe):
+                found = check()
+                if not found.ok:
+                    return found
+            return found
         except Exception as exc:  # a broken probe means "cannot run", never a crash
             return Availability(False, f"probe failed: {exc}")
+
+    def _device_check(self) -> Availability:
+        return requires_cuda() if self.device == "cuda" else Availability(True)
+
+    def _weights_check(self) -> Availability:
+        missing = [str(p) for p in self.weight_paths() if not p.exists()]
+        if missing:
+            return Availability(False, f"missing weights: {', '.join(missing)} (set {MODELS_DIR_ENV} or put them "
+                                       "there)")
+        return Availability(True)
+
+    def weight_paths(self) -> list[Path]:
+        return [p if p.is_absolute() else models_dir() / p for p in map(Path, self.weights)]
 
     def load(self):
         module_name, _, attr = self.factory.partition(":")
@@ -61,8 +111,15 @@ _REGISTRY: dict[tuple[str, str], Backend] = {}
 def register(backend: Backend) -> Backend:
     if backend.stage not in STAGES:
         raise ValueError(f"unknown stage {backend.stage!r}; stages are {', '.join(STAGES)}")
+    if backend.device not in ("cpu", "cuda", "any"):
+        raise ValueError(f"backend {backend.name!r}: device must be cpu, cuda or any, not {backend.device!r}")
     _REGISTRY[(backend.stage, backend.name)] = backend
     return backend
+
+
+def unregister(stage: str, name: str) -> None:
+    """Remove a backend (a test's toy backend, a plugin being unloaded)."""
+    _REGISTRY.pop((stage, name), None)
 
 
 def backends(stage: str | None = None) -> list[Backend]:
@@ -113,3 +170,5 @@ def _load_builtin() -> None:
     _loaded = True
     for name in _BUILTIN_MODULES:
         importlib.import_module(name)
+    for entry in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
+        importlib.import_module(entry.value.partition(":")[0])

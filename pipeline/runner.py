@@ -30,12 +30,13 @@ from pipeline.errors import Pano3DError
 from pipeline.progress import ProgressCallback, ProgressTracker
 from pipeline.scene import Asset, Background, CropView, ObjectResult, SceneInputs, SceneResult
 
-#: Stage order and the share of a typical run's time each takes (for progress).
+#: Stage order: the registry's, the one place it is written.
+STAGE_ORDER = registry.STAGES
+#: The share of a typical run's time each stage takes (for progress).
 STAGE_WEIGHTS: dict[str, float] = {
     "segment": 2, "depth": 3, "crops": 5, "generate": 15, "align": 35, "refine": 15,
     "physics": 2, "background": 10, "compose": 1, "export": 12,
 }
-STAGE_ORDER = tuple(STAGE_WEIGHTS)
 #: Stages whose backend is fixed (not chosen by config).
 _FIXED_BACKEND = {"crops": "perspective", "compose": "default", "export": "files"}
 #: Bumped when a checkpoint's content changes meaning.

@@ -54,7 +54,7 @@ def make_celery(settings: Settings) -> Celery:
 
 
 def queue_for(config) -> str:
-    """`gpu` when any backend the config selects needs CUDA, else `cpu`.
+    """`gpu` when any backend the config selects declares `device="cuda"`, else `cpu`.
 
     Raises Pano3DError naming the alternatives when a backend name is unknown, so a
     typo in `options` is a 422 at submission instead of a failed job.
@@ -71,7 +71,6 @@ def queue_for(config) -> str:
             backend = registry.get(stage, name)
         except KeyError as exc:
             raise Pano3DError(f"options: {exc.args[0]}") from None
-        # GPU backends register with the registry's CUDA probe (pipeline.registry).
-        if backend.probe is registry.requires_cuda:
+        if backend.device == "cuda":  # declared at registration (pipeline.registry.Backend)
             queue = GPU_QUEUE
     return queue
