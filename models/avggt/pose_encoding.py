@@ -38,7 +38,7 @@ def matrix_to_quat(R: torch.Tensor) -> torch.Tensor:
     m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
     m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
     twice = torch.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22],
-                        dim=-1).clamp(min=0).sqrt()  # 2|w|, 2|x|, 2|y|, 2|z|
+                        dim=-1).clamp(min=1e-12).sqrt()  # 2|w|, 2|x|, 2|y|, 2|z| (finite gradients at 0)
     # Candidate (w, x, y, z) from each divisor, rows: divide by w, x, y, z.
     cand = torch.stack([
         torch.stack([twice[..., 0] ** 2, m21 - m12, m02 - m20, m10 - m01], dim=-1),
