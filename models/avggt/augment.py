@@ -6,7 +6,9 @@ instance mask, depth only inside it):
   of it, which the crop stage whitens), with its depth;
 - mask erosion: a segmenter's mask that falls short of the object's outline;
 - colour: lighting and white balance (brightness, contrast, per-channel gain) on the
-  object's pixels.
+  object's pixels;
+- depth dropout: a crop without depth (a panorama given without it), so the network
+  also learns from the images and cameras alone.
 A numpy Generator drives everything, so a step's augmentation follows from its seed.
 """
 
@@ -27,6 +29,7 @@ class Augment:
     brightness: float = 0.25
     contrast: float = 0.2
     gain: float = 0.1
+    depth_dropout: float = 0.1
 
     def __call__(self, image: np.ndarray, mask: np.ndarray, depth: np.ndarray,
                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -59,7 +62,9 @@ class Augment:
                 mask &= ~hidden
         image[~mask] = 1.0
         depth[~mask] = np.nan
+        if rng.random() < self.depth_dropout:
+            depth[:] = np.nan
         return image, mask, depth
 
 
-NONE = Augment(occlusion=0.0, erosion=0.0, colour=0.0)
+NONE = Augment(occlusion=0.0, erosion=0.0, colour=0.0, depth_dropout=0.0)

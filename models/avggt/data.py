@@ -131,21 +131,6 @@ def _label(generator: str, asset_mesh, gt_local, T_gt: np.ndarray, gt_world, set
     return fit_to_mesh(asset_mesh, gt_world, seed=seed, settings=fit).T, False
 
 
-def _resized_crop(view, side: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The crop's image (side, side, 3) float32 [0, 1], mask (side, side) bool and depth
-    (side, side) float32 metres inside the mask, NaN elsewhere. The field of view is
-    unchanged by resizing, and the network reads only the field of view."""
-    import cv2
-
-    image, mask = view.image, view.mask
-    depth = np.full(mask.shape, np.nan, np.float32) if view.depth is None else view.depth.astype(np.float32)
-    if image.shape[0] != side or image.shape[1] != side:
-        image = cv2.resize(image, (side, side), interpolation=cv2.INTER_AREA)
-        mask = cv2.resize(mask.astype(np.uint8), (side, side), interpolation=cv2.INTER_NEAREST) > 0
-        depth = cv2.resize(depth, (side, side), interpolation=cv2.INTER_NEAREST)
-    return image.astype(np.float32) / 255.0, mask, np.where(mask, depth, np.nan).astype(np.float32)
-
-
 def build_room(seed: int, generator: str, settings: RoomSettings) -> Samples:
     """The samples of one room seed with one generator (rendering and labelling them)."""
     from pipeline.assets import AssetLibrary
@@ -153,10 +138,9 @@ def build_room(seed: int, generator: str, settings: RoomSettings) -> Samples:
     from pipeline.geometry.transforms import transform_points
     from pipeline.io import load_inputs
     from pipeline.metrics import sample_surface
-    from pipeline.render.reference import render_reference_views
     from pipeline.runner import Pipeline
     from pipeline.synth.scene import generate_scene, write_scene
-    from models.avggt.pose_encoding import camera_fov
+    from models.avggt.inputs import object_views
 
     if generator not in GENERATORS:
         raise Pano3DError(f"unknown training generator {generator!r}; use one of {', '.join(GENERATORS)}")
@@ -180,16 +164,9 @@ def build_room(seed: int, generator: str, settings: RoomSettings) -> Samples:
         gt_world = gt_local.copy()
         gt_world.apply_transform(T_gt)
         T, exact = _label(generator, obj.asset.mesh, gt_local, T_gt, gt_world, settings, seed)
-        refs = render_reference_views(obj.asset.mesh, settings.side, background=(1.0, 1.0, 1.0))
-        image, mask, crop_depth = _resized_crop(view, settings.side)
-        ref_depth = np.where(np.isfinite(refs.depths), refs.depths, np.nan).astype(np.float32)
-        rows["images"].append(np.concatenate([image[None], refs.images.astype(np.float32)]))
-        rows["masks"].append(np.concatenate([mask[None], refs.masks > 0.5]))
-        rows["depths"].append(np.concatenate([crop_depth[None], ref_depth]))
-        rows["crop_c2w"].append(view.camera.c2w)
-        rows["crop_fov"].append(camera_fov(view.camera.K, view.camera.width, view.camera.height))
-        rows["render_c2w"].append(np.stack([c.c2w for c in refs.cameras]))
-        rows["render_fov"].append([camera_fov(c.K, c.width, c.height) for c in refs.cameras])
+        views = object_views(view, obj.asset.mesh, settings.side)
+        for key, value in views.items():
+            rows[key].append(value)
         rows["T"].append(T)
         rows["asset_points"].append(sample_surface(obj.asset.mesh, n=POINTS, seed=0))
         rows["gt_points"].append(transform_points(T_gt, sample_surface(gt_local, n=POINTS, seed=0)))

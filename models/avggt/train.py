@@ -38,7 +38,8 @@ import torch
 from models.avggt.augment import NONE, Augment
 from models.avggt.config import PRESETS, AVGGTConfig
 from models.avggt.data import GENERATORS, RoomSettings, Samples, room_samples
-from models.avggt.decode import condition_encodings, decode_transform, target_encodings
+from models.avggt.decode import decode_transform, target_encodings
+from models.avggt.inputs import network_inputs
 from models.avggt.loading import build, init_from_vggt, load, save
 from models.avggt.losses import Targets, losses, placement_errors
 from pipeline.errors import Pano3DError
@@ -98,11 +99,7 @@ def make_batch(samples: Samples, index: np.ndarray, augment: Augment, rng: np.ra
     render_c2w, render_fov = f64(samples.render_c2w[index]), f64(samples.render_fov[index])
     T = f64(samples.T[index])
     poses, scale = target_encodings(T, crop_c2w, crop_fov, render_c2w, render_fov)
-    b, s = images.shape[:2]
-    known = torch.ones(b, s, dtype=torch.bool, device=device)
-    inputs = {"images": _tensor(images, device).permute(0, 1, 4, 2, 3).contiguous(),
-              "pose_enc": condition_encodings(crop_fov, render_c2w, render_fov).float(), "pose_known": known,
-              "depth": _tensor(depths, device), "depth_known": known}
+    inputs = network_inputs(images, depths, crop_fov, render_c2w, render_fov, device)
     targets = Targets(poses.float(), scale.float(), T.float(), crop_c2w.float(), render_c2w.float(),
                       _tensor(samples.asset_points[index], device), _tensor(samples.gt_points[index], device))
     return inputs, targets
