@@ -68,6 +68,9 @@ register(Backend("depth", "floor-prior", "no depth: per-object floor contacts (h
 register(Backend("refine", "render-compare-step", "coarse-to-fine (paper section 4): rigid updates from a few "
                  "gradient steps of the render-compare objective, kept while the Chamfer to the pseudo cloud improves",
                  "pipeline.stages.refine:render_compare_step", modules=("torch",)))
+register(Backend("align", "a-vggt", "Alignment-VGGT (paper 3.2): T from one forward pass of the learned predictor "
+                 "(models/avggt, docs/avggt.md)", "models.avggt.backend:align", device="any",
+                 modules=("torch", "safetensors"), weights=("avggt/model.safetensors",)))
 register(Backend("align", "opt", "the paper's OPT baseline (REPARO-style): Adam on R, t, S from a naive start, "
                  "mask + one-way Chamfer + photometric loss, fixed budget", "pipeline.stages.align:opt",
                  modules=("torch",)))

@@ -99,6 +99,9 @@ class AlignConfig(_Section):
     keep: int = Field(2, ge=1, le=16, description="render-compare: best hypotheses refined by Adam")
     iterations: int = Field(24, ge=1, le=500, description="render-compare: Adam steps on the kept hypotheses")
     opt_iterations: int = Field(40, ge=1, le=2000, description="opt: the baseline's fixed Adam budget")
+    avggt_weights: str | None = Field(None, description="a-vggt: checkpoint (.safetensors) path (default "
+                                                        "$PANO3D_MODELS_DIR/avggt/model.safetensors)",
+                                      json_schema_extra=SERVER_PATH)
 
 
 class RefineConfig(_Section):
