@@ -112,8 +112,17 @@ def save(model: AlignmentVGGT, path: str | Path, card: Mapping[str, Any] | None 
 
 
 def read_card(path: str | Path) -> tuple[AVGGTConfig, dict[str, Any]]:
-    """(config, model card) stored in a checkpoint written by `save`."""
-    _, meta = read_state(path)
+    """(config, model card) stored in a checkpoint written by `save` (the weights stay on disk)."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file() or path.suffix != ".safetensors":
+        raise CheckpointError(f"no A-VGGT checkpoint at {path}; give a .safetensors file written by the trainer")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = dict(f.metadata() or {})
+    except Exception as exc:
+        raise CheckpointError(f"cannot read weights file {path}: {exc}") from exc
     return _config_from(meta, path), json.loads(meta.get("card", "{}"))
 
 
