@@ -140,3 +140,19 @@ def test_invalid_configurations_are_explained():
     model = build(TINY)
     with pytest.raises(ValueError, match="multiple of the patch size"):
         model(torch.rand(1, 2, 3, 50, 56))
+
+
+def test_activation_checkpointing_gives_the_same_gradients():
+    torch.manual_seed(0)
+    model = _perturb(build(TINY))
+    images, poses, depth = _inputs(b=1, s=3)
+
+    def grads(flag):
+        model.zero_grad()
+        model.aggregator.gradient_checkpointing = flag
+        model(images, poses, None, depth, None).poses.square().sum().backward()
+        return [p.grad.clone() for p in model.parameters() if p.grad is not None]
+
+    plain, checkpointed = grads(False), grads(True)
+    assert len(plain) == len(checkpointed) > 0
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(plain, checkpointed))

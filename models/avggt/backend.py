@@ -74,6 +74,7 @@ def predict(model, views: list[dict[str, np.ndarray]], device: str) -> np.ndarra
 
 
 def align(state, ctx) -> dict:
+    from pipeline.generators.placement import per_object_top_k
     from pipeline.runner import run_per_object
 
     cfg = ctx.config.align
@@ -87,5 +88,5 @@ def align(state, ctx) -> dict:
         T = predict(model, [object_views(view, obj.asset.mesh, model.cfg.img_size)], device)[0]
         obj.place("align", upright(T) if cfg.upright else T)
 
-    run_per_object(ctx, state, one)
+    run_per_object(ctx, state, per_object_top_k(state, ctx, one))  # generate.top_k candidates, best kept
     return {"objects": state.objects}

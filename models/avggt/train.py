@@ -13,7 +13,8 @@ the metadata and beside it as `model_card.json`.
 
 GPU fine-tuning from VGGT-1B (documented, not run here):
     python -m models.avggt.train --preset avggt-1b --init /path/to/vggt-1b/model.pt \\
-        --device cuda --freeze patch_embed,frame_blocks --lr 1e-4 --batch 1 --out runs/avggt-1b
+        --device cuda --freeze patch_embed,frame_blocks --checkpointing --lr 1e-4 --batch 1 \\
+        --out runs/avggt-1b
 `--init` fills aggregator.* and camera_head.* from the VGGT checkpoint (the conditioning
 and scale head start at their zero initialisation); `--freeze patch_embed,frame_blocks`
 is the paper's best fine-tuning setting (DINO and frame attention frozen, supplementary
@@ -72,6 +73,7 @@ class TrainSettings:
     threads: int | None = None
     init: Path | None = None
     freeze: list[str] = field(default_factory=list)
+    checkpointing: bool = False  # activation checkpointing of the aggregator blocks (memory for compute)
     command: str = ""
 
     def model_config(self) -> AVGGTConfig:
@@ -180,6 +182,7 @@ def train(s: TrainSettings, log: Callable[[str], None] = print) -> dict:
             log(f"initialised from {s.init} ({len(kept)} A-VGGT key(s) keep their initialisation)")
         resume, start = None, 0
     model.to(s.device).train()
+    model.aggregator.gradient_checkpointing = s.checkpointing
     _freeze(model, s.freeze)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=s.lr, weight_decay=s.weight_decay)
@@ -284,6 +287,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--init", type=Path, default=None,
                    help="start from VGGT-1B weights (model.pt or .safetensors; needs --preset avggt-1b)")
+    p.add_argument("--checkpointing", action="store_true",
+                   help="activation checkpointing of the aggregator blocks (less memory, for large models)")
     p.add_argument("--freeze", default="", help="aggregator parts to freeze, e.g. patch_embed,frame_blocks")
     return p
 
@@ -305,7 +310,7 @@ def settings_from_args(argv: list[str]) -> TrainSettings:
         n_objects=a.objects, steps=a.steps, stop_at=a.stop_at, batch=a.batch, lr=a.lr, weight_decay=a.weight_decay,
         warmup=a.warmup, clip=a.clip, seed=a.seed, save_every=a.save_every, val_every=a.val_every,
         log_every=a.log_every, augment=not a.no_augment, device=a.device, threads=a.threads, init=a.init,
-        freeze=[f for f in a.freeze.split(",") if f],
+        freeze=[f for f in a.freeze.split(",") if f], checkpointing=a.checkpointing,
         command=" ".join(["python -m models.avggt.train", *map(shlex.quote, argv)]))
 
 
