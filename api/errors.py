@@ -11,7 +11,7 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from worker.storage import StorageError
+from worker.storage import InsufficientStorage, StorageError
 
 log = logging.getLogger("pano3d.api")
 
@@ -62,6 +62,11 @@ def install(app: FastAPI) -> None:
         log.warning("Redis error: %s", exc)
         return _json(503, "unavailable", "the job database (Redis) is not reachable; try again shortly",
                      {"Retry-After": "5"})
+
+    @app.exception_handler(InsufficientStorage)
+    async def _full(_: Request, exc: InsufficientStorage) -> JSONResponse:
+        log.warning("refused for lack of disk space: %s", exc)
+        return _json(507, "insufficient_storage", str(exc), {"Retry-After": "60"})
 
     @app.exception_handler(StorageError)
     async def _storage(_: Request, exc: StorageError) -> JSONResponse:

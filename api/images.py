@@ -1,8 +1,10 @@
 """Checking uploaded images before anything is queued: the format (by magic number,
 never the name or declared type), the pixel count, the 2:1 shape of panoramas and
 masks, and that the file is complete - cheaply: a PNG's chunks and checksums are
-verified without inflating them, a JPEG is decoded at 1/8 scale (its DCT allows
-that), a WebP's RIFF size must match the file. A truncated upload is refused here
+verified and its image data inflated to nowhere (a zlib stream cut short, or holding
+fewer rows than the header says, is a truncated image even with valid chunks), a
+JPEG is decoded at 1/8 scale (its DCT allows that), a WebP's RIFF size must match
+the file. A truncated upload is refused here
 instead of failing in the worker.
 
 Pillow's decompression-bomb check runs when it opens a header: above
@@ -14,8 +16,10 @@ OpenEXR headers, which Pillow does not read, are parsed here for their data wind
 
 from __future__ import annotations
 
+import math
 import struct
 import warnings
+import zlib
 from dataclasses import dataclass
 from typing import BinaryIO
 
@@ -99,6 +103,7 @@ def _pillow_check(f: BinaryIO, ext: str) -> tuple[int, int]:
         width, height = im.size
         if ext == "png":
             im.verify()
+            _png_data_complete(f)
         elif ext == "jpg":
             im.draft(im.mode, (max(1, width // 8), max(1, height // 8)))
             im.load()
@@ -109,6 +114,49 @@ def _pillow_check(f: BinaryIO, ext: str) -> tuple[int, int]:
         if riff_size + 8 > size:
             raise ValueError("truncated WebP")
     return width, height
+
+
+#: Channels of each PNG colour type (grey, RGB, palette, grey+alpha, RGBA).
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
+#: Adam7 passes: (x0, y0, dx, dy).
+_ADAM7 = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2), (0, 1, 1, 2))
+
+
+def _png_raw_size(width: int, height: int, depth: int, colour: int, interlace: int) -> int:
+    """Bytes of the filtered scanlines a PNG's IHDR promises (a filter byte per row)."""
+    bits = _PNG_CHANNELS[colour] * depth
+    passes = _ADAM7 if interlace else ((0, 0, 1, 1),)
+    total = 0
+    for x0, y0, dx, dy in passes:
+        w, h = math.ceil((width - x0) / dx), math.ceil((height - y0) / dy)
+        if w > 0 and h > 0:
+            total += h * (1 + math.ceil(w * bits / 8))
+    return total
+
+
+def _png_data_complete(f: BinaryIO) -> None:
+    """ValueError unless the PNG's IDAT stream inflates to exactly the rows its header
+    promises (inflated in bounded pieces, kept nowhere)."""
+    f.seek(8)
+    inflate, produced, expected = zlib.decompressobj(), 0, None
+    while True:
+        head = f.read(8)
+        if len(head) < 8:
+            raise ValueError("PNG ends before IEND")
+        length, kind = struct.unpack(">I4s", head)
+        data = f.read(length)
+        f.seek(4, 1)  # CRC, verified by Pillow already
+        if kind == b"IHDR":
+            width, height, depth, colour, _, _, interlace = struct.unpack(">IIBBBBB", data[:13])
+            expected = _png_raw_size(width, height, depth, colour, interlace)
+        elif kind == b"IDAT":
+            while data:
+                produced += len(inflate.decompress(data, 1 << 20))
+                data = inflate.unconsumed_tail
+        elif kind == b"IEND":
+            break
+    if expected is None or not inflate.eof or produced != expected:
+        raise ValueError("PNG image data is incomplete")
 
 
 def _exr_size(f: BinaryIO) -> tuple[int, int]:

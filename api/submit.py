@@ -20,11 +20,11 @@ from api.errors import ApiError
 from api.idempotency import IdempotencyStore
 from api.options import checked_config
 from api.services import Services
-from api.uploads import SceneUpload
+from api.uploads import SceneUpload, non_finite
 from pipeline.errors import Pano3DError
 from worker.queue import RUN_JOB
 from worker.schemas import InputFile, Job, JobError, TextRequestInfo
-from worker.storage import job_key
+from worker.storage import check_free_space, job_key
 
 log = logging.getLogger("pano3d.api")
 #: Retry-After (seconds) when a key has its maximum of active jobs: about a short job's run time.
@@ -66,11 +66,15 @@ def submit_scene(svc: Services, who: Caller, upload: SceneUpload, idempotency_ke
         for p in upload.parts:
             svc.storage.put(job_key(job.id, "inputs", p.stored_as), p.data)
 
-    return _submit(svc, who, job, "scene:" + upload.fingerprint, idempotency_key, store)
+    return _submit(svc, who, job, "scene:" + upload.fingerprint, idempotency_key, store,
+                   need=sum(p.size for p in upload.parts))
 
 
 def submit_text(svc: Services, who: Caller, request: TextJobRequest, idempotency_key: str | None) -> tuple[Job, bool]:
     """(job, created) for a text-to-scene request."""
+    where = non_finite(request.options)
+    if where:
+        raise ApiError(422, "invalid_options", f"options.{where} is NaN or infinite; JSON numbers must be finite")
     _, queue = checked_config(request.options)
     check_prompt(request.prompt)
     body = json.dumps(request.model_dump(mode="json"), sort_keys=True)
@@ -80,7 +84,10 @@ def submit_text(svc: Services, who: Caller, request: TextJobRequest, idempotency
 
 
 def _submit(svc: Services, who: Caller, job: Job, fingerprint: str, idempotency_key: str | None,
-            store: Callable[[], None]) -> tuple[Job, bool]:
+            store: Callable[[], None], need: int = 0) -> tuple[Job, bool]:
+    # The data folder holds the stored files, the work areas and the embedded Redis: a
+    # job is accepted only while it, and what it needs to run, leave the reserve free.
+    check_free_space(svc.settings.data_dir, need, svc.settings.disk_reserve_bytes, "this job's files")
     idempotency = IdempotencyStore(svc.redis, svc.settings.idempotency_ttl, who.owner)
     with idempotency.claim(idempotency_key, fingerprint) as existing:
         if existing is not None:

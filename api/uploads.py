@@ -3,10 +3,14 @@
 Every file is identified by its bytes (magic numbers), never by its name or declared
 content type, and gets a server-chosen name in the job's input area; only mask file
 names are kept, as instance names, after checking them against the scene-folder rule.
-Images are checked from their headers (api.images): format, pixel cap, and the 2:1
-shape of panoramas and masks (masks may be the panorama's size or the same shape
-scaled, as the pipeline resizes them); scene zips for unsafe members, their bounds
-and the same image checks on the panoramas, masks and depth maps inside.
+Images are checked from their headers (api.images): format, pixel cap, completeness
+and the 2:1 shape of panoramas and masks (masks may be the panorama's size or the
+same shape scaled, as the pipeline resizes them). Masks are decoded once to see that
+each has an inside pixel, and counted against the job's `inputs.max_instances`;
+depth maps are read and checked as the pipeline reads them (pipeline.io.depth); JSON
+fields may hold only finite numbers. Scene zips are checked for unsafe members, their
+bounds while they inflate (worker.scenezip), masks, and the same image checks on the
+panoramas, masks and depth maps inside. A panorama without any instances is refused.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any, BinaryIO
 
@@ -22,6 +27,10 @@ from starlette.datastructures import FormData, UploadFile
 from api.errors import ApiError
 from api.images import PANORAMA_FORMATS, check_two_to_one, image_info
 from api.options import checked_config
+from pipeline.errors import Pano3DError
+from pipeline.io.depth import read_depth
+from pipeline.io.images import aspect_deviation
+from pipeline.io.masks import read_mask
 from worker.inputs import MASK_NAME
 from worker.scenezip import SceneZipError, ZipLimits, check_scene_zip
 from worker.settings import Settings
@@ -65,40 +74,103 @@ def invalid(message: str, code: str = "invalid_request") -> ApiError:
     return ApiError(422, code, message)
 
 
-class _Checker:
-    """The image rules of one request (pixel cap and the config's aspect tolerance)."""
+def _reject_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not a number JSON allows; numbers must be finite")
 
-    def __init__(self, settings: Settings, tolerance: float):
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"{text} is out of the range of finite numbers")
+    return value
+
+
+def loads_finite(text: str) -> Any:
+    """json.loads refusing NaN, Infinity and numbers too large to be finite (ValueError)."""
+    return json.loads(text, parse_constant=_reject_constant, parse_float=_finite_float)
+
+
+def non_finite(value: Any, where: str = "") -> str | None:
+    """Where in a parsed JSON value a NaN or infinite number is, or None."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return where or "the value"
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+    for key, item in items:
+        found = non_finite(item, f"{where}.{key}" if where else str(key))
+        if found:
+            return found
+    return None
+
+
+class _Checker:
+    """The rules of one request: pixel cap, the config's aspect tolerance and instance cap."""
+
+    def __init__(self, settings: Settings, tolerance: float, max_instances: int):
         self.max_pixels = settings.max_image_pixels
         self.zip_limits = ZipLimits.from_settings(settings)
         self.tolerance = tolerance
+        self.max_instances = max_instances
+        self.zip_masks: dict[str, int] = {}  # masks per view folder of a scene zip
 
     def panorama(self, what: str, f: BinaryIO) -> str:
         info = image_info(what, f, PANORAMA_FORMATS, self.max_pixels)
         check_two_to_one(what, info, self.tolerance, "not_equirectangular", _PANORAMA_RULE)
         return info.ext
 
-    def mask(self, what: str, f: BinaryIO) -> str:
+    def mask(self, what: str, f: BinaryIO, inside: bool = True) -> str:
+        """Checks a mask (or, inside=False, a label map): format, shape and, for a
+        mask, at least one pixel inside (the pipeline's rule: brightest channel > 127)."""
         info = image_info(what, f, ("png",), self.max_pixels)
         check_two_to_one(what, info, self.tolerance, "mask_size", _MASK_RULE)
+        if inside:
+            try:
+                empty = not read_mask(f.read()).any()
+            except Pano3DError as exc:
+                raise ApiError(415, "unsupported_media_type", f"{what}: {exc}") from None
+            finally:
+                f.seek(0)
+            if empty:
+                raise invalid(f"{what} has no pixel inside (none brighter than 127); a mask is white (255) where its "
+                              "object is - send a mask that covers the object, or leave it out", "empty_mask")
         return info.ext
 
     def depth(self, what: str, f: BinaryIO) -> str:
         head = f.read(8)
         f.seek(0)
         if head.startswith(b"\x93NUMPY"):
-            return "npy"  # raw values, no larger than the upload itself
+            ext = "npy"
+        else:
+            try:
+                ext = image_info(what, f, ("png", "exr"), self.max_pixels).ext
+            except ApiError as exc:
+                if exc.status != 415:
+                    raise
+                raise ApiError(415, "unsupported_media_type", f"{what} must be a 16-bit PNG in millimetres, a .npy "
+                                                              "or an .exr in metres (ray length)") from None
         try:
-            return image_info(what, f, ("png", "exr"), self.max_pixels).ext
-        except ApiError as exc:
-            if exc.status != 415:
-                raise
-            raise ApiError(415, "unsupported_media_type", f"{what} must be a 16-bit PNG in millimetres, a .npy or "
-                                                          "an .exr in metres (ray length)") from None
+            depth = read_depth(f.read(), what.removeprefix("depth "))
+        except Pano3DError as exc:
+            raise invalid(str(exc), "invalid_depth") from None
+        finally:
+            f.seek(0)
+        h, w = depth.shape
+        if aspect_deviation(h, w) > self.tolerance:
+            raise invalid(f"{what} is {w} x {h} values; depth must be an equirectangular 2:1 map of the panorama's "
+                          f"view (width = 2 x height, within {self.tolerance:.0%})", "invalid_depth")
+        return ext
+
+    def count(self, what: str, n: int) -> None:
+        if n > self.max_instances:
+            raise invalid(f"{what} holds {n} instances, more than inputs.max_instances = {self.max_instances}; "
+                          "send fewer (merge or drop some), or raise the cap in options, e.g. "
+                          '{"inputs": {"max_instances": 128}}', "too_many_instances")
 
     def zipped(self, kind: str, name: str, f: BinaryIO) -> None:
         check = {"panorama": self.panorama, "mask": self.mask, "depth": self.depth}[kind]
         check(f"scene zip member {name!r}", f)
+        parts = name.split("/")
+        if kind == "mask" and len(parts) >= 3 and parts[-3] == "masks":
+            self.zip_masks[parts[-2]] = self.zip_masks.get(parts[-2], 0) + 1
 
 
 def _read_part(value: UploadFile | str) -> tuple[BinaryIO, int, str]:
@@ -115,8 +187,8 @@ def _read_part(value: UploadFile | str) -> tuple[BinaryIO, int, str]:
 
 def _json_value(slot: str, f: BinaryIO) -> Any:
     try:
-        return json.loads(f.read().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        return loads_finite(f.read().decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as exc:  # JSONDecodeError is a ValueError
         raise invalid(f"{slot} is not valid JSON ({exc})") from None
     finally:
         f.seek(0)
@@ -135,12 +207,14 @@ def parse_scene_form(form: FormData, settings: Settings) -> SceneUpload:
     _check_combination(values)
     options = _options(values.get("options", [None])[0])
     config, queue = checked_config(options)
-    checker = _Checker(settings, config.inputs.aspect_tolerance)
+    checker = _Checker(settings, config.inputs.aspect_tolerance, config.inputs.max_instances)
+    if "masks" in values:
+        checker.count("the masks field", len(values["masks"]))
     parts = []
-    for slot, items in values.items():
+    for slot in FIELDS:  # a fixed order: panorama first
         if slot == "options":
             continue
-        for k, value in enumerate(items):
+        for k, value in enumerate(values.get(slot, ())):
             parts.append(_part(slot, k, value, checker))
     names = [p.filename for p in parts if p.slot == "masks"]
     if len(set(names)) != len(names):
@@ -152,6 +226,10 @@ def _check_combination(values: dict[str, list]) -> None:
     if ("panorama" in values) == ("scene" in values):
         raise invalid("send either a panorama (with masks, label_map, coco or boxes) or a scene zip")
     sources = [s for s in MASK_SOURCES if s in values]
+    if "panorama" in values and not sources:
+        raise invalid("the panorama has no instances: add the form field masks (one <instance>.png per object, "
+                      "repeated), label_map (with labels), coco or boxes; or send a scene zip with "
+                      "masks/<view>/", "no_instances")
     if "scene" in values and (sources or "depth" in values or "labels" in values):
         raise invalid("a scene zip carries its own masks and depth; send it alone (with options if needed)")
     if len(sources) > 1:
@@ -185,12 +263,16 @@ def _part(slot: str, index: int, value: UploadFile | str, checker: _Checker) -> 
         checker.mask(f"mask {filename}", f)
         stored = f"masks/{index}.png"
     elif slot == "label_map":
-        stored = f"label_map.{checker.mask(slot, f)}"
+        stored = f"label_map.{checker.mask(slot, f, inside=False)}"
     elif slot in JSON_FIELDS:
-        _json_value(slot, f)
+        value = _json_value(slot, f)
+        if slot == "boxes" and isinstance(value, dict):
+            checker.count("boxes", len(value))
+        elif slot == "coco" and isinstance(value, dict) and isinstance(value.get("annotations"), list):
+            checker.count("coco", len(value["annotations"]))
         stored = f"{slot}.json"
     elif slot == "depth":
-        stored = f"depth.{checker.depth(slot, f)}"
+        stored = f"depth.{checker.depth(f'depth {filename}' if filename else slot, f)}"
     else:  # scene
         try:
             check_scene_zip(f, checker.zip_limits, checker.zipped)
@@ -198,5 +280,10 @@ def _part(slot: str, index: int, value: UploadFile | str, checker: _Checker) -> 
             raise invalid(str(exc), exc.code) from None
         finally:
             f.seek(0)
+        if not checker.zip_masks:
+            raise invalid("the scene zip has no masks: put one <instance>.png per object in masks/<view>/ next to "
+                          "panoramas/<view>.png", "no_instances")
+        for view, n in checker.zip_masks.items():
+            checker.count(f"scene zip folder masks/{view}/", n)
         stored = "scene.zip"
     return Part(slot, filename, stored, f, size, digest)

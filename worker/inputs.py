@@ -3,7 +3,9 @@
 The API stores uploads under server-chosen names (`InputFile.stored_as`); here they are
 copied into the job's work area, masks under their instance names (checked again, so a
 record edited by hand cannot smuggle a path in). Text jobs render their scene folder
-from the prompt here instead.
+from the prompt here instead. The pipeline's messages name the files it read, which
+are work-area paths here: `public_text` puts the uploaded names back (the file name
+as uploaded, the field, or the zip member) so no message shows the server's folders.
 """
 
 from __future__ import annotations
@@ -14,9 +16,9 @@ from pathlib import Path
 
 from pipeline.config import PipelineConfig
 from pipeline.errors import Pano3DError
-from worker.scenezip import ZipLimits, extract_scene_zip
+from worker.scenezip import ZipLimits, extract_scene_zip, unpacked_size
 from worker.schemas import Job, TextRequestInfo
-from worker.storage import Storage, job_key
+from worker.storage import Storage, check_free_space, job_key
 
 #: A mask upload's file name: the instance name + .png (conventions, scene folders).
 MASK_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}\.png$")
@@ -24,14 +26,56 @@ MASK_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}\.png$")
 FILE_SLOTS = ("label_map", "labels", "coco", "boxes", "depth")
 
 
+def public_names(job: Job, folder: Path) -> list[tuple[str, str]]:
+    """(work-area path, what the client calls it) for a job's inputs in `folder`,
+    longest path first, each path both as given and resolved."""
+    pairs = [(folder / "scene", "the scene zip"), (folder / "masks", "the masks field")]
+    for item in job.inputs:
+        name = item.filename or item.slot
+        if item.slot == "masks":
+            pairs.append((folder / "masks" / name, name))
+        pairs.append((folder / item.stored_as, name))
+    out = []
+    for path, name in pairs:
+        for text in {str(path), str(path.resolve())}:
+            out.append((text + "/", "" if name == "the scene zip" else name + "/"))
+            out.append((text, name))
+    out.append((str(folder.parent.resolve()), "the job's work area"))
+    out.append((str(folder.parent), "the job's work area"))
+    return sorted(out, key=lambda p: -len(p[0]))
+
+
+def public_text(text: str, names: list[tuple[str, str]]) -> str:
+    """`text` with every work-area path replaced by the client's name for it."""
+    for path, name in names:
+        text = text.replace(path, name)
+    return text
+
+
 def prepare_inputs(job: Job, storage: Storage, folder: Path, config: PipelineConfig,
-                   on_text: Callable[[TextRequestInfo], None], zip_limits: ZipLimits):
-    """SceneInputs of `job`, its files copied (or, for text, rendered) into `folder`.
+                   on_text: Callable[[TextRequestInfo], None], zip_limits: ZipLimits, disk_reserve: int = 0):
+    """SceneInputs of `job`, its files copied (or, for text, rendered) into `folder`;
+    their warnings and errors name the files as uploaded.
 
     on_text: called with the text request once the prompt's layout is known.
     zip_limits: bounds of a scene zip (checked by the API already; again here, since
     the stored zip is the worker's input whatever wrote it).
+    disk_reserve: free bytes the disk must keep after the inputs are copied (and a
+    scene zip unpacked); InsufficientStorage otherwise.
     """
+    check_free_space(folder.parent, sum(i.size for i in job.inputs), disk_reserve, "the job's input files")
+    names = public_names(job, folder)
+    try:
+        inputs = _prepare(job, storage, folder, config, on_text, zip_limits, disk_reserve)
+    except Pano3DError as exc:
+        raise Pano3DError(public_text(str(exc), names)) from None
+    inputs.warnings[:] = [public_text(w, names) for w in inputs.warnings]
+    inputs.skipped[:] = [(n, public_text(why, names)) for n, why in inputs.skipped]
+    return inputs
+
+
+def _prepare(job: Job, storage: Storage, folder: Path, config: PipelineConfig,
+             on_text: Callable[[TextRequestInfo], None], zip_limits: ZipLimits, disk_reserve: int):
     from pipeline.io import load_inputs
 
     kwargs: dict[str, str] = {}
@@ -45,6 +89,7 @@ def prepare_inputs(job: Job, storage: Storage, folder: Path, config: PipelineCon
             if item.slot == "panorama":
                 source = local
             elif item.slot == "scene":
+                check_free_space(folder, unpacked_size(local), disk_reserve, "the unpacked scene zip")
                 source = extract_scene_zip(local, folder / "scene", zip_limits)
             elif item.slot == "masks":
                 if not item.filename or not MASK_NAME.match(item.filename):

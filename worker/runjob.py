@@ -21,13 +21,14 @@ from celery.exceptions import SoftTimeLimitExceeded
 from pipeline.errors import Pano3DError
 from pipeline.progress import ProgressEvent
 from worker.context import WorkerContext
+from worker.inputs import public_names, public_text
 from worker.jobs import now_iso
 from worker.lease import Lease, holder_name
 from worker.outputs import publish_outputs
 from worker.reporter import ProgressReporter
 from worker.scenezip import ZipLimits
 from worker.schemas import TERMINAL, Frame, Job, JobError, ObjectState, TextRequestInfo
-from worker.storage import job_prefix
+from worker.storage import InsufficientStorage, check_free_space, is_disk_full, job_prefix
 
 #: What `execute` returns for a delivery it did not run.
 DUPLICATE, LEASE_LOST, MISSING = "duplicate", "lease_lost", "missing"
@@ -72,7 +73,9 @@ def _execute(job_id: str, ctx: WorkerContext, lease: Lease) -> str:
         return _run(job, ctx, area, lease)
     except Exception as exc:  # the job record must always end terminal, whatever broke
         log.exception("job %s failed", job_id)
-        return _finish(ctx, job_id, area, "failed", error=_error_for(exc, ctx.settings.job_time_limit))
+        error = _error_for(exc, ctx.settings.job_time_limit)
+        error.message = public_text(error.message, public_names(job, area / "inputs"))
+        return _finish(ctx, job_id, area, "failed", error=error)
 
 
 def _run(job: Job, ctx: WorkerContext, area: Path, lease: Lease) -> str:
@@ -86,10 +89,20 @@ def _run(job: Job, ctx: WorkerContext, area: Path, lease: Lease) -> str:
     def past_deadline() -> bool:
         return time.monotonic() > deadline
 
+    disk_full: list[InsufficientStorage] = []
+
+    def out_of_space() -> bool:
+        try:
+            check_free_space(area, 0, ctx.settings.disk_reserve_bytes, "the next stage's files")
+        except InsufficientStorage as exc:
+            disk_full.append(exc)
+        return bool(disk_full)
+
     # The pipeline polls this between stages and objects: the cooperative time limit,
-    # cancellation, and a lease that lapsed (another worker may run the job now).
+    # cancellation, a lease that lapsed (another worker may run the job now), and the
+    # disk's free-space reserve (a stage that would fill the disk is not started).
     def should_stop() -> bool:
-        return past_deadline() or lease.lost.is_set() or ctx.jobs.cancel_requested(job.id)
+        return past_deadline() or lease.lost.is_set() or ctx.jobs.cancel_requested(job.id) or out_of_space()
 
     inputs = _prepare(job, ctx, area, config, reporter)
     ctx.jobs.update(job.id, warnings=list(inputs.warnings) + [f"{n}: {why}" for n, why in inputs.skipped])
@@ -102,6 +115,8 @@ def _run(job: Job, ctx: WorkerContext, area: Path, lease: Lease) -> str:
             return LEASE_LOST
         if past_deadline():
             return _finish(ctx, job.id, area, "failed", error=_timeout(ctx.settings.job_time_limit))
+        if disk_full:
+            return _finish(ctx, job.id, area, "failed", error=_error_for(disk_full[0], ctx.settings.job_time_limit))
         return _finish(ctx, job.id, area, "canceled")
     if lease.lost.is_set():
         return LEASE_LOST
@@ -121,8 +136,10 @@ def _prepare(job: Job, ctx: WorkerContext, area: Path, config, reporter: Progres
 
     folder = area / "inputs"
     limits = ZipLimits.from_settings(ctx.settings)
+    reserve = ctx.settings.disk_reserve_bytes
     if job.kind != "text":
-        return prepare_inputs(job, ctx.storage, folder, config, on_text=lambda _: None, zip_limits=limits)
+        return prepare_inputs(job, ctx.storage, folder, config, on_text=lambda _: None, zip_limits=limits,
+                              disk_reserve=reserve)
     t0 = time.perf_counter()
     reporter(ProgressEvent("text", "started", 0.0, "procedural room from the prompt"))
 
@@ -132,7 +149,7 @@ def _prepare(job: Job, ctx: WorkerContext, area: Path, config, reporter: Progres
         reporter(ProgressEvent("text", "finished", 0.0, f"{text.parsed['room_type']}, {placed} objects",
                                elapsed=round(time.perf_counter() - t0, 3)))
 
-    return prepare_inputs(job, ctx.storage, folder, config, on_text=on_text, zip_limits=limits)
+    return prepare_inputs(job, ctx.storage, folder, config, on_text=on_text, zip_limits=limits, disk_reserve=reserve)
 
 
 def _finish(ctx: WorkerContext, job_id: str, area: Path, status: str, **fields) -> str:
@@ -149,6 +166,10 @@ def _error_for(exc: BaseException, limit: int) -> JobError:
 
     if isinstance(exc, SoftTimeLimitExceeded) or isinstance(exc.__cause__, SoftTimeLimitExceeded):
         return _timeout(limit)
+    if is_disk_full(exc):  # before StageFailed: a stage that hit a full disk says so
+        return JobError(code="insufficient_storage", retryable=False, message=str(exc) if isinstance(
+            exc, InsufficientStorage) else "the server's disk is full (a write failed: no space left); submit the "
+                                           "job again once space has been freed")
     if isinstance(exc, StageFailed):
         return JobError(code="stage_failed", message=str(exc), retryable=False)
     if isinstance(exc, Pano3DError):

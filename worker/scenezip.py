@@ -1,11 +1,12 @@
 """Scene folders as zip files: checked before queueing (API), extracted in the worker.
 
 A member may not be absolute, contain `..` or backslashes, or be a symlink: any of
-those could write outside the extraction folder. Against zip bombs, the member count
-and the total uncompressed size are bounded before anything is extracted. The sizes
-are the ones the zip declares, which is enough: Python's zipfile never returns more
-bytes for a member than its declared size (and fails on a CRC mismatch), so a zip
-that lies about its sizes cannot unpack to more than the bound either.
+those could write outside the extraction folder. Against zip bombs, the member count,
+the total uncompressed size and each member's compression ratio are bounded twice:
+from the sizes the zip declares (refused before a byte is inflated), and again by
+counting the bytes as they are decompressed (`_Counter`), which stops a zip whose
+headers lie at the bound, whether its bytes go nowhere (the API's check) or to disk
+(the worker's extraction).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import shutil
 import stat
 import zipfile
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
@@ -34,14 +36,61 @@ class SceneZipError(Pano3DError):
         self.code = code
 
 
+#: Bytes any member may inflate to beyond `max_ratio` x its compressed size (tiny text members).
+RATIO_SLACK = 1 << 20
+
+
 @dataclass(frozen=True)
 class ZipLimits:
     max_bytes: int    # total uncompressed size
     max_files: int
+    max_ratio: float = 200.0  # uncompressed / compressed size of one member
 
     @classmethod
     def from_settings(cls, settings: Settings) -> "ZipLimits":
-        return cls(settings.max_zip_bytes, settings.max_zip_files)
+        return cls(settings.max_zip_bytes, settings.max_zip_files, settings.max_zip_ratio)
+
+    def member_bound(self, info: zipfile.ZipInfo) -> int:
+        """Most bytes member `info` may inflate to."""
+        return int(self.max_ratio * info.compress_size) + RATIO_SLACK
+
+
+def _too_large(total: int, limits: ZipLimits) -> SceneZipError:
+    return SceneZipError("zip_too_large", f"scene zip unpacks to more than {total / 2**20:.0f} MiB, over the limit "
+                                          f"of {limits.max_bytes / 2**20:.0f} MiB (PANO3D_MAX_ZIP_BYTES); send a "
+                                          "smaller scene")
+
+
+def _too_compressed(info: zipfile.ZipInfo, limits: ZipLimits) -> SceneZipError:
+    return SceneZipError("zip_too_large", f"scene zip member {info.filename!r} inflates more than {limits.max_ratio:g} "
+                                          "times its compressed size (PANO3D_MAX_ZIP_RATIO), as zip bombs do; "
+                                          "send the scene's real files")
+
+
+class _Counter:
+    """Bytes inflated so far across a zip's members, checked against the limits as they come."""
+
+    def __init__(self, limits: ZipLimits):
+        self.limits = limits
+        self.total = 0
+
+    def copy(self, zf: zipfile.ZipFile, info: zipfile.ZipInfo, out: BinaryIO | None) -> None:
+        """Inflate member `info` into `out` (None: nowhere), SceneZipError past a bound."""
+        bound, produced = self.limits.member_bound(info), 0
+        try:
+            with zf.open(info) as src:
+                for chunk in iter(lambda: src.read(1 << 20), b""):
+                    produced += len(chunk)
+                    self.total += len(chunk)
+                    if produced > bound:
+                        raise _too_compressed(info, self.limits)
+                    if self.total > self.limits.max_bytes:
+                        raise _too_large(self.total, self.limits)
+                    if out is not None:
+                        out.write(chunk)
+        except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, RuntimeError) as exc:
+            raise SceneZipError("invalid_request", f"scene zip member {info.filename!r} cannot be unpacked ({exc}); "
+                                                   "zip the scene folder again (deflate or store)") from None
 
 
 def _open(source: str | Path | BinaryIO) -> zipfile.ZipFile:
@@ -60,9 +109,10 @@ def safe_members(zf: zipfile.ZipFile, limits: ZipLimits) -> list[zipfile.ZipInfo
                                              f"{limits.max_files}; send only the scene folder")
     total = sum(info.file_size for info in infos)
     if total > limits.max_bytes:
-        raise SceneZipError("zip_too_large", f"scene zip unpacks to {total / 2**20:.0f} MiB, more than the limit "
-                                             f"of {limits.max_bytes / 2**20:.0f} MiB; send a smaller scene")
+        raise _too_large(total, limits)
     for info in infos:
+        if info.file_size > limits.member_bound(info):
+            raise _too_compressed(info, limits)
         name = info.filename
         path = PurePosixPath(name)
         if name.startswith("/") or "\\" in name or ".." in path.parts or (path.parts and ":" in path.parts[0]):
@@ -101,6 +151,10 @@ def check_scene_zip(source: str | Path | BinaryIO, limits: ZipLimits,
     with _open(source) as zf:
         members = safe_members(zf, limits)
         root = scene_root([m.filename for m in members])
+        counter = _Counter(limits)
+        for info in members:  # every byte inflated once, to nowhere, before any is looked at
+            if not info.is_dir():
+                counter.copy(zf, info, None)
         if check_image is None:
             return
         skip = len(PurePosixPath(root).parts)
@@ -114,6 +168,12 @@ def check_scene_zip(source: str | Path | BinaryIO, limits: ZipLimits,
                     check_image(kind, info.filename, member)
 
 
+def unpacked_size(source: str | Path) -> int:
+    """The total uncompressed size a zip declares (extraction stops at its limit anyway)."""
+    with _open(source) as zf:
+        return sum(info.file_size for info in zf.infolist())
+
+
 def extract_scene_zip(source: str | Path, dest: str | Path, limits: ZipLimits) -> Path:
     """Extract the checked zip into `dest`; returns the scene folder inside it."""
     dest = Path(dest)
@@ -123,12 +183,13 @@ def extract_scene_zip(source: str | Path, dest: str | Path, limits: ZipLimits) -
     with _open(source) as zf:
         members = safe_members(zf, limits)
         root = scene_root([m.filename for m in members])
+        counter = _Counter(limits)
         for info in members:
             target = dest / info.filename
             if info.is_dir():
                 target.mkdir(parents=True, exist_ok=True)
                 continue
             target.parent.mkdir(parents=True, exist_ok=True)
-            with zf.open(info) as src, open(target, "wb") as out:
-                shutil.copyfileobj(src, out)
+            with open(target, "wb") as out:
+                counter.copy(zf, info, out)
     return dest / root if root else dest

@@ -46,6 +46,11 @@ class Settings(BaseModel):
     max_image_pixels: int = Field(16384 * 8192, ge=1, description="largest image (width x height) accepted")
     max_zip_bytes: int = Field(1024 * MIB, ge=1, description="largest total uncompressed size of a scene zip")
     max_zip_files: int = Field(2000, ge=1, description="most members of a scene zip")
+    max_zip_ratio: float = Field(200.0, ge=1, description="largest uncompressed / compressed size of a scene zip "
+                                                          "member, counted while it is decompressed")
+    disk_reserve_bytes: int = Field(256 * MIB, ge=0, description="free space the data folder keeps: uploads and job "
+                                                                 "stages that would go below it are refused "
+                                                                 "(507 insufficient_storage)")
     rate_limit: float = Field(20.0, ge=0, description="requests per second per API key, sustained (0: no limit)")
     rate_burst: int = Field(200, ge=1, description="requests per API key allowed at once above the sustained rate")
     max_active_jobs: int = Field(8, ge=0, description="queued + running jobs per API key (0: no limit)")

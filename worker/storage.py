@@ -9,6 +9,7 @@ path in a request; `check_key` rejects anything that could leave the storage roo
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
 import re
@@ -34,6 +35,46 @@ class StorageError(Exception):
 
 class NotFound(StorageError):
     """The key does not exist."""
+
+
+class InsufficientStorage(StorageError):
+    """The disk would go below the configured free-space reserve (or is full)."""
+
+
+def _existing(path: Path) -> Path:
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    return path
+
+
+def free_bytes(path: str | Path) -> int:
+    """Free bytes (for this user) on the filesystem holding `path` (or its nearest existing parent)."""
+    return shutil.disk_usage(_existing(Path(path))).free
+
+
+def check_free_space(path: str | Path, need: int, reserve: int, what: str) -> None:
+    """InsufficientStorage unless writing `need` bytes under `path` leaves `reserve` free.
+
+    what: what would be written, for the message (e.g. "this upload").
+    """
+    free = free_bytes(path)
+    if free - need < reserve:
+        raise InsufficientStorage(
+            f"the server's disk has {free / 2**20:.0f} MiB free, too little for {what} ({need / 2**20:.1f} MiB) "
+            f"and its reserve of {reserve / 2**20:.0f} MiB (PANO3D_DISK_RESERVE_BYTES); try again once space "
+            "has been freed")
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """True for a write that failed because the disk (or the user's quota) is full."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, InsufficientStorage) or (isinstance(exc, OSError) and exc.errno in (errno.ENOSPC,
+                                                                                                  errno.EDQUOT)):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 def check_key(key: str) -> str:
@@ -141,8 +182,11 @@ class LocalStorage(Storage):
                 else:
                     shutil.copyfileobj(data, f, CHUNK)
             os.replace(tmp, path)
-        except BaseException:
+        except BaseException as exc:
             Path(tmp).unlink(missing_ok=True)
+            if is_disk_full(exc):
+                raise InsufficientStorage(f"the server's disk is full; {key.rsplit('/', 1)[-1]} could not be "
+                                          "stored; try again once space has been freed") from None
             raise
         return self.stat(key)
 

@@ -8,6 +8,10 @@ process sweeps when it starts and then every `lease_ttl` seconds:
 - a running job whose lease lapsed goes back to `queued` with a new message (it
   resumes from its checkpoints where the work area is shared), or fails with
   `worker_lost` once it has used up `max_attempts`;
+- a queued job that has no message in the broker (its message was lost: Redis failed
+  to save, an API died between the record and the message) gets a new one once it has
+  been queued `lease_ttl` seconds, so no accepted job waits forever; a duplicate
+  message is harmless (a delivery of a running or finished job does nothing);
 - an owner's active-job set loses ids that have no job record (an API process that
   died between reserving a slot and creating the job), so a key never stays locked out.
 The sweeper takes the job's lease while it does this, so two sweepers (or a worker
@@ -19,17 +23,23 @@ from __future__ import annotations
 import logging
 import shutil
 import threading
+import time
+from datetime import datetime
 
 import redis
 from celery import Celery
 
 from worker.jobs import PREFIX, RUNNING, JobStore, lease_key, now_iso, record_key
 from worker.lease import Lease, holder_name
-from worker.queue import RUN_JOB
+from worker.queue import CPU_QUEUE, GPU_QUEUE, RUN_JOB
 from worker.schemas import JobError
 from worker.settings import Settings
 
 log = logging.getLogger("pano3d.worker")
+#: Kombu's Redis transport: the list of each queue (and its priority lists) and the
+#: hash of delivered, not yet acknowledged messages.
+_PRIORITY_SUFFIXES = ("", "\x06\x163", "\x06\x166", "\x06\x169")
+_UNACKED = "unacked"
 
 
 class Sweeper:
@@ -74,8 +84,42 @@ class Sweeper:
                     recovered.append(job_id)
             finally:
                 lease.release()
+        recovered += self._requeue_orphans()
         self._prune_active()
         return recovered
+
+    def _broker_messages(self) -> list[bytes]:
+        """Every message waiting in a job queue or delivered and not yet acknowledged."""
+        raw = [m for q in (CPU_QUEUE, GPU_QUEUE) for suffix in _PRIORITY_SUFFIXES
+               for m in self.client.lrange(q + suffix, 0, -1)]
+        return raw + self.client.hvals(_UNACKED)
+
+    def _requeue_orphans(self) -> list[str]:
+        """Send a new message for each queued job the broker holds none for."""
+        grace = self.settings.lease_ttl
+        waiting = []
+        for key in self.client.scan_iter(match=f"{PREFIX}owner:*:active", count=100):
+            for raw in self.client.smembers(key):
+                job = self.jobs.get(raw.decode())
+                if job is not None and job.status == "queued" and _age(job.updated_at) > grace:
+                    waiting.append(job)
+        if not waiting:
+            return []
+        messages = b"\n".join(self._broker_messages())
+        requeued = []
+        for job in waiting:
+            if job.id.encode() in messages or self.client.exists(lease_key(job.id)):
+                continue
+            # Two sweepers may see the same orphan; one sends (the marker lasts one grace period).
+            if not self.client.set(f"{record_key(job.id)}:requeued", 1, nx=True, ex=max(1, int(grace))):
+                continue
+            if self.jobs.transition(job.id, "queued", expect={"queued"}, event={
+                    "message": "its queue message was lost (the broker failed to save?); queued again"}) is None:
+                continue
+            self.app.send_task(RUN_JOB, args=[job.id], queue=job.queue)
+            log.warning("job %s was queued without a queue message; sent a new one", job.id)
+            requeued.append(job.id)
+        return requeued
 
     def _recover(self, job_id: str) -> bool:
         job = self.jobs.get(job_id)
@@ -106,3 +150,8 @@ class Sweeper:
             for raw in self.client.smembers(key):
                 if not self.client.exists(record_key(raw.decode())):
                     self.client.srem(key, raw)
+
+
+def _age(stamp: str) -> float:
+    """Seconds since an ISO 8601 UTC time stamp of a job record."""
+    return time.time() - datetime.fromisoformat(stamp.replace("Z", "+00:00")).timestamp()

@@ -8,7 +8,7 @@ from fastapi.responses import JSONResponse, PlainTextResponse
 from api.metrics import render_metrics
 from api.services import Services, services
 from worker.jobs import HEARTBEAT_PREFIX
-from worker.storage import StorageError
+from worker.storage import StorageError, free_bytes
 
 router = APIRouter(tags=["health"])
 
@@ -18,26 +18,49 @@ def healthz() -> dict[str, str]:
     return {"status": "ok"}
 
 
+def redis_persistence(svc: Services) -> tuple[bool, str]:
+    """Whether Redis can still save: a failed RDB save or AOF write makes it refuse
+    every write (MISCONF) while PING still answers."""
+    info = svc.redis.info("persistence")
+    failed = [f"{name} {info[name]}" for name in ("rdb_last_bgsave_status", "aof_last_write_status")
+              if info.get(name, "ok") != "ok"]
+    if failed:
+        return False, f"cannot save its data ({', '.join(failed)}; disk full?) and refuses writes"
+    return True, "ok"
+
+
+def disk(svc: Services) -> tuple[bool, str]:
+    free, reserve = free_bytes(svc.settings.data_dir), svc.settings.disk_reserve_bytes
+    text = f"{free / 2**20:.0f} MiB free"
+    if free < reserve:
+        return False, f"{text}, below the reserve of {reserve / 2**20:.0f} MiB (PANO3D_DISK_RESERVE_BYTES)"
+    return True, text
+
+
 def live_workers(svc: Services) -> int:
     return sum(1 for _ in svc.redis.scan_iter(match=HEARTBEAT_PREFIX + "*", count=100))
 
 
-@router.get("/readyz", summary="Redis and storage reachable, at least one worker alive",
+@router.get("/readyz", summary="Redis reachable and saving, storage reachable, disk above its reserve, a worker alive",
             responses={503: {"description": "not ready: {code, message, checks}"}})
 def readyz(svc: Services = Depends(services)) -> JSONResponse:
     checks: dict[str, tuple[bool, str]] = {}
     try:
         svc.redis.ping()
-        checks["redis"] = (True, "ok")
+        checks["redis"] = redis_persistence(svc)
         n = live_workers(svc)
         checks["workers"] = (n > 0, f"{n} alive" if n else "none alive (start one: celery -A worker.celery_app worker)")
     except Exception as exc:  # readiness reports every failure as text, it never raises
-        checks["redis"] = (False, f"unreachable: {exc}")
+        # A Redis whose last save failed answers even PING with MISCONF.
+        misconf = str(exc).startswith("MISCONF")
+        checks["redis"] = (False, f"cannot save its data and refuses writes ({exc})" if misconf else
+                           f"unreachable: {exc}")
     try:
         svc.storage.check()
         checks["storage"] = (True, "ok")
     except StorageError as exc:
         checks["storage"] = (False, str(exc))
+    checks["disk"] = disk(svc)
     body = {name: text for name, (_, text) in checks.items()}
     failing = [f"{name}: {text}" for name, (ok, text) in checks.items() if not ok]
     if failing:
