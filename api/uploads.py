@@ -22,6 +22,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, BinaryIO
 
+import numpy as np
 from starlette.datastructures import FormData, UploadFile
 
 from api.errors import ApiError
@@ -30,6 +31,7 @@ from api.options import checked_config
 from pipeline.errors import Pano3DError
 from pipeline.io.depth import read_depth
 from pipeline.io.images import aspect_deviation
+from pipeline.io.label_map import read_label_map
 from pipeline.io.masks import read_mask
 from worker.inputs import MASK_NAME
 from worker.scenezip import SceneZipError, ZipLimits, check_scene_zip
@@ -159,6 +161,21 @@ class _Checker:
                           f"view (width = 2 x height, within {self.tolerance:.0%})", "invalid_depth")
         return ext
 
+    def label_map(self, what: str, f: BinaryIO) -> str:
+        ext = self.mask(what, f, inside=False)
+        try:
+            ids = read_label_map(f, what)
+        except Pano3DError as exc:
+            raise ApiError(415, "unsupported_media_type", str(exc)) from None
+        finally:
+            f.seek(0)
+        n = len(np.unique(ids[ids > 0]))
+        if n == 0:
+            raise invalid(f"{what} has no instance (every pixel is 0); mark each object with its own id 1, 2, ...",
+                          "no_instances")
+        self.count(what, n)
+        return ext
+
     def count(self, what: str, n: int) -> None:
         if n > self.max_instances:
             raise invalid(f"{what} holds {n} instances, more than inputs.max_instances = {self.max_instances}; "
@@ -263,7 +280,7 @@ def _part(slot: str, index: int, value: UploadFile | str, checker: _Checker) -> 
         checker.mask(f"mask {filename}", f)
         stored = f"masks/{index}.png"
     elif slot == "label_map":
-        stored = f"label_map.{checker.mask(slot, f, inside=False)}"
+        stored = f"label_map.{checker.label_map(f'label map {filename}' if filename else slot, f)}"
     elif slot in JSON_FIELDS:
         value = _json_value(slot, f)
         if slot == "boxes" and isinstance(value, dict):

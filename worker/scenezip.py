@@ -2,11 +2,12 @@
 
 A member may not be absolute, contain `..` or backslashes, or be a symlink: any of
 those could write outside the extraction folder. Against zip bombs, the member count,
-the total uncompressed size and each member's compression ratio are bounded twice:
+each member's compression ratio and the total uncompressed size are bounded twice:
 from the sizes the zip declares (refused before a byte is inflated), and again by
-counting the bytes as they are decompressed (`_Counter`), which stops a zip whose
-headers lie at the bound, whether its bytes go nowhere (the API's check) or to disk
-(the worker's extraction).
+counting the bytes as they are decompressed (`_Counter`), whether they go nowhere
+(the API's check) or to disk (the worker's extraction). Python's zipfile also never
+returns more bytes for a member than it declares (a CRC mismatch fails), so a zip
+whose headers lie ends as a damaged member, never as more bytes than the bounds.
 """
 
 from __future__ import annotations
@@ -107,12 +108,13 @@ def safe_members(zf: zipfile.ZipFile, limits: ZipLimits) -> list[zipfile.ZipInfo
     if len(infos) > limits.max_files:
         raise SceneZipError("zip_too_large", f"scene zip has {len(infos)} members, more than the limit of "
                                              f"{limits.max_files}; send only the scene folder")
+    for info in infos:  # before the total: a bomb is named as one
+        if info.file_size > limits.member_bound(info):
+            raise _too_compressed(info, limits)
     total = sum(info.file_size for info in infos)
     if total > limits.max_bytes:
         raise _too_large(total, limits)
     for info in infos:
-        if info.file_size > limits.member_bound(info):
-            raise _too_compressed(info, limits)
         name = info.filename
         path = PurePosixPath(name)
         if name.startswith("/") or "\\" in name or ".." in path.parts or (path.parts and ":" in path.parts[0]):
@@ -184,8 +186,11 @@ def extract_scene_zip(source: str | Path, dest: str | Path, limits: ZipLimits) -
         members = safe_members(zf, limits)
         root = scene_root([m.filename for m in members])
         counter = _Counter(limits)
+        inside = dest.resolve()
         for info in members:
             target = dest / info.filename
+            if not target.resolve().is_relative_to(inside):  # safe_members refused it already; never write there
+                raise SceneZipError("unsafe_zip", f"scene zip member {info.filename!r} leaves the scene folder")
             if info.is_dir():
                 target.mkdir(parents=True, exist_ok=True)
                 continue

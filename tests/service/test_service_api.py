@@ -62,9 +62,11 @@ BAD, UNSUPPORTED = "invalid_request", "unsupported_media_type"
     ([("panorama", ("p.png", png(64, 128))), ("masks", ("../x.png", png(64, 128)))], {}, 422, BAD, ["<instance>.png"]),
     ([("panorama", ("p.png", png(64, 128))), ("masks", ("a.png", b"GIF89a..."))], {}, 415, UNSUPPORTED, ["mask a.png"]),
     ([("panorama", ("p.png", png(64, 128))), ("boxes", ("b.json", b"{not"))], {}, 422, BAD, ["boxes is not valid"]),
-    ([("panorama", ("p.png", png(64, 128)))], {"options": "[1, 2]"}, 422, "invalid_options", ["JSON object"]),
+    ([("panorama", ("p.png", png(64, 128))), ("masks", ("a.png", png(64, 128)))], {"options": "[1, 2]"}, 422,
+     "invalid_options", ["JSON object"]),
     ([("scene", ("s.zip", b"PK not really"))], {}, 422, BAD, ["not a zip"]),
-    ([("panorama", ("p.png", png(64, 128))), ("depth", ("d.txt", b"1 2 3"))], {}, 415, UNSUPPORTED, ["depth must be"]),
+    ([("panorama", ("p.png", png(64, 128))), ("masks", ("a.png", png(64, 128))), ("depth", ("d.txt", b"1 2 3"))], {},
+     415, UNSUPPORTED, ["depth d.txt", "must be"]),
     ([("panorama", ("p.png", png(64, 128))), ("masks", ("a.png", png(64, 128))), ("boxes", ("b.json", b"{}"))], {},
      422, BAD, ["one way"]),
 ])
@@ -94,7 +96,26 @@ def test_a_job_the_pipeline_rejects_fails_with_its_message(client):
     assert final["status"] == "failed" and final["outputs"] == []
     assert final["error"]["code"] == "invalid_input" and final["error"]["retryable"] is False
     assert "outside" in final["error"]["message"]
+    assert "work/" not in final["error"]["message"] and "inputs/" not in final["error"]["message"]
     assert_error(client.get(f"/v1/jobs/{job['id']}/files/scene.glb"), 404, "not_found", "failed")
+
+
+def test_job_errors_and_warnings_name_uploads_not_server_paths(client, settings):
+    # A labels JSON whose key is no instance id passes the API's JSON check; the pipeline refuses it.
+    label_map = np.zeros((64, 128), np.uint8)
+    label_map[10:30, 20:60] = 1
+    buf = io.BytesIO()
+    Image.fromarray(label_map).save(buf, "PNG")
+    job = client.post("/v1/jobs", files=[("panorama", ("room.png", png(64, 128))),
+                                         ("label_map", ("ids.png", buf.getvalue())),
+                                         ("labels", ("names.json", b'{"chair": 1}'))],
+                      data={"options": json.dumps(FAST)}).json()
+    final = wait_job(client, job["id"])
+    message = final["error"]["message"]
+    assert final["status"] == "failed" and final["error"]["code"] == "invalid_input", final["error"]
+    assert "names.json" in message, message
+    for server_path in (str(settings.data_dir), "work/", "inputs/", "labels.json"):
+        assert server_path not in message, message
 
 
 def test_keep_alive_comments_while_a_job_waits(client, jobs, settings):

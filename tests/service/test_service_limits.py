@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import io
 import json
+import struct
+import zipfile
+import zlib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -33,6 +36,43 @@ MASK = (EXAMPLE / "masks" / "pano" / "bed_0.png").read_bytes()
 BOMB = image(4096, 8192, mode="1")
 JPEG = image(256, 512, "JPEG")
 SCENE = {"panoramas/pano.png": PANO, "masks/pano/bed_0.png": MASK}
+EMPTY_MASK = image(256, 512, mode="L")
+
+
+def npy(values: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, values)
+    return buf.getvalue()
+
+
+def chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+
+def short_png(width: int, height: int, rows: int) -> bytes:
+    """A PNG with valid chunks and checksums whose image data holds `rows` of its `height` rows."""
+    raw = b"".join(b"\0" + bytes(3 * width) for _ in range(rows))
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+
+
+def zip_bomb(size: int) -> bytes:
+    """A scene zip with a member of `size` zero bytes (1 GiB deflates to about 1 MB)."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("panoramas/pano.png", PANO)
+        zf.writestr("masks/pano/bed_0.png", MASK)
+        with zf.open("depth/pano.npy", "w", force_zip64=True) as f:
+            block = bytes(MIB)
+            for _ in range(size // MIB):
+                f.write(block)
+    return buf.getvalue()
+
+
+BOMB_ZIP = zip_bomb(1 << 30)
+#: 6 MiB of low-entropy bytes: a ratio of about 7, over the 4 MiB total as they unpack.
+DENSE = np.random.default_rng(0).integers(0, 2, 6 * MIB, dtype=np.uint8).tobytes()
+DEPTH_SHAPE = (256, 512)
 
 
 def upload(panorama: bytes = PANO, masks: tuple[tuple[str, bytes], ...] = (("bed_0.png", MASK),), **data) -> dict:
@@ -73,8 +113,46 @@ CORPUS = [
      ["parent"]),
     ("zip with a symlink", "/v1/jobs", scene(SCENE, symlink="masks/pano/link.png"), 422, "unsafe_zip",
      ["symbolic link"]),
-    ("zip bomb", "/v1/jobs", scene({**SCENE, "depth/pano.npy": b"\0" * (8 * MIB)}), 422, "zip_too_large",
-     ["MiB"]),
+    ("zip of 8 MiB zeros", "/v1/jobs", scene({**SCENE, "depth/pano.npy": b"\0" * (8 * MIB)}), 422, "zip_too_large",
+     ["times its compressed size"]),
+    ("1 GiB zip bomb", "/v1/jobs", {"files": [("scene", ("bomb.zip", BOMB_ZIP))]}, 422, "zip_too_large",
+     ["'depth/pano.npy'", "times its compressed size"]),
+    ("zip over the total size", "/v1/jobs", scene({**SCENE, "extra.bin": DENSE}), 422, "zip_too_large",
+     ["over the limit of 4 MiB"]),
+    ("zip without masks", "/v1/jobs", scene({"panoramas/pano.png": PANO}), 422, "no_instances", ["masks/<view>/"]),
+    ("zip with an empty mask", "/v1/jobs", scene({**SCENE, "masks/pano/lamp_0.png": EMPTY_MASK}), 422, "empty_mask",
+     ["masks/pano/lamp_0.png"]),
+    ("PNG with short image data", "/v1/jobs", upload(short_png(512, 256, 100)), 415, "unsupported_media_type",
+     ["PNG", "truncated"]),
+    ("no instances", "/v1/jobs", upload(masks=()), 422, "no_instances", ["masks", "label_map", "coco", "boxes"]),
+    ("empty mask", "/v1/jobs", upload(masks=(("bed_0.png", MASK), ("lamp_0.png", EMPTY_MASK))), 422, "empty_mask",
+     ["lamp_0.png"]),
+    ("65 masks", "/v1/jobs", upload(masks=tuple((f"m{k}.png", MASK) for k in range(65))), 422,
+     "too_many_instances", ["65", "inputs.max_instances = 64"]),
+    ("more masks than the job's cap", "/v1/jobs",
+     upload(masks=(("a.png", MASK), ("b.png", MASK)), options=json.dumps({"inputs": {"max_instances": 1}})), 422,
+     "too_many_instances", ["inputs.max_instances = 1"]),
+    ("negative depth", "/v1/jobs", {**upload(), "files": upload()["files"] + [
+        ("depth", ("d.npy", npy(np.full(DEPTH_SHAPE, -1.0, np.float32))))]}, 422, "invalid_depth",
+     ["d.npy", "negative"]),
+    ("depth without a valid value", "/v1/jobs", {**upload(), "files": upload()["files"] + [
+        ("depth", ("d.npy", npy(np.full(DEPTH_SHAPE, np.nan, np.float32))))]}, 422, "invalid_depth",
+     ["d.npy", "no valid value"]),
+    ("depth of another aspect", "/v1/jobs", {**upload(), "files": upload()["files"] + [
+        ("depth", ("d.npy", npy(np.ones((100, 100), np.float32))))]}, 422, "invalid_depth", ["100 x 100", "2:1"]),
+    ("integer depth", "/v1/jobs", {**upload(), "files": upload()["files"] + [
+        ("depth", ("d.npy", npy(np.ones(DEPTH_SHAPE, np.int32))))]}, 422, "invalid_depth", ["int32"]),
+    ("truncated depth", "/v1/jobs", {**upload(), "files": upload()["files"] + [
+        ("depth", ("d.npy", npy(np.ones(DEPTH_SHAPE, np.float32))[:-1000]))]}, 422, "invalid_depth", ["d.npy"]),
+    ("Infinity in options", "/v1/jobs", upload(options='{"crops": {"size": Infinity}}'), 422, "invalid_request",
+     ["Infinity", "finite"]),
+    ("NaN in boxes", "/v1/jobs", {"files": [("panorama", ("pano", PANO)), ("boxes", ("b.json", b'{"bed_0": [0, 0, NaN, 9]}'))]},
+     422, "invalid_request", ["boxes", "NaN"]),
+    ("1e999 in coco", "/v1/jobs", {"files": [("panorama", ("pano", PANO)), ("coco", ("c.json", b'{"x": 1e999}'))]},
+     422, "invalid_request", ["coco", "finite"]),
+    ("NaN in a text job's options", "/v1/jobs/text",
+     {"content": b'{"prompt": "a bed", "options": {"crops": {"size": NaN}}}',
+      "headers": {"Content-Type": "application/json"}}, 422, "invalid_options", ["crops.size", "finite"]),
     ("zip of too many files", "/v1/jobs", scene({**SCENE, **{f"masks/pano/m{k}.png": MASK for k in range(60)}}),
      422, "zip_too_large", ["members"]),
     ("zip hiding a decompression bomb", "/v1/jobs", scene({"panoramas/pano.png": BOMB}), 422, "image_too_large",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import struct
 
 import pytest
 from service_helpers import scene_zip
@@ -10,7 +11,7 @@ from service_helpers import scene_zip
 from api.errors import ApiError
 from api.ranges import parse_range
 from pipeline.errors import Pano3DError
-from worker.scenezip import ZipLimits, check_scene_zip, extract_scene_zip
+from worker.scenezip import SceneZipError, ZipLimits, check_scene_zip, extract_scene_zip
 from worker.settings import Settings
 from worker.storage import LocalStorage, NotFound, check_key, job_key
 
@@ -102,3 +103,37 @@ def test_settings_from_env_and_back():
     assert Settings.from_env(s.to_env()) == s
     with pytest.raises(Pano3DError, match="PANO3D_JOB_TIME_LIMIT"):
         Settings.from_env({"PANO3D_JOB_TIME_LIMIT": "soon"})
+
+
+def _lying_zip(size: int, declared: int) -> bytes:
+    """A scene zip whose depth member inflates to `size` bytes but declares `declared`."""
+    data = bytearray(scene_zip({"panoramas/pano.png": b"x", "masks/pano/a.png": b"y", "depth/pano.npy": bytes(size)}))
+    local = data.rindex(b"PK\x03\x04")  # the depth member's local header (written last)
+    central = data.rindex(b"PK\x01\x02")  # and its central directory entry (last too)
+    assert data[central + 46:central + 60] == b"depth/pano.npy"
+    struct.pack_into("<I", data, local + 22, declared)
+    struct.pack_into("<I", data, central + 24, declared)
+    return bytes(data)
+
+
+def test_a_zip_that_lies_about_its_sizes_never_unpacks_more(tmp_path):
+    lying = _lying_zip(8 << 20, 1000)  # 8 MiB of zeros declared as 1000 bytes: passes the declared bounds
+    limits = ZipLimits(max_bytes=1 << 20, max_files=10, max_ratio=200)
+    with pytest.raises(SceneZipError, match="depth/pano.npy.*cannot be unpacked"):
+        check_scene_zip(io.BytesIO(lying), limits)
+    (tmp_path / "z.zip").write_bytes(lying)
+    with pytest.raises(SceneZipError, match="cannot be unpacked"):
+        extract_scene_zip(tmp_path / "z.zip", tmp_path / "out", limits)
+    assert sum(p.stat().st_size for p in (tmp_path / "out").rglob("*") if p.is_file()) <= 1002
+
+
+@pytest.mark.parametrize("members, code, words", [
+    ({"panoramas/p.png": b"x", "depth/p.npy": bytes(4 << 20)}, "zip_too_large", "times its compressed size"),
+    ({"panoramas/p.png": b"x", **{f"masks/p/{k}.png": bytes(300_000) for k in range(5)}}, "zip_too_large",
+     "over the limit"),
+])
+def test_zip_ratio_and_total_are_bounded(tmp_path, members, code, words):
+    limits = ZipLimits(max_bytes=1 << 20, max_files=10, max_ratio=200)
+    with pytest.raises(SceneZipError, match=words) as err:
+        check_scene_zip(_zip(members), limits)
+    assert err.value.code == code
