@@ -115,6 +115,8 @@ def test_below_the_reserve_uploads_and_text_jobs_are_507_and_nothing_is_kept(dis
     assert r.status_code == 202, r.text
     assert wait_job(http, r.json()["id"])["status"] == "succeeded"
     assert http.get("/readyz").status_code == 200
+    # The worker removes the work area just after the job's last event; the next test counts on its space.
+    wait_for(lambda: not any(settings.work_dir.iterdir()), 30, "the finished job's work area to go")
 
 
 def test_a_job_that_cannot_write_fails_with_insufficient_storage(disk_service):
