@@ -56,17 +56,34 @@ def short_png(width: int, height: int, rows: int) -> bytes:
             + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
 
 
+def _deflated_zeros(size: int) -> tuple[bytes, int]:
+    """(raw deflate stream, CRC-32) of `size` zero bytes (a multiple of 1 MiB, >= 2 MiB),
+    built from one compressed block repeated: after a full flush every further block of
+    zeros deflates to the same bytes, so this takes milliseconds, not a 1 GiB deflate."""
+    block, n = bytes(MIB), size // MIB
+    c = zlib.compressobj(9, zlib.DEFLATED, -15)
+    first, second, third = (c.compress(block) + c.flush(zlib.Z_FULL_FLUSH) for _ in range(3))
+    assert second == third
+    crc = 0
+    for _ in range(n):
+        crc = zlib.crc32(block, crc)
+    return first + second * (n - 1) + c.flush(), crc
+
+
 def zip_bomb(size: int) -> bytes:
-    """A scene zip with a member of `size` zero bytes (1 GiB deflates to about 1 MB)."""
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
-        zf.writestr("panoramas/pano.png", PANO)
-        zf.writestr("masks/pano/bed_0.png", MASK)
-        with zf.open("depth/pano.npy", "w", force_zip64=True) as f:
-            block = bytes(MIB)
-            for _ in range(size // MIB):
-                f.write(block)
-    return buf.getvalue()
+    """A scene zip (panorama, mask) whose depth member is `size` zero bytes, deflated."""
+    members = [(name.encode(), data, 0, zlib.crc32(data), len(data))
+               for name, data in (("panoramas/pano.png", PANO), ("masks/pano/bed_0.png", MASK))]
+    deflated, crc = _deflated_zeros(size)
+    members.append((b"depth/pano.npy", deflated, 8, crc, size))
+    out, central = bytearray(), bytearray()
+    for name, data, method, crc, usize in members:
+        central += struct.pack("<4s6H3I5H2I", b"PK\x01\x02", 20, 20, 0, method, 0, 0, crc, len(data), usize,
+                               len(name), 0, 0, 0, 0, 0, len(out)) + name
+        out += struct.pack("<4s5H3I2H", b"PK\x03\x04", 20, 0, method, 0, 0, crc, len(data), usize, len(name), 0)
+        out += name + data
+    end = struct.pack("<4s4H2IH", b"PK\x05\x06", 0, 0, len(members), len(members), len(central), len(out), 0)
+    return bytes(out + central + end)
 
 
 BOMB_ZIP = zip_bomb(1 << 30)
