@@ -12,10 +12,16 @@ Pillow's decompression-bomb check runs when it opens a header: above
 sets that limit to the service's cap and turns the warning into an error, so an image
 over the cap is refused at its header instead of being decoded later by the worker.
 OpenEXR headers, which Pillow does not read, are parsed here for their data window.
+
+Masks, label maps and depth maps are also decoded here, with Pillow and numpy (the API
+never loads OpenCV or the pipeline's modules), to refuse a mask with nothing inside, a
+label map without ids and depth values the pipeline would refuse; the rules are the
+pipeline's (pipeline.io.masks, pipeline.io.depth), restated for uploads.
 """
 
 from __future__ import annotations
 
+import io
 import math
 import struct
 import warnings
@@ -23,6 +29,7 @@ import zlib
 from dataclasses import dataclass
 from typing import BinaryIO
 
+import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from api.errors import ApiError
@@ -180,3 +187,76 @@ def _too_large(what: str, size: tuple[int, int] | None, max_pixels: int) -> ApiE
     dims = f" ({size[0]} x {size[1]} pixels)" if size else ""
     return ApiError(422, "image_too_large", f"{what} has more pixels{dims} than the limit of {max_pixels:,} "
                                             "(PANO3D_MAX_IMAGE_PIXELS; 16384 x 8192 by default); send a smaller image")
+
+
+def _pixels(f: BinaryIO) -> tuple[np.ndarray, str]:
+    """The decoded pixels of a PNG (already checked) and its Pillow mode; palettes expanded."""
+    with Image.open(f) as im:
+        if im.mode == "P":
+            im = im.convert("RGBA" if "transparency" in im.info else "RGB")
+        return np.asarray(im), im.mode
+
+
+def mask_has_inside(f: BinaryIO) -> bool:
+    """Whether a mask PNG has a pixel inside: its brightest colour channel > 127 (of 255,
+    or the same level of 16 bits), and its alpha > 127 where it has one."""
+    px, mode = _pixels(f)
+    if px.dtype == np.bool_:
+        return bool(px.any())
+    level = 127 if px.dtype == np.uint8 else 127 * 257
+    if px.ndim == 2:
+        return bool((px > level).any())
+    inside = px[..., :-1].max(axis=2) > level if mode in ("LA", "RGBA") else px.max(axis=2) > level
+    if mode in ("LA", "RGBA"):
+        inside &= px[..., -1] > level
+    return bool(inside.any())
+
+
+def label_ids(f: BinaryIO) -> int:
+    """How many instance ids (non-zero values) a label map PNG holds."""
+    px, _ = _pixels(f)
+    ids = px[..., 0] if px.ndim == 3 else px
+    return int(np.unique(ids[ids > 0]).size)
+
+
+class DepthError(ValueError):
+    """Depth values the pipeline would refuse; the message says why."""
+
+
+def depth_values(what: str, f: BinaryIO, ext: str) -> np.ndarray | None:
+    """(h, w) float32 metres (NaN unknown) of a depth .npy or 16-bit PNG, checked as the
+    pipeline checks them; None for EXR (Pillow cannot decode it; the worker checks it)."""
+    if ext == "exr":
+        return None
+    if ext == "npy":
+        try:
+            arr = np.load(io.BytesIO(f.read()), allow_pickle=False)
+        except (ValueError, OSError, EOFError) as exc:
+            raise DepthError(f"{what} is not a readable .npy array ({exc}); save it with numpy.save as float32 "
+                             "metres") from None
+        if not np.issubdtype(arr.dtype, np.floating):
+            raise DepthError(f"{what} holds {arr.dtype} values; .npy depth must be float metres (divide "
+                             "millimetres by 1000 and save as float32)")
+    else:
+        px, mode = _pixels(f)
+        if px.ndim == 3 and not all(np.array_equal(px[..., 0], px[..., c]) for c in range(1, px.shape[2])):
+            raise DepthError(f"{what} has {px.shape[2]} different channels; depth must be a single-channel image "
+                             "(16-bit PNG in millimetres)")
+        px = px[..., 0] if px.ndim == 3 else px
+        if px.dtype == np.uint8 or px.dtype == np.bool_:
+            raise DepthError(f"{what} is an 8-bit image; 8 bits cannot hold millimetres - send a 16-bit PNG in "
+                             "millimetres (0 = unknown) or a .npy in metres")
+        arr = np.where(px == 0, np.nan, px.astype(np.float32) / 1000.0)
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[..., 0]
+    if arr.ndim != 2:
+        raise DepthError(f"{what} has shape {arr.shape}; depth must be one (H, 2H) value per panorama pixel")
+    depth = arr.astype(np.float32)
+    depth[~np.isfinite(depth) | (depth == 0)] = np.nan
+    if np.any(depth < 0):  # NaN compares False
+        raise DepthError(f"{what} has {int(np.sum(depth < 0))} negative values (min {np.nanmin(depth):.3f}); depth "
+                         "is the ray length in metres, >= 0 - mark unknown pixels with NaN or 0")
+    if np.all(np.isnan(depth)):
+        raise DepthError(f"{what} has no valid value (every pixel is 0, NaN or infinite); send a depth map with "
+                         "measured ray lengths, or leave depth out")
+    return depth

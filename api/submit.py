@@ -85,13 +85,13 @@ def submit_text(svc: Services, who: Caller, request: TextJobRequest, idempotency
 
 def _submit(svc: Services, who: Caller, job: Job, fingerprint: str, idempotency_key: str | None,
             store: Callable[[], None], need: int = 0) -> tuple[Job, bool]:
-    # The data folder holds the stored files, the work areas and the embedded Redis: a
-    # job is accepted only while it, and what it needs to run, leave the reserve free.
-    check_free_space(svc.settings.data_dir, need, svc.settings.disk_reserve_bytes, "this job's files")
     idempotency = IdempotencyStore(svc.redis, svc.settings.idempotency_ttl, who.owner)
     with idempotency.claim(idempotency_key, fingerprint) as existing:
         if existing is not None:
             return _existing(svc, existing), False
+        # The data folder holds the stored files, the work areas and the embedded Redis: a
+        # new job is accepted only while its files leave the reserve free.
+        check_free_space(svc.settings.data_dir, need, svc.settings.disk_reserve_bytes, "this job's files")
         cap = svc.settings.max_active_jobs
         if not svc.jobs.reserve_active(who.owner, job.id, cap):
             raise ApiError(429, "too_many_active_jobs",

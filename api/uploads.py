@@ -22,17 +22,12 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, BinaryIO
 
-import numpy as np
 from starlette.datastructures import FormData, UploadFile
 
 from api.errors import ApiError
-from api.images import PANORAMA_FORMATS, check_two_to_one, image_info
+from api.images import (PANORAMA_FORMATS, DepthError, check_two_to_one, depth_values, image_info, label_ids,
+                        mask_has_inside)
 from api.options import checked_config
-from pipeline.errors import Pano3DError
-from pipeline.io.depth import read_depth
-from pipeline.io.images import aspect_deviation
-from pipeline.io.label_map import read_label_map
-from pipeline.io.masks import read_mask
 from worker.inputs import MASK_NAME
 from worker.scenezip import SceneZipError, ZipLimits, check_scene_zip
 from worker.settings import Settings
@@ -126,9 +121,7 @@ class _Checker:
         check_two_to_one(what, info, self.tolerance, "mask_size", _MASK_RULE)
         if inside:
             try:
-                empty = not read_mask(f.read()).any()
-            except Pano3DError as exc:
-                raise ApiError(415, "unsupported_media_type", f"{what}: {exc}") from None
+                empty = not mask_has_inside(f)
             finally:
                 f.seek(0)
             if empty:
@@ -150,13 +143,15 @@ class _Checker:
                 raise ApiError(415, "unsupported_media_type", f"{what} must be a 16-bit PNG in millimetres, a .npy "
                                                               "or an .exr in metres (ray length)") from None
         try:
-            depth = read_depth(f.read(), what.removeprefix("depth "))
-        except Pano3DError as exc:
+            depth = depth_values(what, f, ext)
+        except DepthError as exc:
             raise invalid(str(exc), "invalid_depth") from None
         finally:
             f.seek(0)
+        if depth is None:
+            return ext
         h, w = depth.shape
-        if aspect_deviation(h, w) > self.tolerance:
+        if abs(w / (2.0 * h) - 1.0) > self.tolerance:
             raise invalid(f"{what} is {w} x {h} values; depth must be an equirectangular 2:1 map of the panorama's "
                           f"view (width = 2 x height, within {self.tolerance:.0%})", "invalid_depth")
         return ext
@@ -164,12 +159,9 @@ class _Checker:
     def label_map(self, what: str, f: BinaryIO) -> str:
         ext = self.mask(what, f, inside=False)
         try:
-            ids = read_label_map(f, what)
-        except Pano3DError as exc:
-            raise ApiError(415, "unsupported_media_type", str(exc)) from None
+            n = label_ids(f)
         finally:
             f.seek(0)
-        n = len(np.unique(ids[ids > 0]))
         if n == 0:
             raise invalid(f"{what} has no instance (every pixel is 0); mark each object with its own id 1, 2, ...",
                           "no_instances")

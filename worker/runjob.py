@@ -21,7 +21,6 @@ from celery.exceptions import SoftTimeLimitExceeded
 from pipeline.errors import Pano3DError
 from pipeline.progress import ProgressEvent
 from worker.context import WorkerContext
-from worker.inputs import public_names, public_text
 from worker.jobs import now_iso
 from worker.lease import Lease, holder_name
 from worker.outputs import publish_outputs
@@ -72,6 +71,8 @@ def _execute(job_id: str, ctx: WorkerContext, lease: Lease) -> str:
     try:
         return _run(job, ctx, area, lease)
     except Exception as exc:  # the job record must always end terminal, whatever broke
+        from worker.inputs import public_names, public_text
+
         log.exception("job %s failed", job_id)
         error = _error_for(exc, ctx.settings.job_time_limit)
         error.message = public_text(error.message, public_names(job, area / "inputs"))

@@ -8,7 +8,6 @@ resized with nearest-neighbour (never blended across object edges) and a warning
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 import numpy as np
@@ -16,69 +15,34 @@ import numpy as np
 from pipeline.errors import Pano3DError
 from pipeline.io.images import aspect_deviation, decode_image, resize_nearest
 
-_NPY_MAGIC = b"\x93NUMPY"
 
-
-def _read_npy(path: Path | bytes, name: str) -> np.ndarray:
+def _read_npy(path: Path) -> np.ndarray:
     try:
-        arr = np.load(io.BytesIO(path) if isinstance(path, bytes) else path, allow_pickle=False)
+        arr = np.load(path, allow_pickle=False)
     except FileNotFoundError:
-        raise Pano3DError(f"depth {name} does not exist; check the path") from None
-    except (ValueError, OSError, EOFError) as exc:
-        raise Pano3DError(f"depth {name} is not a readable .npy array ({exc}); save it with numpy.save "
+        raise Pano3DError(f"depth {path} does not exist; check the path") from None
+    except (ValueError, OSError) as exc:
+        raise Pano3DError(f"depth {path} is not a readable .npy array ({exc}); save it with numpy.save "
                           "as float32 metres") from None
     if not np.issubdtype(arr.dtype, np.floating):
-        raise Pano3DError(f"depth {name} holds {arr.dtype} values; .npy depth must be float metres "
+        raise Pano3DError(f"depth {path} holds {arr.dtype} values; .npy depth must be float metres "
                           "(divide millimetres by 1000 and save as float32)")
     return arr
 
 
-def _read_image_depth(path: Path | bytes, name: str) -> np.ndarray:
+def _read_image_depth(path: Path) -> np.ndarray:
     img = decode_image(path, "depth")
     if img.ndim == 3 and img.shape[2] > 1 and not all(np.array_equal(img[..., 0], img[..., c])
                                                       for c in range(1, img.shape[2])):
-        raise Pano3DError(f"depth {name} has {img.shape[2]} different channels; depth must be a single-channel "
+        raise Pano3DError(f"depth {path} has {img.shape[2]} different channels; depth must be a single-channel "
                           "image (16-bit PNG in millimetres)")
     img = img[..., 0] if img.ndim == 3 else img
     if img.dtype == np.uint16:
         return np.where(img == 0, np.nan, img.astype(np.float32) / 1000.0)
     if img.dtype in (np.float32, np.float64):
         return img
-    raise Pano3DError(f"depth {name} is a {img.dtype} image; 8 bits cannot hold millimetres - save a 16-bit "
+    raise Pano3DError(f"depth {path} is a {img.dtype} image; 8 bits cannot hold millimetres - save a 16-bit "
                       "PNG in millimetres (0 = unknown) or a .npy in metres")
-
-
-def read_depth(source: str | Path | bytes, name: str | None = None) -> np.ndarray:
-    """Depth values as stored, checked.
-
-    Args:
-        source: a .png (16-bit mm), .npy (float m) or .exr (float m) file, or its bytes
-            (.npy recognised by its magic number).
-        name: how messages call it (default: the path, or "upload").
-    Returns:
-        (h, w) float32 ray length in metres, NaN unknown (NaN, +-inf and 0 in the file).
-    Raises:
-        Pano3DError: unreadable file, wrong dtype or dimensions, negative values, or no
-            valid (finite, > 0) value at all.
-    """
-    data = source if isinstance(source, bytes) else None
-    name = name or ("upload" if data is not None else str(source))
-    is_npy = data.startswith(_NPY_MAGIC) if data is not None else Path(source).suffix.lower() == ".npy"
-    src = data if data is not None else Path(source)
-    arr = _read_npy(src, name) if is_npy else _read_image_depth(src, name)
-    if arr.ndim == 3 and arr.shape[2] == 1:
-        arr = arr[..., 0]
-    if arr.ndim != 2:
-        raise Pano3DError(f"depth {name} has shape {arr.shape}; depth must be one (H, 2H) value per panorama pixel")
-    depth = arr.astype(np.float32)
-    depth[~np.isfinite(depth) | (depth == 0)] = np.nan
-    if np.any(depth < 0):  # NaN compares False
-        raise Pano3DError(f"depth {name} has {int(np.sum(depth < 0))} negative values (min {np.nanmin(depth):.3f}); "
-                          "depth is the ray length in metres, >= 0 - mark unknown pixels with NaN or 0")
-    if np.all(np.isnan(depth)):
-        raise Pano3DError(f"depth {name} has no valid value (every pixel is 0, NaN or infinite); send a depth map "
-                          "with measured ray lengths, or leave depth out")
-    return depth
 
 
 def load_depth(source: str | Path, shape: tuple[int, int], *,
@@ -91,10 +55,23 @@ def load_depth(source: str | Path, shape: tuple[int, int], *,
     Returns:
         (H, 2H) float32 ray length in metres, NaN unknown; and warnings.
     Raises:
-        Pano3DError: what `read_depth` refuses, or an aspect that cannot be the panorama's.
+        Pano3DError: unreadable file, wrong dtype or dimensions, negative values, no
+            valid value at all, or an aspect that cannot be the panorama's.
     """
     path = Path(source)
-    depth = read_depth(path)
+    arr = _read_npy(path) if path.suffix.lower() == ".npy" else _read_image_depth(path)
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[..., 0]
+    if arr.ndim != 2:
+        raise Pano3DError(f"depth {path} has shape {arr.shape}; depth must be one (H, 2H) value per panorama pixel")
+    depth = arr.astype(np.float32)
+    depth[~np.isfinite(depth) | (depth == 0)] = np.nan
+    if np.any(depth < 0):  # NaN compares False
+        raise Pano3DError(f"depth {path} has {int(np.sum(depth < 0))} negative values (min {np.nanmin(depth):.3f}); "
+                          "depth is the ray length in metres, >= 0 - mark unknown pixels with NaN or 0")
+    if np.all(np.isnan(depth)):
+        raise Pano3DError(f"depth {path} has no valid value (every pixel is 0, NaN or infinite); give a depth map "
+                          "with measured ray lengths, or no depth")
     H, W = shape
     warnings = []
     if depth.shape != (H, W):

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import BinaryIO
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
@@ -31,30 +30,28 @@ from pipeline.scene import Instance
 LabelEntry = tuple[str | None, str | None]
 
 
-def read_label_map(path: str | Path | BinaryIO, name: str | None = None) -> np.ndarray:
-    """(h, w) int64 instance ids of a label map image (0 = background); `name` is how
-    messages call it (default: the path)."""
-    name = name or str(path)
+def read_label_map(path: str | Path) -> np.ndarray:
+    """(h, w) int64 instance ids of a label map image (0 = background)."""
     try:
         with Image.open(path) as im:
             mode = im.mode
             arr = np.array(im)
     except FileNotFoundError:
-        raise Pano3DError(f"label map {name} does not exist; check the path") from None
+        raise Pano3DError(f"label map {path} does not exist; check the path") from None
     except (UnidentifiedImageError, OSError) as exc:
-        raise Pano3DError(f"label map {name} is not a readable image ({exc}); save it as an 8- or 16-bit "
+        raise Pano3DError(f"label map {path} is not a readable image ({exc}); save it as an 8- or 16-bit "
                           "single-channel PNG (0 = background)") from None
     if arr.ndim == 3:
         if not all(np.array_equal(arr[..., 0], arr[..., c]) for c in range(1, min(arr.shape[2], 3))):
-            raise Pano3DError(f"label map {name} is a colour image ({mode}); a label map must be a single-channel "
+            raise Pano3DError(f"label map {path} is a colour image ({mode}); a label map must be a single-channel "
                               "8/16-bit PNG whose value is the instance id (0 = background), not colour-coded")
         arr = arr[..., 0]
     if not np.issubdtype(arr.dtype, np.integer):
-        raise Pano3DError(f"label map {name} has {arr.dtype} values; instance ids must be integers in an "
+        raise Pano3DError(f"label map {path} has {arr.dtype} values; instance ids must be integers in an "
                           "8- or 16-bit PNG")
     arr = arr.astype(np.int64)
     if arr.min() < 0:
-        raise Pano3DError(f"label map {name} has negative ids; use 0 for background and 1, 2, ... for instances")
+        raise Pano3DError(f"label map {path} has negative ids; use 0 for background and 1, 2, ... for instances")
     return arr
 
 

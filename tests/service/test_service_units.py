@@ -5,7 +5,9 @@ from __future__ import annotations
 import io
 import struct
 
+import numpy as np
 import pytest
+from PIL import Image
 from service_helpers import scene_zip
 
 from api.errors import ApiError
@@ -137,3 +139,30 @@ def test_zip_ratio_and_total_are_bounded(tmp_path, members, code, words):
     with pytest.raises(SceneZipError, match=words) as err:
         check_scene_zip(_zip(members), limits)
     assert err.value.code == code
+
+
+def _png(array: np.ndarray, mode: str | None = None, **info) -> io.BytesIO:
+    buf = io.BytesIO()
+    image = Image.fromarray(array, mode) if mode else Image.fromarray(array)
+    image.save(buf, "PNG", **info)
+    buf.seek(0)
+    return buf
+
+
+@pytest.mark.parametrize("make, inside", [
+    (lambda: _png(np.zeros((8, 16), np.uint8)), False),
+    (lambda: _png(np.full((8, 16), 127, np.uint8)), False),
+    (lambda: _png(np.pad(np.full((1, 1), 128, np.uint8), ((0, 7), (0, 15)))), True),
+    (lambda: _png(np.eye(8, 16, dtype=bool)), True),
+    (lambda: _png(np.full((8, 16, 4), (255, 255, 255, 0), np.uint8)), False),  # white but transparent
+    (lambda: _png(np.full((8, 16, 3), (0, 200, 0), np.uint8)), True),  # the brightest channel counts
+    (lambda: _png(np.full((8, 16), 127 * 257, np.uint16)), False),
+    (lambda: _png(np.full((8, 16), 40000, np.uint16)), True),
+])
+def test_mask_inside_follows_the_pipelines_rule(make, inside):
+    from api.images import mask_has_inside
+    from pipeline.io.masks import read_mask
+
+    data = make().getvalue()
+    assert mask_has_inside(io.BytesIO(data)) is inside
+    assert bool(read_mask(data).any()) is inside  # the rule the pipeline applies when it runs the job
