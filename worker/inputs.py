@@ -26,9 +26,10 @@ MASK_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}\.png$")
 FILE_SLOTS = ("label_map", "labels", "coco", "boxes", "depth")
 
 
-def public_names(job: Job, folder: Path) -> list[tuple[str, str]]:
-    """(work-area path, what the client calls it) for a job's inputs in `folder`,
-    longest path first, each path both as given and resolved."""
+def public_names(job: Job, folder: Path, data_dir: Path | None = None) -> list[tuple[str, str]]:
+    """(server path, what the client calls it) for a job's inputs in `folder`, its work
+    area (the folder's parent) and the data folder, longest path first, each path both
+    as given and resolved."""
     pairs = [(folder / "scene", "the scene zip"), (folder / "masks", "the masks field")]
     for item in job.inputs:
         name = item.filename or item.slot
@@ -40,8 +41,9 @@ def public_names(job: Job, folder: Path) -> list[tuple[str, str]]:
         for text in {str(path), str(path.resolve())}:
             out.append((text + "/", "" if name == "the scene zip" else name + "/"))
             out.append((text, name))
-    out.append((str(folder.parent.resolve()), "the job's work area"))
-    out.append((str(folder.parent), "the job's work area"))
+    for server_folder, name in ((folder.parent, "the job's work area"), (data_dir, "the server's data folder")):
+        if server_folder is not None:
+            out += [(str(server_folder.resolve()), name), (str(server_folder), name)]
     return sorted(out, key=lambda p: -len(p[0]))
 
 

@@ -75,7 +75,7 @@ def _execute(job_id: str, ctx: WorkerContext, lease: Lease) -> str:
 
         log.exception("job %s failed", job_id)
         error = _error_for(exc, ctx.settings.job_time_limit)
-        error.message = public_text(error.message, public_names(job, area / "inputs"))
+        error.message = public_text(error.message, public_names(job, area / "inputs", ctx.settings.data_dir))
         return _finish(ctx, job_id, area, "failed", error=error)
 
 
