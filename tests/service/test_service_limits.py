@@ -7,7 +7,6 @@ from __future__ import annotations
 import io
 import json
 import struct
-import zipfile
 import zlib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
