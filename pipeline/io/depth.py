@@ -55,8 +55,8 @@ def load_depth(source: str | Path, shape: tuple[int, int], *,
     Returns:
         (H, 2H) float32 ray length in metres, NaN unknown; and warnings.
     Raises:
-        Pano3DError: unreadable file, wrong dtype or dimensions, negative values, or an
-            aspect that cannot be the panorama's.
+        Pano3DError: unreadable file, wrong dtype or dimensions, negative values, no
+            valid value at all, or an aspect that cannot be the panorama's.
     """
     path = Path(source)
     arr = _read_npy(path) if path.suffix.lower() == ".npy" else _read_image_depth(path)
@@ -69,6 +69,9 @@ def load_depth(source: str | Path, shape: tuple[int, int], *,
     if np.any(depth < 0):  # NaN compares False
         raise Pano3DError(f"depth {path} has {int(np.sum(depth < 0))} negative values (min {np.nanmin(depth):.3f}); "
                           "depth is the ray length in metres, >= 0 - mark unknown pixels with NaN or 0")
+    if np.all(np.isnan(depth)):
+        raise Pano3DError(f"depth {path} has no valid value (every pixel is 0, NaN or infinite); give a depth map "
+                          "with measured ray lengths, or no depth")
     H, W = shape
     warnings = []
     if depth.shape != (H, W):
