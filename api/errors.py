@@ -57,6 +57,12 @@ def install(app: FastAPI) -> None:
         message = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
         return _json(exc.status_code, _HTTP_CODES.get(exc.status_code, "http_error"), message, exc.headers)
 
+    @app.exception_handler(redis.exceptions.MaxConnectionsError)
+    async def _busy(_: Request, exc: redis.exceptions.MaxConnectionsError) -> JSONResponse:
+        log.warning("Redis pool full: %s", exc)
+        return _json(503, "busy", "the server is busy (all its job database connections are in use); retry in "
+                     "a second", {"Retry-After": "1"})
+
     @app.exception_handler(redis.RedisError)
     async def _redis(_: Request, exc: redis.RedisError) -> JSONResponse:
         log.warning("Redis error: %s", exc)

@@ -1,7 +1,15 @@
-"""The API process's connections, created once at startup and shared by all requests."""
+"""The API process's connections, created once at startup and shared by all requests.
+
+Two async Redis pools: one for requests (`aredis`: a request waits up to
+`redis_pool_timeout` for a free connection, then fails as `busy`, not as Redis being
+away), one for event streams (`stream_redis`), whose `XREAD BLOCK` holds a connection for
+up to the keep-alive interval; `streams` admits at most as many streams as that pool has
+connections (api.streams), so open streams never take a request's connection.
+"""
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from dataclasses import dataclass
 
@@ -12,6 +20,7 @@ from fastapi import Request
 
 from api.keys import KeyRing
 from api.ratelimit import RateLimiter
+from api.streams import StreamGate
 from worker.events import AsyncEventReader
 from worker.jobs import JobStore
 from worker.queue import make_celery
@@ -21,13 +30,36 @@ from worker.storage import Storage, StorageError, make_storage
 log = logging.getLogger("pano3d.api")
 
 
+class PoolBusy(redis.exceptions.MaxConnectionsError):
+    """Every connection of a pool stayed in use for the whole wait: Redis is up, the API is busy."""
+
+
+class WaitingPool(aioredis.BlockingConnectionPool):
+    """A bounded pool whose full state is told apart from an unreachable Redis."""
+
+    async def get_connection(self, *args, **kwargs):
+        try:
+            return await super().get_connection(*args, **kwargs)
+        except redis.ConnectionError as exc:
+            if isinstance(exc.__cause__, asyncio.TimeoutError):  # no free connection in time
+                raise PoolBusy(f"all {self.max_connections} Redis connections stayed in use for "
+                               f"{self.timeout:g} s") from exc
+            raise
+
+    @property
+    def in_use(self) -> int:
+        return len(self._in_use_connections)
+
+
 @dataclass
 class Services:
     settings: Settings
     redis: redis.Redis            # sync client: handlers that run in the thread pool
-    aredis: aioredis.Redis        # async client: the event stream, the rate limit
+    aredis: aioredis.Redis        # async client of requests: job reads, the rate limit
+    stream_redis: aioredis.Redis  # async client of event streams only
     jobs: JobStore
     events: AsyncEventReader
+    streams: StreamGate
     storage: Storage
     celery: Celery
     keys: KeyRing
@@ -36,21 +68,35 @@ class Services:
     @classmethod
     def create(cls, settings: Settings) -> "Services":
         client = redis.Redis.from_url(settings.redis_url, health_check_interval=30)
+        requests = WaitingPool.from_url(settings.redis_url, max_connections=settings.redis_max_connections,
+                                        timeout=settings.redis_pool_timeout, health_check_interval=30)
+        aclient = aioredis.Redis.from_pool(requests)
         # XREAD BLOCK waits up to the SSE keep-alive interval; redis-py's default 5 s
-        # socket timeout would cut every longer wait off as an error.
-        aclient = aioredis.Redis.from_url(settings.redis_url, health_check_interval=30,
-                                          socket_timeout=settings.sse_keepalive + 10)
+        # socket timeout would cut every longer wait off as an error. The gate admits no
+        # more streams than this pool has connections, each using one at a time.
+        streams = aioredis.ConnectionPool.from_url(settings.redis_url, max_connections=settings.sse_max_streams,
+                                                   health_check_interval=30,
+                                                   socket_timeout=settings.sse_keepalive + 10)
+        sclient = aioredis.Redis.from_pool(streams)
         storage = make_storage(settings)
         try:
             storage.check()  # creates the S3 bucket when configured to
         except StorageError as exc:  # /readyz reports it until the storage is back
             log.warning("storage is not ready: %s", exc)
-        return cls(settings, client, aclient, JobStore(client, settings.event_stream_maxlen, settings.event_retention),
-                   AsyncEventReader(aclient), storage, make_celery(settings), KeyRing(settings.keys_file),
+        gate = StreamGate(settings.sse_max_streams, settings.sse_max_streams_per_key, settings.sse_keepalive)
+        return cls(settings, client, aclient, sclient,
+                   JobStore(client, settings.event_stream_maxlen, settings.event_retention),
+                   AsyncEventReader(sclient), gate, storage, make_celery(settings), KeyRing(settings.keys_file),
                    RateLimiter(aclient, settings.rate_limit, settings.rate_burst))
+
+    def request_pool(self) -> str:
+        """For /readyz: how full the requests' Redis pool is."""
+        pool = self.aredis.connection_pool
+        return f"{pool.in_use} of {pool.max_connections} connections in use"
 
     async def close(self) -> None:
         await self.aredis.aclose()
+        await self.stream_redis.aclose()
         self.redis.close()
 
 

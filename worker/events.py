@@ -8,12 +8,13 @@ Writing happens in `worker.jobs.JobStore` (in the same transaction as status cha
 
 from __future__ import annotations
 
+import json
 import re
 from dataclasses import dataclass
 
 import redis.asyncio as aioredis
 
-from worker.jobs import events_key
+from worker.jobs import events_key, record_key
 
 _STREAM_ID = re.compile(r"^\d{1,20}-\d{1,20}$")
 #: Read position before the first entry.
@@ -43,3 +44,7 @@ class AsyncEventReader:
 
     async def stream_exists(self, job_id: str) -> bool:
         return bool(await self.r.exists(events_key(job_id)))
+
+    async def status(self, job_id: str) -> str | None:
+        """The job's current status (None: no record)."""
+        return json.loads(await self.r.hget(record_key(job_id), "status") or "null")

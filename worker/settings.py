@@ -33,6 +33,15 @@ class Settings(BaseModel):
     event_retention: int = Field(7 * 24 * 3600, ge=60, description="seconds a finished job's event stream is kept")
     idempotency_ttl: int = Field(24 * 3600, ge=60, description="seconds an Idempotency-Key is remembered")
     sse_keepalive: float = Field(15.0, gt=0, le=120, description="seconds between SSE keep-alive comments")
+    sse_max_streams: int = Field(500, ge=1, description="open event streams per API process; each holds one "
+                                                        "connection of a Redis pool of their own (more: 503 busy)")
+    sse_max_streams_per_key: int = Field(20, ge=0, description="open event streams per API key and API process "
+                                                               "(more: 429; 0: no limit)")
+    redis_max_connections: int = Field(100, ge=1, description="Redis connections of each API process's pool for "
+                                                              "requests; a request waits for one up to "
+                                                              "redis_pool_timeout")
+    redis_pool_timeout: float = Field(5.0, gt=0, description="seconds a request waits for a free Redis "
+                                                             "connection before it is answered 503 busy")
     heartbeat_interval: float = Field(10.0, gt=0, description="seconds between worker heartbeats")
     lease_ttl: float = Field(30.0, ge=1, description="seconds a running job's lease lasts without a refresh; "
                                                      "a job whose lease lapsed has lost its worker and is requeued")

@@ -33,6 +33,9 @@ def readyz(svc: Services = Depends(services)) -> JSONResponse:
         checks["workers"] = (n > 0, f"{n} alive" if n else "none alive (start one: celery -A worker.celery_app worker)")
     except Exception as exc:  # readiness reports every failure as text, it never raises
         checks["redis"] = (False, f"unreachable: {exc}")
+    pool = svc.aredis.connection_pool
+    checks["redis_pool"] = (pool.in_use < pool.max_connections, svc.request_pool())
+    checks["streams"] = (True, svc.streams.describe())  # a full stream pool leaves requests working
     try:
         svc.storage.check()
         checks["storage"] = (True, "ok")

@@ -6,7 +6,6 @@ another key is answered exactly like a job that does not exist (404).
 
 from __future__ import annotations
 
-import json
 from collections.abc import AsyncIterator
 
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
@@ -21,7 +20,7 @@ from api.services import Services, services
 from api.submit import TextJobRequest, submit_scene, submit_text
 from api.uploads import FIELDS, parse_scene_form
 from worker.events import START, is_stream_id
-from worker.jobs import get_job_async, is_job_id, record_key
+from worker.jobs import get_job_async, is_job_id
 from worker.schemas import TERMINAL, Job
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(caller)])
@@ -112,25 +111,35 @@ def delete_job(response: Response, job: Job = Depends(existing_job), svc: Servic
     return current
 
 
-@router.get("/{job_id}/events", response_class=EventSourceResponse, responses=_ERRORS,
-            summary="Server-Sent Events: status, progress, then done with the final job object")
-async def job_events(job: Job = Depends(existing_job), svc: Services = Depends(services),
-                     last_event_id: str | None = Header(None),
-                     after: str | None = Query(None, description="stream id to continue after (for clients that "
-                                                                 "cannot send Last-Event-ID)")
-                     ) -> AsyncIterator[ServerSentEvent]:
+def stream_position(last_event_id: str | None = Header(None),
+                    after: str | None = Query(None, description="stream id to continue after (for clients that "
+                                                                "cannot send Last-Event-ID)")) -> str:
+    """Where a stream starts; checked before the response starts, so a bad one is a 422 answer."""
     position = last_event_id or after or START
     if not is_stream_id(position):
-        raise ApiError(422, "invalid_request", "Last-Event-ID must be the id of an event of this stream, "
+        raise ApiError(422, "invalid_request", "Last-Event-ID (or after) must be the id of an event of this stream, "
                        "e.g. 1700000000000-0")
+    return position
+
+
+async def stream_slot(svc: Services = Depends(services), who: Caller = Depends(caller)) -> AsyncIterator[None]:
+    """Holds one of the process's (and the key's) open-stream slots while the stream lasts."""
+    async with svc.streams.admitted(who.owner):
+        yield
+
+
+@router.get("/{job_id}/events", response_class=EventSourceResponse, responses=_ERRORS,
+            summary="Server-Sent Events: status, progress, then done with the final job object")
+async def job_events(job: Job = Depends(existing_job), position: str = Depends(stream_position),
+                     _: None = Depends(stream_slot), svc: Services = Depends(services)
+                     ) -> AsyncIterator[ServerSentEvent]:
     block_ms = int(svc.settings.sse_keepalive * 1000)
     while True:
         batch = await svc.events.read(job.id, position, block_ms)
         if not batch:
             # A terminal status and its done event are written in one transaction, so
             # one more read after seeing the status cannot miss the done event.
-            status = json.loads(await svc.aredis.hget(record_key(job.id), "status") or "null")
-            if status in TERMINAL:
+            if await svc.events.status(job.id) in TERMINAL:
                 batch = await svc.events.read(job.id, position)
                 if not batch:
                     if not await svc.events.stream_exists(job.id):  # expired: still end with the job
