@@ -157,22 +157,26 @@ class JobStore:
         self.r.srem(active_key(owner), job_id)
 
     def transition(self, job_id: str, status: str, event: dict | None = None,
-                   expect: Collection[str] | None = None, **fields: Any) -> Job | None:
+                   expect: Collection[str] | None = None, unless_canceled: bool = False, **fields: Any
+                   ) -> Job | None:
         """Set the status (and other fields) and append a `status` event, atomically.
 
         A terminal status appends the terminal `done` event carrying the final job
         object instead, and starts the stream's retention clock. With `expect`, only a
-        job whose status is one of those changes; otherwise it returns None.
+        job whose status is one of those changes; with `unless_canceled`, only one whose
+        cancel was not asked for; otherwise it returns None.
         """
         key = record_key(job_id)
         fields = {**fields, "status": status, "updated_at": now_iso()}
         with self.r.pipeline(transaction=True) as p:
             while True:
                 try:
-                    p.watch(key)
+                    p.watch(key, cancel_key(job_id))
                     raw = p.hgetall(key)
                     if not raw:
                         raise KeyError(f"job {job_id} does not exist")
+                    if unless_canceled and p.exists(cancel_key(job_id)):
+                        return None
                     current = {k.decode(): json.loads(v) for k, v in raw.items()}
                     if expect is not None and current["status"] not in expect:
                         return None  # leaving the block unwatches

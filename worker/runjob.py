@@ -105,6 +105,8 @@ def _run(job: Job, ctx: WorkerContext, area: Path, lease: Lease) -> str:
         return _finish(ctx, job.id, area, "canceled")
     if lease.lost.is_set():
         return LEASE_LOST
+    if ctx.jobs.cancel_requested(job.id):  # asked for during the last stage, which the pipeline no longer checks
+        return _finish(ctx, job.id, area, "canceled")
     files = dict(result.outputs)
     if job.kind == "text":
         files["panorama.png"] = str(area / "inputs" / "scene" / "panoramas" / "pano.png")
@@ -136,9 +138,16 @@ def _prepare(job: Job, ctx: WorkerContext, area: Path, config, reporter: Progres
 
 
 def _finish(ctx: WorkerContext, job_id: str, area: Path, status: str, **fields) -> str:
+    active = {"queued", "running"}
+    # A cancel asked for at any moment before the job ends wins over its success (in
+    # one transaction with the cancel flag: the API's 202 "stopping" always holds).
+    if status == "succeeded" and ctx.jobs.transition(job_id, status, expect=active, unless_canceled=True,
+                                                     finished_at=now_iso(), **fields) is None:
+        status, fields = "canceled", {}
     if status == "canceled":  # a canceled job keeps nothing: inputs and any outputs go
         ctx.storage.delete_prefix(job_prefix(job_id))
-    ctx.jobs.transition(job_id, status, expect={"queued", "running"}, finished_at=now_iso(), **fields)
+    if status != "succeeded":
+        ctx.jobs.transition(job_id, status, expect=active, finished_at=now_iso(), **fields)
     # Outputs are in storage now; checkpoints only matter while a job can resume.
     shutil.rmtree(area, ignore_errors=True)
     return status

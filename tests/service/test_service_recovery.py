@@ -167,3 +167,17 @@ def _client(url: str) -> redis.Redis:
     client = redis.Redis.from_url(url)
     wait_for(lambda: client.ping(), 10, "Redis answering")
     return client
+
+
+def test_cancel_during_export_ends_canceled_with_no_files(deployment):
+    with deployment.client("cancel") as c:
+        job = submit(c, FAST)
+        follow_until(c, job["id"], "export")
+        r = c.delete(f"/v1/jobs/{job['id']}")
+        assert r.status_code == 202 and r.json()["status"] == "running", r.text
+        final = wait_job(c, job["id"])
+        evs = all_events(c, job["id"])
+    assert final["status"] == "canceled" and final["outputs"] == [] and final["error"] is None, final
+    assert [e.event for e in evs].count("done") == 1
+    assert stored(deployment, job["id"]) == []
+    assert not (deployment.settings.work_dir / job["id"]).exists()
