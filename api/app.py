@@ -3,6 +3,7 @@ PANO3D_* environment) or `pano3d serve`."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from contextlib import asynccontextmanager
 from importlib.resources import files
 
@@ -25,7 +26,9 @@ _CORS_HEADERS = ["Authorization", "Content-Type", "Idempotency-Key", "Last-Event
 _CORS_EXPOSED = ["Location", "Retry-After", "Idempotent-Replayed", "ETag", "Content-Range", "Content-Disposition"]
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None,
+               supervision: Callable[[], dict[str, tuple[bool, str]]] | None = None) -> FastAPI:
+    """`supervision`: the state of the processes `pano3d serve` keeps alive, for /readyz."""
     settings = settings or Settings.from_env()
     install_pillow_limits(settings.max_image_pixels)
 
@@ -40,6 +43,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="Pano3DComposer", version=__version__, lifespan=lifespan,
                   description="A 360-degree panorama (with masks) or a text prompt in, an editable 3D scene "
                               "(GLB + Gaussian PLY) out, as asynchronous jobs. See docs/service.md.")
+    app.state.supervision = supervision
     errors.install(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     if settings.cors_origins:  # added last, so outermost: error answers carry the CORS headers too

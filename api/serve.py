@@ -2,7 +2,8 @@
 
 Starts (in order) Redis - the configured one when reachable, else an embedded one in
 the data directory - then a Celery worker process consuming both queues, then uvicorn
-in this process. Ctrl-C or SIGTERM stops them in reverse order: uvicorn finishes its
+in this process. A worker or embedded Redis that dies is started again, with backoff
+(worker.supervisor; `/readyz` shows it). Ctrl-C or SIGTERM stops them in reverse order: uvicorn finishes its
 requests, the worker is asked for a warm shutdown (a running job's message goes back to
 the queue when it has to be cut short; the job resumes from its checkpoints on the
 next start), then Redis flushes its append-only file and exits.
@@ -21,8 +22,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 
 import uvicorn
@@ -32,6 +31,7 @@ from pipeline.errors import Pano3DError
 from worker.processes import spawn, stop
 from worker.redis_server import EmbeddedRedis, reachable
 from worker.settings import ENV_PREFIX, Settings
+from worker.supervisor import Child, Supervisor, kill_group
 
 log = logging.getLogger("pano3d.serve")
 #: Seconds a running job gets to finish when the service stops, before it is requeued.
@@ -89,8 +89,8 @@ def serve(host: str, port: int, data_dir: Path, redis_url: str | None, workers: 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _raise_stop)
     embedded: EmbeddedRedis | None = None
-    worker: subprocess.Popen | None = None
-    failed = threading.Event()
+    worker: Child | None = None
+    supervisor: Supervisor | None = None
     try:
         if redis_url and reachable(redis_url):
             url = redis_url
@@ -101,16 +101,25 @@ def serve(host: str, port: int, data_dir: Path, redis_url: str | None, workers: 
             url = embedded.start()
             log.info("embedded Redis at %s (data in %s)", url, embedded.folder)
         settings = base.model_copy(update={"redis_url": url})
+        children = [Child("redis", embedded.restart, embedded.proc)] if embedded is not None else []
         if not api_only:
-            worker = spawn([sys.executable, "-m", "celery", "-A", "worker.celery_app", "worker", "-Q", "cpu,gpu",
-                            "-c", str(workers), "--prefetch-multiplier", "1", "-n", f"pano3d-{os.getpid()}@%h",
-                            "--without-gossip", "--without-mingle", "-l", log_level.upper()],
-                           env={**os.environ, **settings.to_env()})
+            command = [sys.executable, "-m", "celery", "-A", "worker.celery_app", "worker", "-Q", "cpu,gpu",
+                       "-c", str(workers), "--prefetch-multiplier", "1", "-n", f"pano3d-{os.getpid()}@%h",
+                       "--without-gossip", "--without-mingle", "-l", log_level.upper()]
+            env = {**os.environ, **settings.to_env()}
+
+            def start_worker() -> subprocess.Popen:
+                return spawn(command, env=env)
+
+            worker = Child("worker", start_worker, start_worker(), cleanup=kill_group)
+            children.append(worker)
+        supervisor = Supervisor(children)
         from api.app import create_app
 
-        server = uvicorn.Server(uvicorn.Config(create_app(settings), host=host, port=port, log_level=log_level,
+        app = create_app(settings, supervision=supervisor.status if children else None)
+        server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level=log_level,
                                                timeout_graceful_shutdown=5))
-        _watch([p for p in (worker, embedded and embedded.proc) if p is not None], server, failed)
+        supervisor.start()
         log.info("serving on http://%s:%d (API docs at /docs, data in %s)", host, port, data_dir)
         server.run()  # exits the process with 1 when it cannot bind (it logs why)
     except _Stop:
@@ -118,24 +127,10 @@ def serve(host: str, port: int, data_dir: Path, redis_url: str | None, workers: 
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):  # a second Ctrl-C must not abort the cleanup
             signal.signal(sig, signal.SIG_IGN)
-        if worker is not None:
-            stop(worker, [(signal.SIGTERM, WORKER_GRACE), (signal.SIGQUIT, 5.0)])
+        if supervisor is not None:
+            supervisor.stop()
+        if worker is not None and worker.proc is not None:
+            stop(worker.proc, [(signal.SIGTERM, WORKER_GRACE), (signal.SIGQUIT, 5.0)])
         if embedded is not None:
             embedded.stop()
-    return 1 if failed.is_set() else 0
-
-
-def _watch(children: list[subprocess.Popen], server: uvicorn.Server, failed: threading.Event) -> None:
-    """Stop serving when a child dies: an API without its worker or Redis only fails."""
-
-    def watch() -> None:
-        while not server.should_exit:
-            for child in children:
-                if child.poll() is not None:
-                    log.error("%s exited with code %s; stopping", " ".join(child.args[:4]), child.returncode)
-                    failed.set()
-                    server.should_exit = True
-                    return
-            time.sleep(0.5)
-
-    threading.Thread(target=watch, name="pano3d-watch", daemon=True).start()
+    return 0

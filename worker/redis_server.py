@@ -61,22 +61,39 @@ class EmbeddedRedis:
 
     def start(self, timeout: float = 15.0) -> str:
         self.folder.mkdir(parents=True, exist_ok=True)
-        exe = find_redis_server()
         for _ in range(3):  # a free port can be taken between choosing and binding it
             self.port = free_port()
-            self.proc = spawn([exe, "--port", str(self.port), "--bind", "127.0.0.1", "--dir", str(self.folder),
-                               "--save", "", "--appendonly", "yes" if self.persistent else "no",
-                               "--daemonize", "no", "--loglevel", "warning", "--logfile", "redis.log"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            deadline = time.monotonic() + timeout
-            while time.monotonic() < deadline and self.proc.poll() is None:
-                if reachable(self.url, 0.5):
-                    return self.url
-                time.sleep(0.05)
-            self.stop()
+            if self._launch(timeout):
+                return self.url
+        raise self._failed()
+
+    def restart(self, timeout: float = 15.0) -> subprocess.Popen:
+        """Start again on the same port after the server died, so every client's URL
+        stays valid (Redis binds with SO_REUSEADDR); returns the new process."""
+        if self.proc is not None and self.proc.poll() is None:
+            raise Pano3DError("the embedded Redis is still running")
+        if not self._launch(timeout):
+            raise self._failed()
+        return self.proc
+
+    def _launch(self, timeout: float) -> bool:
+        self.proc = spawn([find_redis_server(), "--port", str(self.port), "--bind", "127.0.0.1", "--dir",
+                           str(self.folder), "--save", "", "--appendonly", "yes" if self.persistent else "no",
+                           "--daemonize", "no", "--loglevel", "warning", "--logfile", "redis.log"],
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and self.proc.poll() is None:
+            if reachable(self.url, 0.5):
+                return True
+            time.sleep(0.05)
+        self.stop()
+        return False
+
+    def _failed(self) -> Pano3DError:
         log = self.folder / "redis.log"
         tail = log.read_text()[-500:] if log.exists() else ""
-        raise Pano3DError(f"the embedded Redis ({exe}) did not start; its log ends: {tail or '(empty)'}")
+        return Pano3DError(f"the embedded Redis ({find_redis_server()}) did not start on port {self.port}; its log "
+                           f"ends: {tail or '(empty)'}")
 
     def stop(self) -> None:
         if self.proc is not None:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse, PlainTextResponse
 
 from api.metrics import render_metrics
@@ -22,10 +22,13 @@ def live_workers(svc: Services) -> int:
     return sum(1 for _ in svc.redis.scan_iter(match=HEARTBEAT_PREFIX + "*", count=100))
 
 
-@router.get("/readyz", summary="Redis and storage reachable, at least one worker alive",
+@router.get("/readyz", summary="Redis and storage reachable, at least one worker alive, Redis pools not full, "
+                               "supervised processes up",
             responses={503: {"description": "not ready: {code, message, checks}"}})
-def readyz(svc: Services = Depends(services)) -> JSONResponse:
+def readyz(request: Request, svc: Services = Depends(services)) -> JSONResponse:
     checks: dict[str, tuple[bool, str]] = {}
+    if request.app.state.supervision is not None:  # pano3d serve: its worker and embedded Redis
+        checks |= {f"supervised_{name}": state for name, state in request.app.state.supervision().items()}
     try:
         svc.redis.ping()
         checks["redis"] = (True, "ok")

@@ -1,24 +1,32 @@
 """Faults and cancellation on the deployment-shaped service: a worker SIGKILLed mid-job,
 a running job whose worker vanished for good, duplicate deliveries, cancelling queued
-and running jobs, and job records surviving a Redis restart (AOF)."""
+and running jobs (during export too), and job records surviving a Redis restart (AOF);
+and `pano3d serve` restarting its killed worker or embedded Redis mid-job."""
 
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
 from collections import Counter
+from pathlib import Path
 
 import httpx
+import pytest
 import redis
 from deployment import wait_for
-from service_helpers import FAST, example_files, wait_job
+from service_helpers import FAST, REPO, example_files, service_env, wait_job, wait_ready
 
 from api.client import SseEvent, iter_sse
 from worker.context import WorkerContext
 from worker.jobs import JobStore
 from worker.lease import Lease
-from worker.redis_server import EmbeddedRedis
+from worker.processes import stop
+from worker.redis_server import EmbeddedRedis, free_port
 from worker.runjob import DUPLICATE, execute
-from worker.schemas import TextRequestInfo
+from worker.schemas import TERMINAL, TextRequestInfo
 
 STAGES = ["segment", "depth", "crops", "generate", "align", "refine", "physics", "background", "compose", "export"]
 #: The stage during which the tests kill a worker or cancel a job: with FAST's ICP
@@ -181,3 +189,66 @@ def test_cancel_during_export_ends_canceled_with_no_files(deployment):
     assert [e.event for e in evs].count("done") == 1
     assert stored(deployment, job["id"]) == []
     assert not (deployment.settings.work_dir / job["id"]).exists()
+
+
+def _child(serve_pid: int, program: str) -> int:
+    """The pid of `pano3d serve`'s direct child running `program`."""
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if ppid == serve_pid and program in cmdline:
+                return int(entry.name)
+    raise AssertionError(f"pano3d serve has no {program} child")
+
+
+def _final(c: httpx.Client, job_id: str, timeout: float = 240.0) -> dict:
+    """The job once it is terminal, read through the outage (503s and refused connections)."""
+    def terminal():
+        try:
+            r = c.get(f"/v1/jobs/{job_id}")
+        except httpx.TransportError:
+            return None
+        return r.json() if r.status_code == 200 and r.json()["status"] in TERMINAL else None
+
+    return wait_for(terminal, timeout, f"job {job_id} ending", interval=0.5)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="finds the children in /proc")
+@pytest.mark.parametrize("victim", ["celery", "redis-server"])
+def test_serve_restarts_a_killed_worker_or_redis_and_the_job_finishes_once(tmp_path, victim):
+    port = free_port()
+    env = service_env() | {"PANO3D_LEASE_TTL": "3", "PANO3D_HEARTBEAT_INTERVAL": "1"}
+    log = open(tmp_path / "serve.log", "wb")
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "serve", "--port", str(port), "--data-dir",
+                             str(tmp_path / "data"), "--log-level", "warning"], cwd=REPO, env=env, stdout=log,
+                            stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        wait_ready(base, proc)
+        with httpx.Client(base_url=base, timeout=httpx.Timeout(30.0, read=60.0)) as c:
+            job = submit(c, FAST)
+            follow_until(c, job["id"], SLOW)
+            os.kill(_child(proc.pid, victim), signal.SIGKILL)  # that process alone, mid-job
+            final = _final(c, job["id"])
+            wait_ready(base, proc)
+            ready = c.get("/readyz").json()
+            evs = all_events(c, job["id"])
+        assert proc.poll() is None  # still serving
+    finally:
+        stop(proc, [(signal.SIGTERM, 60.0)])
+        log.close()
+    text = (tmp_path / "serve.log").read_text()
+    assert final["status"] == "succeeded", (final["error"], text[-3000:])
+    assert [e.event for e in evs].count("done") == 1 and evs[-1].event == "done"
+    name = "worker" if victim == "celery" else "redis"
+    assert "restarted 1 time (last: killed by SIGKILL)" in ready["checks"][f"supervised_{name}"], ready
+    assert f"{name} killed by SIGKILL; starting it again" in text
+    if victim == "celery":  # its pool process died with it; the job resumed from its checkpoints
+        assert final["attempts"] == 2
+        progress = [json.loads(e.data) for e in evs if e.event == "progress"]
+        finished = Counter(p["stage"] for p in progress if p["status"] == "finished")
+        assert sorted(finished) == sorted(STAGES) and set(finished.values()) == {1}, finished
