@@ -36,6 +36,10 @@ def make_celery(settings: Settings) -> Celery:
         task_soft_time_limit=settings.soft_time_limit,
         task_time_limit=settings.hard_time_limit,
         worker_max_tasks_per_child=settings.worker_max_tasks_per_child,
+        # A pool process reports "up" only after worker_process_init has imported the
+        # default backends; on a loaded machine that takes longer than Celery's 4 s,
+        # and Celery would kill and restart every new pool process forever.
+        worker_proc_alive_timeout=60.0,
         worker_cancel_long_running_tasks_on_connection_loss=True,
         broker_transport_options=transport,
         result_backend_transport_options=transport,

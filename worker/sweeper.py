@@ -5,7 +5,8 @@ with its job - SIGKILL, out of memory, a lost machine - nothing acknowledges or
 requeues the Celery message before its visibility timeout (hours, longer than any
 job), so without this the job would stay `running` that long. Every worker's main
 process sweeps when it starts and then every `lease_ttl` seconds:
-- a running job whose lease lapsed goes back to `queued` with a new message (it
+- a running job whose lease lapsed (or whose lease holder process is gone from this
+  machine, worker.lease) goes back to `queued` with a new message (it
   resumes from its checkpoints where the work area is shared), or fails with
   `worker_lost` once it has used up `max_attempts`;
 - an owner's active-job set loses ids that have no job record (an API process that
@@ -23,7 +24,7 @@ import threading
 import redis
 from celery import Celery
 
-from worker.jobs import PREFIX, RUNNING, JobStore, lease_key, now_iso, record_key
+from worker.jobs import PREFIX, RUNNING, JobStore, now_iso, record_key
 from worker.lease import Lease, holder_name
 from worker.queue import RUN_JOB
 from worker.schemas import JobError
@@ -64,29 +65,28 @@ class Sweeper:
         recovered = []
         for raw in self.client.smembers(RUNNING):
             job_id = raw.decode()
-            if self.client.exists(lease_key(job_id)):
-                continue
             lease = Lease(self.client, job_id, self.settings.lease_ttl, holder_name("sweeper"))
             if not lease.acquire():
-                continue  # a worker (or another sweeper) has it now
+                continue  # a live worker (or another sweeper) holds it
             try:
-                if self._recover(job_id):
+                if self._recover(job_id, lease.took_over):
                     recovered.append(job_id)
             finally:
                 lease.release()
         self._prune_active()
         return recovered
 
-    def _recover(self, job_id: str) -> bool:
+    def _recover(self, job_id: str, holder_gone: bool) -> bool:
         job = self.jobs.get(job_id)
         if job is None:
             self.client.srem(RUNNING, job_id)
             return False
         ttl = self.settings.lease_ttl
+        why = "its process is gone" if holder_gone else f"no lease renewal for {ttl:g} s"
         if job.attempts >= self.settings.max_attempts:
             failed = self.jobs.transition(job_id, "failed", expect={"running"}, finished_at=now_iso(), error=JobError(
                 code="worker_lost", retryable=True,
-                message=f"the job's worker stopped answering (no lease renewal for {ttl:g} s) in each of its "
+                message=f"the job's worker stopped answering ({why}) in each of its "
                         f"{job.attempts} attempts (killed, or out of memory?); submit it again, with fewer "
                         "objects or a smaller panorama if it keeps failing"))
             if failed is not None:
@@ -94,7 +94,7 @@ class Sweeper:
                 log.warning("job %s failed: its worker was lost %d times", job_id, job.attempts)
             return failed is not None
         queued = self.jobs.transition(job_id, "queued", expect={"running"}, event={
-            "message": f"its worker stopped answering (no lease renewal for {ttl:g} s); queued again"})
+            "message": f"its worker stopped answering ({why}); queued again"})
         if queued is None:
             return False
         self.app.send_task(RUN_JOB, args=[job_id], queue=job.queue)

@@ -218,7 +218,7 @@ def _final(c: httpx.Client, job_id: str, timeout: float = 240.0) -> dict:
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="finds the children in /proc")
-@pytest.mark.parametrize("victim", ["celery", "redis-server"])
+@pytest.mark.parametrize("victim", ["worker", "redis", "pool"])
 def test_serve_restarts_a_killed_worker_or_redis_and_the_job_finishes_once(tmp_path, victim):
     port = free_port()
     env = service_env() | {"PANO3D_LEASE_TTL": "3", "PANO3D_HEARTBEAT_INTERVAL": "1"}
@@ -232,7 +232,10 @@ def test_serve_restarts_a_killed_worker_or_redis_and_the_job_finishes_once(tmp_p
         with httpx.Client(base_url=base, timeout=httpx.Timeout(30.0, read=60.0)) as c:
             job = submit(c, FAST)
             follow_until(c, job["id"], SLOW)
-            os.kill(_child(proc.pid, victim), signal.SIGKILL)  # that process alone, mid-job
+            target = _child(proc.pid, "redis-server" if victim == "redis" else "celery")
+            if victim == "pool":
+                target = _child(target, "celery")  # the worker's pool process, which runs the job
+            os.kill(target, signal.SIGKILL)  # that process alone, mid-job
             final = _final(c, job["id"])
             wait_ready(base, proc)
             ready = c.get("/readyz").json()
@@ -244,11 +247,44 @@ def test_serve_restarts_a_killed_worker_or_redis_and_the_job_finishes_once(tmp_p
     text = (tmp_path / "serve.log").read_text()
     assert final["status"] == "succeeded", (final["error"], text[-3000:])
     assert [e.event for e in evs].count("done") == 1 and evs[-1].event == "done"
-    name = "worker" if victim == "celery" else "redis"
-    assert "restarted 1 time (last: killed by SIGKILL)" in ready["checks"][f"supervised_{name}"], ready
-    assert f"{name} killed by SIGKILL; starting it again" in text
-    if victim == "celery":  # its pool process died with it; the job resumed from its checkpoints
+    if victim == "pool":  # the worker replaced it; the job was taken over without waiting for its lease
+        assert ready["checks"]["supervised_worker"] == "running", ready
+        assert "no longer runs; taking the job over" in text
+    else:
+        assert "restarted 1 time (last: killed by SIGKILL)" in ready["checks"][f"supervised_{victim}"], ready
+        assert f"{victim} killed by SIGKILL; starting it again" in text
+    if victim != "redis":  # the job resumed from its checkpoints
         assert final["attempts"] == 2
         progress = [json.loads(e.data) for e in evs if e.event == "progress"]
         finished = Counter(p["stage"] for p in progress if p["status"] == "finished")
         assert sorted(finished) == sorted(STAGES) and set(finished.values()) == {1}, finished
+
+
+def _holder(url: str, job_id: str) -> subprocess.Popen:
+    """Another process holding job_id's lease (a long one) until it is killed."""
+    code = ("import sys, time, redis; from worker.lease import Lease; "
+            f"lease = Lease(redis.Redis.from_url({url!r}), {job_id!r}, 600, 'test'); "
+            "assert lease.acquire(); print('held', flush=True); time.sleep(600)")
+    holder = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    return holder
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads processes from /proc")
+def test_a_lease_whose_holder_process_is_gone_is_taken_over_at_once(redis_url, rclient):
+    holder = _holder(redis_url, "j_lease_takeover")
+    try:
+        assert not Lease(rclient, "j_lease_takeover", 600, "test").acquire()  # its holder lives
+        holder.kill()
+        holder.wait()
+        lease = Lease(rclient, "j_lease_takeover", 600, "test")
+        assert lease.acquire() and lease.took_over  # no waiting for 600 s
+        lease.release()
+    finally:
+        if holder.poll() is None:
+            holder.kill()
+            holder.wait()
+        holder.stdout.close()
+    # A lease of another machine (or pid namespace) is never judged this way.
+    rclient.set("pano3d:job:j_lease_elsewhere:lease", "w|other-boot/1|999999|00", px=600_000)
+    assert not Lease(rclient, "j_lease_elsewhere", 600, "test").acquire()
