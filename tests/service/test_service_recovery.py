@@ -7,10 +7,12 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
 from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -217,47 +219,63 @@ def _final(c: httpx.Client, job_id: str, timeout: float = 240.0) -> dict:
     return wait_for(terminal, timeout, f"job {job_id} ending", interval=0.5)
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="finds the children in /proc")
-@pytest.mark.parametrize("victim", ["worker", "redis", "pool"])
-def test_serve_restarts_a_killed_worker_or_redis_and_the_job_finishes_once(tmp_path, victim):
+@pytest.fixture(scope="module")
+def supervised(tmp_path_factory) -> Iterator[tuple[str, subprocess.Popen, Path]]:
+    """(base URL, process, log) of a `pano3d serve` with its embedded Redis and worker (short leases)."""
+    root = tmp_path_factory.mktemp("supervised")
     port = free_port()
     env = service_env() | {"PANO3D_LEASE_TTL": "3", "PANO3D_HEARTBEAT_INTERVAL": "1"}
-    log = open(tmp_path / "serve.log", "wb")
+    log = open(root / "serve.log", "wb")
     proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "serve", "--port", str(port), "--data-dir",
-                             str(tmp_path / "data"), "--log-level", "warning"], cwd=REPO, env=env, stdout=log,
+                             str(root / "data"), "--log-level", "warning"], cwd=REPO, env=env, stdout=log,
                             stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     try:
         wait_ready(base, proc)
-        with httpx.Client(base_url=base, timeout=httpx.Timeout(30.0, read=60.0)) as c:
-            job = submit(c, FAST)
-            follow_until(c, job["id"], SLOW)
-            target = _child(proc.pid, "redis-server" if victim == "redis" else "celery")
-            if victim == "pool":
-                target = _child(target, "celery")  # the worker's pool process, which runs the job
-            os.kill(target, signal.SIGKILL)  # that process alone, mid-job
-            final = _final(c, job["id"])
-            wait_ready(base, proc)
-            ready = c.get("/readyz").json()
-            evs = all_events(c, job["id"])
-        assert proc.poll() is None  # still serving
+        yield base, proc, root / "serve.log"
     finally:
         stop(proc, [(signal.SIGTERM, 60.0)])
         log.close()
-    text = (tmp_path / "serve.log").read_text()
+
+
+def _restarts(ready: dict, name: str) -> int:
+    found = re.search(r"restarted (\d+) time", ready["checks"][f"supervised_{name}"])
+    return int(found.group(1)) if found else 0
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="finds the children in /proc")
+@pytest.mark.parametrize("victim", ["worker", "redis", "pool"])
+def test_serve_restarts_a_killed_worker_or_redis_and_the_job_finishes_once(supervised, victim):
+    base, proc, log = supervised
+    with httpx.Client(base_url=base, timeout=httpx.Timeout(30.0, read=60.0)) as c:
+        wait_ready(base, proc)
+        before = c.get("/readyz").json()
+        job = submit(c, FAST)
+        follow_until(c, job["id"], SLOW)
+        seen = log.stat().st_size
+        target = _child(proc.pid, "redis-server" if victim == "redis" else "celery")
+        if victim == "pool":
+            target = _child(target, "celery")  # the worker's pool process, which runs the job
+        os.kill(target, signal.SIGKILL)  # that process alone, mid-job
+        final = _final(c, job["id"])
+        wait_ready(base, proc)  # still serving, ready again
+        ready = c.get("/readyz").json()
+        evs = all_events(c, job["id"])
+    text = log.read_text()[seen:]
     assert final["status"] == "succeeded", (final["error"], text[-3000:])
     assert [e.event for e in evs].count("done") == 1 and evs[-1].event == "done"
     if victim == "pool":  # the worker replaced it; the job was taken over without waiting for its lease
-        assert ready["checks"]["supervised_worker"] == "running", ready
+        assert _restarts(ready, "worker") == _restarts(before, "worker"), ready
         assert "no longer runs; taking the job over" in text
     else:
-        assert "restarted 1 time (last: killed by SIGKILL)" in ready["checks"][f"supervised_{victim}"], ready
+        assert _restarts(ready, victim) == _restarts(before, victim) + 1, ready
+        assert "(last: killed by SIGKILL)" in ready["checks"][f"supervised_{victim}"], ready
         assert f"{victim} killed by SIGKILL; starting it again" in text
-    if victim != "redis":  # the job resumed from its checkpoints
-        assert final["attempts"] == 2
-        progress = [json.loads(e.data) for e in evs if e.event == "progress"]
-        finished = Counter(p["stage"] for p in progress if p["status"] == "finished")
-        assert sorted(finished) == sorted(STAGES) and set(finished.values()) == {1}, finished
+    # The killed attempt's finished stages were restored from their checkpoints.
+    assert final["attempts"] == 2
+    progress = [json.loads(e.data) for e in evs if e.event == "progress"]
+    finished = Counter(p["stage"] for p in progress if p["status"] == "finished")
+    assert sorted(finished) == sorted(STAGES) and set(finished.values()) == {1}, finished
 
 
 def _holder(url: str, job_id: str) -> subprocess.Popen:

@@ -161,3 +161,35 @@ def test_a_bad_resume_position_is_422_before_the_stream_starts(service, where, p
     r = httpx.get(f"{service.base}/v1/jobs/{job.id}/events", headers=headers, params=params, timeout=10)
     assert r.headers["content-type"] == "application/json"
     assert_error(r, 422, "invalid_request", "Last-Event-ID", "1700000000000-0")
+
+
+@pytest.mark.filterwarnings("ignore:Using `httpx` with `starlette.testclient`")
+def test_a_full_request_pool_is_503_busy_and_not_ready(tmp_path):
+    """Every connection of the requests' pool held: a request waits, then gets 503 busy
+    (not "Redis not reachable"), and /readyz says the pool is full. The app runs
+    in-process here, so the test can hold the pool's connection in the app's own loop."""
+    from fastapi.testclient import TestClient
+
+    from api.app import create_app
+
+    server = EmbeddedRedis(tmp_path / "redis", persistent=False)
+    settings = Settings(redis_url=server.start(), data_dir=tmp_path / "data", redis_max_connections=1,
+                        redis_pool_timeout=0.2)
+    try:
+        with TestClient(create_app(settings)) as c:
+            svc = c.app.state.services
+            job = svc.jobs.create(svc.jobs.new(kind="panorama", queue="cpu"))
+            assert c.get(f"/v1/jobs/{job.id}").status_code == 200
+            pool = svc.aredis.connection_pool
+            held = c.portal.call(pool.get_connection)
+            try:
+                r = c.get(f"/v1/jobs/{job.id}")
+                assert_error(r, 503, "busy", "busy")
+                assert r.headers["retry-after"] == "1" and "not reachable" not in r.text
+                ready = c.get("/readyz")
+                assert ready.status_code == 503 and ready.json()["checks"]["redis_pool"] == "1 of 1 connections in use"
+            finally:
+                c.portal.call(pool.release, held)
+            assert c.get(f"/v1/jobs/{job.id}").status_code == 200
+    finally:
+        server.stop()
