@@ -19,6 +19,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from pipeline.errors import Pano3DError
+
 log = logging.getLogger("pano3d.serve")
 #: Backoff between restarts of a child that keeps dying (seconds), and how long one must
 #: run to count as started well again.
@@ -104,7 +106,7 @@ class Supervisor:
             return
         try:
             child.proc = child.start()
-        except Exception as exc:  # it stays down; the next try waits longer
+        except (Pano3DError, OSError) as exc:  # it stays down; the next try waits longer
             child.last_exit = f"failed to start: {exc}"
             child.delay = min(child.delay * 2, MAX_DELAY)
             child.restart_at = now + child.delay

@@ -140,12 +140,12 @@ def test_many_streams_of_one_key_leave_other_keys_requests_working(service):
     assert [r.status_code for r in got["answers"]] == [200] * 20, [r.text for r in got["answers"]][:3]
     assert got["flood_open"] == PER_KEY
     assert Counter(status for status, _, _ in got["flood_refused"]) == {429: 120 - PER_KEY}
-    status, headers, body = got["flood_refused"][0]
+    _, headers, body = got["flood_refused"][0]
     assert int(headers["retry-after"]) >= 1 and headers["content-type"] == "application/json"
     assert '"too_many_streams"' in body and str(PER_KEY) in body
     # The process's stream pool is full: busy, not "Redis not reachable".
     assert Counter(status for status, _, _ in got["third_refused"]) == {503: 5}
-    status, headers, body = got["third_refused"][0]
+    _, headers, body = got["third_refused"][0]
     assert int(headers["retry-after"]) >= 1 and '"busy"' in body and "not reachable" not in body
     checks = got["ready"].json()["checks"]
     assert checks["streams"].startswith(f"{MAX_STREAMS} of {MAX_STREAMS} open"), checks
