@@ -11,6 +11,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
@@ -306,3 +307,28 @@ def test_a_lease_whose_holder_process_is_gone_is_taken_over_at_once(redis_url, r
     # A lease of another machine (or pid namespace) is never judged this way.
     rclient.set("pano3d:job:j_lease_elsewhere:lease", "w|other-boot/1|999999|00", px=600_000)
     assert not Lease(rclient, "j_lease_elsewhere", 600, "test").acquire()
+
+
+def test_a_child_that_keeps_dying_is_restarted_with_growing_delays():
+    from worker import supervisor as sup
+    from worker.processes import spawn
+
+    starts: list[float] = []
+
+    def start() -> subprocess.Popen:
+        starts.append(time.monotonic())
+        return spawn([sys.executable, "-c", "raise SystemExit(3)"])
+
+    child = sup.Child("crashy", start, start())
+    supervisor = sup.Supervisor([child])
+    supervisor.start()
+    try:
+        wait_for(lambda: len(starts) >= 4, 30, "three restarts")
+        ok, text = supervisor.status()["crashy"]
+    finally:
+        supervisor.stop()
+    child.proc.wait()
+    gaps = [b - a for a, b in zip(starts, starts[1:])]
+    # Each restart waits twice as long as the one before: 1 s, 2 s, 4 s after the exit.
+    assert gaps[0] >= sup.FIRST_DELAY and gaps[1] >= 2 * sup.FIRST_DELAY and gaps[2] >= 4 * sup.FIRST_DELAY, gaps
+    assert "exited with code 3" in text and child.restarts >= 3
