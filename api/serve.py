@@ -133,4 +133,6 @@ def serve(host: str, port: int, data_dir: Path, redis_url: str | None, workers: 
             stop(worker.proc, [(signal.SIGTERM, WORKER_GRACE), (signal.SIGQUIT, 5.0)])
         if embedded is not None:
             embedded.stop()
+        if supervisor is not None:
+            supervisor.close()
     return 0

@@ -171,7 +171,7 @@ class JobStore:
         with self.r.pipeline(transaction=True) as p:
             while True:
                 try:
-                    p.watch(key, cancel_key(job_id))
+                    p.watch(key, *([cancel_key(job_id)] if unless_canceled else []))
                     raw = p.hgetall(key)
                     if not raw:
                         raise KeyError(f"job {job_id} does not exist")

@@ -13,7 +13,8 @@ _PR_SET_PDEATHSIG = 1
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec
     # Linux only: the kernel sends SIGTERM to the child when its parent dies, even by
-    # SIGKILL, so `pano3d serve` never leaves an orphaned Redis or worker behind.
+    # SIGKILL, so `pano3d serve` never leaves an orphaned Redis or worker behind. The
+    # "parent" is the thread that started the child: that thread must outlive it.
     ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
 
 

@@ -65,15 +65,20 @@ class Supervisor:
         self.children = children
         self._lock = threading.Lock()   # a restart and the final stop never overlap
         self._stopping = threading.Event()
+        self._closed = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="pano3d-supervisor", daemon=True)
 
     def start(self) -> None:
         self._thread.start()
 
     def stop(self) -> None:
-        """No more restarts; the caller stops the children."""
+        """No more restarts (one under way finishes first); the caller then stops the
+        children, and calls `close`."""
         with self._lock:
             self._stopping.set()
+
+    def close(self) -> None:
+        self._closed.set()
         self._thread.join(timeout=5)
 
     def status(self) -> dict[str, tuple[bool, str]]:
@@ -84,8 +89,11 @@ class Supervisor:
             for child in self.children:
                 with self._lock:
                     if self._stopping.is_set():
-                        return
+                        break
                     self._check(child)
+        # The children this thread started die when it ends (PR_SET_PDEATHSIG follows the
+        # thread that forked, worker.processes): it must outlive their orderly stop.
+        self._closed.wait()
 
     def _check(self, child: Child) -> None:
         now = time.monotonic()

@@ -327,6 +327,7 @@ def test_a_child_that_keeps_dying_is_restarted_with_growing_delays():
         ok, text = supervisor.status()["crashy"]
     finally:
         supervisor.stop()
+        supervisor.close()
     child.proc.wait()
     gaps = [b - a for a, b in zip(starts, starts[1:])]
     # Each restart waits twice as long as the one before: 1 s, 2 s, 4 s after the exit.
