@@ -11,11 +11,16 @@ from collections.abc import Sequence
 _PR_SET_PDEATHSIG = 1
 
 
+# Looked up here, not in the child: between fork and exec a child of a threaded parent
+# must not take locks another thread may have held at the fork (dlopen's among them).
+_prctl = ctypes.CDLL(None, use_errno=True).prctl if sys.platform.startswith("linux") else None
+
+
 def _die_with_parent() -> None:  # runs in the child between fork and exec
     # Linux only: the kernel sends SIGTERM to the child when its parent dies, even by
     # SIGKILL, so `pano3d serve` never leaves an orphaned Redis or worker behind. The
     # "parent" is the thread that started the child: that thread must outlive it.
-    ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    _prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
 def spawn(args: Sequence[str], **kwargs) -> subprocess.Popen:

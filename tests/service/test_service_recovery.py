@@ -5,6 +5,7 @@ and `pano3d serve` restarting its killed worker or embedded Redis mid-job."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import re
@@ -324,12 +325,12 @@ def test_a_child_that_keeps_dying_is_restarted_with_growing_delays():
     supervisor.start()
     try:
         wait_for(lambda: len(starts) >= 4, 30, "three restarts")
-        ok, text = supervisor.status()["crashy"]
+        _, text = supervisor.status()["crashy"]
     finally:
         supervisor.stop()
         supervisor.close()
     child.proc.wait()
-    gaps = [b - a for a, b in zip(starts, starts[1:])]
+    gaps = [b - a for a, b in itertools.pairwise(starts)]
     # Each restart waits twice as long as the one before: 1 s, 2 s, 4 s after the exit.
     assert gaps[0] >= sup.FIRST_DELAY and gaps[1] >= 2 * sup.FIRST_DELAY and gaps[2] >= 4 * sup.FIRST_DELAY, gaps
     assert "exited with code 3" in text and child.restarts >= 3
