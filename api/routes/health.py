@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse, PlainTextResponse
 
 from api.metrics import render_metrics
@@ -41,10 +41,13 @@ def live_workers(svc: Services) -> int:
     return sum(1 for _ in svc.redis.scan_iter(match=HEARTBEAT_PREFIX + "*", count=100))
 
 
-@router.get("/readyz", summary="Redis reachable and saving, storage reachable, disk above its reserve, a worker alive",
+@router.get("/readyz", summary="Redis reachable and saving, storage reachable, disk above its reserve, a worker "
+                               "alive, Redis pools not full, supervised processes up",
             responses={503: {"description": "not ready: {code, message, checks}"}})
-def readyz(svc: Services = Depends(services)) -> JSONResponse:
+def readyz(request: Request, svc: Services = Depends(services)) -> JSONResponse:
     checks: dict[str, tuple[bool, str]] = {}
+    if request.app.state.supervision is not None:  # pano3d serve: its worker and embedded Redis
+        checks |= {f"supervised_{name}": state for name, state in request.app.state.supervision().items()}
     try:
         svc.redis.ping()
         checks["redis"] = redis_persistence(svc)
@@ -55,6 +58,9 @@ def readyz(svc: Services = Depends(services)) -> JSONResponse:
         misconf = str(exc).startswith("MISCONF")
         checks["redis"] = (False, f"cannot save its data and refuses writes ({exc})" if misconf else
                            f"unreachable: {exc}")
+    pool = svc.aredis.connection_pool
+    checks["redis_pool"] = (pool.in_use < pool.max_connections, svc.request_pool())
+    checks["streams"] = (True, svc.streams.describe())  # a full stream pool leaves requests working
     try:
         svc.storage.check()
         checks["storage"] = (True, "ok")

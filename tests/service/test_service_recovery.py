@@ -1,24 +1,36 @@
 """Faults and cancellation on the deployment-shaped service: a worker SIGKILLed mid-job,
 a running job whose worker vanished for good, duplicate deliveries, cancelling queued
-and running jobs, and job records surviving a Redis restart (AOF)."""
+and running jobs (during export too), and job records surviving a Redis restart (AOF);
+and `pano3d serve` restarting its killed worker or embedded Redis mid-job."""
 
 from __future__ import annotations
 
+import itertools
 import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
 from collections import Counter
+from collections.abc import Iterator
+from pathlib import Path
 
 import httpx
+import pytest
 import redis
 from deployment import wait_for
-from service_helpers import FAST, example_files, wait_job
+from service_helpers import FAST, REPO, example_files, service_env, wait_job, wait_ready
 
 from api.client import SseEvent, iter_sse
 from worker.context import WorkerContext
 from worker.jobs import JobStore
 from worker.lease import Lease
-from worker.redis_server import EmbeddedRedis
+from worker.processes import stop
+from worker.redis_server import EmbeddedRedis, free_port
 from worker.runjob import DUPLICATE, execute
-from worker.schemas import TextRequestInfo
+from worker.schemas import TERMINAL, TextRequestInfo
 
 STAGES = ["segment", "depth", "crops", "generate", "align", "refine", "physics", "background", "compose", "export"]
 #: The stage during which the tests kill a worker or cancel a job: with FAST's ICP
@@ -167,3 +179,158 @@ def _client(url: str) -> redis.Redis:
     client = redis.Redis.from_url(url)
     wait_for(lambda: client.ping(), 10, "Redis answering")
     return client
+
+
+def test_cancel_during_export_ends_canceled_with_no_files(deployment):
+    with deployment.client("cancel") as c:
+        job = submit(c, FAST)
+        follow_until(c, job["id"], "export")
+        r = c.delete(f"/v1/jobs/{job['id']}")
+        assert r.status_code == 202 and r.json()["status"] == "running", r.text
+        final = wait_job(c, job["id"])
+        evs = all_events(c, job["id"])
+    assert final["status"] == "canceled" and final["outputs"] == [] and final["error"] is None, final
+    assert [e.event for e in evs].count("done") == 1
+    assert stored(deployment, job["id"]) == []
+    assert not (deployment.settings.work_dir / job["id"]).exists()
+
+
+def _child(serve_pid: int, program: str) -> int:
+    """The pid of `pano3d serve`'s direct child running `program`."""
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if ppid == serve_pid and program in cmdline:
+                return int(entry.name)
+    raise AssertionError(f"pano3d serve has no {program} child")
+
+
+def _final(c: httpx.Client, job_id: str, timeout: float = 240.0) -> dict:
+    """The job once it is terminal, read through the outage (503s and refused connections)."""
+    def terminal():
+        try:
+            r = c.get(f"/v1/jobs/{job_id}")
+        except httpx.TransportError:
+            return None
+        return r.json() if r.status_code == 200 and r.json()["status"] in TERMINAL else None
+
+    return wait_for(terminal, timeout, f"job {job_id} ending", interval=0.5)
+
+
+@pytest.fixture(scope="module")
+def supervised(tmp_path_factory) -> Iterator[tuple[str, subprocess.Popen, Path]]:
+    """(base URL, process, log) of a `pano3d serve` with its embedded Redis and worker (short leases)."""
+    root = tmp_path_factory.mktemp("supervised")
+    port = free_port()
+    env = service_env() | {"PANO3D_LEASE_TTL": "3", "PANO3D_HEARTBEAT_INTERVAL": "1"}
+    log = open(root / "serve.log", "wb")
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "serve", "--port", str(port), "--data-dir",
+                             str(root / "data"), "--log-level", "warning"], cwd=REPO, env=env, stdout=log,
+                            stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        wait_ready(base, proc)
+        yield base, proc, root / "serve.log"
+    finally:
+        stop(proc, [(signal.SIGTERM, 60.0)])
+        log.close()
+
+
+def _restarts(ready: dict, name: str) -> int:
+    found = re.search(r"restarted (\d+) time", ready["checks"][f"supervised_{name}"])
+    return int(found.group(1)) if found else 0
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="finds the children in /proc")
+@pytest.mark.parametrize("victim", ["worker", "redis", "pool"])
+def test_serve_restarts_a_killed_worker_or_redis_and_the_job_finishes_once(supervised, victim):
+    base, proc, log = supervised
+    with httpx.Client(base_url=base, timeout=httpx.Timeout(30.0, read=60.0)) as c:
+        wait_ready(base, proc)
+        before = c.get("/readyz").json()
+        job = submit(c, FAST)
+        follow_until(c, job["id"], SLOW)
+        seen = log.stat().st_size
+        target = _child(proc.pid, "redis-server" if victim == "redis" else "celery")
+        if victim == "pool":
+            target = _child(target, "celery")  # the worker's pool process, which runs the job
+        os.kill(target, signal.SIGKILL)  # that process alone, mid-job
+        final = _final(c, job["id"])
+        wait_ready(base, proc)  # still serving, ready again
+        ready = c.get("/readyz").json()
+        evs = all_events(c, job["id"])
+    text = log.read_text()[seen:]
+    assert final["status"] == "succeeded", (final["error"], text[-3000:])
+    assert [e.event for e in evs].count("done") == 1 and evs[-1].event == "done"
+    if victim == "pool":  # the worker replaced it; the job was taken over without waiting for its lease
+        assert _restarts(ready, "worker") == _restarts(before, "worker"), ready
+        assert "no longer runs; taking the job over" in text
+    else:
+        assert _restarts(ready, victim) == _restarts(before, victim) + 1, ready
+        assert "(last: killed by SIGKILL)" in ready["checks"][f"supervised_{victim}"], ready
+        assert f"{victim} killed by SIGKILL; starting it again" in text
+    # The killed attempt's finished stages were restored from their checkpoints.
+    assert final["attempts"] == 2
+    progress = [json.loads(e.data) for e in evs if e.event == "progress"]
+    finished = Counter(p["stage"] for p in progress if p["status"] == "finished")
+    assert sorted(finished) == sorted(STAGES) and set(finished.values()) == {1}, finished
+
+
+def _holder(url: str, job_id: str) -> subprocess.Popen:
+    """Another process holding job_id's lease (a long one) until it is killed."""
+    code = ("import sys, time, redis; from worker.lease import Lease; "
+            f"lease = Lease(redis.Redis.from_url({url!r}), {job_id!r}, 600, 'test'); "
+            "assert lease.acquire(); print('held', flush=True); time.sleep(600)")
+    holder = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    return holder
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads processes from /proc")
+def test_a_lease_whose_holder_process_is_gone_is_taken_over_at_once(redis_url, rclient):
+    holder = _holder(redis_url, "j_lease_takeover")
+    try:
+        assert not Lease(rclient, "j_lease_takeover", 600, "test").acquire()  # its holder lives
+        holder.kill()
+        holder.wait()
+        lease = Lease(rclient, "j_lease_takeover", 600, "test")
+        assert lease.acquire() and lease.took_over  # no waiting for 600 s
+        lease.release()
+    finally:
+        if holder.poll() is None:
+            holder.kill()
+            holder.wait()
+        holder.stdout.close()
+    # A lease of another machine (or pid namespace) is never judged this way.
+    rclient.set("pano3d:job:j_lease_elsewhere:lease", "w|other-boot/1|999999|00", px=600_000)
+    assert not Lease(rclient, "j_lease_elsewhere", 600, "test").acquire()
+
+
+def test_a_child_that_keeps_dying_is_restarted_with_growing_delays():
+    from worker import supervisor as sup
+    from worker.processes import spawn
+
+    starts: list[float] = []
+
+    def start() -> subprocess.Popen:
+        starts.append(time.monotonic())
+        return spawn([sys.executable, "-c", "raise SystemExit(3)"])
+
+    child = sup.Child("crashy", start, start())
+    supervisor = sup.Supervisor([child])
+    supervisor.start()
+    try:
+        wait_for(lambda: len(starts) >= 4, 30, "three restarts")
+        _, text = supervisor.status()["crashy"]
+    finally:
+        supervisor.stop()
+        supervisor.close()
+    child.proc.wait()
+    gaps = [b - a for a, b in itertools.pairwise(starts)]
+    # Each restart waits twice as long as the one before: 1 s, 2 s, 4 s after the exit.
+    assert gaps[0] >= sup.FIRST_DELAY and gaps[1] >= 2 * sup.FIRST_DELAY and gaps[2] >= 4 * sup.FIRST_DELAY, gaps
+    assert "exited with code 3" in text and child.restarts >= 3
