@@ -7,12 +7,16 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: run test install clean bench
 
-$(STAMP): pyproject.toml tools/gltf-validate/package-lock.json
+$(STAMP): pyproject.toml tools/gltf-validate/package-lock.json tools/web/package-lock.json
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	@# The Khronos glTF-Validator for tests/test_export.py (skipped silently without npm).
 	@if command -v npm >/dev/null 2>&1; then npm install --prefix tools/gltf-validate --no-audit --no-fund; fi
+	@# The page's JavaScript and the offline API docs (three.js, Spark, Swagger UI, ReDoc), served
+	@# by the API from tools/web/node_modules; without npm the page works without its 3D viewer.
+	@if command -v npm >/dev/null 2>&1; then npm install --prefix tools/web --no-audit --no-fund --ignore-scripts; \
+		else echo "npm not found: the web page will have no 3D viewer and /docs no Swagger UI"; fi
 	@touch $(STAMP)
 
 install: $(STAMP)

@@ -5,17 +5,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from contextlib import asynccontextmanager
-from importlib.resources import files
-
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
-from fastapi.responses import HTMLResponse
 
 from api import errors
 from api.images import install_pillow_limits
 from api.limits import BodySizeLimit
 from api.routes import files as files_routes
-from api.routes import health, jobs
+from api.routes import health, jobs, web
 from api.services import Services
 from pipeline import __version__
 from worker.settings import Settings
@@ -40,7 +37,8 @@ def create_app(settings: Settings | None = None,
         finally:
             await app.state.services.close()
 
-    app = FastAPI(title="Pano3DComposer", version=__version__, lifespan=lifespan,
+    # docs_url/redoc_url None: FastAPI's own pages load from a CDN; api.routes.web serves local ones.
+    app = FastAPI(title="Pano3DComposer", version=__version__, lifespan=lifespan, docs_url=None, redoc_url=None,
                   description="A 360-degree panorama (with masks) or a text prompt in, an editable 3D scene "
                               "(GLB + Gaussian PLY) out, as asynchronous jobs. See docs/service.md.")
     app.state.supervision = supervision
@@ -53,10 +51,5 @@ def create_app(settings: Settings | None = None,
     app.include_router(jobs.router)
     app.include_router(files_routes.router)
     app.include_router(health.router)
-    page = files("api").joinpath("index.html").read_text()
-
-    @app.get("/", response_class=HTMLResponse, include_in_schema=False)
-    def index() -> str:
-        return page
-
+    web.install(app, settings)
     return app

@@ -1,6 +1,7 @@
 """Creating jobs: validate options, store inputs, write the record, queue the task.
 
-A job belongs to the caller's key (`owner`). Before anything is stored it takes one of
+A job belongs to the caller's key (`owner`). Before anything is stored the key's storage
+quota is checked (api.quota) and the job takes one of
 the key's active-job slots (at most `max_active_jobs` queued or running, else 429); a
 job that is then not created gives its slot back.
 """
@@ -19,6 +20,7 @@ from api.auth import Caller
 from api.errors import ApiError
 from api.idempotency import IdempotencyStore
 from api.options import checked_config
+from api.quota import check_quota
 from api.services import Services
 from api.uploads import SceneUpload, non_finite
 from pipeline.errors import Pano3DError
@@ -92,6 +94,7 @@ def _submit(svc: Services, who: Caller, job: Job, fingerprint: str, idempotency_
         # The data folder holds the stored files, the work areas and the embedded Redis: a
         # new job is accepted only while its files leave the reserve free.
         check_free_space(svc.settings.data_dir, need, svc.settings.disk_reserve_bytes, "this job's files")
+        check_quota(svc, who.owner, sum(i.size for i in job.inputs))
         cap = svc.settings.max_active_jobs
         if not svc.jobs.reserve_active(who.owner, job.id, cap):
             raise ApiError(429, "too_many_active_jobs",

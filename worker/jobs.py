@@ -220,6 +220,28 @@ class JobStore:
             p.hincrby(STAGE_COUNT, stage, 1)
             p.execute()
 
+    def delete(self, job: Job) -> bool:
+        """Remove a finished job's record, event stream, flags and index entries (its
+        stored files are the caller's: worker.retention). False when it was gone already
+        or is not finished (a running job is canceled, never deleted)."""
+        key = record_key(job.id)
+        with self.r.pipeline(transaction=True) as p:
+            while True:
+                try:
+                    p.watch(key)
+                    status = p.hget(key, "status")
+                    if status is None or json.loads(status) not in TERMINAL:
+                        return False
+                    p.multi()
+                    p.delete(key, events_key(job.id), cancel_key(job.id))
+                    p.zrem(JOBS_INDEX, job.id)
+                    p.zrem(owner_index(job.owner), job.id)
+                    p.hincrby(STATUS_COUNTS, json.loads(status), -1)
+                    p.execute()
+                    return True
+                except redis.WatchError:
+                    continue
+
     def request_cancel(self, job_id: str) -> None:
         self.r.set(cancel_key(job_id), "1", ex=self.event_retention)
 

@@ -48,6 +48,12 @@ class Settings(BaseModel):
     asset_library: Path | None = Field(None, description="asset folder with catalogue.json the worker's library "
                                                          "generators use (unset: the shipped library); jobs cannot "
                                                          "choose a folder")
+    retention: int = Field(7 * 24 * 3600, ge=0, description="seconds a finished job (its files and record) is "
+                                                             "kept after it ended; 0: until deleted")
+    quota_bytes: int = Field(10 * 1024 * MIB, ge=0, description="stored bytes (inputs + outputs) one API key's "
+                                                                "jobs may hold; 0: no quota")
+    web_modules: Path | None = Field(None, description="node_modules of tools/web (the page's JavaScript, the API "
+                                                       "docs); unset: the source checkout's")
     # Access and limits (API).
     keys_file: Path | None = Field(None, description="API keys file (`pano3d keys create`); unset: no keys, "
                                                      "localhost only")

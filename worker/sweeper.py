@@ -14,7 +14,8 @@ process sweeps when it starts and then every `lease_ttl` seconds:
   been queued `lease_ttl` seconds, so no accepted job waits forever; a duplicate
   message is harmless (a delivery of a running or finished job does nothing);
 - an owner's active-job set loses ids that have no job record (an API process that
-  died between reserving a slot and creating the job), so a key never stays locked out.
+  died between reserving a slot and creating the job), so a key never stays locked out;
+- finished jobs older than `retention` are removed, files and record (worker.retention).
 The sweeper takes the job's lease while it does this, so two sweepers (or a worker
 picking up a redelivery) never recover the same job twice.
 """
@@ -33,8 +34,10 @@ from celery import Celery
 from worker.jobs import PREFIX, RUNNING, JobStore, lease_key, now_iso, record_key
 from worker.lease import Lease, holder_name
 from worker.queue import CPU_QUEUE, GPU_QUEUE, RUN_JOB
+from worker.retention import sweep_expired
 from worker.schemas import JobError
 from worker.settings import Settings
+from worker.storage import StorageError, make_storage
 
 log = logging.getLogger("pano3d.worker")
 #: Kombu's Redis transport: the list of each queue (and its priority lists) and the
@@ -49,6 +52,7 @@ class Sweeper:
         self.app = app
         self.client = redis.Redis.from_url(settings.redis_url)
         self.jobs = JobStore(self.client, settings.event_stream_maxlen, settings.event_retention)
+        self.storage = make_storage(settings)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="pano3d-sweeper", daemon=True)
 
@@ -67,6 +71,10 @@ class Sweeper:
                 self.sweep()
             except redis.RedisError as exc:  # Redis away for a moment: the next round tries again
                 log.warning("sweeping for lost jobs failed: %s", exc)
+            try:
+                sweep_expired(self.jobs, self.storage, self.settings.retention)
+            except (redis.RedisError, StorageError, OSError) as exc:  # away for a moment: next round
+                log.warning("removing expired jobs failed: %s", exc)
             if self._stop.wait(self.settings.lease_ttl):
                 return
 

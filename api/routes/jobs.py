@@ -21,6 +21,7 @@ from api.submit import TextJobRequest, submit_scene, submit_text
 from api.uploads import FIELDS, parse_scene_form
 from worker.events import START, is_stream_id
 from worker.jobs import get_job_async, is_job_id
+from worker.retention import remove_job
 from worker.schemas import TERMINAL, Job
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(caller)])
@@ -103,9 +104,14 @@ async def get_job(job: Job = Depends(existing_job)) -> Job:
 
 
 @router.delete("/{job_id}", response_model=Job, responses={**_ERRORS, 200: {"description": "canceled"},
-                                                           202: {"description": "stopping (it was running)"}},
-               summary="Cancel a queued or running job; its stored files are deleted once it has stopped")
-def delete_job(response: Response, job: Job = Depends(existing_job), svc: Services = Depends(services)) -> Job:
+                                                           202: {"description": "stopping (it was running)"},
+                                                           204: {"description": "deleted (it had finished)"}},
+               summary="Cancel a queued or running job (its files go once it has stopped); delete a finished "
+                       "one, its files and its record")
+def delete_job(response: Response, job: Job = Depends(existing_job), svc: Services = Depends(services)) -> Response:
+    if job.status in ("succeeded", "failed"):
+        remove_job(svc.jobs, svc.storage, job)
+        return Response(status_code=204)
     current, stopped = cancel_job(svc, job)
     response.status_code = 200 if stopped else 202
     return current

@@ -145,14 +145,17 @@ def test_cancel_a_queued_and_a_running_job(deployment):
     assert not (deployment.settings.work_dir / running["id"]).exists()
 
 
-def test_finished_jobs_cannot_be_canceled(deployment):
+def test_deleting_a_failed_job_removes_its_record(deployment):
     jobs = JobStore(deployment.redis)
     job = jobs.create(jobs.new(kind="text", queue="cpu", text=TextRequestInfo(prompt="a bed", seed=0, size=128),
                                owner=deployment.key_ids["cancel"]))
     jobs.transition(job.id, "failed", error={"code": "internal", "message": "test", "retryable": False})
     with deployment.client("cancel") as c:
-        r = c.delete(f"/v1/jobs/{job.id}")
-    assert r.status_code == 409 and r.json()["code"] == "not_cancelable" and "failed" in r.json()["message"]
+        assert c.delete(f"/v1/jobs/{job.id}").status_code == 204
+        assert c.get(f"/v1/jobs/{job.id}").status_code == 404
+        assert c.delete(f"/v1/jobs/{job.id}").status_code == 404
+        assert job.id not in [j["id"] for j in c.get("/v1/jobs").json()["jobs"]]
+    assert jobs.get(job.id) is None and not deployment.redis.exists(f"pano3d:job:{job.id}:events")
 
 
 def test_job_records_and_events_survive_a_redis_restart(tmp_path):

@@ -1,0 +1,1 @@
+"""The web page's own files (HTML, scripts, styles), served by api.routes.web."""

@@ -1,0 +1,154 @@
+"""Files a user can manage: deleting a finished job frees its bytes, the retention
+sweeper removes expired jobs, and a key's storage quota refuses uploads past it."""
+
+from __future__ import annotations
+
+import json
+import secrets
+import signal
+import subprocess
+import sys
+import time
+from datetime import datetime, timedelta, timezone
+from pathlib import Path
+
+import httpx
+import pytest
+import redis
+from deployment import wait_for
+from service_helpers import FAST, REPO, assert_error, example_files, wait_job
+
+from worker.jobs import JobStore
+from worker.processes import spawn, stop
+from worker.queue import make_celery
+from worker.redis_server import EmbeddedRedis, free_port
+from worker.retention import sweep_expired
+from worker.schemas import TextRequestInfo, job_urls
+from worker.settings import Settings
+from worker.storage import LocalStorage, job_key
+from worker.sweeper import Sweeper
+
+
+def folder_bytes(folder: Path) -> int:
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
+
+
+def test_deleting_a_finished_job_frees_its_bytes(client, settings):
+    r = client.post("/v1/jobs", files=example_files(), data={"options": json.dumps(FAST)})
+    assert r.status_code == 202, r.text
+    job = wait_job(client, r.json()["id"])
+    assert job["status"] == "succeeded"
+    folder = settings.storage_dir / "jobs" / job["id"]
+    before = folder_bytes(folder)
+    assert before >= sum(o["size"] for o in job["outputs"]) > 0
+    r = client.delete(f"/v1/jobs/{job['id']}")
+    assert r.status_code == 204, r.text
+    assert not folder.exists() and folder_bytes(settings.storage_dir / "jobs") >= 0
+    assert client.get(f"/v1/jobs/{job['id']}").status_code == 404
+    assert client.get(job["outputs"][0]["url"]).status_code == 404
+    assert job["id"] not in [j["id"] for j in client.get("/v1/jobs", params={"limit": 100}).json()["jobs"]]
+    print(f"deleting job {job['id']} freed {before} bytes")
+
+
+@pytest.fixture
+def private(tmp_path):
+    """Its own Redis and storage: retention must not reach the session service's jobs."""
+    server = EmbeddedRedis(tmp_path / "redis", persistent=False)
+    url = server.start()
+    client = redis.Redis.from_url(url)
+    try:
+        yield Settings(redis_url=url, data_dir=tmp_path / "data"), client
+    finally:
+        client.close()
+        server.stop()
+
+
+def _stamp(seconds_ago: float) -> str:
+    return (datetime.now(timezone.utc) - timedelta(seconds=seconds_ago)).isoformat().replace("+00:00", "Z")
+
+
+def _finished(jobs: JobStore, storage: LocalStorage, ended_ago: float, status: str = "succeeded") -> str:
+    """A job that was created a second before it ended `ended_ago` seconds ago (its id too)."""
+    created = time.time() - ended_ago - 1
+    job_id = f"j_{int(created * 1000):012x}_{secrets.token_hex(5)}"
+    job = jobs.new(kind="text", queue="cpu", text=TextRequestInfo(prompt="a bed", seed=0, size=128))
+    job = jobs.create(job.model_copy(update={"id": job_id, "urls": job_urls(job_id), "created_at": _stamp(ended_ago + 1)}))
+    storage.put(job_key(job.id, "outputs", "scene.glb"), b"x" * 1000)
+    ended = _stamp(ended_ago)
+    jobs.transition(job.id, "running")
+    if status != "running":
+        jobs.transition(job.id, status, finished_at=ended)
+    return job.id
+
+
+def test_the_sweeper_removes_jobs_past_their_retention(private):
+    settings, client = private
+    settings = settings.model_copy(update={"retention": 60, "lease_ttl": 1.0})
+    jobs, storage = JobStore(client), LocalStorage(settings.storage_dir)
+    old = _finished(jobs, storage, ended_ago=120)
+    old_failed = _finished(jobs, storage, ended_ago=90, status="failed")
+    recent = _finished(jobs, storage, ended_ago=5)
+    running = _finished(jobs, storage, ended_ago=100, status="running")  # long-running: kept
+    sweeper = Sweeper(settings, make_celery(settings))
+    sweeper.start()
+    try:
+        wait_for(lambda: jobs.get(old) is None and jobs.get(old_failed) is None, 10, "the sweeper removing old jobs")
+    finally:
+        sweeper.stop()
+    assert not (settings.storage_dir / "jobs" / old).exists()
+    assert not (settings.storage_dir / "jobs" / old_failed).exists()
+    assert jobs.get(recent).status == "succeeded" and (settings.storage_dir / "jobs" / recent).is_dir()
+    assert jobs.get(running).status in ("running", "queued")  # (the sweeper requeues it: it has no lease)
+    assert sorted(j.id for j in jobs.list(10)[0]) == sorted([recent, running])
+
+
+def test_retention_counts_from_the_end_of_a_job(private):
+    settings, client = private
+    jobs, storage = JobStore(client), LocalStorage(settings.storage_dir)
+    job = _finished(jobs, storage, ended_ago=30)  # created 31 s ago
+    assert sweep_expired(jobs, storage, 60) == []          # ended 30 s ago: kept for 30 s more
+    assert sweep_expired(jobs, storage, 0) == []           # 0: kept until deleted
+    assert sweep_expired(jobs, storage, 30.5) == []        # created before the cut-off, ended after it
+    assert sweep_expired(jobs, storage, 20) == [job]
+    assert jobs.get(job) is None and storage.list(f"jobs/{job}/") == []
+
+
+@pytest.fixture
+def small_quota(tmp_path):
+    """`pano3d serve --api-only` (no worker: jobs stay queued) with a quota of 1.5 uploads."""
+    server = EmbeddedRedis(tmp_path / "redis", persistent=False)
+    url = server.start()
+    upload = sum(len(data) for _, (_, data) in example_files())
+    settings = Settings(redis_url=url, data_dir=tmp_path / "data", quota_bytes=int(upload * 1.5))
+    port = free_port()
+    log = open(tmp_path / "api.log", "wb")
+    proc = spawn([sys.executable, "-m", "pipeline.cli", "serve", "--api-only", "--port", str(port), "--redis-url", url,
+                  "--data-dir", str(settings.data_dir), "--log-level", "warning"],
+                 env={**settings.to_env(), "PATH": "/usr/bin:/bin", "PANO3D_ALLOW_ROOT": "1"}, cwd=REPO, stdout=log,
+                 stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        def up() -> bool:
+            try:
+                return httpx.get(base + "/healthz", timeout=2).status_code == 200
+            except httpx.TransportError:
+                return proc.poll() is not None and pytest.fail((tmp_path / "api.log").read_text())
+        wait_for(up, 60, "the API starting")
+        with httpx.Client(base_url=base, timeout=30) as c:
+            yield c
+    finally:
+        stop(proc, [(signal.SIGTERM, 10.0)])
+        log.close()
+        server.stop()
+
+
+def test_a_key_past_its_storage_quota_gets_a_clear_error(small_quota):
+    c = small_quota
+    first = c.post("/v1/jobs", files=example_files(), data={"options": json.dumps(FAST)})
+    assert first.status_code == 202, first.text
+    message = assert_error(c.post("/v1/jobs", files=example_files()), 413, "quota_exceeded", "quota",
+                           "DELETE /v1/jobs/{id}", "PANO3D_RETENTION")
+    assert "GiB" in message
+    # A canceled job's files are deleted, and so they count no more.
+    assert c.delete(f"/v1/jobs/{first.json()['id']}").status_code == 200
+    assert c.post("/v1/jobs", files=example_files()).status_code == 202
