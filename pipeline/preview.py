@@ -67,11 +67,21 @@ def topdown(polygon: np.ndarray, boxes: list[dict], labels: list[str], size: int
         front = np.asarray(b["centre"][:2]) + np.array([math.sin(b["yaw"]), -math.cos(b["yaw"])]) * b["extents"][1] / 2
         d.line(px(np.stack([b["centre"][:2], front])), fill=c, width=2)
         cx, cy = px(b["centre"][:2])[0]
-        d.text((cx + 3, cy - 5), label, fill=(20, 20, 20))
+        d.text(_inside(d, (cx + 3, cy - 5), label, size), label, fill=(20, 20, 20))
     cx, cy = px(camera_xy)[0]
     d.ellipse([cx - 5, cy - 5, cx + 5, cy + 5], fill=(220, 30, 30))
     d.line([(cx, cy), (cx, cy - 14)], fill=(220, 30, 30), width=2)  # +Y: the panorama's centre column
     return np.asarray(img)
+
+
+def _inside(d: ImageDraw.ImageDraw, xy: tuple[float, float], text: str, size: int, margin: int = 2
+            ) -> tuple[float, float]:
+    """`xy` moved so that `text` drawn there stays inside the (size, size) image: a label
+    of an object near the plan's edge is shifted in rather than cut off."""
+    x0, y0, x1, y1 = d.textbbox(xy, text)
+    dx = min(0.0, size - margin - x1) + max(0.0, margin - x0)
+    dy = min(0.0, size - margin - y1) + max(0.0, margin - y0)
+    return xy[0] + dx, xy[1] + dy
 
 
 def _box_corners(b: dict) -> np.ndarray:

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import tempfile
+import time
 import zipfile
 from pathlib import Path
 
 from worker.schemas import OutputFile
-from worker.storage import Storage, job_key, sha256_file
+from worker.storage import NotFound, Storage, job_key, sha256_file
 
-#: The archive of every other output.
+#: The archive of every other output, made on request.
 ZIP_NAME = "scene.zip"
 _CONTENT_TYPES = {
     ".glb": "model/gltf-binary",
@@ -28,19 +30,36 @@ def content_type(name: str) -> str:
     return _CONTENT_TYPES.get(Path(name).suffix.lower(), "application/octet-stream")
 
 
-def publish_outputs(job_id: str, files: dict[str, str], storage: Storage, zip_dir: Path) -> list[OutputFile]:
-    """Upload `files` (name -> local path) and a scene.zip of all of them; returns the
-    job object's `outputs`, sorted by name with scene.zip last."""
-    names = sorted(files)
-    archive = zip_dir / ZIP_NAME
-    archive.parent.mkdir(parents=True, exist_ok=True)
-    with zipfile.ZipFile(archive, "w") as zf:
-        for name in names:
-            method = zipfile.ZIP_STORED if name.lower().endswith(_STORED) else zipfile.ZIP_DEFLATED
-            zf.write(files[name], name, compress_type=method)
+def publish_outputs(job_id: str, files: dict[str, str], storage: Storage) -> list[OutputFile]:
+    """Upload `files` (name -> local path); returns the job object's `outputs`, sorted by
+    name. The scene.zip of them all is made only when asked for (`build_scene_zip`)."""
     outputs = []
-    for name, path in [(n, files[n]) for n in names] + [(ZIP_NAME, str(archive))]:
-        info = storage.put_file(job_key(job_id, "outputs", name), path)
-        outputs.append(OutputFile(name=name, size=info.size, sha256=sha256_file(path), content_type=content_type(name),
-                                  url=f"/v1/jobs/{job_id}/files/{name}"))
+    for name in sorted(files):
+        info = storage.put_file(job_key(job_id, "outputs", name), files[name])
+        outputs.append(OutputFile(name=name, size=info.size, sha256=sha256_file(files[name]),
+                                  content_type=content_type(name), url=f"/v1/jobs/{job_id}/files/{name}"))
     return outputs
+
+
+def build_scene_zip(job_id: str, outputs: list[OutputFile], storage: Storage) -> str:
+    """Zip a finished job's stored outputs into its `outputs/scene.zip` (once: later
+    calls find it); returns the storage key. Most jobs are never zipped, so the zip is
+    made when its first download asks for it, not by every job."""
+    key = job_key(job_id, "outputs", ZIP_NAME)
+    try:
+        storage.stat(key)
+        return key
+    except NotFound:
+        pass
+    with tempfile.TemporaryDirectory(prefix="pano3d-zip-") as tmp:
+        archive = Path(tmp) / ZIP_NAME
+        with zipfile.ZipFile(archive, "w") as zf:
+            for o in outputs:
+                method = zipfile.ZIP_STORED if o.name.lower().endswith(_STORED) else zipfile.ZIP_DEFLATED
+                member = zipfile.ZipInfo(o.name, time.gmtime()[:6])
+                member.compress_type = method
+                with zf.open(member, "w") as out:
+                    for chunk in storage.stream(job_key(job_id, "outputs", o.name)):
+                        out.write(chunk)
+        storage.put_file(key, archive)
+    return key

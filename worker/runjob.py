@@ -126,7 +126,7 @@ def _run(job: Job, ctx: WorkerContext, area: Path, lease: Lease) -> str:
     files = dict(result.outputs)
     if job.kind == "text":
         files["panorama.png"] = str(area / "inputs" / "scene" / "panoramas" / "pano.png")
-    outputs = publish_outputs(job.id, files, ctx.storage, area / "archive")
+    outputs = publish_outputs(job.id, files, ctx.storage)
     objects = [ObjectState(name=o.name, label=o.label, status=o.status, error=o.error,
                            source=o.asset.source if o.asset else None, seconds=o.seconds) for o in result.objects]
     return _finish(ctx, job.id, area, "succeeded", outputs=outputs, objects=objects, progress=1.0,

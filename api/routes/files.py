@@ -14,7 +14,8 @@ from api.errors import ApiError, ErrorBody, not_found
 from api.ranges import parse_range
 from api.routes.jobs import existing_job
 from api.services import Services, services
-from worker.schemas import Job
+from worker.outputs import ZIP_NAME, build_scene_zip, content_type
+from worker.schemas import Job, OutputFile
 from worker.storage import NotFound, job_key
 
 router = APIRouter(prefix="/v1/jobs", tags=["files"], dependencies=[Depends(caller)])
@@ -32,10 +33,14 @@ _PATH = "/{job_id}/files/{name:path}"
 def get_file(name: str, request: Request, job: Job = Depends(existing_job),
              svc: Services = Depends(services)) -> Response:
     output = next((o for o in job.outputs if o.name == name), None)
+    if output is None and name == ZIP_NAME and job.status == "succeeded":
+        build_scene_zip(job.id, job.outputs, svc.storage)  # made by its first download, then kept
+        output = OutputFile(name=ZIP_NAME, size=0, sha256="", content_type=content_type(ZIP_NAME), url="")
     if output is None:
         if job.status != "succeeded":
             raise not_found(f"job {job.id} is {job.status}; its files appear when it has succeeded")
-        raise not_found(f"job {job.id} has no file {name!r}; it has {', '.join(o.name for o in job.outputs)}")
+        raise not_found(f"job {job.id} has no file {name!r}; it has {', '.join(o.name for o in job.outputs)} "
+                        f"and {ZIP_NAME} (all of them)")
     key = job_key(job.id, "outputs", output.name)
     try:
         info = svc.storage.stat(key)

@@ -43,16 +43,15 @@ export class SceneViewer {
     this.controls.update();
   }
 
-  /** Stay at the panorama camera, turned (about the vertical) towards `group`'s centre. */
+  /** Stay at the panorama camera, turned towards `group`'s centre. */
   face(group) {
     const box = new THREE.Box3().setFromObject(group);
     if (box.isEmpty()) return;
-    const c = box.getCenter(new THREE.Vector3());
-    const dir = new THREE.Vector3(c.x, 0, c.z);
+    const dir = box.getCenter(new THREE.Vector3());
     if (dir.lengthSq() < 1e-6) return;
     dir.normalize().multiplyScalar(0.05);
-    this.camera.position.set(-dir.x, 0, -dir.z);
-    this.controls.target.set(dir.x, 0, dir.z);
+    this.camera.position.copy(dir).negate();
+    this.controls.target.copy(dir);
     this.controls.update();
   }
 

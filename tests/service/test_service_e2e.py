@@ -23,6 +23,8 @@ from deployment import BUCKET
 from PIL import Image
 from service_helpers import EXAMPLE, FAST, events, example_files, wait_job
 
+from worker.storage import Storage, make_storage
+
 STAGES = ["segment", "depth", "crops", "generate", "align", "refine", "physics", "background", "compose", "export"]
 
 
@@ -30,15 +32,17 @@ STAGES = ["segment", "depth", "crops", "generate", "align", "refine", "physics",
 class Stack:
     client: httpx.Client
     s3: bool
+    storage: Storage
 
 
 @pytest.fixture(scope="module", params=["local", "s3"])
 def stack(request) -> Iterator[Stack]:
     if request.param == "local":
-        yield Stack(request.getfixturevalue("client"), s3=False)
+        yield Stack(request.getfixturevalue("client"), False, make_storage(request.getfixturevalue("settings")))
         return
-    with request.getfixturevalue("deployment").client("s3", follow_redirects=True) as c:
-        yield Stack(c, s3=True)
+    deployment = request.getfixturevalue("deployment")
+    with deployment.client("s3", follow_redirects=True) as c:
+        yield Stack(c, True, make_storage(deployment.settings))
 
 
 @pytest.fixture(scope="module")
@@ -108,18 +112,22 @@ def test_scene_glb_downloads_and_parses(stack, finished):
     assert {o["name"] for o in final["objects"]} <= set(scene.graph.nodes)
 
 
-def test_scene_zip_holds_every_output(stack, finished):
+def test_scene_zip_holds_every_output_and_is_made_on_request(stack, finished):
     job, evs = finished
     client = stack.client
     outputs = {o["name"]: o for o in json.loads(evs[-1].data)["outputs"]}
-    assert {"scene.glb", "scene.ply", "transforms.json", "scene.zip"} <= set(outputs)
+    assert {"scene.glb", "scene.ply", "transforms.json"} <= set(outputs) and "scene.zip" not in outputs
     assert any(n.startswith("objects/") and n.endswith(".glb") for n in outputs)
-    r = client.get(outputs["scene.zip"]["url"])
-    assert r.headers["content-type"] == "application/zip"
+    stored = {i.key.rsplit("/outputs/", 1)[-1] for i in stack.storage.list(f"jobs/{job['id']}/outputs/")}
+    assert "scene.zip" not in stored  # no zip until one is asked for
+    r = client.get(f"/v1/jobs/{job['id']}/files/scene.zip")
+    assert r.status_code == 200 and r.headers["content-type"] == "application/zip"
     with zipfile.ZipFile(io.BytesIO(r.content)) as zf:
-        assert sorted(zf.namelist()) == sorted(set(outputs) - {"scene.zip"})
+        assert sorted(zf.namelist()) == sorted(outputs)
         for name in zf.namelist():
             assert hashlib.sha256(zf.read(name)).hexdigest() == outputs[name]["sha256"]
+    again = client.get(f"/v1/jobs/{job['id']}/files/scene.zip", headers={"Range": "bytes=0-9"})
+    assert again.status_code == 206 and again.content == r.content[:10]  # the same zip, kept
 
 
 def test_range_requests(stack, finished):

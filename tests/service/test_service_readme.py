@@ -29,7 +29,8 @@ def test_readme_curl_walkthrough_works_as_written(server, tmp_path):
                        timeout=240)
     assert r.returncode == 0, r.stderr
     assert "event: done" in r.stdout and '"status":"succeeded"' in r.stdout.rsplit("event: done", 1)[1]
-    scene = trimesh.load(tmp_path / "scene.glb")
+    assert not (tmp_path / "scene.glb").exists()  # the walk-through writes into out/, not the repository root
+    scene = trimesh.load(tmp_path / "out" / "curl" / "scene.glb")
     assert {"bed_0", "wardrobe_0", "nightstand_0", "nightstand_1"} <= set(scene.graph.nodes)
 
 

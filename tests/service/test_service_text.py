@@ -25,7 +25,7 @@ def test_text_job_completes_and_records_the_parsed_layout(client):
     assert placed == sorted(label for label in parsed["labels"] if label not in parsed["not_placed"])
     assert final["stages"][0]["name"] == "text"
     names = {o["name"] for o in final["outputs"]}
-    assert {"panorama.png", "scene.glb", "scene.zip"} <= names
+    assert {"panorama.png", "scene.glb"} <= names
     png = client.get(f"/v1/jobs/{job['id']}/files/panorama.png")
     assert png.headers["content-type"] == "image/png" and png.content.startswith(b"\x89PNG")
 
