@@ -4,6 +4,12 @@
 #   cli     (default) the library and the `pano3d` command
 # docker-compose.yml builds api and worker from the repository root:
 #   docker build -f docker/Dockerfile --target api -t pano3d-api .
+# The web page's JavaScript and the offline API docs (tools/web), for the api target.
+FROM node:20-slim AS web
+WORKDIR /web
+COPY tools/web/package.json tools/web/package-lock.json ./
+RUN npm ci --ignore-scripts --no-audit --no-fund
+
 FROM python:3.11-slim AS base
 RUN apt-get update && apt-get install -y --no-install-recommends libgl1 libglib2.0-0 \
     && rm -rf /var/lib/apt/lists/*
@@ -21,6 +27,8 @@ USER pano3d
 ENV PANO3D_DATA_DIR=/data PYTHONUNBUFFERED=1
 
 FROM base AS api
+COPY --from=web /web/node_modules /opt/pano3d-web/node_modules
+ENV PANO3D_WEB_MODULES=/opt/pano3d-web/node_modules
 EXPOSE 8000
 HEALTHCHECK --interval=10s --timeout=5s --start-period=30s --retries=3 \
     CMD ["python", "-c", "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4).status != 200)"]

@@ -49,8 +49,8 @@ def install(app: FastAPI, settings: Settings) -> None:
     modules = web_modules(settings)
     app.mount("/static/app", StaticFiles(directory=str(files("api").joinpath("web"))), name="web-app")
     for prefix, folder in VENDOR.items():
-        # check_dir=False: without npm the mounts answer 404 and the page says so.
-        app.mount(prefix, StaticFiles(directory=modules / folder, check_dir=False), name=prefix)
+        if (modules / folder).is_dir():  # without npm these answer 404, and the page says what is missing
+            app.mount(prefix, StaticFiles(directory=modules / folder), name=prefix)
     app.include_router(_router(modules, app.openapi_url or "/openapi.json"))
     app.include_router(labels_router(settings))
 
