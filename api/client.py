@@ -165,11 +165,11 @@ def _report(job: dict) -> None:
 
 
 def download(client: httpx.Client, job: dict, out: Path) -> None:
-    """Every output but scene.zip (which holds the same files) into `out`."""
+    """Every output into `out` (the job's scene.zip, made on request, holds the same files)."""
     written = 0
     for f in job["outputs"]:
         rel = PurePosixPath(f["name"])
-        if f["name"] == "scene.zip" or rel.is_absolute() or ".." in rel.parts:
+        if rel.is_absolute() or ".." in rel.parts:
             continue
         target = out.joinpath(*rel.parts)
         target.parent.mkdir(parents=True, exist_ok=True)

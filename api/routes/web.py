@@ -10,6 +10,8 @@ and `/docs` says how to install it; `/openapi.json` needs nothing.
 
 from __future__ import annotations
 
+import json
+import logging
 from importlib.resources import files
 from pathlib import Path
 
@@ -19,9 +21,14 @@ from fastapi.responses import HTMLResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 
+import pipeline
 from api.auth import caller
 from worker.settings import Settings
 
+log = logging.getLogger("pano3d.api")
+
+#: The shipped asset library (PANO3D_ASSET_LIBRARY replaces it).
+DEFAULT_LIBRARY = Path(pipeline.__file__).resolve().parent / "assets" / "data" / "kenney"
 #: The source checkout's npm folder (used when PANO3D_WEB_MODULES is unset).
 SOURCE_MODULES = Path(__file__).resolve().parents[2] / "tools" / "web" / "node_modules"
 #: URL prefix -> folder inside node_modules. Only these folders are served.
@@ -95,18 +102,28 @@ class Labels(BaseModel):
     labels: list[str] = Field(description="object labels the asset library knows (labels and synonyms), sorted")
 
 
+def library_labels(folder: Path) -> list[str]:
+    """Labels and synonyms of the catalogue in `folder`, sorted (lower case, single spaces,
+    as pipeline.assets.catalogue normalises them). Read as plain JSON: the API process
+    does not load the asset library (its meshes need trimesh); a catalogue that cannot
+    be read gives no labels, and the worker reports the problem with the first job."""
+    try:
+        assets = json.loads((folder / "catalogue.json").read_text())["assets"]
+        names = [a["label"] for a in assets] + [s for a in assets for s in a.get("synonyms", [])]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        log.warning("no labels for the page: the asset catalogue in %s cannot be read (%s)", folder, exc)
+        return []
+    return sorted({" ".join(n.lower().split()) for n in names})
+
+
 def labels_router(settings: Settings) -> APIRouter:
     """`GET /v1/labels`: what a box or mask may be called and still find a library asset
     (the page offers them; any other label is allowed too)."""
-    from pipeline.assets import AssetLibrary
-
-    library = AssetLibrary.from_folder(settings.asset_library) if settings.asset_library else AssetLibrary.default()
-    names = sorted({a.label for a in library.catalogue.assets} | {s for a in library.catalogue.assets
-                                                                  for s in a.synonyms})
+    labels = Labels(labels=library_labels(settings.asset_library or DEFAULT_LIBRARY))
     router = APIRouter(prefix="/v1", tags=["labels"], dependencies=[Depends(caller)])
 
     @router.get("/labels", response_model=Labels, summary="Object labels of the asset library")
-    def labels() -> Labels:
-        return Labels(labels=names)
+    def get_labels() -> Labels:
+        return labels
 
     return router

@@ -38,6 +38,7 @@ async function submit(url, init) {
   const job = await r.json();
   history.pushState({}, "", `/jobs/${job.id}`);
   openJob(job);
+  $("job").scrollIntoView();
 }
 
 $("upload").addEventListener("submit", (ev) => {

@@ -41,6 +41,8 @@ def test_pano3d_submit_a_scene_folder_and_download(server, tmp_path):
                        capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr
     assert "succeeded" in r.stdout and "export" in r.stderr  # progress lines go to stderr
+    listed, written = re.search(r"succeeded: (\d+) files", r.stdout), re.search(r"wrote (\d+) files", r.stdout)
+    assert listed and written and listed.group(1) == written.group(1), r.stdout  # the files it lists, it writes
     assert (out / "scene.glb").is_file() and (out / "transforms.json").is_file()
     assert sorted(p.name for p in (out / "objects").glob("*.glb")) == [
         "bed_0.glb", "nightstand_0.glb", "nightstand_1.glb", "wardrobe_0.glb"]

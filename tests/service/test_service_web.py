@@ -43,8 +43,12 @@ def test_only_the_listed_package_folders_are_served(client):
 
 
 def test_labels_list_the_asset_library(client):
+    from pipeline.assets import AssetLibrary
+
+    assets = AssetLibrary.default().catalogue.assets  # as the worker reads them
     labels = client.get("/v1/labels").json()["labels"]
-    assert {"bed", "nightstand"} <= set(labels) and labels == sorted(labels)
+    assert labels == sorted({a.label for a in assets} | {s for a in assets for s in a.synonyms})
+    assert {"bed", "nightstand"} <= set(labels)
 
 
 def test_without_the_npm_packages_the_docs_say_how_to_install_them(tmp_path):
