@@ -29,7 +29,7 @@ _PATH = "/{job_id}/files/{name:path}"
                               429: {"model": ErrorBody}, 200: {"content": {"application/octet-stream": {}}},
                               307: {"description": "S3 storage: a short-lived presigned URL of the file"}},
             summary="A stored output: scene.glb, scene.ply, transforms.json, objects/<name>.glb, preview/*.png, "
-                    "scene.zip (HEAD, Range, If-Range and If-None-Match supported)")
+                    "scene.zip (made on its first download; HEAD, Range, If-Range and If-None-Match supported)")
 def get_file(name: str, request: Request, job: Job = Depends(existing_job),
              svc: Services = Depends(services)) -> Response:
     output = next((o for o in job.outputs if o.name == name), None)

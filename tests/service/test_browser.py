@@ -140,6 +140,11 @@ def _draw_and_submit(page, pano: Path, boxes: dict) -> dict:
     drag(page, (handle["x"] + 5, handle["y"] + 5), (handle["x"] + 25, handle["y"] + 15))
     after = page.locator("#box-list li").nth(2).locator("code").text_content()
     assert before != after, "resizing changed nothing"
+    lamp = page.locator(".box.selected").bounding_box()
+    drag(page, (lamp["x"] + lamp["width"] / 2, lamp["y"] + lamp["height"] / 2),
+         (lamp["x"] + lamp["width"] / 2 + 40, lamp["y"] + lamp["height"] / 2))
+    moved = json.loads(page.locator("#box-list li").nth(2).locator("code").text_content().split(" ", 1)[1])
+    assert abs(moved[0] - json.loads(after.split(" ", 1)[1])[0] - 40 * W / img["width"]) < 1.5, (after, moved)
     shot(page, "1-boxes")
     page.locator(".box.selected .tag button").click()
     items = page.locator("#box-list li code").all_text_contents()
