@@ -7,6 +7,8 @@ Modules, one idea each:
 - `layout`: the layout backends (estimate from the image, given by a depth map, box
   fallback) returning `pipeline.scene.Layout`; `estimate_layout` is the entry point
   other stages call.
+- `robust`: the layout the product uses (`room_layout`): the estimate, checked, with
+  fallbacks.
 - `surfaces`: ray length, surface id and normal of a layout seen from the camera
   (`layout_depth`: the layout depth map).
 - `inpaint`: object removal (OpenCV, or per-surface fill using the layout).
@@ -16,6 +18,8 @@ Modules, one idea each:
 """
 
 from pipeline.background.layout import box_layout, estimate_layout, layout_from_depth, occlusion_mask
+from pipeline.background.robust import RoomLayout, room_layout
 from pipeline.background.surfaces import layout_depth, ray_lengths
 
-__all__ = ["box_layout", "estimate_layout", "layout_depth", "layout_from_depth", "occlusion_mask", "ray_lengths"]
+__all__ = ["RoomLayout", "box_layout", "estimate_layout", "layout_depth", "layout_from_depth", "occlusion_mask",
+           "ray_lengths", "room_layout"]

@@ -1,0 +1,205 @@
+"""Layout benchmark (issue 18): the room layout of real panoramas against human layouts.
+
+    python bench/layout_bench.py [--rooms DIR] [--panoramas DIR] [--no-write]
+
+Rooms: every folder of DIR (default ../shared/real) whose gt_real.json has a
+`room.polygon` (world x-y metres, our frame), `camera_height` and `room.height`, with
+its panorama in panoramas/; plus the bathroom of --panoramas (default
+../shared/panoramas) with its PanoAnnotator layout (converted as ../shared/README.md
+says) when it is there. Each room is run through the product's layout path (`pipeline.background.
+room_layout`: estimate, checks, fallbacks) in two settings:
+
+- `given`: the true camera height given (the layout's shape, as HorizonNet and
+  LGT-Net evaluate);
+- `image`: the image alone (scale from priors).
+
+Per room and setting: 2D floor IoU, 3D IoU (floor polygon extruded from the floor to
+the ceiling, both in the camera's frame), camera-height error, ceiling-height error
+(floor to ceiling), the layout's source and the tilt found. A layout that fails
+outright scores IoU 0 and is listed as a failure. Results replace the
+"## Layout on real rooms (issue 18)" section of docs/benchmarks.md.
+
+The real rooms are for evaluation only (research terms): they are read from
+../shared and never copied into the project.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from shapely.geometry import Polygon
+
+from pipeline.errors import Pano3DError
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+SECTION = "## Layout on real rooms (issue 18)"
+SETTINGS = ("given", "image")
+
+
+def floor_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """2D IoU of two (N, 2) floor polygons (invalid ones are repaired by buffer(0))."""
+    pa, pb = Polygon(a).buffer(0), Polygon(b).buffer(0)
+    union = pa.union(pb).area
+    return float(pa.intersection(pb).area / union) if union > 0 else 0.0
+
+
+def room_iou_3d(a: np.ndarray, a_floor: float, a_ceiling: float,
+                b: np.ndarray, b_floor: float, b_ceiling: float) -> float:
+    """3D IoU of two rooms, each an (N, 2) floor polygon extruded from z = floor to
+    z = ceiling (metres, camera frame)."""
+    pa, pb = Polygon(a).buffer(0), Polygon(b).buffer(0)
+    overlap = max(0.0, min(a_ceiling, b_ceiling) - max(a_floor, b_floor))
+    inter = pa.intersection(pb).area * overlap
+    union = pa.area * (a_ceiling - a_floor) + pb.area * (b_ceiling - b_floor) - inter
+    return float(inter / union) if union > 0 else 0.0
+
+
+def real_rooms(folder: Path):
+    """Yield (name, rgb, truth) for each scored room of `folder`; truth: {polygon (N, 2),
+    camera_height, ceiling_height} in metres."""
+    for d in sorted(p for p in folder.iterdir() if (p / "gt_real.json").is_file()):
+        gt = json.loads((d / "gt_real.json").read_text())
+        room = gt.get("room") or {}
+        if "polygon" not in room or "camera_height" not in gt:
+            continue
+        images = sorted((d / "panoramas").glob("pano.*"))
+        if not images:
+            continue
+        rgb = np.asarray(Image.open(images[0]).convert("RGB"))
+        yield d.name, rgb, {"polygon": np.asarray(room["polygon"], np.float64),
+                            "camera_height": float(gt["camera_height"]), "ceiling_height": float(room["height"])}
+
+
+def bathroom(folder: Path):
+    """(name, rgb, truth) of the PanoAnnotator bathroom, or None when absent."""
+    image, annotation = folder / "bathroom_mp3d.png", folder / "bathroom_mp3d.layout.json"
+    if not image.is_file() or not annotation.is_file():
+        return None
+    ann = json.loads(annotation.read_text())
+    polygon = np.array([[p["xyz"][0], -p["xyz"][2]] for p in ann["layoutPoints"]["points"]])
+    return "bathroom_mp3d", np.asarray(Image.open(image).convert("RGB")), {
+        "polygon": polygon, "camera_height": float(ann["cameraHeight"]), "ceiling_height": float(ann["layoutHeight"])}
+
+
+def score(rgb: np.ndarray, truth: dict, setting: str) -> dict:
+    """One room in one setting (module docstring)."""
+    from pipeline.background import room_layout
+
+    given = truth["camera_height"] if setting == "given" else None
+    t = time.perf_counter()
+    try:
+        result = room_layout(rgb, [], given)
+    except Pano3DError as exc:
+        return {"iou2d": 0.0, "iou3d": 0.0, "cam": math.nan, "ceil": math.nan, "source": "failed",
+                "error": str(exc), "tilt": math.nan, "seconds": time.perf_counter() - t}
+    lay = result.layout
+    h, c = truth["camera_height"], truth["ceiling_height"]
+    return {"iou2d": floor_iou(lay.polygon, truth["polygon"]),
+            "iou3d": room_iou_3d(lay.polygon, -lay.camera_height, lay.ceiling_height - lay.camera_height,
+                                 truth["polygon"], -h, c - h),
+            "cam": lay.camera_height - h, "ceil": lay.ceiling_height - c, "source": lay.source,
+            "error": "; ".join(result.warnings), "tilt": result.tilt_deg, "corners": len(lay.polygon),
+            "seconds": time.perf_counter() - t}
+
+
+def _deg(value: float) -> str:
+    return "-" if not np.isfinite(value) else f"{value:.1f}"
+
+
+def _mean(rows: list[dict], setting: str, key: str, absolute: bool = False) -> float:
+    vals = [r[setting][key] for r in rows if np.isfinite(r[setting][key])]
+    vals = [abs(v) for v in vals] if absolute else vals
+    return float(np.mean(vals)) if vals else math.nan
+
+
+def report(all_rows: list[dict], command: str) -> str:
+    """The section's Markdown: means over the real rooms (the bathroom, the same
+    capture as one MatterportLayout room, is listed on its own line)."""
+    rows = [r for r in all_rows if r["room"] != "bathroom_mp3d"]
+    failed = {s: [r["room"] for r in rows if r[s]["source"] == "failed"] for s in SETTINGS}
+    fell_back = {s: [f"{r['room']} ({r[s]['source']})" for r in rows
+                     if r[s]["source"] not in ("failed",) and not r[s]["source"].startswith("estimate")]
+                 for s in SETTINGS}
+    lines = [SECTION, "",
+             f"`{command}` on {platform.machine()} ({os.cpu_count()} CPUs shared with other jobs), "
+             f"{time.strftime('%Y-%m-%d')}. Rooms: the {len(rows)} real panoramas with human layouts (ZInD, "
+             "MatterportLayout; means over these) and the PanoAnnotator bathroom, no object masks; each through "
+             "`pipeline.background.room_layout` (estimate, checks, fallbacks).", "",
+             "| metric | target | true camera height given | image alone |", "|---|---|---|---|",
+             f"| 2D floor IoU, mean | >= 0.75 / >= 0.65 | {_mean(rows, 'given', 'iou2d'):.3f} | "
+             f"{_mean(rows, 'image', 'iou2d'):.3f} |",
+             f"| 3D IoU, mean | report | {_mean(rows, 'given', 'iou3d'):.3f} | {_mean(rows, 'image', 'iou3d'):.3f} |",
+             f"| camera height error, mean abs | report | (given) | {_mean(rows, 'image', 'cam', True):.3f} m |",
+             f"| ceiling height error, mean abs | report | {_mean(rows, 'given', 'ceil', True):.3f} m | "
+             f"{_mean(rows, 'image', 'ceil', True):.3f} m |",
+             f"| rooms failed outright | 0 | {len(failed['given'])} | {len(failed['image'])} |",
+             f"| rooms on a fallback layout | report | {len(fell_back['given'])} | {len(fell_back['image'])} |",
+             *[f"| bathroom_mp3d, 2D floor IoU (3D IoU) | >= 0.85 | {r['given']['iou2d']:.3f} ({r['given']['iou3d']:.3f}) "
+               f"| {r['image']['iou2d']:.3f} ({r['image']['iou3d']:.3f}) |" for r in all_rows
+               if r["room"] == "bathroom_mp3d"],
+             "", "Per room (given / image):", "",
+             "| room | 2D IoU | 3D IoU | camera h err m | ceiling err m | source | tilt deg | corners |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in all_rows:
+        g, i = r["given"], r["image"]
+        lines.append(f"| {r['room']} | {g['iou2d']:.3f} / {i['iou2d']:.3f} | {g['iou3d']:.3f} / {i['iou3d']:.3f} | "
+                     f"- / {i['cam']:+.3f} | {g['ceil']:+.3f} / {i['ceil']:+.3f} | {g['source']} / {i['source']} | "
+                     f"{_deg(g['tilt'])} | {g.get('corners', 0)} / {i.get('corners', 0)} |")
+    notes = [f"{r['room']} ({s}): {r[s]['error']}" for r in all_rows for s in SETTINGS if r[s]["error"]]
+    if notes:
+        lines += ["", "Failures and warnings:", ""] + [f"- {n}" for n in notes]
+    return "\n".join(lines) + "\n"
+
+
+def write_section(text: str, path: Path) -> None:
+    """Replace (or append) this benchmark's section of docs/benchmarks.md, keeping the rest."""
+    old = path.read_text() if path.is_file() else "# Benchmarks\n"
+    pattern = re.compile(rf"^{re.escape(SECTION)}\n.*?(?=^## |\Z)", re.S | re.M)
+    new = pattern.sub(lambda _: text + "\n", old) if pattern.search(old) else old.rstrip("\n") + "\n\n" + text
+    path.write_text(new)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--rooms", type=Path, default=SHARED / "real", help="folder of rooms with gt_real.json")
+    p.add_argument("--panoramas", type=Path, default=SHARED / "panoramas",
+                   help="folder with bathroom_mp3d.png and its .layout.json (skipped when absent)")
+    p.add_argument("--no-write", action="store_true", help="print only, leave docs/benchmarks.md alone")
+    args = p.parse_args()
+    if not args.rooms.is_dir():
+        print(f"{args.rooms} is not a folder; pass --rooms DIR (folders with gt_real.json and panoramas/)")
+        return 2
+    rooms = list(real_rooms(args.rooms))
+    bath = bathroom(args.panoramas)
+    if bath is not None:
+        rooms.append(bath)
+    rows = []
+    for name, rgb, truth in rooms:
+        row = {"room": name, **{s: score(rgb, truth, s) for s in SETTINGS}}
+        rows.append(row)
+        g, i = row["given"], row["image"]
+        print(f"{name}: 2D IoU {g['iou2d']:.3f} / {i['iou2d']:.3f}, 3D {g['iou3d']:.3f} / {i['iou3d']:.3f}, "
+              f"cam {i['cam']:+.3f} m, ceil {g['ceil']:+.3f} / {i['ceil']:+.3f} m, {g['source']} / {i['source']}"
+              f"{', ' + g['error'] if g['error'] else ''}", flush=True)
+    command = "python bench/layout_bench.py" + ("" if args.rooms == SHARED / "real" else f" --rooms {args.rooms}")
+    command += "" if args.panoramas == SHARED / "panoramas" else f" --panoramas {args.panoramas}"
+    text = report(rows, command)
+    print(text)
+    if not args.no_write:
+        write_section(text, REPO / "docs" / "benchmarks.md")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
