@@ -21,6 +21,7 @@ Masks (H, 2H) bool of the objects: their pixels carry no wall evidence.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -109,18 +110,25 @@ def camera_height_from_priors(ratio: float) -> float:
     return (mh / sh ** 2 + k * mc / sc ** 2) / (1.0 / sh ** 2 + k * k / sc ** 2)
 
 
-def estimate_layout(pano_rgb: np.ndarray, masks: list[np.ndarray], camera_height: float | None = None, *,
-                    depth: np.ndarray | None = None, manhattan: bool = True,
-                    working_height: int = WORKING_HEIGHT) -> Layout:
-    """The room layout of an (H, 2H, 3) uint8 panorama (see the module docstring).
+@dataclass(frozen=True)
+class Traced:
+    """The boundary hypotheses of a panorama at the working height: column longitudes
+    (W,), the hypotheses (`boundaries.detect_boundaries`) and the full-resolution
+    (H, 2H) bool occlusion mask of the objects."""
 
-    masks: (H, 2H) bool object masks (their pixels are ignored). camera_height: metres,
-    when known; otherwise from `depth` ((H, 2H) ray length, metres, NaN unknown) when
-    given, else from priors. manhattan: walls at right angles (default) or any polygon.
-    Pure function of its arguments: the alignment stage may call it before the
-    background stage runs, and the background stage reuses a layout it finds in the
-    pipeline state. Raises Pano3DError when no room can be fitted.
-    """
+    lon: np.ndarray
+    hypotheses: tuple[Boundaries, ...]
+    occluded: np.ndarray
+
+    @property
+    def pixel(self) -> float:
+        """Angular size of a working pixel, radians."""
+        return 2.0 * math.pi / len(self.lon)
+
+
+def trace_boundaries(pano_rgb: np.ndarray, masks: list[np.ndarray], working_height: int = WORKING_HEIGHT) -> Traced:
+    """Floor-wall and ceiling-wall boundary hypotheses of an (H, 2H, 3) uint8 panorama
+    with (H, 2H) bool object masks (their pixels carry no evidence)."""
     rgb = np.asarray(pano_rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[1] != 2 * rgb.shape[0]:
         raise Pano3DError(f"panorama must be (H, 2H, 3), got shape {rgb.shape}")
@@ -128,26 +136,50 @@ def estimate_layout(pano_rgb: np.ndarray, masks: list[np.ndarray], camera_height
     h = min(working_height, rgb.shape[0])
     small_occluded = _resize(occluded.astype(np.uint8), h) > 0
     lon, _ = pixel_grid_lonlat(h)
+    return Traced(lon, tuple(detect_boundaries(_resize(rgb, h), small_occluded)), occluded)
+
+
+def scale_of(b: Boundaries, occluded: np.ndarray, camera_height: float | None,
+             depth: np.ndarray | None) -> tuple[float, str]:
+    """(camera height in metres, source) for a layout traced as `b`: the given height
+    ("estimate"), else measured from the depth's floor ("estimate+depth"), else the
+    priors combined with the measured ratio ("estimate+priors")."""
+    if camera_height is not None:
+        return float(camera_height), "estimate"
+    if depth is not None:
+        measured = camera_height_from_depth(np.asarray(depth, np.float64), b.floor_lat, occluded)
+        if measured is not None:
+            return measured, "estimate+depth"
+    return camera_height_from_priors(b.ratio), "estimate+priors"
+
+
+def estimate_layout(pano_rgb: np.ndarray, masks: list[np.ndarray], camera_height: float | None = None, *,
+                    depth: np.ndarray | None = None, manhattan: bool = True,
+                    working_height: int = WORKING_HEIGHT, traced: Traced | None = None) -> Layout:
+    """The room layout of an (H, 2H, 3) uint8 panorama (see the module docstring).
+
+    masks: (H, 2H) bool object masks (their pixels are ignored). camera_height: metres,
+    when known; otherwise from `depth` ((H, 2H) ray length, metres, NaN unknown) when
+    given, else from priors. manhattan: walls at right angles (default) or any polygon.
+    traced: the panorama's `trace_boundaries`, when already computed.
+    Pure function of its arguments: the alignment stage may call it before the
+    background stage runs, and the background stage reuses a layout it finds in the
+    pipeline state. Raises Pano3DError when no room can be fitted.
+    """
+    traced = traced or trace_boundaries(pano_rgb, masks, working_height)
     # The boundary hypothesis whose walls fit it best (boundaries.detect_boundaries).
     fits, failures = [], []
-    for b in detect_boundaries(_resize(rgb, h), small_occluded):
+    for b in traced.hypotheses:
         try:
-            fits.append((fit_floor_polygon(lon, _observations(b), math.pi / h, manhattan), b))
+            fits.append((fit_floor_polygon(traced.lon, _observations(b), traced.pixel, manhattan), b))
         except Pano3DError as exc:
             failures.append(exc)
     if not fits:
         raise failures[-1]
     fit, b = min(fits, key=lambda f: f[0].misfit)
-    polygon = fit.polygon
-    source = "estimate"
-    if camera_height is None and depth is not None:
-        camera_height = camera_height_from_depth(np.asarray(depth, np.float64), b.floor_lat, occluded)
-        source = "estimate+depth"
-    if camera_height is None:
-        camera_height = camera_height_from_priors(b.ratio)
-        source = "estimate+priors"
+    camera_height, source = scale_of(b, traced.occluded, camera_height, depth)
     return Layout(camera_height=float(camera_height), ceiling_height=float(camera_height * (1.0 + b.ratio)),
-                  polygon=polygon * camera_height, source=source)
+                  polygon=fit.polygon * camera_height, source=source)
 
 
 def layout_from_depth(depth: np.ndarray, masks: list[np.ndarray], *, manhattan: bool = True,

@@ -1,8 +1,23 @@
 """The room layout the product uses: the estimate, checked, with fallbacks.
 
-`room_layout` runs `estimate_layout` and returns a `RoomLayout`: the layout, the
-warnings a user should read, and the camera tilt found (degrees; NaN when the
-panorama was not levelled).
+A layout must not be absurd (issue 18): `check_layout` says why one is, and
+`room_layout` then falls back, at the same camera height:
+
+1. `estimate`: `layout.estimate_layout` (walls fitted to the traced boundaries), and
+   when general polygons were asked for, the Manhattan fit of the same boundaries.
+2. `rectangle`: a Manhattan-constrained rectangle from the floor boundary (each of the
+   four walls at the weighted median distance of the boundary points facing it, along
+   the room's dominant yaw), grown to hold the camera and the objects.
+3. `box`: `layout.box_layout`, the axis-aligned box around the camera and the objects.
+
+The checks, each a reason a layout is rejected: the polygon is simple and holds the
+camera; its area and reach are plausible for the camera height (a room is at least
+MIN_AREA_H2 h^2 and no corner is more than MAX_REACH_H h from the camera); the ceiling
+is above the camera and not absurdly high; every object's floor contact (world x-y
+points, when given) lies inside it, within CONTACT_MARGIN.
+
+Every fallback says so: `Layout.source` names it ("rectangle+priors", "box", ...) and
+`RoomLayout.warnings` says what was wrong with the estimate.
 """
 
 from __future__ import annotations
@@ -11,22 +26,159 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from shapely import contains_xy
+from shapely.geometry import Point, Polygon
 
-from pipeline.background.layout import estimate_layout
+from pipeline.background.layout import (_observations, box_layout, estimate_layout, scale_of, trace_boundaries,
+                                        WORKING_HEIGHT)
+from pipeline.background.walls import MIN_AREA, _local_lines, _points, dominant_yaw
+from pipeline.errors import Pano3DError
 from pipeline.scene import Layout
+
+#: Plausible room for a camera h above the floor: floor area at least MIN_AREA_H2 h^2
+#: (the wall fit's own limit), no corner farther than MAX_REACH_H h (16 m at 1.6 m),
+#: a ceiling between MIN_HEADROOM metres above the camera and MAX_CEILING_H h above the floor.
+MIN_AREA_H2 = MIN_AREA
+MAX_REACH_H = 10.0
+MIN_HEADROOM = 0.2
+MAX_CEILING_H = 4.0
+#: Object floor contacts may stand this far (metres) outside the walls (mask bleed,
+#: a wall's estimate a little short).
+CONTACT_MARGIN = 0.3
+#: Rectangle fallback: walls at least this far from the camera and this far beyond the
+#: objects' contacts (metres).
+RECT_CLEARANCE = 0.5
+RECT_MARGIN = 0.3
 
 
 @dataclass(frozen=True)
 class RoomLayout:
-    """A layout, the warnings about it, and the tilt (degrees) of the panorama."""
+    """A layout, the warnings about it, and the tilt (degrees) of the panorama (NaN
+    when the panorama was not levelled)."""
 
     layout: Layout
     warnings: list[str] = field(default_factory=list)
     tilt_deg: float = math.nan
 
 
+def check_layout(layout: Layout, contacts: np.ndarray | None = None) -> str | None:
+    """Why `layout` is absurd (module docstring), or None when it passes every check.
+    contacts: (K, 2) world x-y floor contacts of the objects, metres."""
+    h = float(layout.camera_height)
+    if layout.polygon is None or len(layout.polygon) < 3:
+        return "it has no floor polygon"
+    poly = np.asarray(layout.polygon, np.float64)
+    shape = Polygon(poly)
+    if not shape.is_valid:
+        return "its walls cross each other"
+    if not shape.contains(Point(0.0, 0.0)):
+        return "it does not contain the camera"
+    if shape.area < MIN_AREA_H2 * h * h:
+        return f"its floor ({shape.area:.1f} m^2) is implausibly small for a camera {h:.2f} m high"
+    reach = float(np.linalg.norm(poly, axis=1).max())
+    if reach > MAX_REACH_H * h:
+        return f"a corner is {reach:.1f} m from the camera, implausibly far for a camera {h:.2f} m high"
+    ceiling = layout.ceiling_height
+    if ceiling is None or not h + MIN_HEADROOM <= ceiling <= MAX_CEILING_H * h:
+        return f"its ceiling ({ceiling} m above the floor) is implausible for a camera {h:.2f} m high"
+    if contacts is not None and len(contacts):
+        xy = np.asarray(contacts, np.float64).reshape(-1, 2)
+        outside = ~contains_xy(shape.buffer(CONTACT_MARGIN), xy[:, 0], xy[:, 1])
+        if outside.any():
+            return f"{int(outside.sum())} of the objects' {len(xy)} floor contacts lie outside its walls"
+    return None
+
+
+def rectangle_layout(lon: np.ndarray, observations: list, camera_height: float, ratio: float, pixel: float,
+                     contacts: np.ndarray | None = None) -> Layout:
+    """The Manhattan rectangle fallback (module docstring) from per-column boundary
+    `observations` (`walls.Observation`, units of h) over column longitudes lon (W,);
+    metres at `camera_height`, ceiling at (1 + ratio) h. Raises Pano3DError without
+    boundary evidence."""
+    points, weights, _ = _points(lon, observations)
+    phi, _, quality = _local_lines(points, weights, pixel)
+    if quality.sum() <= 0 and weights.sum() <= 0:
+        raise Pano3DError("no floor or ceiling boundary was found for a rectangular room")
+    yaw = dominant_yaw(phi, quality) if quality.sum() > 0 else 0.0
+    pts, wts = points.reshape(-1, 2) * camera_height, weights.reshape(-1)
+    dirs = np.arctan2(pts[:, 1], pts[:, 0])
+    xy = np.zeros((0, 2)) if contacts is None else np.asarray(contacts, np.float64).reshape(-1, 2)
+    offsets = []
+    for k in range(4):
+        angle = yaw + 0.5 * math.pi * k
+        n = np.array([math.cos(angle), math.sin(angle)])
+        facing = (wts > 0) & (np.cos(dirs - angle) > math.cos(math.pi / 4))
+        c = RECT_CLEARANCE
+        if facing.any():
+            c = max(c, _weighted_median(pts[facing] @ n, wts[facing]))
+        if len(xy):
+            c = max(c, float((xy @ n).max()) + RECT_MARGIN)
+        offsets.append(c)
+    corners = []
+    for k in range(4):
+        a, b = yaw + 0.5 * math.pi * k, yaw + 0.5 * math.pi * (k + 1)
+        M = np.array([[math.cos(a), math.sin(a)], [math.cos(b), math.sin(b)]])
+        corners.append(np.linalg.solve(M, np.array([offsets[k], offsets[(k + 1) % 4]])))
+    return Layout(camera_height=float(camera_height), ceiling_height=float(camera_height * (1.0 + ratio)),
+                  polygon=np.array(corners), source="rectangle")
+
+
+def _weighted_median(x: np.ndarray, w: np.ndarray) -> float:
+    order = np.argsort(x)
+    cw = np.cumsum(w[order])
+    return float(x[order][np.searchsorted(cw, 0.5 * cw[-1])])
+
+
 def room_layout(pano_rgb: np.ndarray, masks: list[np.ndarray], camera_height: float | None = None, *,
-                depth: np.ndarray | None = None, manhattan: bool = True, working_height: int = 256) -> RoomLayout:
-    """The layout of an (H, 2H, 3) uint8 panorama (see `estimate_layout`)."""
-    return RoomLayout(estimate_layout(pano_rgb, masks, camera_height, depth=depth, manhattan=manhattan,
-                                      working_height=working_height))
+                depth: np.ndarray | None = None, manhattan: bool = True, working_height: int = WORKING_HEIGHT,
+                contacts: np.ndarray | None = None, footprints: list[np.ndarray] | None = None,
+                default_camera_height: float = 1.6) -> RoomLayout:
+    """The checked layout of an (H, 2H, 3) uint8 panorama (module docstring).
+
+    masks: (H, 2H) bool object masks. camera_height: metres when known (every fallback
+    keeps it); else measured from `depth` or from priors as `estimate_layout` does.
+    contacts: (K, 2) world x-y floor contacts of the objects; footprints: their (M, 2)
+    footprint corners, for the box. default_camera_height: the box's when nothing
+    measured one. Raises only for a panorama of the wrong shape: the box always stands.
+    """
+    traced = trace_boundaries(pano_rgb, masks, working_height)
+    warnings: list[str] = []
+    reasons: list[str] = []
+    height, scale_source = camera_height, "estimate"
+    for manhattan_fit in ([manhattan] if manhattan else [False, True]):
+        try:
+            layout = estimate_layout(pano_rgb, masks, camera_height, depth=depth, manhattan=manhattan_fit,
+                                     traced=traced)
+        except Pano3DError as exc:
+            reasons.append(str(exc))
+            continue
+        height, scale_source = layout.camera_height, layout.source
+        why = check_layout(layout, contacts)
+        if why is None:
+            if reasons:
+                warnings.append(f"room layout: the general fit failed ({reasons[-1]}); using the Manhattan fit")
+            return RoomLayout(layout, warnings)
+        reasons.append(f"the estimated room is implausible: {why}")
+    b = traced.hypotheses[-1]
+    try:
+        # The estimate's scale when it gave one (and its source says how it was found).
+        rect_height, scale = (height, scale_source) if height is not None else scale_of(b, traced.occluded,
+                                                                                        None, depth)
+        rect = rectangle_layout(traced.lon, _observations(b), rect_height, b.ratio, traced.pixel, contacts)
+        rect.source += scale.removeprefix("estimate")
+        why = check_layout(rect, contacts)
+        if why is None:
+            warnings.append(f"room layout: {reasons[-1]}; using a rectangle fitted to the floor boundary instead "
+                            f"(layout.source {rect.source})")
+            return RoomLayout(rect, warnings)
+        reasons.append(f"the rectangle fitted to the boundaries is implausible: {why}")
+    except Pano3DError as exc:
+        reasons.append(str(exc))
+    # The box: the camera height fixed so far (given, or the estimate's), else the default.
+    height = float(height if height is not None else default_camera_height)
+    box = box_layout(list(footprints or []) + ([np.asarray(contacts)] if contacts is not None and len(contacts)
+                                               else []), height)
+    why = reasons[-1] if reasons else "no boundaries"
+    warnings.append(f"room layout estimation failed ({why}); using a box around the camera and the objects "
+                    "instead (layout.source box)")
+    return RoomLayout(box, warnings)

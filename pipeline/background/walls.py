@@ -66,8 +66,8 @@ OCCLUSION_COST = 18.0
 CORNER_PLACE_COST = 3.0
 #: Walls closer than this angle (degrees) count as parallel.
 PARALLEL_DEG = 10.0
-#: Smallest plausible floor area, in units of h^2.
-MIN_AREA = 0.5
+#: Smallest plausible floor area, in units of h^2: a walk-in closet (0.6 m^2 at 1.6 m).
+MIN_AREA = 0.25
 _INF = 1e18
 
 

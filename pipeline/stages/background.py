@@ -4,15 +4,18 @@
    stage, such as the depth stage's floor prior or an aligner, may compute one with
    `pipeline.background.estimate_layout` and hand it on as
    `{"background": Background(layout=...)}`); otherwise `estimate` (from the image),
-   `given` (from a measured depth map) or `box`. When estimation fails the stage falls
-   back to `box` and says so in a warning.
+   `given` (from a measured depth map) or `box`. `estimate` is checked and falls back
+   (`pipeline.background.robust.room_layout`: a rectangle from the floor boundary, then
+   a box around the camera and the placed objects), saying so in a warning and in
+   `layout.source`.
 2. Inpainting (`background.inpaint`): the objects' masks, dilated, are filled.
 3. Background Gaussians from the inpainted panorama placed on the layout, or on the
    depth map with `given` (objects' pixels take the layout's depth).
 4. The room mesh (`background.room_mesh`), textured with the inpainted panorama.
 
-Its camera height is the layout's when none was given (config or input), so
-transforms.json and the layout agree.
+One camera height for objects, room and physics: once objects are placed, the room
+keeps the height they stand at (`fixed_camera_height`); before that (no objects) it is
+the layout's when none was given (config or input), so transforms.json and the layout agree.
 """
 
 from __future__ import annotations
@@ -22,7 +25,8 @@ from dataclasses import replace
 import numpy as np
 
 from pipeline.background.inpaint import inpaint
-from pipeline.background.layout import box_layout, estimate_layout, layout_from_depth, occlusion_mask
+from pipeline.background.layout import box_layout, layout_from_depth, occlusion_mask
+from pipeline.background.robust import room_layout
 from pipeline.background.room_mesh import room_mesh
 from pipeline.background.splats import background_gaussians
 from pipeline.background.surfaces import layout_depth
@@ -46,7 +50,8 @@ def _footprints(state) -> list[np.ndarray]:
 
 
 def choose_layout(state, ctx, masks: list[np.ndarray], camera_height: float | None) -> tuple[Layout, list[str]]:
-    """The layout this stage uses and any warnings (see the module docstring)."""
+    """The layout this stage uses and any warnings (see the module docstring).
+    camera_height: the one the objects stand at, when fixed; every layout keeps it."""
     if state.background.layout is not None:
         return state.background.layout, []
     cfg = ctx.config.background
@@ -56,15 +61,28 @@ def choose_layout(state, ctx, masks: list[np.ndarray], camera_height: float | No
             raise Pano3DError("background.layout=given needs a depth map; pass --depth FILE or use "
                               "background.layout=estimate")
         return layout_from_depth(depth, masks, manhattan=cfg.manhattan, working_height=cfg.working_height), []
-    height = camera_height or ctx.config.default_camera_height
+    footprints = _footprints(state)
     if cfg.layout == "box":
-        return box_layout(_footprints(state), height), []
-    try:
-        return estimate_layout(state.inputs.panorama.rgb, masks, camera_height, depth=depth,
-                               manhattan=cfg.manhattan, working_height=cfg.working_height), []
-    except Pano3DError as exc:
-        return box_layout(_footprints(state), height), [
-            f"room layout estimation failed ({exc}); using a box around the camera and the objects instead"]
+        return box_layout(footprints, camera_height or ctx.config.default_camera_height), []
+    # Footprints of placed objects stand on (or above) the floor: the room must hold them.
+    contacts = np.concatenate(footprints) if footprints else None
+    found = room_layout(state.inputs.panorama.rgb, masks, camera_height, depth=depth, manhattan=cfg.manhattan,
+                        working_height=cfg.working_height, contacts=contacts, footprints=footprints,
+                        default_camera_height=ctx.config.default_camera_height)
+    return found.layout, found.warnings
+
+
+def fixed_camera_height(state, ctx) -> float | None:
+    """The camera height the room must use: the config's or the input's, else the one
+    the objects were placed at (the depth stage's, in `state.camera_height`) once any
+    object is placed, so objects, room and physics share one number; None when nothing
+    fixes it yet (the layout then measures it)."""
+    given = ctx.config.camera_height or state.inputs.camera_height
+    if given:
+        return float(given)
+    if any(o.status == "placed" and o.T is not None for o in state.objects.values()):
+        return float(state.camera_height)
+    return None
 
 
 def classical(state, ctx) -> dict:
@@ -73,7 +91,7 @@ def classical(state, ctx) -> dict:
     cfg = ctx.config.background
     pano = state.inputs.panorama
     masks = [np.asarray(i.mask, bool) for i in state.inputs.instances if i.mask is not None]
-    given_height = ctx.config.camera_height or state.inputs.camera_height
+    given_height = fixed_camera_height(state, ctx)
     ctx.report(0.0, "room layout")
     layout, warnings = choose_layout(state, ctx, masks, given_height)
     ctx.check_cancel()

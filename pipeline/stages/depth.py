@@ -12,6 +12,7 @@ the masks, the camera height and the floor (pipeline.priors.floor), in
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 
@@ -64,30 +65,41 @@ def gt(state, ctx) -> dict:
     return {"depth": state.inputs.panorama.depth, "depth_source": "gt"}
 
 
-def _layout(state, ctx):
-    """(layout or None, why not): the background's room layout estimate (camera height,
-    walls) when enabled and a room can be fitted; the prior works without one."""
+def _layout(state, ctx, camera_height: float | None, contacts: np.ndarray | None = None):
+    """(RoomLayout or None, why not): the background's checked room layout
+    (`pipeline.background.room_layout`: an estimate or a fallback, never absurd) when
+    depth.layout is on; the prior works without one."""
     if not ctx.config.depth.layout:
         return None, "depth.layout is off"
-    from pipeline.background import estimate_layout
+    from pipeline.background import room_layout
 
+    cfg = ctx.config.background
     masks = [i.mask for i in state.inputs.instances if i.mask is not None]
-    known = ctx.config.camera_height or state.inputs.camera_height
-    try:
-        return estimate_layout(state.inputs.panorama.rgb, masks, camera_height=known), ""
-    except Pano3DError as exc:
-        return None, str(exc)
+    return room_layout(state.inputs.panorama.rgb, masks, camera_height, manhattan=cfg.manhattan,
+                       working_height=cfg.working_height, contacts=contacts,
+                       default_camera_height=ctx.config.default_camera_height), ""
+
+
+def _floor_contacts(constraints: dict) -> np.ndarray:
+    """(K, 2) world x-y floor contacts of the objects standing on the floor."""
+    xy = [p.contacts[:, :2] for p in constraints.values() if p.kind == "floor" and len(p.contacts)]
+    return np.concatenate(xy) if xy else np.zeros((0, 2))
 
 
 def floor_prior(state, ctx) -> dict:
+    """The floor prior's constraints, the camera height and the room layout: one camera
+    height for all of them. The layout is checked against the objects' floor contacts
+    found at that height; when it fails, the room falls back (a rectangle, then a box)
+    at the same height and a warning says so."""
     from pipeline.assets import AssetLibrary
+    from pipeline.background.robust import check_layout
     from pipeline.priors.floor import floor_prior as prior
-    from pipeline.priors.floor import layout_agrees
 
-    layout, no_layout = _layout(state, ctx)
+    known = ctx.config.camera_height or state.inputs.camera_height
+    found, no_layout = _layout(state, ctx, known)
     height = state.camera_height
-    if layout is not None and not (ctx.config.camera_height or state.inputs.camera_height):
-        height = float(layout.camera_height)
+    if found is not None and not known:
+        height = float(found.layout.camera_height)
     lib = AssetLibrary.default()
     masks, placements, sizes = {}, {}, {}
     for inst in state.inputs.instances:
@@ -99,23 +111,28 @@ def floor_prior(state, ctx) -> dict:
         placements[inst.name] = entry.placement if entry else None
         sizes[inst.name] = np.asarray(entry.size, dtype=np.float64) if entry else None
     constraints = prior(masks, height, placements, sizes)
-    if layout is not None and layout.polygon is not None:
-        if layout_agrees(layout.polygon, constraints):
-            constraints = prior(masks, height, placements, sizes, layout.polygon)
-        else:
-            layout, no_layout = None, "the estimated room does not hold the objects' floor contacts"
+    if found is not None:
+        contacts = _floor_contacts(constraints)
+        if check_layout(found.layout, contacts) is not None:
+            found, _ = _layout(state, ctx, height, contacts)
+        if found.layout.source != "box":
+            # A box has no wall evidence: it must not bound the hidden objects' distances.
+            constraints = prior(masks, height, placements, sizes, found.layout.polygon)
+    layout = found.layout if found is not None else None
     record = {name: {"kind": p.kind, "distance": p.distance, "bottom_z": p.bottom_z, "support": p.support,
                      "contacts": len(p.contacts), "points": len(p.points), "reason": p.reason}
               for name, p in constraints.items()}
     folder = ctx.workdir / "depth"
     folder.mkdir(parents=True, exist_ok=True)
-    summary = {"camera_height": height, "layout": "estimated" if layout is not None else f"none: {no_layout}",
+    summary = {"camera_height": height, "layout": layout.source if layout is not None else f"none: {no_layout}",
                "objects": record}
     (folder / "floor_prior.json").write_text(json.dumps(summary, indent=1))
     out = {"depth": None, "depth_source": "floor-prior", "constraints": constraints, "camera_height": height}
     if layout is not None:
         # The layout is the background's; physics reads it from there to keep objects in the room.
         out["background"] = Background(layout=layout)
+        if found.warnings:
+            out["inputs"] = replace(state.inputs, warnings=list(state.inputs.warnings) + found.warnings)
     return out
 
 

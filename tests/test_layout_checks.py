@@ -1,0 +1,118 @@
+"""A layout that cannot be absurd (issue 18): every check of `check_layout`, every
+fallback of `room_layout`, and one camera height for objects and room in the stages."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from shapely.geometry import Point, Polygon
+
+from pipeline.background import room_layout
+from pipeline.background.robust import check_layout
+from pipeline.config import PipelineConfig
+from pipeline.runner import PipelineState, StageContext
+from pipeline.scene import Asset, Layout, ObjectResult, Panorama, SceneInputs
+from pipeline.stages.background import classical
+
+from test_background import render_room
+
+SQUARE = np.array([[-2.0, -2.0], [2.0, -2.0], [2.0, 2.0], [-2.0, 2.0]])
+RECT = np.array([[-2.0, -1.5], [3.0, -1.5], [3.0, 2.5], [-2.0, 2.5]])
+
+
+@pytest.fixture(scope="module")
+def room_rgb():
+    return render_room(RECT)
+
+
+def test_each_check_rejects_its_absurd_layout():
+    assert check_layout(Layout(1.5, 2.7, SQUARE)) is None
+    assert "camera" in check_layout(Layout(1.5, 2.7, SQUARE + 5.0))
+    assert "cross" in check_layout(Layout(1.5, 2.7, SQUARE[[0, 2, 1, 3]]))
+    assert "small" in check_layout(Layout(1.5, 2.7, SQUARE * 0.1))
+    assert "far" in check_layout(Layout(1.5, 2.7, SQUARE * 12.0))     # a 48 m room for a 1.5 m camera
+    assert "ceiling" in check_layout(Layout(1.5, 1.55, SQUARE))
+    assert "ceiling" in check_layout(Layout(1.5, 9.0, SQUARE))
+    inside, outside = np.array([[1.0, 1.0], [2.2, 0.0]]), np.array([[1.0, 1.0], [3.0, 0.0]])
+    assert check_layout(Layout(1.5, 2.7, SQUARE), inside) is None    # within the margin of a wall
+    assert "1 of the objects' 2 floor contacts" in check_layout(Layout(1.5, 2.7, SQUARE), outside)
+
+
+def test_the_estimate_is_kept_when_it_passes(room_rgb):
+    found = room_layout(room_rgb, [], 1.5)
+    assert found.layout.source == "estimate" and found.warnings == []
+    assert Polygon(found.layout.polygon).intersection(Polygon(RECT)).area / Polygon(RECT).area > 0.9
+
+
+def test_objects_outside_the_estimate_give_a_rectangle_that_holds_them(room_rgb):
+    contacts = np.array([[0.5, 4.0], [0.8, 4.2]])                     # 1.5 m beyond the far wall
+    found = room_layout(room_rgb, [], 1.5, contacts=contacts)
+    lay = found.layout
+    assert lay.source == "rectangle" and lay.camera_height == 1.5
+    assert "floor contacts lie outside" in found.warnings[0] and "rectangle" in found.warnings[0]
+    shape = Polygon(lay.polygon)
+    assert all(shape.contains(Point(*p)) for p in contacts) and len(lay.polygon) == 4
+    # The other walls still come from the floor boundary.
+    assert np.min(lay.polygon[:, 0]) == pytest.approx(-2.0, abs=0.15)
+    assert np.max(lay.polygon[:, 0]) == pytest.approx(3.0, abs=0.2)
+    assert check_layout(lay, contacts) is None
+
+
+def test_no_boundaries_give_a_box_at_the_given_camera_height():
+    blank = np.full((64, 128, 3), 128, np.uint8)
+    found = room_layout(blank, [], 1.48, footprints=[np.array([[2.0, 2.0], [2.5, 3.0]])])
+    assert found.layout.source == "box" and found.layout.camera_height == 1.48
+    assert "using a box" in found.warnings[-1]
+    assert Polygon(found.layout.polygon).contains(Point(2.5, 3.0))
+    # Image alone and nothing measured: the default camera height, never an exception.
+    assert room_layout(blank, []).layout.camera_height == 1.6
+    with pytest.raises(Exception, match="must be"):
+        room_layout(np.zeros((10, 10, 3), np.uint8), [])
+
+
+def _placed_state(rgb: np.ndarray, camera_height: float) -> PipelineState:
+    """A state whose one object (a 0.6 m cube standing 2 m ahead) was placed for a camera
+    `camera_height` above the floor, as the depth stage's estimate left it."""
+    cube = trimesh.creation.box((1.0, 1.0, 1.0))
+    obj = ObjectResult("box_0", "box", asset=Asset("test", cube))
+    T = np.diag([0.6, 0.6, 0.6, 1.0])
+    T[:3, 3] = [0.0, 2.0, -camera_height + 0.3]
+    obj.place("align", T)
+    return PipelineState(inputs=SceneInputs(Panorama(rgb), []), camera_height=camera_height,
+                         objects={"box_0": obj})
+
+
+@pytest.mark.parametrize("layout", ["box", "estimate"])
+def test_the_room_keeps_the_camera_height_the_objects_stand_at(room_rgb, layout):
+    config = PipelineConfig(background={"backend": "classical", "gaussian_height": 64, "room_mesh": False,
+                                        "layout": layout})
+    ctx = StageContext("background", config, Path("."), None, lambda *a: None, lambda: None)
+    delta = classical(_placed_state(room_rgb, 1.48), ctx)
+    assert delta["background"].layout.camera_height == pytest.approx(1.48)
+    assert "camera_height" not in delta                               # the objects' height stands
+
+
+def test_the_depth_stage_falls_back_when_the_room_cuts_through_an_object(room_rgb, tmp_path):
+    """An object of no known label whose floor contact lies 8 m ahead, beyond the wall 2.5 m ahead: the
+    floor prior's room becomes a rectangle holding it, at the same camera height."""
+    from pipeline.scene import Instance
+    from pipeline.stages.depth import floor_prior
+
+    H = room_rgb.shape[0]
+    mask = np.zeros(room_rgb.shape[:2], bool)
+    row = int(round(H * (0.5 + math.radians(10.0) / math.pi)))        # latitude -10 deg: 8.5 m at h 1.5
+    mask[row - 12:row, H - 6:H + 6] = True                            # around longitude 0 (+y)
+    inputs = SceneInputs(Panorama(room_rgb), [Instance("thing_0", "thing", mask=mask)], camera_height=1.5)
+    state = PipelineState(inputs=inputs, camera_height=1.5, objects={"thing_0": ObjectResult("thing_0", "thing")})
+    ctx = StageContext("depth", PipelineConfig(), tmp_path, None, lambda *a: None, lambda: None)
+    out = floor_prior(state, ctx)
+    contact = out["constraints"]["thing_0"]
+    assert contact.kind == "floor" and contact.contacts[:, 1].max() > 6.0
+    layout = out["background"].layout
+    assert layout.source == "rectangle" and layout.camera_height == out["camera_height"] == 1.5
+    assert check_layout(layout, contact.contacts[:, :2]) is None
+    assert any("floor contacts lie outside" in w for w in out["inputs"].warnings)
