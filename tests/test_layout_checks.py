@@ -116,3 +116,15 @@ def test_the_depth_stage_falls_back_when_the_room_cuts_through_an_object(room_rg
     assert layout.source == "rectangle" and layout.camera_height == out["camera_height"] == 1.5
     assert check_layout(layout, contact.contacts[:, :2]) is None
     assert any("floor contacts lie outside" in w for w in out["inputs"].warnings)
+
+
+def test_the_ratio_prior_settles_what_the_image_leaves_open():
+    """No evidence at all (a flat cost): the ceiling/camera ratio is the prior's median,
+    not an end of the searched range."""
+    from pipeline.background.boundaries import RATIO_PRIOR, _best_ratio
+
+    floor_lat = -np.radians(np.linspace(2.0, 80.0, 60))
+    ceiling_lat = np.radians(np.linspace(2.0, 80.0, 60))
+    flat = np.zeros((60, 64))
+    ratio = _best_ratio(flat, flat, floor_lat, ceiling_lat, 0.1, 1.5)
+    assert ratio == pytest.approx(RATIO_PRIOR[0], rel=0.03)

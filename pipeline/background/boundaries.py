@@ -52,6 +52,12 @@ HIDDEN_EDGE = 0.4
 EDGE_WIDE = 5
 #: Range searched for (ceiling z) / (camera height).
 RATIO_RANGE = (0.2, 2.5)
+#: Prior on (ceiling z) / (camera height): log-normal around the ratio of the layout's
+#: camera (1.6 m) and ceiling (2.7 m) priors, wide enough for any room a person stands
+#: in (ceilings 2.2-4 m, cameras 1-1.8 m: ratios 0.3-2 within two deviations), and
+#: weighted per scored column, so it only settles ratios the image leaves open.
+RATIO_PRIOR = (0.69, 0.5)
+RATIO_PRIOR_WEIGHT = 0.05
 #: The ratio search scores every RATIO_STRIDE-th column.
 RATIO_STRIDE = 2
 #: Band rows searched around the traced boundary for its sharpest edge.
@@ -222,15 +228,20 @@ def _ratio_cost(floor_u: np.ndarray, ceiling_u: np.ndarray, floor_lat: np.ndarra
 
 def _best_ratio(floor_u: np.ndarray, ceiling_u: np.ndarray, floor_lat: np.ndarray,
                 ceiling_lat: np.ndarray, slope: float, jump: float) -> float:
-    """The ratio whose best joint path over the columns costs least (grid search in log
-    ratio on every RATIO_STRIDE-th column, then a finer grid around the best). Scoring
+    """The ratio whose best joint path over the columns, plus the ratio's prior
+    (RATIO_PRIOR), costs least (grid search in log ratio on every RATIO_STRIDE-th
+    column, then a finer grid around the best). Scoring
     whole paths, not columns, matters: a regular floor texture offers some edge near any
     row of one column, but no continuous path of them that a wrong ratio could follow."""
     fu, cu = floor_u[:, ::RATIO_STRIDE], ceiling_u[:, ::RATIO_STRIDE]
 
+    prior = 0.5 * RATIO_PRIOR_WEIGHT * fu.shape[1]
+
     def best(ratios: np.ndarray) -> float:
         joint = np.stack([_ratio_cost(fu, cu, floor_lat, ceiling_lat, r) for r in ratios])
-        return float(ratios[int(np.argmin(_accumulate(joint, slope, jump)[..., -1].min(axis=-1)))])
+        z = (np.log(ratios) - math.log(RATIO_PRIOR[0])) / RATIO_PRIOR[1]
+        cost = _accumulate(joint, slope, jump)[..., -1].min(axis=-1) + prior * z * z
+        return float(ratios[int(np.argmin(cost))])
 
     coarse = best(np.exp(np.linspace(np.log(RATIO_RANGE[0]), np.log(RATIO_RANGE[1]), 48)))
     return best(coarse * np.exp(np.linspace(-0.05, 0.05, 11)))
