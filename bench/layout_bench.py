@@ -15,7 +15,8 @@ room_layout`: estimate, checks, fallbacks) in two settings:
 
 Per room and setting: 2D floor IoU, 3D IoU (floor polygon extruded from the floor to
 the ceiling, both in the camera's frame), camera-height error, ceiling-height error
-(floor to ceiling), the layout's source and the tilt found. A layout that fails
+(floor to ceiling), the layout's source and the tilt found (each panorama is levelled
+first, `pipeline.geometry.upright.upright_inputs`, as the product does). A layout that fails
 outright scores IoU 0 and is listed as a failure. Results replace the
 "## Layout on real rooms (issue 18)" section of docs/benchmarks.md.
 
@@ -95,21 +96,28 @@ def bathroom(folder: Path):
 def score(rgb: np.ndarray, truth: dict, setting: str) -> dict:
     """One room in one setting (module docstring)."""
     from pipeline.background import room_layout
+    from pipeline.geometry.upright import upright_inputs
+    from pipeline.scene import Panorama, SceneInputs
 
     given = truth["camera_height"] if setting == "given" else None
     t = time.perf_counter()
+    # As the product runs: levelled first (the human layouts are in the level frame),
+    # pole caps ignored.
+    inputs = upright_inputs(SceneInputs(Panorama(rgb), []))
+    tilt = math.hypot(inputs.upright["roll_deg"], inputs.upright["pitch_deg"])
+    void = [inputs.panorama.void] if inputs.panorama.void is not None else []
     try:
-        result = room_layout(rgb, [], given)
+        result = room_layout(inputs.panorama.rgb, void, given)
     except Pano3DError as exc:
         return {"iou2d": 0.0, "iou3d": 0.0, "cam": math.nan, "ceil": math.nan, "source": "failed",
-                "error": str(exc), "tilt": math.nan, "seconds": time.perf_counter() - t}
+                "error": str(exc), "tilt": tilt, "seconds": time.perf_counter() - t}
     lay = result.layout
     h, c = truth["camera_height"], truth["ceiling_height"]
     return {"iou2d": floor_iou(lay.polygon, truth["polygon"]),
             "iou3d": room_iou_3d(lay.polygon, -lay.camera_height, lay.ceiling_height - lay.camera_height,
                                  truth["polygon"], -h, c - h),
             "cam": lay.camera_height - h, "ceil": lay.ceiling_height - c, "source": lay.source,
-            "error": "; ".join(result.warnings), "tilt": result.tilt_deg, "corners": len(lay.polygon),
+            "error": "; ".join(result.warnings), "tilt": tilt, "corners": len(lay.polygon),
             "seconds": time.perf_counter() - t}
 
 

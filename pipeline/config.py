@@ -31,6 +31,8 @@ class InputConfig(_Section):
     min_mask_pixels: int = Field(64, ge=1, description="masks with fewer pixels are skipped (they stay background)")
     max_instances: int = Field(64, ge=1, description="more instances than this is an error")
     aspect_tolerance: float = Field(0.01, ge=0, le=0.1, description="relative deviation from 2:1 that is resampled")
+    upright: bool = Field(True, description="estimate the camera's roll and pitch from the panorama's vertical "
+                                            "lines and level the panorama, depth and masks before any stage")
 
 
 class SegmentConfig(_Section):

@@ -27,6 +27,7 @@ import numpy as np
 from pipeline import __version__, registry
 from pipeline.config import PipelineConfig
 from pipeline.errors import Pano3DError
+from pipeline.geometry.upright import upright_inputs
 from pipeline.progress import ProgressCallback, ProgressTracker
 from pipeline.scene import Asset, Background, CropView, ObjectResult, SceneInputs, SceneResult
 
@@ -175,14 +176,16 @@ class Pipeline:
         workdir.mkdir(parents=True, exist_ok=True)
         out = Path(out_dir) if out_dir is not None else workdir / "out"
         tracker = ProgressTracker(STAGE_WEIGHTS, progress)
-        state = PipelineState(inputs=inputs)
+        # Level the panorama before any stage (the fingerprint stays the raw inputs').
+        state = PipelineState(inputs=upright_inputs(inputs, self.config.inputs.upright))
         state.camera_height = float(self.config.camera_height or inputs.camera_height
                                     or self.config.default_camera_height)
         state.objects = {i.name: ObjectResult(i.name, i.label) for i in inputs.instances}
         # The package version is part of every fingerprint: a new release never trusts
         # checkpoints an older one wrote.
         fingerprint = hashlib.sha256(
-            f"v{CHECKPOINT_VERSION}:{__version__}:{_digest_inputs(inputs)}".encode()).hexdigest()
+            f"v{CHECKPOINT_VERSION}:{__version__}:{_digest_inputs(inputs)}:upright={self.config.inputs.upright}"
+            .encode()).hexdigest()
         seconds: dict[str, float] = {}
 
         def check_cancel() -> None:

@@ -25,12 +25,15 @@ class Panorama:
     depth (H, 2H) float32 ray length in metres, NaN where unknown; None without depth.
     name: the view name (scene folders: the panorama's file stem).
     source: where it came from (a path or "upload"), for messages.
+    void (H, 2H) bool: pixels without image data (the constant caps some captures leave
+    at the poles); stages that read pixels ignore them. None: every pixel is data.
     """
 
     rgb: np.ndarray
     name: str = "pano"
     depth: np.ndarray | None = None
     source: str = ""
+    void: np.ndarray | None = None
 
     @property
     def height(self) -> int:
@@ -64,6 +67,9 @@ class SceneInputs:
     (benchmarks only; no stage may read it unless a `gt` backend is selected).
     warnings: what input validation changed or skipped, in words for the user.
     skipped: instances dropped by validation, (name, reason).
+    upright: the camera tilt found and whether the inputs were levelled
+    (`pipeline.geometry.upright.upright_inputs`; transforms.json `upright`), None
+    before that ran.
     """
 
     panorama: Panorama
@@ -73,6 +79,7 @@ class SceneInputs:
     gt: dict | None = None
     warnings: list[str] = field(default_factory=list)
     skipped: list[tuple[str, str]] = field(default_factory=list)
+    upright: dict | None = None
 
 
 @dataclass
@@ -178,7 +185,8 @@ class Background:
 @dataclass
 class SceneResult:
     """The pipeline's output: objects (placed and failed), background, camera height,
-    wall seconds per stage, written files by name, and warnings for the user."""
+    wall seconds per stage, written files by name, warnings for the user, and the
+    camera tilt found in the panorama (`SceneInputs.upright`)."""
 
     objects: list[ObjectResult]
     background: Background
@@ -186,6 +194,7 @@ class SceneResult:
     seconds: dict[str, float] = field(default_factory=dict)
     outputs: dict[str, str] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    upright: dict | None = None
 
     @property
     def placed(self) -> list[ObjectResult]:

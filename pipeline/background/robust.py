@@ -53,12 +53,10 @@ RECT_MARGIN = 0.3
 
 @dataclass(frozen=True)
 class RoomLayout:
-    """A layout, the warnings about it, and the tilt (degrees) of the panorama (NaN
-    when the panorama was not levelled)."""
+    """A layout and the warnings about it."""
 
     layout: Layout
     warnings: list[str] = field(default_factory=list)
-    tilt_deg: float = math.nan
 
 
 def check_layout(layout: Layout, contacts: np.ndarray | None = None) -> str | None:

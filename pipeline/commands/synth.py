@@ -27,6 +27,9 @@ def add_parser(sub) -> None:
     p.add_argument("--prompt", default=None, help="English description of the room, e.g. "
                                                   "\"a bedroom with a double bed and two nightstands\"")
     p.add_argument("--jobs", type=int, default=None, help="parallel processes for --count (default: CPU count)")
+    p.add_argument("--roll", type=float, default=0.0, help="camera roll, degrees (default 0: level; the room and "
+                                                           "gt.json stay level, the panorama is the tilted camera's)")
+    p.add_argument("--pitch", type=float, default=0.0, help="camera pitch, degrees (default 0)")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=run)
 
@@ -37,11 +40,11 @@ def scene_seed(seed: int, index: int) -> int:
 
 
 def _one(args: tuple) -> tuple[str, int, float]:
-    seed, room, objects, size, out = args
+    seed, room, objects, size, out, tilt = args
     from pipeline.synth.scene import generate_scene, write_scene
 
     t = time.perf_counter()
-    scene = generate_scene(seed, room_type=room, n_objects=objects, size=size)
+    scene = generate_scene(seed, room_type=room, n_objects=objects, size=size, roll=tilt[0], pitch=tilt[1])
     write_scene(scene, out)
     return str(out), len(scene.objects), time.perf_counter() - t
 
@@ -50,35 +53,39 @@ def run(args: argparse.Namespace) -> int:
     room = args.room.replace("_", " ").replace("-", " ") if args.room else None
     if args.objects < 1:
         raise Pano3DError("--objects must be at least 1")
+    if abs(args.roll) > 45 or abs(args.pitch) > 45:
+        raise Pano3DError("--roll and --pitch must be within 45 degrees (a camera tilted more is not a room capture)")
+    tilt = (args.roll, args.pitch)
     out = Path(args.out)
     if args.prompt is not None:
         if args.count:
             raise Pano3DError("--prompt makes one scene; drop --count")
         return _from_prompt(args.prompt, args.seed, args.size, out)
     if args.count is None:
-        path, n, secs = _one((args.seed, room, args.objects, args.size, out))
+        path, n, secs = _one((args.seed, room, args.objects, args.size, out, tilt))
         print(f"wrote {path} ({n} objects, {secs:.1f} s)")
         return 0
     if args.count < 1:
         raise Pano3DError("--count must be at least 1")
     t0 = time.perf_counter()
-    write_scene_set(args.seed, args.count, out, jobs=args.jobs, room=room, objects=args.objects, size=args.size)
+    write_scene_set(args.seed, args.count, out, jobs=args.jobs, room=room, objects=args.objects, size=args.size,
+                    tilt=tilt)
     print(f"wrote {args.count} scenes to {out} in {time.perf_counter() - t0:.1f} s")
     return 0
 
 
 def write_scene_set(seed: int, count: int, out: Path, *, jobs: int | None = None, room: str | None = None,
-                    objects: int = 8, size: int = 512, log=None) -> list[Path]:
+                    objects: int = 8, size: int = 512, log=None, tilt: tuple[float, float] = (0.0, 0.0)) -> list[Path]:
     """Write `count` seeded scenes to out/scene_0000 ... in parallel processes; returns
     their folders. Scene i depends only on (seed, i): a set of 50 starts with the 20 of
-    a set of 20 with the same seed."""
+    a set of 20 with the same seed. tilt: the camera's (roll, pitch) degrees, every scene."""
     jobs = max(1, min(jobs or os.cpu_count() or 1, count))
-    tasks = [(scene_seed(seed, i), room, objects, size, Path(out) / f"scene_{i:04d}") for i in range(count)]
+    tasks = [(scene_seed(seed, i), room, objects, size, Path(out) / f"scene_{i:04d}", tilt) for i in range(count)]
     log = log or (lambda line: print(line, flush=True))
     with ProcessPoolExecutor(max_workers=jobs) if jobs > 1 else _Inline() as pool:
         for k, (path, n, secs) in enumerate(pool.map(_one, tasks), start=1):
             log(f"[{k}/{count}] {path}: {n} objects, {secs:.1f} s")
-    return [t[-1] for t in tasks]
+    return [t[4] for t in tasks]
 
 
 class _Inline:

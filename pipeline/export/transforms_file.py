@@ -5,6 +5,8 @@ timing, failed objects included. Schema: docs/transforms.schema.json (draft 2020
     axes             {"world": "z-up", "export": <PLY axes>, "world_to_export": C (4x4)}
     camera_height    metres above the floor
     layout           {camera_height, ceiling_height, polygon [[x, y], ...], source} or null
+    upright          {roll_deg, pitch_deg, rotation C (3x3, input camera -> world), applied,
+                     lines, pole_caps [top, bottom], skipped?} or null (pipeline.geometry.upright)
     objects          per instance: name, label, asset (source or null), status
                      ("placed" | "failed"), error (failed only), T_world and T_export
                      (4x4 row-major; null when failed), stages [{stage, T_world, score}],
@@ -82,6 +84,7 @@ def transforms_document(result: SceneResult, axes: str,
         "axes": {"world": "z-up", "export": axes, "world_to_export": _matrix(world_to_axes(axes))},
         "camera_height": _number(result.camera_height),
         "layout": layout_entry(result.background.layout),
+        "upright": result.upright,
         "objects": [object_entry(o, axes, files.get(o.name)) for o in result.objects],
     }
 

@@ -93,7 +93,9 @@ def classical(state, ctx) -> dict:
     masks = [np.asarray(i.mask, bool) for i in state.inputs.instances if i.mask is not None]
     given_height = fixed_camera_height(state, ctx)
     ctx.report(0.0, "room layout")
-    layout, warnings = choose_layout(state, ctx, masks, given_height)
+    # Pixels without image data (pole caps) carry no wall evidence either.
+    void = [pano.void] if pano.void is not None else []
+    layout, warnings = choose_layout(state, ctx, masks + void, given_height)
     ctx.check_cancel()
     ctx.report(0.3, "inpainting")
     hole = occlusion_mask(masks, pano.rgb.shape[:2], cfg.mask_dilation)

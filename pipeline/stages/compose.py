@@ -10,5 +10,5 @@ def run(state, ctx) -> dict:
     warnings = list(state.inputs.warnings)
     warnings += [f"skipped instance {name}: {why}" for name, why in state.inputs.skipped]
     result = SceneResult(objects=objects, background=state.background, camera_height=state.camera_height,
-                         warnings=warnings)
+                         warnings=warnings, upright=state.inputs.upright)
     return {"result": result}

@@ -75,6 +75,8 @@ def _layout(state, ctx, camera_height: float | None, contacts: np.ndarray | None
 
     cfg = ctx.config.background
     masks = [i.mask for i in state.inputs.instances if i.mask is not None]
+    if state.inputs.panorama.void is not None:
+        masks.append(state.inputs.panorama.void)        # pole caps: no evidence
     return room_layout(state.inputs.panorama.rgb, masks, camera_height, manhattan=cfg.manhattan,
                        working_height=cfg.working_height, contacts=contacts,
                        default_camera_height=ctx.config.default_camera_height), ""

@@ -17,6 +17,7 @@ from shapely.geometry import Point
 from pipeline.assets import AssetLibrary
 from pipeline.errors import Pano3DError
 from pipeline.geometry.camera import EquirectCamera
+from pipeline.geometry.upright import level, tilt_rotation
 from pipeline.geometry.equirect import direction_to_lonlat, pixel_grid_lonlat, wrap_lon
 from pipeline.geometry.transforms import transform_points
 from pipeline.render.lighting import Light
@@ -60,6 +61,7 @@ class SynthScene:
     amodal: list[np.ndarray]   # per object (H, W) bool: the full silhouette, occluders removed
     requested: list[str]       # labels asked for (some may not have fitted or been visible)
     room_meshes: list[trimesh.Trimesh] = field(default_factory=list)  # floor, ceiling, walls, openings (world)
+    tilt: tuple[float, float] = (0.0, 0.0)  # camera (roll, pitch) degrees, pipeline.geometry.upright's frames
 
 
 def _object_instances(lib: AssetLibrary, objects: list[Placed]):
@@ -96,12 +98,16 @@ def _amodal_mask(lib: AssetLibrary, p: Placed, H: int) -> np.ndarray:
 
 
 def generate_scene(seed: int, room_type: str | None = None, n_objects: int = 8, size: int = 512,
-                   labels: list[str] | None = None, library: AssetLibrary | None = None) -> SynthScene:
+                   labels: list[str] | None = None, library: AssetLibrary | None = None,
+                   roll: float = 0.0, pitch: float = 0.0) -> SynthScene:
     """A furnished room for `seed`: same seed and arguments, same scene.
 
     room_type: one of ROOM_TYPES (random when None). labels: exact objects to place
     (text-to-scene); otherwise `n_objects` drawn from the room type's template.
-    size: panorama height H (W = 2H).
+    size: panorama height H (W = 2H). roll, pitch: degrees of a tilted camera
+    (`pipeline.geometry.upright.tilt_rotation`); the room, objects and gt stay level,
+    the panorama, depth and masks are the tilted camera's. The tilt draws nothing from
+    the seed's stream: a tilted scene is its level twin seen from a turned camera.
     """
     if room_type is not None and room_type not in ROOM_TYPES:
         raise Pano3DError(f"unknown room type {room_type!r}; choose one of {', '.join(ROOM_TYPES)}")
@@ -133,10 +139,10 @@ def generate_scene(seed: int, room_type: str | None = None, n_objects: int = 8, 
         engine.place(requested[i])
 
     room_parts = [(m, np.eye(4), _ROOM_ID0 + k) for k, m in enumerate(room_meshes(room, rng))]
-    cam = EquirectCamera(np.eye(4), size)
     min_px = MIN_VISIBLE_PX_512 * (size / 512) ** 2
-    # Decide visibility on pixel-centre rays alone (cheap); shade only the final scene.
-    _, dirs = cam.world_rays(np.float32)
+    # Decide visibility on pixel-centre rays alone (cheap), from the level camera (a
+    # tilted twin keeps the same objects); shade only the final scene.
+    _, dirs = EquirectCamera(np.eye(4), size).world_rays(np.float32)
     dirs = dirs.reshape(-1, 3)
     origins = np.zeros_like(dirs)
     for _ in range(4):
@@ -151,12 +157,17 @@ def generate_scene(seed: int, room_type: str | None = None, n_objects: int = 8, 
         engine.remove(drop)
     objects = list(engine.placed)
     caster = RayCaster(_object_instances(lib, objects) + room_parts)
-    result = caster.render(cam, supersample=2, light=ROOM_LIGHT)
+    c2w = np.eye(4)
+    c2w[:3, :3] = tilt_rotation(roll, pitch)
+    result = caster.render(EquirectCamera(c2w, size), supersample=2, light=ROOM_LIGHT)
     instance = np.where(result.instance >= _ROOM_ID0, -1, result.instance).astype(np.int32)
     rgb = np.clip(np.round(result.rgb * 255.0), 0, 255).astype(np.uint8)
     amodal = [_amodal_mask(lib, p, size) for p in objects]
+    if roll or pitch:
+        # The level silhouettes seen from the tilted camera: pixel d reads the level mask at C d.
+        amodal = [level(m, c2w[:3, :3].T, interp="nearest") for m in amodal]
     return SynthScene(seed, room_type, room, objects, rgb, result.depth.astype(np.float32), instance, amodal,
-                      requested, [m for m, _, _ in room_parts])
+                      requested, [m for m, _, _ in room_parts], (float(roll), float(pitch)))
 
 
 def render_empty_room(scene: SynthScene) -> tuple[np.ndarray, np.ndarray]:
@@ -167,7 +178,9 @@ def render_empty_room(scene: SynthScene) -> tuple[np.ndarray, np.ndarray]:
     if not scene.room_meshes:
         raise Pano3DError("this SynthScene carries no room meshes; regenerate it with generate_scene")
     parts = [(m, np.eye(4), _ROOM_ID0 + k) for k, m in enumerate(scene.room_meshes)]
-    result = RayCaster(parts).render(EquirectCamera(np.eye(4), scene.rgb.shape[0]), supersample=2, light=ROOM_LIGHT)
+    c2w = np.eye(4)
+    c2w[:3, :3] = tilt_rotation(*scene.tilt)
+    result = RayCaster(parts).render(EquirectCamera(c2w, scene.rgb.shape[0]), supersample=2, light=ROOM_LIGHT)
     rgb = np.clip(np.round(result.rgb * 255.0), 0, 255).astype(np.uint8)
     return rgb, result.depth.astype(np.float32)
 
@@ -224,6 +237,7 @@ def write_scene(scene: SynthScene, out: str | Path, extra: dict | None = None, e
         "panorama": "panoramas/pano.png",
         "size": [int(scene.rgb.shape[0]), int(scene.rgb.shape[1])],
         "camera_height": round(scene.room.camera_height, 6),
+        **({"camera_tilt": {"roll_deg": scene.tilt[0], "pitch_deg": scene.tilt[1]}} if any(scene.tilt) else {}),
         "room": {
             "polygon": [_r(c) for c in scene.room.polygon],
             "height": round(scene.room.height, 6),
