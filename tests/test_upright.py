@@ -113,3 +113,39 @@ def test_synth_cli_renders_a_tilted_camera(tmp_path):
     level_rgb = generate_scene(3, n_objects=2, size=128).rgb
     assert np.abs(rgb.astype(float) - level_rgb.astype(float)).mean() > 5.0   # not the level camera's
     assert main(["synth", "--seed", "3", "--pitch", "60", "--out", str(tmp_path / "x")]) != 0
+
+
+def test_transforms_json_records_the_levelling(tilted):
+    import jsonschema
+
+    from pipeline.export.transforms_file import transforms_document
+    from pipeline.scene import Background, SceneResult
+    from test_export import SCHEMA
+
+    up = upright_inputs(SceneInputs(Panorama(tilted.rgb), []))
+    doc = transforms_document(SceneResult([], Background(), 1.5, upright=up.upright), "y-up")
+    doc = json.loads(json.dumps(doc))
+    jsonschema.Draft202012Validator(SCHEMA).validate(doc)
+    assert doc["upright"]["applied"] is True and abs(doc["upright"]["roll_deg"] - 8.0) < 1.0
+    np.testing.assert_allclose(doc["upright"]["rotation"], tilt_rotation(doc["upright"]["roll_deg"],
+                                                                        doc["upright"]["pitch_deg"]), atol=1e-4)
+
+
+def test_the_layout_ignores_black_pole_caps():
+    """A room whose poles are black caps (as Stanford captures): read as floor and
+    ceiling, their edges would pull both boundaries; as void they carry no evidence."""
+    from shapely.geometry import Polygon
+
+    from pipeline.background import room_layout
+    from test_background import render_room
+
+    rect = np.array([[-1.2, -1.0], [1.5, -1.0], [1.5, 1.3], [-1.2, 1.3]])   # a small room: boundaries near the poles
+    rgb = render_room(rect).copy()
+    cap = int(0.14 * rgb.shape[0])
+    rgb[:cap] = 0
+    rgb[-cap:] = 0
+    up = upright_inputs(SceneInputs(Panorama(rgb), []))
+    assert up.upright["pole_caps"] == [cap, cap]
+    with_void = room_layout(up.panorama.rgb, [up.panorama.void], 1.5).layout
+    iou = lambda p: Polygon(p).intersection(Polygon(rect)).area / Polygon(p).union(Polygon(rect)).area  # noqa: E731
+    assert iou(with_void.polygon) > 0.85
