@@ -20,6 +20,12 @@ first, `pipeline.geometry.upright.upright_inputs`, as the product does). A layou
 outright scores IoU 0 and is listed as a failure. Results replace the
 "## Layout on real rooms (issue 18)" section of docs/benchmarks.md.
 
+With --tilted N, N synthetic rooms (`pano3d synth`, seed 500 + i, 512 x 1024) rendered
+with a random roll and pitch of up to 15 degrees report the tilt found against the
+true one; with --twins K, K synthetic rooms and their tilted twins (roll 8, pitch -5)
+go through the default pipeline (`Pipeline(PipelineConfig())`, the rooms' own depth
+and masks) and report the mean IoU-B of each against gt.json.
+
 The real rooms are for evaluation only (research terms): they are read from
 ../shared and never copied into the project.
 """
@@ -170,6 +176,76 @@ def report(all_rows: list[dict], command: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def tilt_rows(count: int) -> list[dict]:
+    """--tilted: per synthetic room the true and found (roll, pitch), degrees."""
+    from pipeline.commands.synth import scene_seed
+    from pipeline.geometry.upright import estimate_tilt
+    from pipeline.synth.scene import generate_scene
+
+    rng = np.random.default_rng(18)
+    rows = []
+    for i in range(count):
+        roll, pitch = (float(x) for x in rng.uniform(-15.0, 15.0, 2))
+        scene = generate_scene(scene_seed(500, i), size=512, roll=roll, pitch=pitch)
+        tilt = estimate_tilt(scene.rgb)
+        found = (tilt.roll_deg, tilt.pitch_deg) if tilt is not None else (math.nan, math.nan)
+        rows.append({"room": f"synth {i}", "roll": roll, "pitch": pitch, "found": found,
+                     "error": max(abs(found[0] - roll), abs(found[1] - pitch))})
+        print(f"tilted synth {i}: roll {roll:+.2f} pitch {pitch:+.2f} -> {found[0]:+.2f} {found[1]:+.2f}", flush=True)
+    return rows
+
+
+def twin_rows(count: int, workdir: Path) -> list[dict]:
+    """--twins: mean IoU-B of the default pipeline on level rooms and their tilted twins."""
+    from pipeline.commands.synth import scene_seed
+    from pipeline.config import PipelineConfig
+    from pipeline.io import load_inputs
+    from pipeline.metrics import OrientedBox, box_iou, oriented_box_of_mesh
+    from pipeline.runner import Pipeline
+    from pipeline.synth.scene import generate_scene, write_scene
+
+    rows = []
+    for i in range(count):
+        row = {"room": f"synth {i}"}
+        for tag, tilt in (("level", (0.0, 0.0)), ("tilted", (8.0, -5.0))):
+            folder = write_scene(generate_scene(scene_seed(600, i), size=512, roll=tilt[0], pitch=tilt[1]),
+                                 workdir / f"{tag}_{i}")
+            gt = json.loads((folder / "gt.json").read_text())
+            result = Pipeline(PipelineConfig()).run(load_inputs(str(folder)), workdir / f"work_{tag}_{i}",
+                                                    out_dir=workdir / f"out_{tag}_{i}")
+            placed = {o.name: o for o in result.placed}
+            ious = []
+            for inst in gt["instances"]:
+                b, o = inst["box"], placed.get(inst["name"])
+                truth = OrientedBox(np.array(b["centre"]), np.array(b["extents"]), b["yaw"])
+                ious.append(box_iou(oriented_box_of_mesh(o.asset.mesh, o.T), truth) if o is not None else 0.0)
+            row[tag] = float(np.mean(ious))
+            row[f"{tag}_tilt"] = result.upright
+        rows.append(row)
+        print(f"twin {i}: IoU-B level {row['level']:.3f}, tilted {row['tilted']:.3f}", flush=True)
+    return rows
+
+
+def tilt_report(tilted: list[dict], twins: list[dict]) -> str:
+    lines = []
+    if tilted:
+        worst = max(r["error"] for r in tilted)
+        lines += ["", f"Tilt on {len(tilted)} synthetic rooms rendered with roll and pitch up to 15 degrees "
+                      f"(`--tilted {len(tilted)}`): largest error {worst:.2f} deg (target <= 1), "
+                      f"mean {np.mean([r['error'] for r in tilted]):.2f} deg.", "",
+                  "| room | true roll / pitch | found roll / pitch |", "|---|---|---|"]
+        lines += [f"| {r['room']} | {r['roll']:+.2f} / {r['pitch']:+.2f} | {r['found'][0]:+.2f} / {r['found'][1]:+.2f} |"
+                  for r in tilted]
+    if twins:
+        lines += ["", f"Tilted twins (`--twins {len(twins)}`): the default pipeline on a level synthetic room and on "
+                      "the same room seen from a camera at roll 8, pitch -5 (levelled first), mean IoU-B against "
+                      "gt.json (target: within 0.03).", "",
+                  "| room | level | tilted | difference |", "|---|---|---|---|"]
+        lines += [f"| {r['room']} | {r['level']:.3f} | {r['tilted']:.3f} | {r['tilted'] - r['level']:+.3f} |"
+                  for r in twins]
+    return "\n".join(lines) + ("\n" if lines else "")
+
+
 def write_section(text: str, path: Path) -> None:
     """Replace (or append) this benchmark's section of docs/benchmarks.md, keeping the rest."""
     old = path.read_text() if path.is_file() else "# Benchmarks\n"
@@ -183,6 +259,9 @@ def main() -> int:
     p.add_argument("--rooms", type=Path, default=SHARED / "real", help="folder of rooms with gt_real.json")
     p.add_argument("--panoramas", type=Path, default=SHARED / "panoramas",
                    help="folder with bathroom_mp3d.png and its .layout.json (skipped when absent)")
+    p.add_argument("--tilted", type=int, default=0, help="also N tilted synthetic rooms: the tilt found")
+    p.add_argument("--twins", type=int, default=0, help="also K level / tilted synthetic twins through the pipeline")
+    p.add_argument("--workdir", type=Path, default=Path("/tmp/layout_bench"), help="where --twins writes its runs")
     p.add_argument("--no-write", action="store_true", help="print only, leave docs/benchmarks.md alone")
     args = p.parse_args()
     if not args.rooms.is_dir():
@@ -202,7 +281,9 @@ def main() -> int:
               f"{', ' + g['error'] if g['error'] else ''}", flush=True)
     command = "python bench/layout_bench.py" + ("" if args.rooms == SHARED / "real" else f" --rooms {args.rooms}")
     command += "" if args.panoramas == SHARED / "panoramas" else f" --panoramas {args.panoramas}"
-    text = report(rows, command)
+    command += f" --tilted {args.tilted}" if args.tilted else ""
+    command += f" --twins {args.twins}" if args.twins else ""
+    text = report(rows, command) + tilt_report(tilt_rows(args.tilted), twin_rows(args.twins, args.workdir))
     print(text)
     if not args.no_write:
         write_section(text, REPO / "docs" / "benchmarks.md")

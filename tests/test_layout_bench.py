@@ -67,3 +67,14 @@ def test_bench_reads_the_real_rooms():
     assert len(rooms) >= 8
     for name, rgb, truth in rooms:
         assert rgb.shape[1] == 2 * rgb.shape[0] and len(truth["polygon"]) >= 4, name
+
+
+def test_tilt_section_reports_the_worst_error_and_the_twins():
+    bench = _bench()
+    tilted = [{"room": "synth 0", "roll": 5.0, "pitch": -3.0, "found": (5.2, -3.1), "error": 0.2},
+              {"room": "synth 1", "roll": -12.0, "pitch": 9.0, "found": (-12.0, 9.7), "error": 0.7}]
+    twins = [{"room": "synth 0", "level": 0.61, "tilted": 0.60}]
+    text = bench.tilt_report(tilted, twins)
+    assert "largest error 0.70 deg" in text and "| synth 1 | -12.00 / +9.00 | -12.00 / +9.70 |" in text
+    assert "| synth 0 | 0.610 | 0.600 | -0.010 |" in text
+    assert bench.tilt_report([], []) == ""

@@ -128,3 +128,31 @@ def test_the_ratio_prior_settles_what_the_image_leaves_open():
     flat = np.zeros((60, 64))
     ratio = _best_ratio(flat, flat, floor_lat, ceiling_lat, 0.1, 1.5)
     assert ratio == pytest.approx(RATIO_PRIOR[0], rel=0.03)
+
+
+def test_a_gap_in_a_wall_is_closed_but_a_farther_room_part_is_kept():
+    """Columns seen through a door in the wall 2 m ahead (a wall 5 m ahead behind it)
+    belong to the near wall; a farther wall that the path does not leave the near wall
+    for and come back from (an L-shaped room's other arm) stays."""
+    from pipeline.background.walls import Line, close_openings
+
+    W = 360
+    lon = np.radians(np.arange(W) + 0.5 - 180.0)
+    d = np.stack([np.sin(lon), np.cos(lon)], axis=1)
+    ahead, behind = Line(math.pi / 2, 2.0), Line(math.pi / 2, 5.0)            # y = 2 and y = 5
+    right, back, left = Line(0.0, 2.0), Line(-math.pi / 2, 2.0), Line(math.pi, 2.0)
+    lines = [ahead, behind, right, back, left]
+    labels = np.full(W, 3)                                                     # back wall by default
+    deg = np.degrees(lon)
+    labels[(deg > -45) & (deg < 45)] = 0
+    labels[(deg >= 45) & (deg < 135)] = 2
+    labels[(deg <= -45) & (deg > -135)] = 4
+    base = labels.copy()
+    door = (deg > -10) & (deg < 12)
+    labels[door] = 1
+    closed = close_openings(labels, lines, d)
+    assert (closed[door] == 0).all() and (closed[~door] == labels[~door]).all()
+    # The far wall seen at the end of the near one, never returning to it: kept.
+    arm = base.copy()
+    arm[(deg > 20) & (deg < 45)] = 1
+    assert (close_openings(arm, lines, d) == arm).all()

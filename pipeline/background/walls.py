@@ -19,7 +19,9 @@ distance r along the column's direction meets that plane at tan(lat) = z / r.
    switch is an occlusion, allowed only where the nearer wall can hide what lies
    behind its end (`_occlusion_ok`): the path then runs behind the nearer wall,
    perpendicular to it (the part of the room hidden from the camera).
-4. The walls' corners in order of longitude form the polygon (turned counter-clockwise).
+4. Openings are closed (`close_openings`): a stretch of farther walls between two runs
+   of the same wall, which lies in front of them, was seen through a gap in it.
+5. The walls' corners in order of longitude form the polygon (turned counter-clockwise).
 
 All distances scale with the camera height: the fit works in units of h and the
 caller scales the polygon.
@@ -379,6 +381,37 @@ def _runs(labels: np.ndarray) -> list[tuple[int, int]]:
     return [(int(labels[u]), int(u)) for u in changes]
 
 
+def close_openings(labels: np.ndarray, lines: list[Line], d: np.ndarray) -> np.ndarray:
+    """(W,) labels with every opening closed: where the path leaves a wall and comes
+    back to the same wall, and that wall's line lies in front of everything seen in
+    between, the camera looked through a gap in it (a door, a window, a passage to
+    another room) and the room's wall runs across. d: (W, 2) column directions."""
+    labels = labels.copy()
+    t = _hits(lines, d)
+    W = len(labels)
+    for _ in range(W):
+        runs = _runs(labels)
+        if len(runs) < 3:
+            return labels
+        closed = False
+        for i, (a, _) in enumerate(runs):
+            end = runs[(i + 1) % len(runs)][1]                       # first column after run i
+            for k in range(2, len(runs)):
+                b, start = runs[(i + k) % len(runs)]
+                if b != a:
+                    continue
+                cols = np.arange(end, end + (start - end) % W) % W
+                if np.all(np.isfinite(t[a, cols]) & (t[a, cols] < t[labels[cols], cols])):
+                    labels[cols] = a
+                    closed = True
+                break
+            if closed:
+                break
+        if not closed:
+            return labels
+    return labels
+
+
 def _switch_corners(a: Line, b: Line, switch_lon: float, W: int) -> list[np.ndarray]:
     """Corners where wall a (before the switch ray, in longitude order) hands over to
     wall b: their intersection, or for an occlusion a path hidden behind the nearer
@@ -472,7 +505,7 @@ def fit_floor_polygon(lon: np.ndarray, observations: list[Observation], pixel: f
         raise Pano3DError(f"only {len(lines)} candidate wall(s) in the panorama; a room needs at least 3 "
                           "(use background.layout=box or given)")
     unary = _misfit(lines, d, observations, pixel)
-    labels = _viterbi(unary, _transition_costs(lines, lon))
+    labels = close_openings(_viterbi(unary, _transition_costs(lines, lon)), lines, d)
     poly = polygon_from_walls(lines, labels, lon)
     check_polygon(poly, MIN_AREA)
     total = sum(float(ob.weight.sum()) for ob in observations)
