@@ -27,7 +27,6 @@ import numpy as np
 from pipeline import __version__, registry
 from pipeline.config import PipelineConfig
 from pipeline.errors import Pano3DError
-from pipeline.geometry.upright import upright_inputs
 from pipeline.progress import ProgressCallback, ProgressTracker
 from pipeline.scene import Asset, Background, CropView, ObjectResult, SceneInputs, SceneResult
 
@@ -177,6 +176,9 @@ class Pipeline:
         out = Path(out_dir) if out_dir is not None else workdir / "out"
         tracker = ProgressTracker(STAGE_WEIGHTS, progress)
         # Level the panorama before any stage (the fingerprint stays the raw inputs').
+        # Imported here: OpenCV is a stage dependency, not the runner's.
+        from pipeline.geometry.upright import upright_inputs
+
         state = PipelineState(inputs=upright_inputs(inputs, self.config.inputs.upright))
         state.camera_height = float(self.config.camera_height or inputs.camera_height
                                     or self.config.default_camera_height)
