@@ -170,6 +170,15 @@ def report(all_rows: list[dict], command: str) -> str:
         lines.append(f"| {r['room']} | {g['iou2d']:.3f} / {i['iou2d']:.3f} | {g['iou3d']:.3f} / {i['iou3d']:.3f} | "
                      f"- / {i['cam']:+.3f} | {g['ceil']:+.3f} / {i['ceil']:+.3f} | {g['source']} / {i['source']} | "
                      f"{_deg(g['tilt'])} | {g.get('corners', 0)} / {i.get('corners', 0)} |")
+    lines += ["", "Notes:", "",
+              "- `given` scores the layout's shape (the polygon scaled by the true camera height, as HorizonNet and "
+              "LGT-Net evaluate); `image` adds the scale from priors (camera 1.6 +- 0.15 m, ceiling 2.7 +- 0.3 m "
+              "with the measured ceiling/camera ratio), so a room whose camera stood lower than 1.6 m (ZInD: "
+              "1.435 m) comes out too large.",
+              "- No object masks: furniture, cabinets and open doors stand in front of the walls as they would "
+              "for a user who gives only boxes. A fallback layout counts with its IoU; `source` says which.",
+              "- MatterportLayout sizes are relative (camera normalised to 1.6), so its camera-height errors are "
+              "not metres."]
     notes = [f"{r['room']} ({s}): {r[s]['error']}" for r in all_rows for s in SETTINGS if r[s]["error"]]
     if notes:
         lines += ["", "Failures and warnings:", ""] + [f"- {n}" for n in notes]
