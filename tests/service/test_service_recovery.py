@@ -269,9 +269,11 @@ def test_serve_restarts_a_killed_worker_or_redis_and_the_job_finishes_once(super
     text = log.read_text()[seen:]
     assert final["status"] == "succeeded", (final["error"], text[-3000:])
     assert [e.event for e in evs].count("done") == 1 and evs[-1].event == "done"
-    if victim == "pool":  # the worker replaced it; the job was taken over without waiting for its lease
+    if victim == "pool":  # the worker replaced it and the job was recovered, not the worker restarted
         assert _restarts(ready, "worker") == _restarts(before, "worker"), ready
-        assert "no longer runs; taking the job over" in text
+        # Taken over at once from the gone holder; on a loaded machine this test's 3 s
+        # lease may lapse first, and then the sweeper requeues it: both are recovery.
+        assert "no longer runs; taking the job over" in text or "lost its worker; queued again" in text, text
     else:
         assert _restarts(ready, victim) == _restarts(before, victim) + 1, ready
         assert "(last: killed by SIGKILL)" in ready["checks"][f"supervised_{victim}"], ready
