@@ -100,7 +100,8 @@ def test_keys_create_prints_the_key_then_its_line(tmp_path):
                        capture_output=True, text=True, timeout=60, cwd=REPO)
     assert r.returncode == 0, r.stderr
     key, line = r.stdout.splitlines()
-    assert key.startswith("p3d_") and line.endswith(" ci-bot") and key.split("_")[2] not in line
+    secret = key.split("_", 2)[2]  # the secret itself may contain "_"
+    assert key.startswith("p3d_") and line.endswith(" ci-bot") and secret not in line
     (tmp_path / "keys.txt").write_text(line + "\n")
     ring = KeyRing(tmp_path / "keys.txt")
     assert ring.verify(key).name == "ci-bot" and ring.verify(new_key()) is None and len(ring) == 1
