@@ -10,6 +10,7 @@ import math
 import numpy as np
 import pytest
 import torch
+import trimesh
 
 from align_helpers import (CAMERA_HEIGHT, placed_on_floor, render_inputs, run_stages, symmetric_yaws,
                            yaw_error_deg)
@@ -18,7 +19,7 @@ from pipeline.align.refine import RenderCompareStep, coarse_to_fine
 from pipeline.align.render_compare import weights_for
 from pipeline.assets import AssetLibrary
 from pipeline.config import PipelineConfig, load_config
-from pipeline.geometry.transforms import decompose_affine, yaw_of
+from pipeline.geometry.transforms import affine_from_rts, decompose_affine, yaw_of
 from pipeline.metrics import sample_surface as metric_samples
 from pipeline.priors.floor import floor_prior, lower_envelope, lowest_pixels, unwrap_columns
 from pipeline.render.soft import sample_surface
@@ -305,3 +306,34 @@ def test_floor_far_behind_a_hanging_object_is_not_its_contact():
     size = {"tv_0": np.array([0.5, 0.1, 0.4])}
     p = floor_prior({"tv_0": tv}, 1.5, {"tv_0": "on-top-of"}, size)["tv_0"]
     assert p.kind == "free" and p.distance < 3.0
+
+
+def test_bound_transform_shrinks_the_unseen_back_and_keeps_the_near_face_and_bottom():
+    from pipeline.align.bounds import bound_transform
+    from pipeline.metrics import oriented_box_of_mesh
+    from pipeline.priors.sizes import size_range
+
+    cube = trimesh.creation.box((1.0, 1.0, 1.0))
+    T = affine_from_rts(np.eye(3), [0.0, 3.0, -1.0], 1.2)  # a 1.2 m cube 2.4 m in front of the camera
+    tv = size_range("television")
+    out = oriented_box_of_mesh(cube, bound_transform(T, np.ones(3), tv))
+    before = oriented_box_of_mesh(cube, T)
+    assert tv.violations(np.asarray(out.extents)) == []
+    assert out.centre[1] - out.extents[1] / 2 == pytest.approx(before.centre[1] - before.extents[1] / 2)  # near face
+    assert out.centre[2] - out.extents[2] / 2 == pytest.approx(before.centre[2] - before.extents[2] / 2)  # bottom
+    assert np.allclose(bound_transform(T, np.ones(3), None), T)
+
+
+def test_render_compare_keeps_a_proportion_mismatched_shape_within_its_labels_size(tmp_path):
+    """A closed box stands in for a flat television: fitted freely to the TV's silhouette
+    and depth it comes out about as deep as it is wide; the label's bound keeps it thin."""
+    from pipeline.metrics import oriented_box_of_mesh
+    from pipeline.priors.sizes import size_range
+
+    inputs = render_inputs([("television_0", "televisionModern", placed_on_floor("televisionModern", 0, 2.5, 0))])
+    config = PipelineConfig()
+    state = run_stages(inputs, config, {"depth": "auto", "crops": "perspective", "align": "render-compare"},
+                       tmp_path, assets={"television_0": "cardboardBoxClosed"})
+    obj = state.objects["television_0"]
+    box = oriented_box_of_mesh(obj.asset.mesh, obj.T)
+    assert size_range("television").violations(np.asarray(box.extents)) == [], box.extents

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from pipeline.align.bounds import bound_log_scale
 from pipeline.align.objective import Terms, Weights, evaluate
 from pipeline.align.target import AlignTarget
 from pipeline.render.soft import SoftPose, SurfaceSamples
@@ -19,13 +20,16 @@ from pipeline.render.soft import SoftPose, SurfaceSamples
 
 @dataclass(frozen=True)
 class Steps:
-    """Adam settings: iterations and learning rates (radians, metres, log scale)."""
+    """Adam settings: iterations, learning rates (radians, metres, log scale), and
+    whether the scale is fitted and kept within the label's size bounds."""
 
     iterations: int = 24
     lr_rotation: float = 0.05
     lr_translation: float = 0.02
     lr_scale: float = 0.03
     fit_scale: bool = True
+    #: Project the scales into the target's size_bounds after every step (render-compare).
+    bound_size: bool = False
 
 
 def fit(samples: SurfaceSamples, extents: np.ndarray, T0: np.ndarray, target: AlignTarget, weights: Weights,
@@ -40,6 +44,7 @@ def fit(samples: SurfaceSamples, extents: np.ndarray, T0: np.ndarray, target: Al
     else:
         pose.log_scale.requires_grad_(False)
     opt = torch.optim.Adam(groups)
+    bound = steps.bound_size and target.size_bounds is not None
     # Linear decay to a tenth: large first steps reach the basin, small last ones settle.
     decay = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 1.0 - 0.9 * k / max(steps.iterations - 1, 1))
     best_T = torch.as_tensor(np.asarray(T0, dtype=np.float32)).clone()
@@ -61,4 +66,7 @@ def fit(samples: SurfaceSamples, extents: np.ndarray, T0: np.ndarray, target: Al
         terms.total.sum().backward()
         opt.step()
         decay.step()
+        if bound and steps.fit_scale:
+            with torch.no_grad():
+                pose.log_scale.copy_(bound_log_scale(pose.log_scale, extents, target.size_bounds))
     return best_T.double().numpy(), best

@@ -4,6 +4,8 @@
    the box its visible points imply (`hypotheses.box_placement`: translation from the
    depth points or the floor prior's pseudo cloud, scale from their extent), and
    without measured depth also the box at the label's typical height.
+   Every hypothesis is brought within the label's size bounds (`bounds`), and the
+   Adam run keeps it there.
 2. All hypotheses are scored in one batched soft-render pass of the objective
    (silhouette, Chamfer to the points, depth, floor / support contact, priors).
 3. The best `keep` are refined together by a short Adam run; the best is kept.
@@ -21,6 +23,7 @@ import numpy as np
 import torch
 import trimesh
 
+from pipeline.align.bounds import bound_transform
 from pipeline.align.fit import Steps, fit
 from pipeline.align.hypotheses import box_placement, local_extents, uniform_yaws, visible_scale
 from pipeline.align.objective import Weights, evaluate
@@ -42,7 +45,7 @@ class RenderCompareSettings:
     samples: int = 1024
     yaws: int = 8
     keep: int = 2
-    steps: Steps = field(default_factory=lambda: Steps(iterations=24))
+    steps: Steps = field(default_factory=lambda: Steps(iterations=24, bound_size=True))
 
 
 def weights_for(target: AlignTarget) -> Weights:
@@ -91,6 +94,7 @@ def align_render_compare(mesh: trimesh.Trimesh, target: AlignTarget, hint_yaws: 
     samples = sample_surface(mesh, settings.samples, seed=seed)
     weights = weights_for(target)
     T0 = initial_placements(target, extents, hint_yaws, hint_T, settings.yaws)
+    T0 = np.stack([bound_transform(T, extents, target.size_bounds) for T in T0])
     with torch.no_grad():
         terms = evaluate(samples, extents, SoftPose.around(T0, requires_grad=False), target, weights)
     order = torch.argsort(terms.total)[: settings.keep].tolist()

@@ -23,6 +23,7 @@ from pipeline.errors import Pano3DError
 from pipeline.geometry import backproject_pinhole, perspective_crop, ray_length_to_zdepth
 from pipeline.geometry.camera import PinholeCamera
 from pipeline.priors.floor import ObjectPrior
+from pipeline.priors.sizes import SizeRange
 from pipeline.render.soft import SoftPose, SurfaceSamples, soft_render
 from pipeline.scene import CropView
 
@@ -53,6 +54,8 @@ class AlignTarget:
     `measured` is False), or None. contacts (K, 3): world contact points or None.
     bottom_z: world z of the object's bottom (the floor, a support's top), or None.
     size_prior (3,): typical (w, d, h) metres of the label, or None.
+    size_bounds: the label's size range (`pipeline.priors.sizes`), or None: the
+    render-compare aligner keeps every side of the placed box within it.
     """
 
     name: str
@@ -66,6 +69,7 @@ class AlignTarget:
     contacts: torch.Tensor | None
     bottom_z: float | None
     size_prior: np.ndarray | None
+    size_bounds: SizeRange | None = None
 
     @property
     def scale_m(self) -> float:
@@ -143,14 +147,16 @@ def object_points(crop: CropView, prior: ObjectPrior | None, seed: int) -> tuple
 
 def build_target(name: str, crop: CropView, pano_rgb: np.ndarray, own_mask: np.ndarray, others_mask: np.ndarray,
                  depth: np.ndarray | None, prior: ObjectPrior | None, camera_height: float,
-                 size_prior: np.ndarray | None, res: int, seed: int, samples: int = 1024) -> AlignTarget:
+                 size_prior: np.ndarray | None, res: int, seed: int, samples: int = 1024,
+                 size_bounds: SizeRange | None = None) -> AlignTarget:
     """The AlignTarget of one instance.
 
     crop: its CropView (direction, points). pano_rgb (H, 2H, 3) uint8; own_mask,
     others_mask (H, 2H) bool: this instance and the union of all the others. depth
     (H, 2H) measured ray length or None. prior: the depth prior's ObjectPrior or None.
     res: side of the compare view in pixels. samples: the asset's soft-render samples
-    (the depth target is drawn with kernels of the same width).
+    (the depth target is drawn with kernels of the same width). size_bounds: the
+    label's size range, or None.
     """
     fov = min(crop.fov_deg * WIDEN, MAX_FOV_DEG)
     hi = res * SUPERSAMPLE
@@ -182,7 +188,7 @@ def build_target(name: str, crop: CropView, pano_rgb: np.ndarray, own_mask: np.n
         return None if a is None else torch.as_tensor(np.asarray(a), dtype=torch.float32)
 
     return AlignTarget(name, camera, tensor(mask), tensor(valid), tensor(image), depth_lr, tensor(pts), measured,
-                       contacts, bottom_z, size_prior)
+                       contacts, bottom_z, size_prior, size_bounds)
 
 
 def angular_size(target: AlignTarget) -> float:

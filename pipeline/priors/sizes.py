@@ -28,6 +28,9 @@ import numpy as np
 #: tolerance for the catalogue's rounding and a box's measurement, not a second range).
 HARD_FACTOR = 1.05
 
+#: Relative slack of the check against a box measured from a mesh's float32 vertices.
+ROUNDING = 1e-3
+
 Span = tuple[float, float]
 
 #: label: (placement, width (lo, hi), depth (lo, hi), height (lo, hi), synonyms).
@@ -136,7 +139,7 @@ class SizeRange:
         out = []
         for k in range(3):
             e = float(extents[k])
-            if e < lo[k] or e > hi[k]:
+            if e < lo[k] * (1 - ROUNDING) or e > hi[k] * (1 + ROUNDING):
                 out.append(f"{names[k]} {e:.2f} m outside {lo[k]:.2f}-{hi[k]:.2f} m")
         return out
 

@@ -13,6 +13,7 @@ from pipeline.align.target import AlignTarget, build_target
 from pipeline.assets import AssetLibrary
 from pipeline.errors import Pano3DError
 from pipeline.priors.floor import ObjectPrior
+from pipeline.priors.sizes import size_range, typical_size
 from pipeline.scene import ObjectResult
 
 #: Depth sources that are measurements (not priors).
@@ -20,7 +21,8 @@ MEASURED_SOURCES = ("given", "gt")
 
 
 def size_prior(obj: ObjectResult) -> np.ndarray | None:
-    """(3,) typical (w, d, h) metres: the generator's size hint, else the library entry of the label."""
+    """(3,) typical (w, d, h) metres: the generator's size hint, else the library entry of
+    the label, else the label's row of the size table (`pipeline.priors.sizes`)."""
     from pipeline.generators.base import HINT_SIZE
 
     hint = obj.asset.hints.get(HINT_SIZE) if obj.asset is not None else None
@@ -28,7 +30,7 @@ def size_prior(obj: ObjectResult) -> np.ndarray | None:
         return np.asarray(hint, dtype=np.float64)
     lib = AssetLibrary.default()
     ids = lib.find(obj.label)
-    return np.asarray(lib.entry(ids[0]).size, dtype=np.float64) if ids else None
+    return np.asarray(lib.entry(ids[0]).size, dtype=np.float64) if ids else typical_size(obj.label)
 
 
 class Targets:
@@ -54,7 +56,7 @@ class Targets:
         own = self.masks[obj.name]
         return build_target(obj.name, crop, self.state.inputs.panorama.rgb, own, self.union & ~own, self.depth,
                             self.prior(obj.name), self.state.camera_height, size_prior(obj), self.resolution,
-                            self.seed, self.samples)
+                            self.seed, self.samples, size_range(obj.label))
 
 
 def hint_yaws(obj: ObjectResult, crop) -> list[float]:
@@ -75,7 +77,7 @@ def render_compare(state, ctx) -> dict:
     cfg = ctx.config.align
     targets = Targets(state, cfg.resolution, cfg.samples, ctx.config.seed)
     settings = RenderCompareSettings(samples=cfg.samples, yaws=cfg.yaws, keep=cfg.keep,
-                                     steps=Steps(iterations=cfg.iterations))
+                                     steps=Steps(iterations=cfg.iterations, bound_size=True))
 
     def one(obj):
         target = targets(obj)

@@ -96,6 +96,7 @@ def floor_prior(state, ctx) -> dict:
     from pipeline.assets import AssetLibrary
     from pipeline.background.robust import check_layout
     from pipeline.priors.floor import floor_prior as prior
+    from pipeline.priors.sizes import placement_of, typical_size
 
     known = ctx.config.camera_height or state.inputs.camera_height
     found, no_layout = _layout(state, ctx, known)
@@ -110,8 +111,9 @@ def floor_prior(state, ctx) -> dict:
         ids = lib.find(inst.label)
         entry = lib.entry(ids[0]) if ids else None
         masks[inst.name] = np.asarray(inst.mask, bool)
-        placements[inst.name] = entry.placement if entry else None
-        sizes[inst.name] = np.asarray(entry.size, dtype=np.float64) if entry else None
+        # Labels the library lacks take the size table's row (pipeline.priors.sizes).
+        placements[inst.name] = entry.placement if entry else placement_of(inst.label)
+        sizes[inst.name] = np.asarray(entry.size, dtype=np.float64) if entry else typical_size(inst.label)
     constraints = prior(masks, height, placements, sizes)
     if found is not None:
         contacts = _floor_contacts(constraints)
