@@ -137,6 +137,8 @@ class ObjectResult:
     status: "placed" or "failed" (with `error`, a sentence for the user).
     T (4, 4): local -> world of the final placement; None when failed.
     history: every stage's T and scores, in order. seconds: wall time per stage.
+    support: what it stands on ("floor", "wall", another object's name; physics stage).
+    warnings: what makes the placement doubtful, in words (export stage).
     """
 
     name: str
@@ -148,6 +150,8 @@ class ObjectResult:
     history: list[StageStep] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
     mask_iou: float | None = None
+    support: str | None = None
+    warnings: list[str] = field(default_factory=list)
 
     def fail(self, stage: str, message: str) -> None:
         self.status = "failed"

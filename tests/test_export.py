@@ -470,3 +470,23 @@ def test_scene_without_placed_objects_still_exports(synth, tmp_path):
     doc = json.loads((tmp_path / "transforms.json").read_text())
     jsonschema.Draft202012Validator(SCHEMA).validate(doc)
     assert doc["layout"] is None and all(e["status"] == "failed" for e in doc["objects"])
+
+
+def test_transforms_json_says_what_each_object_stands_on_and_what_is_doubtful(synth, exported):
+    """Ground-truth placements stand on the floor or on each other; an object whose
+    support failed to place is left floating, and transforms.json says so."""
+    scene, result, _ = synth
+    out, _ = exported
+    doc = json.loads((out / "transforms.json").read_text())
+    jsonschema.Draft202012Validator(SCHEMA).validate(doc)
+    entries = {o["name"]: o for o in doc["objects"] if o["status"] == "placed"}
+    carried = {p.name for p in scene.objects if p.support == scene.objects[FAILED].name}
+    for name, o in entries.items():
+        if name in carried:
+            assert o["support"] is None and any(w.startswith("floating") for w in o["warnings"]), o
+        else:
+            assert o["support"] in ("floor", "wall", "ceiling") or o["support"] in entries, o
+            assert not any(w.startswith("floating") for w in o["warnings"]), o
+    doubtful = [n for n, o in entries.items() if o["warnings"]]
+    if doubtful:
+        assert any(all(n in w for n in doubtful) for w in doc["warnings"]), doc["warnings"]

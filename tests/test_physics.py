@@ -122,3 +122,47 @@ def test_an_object_far_outside_the_room_leaves_the_layout_in_doubt_not_the_objec
     far_out = box(3.0, 0.0, FLOOR, 0.6, 0.6, 0.6)         # 1.3 m beyond the wall
     r = settle([far_out], FLOOR, max_move=0.3, room=room)
     assert np.allclose(r.moves[0], 0.0)
+
+
+def test_floating_objects_are_set_on_what_is_under_them_or_the_floor():
+    from pipeline.physics.support import decide_supports
+
+    boxes = {"table_0": box(0.0, 2.0, FLOOR, 1.2, 0.8, 0.75),
+             "table_lamp_0": box(0.1, 2.0, FLOOR + 1.2, 0.3, 0.3, 0.4),    # 0.45 m above the table top
+             "chair_0": box(1.5, 1.0, FLOOR + 1.0, 0.5, 0.5, 0.9),         # 1 m up, nothing under it
+             "tv_0": box(-2.0, 0.0, FLOOR + 0.6, 1.0, 0.1, 0.6)}           # on the floor by 0.6 m? no: set down
+    labels = {"table_0": "table", "table_lamp_0": "table lamp", "chair_0": "chair", "tv_0": "television"}
+    s = decide_supports(boxes, labels, FLOOR)
+    assert s["table_0"].support == "floor" and np.allclose(s["table_0"].correction, np.eye(4))
+    assert s["table_lamp_0"].support == "table_0" and s["table_lamp_0"].correction[2, 3] == pytest.approx(-0.45)
+    assert s["chair_0"].support == "floor" and s["chair_0"].correction[2, 3] == pytest.approx(-1.0)
+    assert s["tv_0"].support == "floor"
+
+
+def test_a_wall_mounted_object_hangs_on_the_wall_behind_it_and_keeps_its_direction():
+    from pipeline.physics.support import decide_supports
+
+    mirror = box(0.0, 0.7, 0.0, 0.5, 0.05, 0.7)          # mid-room, 0.7 m from the camera
+    cabinet = box(0.0, 1.8, FLOOR, 1.0, 0.5, 0.85)       # a sink cabinet, its back at y = 2.05
+    labels = {"mirror_0": "mirror", "sink_cabinet_0": "sink cabinet"}
+    s = decide_supports({"mirror_0": mirror, "sink_cabinet_0": cabinet}, labels, FLOOR)["mirror_0"]
+    assert s.support == "wall"
+    unit = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    T = affine_from_rts(np.eye(3), mirror.centre, mirror.extents)
+    hung = oriented_box_of_mesh(unit, s.correction @ T)
+    assert hung.centre[1] + hung.extents[1] / 2 == pytest.approx(2.05, abs=1e-6)       # flush with the wall
+    direction = np.asarray(hung.centre) / np.linalg.norm(hung.centre)
+    assert np.allclose(direction, np.asarray(mirror.centre) / np.linalg.norm(mirror.centre), atol=0.02)
+    assert hung.extents[0] > 1.0  # seen from the same place, a mirror that far is that large
+    room = np.array([[-2.0, -1.0], [2.0, -1.0], [2.0, 2.5], [-2.0, 2.5]])
+    s = decide_supports({"mirror_0": mirror}, {"mirror_0": "mirror"}, FLOOR, room)["mirror_0"]
+    hung = oriented_box_of_mesh(unit, s.correction @ T)
+    assert s.support == "wall" and hung.centre[1] + hung.extents[1] / 2 == pytest.approx(2.5, abs=1e-6)
+
+
+def test_the_stage_records_each_objects_support(tmp_path):
+    state = _state([("a", affine_from_rts(np.eye(3), [0.0, 2.0, FLOOR + 1.5], 1.0))])   # 1 m up
+    contact(state, StageContext("physics", PipelineConfig(), tmp_path, None, lambda *a, **k: None, lambda: None))
+    a = state.objects["a"]
+    assert a.support == "floor" and a.T[2, 3] == pytest.approx(FLOOR + 0.5)
+    assert a.history[1].score["support"] == 1.0

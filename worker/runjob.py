@@ -128,9 +128,10 @@ def _run(job: Job, ctx: WorkerContext, area: Path, lease: Lease) -> str:
         files["panorama.png"] = str(area / "inputs" / "scene" / "panoramas" / "pano.png")
     outputs = publish_outputs(job.id, files, ctx.storage)
     objects = [ObjectState(name=o.name, label=o.label, status=o.status, error=o.error,
-                           source=o.asset.source if o.asset else None, seconds=o.seconds) for o in result.objects]
+                           source=o.asset.source if o.asset else None, seconds=o.seconds, support=o.support,
+                           warnings=o.warnings) for o in result.objects]
     return _finish(ctx, job.id, area, "succeeded", outputs=outputs, objects=objects, progress=1.0,
-                   frame=Frame(ply_axes=config.export.ply_axes))
+                   frame=Frame(ply_axes=config.export.ply_axes), warnings=list(result.warnings))
 
 
 def _prepare(job: Job, ctx: WorkerContext, area: Path, config, reporter: ProgressReporter):

@@ -81,18 +81,23 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="pano3d-") as tmp:
         workdir = Path(args.workdir) if args.workdir else Path(tmp)
         result = Pipeline(config).run(inputs, workdir, ProgressPrinter(quiet=args.quiet), out_dir=out)
-    print(summary_table(result, time.perf_counter() - t0))
+    print(summary_table(result, time.perf_counter() - t0, inputs.warnings))
     if not result.placed:
         print("pano3d: error: no object could be placed (see the table above)", file=sys.stderr)
         return 1
     return 0
 
 
-def summary_table(result, total_seconds: float) -> str:
+def summary_table(result, total_seconds: float, printed: list[str] = ()) -> str:
+    """The per-object table, every object's warnings and the scene's (less those already
+    `printed`), the stage times and the totals."""
     lines = [f"{'object':<24} {'label':<16} {'status':<8} {'seconds':>8}  note"]
     for o in result.objects:
         note = o.error or (o.asset.source if o.asset else "")
         lines.append(f"{o.name:<24} {o.label:<16} {o.status:<8} {sum(o.seconds.values()):8.2f}  {note}")
+    for o in result.objects:
+        lines += [f"warning: {o.name}: {w}" for w in o.warnings]
+    lines += [f"warning: {w}" for w in result.warnings if w not in printed]
     lines.append("")
     lines.append("  ".join(f"{s} {t:.2f}s" for s, t in result.seconds.items()))
     lines.append(f"placed {len(result.placed)} / {len(result.objects)} objects in {total_seconds:.1f} s; "

@@ -37,6 +37,7 @@ from pipeline.config import ExportConfig
 from pipeline.errors import Pano3DError
 from pipeline.export.glb import check_transform, write_object_glb, write_scene_glb
 from pipeline.export.ply import write_ply
+from pipeline.export.diagnostics import diagnose
 from pipeline.export.previews import (RENDER_HEIGHT, SceneCaster, mask_iou, overlay_image, shown_objects,
                                       topdown_image)
 from pipeline.export.splats import empty_gaussians, gaussians_from_mesh, raise_degree
@@ -110,6 +111,7 @@ def export_scene(result: SceneResult, inputs: SceneInputs, out_dir: str | Path,
     for k, obj in shown_objects(result):
         if masks.get(obj.name) is not None:
             obj.mask_iou = mask_iou(np.asarray(masks[obj.name], bool), instances == k)
+    diagnose(result)  # per-object warnings and the scene summary, before transforms.json is written
 
     placed = [(k, o) for k, o in enumerate(result.objects) if o.status == "placed"]
     stems = file_stems([o.name for o in result.objects])

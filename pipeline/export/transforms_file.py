@@ -10,8 +10,13 @@ timing, failed objects included. Schema: docs/transforms.schema.json (draft 2020
     objects          per instance: name, label, asset (source or null), status
                      ("placed" | "failed"), error (failed only), T_world and T_export
                      (4x4 row-major; null when failed), stages [{stage, T_world, score}],
-                     mask_iou (null when not computed), seconds {stage: s},
-                     files {glb, ply} (paths relative to the folder, placed objects)
+                     mask_iou (null when not computed), support ("floor", "wall",
+                     another object's name, or null), warnings [text] (what makes
+                     the placement doubtful; pipeline/export/diagnostics.py),
+                     seconds {stage: s}, files {glb, ply} (paths relative to the
+                     folder, placed objects)
+    warnings         the scene's warnings: inputs, stage fallbacks, the summary of
+                     doubtful objects
 
 T_export = C T_world C^-1 (see `axes`): the placement for a local-frame mesh expressed
 in the export axes. Non-finite numbers become null (JSON has no NaN).
@@ -68,6 +73,8 @@ def object_entry(obj: ObjectResult, axes: str, files: dict[str, str] | None = No
     entry["stages"] = [{"stage": s.stage, "T_world": _matrix(s.T), "score": {k: _number(v) for k, v in s.score.items()}}
                        for s in obj.history]
     entry["mask_iou"] = None if obj.mask_iou is None else _number(obj.mask_iou)
+    entry["support"] = obj.support
+    entry["warnings"] = list(obj.warnings)
     entry["seconds"] = {k: _number(v) for k, v in obj.seconds.items()}
     if files:
         entry["files"] = dict(files)
@@ -86,6 +93,7 @@ def transforms_document(result: SceneResult, axes: str,
         "layout": layout_entry(result.background.layout),
         "upright": result.upright,
         "objects": [object_entry(o, axes, files.get(o.name)) for o in result.objects],
+        "warnings": list(result.warnings),
     }
 
 

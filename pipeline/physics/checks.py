@@ -6,8 +6,9 @@ Four checks per placed object (world frame, Z up, floor at z = -camera_height):
   mask with IoU >= VISIBLE_IOU (`ObjectResult.mask_iou`, set by the export stage);
 - size: every side of its box within its label's bound (`pipeline.priors.sizes`);
 - supported: its bottom is on the floor, on the top of another object under it, or,
-  for a wall-mounted label, its box touches a wall of the room layout (within the
-  tolerances below);
+  for a wall-mounted label, its back meets a wall: the room layout's, or the far side
+  of an against-wall object it hangs over; for a ceiling label, its top at the
+  ceiling (within the tolerances below);
 - inside: at least INSIDE_SHARE of its footprint lies in the layout polygon (grown by
   ROOM_MARGIN) and its box between floor and ceiling (within ROOM_MARGIN).
 
@@ -84,12 +85,21 @@ def resting_on(name: str, boxes: dict[str, OrientedBox], floor_z: float) -> str 
     return best
 
 
-def on_wall(b: OrientedBox, polygon: np.ndarray | None) -> bool:
-    if polygon is None:
-        return False
-    from shapely.geometry import Polygon
+def on_wall(name: str, boxes: dict[str, OrientedBox], placements: dict[str, str | None],
+            polygon: np.ndarray | None) -> bool:
+    """Whether the object's back, along the ray through its centre, is within WALL_TOL
+    of a wall behind it (`pipeline.physics.support.wall_distances`: the layout's wall,
+    or the far side of an against-wall object)."""
+    from pipeline.physics.support import back_distance, centre_direction, wall_distances
 
-    return float(Polygon(polygon).exterior.distance(b.footprint())) <= WALL_TOL
+    direction = centre_direction(boxes[name])
+    if direction is None:
+        return False
+    back = back_distance(boxes[name], direction)
+    walls = wall_distances(name, boxes, placements, None)
+    if polygon is not None:
+        walls += wall_distances(name, boxes, placements, polygon)
+    return any(abs(w - back) <= WALL_TOL for w in walls)
 
 
 def inside_room(b: OrientedBox, layout: Layout | None, floor_z: float) -> bool | None:
@@ -110,6 +120,7 @@ def scene_checks(objects: list[ObjectResult], layout: Layout | None, camera_heig
     """ObjectCheck of every object in order; a failed object fails every check."""
     floor_z = -float(camera_height)
     boxes = _placed_boxes(objects)
+    placements = {o.name: (r.placement if (r := size_range(o.label)) is not None else None) for o in objects}
     polygon = None if layout is None or layout.polygon is None else np.asarray(layout.polygon, dtype=np.float64)
     out = []
     for o in objects:
@@ -131,7 +142,12 @@ def scene_checks(objects: list[ObjectResult], layout: Layout | None, camera_heig
         if bad:
             reasons.append(f"size outside the range of {r.label!r}: " + "; ".join(bad))
         support = resting_on(o.name, boxes, floor_z)
-        if support is None and r is not None and r.placement == "wall-mounted" and on_wall(b, polygon):
+        ceiling = None if layout is None or layout.ceiling_height is None else floor_z + float(layout.ceiling_height)
+        if support is None and r is not None and r.placement == "ceiling" and ceiling is not None \
+                and abs(_top(b) - ceiling) <= SUPPORT_TOL:
+            support = "ceiling"
+        if support is None and r is not None and r.placement == "wall-mounted" and on_wall(o.name, boxes, placements,
+                                                                                          polygon):
             support = "wall"
         if support is None:
             reasons.append(f"floating: bottom {_bottom(b) - floor_z:.2f} m above the floor, on nothing")

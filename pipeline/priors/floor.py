@@ -16,7 +16,9 @@ object (its contacts). Per instance, on the H x 2H panorama:
    typical height, contacts on that plane), "hidden-floor" (on the floor behind a
    nearer object: distance from the size prior, beyond the occluder), "free"
    (wall-mounted or hanging, or nothing below it: the size prior and the mask's
-   angular size, or the room layout's wall when one is known and agrees).
+   angular size, or the room layout's wall when one is known and agrees). A label
+   that stands on the floor (catalogue placement floor or against-wall) is never
+   "free": without a contact its bottom is hidden ("hidden-floor").
 4. A sparse pseudo point cloud: every few mask pixels lifted onto a vertical surface
    through their column's contact (the front of a box-like object).
 
@@ -39,8 +41,9 @@ MIN_CONTACTS = 3
 ENVELOPE_TOL = 0.04
 #: Pseudo point cloud size (points taken evenly from the mask's pixels).
 MAX_POINTS = 800
-#: Placement kinds of the catalogue that never touch the floor.
+#: Placement kinds of the catalogue that never touch the floor, and those that always do.
 OFF_FLOOR = ("wall-mounted", "ceiling")
+ON_FLOOR = ("floor", "against-wall")
 #: Nearest plausible distance of an object from the camera (m).
 MIN_DISTANCE = 0.3
 #: An object hidden behind another is at least this far behind the occluder's front (m).
@@ -252,12 +255,19 @@ def floor_prior(masks: dict[str, np.ndarray], camera_height: float, placements: 
             out[name] = ObjectPrior("floor", float(d.min()), floor_z, contacts, billboard(mask, cols[keep], d),
                                     reason=f"{int(keep.sum())} floor contacts")
         elif contacts is not None:
-            pending.append((name, "free", "below it is floor far behind it (the floor there would make it "
-                                          f"over {FLOOR_AGREEMENT:g} x its typical size): it hangs or is hidden", None))
+            far = ("below it is floor far behind it (the floor there would make it over "
+                   f"{FLOOR_AGREEMENT:g} x its typical size)")
+            if placement in ON_FLOOR:  # it cannot hang: something the masks miss hides its bottom
+                pending.append((name, "hidden-floor", f"{far}; its label stands on the floor", None))
+            else:
+                pending.append((name, "free", f"{far}: it hangs or is hidden", None))
         elif occluded.any() or at_edge.any():
             why = (f"its floor contact is hidden by {names[support_id]}" if support_id is not None
                    else "it runs off the bottom of the panorama")
             pending.append((name, "hidden-floor", why, names[support_id] if support_id is not None else None))
+        elif placement in ON_FLOOR:
+            pending.append((name, "hidden-floor", "no floor below its lowest pixels, but its label stands on the "
+                                                  "floor", None))
         else:
             pending.append((name, "free", "no floor below its lowest pixels", None))
     # Second pass: what depends on other objects (occluders' distances, supports' heights).

@@ -22,15 +22,27 @@ MEASURED_SOURCES = ("given", "gt")
 
 def size_prior(obj: ObjectResult) -> np.ndarray | None:
     """(3,) typical (w, d, h) metres: the generator's size hint, else the library entry of
-    the label, else the label's row of the size table (`pipeline.priors.sizes`)."""
+    the label, else the label's row of the size table (`pipeline.priors.sizes`). A
+    library asset of another kind than the label (a stand-in) brings its own kind's
+    size: the label's typical size is used instead."""
     from pipeline.generators.base import HINT_SIZE
 
     hint = obj.asset.hints.get(HINT_SIZE) if obj.asset is not None else None
-    if hint is not None:
+    if hint is not None and not stand_in(obj):
         return np.asarray(hint, dtype=np.float64)
     lib = AssetLibrary.default()
     ids = lib.find(obj.label)
     return np.asarray(lib.entry(ids[0]).size, dtype=np.float64) if ids else typical_size(obj.label)
+
+
+def stand_in(obj: ObjectResult) -> bool:
+    """Whether the object's shape is a library asset of another kind than its label (the
+    library's lookup of the label by name and synonym does not hold it)."""
+    from pipeline.generators.base import HINT_ASSET_ID
+
+    asset_id = obj.asset.hints.get(HINT_ASSET_ID) if obj.asset is not None else None
+    lib = AssetLibrary.default()
+    return asset_id is not None and asset_id in lib.ids() and asset_id not in lib.find(obj.label)
 
 
 class Targets:

@@ -1,5 +1,7 @@
-"""Physics stage backend `contact` (pipeline.physics.contact): set near-floor objects
-on the floor, separate interpenetrating ones with minimal, order-independent,
+"""Physics stage backend `contact`: first decide what each object stands on
+(pipeline.physics.support: floor, another object's top, or a wall for wall-mounted
+labels; recorded as `ObjectResult.support`, a correction as a "physics" step with
+support 1), then (pipeline.physics.contact) set near-floor objects on the floor, separate interpenetrating ones with minimal, order-independent,
 bounded moves, keep them inside the room polygon when a layout exists.
 
 Every move is recorded in the moved object's history (stage "physics": the move
@@ -13,6 +15,7 @@ import numpy as np
 
 from pipeline.metrics import oriented_box_of_mesh
 from pipeline.physics.contact import settle
+from pipeline.physics.support import decide_supports
 
 
 def contact(state, ctx) -> dict:
@@ -21,6 +24,14 @@ def contact(state, ctx) -> dict:
         return {}
     layout = state.background.layout if state.background is not None else None
     room = layout.polygon if layout is not None else None
+    supports = decide_supports({o.name: oriented_box_of_mesh(o.asset.mesh, o.T) for o in placed},
+                               {o.name: o.label for o in placed}, -state.camera_height, room)
+    for obj in placed:
+        s = supports[obj.name]
+        obj.support = s.support
+        if not np.allclose(s.correction, np.eye(4)):
+            obj.place("physics", s.correction @ obj.T, support=1.0, dx=s.correction[0, 3], dy=s.correction[1, 3],
+                      dz=s.correction[2, 3], scale=float(s.correction[0, 0]))
     boxes = [oriented_box_of_mesh(o.asset.mesh, o.T) for o in placed]
     result = settle(boxes, -state.camera_height, ctx.config.physics.max_move, room)
     still = {i for pair in result.overlaps for i in pair}

@@ -75,6 +75,9 @@ def test_events_arrive_in_order_and_end_with_the_job(finished):
     names = sorted(m.stem for m in (EXAMPLE / "masks" / "pano").glob("*.png"))
     assert sorted(o["name"] for o in final["objects"]) == names
     assert all(o["status"] == "placed" and o["source"] for o in final["objects"])
+    # Each object says what it stands on, or why it is doubtful (issue 26's diagnostics).
+    assert all(isinstance(o["warnings"], list) and (o["support"] or o["warnings"]) for o in final["objects"])
+    assert isinstance(final["warnings"], list)
     assert final["frame"]["units"] == "metres" and final["frame"]["ply_axes"] == "y-up"
 
 

@@ -1,0 +1,163 @@
+"""What each object stands on: the floor, the top of another object, or a wall.
+
+Decided per placed object from its label's placement kind (`pipeline.priors.sizes`)
+and the boxes of the placed objects (world frame, Z up, camera at the origin):
+
+- wall-mounted labels (mirror, picture, wall TV, upper cabinet, radiator) hang on the
+  wall behind them along the horizontal ray through their centre: the room layout's
+  wall when one is known, else the far side of an against-wall object that ray
+  crosses (a mirror over a sink cabinet hangs on the cabinet's wall); of several, the
+  one nearest to the object's back. The object
+  is scaled about the camera so that its back meets that wall (its image stays the
+  same), as far as its size bound allows, then moved the rest of the way.
+- ceiling labels (a pendant lamp, a ceiling fan) are left where they are;
+- every other object rests on the floor or on the top of an object under it (that
+  covers UNDER_SHARE of its footprint); one that rests on neither is set on the
+  highest such top below its middle, else on the floor (a chair tucked under a table stands on
+  the floor: its footprint is under the table, its bottom far below the top).
+
+`decide_supports` returns each object's support and its correction as a 4 x 4
+transform applied on the left of its T.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.metrics import OrientedBox
+from pipeline.physics.checks import UNDER_SHARE, WALL_TOL, resting_on
+from pipeline.priors.sizes import size_range
+
+#: A wall is looked for up to this far (m) behind a wall-mounted object's back.
+WALL_REACH = 4.0
+#: Scaling about the camera to reach a wall stays within these factors.
+MIN_SCALE, MAX_SCALE = 0.5, 3.0
+
+
+@dataclass(frozen=True)
+class Support:
+    """support: "floor", "wall", another object's name, or None (undecided);
+    correction (4, 4): world transform applied on the left of the object's T;
+    reason: in words."""
+
+    support: str | None
+    correction: np.ndarray
+    reason: str
+
+
+def _bottom(b: OrientedBox) -> float:
+    return float(b.centre[2] - b.extents[2] / 2)
+
+
+def _top(b: OrientedBox) -> float:
+    return float(b.centre[2] + b.extents[2] / 2)
+
+
+def centre_direction(b: OrientedBox) -> np.ndarray | None:
+    """Unit horizontal direction from the camera to the box centre (None at the camera)."""
+    centre = np.asarray(b.centre[:2], dtype=np.float64)
+    dist = float(np.linalg.norm(centre))
+    return None if dist < 1e-6 else centre / dist
+
+
+def back_distance(b: OrientedBox, direction: np.ndarray) -> float:
+    """How far along `direction` the box's footprint reaches (its back, seen from the camera)."""
+    corners = np.asarray(b.footprint().exterior.coords)[:4]
+    return float(np.max(corners @ direction))
+
+
+def wall_distances(name: str, boxes: dict[str, OrientedBox], placements: dict[str, str | None],
+                   polygon: np.ndarray | None) -> list[float]:
+    """Distances along the horizontal ray through the object's centre to what can be the
+    wall behind it: the layout's wall when there is a layout, else the far side of every
+    against-wall object the ray crosses."""
+    from shapely.geometry import LineString, Polygon
+
+    direction = centre_direction(boxes[name])
+    if direction is None:
+        return []
+    ray = LineString([(0.0, 0.0), tuple(100.0 * direction)])
+    shapes = ([Polygon(np.asarray(polygon, dtype=np.float64)).exterior] if polygon is not None else
+              [boxes[n].footprint().exterior for n in boxes
+               if n != name and placements.get(n) == "against-wall"])
+    out = []
+    for shape in shapes:
+        hit = shape.intersection(ray)
+        points = [g for g in getattr(hit, "geoms", [hit]) if not g.is_empty and g.geom_type == "Point"]
+        if points:
+            # The layout's nearest wall; an object's far side (where the ray leaves it).
+            pick = min if polygon is not None else max
+            out.append(pick(float(np.hypot(p.x, p.y)) for p in points))
+    return out
+
+
+def _hang_on_wall(name: str, b: OrientedBox, label: str, walls: list[float]) -> Support | None:
+    direction = centre_direction(b)
+    if direction is None or not walls:
+        return None
+    back = back_distance(b, direction)
+    walls = [w for w in walls if 0.1 < w <= back + WALL_REACH]
+    if not walls:
+        return None
+    wall = min(walls, key=lambda w: abs(w - back))
+    k = float(np.clip(wall / max(back, 1e-6), MIN_SCALE, MAX_SCALE))
+    C = np.diag([k, k, k, 1.0])
+    C[:2, 3] = (wall - k * back) * direction   # what scaling about the camera did not cover
+    bounds = size_range(label)
+    if bounds is not None:
+        C = _within_bounds(b, C, bounds, direction) @ C
+    return Support("wall", C, f"hangs on the wall {wall:.2f} m away (scaled x{k:.2f} about the camera)")
+
+
+def _within_bounds(b: OrientedBox, C: np.ndarray, bounds, direction: np.ndarray) -> np.ndarray:
+    """(4, 4) world transform that brings box b, moved by C, within its label's bound by
+    scaling along its own axes about its back (the side on the wall) and its vertical
+    centre: a side along the view ray changes the image little, the others as little
+    as the bound allows."""
+    k = C[0, 0]
+    sides = k * np.asarray(b.extents, dtype=np.float64)
+    lo, hi = bounds.bounds_for(sides, factor=1.0)
+    ratio = np.clip(sides, lo, hi) / sides
+    if np.allclose(ratio, 1.0):
+        return np.eye(4)
+    c, s = np.cos(b.yaw), np.sin(b.yaw)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    centre = C[:3, :3] @ np.asarray(b.centre) + C[:3, 3]
+    # The anchor: on each horizontal box axis the face away from the camera.
+    toward = R.T @ np.r_[direction, 0.0]
+    anchor = centre + R @ (np.sign(toward) * sides / 2 * np.array([1.0, 1.0, 0.0]))
+    A = np.eye(4)
+    A[:3, :3] = R @ np.diag(ratio) @ R.T
+    A[:3, 3] = anchor - A[:3, :3] @ anchor
+    return A
+
+
+def decide_supports(boxes: dict[str, OrientedBox], labels: dict[str, str], floor_z: float,
+                    polygon: np.ndarray | None = None) -> dict[str, Support]:
+    """Support of every object of `boxes` (module docstring). labels: name -> label."""
+    placements = {n: (r.placement if (r := size_range(labels[n])) is not None else None) for n in boxes}
+    out: dict[str, Support] = {}
+    for name, b in boxes.items():
+        if placements[name] == "ceiling":  # hangs from the ceiling: never set down
+            out[name] = Support(None, np.eye(4), "hangs from the ceiling")
+            continue
+        if placements[name] == "wall-mounted":
+            s = _hang_on_wall(name, b, labels[name], wall_distances(name, boxes, placements, polygon))
+            out[name] = s or Support(None, np.eye(4), "no wall found behind it")
+            continue
+        on = resting_on(name, boxes, floor_z)
+        if on is not None:
+            out[name] = Support(on, np.eye(4), "rests there")
+            continue
+        bottom, fp = _bottom(b), b.footprint()
+        # Tops below its middle can carry it (one above its bottom: it sank into its support).
+        under = [(n, _top(o)) for n, o in boxes.items()
+                 if n != name and _top(o) < float(b.centre[2])
+                 and fp.intersection(o.footprint()).area >= UNDER_SHARE * max(fp.area, 1e-9)]
+        target, z = max(under, key=lambda t: t[1]) if under else ("floor", floor_z)
+        C = np.eye(4)
+        C[2, 3] = z - bottom
+        out[name] = Support(target, C, f"set down {bottom - z:.2f} m onto {target}")
+    return out
