@@ -490,3 +490,24 @@ def test_transforms_json_says_what_each_object_stands_on_and_what_is_doubtful(sy
     doubtful = [n for n, o in entries.items() if o["warnings"]]
     if doubtful:
         assert any(all(n in w for n in doubtful) for w in doc["warnings"]), doc["warnings"]
+
+
+def test_the_novel_view_looks_at_the_objects_from_a_top_corner(synth):
+    from pipeline.export.viewpoint import _box_corners, objects_camera
+    from pipeline.metrics import oriented_box_of_mesh
+
+    scene, result, _ = synth
+    boxes = [oriented_box_of_mesh(o.asset.mesh, o.T) for o in placed(result)]
+    layout = result.background.layout
+    camera = objects_camera(layout, boxes, result.camera_height)
+    position = camera.c2w[:3, 3]
+    assert position[2] > 0.5  # up under the ceiling, above the panorama's eye height
+    uv, z = camera.project(np.array([b.centre for b in boxes]))
+    assert (z > 0).all()
+    assert ((uv >= 0) & (uv <= [camera.width, camera.height])).all()  # every object in the picture
+    uv, z = camera.project(np.concatenate([_box_corners(b) for b in boxes]))
+    inside = (z > 0) & ((uv >= 0) & (uv <= [camera.width, camera.height])).all(axis=1)
+    assert inside.mean() > 0.8  # and most of each
+    from shapely.geometry import Point, Polygon
+
+    assert Polygon(layout.polygon).contains(Point(position[:2]))

@@ -73,10 +73,12 @@ def thinned(gaussians: Gaussians, keep: np.ndarray, budget: int, seed: int = 0) 
 
 
 def novel_view(background: Gaussians, objects: Gaussians | None, layout: Layout | None,
-               size: tuple[int, int] = SIZE, budget: int = OBJECT_BUDGET) -> np.ndarray:
-    """(h, w, 3) uint8 render from `novel_camera` of the world-frame background and
-    object Gaussians together (the content of scene.ply; objects thinned to `budget`)."""
-    camera = novel_camera(layout, size)
+               size: tuple[int, int] = SIZE, budget: int = OBJECT_BUDGET,
+               camera: PinholeCamera | None = None) -> np.ndarray:
+    """(h, w, 3) uint8 render from `camera` (default `novel_camera`) of the world-frame
+    background and object Gaussians together (the content of scene.ply; objects thinned
+    to `budget`)."""
+    camera = camera if camera is not None else novel_camera(layout, size)
     parts = [thinned(background, in_view(background, camera), len(background))]
     if objects is not None and len(objects):
         parts.append(thinned(objects, in_view(objects, camera), budget))

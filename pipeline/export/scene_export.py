@@ -10,9 +10,13 @@
     preview/render_panorama.png  the composed scene re-rendered from the panorama centre
     preview/topdown.png        floor plan
     preview/background.png     the inpainted panorama, when there is one
-    preview/novel_view.png     scene.ply's Gaussians rendered from 1 m away from the panorama
-                               centre (`pipeline.background.preview`; objects thinned for speed),
-                               when there are background Gaussians
+    preview/novel_view.png     scene.ply's Gaussians rendered from a top corner of the room,
+                               looking at the placed objects (`viewpoint.objects_camera`; without
+                               objects 1 m from the panorama centre, `pipeline.background.preview`;
+                               objects thinned for speed), when there are background Gaussians
+
+transforms.json and every placed object carry the diagnostics of `diagnostics.diagnose`
+(support, warnings, the scene's summary), computed after the silhouettes' mask IoU.
 
 <stem> is the instance name with characters outside [A-Za-z0-9._-] replaced by "_"
 (names come from user files: this keeps every path inside objects/); transforms.json
@@ -35,14 +39,16 @@ from PIL import Image
 from pipeline.background.preview import novel_view
 from pipeline.config import ExportConfig
 from pipeline.errors import Pano3DError
+from pipeline.export.diagnostics import diagnose
 from pipeline.export.glb import check_transform, write_object_glb, write_scene_glb
 from pipeline.export.ply import write_ply
-from pipeline.export.diagnostics import diagnose
 from pipeline.export.previews import (RENDER_HEIGHT, SceneCaster, mask_iou, overlay_image, shown_objects,
                                       topdown_image)
 from pipeline.export.splats import empty_gaussians, gaussians_from_mesh, raise_degree
 from pipeline.export.transforms_file import write_transforms
+from pipeline.export.viewpoint import objects_camera
 from pipeline.geometry.gaussians import Gaussians, transform_gaussians
+from pipeline.metrics import oriented_box_of_mesh
 from pipeline.scene import ObjectResult, SceneInputs, SceneResult
 
 
@@ -146,6 +152,8 @@ def export_scene(result: SceneResult, inputs: SceneInputs, out_dir: str | Path,
             keep(_save_png(result.background.inpainted, out / "preview" / "background.png"))
         if background is not None:
             objects = merge_gaussians(splats[:-1]) if len(splats) > 1 else None
-            view = novel_view(*_same_degree(background, objects), result.background.layout)
+            shown = [oriented_box_of_mesh(o.asset.mesh, o.T) for _, o in shown_objects(result)]
+            camera = objects_camera(result.background.layout, shown, result.camera_height)
+            view = novel_view(*_same_degree(background, objects), result.background.layout, camera=camera)
             keep(_save_png(view, out / "preview" / "novel_view.png"))
     return written
