@@ -166,3 +166,18 @@ def test_the_stage_records_each_objects_support(tmp_path):
     a = state.objects["a"]
     assert a.support == "floor" and a.T[2, 3] == pytest.approx(FLOOR + 0.5)
     assert a.history[1].score["support"] == 1.0
+
+
+def test_with_measured_depth_supports_only_move_objects_a_little():
+    from pipeline.physics.support import decide_supports
+
+    boxes = {"chair_0": box(1.5, 1.0, FLOOR + 1.0, 0.5, 0.5, 0.9),           # 1 m up: not moved
+             "stool_0": box(-1.0, 1.0, FLOOR + 0.2, 0.4, 0.4, 0.6),          # 0.2 m up: set down
+             "mirror_0": box(0.0, 1.7, 0.0, 0.5, 0.05, 0.7)}                 # 0.3 m off the wall
+    labels = {"chair_0": "chair", "stool_0": "stool", "mirror_0": "mirror"}
+    room = np.array([[-2.0, -1.0], [2.0, -1.0], [2.0, 2.0], [-2.0, 2.0]])
+    s = decide_supports(boxes, labels, FLOOR, room, max_move=0.3)
+    assert s["chair_0"].support is None and np.allclose(s["chair_0"].correction, np.eye(4))
+    assert s["stool_0"].support == "floor" and s["stool_0"].correction[2, 3] == pytest.approx(-0.2)
+    assert s["mirror_0"].support == "wall" and s["mirror_0"].correction[0, 0] == 1.0  # moved, not scaled
+    assert s["mirror_0"].correction[1, 3] == pytest.approx(2.0 - 1.725)

@@ -141,14 +141,12 @@ def scene_checks(objects: list[ObjectResult], layout: Layout | None, camera_heig
             size = not bad
         if bad:
             reasons.append(f"size outside the range of {r.label!r}: " + "; ".join(bad))
-        support = resting_on(o.name, boxes, floor_z)
+        wall = r is not None and r.placement == "wall-mounted" and on_wall(o.name, boxes, placements, polygon)
+        support = "wall" if wall else resting_on(o.name, boxes, floor_z)
         ceiling = None if layout is None or layout.ceiling_height is None else floor_z + float(layout.ceiling_height)
         if support is None and r is not None and r.placement == "ceiling" and ceiling is not None \
                 and abs(_top(b) - ceiling) <= SUPPORT_TOL:
             support = "ceiling"
-        if support is None and r is not None and r.placement == "wall-mounted" and on_wall(o.name, boxes, placements,
-                                                                                          polygon):
-            support = "wall"
         if support is None:
             reasons.append(f"floating: bottom {_bottom(b) - floor_z:.2f} m above the floor, on nothing")
         inside = inside_room(b, layout, floor_z)

@@ -93,7 +93,7 @@ def wall_distances(name: str, boxes: dict[str, OrientedBox], placements: dict[st
     return out
 
 
-def _hang_on_wall(name: str, b: OrientedBox, label: str, walls: list[float]) -> Support | None:
+def _hang_on_wall(name: str, b: OrientedBox, label: str, walls: list[float], scale: bool = True) -> Support | None:
     direction = centre_direction(b)
     if direction is None or not walls:
         return None
@@ -102,7 +102,7 @@ def _hang_on_wall(name: str, b: OrientedBox, label: str, walls: list[float]) -> 
     if not walls:
         return None
     wall = min(walls, key=lambda w: abs(w - back))
-    k = float(np.clip(wall / max(back, 1e-6), MIN_SCALE, MAX_SCALE))
+    k = float(np.clip(wall / max(back, 1e-6), MIN_SCALE, MAX_SCALE)) if scale else 1.0
     C = np.diag([k, k, k, 1.0])
     C[:2, 3] = (wall - k * back) * direction   # what scaling about the camera did not cover
     bounds = size_range(label)
@@ -135,8 +135,23 @@ def _within_bounds(b: OrientedBox, C: np.ndarray, bounds, direction: np.ndarray)
 
 
 def decide_supports(boxes: dict[str, OrientedBox], labels: dict[str, str], floor_z: float,
-                    polygon: np.ndarray | None = None) -> dict[str, Support]:
-    """Support of every object of `boxes` (module docstring). labels: name -> label."""
+                    polygon: np.ndarray | None = None, max_move: float | None = None) -> dict[str, Support]:
+    """Support of every object of `boxes` (module docstring). labels: name -> label.
+    max_move: with measured depth, the objects' distances are measured, not guessed: a
+    correction that would move an object farther than this (m) is not made (its
+    support stays undecided), and a wall is reached by moving, never by scaling."""
+    out = _supports(boxes, labels, floor_z, polygon, measured=max_move is not None)
+    if max_move is None:
+        return out
+    for name, s in out.items():
+        if float(np.linalg.norm(s.correction[:3, 3])) > max_move + 1e-9:
+            out[name] = Support(None, np.eye(4), f"{s.reason}: more than {max_move:g} m from the measured placement, "
+                                                 "not moved")
+    return out
+
+
+def _supports(boxes: dict[str, OrientedBox], labels: dict[str, str], floor_z: float,
+              polygon: np.ndarray | None, measured: bool) -> dict[str, Support]:
     placements = {n: (r.placement if (r := size_range(labels[n])) is not None else None) for n in boxes}
     out: dict[str, Support] = {}
     for name, b in boxes.items():
@@ -144,7 +159,8 @@ def decide_supports(boxes: dict[str, OrientedBox], labels: dict[str, str], floor
             out[name] = Support(None, np.eye(4), "hangs from the ceiling")
             continue
         if placements[name] == "wall-mounted":
-            s = _hang_on_wall(name, b, labels[name], wall_distances(name, boxes, placements, polygon))
+            s = _hang_on_wall(name, b, labels[name], wall_distances(name, boxes, placements, polygon),
+                              scale=not measured)
             out[name] = s or Support(None, np.eye(4), "no wall found behind it")
             continue
         on = resting_on(name, boxes, floor_z)

@@ -1,7 +1,7 @@
 """Physics stage backend `contact`: first decide what each object stands on
 (pipeline.physics.support: floor, another object's top, or a wall for wall-mounted
 labels; recorded as `ObjectResult.support`, a correction as a "physics" step with
-support 1), then (pipeline.physics.contact) set near-floor objects on the floor, separate interpenetrating ones with minimal, order-independent,
+support 1; with measured depth only corrections within physics.max_move), then (pipeline.physics.contact) set near-floor objects on the floor, separate interpenetrating ones with minimal, order-independent,
 bounded moves, keep them inside the room polygon when a layout exists.
 
 Every move is recorded in the moved object's history (stage "physics": the move
@@ -16,6 +16,7 @@ import numpy as np
 from pipeline.metrics import oriented_box_of_mesh
 from pipeline.physics.contact import settle
 from pipeline.physics.support import decide_supports
+from pipeline.stages.align import MEASURED_SOURCES
 
 
 def contact(state, ctx) -> dict:
@@ -25,7 +26,8 @@ def contact(state, ctx) -> dict:
     layout = state.background.layout if state.background is not None else None
     room = layout.polygon if layout is not None else None
     supports = decide_supports({o.name: oriented_box_of_mesh(o.asset.mesh, o.T) for o in placed},
-                               {o.name: o.label for o in placed}, -state.camera_height, room)
+                               {o.name: o.label for o in placed}, -state.camera_height, room,
+                               ctx.config.physics.max_move if state.depth_source in MEASURED_SOURCES else None)
     for obj in placed:
         s = supports[obj.name]
         obj.support = s.support
