@@ -82,3 +82,17 @@ def test_real_bench_runs_a_boxed_panorama_and_scores_every_object(tmp_path, caps
     assert (out / "bathroom_mp3d" / "checks_topdown.png").exists()
     assert (out / "bathroom_mp3d" / "preview" / "novel_view.png").exists()
     assert "all four" in capsys.readouterr().out
+
+
+def test_a_stand_in_of_another_kind_is_a_weak_match_with_its_kind_and_score():
+    from pipeline.assets import AssetLibrary
+    from pipeline.export.diagnostics import match_of, weak_match
+    from pipeline.generators.base import HINT_ASSET_ID
+
+    lib = AssetLibrary.default()
+    o = placed("filing_cabinet_1", "filing cabinet", (0.0, 1.0, -1.6 + 0.5), (0.5, 0.6, 1.0))
+    o.asset = Asset("library:trashcan", mesh=o.asset.mesh, score=0.25, hints={HINT_ASSET_ID: "trashcan"})
+    assert match_of(o) == {"kind": lib.entry("trashcan").label, "score": 0.25, "stand_in": True}
+    assert "'trash can' stands in" in weak_match(o)
+    o.label = "trash can"
+    assert weak_match(o) is None and match_of(o)["stand_in"] is False

@@ -487,6 +487,9 @@ def test_transforms_json_says_what_each_object_stands_on_and_what_is_doubtful(sy
         else:
             assert o["support"] in ("floor", "wall", "ceiling") or o["support"] in entries, o
             assert not any(w.startswith("floating") for w in o["warnings"]), o
+    for p in scene.objects:
+        if p.name in entries:  # the true asset: its own kind, no stand-in
+            assert entries[p.name]["match"]["kind"] == p.label and not entries[p.name]["match"]["stand_in"]
     doubtful = [n for n, o in entries.items() if o["warnings"]]
     if doubtful:
         assert any(all(n in w for n in doubtful) for w in doc["warnings"]), doc["warnings"]

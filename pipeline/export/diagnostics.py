@@ -23,6 +23,25 @@ from pipeline.physics.checks import scene_checks
 from pipeline.scene import ObjectResult, SceneResult
 
 
+def match_of(obj: ObjectResult) -> dict | None:
+    """{"kind": what the shape is (the library asset's label, "depth-lift", or the
+    generator's source), "score": the generator's score, "stand_in": whether the kind
+    is not the label's} of an object with an asset, else None."""
+    from pipeline.assets import AssetLibrary
+    from pipeline.generators.base import HINT_ASSET_ID
+    from pipeline.stages.align import stand_in
+
+    if obj.asset is None:
+        return None
+    asset_id = obj.asset.hints.get(HINT_ASSET_ID)
+    lib = AssetLibrary.default()
+    if asset_id is not None and asset_id in lib.ids():
+        kind = lib.entry(asset_id).label
+    else:
+        kind = obj.asset.source.split(":", 1)[0]
+    return {"kind": kind, "score": float(obj.asset.score), "stand_in": bool(stand_in(obj))}
+
+
 def weak_match(obj: ObjectResult) -> str | None:
     """Why the object's shape is doubtful, or None."""
     from pipeline.assets import AssetLibrary

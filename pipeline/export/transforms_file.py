@@ -10,7 +10,8 @@ timing, failed objects included. Schema: docs/transforms.schema.json (draft 2020
     objects          per instance: name, label, asset (source or null), status
                      ("placed" | "failed"), error (failed only), T_world and T_export
                      (4x4 row-major; null when failed), stages [{stage, T_world, score}],
-                     mask_iou (null when not computed), support ("floor", "wall",
+                     mask_iou (null when not computed), match {kind, score,
+                     stand_in} (what its shape is; null without an asset), support ("floor", "wall",
                      another object's name, or null), warnings [text] (what makes
                      the placement doubtful; pipeline/export/diagnostics.py),
                      seconds {stage: s}, files {glb, ply} (paths relative to the
@@ -33,6 +34,7 @@ import numpy as np
 
 from pipeline import __version__
 from pipeline.export.axes import transform_to_axes, world_to_axes
+from pipeline.export.diagnostics import match_of
 from pipeline.scene import Layout, ObjectResult, SceneResult
 
 TRANSFORMS_VERSION = 1
@@ -74,6 +76,8 @@ def object_entry(obj: ObjectResult, axes: str, files: dict[str, str] | None = No
                        for s in obj.history]
     entry["mask_iou"] = None if obj.mask_iou is None else _number(obj.mask_iou)
     entry["support"] = obj.support
+    match = match_of(obj)
+    entry["match"] = None if match is None else {**match, "score": _number(match["score"])}
     entry["warnings"] = list(obj.warnings)
     entry["seconds"] = {k: _number(v) for k, v in obj.seconds.items()}
     if files:
