@@ -33,12 +33,13 @@ def match_of(obj: ObjectResult) -> dict | None:
 
     if obj.asset is None:
         return None
-    asset_id = obj.asset.hints.get(HINT_ASSET_ID)
+    source = obj.asset.source
+    asset_id = obj.asset.hints.get(HINT_ASSET_ID) or (source.split(":", 1)[1] if source.startswith("library:") else None)
     lib = AssetLibrary.default()
     if asset_id is not None and asset_id in lib.ids():
         kind = lib.entry(asset_id).label
     else:
-        kind = obj.asset.source.split(":", 1)[0]
+        kind = source.split(":", 1)[0]
     return {"kind": kind, "score": float(obj.asset.score), "stand_in": bool(stand_in(obj))}
 
 
