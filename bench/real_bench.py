@@ -131,7 +131,6 @@ def main(argv: list[str] | None = None) -> int:
         scene = image.stem
         checks, summary = run_scene(image, boxes, Path(args.out) / scene, args.set)
         summaries[scene] = summary
-        iou = {}
         tj = json.loads((Path(args.out) / scene / "transforms.json").read_text())
         iou = {o["name"]: o.get("mask_iou") for o in tj["objects"]}
         for c in checks:

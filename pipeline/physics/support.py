@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.metrics import OrientedBox
-from pipeline.physics.checks import UNDER_SHARE, WALL_TOL, resting_on
+from pipeline.physics.checks import UNDER_SHARE, resting_on
 from pipeline.priors.sizes import size_range
 
 #: A wall is looked for up to this far (m) behind a wall-mounted object's back.
