@@ -36,3 +36,15 @@ def test_unknown_backend_error_names_the_alternatives():
 def test_no_command_prints_help():
     r = run()
     assert r.returncode == 2 and "usage: pano3d" in r.stdout
+
+
+def test_the_compose_summary_prints_each_objects_warnings_and_the_scenes():
+    from pipeline.commands.compose import summary_table
+    from pipeline.scene import Background, ObjectResult, SceneResult
+
+    chair = ObjectResult("chair_0", "chair", status="placed", warnings=["floating: bottom 1.00 m above the floor"])
+    result = SceneResult([chair], Background(), 1.6, warnings=["input note", "1 of 1 placed objects are doubtful"])
+    text = summary_table(result, 1.0, printed=["input note"])
+    assert "warning: chair_0: floating: bottom 1.00 m above the floor" in text
+    assert "warning: 1 of 1 placed objects are doubtful" in text
+    assert "input note" not in text  # printed before the run already
