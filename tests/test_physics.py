@@ -181,3 +181,16 @@ def test_with_measured_depth_supports_only_move_objects_a_little():
     assert s["stool_0"].support == "floor" and s["stool_0"].correction[2, 3] == pytest.approx(-0.2)
     assert s["mirror_0"].support == "wall" and s["mirror_0"].correction[0, 0] == 1.0  # moved, not scaled
     assert s["mirror_0"].correction[1, 3] == pytest.approx(2.0 - 1.725)
+
+
+def test_a_mirror_hung_on_a_far_wall_stays_below_the_ceiling():
+    from pipeline.physics.support import decide_supports
+
+    mirror = box(0.0, 0.8, 0.3, 0.5, 0.05, 0.6)            # its top 0.9 m above the camera, 0.8 m away
+    room = np.array([[-2.0, -1.0], [2.0, -1.0], [2.0, 3.0], [-2.0, 3.0]])
+    ceiling_z = 2.7 + FLOOR                                 # 1.2 m above the camera
+    s = decide_supports({"mirror_0": mirror}, {"mirror_0": "mirror"}, FLOOR, room, ceiling_z=ceiling_z)["mirror_0"]
+    unit = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    hung = oriented_box_of_mesh(unit, s.correction @ affine_from_rts(np.eye(3), mirror.centre, mirror.extents))
+    assert s.support == "wall" and hung.centre[1] + hung.extents[1] / 2 == pytest.approx(3.0, abs=1e-6)
+    assert hung.centre[2] + hung.extents[2] / 2 <= ceiling_z + 1e-9  # scaled x1.33 at most, not x3.6

@@ -9,7 +9,8 @@ and the boxes of the placed objects (world frame, Z up, camera at the origin):
   crosses (a mirror over a sink cabinet hangs on the cabinet's wall); of several, the
   one nearest to the object's back. The object
   is scaled about the camera so that its back meets that wall (its image stays the
-  same), as far as its size bound allows, then moved the rest of the way.
+  same), as far as its size bound, the floor and the ceiling allow, then moved the
+  rest of the way.
 - ceiling labels (a pendant lamp, a ceiling fan) are left where they are;
 - every other object rests on the floor or on the top of an object under it (that
   covers UNDER_SHARE of its footprint); one that rests on neither is set on the
@@ -93,7 +94,8 @@ def wall_distances(name: str, boxes: dict[str, OrientedBox], placements: dict[st
     return out
 
 
-def _hang_on_wall(name: str, b: OrientedBox, label: str, walls: list[float], scale: bool = True) -> Support | None:
+def _hang_on_wall(name: str, b: OrientedBox, label: str, walls: list[float], scale: bool = True,
+                  floor_z: float | None = None, ceiling_z: float | None = None) -> Support | None:
     direction = centre_direction(b)
     if direction is None or not walls:
         return None
@@ -103,6 +105,12 @@ def _hang_on_wall(name: str, b: OrientedBox, label: str, walls: list[float], sca
         return None
     wall = min(walls, key=lambda w: abs(w - back))
     k = float(np.clip(wall / max(back, 1e-6), MIN_SCALE, MAX_SCALE)) if scale else 1.0
+    # Scaled about the camera, it must stay between floor and ceiling.
+    top, bottom = _top(b), _bottom(b)
+    if k > 1.0 and ceiling_z is not None and top > 1e-6:
+        k = max(1.0, min(k, ceiling_z / top))
+    if k > 1.0 and floor_z is not None and bottom < -1e-6:
+        k = max(1.0, min(k, floor_z / bottom))
     C = np.diag([k, k, k, 1.0])
     C[:2, 3] = (wall - k * back) * direction   # what scaling about the camera did not cover
     bounds = size_range(label)
@@ -135,12 +143,13 @@ def _within_bounds(b: OrientedBox, C: np.ndarray, bounds, direction: np.ndarray)
 
 
 def decide_supports(boxes: dict[str, OrientedBox], labels: dict[str, str], floor_z: float,
-                    polygon: np.ndarray | None = None, max_move: float | None = None) -> dict[str, Support]:
+                    polygon: np.ndarray | None = None, max_move: float | None = None,
+                    ceiling_z: float | None = None) -> dict[str, Support]:
     """Support of every object of `boxes` (module docstring). labels: name -> label.
     max_move: with measured depth, the objects' distances are measured, not guessed: a
     correction that would move an object farther than this (m) is not made (its
     support stays undecided), and a wall is reached by moving, never by scaling."""
-    out = _supports(boxes, labels, floor_z, polygon, measured=max_move is not None)
+    out = _supports(boxes, labels, floor_z, polygon, measured=max_move is not None, ceiling_z=ceiling_z)
     if max_move is None:
         return out
     for name, s in out.items():
@@ -151,7 +160,7 @@ def decide_supports(boxes: dict[str, OrientedBox], labels: dict[str, str], floor
 
 
 def _supports(boxes: dict[str, OrientedBox], labels: dict[str, str], floor_z: float,
-              polygon: np.ndarray | None, measured: bool) -> dict[str, Support]:
+              polygon: np.ndarray | None, measured: bool, ceiling_z: float | None) -> dict[str, Support]:
     placements = {n: (r.placement if (r := size_range(labels[n])) is not None else None) for n in boxes}
     out: dict[str, Support] = {}
     for name, b in boxes.items():
@@ -160,7 +169,7 @@ def _supports(boxes: dict[str, OrientedBox], labels: dict[str, str], floor_z: fl
             continue
         if placements[name] == "wall-mounted":
             s = _hang_on_wall(name, b, labels[name], wall_distances(name, boxes, placements, polygon),
-                              scale=not measured)
+                              scale=not measured, floor_z=floor_z, ceiling_z=ceiling_z)
             out[name] = s or Support(None, np.eye(4), "no wall found behind it")
             continue
         on = resting_on(name, boxes, floor_z)

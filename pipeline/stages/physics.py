@@ -27,7 +27,9 @@ def contact(state, ctx) -> dict:
     room = layout.polygon if layout is not None else None
     supports = decide_supports({o.name: oriented_box_of_mesh(o.asset.mesh, o.T) for o in placed},
                                {o.name: o.label for o in placed}, -state.camera_height, room,
-                               ctx.config.physics.max_move if state.depth_source in MEASURED_SOURCES else None)
+                               ctx.config.physics.max_move if state.depth_source in MEASURED_SOURCES else None,
+                               None if layout is None or layout.ceiling_height is None
+                               else layout.ceiling_height - state.camera_height)
     for obj in placed:
         s = supports[obj.name]
         obj.support = s.support
