@@ -194,3 +194,18 @@ def test_a_mirror_hung_on_a_far_wall_stays_below_the_ceiling():
     hung = oriented_box_of_mesh(unit, s.correction @ affine_from_rts(np.eye(3), mirror.centre, mirror.extents))
     assert s.support == "wall" and hung.centre[1] + hung.extents[1] / 2 == pytest.approx(3.0, abs=1e-6)
     assert hung.centre[2] + hung.extents[2] / 2 <= ceiling_z + 1e-9  # scaled x1.33 at most, not x3.6
+
+
+def test_a_mirror_at_a_slant_is_turned_flat_against_the_layout_wall():
+    from pipeline.physics.support import decide_supports
+
+    mirror = OrientedBox((0.3, 1.0, 0.3), (0.9, 0.05, 0.6), math.radians(35))   # 35 degrees off the wall
+    room = np.array([[-2.0, -1.0], [2.0, -1.0], [2.0, 2.0], [-2.0, 2.0]])
+    s = decide_supports({"mirror_0": mirror}, {"mirror_0": "mirror"}, FLOOR, room, ceiling_z=1.2)["mirror_0"]
+    unit = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    T = affine_from_rts(yaw_matrix(mirror.yaw), mirror.centre, mirror.extents)
+    hung = oriented_box_of_mesh(unit, s.correction @ T)
+    assert s.support == "wall"
+    assert abs(math.remainder(hung.yaw, math.pi / 2)) < 1e-6                  # square to the wall y = 2
+    corners = np.asarray(hung.footprint().exterior.coords)
+    assert corners[:, 1].max() == pytest.approx(2.0, abs=1e-6)                 # flush, nothing through it

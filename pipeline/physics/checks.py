@@ -87,19 +87,21 @@ def resting_on(name: str, boxes: dict[str, OrientedBox], floor_z: float) -> str 
 
 def on_wall(name: str, boxes: dict[str, OrientedBox], placements: dict[str, str | None],
             polygon: np.ndarray | None) -> bool:
-    """Whether the object's back, along the ray through its centre, is within WALL_TOL
-    of a wall behind it (`pipeline.physics.support.wall_distances`: the layout's wall,
-    or the far side of an against-wall object)."""
+    """Whether the object's footprint is within WALL_TOL of a layout wall, or its back,
+    along the ray through its centre, within WALL_TOL of the far side of an against-wall
+    object (`pipeline.physics.support.wall_distances`)."""
     from pipeline.physics.support import back_distance, centre_direction, wall_distances
 
     direction = centre_direction(boxes[name])
     if direction is None:
         return False
-    back = back_distance(boxes[name], direction)
-    walls = wall_distances(name, boxes, placements, None)
     if polygon is not None:
-        walls += wall_distances(name, boxes, placements, polygon)
-    return any(abs(w - back) <= WALL_TOL for w in walls)
+        from shapely.geometry import Polygon
+
+        if float(Polygon(np.asarray(polygon, dtype=np.float64)).exterior.distance(boxes[name].footprint())) <= WALL_TOL:
+            return True
+    back = back_distance(boxes[name], direction)
+    return any(abs(w - back) <= WALL_TOL for w in wall_distances(name, boxes, placements, None))
 
 
 def inside_room(b: OrientedBox, layout: Layout | None, floor_z: float) -> bool | None:

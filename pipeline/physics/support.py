@@ -10,7 +10,8 @@ and the boxes of the placed objects (world frame, Z up, camera at the origin):
   one nearest to the object's back. The object
   is scaled about the camera so that its back meets that wall (its image stays the
   same), as far as its size bound, the floor and the ceiling allow, then moved the
-  rest of the way.
+  rest of the way; on a layout wall it is first turned (at most 45 degrees) to lie
+  flat against it.
 - ceiling labels (a pendant lamp, a ceiling fan) are left where they are;
 - every other object rests on the floor or on the top of an object under it (that
   covers UNDER_SHARE of its footprint); one that rests on neither is set on the
@@ -94,6 +95,51 @@ def wall_distances(name: str, boxes: dict[str, OrientedBox], placements: dict[st
     return out
 
 
+def _square_to_wall(b: OrientedBox, polygon: np.ndarray | None) -> tuple[np.ndarray, float] | None:
+    """(4, 4) turn about the box's vertical centre line that puts its sides parallel to
+    the layout wall its centre ray meets (at most 45 degrees), and that angle; None
+    without a layout or a hit."""
+    direction = centre_direction(b)
+    if polygon is None or direction is None:
+        return None
+    p = np.asarray(polygon, dtype=np.float64)
+    best = None
+    for k in range(len(p)):
+        a, e = p[k], p[(k + 1) % len(p)] - p[k]
+        den = direction[0] * e[1] - direction[1] * e[0]
+        if abs(den) < 1e-12:
+            continue
+        r = (a[0] * e[1] - a[1] * e[0]) / den
+        s = (a[0] * direction[1] - a[1] * direction[0]) / den
+        if r > 0 and -1e-9 <= s <= 1 + 1e-9 and (best is None or r < best[0]):
+            best = (r, e)
+    if best is None:
+        return None
+    wall_angle = float(np.arctan2(best[1][1], best[1][0]))
+    delta = (wall_angle - b.yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4
+    c, s = np.cos(delta), np.sin(delta)
+    C = np.eye(4)
+    C[:2, :2] = [[c, -s], [s, c]]
+    centre = np.asarray(b.centre[:2], dtype=np.float64)
+    C[:2, 3] = centre - C[:2, :2] @ centre
+    return C, float(delta), (best[1], best[0] * direction)
+
+
+def _flush(b: OrientedBox, C: np.ndarray, wall: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """C followed by the move along the wall's normal that puts the moved box's
+    footprint just against the wall (edge vector, a point on it)."""
+    edge, point = wall
+    n = np.array([edge[1], -edge[0]]) / max(float(np.linalg.norm(edge)), 1e-12)
+    if float(n @ point) < 0:
+        n = -n  # the normal pointing away from the camera
+    corners = np.asarray(b.footprint().exterior.coords)[:4]
+    moved = corners @ C[:2, :2].T + C[:2, 3]
+    gap = float(n @ point) - float(np.max(moved @ n))
+    M = np.eye(4)
+    M[:2, 3] = gap * n
+    return M @ C
+
+
 def _hang_on_wall(name: str, b: OrientedBox, label: str, walls: list[float], scale: bool = True,
                   floor_z: float | None = None, ceiling_z: float | None = None) -> Support | None:
     direction = centre_direction(b)
@@ -168,8 +214,16 @@ def _supports(boxes: dict[str, OrientedBox], labels: dict[str, str], floor_z: fl
             out[name] = Support(None, np.eye(4), "hangs from the ceiling")
             continue
         if placements[name] == "wall-mounted":
-            s = _hang_on_wall(name, b, labels[name], wall_distances(name, boxes, placements, polygon),
-                              scale=not measured, floor_z=floor_z, ceiling_z=ceiling_z)
+            turn = _square_to_wall(b, polygon)
+            if turn is not None:
+                turned = OrientedBox(b.centre, b.extents, b.yaw + turn[1])
+                s = _hang_on_wall(name, turned, labels[name], wall_distances(name, {**boxes, name: turned}, placements,
+                                                                             polygon),
+                                  scale=not measured, floor_z=floor_z, ceiling_z=ceiling_z)
+                s = None if s is None else Support(s.support, _flush(b, s.correction @ turn[0], turn[2]), s.reason)
+            else:
+                s = _hang_on_wall(name, b, labels[name], wall_distances(name, boxes, placements, polygon),
+                                  scale=not measured, floor_z=floor_z, ceiling_z=ceiling_z)
             out[name] = s or Support(None, np.eye(4), "no wall found behind it")
             continue
         on = resting_on(name, boxes, floor_z)
