@@ -26,10 +26,30 @@ class _Section(BaseModel):
 #: worker read or write wherever the client likes.
 SERVER_PATH: dict[str, Any] = {"x-server-path": True}
 
+# Bounds of the numeric settings: what any real room needs, with headroom, so that no
+# config (a service job's options least of all) can ask for unbounded memory, disk or time.
+#: Largest seed: numpy, torch and Python's random all take 0 .. 2**31 - 1.
+MAX_SEED = 2**31 - 1
+MAX_INSTANCES = 256
+MAX_MASK_PIXELS_THRESHOLD = 1_000_000
+#: Memory (peak, while sampling and writing) and disk (a row in objects/<stem>.ply and
+#: one in scene.ply) per object Gaussian, measured on 1-3 objects of 1e6 Gaussians.
+GAUSSIAN_MEMORY_BYTES = 560
+GAUSSIAN_DISK_BYTES = 136
+MAX_GAUSSIANS_PER_M2 = 1e6
+MAX_OBJECT_GAUSSIANS = 1_000_000
+MAX_SCENE_GAUSSIANS = 4_000_000
+
 
 class InputConfig(_Section):
-    min_mask_pixels: int = Field(64, ge=1, description="masks with fewer pixels are skipped (they stay background)")
-    max_instances: int = Field(64, ge=1, description="more instances than this is an error")
+    min_mask_pixels: int = Field(64, ge=1, le=MAX_MASK_PIXELS_THRESHOLD,
+                                 description="masks with fewer pixels are skipped (they stay background); at most "
+                                             f"{MAX_MASK_PIXELS_THRESHOLD} (a 1000 x 1000 patch: a larger threshold "
+                                             "would skip whole furniture)")
+    max_instances: int = Field(64, ge=1, le=MAX_INSTANCES,
+                               description="more instances than this is an error; at most "
+                                           f"{MAX_INSTANCES} (a furnished room has tens; each instance costs a crop, "
+                                           "a generation and an alignment)")
     aspect_tolerance: float = Field(0.01, ge=0, le=0.1, description="relative deviation from 2:1 that is resampled")
     upright: bool = Field(True, description="estimate the camera's roll and pitch from the panorama's vertical "
                                             "lines and level the panorama, depth and masks before any stage")
@@ -109,14 +129,16 @@ class AlignConfig(_Section):
 class RefineConfig(_Section):
     backend: str = Field("render-compare-step", description="coarse-to-fine refinement (C2F)")
     max_steps: int = Field(5, ge=1, le=20, description="K_max")
-    tau: float = Field(0.001, ge=0, description="stop when the Chamfer improvement is below tau")
+    tau: float = Field(0.001, ge=0, le=1, description="stop when the Chamfer improvement (metres) is below tau; "
+                                                       "at most 1 (a metre: larger stops before any step)")
     resolution: int = Field(64, ge=16, le=512, description="side (pixels) of the view the refiner renders")
     iterations: int = Field(4, ge=1, le=100, description="render-compare-step: gradient steps per C2F step")
 
 
 class PhysicsConfig(_Section):
     backend: str = Field("contact", description="contact physics")
-    max_move: float = Field(0.3, ge=0, description="largest correction per object, metres")
+    max_move: float = Field(0.3, ge=0, le=10, description="largest correction per object, metres; at most 10 "
+                                                           "(a room's size)")
 
 
 class BackgroundConfig(_Section):
@@ -139,15 +161,30 @@ class BackgroundConfig(_Section):
 class ExportConfig(_Section):
     ply_axes: Literal["y-up", "z-up", "y-down"] = Field(
         "y-up", description="axes of PLY files: y-up (glTF, overlays the GLB), z-up (world), y-down (3DGS/SuperSplat)")
-    object_gaussians_per_m2: float = Field(40000.0, gt=0, description="surface density of object Gaussians")
-    max_object_gaussians: int = Field(200_000, ge=100, description="cap per object")
+    object_gaussians_per_m2: float = Field(
+        40000.0, ge=100, le=MAX_GAUSSIANS_PER_M2,
+        description="surface density of Gaussians sampled on object meshes (40000: 5 mm apart); from 100 (10 cm "
+                    f"apart) to {MAX_GAUSSIANS_PER_M2:.0f} (1 mm apart, finer than a pixel of the largest accepted "
+                    "panorama at 2 m)")
+    max_object_gaussians: int = Field(
+        200_000, ge=100, le=MAX_OBJECT_GAUSSIANS,
+        description=f"cap per object; at most {MAX_OBJECT_GAUSSIANS} (a dense 3DGS capture of one piece of "
+                    f"furniture; each Gaussian costs about {GAUSSIAN_MEMORY_BYTES} B of memory while exporting and "
+                    f"{GAUSSIAN_DISK_BYTES} B on disk, in objects/*.ply and scene.ply)")
+    max_scene_gaussians: int = Field(
+        2_000_000, ge=100, le=MAX_SCENE_GAUSSIANS,
+        description="cap on the object Gaussians of the whole scene: when the objects' own counts add up to more, "
+                    f"every object is thinned by the same factor; at most {MAX_SCENE_GAUSSIANS} (about "
+                    f"{MAX_SCENE_GAUSSIANS * GAUSSIAN_MEMORY_BYTES / 2**30:.1f} GiB of memory and "
+                    f"{MAX_SCENE_GAUSSIANS * GAUSSIAN_DISK_BYTES / 2**20:.0f} MiB of files, the worst case of a job)")
     previews: bool = Field(True, description="write preview/*.png")
 
 
 class PipelineConfig(_Section):
     camera_height: float | None = Field(None, gt=0.3, lt=5.0, description="metres; None: input, estimate or 1.6")
     default_camera_height: float = Field(1.6, gt=0.3, lt=5.0, description="used when nothing else gives one")
-    seed: int = Field(0, description="seed of every random choice, for reproducible runs")
+    seed: int = Field(0, ge=0, le=MAX_SEED, description="seed of every random choice, for reproducible runs; "
+                                                          f"0 to {MAX_SEED} (what every random generator takes)")
     inputs: InputConfig = InputConfig()
     segment: SegmentConfig = SegmentConfig()
     depth: DepthConfig = DepthConfig()

@@ -27,7 +27,7 @@ from pipeline.export import (export_scene, gaussians_from_mesh, points_to_axes, 
                              transform_to_axes, world_to_axes, write_scene_glb)
 from pipeline.export.previews import SceneCaster, mask_iou
 from pipeline.export.scene_export import file_stems
-from pipeline.export.splats import raise_degree
+from pipeline.export.splats import gaussian_count, raise_degree
 from pipeline.geometry.camera import PinholeCamera
 from pipeline.geometry.gaussians import sh_dc_to_rgb, transform_gaussians
 from pipeline.geometry.transforms import quat_to_matrix, transform_points, yaw_matrix
@@ -331,6 +331,22 @@ def test_plys_parse_and_lie_on_the_placed_meshes(synth, exported):
     scene = read_ply(out / "scene.ply")
     assert scene.degree == 3 and len(scene) == total + len(background)
     assert f"objects/{result.objects[FAILED].name}.ply" not in files
+
+
+def test_the_scene_budget_thins_every_sampled_object_alike(synth, exported, tmp_path):
+    _, result, inputs = synth
+    out, _ = exported
+    own = {o.name: len(read_ply(out / "objects" / f"{o.name}.ply")) for o in placed(result)}
+    for o in placed(result):  # within the budget: each object's own count (area x density, capped)
+        assert own[o.name] == gaussian_count(o.asset.mesh, o.T, DENSITY, ExportConfig().max_object_gaussians)
+    total = sum(own.values())
+    budget = total // 3
+    export_scene(result, inputs, tmp_path, ExportConfig(object_gaussians_per_m2=DENSITY, max_scene_gaussians=budget,
+                                                        previews=False))
+    thinned = {name: len(read_ply(tmp_path / "objects" / f"{name}.ply")) for name in own}
+    assert budget - len(own) <= sum(thinned.values()) <= budget
+    for name, n in own.items():
+        assert abs(thinned[name] - n * budget / total) <= 1
 
 
 def test_object_plys_render_like_their_meshes(synth, exported):

@@ -20,8 +20,9 @@ maps each instance to its files.
 
 Object Gaussians are the asset's own (moved by T) when the generator made some, else
 sampled from the placed mesh (`gaussians_from_mesh`, seed = the object's index, so
-re-exports are identical). Sets of different SH degrees are raised to the highest
-degree so scene.ply holds them all.
+re-exports are identical), all sampled objects within `max_scene_gaussians` together
+(`sampled_counts`). Sets of different SH degrees are raised to the highest degree so
+scene.ply holds them all.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ from pipeline.export.glb import check_transform, write_object_glb, write_scene_g
 from pipeline.export.ply import write_ply
 from pipeline.export.previews import (RENDER_HEIGHT, SceneCaster, mask_iou, overlay_image, shown_objects,
                                       topdown_image)
-from pipeline.export.splats import empty_gaussians, gaussians_from_mesh, raise_degree
+from pipeline.export.splats import empty_gaussians, gaussian_count, gaussians_from_mesh, raise_degree
 from pipeline.export.transforms_file import write_transforms
 from pipeline.geometry.gaussians import Gaussians, transform_gaussians
 from pipeline.scene import ObjectResult, SceneInputs, SceneResult
@@ -58,16 +59,31 @@ def file_stems(names: list[str]) -> dict[str, str]:
     return stems
 
 
-def object_gaussians(obj: ObjectResult, index: int, config: ExportConfig) -> Gaussians:
-    """World-frame Gaussians of a placed object (see the module docstring)."""
+def object_gaussians(obj: ObjectResult, index: int, config: ExportConfig, count: int | None = None) -> Gaussians:
+    """World-frame Gaussians of a placed object (see the module docstring); `count`:
+    how many to sample on its mesh (default: its own count, `gaussian_count`)."""
     T = check_transform(obj.T, obj.name)
     asset = obj.asset
     if asset is not None and asset.gaussians is not None:
         return transform_gaussians(asset.gaussians, T)
     if asset is None or asset.mesh is None:
         raise Pano3DError(f"object {obj.name!r} is placed but its asset has neither a mesh nor Gaussians")
-    return gaussians_from_mesh(asset.mesh, T, config.object_gaussians_per_m2, config.max_object_gaussians,
-                               seed=index)
+    return gaussians_from_mesh(asset.mesh, T, config.object_gaussians_per_m2,
+                               config.max_object_gaussians if count is None else count, seed=index)
+
+
+def sampled_counts(placed: list[tuple[int, ObjectResult]], config: ExportConfig) -> dict[int, int]:
+    """{object index: Gaussians to sample} for the placed objects sampled from their mesh:
+    each one's own count, all thinned by one factor when they add up to more than
+    `config.max_scene_gaussians` (so the total stays within it, give or take one per object)."""
+    counts = {k: gaussian_count(o.asset.mesh, check_transform(o.T, o.name), config.object_gaussians_per_m2,
+                                config.max_object_gaussians)
+              for k, o in placed if o.asset is not None and o.asset.gaussians is None and o.asset.mesh is not None}
+    total = sum(counts.values())
+    if total <= config.max_scene_gaussians:
+        return counts
+    share = config.max_scene_gaussians / total
+    return {k: max(1, int(n * share)) for k, n in counts.items()}
 
 
 def merge_gaussians(parts: list[Gaussians]) -> Gaussians:
@@ -115,13 +131,14 @@ def export_scene(result: SceneResult, inputs: SceneInputs, out_dir: str | Path,
     stems = file_stems([o.name for o in result.objects])
     files: dict[str, dict[str, str]] = {}
     splats = []
+    counts = sampled_counts(placed, config)
     for k, obj in placed:
         entry = files.setdefault(obj.name, {})
         if obj.asset is not None and obj.asset.mesh is not None:
             path = write_object_glb(obj, out / "objects" / f"{stems[obj.name]}.glb")
             keep(path)
             entry["glb"] = path.relative_to(out).as_posix()
-        g = object_gaussians(obj, k, config)
+        g = object_gaussians(obj, k, config, counts.get(k))
         splats.append(g)
         path = write_ply(g, out / "objects" / f"{stems[obj.name]}.ply", config.ply_axes)
         keep(path)

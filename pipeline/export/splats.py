@@ -26,19 +26,34 @@ import trimesh
 from pipeline.errors import Pano3DError
 from pipeline.geometry.gaussians import Gaussians
 from pipeline.render.mesh_gaussians import surface_gaussians
-from pipeline.render.meshscene import build_mesh_scene
+from pipeline.render.meshscene import MeshScene, build_mesh_scene
 
 
 def gaussians_from_mesh(mesh: trimesh.Trimesh, T: np.ndarray, per_m2: float, max_n: int,
                         seed: int = 0) -> Gaussians:
     """Degree-0 Gaussians (world frame) on the local-frame `mesh` placed by (4, 4) T."""
+    scene, area = _placed(mesh, T)
+    return surface_gaussians(scene, _count(area, per_m2, max_n), seed=seed)
+
+
+def gaussian_count(mesh: trimesh.Trimesh, T: np.ndarray, per_m2: float, max_n: int) -> int:
+    """How many Gaussians `gaussians_from_mesh` samples on `mesh` placed by T."""
+    return _count(_placed(mesh, T)[1], per_m2, max_n)
+
+
+def _count(area: float, per_m2: float, max_n: int) -> int:
     if per_m2 <= 0 or max_n < 1:
         raise Pano3DError(f"Gaussian density must be > 0 per m^2 and the cap >= 1, got {per_m2} and {max_n}")
+    return int(min(max_n, math.ceil(area * per_m2)))
+
+
+def _placed(mesh: trimesh.Trimesh, T: np.ndarray) -> tuple[MeshScene, float]:
+    """The placed mesh and its world-frame surface area (m^2)."""
     scene = build_mesh_scene([(mesh, T, 0)])
     area = float(scene.face_areas().sum()) if scene.face_count else 0.0
     if not math.isfinite(area) or area <= 0.0:
         raise Pano3DError("cannot sample Gaussians on a mesh without surface area (no faces, or all degenerate)")
-    return surface_gaussians(scene, int(min(max_n, math.ceil(area * per_m2))), seed=seed)
+    return scene, area
 
 
 def raise_degree(g: Gaussians, degree: int) -> Gaussians:
