@@ -6,8 +6,13 @@ from __future__ import annotations
 from collections.abc import Callable
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
 from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException
+from starlette.routing import Match
+from starlette.types import Scope
 
 from api import errors
 from api.images import install_pillow_limits
@@ -22,6 +27,33 @@ from worker.settings import Settings
 _CORS_HEADERS = ["Authorization", "Content-Type", "Idempotency-Key", "Last-Event-ID", "Range", "If-None-Match",
                  "If-Range"]
 _CORS_EXPOSED = ["Location", "Retry-After", "Idempotent-Replayed", "ETag", "Content-Range", "Content-Disposition"]
+#: Methods a route of this app may serve, in the order `Allow` lists them.
+_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
+
+
+def allowed_methods(app: FastAPI, scope: Scope) -> list[str]:
+    """The `Allow` of a 405: every method the app serves at the request's path (the
+    router's own lists only the first matching route's), asking each route as dispatch
+    does. Where a route with fewer path parameters serves the path, only such routes
+    count: /v1/jobs/text is the text-job resource, not a job named "text"."""
+    served: dict[str, int] = {}
+    for method in _METHODS:
+        probe = {**scope, "method": method, "path_params": {}}
+        for route in app.router.routes:
+            match, child = route.matches(probe)
+            if match is Match.FULL:
+                if not isinstance(child.get("app"), StaticFiles) or method in ("GET", "HEAD"):
+                    served[method] = len(child.get("path_params", {}))
+                break
+    fewest = min(served.values(), default=0)
+    return [m for m in _METHODS if served.get(m) == fewest]
+
+
+async def _method_not_allowed(request: Request, _: HTTPException) -> JSONResponse:
+    allow = ", ".join(allowed_methods(request.app, request.scope))
+    return JSONResponse({"code": "method_not_allowed", "message": f"{request.method} is not served here; "
+                                                                  f"{request.url.path} answers {allow}"},
+                        status_code=405, headers={"Allow": allow})
 
 
 def create_app(settings: Settings | None = None,
@@ -49,6 +81,7 @@ def create_app(settings: Settings | None = None,
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
                            allow_methods=["GET", "HEAD", "POST", "DELETE"], allow_headers=_CORS_HEADERS,
                            expose_headers=_CORS_EXPOSED)
+    app.add_exception_handler(405, _method_not_allowed)
     app.include_router(jobs.router)
     app.include_router(files_routes.router)
     app.include_router(health.router)

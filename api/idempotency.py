@@ -24,7 +24,10 @@ from api.errors import ApiError
 from worker.jobs import PREFIX
 
 #: Printable ASCII, as the header is a structured-field string; a UUID is typical.
-_KEY = re.compile(r"^[\x21-\x7e]{1,255}$")
+KEY_PATTERN = r"^[\x21-\x7e]{1,255}$"
+_KEY = re.compile(KEY_PATTERN)
+#: The header as the OpenAPI document describes it (a key that does not match is 400).
+KEY_SCHEMA = {"pattern": KEY_PATTERN, "minLength": 1, "maxLength": 255}
 #: Seconds a request may hold the lock (creating a job takes well under a second).
 LOCK_SECONDS = 60
 

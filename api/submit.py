@@ -14,7 +14,9 @@ import logging
 from collections.abc import Callable
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, GetJsonSchemaHandler, RootModel
+from pydantic.json_schema import JsonSchemaValue
+from pydantic_core import CoreSchema
 
 from api.auth import Caller
 from api.errors import ApiError
@@ -23,6 +25,7 @@ from api.options import checked_config
 from api.quota import check_quota
 from api.services import Services
 from api.uploads import SceneUpload, non_finite
+from pipeline.config import PipelineConfig
 from pipeline.errors import Pano3DError
 from worker.queue import RUN_JOB
 from worker.schemas import InputFile, Job, JobError, TextRequestInfo
@@ -35,13 +38,36 @@ ACTIVE_RETRY_AFTER = 10
 MAX_PROMPT = 2000
 
 
+class JobOptions(RootModel[dict[str, Any]]):
+    """A job's `options`: pipeline config overrides, any subset of PipelineConfig.
+
+    Taken as the mapping the client sent (it is stored and fingerprinted as sent) and
+    checked by `api.options.checked_config`, which answers a bad key, a value out of
+    range or a server path with 422 `invalid_options`. Its JSON schema, the one the
+    OpenAPI document shows, is PipelineConfig's with its bounds, less the settings that
+    only the server's configuration may set (`pipeline.config.SERVER_PATH`).
+    """
+
+    @classmethod
+    def __get_pydantic_json_schema__(cls, core_schema: CoreSchema, handler: GetJsonSchemaHandler) -> JsonSchemaValue:
+        schema = handler(PipelineConfig.__pydantic_core_schema__)
+        for section in handler.resolve_ref_schema(schema)["properties"].values():
+            if "$ref" in section:
+                fields = handler.resolve_ref_schema(section)["properties"]
+                for name in [n for n, f in fields.items() if f.get("x-server-path")]:
+                    del fields[name]
+        schema.update(title="JobOptions", description="pipeline config overrides (see `pano3d info` and "
+                                                       "docs/service.md); unknown keys are refused")
+        return schema
+
+
 class TextJobRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     prompt: str = Field(min_length=1, max_length=MAX_PROMPT, description="English description of the room")
     seed: int = Field(0, ge=0, le=2**31 - 1, description="same prompt and seed, same room")
     size: int = Field(512, ge=128, le=2048, description="height of the generated panorama in pixels (width 2x)")
-    options: dict[str, Any] = Field(default_factory=dict, description="pipeline config overrides")
+    options: JobOptions = Field(default_factory=lambda: JobOptions({}), description="pipeline config overrides")
 
 
 def check_prompt(prompt: str) -> None:
@@ -74,14 +100,14 @@ def submit_scene(svc: Services, who: Caller, upload: SceneUpload, idempotency_ke
 
 def submit_text(svc: Services, who: Caller, request: TextJobRequest, idempotency_key: str | None) -> tuple[Job, bool]:
     """(job, created) for a text-to-scene request."""
-    where = non_finite(request.options)
+    where = non_finite(request.options.root)
     if where:
         raise ApiError(422, "invalid_options", f"options.{where} is NaN or infinite; JSON numbers must be finite")
-    _, queue = checked_config(request.options)
+    _, queue = checked_config(request.options.root)
     check_prompt(request.prompt)
     body = json.dumps(request.model_dump(mode="json"), sort_keys=True)
     text = TextRequestInfo(prompt=request.prompt, seed=request.seed, size=request.size)
-    job = svc.jobs.new(kind="text", queue=queue, options=request.options, text=text, owner=who.owner)
+    job = svc.jobs.new(kind="text", queue=queue, options=request.options.root, text=text, owner=who.owner)
     return _submit(svc, who, job, "text:" + hashlib.sha256(body.encode()).hexdigest(), idempotency_key, lambda: None)
 
 

@@ -46,7 +46,9 @@ STAGE_SECONDS = PREFIX + "stats:stage_seconds"
 STAGE_COUNT = PREFIX + "stats:stage_count"
 #: `<prefix><worker node>`: a live worker's heartbeat (worker.lifecycle), read by /readyz.
 HEARTBEAT_PREFIX = PREFIX + "worker:"
-_JOB_ID = re.compile(r"^j_[0-9a-f]{12}_[0-9a-f]{10}$")
+#: A job id (the API's `cursor` parameter is one too).
+JOB_ID_PATTERN = r"^j_[0-9a-f]{12}_[0-9a-f]{10}$"
+_JOB_ID = re.compile(JOB_ID_PATTERN)
 
 
 def record_key(job_id: str) -> str:

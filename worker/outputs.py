@@ -22,6 +22,8 @@ _CONTENT_TYPES = {
     # PLY has no registered media type; viewers go by the file name.
     ".ply": "application/octet-stream",
 }
+#: Every media type an output is served with.
+MEDIA_TYPES = sorted(set(_CONTENT_TYPES.values()))
 #: Formats that are already compressed gain nothing from deflate.
 _STORED = (".png", ".jpg", ".zip")
 

@@ -10,11 +10,11 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.responses import RedirectResponse, Response, StreamingResponse
 
 from api.auth import caller
-from api.errors import ApiError, ErrorBody, not_found
+from api.errors import ApiError, not_found
 from api.ranges import parse_range
-from api.routes.jobs import existing_job
+from api.routes.jobs import errors, existing_job
 from api.services import Services, services
-from worker.outputs import ZIP_NAME, build_scene_zip, content_type
+from worker.outputs import MEDIA_TYPES, ZIP_NAME, build_scene_zip, content_type
 from worker.schemas import Job, OutputFile
 from worker.storage import NotFound, job_key
 
@@ -22,12 +22,16 @@ router = APIRouter(prefix="/v1/jobs", tags=["files"], dependencies=[Depends(call
 
 
 _PATH = "/{job_id}/files/{name:path}"
+_FILE = {t: {"schema": {"type": "string", "format": "binary"}} for t in MEDIA_TYPES}
+_RESPONSES = {**errors(404, 416),
+              200: {"description": "the file, with the media type of its name", "content": _FILE},
+              206: {"description": "the requested byte range (Content-Range)", "content": _FILE},
+              304: {"description": "the client's copy (If-None-Match) is current"},
+              307: {"description": "S3 storage: a short-lived presigned URL of the file"}}
 
 
 @router.head(_PATH, include_in_schema=False)
-@router.get(_PATH, responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}, 416: {"model": ErrorBody},
-                              429: {"model": ErrorBody}, 200: {"content": {"application/octet-stream": {}}},
-                              307: {"description": "S3 storage: a short-lived presigned URL of the file"}},
+@router.get(_PATH, response_class=Response, responses=_RESPONSES,
             summary="A stored output: scene.glb, scene.ply, transforms.json, objects/<name>.glb, preview/*.png, "
                     "scene.zip (made on its first download; HEAD, Range, If-Range and If-None-Match supported)")
 def get_file(name: str, request: Request, job: Job = Depends(existing_job),

@@ -16,19 +16,53 @@ from starlette.concurrency import run_in_threadpool
 from api.auth import Caller, caller
 from api.cancel import cancel_job
 from api.errors import ApiError, ErrorBody, not_found
+from api.idempotency import KEY_SCHEMA
 from api.services import Services, services
 from api.submit import TextJobRequest, submit_scene, submit_text
 from api.uploads import FIELDS, parse_scene_form
 from worker.events import START, is_stream_id
-from worker.jobs import get_job_async, is_job_id
+from worker.jobs import JOB_ID_PATTERN, get_job_async
 from worker.retention import remove_job
 from worker.schemas import TERMINAL, Job
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(caller)])
-_ERRORS = {s: {"model": ErrorBody} for s in (400, 401, 404, 409, 413, 415, 422, 429, 503)}
 #: Most files one upload may carry (masks are one file per instance).
 MAX_FILES = 1000
 
+#: When each error status is answered; every error body is ErrorBody JSON.
+_WHEN = {
+    400: "a malformed request: an Idempotency-Key outside its pattern, an unreadable multipart body",
+    401: "no API key, or not a valid one (when the service has keys)",
+    404: "no such job for this API key",
+    409: "the Idempotency-Key is in use by a request still running, or its job is gone; or the job cannot be "
+         "canceled any more",
+    413: "the request body is larger than PANO3D_MAX_BODY_BYTES",
+    415: "a file is not in an accepted format (identified by its bytes, not its name), or the body is not "
+         "multipart/form-data",
+    416: "the Range lies outside the file",
+    422: "a parameter, field or option is invalid (the message names it), or the inputs do not fit together",
+    429: "too many requests (Retry-After), or this API key has its most active jobs",
+    503: "the job database, queue or file storage is not reachable (Retry-After)",
+}
+#: Errors every /v1 route may answer.
+_COMMON = (401, 429, 503)
+
+
+def errors(*statuses: int, stream: bool = False) -> dict[int | str, dict]:
+    """OpenAPI `responses` entries of these error statuses and the common ones. Errors are
+    ErrorBody JSON; on a `stream` route (whose own media type FastAPI would give them) the
+    JSON content is spelled out."""
+    if stream:  # the component exists: the other routes' errors use the model
+        body = {"content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}}}
+    else:
+        body = {"model": ErrorBody}
+    return {s: {"description": _WHEN[s], **body} for s in sorted({*statuses, *_COMMON})}
+
+
+_IDEMPOTENCY_KEY = Header(None, description="makes a retried submission return the first one's job (24 h); "
+                                            "1-255 printable ASCII characters, e.g. a UUID",
+                          json_schema_extra=KEY_SCHEMA)
+_IMAGE_TYPES = "image/jpeg, image/png, image/webp, image/x-exr"
 _FORM_SCHEMA = {
     "type": "object",
     "properties": {
@@ -42,9 +76,15 @@ _FORM_SCHEMA = {
         "boxes": {"type": "string", "description": "JSON {instance: [x0, y0, x1, y1]} box prompts"},
         "depth": {"type": "string", "format": "binary", "description": "ray-length depth: 16-bit PNG mm, .npy, .exr"},
         "scene": {"type": "string", "format": "binary", "description": "zip of a scene folder (instead of panorama)"},
-        "options": {"type": "string", "description": "JSON pipeline config overrides, e.g. {\"seed\": 1}"},
+        "options": {"$ref": "#/components/schemas/JobOptions"},
     },
+    "additionalProperties": False,
+    "oneOf": [{"required": ["panorama"]}, {"required": ["scene"]}],
 }
+_FORM_ENCODING = {"panorama": {"contentType": _IMAGE_TYPES}, "masks": {"contentType": "image/png"},
+                  "label_map": {"contentType": "image/png"},
+                  "depth": {"contentType": "image/png, image/x-exr, application/octet-stream"},
+                  "scene": {"contentType": "application/zip"}, "options": {"contentType": "application/json"}}
 
 
 class JobList(BaseModel):
@@ -59,12 +99,12 @@ def _accepted(response: Response, job: Job, created: bool) -> Job:
     return job
 
 
-@router.post("", status_code=202, response_model=Job, responses=_ERRORS,
+@router.post("", status_code=202, response_model=Job, responses=errors(400, 409, 413, 415, 422),
              summary="Submit a panorama (with masks, label map, COCO masks or boxes) or a scene zip",
              openapi_extra={"requestBody": {"required": True, "content": {
-                 "multipart/form-data": {"schema": _FORM_SCHEMA}}}})
+                 "multipart/form-data": {"schema": _FORM_SCHEMA, "encoding": _FORM_ENCODING}}}})
 async def create_job(request: Request, response: Response, svc: Services = Depends(services),
-                     who: Caller = Depends(caller), idempotency_key: str | None = Header(None)) -> Job:
+                     who: Caller = Depends(caller), idempotency_key: str | None = _IDEMPOTENCY_KEY) -> Job:
     if not request.headers.get("content-type", "").startswith("multipart/form-data"):
         raise ApiError(415, "unsupported_media_type", "POST /v1/jobs takes multipart/form-data with the fields "
                        f"{', '.join(FIELDS)}; text-to-scene is POST /v1/jobs/text with JSON")
@@ -74,19 +114,18 @@ async def create_job(request: Request, response: Response, svc: Services = Depen
     return _accepted(response, job, created)
 
 
-@router.post("/text", status_code=202, response_model=Job, responses=_ERRORS,
+@router.post("/text", status_code=202, response_model=Job, responses=errors(400, 409, 413, 422),
              summary="Text to scene: a procedural room from an English prompt, then the same pipeline")
 def create_text_job(body: TextJobRequest, response: Response, svc: Services = Depends(services),
-                    who: Caller = Depends(caller), idempotency_key: str | None = Header(None)) -> Job:
+                    who: Caller = Depends(caller), idempotency_key: str | None = _IDEMPOTENCY_KEY) -> Job:
     job, created = submit_text(svc, who, body, idempotency_key)
     return _accepted(response, job, created)
 
 
-@router.get("", response_model=JobList, responses=_ERRORS, summary="This key's jobs, newest first")
+@router.get("", response_model=JobList, responses=errors(422), summary="This key's jobs, newest first")
 def list_jobs(svc: Services = Depends(services), who: Caller = Depends(caller), limit: int = Query(20, ge=1, le=100),
-              cursor: str | None = Query(None, description="next_cursor of the previous page")) -> JobList:
-    if cursor is not None and not is_job_id(cursor):
-        raise ApiError(422, "invalid_request", "cursor must be the next_cursor of a previous page")
+              cursor: str | None = Query(None, pattern=JOB_ID_PATTERN,
+                                         description="next_cursor of the previous page (a job id)")) -> JobList:
     jobs, next_cursor = svc.jobs.list(limit, cursor, owner=who.owner)
     return JobList(jobs=jobs, next_cursor=next_cursor)
 
@@ -98,13 +137,14 @@ async def existing_job(job_id: str, svc: Services = Depends(services), who: Call
     return job
 
 
-@router.get("/{job_id}", response_model=Job, responses=_ERRORS, summary="One job")
+@router.get("/{job_id}", response_model=Job, responses=errors(404), summary="One job")
 async def get_job(job: Job = Depends(existing_job)) -> Job:
     return job
 
 
-@router.delete("/{job_id}", response_model=Job, responses={**_ERRORS, 200: {"description": "canceled"},
-                                                           202: {"description": "stopping (it was running)"},
+@router.delete("/{job_id}", response_model=Job, responses={**errors(404, 409), 200: {"description": "canceled"},
+                                                           202: {"model": Job, "description": "stopping (it was "
+                                                                                               "running)"},
                                                            204: {"description": "deleted (it had finished)"}},
                summary="Cancel a queued or running job (its files go once it has stopped); delete a finished "
                        "one, its files and its record")
@@ -134,7 +174,7 @@ async def stream_slot(svc: Services = Depends(services), who: Caller = Depends(c
         yield
 
 
-@router.get("/{job_id}/events", response_class=EventSourceResponse, responses=_ERRORS,
+@router.get("/{job_id}/events", response_class=EventSourceResponse, responses=errors(404, 422, stream=True),
             summary="Server-Sent Events: status, progress, then done with the final job object")
 async def job_events(job: Job = Depends(existing_job), position: str = Depends(stream_position),
                      _: None = Depends(stream_slot), svc: Services = Depends(services)
