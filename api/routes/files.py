@@ -6,7 +6,7 @@ comes from that entry, so no URL text ever reaches the storage layer.
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Depends, Header, Request
 from fastapi.responses import RedirectResponse, Response, StreamingResponse
 
 from api.auth import caller
@@ -34,8 +34,12 @@ _RESPONSES = {**errors(404, 416),
 @router.get(_PATH, response_class=Response, responses=_RESPONSES,
             summary="A stored output: scene.glb, scene.ply, transforms.json, objects/<name>.glb, preview/*.png, "
                     "scene.zip (made on its first download; HEAD, Range, If-Range and If-None-Match supported)")
-def get_file(name: str, request: Request, job: Job = Depends(existing_job),
-             svc: Services = Depends(services)) -> Response:
+def get_file(name: str, request: Request, job: Job = Depends(existing_job), svc: Services = Depends(services),
+             byte_range: str | None = Header(None, alias="Range", description="one byte range: bytes=FIRST-LAST, "
+                                             "bytes=FIRST- or bytes=-SUFFIX (others: the whole file)"),
+             if_range: str | None = Header(None, description="an ETag: the range only if the file still has it"),
+             if_none_match: str | None = Header(None, description="ETags of the client's copy: 304 if current")
+             ) -> Response:
     output = next((o for o in job.outputs if o.name == name), None)
     if output is None and name == ZIP_NAME and job.status == "succeeded":
         build_scene_zip(job.id, job.outputs, svc.storage)  # made by its first download, then kept
@@ -56,10 +60,10 @@ def get_file(name: str, request: Request, job: Job = Depends(existing_job),
         return RedirectResponse(direct, status_code=307)
     headers = {"ETag": info.etag, "Accept-Ranges": "bytes", "Cache-Control": "private, max-age=3600",
                "Content-Disposition": f'attachment; filename="{filename}"'}
-    if {info.etag, "*"} & _etags(request.headers.get("if-none-match")):
+    if {info.etag, "*"} & _etags(if_none_match):
         return Response(status_code=304, headers=headers)
-    wanted = request.headers.get("range")
-    if request.headers.get("if-range") not in (None, info.etag):
+    wanted = byte_range
+    if if_range not in (None, info.etag):
         wanted = None  # the client's copy is of another version: send it all
     span = parse_range(wanted, info.size)
     first, last = span if span is not None else (0, info.size - 1)
