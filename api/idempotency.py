@@ -27,7 +27,7 @@ from worker.jobs import PREFIX
 KEY_PATTERN = r"^[\x21-\x7e]{1,255}$"
 _KEY = re.compile(KEY_PATTERN)
 #: The header as the OpenAPI document describes it (a key that does not match is 400).
-KEY_SCHEMA = {"pattern": KEY_PATTERN, "minLength": 1, "maxLength": 255}
+KEY_SCHEMA = {"type": "string", "pattern": KEY_PATTERN, "minLength": 1, "maxLength": 255}
 #: Seconds a request may hold the lock (creating a job takes well under a second).
 LOCK_SECONDS = 60
 

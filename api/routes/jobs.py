@@ -7,10 +7,11 @@ another key is answered exactly like a job that does not exist (404).
 from __future__ import annotations
 
 from collections.abc import AsyncIterator
+from typing import Annotated
 
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
 from fastapi.sse import EventSourceResponse, ServerSentEvent
-from pydantic import BaseModel
+from pydantic import BaseModel, WithJsonSchema
 from starlette.concurrency import run_in_threadpool
 
 from api.auth import Caller, caller
@@ -59,9 +60,11 @@ def errors(*statuses: int, stream: bool = False) -> dict[int | str, dict]:
     return {s: {"description": _WHEN[s], **body} for s in sorted({*statuses, *_COMMON})}
 
 
-_IDEMPOTENCY_KEY = Header(None, description="makes a retried submission return the first one's job (24 h); "
-                                            "1-255 printable ASCII characters, e.g. a UUID",
-                          json_schema_extra=KEY_SCHEMA)
+# Optional headers and queries are documented as the strings they are (FastAPI would
+# add a JSON null, which a header cannot carry), with the form the route accepts.
+IdempotencyKey = Annotated[str | None, Header(description="makes a retried submission return the first one's job "
+                                                          "(24 h); 1-255 printable ASCII characters, e.g. a UUID"),
+                           WithJsonSchema(KEY_SCHEMA)]
 _IMAGE_TYPES = "image/jpeg, image/png, image/webp, image/x-exr"
 _FORM_SCHEMA = {
     "type": "object",
@@ -104,7 +107,7 @@ def _accepted(response: Response, job: Job, created: bool) -> Job:
              openapi_extra={"requestBody": {"required": True, "content": {
                  "multipart/form-data": {"schema": _FORM_SCHEMA, "encoding": _FORM_ENCODING}}}})
 async def create_job(request: Request, response: Response, svc: Services = Depends(services),
-                     who: Caller = Depends(caller), idempotency_key: str | None = _IDEMPOTENCY_KEY) -> Job:
+                     who: Caller = Depends(caller), idempotency_key: IdempotencyKey = None) -> Job:
     if not request.headers.get("content-type", "").startswith("multipart/form-data"):
         raise ApiError(415, "unsupported_media_type", "POST /v1/jobs takes multipart/form-data with the fields "
                        f"{', '.join(FIELDS)}; text-to-scene is POST /v1/jobs/text with JSON")
@@ -117,7 +120,7 @@ async def create_job(request: Request, response: Response, svc: Services = Depen
 @router.post("/text", status_code=202, response_model=Job, responses=errors(400, 409, 413, 422),
              summary="Text to scene: a procedural room from an English prompt, then the same pipeline")
 def create_text_job(body: TextJobRequest, response: Response, svc: Services = Depends(services),
-                    who: Caller = Depends(caller), idempotency_key: str | None = _IDEMPOTENCY_KEY) -> Job:
+                    who: Caller = Depends(caller), idempotency_key: IdempotencyKey = None) -> Job:
     job, created = submit_text(svc, who, body, idempotency_key)
     return _accepted(response, job, created)
 
