@@ -43,7 +43,8 @@ _WHEN = {
     416: "the Range lies outside the file",
     422: "a parameter, field or option is invalid (the message names it), or the inputs do not fit together",
     429: "too many requests (Retry-After), or this API key has its most active jobs",
-    503: "the job database, queue or file storage is not reachable (Retry-After)",
+    503: "the job database, queue or file storage is not reachable, or the server is busy (Retry-After)",
+    507: "the server's disk would go below its free-space reserve (PANO3D_DISK_RESERVE_BYTES; Retry-After)",
 }
 #: Errors every /v1 route may answer.
 _COMMON = (401, 429, 503)
@@ -65,6 +66,9 @@ def errors(*statuses: int, stream: bool = False) -> dict[int | str, dict]:
 IdempotencyKey = Annotated[str | None, Header(description="makes a retried submission return the first one's job "
                                                           "(24 h); 1-255 printable ASCII characters, e.g. a UUID"),
                            WithJsonSchema(KEY_SCHEMA)]
+#: A stream position: an event id (the form worker.events.is_stream_id accepts) or
+#: empty, for the start; another is 422.
+_STREAM_ID_SCHEMA = {"type": "string", "pattern": r"^([0-9]{1,20}-[0-9]{1,20})?$"}
 _IMAGE_TYPES = "image/jpeg, image/png, image/webp, image/x-exr"
 _FORM_SCHEMA = {
     "type": "object",
@@ -102,7 +106,7 @@ def _accepted(response: Response, job: Job, created: bool) -> Job:
     return job
 
 
-@router.post("", status_code=202, response_model=Job, responses=errors(400, 409, 413, 415, 422),
+@router.post("", status_code=202, response_model=Job, responses=errors(400, 409, 413, 415, 422, 507),
              summary="Submit a panorama (with masks, label map, COCO masks or boxes) or a scene zip",
              openapi_extra={"requestBody": {"required": True, "content": {
                  "multipart/form-data": {"schema": _FORM_SCHEMA, "encoding": _FORM_ENCODING}}}})
@@ -117,7 +121,7 @@ async def create_job(request: Request, response: Response, svc: Services = Depen
     return _accepted(response, job, created)
 
 
-@router.post("/text", status_code=202, response_model=Job, responses=errors(400, 409, 413, 422),
+@router.post("/text", status_code=202, response_model=Job, responses=errors(400, 409, 413, 422, 507),
              summary="Text to scene: a procedural room from an English prompt, then the same pipeline")
 def create_text_job(body: TextJobRequest, response: Response, svc: Services = Depends(services),
                     who: Caller = Depends(caller), idempotency_key: IdempotencyKey = None) -> Job:
@@ -160,9 +164,12 @@ def delete_job(response: Response, job: Job = Depends(existing_job), svc: Servic
     return current
 
 
-def stream_position(last_event_id: str | None = Header(None),
-                    after: str | None = Query(None, description="stream id to continue after (for clients that "
-                                                                "cannot send Last-Event-ID)")) -> str:
+def stream_position(last_event_id: Annotated[str | None, Header(description="id of the last event received: "
+                                                                          "the stream continues after it"),
+                                             WithJsonSchema(_STREAM_ID_SCHEMA)] = None,
+                    after: Annotated[str | None, Query(description="stream id to continue after (for clients that "
+                                                                   "cannot send Last-Event-ID)"),
+                                     WithJsonSchema(_STREAM_ID_SCHEMA)] = None) -> str:
     """Where a stream starts; checked before the response starts, so a bad one is a 422 answer."""
     position = last_event_id or after or START
     if not is_stream_id(position):

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from service_helpers import FAST, REPO, assert_error, example_files, service_env, wait_ready
+from service_helpers import FAST, REPO, assert_error, example_files, service_env, wait_job, wait_ready
 
 from api.keys import hash_line, new_key
 from pipeline.config import MAX_OBJECT_GAUSSIANS, MAX_SCENE_GAUSSIANS, config_from_dict
@@ -42,7 +42,8 @@ class Keyed:
 
 @pytest.fixture(scope="module")
 def keyed(tmp_path_factory) -> Iterator[Keyed]:
-    """`pano3d serve` with one API key and the rate limit off (a fuzzer sends hundreds of requests)."""
+    """`pano3d serve` with one API key and the rate limit off (a fuzzer sends hundreds of
+    requests); a stream read after a finished job's last event waits one keep-alive, short here."""
     root = tmp_path_factory.mktemp("schema")
     key = new_key()
     (root / "keys.txt").write_text(hash_line(key, "schema") + "\n")
@@ -50,7 +51,8 @@ def keyed(tmp_path_factory) -> Iterator[Keyed]:
     log = open(root / "serve.log", "wb")
     proc = spawn([sys.executable, "-m", "pipeline.cli", "serve", "--port", str(port), "--data-dir", str(root / "data"),
                   "--keys-file", str(root / "keys.txt"), "--log-level", "warning"],
-                 env=service_env() | {"PANO3D_RATE_LIMIT": "0"}, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+                 env=service_env() | {"PANO3D_RATE_LIMIT": "0", "PANO3D_SSE_KEEPALIVE": "0.5"}, cwd=REPO, stdout=log,
+                 stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     try:
         wait_ready(base, proc)
@@ -152,18 +154,33 @@ def test_the_schema_states_what_the_api_enforces(keyed, openapi):
     post = openapi["paths"]["/v1/jobs"]["post"]
     assert "415" in post["responses"] and "image/png" in post["requestBody"]["content"]["multipart/form-data"][
         "encoding"]["panorama"]["contentType"]
-    r = keyed.client.post("/v1/jobs", files={"panorama": ("p.png", b"not an image at all")})
+    r = keyed.client.post("/v1/jobs", files={"panorama": ("p.png", b"not an image at all")},
+                          data={"boxes": json.dumps({"bed": [0, 0, 10, 10]})})
     assert_error(r, 415, "unsupported_media_type")
 
 
 def test_event_stream_errors_are_documented_as_the_json_they_are(keyed, openapi):
     responses = openapi["paths"]["/v1/jobs/{job_id}/events"]["get"]["responses"]
     assert list(responses["200"]["content"]) == ["text/event-stream"]
-    for status in ("401", "404", "422"):
+    for status in ("401", "404", "422", "429", "503"):
         assert list(responses[status]["content"]) == ["application/json"], status
     r = keyed.client.get("/v1/jobs/j_000000000000_0000000000/events")
     assert_error(r, 404, "not_found")
     assert r.headers["content-type"] == "application/json"
+
+
+def test_the_stream_position_is_documented_as_checked(keyed, openapi):
+    job = keyed.client.post("/v1/jobs/text", json={"prompt": PROMPT, "size": 128, "options": FAST}).json()
+    for name in ("last-event-id", "after"):
+        schema = _parameter(openapi, "/v1/jobs/{job_id}/events", "get", name)["schema"]
+        assert schema["type"] == "string"  # a header or query carries no JSON null
+        for position in ("1700000000000-0", "", "null", "abc", "1-2-3"):
+            assert bool(re.match(schema["pattern"], position)) == (position in ("1700000000000-0", "")), position
+    r = keyed.client.get(f"/v1/jobs/{job['id']}/events", params={"after": "abc"})
+    assert_error(r, 422, "invalid_request", "after")
+    r = keyed.client.get(f"/v1/jobs/{job['id']}/events", headers={"Last-Event-ID": "null"})
+    assert_error(r, 422, "invalid_request", "Last-Event-ID")
+    assert wait_job(keyed.client, job["id"])["status"] == "succeeded"
 
 
 def test_a_405_allows_every_method_of_the_path(keyed, openapi):
@@ -183,13 +200,19 @@ def test_a_405_allows_every_method_of_the_path(keyed, openapi):
 @pytest.mark.skipif(not ST.exists(), reason="schemathesis is not installed (pip install -e '.[dev]')")
 def test_schemathesis_finds_no_server_error_and_no_schema_violation(keyed, tmp_path):
     """Every operation, every check (tests/service/schemathesis.toml says which one is off
-    where and why), EXAMPLES cases per operation and phase, a fixed seed."""
+    where and why, and which operations get the real job submitted here), EXAMPLES cases
+    per operation and phase, a fixed seed."""
+    r = keyed.client.post("/v1/jobs/text", json={"prompt": PROMPT, "size": 128, "options": FAST})
+    assert r.status_code == 202, r.text
+    job = wait_job(keyed.client, r.json()["id"])
+    assert job["status"] == "succeeded" and "scene.glb" in {o["name"] for o in job["outputs"]}, job
     key = keyed.client.headers["Authorization"]
     cmd = [str(ST), "--no-color", "--config-file", str(Path(__file__).with_name("schemathesis.toml")), "run",
            keyed.base + "/openapi.json", "--header", f"Authorization: {key}",
            "--max-examples", str(EXAMPLES), "--seed", str(SEED), "--phases", "examples,coverage,fuzzing",
            "--workers", "1", "--request-timeout", "30", "--output-truncate", "false"]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path,
+                       env=service_env() | {"SCHEMA_JOB_ID": job["id"]})
     out = r.stdout + r.stderr
     assert r.returncode == 0, out[-20000:]
     operations = sum(len(ops) for ops in keyed.client.get("/openapi.json").json()["paths"].values())
