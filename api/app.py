@@ -3,7 +3,7 @@ PANO3D_* environment) or `pano3d serve`."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
@@ -11,7 +11,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException
-from starlette.routing import Match
+from starlette.routing import BaseRoute, Match, Mount, Route
 from starlette.types import Scope
 
 from api import errors
@@ -32,21 +32,29 @@ _METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
 
 
 def allowed_methods(app: FastAPI, scope: Scope) -> list[str]:
-    """The `Allow` of a 405: every method the app serves at the request's path (the
-    router's own lists only the first matching route's), asking each route as dispatch
-    does. Where a route with fewer path parameters serves the path, only such routes
-    count: /v1/jobs/text is the text-job resource, not a job named "text"."""
-    served: dict[str, int] = {}
-    for method in _METHODS:
-        probe = {**scope, "method": method, "path_params": {}}
-        for route in app.router.routes:
-            match, child = route.matches(probe)
-            if match is Match.FULL:
-                if not isinstance(child.get("app"), StaticFiles) or method in ("GET", "HEAD"):
-                    served[method] = len(child.get("path_params", {}))
-                break
-    fewest = min(served.values(), default=0)
-    return [m for m in _METHODS if served.get(m) == fewest]
+    """The `Allow` of a 405: every method of the resource at the request's path (the
+    router's own lists only the first matching route's). The resource is named by the
+    routes that match the path with the fewest parameters, so /v1/jobs/text is the
+    text-job resource, not a job named "text"; static folders answer GET and HEAD."""
+    path = scope["path"]
+    matching = [r for r in _routes(app.router.routes) if isinstance(r, Route) and r.path_regex.match(path)]
+    if not matching:
+        # As the app saw the request: a mount's handling has moved root_path into the mount.
+        probe = {**scope, "path_params": {}, "root_path": scope.get("app_root_path", "")}
+        static = any(isinstance(r, Mount) and isinstance(r.app, StaticFiles) and r.matches(probe)[0] is Match.FULL
+                     for r in app.router.routes)
+        return ["GET", "HEAD"] if static else []
+    fewest = min(len(r.param_convertors) for r in matching)
+    methods = set().union(*(r.methods or set() for r in matching if len(r.param_convertors) == fewest))
+    return [m for m in _METHODS if m in methods]
+
+
+def _routes(routes: list[BaseRoute]) -> Iterator[BaseRoute]:
+    """Every route, those of included routers too (FastAPI keeps an include as one
+    entry holding the router)."""
+    for route in routes:
+        inner = getattr(route, "original_router", None)
+        yield from _routes(inner.routes) if inner is not None else (route,)
 
 
 async def _method_not_allowed(request: Request, _: HTTPException) -> JSONResponse:

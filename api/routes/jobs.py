@@ -37,7 +37,7 @@ _WHEN = {
     404: "no such job for this API key",
     409: "the Idempotency-Key is in use by a request still running, or its job is gone; or the job cannot be "
          "canceled any more",
-    413: "the request body is larger than PANO3D_MAX_BODY_BYTES",
+    413: "the request body is larger than PANO3D_MAX_BODY_BYTES, or this API key's storage quota is used up",
     415: "a file is not in an accepted format (identified by its bytes, not its name), or the body is not "
          "multipart/form-data",
     416: "the Range lies outside the file",

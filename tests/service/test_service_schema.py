@@ -190,8 +190,9 @@ def test_a_405_allows_every_method_of_the_path(keyed, openapi):
         assert_error(r, 405, "method_not_allowed")
         allowed = {m.strip() for m in r.headers["allow"].split(",")}
         assert {m.upper() for m in methods} <= allowed <= {m.upper() for m in methods} | {"HEAD"}, (path, allowed)
-    r = keyed.client.request("PATCH", "/v1/jobs/x/files/scene.glb")
-    assert r.status_code == 405 and {m.strip() for m in r.headers["allow"].split(",")} == {"GET", "HEAD"}
+    for url in ("/v1/jobs/x/files/scene.glb", "/static/app/app.js"):  # HEAD too; a static file
+        r = keyed.client.request("PATCH", url)
+        assert r.status_code == 405 and {m.strip() for m in r.headers["allow"].split(",")} == {"GET", "HEAD"}, url
 
 
 # --- schemathesis ----------------------------------------------------------------------
