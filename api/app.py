@@ -3,11 +3,16 @@ PANO3D_* environment) or `pano3d serve`."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
 from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException
+from starlette.routing import BaseRoute, Match, Mount, Route
+from starlette.types import Scope
 
 from api import errors
 from api.images import install_pillow_limits
@@ -22,6 +27,41 @@ from worker.settings import Settings
 _CORS_HEADERS = ["Authorization", "Content-Type", "Idempotency-Key", "Last-Event-ID", "Range", "If-None-Match",
                  "If-Range"]
 _CORS_EXPOSED = ["Location", "Retry-After", "Idempotent-Replayed", "ETag", "Content-Range", "Content-Disposition"]
+#: Methods a route of this app may serve, in the order `Allow` lists them.
+_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
+
+
+def allowed_methods(app: FastAPI, scope: Scope) -> list[str]:
+    """The `Allow` of a 405: every method of the resource at the request's path (the
+    router's own lists only the first matching route's). The resource is named by the
+    routes that match the path with the fewest parameters, so /v1/jobs/text is the
+    text-job resource, not a job named "text"; static folders answer GET and HEAD."""
+    path = scope["path"]
+    matching = [r for r in _routes(app.router.routes) if isinstance(r, Route) and r.path_regex.match(path)]
+    if not matching:
+        # As the app saw the request: a mount's handling has moved root_path into the mount.
+        probe = {**scope, "path_params": {}, "root_path": scope.get("app_root_path", "")}
+        static = any(isinstance(r, Mount) and isinstance(r.app, StaticFiles) and r.matches(probe)[0] is Match.FULL
+                     for r in app.router.routes)
+        return ["GET", "HEAD"] if static else []
+    fewest = min(len(r.param_convertors) for r in matching)
+    methods = set().union(*(r.methods or set() for r in matching if len(r.param_convertors) == fewest))
+    return [m for m in _METHODS if m in methods]
+
+
+def _routes(routes: list[BaseRoute]) -> Iterator[BaseRoute]:
+    """Every route, those of included routers too (FastAPI keeps an include as one
+    entry holding the router)."""
+    for route in routes:
+        inner = getattr(route, "original_router", None)
+        yield from _routes(inner.routes) if inner is not None else (route,)
+
+
+async def _method_not_allowed(request: Request, _: HTTPException) -> JSONResponse:
+    allow = ", ".join(allowed_methods(request.app, request.scope))
+    return JSONResponse({"code": "method_not_allowed", "message": f"{request.method} is not served here; "
+                                                                  f"{request.url.path} answers {allow}"},
+                        status_code=405, headers={"Allow": allow})
 
 
 def create_app(settings: Settings | None = None,
@@ -49,6 +89,7 @@ def create_app(settings: Settings | None = None,
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
                            allow_methods=["GET", "HEAD", "POST", "DELETE"], allow_headers=_CORS_HEADERS,
                            expose_headers=_CORS_EXPOSED)
+    app.add_exception_handler(405, _method_not_allowed)
     app.include_router(jobs.router)
     app.include_router(files_routes.router)
     app.include_router(health.router)
