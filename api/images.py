@@ -33,6 +33,8 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from api.errors import ApiError
+from pipeline.depth_values import checked_depth
+from pipeline.errors import Pano3DError
 
 _RASTER = {b"\x89PNG\r\n\x1a\n": "png", b"\xff\xd8\xff": "jpg", b"II*\x00": "tif", b"MM\x00*": "tif"}
 _EXR_MAGIC = b"\x76\x2f\x31\x01"
@@ -247,16 +249,7 @@ def depth_values(what: str, f: BinaryIO, ext: str) -> np.ndarray | None:
             raise DepthError(f"{what} is an 8-bit image; 8 bits cannot hold millimetres - send a 16-bit PNG in "
                              "millimetres (0 = unknown) or a .npy in metres")
         arr = np.where(px == 0, np.nan, px.astype(np.float32) / 1000.0)
-    if arr.ndim == 3 and arr.shape[2] == 1:
-        arr = arr[..., 0]
-    if arr.ndim != 2:
-        raise DepthError(f"{what} has shape {arr.shape}; depth must be one (H, 2H) value per panorama pixel")
-    depth = arr.astype(np.float32)
-    depth[~np.isfinite(depth) | (depth == 0)] = np.nan
-    if np.any(depth < 0):  # NaN compares False
-        raise DepthError(f"{what} has {int(np.sum(depth < 0))} negative values (min {np.nanmin(depth):.3f}); depth "
-                         "is the ray length in metres, >= 0 - mark unknown pixels with NaN or 0")
-    if np.all(np.isnan(depth)):
-        raise DepthError(f"{what} has no valid value (every pixel is 0, NaN or infinite); send a depth map with "
-                         "measured ray lengths, or leave depth out")
-    return depth
+    try:
+        return checked_depth(arr, what)
+    except Pano3DError as exc:
+        raise DepthError(str(exc)) from None

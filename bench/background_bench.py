@@ -30,7 +30,6 @@ import json
 import math
 import os
 import platform
-import re
 import statistics
 import sys
 import time
@@ -45,6 +44,7 @@ from pipeline.background.layout import estimate_layout, occlusion_mask
 from pipeline.background.splats import background_gaussians
 from pipeline.background.surfaces import layout_depth
 from pipeline.commands.synth import scene_seed
+from pipeline.benchmark import write_doc_section
 from pipeline.errors import Pano3DError
 from pipeline.synth.scene import generate_scene, render_empty_room
 
@@ -197,14 +197,6 @@ def report(rows: list[dict], bath: dict | None, args) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_section(text: str, path: Path) -> None:
-    """Replace (or append) this benchmark's section of docs/benchmarks.md, keeping the rest."""
-    old = path.read_text() if path.is_file() else "# Benchmarks\n"
-    pattern = re.compile(rf"^{re.escape(SECTION)}\n.*?(?=^## |\Z)", re.S | re.M)
-    new = pattern.sub(lambda _: text + "\n", old) if pattern.search(old) else old.rstrip("\n") + "\n\n" + text
-    path.write_text(new)
-
-
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--count", type=int, default=20)
@@ -226,7 +218,7 @@ def main() -> int:
     text = report(rows, bath, args)
     print(text)
     if not args.no_write:
-        write_section(text, REPO / "docs" / "benchmarks.md")
+        write_doc_section(REPO / "docs" / "benchmarks.md", SECTION, text)
     return 0
 
 

@@ -37,7 +37,6 @@ import json
 import math
 import os
 import platform
-import re
 import sys
 import time
 from pathlib import Path
@@ -46,6 +45,7 @@ import numpy as np
 from PIL import Image
 from shapely.geometry import Polygon
 
+from pipeline.benchmark import write_doc_section
 from pipeline.errors import Pano3DError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -255,14 +255,6 @@ def tilt_report(tilted: list[dict], twins: list[dict]) -> str:
     return "\n".join(lines) + ("\n" if lines else "")
 
 
-def write_section(text: str, path: Path) -> None:
-    """Replace (or append) this benchmark's section of docs/benchmarks.md, keeping the rest."""
-    old = path.read_text() if path.is_file() else "# Benchmarks\n"
-    pattern = re.compile(rf"^{re.escape(SECTION)}\n.*?(?=^## |\Z)", re.S | re.M)
-    new = pattern.sub(lambda _: text + "\n", old) if pattern.search(old) else old.rstrip("\n") + "\n\n" + text
-    path.write_text(new)
-
-
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--rooms", type=Path, default=SHARED / "real", help="folder of rooms with gt_real.json")
@@ -295,7 +287,7 @@ def main() -> int:
     text = report(rows, command) + tilt_report(tilt_rows(args.tilted), twin_rows(args.twins, args.workdir))
     print(text)
     if not args.no_write:
-        write_section(text, REPO / "docs" / "benchmarks.md")
+        write_doc_section(REPO / "docs" / "benchmarks.md", SECTION, text)
     return 0
 
 

@@ -16,7 +16,6 @@ import argparse
 import math
 import os
 import platform
-import re
 import statistics
 import sys
 import time
@@ -31,6 +30,7 @@ from trimesh.visual.material import PBRMaterial
 from trimesh.visual.texture import TextureVisuals
 
 from pipeline.assets.frame import rotation_to_local
+from pipeline.benchmark import write_doc_section
 from pipeline.geometry.camera import EquirectCamera
 from pipeline.render import (UNLIT, RayCaster, SoftPose, reference_cameras, render_gaussians, render_mesh,
                              render_reference_views, sample_surface, soft_render, surface_gaussians)
@@ -193,17 +193,6 @@ def bench_splats(instances, repeats):
     return out
 
 
-def write_section(text: str) -> None:
-    path = REPO / "docs" / "benchmarks.md"
-    doc = path.read_text() if path.exists() else "# Benchmarks\n"
-    pattern = re.compile(rf"^{re.escape(SECTION)}\n.*?(?=^## |\Z)", re.S | re.M)
-    if pattern.search(doc):
-        doc = pattern.sub(lambda _: text.rstrip("\n") + "\n\n", doc)
-    else:
-        doc = doc.rstrip("\n") + "\n\n" + text
-    path.write_text(doc.rstrip("\n") + "\n")
-
-
 def ok(t: Timing, target: float) -> str:
     if t.median <= target:
         return "yes"
@@ -305,7 +294,7 @@ def main() -> None:
     text = "\n".join(lines) + "\n"
     print(text)
     if not args.no_write:
-        write_section(text)
+        write_doc_section(REPO / "docs" / "benchmarks.md", SECTION, text)
 
 
 if __name__ == "__main__":

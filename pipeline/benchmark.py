@@ -533,3 +533,17 @@ def write_json(results: dict, path: str | Path) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(results, indent=1, allow_nan=False))
     os.replace(tmp, path)
+
+
+def write_doc_section(path: Path, section: str, text: str) -> None:
+    """Replace the section headed `section` (a "## ..." line, up to the next "## ") of the
+    markdown file `path` with `text`, or append it; the rest of the file is kept."""
+    import re
+
+    doc = path.read_text() if path.exists() else "# Benchmarks\n"
+    pattern = re.compile(rf"^{re.escape(section)}\n.*?(?=^## |\Z)", re.S | re.M)
+    if pattern.search(doc):
+        doc = pattern.sub(lambda _: text.rstrip("\n") + "\n\n", doc)
+    else:
+        doc = doc.rstrip("\n") + "\n\n" + text
+    path.write_text(doc.rstrip("\n") + "\n")

@@ -13,6 +13,8 @@ from PIL import Image
 
 from test_background import render_room
 
+from pipeline.benchmark import write_doc_section
+
 REPO = Path(__file__).parents[1]
 SHARED_REAL = REPO.parent / "shared" / "real"
 
@@ -55,8 +57,8 @@ def test_bench_scores_a_room_in_both_settings(tmp_path, capsys):
     assert text.startswith(bench.SECTION) and "| rect |" in text and "| rooms failed outright | 0 | 0 | 0 |" in text
     doc = tmp_path / "benchmarks.md"
     doc.write_text("# Benchmarks\n\n## Other\n\nkept\n")
-    bench.write_section(text, doc)
-    bench.write_section(text, doc)
+    write_doc_section(doc, bench.SECTION, text)
+    write_doc_section(doc, bench.SECTION, text)
     assert doc.read_text().count(bench.SECTION) == 1 and "kept" in doc.read_text()
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.depth_values import checked_depth
 from pipeline.errors import Pano3DError
 from pipeline.io.images import aspect_deviation, decode_image, resize_nearest
 
@@ -60,18 +61,7 @@ def load_depth(source: str | Path, shape: tuple[int, int], *,
     """
     path = Path(source)
     arr = _read_npy(path) if path.suffix.lower() == ".npy" else _read_image_depth(path)
-    if arr.ndim == 3 and arr.shape[2] == 1:
-        arr = arr[..., 0]
-    if arr.ndim != 2:
-        raise Pano3DError(f"depth {path} has shape {arr.shape}; depth must be one (H, 2H) value per panorama pixel")
-    depth = arr.astype(np.float32)
-    depth[~np.isfinite(depth) | (depth == 0)] = np.nan
-    if np.any(depth < 0):  # NaN compares False
-        raise Pano3DError(f"depth {path} has {int(np.sum(depth < 0))} negative values (min {np.nanmin(depth):.3f}); "
-                          "depth is the ray length in metres, >= 0 - mark unknown pixels with NaN or 0")
-    if np.all(np.isnan(depth)):
-        raise Pano3DError(f"depth {path} has no valid value (every pixel is 0, NaN or infinite); give a depth map "
-                          "with measured ray lengths, or no depth")
+    depth = checked_depth(arr, f"depth {path}")
     H, W = shape
     warnings = []
     if depth.shape != (H, W):
