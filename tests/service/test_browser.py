@@ -197,13 +197,24 @@ def _viewer(page, job: dict) -> None:
     drawn = np.abs(objects - CLEAR).sum(axis=2) > 30
     assert drawn.mean() > 0.01, f"objects cover {drawn.mean():.2%} of the canvas"
     page.check("#show-objects")
-    # Pick the object under the middle of the drawn pixels' largest row run.
-    ys, xs = np.nonzero(drawn)
-    k = len(ys) // 2
-    canvas = page.locator("#viewer canvas").bounding_box()
-    scale = canvas["width"] / objects.shape[1]
-    page.mouse.click(canvas["x"] + xs[k] * scale, canvas["y"] + ys[k] * scale)
-    page.wait_for_selector("#picked [data-field=label]")
+    # Click well inside drawn pixels (their 9 x 9 neighbourhood is drawn too), so that a pixel of
+    # antialiased edge or a layout shift of a few pixels cannot miss; up to five such pixels are tried.
+    inner = drawn.copy()
+    for dy in range(-4, 5):
+        for dx in range(-4, 5):
+            inner &= np.roll(np.roll(drawn, dy, axis=0), dx, axis=1)
+    ys, xs = np.nonzero(inner if inner.any() else drawn)
+    said = []
+    for k in np.linspace(0, len(ys) - 1, 7)[1:-1].astype(int):
+        page.evaluate("() => document.getElementById('picked').replaceChildren()")
+        canvas = page.locator("#viewer canvas").bounding_box()
+        scale = canvas["width"] / objects.shape[1]
+        page.mouse.click(canvas["x"] + xs[k] * scale, canvas["y"] + ys[k] * scale)
+        page.wait_for_function("() => document.getElementById('picked').textContent.trim() !== ''")
+        said.append(page.locator("#picked").text_content())
+        if page.locator("#picked [data-field=label]").count():
+            break
+    assert page.locator("#picked [data-field=label]").count(), f"no click on a drawn pixel picked an object: {said}"
     label = page.locator("#picked [data-field=label] span").text_content()
     name = page.locator("#picked [data-field=name] span").text_content()
     assert label in ("bed", "nightstand") and name in ("bed_0", "nightstand_0"), (label, name)
