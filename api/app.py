@@ -24,8 +24,15 @@ from pipeline import __version__
 from worker.settings import Settings
 
 #: What a browser page on an allowed origin may send and read (CORS).
-_CORS_HEADERS = ["Authorization", "Content-Type", "Idempotency-Key", "Last-Event-ID", "Range", "If-None-Match",
-                 "If-Range"]
+_CORS_HEADERS = [
+    "Authorization",
+    "Content-Type",
+    "Idempotency-Key",
+    "Last-Event-ID",
+    "Range",
+    "If-None-Match",
+    "If-Range",
+]
 _CORS_EXPOSED = ["Location", "Retry-After", "Idempotent-Replayed", "ETag", "Content-Range", "Content-Disposition"]
 #: Methods a route of this app may serve, in the order `Allow` lists them.
 _METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
@@ -41,8 +48,10 @@ def allowed_methods(app: FastAPI, scope: Scope) -> list[str]:
     if not matching:
         # As the app saw the request: a mount's handling has moved root_path into the mount.
         probe = {**scope, "path_params": {}, "root_path": scope.get("app_root_path", "")}
-        static = any(isinstance(r, Mount) and isinstance(r.app, StaticFiles) and r.matches(probe)[0] is Match.FULL
-                     for r in app.router.routes)
+        static = any(
+            isinstance(r, Mount) and isinstance(r.app, StaticFiles) and r.matches(probe)[0] is Match.FULL
+            for r in app.router.routes
+        )
         return ["GET", "HEAD"] if static else []
     fewest = min(len(r.param_convertors) for r in matching)
     methods = set().union(*(r.methods or set() for r in matching if len(r.param_convertors) == fewest))
@@ -59,13 +68,19 @@ def _routes(routes: list[BaseRoute]) -> Iterator[BaseRoute]:
 
 async def _method_not_allowed(request: Request, _: HTTPException) -> JSONResponse:
     allow = ", ".join(allowed_methods(request.app, request.scope))
-    return JSONResponse({"code": "method_not_allowed", "message": f"{request.method} is not served here; "
-                                                                  f"{request.url.path} answers {allow}"},
-                        status_code=405, headers={"Allow": allow})
+    return JSONResponse(
+        {
+            "code": "method_not_allowed",
+            "message": f"{request.method} is not served here; {request.url.path} answers {allow}",
+        },
+        status_code=405,
+        headers={"Allow": allow},
+    )
 
 
-def create_app(settings: Settings | None = None,
-               supervision: Callable[[], dict[str, tuple[bool, str]]] | None = None) -> FastAPI:
+def create_app(
+    settings: Settings | None = None, supervision: Callable[[], dict[str, tuple[bool, str]]] | None = None
+) -> FastAPI:
     """`supervision`: the state of the processes `pano3d serve` keeps alive, for /readyz."""
     settings = settings or Settings.from_env()
     install_pillow_limits(settings.max_image_pixels)
@@ -79,16 +94,26 @@ def create_app(settings: Settings | None = None,
             await app.state.services.close()
 
     # docs_url/redoc_url None: FastAPI's own pages load from a CDN; api.routes.web serves local ones.
-    app = FastAPI(title="Pano3DComposer", version=__version__, lifespan=lifespan, docs_url=None, redoc_url=None,
-                  description="A 360-degree panorama (with masks) or a text prompt in, an editable 3D scene "
-                              "(GLB + Gaussian PLY) out, as asynchronous jobs. See docs/service.md.")
+    app = FastAPI(
+        title="Pano3DComposer",
+        version=__version__,
+        lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
+        description="A 360-degree panorama (with masks) or a text prompt in, an editable 3D scene "
+        "(GLB + Gaussian PLY) out, as asynchronous jobs. See docs/service.md.",
+    )
     app.state.supervision = supervision
     errors.install(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     if settings.cors_origins:  # added last, so outermost: error answers carry the CORS headers too
-        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
-                           allow_methods=["GET", "HEAD", "POST", "DELETE"], allow_headers=_CORS_HEADERS,
-                           expose_headers=_CORS_EXPOSED)
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "HEAD", "POST", "DELETE"],
+            allow_headers=_CORS_HEADERS,
+            expose_headers=_CORS_EXPOSED,
+        )
     app.add_exception_handler(405, _method_not_allowed)
     app.include_router(jobs.router)
     app.include_router(files_routes.router)

@@ -20,8 +20,8 @@ _CHALLENGE = 'Bearer realm="pano3d"'
 
 @dataclass(frozen=True)
 class Caller:
-    owner: str    # the key's id, or "anonymous" without keys
-    name: str     # the key's name (for logs)
+    owner: str  # the key's id, or "anonymous" without keys
+    name: str  # the key's name (for logs)
 
 
 def _unauthorized(message: str, error: str | None = None) -> ApiError:
@@ -36,12 +36,15 @@ async def caller(request: Request, svc: Services = Depends(services)) -> Caller:
     else:
         scheme, _, token = request.headers.get("authorization", "").partition(" ")
         if scheme.lower() != "bearer" or not token.strip():
-            raise _unauthorized("this service needs an API key: send the header 'Authorization: Bearer <key>' "
-                                "(an operator creates keys with `pano3d keys create`)")
+            raise _unauthorized(
+                "this service needs an API key: send the header 'Authorization: Bearer <key>' "
+                "(an operator creates keys with `pano3d keys create`)"
+            )
         record = svc.keys.verify(token.strip())
         if record is None:
-            raise _unauthorized("the API key is not valid (mistyped, or revoked); check it or ask for a new one",
-                                "invalid_token")
+            raise _unauthorized(
+                "the API key is not valid (mistyped, or revoked); check it or ask for a new one", "invalid_token"
+            )
         who = Caller(record.id, record.name)
     await svc.limiter.check(who.owner)
     return who

@@ -30,9 +30,15 @@ def cancel_job(svc: Services, job: Job) -> tuple[Job, bool]:
     current = svc.jobs.get(job.id)  # a worker has started it (or it ended meanwhile)
     _check_cancelable(current)
     if current.status == "running":
-        svc.jobs.append_event(job.id, "status", {"status": "running", "attempt": current.attempts,
-                                                 "message": "cancel requested: the job stops after its current "
-                                                            "stage or object"})
+        svc.jobs.append_event(
+            job.id,
+            "status",
+            {
+                "status": "running",
+                "attempt": current.attempts,
+                "message": "cancel requested: the job stops after its current stage or object",
+            },
+        )
     return current, current.status == "canceled"
 
 

@@ -87,8 +87,9 @@ def submit(args) -> int:
     headers = {"Authorization": f"Bearer {args.api_key}"} if args.api_key else {}
     # Redirects are followed for S3 downloads (presigned URLs); httpx drops the
     # Authorization header when a redirect leaves the server's origin.
-    with httpx.Client(base_url=server, headers=headers, follow_redirects=True,
-                      timeout=httpx.Timeout(60.0, read=None)) as client:
+    with httpx.Client(
+        base_url=server, headers=headers, follow_redirects=True, timeout=httpx.Timeout(60.0, read=None)
+    ) as client:
         try:
             if args.prompt is not None:
                 if args.source:
@@ -149,9 +150,10 @@ def follow(client: httpx.Client, job: dict) -> dict:
                         return json.loads(e.data)
         except httpx.TransportError as exc:
             print(f"\nevent stream interrupted ({exc}); reconnecting", file=sys.stderr)
-            time.sleep(min(2 ** attempt, 10) * 0.5)
-    raise Pano3DError(f"lost the event stream of job {job['id']} {MAX_RECONNECTS} times; "
-                      f"check it with GET {job['urls']['self']}")
+            time.sleep(min(2**attempt, 10) * 0.5)
+    raise Pano3DError(
+        f"lost the event stream of job {job['id']} {MAX_RECONNECTS} times; check it with GET {job['urls']['self']}"
+    )
 
 
 def _report(job: dict) -> None:

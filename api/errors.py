@@ -35,8 +35,13 @@ def _json(status: int, code: str, message: str, headers: dict[str, str] | None =
     return JSONResponse({"code": code, "message": message}, status_code=status, headers=headers)
 
 
-_HTTP_CODES = {400: "bad_request", 404: "not_found", 405: "method_not_allowed", 413: "too_large",
-               415: "unsupported_media_type"}
+_HTTP_CODES = {
+    400: "bad_request",
+    404: "not_found",
+    405: "method_not_allowed",
+    413: "too_large",
+    415: "unsupported_media_type",
+}
 
 
 def install(app: FastAPI) -> None:
@@ -60,14 +65,19 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(redis.exceptions.MaxConnectionsError)
     async def _busy(_: Request, exc: redis.exceptions.MaxConnectionsError) -> JSONResponse:
         log.warning("Redis pool full: %s", exc)
-        return _json(503, "busy", "the server is busy (all its job database connections are in use); retry in "
-                     "a second", {"Retry-After": "1"})
+        return _json(
+            503,
+            "busy",
+            "the server is busy (all its job database connections are in use); retry in a second",
+            {"Retry-After": "1"},
+        )
 
     @app.exception_handler(redis.RedisError)
     async def _redis(_: Request, exc: redis.RedisError) -> JSONResponse:
         log.warning("Redis error: %s", exc)
-        return _json(503, "unavailable", "the job database (Redis) is not reachable; try again shortly",
-                     {"Retry-After": "5"})
+        return _json(
+            503, "unavailable", "the job database (Redis) is not reachable; try again shortly", {"Retry-After": "5"}
+        )
 
     @app.exception_handler(InsufficientStorage)
     async def _full(_: Request, exc: InsufficientStorage) -> JSONResponse:

@@ -51,8 +51,11 @@ class IdempotencyStore:
             return None
         record = json.loads(raw)
         if record["fingerprint"] != fingerprint:
-            raise ApiError(422, "idempotency_key_reused",
-                           "this Idempotency-Key was used with a different request body; use a new key per request")
+            raise ApiError(
+                422,
+                "idempotency_key_reused",
+                "this Idempotency-Key was used with a different request body; use a new key per request",
+            )
         return record["job_id"]
 
     @contextmanager
@@ -63,17 +66,23 @@ class IdempotencyStore:
             yield None
             return
         if not _KEY.match(key):
-            raise ApiError(400, "invalid_idempotency_key",
-                           "Idempotency-Key must be 1-255 printable ASCII characters (a UUID is a good choice)")
+            raise ApiError(
+                400,
+                "invalid_idempotency_key",
+                "Idempotency-Key must be 1-255 printable ASCII characters (a UUID is a good choice)",
+            )
         existing = self._existing(key, fingerprint)
         if existing is not None:
             yield existing
             return
         lock = self.lock_key(key)
         if not self.r.set(lock, "1", nx=True, ex=LOCK_SECONDS):
-            raise ApiError(409, "idempotency_key_in_use",
-                           "a request with this Idempotency-Key is still being processed; retry in a moment",
-                           {"Retry-After": "1"})
+            raise ApiError(
+                409,
+                "idempotency_key_in_use",
+                "a request with this Idempotency-Key is still being processed; retry in a moment",
+                {"Retry-After": "1"},
+            )
         try:
             # The first request may have finished between the lookup and the lock.
             yield self._existing(key, fingerprint)

@@ -82,15 +82,19 @@ def image_info(what: str, f: BinaryIO, allowed: tuple[str, ...], max_pixels: int
     if ext not in allowed:
         kinds = ", ".join(_NAMES[e] for e in allowed)
         found = f" (it is {_NAMES[ext]})" if ext else ""
-        raise ApiError(415, "unsupported_media_type", f"{what} is not an image of a supported format{found}; "
-                                                      f"send {kinds}")
+        raise ApiError(
+            415, "unsupported_media_type", f"{what} is not an image of a supported format{found}; send {kinds}"
+        )
     try:
         width, height = _exr_size(f) if ext == "exr" else _pillow_check(f, ext)
     except (Image.DecompressionBombWarning, Image.DecompressionBombError):
         raise _too_large(what, None, max_pixels) from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError, struct.error):
-        raise ApiError(415, "unsupported_media_type", f"{what} starts like a {_NAMES[ext]} image but cannot be "
-                                                      "read to its end; the file is damaged or truncated") from None
+        raise ApiError(
+            415,
+            "unsupported_media_type",
+            f"{what} starts like a {_NAMES[ext]} image but cannot be read to its end; the file is damaged or truncated",
+        ) from None
     finally:
         f.seek(0)
     if width * height > max_pixels:  # EXR, which Pillow does not check, or a cap other than Pillow's
@@ -101,9 +105,13 @@ def image_info(what: str, f: BinaryIO, allowed: tuple[str, ...], max_pixels: int
 def check_two_to_one(what: str, info: ImageInfo, tolerance: float, code: str, rule: str) -> None:
     """422 `code` unless the image is 2:1 within `tolerance` (relative); `rule` says why it must be."""
     if abs(info.width / (2.0 * info.height) - 1.0) > tolerance:
-        raise ApiError(422, code, f"{what} is {info.width} x {info.height} pixels; {rule} "
-                                                   f"(width = 2 x height, within {tolerance:.0%}), e.g. "
-                                                   f"{2 * info.height} x {info.height}")
+        raise ApiError(
+            422,
+            code,
+            f"{what} is {info.width} x {info.height} pixels; {rule} "
+            f"(width = 2 x height, within {tolerance:.0%}), e.g. "
+            f"{2 * info.height} x {info.height}",
+        )
 
 
 def _pillow_check(f: BinaryIO, ext: str) -> tuple[int, int]:
@@ -178,7 +186,7 @@ def _exr_size(f: BinaryIO) -> tuple[int, int]:
             raise ValueError("no dataWindow")
         type_end = data.index(b"\0", end + 1)
         (size,) = struct.unpack_from("<i", data, type_end + 1)
-        value = data[type_end + 5:type_end + 5 + size]
+        value = data[type_end + 5 : type_end + 5 + size]
         if data[pos:end] == b"dataWindow" and len(value) == 16:
             x0, y0, x1, y1 = struct.unpack("<4i", value)
             return x1 - x0 + 1, y1 - y0 + 1
@@ -187,8 +195,12 @@ def _exr_size(f: BinaryIO) -> tuple[int, int]:
 
 def _too_large(what: str, size: tuple[int, int] | None, max_pixels: int) -> ApiError:
     dims = f" ({size[0]} x {size[1]} pixels)" if size else ""
-    return ApiError(422, "image_too_large", f"{what} has more pixels{dims} than the limit of {max_pixels:,} "
-                                            "(PANO3D_MAX_IMAGE_PIXELS; 16384 x 8192 by default); send a smaller image")
+    return ApiError(
+        422,
+        "image_too_large",
+        f"{what} has more pixels{dims} than the limit of {max_pixels:,} "
+        "(PANO3D_MAX_IMAGE_PIXELS; 16384 x 8192 by default); send a smaller image",
+    )
 
 
 def _pixels(f: BinaryIO) -> tuple[np.ndarray, str]:
@@ -234,20 +246,27 @@ def depth_values(what: str, f: BinaryIO, ext: str) -> np.ndarray | None:
         try:
             arr = np.load(io.BytesIO(f.read()), allow_pickle=False)
         except (ValueError, OSError, EOFError) as exc:
-            raise DepthError(f"{what} is not a readable .npy array ({exc}); save it with numpy.save as float32 "
-                             "metres") from None
+            raise DepthError(
+                f"{what} is not a readable .npy array ({exc}); save it with numpy.save as float32 metres"
+            ) from None
         if not np.issubdtype(arr.dtype, np.floating):
-            raise DepthError(f"{what} holds {arr.dtype} values; .npy depth must be float metres (divide "
-                             "millimetres by 1000 and save as float32)")
+            raise DepthError(
+                f"{what} holds {arr.dtype} values; .npy depth must be float metres (divide "
+                "millimetres by 1000 and save as float32)"
+            )
     else:
         px, mode = _pixels(f)
         if px.ndim == 3 and not all(np.array_equal(px[..., 0], px[..., c]) for c in range(1, px.shape[2])):
-            raise DepthError(f"{what} has {px.shape[2]} different channels; depth must be a single-channel image "
-                             "(16-bit PNG in millimetres)")
+            raise DepthError(
+                f"{what} has {px.shape[2]} different channels; depth must be a single-channel image "
+                "(16-bit PNG in millimetres)"
+            )
         px = px[..., 0] if px.ndim == 3 else px
         if px.dtype == np.uint8 or px.dtype == np.bool_:
-            raise DepthError(f"{what} is an 8-bit image; 8 bits cannot hold millimetres - send a 16-bit PNG in "
-                             "millimetres (0 = unknown) or a .npy in metres")
+            raise DepthError(
+                f"{what} is an 8-bit image; 8 bits cannot hold millimetres - send a 16-bit PNG in "
+                "millimetres (0 = unknown) or a .npy in metres"
+            )
         arr = np.where(px == 0, np.nan, px.astype(np.float32) / 1000.0)
     try:
         return checked_depth(arr, what)

@@ -73,11 +73,14 @@ def parse_keys(text: str, source: str) -> dict[str, KeyRecord]:
             continue
         m = _LINE.match(line)
         if not m and _KEY.match(line):
-            raise Pano3DError(f"{source} line {number} is an API key itself (the first line of `pano3d keys "
-                              "create`); only the second line, its hash, belongs in the keys file")
+            raise Pano3DError(
+                f"{source} line {number} is an API key itself (the first line of `pano3d keys "
+                "create`); only the second line, its hash, belongs in the keys file"
+            )
         if not m:
-            raise Pano3DError(f"{source} line {number} is not '<id> sha256:<salt>:<digest> <name>' as "
-                              "`pano3d keys create` prints it")
+            raise Pano3DError(
+                f"{source} line {number} is not '<id> sha256:<salt>:<digest> <name>' as `pano3d keys create` prints it"
+            )
         key_id, salt, digest, name = m.groups()
         if key_id in keys:
             raise Pano3DError(f"{source} line {number}: key id {key_id} appears twice")
@@ -119,8 +122,10 @@ class KeyRing:
         try:
             st = self.path.stat()
         except OSError as exc:
-            raise Pano3DError(f"keys file {self.path} cannot be read ({exc.strerror}); create it with "
-                              "`pano3d keys create | tee /dev/stderr | tail -n 1 >> FILE`") from None
+            raise Pano3DError(
+                f"keys file {self.path} cannot be read ({exc.strerror}); create it with "
+                "`pano3d keys create | tee /dev/stderr | tail -n 1 >> FILE`"
+            ) from None
         return st.st_mtime_ns, st.st_size
 
     def _load(self, stamp: tuple[int, int]) -> None:

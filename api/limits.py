@@ -23,8 +23,10 @@ class BodyTooLarge(HTTPException):
 
 
 def too_large_message(limit: int) -> str:
-    return (f"the request body is larger than the limit of {limit / 2**20:g} MiB (PANO3D_MAX_BODY_BYTES); "
-            "send smaller files, e.g. a JPEG panorama or a depth PNG instead of .npy")
+    return (
+        f"the request body is larger than the limit of {limit / 2**20:g} MiB (PANO3D_MAX_BODY_BYTES); "
+        "send smaller files, e.g. a JPEG panorama or a depth PNG instead of .npy"
+    )
 
 
 class BodySizeLimit:
@@ -38,8 +40,11 @@ class BodySizeLimit:
             return
         declared = dict(scope["headers"]).get(b"content-length")
         if declared is not None and declared.isdigit() and int(declared) > self.max_bytes:
-            response = JSONResponse({"code": "too_large", "message": too_large_message(self.max_bytes)},
-                                    status_code=413, headers={"Connection": "close"})
+            response = JSONResponse(
+                {"code": "too_large", "message": too_large_message(self.max_bytes)},
+                status_code=413,
+                headers={"Connection": "close"},
+            )
             await response(scope, receive, send)
             return
         received = 0

@@ -34,13 +34,20 @@ def render_metrics(client: redis.Redis, workers: int) -> str:
     depth = {CPU_QUEUE: sum(lengths[:n]), GPU_QUEUE: sum(lengths[n:])}
     lines = ["# HELP pano3d_jobs Jobs by status.", "# TYPE pano3d_jobs gauge"]
     lines += [f'pano3d_jobs{{status="{s}"}} {statuses.get(s, 0)}' for s in JobStatus.__args__]
-    lines += ["# HELP pano3d_queue_depth Jobs waiting in a Celery queue (not yet taken by a worker).",
-              "# TYPE pano3d_queue_depth gauge"]
+    lines += [
+        "# HELP pano3d_queue_depth Jobs waiting in a Celery queue (not yet taken by a worker).",
+        "# TYPE pano3d_queue_depth gauge",
+    ]
     lines += [f'pano3d_queue_depth{{queue="{q}"}} {d}' for q, d in depth.items()]
-    lines += ["# HELP pano3d_workers Workers with a live heartbeat.", "# TYPE pano3d_workers gauge",
-              f"pano3d_workers {workers}"]
-    lines += ["# HELP pano3d_stage_seconds Wall time of pipeline stages that ran (restored ones excluded).",
-              "# TYPE pano3d_stage_seconds summary"]
+    lines += [
+        "# HELP pano3d_workers Workers with a live heartbeat.",
+        "# TYPE pano3d_workers gauge",
+        f"pano3d_workers {workers}",
+    ]
+    lines += [
+        "# HELP pano3d_stage_seconds Wall time of pipeline stages that ran (restored ones excluded).",
+        "# TYPE pano3d_stage_seconds summary",
+    ]
     for stage in sorted(counts):
         lines.append(f'pano3d_stage_seconds_sum{{stage="{_label(stage)}"}} {seconds.get(stage, 0.0):.6f}')
         lines.append(f'pano3d_stage_seconds_count{{stage="{_label(stage)}"}} {counts[stage]}')

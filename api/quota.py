@@ -42,7 +42,10 @@ def check_quota(svc: Services, owner: str, incoming: int) -> None:
         return
     used = stored_bytes(svc, owner)
     if used + incoming > quota:
-        raise ApiError(413, "quota_exceeded",
-                       f"this API key's jobs hold {used / GIB:.2f} GiB of its {quota / GIB:.2f} GiB storage quota "
-                       f"and this upload needs {incoming / GIB:.3f} GiB more; delete finished jobs you no longer "
-                       "need (DELETE /v1/jobs/{id}) or wait until they expire (PANO3D_RETENTION)")
+        raise ApiError(
+            413,
+            "quota_exceeded",
+            f"this API key's jobs hold {used / GIB:.2f} GiB of its {quota / GIB:.2f} GiB storage quota "
+            f"and this upload needs {incoming / GIB:.3f} GiB more; delete finished jobs you no longer "
+            "need (DELETE /v1/jobs/{id}) or wait until they expire (PANO3D_RETENTION)",
+        )

@@ -37,5 +37,9 @@ def parse_range(header: str | None, size: int) -> tuple[int, int] | None:
 
 
 def _unsatisfiable(size: int) -> ApiError:
-    return ApiError(416, "range_not_satisfiable", f"the requested range is outside the file ({size} bytes)",
-                    {"Content-Range": f"bytes */{size}"})
+    return ApiError(
+        416,
+        "range_not_satisfiable",
+        f"the requested range is outside the file ({size} bytes)",
+        {"Content-Range": f"bytes */{size}"},
+    )

@@ -40,10 +40,17 @@ class RateLimiter:
         """Count one request of `owner`; 429 with Retry-After when it is over the limit."""
         if self._script is None:
             return
-        wait = float(await self._script(keys=[f"{PREFIX}rate:{owner}"],
-                                        args=[repr(time.time()), repr(1.0 / self.rate), self.burst]))
+        wait = float(
+            await self._script(
+                keys=[f"{PREFIX}rate:{owner}"], args=[repr(time.time()), repr(1.0 / self.rate), self.burst]
+            )
+        )
         if wait > 0:
             seconds = max(1, math.ceil(wait))
-            raise ApiError(429, "rate_limited", f"too many requests with this API key: at most {self.rate:g} per "
-                                                f"second (bursts of {self.burst}); retry in {seconds} s",
-                           {"Retry-After": str(seconds)})
+            raise ApiError(
+                429,
+                "rate_limited",
+                f"too many requests with this API key: at most {self.rate:g} per "
+                f"second (bursts of {self.burst}); retry in {seconds} s",
+                {"Retry-After": str(seconds)},
+            )

@@ -58,10 +58,12 @@ def check_user(allow_root: bool, euid: int | None = None) -> None:
     every client's files, so a flaw in either should not come with root's rights."""
     euid = os.geteuid() if euid is None else euid
     if euid == 0 and not allow_root:
-        raise Pano3DError("refusing to run the service as root: the worker writes every job's files, and a flaw "
-                          "should not come with root's rights. Run it as an ordinary user, or pass --allow-root "
-                          f"(`make run SERVE_ARGS=--allow-root`, or {ENV_PREFIX}ALLOW_ROOT=1) if this machine is "
-                          "yours alone")
+        raise Pano3DError(
+            "refusing to run the service as root: the worker writes every job's files, and a flaw "
+            "should not come with root's rights. Run it as an ordinary user, or pass --allow-root "
+            f"(`make run SERVE_ARGS=--allow-root`, or {ENV_PREFIX}ALLOW_ROOT=1) if this machine is "
+            "yours alone"
+        )
 
 
 def check_bind(host: str, keys: KeyRing) -> None:
@@ -69,23 +71,37 @@ def check_bind(host: str, keys: KeyRing) -> None:
     if is_loopback(host):
         return
     if not keys.enabled:
-        raise Pano3DError(f"refusing to listen on {host} without API keys: anyone who can reach it could read and "
-                          "submit every job. Create a key with `pano3d keys create | tee /dev/stderr | tail -n 1 "
-                          ">> keys.txt` and pass --keys-file keys.txt (or PANO3D_KEYS_FILE), or listen on 127.0.0.1")
+        raise Pano3DError(
+            f"refusing to listen on {host} without API keys: anyone who can reach it could read and "
+            "submit every job. Create a key with `pano3d keys create | tee /dev/stderr | tail -n 1 "
+            ">> keys.txt` and pass --keys-file keys.txt (or PANO3D_KEYS_FILE), or listen on 127.0.0.1"
+        )
     if not len(keys):
-        raise Pano3DError(f"refusing to listen on {host}: the keys file {keys.path} holds no keys; add one with "
-                          f"`pano3d keys create | tee /dev/stderr | tail -n 1 >> {keys.path}`")
+        raise Pano3DError(
+            f"refusing to listen on {host}: the keys file {keys.path} holds no keys; add one with "
+            f"`pano3d keys create | tee /dev/stderr | tail -n 1 >> {keys.path}`"
+        )
 
 
-def serve(host: str, port: int, data_dir: Path, redis_url: str | None, workers: int, log_level: str = "info",
-          keys_file: Path | None = None, api_only: bool = False) -> int:
+def serve(
+    host: str,
+    port: int,
+    data_dir: Path,
+    redis_url: str | None,
+    workers: int,
+    log_level: str = "info",
+    keys_file: Path | None = None,
+    api_only: bool = False,
+) -> int:
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     data_dir = data_dir.resolve()
     base = Settings.from_env(data_dir=data_dir, keys_file=keys_file)
     check_bind(host, KeyRing(base.keys_file))
     if api_only and not (redis_url and reachable(redis_url)):
-        raise Pano3DError(f"--api-only needs a reachable Redis; {redis_url or 'no --redis-url'} is not "
-                          "(start Redis, or drop --api-only to run an embedded one)")
+        raise Pano3DError(
+            f"--api-only needs a reachable Redis; {redis_url or 'no --redis-url'} is not "
+            "(start Redis, or drop --api-only to run an embedded one)"
+        )
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _raise_stop)
     embedded: EmbeddedRedis | None = None
@@ -103,9 +119,26 @@ def serve(host: str, port: int, data_dir: Path, redis_url: str | None, workers: 
         settings = base.model_copy(update={"redis_url": url})
         children = [Child("redis", embedded.restart, embedded.proc)] if embedded is not None else []
         if not api_only:
-            command = [sys.executable, "-m", "celery", "-A", "worker.celery_app", "worker", "-Q", "cpu,gpu",
-                       "-c", str(workers), "--prefetch-multiplier", "1", "-n", f"pano3d-{os.getpid()}@%h",
-                       "--without-gossip", "--without-mingle", "-l", log_level.upper()]
+            command = [
+                sys.executable,
+                "-m",
+                "celery",
+                "-A",
+                "worker.celery_app",
+                "worker",
+                "-Q",
+                "cpu,gpu",
+                "-c",
+                str(workers),
+                "--prefetch-multiplier",
+                "1",
+                "-n",
+                f"pano3d-{os.getpid()}@%h",
+                "--without-gossip",
+                "--without-mingle",
+                "-l",
+                log_level.upper(),
+            ]
             env = {**os.environ, **settings.to_env()}
 
             def start_worker() -> subprocess.Popen:
@@ -117,8 +150,9 @@ def serve(host: str, port: int, data_dir: Path, redis_url: str | None, workers: 
         from api.app import create_app
 
         app = create_app(settings, supervision=supervisor.status if children else None)
-        server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level=log_level,
-                                               timeout_graceful_shutdown=5))
+        server = uvicorn.Server(
+            uvicorn.Config(app, host=host, port=port, log_level=log_level, timeout_graceful_shutdown=5)
+        )
         supervisor.start()
         log.info("serving on http://%s:%d (API docs at /docs, data in %s)", host, port, data_dir)
         server.run()  # exits the process with 1 when it cannot bind (it logs why)

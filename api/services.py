@@ -42,8 +42,9 @@ class WaitingPool(aioredis.BlockingConnectionPool):
             return await super().get_connection(*args, **kwargs)
         except redis.ConnectionError as exc:
             if isinstance(exc.__cause__, asyncio.TimeoutError):  # no free connection in time
-                raise PoolBusy(f"all {self.max_connections} Redis connections stayed in use for "
-                               f"{self.timeout:g} s") from exc
+                raise PoolBusy(
+                    f"all {self.max_connections} Redis connections stayed in use for {self.timeout:g} s"
+                ) from exc
             raise
 
     @property
@@ -54,8 +55,8 @@ class WaitingPool(aioredis.BlockingConnectionPool):
 @dataclass
 class Services:
     settings: Settings
-    redis: redis.Redis            # sync client: handlers that run in the thread pool
-    aredis: aioredis.Redis        # async client of requests: job reads, the rate limit
+    redis: redis.Redis  # sync client: handlers that run in the thread pool
+    aredis: aioredis.Redis  # async client of requests: job reads, the rate limit
     stream_redis: aioredis.Redis  # async client of event streams only
     jobs: JobStore
     events: AsyncEventReader
@@ -66,17 +67,24 @@ class Services:
     limiter: RateLimiter
 
     @classmethod
-    def create(cls, settings: Settings) -> "Services":
+    def create(cls, settings: Settings) -> Services:
         client = redis.Redis.from_url(settings.redis_url, health_check_interval=30)
-        requests = WaitingPool.from_url(settings.redis_url, max_connections=settings.redis_max_connections,
-                                        timeout=settings.redis_pool_timeout, health_check_interval=30)
+        requests = WaitingPool.from_url(
+            settings.redis_url,
+            max_connections=settings.redis_max_connections,
+            timeout=settings.redis_pool_timeout,
+            health_check_interval=30,
+        )
         aclient = aioredis.Redis.from_pool(requests)
         # XREAD BLOCK waits up to the SSE keep-alive interval; redis-py's default 5 s
         # socket timeout would cut every longer wait off as an error. The gate admits no
         # more streams than this pool has connections, each using one at a time.
-        streams = aioredis.ConnectionPool.from_url(settings.redis_url, max_connections=settings.sse_max_streams,
-                                                   health_check_interval=30,
-                                                   socket_timeout=settings.sse_keepalive + 10)
+        streams = aioredis.ConnectionPool.from_url(
+            settings.redis_url,
+            max_connections=settings.sse_max_streams,
+            health_check_interval=30,
+            socket_timeout=settings.sse_keepalive + 10,
+        )
         sclient = aioredis.Redis.from_pool(streams)
         storage = make_storage(settings)
         try:
@@ -84,10 +92,19 @@ class Services:
         except StorageError as exc:  # /readyz reports it until the storage is back
             log.warning("storage is not ready: %s", exc)
         gate = StreamGate(settings.sse_max_streams, settings.sse_max_streams_per_key, settings.sse_keepalive)
-        return cls(settings, client, aclient, sclient,
-                   JobStore(client, settings.event_stream_maxlen, settings.event_retention),
-                   AsyncEventReader(sclient), gate, storage, make_celery(settings), KeyRing(settings.keys_file),
-                   RateLimiter(aclient, settings.rate_limit, settings.rate_burst))
+        return cls(
+            settings,
+            client,
+            aclient,
+            sclient,
+            JobStore(client, settings.event_stream_maxlen, settings.event_retention),
+            AsyncEventReader(sclient),
+            gate,
+            storage,
+            make_celery(settings),
+            KeyRing(settings.keys_file),
+            RateLimiter(aclient, settings.rate_limit, settings.rate_burst),
+        )
 
     def request_pool(self) -> str:
         """For /readyz: how full the requests' Redis pool is."""

@@ -30,12 +30,22 @@ class StreamGate:
     def enter(self, owner: str) -> None:
         """Count one more open stream of `owner`; 429 or 503 (with Retry-After) when over a limit."""
         if self.per_key and self._by_owner[owner] >= self.per_key:
-            raise ApiError(429, "too_many_streams", f"this API key has {self._by_owner[owner]} event streams open, "
-                           f"the most it may (PANO3D_SSE_MAX_STREAMS_PER_KEY = {self.per_key}); close one, or "
-                           "poll GET /v1/jobs/{id} instead", {"Retry-After": self.retry_after})
+            raise ApiError(
+                429,
+                "too_many_streams",
+                f"this API key has {self._by_owner[owner]} event streams open, "
+                f"the most it may (PANO3D_SSE_MAX_STREAMS_PER_KEY = {self.per_key}); close one, or "
+                "poll GET /v1/jobs/{id} instead",
+                {"Retry-After": self.retry_after},
+            )
         if self.open >= self.total:
-            raise ApiError(503, "busy", f"the server has {self.open} event streams open, the most it serves at once "
-                           f"(PANO3D_SSE_MAX_STREAMS); retry in {self.retry_after} s", {"Retry-After": self.retry_after})
+            raise ApiError(
+                503,
+                "busy",
+                f"the server has {self.open} event streams open, the most it serves at once "
+                f"(PANO3D_SSE_MAX_STREAMS); retry in {self.retry_after} s",
+                {"Retry-After": self.retry_after},
+            )
         self.open += 1
         self._by_owner[owner] += 1
 

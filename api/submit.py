@@ -56,8 +56,10 @@ class JobOptions(RootModel[dict[str, Any]]):
                 fields = handler.resolve_ref_schema(section)["properties"]
                 for name in [n for n, f in fields.items() if f.get("x-server-path")]:
                     del fields[name]
-        schema.update(title="JobOptions", description="pipeline config overrides (see `pano3d info` and "
-                                                       "docs/service.md); unknown keys are refused")
+        schema.update(
+            title="JobOptions",
+            description="pipeline config overrides (see `pano3d info` and docs/service.md); unknown keys are refused",
+        )
         return schema
 
 
@@ -79,23 +81,31 @@ def check_prompt(prompt: str) -> None:
     except Pano3DError as exc:
         raise ApiError(422, "invalid_prompt", str(exc)) from None
     if not layout.objects:
-        raise ApiError(422, "invalid_prompt",
-                       f"the prompt names a {layout.room_type} but no furniture; add objects, e.g. "
-                       "'a bedroom with a double bed and two nightstands'")
+        raise ApiError(
+            422,
+            "invalid_prompt",
+            f"the prompt names a {layout.room_type} but no furniture; add objects, e.g. "
+            "'a bedroom with a double bed and two nightstands'",
+        )
 
 
 def submit_scene(svc: Services, who: Caller, upload: SceneUpload, idempotency_key: str | None) -> tuple[Job, bool]:
     """(job, created) for a panorama or scene-zip upload."""
-    job = svc.jobs.new(kind="panorama", queue=upload.queue, options=upload.options, owner=who.owner,
-                       inputs=[InputFile(slot=p.slot, filename=p.filename, stored_as=p.stored_as, size=p.size)
-                               for p in upload.parts])
+    job = svc.jobs.new(
+        kind="panorama",
+        queue=upload.queue,
+        options=upload.options,
+        owner=who.owner,
+        inputs=[InputFile(slot=p.slot, filename=p.filename, stored_as=p.stored_as, size=p.size) for p in upload.parts],
+    )
 
     def store() -> None:
         for p in upload.parts:
             svc.storage.put(job_key(job.id, "inputs", p.stored_as), p.data)
 
-    return _submit(svc, who, job, "scene:" + upload.fingerprint, idempotency_key, store,
-                   need=sum(p.size for p in upload.parts))
+    return _submit(
+        svc, who, job, "scene:" + upload.fingerprint, idempotency_key, store, need=sum(p.size for p in upload.parts)
+    )
 
 
 def submit_text(svc: Services, who: Caller, request: TextJobRequest, idempotency_key: str | None) -> tuple[Job, bool]:
@@ -111,8 +121,15 @@ def submit_text(svc: Services, who: Caller, request: TextJobRequest, idempotency
     return _submit(svc, who, job, "text:" + hashlib.sha256(body.encode()).hexdigest(), idempotency_key, lambda: None)
 
 
-def _submit(svc: Services, who: Caller, job: Job, fingerprint: str, idempotency_key: str | None,
-            store: Callable[[], None], need: int = 0) -> tuple[Job, bool]:
+def _submit(
+    svc: Services,
+    who: Caller,
+    job: Job,
+    fingerprint: str,
+    idempotency_key: str | None,
+    store: Callable[[], None],
+    need: int = 0,
+) -> tuple[Job, bool]:
     idempotency = IdempotencyStore(svc.redis, svc.settings.idempotency_ttl, who.owner)
     with idempotency.claim(idempotency_key, fingerprint) as existing:
         if existing is not None:
@@ -123,10 +140,13 @@ def _submit(svc: Services, who: Caller, job: Job, fingerprint: str, idempotency_
         check_quota(svc, who.owner, sum(i.size for i in job.inputs))
         cap = svc.settings.max_active_jobs
         if not svc.jobs.reserve_active(who.owner, job.id, cap):
-            raise ApiError(429, "too_many_active_jobs",
-                           f"this API key has {cap} jobs queued or running, the most it may; wait until one ends "
-                           "(follow its events) or cancel one (DELETE /v1/jobs/{id})",
-                           {"Retry-After": str(ACTIVE_RETRY_AFTER)})
+            raise ApiError(
+                429,
+                "too_many_active_jobs",
+                f"this API key has {cap} jobs queued or running, the most it may; wait until one ends "
+                "(follow its events) or cancel one (DELETE /v1/jobs/{id})",
+                {"Retry-After": str(ACTIVE_RETRY_AFTER)},
+            )
         try:
             store()
             svc.jobs.create(job)
@@ -141,8 +161,9 @@ def _submit(svc: Services, who: Caller, job: Job, fingerprint: str, idempotency_
 def _existing(svc: Services, job_id: str) -> Job:
     job = svc.jobs.get(job_id)
     if job is None:  # the record was deleted while the key was still remembered
-        raise ApiError(409, "idempotency_key_stale", "the job this Idempotency-Key created no longer exists; "
-                       "use a new key")
+        raise ApiError(
+            409, "idempotency_key_stale", "the job this Idempotency-Key created no longer exists; use a new key"
+        )
     return job
 
 
@@ -151,7 +172,13 @@ def _enqueue(svc: Services, job: Job) -> None:
         svc.celery.send_task(RUN_JOB, args=[job.id], queue=job.queue)
     except Exception as exc:  # broker down between the record and the message
         log.warning("queueing job %s failed: %s", job.id, exc)
-        svc.jobs.transition(job.id, "failed", error=JobError(
-            code="unavailable", retryable=True, message="the job could not be queued (broker unreachable); retry"))
-        raise ApiError(503, "unavailable", "the job queue (Redis) is not reachable; try again shortly",
-                       {"Retry-After": "5"}) from None
+        svc.jobs.transition(
+            job.id,
+            "failed",
+            error=JobError(
+                code="unavailable", retryable=True, message="the job could not be queued (broker unreachable); retry"
+            ),
+        )
+        raise ApiError(
+            503, "unavailable", "the job queue (Redis) is not reachable; try again shortly", {"Retry-After": "5"}
+        ) from None

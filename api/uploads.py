@@ -25,16 +25,32 @@ from typing import Any, BinaryIO
 from starlette.datastructures import FormData, UploadFile
 
 from api.errors import ApiError
-from api.images import (PANORAMA_FORMATS, DepthError, check_two_to_one, depth_values, image_info, label_ids,
-                        mask_has_inside)
+from api.images import (
+    PANORAMA_FORMATS,
+    DepthError,
+    check_two_to_one,
+    depth_values,
+    image_info,
+    label_ids,
+    mask_has_inside,
+)
 from api.options import checked_config
 from worker.inputs import MASK_NAME
 from worker.scenezip import SceneZipError, ZipLimits, check_scene_zip
 from worker.settings import Settings
 
 #: Form fields and whether they may repeat.
-FIELDS = {"panorama": False, "masks": True, "label_map": False, "labels": False, "coco": False, "boxes": False,
-          "depth": False, "scene": False, "options": False}
+FIELDS = {
+    "panorama": False,
+    "masks": True,
+    "label_map": False,
+    "labels": False,
+    "coco": False,
+    "boxes": False,
+    "depth": False,
+    "scene": False,
+    "options": False,
+}
 JSON_FIELDS = ("labels", "coco", "boxes")
 MASK_SOURCES = ("masks", "label_map", "coco", "boxes")
 _PANORAMA_RULE = "a panorama must be equirectangular, 2:1"
@@ -125,8 +141,11 @@ class _Checker:
             finally:
                 f.seek(0)
             if empty:
-                raise invalid(f"{what} has no pixel inside (none brighter than 127); a mask is white (255) where its "
-                              "object is - send a mask that covers the object, or leave it out", "empty_mask")
+                raise invalid(
+                    f"{what} has no pixel inside (none brighter than 127); a mask is white (255) where its "
+                    "object is - send a mask that covers the object, or leave it out",
+                    "empty_mask",
+                )
         return info.ext
 
     def depth(self, what: str, f: BinaryIO) -> str:
@@ -140,8 +159,11 @@ class _Checker:
             except ApiError as exc:
                 if exc.status != 415:
                     raise
-                raise ApiError(415, "unsupported_media_type", f"{what} must be a 16-bit PNG in millimetres, a .npy "
-                                                              "or an .exr in metres (ray length)") from None
+                raise ApiError(
+                    415,
+                    "unsupported_media_type",
+                    f"{what} must be a 16-bit PNG in millimetres, a .npy or an .exr in metres (ray length)",
+                ) from None
         try:
             depth = depth_values(what, f, ext)
         except DepthError as exc:
@@ -152,8 +174,11 @@ class _Checker:
             return ext
         h, w = depth.shape
         if abs(w / (2.0 * h) - 1.0) > self.tolerance:
-            raise invalid(f"{what} is {w} x {h} values; depth must be an equirectangular 2:1 map of the panorama's "
-                          f"view (width = 2 x height, within {self.tolerance:.0%})", "invalid_depth")
+            raise invalid(
+                f"{what} is {w} x {h} values; depth must be an equirectangular 2:1 map of the panorama's "
+                f"view (width = 2 x height, within {self.tolerance:.0%})",
+                "invalid_depth",
+            )
         return ext
 
     def label_map(self, what: str, f: BinaryIO) -> str:
@@ -163,16 +188,20 @@ class _Checker:
         finally:
             f.seek(0)
         if n == 0:
-            raise invalid(f"{what} has no instance (every pixel is 0); mark each object with its own id 1, 2, ...",
-                          "no_instances")
+            raise invalid(
+                f"{what} has no instance (every pixel is 0); mark each object with its own id 1, 2, ...", "no_instances"
+            )
         self.count(what, n)
         return ext
 
     def count(self, what: str, n: int) -> None:
         if n > self.max_instances:
-            raise invalid(f"{what} holds {n} instances, more than inputs.max_instances = {self.max_instances}; "
-                          "send fewer (merge or drop some), or raise the cap in options, e.g. "
-                          '{"inputs": {"max_instances": 128}}', "too_many_instances")
+            raise invalid(
+                f"{what} holds {n} instances, more than inputs.max_instances = {self.max_instances}; "
+                "send fewer (merge or drop some), or raise the cap in options, e.g. "
+                '{"inputs": {"max_instances": 128}}',
+                "too_many_instances",
+            )
 
     def zipped(self, kind: str, name: str, f: BinaryIO) -> None:
         check = {"panorama": self.panorama, "mask": self.mask, "depth": self.depth}[kind]
@@ -236,9 +265,12 @@ def _check_combination(values: dict[str, list]) -> None:
         raise invalid("send either a panorama (with masks, label_map, coco or boxes) or a scene zip")
     sources = [s for s in MASK_SOURCES if s in values]
     if "panorama" in values and not sources:
-        raise invalid("the panorama has no instances: add the form field masks (one <instance>.png per object, "
-                      "repeated), label_map (with labels), coco or boxes; or send a scene zip with "
-                      "masks/<view>/", "no_instances")
+        raise invalid(
+            "the panorama has no instances: add the form field masks (one <instance>.png per object, "
+            "repeated), label_map (with labels), coco or boxes; or send a scene zip with "
+            "masks/<view>/",
+            "no_instances",
+        )
     if "scene" in values and (sources or "depth" in values or "labels" in values):
         raise invalid("a scene zip carries its own masks and depth; send it alone (with options if needed)")
     if len(sources) > 1:
@@ -253,8 +285,10 @@ def _options(value: UploadFile | str | None) -> dict[str, Any]:
     f, _, _ = _read_part(value)
     options = _json_value("options", f)
     if not isinstance(options, dict):
-        raise invalid('options must be a JSON object of pipeline config sections, e.g. {"align": {"upright": true}}',
-                      "invalid_options")
+        raise invalid(
+            'options must be a JSON object of pipeline config sections, e.g. {"align": {"upright": true}}',
+            "invalid_options",
+        )
     return options
 
 
@@ -267,8 +301,10 @@ def _part(slot: str, index: int, value: UploadFile | str, checker: _Checker) -> 
         stored = f"panorama.{checker.panorama(slot, f)}"
     elif slot == "masks":
         if not filename or not MASK_NAME.match(filename):
-            raise invalid(f"mask file name {filename!r} must be <instance>.png: letters, digits, _ . - "
-                          "(the label is the name without a trailing _<n>)")
+            raise invalid(
+                f"mask file name {filename!r} must be <instance>.png: letters, digits, _ . - "
+                "(the label is the name without a trailing _<n>)"
+            )
         checker.mask(f"mask {filename}", f)
         stored = f"masks/{index}.png"
     elif slot == "label_map":
@@ -290,8 +326,11 @@ def _part(slot: str, index: int, value: UploadFile | str, checker: _Checker) -> 
         finally:
             f.seek(0)
         if not checker.zip_masks:
-            raise invalid("the scene zip has no masks: put one <instance>.png per object in masks/<view>/ next to "
-                          "panoramas/<view>.png", "no_instances")
+            raise invalid(
+                "the scene zip has no masks: put one <instance>.png per object in masks/<view>/ next to "
+                "panoramas/<view>.png",
+                "no_instances",
+            )
         for view, n in checker.zip_masks.items():
             checker.count(f"scene zip folder masks/{view}/", n)
         stored = "scene.zip"

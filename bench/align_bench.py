@@ -74,14 +74,26 @@ def prepared_state(scene: Path, depth: str, config: PipelineConfig, work: Path) 
 def ensure_scenes(folder: Path, count: int, seed: int) -> list[Path]:
     scenes = sorted(p for p in folder.glob("scene_*") if (p / "gt.json").is_file())
     if len(scenes) < count:
-        subprocess.run([sys.executable, "-m", "pipeline.cli", "synth", "--count", str(count), "--seed", str(seed),
-                        "--out", str(folder)], check=True)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "pipeline.cli",
+                "synth",
+                "--count",
+                str(count),
+                "--seed",
+                str(seed),
+                "--out",
+                str(folder),
+            ],
+            check=True,
+        )
         scenes = sorted(p for p in folder.glob("scene_*") if (p / "gt.json").is_file())
     return scenes[:count]
 
 
-def bench(scenes: list[Path], aligners: list[str], depths: list[str], config: PipelineConfig,
-          log=print) -> list[dict]:
+def bench(scenes: list[Path], aligners: list[str], depths: list[str], config: PipelineConfig, log=print) -> list[dict]:
     rows: dict[tuple, dict] = {}
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
@@ -97,38 +109,77 @@ def bench(scenes: list[Path], aligners: list[str], depths: list[str], config: Pi
                         cpu = cpu_align + (run_stage(s, "refine", "render-compare-step", config, work) if c2f else 0.0)
                         run_stage(s, "physics", config.physics.backend, config, work)
                         m = scene_metrics_of(s.objects, truth)
-                        secs = [o.seconds.get("align", 0.0) + (o.seconds.get("refine", 0.0) if c2f else 0.0)
-                                for o in s.objects.values() if "align" in o.seconds]
+                        secs = [
+                            o.seconds.get("align", 0.0) + (o.seconds.get("refine", 0.0) if c2f else 0.0)
+                            for o in s.objects.values()
+                            if "align" in o.seconds
+                        ]
                         key = (depth, aligner, c2f)
-                        r = rows.setdefault(key, {"depth": depth, "aligner": aligner, "c2f": c2f, "scenes": [],
-                                                  "names": [], "seconds": [], "cpu": 0.0, "objects": 0})
+                        r = rows.setdefault(
+                            key,
+                            {
+                                "depth": depth,
+                                "aligner": aligner,
+                                "c2f": c2f,
+                                "scenes": [],
+                                "names": [],
+                                "seconds": [],
+                                "cpu": 0.0,
+                                "objects": 0,
+                            },
+                        )
                         r["scenes"].append(m)
                         r["names"].append(scene.name)
                         r["seconds"] += secs
                         r["cpu"] += cpu
                         r["objects"] += len(secs)
-                        log(f"{scene.name} {depth:12s} {aligner:15s} {'C2F' if c2f else '-  '} IoU-B {m.iou_b:.3f} "
+                        log(
+                            f"{scene.name} {depth:12s} {aligner:15s} {'C2F' if c2f else '-  '} IoU-B {m.iou_b:.3f} "
                             f"F-O {m.f_score_o:.3f} CD-O {m.cd_o:.4f} failed {m.n_failed}/{m.n_objects} "
-                            f"{np.mean(secs) if secs else math.nan:.2f} s/obj, CPU {cpu / max(len(secs), 1):.2f} s/obj")
+                            f"{np.mean(secs) if secs else math.nan:.2f} s/obj, CPU {cpu / max(len(secs), 1):.2f} s/obj"
+                        )
     out = []
     for r in rows.values():
         mean = mean_over_scenes(r["scenes"])
-        per_scene = [{"scene": n, "cd_o": m.cd_o, "cd_s": m.cd_s, "f_score_o": m.f_score_o, "f_score_s": m.f_score_s,
-                      "iou_b": m.iou_b, "n_failed": m.n_failed} for n, m in zip(r["names"], r["scenes"])]
-        out.append({"depth": r["depth"], "aligner": r["aligner"], "c2f": r["c2f"], **mean,
-                    "seconds_per_object": float(np.mean(r["seconds"])) if r["seconds"] else math.nan,
-                    "cpu_seconds_per_object": r["cpu"] / max(r["objects"], 1), "per_scene": per_scene})
+        per_scene = [
+            {
+                "scene": n,
+                "cd_o": m.cd_o,
+                "cd_s": m.cd_s,
+                "f_score_o": m.f_score_o,
+                "f_score_s": m.f_score_s,
+                "iou_b": m.iou_b,
+                "n_failed": m.n_failed,
+            }
+            for n, m in zip(r["names"], r["scenes"])
+        ]
+        out.append(
+            {
+                "depth": r["depth"],
+                "aligner": r["aligner"],
+                "c2f": r["c2f"],
+                **mean,
+                "seconds_per_object": float(np.mean(r["seconds"])) if r["seconds"] else math.nan,
+                "cpu_seconds_per_object": r["cpu"] / max(r["objects"], 1),
+                "per_scene": per_scene,
+            }
+        )
     return out
 
 
 def table(results: list[dict]) -> str:
-    lines = ["| depth | aligner | C2F | CD-S | CD-O | F-Score-S | F-Score-O | IoU-B | failed | s / object "
-             "| CPU s / object |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| depth | aligner | C2F | CD-S | CD-O | F-Score-S | F-Score-O | IoU-B | failed | s / object "
+        "| CPU s / object |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in results:
-        lines.append(f"| {r['depth']} | {r['aligner']} | {'yes' if r['c2f'] else 'no'} | {r['cd_s']:.4f} | "
-                     f"{r['cd_o']:.4f} | {r['f_score_s']:.3f} | {r['f_score_o']:.3f} | {r['iou_b']:.3f} | "
-                     f"{int(r['n_failed'])}/{int(r['n_objects'])} | {r['seconds_per_object']:.2f} | "
-                     f"{r['cpu_seconds_per_object']:.2f} |")
+        lines.append(
+            f"| {r['depth']} | {r['aligner']} | {'yes' if r['c2f'] else 'no'} | {r['cd_s']:.4f} | "
+            f"{r['cd_o']:.4f} | {r['f_score_s']:.3f} | {r['f_score_o']:.3f} | {r['iou_b']:.3f} | "
+            f"{int(r['n_failed'])}/{int(r['n_objects'])} | {r['seconds_per_object']:.2f} | "
+            f"{r['cpu_seconds_per_object']:.2f} |"
+        )
     return "\n".join(lines)
 
 
@@ -155,8 +206,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--aligners", nargs="+", default=["icp", "opt", "render-compare"])
     ap.add_argument("--depth", nargs="+", default=["gt", "floor-prior"])
     ap.add_argument("--set", action="append", default=[], help="config override, e.g. align.resolution=80")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1: on a shared 2-core machine "
-                                                           "more threads only contend)")
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (default 1: on a shared 2-core machine more threads only contend)",
+    )
     ap.add_argument("--json", default=None, help="write the results here")
     ap.add_argument("--write-docs", action="store_true")
     args = ap.parse_args(argv)

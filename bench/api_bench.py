@@ -50,14 +50,20 @@ from worker.settings import Settings  # noqa: E402
 
 EXAMPLE = REPO / "examples" / "bedroom"
 #: Pipeline options of a job that runs in seconds (the ICP aligner, no refinement, no previews).
-QUICK = {"crops": {"size": 128}, "export": {"previews": False, "max_object_gaussians": 1000},
-         "align": {"backend": "icp"}, "refine": {"backend": "none"}}
+QUICK = {
+    "crops": {"size": 128},
+    "export": {"previews": False, "max_object_gaussians": 1000},
+    "align": {"backend": "icp"},
+    "refine": {"backend": "none"},
+}
 PROMPT = "a bedroom with a double bed and two nightstands"
 
 
 def example_files() -> list[tuple[str, tuple[str, bytes]]]:
-    files = [("panorama", ("pano.png", (EXAMPLE / "panoramas" / "pano.png").read_bytes())),
-             ("depth", ("pano.png", (EXAMPLE / "depth" / "pano.png").read_bytes()))]
+    files = [
+        ("panorama", ("pano.png", (EXAMPLE / "panoramas" / "pano.png").read_bytes())),
+        ("depth", ("pano.png", (EXAMPLE / "depth" / "pano.png").read_bytes())),
+    ]
     files += [("masks", (m.name, m.read_bytes())) for m in sorted((EXAMPLE / "masks" / "pano").glob("*.png"))]
     return files
 
@@ -105,8 +111,16 @@ def stats(latencies: list[float], wall: float, errors: int) -> dict:
     def pct(p: float) -> float:
         return ms[min(len(ms) - 1, int(round(p / 100 * (len(ms) - 1))))]
 
-    return {"requests": len(ms), "errors": errors, "per_s": len(ms) / wall, "p50_ms": pct(50), "p90_ms": pct(90),
-            "p99_ms": pct(99), "max_ms": ms[-1], "mean_ms": statistics.fmean(ms)}
+    return {
+        "requests": len(ms),
+        "errors": errors,
+        "per_s": len(ms) / wall,
+        "p50_ms": pct(50),
+        "p90_ms": pct(90),
+        "p99_ms": pct(99),
+        "max_ms": ms[-1],
+        "mean_ms": statistics.fmean(ms),
+    }
 
 
 async def load(base: str, headers: dict, clients: int, total: int, seconds: float, request) -> dict:
@@ -146,18 +160,64 @@ class Service:
         (root / "keys.txt").write_text(hash_line(self.key, "bench") + "\n")
         self.redis = EmbeddedRedis(root / "redis", persistent=False)
         url = self.redis.start()
-        self.settings = Settings(redis_url=url, data_dir=root / "data", keys_file=root / "keys.txt", rate_limit=0,
-                                 max_active_jobs=0, sse_keepalive=1.0, heartbeat_interval=1.0)
+        self.settings = Settings(
+            redis_url=url,
+            data_dir=root / "data",
+            keys_file=root / "keys.txt",
+            rate_limit=0,
+            max_active_jobs=0,
+            sse_keepalive=1.0,
+            heartbeat_interval=1.0,
+        )
         self.env = {**os.environ, **self.settings.to_env()}
         self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}"
-        self.api = spawn([sys.executable, "-m", "pipeline.cli", "serve", "--api-only", "--allow-root", "--port", str(self.port),
-                          "--redis-url", url, "--log-level", "warning"], env=self.env, cwd=REPO,
-                         stdout=subprocess.DEVNULL, stderr=open(root / "api.log", "wb"))
-        self.worker = spawn([sys.executable, "-m", "celery", "-A", "worker.celery_app", "worker", "-Q", "cpu,gpu",
-                             "-c", "1", "--prefetch-multiplier", "1", "-n", "bench@%h", "--without-gossip",
-                             "--without-mingle", "-l", "WARNING"], env=self.env, cwd=REPO,
-                            stdout=subprocess.DEVNULL, stderr=open(root / "worker.log", "wb"))
+        self.api = spawn(
+            [
+                sys.executable,
+                "-m",
+                "pipeline.cli",
+                "serve",
+                "--api-only",
+                "--allow-root",
+                "--port",
+                str(self.port),
+                "--redis-url",
+                url,
+                "--log-level",
+                "warning",
+            ],
+            env=self.env,
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+            stderr=open(root / "api.log", "wb"),
+        )
+        self.worker = spawn(
+            [
+                sys.executable,
+                "-m",
+                "celery",
+                "-A",
+                "worker.celery_app",
+                "worker",
+                "-Q",
+                "cpu,gpu",
+                "-c",
+                "1",
+                "--prefetch-multiplier",
+                "1",
+                "-n",
+                "bench@%h",
+                "--without-gossip",
+                "--without-mingle",
+                "-l",
+                "WARNING",
+            ],
+            env=self.env,
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+            stderr=open(root / "worker.log", "wb"),
+        )
         client = redis.Redis.from_url(url)
         wait_until(lambda: any(client.scan_iter(match=HEARTBEAT_PREFIX + "bench@*")), 120, "the worker starting")
         wait_until(lambda: httpx.get(self.base + "/readyz", timeout=2).status_code == 200, 120, "the API starting")
@@ -190,8 +250,10 @@ def queue_overhead(svc: Service, n: int) -> dict:
 
 
 def run(args) -> dict:
-    results: dict = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
-                     "clients": args.clients}
+    results: dict = {
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
+        "clients": args.clients,
+    }
     with tempfile.TemporaryDirectory(prefix="pano3d-bench-") as tmp:
         svc = Service(Path(tmp))
         try:
@@ -220,13 +282,19 @@ def run(args) -> dict:
             async def download(c, k):
                 return await c.get(glb["url"])
 
-            phases = {"submit text (JSON)": submit_text, "submit panorama upload (multipart)": submit_upload,
-                      "GET job status": status, "GET scene.glb": download}
+            phases = {
+                "submit text (JSON)": submit_text,
+                "submit panorama upload (multipart)": submit_upload,
+                "GET job status": status,
+                "GET scene.glb": download,
+            }
             for name, request in phases.items():
-                results[name] = asyncio.run(load(svc.base, svc.headers, args.clients, args.requests, args.seconds,
-                                                 request))
-            results["submit text, 1 client"] = asyncio.run(load(svc.base, svc.headers, 1, args.requests // 4,
-                                                                args.seconds, submit_text))
+                results[name] = asyncio.run(
+                    load(svc.base, svc.headers, args.clients, args.requests, args.seconds, request)
+                )
+            results["submit text, 1 client"] = asyncio.run(
+                load(svc.base, svc.headers, 1, args.requests // 4, args.seconds, submit_text)
+            )
             results["load_after"] = os.getloadavg()[0]
         finally:
             svc.close()
@@ -234,18 +302,26 @@ def run(args) -> dict:
 
 
 def table(results: dict) -> str:
-    lines = [f"{results['machine']}; load average {results['load_before']:.1f} before, "
-             f"{results['load_after']:.1f} after.", "",
-             "| what | clients | requests | per second | p50 | p90 | p99 | errors |", "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"{results['machine']}; load average {results['load_before']:.1f} before, {results['load_after']:.1f} after.",
+        "",
+        "| what | clients | requests | per second | p50 | p90 | p99 | errors |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for name, r in results.items():
         if isinstance(r, dict) and "per_s" in r:
             clients = 1 if name.endswith("1 client") else results["clients"]
-            lines.append(f"| {name} | {clients} | {r['requests']} | {r['per_s']:.0f} | {r['p50_ms']:.1f} ms | "
-                         f"{r['p90_ms']:.1f} ms | {r['p99_ms']:.1f} ms | {r['errors']} |")
+            lines.append(
+                f"| {name} | {clients} | {r['requests']} | {r['per_s']:.0f} | {r['p50_ms']:.1f} ms | "
+                f"{r['p90_ms']:.1f} ms | {r['p99_ms']:.1f} ms | {r['errors']} |"
+            )
     q = results["queue_overhead"]
-    lines += ["", f"Queue overhead (submit to first stage started, idle worker, {q['jobs']} jobs): median "
-                  f"{q['p50_ms']:.0f} ms, min {q['min_ms']:.0f} ms, max {q['max_ms']:.0f} ms. scene.glb: "
-                  f"{results['glb_bytes'] / 1024:.0f} KiB."]
+    lines += [
+        "",
+        f"Queue overhead (submit to first stage started, idle worker, {q['jobs']} jobs): median "
+        f"{q['p50_ms']:.0f} ms, min {q['min_ms']:.0f} ms, max {q['max_ms']:.0f} ms. scene.glb: "
+        f"{results['glb_bytes'] / 1024:.0f} KiB.",
+    ]
     return "\n".join(lines)
 
 

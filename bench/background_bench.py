@@ -43,8 +43,8 @@ from pipeline.background.inpaint import inpaint
 from pipeline.background.layout import estimate_layout, occlusion_mask
 from pipeline.background.splats import background_gaussians
 from pipeline.background.surfaces import layout_depth
-from pipeline.commands.synth import scene_seed
 from pipeline.benchmark import write_doc_section
+from pipeline.commands.synth import scene_seed
 from pipeline.errors import Pano3DError
 from pipeline.synth.scene import generate_scene, render_empty_room
 
@@ -60,7 +60,7 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
 
 def psnr(a: np.ndarray, b: np.ndarray, where: np.ndarray) -> float:
     d = (a.astype(np.float64) - b.astype(np.float64))[where]
-    return float(10 * math.log10(255.0 ** 2 / max(float((d ** 2).mean()), 1e-12)))
+    return float(10 * math.log10(255.0**2 / max(float((d**2).mean()), 1e-12)))
 
 
 def rooms(count: int, seed: int, folder: Path | None):
@@ -71,13 +71,22 @@ def rooms(count: int, seed: int, folder: Path | None):
             gt = json.loads((d / "gt.json").read_text())
             rgb = np.asarray(Image.open(d / "panoramas" / "pano.png").convert("RGB"))
             masks = [np.asarray(Image.open(d / m["mask"])) > 127 for m in gt["instances"]]
-            yield (d.name, rgb, masks, np.load(d / "depth" / "pano.npy"), gt,
-                   np.asarray(Image.open(d / "empty" / "pano.png").convert("RGB")), np.load(d / "empty" / "depth.npy"))
+            yield (
+                d.name,
+                rgb,
+                masks,
+                np.load(d / "depth" / "pano.npy"),
+                gt,
+                np.asarray(Image.open(d / "empty" / "pano.png").convert("RGB")),
+                np.load(d / "empty" / "depth.npy"),
+            )
             continue
         scene = generate_scene(scene_seed(seed, i), size=512)
         empty_rgb, empty_depth = render_empty_room(scene)
-        gt = {"camera_height": scene.room.camera_height,
-              "room": {"polygon": scene.room.polygon.tolist(), "height": scene.room.height}}
+        gt = {
+            "camera_height": scene.room.camera_height,
+            "room": {"polygon": scene.room.polygon.tolist(), "height": scene.room.height},
+        }
         masks = [scene.instance == k for k in range(len(scene.objects))]
         yield f"scene_{i:04d}", scene.rgb, masks, scene.depth, gt, empty_rgb, empty_depth
 
@@ -128,8 +137,13 @@ def bathroom() -> dict | None:
     rgb = np.asarray(Image.open(image).convert("RGB"))
     t = time.perf_counter()
     lay = estimate_layout(rgb, [], float(ann["cameraHeight"]))
-    return {"iou": iou(lay.polygon, truth), "ceil": lay.ceiling_height - float(ann["layoutHeight"]),
-            "corners": len(lay.polygon), "truth_corners": len(truth), "seconds": time.perf_counter() - t}
+    return {
+        "iou": iou(lay.polygon, truth),
+        "ceil": lay.ceiling_height - float(ann["layoutHeight"]),
+        "corners": len(lay.polygon),
+        "truth_corners": len(truth),
+        "seconds": time.perf_counter() - t,
+    }
 
 
 def _mean(rows: list[dict], key: str, absolute: bool = False) -> float:
@@ -142,58 +156,76 @@ def report(rows: list[dict], bath: dict | None, args) -> str:
         vals = [r[key] for r in rows]
         return f"{sum(abs(v) <= tol for v in vals if np.isfinite(v))}/{len(vals)}"
 
-    lines = [SECTION, "",
-             f"`python bench/background_bench.py --count {args.count} --seed {args.seed}` on {platform.machine()} "
-             f"({os.cpu_count()} CPUs shared with other jobs, so times are pessimistic), "
-             f"{time.strftime('%Y-%m-%d')}. Rooms: `pano3d synth --count {args.count} --seed {args.seed}` "
-             "(512 x 1024), ground truth from gt.json and the furniture-free render of each room.", "",
-             "| metric | target | result |", "|---|---|---|",
-             f"| floor-polygon IoU, mean (scale from the input depth) | >= 0.85 | {_mean(rows, 'depth_iou'):.3f} |",
-             f"| floor-polygon IoU, mean (image only, scale from priors) | - | {_mean(rows, 'image_iou'):.3f} |",
-             f"| camera height error, mean abs (from depth) | <= 0.10 m | {_mean(rows, 'depth_cam', True):.3f} m "
-             f"({within('depth_cam', 0.10)} within 10 cm) |",
-             f"| camera height error, mean abs (image only, priors) | - | {_mean(rows, 'image_cam', True):.3f} m "
-             f"({within('image_cam', 0.10)} within 10 cm) |",
-             f"| ceiling height error, mean abs (from depth) | <= 0.15 m | {_mean(rows, 'depth_ceil', True):.3f} m "
-             f"({within('depth_ceil', 0.15)} within 15 cm) |",
-             f"| background depth vs empty room, median relative error (mean over rooms) | <= 5 % | "
-             f"{100 * _mean(rows, 'depth_rel'):.2f} % |",
-             f"| inpainting PSNR on object pixels, structured (default) | report | "
-             f"{_mean(rows, 'psnr_structured'):.2f} dB |",
-             f"| inpainting PSNR on object pixels, opencv (Telea) | report | {_mean(rows, 'psnr_opencv'):.2f} dB |",
-             f"| inpaint + layout + Gaussians, 512 x 1024, median over rooms | <= 4 s | "
-             f"{statistics.median(r['seconds'] for r in rows):.2f} s (max {max(r['seconds'] for r in rows):.2f} s) |"]
+    lines = [
+        SECTION,
+        "",
+        f"`python bench/background_bench.py --count {args.count} --seed {args.seed}` on {platform.machine()} "
+        f"({os.cpu_count()} CPUs shared with other jobs, so times are pessimistic), "
+        f"{time.strftime('%Y-%m-%d')}. Rooms: `pano3d synth --count {args.count} --seed {args.seed}` "
+        "(512 x 1024), ground truth from gt.json and the furniture-free render of each room.",
+        "",
+        "| metric | target | result |",
+        "|---|---|---|",
+        f"| floor-polygon IoU, mean (scale from the input depth) | >= 0.85 | {_mean(rows, 'depth_iou'):.3f} |",
+        f"| floor-polygon IoU, mean (image only, scale from priors) | - | {_mean(rows, 'image_iou'):.3f} |",
+        f"| camera height error, mean abs (from depth) | <= 0.10 m | {_mean(rows, 'depth_cam', True):.3f} m "
+        f"({within('depth_cam', 0.10)} within 10 cm) |",
+        f"| camera height error, mean abs (image only, priors) | - | {_mean(rows, 'image_cam', True):.3f} m "
+        f"({within('image_cam', 0.10)} within 10 cm) |",
+        f"| ceiling height error, mean abs (from depth) | <= 0.15 m | {_mean(rows, 'depth_ceil', True):.3f} m "
+        f"({within('depth_ceil', 0.15)} within 15 cm) |",
+        f"| background depth vs empty room, median relative error (mean over rooms) | <= 5 % | "
+        f"{100 * _mean(rows, 'depth_rel'):.2f} % |",
+        f"| inpainting PSNR on object pixels, structured (default) | report | "
+        f"{_mean(rows, 'psnr_structured'):.2f} dB |",
+        f"| inpainting PSNR on object pixels, opencv (Telea) | report | {_mean(rows, 'psnr_opencv'):.2f} dB |",
+        f"| inpaint + layout + Gaussians, 512 x 1024, median over rooms | <= 4 s | "
+        f"{statistics.median(r['seconds'] for r in rows):.2f} s (max {max(r['seconds'] for r in rows):.2f} s) |",
+    ]
     if bath is not None:
-        lines.append(f"| real bathroom (bathroom_mp3d), floor-polygon IoU | >= 0.75 | {bath['iou']:.3f} "
-                     f"({bath['corners']} corners fitted, {bath['truth_corners']} annotated) |")
+        lines.append(
+            f"| real bathroom (bathroom_mp3d), floor-polygon IoU | >= 0.75 | {bath['iou']:.3f} "
+            f"({bath['corners']} corners fitted, {bath['truth_corners']} annotated) |"
+        )
     else:
         lines.append("| real bathroom (bathroom_mp3d), floor-polygon IoU | >= 0.75 | not run (../shared missing) |")
     weak = [f"{r['room']} ({r['depth_iou']:.2f})" for r in rows if r["depth_iou"] < 0.85]
-    lines += ["", "Notes:", "",
-              "- Scale. The synthetic folders carry their rendered ray-length depth, so the camera height measured "
-              "from the floor's depth is exact to the millimetre and the polygon IoU (depth) is the shape alone; "
-              "the image-only rows are what a panorama without depth or a known camera height gets (scale from "
-              "priors: camera 1.6 +- 0.15 m, ceiling 2.7 +- 0.3 m, combined with the measured ceiling/camera "
-              "ratio).",
-              f"- Rooms below IoU 0.85: {', '.join(weak) if weak else 'none'}. The known failure: a window on a far "
-              "wall whose floor boundary is hidden by furniture passes for a farther wall seen through a gap.",
-              "- Depth error is over all pixels of the empty room (walls, floor, ceiling); a wrong wall over a few "
-              "degrees barely moves the median.",
-              "- Inpainting PSNR is on the objects' own pixels only (the rest of the panorama is unchanged). Both "
-              "fills are smooth: they keep a surface's colour and shading, not its texture (planks, tiles).",
-              "- The bathroom has no object masks (real panoramas come without them): the sink cabinet, bathtub and "
-              "mirror stand in front of its walls, the mirror shows a second room (it becomes an alcove in the "
-              "fit), and the IoU is just above the target. Scale: the annotation's camera height (1.6 m).",
-              "- Times are wall-clock on 2 CPU cores shared with other sessions' jobs (load average 5-8 while "
-              "measuring), so they are pessimistic."]
-    lines += ["", "Per room:", "", "| room | objects | IoU (depth) | IoU (image) | camera h err (depth / image) m | "
-              "ceiling err m | depth rel err | PSNR structured / opencv dB | s |",
-              "|---|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "Notes:",
+        "",
+        "- Scale. The synthetic folders carry their rendered ray-length depth, so the camera height measured "
+        "from the floor's depth is exact to the millimetre and the polygon IoU (depth) is the shape alone; "
+        "the image-only rows are what a panorama without depth or a known camera height gets (scale from "
+        "priors: camera 1.6 +- 0.15 m, ceiling 2.7 +- 0.3 m, combined with the measured ceiling/camera "
+        "ratio).",
+        f"- Rooms below IoU 0.85: {', '.join(weak) if weak else 'none'}. The known failure: a window on a far "
+        "wall whose floor boundary is hidden by furniture passes for a farther wall seen through a gap.",
+        "- Depth error is over all pixels of the empty room (walls, floor, ceiling); a wrong wall over a few "
+        "degrees barely moves the median.",
+        "- Inpainting PSNR is on the objects' own pixels only (the rest of the panorama is unchanged). Both "
+        "fills are smooth: they keep a surface's colour and shading, not its texture (planks, tiles).",
+        "- The bathroom has no object masks (real panoramas come without them): the sink cabinet, bathtub and "
+        "mirror stand in front of its walls, the mirror shows a second room (it becomes an alcove in the "
+        "fit), and the IoU is just above the target. Scale: the annotation's camera height (1.6 m).",
+        "- Times are wall-clock on 2 CPU cores shared with other sessions' jobs (load average 5-8 while "
+        "measuring), so they are pessimistic.",
+    ]
+    lines += [
+        "",
+        "Per room:",
+        "",
+        "| room | objects | IoU (depth) | IoU (image) | camera h err (depth / image) m | "
+        "ceiling err m | depth rel err | PSNR structured / opencv dB | s |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        lines.append(f"| {r['room']} | {r['objects']} | {r['depth_iou']:.3f} | {r['image_iou']:.3f} | "
-                     f"{r['depth_cam']:+.3f} / {r['image_cam']:+.3f} | {r['depth_ceil']:+.3f} | "
-                     f"{100 * r.get('depth_rel', math.nan):.2f} % | {r.get('psnr_structured', math.nan):.2f} / "
-                     f"{r.get('psnr_opencv', math.nan):.2f} | {r['seconds']:.2f} |")
+        lines.append(
+            f"| {r['room']} | {r['objects']} | {r['depth_iou']:.3f} | {r['image_iou']:.3f} | "
+            f"{r['depth_cam']:+.3f} / {r['image_cam']:+.3f} | {r['depth_ceil']:+.3f} | "
+            f"{100 * r.get('depth_rel', math.nan):.2f} % | {r.get('psnr_structured', math.nan):.2f} / "
+            f"{r.get('psnr_opencv', math.nan):.2f} | {r['seconds']:.2f} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -208,10 +240,13 @@ def main() -> int:
     for room in rooms(args.count, args.seed, args.scenes):
         rows.append(score_room(*room))
         r = rows[-1]
-        print(f"{r['room']}: IoU {r['depth_iou']:.3f} / {r['image_iou']:.3f}, cam {r['depth_cam']:+.3f} / "
-              f"{r['image_cam']:+.3f} m, ceil {r['depth_ceil']:+.3f} m, "
-              f"depth {100 * r.get('depth_rel', math.nan):.2f} %, PSNR {r.get('psnr_structured', math.nan):.2f} dB, "
-              f"{r['seconds']:.2f} s", flush=True)
+        print(
+            f"{r['room']}: IoU {r['depth_iou']:.3f} / {r['image_iou']:.3f}, cam {r['depth_cam']:+.3f} / "
+            f"{r['image_cam']:+.3f} m, ceil {r['depth_ceil']:+.3f} m, "
+            f"depth {100 * r.get('depth_rel', math.nan):.2f} %, PSNR {r.get('psnr_structured', math.nan):.2f} dB, "
+            f"{r['seconds']:.2f} s",
+            flush=True,
+        )
     bath = bathroom()
     if bath is not None:
         print(f"bathroom: IoU {bath['iou']:.3f}, ceiling {bath['ceil']:+.3f} m", flush=True)

@@ -62,8 +62,21 @@ def ensure_scenes(folder: Path, count: int, seed: int) -> list[Path]:
     """The scene folders, rendered with `pano3d synth` when the folder holds none."""
     scenes = sorted(folder.glob("scene_*"))
     if len(scenes) < count:
-        subprocess.run([sys.executable, "-m", "pipeline.cli", "synth", "--count", str(count), "--seed", str(seed),
-                        "--out", str(folder)], check=True)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "pipeline.cli",
+                "synth",
+                "--count",
+                str(count),
+                "--seed",
+                str(seed),
+                "--out",
+                str(folder),
+            ],
+            check=True,
+        )
         scenes = sorted(folder.glob("scene_*"))
     return scenes[:count]
 
@@ -77,8 +90,12 @@ def instance_views(scene: Path, crops: CropConfig) -> tuple[list[tuple[dict, obj
     for inst in gt["instances"]:
         mask = np.asarray(Image.open(scene / inst["mask"])) > 127
         try:
-            views.append(({**inst, "scene": scene.name},
-                          crop_instance(rgb, mask, depth, crops.size, crops.margin, crops.fill, gt["camera_height"])))
+            views.append(
+                (
+                    {**inst, "scene": scene.name},
+                    crop_instance(rgb, mask, depth, crops.size, crops.margin, crops.fill, gt["camera_height"]),
+                )
+            )
         except Pano3DError:
             rejected += 1
     return views, rejected
@@ -90,20 +107,31 @@ def _leave_one_out(gen: LibraryGenerator, ranked: dict[str, list], use_context: 
     return room_beliefs(gen, ranked) if use_context else {}
 
 
-def rankings_without(gen: LibraryGenerator, objects: list[tuple[dict, object]], ranked: dict[str, list],
-                     asset: str, name: str) -> dict[str, list]:
+def rankings_without(
+    gen: LibraryGenerator, objects: list[tuple[dict, object]], ranked: dict[str, list], asset: str, name: str
+) -> dict[str, list]:
     """The room's rankings with `asset` out of the library, for object `name`'s removed
     condition: that object ranked again (its own ranking may hold the asset lower down,
     where the room context could lift it), the others ranked again where the asset was
     their best match (their vote), else as they were."""
-    return {other["name"]: (gen.matches(view, None, exclude=[asset])
-                            if other["name"] == name or ranked[other["name"]][0].asset_id == asset
-                            else ranked[other["name"]])
-            for other, view in objects}
+    return {
+        other["name"]: (
+            gen.matches(view, None, exclude=[asset])
+            if other["name"] == name or ranked[other["name"]][0].asset_id == asset
+            else ranked[other["name"]]
+        )
+        for other, view in objects
+    }
 
 
-def measure(gen: LibraryGenerator, items: list[tuple[dict, object]], use_depth: bool, lift_below: float,
-            rows: list[dict] | None = None, use_context: bool = True) -> dict:
+def measure(
+    gen: LibraryGenerator,
+    items: list[tuple[dict, object]],
+    use_depth: bool,
+    lift_below: float,
+    rows: list[dict] | None = None,
+    use_context: bool = True,
+) -> dict:
     """The accuracies and times over `items`; with `rows`, one dict per object is appended
     (ground truth, the top 3 with the asset present and removed, with scores).
 
@@ -117,7 +145,8 @@ def measure(gen: LibraryGenerator, items: list[tuple[dict, object]], use_depth: 
     scenes: dict[str, list[tuple[dict, object]]] = {}
     for inst, view in items:
         scenes.setdefault(inst["scene"], []).append(
-            (inst, view if use_depth else dataclasses.replace(view, depth=None)))
+            (inst, view if use_depth else dataclasses.replace(view, depth=None))
+        )
     for objects in scenes.values():
         # present, timed as the stage runs it: rank all, then order and load each object's candidates
         ranked, spent, spent_cpu = {}, {}, {}
@@ -146,25 +175,40 @@ def measure(gen: LibraryGenerator, items: list[tuple[dict, object]], use_depth: 
             other = removed[0].hints["asset_id"]
             low_removed += removed[0].score < lift_below
             if rows is not None:
-                rows.append({"scene": inst["scene"], "instance": name, "asset": asset,
-                             "category": lib.entry(asset).category,
-                             "present": [[m.asset_id, round(m.score, 4)] for m in ranked[name][:3]],
-                             "rank_present": [m.asset_id for m in ranked[name]].index(asset),
-                             "chosen_present": best.hints["asset_id"],
-                             "removed": [[m.asset_id, lib.entry(m.asset_id).category, round(m.score, 4)]
-                                         for m in without[name][:3]],
-                             "chosen_removed": other})
+                rows.append(
+                    {
+                        "scene": inst["scene"],
+                        "instance": name,
+                        "asset": asset,
+                        "category": lib.entry(asset).category,
+                        "present": [[m.asset_id, round(m.score, 4)] for m in ranked[name][:3]],
+                        "rank_present": [m.asset_id for m in ranked[name]].index(asset),
+                        "chosen_present": best.hints["asset_id"],
+                        "removed": [
+                            [m.asset_id, lib.entry(m.asset_id).category, round(m.score, 4)] for m in without[name][:3]
+                        ],
+                        "chosen_removed": other,
+                    }
+                )
             category += lib.entry(other).category == lib.entry(asset).category
             label += lib.entry(other).label == lib.entry(asset).label
             chosen = gen.assets(labelled_ranked[name], labelled_beliefs.get(name))[0]
             labelled += chosen.hints["asset_id"] == asset
     n = len(items)
-    return {"objects": n, "exact_present": exact / n, "category_removed": category / n, "label_removed": label / n,
-            "exact_labelled": labelled / n, "seconds_median": statistics.median(seconds),
-            "seconds_mean": statistics.fmean(seconds), "seconds_p90": float(np.quantile(seconds, 0.9)),
-            "cpu_seconds_median": statistics.median(cpu),
-            "yaw_error_median_deg": statistics.median(yaw_errors),
-            "below_lift_present": low_present / n, "below_lift_removed": low_removed / n}
+    return {
+        "objects": n,
+        "exact_present": exact / n,
+        "category_removed": category / n,
+        "label_removed": label / n,
+        "exact_labelled": labelled / n,
+        "seconds_median": statistics.median(seconds),
+        "seconds_mean": statistics.fmean(seconds),
+        "seconds_p90": float(np.quantile(seconds, 0.9)),
+        "cpu_seconds_median": statistics.median(cpu),
+        "yaw_error_median_deg": statistics.median(yaw_errors),
+        "below_lift_present": low_present / n,
+        "below_lift_removed": low_removed / n,
+    }
 
 
 def measure_lift(items: list[tuple[dict, object]]) -> dict:
@@ -182,10 +226,14 @@ def measure_lift(items: list[tuple[dict, object]]) -> dict:
         truth.apply_transform(np.asarray(inst["T"]))
         d, _ = cKDTree(sample_surface(truth, 300_000)).query(sample_surface(front, 5000))
         medians.append(float(np.median(d)))
-    return {"objects": len(items), "watertight": watertight / len(items),
-            "median_of_medians_mm": 1000 * statistics.median(medians),
-            "p90_of_medians_mm": 1000 * float(np.quantile(medians, 0.9)),
-            "max_median_mm": 1000 * max(medians), "seconds_median": statistics.median(seconds)}
+    return {
+        "objects": len(items),
+        "watertight": watertight / len(items),
+        "median_of_medians_mm": 1000 * statistics.median(medians),
+        "p90_of_medians_mm": 1000 * float(np.quantile(medians, 0.9)),
+        "max_median_mm": 1000 * max(medians),
+        "seconds_median": statistics.median(seconds),
+    }
 
 
 def main() -> None:
@@ -219,26 +267,34 @@ def main() -> None:
         Path(args.rows).write_text(json.dumps(rows, indent=1))
     if args.no_depth:
         results["without depth"] = measure(gen, items, False, lift_below)
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average "
-          f"{os.getloadavg()[0]:.1f}; "
-          f"{len(scenes)} scenes, {len(items)} objects, {rejected} rejected by the crops stage; "
-          f"templates loaded in {load_s:.2f} s")
-    print("| condition | objects | exact, asset present | category, asset removed | label, asset removed "
-          "| exact, labelled | s/object median | mean | p90 | CPU s/object median | yaw error median (deg) "
-          f"| score < {lift_below}: present | removed |")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average "
+        f"{os.getloadavg()[0]:.1f}; "
+        f"{len(scenes)} scenes, {len(items)} objects, {rejected} rejected by the crops stage; "
+        f"templates loaded in {load_s:.2f} s"
+    )
+    print(
+        "| condition | objects | exact, asset present | category, asset removed | label, asset removed "
+        "| exact, labelled | s/object median | mean | p90 | CPU s/object median | yaw error median (deg) "
+        f"| score < {lift_below}: present | removed |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, r in results.items():
-        print(f"| {name} | {r['objects']} | {r['exact_present']:.3f} | {r['category_removed']:.3f} | "
-              f"{r['label_removed']:.3f} | {r['exact_labelled']:.3f} | {r['seconds_median']:.3f} | "
-              f"{r['seconds_mean']:.3f} | {r['seconds_p90']:.3f} | {r['cpu_seconds_median']:.3f} | "
-              f"{r['yaw_error_median_deg']:.1f} | "
-              f"{r['below_lift_present']:.3f} | {r['below_lift_removed']:.3f} |")
+        print(
+            f"| {name} | {r['objects']} | {r['exact_present']:.3f} | {r['category_removed']:.3f} | "
+            f"{r['label_removed']:.3f} | {r['exact_labelled']:.3f} | {r['seconds_median']:.3f} | "
+            f"{r['seconds_mean']:.3f} | {r['seconds_p90']:.3f} | {r['cpu_seconds_median']:.3f} | "
+            f"{r['yaw_error_median_deg']:.1f} | "
+            f"{r['below_lift_present']:.3f} | {r['below_lift_removed']:.3f} |"
+        )
     if args.lift:
         r = results["depth-lift"] = measure_lift(items)
-        print(f"\ndepth-lift: {r['objects']} objects, watertight {r['watertight']:.3f}; visible surface to the "
-              f"ground truth, per-object median distance: median {r['median_of_medians_mm']:.1f} mm, "
-              f"p90 {r['p90_of_medians_mm']:.1f} mm, max {r['max_median_mm']:.1f} mm; "
-              f"{r['seconds_median']:.3f} s/object median")
+        print(
+            f"\ndepth-lift: {r['objects']} objects, watertight {r['watertight']:.3f}; visible surface to the "
+            f"ground truth, per-object median distance: median {r['median_of_medians_mm']:.1f} mm, "
+            f"p90 {r['p90_of_medians_mm']:.1f} mm, max {r['max_median_mm']:.1f} mm; "
+            f"{r['seconds_median']:.3f} s/object median"
+        )
     if args.json:
         Path(args.json).write_text(json.dumps({"rejected": rejected, **results}, indent=1))
 

@@ -55,9 +55,12 @@ def run_scene(image: Path, boxes: Path, out: Path, overrides: list[str]) -> tupl
     checks = scene_checks(result.objects, result.background.layout, result.camera_height)
     layout = result.background.layout
     write_topdown(result, checks, out / "checks_topdown.png")
-    summary = {"seconds": round(time.perf_counter() - t0, 1), "camera_height": result.camera_height,
-               "layout": None if layout is None else layout.source,
-               "assets": {o.name: (o.asset.source if o.asset else None) for o in result.objects}}
+    summary = {
+        "seconds": round(time.perf_counter() - t0, 1),
+        "camera_height": result.camera_height,
+        "layout": None if layout is None else layout.source,
+        "assets": {o.name: (o.asset.source if o.asset else None) for o in result.objects},
+    }
     return checks, summary
 
 
@@ -90,8 +93,10 @@ def write_topdown(result, checks: list[ObjectCheck], path: Path) -> None:
 
 
 def markdown(rows: list[dict], summaries: dict[str, dict]) -> str:
-    lines = ["| scene | object | asset | visible (IoU) | size | supported | inside | all four |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| scene | object | asset | visible (IoU) | size | supported | inside | all four |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
 
     def mark(v) -> str:
         return "-" if v is None else ("yes" if v else "**no**")
@@ -99,16 +104,26 @@ def markdown(rows: list[dict], summaries: dict[str, dict]) -> str:
     for r in rows:
         iou = "" if r["mask_iou"] is None else f" ({r['mask_iou']:.2f})"
         support = f" ({r['support']})" if r["support"] else ""
-        lines.append(f"| {r['scene']} | {r['name']} | {r['asset']} | {mark(r['visible'])}{iou} | {mark(r['size'])} "
-                     f"| {mark(r['supported'])}{support} | {mark(r['inside'])} | {mark(r['passed'])} |")
+        lines.append(
+            f"| {r['scene']} | {r['name']} | {r['asset']} | {mark(r['visible'])}{iou} | {mark(r['size'])} "
+            f"| {mark(r['supported'])}{support} | {mark(r['inside'])} | {mark(r['passed'])} |"
+        )
     n = len(rows)
     shares = {k: sum(bool(r[k]) for r in rows) for k in (*CHECKS, "passed")}
     lines.append("")
-    lines.append(f"Objects: {n}; " + ", ".join(f"{k} {v}/{n}" for k, v in shares.items() if k != "passed")
-                 + f"; **all four {shares['passed']}/{n} ({100 * shares['passed'] / max(n, 1):.0f} %)**.")
+    lines.append(
+        f"Objects: {n}; "
+        + ", ".join(f"{k} {v}/{n}" for k, v in shares.items() if k != "passed")
+        + f"; **all four {shares['passed']}/{n} ({100 * shares['passed'] / max(n, 1):.0f} %)**."
+    )
     lines.append("")
-    lines.append("Layouts: " + ", ".join(f"{s} {v['layout']}" for s, v in summaries.items())
-                 + "; seconds per scene: " + ", ".join(f"{s} {v['seconds']}" for s, v in summaries.items()) + ".")
+    lines.append(
+        "Layouts: "
+        + ", ".join(f"{s} {v['layout']}" for s, v in summaries.items())
+        + "; seconds per scene: "
+        + ", ".join(f"{s} {v['seconds']}" for s, v in summaries.items())
+        + "."
+    )
     return "\n".join(lines)
 
 
@@ -134,12 +149,26 @@ def main(argv: list[str] | None = None) -> int:
         tj = json.loads((Path(args.out) / scene / "transforms.json").read_text())
         iou = {o["name"]: o.get("mask_iou") for o in tj["objects"]}
         for c in checks:
-            rows.append({"scene": scene, "name": c.name, "label": c.label, "asset": summary["assets"].get(c.name),
-                         "mask_iou": iou.get(c.name), "visible": c.visible, "size": c.size,
-                         "supported": c.supported, "support": c.support, "inside": c.inside, "passed": c.passed,
-                         "reasons": c.reasons})
-        print(f"{scene}: {sum(c.passed for c in checks)}/{len(checks)} pass all four ({summary['seconds']} s)",
-              file=sys.stderr)
+            rows.append(
+                {
+                    "scene": scene,
+                    "name": c.name,
+                    "label": c.label,
+                    "asset": summary["assets"].get(c.name),
+                    "mask_iou": iou.get(c.name),
+                    "visible": c.visible,
+                    "size": c.size,
+                    "supported": c.supported,
+                    "support": c.support,
+                    "inside": c.inside,
+                    "passed": c.passed,
+                    "reasons": c.reasons,
+                }
+            )
+        print(
+            f"{scene}: {sum(c.passed for c in checks)}/{len(checks)} pass all four ({summary['seconds']} s)",
+            file=sys.stderr,
+        )
     text = markdown(rows, summaries)
     print(text)
     for r in rows:

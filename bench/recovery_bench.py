@@ -36,13 +36,19 @@ from worker.processes import stop  # noqa: E402
 from worker.redis_server import free_port  # noqa: E402
 
 EXAMPLE = REPO / "examples" / "bedroom"
-QUICK = {"crops": {"size": 128}, "export": {"previews": False, "max_object_gaussians": 1000},
-         "align": {"backend": "icp"}, "refine": {"backend": "none"}}
+QUICK = {
+    "crops": {"size": 128},
+    "export": {"previews": False, "max_object_gaussians": 1000},
+    "align": {"backend": "icp"},
+    "refine": {"backend": "none"},
+}
 
 
 def example_files() -> list[tuple[str, tuple[str, bytes]]]:
-    files = [("panorama", ("pano.png", (EXAMPLE / "panoramas" / "pano.png").read_bytes())),
-             ("depth", ("pano.png", (EXAMPLE / "depth" / "pano.png").read_bytes()))]
+    files = [
+        ("panorama", ("pano.png", (EXAMPLE / "panoramas" / "pano.png").read_bytes())),
+        ("depth", ("pano.png", (EXAMPLE / "depth" / "pano.png").read_bytes())),
+    ]
     return files + [("masks", (m.name, m.read_bytes())) for m in sorted((EXAMPLE / "masks" / "pano").glob("*.png"))]
 
 
@@ -74,12 +80,28 @@ def one_run(victim: str, lease_ttl: float, folder: Path) -> dict[str, float]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("PANO3D_")}
     env |= {"PANO3D_LEASE_TTL": str(lease_ttl), "PANO3D_ALLOW_ROOT": os.environ.get("PANO3D_ALLOW_ROOT", "")}
     log = open(folder / f"serve-{victim}.log", "wb")
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "serve", "--port", str(port), "--data-dir",
-                             str(folder / f"data-{victim}"), "--log-level", "warning"], cwd=REPO, env=env,
-                            stdout=log, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "serve",
+            "--port",
+            str(port),
+            "--data-dir",
+            str(folder / f"data-{victim}"),
+            "--log-level",
+            "warning",
+        ],
+        cwd=REPO,
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     base = f"http://127.0.0.1:{port}"
     try:
         with httpx.Client(base_url=base, timeout=httpx.Timeout(30.0, read=120.0)) as c:
+
             def ready() -> bool:
                 try:
                     return c.get("/readyz").status_code == 200
@@ -135,8 +157,10 @@ def main() -> None:
         for victim in args.victims:
             for _ in range(args.repeats):
                 rows.append({"victim": victim, **one_run(victim, args.lease_ttl, Path(tmp))})
-    print(f"lease TTL {args.lease_ttl:g} s; {platform.machine()}, {os.cpu_count()} cores, load average "
-          f"{os.getloadavg()[0]:.1f}")
+    print(
+        f"lease TTL {args.lease_ttl:g} s; {platform.machine()}, {os.cpu_count()} cores, load average "
+        f"{os.getloadavg()[0]:.1f}"
+    )
     print("| killed | API answers again | job running again | job succeeded | attempts |")
     print("|---|---|---|---|---|")
     for row in rows:

@@ -32,14 +32,34 @@ from trimesh.visual.texture import TextureVisuals
 from pipeline.assets.frame import rotation_to_local
 from pipeline.benchmark import write_doc_section
 from pipeline.geometry.camera import EquirectCamera
-from pipeline.render import (UNLIT, RayCaster, SoftPose, reference_cameras, render_gaussians, render_mesh,
-                             render_reference_views, sample_surface, soft_render, surface_gaussians)
+from pipeline.render import (
+    UNLIT,
+    RayCaster,
+    SoftPose,
+    reference_cameras,
+    render_gaussians,
+    render_mesh,
+    render_reference_views,
+    sample_surface,
+    soft_render,
+    surface_gaussians,
+)
 from pipeline.render.rays import ray_directions
 
 REPO = Path(__file__).resolve().parents[1]
 KENNEY = [REPO.parent / "shared" / "assets" / "kenney-furniture", REPO / "pipeline" / "assets" / "data" / "kenney"]
-FURNITURE = ("bedDouble", "loungeSofa", "tableCoffee", "bookcaseOpen", "lampRoundFloor", "desk", "chairDesk",
-             "kitchenFridge", "televisionModern", "pottedPlant")
+FURNITURE = (
+    "bedDouble",
+    "loungeSofa",
+    "tableCoffee",
+    "bookcaseOpen",
+    "lampRoundFloor",
+    "desk",
+    "chairDesk",
+    "kitchenFridge",
+    "televisionModern",
+    "pottedPlant",
+)
 SECTION = "## Renderer (issue 3)"
 
 
@@ -60,10 +80,14 @@ def room(camera_height: float = 1.6, size=(7.0, 6.0, 2.8)):
     """A textured floor, plain walls and ceiling, and 10 Kenney GLBs (as trimesh loads
     them: PBR materials, scene graphs) around a camera at the origin."""
     W, D, H = size
-    floor = trimesh.Trimesh([[-W / 2, -D / 2, 0], [W / 2, -D / 2, 0], [W / 2, D / 2, 0], [-W / 2, D / 2, 0]],
-                            [[0, 1, 2], [0, 2, 3]], process=False)
-    floor.visual = TextureVisuals(uv=np.array([[0, 0], [4, 0], [4, 4], [0, 4.0]]),
-                                  material=PBRMaterial(baseColorTexture=floor_texture()))
+    floor = trimesh.Trimesh(
+        [[-W / 2, -D / 2, 0], [W / 2, -D / 2, 0], [W / 2, D / 2, 0], [-W / 2, D / 2, 0]],
+        [[0, 1, 2], [0, 2, 3]],
+        process=False,
+    )
+    floor.visual = TextureVisuals(
+        uv=np.array([[0, 0], [4, 0], [4, 4], [0, 4.0]]), material=PBRMaterial(baseColorTexture=floor_texture())
+    )
     shell = trimesh.creation.box([W, D, H])
     shell.invert()
     shell.visual.face_colors = [225, 220, 210, 255]
@@ -123,8 +147,14 @@ def bench_raycast(instances, repeats):
     o = np.broadcast_to(cam.center, d.shape)
     rays, _ = timed(lambda: caster.intersect(o, d), repeats)
     ss2, _ = timed(lambda: render_mesh(instances, cam, supersample=2), max(3, repeats // 2))
-    return {"pano": pano, "rays_per_s": len(d) / rays.median, "rays_per_s_cpu": len(d) / rays.cpu,
-            "faces": caster.scene.face_count, "ss2": ss2, "image": res.rgb}
+    return {
+        "pano": pano,
+        "rays_per_s": len(d) / rays.median,
+        "rays_per_s_cpu": len(d) / rays.cpu,
+        "faces": caster.scene.face_count,
+        "ss2": ss2,
+        "image": res.rgb,
+    }
 
 
 def bench_reference(repeats):
@@ -147,8 +177,11 @@ def bench_soft(repeats):
     samples = sample_surface(asset, 4096)
     out = {}
     for B in (1, 16):
-        pose = SoftPose(torch.zeros(B, 3, requires_grad=True), torch.zeros(B, 3, requires_grad=True),
-                        yaw=torch.zeros(B, requires_grad=True))
+        pose = SoftPose(
+            torch.zeros(B, 3, requires_grad=True),
+            torch.zeros(B, 3, requires_grad=True),
+            yaw=torch.zeros(B, requires_grad=True),
+        )
 
         def step():
             r = soft_render(samples, pose, cam)
@@ -211,8 +244,14 @@ def run_suite(instances, repeats: int) -> dict:
     print(f"soft: B=1 {soft[1].ms()}, B=16 {soft[16].ms()}")
     splat = bench_splats(instances, max(3, repeats // 2))
     print(f"splats: 256x512 {splat[256].s()}, 512x1024 {splat[512].s()}")
-    return {"raycast": r, "reference": ref, "soft": soft, "splat": splat, "threads": torch.get_num_threads(),
-            "load": (load0, os.getloadavg()[0])}
+    return {
+        "raycast": r,
+        "reference": ref,
+        "soft": soft,
+        "splat": splat,
+        "threads": torch.get_num_threads(),
+        "load": (load0, os.getloadavg()[0]),
+    }
 
 
 def table(res: dict) -> list[str]:
@@ -242,8 +281,13 @@ def table(res: dict) -> list[str]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--threads", type=int, nargs="*", default=[],
-                    help="torch intra-op thread counts to measure, e.g. --threads 2 1 (default: torch's choice)")
+    ap.add_argument(
+        "--threads",
+        type=int,
+        nargs="*",
+        default=[],
+        help="torch intra-op thread counts to measure, e.g. --threads 2 1 (default: torch's choice)",
+    )
     ap.add_argument("--quick", action="store_true", help="skip the silhouette accuracy sweep over all Kenney models")
     ap.add_argument("--no-write", action="store_true", help="print only; leave docs/benchmarks.md alone")
     ap.add_argument("--images", type=Path, default=None, help="folder to save preview PNGs into")
@@ -257,14 +301,19 @@ def main() -> None:
     if args.images:
         args.images.mkdir(parents=True, exist_ok=True)
         last = results[-1]
-        for name, img in (("room_raycast", last["raycast"]["image"]), ("reference_518", last["reference"]["image"]),
-                          ("room_splats_512", last["splat"]["image512"])):
+        for name, img in (
+            ("room_raycast", last["raycast"]["image"]),
+            ("reference_518", last["reference"]["image"]),
+            ("room_splats_512", last["splat"]["image512"]),
+        ):
             Image.fromarray((np.clip(img, 0, 1) * 255).astype(np.uint8)).save(args.images / f"{name}.png")
 
     splat = results[-1]["splat"]
-    command = " ".join(["python bench/render_bench.py", f"--repeats {args.repeats}"]
-                       + ([f"--threads {' '.join(map(str, args.threads))}"] if args.threads else [])
-                       + (["--quick"] if args.quick else []))
+    command = " ".join(
+        ["python bench/render_bench.py", f"--repeats {args.repeats}"]
+        + ([f"--threads {' '.join(map(str, args.threads))}"] if args.threads else [])
+        + (["--quick"] if args.quick else [])
+    )
     lines = [
         SECTION,
         "",
@@ -284,9 +333,14 @@ def main() -> None:
     ]
     if accuracy is not None:
         n_models, ious = accuracy
-        lines += ["", f"Soft silhouette (> 0.5) vs the ray-cast mask, 4 reference views at 128 x 128, all "
-                  f"{n_models} Kenney models (IoU per model over its 4 views):", "",
-                  "| samples | mean IoU | min IoU (model) | models >= 0.9 |", "|---|---|---|---|"]
+        lines += [
+            "",
+            f"Soft silhouette (> 0.5) vs the ray-cast mask, 4 reference views at 128 x 128, all "
+            f"{n_models} Kenney models (IoU per model over its 4 views):",
+            "",
+            "| samples | mean IoU | min IoU (model) | models >= 0.9 |",
+            "|---|---|---|---|",
+        ]
         for n, vals in ious.items():
             v = np.array([x for x, _ in vals])
             worst = min(vals)

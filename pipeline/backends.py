@@ -6,13 +6,16 @@ nothing heavy. Later modules add their backends here, one block per stage.
 
 from pipeline.registry import Backend, register
 
-register(Backend(
-    stage="crops",
-    name="perspective",
-    description="distortion-free pinhole crops straight from the full-resolution panorama (OpenCV remap, seam-safe)",
-    factory="pipeline.stages.crops:run",
-    modules=("cv2", "numpy"),
-))
+register(
+    Backend(
+        stage="crops",
+        name="perspective",
+        description="distortion-free pinhole crops straight from the full-resolution panorama "
+        "(OpenCV remap, seam-safe)",
+        factory="pipeline.stages.crops:run",
+        modules=("cv2", "numpy"),
+    )
+)
 
 # --- depth -------------------------------------------------------------------------
 register(Backend("depth", "auto", "the input's depth when given, else floor-prior", "pipeline.stages.depth:auto"))
@@ -20,66 +23,180 @@ register(Backend("depth", "given", "the input depth file (ray length)", "pipelin
 register(Backend("depth", "none", "no depth", "pipeline.stages.depth:none"))
 
 # --- generate ----------------------------------------------------------------------
-register(Backend("generate", "library-label", "the library asset whose label or synonym matches the instance label",
-                 "pipeline.stages.generate:library_label"))
-register(Backend("generate", "library", "library assets ranked by appearance against the crop (label matches "
-                 "first), ordered with the room the other objects point to; depth-lift fallback below "
-                 "generate.lift_below", "pipeline.stages.generate:library",
-                 modules=("embreex", "scipy")))
-register(Backend("generate", "depth-lift", "the crop's depth lifted to a closed, coloured mesh (needs depth)",
-                 "pipeline.stages.generate:depth_lift"))
-register(Backend("generate", "upload", "the user's mesh per instance (GLB/OBJ/PLY), library for the rest",
-                 "pipeline.stages.generate:upload"))
+register(
+    Backend(
+        "generate",
+        "library-label",
+        "the library asset whose label or synonym matches the instance label",
+        "pipeline.stages.generate:library_label",
+    )
+)
+register(
+    Backend(
+        "generate",
+        "library",
+        "library assets ranked by appearance against the crop (label matches "
+        "first), ordered with the room the other objects point to; depth-lift fallback below "
+        "generate.lift_below",
+        "pipeline.stages.generate:library",
+        modules=("embreex", "scipy"),
+    )
+)
+register(
+    Backend(
+        "generate",
+        "depth-lift",
+        "the crop's depth lifted to a closed, coloured mesh (needs depth)",
+        "pipeline.stages.generate:depth_lift",
+    )
+)
+register(
+    Backend(
+        "generate",
+        "upload",
+        "the user's mesh per instance (GLB/OBJ/PLY), library for the rest",
+        "pipeline.stages.generate:upload",
+    )
+)
 
 # --- align -------------------------------------------------------------------------
-register(Backend("align", "icp", "the paper's ICP baseline: normalised point-to-point ICP on crop depth (small_gicp)",
-                 "pipeline.stages.align_icp:icp", modules=("small_gicp",)))
+register(
+    Backend(
+        "align",
+        "icp",
+        "the paper's ICP baseline: normalised point-to-point ICP on crop depth (small_gicp)",
+        "pipeline.stages.align_icp:icp",
+        modules=("small_gicp",),
+    )
+)
 
 # --- refine, physics, background: pass-through defaults ------------------------------
 for _stage in ("refine", "physics", "background"):
     register(Backend(_stage, "none", "leave the scene as it is", "pipeline.stages.passthrough:none"))
 
 # --- compose, export -----------------------------------------------------------------
-register(Backend("compose", "default", "gather objects and background into the scene result",
-                 "pipeline.stages.compose:run"))
-register(Backend("export", "files", "scene.glb, objects/*.glb|ply, scene.ply, transforms.json, previews",
-                 "pipeline.stages.export:files"))
+register(
+    Backend("compose", "default", "gather objects and background into the scene result", "pipeline.stages.compose:run")
+)
+register(
+    Backend(
+        "export",
+        "files",
+        "scene.glb, objects/*.glb|ply, scene.ply, transforms.json, previews",
+        "pipeline.stages.export:files",
+    )
+)
 
 # --- segment -------------------------------------------------------------------------
-register(Backend("segment", "grabcut", "box prompts -> masks: OpenCV GrabCut on a perspective crop around each box "
-                 "(seam-safe); masks given as input pass through", "pipeline.stages.segment:run",
-                 modules=("cv2",)))
+register(
+    Backend(
+        "segment",
+        "grabcut",
+        "box prompts -> masks: OpenCV GrabCut on a perspective crop around each box "
+        "(seam-safe); masks given as input pass through",
+        "pipeline.stages.segment:run",
+        modules=("cv2",),
+    )
+)
 
 # --- alignment (issue 7): depth sources, oracle generator, aligners, C2F, physics -----
-register(Backend("depth", "gt", "the synthetic scene's ground-truth depth (benchmarks only: needs gt.json)",
-                 "pipeline.stages.depth:gt"))
-register(Backend("generate", "oracle", "benchmarks only, reads gt.json: the ground-truth asset with a seeded "
-                 "quarter turn and a 0.8-1.25 per-axis stretch (a generator's errors)",
-                 "pipeline.stages.oracle:oracle"))
-register(Backend("generate", "library-loo", "benchmarks only, reads gt.json: the library generator with each "
-                 "instance's ground-truth asset left out (shape discrepancy, like a real generator)",
-                 "pipeline.stages.oracle:library_loo", modules=("embreex", "scipy")))
-register(Backend("align", "render-compare", "multi-hypothesis render-and-compare: yaw x box hypotheses scored in "
-                 "one batched soft-render pass, the best refined by Adam; with or without depth",
-                 "pipeline.stages.align:render_compare", modules=("torch",)))
-register(Backend("depth", "floor-prior", "no depth: per-object floor contacts (h / tan(-lat)), hidden contacts, "
-                 "supports and size priors from the masks, with a sparse pseudo point cloud",
-                 "pipeline.stages.depth:floor_prior"))
-register(Backend("refine", "render-compare-step", "coarse-to-fine (paper section 4): rigid updates from a few "
-                 "gradient steps of the render-compare objective, kept while the Chamfer to the pseudo cloud improves",
-                 "pipeline.stages.refine:render_compare_step", modules=("torch",)))
-register(Backend("align", "a-vggt", "Alignment-VGGT (paper 3.2): T from one forward pass of the learned predictor "
-                 "(models/avggt, docs/avggt.md)", "models.avggt.backend:align", device="any",
-                 modules=("torch", "safetensors"), weights=("avggt/model.safetensors",)))
-register(Backend("align", "opt", "the paper's OPT baseline (REPARO-style): Adam on R, t, S from a naive start, "
-                 "mask + one-way Chamfer + photometric loss, fixed budget", "pipeline.stages.align:opt",
-                 modules=("torch",)))
-register(Backend("physics", "contact", "set objects within 10 cm of the floor on it, separate interpenetrating "
-                 "boxes with minimal order-independent moves (bounded), keep them inside the room layout",
-                 "pipeline.stages.physics:contact", modules=("shapely",)))
+register(
+    Backend(
+        "depth",
+        "gt",
+        "the synthetic scene's ground-truth depth (benchmarks only: needs gt.json)",
+        "pipeline.stages.depth:gt",
+    )
+)
+register(
+    Backend(
+        "generate",
+        "oracle",
+        "benchmarks only, reads gt.json: the ground-truth asset with a seeded "
+        "quarter turn and a 0.8-1.25 per-axis stretch (a generator's errors)",
+        "pipeline.stages.oracle:oracle",
+    )
+)
+register(
+    Backend(
+        "generate",
+        "library-loo",
+        "benchmarks only, reads gt.json: the library generator with each "
+        "instance's ground-truth asset left out (shape discrepancy, like a real generator)",
+        "pipeline.stages.oracle:library_loo",
+        modules=("embreex", "scipy"),
+    )
+)
+register(
+    Backend(
+        "align",
+        "render-compare",
+        "multi-hypothesis render-and-compare: yaw x box hypotheses scored in "
+        "one batched soft-render pass, the best refined by Adam; with or without depth",
+        "pipeline.stages.align:render_compare",
+        modules=("torch",),
+    )
+)
+register(
+    Backend(
+        "depth",
+        "floor-prior",
+        "no depth: per-object floor contacts (h / tan(-lat)), hidden contacts, "
+        "supports and size priors from the masks, with a sparse pseudo point cloud",
+        "pipeline.stages.depth:floor_prior",
+    )
+)
+register(
+    Backend(
+        "refine",
+        "render-compare-step",
+        "coarse-to-fine (paper section 4): rigid updates from a few "
+        "gradient steps of the render-compare objective, kept while the Chamfer to the pseudo cloud improves",
+        "pipeline.stages.refine:render_compare_step",
+        modules=("torch",),
+    )
+)
+register(
+    Backend(
+        "align",
+        "a-vggt",
+        "Alignment-VGGT (paper 3.2): T from one forward pass of the learned predictor (models/avggt, docs/avggt.md)",
+        "models.avggt.backend:align",
+        device="any",
+        modules=("torch", "safetensors"),
+        weights=("avggt/model.safetensors",),
+    )
+)
+register(
+    Backend(
+        "align",
+        "opt",
+        "the paper's OPT baseline (REPARO-style): Adam on R, t, S from a naive start, "
+        "mask + one-way Chamfer + photometric loss, fixed budget",
+        "pipeline.stages.align:opt",
+        modules=("torch",),
+    )
+)
+register(
+    Backend(
+        "physics",
+        "contact",
+        "set objects within 10 cm of the floor on it, separate interpenetrating "
+        "boxes with minimal order-independent moves (bounded), keep them inside the room layout",
+        "pipeline.stages.physics:contact",
+        modules=("shapely",),
+    )
+)
 
 # --- background ----------------------------------------------------------------------
-register(Backend("background", "classical", "empty room on the CPU: seam-aware inpainting (OpenCV / per-surface "
-                 "fill), room layout from floor and ceiling boundaries, background Gaussians on a Fibonacci "
-                 "sphere, textured room mesh", "pipeline.stages.background:classical",
-                 modules=("cv2", "scipy", "shapely")))
+register(
+    Backend(
+        "background",
+        "classical",
+        "empty room on the CPU: seam-aware inpainting (OpenCV / per-surface "
+        "fill), room layout from floor and ceiling boundaries, background Gaussians on a Fibonacci "
+        "sphere, textured room mesh",
+        "pipeline.stages.background:classical",
+        modules=("cv2", "scipy", "shapely"),
+    )
+)

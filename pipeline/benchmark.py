@@ -25,9 +25,9 @@ import platform
 import tempfile
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -68,15 +68,17 @@ class Method:
 
 
 def parse_method(text: str) -> Method:
-    """"NAME" (built-in), "NAME=BUILTIN", "NAME=file.yaml" or "NAME=key=value,key=value"."""
+    """ "NAME" (built-in), "NAME=BUILTIN", "NAME=file.yaml" or "NAME=key=value,key=value"."""
     name, sep, spec = text.partition("=")
     name = name.strip()
     if not name:
         raise Pano3DError(f"--methods expects NAME or NAME=CONFIG, got {text!r}")
     if not sep:
         if name not in BUILTIN_METHODS:
-            raise Pano3DError(f"unknown method {name!r}: built-in methods are {', '.join(BUILTIN_METHODS)}; "
-                              "define your own as NAME=config.yaml or NAME=align.backend=icp,refine.backend=none")
+            raise Pano3DError(
+                f"unknown method {name!r}: built-in methods are {', '.join(BUILTIN_METHODS)}; "
+                "define your own as NAME=config.yaml or NAME=align.backend=icp,refine.backend=none"
+            )
         return Method(name, tuple(BUILTIN_METHODS[name]))
     spec = spec.strip()
     if spec in BUILTIN_METHODS:
@@ -89,8 +91,10 @@ def parse_method(text: str) -> Method:
         return Method(name, (), spec)
     overrides = tuple(p.strip() for p in spec.split(",") if p.strip())
     if not overrides or any("=" not in p for p in overrides):
-        raise Pano3DError(f"method {name!r}: expected a built-in method, a YAML file or key=value overrides "
-                          f"separated by commas, got {spec!r}")
+        raise Pano3DError(
+            f"method {name!r}: expected a built-in method, a YAML file or key=value overrides "
+            f"separated by commas, got {spec!r}"
+        )
     return Method(name, overrides)
 
 
@@ -115,12 +119,17 @@ class BenchSettings:
         and generator, then the method's own overrides (so a method may change anything)."""
         from pipeline.config import load_config
 
-        overrides = [*self.overrides, f"depth.backend={DEPTHS[self.depth]}",
-                     f"generate.backend={GENERATORS[self.generator]}", *method.overrides]
+        overrides = [
+            *self.overrides,
+            f"depth.backend={DEPTHS[self.depth]}",
+            f"generate.backend={GENERATORS[self.generator]}",
+            *method.overrides,
+        ]
         return load_config(method.config_file or self.config_file, overrides)
 
 
 # --- one scene -----------------------------------------------------------------------
+
 
 @dataclass
 class _Truth:
@@ -150,9 +159,14 @@ def ground_truth(gt: dict) -> _Truth:
         t.points.append(transform_points(T, sample_surface(mesh, seed=0)))
         t.boxes.append(OrientedBox(tuple(b["centre"]), tuple(b["extents"]), float(b["yaw"])))
         t.meshes.append(world)
-        t.info.append({"label": inst["label"], "gt_asset": inst["asset"],
-                       "distance_m": float(np.linalg.norm(b["centre"][:2])),
-                       "occluded_fraction": float(inst.get("occluded_fraction", 0.0))})
+        t.info.append(
+            {
+                "label": inst["label"],
+                "gt_asset": inst["asset"],
+                "distance_m": float(np.linalg.norm(b["centre"][:2])),
+                "occluded_fraction": float(inst.get("occluded_fraction", 0.0)),
+            }
+        )
     return t
 
 
@@ -166,8 +180,8 @@ def _finite(x):
 def scene_metrics_of(objects: dict, truth: _Truth):
     """pipeline.metrics.SceneMetrics of ObjectResults (by name) against the truth; an
     object that is missing or not placed counts as failed."""
-    from pipeline.metrics import oriented_box_of_mesh, sample_surface, scene_metrics
     from pipeline.geometry.transforms import transform_points
+    from pipeline.metrics import oriented_box_of_mesh, sample_surface, scene_metrics
 
     pred_points, pred_boxes = [], []
     for name in truth.names:
@@ -188,21 +202,38 @@ def score(objects: dict, truth: _Truth, skipped: dict[str, str] | None = None) -
     per_object = []
     for name, info, om in zip(truth.names, truth.info, m.objects):
         obj = objects.get(name)
-        per_object.append({
-            "name": name, **info,
-            "source": obj.asset.source if obj is not None and obj.asset is not None else None,
-            "status": "placed" if om.placed else "failed",
-            "error": None if om.placed else (obj.error if obj is not None else
-                                             f"input: {(skipped or {}).get(name, 'not among the instances')}"),
-            "cd": _finite(om.chamfer), "f_score": om.f_score, "precision": om.precision, "recall": om.recall,
-            "iou_b": om.iou,
-            "T": np.round(obj.T, 6).tolist() if om.placed else None,
-            "seconds": {k: round(v, 4) for k, v in (obj.seconds if obj is not None else {}).items()},
-        })
-    return {"metrics": {"cd_s": _finite(m.cd_s), "cd_o": _finite(m.cd_o), "f_score_s": m.f_score_s,
-                        "f_score_o": m.f_score_o, "iou_b": m.iou_b, "n_objects": m.n_objects,
-                        "n_failed": m.n_failed},
-            "objects": per_object}
+        per_object.append(
+            {
+                "name": name,
+                **info,
+                "source": obj.asset.source if obj is not None and obj.asset is not None else None,
+                "status": "placed" if om.placed else "failed",
+                "error": None
+                if om.placed
+                else (
+                    obj.error if obj is not None else f"input: {(skipped or {}).get(name, 'not among the instances')}"
+                ),
+                "cd": _finite(om.chamfer),
+                "f_score": om.f_score,
+                "precision": om.precision,
+                "recall": om.recall,
+                "iou_b": om.iou,
+                "T": np.round(obj.T, 6).tolist() if om.placed else None,
+                "seconds": {k: round(v, 4) for k, v in (obj.seconds if obj is not None else {}).items()},
+            }
+        )
+    return {
+        "metrics": {
+            "cd_s": _finite(m.cd_s),
+            "cd_o": _finite(m.cd_o),
+            "f_score_s": m.f_score_s,
+            "f_score_o": m.f_score_o,
+            "iou_b": m.iou_b,
+            "n_objects": m.n_objects,
+            "n_failed": m.n_failed,
+        },
+        "objects": per_object,
+    }
 
 
 def _pseudo_geometry(state, truth: _Truth, seed: int) -> float:
@@ -225,8 +256,9 @@ def _pseudo_geometry(state, truth: _Truth, seed: int) -> float:
     return round(time.perf_counter() - t0, 4)
 
 
-def run_scene(scene: str | Path, methods: list[Method], settings: BenchSettings,
-              log: Callable[[str], None] | None = None) -> dict:
+def run_scene(
+    scene: str | Path, methods: list[Method], settings: BenchSettings, log: Callable[[str], None] | None = None
+) -> dict:
     """Every method on one scene folder: {"scene", "status", "error", "methods": {name:
     {"status", "error", "metrics", "seconds", "objects"}}}. Never raises for a scene
     problem: a failure is recorded (per method, or for the scene when it cannot load)."""
@@ -241,8 +273,9 @@ def run_scene(scene: str | Path, methods: list[Method], settings: BenchSettings,
         configs = {m.name: settings.config(m) for m in methods}
         inputs = load_inputs(str(scene), config=next(iter(configs.values())).inputs)
         if not inputs.gt or "instances" not in inputs.gt:
-            raise Pano3DError(f"{scene} has no gt.json with instances: pano3d bench needs synthetic scene folders "
-                              "(pano3d synth)")
+            raise Pano3DError(
+                f"{scene} has no gt.json with instances: pano3d bench needs synthetic scene folders (pano3d synth)"
+            )
         truth = ground_truth(inputs.gt)
     except Exception as exc:  # a broken scene is a result, not a crash of the whole run
         out.update(status="failed", error=_message(exc))
@@ -256,16 +289,23 @@ def run_scene(scene: str | Path, methods: list[Method], settings: BenchSettings,
                 state, seconds = pipeline.run_stages(copy.deepcopy(inputs), tmp, until=until)
                 if method.is_pseudo:
                     seconds = {**seconds, PSEUDO: _pseudo_geometry(state, truth, configs[method.name].seed)}
-                result = {"status": "ok", "error": None, **score(state.objects, truth, dict(inputs.skipped)),
-                          "seconds": {k: round(v, 4) for k, v in seconds.items()}}
+                result = {
+                    "status": "ok",
+                    "error": None,
+                    **score(state.objects, truth, dict(inputs.skipped)),
+                    "seconds": {k: round(v, 4) for k, v in seconds.items()},
+                }
             except Exception as exc:  # recorded; the other methods and scenes go on
                 result = {"status": "failed", "error": _message(exc)}
                 out.update(status="failed", error=out["error"] or f"{method.name}: {_message(exc)}")
             out["methods"][method.name] = result
             if log:
                 m = result.get("metrics")
-                what = (f"IoU-B {m['iou_b']:.3f} F-O {m['f_score_o']:.3f} failed {m['n_failed']}/{m['n_objects']}"
-                        if m else f"FAILED {result['error']}")
+                what = (
+                    f"IoU-B {m['iou_b']:.3f} F-O {m['f_score_o']:.3f} failed {m['n_failed']}/{m['n_objects']}"
+                    if m
+                    else f"FAILED {result['error']}"
+                )
                 log(f"{scene.name} {method.name}: {what} ({time.perf_counter() - t0:.1f} s)")
     return out
 
@@ -280,6 +320,7 @@ def _message(exc: Exception) -> str:
 
 # --- the whole set -------------------------------------------------------------------
 
+
 def _worker_init(threads: int, parent: int | None = None) -> None:
     """Per process: torch threads, and (in a worker) exit when the parent is gone, so a
     killed `pano3d bench` leaves no orphans computing on."""
@@ -289,6 +330,7 @@ def _worker_init(threads: int, parent: int | None = None) -> None:
 
     torch.set_num_threads(threads)
     if parent is not None:
+
         def watch() -> None:
             while os.getppid() == parent:
                 time.sleep(1.0)
@@ -312,9 +354,14 @@ def _fingerprint(scene: Path, methods: list[Method], settings: BenchSettings) ->
     def text(path):
         return Path(path).read_text() if path else None
 
-    spec = {"version": __version__, "depth": settings.depth, "generator": settings.generator,
-            "overrides": list(settings.overrides), "config": text(settings.config_file),
-            "methods": [[m.name, list(m.overrides), text(m.config_file)] for m in methods]}
+    spec = {
+        "version": __version__,
+        "depth": settings.depth,
+        "generator": settings.generator,
+        "overrides": list(settings.overrides),
+        "config": text(settings.config_file),
+        "methods": [[m.name, list(m.overrides), text(m.config_file)] for m in methods],
+    }
     h = hashlib.sha256(json.dumps(spec, sort_keys=True).encode())
     try:
         h.update((scene / "gt.json").read_bytes())
@@ -340,9 +387,14 @@ def _keep(parts: Path | None, scene: Path, fingerprint: str, result: dict) -> No
     write_json({"fingerprint": fingerprint, "result": result}, parts / f"{scene.name}.json")
 
 
-def run_bench(scenes: list[Path], methods: list[Method], settings: BenchSettings, jobs: int = 1,
-              progress: Callable[[int, int, dict, bool], None] | None = None,
-              parts: str | Path | None = None) -> dict:
+def run_bench(
+    scenes: list[Path],
+    methods: list[Method],
+    settings: BenchSettings,
+    jobs: int = 1,
+    progress: Callable[[int, int, dict, bool], None] | None = None,
+    parts: str | Path | None = None,
+) -> dict:
     """Run every scene (in `jobs` processes) and summarise; `progress(done, total,
     scene_result, kept)` after each scene. `parts`: a folder where each finished scene's
     result is saved as it completes; a rerun with the same folder and settings keeps
@@ -362,7 +414,7 @@ def run_bench(scenes: list[Path], methods: list[Method], settings: BenchSettings
     results: list[dict] = [_kept(parts, s, f) for s, f in zip(scenes, prints)]  # type: ignore[misc]
     todo = [k for k, r in enumerate(results) if r is None]
     done = 0
-    for k, r in enumerate(results):
+    for r in results:
         if r is not None:
             done += 1
             if progress:
@@ -386,16 +438,22 @@ def run_bench(scenes: list[Path], methods: list[Method], settings: BenchSettings
 
         # spawn: a forked torch process can hang in its thread pool
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init,
-                                 initargs=(settings.threads, os.getpid())) as pool:
+        with ProcessPoolExecutor(
+            max_workers=jobs, mp_context=ctx, initializer=_worker_init, initargs=(settings.threads, os.getpid())
+        ) as pool:
             futures = {pool.submit(_scene_task, (str(scenes[k]), methods, settings)): k for k in todo}
             for fut in as_completed(futures):
                 k = futures[fut]
                 try:
                     result = fut.result()
                 except Exception as exc:  # the worker process itself died
-                    result = {"scene": scenes[k].name, "path": str(scenes[k]), "status": "failed",
-                              "error": _message(exc), "methods": {}}
+                    result = {
+                        "scene": scenes[k].name,
+                        "path": str(scenes[k]),
+                        "status": "failed",
+                        "error": _message(exc),
+                        "methods": {},
+                    }
                 finished(k, result)
     return summarise(results, methods, settings, time.perf_counter() - t0, jobs)
 
@@ -405,8 +463,9 @@ def _mean(values) -> float | None:
     return float(np.mean(values)) if values else None
 
 
-def summarise(scenes: list[dict], methods: list[Method], settings: BenchSettings, wall_seconds: float,
-              jobs: int) -> dict:
+def summarise(
+    scenes: list[dict], methods: list[Method], settings: BenchSettings, wall_seconds: float, jobs: int
+) -> dict:
     """The results document: meta (machine, settings), per-method means over the
     scenes the method completed (metrics, failures, seconds per stage and per object)
     and the per-scene results."""
@@ -416,37 +475,56 @@ def summarise(scenes: list[dict], methods: list[Method], settings: BenchSettings
 
     summary = {}
     for method in methods:
-        done = [s["methods"][method.name] for s in scenes
-                if method.name in s.get("methods", {}) and s["methods"][method.name]["status"] == "ok"]
+        done = [
+            s["methods"][method.name]
+            for s in scenes
+            if method.name in s.get("methods", {}) and s["methods"][method.name]["status"] == "ok"
+        ]
         objects = [o for r in done for o in r["objects"]]
         n_obj = len(objects)
         stage_names = [st for st in (*STAGES, PSEUDO) if any(st in r["seconds"] for r in done)]
-        per_stage = {st: (sum(r["seconds"].get(st, 0.0) for r in done) / n_obj if n_obj else None)
-                     for st in stage_names}
+        per_stage = {
+            st: (sum(r["seconds"].get(st, 0.0) for r in done) / n_obj if n_obj else None) for st in stage_names
+        }
         summary[method.name] = {
-            "overrides": list(method.overrides), "config_file": method.config_file,
-            "scenes": len(done), "failed_scenes": len(scenes) - len(done),
-            "objects": n_obj, "failed_objects": sum(o["status"] == "failed" for o in objects),
+            "overrides": list(method.overrides),
+            "config_file": method.config_file,
+            "scenes": len(done),
+            "failed_scenes": len(scenes) - len(done),
+            "objects": n_obj,
+            "failed_objects": sum(o["status"] == "failed" for o in objects),
             **{k: _mean(r["metrics"][k] for r in done) for k in METRICS},
             "seconds_per_object": per_stage,
             "total_seconds_per_object": sum(v for v in per_stage.values() if v is not None) if n_obj else None,
             "seconds_per_scene": _mean(sum(r["seconds"].values()) for r in done),
         }
     return {
-        "format": "pano3d-bench", "version": 1,
-        "meta": {"pano3d": __version__, "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-                 "machine": f"{platform.machine()}, {os.cpu_count()} cores", "python": platform.python_version(),
-                 "torch": torch.__version__, "torch_threads": settings.threads, "jobs": jobs,
-                 "load_average": [round(x, 2) for x in os.getloadavg()], "wall_seconds": round(wall_seconds, 1),
-                 "depth": settings.depth, "generator": settings.generator, "overrides": list(settings.overrides),
-                 "config_file": settings.config_file, "scenes": len(scenes),
-                 "failed_scenes": sum(s["status"] != "ok" for s in scenes)},
+        "format": "pano3d-bench",
+        "version": 1,
+        "meta": {
+            "pano3d": __version__,
+            "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+            "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+            "torch_threads": settings.threads,
+            "jobs": jobs,
+            "load_average": [round(x, 2) for x in os.getloadavg()],
+            "wall_seconds": round(wall_seconds, 1),
+            "depth": settings.depth,
+            "generator": settings.generator,
+            "overrides": list(settings.overrides),
+            "config_file": settings.config_file,
+            "scenes": len(scenes),
+            "failed_scenes": sum(s["status"] != "ok" for s in scenes),
+        },
         "methods": summary,
         "scenes": scenes,
     }
 
 
 # --- reports -------------------------------------------------------------------------
+
 
 def _fmt(v, digits: int) -> str:
     return "-" if v is None else f"{v:.{digits}f}"
@@ -455,19 +533,29 @@ def _fmt(v, digits: int) -> str:
 def markdown(results: dict) -> str:
     """Table 1 (CD-S, CD-O, F-Score-S, F-Score-O, IoU-B) and the runtime table."""
     meta, methods = results["meta"], results["methods"]
-    lines = [f"Depth `{meta['depth']}`, generator `{meta['generator']}`, {meta['scenes']} scenes "
-             f"({meta['failed_scenes']} failed); {meta['machine']}, {meta['jobs']} job(s), torch "
-             f"{meta['torch_threads']} thread(s); {meta['wall_seconds']:.0f} s wall; {meta['date']}.", "",
-             "| Method | CD-S ↓ | CD-O ↓ | F-Score-S ↑ | F-Score-O ↑ | IoU-B ↑ | failed objects | failed scenes |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"Depth `{meta['depth']}`, generator `{meta['generator']}`, {meta['scenes']} scenes "
+        f"({meta['failed_scenes']} failed); {meta['machine']}, {meta['jobs']} job(s), torch "
+        f"{meta['torch_threads']} thread(s); {meta['wall_seconds']:.0f} s wall; {meta['date']}.",
+        "",
+        "| Method | CD-S ↓ | CD-O ↓ | F-Score-S ↑ | F-Score-O ↑ | IoU-B ↑ | failed objects | failed scenes |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for name, m in methods.items():
-        lines.append(f"| {name} | {_fmt(m['cd_s'], 4)} | {_fmt(m['cd_o'], 4)} | {_fmt(m['f_score_s'], 3)} | "
-                     f"{_fmt(m['f_score_o'], 3)} | {_fmt(m['iou_b'], 3)} | {m['failed_objects']}/{m['objects']} | "
-                     f"{m['failed_scenes']} |")
+        lines.append(
+            f"| {name} | {_fmt(m['cd_s'], 4)} | {_fmt(m['cd_o'], 4)} | {_fmt(m['f_score_s'], 3)} | "
+            f"{_fmt(m['f_score_o'], 3)} | {_fmt(m['iou_b'], 3)} | {m['failed_objects']}/{m['objects']} | "
+            f"{m['failed_scenes']} |"
+        )
     stages = [st for st in (*STAGES, PSEUDO) if any(st in m["seconds_per_object"] for m in methods.values())]
-    lines += ["", "Seconds per object (wall, each stage's time over the scene's objects; stages shared by "
-              "methods ran once per scene and are counted in each):", "",
-              "| Method | " + " | ".join(stages) + " | total |", "|---|" + "---|" * (len(stages) + 1)]
+    lines += [
+        "",
+        "Seconds per object (wall, each stage's time over the scene's objects; stages shared by "
+        "methods ran once per scene and are counted in each):",
+        "",
+        "| Method | " + " | ".join(stages) + " | total |",
+        "|---|" + "---|" * (len(stages) + 1),
+    ]
     for name, m in methods.items():
         cells = [_fmt(m["seconds_per_object"].get(st), 2) for st in stages]
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {_fmt(m['total_seconds_per_object'], 2)} |")
@@ -502,8 +590,10 @@ def plots(results: dict, folder: str | Path) -> list[Path]:
     written.append(folder / "iou_b_per_scene.png")
     fig.savefig(written[-1], dpi=110)
     plt.close(fig)
-    for key, label, bins in (("distance_m", "distance from the camera (m)", np.linspace(0, 6, 7)),
-                             ("occluded_fraction", "occluded fraction", np.linspace(0, 1, 6))):
+    for key, label, bins in (
+        ("distance_m", "distance from the camera (m)", np.linspace(0, 6, 7)),
+        ("occluded_fraction", "occluded fraction", np.linspace(0, 1, 6)),
+    ):
         fig, ax = plt.subplots(figsize=(6, 4))
         for n in names:
             objs = [o for r in runs(n) for o in r["objects"]]

@@ -42,17 +42,28 @@ MAX_SCENE_GAUSSIANS = 4_000_000
 
 
 class InputConfig(_Section):
-    min_mask_pixels: int = Field(64, ge=1, le=MAX_MASK_PIXELS_THRESHOLD,
-                                 description="masks with fewer pixels are skipped (they stay background); at most "
-                                             f"{MAX_MASK_PIXELS_THRESHOLD} (a 1000 x 1000 patch: a larger threshold "
-                                             "would skip whole furniture)")
-    max_instances: int = Field(64, ge=1, le=MAX_INSTANCES,
-                               description="more instances than this is an error; at most "
-                                           f"{MAX_INSTANCES} (a furnished room has tens; each instance costs a crop, "
-                                           "a generation and an alignment)")
+    min_mask_pixels: int = Field(
+        64,
+        ge=1,
+        le=MAX_MASK_PIXELS_THRESHOLD,
+        description="masks with fewer pixels are skipped (they stay background); at most "
+        f"{MAX_MASK_PIXELS_THRESHOLD} (a 1000 x 1000 patch: a larger threshold "
+        "would skip whole furniture)",
+    )
+    max_instances: int = Field(
+        64,
+        ge=1,
+        le=MAX_INSTANCES,
+        description="more instances than this is an error; at most "
+        f"{MAX_INSTANCES} (a furnished room has tens; each instance costs a crop, "
+        "a generation and an alignment)",
+    )
     aspect_tolerance: float = Field(0.01, ge=0, le=0.1, description="relative deviation from 2:1 that is resampled")
-    upright: bool = Field(True, description="estimate the camera's roll and pitch from the panorama's vertical "
-                                            "lines and level the panorama, depth and masks before any stage")
+    upright: bool = Field(
+        True,
+        description="estimate the camera's roll and pitch from the panorama's vertical "
+        "lines and level the panorama, depth and masks before any stage",
+    )
 
 
 class SegmentConfig(_Section):
@@ -62,8 +73,11 @@ class SegmentConfig(_Section):
 
 class DepthConfig(_Section):
     backend: str = Field("auto", description="auto: given when the input has depth, else the CPU prior")
-    layout: bool = Field(True, description="floor-prior: estimate the room layout (camera height when not "
-                                           "given, walls for wall-mounted objects, the room for physics)")
+    layout: bool = Field(
+        True,
+        description="floor-prior: estimate the room layout (camera height when not "
+        "given, walls for wall-mounted objects, the room for physics)",
+    )
 
 
 class CropConfig(_Section):
@@ -76,20 +90,38 @@ class GenerateConfig(_Section):
     backend: str = Field("library", description="object generator: library, depth-lift, upload, library-label")
     top_k: int = Field(1, ge=1, le=10, description="candidates the aligner tries, keeping the best placement")
     candidates: int = Field(3, ge=1, le=10, description="candidates a generator returns (the library's top k)")
-    library: str | None = Field(None, description="asset folder with catalogue.json (default: the shipped library); "
-                                                  "server setting PANO3D_ASSET_LIBRARY in the service",
-                                json_schema_extra=SERVER_PATH)
-    cache_dir: str | None = Field(None, description="template cache folder (default $PANO3D_CACHE or ~/.cache/pano3d); "
-                                                    "server setting PANO3D_CACHE in the service",
-                                  json_schema_extra=SERVER_PATH)
-    context: bool = Field(True, description="library: order each object's candidates with the room type the "
-                                            "other objects point to (docs/backends.md)")
-    room: str | None = Field(None, description="library: the room type, when known (e.g. kitchen); default: "
-                                               "inferred from the objects")
-    lift_below: float = Field(0.2, ge=0, le=1, description="library: put a depth-lift first when the best score "
-                                                           "is below this and there is depth (0: never)")
-    lift_thickness: float = Field(0.5, gt=0, le=5, description="depth-lift: thickness as a share of the surface "
-                                                              "width when the label has no library prior")
+    library: str | None = Field(
+        None,
+        description="asset folder with catalogue.json (default: the shipped library); "
+        "server setting PANO3D_ASSET_LIBRARY in the service",
+        json_schema_extra=SERVER_PATH,
+    )
+    cache_dir: str | None = Field(
+        None,
+        description="template cache folder (default $PANO3D_CACHE or ~/.cache/pano3d); "
+        "server setting PANO3D_CACHE in the service",
+        json_schema_extra=SERVER_PATH,
+    )
+    context: bool = Field(
+        True,
+        description="library: order each object's candidates with the room type the "
+        "other objects point to (docs/backends.md)",
+    )
+    room: str | None = Field(
+        None, description="library: the room type, when known (e.g. kitchen); default: inferred from the objects"
+    )
+    lift_below: float = Field(
+        0.2,
+        ge=0,
+        le=1,
+        description="library: put a depth-lift first when the best score is below this and there is depth (0: never)",
+    )
+    lift_thickness: float = Field(
+        0.5,
+        gt=0,
+        le=5,
+        description="depth-lift: thickness as a share of the surface width when the label has no library prior",
+    )
     upload_up: str = Field("+y", description="upload: up axis of OBJ/PLY/STL/OFF files (glTF is always +y)")
     upload_front: str | None = Field(None, description="upload: front axis of those files (default: +z for +y up)")
 
@@ -101,7 +133,7 @@ class GenerateConfig(_Section):
         return (room_key(v) or None) if v is not None else None
 
     @model_validator(mode="after")
-    def _room_of_the_shipped_library(self) -> "GenerateConfig":
+    def _room_of_the_shipped_library(self) -> GenerateConfig:
         # Checked here for the shipped library, which every process has; another
         # library's room types are checked by the stage, on the machine that has it.
         if self.room is not None and self.library is None:
@@ -121,70 +153,101 @@ class AlignConfig(_Section):
     keep: int = Field(2, ge=1, le=16, description="render-compare: best hypotheses refined by Adam")
     iterations: int = Field(24, ge=1, le=500, description="render-compare: Adam steps on the kept hypotheses")
     opt_iterations: int = Field(40, ge=1, le=2000, description="opt: the baseline's fixed Adam budget")
-    avggt_weights: str | None = Field(None, description="a-vggt: checkpoint (.safetensors) path (default "
-                                                        "$PANO3D_MODELS_DIR/avggt/model.safetensors)",
-                                      json_schema_extra=SERVER_PATH)
+    avggt_weights: str | None = Field(
+        None,
+        description="a-vggt: checkpoint (.safetensors) path (default $PANO3D_MODELS_DIR/avggt/model.safetensors)",
+        json_schema_extra=SERVER_PATH,
+    )
 
 
 class RefineConfig(_Section):
     backend: str = Field("render-compare-step", description="coarse-to-fine refinement (C2F)")
     max_steps: int = Field(5, ge=1, le=20, description="K_max")
-    tau: float = Field(0.001, ge=0, le=1, description="stop when the Chamfer improvement (metres) is below tau; "
-                                                       "at most 1 (a metre: larger stops before any step)")
+    tau: float = Field(
+        0.001,
+        ge=0,
+        le=1,
+        description="stop when the Chamfer improvement (metres) is below tau; "
+        "at most 1 (a metre: larger stops before any step)",
+    )
     resolution: int = Field(64, ge=16, le=512, description="side (pixels) of the view the refiner renders")
     iterations: int = Field(4, ge=1, le=100, description="render-compare-step: gradient steps per C2F step")
 
 
 class PhysicsConfig(_Section):
     backend: str = Field("contact", description="contact physics")
-    max_move: float = Field(0.3, ge=0, le=10, description="largest correction per object, metres; at most 10 "
-                                                           "(a room's size)")
+    max_move: float = Field(
+        0.3, ge=0, le=10, description="largest correction per object, metres; at most 10 (a room's size)"
+    )
 
 
 class BackgroundConfig(_Section):
     backend: str = Field("classical", description="empty-room reconstruction")
     layout: Literal["estimate", "given", "box"] = Field(
-        "estimate", description="room layout: estimate (from the image), given (from the depth map), box (around "
-                                "the camera and objects)")
+        "estimate",
+        description="room layout: estimate (from the image), given (from the depth map), box (around "
+        "the camera and objects)",
+    )
     manhattan: bool = Field(True, description="walls at right angles; false fits any polygon")
     inpaint: Literal["structured", "opencv"] = Field(
-        "structured", description="object removal: structured (each room surface filled from itself), opencv")
+        "structured", description="object removal: structured (each room surface filled from itself), opencv"
+    )
     inpaint_method: Literal["telea", "ns"] = Field("telea", description="OpenCV method of inpaint=opencv")
     working_height: int = Field(256, ge=64, le=1024, description="panorama height for layout and inpainting")
-    gaussian_height: int = Field(512, ge=32, le=2048, description="background Gaussians: as many as the equator "
-                                                                   "pixels of a panorama this tall (capped by the input)")
-    mask_dilation: float = Field(0.006, ge=0, le=0.05, description="object masks grow by this share of the "
-                                                                    "panorama height before inpainting")
+    gaussian_height: int = Field(
+        512,
+        ge=32,
+        le=2048,
+        description="background Gaussians: as many as the equator pixels of a panorama this tall (capped by the input)",
+    )
+    mask_dilation: float = Field(
+        0.006, ge=0, le=0.05, description="object masks grow by this share of the panorama height before inpainting"
+    )
     room_mesh: bool = Field(True, description="add the textured room mesh to scene.glb")
 
 
 class ExportConfig(_Section):
     ply_axes: Literal["y-up", "z-up", "y-down"] = Field(
-        "y-up", description="axes of PLY files: y-up (glTF, overlays the GLB), z-up (world), y-down (3DGS/SuperSplat)")
+        "y-up", description="axes of PLY files: y-up (glTF, overlays the GLB), z-up (world), y-down (3DGS/SuperSplat)"
+    )
     object_gaussians_per_m2: float = Field(
-        40000.0, ge=100, le=MAX_GAUSSIANS_PER_M2,
+        40000.0,
+        ge=100,
+        le=MAX_GAUSSIANS_PER_M2,
         description="surface density of Gaussians sampled on object meshes (40000: 5 mm apart); from 100 (10 cm "
-                    f"apart) to {MAX_GAUSSIANS_PER_M2:.0f} (1 mm apart, finer than a pixel of the largest accepted "
-                    "panorama at 2 m)")
+        f"apart) to {MAX_GAUSSIANS_PER_M2:.0f} (1 mm apart, finer than a pixel of the largest accepted "
+        "panorama at 2 m)",
+    )
     max_object_gaussians: int = Field(
-        200_000, ge=100, le=MAX_OBJECT_GAUSSIANS,
+        200_000,
+        ge=100,
+        le=MAX_OBJECT_GAUSSIANS,
         description=f"cap per object; at most {MAX_OBJECT_GAUSSIANS} (a dense 3DGS capture of one piece of "
-                    f"furniture; each Gaussian costs about {GAUSSIAN_MEMORY_BYTES} B of memory while exporting and "
-                    f"{GAUSSIAN_DISK_BYTES} B on disk, in objects/*.ply and scene.ply)")
+        f"furniture; each Gaussian costs about {GAUSSIAN_MEMORY_BYTES} B of memory while exporting and "
+        f"{GAUSSIAN_DISK_BYTES} B on disk, in objects/*.ply and scene.ply)",
+    )
     max_scene_gaussians: int = Field(
-        2_000_000, ge=100, le=MAX_SCENE_GAUSSIANS,
+        2_000_000,
+        ge=100,
+        le=MAX_SCENE_GAUSSIANS,
         description="cap on the object Gaussians of the whole scene: when the objects' own counts add up to more, "
-                    f"every object is thinned by the same factor; at most {MAX_SCENE_GAUSSIANS} (about "
-                    f"{MAX_SCENE_GAUSSIANS * GAUSSIAN_MEMORY_BYTES / 2**30:.1f} GiB of memory and "
-                    f"{MAX_SCENE_GAUSSIANS * GAUSSIAN_DISK_BYTES / 2**20:.0f} MiB of files, the worst case of a job)")
+        f"every object is thinned by the same factor; at most {MAX_SCENE_GAUSSIANS} (about "
+        f"{MAX_SCENE_GAUSSIANS * GAUSSIAN_MEMORY_BYTES / 2**30:.1f} GiB of memory and "
+        f"{MAX_SCENE_GAUSSIANS * GAUSSIAN_DISK_BYTES / 2**20:.0f} MiB of files, the worst case of a job)",
+    )
     previews: bool = Field(True, description="write preview/*.png")
 
 
 class PipelineConfig(_Section):
     camera_height: float | None = Field(None, gt=0.3, lt=5.0, description="metres; None: input, estimate or 1.6")
     default_camera_height: float = Field(1.6, gt=0.3, lt=5.0, description="used when nothing else gives one")
-    seed: int = Field(0, ge=0, le=MAX_SEED, description="seed of every random choice, for reproducible runs; "
-                                                          f"0 to {MAX_SEED} (what every random generator takes)")
+    seed: int = Field(
+        0,
+        ge=0,
+        le=MAX_SEED,
+        description="seed of every random choice, for reproducible runs; "
+        f"0 to {MAX_SEED} (what every random generator takes)",
+    )
     inputs: InputConfig = InputConfig()
     segment: SegmentConfig = SegmentConfig()
     depth: DepthConfig = DepthConfig()
@@ -199,12 +262,17 @@ class PipelineConfig(_Section):
     def section(self, stage: str) -> dict:
         """The config that affects one stage, for checkpoint fingerprints."""
         part = getattr(self, stage, None)
-        base = {"seed": self.seed, "camera_height": self.camera_height,
-                "default_camera_height": self.default_camera_height}
+        base = {
+            "seed": self.seed,
+            "camera_height": self.camera_height,
+            "default_camera_height": self.default_camera_height,
+        }
         return base | (part.model_dump() if isinstance(part, BaseModel) else {})
 
 
-def server_path_keys(data: dict[str, Any] | None, model: type[BaseModel] = PipelineConfig, prefix: str = "") -> list[str]:
+def server_path_keys(
+    data: dict[str, Any] | None, model: type[BaseModel] = PipelineConfig, prefix: str = ""
+) -> list[str]:
     """Dotted keys of `data` (a config mapping, as a job's options) that set a SERVER_PATH field."""
     found: list[str] = []
     for key, value in (data or {}).items():
@@ -234,7 +302,7 @@ def config_from_dict(data: dict[str, Any] | None) -> PipelineConfig:
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
-    """"align.backend=opt" -> (["align", "backend"], "opt"); values are parsed as YAML."""
+    """ "align.backend=opt" -> (["align", "backend"], "opt"); values are parsed as YAML."""
     key, sep, value = text.partition("=")
     if not sep or not key.strip():
         raise Pano3DError(f"--set expects key=value (e.g. align.backend=icp), got {text!r}")

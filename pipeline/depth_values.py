@@ -23,9 +23,13 @@ def checked_depth(arr: np.ndarray, what: str) -> np.ndarray:
     depth = arr.astype(np.float32)
     depth[~np.isfinite(depth) | (depth == 0)] = np.nan
     if np.any(depth < 0):  # NaN compares False
-        raise Pano3DError(f"{what} has {int(np.sum(depth < 0))} negative values (min {np.nanmin(depth):.3f}); depth "
-                          "is the ray length in metres, >= 0 - mark unknown pixels with NaN or 0")
+        raise Pano3DError(
+            f"{what} has {int(np.sum(depth < 0))} negative values (min {np.nanmin(depth):.3f}); depth "
+            "is the ray length in metres, >= 0 - mark unknown pixels with NaN or 0"
+        )
     if np.all(np.isnan(depth)):
-        raise Pano3DError(f"{what} has no valid value (every pixel is 0, NaN or infinite); send a depth map with "
-                          "measured ray lengths, or leave depth out")
+        raise Pano3DError(
+            f"{what} has no valid value (every pixel is 0, NaN or infinite); send a depth map with "
+            "measured ray lengths, or leave depth out"
+        )
     return depth

@@ -23,8 +23,9 @@ def palette(n: int) -> list[tuple[int, int, int]]:
     return out
 
 
-def mask_overlay(pano: np.ndarray, masks: list[np.ndarray], colors=None, fill: float = 0.35,
-                 thickness: int = 2) -> np.ndarray:
+def mask_overlay(
+    pano: np.ndarray, masks: list[np.ndarray], colors=None, fill: float = 0.35, thickness: int = 2
+) -> np.ndarray:
     """(H, W, 3) uint8 panorama with each (H, W) bool mask tinted and outlined in its colour.
 
     Outlines are found on a horizontally wrap-padded mask so that an object across the
@@ -42,8 +43,9 @@ def mask_overlay(pano: np.ndarray, masks: list[np.ndarray], colors=None, fill: f
     return np.clip(out, 0, 255).astype(np.uint8)
 
 
-def topdown(polygon: np.ndarray, boxes: list[dict], labels: list[str], size: int = 512, colors=None,
-            camera_xy=(0.0, 0.0)) -> np.ndarray:
+def topdown(
+    polygon: np.ndarray, boxes: list[dict], labels: list[str], size: int = 512, colors=None, camera_xy=(0.0, 0.0)
+) -> np.ndarray:
     """Floor plan, (size, size, 3) uint8: room polygon, oriented object boxes with labels
     and the camera. boxes: dicts with centre (3,), extents (3,), yaw (radians); world
     x to the right, world y up the image."""
@@ -74,8 +76,9 @@ def topdown(polygon: np.ndarray, boxes: list[dict], labels: list[str], size: int
     return np.asarray(img)
 
 
-def _inside(d: ImageDraw.ImageDraw, xy: tuple[float, float], text: str, size: int, margin: int = 2
-            ) -> tuple[float, float]:
+def _inside(
+    d: ImageDraw.ImageDraw, xy: tuple[float, float], text: str, size: int, margin: int = 2
+) -> tuple[float, float]:
     """`xy` moved so that `text` drawn there stays inside the (size, size) image: a label
     of an object near the plan's edge is shifted in rather than cut off."""
     x0, y0, x1, y1 = d.textbbox(xy, text)

@@ -8,8 +8,9 @@ The runner emits one `ProgressEvent` per stage start, per unit of work inside a 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Callable, Literal
+from typing import Literal
 
 Status = Literal["started", "progress", "finished", "failed", "skipped"]
 
@@ -20,9 +21,9 @@ class ProgressEvent:
     status: Status
     fraction: float
     message: str = ""
-    index: int | None = None     # object (or other unit) index, 0-based
+    index: int | None = None  # object (or other unit) index, 0-based
     total: int | None = None
-    elapsed: float = 0.0         # seconds since the run started
+    elapsed: float = 0.0  # seconds since the run started
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -49,12 +50,22 @@ class ProgressTracker:
         self._t0 = time.perf_counter()
         self._last = 0.0
 
-    def emit(self, stage: str, status: Status, local: float, message: str = "",
-             index: int | None = None, total: int | None = None) -> None:
+    def emit(
+        self,
+        stage: str,
+        status: Status,
+        local: float,
+        message: str = "",
+        index: int | None = None,
+        total: int | None = None,
+    ) -> None:
         f = self._start[stage] + self._span[stage] * min(max(local, 0.0), 1.0)
         self._last = max(self._last, min(f, 1.0))
         if status == "finished" and stage == list(self._start)[-1]:
             self._last = 1.0
         if self._callback is not None:
-            self._callback(ProgressEvent(stage, status, round(self._last, 6), message, index, total,
-                                         round(time.perf_counter() - self._t0, 3)))
+            self._callback(
+                ProgressEvent(
+                    stage, status, round(self._last, 6), message, index, total, round(time.perf_counter() - self._t0, 3)
+                )
+            )

@@ -147,12 +147,17 @@ def _split(offset: torch.Tensor, normal: torch.Tensor, tangential: float) -> tor
 
 def _adam(pose: SoftPose, settings: FitSettings, iterations: int, floor: float):
     rot = pose.yaw if pose.yaw is not None else pose.rotvec
-    opt = torch.optim.Adam([{"params": [rot], "lr": settings.lr_rotation},
-                            {"params": [pose.translation], "lr": settings.lr_translation},
-                            {"params": [pose.log_scale], "lr": settings.lr_scale}])
+    opt = torch.optim.Adam(
+        [
+            {"params": [rot], "lr": settings.lr_rotation},
+            {"params": [pose.translation], "lr": settings.lr_translation},
+            {"params": [pose.log_scale], "lr": settings.lr_scale},
+        ]
+    )
     # Cosine decay to `floor` x the rate: long steps find the basin, short ones settle in it.
     decay = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda k: floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(k / max(iterations - 1, 1), 1.0))))
+        opt, lambda k: floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(k / max(iterations - 1, 1), 1.0)))
+    )
     return opt, decay
 
 
@@ -163,8 +168,15 @@ def _step(opt, decay, loss: torch.Tensor) -> None:
     decay.step()
 
 
-def fit_to_mesh(asset: trimesh.Trimesh, target: trimesh.Trimesh, *, upright: bool = True,
-                settings: FitSettings = FitSettings(), yaws: list[float] | None = None, seed: int = 0) -> PseudoFit:
+def fit_to_mesh(
+    asset: trimesh.Trimesh,
+    target: trimesh.Trimesh,
+    *,
+    upright: bool = True,
+    settings: FitSettings = FitSettings(),
+    yaws: list[float] | None = None,
+    seed: int = 0,
+) -> PseudoFit:
     """Fit the local-frame asset to the ground-truth world mesh, from `yaws` (radians,
     world; default: `settings.starts` turns from the target's principal footprint axis)
     with the box-spanning scale of each. Returns the PseudoFit with loss = the
@@ -198,8 +210,9 @@ def fit_to_mesh(asset: trimesh.Trimesh, target: trimesh.Trimesh, *, upright: boo
         # Judged on a larger fresh draw: a start turned by 90 deg with its scales swapped
         # can come close on the few coarse points.
         judge = 1024
-        best = int(torch.argmin(_chamfer(_place(pose, local_t[draw(judge)]),
-                                         world_t[draw(judge)].expand(len(yaws), -1, -1))))
+        best = int(
+            torch.argmin(_chamfer(_place(pose, local_t[draw(judge)]), world_t[draw(judge)].expand(len(yaws), -1, -1)))
+        )
         T_best = pose.matrix()[best].double().numpy()
 
     # Fine: the best start on the surface form, fresh samples each step.
@@ -208,15 +221,14 @@ def fit_to_mesh(asset: trimesh.Trimesh, target: trimesh.Trimesh, *, upright: boo
     n = settings.fine_points
     world_tree = cKDTree(world)
     for _ in range(settings.fine_iterations):
-        x = _place(pose, local_t[draw(n)])[0]                # (n, 3) asset samples, placed
+        x = _place(pose, local_t[draw(n)])[0]  # (n, 3) asset samples, placed
         j = torch.as_tensor(world_tree.query(x.detach().numpy())[1])
         loss = _split((x - world_t[j])[None], world_nt[j][None], settings.tangential)
         with torch.no_grad():
             placed_pool = _place(pose, local_t)[0].numpy()
-        y = world_t[draw(n)]                                 # (n, 3) ground-truth samples
+        y = world_t[draw(n)]  # (n, 3) ground-truth samples
         k = torch.as_tensor(cKDTree(placed_pool).query(y.numpy())[1])
-        loss = loss + _split((y - _place(pose, local_t[k])[0])[None], _normals(pose, local_nt[k]),
-                             settings.tangential)
+        loss = loss + _split((y - _place(pose, local_t[k])[0])[None], _normals(pose, local_nt[k]), settings.tangential)
         _step(opt, decay, loss)
     with torch.no_grad():
         T = pose.matrix()[0].double().numpy()
@@ -224,9 +236,17 @@ def fit_to_mesh(asset: trimesh.Trimesh, target: trimesh.Trimesh, *, upright: boo
     return PseudoFit(T, final, math.degrees(yaws[best]), time.perf_counter() - t0)
 
 
-def fit_to_depth(asset: trimesh.Trimesh, target, *, upright: bool = True, starts: int = STARTS,
-                 lambda_mask: float = LAMBDA_MASK, iterations: int = 80, samples: int = 1024,
-                 seed: int = 0) -> PseudoFit:
+def fit_to_depth(
+    asset: trimesh.Trimesh,
+    target,
+    *,
+    upright: bool = True,
+    starts: int = STARTS,
+    lambda_mask: float = LAMBDA_MASK,
+    iterations: int = 80,
+    samples: int = 1024,
+    seed: int = 0,
+) -> PseudoFit:
     """Fit the local-frame asset to an object's RGBD evidence: `target` is its
     `pipeline.align.target.AlignTarget` (crop camera, mask, back-projected depth
     points). Objective: single-directional Chamfer from the points to the placed
@@ -239,17 +259,28 @@ def fit_to_depth(asset: trimesh.Trimesh, target, *, upright: bool = True, starts
 
     t0 = time.perf_counter()
     if target.points is None or len(target.points) < MIN_POINTS:
-        raise Pano3DError("the RGBD pseudo-geometry fit needs the object's depth points; this object has "
-                          f"fewer than {MIN_POINTS}")
+        raise Pano3DError(
+            f"the RGBD pseudo-geometry fit needs the object's depth points; this object has fewer than {MIN_POINTS}"
+        )
     points = target.points.numpy().astype(np.float64)
     local = sample_surface(asset, 5000, seed=seed)
     base = principal_yaw(points)
     yaws = [base + 2 * math.pi * k / starts for k in range(starts)]
     T0 = start_transforms(local, points, yaws)
-    weights = Weights(mask=lambda_mask, chamfer=1.0, depth=0.0, bottom=0.0, contact=0.0, shape=0.0, size=0.0,
-                      photo=0.0)
-    T, terms = fit(soft_samples(asset, samples, seed=seed), local_extents(asset), T0, target, weights,
-                   Steps(iterations=iterations), upright=upright)
+    weights = Weights(mask=lambda_mask, chamfer=1.0, depth=0.0, bottom=0.0, contact=0.0, shape=0.0, size=0.0, photo=0.0)
+    T, terms = fit(
+        soft_samples(asset, samples, seed=seed),
+        local_extents(asset),
+        T0,
+        target,
+        weights,
+        Steps(iterations=iterations),
+        upright=upright,
+    )
     best = int(torch.argmin(terms.total))
-    return PseudoFit(np.asarray(T[best], dtype=np.float64), float(terms.total[best]), math.degrees(yaws[best]),
-                     time.perf_counter() - t0)
+    return PseudoFit(
+        np.asarray(T[best], dtype=np.float64),
+        float(terms.total[best]),
+        math.degrees(yaws[best]),
+        time.perf_counter() - t0,
+    )

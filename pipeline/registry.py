@@ -18,9 +18,10 @@ import importlib
 import importlib.metadata
 import importlib.util
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Literal
 
 #: Stage order of the pipeline (paper section 3.1, plus the product's extra stages).
 STAGES: tuple[str, ...] = (
@@ -93,8 +94,9 @@ class Backend:
     def _weights_check(self) -> Availability:
         missing = [str(p) for p in self.weight_paths() if not p.exists()]
         if missing:
-            return Availability(False, f"missing weights: {', '.join(missing)} (set {MODELS_DIR_ENV} or put them "
-                                       "there)")
+            return Availability(
+                False, f"missing weights: {', '.join(missing)} (set {MODELS_DIR_ENV} or put them there)"
+            )
         return Availability(True)
 
     def weight_paths(self) -> list[Path]:

@@ -18,9 +18,9 @@ import json
 import os
 import pickle
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -34,8 +34,16 @@ from pipeline.scene import Asset, Background, CropView, ObjectResult, SceneInput
 STAGE_ORDER = registry.STAGES
 #: The share of a typical run's time each stage takes (for progress).
 STAGE_WEIGHTS: dict[str, float] = {
-    "segment": 2, "depth": 3, "crops": 5, "generate": 15, "align": 35, "refine": 15,
-    "physics": 2, "background": 10, "compose": 1, "export": 12,
+    "segment": 2,
+    "depth": 3,
+    "crops": 5,
+    "generate": 15,
+    "align": 35,
+    "refine": 15,
+    "physics": 2,
+    "background": 10,
+    "compose": 1,
+    "export": 12,
 }
 #: Stages whose backend is fixed (not chosen by config).
 _FIXED_BACKEND = {"crops": "perspective", "compose": "default", "export": "files"}
@@ -57,7 +65,7 @@ class PipelineState:
 
     inputs: SceneInputs
     camera_height: float = 1.6
-    depth: np.ndarray | None = None            # (H, 2H) ray length metres, NaN unknown
+    depth: np.ndarray | None = None  # (H, 2H) ray length metres, NaN unknown
     depth_source: str = "none"
     constraints: dict = field(default_factory=dict)  # per-object depth priors (depth stage)
     crops: dict[str, CropView] = field(default_factory=dict)
@@ -90,8 +98,9 @@ class StageContext:
             yield k, len(items), obj
 
 
-def run_per_object(ctx: StageContext, state: PipelineState, fn: Callable[[ObjectResult], None],
-                   span: tuple[float, float] = (0.0, 1.0)) -> None:
+def run_per_object(
+    ctx: StageContext, state: PipelineState, fn: Callable[[ObjectResult], None], span: tuple[float, float] = (0.0, 1.0)
+) -> None:
     """Apply fn to every not-yet-failed object; an exception fails that object only.
     span: as in StageContext.objects."""
     for _, _, obj in ctx.objects(state, span=span):
@@ -143,8 +152,14 @@ class Pipeline:
             if not av.ok:
                 raise Pano3DError(f"backend {name!r} of stage {stage!r} cannot run here: {av.reason}")
 
-    def run(self, inputs: SceneInputs, workdir: str | Path, progress: ProgressCallback | None = None,
-            out_dir: str | Path | None = None, cancel: Callable[[], bool] | None = None) -> SceneResult:
+    def run(
+        self,
+        inputs: SceneInputs,
+        workdir: str | Path,
+        progress: ProgressCallback | None = None,
+        out_dir: str | Path | None = None,
+        cancel: Callable[[], bool] | None = None,
+    ) -> SceneResult:
         """Run every stage; returns the SceneResult (with `outputs` when exported).
 
         workdir: checkpoint folder (created); reuse it to resume. out_dir: where the
@@ -159,9 +174,15 @@ class Pipeline:
         result.outputs = dict(state.outputs)
         return result
 
-    def run_stages(self, inputs: SceneInputs, workdir: str | Path, progress: ProgressCallback | None = None,
-                   out_dir: str | Path | None = None, cancel: Callable[[], bool] | None = None,
-                   until: str | None = None) -> tuple[PipelineState, dict[str, float]]:
+    def run_stages(
+        self,
+        inputs: SceneInputs,
+        workdir: str | Path,
+        progress: ProgressCallback | None = None,
+        out_dir: str | Path | None = None,
+        cancel: Callable[[], bool] | None = None,
+        until: str | None = None,
+    ) -> tuple[PipelineState, dict[str, float]]:
         """Run the stages in order up to and including `until` (default: all); returns
         the state and the wall seconds per stage (a restored stage reports the seconds
         it took when it ran). Arguments as `run`. Runs that share a workdir and differ
@@ -180,14 +201,15 @@ class Pipeline:
         from pipeline.geometry.upright import upright_inputs
 
         state = PipelineState(inputs=upright_inputs(inputs, self.config.inputs.upright))
-        state.camera_height = float(self.config.camera_height or inputs.camera_height
-                                    or self.config.default_camera_height)
+        state.camera_height = float(
+            self.config.camera_height or inputs.camera_height or self.config.default_camera_height
+        )
         state.objects = {i.name: ObjectResult(i.name, i.label) for i in inputs.instances}
         # The package version is part of every fingerprint: a new release never trusts
         # checkpoints an older one wrote.
         fingerprint = hashlib.sha256(
-            f"v{CHECKPOINT_VERSION}:{__version__}:{_digest_inputs(inputs)}:upright={self.config.inputs.upright}"
-            .encode()).hexdigest()
+            f"v{CHECKPOINT_VERSION}:{__version__}:{_digest_inputs(inputs)}:upright={self.config.inputs.upright}".encode()
+        ).hexdigest()
         seconds: dict[str, float] = {}
 
         def check_cancel() -> None:
@@ -197,8 +219,16 @@ class Pipeline:
         for stage in stages:
             check_cancel()
             name = self.backend_name(stage)
-            spec = json.dumps({"stage": stage, "backend": name, "config": self.config.section(stage),
-                               "out": str(out) if stage == "export" else None}, sort_keys=True, default=str)
+            spec = json.dumps(
+                {
+                    "stage": stage,
+                    "backend": name,
+                    "config": self.config.section(stage),
+                    "out": str(out) if stage == "export" else None,
+                },
+                sort_keys=True,
+                default=str,
+            )
             fingerprint = hashlib.sha256((fingerprint + spec).encode()).hexdigest()
             stage_dir = workdir / stage
             restored = _restore(stage_dir, fingerprint)
@@ -209,9 +239,14 @@ class Pipeline:
                 tracker.emit(stage, "skipped", 1.0, "restored from checkpoint")
                 continue
             tracker.emit(stage, "started", 0.0, name)
-            ctx = StageContext(stage, self.config, workdir, out,
-                               lambda f, msg="", i=None, n=None, _s=stage: tracker.emit(_s, "progress", f, msg, i, n),
-                               check_cancel)
+            ctx = StageContext(
+                stage,
+                self.config,
+                workdir,
+                out,
+                lambda f, msg="", i=None, n=None, _s=stage: tracker.emit(_s, "progress", f, msg, i, n),
+                check_cancel,
+            )
             t0 = time.perf_counter()
             try:
                 delta = registry.get(stage, name).load()(state, ctx) or {}
@@ -244,8 +279,9 @@ def _save(stage_dir: Path, fingerprint: str, delta: dict, seconds: float) -> Non
     with open(tmp, "wb") as f:
         pickle.dump(delta, f, protocol=pickle.HIGHEST_PROTOCOL)
     os.replace(tmp, stage_dir / "output.pkl")  # atomic: a kill never leaves half a checkpoint
-    (stage_dir / "fingerprint.json").write_text(json.dumps({"fingerprint": fingerprint, "seconds": seconds,
-                                                            "version": CHECKPOINT_VERSION}))
+    (stage_dir / "fingerprint.json").write_text(
+        json.dumps({"fingerprint": fingerprint, "seconds": seconds, "version": CHECKPOINT_VERSION})
+    )
 
 
 def _restore(stage_dir: Path, fingerprint: str) -> tuple[dict, float] | None:

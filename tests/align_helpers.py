@@ -22,8 +22,9 @@ CAMERA_HEIGHT = 1.5
 _FLOOR_ID = 1000
 
 
-def placed_on_floor(asset_id: str, yaw_deg: float, distance: float, lon_deg: float,
-                    scale: float | None = None) -> np.ndarray:
+def placed_on_floor(
+    asset_id: str, yaw_deg: float, distance: float, lon_deg: float, scale: float | None = None
+) -> np.ndarray:
     """T of a library asset standing on the floor at a horizontal distance and longitude
     from the camera, turned by yaw_deg, at its typical size (or `scale`)."""
     lib = AssetLibrary.default()
@@ -35,14 +36,21 @@ def placed_on_floor(asset_id: str, yaw_deg: float, distance: float, lon_deg: flo
     return affine_from_rts(yaw_matrix(math.radians(yaw_deg)), centre, s)
 
 
-def render_inputs(objects: list[tuple[str, str, np.ndarray]], height: int = 256,
-                  camera_height: float = CAMERA_HEIGHT) -> SceneInputs:
+def render_inputs(
+    objects: list[tuple[str, str, np.ndarray]], height: int = 256, camera_height: float = CAMERA_HEIGHT
+) -> SceneInputs:
     """A panorama (with ray-length depth and exact masks) of library assets
     [(name, asset_id, T), ...] on a large floor, seen from the origin."""
     lib = AssetLibrary.default()
-    floor = trimesh.Trimesh(vertices=[[-30, -30, -camera_height], [30, -30, -camera_height],
-                                      [30, 30, -camera_height], [-30, 30, -camera_height]],
-                            faces=[[0, 1, 2], [0, 2, 3]])
+    floor = trimesh.Trimesh(
+        vertices=[
+            [-30, -30, -camera_height],
+            [30, -30, -camera_height],
+            [30, 30, -camera_height],
+            [-30, 30, -camera_height],
+        ],
+        faces=[[0, 1, 2], [0, 2, 3]],
+    )
     parts = [(lib.load(a), T, k) for k, (_, a, T) in enumerate(objects)] + [(floor, np.eye(4), _FLOOR_ID)]
     r = RayCaster(parts).render(EquirectCamera(np.eye(4), height), light=Light(ambient=0.6, diffuse=0.4))
     rgb = np.clip(np.round(r.rgb * 255), 0, 255).astype(np.uint8)
@@ -51,8 +59,13 @@ def render_inputs(objects: list[tuple[str, str, np.ndarray]], height: int = 256,
     return SceneInputs(Panorama(rgb, depth=depth), instances, camera_height=camera_height)
 
 
-def run_stages(inputs: SceneInputs, config: PipelineConfig, backends: dict[str, str], tmp_path,
-               assets: dict[str, str] | None = None) -> PipelineState:
+def run_stages(
+    inputs: SceneInputs,
+    config: PipelineConfig,
+    backends: dict[str, str],
+    tmp_path,
+    assets: dict[str, str] | None = None,
+) -> PipelineState:
     """Run the named stages in pipeline order on a fresh state; `assets` (name -> library
     id) replaces the generate stage with the exact library meshes."""
     state = PipelineState(inputs=inputs, camera_height=float(inputs.camera_height or 1.6))
@@ -80,7 +93,7 @@ def symmetric_yaws(mesh: trimesh.Trimesh, tol: float = 0.04) -> list[float]:
     out = []
     for k in range(4):
         q = p @ yaw_matrix(k * math.pi / 2).T
-        if k == 0 or chamfer_distance(p, q) < tol ** 2:
+        if k == 0 or chamfer_distance(p, q) < tol**2:
             out.append(k * math.pi / 2)
     return out
 

@@ -11,9 +11,8 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from align_helpers import CAMERA_HEIGHT, placed_on_floor, render_inputs, run_stages, symmetric_yaws, yaw_error_deg
 
-from align_helpers import (CAMERA_HEIGHT, placed_on_floor, render_inputs, run_stages, symmetric_yaws,
-                           yaw_error_deg)
 from pipeline.align.hypotheses import local_extents
 from pipeline.align.refine import RenderCompareStep, coarse_to_fine
 from pipeline.align.render_compare import weights_for
@@ -25,8 +24,8 @@ from pipeline.priors.floor import floor_prior, lower_envelope, lowest_pixels, un
 from pipeline.render.soft import sample_surface
 from pipeline.runner import StageContext
 from pipeline.stages.align import Targets
-from pipeline.stages.refine import render_compare_step
 from pipeline.stages.oracle import distort
+from pipeline.stages.refine import render_compare_step
 
 DEPTH_STAGES = {"depth": "given", "crops": "perspective"}
 #: (asset, yaw deg, horizontal distance m, longitude deg) of the known placements.
@@ -53,8 +52,12 @@ def _errors(T: np.ndarray, truth: np.ndarray, asset: str) -> tuple[float, float,
     R0, t0, s0 = decompose_affine(truth)
     sym = symmetric_yaws(AssetLibrary.default().load(asset))
     ratio = s / s0
-    return (yaw_error_deg(yaw_of(R), yaw_of(R0), sym), float(np.linalg.norm(t - t0)),
-            abs(float(np.prod(ratio)) ** (1 / 3) - 1), float(np.abs(ratio - 1).max()))
+    return (
+        yaw_error_deg(yaw_of(R), yaw_of(R0), sym),
+        float(np.linalg.norm(t - t0)),
+        abs(float(np.prod(ratio)) ** (1 / 3) - 1),
+        float(np.abs(ratio - 1).max()),
+    )
 
 
 def _place(asset: str, T: np.ndarray, backends: dict, tmp_path, config: PipelineConfig | None = None):
@@ -87,8 +90,7 @@ def test_baselines_recover_a_fully_visible_placement_with_depth(aligner, tmp_pat
 @pytest.mark.parametrize("asset,yaw,distance,lon", KNOWN)
 def test_render_compare_without_depth_is_within_15_percent_of_the_distance(asset, yaw, distance, lon, tmp_path):
     T = placed_on_floor(asset, yaw, distance, lon)
-    state, obj = _place(asset, T, {"depth": "floor-prior", "crops": "perspective", "align": "render-compare"},
-                        tmp_path)
+    state, obj = _place(asset, T, {"depth": "floor-prior", "crops": "perspective", "align": "render-compare"}, tmp_path)
     assert state.depth is None and state.depth_source == "floor-prior"
     assert obj.status == "placed", obj.error
     got = float(np.hypot(*obj.T[:2, 3]))
@@ -100,7 +102,7 @@ def test_c2f_never_worsens_the_chamfer_stops_by_rule_and_records_its_steps(tmp_p
     T = placed_on_floor(asset, yaw, distance, lon)
     state, obj = _place(asset, T, DEPTH_STAGES, tmp_path)
     off = T.copy()
-    off[:3, 3] += [0.08, -0.06, 0.0]            # a coarse placement, 10 cm off
+    off[:3, 3] += [0.08, -0.06, 0.0]  # a coarse placement, 10 cm off
     obj.place("align", off)
     config = PipelineConfig()
     target = Targets(state, config.refine.resolution, config.align.samples, 0)(obj)
@@ -111,11 +113,11 @@ def test_c2f_never_worsens_the_chamfer_stops_by_rule_and_records_its_steps(tmp_p
         final, steps = coarse_to_fine(off, target, refiner.samples, surface, refiner, k_max, tau)
         assert 1 <= len(steps) <= k_max
         kept = [steps[0].chamfer_before] + [s.chamfer for s in steps if s.accepted]
-        assert all(b <= a for a, b in zip(kept, kept[1:]))                 # never worse
+        assert all(b <= a for a, b in zip(kept, kept[1:]))  # never worse
         assert all(not s.accepted or s.chamfer < s.chamfer_before for s in steps)
         last = steps[-1]
         gain = last.chamfer_before - last.chamfer if last.accepted else 0.0
-        assert len(steps) == k_max or gain < tau                            # the stop rule
+        assert len(steps) == k_max or gain < tau  # the stop rule
         assert all(s.chamfer_before - s.chamfer >= tau for s in steps[:-1])  # no early stop
         assert np.linalg.norm(final[:3, 3] - T[:3, 3]) <= np.linalg.norm(off[:3, 3] - T[:3, 3]) + 1e-6
     # the stage records every step in the object's history
@@ -140,8 +142,14 @@ def test_upright_off_allows_full_rotation(tmp_path):
 
 
 def _full_run(inputs, tmp_path, depth: str):
-    backends = {"depth": depth, "crops": "perspective", "generate": "library-label", "align": "render-compare",
-                "refine": "render-compare-step", "physics": "contact"}
+    backends = {
+        "depth": depth,
+        "crops": "perspective",
+        "generate": "library-label",
+        "align": "render-compare",
+        "refine": "render-compare-step",
+        "physics": "contact",
+    }
     return run_stages(inputs, PipelineConfig(), backends, tmp_path)
 
 
@@ -155,8 +163,9 @@ def test_bad_cases_are_placed_or_failed_with_a_reason(depth, tmp_path):
     seam = placed_on_floor("chair", 90.0, 2.0, 180.0)
     # far and small: a tiny mask
     tiny = placed_on_floor("computerMouse", 0.0, 3.0, 90.0)
-    inputs = render_inputs([("rug_0", "rugRectangle", feet), ("chair_0", "chair", seam),
-                            ("mouse_0", "computerMouse", tiny)])
+    inputs = render_inputs(
+        [("rug_0", "rugRectangle", feet), ("chair_0", "chair", seam), ("mouse_0", "computerMouse", tiny)]
+    )
     masks = {i.name: i.mask for i in inputs.instances}
     W = masks["rug_0"].shape[1]
     assert masks["rug_0"][-1].any(), "the rug must touch the bottom edge"
@@ -189,7 +198,7 @@ def test_floor_contact_distance_is_h_over_tan_of_minus_latitude():
     mask = _pano_mask(H, slice(120, 136), slice(60, 90))
     prior = floor_prior({"box_0": mask}, 1.5, {"box_0": None}, {"box_0": None})["box_0"]
     assert prior.kind == "floor" and prior.bottom_z == -1.5
-    lat = math.pi * (0.5 - 90 / H)                 # lower boundary of the lowest row
+    lat = math.pi * (0.5 - 90 / H)  # lower boundary of the lowest row
     assert prior.distance == pytest.approx(1.5 / math.tan(-lat), rel=0.02)
     assert np.allclose(prior.contacts[:, 2], -1.5)
     assert len(prior.points) > 0
@@ -197,8 +206,8 @@ def test_floor_contact_distance_is_h_over_tan_of_minus_latitude():
 
 def test_hidden_contact_and_support_are_detected():
     H = 128
-    front = _pano_mask(H, slice(110, 150), slice(75, 95))      # a nearer object
-    behind = _pano_mask(H, slice(120, 140), slice(50, 75))     # its lower boundary touches `front`
+    front = _pano_mask(H, slice(110, 150), slice(75, 95))  # a nearer object
+    behind = _pano_mask(H, slice(120, 140), slice(50, 75))  # its lower boundary touches `front`
     masks = {"table_0": front, "chair_0": behind}
     sizes = {"table_0": np.array([1.2, 0.8, 0.75]), "chair_0": np.array([0.45, 0.45, 1.0])}
     p = floor_prior(masks, 1.5, {"table_0": "floor", "chair_0": "floor"}, sizes)
@@ -208,16 +217,20 @@ def test_hidden_contact_and_support_are_detected():
     p = floor_prior(masks, 1.5, {"table_0": "floor", "chair_0": "on-top-of"}, sizes)
     assert p["chair_0"].kind == "support" and p["chair_0"].support == "table_0"
     assert p["chair_0"].bottom_z == pytest.approx(-1.5 + 0.75)
-    p = floor_prior({"mirror_0": _pano_mask(H, slice(120, 136), slice(40, 60))}, 1.5,
-                    {"mirror_0": "wall-mounted"}, {"mirror_0": np.array([0.6, 0.05, 0.8])})
+    p = floor_prior(
+        {"mirror_0": _pano_mask(H, slice(120, 136), slice(40, 60))},
+        1.5,
+        {"mirror_0": "wall-mounted"},
+        {"mirror_0": np.array([0.6, 0.05, 0.8])},
+    )
     assert p["mirror_0"].kind == "free" and p["mirror_0"].bottom_z is None and p["mirror_0"].distance > 0
 
 
 def test_lower_envelope_drops_the_gap_between_legs_and_columns_unwrap_across_the_seam():
     H = 64
     m = np.zeros((H, 2 * H), bool)
-    m[20:30, 40:60] = True          # a table top
-    m[30:45, 40:43] = True          # two legs
+    m[20:30, 40:60] = True  # a table top
+    m[30:45, 40:43] = True  # two legs
     m[30:45, 57:60] = True
     cols, rows = lowest_pixels(m)
     keep = lower_envelope(cols, rows, 2 * H)
@@ -270,8 +283,19 @@ def test_compose_on_a_panorama_with_masks_and_nothing_else_uses_the_new_defaults
     (tmp_path / "masks").mkdir()
     Image.fromarray((inputs.instances[0].mask * 255).astype(np.uint8)).save(tmp_path / "masks" / "chair_0.png")
     out = tmp_path / "out"
-    args = ["compose", str(tmp_path / "pano.png"), "--masks", str(tmp_path / "masks"), "-o", str(out), "--quiet",
-            "--workdir", str(tmp_path / "work"), "--set", "export.previews=false"]
+    args = [
+        "compose",
+        str(tmp_path / "pano.png"),
+        "--masks",
+        str(tmp_path / "masks"),
+        "-o",
+        str(out),
+        "--quiet",
+        "--workdir",
+        str(tmp_path / "work"),
+        "--set",
+        "export.previews=false",
+    ]
     assert main(args) == 0
     chair = json.loads((out / "transforms.json").read_text())["objects"][0]
     assert chair["status"] == "placed"
@@ -279,19 +303,23 @@ def test_compose_on_a_panorama_with_masks_and_nothing_else_uses_the_new_defaults
     assert prior["objects"]["chair_0"]["kind"] == "floor"
     config = PipelineConfig()
     assert (config.depth.backend, config.align.backend, config.refine.backend, config.physics.backend) == (
-        "auto", "render-compare", "render-compare-step", "contact")
+        "auto",
+        "render-compare",
+        "render-compare-step",
+        "contact",
+    )
 
 
 def test_a_wrong_layout_is_not_trusted():
     from pipeline.priors.floor import layout_agrees
 
     H = 128
-    mirror = _pano_mask(H, slice(124, 132), slice(50, 60))           # 22 deg wide at most
+    mirror = _pano_mask(H, slice(124, 132), slice(50, 60))  # 22 deg wide at most
     size = np.array([0.47, 0.22, 0.68])
-    near_wall = np.array([[-1.0, 0.5], [1.0, 0.5], [1.0, 1.0], [-1.0, 1.0]])   # a wall 0.5 m ahead
+    near_wall = np.array([[-1.0, 0.5], [1.0, 0.5], [1.0, 1.0], [-1.0, 1.0]])  # a wall 0.5 m ahead
     p = floor_prior({"mirror_0": mirror}, 1.5, {"mirror_0": "wall-mounted"}, {"mirror_0": size}, near_wall)
     alone = floor_prior({"mirror_0": mirror}, 1.5, {"mirror_0": "wall-mounted"}, {"mirror_0": size})
-    assert p["mirror_0"].distance == pytest.approx(alone["mirror_0"].distance)   # the wall disagrees with the size
+    assert p["mirror_0"].distance == pytest.approx(alone["mirror_0"].distance)  # the wall disagrees with the size
     box_mask = _pano_mask(H, slice(120, 136), slice(60, 90))
     priors = floor_prior({"box_0": box_mask}, 1.5, {"box_0": None}, {"box_0": None})
     assert layout_agrees(np.array([[-5.0, -5.0], [5.0, -5.0], [5.0, 5.0], [-5.0, 5.0]]), priors)
@@ -332,8 +360,13 @@ def test_render_compare_keeps_a_proportion_mismatched_shape_within_its_labels_si
 
     inputs = render_inputs([("television_0", "televisionModern", placed_on_floor("televisionModern", 0, 2.5, 0))])
     config = PipelineConfig()
-    state = run_stages(inputs, config, {"depth": "auto", "crops": "perspective", "align": "render-compare"},
-                       tmp_path, assets={"television_0": "cardboardBoxClosed"})
+    state = run_stages(
+        inputs,
+        config,
+        {"depth": "auto", "crops": "perspective", "align": "render-compare"},
+        tmp_path,
+        assets={"television_0": "cardboardBoxClosed"},
+    )
     obj = state.objects["television_0"]
     box = oriented_box_of_mesh(obj.asset.mesh, obj.T)
     assert size_range("television").violations(np.asarray(box.extents)) == [], box.extents

@@ -16,8 +16,20 @@ from pipeline.errors import Pano3DError
 from pipeline.synth.room_types import ROOM_TYPES
 
 DATA = Path(__file__).resolve().parents[1] / "pipeline" / "assets" / "data" / "kenney"
-CATEGORIES = {"bed", "seating", "table", "storage", "lamp", "appliance", "bathroom", "kitchen", "decor", "plant",
-              "electronics", "structure"}
+CATEGORIES = {
+    "bed",
+    "seating",
+    "table",
+    "storage",
+    "lamp",
+    "appliance",
+    "bathroom",
+    "kitchen",
+    "decor",
+    "plant",
+    "electronics",
+    "structure",
+}
 
 
 @pytest.fixture(scope="module")
@@ -76,8 +88,22 @@ def test_kenney_material_colours_survive(meshes):
     assert (241, 94, 87, 255) in colours and (248, 255, 255, 255) in colours  # the red blanket, white sheets
 
 
-BACKED = ["chair", "chairDesk", "chairRounded", "bench", "bedDouble", "bedSingle", "loungeSofa", "loungeChair",
-          "loungeDesignSofa", "loungeChairRelax", "toilet", "toiletSquare", "laptop", "bathroomSink"]
+BACKED = [
+    "chair",
+    "chairDesk",
+    "chairRounded",
+    "bench",
+    "bedDouble",
+    "bedSingle",
+    "loungeSofa",
+    "loungeChair",
+    "loungeDesignSofa",
+    "loungeChairRelax",
+    "toilet",
+    "toiletSquare",
+    "laptop",
+    "bathroomSink",
+]
 
 
 @pytest.mark.parametrize("asset_id", BACKED)
@@ -89,11 +115,26 @@ def test_front_faces_minus_y(meshes, asset_id):
 
 
 HEIGHTS = {  # label: plausible real height range in metres
-    "bed": (0.5, 1.3), "single bed": (0.5, 1.3), "dining chair": (0.75, 1.1), "office chair": (0.9, 1.3),
-    "sofa": (0.7, 1.0), "armchair": (0.7, 1.1), "dining table": (0.68, 0.8), "coffee table": (0.3, 0.5),
-    "desk": (0.65, 0.8), "nightstand": (0.4, 0.7), "wardrobe": (1.7, 2.3), "bookcase": (1.0, 2.2),
-    "fridge": (1.4, 2.0), "toilet": (0.6, 0.9), "kitchen cabinet": (0.8, 0.95), "floor lamp": (1.3, 1.9),
-    "television": (0.35, 0.9), "tv cabinet": (0.4, 0.7), "bathtub": (0.45, 0.7), "door": (1.9, 2.2),
+    "bed": (0.5, 1.3),
+    "single bed": (0.5, 1.3),
+    "dining chair": (0.75, 1.1),
+    "office chair": (0.9, 1.3),
+    "sofa": (0.7, 1.0),
+    "armchair": (0.7, 1.1),
+    "dining table": (0.68, 0.8),
+    "coffee table": (0.3, 0.5),
+    "desk": (0.65, 0.8),
+    "nightstand": (0.4, 0.7),
+    "wardrobe": (1.7, 2.3),
+    "bookcase": (1.0, 2.2),
+    "fridge": (1.4, 2.0),
+    "toilet": (0.6, 0.9),
+    "kitchen cabinet": (0.8, 0.95),
+    "floor lamp": (1.3, 1.9),
+    "television": (0.35, 0.9),
+    "tv cabinet": (0.4, 0.7),
+    "bathtub": (0.45, 0.7),
+    "door": (1.9, 2.2),
 }
 
 
@@ -164,8 +205,17 @@ def _write_catalogue(folder: Path, assets: list[dict]) -> None:
 
 def _entry(asset_id, file, label, size, **extra):
     size = list(size)
-    return {"id": asset_id, "file": file, "label": label, "category": "seating", "placement": "floor",
-            "size": size, "size_min": [s * 0.8 for s in size], "size_max": [s * 1.2 for s in size], **extra}
+    return {
+        "id": asset_id,
+        "file": file,
+        "label": label,
+        "category": "seating",
+        "placement": "floor",
+        "size": size,
+        "size_min": [s * 0.8 for s in size],
+        "size_max": [s * 1.2 for s in size],
+        **extra,
+    }
 
 
 @pytest.fixture
@@ -176,8 +226,10 @@ def user_folder(tmp_path):
     trimesh.Scene(stool).export(tmp_path / "stool.glb")
 
     board = trimesh.creation.box(extents=(1.0, 0.1, 0.5))
-    board.visual = TextureVisuals(uv=np.random.default_rng(0).random((len(board.vertices), 2)),
-                                  material=PBRMaterial(baseColorTexture=Image.new("RGB", (8, 8), (10, 200, 10))))
+    board.visual = TextureVisuals(
+        uv=np.random.default_rng(0).random((len(board.vertices), 2)),
+        material=PBRMaterial(baseColorTexture=Image.new("RGB", (8, 8), (10, 200, 10))),
+    )
     leg = trimesh.creation.box(extents=(0.1, 0.1, 0.5))
     leg.apply_translation([0, 0, -0.5])
     leg.visual.face_colors = [0, 0, 250, 255]
@@ -190,12 +242,15 @@ def user_folder(tmp_path):
     ball.visual.vertex_colors = [30, 180, 30, 255]
     ball.export(tmp_path / "ball.ply")
 
-    _write_catalogue(tmp_path, [
-        _entry("stool", "stool.glb", "Stool", (0.4, 0.4, 0.6), up="+z", front="-y", synonyms=["Tabouret"]),
-        _entry("sign", "sign.glb", "sign", (1.0, 0.1, 1.0), up="+z", front="-y"),
-        _entry("crate", "crate.obj", "crate", (0.5, 0.5, 0.5), up="+z", front="-y"),
-        _entry("ball", "ball.ply", "ball", (0.3, 0.3, 0.3), up="+z", front="-y"),
-    ])
+    _write_catalogue(
+        tmp_path,
+        [
+            _entry("stool", "stool.glb", "Stool", (0.4, 0.4, 0.6), up="+z", front="-y", synonyms=["Tabouret"]),
+            _entry("sign", "sign.glb", "sign", (1.0, 0.1, 1.0), up="+z", front="-y"),
+            _entry("crate", "crate.obj", "crate", (0.5, 0.5, 0.5), up="+z", front="-y"),
+            _entry("ball", "ball.ply", "ball", (0.3, 0.3, 0.3), up="+z", front="-y"),
+        ],
+    )
     return tmp_path
 
 

@@ -43,8 +43,9 @@ def test_pipeline_places_every_object_with_the_models_prediction(tmp_path, check
     # The registry checks the declared default location; the setting picks the file used.
     monkeypatch.setenv("PANO3D_MODELS_DIR", str(tmp_path / "models"))
     save(build(TINY), tmp_path / "models" / "avggt" / "model.safetensors")  # not this one
-    cfg = load_config(None, ["generate.backend=oracle", "align.backend=a-vggt", f"align.avggt_weights={checkpoint}",
-                             "crops.size=64"])
+    cfg = load_config(
+        None, ["generate.backend=oracle", "align.backend=a-vggt", f"align.avggt_weights={checkpoint}", "crops.size=64"]
+    )
     inputs = load_inputs(_scene(tmp_path), config=cfg.inputs)
     state, seconds = Pipeline(cfg).run_stages(inputs, tmp_path / "work", until="align")
     assert "align" in seconds

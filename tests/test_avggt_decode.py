@@ -10,10 +10,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from models.avggt.decode import (condition_encodings, decode_transform, render_scale,  # noqa: E402
-                                 target_encodings)
-from models.avggt.pose_encoding import (camera_fov, decode_c2w, encode, invert_rigid, matrix_to_quat,  # noqa: E402
-                                        quat_to_matrix)
+from models.avggt.decode import condition_encodings, decode_transform, render_scale, target_encodings  # noqa: E402
+from models.avggt.pose_encoding import camera_fov, decode_c2w, encode, invert_rigid, matrix_to_quat, quat_to_matrix  # noqa: E402
 from pipeline.geometry.camera import PinholeCamera  # noqa: E402
 from pipeline.render.reference import reference_cameras  # noqa: E402
 
@@ -24,8 +22,12 @@ def _random_rotations(n, seed=0):
 
 
 def test_quaternions_round_trip_including_half_turns():
-    R = torch.cat([_random_rotations(64), torch.diag_embed(torch.tensor(
-        [[1.0, -1, -1], [-1, 1, -1], [-1, -1, 1], [1, 1, 1]], dtype=torch.float64))])
+    R = torch.cat(
+        [
+            _random_rotations(64),
+            torch.diag_embed(torch.tensor([[1.0, -1, -1], [-1, 1, -1], [-1, -1, 1], [1, 1, 1]], dtype=torch.float64)),
+        ]
+    )
     q = matrix_to_quat(R)
     assert torch.allclose(q.norm(dim=-1), torch.ones(len(q), dtype=torch.float64))
     assert (q[:, 3] >= 0).all()

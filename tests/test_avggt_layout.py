@@ -17,13 +17,19 @@ H2 = 2 * C  # camera-head width
 
 def _vit_block(prefix: str, dim: int, qk_norm: bool) -> dict[str, tuple[int, ...]]:
     keys = {
-        "norm1.weight": (dim,), "norm1.bias": (dim,),
-        "attn.qkv.weight": (3 * dim, dim), "attn.qkv.bias": (3 * dim,),
-        "attn.proj.weight": (dim, dim), "attn.proj.bias": (dim,),
+        "norm1.weight": (dim,),
+        "norm1.bias": (dim,),
+        "attn.qkv.weight": (3 * dim, dim),
+        "attn.qkv.bias": (3 * dim,),
+        "attn.proj.weight": (dim, dim),
+        "attn.proj.bias": (dim,),
         "ls1.gamma": (dim,),
-        "norm2.weight": (dim,), "norm2.bias": (dim,),
-        "mlp.fc1.weight": (4 * dim, dim), "mlp.fc1.bias": (4 * dim,),
-        "mlp.fc2.weight": (dim, 4 * dim), "mlp.fc2.bias": (dim,),
+        "norm2.weight": (dim,),
+        "norm2.bias": (dim,),
+        "mlp.fc1.weight": (4 * dim, dim),
+        "mlp.fc1.bias": (4 * dim,),
+        "mlp.fc2.weight": (dim, 4 * dim),
+        "mlp.fc2.bias": (dim,),
         "ls2.gamma": (dim,),
     }
     if qk_norm:
@@ -38,9 +44,18 @@ def spec_table() -> dict[str, tuple[int, ...]]:
         "aggregator.register_token": (1, 2, 4, C),
     }
     pe = "aggregator.patch_embed."
-    t.update({pe + "cls_token": (1, 1, C), pe + "pos_embed": (1, 1370, C), pe + "register_tokens": (1, 4, C),
-              pe + "mask_token": (1, C), pe + "patch_embed.proj.weight": (C, 3, 14, 14),
-              pe + "patch_embed.proj.bias": (C,), pe + "norm.weight": (C,), pe + "norm.bias": (C,)})
+    t.update(
+        {
+            pe + "cls_token": (1, 1, C),
+            pe + "pos_embed": (1, 1370, C),
+            pe + "register_tokens": (1, 4, C),
+            pe + "mask_token": (1, C),
+            pe + "patch_embed.proj.weight": (C, 3, 14, 14),
+            pe + "patch_embed.proj.bias": (C,),
+            pe + "norm.weight": (C,),
+            pe + "norm.bias": (C,),
+        }
+    )
     for n in range(24):
         t.update(_vit_block(f"{pe}blocks.{n}.", C, qk_norm=False))
         t.update(_vit_block(f"aggregator.frame_blocks.{n}.", C, qk_norm=True))
@@ -48,13 +63,23 @@ def spec_table() -> dict[str, tuple[int, ...]]:
     ch = "camera_head."
     for n in range(4):
         t.update(_vit_block(f"{ch}trunk.{n}.", H2, qk_norm=False))
-    t.update({ch + "token_norm.weight": (H2,), ch + "token_norm.bias": (H2,),
-              ch + "trunk_norm.weight": (H2,), ch + "trunk_norm.bias": (H2,),
-              ch + "empty_pose_tokens": (1, 1, 9),
-              ch + "embed_pose.weight": (H2, 9), ch + "embed_pose.bias": (H2,),
-              ch + "poseLN_modulation.1.weight": (3 * H2, H2), ch + "poseLN_modulation.1.bias": (3 * H2,),
-              ch + "pose_branch.fc1.weight": (C, H2), ch + "pose_branch.fc1.bias": (C,),
-              ch + "pose_branch.fc2.weight": (9, C), ch + "pose_branch.fc2.bias": (9,)})
+    t.update(
+        {
+            ch + "token_norm.weight": (H2,),
+            ch + "token_norm.bias": (H2,),
+            ch + "trunk_norm.weight": (H2,),
+            ch + "trunk_norm.bias": (H2,),
+            ch + "empty_pose_tokens": (1, 1, 9),
+            ch + "embed_pose.weight": (H2, 9),
+            ch + "embed_pose.bias": (H2,),
+            ch + "poseLN_modulation.1.weight": (3 * H2, H2),
+            ch + "poseLN_modulation.1.bias": (3 * H2,),
+            ch + "pose_branch.fc1.weight": (C, H2),
+            ch + "pose_branch.fc1.bias": (C,),
+            ch + "pose_branch.fc2.weight": (9, C),
+            ch + "pose_branch.fc2.bias": (9,),
+        }
+    )
     return t
 
 
@@ -62,14 +87,28 @@ def spec_additions() -> dict[str, tuple[int, ...]]:
     """OmniVGGT conditioning (spec 7) and the authors' scale head (spec 8)."""
     t: dict[str, tuple[int, ...]] = {}
     for n in range(25):
-        t.update({f"aggregator.pose_embeddings.{n}.weight": (C, 9), f"aggregator.pose_embeddings.{n}.bias": (C,),
-                  f"aggregator.camera_adapters.{n}.weight": (C, C), f"aggregator.camera_adapters.{n}.bias": (C,)})
-    t.update({"aggregator.depth_patch_embed.proj.weight": (C, 2, 14, 14), "aggregator.depth_patch_embed.proj.bias": (C,),
-              "aggregator.depth_placeholder": (1, 1, C),
-              "camera_head.empty_scale_tokens": (1, 1, 3),
-              "camera_head.embed_scale.weight": (H2, 3), "camera_head.embed_scale.bias": (H2,),
-              "camera_head.scale_branch.fc1.weight": (C, H2), "camera_head.scale_branch.fc1.bias": (C,),
-              "camera_head.scale_branch.fc2.weight": (3, C), "camera_head.scale_branch.fc2.bias": (3,)})
+        t.update(
+            {
+                f"aggregator.pose_embeddings.{n}.weight": (C, 9),
+                f"aggregator.pose_embeddings.{n}.bias": (C,),
+                f"aggregator.camera_adapters.{n}.weight": (C, C),
+                f"aggregator.camera_adapters.{n}.bias": (C,),
+            }
+        )
+    t.update(
+        {
+            "aggregator.depth_patch_embed.proj.weight": (C, 2, 14, 14),
+            "aggregator.depth_patch_embed.proj.bias": (C,),
+            "aggregator.depth_placeholder": (1, 1, C),
+            "camera_head.empty_scale_tokens": (1, 1, 3),
+            "camera_head.embed_scale.weight": (H2, 3),
+            "camera_head.embed_scale.bias": (H2,),
+            "camera_head.scale_branch.fc1.weight": (C, H2),
+            "camera_head.scale_branch.fc1.bias": (C,),
+            "camera_head.scale_branch.fc2.weight": (3, C),
+            "camera_head.scale_branch.fc2.bias": (3,),
+        }
+    )
     return t
 
 

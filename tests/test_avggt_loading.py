@@ -74,9 +74,19 @@ def test_start_from_a_vggt_checkpoint_keeps_the_new_parts_initialised(tmp_path):
     torch.save(state, tmp_path / "model.pt")  # VGGT's release format: a plain state dict
     avggt = build(TINY)
     new = init_from_vggt(avggt, tmp_path / "model.pt")
-    assert new and all(k.startswith(("aggregator.pose_embeddings", "aggregator.camera_adapters",
-                                     "aggregator.depth_", "camera_head.empty_scale", "camera_head.embed_scale",
-                                     "camera_head.scale_branch")) for k in new)
+    assert new and all(
+        k.startswith(
+            (
+                "aggregator.pose_embeddings",
+                "aggregator.camera_adapters",
+                "aggregator.depth_",
+                "camera_head.empty_scale",
+                "camera_head.embed_scale",
+                "camera_head.scale_branch",
+            )
+        )
+        for k in new
+    )
     loaded = avggt.state_dict()
     assert all(torch.equal(loaded[k], v) for k, v in vggt.state_dict().items())
     assert torch.count_nonzero(loaded["aggregator.camera_adapters.0.weight"]) == 0  # still zero: VGGT behaviour

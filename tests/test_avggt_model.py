@@ -47,8 +47,9 @@ def test_forward_shapes_every_iteration():
 
 
 def test_dinov2_patch_embedding_on_a_non_square_grid():
-    cfg = replace(TINY, patch_embed="dinov2", dino_depth=1, dino_heads=2, dino_grid=4, conditioning=False,
-                  scale_head=False)
+    cfg = replace(
+        TINY, patch_embed="dinov2", dino_depth=1, dino_heads=2, dino_grid=4, conditioning=False, scale_head=False
+    )
     torch.manual_seed(0)
     model = build(cfg).eval()
     images = torch.rand(1, 2, 3, 42, 56)

@@ -27,9 +27,23 @@ def data_dir(tmp_path_factory) -> Path:
 
 
 def _settings(out: Path, data: Path, **kw) -> train_mod.TrainSettings:
-    base = train_mod.TrainSettings(out=out, data=data, preset="tiny", train_seeds=[3, 4], val_seeds=[7],
-                                   generators=["oracle"], steps=24, batch=6, lr=3e-3, save_every=6, val_every=12,
-                                   log_every=6, augment=False, threads=1, **ROOMS)
+    base = train_mod.TrainSettings(
+        out=out,
+        data=data,
+        preset="tiny",
+        train_seeds=[3, 4],
+        val_seeds=[7],
+        generators=["oracle"],
+        steps=24,
+        batch=6,
+        lr=3e-3,
+        save_every=6,
+        val_every=12,
+        log_every=6,
+        augment=False,
+        threads=1,
+        **ROOMS,
+    )
     return replace(base, **kw)
 
 
@@ -82,7 +96,26 @@ def test_training_loss_falls_and_resume_continues_from_the_saved_step(tmp_path, 
 def test_cli_documents_gpu_fine_tuning_and_refuses_overlapping_seeds(tmp_path, data_dir, capsys):
     text = train_mod.parser().format_help()
     assert "--device" in text and "--init" in text and "--freeze" in text
-    code = train_mod.main(["--out", str(tmp_path / "x"), "--data", str(data_dir), "--preset", "tiny",
-                           "--train-seeds", "3", "--val-seeds", "3", "--generators", "oracle", "--pano-size", "128",
-                           "--objects", "4", "--threads", "1"])
+    code = train_mod.main(
+        [
+            "--out",
+            str(tmp_path / "x"),
+            "--data",
+            str(data_dir),
+            "--preset",
+            "tiny",
+            "--train-seeds",
+            "3",
+            "--val-seeds",
+            "3",
+            "--generators",
+            "oracle",
+            "--pano-size",
+            "128",
+            "--objects",
+            "4",
+            "--threads",
+            "1",
+        ]
+    )
     assert code == 2 and "overlap" in capsys.readouterr().err

@@ -14,11 +14,17 @@ import numpy as np
 import pytest
 import trimesh
 from shapely.geometry import Polygon
+from test_export import SCHEMA, validate
 
 from pipeline.assets import AssetLibrary
 from pipeline.background.inpaint import inpaint, push_pull
-from pipeline.background.layout import (box_layout, camera_height_from_priors, estimate_layout, layout_from_depth,
-                                        occlusion_mask)
+from pipeline.background.layout import (
+    box_layout,
+    camera_height_from_priors,
+    estimate_layout,
+    layout_from_depth,
+    occlusion_mask,
+)
 from pipeline.background.room_mesh import room_mesh
 from pipeline.background.splats import count_for_height, fibonacci_directions
 from pipeline.background.surfaces import CEILING, FLOOR, WALL0, layout_depth, ray_lengths
@@ -37,8 +43,6 @@ from pipeline.stages.background import classical
 from pipeline.synth.room import Room, room_meshes
 from pipeline.synth.scene import ROOM_LIGHT, generate_scene, render_empty_room, write_scene
 
-from test_export import SCHEMA, validate
-
 SIZE = 256
 #: Rooms of `pano3d synth --seed 300`: a rectangle and two L-shapes with occluding corners.
 ROOMS = (0, 6, 8)
@@ -47,7 +51,7 @@ ROOMS = (0, 6, 8)
 def psnr(a: np.ndarray, b: np.ndarray, where: np.ndarray | None = None) -> float:
     d = a.astype(np.float64) - b.astype(np.float64)
     d = d[where] if where is not None else d
-    return 10 * math.log10(255.0 ** 2 / max(float((d ** 2).mean()), 1e-12))
+    return 10 * math.log10(255.0**2 / max(float((d**2).mean()), 1e-12))
 
 
 def polygon_iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -68,8 +72,10 @@ def rooms():
 
 def run_stage(scene, masks, **background) -> tuple[PipelineState, dict]:
     config = PipelineConfig(background={"backend": "classical", "gaussian_height": SIZE} | background)
-    inputs = SceneInputs(Panorama(scene.rgb, depth=scene.depth),
-                         [Instance(p.name, p.label, mask=m) for p, m in zip(scene.objects, masks)])
+    inputs = SceneInputs(
+        Panorama(scene.rgb, depth=scene.depth),
+        [Instance(p.name, p.label, mask=m) for p, m in zip(scene.objects, masks)],
+    )
     state = PipelineState(inputs=inputs, depth=scene.depth, depth_source="given")
     ctx = StageContext("background", config, Path("."), None, lambda *a: None, lambda: None)
     return state, classical(state, ctx)
@@ -80,8 +86,9 @@ def run_stage(scene, masks, **background) -> tuple[PipelineState, dict]:
 
 def test_ray_lengths_of_a_box_room_are_exact():
     layout = Layout(1.5, 2.7, np.array([[-2.0, -1.0], [3.0, -1.0], [3.0, 4.0], [-2.0, 4.0]]), "test")
-    dirs = np.array([[0, 0, -1], [0, 0, 1], [0, 1, 0], [1, 0, 0], [0, -1, 0], [-1, 0, 0],
-                     [0, math.cos(0.3), -math.sin(0.3)]], float)
+    dirs = np.array(
+        [[0, 0, -1], [0, 0, 1], [0, 1, 0], [1, 0, 0], [0, -1, 0], [-1, 0, 0], [0, math.cos(0.3), -math.sin(0.3)]], float
+    )
     t, surface = ray_lengths(layout, dirs)
     # Straight down and up, the four walls at the horizon, and a ray that meets the floor first.
     np.testing.assert_allclose(t[:6], [1.5, 1.2, 4.0, 3.0, 1.0, 2.0])
@@ -96,7 +103,7 @@ def test_ray_lengths_of_a_box_room_are_exact():
 
 def test_fibonacci_directions_are_uniform_on_the_sphere():
     n = count_for_height(128)
-    assert n == round(256 ** 2 / math.pi)
+    assert n == round(256**2 / math.pi)
     d = fibonacci_directions(n)
     np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0)
     # Equal areas get equal counts: a polar cap of height 0.1 holds 5 % of the points.
@@ -139,7 +146,7 @@ def test_layout_finds_the_yaw_and_general_polygons():
     rotated = np.array([[-2.0, -1.5], [3.0, -1.5], [3.0, 2.5], [-2.0, 2.5]]) @ np.array([[c, s], [-s, c]])
     layout = estimate_layout(render_room(rotated), [], 1.5)
     assert polygon_iou(layout.polygon, rotated) > 0.95 and len(layout.polygon) == 4
-    angles = np.radians([290, 220, 150, 80, 0])                      # a pentagon, counter-clockwise
+    angles = np.radians([290, 220, 150, 80, 0])  # a pentagon, counter-clockwise
     pentagon = np.stack([3.0 * np.sin(angles), 3.0 * np.cos(angles)], axis=1)
     general = estimate_layout(render_room(pentagon), [], 1.5, manhattan=False)
     assert polygon_iou(general.polygon, pentagon) > 0.95 and len(general.polygon) == 5
@@ -198,7 +205,7 @@ def test_inpainting_recovers_the_empty_room(rooms):
         _, surfaces = layout_depth(layout, SIZE)
         structured = inpaint(scene.rgb, hole, surfaces)
         assert psnr(structured, empty_rgb, objects) > 18.0
-        assert psnr(structured, empty_rgb, ~hole) > 40.0          # the rest of the panorama is untouched
+        assert psnr(structured, empty_rgb, ~hole) > 40.0  # the rest of the panorama is untouched
     with pytest.raises(Pano3DError, match="needs the room layout"):
         inpaint(scene.rgb, hole, None, backend="structured")
 
@@ -219,7 +226,7 @@ def test_stage_fills_the_background(staged):
     assert bg.inpainted.shape == scene.rgb.shape and bg.layout.source == "estimate+depth"
     assert len(bg.gaussians) == count_for_height(SIZE) and bg.mesh is not None
     assert delta["camera_height"] == pytest.approx(scene.room.camera_height, abs=0.05)
-    assert "inputs" not in delta                                  # no warnings
+    assert "inputs" not in delta  # no warnings
 
 
 def test_background_ply_reproduces_the_inpainted_panorama(staged, tmp_path):

@@ -29,16 +29,18 @@ def rooms(tmp_path_factory):
 
 
 def _bench(rooms, out, *extra) -> dict:
-    assert main(["bench", "--scenes", str(rooms), "--methods", *METHODS, "--out", str(out), "--quiet",
-                 *extra]) == 0
+    assert main(["bench", "--scenes", str(rooms), "--methods", *METHODS, "--out", str(out), "--quiet", *extra]) == 0
     return json.loads(out.read_text())
 
 
 def _without_seconds(x):
     """The results with every timing and machine reading removed."""
     if isinstance(x, dict):
-        return {k: _without_seconds(v) for k, v in x.items()
-                if "seconds" not in k and k not in ("date", "load_average", "jobs", "path")}
+        return {
+            k: _without_seconds(v)
+            for k, v in x.items()
+            if "seconds" not in k and k not in ("date", "load_average", "jobs", "path")
+        }
     if isinstance(x, list):
         return [_without_seconds(v) for v in x]
     return x
@@ -50,8 +52,16 @@ def test_tiny_bench_has_every_field_and_is_reproducible(rooms, tmp_path):
     assert first["meta"]["depth"] == "gt" and first["meta"]["generator"] == "oracle"
     assert list(first["methods"]) == ["icp", "quick"]
     for name, m in first["methods"].items():
-        for key in (*METRICS, "objects", "failed_objects", "scenes", "failed_scenes", "seconds_per_object",
-                    "total_seconds_per_object", "seconds_per_scene"):
+        for key in (
+            *METRICS,
+            "objects",
+            "failed_objects",
+            "scenes",
+            "failed_scenes",
+            "seconds_per_object",
+            "total_seconds_per_object",
+            "seconds_per_scene",
+        ):
             assert m[key] is not None, (name, key)
         assert m["objects"] == 6
         assert {"depth", "crops", "generate", "align", "refine", "physics"} <= set(m["seconds_per_object"])
@@ -62,8 +72,22 @@ def test_tiny_bench_has_every_field_and_is_reproducible(rooms, tmp_path):
             assert set(r["metrics"]) == {*METRICS, "n_objects", "n_failed"}
             assert {"align", "physics"} <= set(r["seconds"])
             for o in r["objects"]:
-                assert {"name", "label", "gt_asset", "source", "status", "cd", "f_score", "precision", "recall",
-                        "iou_b", "T", "distance_m", "occluded_fraction", "seconds"} <= set(o)
+                assert {
+                    "name",
+                    "label",
+                    "gt_asset",
+                    "source",
+                    "status",
+                    "cd",
+                    "f_score",
+                    "precision",
+                    "recall",
+                    "iou_b",
+                    "T",
+                    "distance_m",
+                    "occluded_fraction",
+                    "seconds",
+                } <= set(o)
                 assert o["source"].startswith("oracle:") and np.asarray(o["T"]).shape == (4, 4)
     # the oracle's perfect shape (up to its stretch) is placed far better by render-compare than by ICP
     assert first["methods"]["quick"]["iou_b"] > first["methods"]["icp"]["iou_b"]
@@ -101,8 +125,21 @@ def test_every_scene_failing_is_an_error_exit(rooms, tmp_path):
     broken = shutil.copytree(rooms / "scene_0000", tmp_path / "scenes" / "scene_0000")
     (broken / "gt.json").write_text("{not json")
     (tmp_path / "scenes" / "other").mkdir()  # no gt.json: not a scene, ignored
-    assert main(["bench", "--scenes", str(tmp_path / "scenes"), "--methods", "icp", "--out",
-                 str(tmp_path / "r.json"), "--quiet"]) == 1
+    assert (
+        main(
+            [
+                "bench",
+                "--scenes",
+                str(tmp_path / "scenes"),
+                "--methods",
+                "icp",
+                "--out",
+                str(tmp_path / "r.json"),
+                "--quiet",
+            ]
+        )
+        == 1
+    )
     r = json.loads((tmp_path / "r.json").read_text())
     assert [s["scene"] for s in r["scenes"]] == ["scene_0000"] and r["scenes"][0]["status"] == "failed"
 
@@ -119,8 +156,10 @@ def test_method_specs(tmp_path, capsys):
         with pytest.raises(Pano3DError):
             parse_method(bad)
     # a bad override fails before any scene runs, with the config's own message
-    assert main(["bench", "--scenes", str(tmp_path), "--methods", "x=align.nope=1", "--out",
-                 str(tmp_path / "r.json")]) == 1
+    assert (
+        main(["bench", "--scenes", str(tmp_path), "--methods", "x=align.nope=1", "--out", str(tmp_path / "r.json")])
+        == 1
+    )
     assert "align.nope" in capsys.readouterr().err
 
 
@@ -163,8 +202,9 @@ def test_pseudo_geometry_with_rgbd_places_the_object_near_its_depth(tmp_path, on
     T = placed_on_floor("sideTable", 30.0, 2.2, 40.0)
     inputs = render_inputs([("table_0", "sideTable", T)])
     config = PipelineConfig()
-    state = run_stages(inputs, config, {"depth": "given", "crops": "perspective"}, tmp_path,
-                       assets={"table_0": "sideTable"})
+    state = run_stages(
+        inputs, config, {"depth": "given", "crops": "perspective"}, tmp_path, assets={"table_0": "sideTable"}
+    )
     obj = state.objects["table_0"]
     target = Targets(state, config.align.resolution, config.align.samples, 0)(obj)
     fit = fit_to_depth(obj.asset.mesh, target, starts=4, iterations=40)

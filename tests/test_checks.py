@@ -16,8 +16,9 @@ from pipeline.scene import Asset, Layout, ObjectResult
 REPO = Path(__file__).resolve().parents[1]
 #: ../shared as seen from the repository (PANO3D_SHARED overrides, for a worktree elsewhere).
 SHARED = Path(os.environ.get("PANO3D_SHARED", REPO.parent / "shared")) / "panoramas"
-ROOM = Layout(camera_height=1.6, ceiling_height=2.7,
-              polygon=np.array([[-2.0, -2.0], [2.0, -2.0], [2.0, 2.0], [-2.0, 2.0]]))
+ROOM = Layout(
+    camera_height=1.6, ceiling_height=2.7, polygon=np.array([[-2.0, -2.0], [2.0, -2.0], [2.0, 2.0], [-2.0, 2.0]])
+)
 
 
 def placed(name: str, label: str, centre, size, iou: float = 0.8) -> ObjectResult:
@@ -32,20 +33,24 @@ def placed(name: str, label: str, centre, size, iou: float = 0.8) -> ObjectResul
 
 
 def test_a_plausible_scene_passes_every_check():
-    objs = [placed("table_0", "table", (0.0, 1.0, -1.6 + 0.375), (1.2, 0.8, 0.75)),
-            placed("lamp_0", "table lamp", (0.0, 1.0, -0.85 + 0.2), (0.3, 0.3, 0.4)),
-            placed("mirror_0", "mirror", (0.0, 1.97, 0.0), (0.6, 0.05, 0.9))]
+    objs = [
+        placed("table_0", "table", (0.0, 1.0, -1.6 + 0.375), (1.2, 0.8, 0.75)),
+        placed("lamp_0", "table lamp", (0.0, 1.0, -0.85 + 0.2), (0.3, 0.3, 0.4)),
+        placed("mirror_0", "mirror", (0.0, 1.97, 0.0), (0.6, 0.05, 0.9)),
+    ]
     checks = scene_checks(objs, ROOM, 1.6)
     assert [c.passed for c in checks] == [True, True, True], [c.reasons for c in checks]
     assert [c.support for c in checks] == ["floor", "table_0", "wall"]
 
 
 def test_each_failure_is_reported_with_its_reason():
-    objs = [placed("bed_0", "bed", (0.0, 1.0, -1.6 + 1.05), (4.5, 5.3, 2.1)),       # far too big
-            placed("chair_0", "chair", (0.5, 0.5, -1.6 + 1.0 + 0.45), (0.5, 0.5, 0.9)),  # 1 m up in the air
-            placed("box_0", "box", (3.5, 0.0, -1.6 + 0.2), (0.4, 0.4, 0.4)),        # beyond the wall
-            placed("trash_can_0", "trash can", (1.0, -1.0, -1.6 + 0.3), (0.3, 0.3, 0.6), iou=0.1),
-            placed("mirror_0", "mirror", (0.0, 0.5, 0.0), (0.6, 0.05, 0.9))]       # mid-room
+    objs = [
+        placed("bed_0", "bed", (0.0, 1.0, -1.6 + 1.05), (4.5, 5.3, 2.1)),  # far too big
+        placed("chair_0", "chair", (0.5, 0.5, -1.6 + 1.0 + 0.45), (0.5, 0.5, 0.9)),  # 1 m up in the air
+        placed("box_0", "box", (3.5, 0.0, -1.6 + 0.2), (0.4, 0.4, 0.4)),  # beyond the wall
+        placed("trash_can_0", "trash can", (1.0, -1.0, -1.6 + 0.3), (0.3, 0.3, 0.6), iou=0.1),
+        placed("mirror_0", "mirror", (0.0, 0.5, 0.0), (0.6, 0.05, 0.9)),
+    ]  # mid-room
     c = {x.name: x for x in scene_checks(objs, ROOM, 1.6)}
     assert c["bed_0"].size is False and "height 2.10 m" in " ".join(c["bed_0"].reasons)
     assert c["chair_0"].supported is False and "floating" in c["chair_0"].reasons[0]
@@ -62,8 +67,10 @@ def test_a_failed_object_fails_every_check():
     assert not (c.visible or c.size or c.supported or c.inside) and c.reasons == ["align: broken"]
 
 
-@pytest.mark.skipif(not (SHARED / "bathroom_mp3d.boxes.json").exists(),
-                    reason="needs ../shared/panoramas/bathroom_mp3d (the real-photo development set)")
+@pytest.mark.skipif(
+    not (SHARED / "bathroom_mp3d.boxes.json").exists(),
+    reason="needs ../shared/panoramas/bathroom_mp3d (the real-photo development set)",
+)
 def test_real_bench_runs_a_boxed_panorama_and_scores_every_object(tmp_path, capsys):
     sys.path.insert(0, str(REPO / "bench"))
     import real_bench
@@ -72,8 +79,20 @@ def test_real_bench_runs_a_boxed_panorama_and_scores_every_object(tmp_path, caps
         shutil.copy(SHARED / f, tmp_path / f)
     (tmp_path / "no_boxes.png").write_bytes((SHARED / "bathroom_mp3d.png").read_bytes())  # no boxes: skipped
     out = tmp_path / "out"
-    assert real_bench.main([str(tmp_path), "--out", str(out), "--json", str(tmp_path / "r.json"),
-                            "--set", "background.gaussian_height=64"]) == 0
+    assert (
+        real_bench.main(
+            [
+                str(tmp_path),
+                "--out",
+                str(out),
+                "--json",
+                str(tmp_path / "r.json"),
+                "--set",
+                "background.gaussian_height=64",
+            ]
+        )
+        == 0
+    )
     rows = json.loads((tmp_path / "r.json").read_text())["rows"]
     boxes = json.loads((SHARED / "bathroom_mp3d.boxes.json").read_text())
     assert sorted(r["name"] for r in rows) == sorted(boxes)

@@ -23,8 +23,16 @@ from trimesh.visual.texture import TextureVisuals
 from pipeline.assets import AssetLibrary
 from pipeline.config import ExportConfig
 from pipeline.errors import Pano3DError
-from pipeline.export import (export_scene, gaussians_from_mesh, points_to_axes, read_ply, transform_from_axes,
-                             transform_to_axes, world_to_axes, write_scene_glb)
+from pipeline.export import (
+    export_scene,
+    gaussians_from_mesh,
+    points_to_axes,
+    read_ply,
+    transform_from_axes,
+    transform_to_axes,
+    world_to_axes,
+    write_scene_glb,
+)
 from pipeline.export.previews import SceneCaster, mask_iou
 from pipeline.export.scene_export import file_stems
 from pipeline.export.splats import gaussian_count, raise_degree
@@ -35,8 +43,7 @@ from pipeline.preview import palette
 from pipeline.render.mesh_gaussians import FOOTPRINT, OPACITY, THICKNESS
 from pipeline.render.raycast import RayCaster
 from pipeline.render.splat import render_gaussians
-from pipeline.scene import (Asset, Background, Instance, Layout, ObjectResult, Panorama, SceneInputs,
-                            SceneResult)
+from pipeline.scene import Asset, Background, Instance, Layout, ObjectResult, Panorama, SceneInputs, SceneResult
 from pipeline.synth.room import room_meshes
 from pipeline.synth.scene import generate_scene
 
@@ -74,8 +81,7 @@ def synth():
     rng = np.random.default_rng(0)
     background = replace(background, sh_rest=rng.normal(0, 0.1, background.sh_rest.shape))
     layout = Layout(scene.room.camera_height, scene.room.height, scene.room.polygon, "gt")
-    result = SceneResult(objects, Background(layout=layout, gaussians=background, mesh=room),
-                         scene.room.camera_height)
+    result = SceneResult(objects, Background(layout=layout, gaussians=background, mesh=room), scene.room.camera_height)
     instances = [Instance(p.name, p.label, mask=scene.instance == k) for k, p in enumerate(scene.objects)]
     inputs = SceneInputs(Panorama(scene.rgb), instances, camera_height=scene.room.camera_height)
     return scene, result, inputs
@@ -100,7 +106,7 @@ def glb_json(path: Path) -> dict:
     assert (magic, version, length) == (b"glTF", 2, len(data))
     chunk_length, chunk_type = struct.unpack_from("<I4s", data, 12)
     assert chunk_type == b"JSON"
-    return json.loads(data[20:20 + chunk_length])
+    return json.loads(data[20 : 20 + chunk_length])
 
 
 def on_surface(points: np.ndarray, triangles: np.ndarray, tol: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
@@ -111,12 +117,12 @@ def on_surface(points: np.ndarray, triangles: np.ndarray, tol: float = 1e-6) -> 
     keep = np.linalg.norm(n, axis=1) > 1e-12  # degenerate faces hold no samples
     a, b, c, n = a[keep], b[keep], c[keep], n[keep]
     n /= np.linalg.norm(n, axis=1, keepdims=True)
-    rel = points[:, None, :] - a[None]                           # (N, F, 3)
+    rel = points[:, None, :] - a[None]  # (N, F, 3)
     dist = np.abs(np.einsum("nfc,fc->nf", rel, n))
     e1, e2 = b - a, c - a
     d00, d01, d11 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
     d20, d21 = np.einsum("nfc,fc->nf", rel, e1), np.einsum("nfc,fc->nf", rel, e2)
-    den = d00 * d11 - d01 ** 2
+    den = d00 * d11 - d01**2
     v = (d11 * d20 - d01 * d21) / den
     w = (d00 * d21 - d01 * d20) / den
     inside = (v >= -tol) & (w >= -tol) & (v + w <= 1 + tol)
@@ -141,7 +147,9 @@ def test_axes_are_rotations_and_conjugation_matches_points():
         C = world_to_axes(axes)
         assert np.isclose(np.linalg.det(C[:3, :3]), 1.0)
         Te = transform_to_axes(T, axes)
-        np.testing.assert_allclose(transform_points(Te, points_to_axes(p, axes)), points_to_axes(transform_points(T, p), axes))
+        np.testing.assert_allclose(
+            transform_points(Te, points_to_axes(p, axes)), points_to_axes(transform_points(T, p), axes)
+        )
         np.testing.assert_allclose(transform_from_axes(Te, axes), T)
     with pytest.raises(Pano3DError, match="unknown export axes 'x-up'"):
         world_to_axes("x-up")
@@ -155,8 +163,9 @@ def validate(path: Path) -> dict:
         pytest.skip("node is not installed: the Khronos glTF-Validator (tools/gltf-validate) needs Node.js")
     if not (VALIDATOR / "node_modules" / "gltf-validator").is_dir():
         pytest.fail("tools/gltf-validate/node_modules is missing: run `make install` (it runs npm install there)")
-    run = subprocess.run(["node", str(VALIDATOR / "validate.mjs"), str(path)], capture_output=True, text=True,
-                         timeout=60)
+    run = subprocess.run(
+        ["node", str(VALIDATOR / "validate.mjs"), str(path)], capture_output=True, text=True, timeout=60
+    )
     assert run.returncode in (0, 1), run.stderr
     return json.loads(run.stdout)
 
@@ -195,8 +204,9 @@ def test_scene_glb_has_one_node_per_placed_object(synth, exported):
         expected = points_to_axes(transform_points(obj.T, obj.asset.mesh.vertices), "y-up")
         np.testing.assert_allclose(world, expected, atol=1e-6)
         # The node's own mesh is the local mesh in glTF axes (upright, centred on its pivot).
-        np.testing.assert_allclose(scene.geometry[geometry].vertices,
-                                   points_to_axes(obj.asset.mesh.vertices, "y-up"), atol=1e-6)
+        np.testing.assert_allclose(
+            scene.geometry[geometry].vertices, points_to_axes(obj.asset.mesh.vertices, "y-up"), atol=1e-6
+        )
 
 
 def test_every_material_is_explicit_and_non_metallic(synth, exported):
@@ -276,8 +286,9 @@ def test_gaussians_lie_on_the_placed_surface_with_vertex_colours():
     # Flat discs: equal in-plane scales from the spacing, the thin axis along the face normal.
     spacing = np.sqrt(area / len(g))
     sigma = FOOTPRINT * spacing
-    np.testing.assert_allclose(np.exp(g.log_scales), np.broadcast_to([sigma, sigma, THICKNESS * sigma], (len(g), 3)),
-                               rtol=1e-9)
+    np.testing.assert_allclose(
+        np.exp(g.log_scales), np.broadcast_to([sigma, sigma, THICKNESS * sigma], (len(g), 3)), rtol=1e-9
+    )
     tri = world[mesh.faces[face]]
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     normal /= np.linalg.norm(normal, axis=1, keepdims=True)
@@ -291,7 +302,7 @@ def test_gaussian_colours_follow_the_texture():
     image = np.zeros((64, 64, 3), np.uint8)
     blocks = {(0, 0): (255, 0, 0), (0, 1): (0, 255, 0), (1, 0): (0, 0, 255), (1, 1): (255, 255, 0)}
     for (row, col), rgb in blocks.items():
-        image[row * 32:(row + 1) * 32, col * 32:(col + 1) * 32] = rgb
+        image[row * 32 : (row + 1) * 32, col * 32 : (col + 1) * 32] = rgb
     vertices = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
     quad = trimesh.Trimesh(vertices, [[0, 1, 2], [0, 2, 3]], process=False)
     quad.visual = TextureVisuals(uv=vertices[:, :2], material=PBRMaterial(baseColorTexture=Image.fromarray(image)))
@@ -341,8 +352,12 @@ def test_the_scene_budget_thins_every_sampled_object_alike(synth, exported, tmp_
         assert own[o.name] == gaussian_count(o.asset.mesh, o.T, DENSITY, ExportConfig().max_object_gaussians)
     total = sum(own.values())
     budget = total // 3
-    export_scene(result, inputs, tmp_path, ExportConfig(object_gaussians_per_m2=DENSITY, max_scene_gaussians=budget,
-                                                        previews=False))
+    export_scene(
+        result,
+        inputs,
+        tmp_path,
+        ExportConfig(object_gaussians_per_m2=DENSITY, max_scene_gaussians=budget, previews=False),
+    )
     thinned = {name: len(read_ply(tmp_path / "objects" / f"{name}.ply")) for name in own}
     assert budget - len(own) <= sum(thinned.values()) <= budget
     for name, n in own.items():
@@ -360,7 +375,9 @@ def test_object_plys_render_like_their_meshes(synth, exported):
         lon = math.degrees(math.atan2(centre[0], centre[1]))
         lat = math.degrees(math.atan2(centre[2], math.hypot(centre[0], centre[1])))
         size = np.linalg.norm(obj.T[:3, :3], axis=0).max()
-        camera = PinholeCamera.look(lon, lat, min(100.0, 2 * math.degrees(math.atan2(size, np.linalg.norm(centre)))), 96)
+        camera = PinholeCamera.look(
+            lon, lat, min(100.0, 2 * math.degrees(math.atan2(size, np.linalg.norm(centre)))), 96
+        )
         splat = render_gaussians(g, camera)
         mesh = RayCaster([(obj.asset.mesh, obj.T, 0)]).render(camera, supersample=2)
         a, b = splat.alpha > 0.5, mesh.alpha > 0.5
@@ -372,8 +389,9 @@ def test_object_plys_render_like_their_meshes(synth, exported):
 @pytest.mark.parametrize("axes", ["z-up", "y-down"])
 def test_ply_axes_option(synth, exported, tmp_path, axes):
     _, result, inputs = synth
-    files = export_scene(result, inputs, tmp_path, ExportConfig(object_gaussians_per_m2=DENSITY, ply_axes=axes,
-                                                                previews=False))
+    files = export_scene(
+        result, inputs, tmp_path, ExportConfig(object_gaussians_per_m2=DENSITY, ply_axes=axes, previews=False)
+    )
     assert not any(name.startswith("preview/") for name in files)
     out, _ = exported
     y_up = read_ply(out / "scene.ply").means.astype(np.float64)
@@ -478,8 +496,9 @@ def test_file_stems_stay_inside_the_folder_and_unique():
 def test_scene_without_placed_objects_still_exports(synth, tmp_path):
     _, result, inputs = synth
     failed = [replace(o, status="failed", error="align: no depth") for o in result.objects]
-    files = export_scene(replace(result, objects=failed, background=Background()), inputs, tmp_path,
-                         ExportConfig(previews=True))
+    files = export_scene(
+        replace(result, objects=failed, background=Background()), inputs, tmp_path, ExportConfig(previews=True)
+    )
     assert validate(tmp_path / "scene.glb")["issues"]["numErrors"] == 0
     assert len(read_ply(tmp_path / "scene.ply")) == 0
     assert "background.ply" not in files

@@ -51,8 +51,9 @@ def library_of(ids, folder) -> AssetLibrary:
         entry = shipped.entry(i)
         shutil.copy(shipped.folder / entry.file, folder / entry.file)
         entries.append(json.loads(entry.model_dump_json()))
-    (folder / "catalogue.json").write_text(json.dumps({"format": "pano3d-asset-catalogue", "version": 1,
-                                                       "assets": entries}))
+    (folder / "catalogue.json").write_text(
+        json.dumps({"format": "pano3d-asset-catalogue", "version": 1, "assets": entries})
+    )
     return AssetLibrary.from_folder(folder)
 
 
@@ -82,8 +83,12 @@ def metric_T(lib: AssetLibrary, asset_id: str, centre, yaw: float) -> np.ndarray
 def render_pano(parts: list[tuple[trimesh.Trimesh, np.ndarray]]):
     """A panorama of the parts (instance k = part k): rgb uint8, ray-length depth, instance ids."""
     caster = RayCaster([(m, T, k) for k, (m, T) in enumerate(parts)])
-    r = caster.render(EquirectCamera(np.eye(4), PANO_H), supersample=2, light=Light(ambient=0.55, diffuse=0.45),
-                      background=(0.8, 0.8, 0.8))
+    r = caster.render(
+        EquirectCamera(np.eye(4), PANO_H),
+        supersample=2,
+        light=Light(ambient=0.55, diffuse=0.45),
+        background=(0.8, 0.8, 0.8),
+    )
     rgb = np.clip(np.round(r.rgb * 255), 0, 255).astype(np.uint8)
     return rgb, r.depth.astype(np.float32), r.instance
 
@@ -97,6 +102,7 @@ def crop_of(lib, asset_id, centre, yaw, occluder=None):
 
 
 # -- template cache -------------------------------------------------------------------
+
 
 def test_templates_are_cached_per_asset_content_and_settings(tiny_library, tmp_path, monkeypatch):
     settings = TemplateSettings(resolution=48, supersample=1)
@@ -143,11 +149,15 @@ def test_cache_root_honours_the_environment(monkeypatch, tmp_path):
 
 # -- library retrieval ----------------------------------------------------------------
 
-@pytest.mark.parametrize("asset_id, centre, yaw_deg", [
-    ("chairRounded", (1.2, 2.0), 150.0),
-    ("loungeSofa", (-2.5, 0.8), 75.0),
-    ("tableCoffee", (0.5, -2.2), 10.0),
-])
+
+@pytest.mark.parametrize(
+    "asset_id, centre, yaw_deg",
+    [
+        ("chairRounded", (1.2, 2.0), 150.0),
+        ("loungeSofa", (-2.5, 0.8), 75.0),
+        ("tableCoffee", (0.5, -2.2), 10.0),
+    ],
+)
 def test_library_finds_the_asset_without_a_label_and_its_yaw(tiny_library, generator, asset_id, centre, yaw_deg):
     view, _ = crop_of(tiny_library, asset_id, centre, math.radians(yaw_deg))
     found = generator.generate(view, None, seed=0)
@@ -159,8 +169,9 @@ def test_library_finds_the_asset_without_a_label_and_its_yaw(tiny_library, gener
     assert abs((hi - lo).max() - 1.0) < 1e-6 and np.allclose(lo + hi, 0.0, atol=1e-6)
     assert best.hints["size"] == tuple(tiny_library.entry(asset_id).size)
     # The yaw hint turned into a world yaw is the placement's (the chair has no mirror symmetry).
-    err = math.degrees(abs(math.remainder(object_yaw(view, best.hints["yaw_deg"]) - math.radians(yaw_deg),
-                                          2 * math.pi)))
+    err = math.degrees(
+        abs(math.remainder(object_yaw(view, best.hints["yaw_deg"]) - math.radians(yaw_deg), 2 * math.pi))
+    )
     assert err < 15.0 or asset_id == "tableCoffee" and abs(err - 180.0) < 15.0
 
 
@@ -192,8 +203,11 @@ def test_occluded_instance_is_still_found(tiny_library, generator):
 
 # -- depth-lift -----------------------------------------------------------------------
 
-@pytest.mark.parametrize("asset_id, centre, yaw_deg", [("chair", (1.0, 1.6), 200.0), ("loungeSofa", (-2.0, -1.0), 40.0),
-                                                       ("bedDouble", (2.2, -0.8), 95.0)])
+
+@pytest.mark.parametrize(
+    "asset_id, centre, yaw_deg",
+    [("chair", (1.0, 1.6), 200.0), ("loungeSofa", (-2.0, -1.0), 40.0), ("bedDouble", (2.2, -0.8), 95.0)],
+)
 def test_depth_lift_is_watertight_and_on_the_visible_surface(tiny_library, asset_id, centre, yaw_deg):
     view, T = crop_of(tiny_library, asset_id, centre, math.radians(yaw_deg))
     closed, n_front, coverage = lift_surface(view)
@@ -241,31 +255,40 @@ def test_depth_lift_without_depth_says_what_to_do(tiny_library):
 
 # -- upload and the stage backends ----------------------------------------------------
 
+
 def stage_state(tiny_library, names_assets: dict[str, str], assets: dict[str, str]) -> PipelineState:
     crops = {}
     for k, (name, asset_id) in enumerate(names_assets.items()):
         crops[name], _ = crop_of(tiny_library, asset_id, (1.0 + k, 1.5), 0.5)
-    inputs = SceneInputs(Panorama(np.zeros((8, 16, 3), np.uint8)),
-                         [Instance(n, n.rsplit("_", 1)[0]) for n in names_assets], assets=assets)
+    inputs = SceneInputs(
+        Panorama(np.zeros((8, 16, 3), np.uint8)),
+        [Instance(n, n.rsplit("_", 1)[0]) for n in names_assets],
+        assets=assets,
+    )
     state = PipelineState(inputs=inputs, crops=crops)
     state.objects = {n: ObjectResult(n, n.rsplit("_", 1)[0]) for n in names_assets}
     return state
 
 
 def stage_context(tmp_path, tiny_library, cache_dir, **generate) -> StageContext:
-    config = PipelineConfig.model_validate({"generate": {"library": str(tiny_library.folder),
-                                                         "cache_dir": str(cache_dir), **generate}})
+    config = PipelineConfig.model_validate(
+        {"generate": {"library": str(tiny_library.folder), "cache_dir": str(cache_dir), **generate}}
+    )
     return StageContext("generate", config, tmp_path, None, lambda *a, **k: None, lambda: None)
 
 
-def test_upload_uses_the_file_for_its_instance_and_fails_a_broken_one_alone(tiny_library, cache_dir, generator,
-                                                                             tmp_path):
-    box = trimesh.creation.box((0.4, 2.0, 0.8))      # glTF axes: tall along +Y
+def test_upload_uses_the_file_for_its_instance_and_fails_a_broken_one_alone(
+    tiny_library, cache_dir, generator, tmp_path
+):
+    box = trimesh.creation.box((0.4, 2.0, 0.8))  # glTF axes: tall along +Y
     box.apply_translation((5.0, 1.0, -3.0))
     box.export(tmp_path / "sculpture_0.glb")
     (tmp_path / "crate_0.glb").write_bytes(b"glTF not really")
-    state = stage_state(tiny_library, {"sculpture_0": "chair", "crate_0": "chair", "chair_0": "chairRounded"},
-                        {"sculpture_0": str(tmp_path / "sculpture_0.glb"), "crate_0": str(tmp_path / "crate_0.glb")})
+    state = stage_state(
+        tiny_library,
+        {"sculpture_0": "chair", "crate_0": "chair", "chair_0": "chairRounded"},
+        {"sculpture_0": str(tmp_path / "sculpture_0.glb"), "crate_0": str(tmp_path / "crate_0.glb")},
+    )
     out = generate_stage.upload(state, stage_context(tmp_path, tiny_library, cache_dir))
     objects = out["objects"]
     sculpture = objects["sculpture_0"].asset
@@ -277,7 +300,7 @@ def test_upload_uses_the_file_for_its_instance_and_fails_a_broken_one_alone(tiny
 
 
 def test_uploaded_obj_axes_come_from_the_config(tmp_path):
-    box = trimesh.creation.box((0.4, 0.6, 1.0))      # tall along +Z
+    box = trimesh.creation.box((0.4, 0.6, 1.0))  # tall along +Z
     box.export(tmp_path / "thing.obj")
     (asset,) = UploadGenerator(tmp_path / "thing.obj", up="+z").generate(None, None, 0)
     np.testing.assert_allclose(asset.mesh.extents, [0.4, 0.6, 1.0], atol=1e-6)
@@ -309,6 +332,7 @@ def test_generate_backends_are_registered_and_library_is_the_default():
 
 # -- top-k placement ------------------------------------------------------------------
 
+
 def test_top_k_keeps_the_candidate_whose_silhouette_fits(tiny_library):
     view, T = crop_of(tiny_library, "chairRounded", (1.2, 2.0), 1.0)
     right = Asset("library:chairRounded", mesh=tiny_library.load("chairRounded"))
@@ -334,6 +358,7 @@ def kitchen_library(tmp_path_factory) -> AssetLibrary:
 def test_relief_maps_are_scale_free_and_compare_offset_free():
     from pipeline.generators.appearance import relief
     from pipeline.generators.retrieval import relief_similarity
+
     mask = np.zeros((64, 64), bool)
     mask[8:56, 8:56] = True
     ramp = np.tile(np.linspace(2.0, 3.0, 64, dtype=np.float32), (64, 1))  # a plane receding to the right
@@ -357,6 +382,7 @@ def test_depth_relief_tells_a_sink_from_a_cabinet_and_its_front_from_its_back(ki
     assert err < 20.0
     # Without depth nothing measures the basin: the sink's lead, if any, shrinks.
     import dataclasses
+
     flat = gen.rank(dataclasses.replace(view, depth=None), list(KITCHEN))
     lead = {m.asset_id: m.score for m in found}
     lead_flat = {m.asset_id: m.score for m in flat}
@@ -391,8 +417,9 @@ def test_query_measures_elevation_and_height_from_depth_and_camera_height(shelf_
     assert q.elevation_m == pytest.approx(lift, abs=0.03)
     assert q.height_m == pytest.approx(shelf_library.entry(asset_id).size[2], rel=0.05)
     # Without the camera height there is no floor to measure from, and no depth keeps none.
-    unknown = crop_query(raised_crop(shelf_library, asset_id, (0.4, 2.2), math.radians(170.0), lift, None),
-                         TemplateSettings())
+    unknown = crop_query(
+        raised_crop(shelf_library, asset_id, (0.4, 2.2), math.radians(170.0), lift, None), TemplateSettings()
+    )
     assert unknown.elevation_m is None and unknown.height_m is None
     rgb, _, instance = render_pano([(shelf_library.load(asset_id), metric_T(shelf_library, asset_id, (0.4, 2.2), 0.0))])
     assert crop_instance(rgb, instance == 0, None, CROP, 0.1, 0.85, 1.5).camera_height is None
@@ -416,6 +443,7 @@ def test_a_hidden_bottom_leaves_elevation_unknown(tmp_path, asset_id):
 @pytest.mark.parametrize("asset_id, lift", [("bookcaseOpenLow", 0.0), ("kitchenCabinetUpper", 1.1)])
 def test_placement_tells_a_wall_cabinet_from_a_floor_shelf(shelf_library, tmp_path, asset_id, lift):
     from pipeline.generators.retrieval import placement_similarity
+
     gen = LibraryGenerator(shelf_library, cache_dir=tmp_path)
     view = raised_crop(shelf_library, asset_id, (-0.6, 2.0), math.radians(160.0), lift)
     found = gen.rank(view, list(SHELVES))
@@ -436,18 +464,27 @@ def test_placement_tells_a_wall_cabinet_from_a_floor_shelf(shelf_library, tmp_pa
 
 # -- room context ---------------------------------------------------------------------
 
+
 def test_room_belief_leaves_each_object_out_and_weighs_votes_by_score():
     from pipeline.generators.context import ROOM_PRIOR, leave_one_out, room_votes
 
     rooms = ("bathroom", "bedroom", "kitchen")
-    votes = {"toilet_0": room_votes(("bathroom",), 0.8), "sink_0": room_votes(("bathroom", "kitchen"), 0.6),
-             "bed_0": room_votes(("bedroom",), 0.2)}
+    votes = {
+        "toilet_0": room_votes(("bathroom",), 0.8),
+        "sink_0": room_votes(("bathroom", "kitchen"), 0.6),
+        "bed_0": room_votes(("bedroom",), 0.2),
+    }
     assert votes["sink_0"] == {"bathroom": 0.3, "kitchen": 0.3}
     beliefs = leave_one_out(votes, rooms)
     toilet = beliefs["toilet_0"].probabilities  # the sink and the bed, not its own vote
     total = 3 * ROOM_PRIOR + 0.6 + 0.2
-    assert toilet == pytest.approx({"bathroom": (ROOM_PRIOR + 0.3) / total, "bedroom": (ROOM_PRIOR + 0.2) / total,
-                                    "kitchen": (ROOM_PRIOR + 0.3) / total})
+    assert toilet == pytest.approx(
+        {
+            "bathroom": (ROOM_PRIOR + 0.3) / total,
+            "bedroom": (ROOM_PRIOR + 0.2) / total,
+            "kitchen": (ROOM_PRIOR + 0.3) / total,
+        }
+    )
     assert max(beliefs["bed_0"].probabilities, key=beliefs["bed_0"].probabilities.get) == "bathroom"
     alone = leave_one_out({"chair_0": room_votes(("office",), 0.9)}, rooms)["chair_0"].probabilities
     assert alone == pytest.approx({r: 1 / 3 for r in rooms})  # nobody else: no opinion
@@ -458,9 +495,9 @@ def test_context_factor_is_one_in_the_likely_room_and_the_floor_in_none():
 
     belief = RoomBelief({"bathroom": 0.6, "living room": 0.3, "bedroom": 0.1})
     assert belief.factor(("bathroom",)) == 1.0
-    assert belief.factor(("living room", "bathroom")) == 1.0   # its most likely room counts
+    assert belief.factor(("living room", "bathroom")) == 1.0  # its most likely room counts
     assert belief.factor(("living room",)) == pytest.approx(CONTEXT_FLOOR + (1 - CONTEXT_FLOOR) * 0.5)
-    assert belief.factor(()) == 1.0                            # an asset that names no room type
+    assert belief.factor(()) == 1.0  # an asset that names no room type
     certain = known_room(("bathroom", "kitchen"), " Kitchen ")
     assert certain.factor(("bathroom",)) == CONTEXT_FLOOR and certain.factor(("kitchen",)) == 1.0
     assert known_room(("living room",), "Living  Room").factor(("living room",)) == 1.0
@@ -491,8 +528,9 @@ def context_library(tmp_path_factory) -> AssetLibrary:
 def unlabelled_state(library, crops_of: dict[str, str]) -> PipelineState:
     """A stage state of shipped assets' crops whose labels ("thing") match no asset."""
     shipped = AssetLibrary.default()
-    crops = {name: crop_of(shipped, asset_id, (1.0 + k, 1.5), 0.5)[0] for k, (name, asset_id) in
-             enumerate(crops_of.items())}
+    crops = {
+        name: crop_of(shipped, asset_id, (1.0 + k, 1.5), 0.5)[0] for k, (name, asset_id) in enumerate(crops_of.items())
+    }
     inputs = SceneInputs(Panorama(np.zeros((8, 16, 3), np.uint8)), [Instance(n, "thing") for n in crops_of])
     state = PipelineState(inputs=inputs, crops=crops)
     state.objects = {n: ObjectResult(n, "thing") for n in crops_of}
@@ -502,10 +540,12 @@ def unlabelled_state(library, crops_of: dict[str, str]) -> PipelineState:
 def test_a_known_room_decides_between_look_alikes(context_library, cache_dir, tmp_path):
     """A dining table (not in the library) is nearer the glass coffee table than the bathtub
     by appearance; in a bathroom the bathtub comes first, and scores stay appearance scores."""
+
     def first(**generate):
         state = unlabelled_state(context_library, {"table_0": "tableGlass"})
-        out = generate_stage.library(state, stage_context(tmp_path, context_library, cache_dir, lift_below=0.0,
-                                                          **generate))
+        out = generate_stage.library(
+            state, stage_context(tmp_path, context_library, cache_dir, lift_below=0.0, **generate)
+        )
         return [(a.hints["asset_id"], a.score) for a in out["candidates"]["table_0"]]
 
     plain = first(context=False)
@@ -514,8 +554,10 @@ def test_a_known_room_decides_between_look_alikes(context_library, cache_dir, tm
     in_bathroom = first(room="bathroom")
     assert in_bathroom[0][0] == "bathtub" and dict(in_bathroom)["bathtub"] == pytest.approx(dict(plain)["bathtub"])
     with pytest.raises(Pano3DError, match="generate.room='garage' is not a room type"):  # before any ranking
-        generate_stage.library(unlabelled_state(context_library, {"table_0": "tableGlass"}),
-                               stage_context(tmp_path, context_library, cache_dir, room="garage"))
+        generate_stage.library(
+            unlabelled_state(context_library, {"table_0": "tableGlass"}),
+            stage_context(tmp_path, context_library, cache_dir, room="garage"),
+        )
 
 
 def test_the_other_objects_point_to_the_room(context_library, cache_dir, tmp_path):
@@ -540,11 +582,17 @@ def test_the_two_passes_report_progress_forward(context_library, cache_dir, tmp_
 
     seen = []
     state = unlabelled_state(context_library, {"table_0": "tableGlass", "toilet_0": "toilet"})
-    ctx = dataclasses.replace(stage_context(tmp_path, context_library, cache_dir),
-                              report=lambda f, name, k, n: seen.append((round(f, 6), name)))
+    ctx = dataclasses.replace(
+        stage_context(tmp_path, context_library, cache_dir),
+        report=lambda f, name, k, n: seen.append((round(f, 6), name)),
+    )
     generate_stage.library(state, ctx)
-    assert seen == [(0.0, "table_0"), (RANK_SHARE / 2, "toilet_0"), (RANK_SHARE, "table_0"),
-                    (RANK_SHARE + (1 - RANK_SHARE) / 2, "toilet_0")]
+    assert seen == [
+        (0.0, "table_0"),
+        (RANK_SHARE / 2, "toilet_0"),
+        (RANK_SHARE, "table_0"),
+        (RANK_SHARE + (1 - RANK_SHARE) / 2, "toilet_0"),
+    ]
 
 
 def test_generator_bench_runs_rooms_as_the_stage_and_never_offers_the_removed_asset(tmp_path):
@@ -554,8 +602,9 @@ def test_generator_bench_runs_rooms_as_the_stage_and_never_offers_the_removed_as
     from pipeline.cli import main
     from pipeline.config import CropConfig
 
-    spec = importlib.util.spec_from_file_location("generator_bench",
-                                                  Path(__file__).parents[1] / "bench" / "generator_bench.py")
+    spec = importlib.util.spec_from_file_location(
+        "generator_bench", Path(__file__).parents[1] / "bench" / "generator_bench.py"
+    )
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
     rooms = tmp_path / "rooms"

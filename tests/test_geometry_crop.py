@@ -1,12 +1,12 @@
 import math
 
 import numpy as np
-import pytest
 import py360convert
+import pytest
 
 from pipeline.errors import Pano3DError
-from pipeline.geometry import crop_for_mask, paste_to_equirect, perspective_crop
 from pipeline.geometry import crop as C
+from pipeline.geometry import crop_for_mask, paste_to_equirect, perspective_crop
 from pipeline.geometry.camera import PinholeCamera
 from pipeline.geometry.equirect import pixel_grid_lonlat
 
@@ -41,9 +41,9 @@ def decode(img, W):
 
 def test_crop_camera_convention():
     cam = PinholeCamera.look(90.0, 0.0, 90.0, 100, 100)
-    assert np.allclose(cam.c2w[:3, 2], [1, 0, 0])          # looks along +X at lon 90
-    assert np.allclose(cam.c2w[:3, 0], [0, -1, 0])         # x_c = (cos, -sin, 0)
-    assert np.allclose(cam.c2w[:3, 1], [0, 0, -1])         # y down
+    assert np.allclose(cam.c2w[:3, 2], [1, 0, 0])  # looks along +X at lon 90
+    assert np.allclose(cam.c2w[:3, 0], [0, -1, 0])  # x_c = (cos, -sin, 0)
+    assert np.allclose(cam.c2w[:3, 1], [0, 0, -1])  # y down
     assert np.allclose(cam.K, [[50, 0, 50], [0, 50, 50], [0, 0, 1]])
     assert abs(cam.fov_deg - 90.0) < 1e-9
 
@@ -74,8 +74,13 @@ def test_agrees_with_py360convert(lon, lat, fov):
 def test_sample_map_interpolation_is_exact_enough():
     rng = np.random.default_rng(3)
     for _ in range(60):
-        cam = PinholeCamera.look(rng.uniform(-180, 180), rng.uniform(-85, 85), rng.uniform(20, 120),
-                                 int(rng.integers(16, 900)), int(rng.integers(16, 900)))
+        cam = PinholeCamera.look(
+            rng.uniform(-180, 180),
+            rng.uniform(-85, 85),
+            rng.uniform(20, 120),
+            int(rng.integers(16, 900)),
+            int(rng.integers(16, 900)),
+        )
         mx, my = C.crop_sample_map(cam, 1024)
         _, d = cam.world_rays()
         lo = np.arctan2(d[..., 0], d[..., 1])
@@ -168,13 +173,16 @@ def _mask_lonlat(H, lon0, lon1, lat0, lat1):
     return rows[:, None] & cols[None, :]
 
 
-@pytest.mark.parametrize("box", [
-    (170, -170, -10, 10),      # across the seam
-    (-30, 30, 78, 84),          # near the north pole
-    (100, 140, -85, -80),       # near the south pole
-    (-50, 50, -20, 20),         # 100 deg wide
-    (10, 40, -5, 30),
-])
+@pytest.mark.parametrize(
+    "box",
+    [
+        (170, -170, -10, 10),  # across the seam
+        (-30, 30, 78, 84),  # near the north pole
+        (100, 140, -85, -80),  # near the south pole
+        (-50, 50, -20, 20),  # 100 deg wide
+        (10, 40, -5, 30),
+    ],
+)
 def test_crop_for_mask_covers_every_pixel(box):
     H = 512
     mask = _mask_lonlat(H, *box)

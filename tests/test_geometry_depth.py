@@ -1,7 +1,12 @@
 import numpy as np
 
-from pipeline.geometry import backproject_equirect, backproject_pinhole, perspective_crop
-from pipeline.geometry import ray_length_to_zdepth, zdepth_to_ray_length
+from pipeline.geometry import (
+    backproject_equirect,
+    backproject_pinhole,
+    perspective_crop,
+    ray_length_to_zdepth,
+    zdepth_to_ray_length,
+)
 from pipeline.geometry.camera import PinholeCamera
 
 
@@ -26,6 +31,7 @@ def test_crop_depth_agrees_with_panorama_geometry():
     # a room-like panorama depth: a plane floor z = -1.5 seen from the origin
     H = 256
     from pipeline.geometry.equirect import pixel_grid_directions
+
     d = pixel_grid_directions(H)
     ray = np.where(d[..., 2] < -0.05, -1.5 / np.minimum(d[..., 2], -1e-9), 0.0).astype(np.float32)
     crop, cam = perspective_crop(ray, 40.0, -50.0, 60.0, 128)

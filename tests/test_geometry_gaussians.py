@@ -1,8 +1,7 @@
 import numpy as np
 
 from pipeline.geometry import transforms as X
-from pipeline.geometry.gaussians import (Gaussians, eval_sh, rgb_to_sh_dc, rotate_sh, sh_dc_to_rgb,
-                                         transform_gaussians)
+from pipeline.geometry.gaussians import Gaussians, eval_sh, rgb_to_sh_dc, rotate_sh, sh_dc_to_rgb, transform_gaussians
 
 
 def random_T(rng):
@@ -12,9 +11,14 @@ def random_T(rng):
 def one_gaussian(rng, degree=0):
     K = (degree + 1) ** 2 - 1
     q = rng.normal(size=(1, 4))
-    return Gaussians(means=rng.normal(size=(1, 3)), log_scales=np.log(rng.uniform(0.05, 0.5, (1, 3))),
-                     quats=q / np.linalg.norm(q), opacity_logits=np.zeros(1), sh_dc=rng.normal(size=(1, 3)),
-                     sh_rest=rng.normal(size=(1, K, 3)))
+    return Gaussians(
+        means=rng.normal(size=(1, 3)),
+        log_scales=np.log(rng.uniform(0.05, 0.5, (1, 3))),
+        quats=q / np.linalg.norm(q),
+        opacity_logits=np.zeros(1),
+        sh_dc=rng.normal(size=(1, 3)),
+        sh_rest=rng.normal(size=(1, K, 3)),
+    )
 
 
 def test_transformed_covariance_matches_pushed_samples():
@@ -40,8 +44,14 @@ def test_batch_transform_many():
     rng = np.random.default_rng(1)
     n = 1000
     q = rng.normal(size=(n, 4))
-    g = Gaussians(rng.normal(size=(n, 3)), rng.normal(size=(n, 3)) * 0.3 - 2, q / np.linalg.norm(q, axis=1)[:, None],
-                  rng.normal(size=n), rng.normal(size=(n, 3)), rng.normal(size=(n, 15, 3)))
+    g = Gaussians(
+        rng.normal(size=(n, 3)),
+        rng.normal(size=(n, 3)) * 0.3 - 2,
+        q / np.linalg.norm(q, axis=1)[:, None],
+        rng.normal(size=n),
+        rng.normal(size=(n, 3)),
+        rng.normal(size=(n, 15, 3)),
+    )
     T = random_T(rng)
     g2 = transform_gaussians(g, T)
     A = T[:3, :3]
@@ -83,8 +93,14 @@ def test_similarity_fast_path_matches_general_decomposition():
     rng = np.random.default_rng(5)
     n = 200
     q = rng.normal(size=(n, 4))
-    g = Gaussians(rng.normal(size=(n, 3)), rng.normal(size=(n, 3)) * 0.3 - 2, q / np.linalg.norm(q, axis=1)[:, None],
-                  rng.normal(size=n), rng.normal(size=(n, 3)), rng.normal(size=(n, 8, 3)))
+    g = Gaussians(
+        rng.normal(size=(n, 3)),
+        rng.normal(size=(n, 3)) * 0.3 - 2,
+        q / np.linalg.norm(q, axis=1)[:, None],
+        rng.normal(size=n),
+        rng.normal(size=(n, 3)),
+        rng.normal(size=(n, 8, 3)),
+    )
     T = X.affine_from_rts(X.euler_zyx(0.3, -1.0, 2.0), rng.normal(size=3), 1.7)  # uniform scale
     g2 = transform_gaussians(g, T)
     A = T[:3, :3]

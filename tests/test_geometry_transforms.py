@@ -83,8 +83,9 @@ def test_pose_chaining_recovers_T(seed):
     crop = PinholeCamera.look(rng.uniform(-180, 180), rng.uniform(-40, 40), 60, 518)
     P0_world = crop.c2w
     # reference camera 1 (conventions section 4) in the scaled local frame
-    ref = PinholeCamera.look(0.0, -20.0, 40.0, 518, position=-2.6 * np.array(
-        [0.0, math.cos(math.radians(-20)), math.sin(math.radians(-20))]))
+    ref = PinholeCamera.look(
+        0.0, -20.0, 40.0, 518, position=-2.6 * np.array([0.0, math.cos(math.radians(-20)), math.sin(math.radians(-20))])
+    )
     P1_local = ref.c2w
     rigid = X.affine_from_rts(R, t, 1.0)
     P0_local = X.se3_inverse(rigid) @ P0_world

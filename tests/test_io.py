@@ -13,8 +13,16 @@ from PIL import Image
 from pipeline.cli import main
 from pipeline.config import InputConfig
 from pipeline.errors import Pano3DError
-from pipeline.io import (box_region, decode_rle, encode_rle, load_depth, load_inputs, load_panorama,
-                         load_scene_folder, mask_box)
+from pipeline.io import (
+    box_region,
+    decode_rle,
+    encode_rle,
+    load_depth,
+    load_inputs,
+    load_panorama,
+    load_scene_folder,
+    mask_box,
+)
 from pipeline.io.rle import counts_to_string, string_to_counts
 
 
@@ -106,8 +114,9 @@ def test_label_map_with_plain_labels_and_without(tmp_path, room, ref):
     (tmp_path / "labels.json").write_text(json.dumps({str(k + 1): i.label for k, i in enumerate(ref.instances)}))
     pano = room / "panoramas" / "pano.png"
     # plain labels: names <label>_<k> per label in id order, which is the generator's scheme
-    same_instances(load_inputs(pano, label_map=tmp_path / "ids.png", labels=tmp_path / "labels.json").instances,
-                   ref.instances)
+    same_instances(
+        load_inputs(pano, label_map=tmp_path / "ids.png", labels=tmp_path / "labels.json").instances, ref.instances
+    )
     bare = load_inputs(pano, label_map=tmp_path / "ids.png").instances
     assert [(i.name, i.label) for i in bare] == [(f"object_{k + 1}", "object") for k in range(len(ref.instances))]
     assert all(np.array_equal(a.mask, b.mask) for a, b in zip(bare, ref.instances))
@@ -142,13 +151,25 @@ def test_coco_annotations_file(tmp_path, room, ref):
     anns, cats = [], {}
     for k, inst in enumerate(ref.instances):
         cid = cats.setdefault(inst.label, len(cats) + 1)
-        anns.append({"id": k + 1, "image_id": 7, "category_id": cid, "iscrowd": 0,
-                     "segmentation": encode_rle(inst.mask, compressed=k % 2 == 0)})
+        anns.append(
+            {
+                "id": k + 1,
+                "image_id": 7,
+                "category_id": cid,
+                "iscrowd": 0,
+                "segmentation": encode_rle(inst.mask, compressed=k % 2 == 0),
+            }
+        )
     # another image's annotation in the same file: only the panorama's image is used
     anns.append({"id": 99, "image_id": 8, "category_id": 1, "segmentation": encode_rle(ref.instances[0].mask)})
-    coco = {"images": [{"id": 7, "file_name": "pano.png", "height": 256, "width": 512},
-                       {"id": 8, "file_name": "other.jpg", "height": 256, "width": 512}],
-            "annotations": anns, "categories": [{"id": v, "name": k} for k, v in cats.items()]}
+    coco = {
+        "images": [
+            {"id": 7, "file_name": "pano.png", "height": 256, "width": 512},
+            {"id": 8, "file_name": "other.jpg", "height": 256, "width": 512},
+        ],
+        "annotations": anns,
+        "categories": [{"id": v, "name": k} for k, v in cats.items()],
+    }
     (tmp_path / "coco.json").write_text(json.dumps(coco))
     got = load_inputs(room / "panoramas" / "pano.png", coco=tmp_path / "coco.json")
     same_instances(got.instances, ref.instances)
@@ -158,8 +179,10 @@ def test_coco_annotations_file(tmp_path, room, ref):
 
 
 def test_sam_records_with_names_and_list_counts(tmp_path, room, ref):
-    records = [{"segmentation": encode_rle(i.mask, compressed=False), "name": i.name, "predicted_iou": 0.9}
-               for i in ref.instances]
+    records = [
+        {"segmentation": encode_rle(i.mask, compressed=False), "name": i.name, "predicted_iou": 0.9}
+        for i in ref.instances
+    ]
     (tmp_path / "sam.json").write_text(json.dumps(records))
     same_instances(load_inputs(room / "panoramas" / "pano.png", coco=tmp_path / "sam.json").instances, ref.instances)
     anonymous = [{"segmentation": encode_rle(i.mask)} for i in ref.instances]
@@ -273,13 +296,16 @@ def test_mask_of_another_size_is_resized(tmp_path, room, ref):
     assert any(f"{len(ref.instances)} mask(s) of 256 x 128 pixels resized" in w for w in got.warnings)
     for g, r in zip(got.instances, ref.instances):
         assert g.mask.shape == (256, 512)
-        assert np.array_equal(g.mask, cv2.resize(r.mask[::2, ::2].astype(np.uint8), (512, 256),
-                                                 interpolation=cv2.INTER_NEAREST).astype(bool))
+        assert np.array_equal(
+            g.mask,
+            cv2.resize(r.mask[::2, ::2].astype(np.uint8), (512, 256), interpolation=cv2.INTER_NEAREST).astype(bool),
+        )
     square = tmp_path / "square"
     square.mkdir()
     write_mask(square / "chair_0.png", np.ones((100, 100), bool))
-    expect_error(["100 x 100", "512 x 256", "whole panorama"], load_inputs, room / "panoramas" / "pano.png",
-                 masks=square)
+    expect_error(
+        ["100 x 100", "512 x 256", "whole panorama"], load_inputs, room / "panoramas" / "pano.png", masks=square
+    )
 
 
 def test_empty_and_tiny_masks_are_skipped(tmp_path, room, ref):
@@ -302,16 +328,22 @@ def test_empty_and_tiny_masks_are_skipped(tmp_path, room, ref):
 
 def test_too_many_instances(room):
     n = len(list((room / "masks" / "pano").iterdir()))
-    expect_error([f"{n} instances", "max_instances = 3", "--set inputs.max_instances"],
-                 load_inputs, room, config=InputConfig(max_instances=3))
+    expect_error(
+        [f"{n} instances", "max_instances = 3", "--set inputs.max_instances"],
+        load_inputs,
+        room,
+        config=InputConfig(max_instances=3),
+    )
 
 
 def test_names_sanitised_and_made_unique(tmp_path, room, ref):
     m = ref.instances[0].mask
-    records = [{"segmentation": encode_rle(m), "name": "my chair #1"},
-               {"segmentation": encode_rle(m), "name": "../../etc/passwd"},
-               {"segmentation": encode_rle(m), "name": "lamp"},
-               {"segmentation": encode_rle(m), "name": "LAMP"}]
+    records = [
+        {"segmentation": encode_rle(m), "name": "my chair #1"},
+        {"segmentation": encode_rle(m), "name": "../../etc/passwd"},
+        {"segmentation": encode_rle(m), "name": "lamp"},
+        {"segmentation": encode_rle(m), "name": "LAMP"},
+    ]
     (tmp_path / "sam.json").write_text(json.dumps(records))
     got = load_inputs(room / "panoramas" / "pano.png", coco=tmp_path / "sam.json")
     assert [i.name for i in got.instances] == ["my_chair_1", "etc_passwd", "lamp", "LAMP_2"]
@@ -414,7 +446,7 @@ def test_rle_round_trip():
             rle = encode_rle(m, compressed)
             assert isinstance(rle["counts"], str if compressed else list)
             assert np.array_equal(decode_rle(json.loads(json.dumps(rle))), m)
-    counts = [0, 5, 100000, 3, 7, 1, 2 ** 20, 12]
+    counts = [0, 5, 100000, 3, 7, 1, 2**20, 12]
     assert string_to_counts(counts_to_string(counts)) == counts
 
 

@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
-
 from test_background import render_room
 
 from pipeline.benchmark import write_doc_section
@@ -43,12 +42,15 @@ def test_bench_scores_a_room_in_both_settings(tmp_path, capsys):
     room = tmp_path / "rooms" / "rect"
     (room / "panoramas").mkdir(parents=True)
     Image.fromarray(render_room(polygon)).save(room / "panoramas" / "pano.png")
-    (room / "gt_real.json").write_text(json.dumps({"camera_height": 1.5,
-                                                   "room": {"polygon": polygon.tolist(), "height": 2.7}}))
+    (room / "gt_real.json").write_text(
+        json.dumps({"camera_height": 1.5, "room": {"polygon": polygon.tolist(), "height": 2.7}})
+    )
     (tmp_path / "rooms" / "no_layout").mkdir()
     (tmp_path / "rooms" / "no_layout" / "gt_real.json").write_text("{}")
-    rows = [{"room": name, **{s: bench.score(rgb, truth, s) for s in bench.SETTINGS}}
-            for name, rgb, truth in bench.real_rooms(tmp_path / "rooms")]
+    rows = [
+        {"room": name, **{s: bench.score(rgb, truth, s) for s in bench.SETTINGS}}
+        for name, rgb, truth in bench.real_rooms(tmp_path / "rooms")
+    ]
     assert [r["room"] for r in rows] == ["rect"]
     given, image = rows[0]["given"], rows[0]["image"]
     assert given["iou2d"] > 0.95 and given["iou3d"] > 0.9 and abs(given["ceil"]) < 0.1
@@ -73,8 +75,10 @@ def test_bench_reads_the_real_rooms():
 
 def test_tilt_section_reports_the_worst_error_and_the_twins():
     bench = _bench()
-    tilted = [{"room": "synth 0", "roll": 5.0, "pitch": -3.0, "found": (5.2, -3.1), "error": 0.2},
-              {"room": "synth 1", "roll": -12.0, "pitch": 9.0, "found": (-12.0, 9.7), "error": 0.7}]
+    tilted = [
+        {"room": "synth 0", "roll": 5.0, "pitch": -3.0, "found": (5.2, -3.1), "error": 0.2},
+        {"room": "synth 1", "roll": -12.0, "pitch": 9.0, "found": (-12.0, 9.7), "error": 0.7},
+    ]
     twins = [{"room": "synth 0", "level": 0.61, "tilted": 0.60}]
     text = bench.tilt_report(tilted, twins)
     assert "largest error 0.70 deg" in text and "| synth 1 | -12.00 / +9.00 | -12.00 / +9.70 |" in text

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 from shapely.geometry import Point, Polygon
+from test_background import render_room
 
 from pipeline.background import room_layout
 from pipeline.background.robust import check_layout
@@ -17,8 +18,6 @@ from pipeline.config import PipelineConfig
 from pipeline.runner import PipelineState, StageContext
 from pipeline.scene import Asset, Layout, ObjectResult, Panorama, SceneInputs
 from pipeline.stages.background import classical
-
-from test_background import render_room
 
 SQUARE = np.array([[-2.0, -2.0], [2.0, -2.0], [2.0, 2.0], [-2.0, 2.0]])
 RECT = np.array([[-2.0, -1.5], [3.0, -1.5], [3.0, 2.5], [-2.0, 2.5]])
@@ -34,11 +33,11 @@ def test_each_check_rejects_its_absurd_layout():
     assert "camera" in check_layout(Layout(1.5, 2.7, SQUARE + 5.0))
     assert "cross" in check_layout(Layout(1.5, 2.7, SQUARE[[0, 2, 1, 3]]))
     assert "small" in check_layout(Layout(1.5, 2.7, SQUARE * 0.1))
-    assert "far" in check_layout(Layout(1.5, 2.7, SQUARE * 12.0))     # a 48 m room for a 1.5 m camera
+    assert "far" in check_layout(Layout(1.5, 2.7, SQUARE * 12.0))  # a 48 m room for a 1.5 m camera
     assert "ceiling" in check_layout(Layout(1.5, 1.55, SQUARE))
     assert "ceiling" in check_layout(Layout(1.5, 9.0, SQUARE))
     inside, outside = np.array([[1.0, 1.0], [2.2, 0.0]]), np.array([[1.0, 1.0], [3.0, 0.0]])
-    assert check_layout(Layout(1.5, 2.7, SQUARE), inside) is None    # within the margin of a wall
+    assert check_layout(Layout(1.5, 2.7, SQUARE), inside) is None  # within the margin of a wall
     assert "1 of the objects' 2 floor contacts" in check_layout(Layout(1.5, 2.7, SQUARE), outside)
 
 
@@ -49,7 +48,7 @@ def test_the_estimate_is_kept_when_it_passes(room_rgb):
 
 
 def test_objects_outside_the_estimate_give_a_rectangle_that_holds_them(room_rgb):
-    contacts = np.array([[0.5, 4.0], [0.8, 4.2]])                     # 1.5 m beyond the far wall
+    contacts = np.array([[0.5, 4.0], [0.8, 4.2]])  # 1.5 m beyond the far wall
     found = room_layout(room_rgb, [], 1.5, contacts=contacts)
     lay = found.layout
     assert lay.source == "rectangle" and lay.camera_height == 1.5
@@ -82,18 +81,18 @@ def _placed_state(rgb: np.ndarray, camera_height: float) -> PipelineState:
     T = np.diag([0.6, 0.6, 0.6, 1.0])
     T[:3, 3] = [0.0, 2.0, -camera_height + 0.3]
     obj.place("align", T)
-    return PipelineState(inputs=SceneInputs(Panorama(rgb), []), camera_height=camera_height,
-                         objects={"box_0": obj})
+    return PipelineState(inputs=SceneInputs(Panorama(rgb), []), camera_height=camera_height, objects={"box_0": obj})
 
 
 @pytest.mark.parametrize("layout", ["box", "estimate"])
 def test_the_room_keeps_the_camera_height_the_objects_stand_at(room_rgb, layout):
-    config = PipelineConfig(background={"backend": "classical", "gaussian_height": 64, "room_mesh": False,
-                                        "layout": layout})
+    config = PipelineConfig(
+        background={"backend": "classical", "gaussian_height": 64, "room_mesh": False, "layout": layout}
+    )
     ctx = StageContext("background", config, Path("."), None, lambda *a: None, lambda: None)
     delta = classical(_placed_state(room_rgb, 1.48), ctx)
     assert delta["background"].layout.camera_height == pytest.approx(1.48)
-    assert "camera_height" not in delta                               # the objects' height stands
+    assert "camera_height" not in delta  # the objects' height stands
 
 
 def test_the_depth_stage_falls_back_when_the_room_cuts_through_an_object(room_rgb, tmp_path):
@@ -104,8 +103,8 @@ def test_the_depth_stage_falls_back_when_the_room_cuts_through_an_object(room_rg
 
     H = room_rgb.shape[0]
     mask = np.zeros(room_rgb.shape[:2], bool)
-    row = int(round(H * (0.5 + math.radians(10.0) / math.pi)))        # latitude -10 deg: 8.5 m at h 1.5
-    mask[row - 12:row, H - 6:H + 6] = True                            # around longitude 0 (+y)
+    row = int(round(H * (0.5 + math.radians(10.0) / math.pi)))  # latitude -10 deg: 8.5 m at h 1.5
+    mask[row - 12 : row, H - 6 : H + 6] = True  # around longitude 0 (+y)
     inputs = SceneInputs(Panorama(room_rgb), [Instance("thing_0", "thing", mask=mask)], camera_height=1.5)
     state = PipelineState(inputs=inputs, camera_height=1.5, objects={"thing_0": ObjectResult("thing_0", "thing")})
     ctx = StageContext("depth", PipelineConfig(), tmp_path, None, lambda *a: None, lambda: None)
@@ -139,10 +138,10 @@ def test_a_gap_in_a_wall_is_closed_but_a_farther_room_part_is_kept():
     W = 360
     lon = np.radians(np.arange(W) + 0.5 - 180.0)
     d = np.stack([np.sin(lon), np.cos(lon)], axis=1)
-    ahead, behind = Line(math.pi / 2, 2.0), Line(math.pi / 2, 5.0)            # y = 2 and y = 5
+    ahead, behind = Line(math.pi / 2, 2.0), Line(math.pi / 2, 5.0)  # y = 2 and y = 5
     right, back, left = Line(0.0, 2.0), Line(-math.pi / 2, 2.0), Line(math.pi, 2.0)
     lines = [ahead, behind, right, back, left]
-    labels = np.full(W, 3)                                                     # back wall by default
+    labels = np.full(W, 3)  # back wall by default
     deg = np.degrees(lon)
     labels[(deg > -45) & (deg < 45)] = 0
     labels[(deg >= 45) & (deg < 135)] = 2

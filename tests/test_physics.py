@@ -28,7 +28,7 @@ def _overlap(a: OrientedBox, b: OrientedBox) -> bool:
 
 def test_two_overlapping_boxes_end_separated_with_minimal_moves_in_any_order():
     a = box(0.0, 2.0, FLOOR, 1.0, 1.0, 1.0)
-    b = box(0.8, 2.1, FLOOR, 1.0, 1.0, 1.0)          # 0.2 m into a along x
+    b = box(0.8, 2.1, FLOOR, 1.0, 1.0, 1.0)  # 0.2 m into a along x
     first = settle([a, b], FLOOR)
     second = settle([b, a], FLOOR)
     assert np.allclose(first.moves, second.moves[::-1], atol=1e-9)
@@ -41,8 +41,9 @@ def test_two_overlapping_boxes_end_separated_with_minimal_moves_in_any_order():
 
 def test_many_boxes_are_separated_the_same_whatever_their_order():
     rng = np.random.default_rng(0)
-    boxes = [box(*rng.uniform(-1, 1, 2), FLOOR, *rng.uniform(0.4, 0.9, 3), yaw=rng.uniform(0, math.pi))
-             for _ in range(6)]
+    boxes = [
+        box(*rng.uniform(-1, 1, 2), FLOOR, *rng.uniform(0.4, 0.9, 3), yaw=rng.uniform(0, math.pi)) for _ in range(6)
+    ]
     ref = settle(boxes, FLOOR, max_move=1.0)
     perm = rng.permutation(len(boxes))
     other = settle([boxes[i] for i in perm], FLOOR, max_move=1.0)
@@ -50,9 +51,9 @@ def test_many_boxes_are_separated_the_same_whatever_their_order():
 
 
 def test_a_floating_object_lands_on_the_floor_and_a_raised_one_stays():
-    low = box(0.0, 2.0, FLOOR + 0.07, 0.5, 0.5, 0.5)     # 7 cm above: snapped
-    sunk = box(2.0, 0.0, FLOOR - 0.05, 0.5, 0.5, 0.5)    # 5 cm into the floor: lifted
-    high = box(-2.0, 0.0, FLOOR + 0.8, 0.5, 0.5, 0.5)    # on a wall, 80 cm up: left alone
+    low = box(0.0, 2.0, FLOOR + 0.07, 0.5, 0.5, 0.5)  # 7 cm above: snapped
+    sunk = box(2.0, 0.0, FLOOR - 0.05, 0.5, 0.5, 0.5)  # 5 cm into the floor: lifted
+    high = box(-2.0, 0.0, FLOOR + 0.8, 0.5, 0.5, 0.5)  # on a wall, 80 cm up: left alone
     r = settle([low, sunk, high], FLOOR)
     assert r.moves[0] == pytest.approx([0, 0, -0.07]) and r.moves[1] == pytest.approx([0, 0, 0.05])
     assert np.allclose(r.moves[2], 0.0) and list(r.on_floor) == [True, True, False]
@@ -60,7 +61,7 @@ def test_a_floating_object_lands_on_the_floor_and_a_raised_one_stays():
 
 def test_moves_respect_the_bound():
     a = box(0.0, 2.0, FLOOR, 1.0, 1.0, 1.0)
-    b = box(0.1, 2.0, FLOOR, 1.0, 1.0, 1.0)          # 0.9 m overlap: 0.45 m each wanted
+    b = box(0.1, 2.0, FLOOR, 1.0, 1.0, 1.0)  # 0.9 m overlap: 0.45 m each wanted
     r = settle([a, b], FLOOR, max_move=0.3)
     assert np.all(np.linalg.norm(r.moves, axis=1) <= 0.3 + 1e-9)
     assert r.clamped.all() and r.overlaps == [(0, 1)]
@@ -68,7 +69,7 @@ def test_moves_respect_the_bound():
 
 def test_a_resting_object_is_lifted_out_of_its_support_never_pushed_down():
     table = box(0.0, 2.0, FLOOR, 1.0, 1.0, 0.75)
-    lamp = box(0.0, 2.0, FLOOR + 0.72, 0.3, 0.3, 0.5)   # 3 cm into the table top
+    lamp = box(0.0, 2.0, FLOOR + 0.72, 0.3, 0.3, 0.5)  # 3 cm into the table top
     r = settle([table, lamp], FLOOR)
     assert np.allclose(r.moves[0], 0.0)
     assert r.moves[1] == pytest.approx([0, 0, 0.03], abs=1e-6)
@@ -76,7 +77,7 @@ def test_a_resting_object_is_lifted_out_of_its_support_never_pushed_down():
 
 def test_objects_are_kept_inside_the_room():
     room = np.array([[-2.0, -2.0], [2.0, -2.0], [2.0, 2.0], [-2.0, 2.0]])
-    through_wall = box(1.9, 0.0, FLOOR, 0.6, 0.6, 0.6)    # 0.2 m through the x = 2 wall
+    through_wall = box(1.9, 0.0, FLOOR, 0.6, 0.6, 0.6)  # 0.2 m through the x = 2 wall
     r = settle([through_wall], FLOOR, room=room)
     assert r.moves[0] == pytest.approx([-0.2, 0, 0], abs=1e-6)
 
@@ -93,9 +94,9 @@ def _state(objects: list[tuple[str, np.ndarray]], layout: Layout | None = None) 
 
 
 def test_the_stage_records_every_move(tmp_path):
-    T_a = affine_from_rts(np.eye(3), [0.0, 2.0, FLOOR + 0.5 + 0.04], 1.0)     # floating 4 cm
-    T_b = affine_from_rts(yaw_matrix(0.0), [0.9, 2.0, FLOOR + 0.5], 1.0)        # 10 cm into a
-    T_c = affine_from_rts(np.eye(3), [-3.0, 0.0, FLOOR + 0.5], 1.0)            # untouched
+    T_a = affine_from_rts(np.eye(3), [0.0, 2.0, FLOOR + 0.5 + 0.04], 1.0)  # floating 4 cm
+    T_b = affine_from_rts(yaw_matrix(0.0), [0.9, 2.0, FLOOR + 0.5], 1.0)  # 10 cm into a
+    T_c = affine_from_rts(np.eye(3), [-3.0, 0.0, FLOOR + 0.5], 1.0)  # untouched
     state = _state([("a", T_a), ("b", T_b), ("c", T_c)])
     ctx = StageContext("physics", PipelineConfig(), tmp_path, None, lambda *a, **k: None, lambda: None)
     contact(state, ctx)
@@ -111,7 +112,7 @@ def test_the_stage_records_every_move(tmp_path):
 
 def test_the_stage_uses_the_layout_when_there_is_one(tmp_path):
     room = np.array([[-1.0, 0.0], [1.0, 0.0], [1.0, 3.0], [-1.0, 3.0]])
-    T = affine_from_rts(np.eye(3), [0.7, 2.0, FLOOR + 0.5], 1.0)     # 0.2 m through x = 1
+    T = affine_from_rts(np.eye(3), [0.7, 2.0, FLOOR + 0.5], 1.0)  # 0.2 m through x = 1
     state = _state([("a", T)], Layout(camera_height=-FLOOR, polygon=room))
     contact(state, StageContext("physics", PipelineConfig(), tmp_path, None, lambda *a, **k: None, lambda: None))
     assert state.objects["a"].T[0, 3] == pytest.approx(0.5, abs=1e-6)
@@ -119,7 +120,7 @@ def test_the_stage_uses_the_layout_when_there_is_one(tmp_path):
 
 def test_an_object_far_outside_the_room_leaves_the_layout_in_doubt_not_the_object():
     room = np.array([[-2.0, -2.0], [2.0, -2.0], [2.0, 2.0], [-2.0, 2.0]])
-    far_out = box(3.0, 0.0, FLOOR, 0.6, 0.6, 0.6)         # 1.3 m beyond the wall
+    far_out = box(3.0, 0.0, FLOOR, 0.6, 0.6, 0.6)  # 1.3 m beyond the wall
     r = settle([far_out], FLOOR, max_move=0.3, room=room)
     assert np.allclose(r.moves[0], 0.0)
 
@@ -127,10 +128,12 @@ def test_an_object_far_outside_the_room_leaves_the_layout_in_doubt_not_the_objec
 def test_floating_objects_are_set_on_what_is_under_them_or_the_floor():
     from pipeline.physics.support import decide_supports
 
-    boxes = {"table_0": box(0.0, 2.0, FLOOR, 1.2, 0.8, 0.75),
-             "table_lamp_0": box(0.1, 2.0, FLOOR + 1.2, 0.3, 0.3, 0.4),    # 0.45 m above the table top
-             "chair_0": box(1.5, 1.0, FLOOR + 1.0, 0.5, 0.5, 0.9),         # 1 m up, nothing under it
-             "tv_0": box(-2.0, 0.0, FLOOR + 0.6, 1.0, 0.1, 0.6)}           # on the floor by 0.6 m? no: set down
+    boxes = {
+        "table_0": box(0.0, 2.0, FLOOR, 1.2, 0.8, 0.75),
+        "table_lamp_0": box(0.1, 2.0, FLOOR + 1.2, 0.3, 0.3, 0.4),  # 0.45 m above the table top
+        "chair_0": box(1.5, 1.0, FLOOR + 1.0, 0.5, 0.5, 0.9),  # 1 m up, nothing under it
+        "tv_0": box(-2.0, 0.0, FLOOR + 0.6, 1.0, 0.1, 0.6),
+    }  # on the floor by 0.6 m? no: set down
     labels = {"table_0": "table", "table_lamp_0": "table lamp", "chair_0": "chair", "tv_0": "television"}
     s = decide_supports(boxes, labels, FLOOR)
     assert s["table_0"].support == "floor" and np.allclose(s["table_0"].correction, np.eye(4))
@@ -142,15 +145,15 @@ def test_floating_objects_are_set_on_what_is_under_them_or_the_floor():
 def test_a_wall_mounted_object_hangs_on_the_wall_behind_it_and_keeps_its_direction():
     from pipeline.physics.support import decide_supports
 
-    mirror = box(0.0, 0.7, 0.0, 0.5, 0.05, 0.7)          # mid-room, 0.7 m from the camera
-    cabinet = box(0.0, 1.8, FLOOR, 1.0, 0.5, 0.85)       # a sink cabinet, its back at y = 2.05
+    mirror = box(0.0, 0.7, 0.0, 0.5, 0.05, 0.7)  # mid-room, 0.7 m from the camera
+    cabinet = box(0.0, 1.8, FLOOR, 1.0, 0.5, 0.85)  # a sink cabinet, its back at y = 2.05
     labels = {"mirror_0": "mirror", "sink_cabinet_0": "sink cabinet"}
     s = decide_supports({"mirror_0": mirror, "sink_cabinet_0": cabinet}, labels, FLOOR)["mirror_0"]
     assert s.support == "wall"
     unit = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
     T = affine_from_rts(np.eye(3), mirror.centre, mirror.extents)
     hung = oriented_box_of_mesh(unit, s.correction @ T)
-    assert hung.centre[1] + hung.extents[1] / 2 == pytest.approx(2.05, abs=1e-6)       # flush with the wall
+    assert hung.centre[1] + hung.extents[1] / 2 == pytest.approx(2.05, abs=1e-6)  # flush with the wall
     direction = np.asarray(hung.centre) / np.linalg.norm(hung.centre)
     assert np.allclose(direction, np.asarray(mirror.centre) / np.linalg.norm(mirror.centre), atol=0.02)
     assert hung.extents[0] > 1.0  # seen from the same place, a mirror that far is that large
@@ -161,7 +164,7 @@ def test_a_wall_mounted_object_hangs_on_the_wall_behind_it_and_keeps_its_directi
 
 
 def test_the_stage_records_each_objects_support(tmp_path):
-    state = _state([("a", affine_from_rts(np.eye(3), [0.0, 2.0, FLOOR + 1.5], 1.0))])   # 1 m up
+    state = _state([("a", affine_from_rts(np.eye(3), [0.0, 2.0, FLOOR + 1.5], 1.0))])  # 1 m up
     contact(state, StageContext("physics", PipelineConfig(), tmp_path, None, lambda *a, **k: None, lambda: None))
     a = state.objects["a"]
     assert a.support == "floor" and a.T[2, 3] == pytest.approx(FLOOR + 0.5)
@@ -171,9 +174,11 @@ def test_the_stage_records_each_objects_support(tmp_path):
 def test_with_measured_depth_supports_only_move_objects_a_little():
     from pipeline.physics.support import decide_supports
 
-    boxes = {"chair_0": box(1.5, 1.0, FLOOR + 1.0, 0.5, 0.5, 0.9),           # 1 m up: not moved
-             "stool_0": box(-1.0, 1.0, FLOOR + 0.2, 0.4, 0.4, 0.6),          # 0.2 m up: set down
-             "mirror_0": box(0.0, 1.7, 0.0, 0.5, 0.05, 0.7)}                 # 0.3 m off the wall
+    boxes = {
+        "chair_0": box(1.5, 1.0, FLOOR + 1.0, 0.5, 0.5, 0.9),  # 1 m up: not moved
+        "stool_0": box(-1.0, 1.0, FLOOR + 0.2, 0.4, 0.4, 0.6),  # 0.2 m up: set down
+        "mirror_0": box(0.0, 1.7, 0.0, 0.5, 0.05, 0.7),
+    }  # 0.3 m off the wall
     labels = {"chair_0": "chair", "stool_0": "stool", "mirror_0": "mirror"}
     room = np.array([[-2.0, -1.0], [2.0, -1.0], [2.0, 2.0], [-2.0, 2.0]])
     s = decide_supports(boxes, labels, FLOOR, room, max_move=0.3)
@@ -186,9 +191,9 @@ def test_with_measured_depth_supports_only_move_objects_a_little():
 def test_a_mirror_hung_on_a_far_wall_stays_below_the_ceiling():
     from pipeline.physics.support import decide_supports
 
-    mirror = box(0.0, 0.8, 0.3, 0.5, 0.05, 0.6)            # its top 0.9 m above the camera, 0.8 m away
+    mirror = box(0.0, 0.8, 0.3, 0.5, 0.05, 0.6)  # its top 0.9 m above the camera, 0.8 m away
     room = np.array([[-2.0, -1.0], [2.0, -1.0], [2.0, 3.0], [-2.0, 3.0]])
-    ceiling_z = 2.7 + FLOOR                                 # 1.2 m above the camera
+    ceiling_z = 2.7 + FLOOR  # 1.2 m above the camera
     s = decide_supports({"mirror_0": mirror}, {"mirror_0": "mirror"}, FLOOR, room, ceiling_z=ceiling_z)["mirror_0"]
     unit = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
     hung = oriented_box_of_mesh(unit, s.correction @ affine_from_rts(np.eye(3), mirror.centre, mirror.extents))
@@ -199,13 +204,13 @@ def test_a_mirror_hung_on_a_far_wall_stays_below_the_ceiling():
 def test_a_mirror_at_a_slant_is_turned_flat_against_the_layout_wall():
     from pipeline.physics.support import decide_supports
 
-    mirror = OrientedBox((0.3, 1.0, 0.3), (0.9, 0.05, 0.6), math.radians(35))   # 35 degrees off the wall
+    mirror = OrientedBox((0.3, 1.0, 0.3), (0.9, 0.05, 0.6), math.radians(35))  # 35 degrees off the wall
     room = np.array([[-2.0, -1.0], [2.0, -1.0], [2.0, 2.0], [-2.0, 2.0]])
     s = decide_supports({"mirror_0": mirror}, {"mirror_0": "mirror"}, FLOOR, room, ceiling_z=1.2)["mirror_0"]
     unit = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
     T = affine_from_rts(yaw_matrix(mirror.yaw), mirror.centre, mirror.extents)
     hung = oriented_box_of_mesh(unit, s.correction @ T)
     assert s.support == "wall"
-    assert abs(math.remainder(hung.yaw, math.pi / 2)) < 1e-6                  # square to the wall y = 2
+    assert abs(math.remainder(hung.yaw, math.pi / 2)) < 1e-6  # square to the wall y = 2
     corners = np.asarray(hung.footprint().exterior.coords)
-    assert corners[:, 1].max() == pytest.approx(2.0, abs=1e-6)                 # flush, nothing through it
+    assert corners[:, 1].max() == pytest.approx(2.0, abs=1e-6)  # flush, nothing through it

@@ -33,8 +33,14 @@ def composed(room, tmp_path_factory):
 def test_every_output_file_exists(composed):
     _, out, result, _ = composed
     names = set(result.outputs)
-    for must in ("scene.glb", "scene.ply", "transforms.json", "preview/overlay.png",
-                 "preview/render_panorama.png", "preview/topdown.png"):
+    for must in (
+        "scene.glb",
+        "scene.ply",
+        "transforms.json",
+        "preview/overlay.png",
+        "preview/render_panorama.png",
+        "preview/topdown.png",
+    ):
         assert must in names, must
     for o in result.placed:
         assert f"objects/{o.name}.glb" in names and f"objects/{o.name}.ply" in names
@@ -90,7 +96,7 @@ def test_resume_after_interruption_gives_the_same_outputs(composed, tmp_path):
     events = []
     second = Pipeline().run(inputs, work, progress=events.append, out_dir=tmp_path / "out")
     skipped = [e.stage for e in events if e.status == "skipped"]
-    assert skipped == list(STAGE_ORDER[:STAGE_ORDER.index("align")])
+    assert skipped == list(STAGE_ORDER[: STAGE_ORDER.index("align")])
     assert "align" in [e.stage for e in events if e.status == "started"]
     a = json.loads(open(first.outputs["transforms.json"]).read())
     b = json.loads(open(second.outputs["transforms.json"]).read())

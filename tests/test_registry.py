@@ -28,8 +28,17 @@ def toy_gpu_generator(tmp_path, monkeypatch):
     def probe() -> Availability:
         return Availability(weights.exists(), "" if weights.exists() else f"no {weights}")
 
-    backend = registry.register(Backend("generate", "toy-gpu", "a test's GPU generator", "pipeline.stages.generate:"
-                                        "library", probe=probe, device="cuda", weights=("toy/weights.bin",)))
+    backend = registry.register(
+        Backend(
+            "generate",
+            "toy-gpu",
+            "a test's GPU generator",
+            "pipeline.stages.generate:library",
+            probe=probe,
+            device="cuda",
+            weights=("toy/weights.bin",),
+        )
+    )
     yield backend, weights
     registry.unregister("generate", "toy-gpu")
 
@@ -74,24 +83,34 @@ def test_one_stage_order_with_a_weight_for_each_stage():
 def test_an_installed_package_registers_backends_through_its_entry_point(tmp_path):
     # A real distribution on the path (dist-info with entry_points.txt), found by
     # importlib.metadata exactly as an installed model package would be.
-    (tmp_path / "toy_models.py").write_text(textwrap.dedent('''
+    (tmp_path / "toy_models.py").write_text(
+        textwrap.dedent("""
         from pipeline.registry import Backend, register
         register(Backend("segment", "toy-sam", "a plugin's segmenter", "toy_models:run", device="cuda"))
-    '''))
+    """)
+    )
     info = tmp_path / "toy_models-0.1.dist-info"
     info.mkdir()
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: toy-models\nVersion: 0.1\n")
     (info / "entry_points.txt").write_text("[pano3d.backends]\ntoy = toy_models\n")
-    code = ("import sys; sys.path.insert(0, sys.argv[1]); from pipeline import registry; "
-            "b = registry.get('segment', 'toy-sam'); print(b.device)")
-    r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, cwd=REPO,
-                       timeout=120)
+    code = (
+        "import sys; sys.path.insert(0, sys.argv[1]); from pipeline import registry; "
+        "b = registry.get('segment', 'toy-sam'); print(b.device)"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, cwd=REPO, timeout=120
+    )
     assert r.returncode == 0 and r.stdout.strip() == "cuda", r.stderr
 
 
 def _loaded_modules(code: str) -> set[str]:
-    r = subprocess.run([sys.executable, "-c", code + "\nimport sys; print(' '.join(sys.modules))"],
-                       capture_output=True, text=True, cwd=REPO, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-c", code + "\nimport sys; print(' '.join(sys.modules))"],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     return {m.split(".")[0] for m in r.stdout.split()}
 
@@ -100,8 +119,10 @@ SERVICE_PACKAGES = {"fastapi", "starlette", "celery", "kombu", "redis", "uvicorn
 
 
 def test_the_library_never_imports_the_web_or_queue_packages():
-    loaded = _loaded_modules("import pipeline, pipeline.cli, pipeline.runner, pipeline.stages.generate\n"
-                             "from pipeline import registry; registry.backends()")
+    loaded = _loaded_modules(
+        "import pipeline, pipeline.cli, pipeline.runner, pipeline.stages.generate\n"
+        "from pipeline import registry; registry.backends()"
+    )
     assert not loaded & (SERVICE_PACKAGES | {"api", "worker"}), loaded & (SERVICE_PACKAGES | {"api", "worker"})
     # `pano3d --help` lists the service's commands (an entry point) without loading the service.
     loaded = _loaded_modules("import pipeline.cli; pipeline.cli.build_parser()")
@@ -109,7 +130,8 @@ def test_the_library_never_imports_the_web_or_queue_packages():
 
 
 def test_the_api_never_imports_torch_or_the_pipeline_stages():
-    loaded = _loaded_modules("from api.app import create_app\nfrom worker.settings import Settings\n"
-                             "create_app(Settings())")
+    loaded = _loaded_modules(
+        "from api.app import create_app\nfrom worker.settings import Settings\ncreate_app(Settings())"
+    )
     heavy = {"torch", "trimesh", "embreex", "cv2", "scipy"}
     assert not loaded & heavy, loaded & heavy

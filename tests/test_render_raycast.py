@@ -12,8 +12,16 @@ from pipeline.assets.frame import rotation_to_local
 from pipeline.geometry.camera import EquirectCamera, PinholeCamera
 from pipeline.geometry.depth import backproject_equirect, backproject_pinhole
 from pipeline.geometry.transforms import affine_from_rts, euler_zyx, yaw_matrix
-from pipeline.render import (UNLIT, Light, RayCaster, build_mesh_scene, reference_cameras, render_mesh,
-                             render_mesh_views, render_reference_views)
+from pipeline.render import (
+    UNLIT,
+    Light,
+    RayCaster,
+    build_mesh_scene,
+    reference_cameras,
+    render_mesh,
+    render_mesh_views,
+    render_reference_views,
+)
 from pipeline.render.materials import sample_texture
 from pipeline.render.rays import ray_directions
 
@@ -164,8 +172,16 @@ def test_checker_quad_shows_the_texture_at_the_hit_uvs():
     assert np.abs(res.rgb[clear] - expected).max() < 1e-5  # unlit
     # Everywhere: the rendered colour is the bilinear texture sample at the hit's UV.
     rows, cols = (1 - v[inside]) * 64 - 0.5, u[inside] * 64 - 0.5
-    ref = np.stack([map_coordinates(image[..., c].astype(np.float64), [rows, cols], order=1, mode="grid-wrap")
-                    for c in range(3)], axis=-1) / 255.0
+    ref = (
+        np.stack(
+            [
+                map_coordinates(image[..., c].astype(np.float64), [rows, cols], order=1, mode="grid-wrap")
+                for c in range(3)
+            ],
+            axis=-1,
+        )
+        / 255.0
+    )
     assert np.abs(res.albedo[inside] - ref).max() < 2e-3
 
 
@@ -184,8 +200,21 @@ def test_texture_sampling_is_bilinear_and_repeats():
     tex = rng.integers(0, 256, (7, 11, 4), dtype=np.uint8)
     uv = rng.uniform(-2, 3, (500, 2))
     out = sample_texture(tex, uv)
-    ref = np.stack([map_coordinates(tex[..., c].astype(np.float64), [(1 - uv[:, 1]) * 7 - 0.5, uv[:, 0] * 11 - 0.5],
-                                    order=1, mode="grid-wrap") for c in range(4)], axis=-1) / 255.0
+    ref = (
+        np.stack(
+            [
+                map_coordinates(
+                    tex[..., c].astype(np.float64),
+                    [(1 - uv[:, 1]) * 7 - 0.5, uv[:, 0] * 11 - 0.5],
+                    order=1,
+                    mode="grid-wrap",
+                )
+                for c in range(4)
+            ],
+            axis=-1,
+        )
+        / 255.0
+    )
     assert np.abs(out - ref).max() < 1e-5
 
 
@@ -257,8 +286,9 @@ def test_supersampling_gives_fractional_coverage_and_keeps_centre_buffers():
     # A quad whose left edge passes through the centres of pixel column 8.
     cam = PinholeCamera.look(0.0, 0.0, 60.0, 16, 16, position=(0.0, -2.0, 0.0))
     x_edge = (8.5 - cam.K[0, 2]) / cam.K[0, 0] * 2.0
-    quad = trimesh.Trimesh([[x_edge, 0, -5], [9, 0, -5], [9, 0, 5], [x_edge, 0, 5]], [[0, 2, 1], [0, 3, 2]],
-                           process=False)
+    quad = trimesh.Trimesh(
+        [[x_edge, 0, -5], [9, 0, -5], [9, 0, 5], [x_edge, 0, 5]], [[0, 2, 1], [0, 3, 2]], process=False
+    )
     plain = render_mesh(quad, cam)
     ss = render_mesh(quad, cam, supersample=4)
     assert np.allclose(ss.alpha[:, 8], 0.5) and np.all(ss.alpha[:, 9:] == 1) and np.all(ss.alpha[:, :8] == 0)

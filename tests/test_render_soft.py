@@ -55,8 +55,8 @@ def test_silhouette_and_depth_of_a_box_at_4k_samples():
 def loss_fn(samples, cam, target):
     def f(pose):
         r = soft_render(samples, pose, cam)
-        return (((r.silhouette - target) ** 2).sum() + ((r.depth - 2.6) ** 2 * r.silhouette).sum()
-                + (r.color ** 2).sum())
+        return ((r.silhouette - target) ** 2).sum() + ((r.depth - 2.6) ** 2 * r.silhouette).sum() + (r.color**2).sum()
+
     return f
 
 
@@ -69,10 +69,15 @@ def test_gradients_match_finite_differences(rotation):
     target = torch.zeros(1, 96, 96, dtype=torch.float64)
     target[:, 25:70, 30:75] = 1.0
     f = loss_fn(samples, cam, target)
-    params = {"translation": torch.tensor([[0.05, 0.1, -0.05]], dtype=torch.float64),
-              "log_scale": torch.tensor([[0.1, -0.1, 0.05]], dtype=torch.float64)}
-    params["yaw" if rotation == "yaw" else "rotvec"] = (torch.tensor([0.3], dtype=torch.float64) if rotation == "yaw"
-                                                       else torch.tensor([[0.2, -0.1, 0.3]], dtype=torch.float64))
+    params = {
+        "translation": torch.tensor([[0.05, 0.1, -0.05]], dtype=torch.float64),
+        "log_scale": torch.tensor([[0.1, -0.1, 0.05]], dtype=torch.float64),
+    }
+    params["yaw" if rotation == "yaw" else "rotvec"] = (
+        torch.tensor([0.3], dtype=torch.float64)
+        if rotation == "yaw"
+        else torch.tensor([[0.2, -0.1, 0.3]], dtype=torch.float64)
+    )
     leaves = {k: v.clone().requires_grad_(True) for k, v in params.items()}
     f(SoftPose(**leaves)).backward()
     eps = 1e-6
@@ -95,7 +100,7 @@ def test_batched_hypotheses_equal_single_renders():
     yaw = torch.tensor([0.0, 0.7, -1.2])
     batch = soft_render(samples, SoftPose(t, ls, yaw=yaw), cam)
     for b in range(3):
-        one = soft_render(samples, SoftPose(t[b:b + 1], ls[b:b + 1], yaw=yaw[b:b + 1]), cam)
+        one = soft_render(samples, SoftPose(t[b : b + 1], ls[b : b + 1], yaw=yaw[b : b + 1]), cam)
         for field in ("silhouette", "depth", "color", "coverage"):
             assert torch.allclose(getattr(batch, field)[b], getattr(one, field)[0], atol=1e-5)
         assert one.silhouette.max() > 0.9
@@ -150,5 +155,6 @@ def test_surface_samples_are_area_uniform():
         on = np.isclose(np.abs(pts[:, axis]), box.extents[axis] / 2).mean()
         assert on == pytest.approx(area / box.area, abs=2e-3)
     assert np.allclose(np.linalg.norm(s.normals.numpy(), axis=1), 1.0)
-    assert math.isclose(float(sample_surface(box, 10, seed=3).points[0, 0]),
-                        float(sample_surface(box, 10, seed=3).points[0, 0]))
+    assert math.isclose(
+        float(sample_surface(box, 10, seed=3).points[0, 0]), float(sample_surface(box, 10, seed=3).points[0, 0])
+    )

@@ -13,11 +13,14 @@ from pipeline.render.splat import ALPHA_MAX, ALPHA_MIN, BLUR
 
 def gaussians(means, scales, opacities, colours, sh_rest=None):
     n = len(means)
-    return Gaussians(means=np.asarray(means, float), log_scales=np.log(np.asarray(scales, float)).reshape(n, 3),
-                     quats=np.tile([1.0, 0, 0, 0], (n, 1)),
-                     opacity_logits=np.log(np.asarray(opacities) / (1 - np.asarray(opacities))),
-                     sh_dc=rgb_to_sh_dc(np.asarray(colours, float)),
-                     sh_rest=np.zeros((n, 0, 3)) if sh_rest is None else sh_rest)
+    return Gaussians(
+        means=np.asarray(means, float),
+        log_scales=np.log(np.asarray(scales, float)).reshape(n, 3),
+        quats=np.tile([1.0, 0, 0, 0], (n, 1)),
+        opacity_logits=np.log(np.asarray(opacities) / (1 - np.asarray(opacities))),
+        sh_dc=rgb_to_sh_dc(np.asarray(colours, float)),
+        sh_rest=np.zeros((n, 0, 3)) if sh_rest is None else sh_rest,
+    )
 
 
 @pytest.mark.parametrize("scale", [0.004, 0.03, 0.2])
@@ -38,8 +41,14 @@ def test_isotropic_gaussian_footprint_matches_the_analytic_2d_gaussian(scale):
 def test_anisotropic_rotated_gaussian_uses_the_ewa_covariance():
     cam = PinholeCamera.look(0.0, 0.0, 60.0, 64, 64)
     q = np.array([math.cos(0.3), 0.0, math.sin(0.3), 0.0])  # about +Y = the optical axis
-    g = Gaussians(means=np.array([[0.0, 2.0, 0.0]]), log_scales=np.log([[0.06, 0.02, 0.02]]), quats=q[None],
-                  opacity_logits=np.array([3.0]), sh_dc=np.zeros((1, 3)), sh_rest=np.zeros((1, 0, 3)))
+    g = Gaussians(
+        means=np.array([[0.0, 2.0, 0.0]]),
+        log_scales=np.log([[0.06, 0.02, 0.02]]),
+        quats=q[None],
+        opacity_logits=np.array([3.0]),
+        sh_dc=np.zeros((1, 3)),
+        sh_rest=np.zeros((1, 0, 3)),
+    )
     out = render_gaussians(g, cam)
     f = cam.K[0, 0]
     # World x (scale 0.06) rotated by 0.6 rad about the view axis; image y is world -z.
@@ -134,7 +143,13 @@ def test_empty_and_invalid_input():
     behind = gaussians([[0.0, -2.0, 0.0]], [[0.1] * 3], [0.9], [[1.0, 1.0, 1.0]])
     out = render_gaussians(behind, cam, background=(0.2, 0.3, 0.4))
     assert np.allclose(out.rgb, [0.2, 0.3, 0.4]) and np.all(out.alpha == 0) and np.all(np.isinf(out.depth))
-    bad = Gaussians(means=np.zeros((2, 3)), log_scales=np.zeros((1, 3)), quats=np.zeros((2, 4)),
-                    opacity_logits=np.zeros(2), sh_dc=np.zeros((2, 3)), sh_rest=np.zeros((2, 0, 3)))
+    bad = Gaussians(
+        means=np.zeros((2, 3)),
+        log_scales=np.zeros((1, 3)),
+        quats=np.zeros((2, 4)),
+        opacity_logits=np.zeros(2),
+        sh_dc=np.zeros((2, 3)),
+        sh_rest=np.zeros((2, 0, 3)),
+    )
     with pytest.raises(ValueError, match="log_scales has 1 rows for 2 means"):
         render_gaussians(bad, cam)

@@ -21,8 +21,9 @@ N_ROOMS = 10
 @pytest.fixture(scope="module")
 def rooms(tmp_path_factory) -> list[Path]:
     out = tmp_path_factory.mktemp("rooms")
-    assert main(["synth", "--count", str(N_ROOMS), "--seed", "0", "--size", "256", "--jobs", "2",
-                 "--out", str(out)]) == 0
+    assert (
+        main(["synth", "--count", str(N_ROOMS), "--seed", "0", "--size", "256", "--jobs", "2", "--out", str(out)]) == 0
+    )
     return [out / f"scene_{i:04d}" for i in range(N_ROOMS)]
 
 
@@ -47,9 +48,11 @@ def test_grabcut_from_ground_truth_boxes(rooms, tmp_path):
             if d.box[0] > d.box[2]:
                 seam.append(ious[-1])
     mean = float(np.mean(ious))
-    print(f"\nGrabCut box prompts: mean IoU {mean:.3f} over {len(ious)} objects in {N_ROOMS} rooms "
-          f"(min {min(ious):.3f}); {len(seam)} boxes across the seam, mean IoU "
-          f"{np.mean(seam) if seam else float('nan'):.3f}")
+    print(
+        f"\nGrabCut box prompts: mean IoU {mean:.3f} over {len(ious)} objects in {N_ROOMS} rooms "
+        f"(min {min(ious):.3f}); {len(seam)} boxes across the seam, mean IoU "
+        f"{np.mean(seam) if seam else float('nan'):.3f}"
+    )
     assert mean >= 0.7
     assert seam and min(seam) > 0.4
 
@@ -65,8 +68,9 @@ def test_box_across_the_seam(rooms):
     box = mask_box(mask)
     assert box[0] > box[2] and mask[:, :5].any() and mask[:, -5:].any()
     across = segment(rolled, [Instance(target.name, target.label, None, box)], SegmentConfig())[0].mask
-    straight = segment(ref.panorama, [Instance(target.name, target.label, None, mask_box(target.mask))],
-                       SegmentConfig())[0].mask
+    straight = segment(
+        ref.panorama, [Instance(target.name, target.label, None, mask_box(target.mask))], SegmentConfig()
+    )[0].mask
     assert across[:, :5].any() and across[:, -5:].any()
     assert iou(across, mask) > 0.7
     assert abs(iou(across, mask) - iou(straight, target.mask)) < 0.05
@@ -85,10 +89,12 @@ def test_masks_pass_through_and_unknown_backend(rooms):
 def test_stage_fails_only_the_object_it_cannot_segment(rooms, tmp_path):
     ref = load_scene_folder(rooms[0])
     good, other = ref.instances[:2]
-    prompts = [dataclasses.replace(good, mask=None, box=mask_box(good.mask)),
-               Instance("blank", "object", None, (2.0, 2.0, 14.0, 12.0)),  # the ceiling: nothing to find
-               Instance("wide", "object", None, (0.0, 100.0, 300.0, 150.0)),  # 211 deg: no crop holds it
-               other]
+    prompts = [
+        dataclasses.replace(good, mask=None, box=mask_box(good.mask)),
+        Instance("blank", "object", None, (2.0, 2.0, 14.0, 12.0)),  # the ceiling: nothing to find
+        Instance("wide", "object", None, (0.0, 100.0, 300.0, 150.0)),  # 211 deg: no crop holds it
+        other,
+    ]
     inputs = dataclasses.replace(ref, instances=prompts)
     state = PipelineState(inputs=inputs, objects={i.name: ObjectResult(i.name, i.label) for i in prompts})
     config = PipelineConfig()

@@ -24,8 +24,22 @@ def test_every_catalogue_label_and_synonym_has_a_range_holding_its_assets():
             assert r.violations(np.asarray(size)) == [], (asset_id, size)
 
 
-@pytest.mark.parametrize("label", ["backpack", "box", "storage container", "filing cabinet", "mirror", "picture",
-                                   "plant", "lamp", "radiator", "tv stand", "wall tv"])
+@pytest.mark.parametrize(
+    "label",
+    [
+        "backpack",
+        "box",
+        "storage container",
+        "filing cabinet",
+        "mirror",
+        "picture",
+        "plant",
+        "lamp",
+        "radiator",
+        "tv stand",
+        "wall tv",
+    ],
+)
 def test_labels_the_library_lacks_have_ranges(label):
     r = size_range(label)
     assert r is not None

@@ -10,17 +10,20 @@ from shapely.geometry import Point, Polygon
 
 from pipeline.assets import AssetLibrary
 from pipeline.cli import main
+from pipeline.geometry.camera import EquirectCamera
 from pipeline.geometry.equirect import direction_to_pixel
 from pipeline.geometry.transforms import transform_points
 from pipeline.metrics import sample_surface
 from pipeline.render.raycast import RayCaster
-from pipeline.geometry.camera import EquirectCamera
 from pipeline.synth.layout import _footprint
 
 
 def digest(folder: Path) -> dict[str, str]:
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +34,10 @@ def scenes(tmp_path_factory):
 
 
 def test_same_seed_same_bytes(tmp_path, scenes):
-    assert main(["synth", "--count", "3", "--seed", "7", "--size", "256", "--out", str(tmp_path / "again"),
-                 "--jobs", "2"]) == 0
+    assert (
+        main(["synth", "--count", "3", "--seed", "7", "--size", "256", "--out", str(tmp_path / "again"), "--jobs", "2"])
+        == 0
+    )
     for i, first in enumerate(scenes):
         assert digest(first) == digest(tmp_path / "again" / f"scene_{i:04d}")
     a, b = tmp_path / "a", tmp_path / "b"
@@ -95,7 +100,7 @@ def test_objects_inside_room_without_overlap(scenes):
             assert fp.distance(Point(0, 0)) >= 0.6 - 1e-6
             boxes.append((inst, fp, z0, z1))
         for i, (a, fa, a0, a1) in enumerate(boxes):
-            for b, fb, b0, b1 in boxes[i + 1:]:
+            for b, fb, b0, b1 in boxes[i + 1 :]:
                 stacked = a["support"] == b["name"] or b["support"] == a["name"]
                 if fa.intersects(fb) and not stacked:
                     # footprints may only share floor space when one hangs above the other
@@ -133,8 +138,22 @@ def test_ground_truth_reprojects_into_masks(scenes):
 
 def test_prompt_scene(tmp_path):
     out = tmp_path / "text"
-    assert main(["synth", "--prompt", "a living room with a sofa, a coffee table, a tv and two armchairs",
-                 "--seed", "1", "--size", "256", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "synth",
+                "--prompt",
+                "a living room with a sofa, a coffee table, a tv and two armchairs",
+                "--seed",
+                "1",
+                "--size",
+                "256",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     gt = json.loads((out / "gt.json").read_text())
     labels = sorted(i["label"] for i in gt["instances"])
     assert labels == sorted(["sofa", "coffee table", "television", "armchair", "armchair"])

@@ -13,8 +13,15 @@ from PIL import Image
 
 from pipeline.cli import main
 from pipeline.commands.synth import scene_seed
-from pipeline.geometry.upright import (LEVEL_MIN_DEG, estimate_tilt, level, level_box, pole_caps, tilt_rotation,
-                                       upright_inputs)
+from pipeline.geometry.upright import (
+    LEVEL_MIN_DEG,
+    estimate_tilt,
+    level,
+    level_box,
+    pole_caps,
+    tilt_rotation,
+    upright_inputs,
+)
 from pipeline.scene import Instance, Panorama, SceneInputs
 from pipeline.synth.scene import generate_scene
 
@@ -36,7 +43,7 @@ def test_tilt_rotation_frames():
     C = tilt_rotation(0.0, 10.0)
     np.testing.assert_allclose(C @ [0, 1, 0], [0, math.cos(0.1745), math.sin(0.1745)], atol=1e-3)  # looks up
     C = tilt_rotation(10.0, 0.0)
-    assert (C @ [1, 0, 0])[2] < 0                                          # roll dips +X
+    assert (C @ [1, 0, 0])[2] < 0  # roll dips +X
 
 
 @pytest.mark.parametrize("roll, pitch", [(15.0, 0.0), (0.0, -15.0), (-11.0, 9.0)])
@@ -58,9 +65,11 @@ def test_levelling_a_tilted_room_gives_its_level_twin(level_twin, tilted):
     assert [p.name for p in tilted.objects] == [p.name for p in level_twin.objects]
     masks = [tilted.instance == k for k in range(len(tilted.objects))]
     box = (100.0, 150.0, 180.0, 200.0)
-    inputs = SceneInputs(Panorama(tilted.rgb, depth=tilted.depth),
-                         [Instance(p.name, p.label, mask=m) for p, m in zip(tilted.objects, masks)]
-                         + [Instance("boxed", "chair", box=box)])
+    inputs = SceneInputs(
+        Panorama(tilted.rgb, depth=tilted.depth),
+        [Instance(p.name, p.label, mask=m) for p, m in zip(tilted.objects, masks)]
+        + [Instance("boxed", "chair", box=box)],
+    )
     up = upright_inputs(inputs)
     rec = up.upright
     assert rec["applied"] and abs(rec["roll_deg"] - 8.0) < 1.0 and abs(rec["pitch_deg"] + 5.0) < 1.0
@@ -87,7 +96,7 @@ def test_level_then_tilt_back_is_the_identity():
     img = np.kron(rng.integers(0, 255, (16, 32, 3)), np.ones((8, 8, 1))).astype(np.uint8)
     R = tilt_rotation(7.0, -4.0)
     back = level(level(img, R), R.T)
-    band = slice(32, 96)                                                   # away from the poles
+    band = slice(32, 96)  # away from the poles
     assert np.median(np.abs(back[band].astype(float) - img[band].astype(float))) < 2.0
 
 
@@ -100,46 +109,67 @@ def test_pole_caps_are_found_and_void():
     assert pole_caps(img) == (17, 12)
     inputs = upright_inputs(SceneInputs(Panorama(img), []))
     assert inputs.upright["pole_caps"] == [17, 12]
-    assert inputs.panorama.void[:17].all() and inputs.panorama.void[-12:].all() and not inputs.panorama.void[17:-12].any()
+    assert (
+        inputs.panorama.void[:17].all() and inputs.panorama.void[-12:].all() and not inputs.panorama.void[17:-12].any()
+    )
 
 
 def test_synth_cli_renders_a_tilted_camera(tmp_path):
     out = tmp_path / "tilted"
-    assert main(["synth", "--seed", "3", "--objects", "2", "--size", "128", "--roll", "6", "--pitch", "-4",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "synth",
+                "--seed",
+                "3",
+                "--objects",
+                "2",
+                "--size",
+                "128",
+                "--roll",
+                "6",
+                "--pitch",
+                "-4",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     gt = json.loads((out / "gt.json").read_text())
     assert gt["camera_tilt"] == {"roll_deg": 6.0, "pitch_deg": -4.0}
     rgb = np.asarray(Image.open(out / "panoramas" / "pano.png").convert("RGB"))
     level_rgb = generate_scene(3, n_objects=2, size=128).rgb
-    assert np.abs(rgb.astype(float) - level_rgb.astype(float)).mean() > 5.0   # not the level camera's
+    assert np.abs(rgb.astype(float) - level_rgb.astype(float)).mean() > 5.0  # not the level camera's
     assert main(["synth", "--seed", "3", "--pitch", "60", "--out", str(tmp_path / "x")]) != 0
 
 
 def test_transforms_json_records_the_levelling(tilted):
     import jsonschema
+    from test_export import SCHEMA
 
     from pipeline.export.transforms_file import transforms_document
     from pipeline.scene import Background, SceneResult
-    from test_export import SCHEMA
 
     up = upright_inputs(SceneInputs(Panorama(tilted.rgb), []))
     doc = transforms_document(SceneResult([], Background(), 1.5, upright=up.upright), "y-up")
     doc = json.loads(json.dumps(doc))
     jsonschema.Draft202012Validator(SCHEMA).validate(doc)
     assert doc["upright"]["applied"] is True and abs(doc["upright"]["roll_deg"] - 8.0) < 1.0
-    np.testing.assert_allclose(doc["upright"]["rotation"], tilt_rotation(doc["upright"]["roll_deg"],
-                                                                        doc["upright"]["pitch_deg"]), atol=1e-4)
+    np.testing.assert_allclose(
+        doc["upright"]["rotation"], tilt_rotation(doc["upright"]["roll_deg"], doc["upright"]["pitch_deg"]), atol=1e-4
+    )
 
 
 def test_the_layout_ignores_black_pole_caps():
     """A room whose poles are black caps (as Stanford captures): read as floor and
     ceiling, their edges would pull both boundaries; as void they carry no evidence."""
     from shapely.geometry import Polygon
-
-    from pipeline.background import room_layout
     from test_background import render_room
 
-    rect = np.array([[-1.2, -1.0], [1.5, -1.0], [1.5, 1.3], [-1.2, 1.3]])   # a small room: boundaries near the poles
+    from pipeline.background import room_layout
+
+    rect = np.array([[-1.2, -1.0], [1.5, -1.0], [1.5, 1.3], [-1.2, 1.3]])  # a small room: boundaries near the poles
     rgb = render_room(rect).copy()
     cap = int(0.14 * rgb.shape[0])
     rgb[:cap] = 0

@@ -24,7 +24,7 @@ class WorkerContext:
     storage: Storage
 
     @classmethod
-    def create(cls, settings: Settings) -> "WorkerContext":
+    def create(cls, settings: Settings) -> WorkerContext:
         client = redis.Redis.from_url(settings.redis_url, health_check_interval=30)
         jobs = JobStore(client, settings.event_stream_maxlen, settings.event_retention)
         return cls(settings, client, jobs, make_storage(settings))

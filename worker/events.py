@@ -29,7 +29,7 @@ def is_stream_id(text: str) -> bool:
 class StreamEvent:
     id: str
     type: str
-    data: str    # JSON text, passed through to SSE clients unchanged
+    data: str  # JSON text, passed through to SSE clients unchanged
 
 
 class AsyncEventReader:
@@ -39,8 +39,11 @@ class AsyncEventReader:
     async def read(self, job_id: str, after: str, block_ms: int | None = None, count: int = 100) -> list[StreamEvent]:
         """Entries after `after`; with block_ms, wait up to that long for the first one."""
         reply = await self.r.xread({events_key(job_id): after}, count=count, block=block_ms)
-        return [StreamEvent(eid.decode(), f[b"type"].decode(), f[b"data"].decode())
-                for _, entries in reply for eid, f in entries]
+        return [
+            StreamEvent(eid.decode(), f[b"type"].decode(), f[b"data"].decode())
+            for _, entries in reply
+            for eid, f in entries
+        ]
 
     async def stream_exists(self, job_id: str) -> bool:
         return bool(await self.r.exists(events_key(job_id)))

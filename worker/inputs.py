@@ -54,8 +54,15 @@ def public_text(text: str, names: list[tuple[str, str]]) -> str:
     return text
 
 
-def prepare_inputs(job: Job, storage: Storage, folder: Path, config: PipelineConfig,
-                   on_text: Callable[[TextRequestInfo], None], zip_limits: ZipLimits, disk_reserve: int = 0):
+def prepare_inputs(
+    job: Job,
+    storage: Storage,
+    folder: Path,
+    config: PipelineConfig,
+    on_text: Callable[[TextRequestInfo], None],
+    zip_limits: ZipLimits,
+    disk_reserve: int = 0,
+):
     """SceneInputs of `job`, its files copied (or, for text, rendered) into `folder`;
     their warnings and errors name the files as uploaded.
 
@@ -76,8 +83,15 @@ def prepare_inputs(job: Job, storage: Storage, folder: Path, config: PipelineCon
     return inputs
 
 
-def _prepare(job: Job, storage: Storage, folder: Path, config: PipelineConfig,
-             on_text: Callable[[TextRequestInfo], None], zip_limits: ZipLimits, disk_reserve: int):
+def _prepare(
+    job: Job,
+    storage: Storage,
+    folder: Path,
+    config: PipelineConfig,
+    on_text: Callable[[TextRequestInfo], None],
+    zip_limits: ZipLimits,
+    disk_reserve: int,
+):
     from pipeline.io import load_inputs
 
     kwargs: dict[str, str] = {}

@@ -24,9 +24,11 @@ def job_config(options: dict[str, Any] | None, asset_library: Path | None = None
     """
     refused = server_path_keys(options)
     if refused:
-        raise Pano3DError(f"options: {', '.join(refused)} name(s) a folder on the server and can only be set by the "
-                          "server's configuration (PANO3D_ASSET_LIBRARY, PANO3D_CACHE, PANO3D_MODELS_DIR: docs/service.md); "
-                          "remove them from the job's options")
+        raise Pano3DError(
+            f"options: {', '.join(refused)} name(s) a folder on the server and can only be set by the "
+            "server's configuration (PANO3D_ASSET_LIBRARY, PANO3D_CACHE, PANO3D_MODELS_DIR: docs/service.md); "
+            "remove them from the job's options"
+        )
     config = config_from_dict(options)
     if asset_library is not None:
         config.generate.library = str(asset_library)

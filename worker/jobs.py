@@ -30,7 +30,7 @@ import re
 import secrets
 import time
 from collections.abc import Collection
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import Any
 
 import redis
@@ -97,7 +97,7 @@ def is_job_id(text: str) -> bool:
 
 
 def now_iso() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+    return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
 def _encode(fields: dict[str, Any]) -> dict[str, str]:
@@ -135,8 +135,9 @@ class JobStore:
     def get(self, job_id: str) -> Job | None:
         return _decode(self.r.hgetall(record_key(job_id)) if is_job_id(job_id) else {})
 
-    def list(self, limit: int = 20, cursor: str | None = None, owner: str | None = None
-             ) -> tuple[list[Job], str | None]:
+    def list(
+        self, limit: int = 20, cursor: str | None = None, owner: str | None = None
+    ) -> tuple[list[Job], str | None]:
         """Newest first (of one owner's jobs, or all); returns (jobs, cursor of the next page or None)."""
         high = f"({cursor}" if cursor else "+"
         index = JOBS_INDEX if owner is None else owner_index(owner)
@@ -158,9 +159,15 @@ class JobStore:
         """Undo `reserve_active` for a job that was never created."""
         self.r.srem(active_key(owner), job_id)
 
-    def transition(self, job_id: str, status: str, event: dict | None = None,
-                   expect: Collection[str] | None = None, unless_canceled: bool = False, **fields: Any
-                   ) -> Job | None:
+    def transition(
+        self,
+        job_id: str,
+        status: str,
+        event: dict | None = None,
+        expect: Collection[str] | None = None,
+        unless_canceled: bool = False,
+        **fields: Any,
+    ) -> Job | None:
         """Set the status (and other fields) and append a `status` event, atomically.
 
         A terminal status appends the terminal `done` event carrying the final job
@@ -208,8 +215,12 @@ class JobStore:
         return self._append(self.r, job_id, kind, data).decode()
 
     def _append(self, target, job_id: str, kind: str, data: dict):
-        return target.xadd(events_key(job_id), {"type": kind, "data": json.dumps(data, separators=(",", ":"))},
-                           maxlen=self.stream_maxlen, approximate=True)
+        return target.xadd(
+            events_key(job_id),
+            {"type": kind, "data": json.dumps(data, separators=(",", ":"))},
+            maxlen=self.stream_maxlen,
+            approximate=True,
+        )
 
     def add_attempt(self, job_id: str) -> int:
         """Count a worker start of the job (kept in the record as `attempts`)."""

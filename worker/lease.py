@@ -93,11 +93,15 @@ class Lease:
             if held is None or not holder_is_gone(held.decode()):
                 return False
             # Compare-and-delete: only that dead holder's lease goes, then it is taken as usual.
-            if not self._release(keys=[self.key], args=[held]) or \
-                    not self.r.set(self.key, self.token, nx=True, px=self.ttl_ms):
+            if not self._release(keys=[self.key], args=[held]) or not self.r.set(
+                self.key, self.token, nx=True, px=self.ttl_ms
+            ):
                 return False
-            log.warning("job %s: its lease holder %s no longer runs; taking the job over", self.job_id,
-                        held.decode().split("|")[0])
+            log.warning(
+                "job %s: its lease holder %s no longer runs; taking the job over",
+                self.job_id,
+                held.decode().split("|")[0],
+            )
             self.took_over = True
         self._thread = threading.Thread(target=self._keep, name=f"pano3d-lease-{self.job_id}", daemon=True)
         self._thread.start()

@@ -38,8 +38,15 @@ def publish_outputs(job_id: str, files: dict[str, str], storage: Storage) -> lis
     outputs = []
     for name in sorted(files):
         info = storage.put_file(job_key(job_id, "outputs", name), files[name])
-        outputs.append(OutputFile(name=name, size=info.size, sha256=sha256_file(files[name]),
-                                  content_type=content_type(name), url=f"/v1/jobs/{job_id}/files/{name}"))
+        outputs.append(
+            OutputFile(
+                name=name,
+                size=info.size,
+                sha256=sha256_file(files[name]),
+                content_type=content_type(name),
+                url=f"/v1/jobs/{job_id}/files/{name}",
+            )
+        )
     return outputs
 
 

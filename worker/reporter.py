@@ -7,8 +7,13 @@ from pipeline.progress import ProgressEvent
 from worker.jobs import JobStore
 from worker.schemas import StageState
 
-_STAGE_STATUS = {"started": "running", "progress": "running", "finished": "finished", "failed": "failed",
-                 "skipped": "skipped"}
+_STAGE_STATUS = {
+    "started": "running",
+    "progress": "running",
+    "finished": "finished",
+    "failed": "failed",
+    "skipped": "skipped",
+}
 
 
 class ProgressReporter:
@@ -31,10 +36,16 @@ class ProgressReporter:
             self.jobs.record_stage_seconds(e.stage, seconds)
         previous = self.stages.get(e.stage)
         self.stages[e.stage] = StageState(
-            name=e.stage, status=_STAGE_STATUS[e.status],
+            name=e.stage,
+            status=_STAGE_STATUS[e.status],
             seconds=seconds if seconds is not None else (previous.seconds if previous else None),
-            message=e.message if e.status != "progress" or previous is None else previous.message)
+            message=e.message if e.status != "progress" or previous is None else previous.message,
+        )
         # Overall progress never decreases, also across a retried attempt.
         self.progress = max(self.progress, e.fraction)
-        self.jobs.update(self.job_id, stage=e.stage, progress=self.progress,
-                         stages=[s.model_dump(mode="json") for s in self.stages.values()])
+        self.jobs.update(
+            self.job_id,
+            stage=e.stage,
+            progress=self.progress,
+            stages=[s.model_dump(mode="json") for s in self.stages.values()],
+        )

@@ -57,15 +57,27 @@ def _execute(job_id: str, ctx: WorkerContext, lease: Lease) -> str:
     attempt = ctx.jobs.add_attempt(job_id)
     area = ctx.settings.work_dir / job_id
     if attempt > ctx.settings.max_attempts:
-        return _finish(ctx, job_id, area, "failed", error=JobError(
-            code="worker_lost", retryable=True,
-            message=f"the job was started {attempt - 1} times and its worker stopped each time (killed, or out "
-                    "of memory?); submit it again, with fewer objects or a smaller panorama if it keeps failing"))
+        return _finish(
+            ctx,
+            job_id,
+            area,
+            "failed",
+            error=JobError(
+                code="worker_lost",
+                retryable=True,
+                message=f"the job was started {attempt - 1} times and its worker stopped each time (killed, or out "
+                "of memory?); submit it again, with fewer objects or a smaller panorama if it keeps failing",
+            ),
+        )
     if ctx.jobs.cancel_requested(job_id):
         return _finish(ctx, job_id, area, "canceled")
-    started = ctx.jobs.transition(job_id, "running", expect={"queued", "running"},
-                                  started_at=job.started_at or now_iso(),
-                                  event={"message": f"attempt {attempt} of at most {ctx.settings.max_attempts}"})
+    started = ctx.jobs.transition(
+        job_id,
+        "running",
+        expect={"queued", "running"},
+        started_at=job.started_at or now_iso(),
+        event={"message": f"attempt {attempt} of at most {ctx.settings.max_attempts}"},
+    )
     if started is None:  # canceled through the API while this delivery was starting
         return ctx.jobs.get(job_id).status
     try:
@@ -108,8 +120,9 @@ def _run(job: Job, ctx: WorkerContext, area: Path, lease: Lease) -> str:
     inputs = _prepare(job, ctx, area, config, reporter)
     ctx.jobs.update(job.id, warnings=list(inputs.warnings) + [f"{n}: {why}" for n, why in inputs.skipped])
     try:
-        result = Pipeline(config).run(inputs, area / "checkpoints", progress=reporter, out_dir=area / "out",
-                                      cancel=should_stop)
+        result = Pipeline(config).run(
+            inputs, area / "checkpoints", progress=reporter, out_dir=area / "out", cancel=should_stop
+        )
     except Cancelled:
         if lease.lost.is_set():
             # The job and its work area belong to whoever holds the lease now.
@@ -127,11 +140,30 @@ def _run(job: Job, ctx: WorkerContext, area: Path, lease: Lease) -> str:
     if job.kind == "text":
         files["panorama.png"] = str(area / "inputs" / "scene" / "panoramas" / "pano.png")
     outputs = publish_outputs(job.id, files, ctx.storage)
-    objects = [ObjectState(name=o.name, label=o.label, status=o.status, error=o.error,
-                           source=o.asset.source if o.asset else None, seconds=o.seconds, support=o.support,
-                           warnings=o.warnings) for o in result.objects]
-    return _finish(ctx, job.id, area, "succeeded", outputs=outputs, objects=objects, progress=1.0,
-                   frame=Frame(ply_axes=config.export.ply_axes), warnings=list(result.warnings))
+    objects = [
+        ObjectState(
+            name=o.name,
+            label=o.label,
+            status=o.status,
+            error=o.error,
+            source=o.asset.source if o.asset else None,
+            seconds=o.seconds,
+            support=o.support,
+            warnings=o.warnings,
+        )
+        for o in result.objects
+    ]
+    return _finish(
+        ctx,
+        job.id,
+        area,
+        "succeeded",
+        outputs=outputs,
+        objects=objects,
+        progress=1.0,
+        frame=Frame(ply_axes=config.export.ply_axes),
+        warnings=list(result.warnings),
+    )
 
 
 def _prepare(job: Job, ctx: WorkerContext, area: Path, config, reporter: ProgressReporter):
@@ -142,16 +174,24 @@ def _prepare(job: Job, ctx: WorkerContext, area: Path, config, reporter: Progres
     limits = ZipLimits.from_settings(ctx.settings)
     reserve = ctx.settings.disk_reserve_bytes
     if job.kind != "text":
-        return prepare_inputs(job, ctx.storage, folder, config, on_text=lambda _: None, zip_limits=limits,
-                              disk_reserve=reserve)
+        return prepare_inputs(
+            job, ctx.storage, folder, config, on_text=lambda _: None, zip_limits=limits, disk_reserve=reserve
+        )
     t0 = time.perf_counter()
     reporter(ProgressEvent("text", "started", 0.0, "procedural room from the prompt"))
 
     def on_text(text: TextRequestInfo) -> None:
         ctx.jobs.update(job.id, text=text.model_dump(mode="json"))
         placed = len(text.parsed["labels"]) - len(text.parsed["not_placed"])
-        reporter(ProgressEvent("text", "finished", 0.0, f"{text.parsed['room_type']}, {placed} objects",
-                               elapsed=round(time.perf_counter() - t0, 3)))
+        reporter(
+            ProgressEvent(
+                "text",
+                "finished",
+                0.0,
+                f"{text.parsed['room_type']}, {placed} objects",
+                elapsed=round(time.perf_counter() - t0, 3),
+            )
+        )
 
     return prepare_inputs(job, ctx.storage, folder, config, on_text=on_text, zip_limits=limits, disk_reserve=reserve)
 
@@ -160,8 +200,11 @@ def _finish(ctx: WorkerContext, job_id: str, area: Path, status: str, **fields) 
     active = {"queued", "running"}
     # A cancel asked for at any moment before the job ends wins over its success (in
     # one transaction with the cancel flag: the API's 202 "stopping" always holds).
-    if status == "succeeded" and ctx.jobs.transition(job_id, status, expect=active, unless_canceled=True,
-                                                     finished_at=now_iso(), **fields) is None:
+    if (
+        status == "succeeded"
+        and ctx.jobs.transition(job_id, status, expect=active, unless_canceled=True, finished_at=now_iso(), **fields)
+        is None
+    ):
         status, fields = "canceled", {}
     if status == "canceled":  # a canceled job keeps nothing: inputs and any outputs go
         ctx.storage.delete_prefix(job_prefix(job_id))
@@ -178,19 +221,29 @@ def _error_for(exc: BaseException, limit: int) -> JobError:
     if isinstance(exc, SoftTimeLimitExceeded) or isinstance(exc.__cause__, SoftTimeLimitExceeded):
         return _timeout(limit)
     if is_disk_full(exc):  # before StageFailed: a stage that hit a full disk says so
-        return JobError(code="insufficient_storage", retryable=False, message=str(exc) if isinstance(
-            exc, InsufficientStorage) else "the server's disk is full (a write failed: no space left); submit the "
-                                           "job again once space has been freed")
+        return JobError(
+            code="insufficient_storage",
+            retryable=False,
+            message=str(exc)
+            if isinstance(exc, InsufficientStorage)
+            else "the server's disk is full (a write failed: no space left); submit the "
+            "job again once space has been freed",
+        )
     if isinstance(exc, StageFailed):
         return JobError(code="stage_failed", message=str(exc), retryable=False)
     if isinstance(exc, Pano3DError):
         return JobError(code="invalid_input", message=str(exc), retryable=False)
-    return JobError(code="internal", retryable=True,
-                    message=f"the worker failed unexpectedly ({type(exc).__name__}: {exc}); the worker log has the "
-                            "details")
+    return JobError(
+        code="internal",
+        retryable=True,
+        message=f"the worker failed unexpectedly ({type(exc).__name__}: {exc}); the worker log has the details",
+    )
 
 
 def _timeout(limit: int) -> JobError:
-    return JobError(code="timeout", retryable=False,
-                    message=f"the job ran longer than its limit of {limit} s; use a smaller panorama or fewer "
-                            "objects, or raise PANO3D_JOB_TIME_LIMIT")
+    return JobError(
+        code="timeout",
+        retryable=False,
+        message=f"the job ran longer than its limit of {limit} s; use a smaller panorama or fewer "
+        "objects, or raise PANO3D_JOB_TIME_LIMIT",
+    )

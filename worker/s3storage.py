@@ -50,8 +50,15 @@ def _errors(what: str) -> Iterator[None]:
 
 
 class S3Storage(Storage):
-    def __init__(self, bucket: str, client, presigner, presign_seconds: int, transfer: TransferConfig,
-                 create_bucket: bool = False):
+    def __init__(
+        self,
+        bucket: str,
+        client,
+        presigner,
+        presign_seconds: int,
+        transfer: TransferConfig,
+        create_bucket: bool = False,
+    ):
         self.bucket = bucket
         self.client = client
         self.presigner = presigner
@@ -60,21 +67,30 @@ class S3Storage(Storage):
         self.create_bucket = create_bucket
 
     @classmethod
-    def from_settings(cls, settings: Settings) -> "S3Storage":
-        config = Config(signature_version="s3v4", s3={"addressing_style": settings.s3_addressing_style},
-                        request_checksum_calculation=settings.s3_checksums,
-                        response_checksum_validation=settings.s3_checksums,
-                        retries={"max_attempts": 3, "mode": "standard"})
+    def from_settings(cls, settings: Settings) -> S3Storage:
+        config = Config(
+            signature_version="s3v4",
+            s3={"addressing_style": settings.s3_addressing_style},
+            request_checksum_calculation=settings.s3_checksums,
+            response_checksum_validation=settings.s3_checksums,
+            retries={"max_attempts": 3, "mode": "standard"},
+        )
         session = boto3.session.Session()  # sessions are not thread-safe; the clients made from one are
 
         def client(endpoint: str | None):
             return session.client("s3", endpoint_url=endpoint, region_name=settings.s3_region, config=config)
 
-        transfer = TransferConfig(multipart_threshold=settings.s3_multipart_bytes,
-                                  multipart_chunksize=settings.s3_multipart_bytes)
-        return cls(settings.s3_bucket, client(settings.s3_endpoint_url),
-                   client(settings.s3_public_endpoint_url or settings.s3_endpoint_url),
-                   settings.s3_presign_seconds, transfer, settings.s3_create_bucket)
+        transfer = TransferConfig(
+            multipart_threshold=settings.s3_multipart_bytes, multipart_chunksize=settings.s3_multipart_bytes
+        )
+        return cls(
+            settings.s3_bucket,
+            client(settings.s3_endpoint_url),
+            client(settings.s3_public_endpoint_url or settings.s3_endpoint_url),
+            settings.s3_presign_seconds,
+            transfer,
+            settings.s3_create_bucket,
+        )
 
     def put(self, key: str, data: bytes | BinaryIO) -> ObjectInfo:
         check_key(key)
@@ -107,8 +123,10 @@ class S3Storage(Storage):
         items = []
         with _errors(f"listing {prefix}"):
             for page in self.client.get_paginator("list_objects_v2").paginate(Bucket=self.bucket, Prefix=prefix):
-                items += [ObjectInfo(o["Key"], int(o["Size"]), o["ETag"], o["LastModified"].timestamp())
-                          for o in page.get("Contents", [])]
+                items += [
+                    ObjectInfo(o["Key"], int(o["Size"]), o["ETag"], o["LastModified"].timestamp())
+                    for o in page.get("Contents", [])
+                ]
         return sorted(items, key=lambda i: i.key)
 
     def delete(self, key: str) -> None:
@@ -118,15 +136,22 @@ class S3Storage(Storage):
     def delete_prefix(self, prefix: str) -> int:
         keys = [i.key for i in self.list(prefix)]
         for k in range(0, len(keys), _DELETE_BATCH):
-            batch = [{"Key": key} for key in keys[k:k + _DELETE_BATCH]]
+            batch = [{"Key": key} for key in keys[k : k + _DELETE_BATCH]]
             with _errors(f"deleting {prefix}"):
                 self.client.delete_objects(Bucket=self.bucket, Delete={"Objects": batch, "Quiet": True})
         return len(keys)
 
     def url(self, key: str, filename: str, content_type: str) -> str | None:
-        return self.presigner.generate_presigned_url("get_object", ExpiresIn=self.presign_seconds, Params={
-            "Bucket": self.bucket, "Key": check_key(key), "ResponseContentType": content_type,
-            "ResponseContentDisposition": f'attachment; filename="{filename}"'})
+        return self.presigner.generate_presigned_url(
+            "get_object",
+            ExpiresIn=self.presign_seconds,
+            Params={
+                "Bucket": self.bucket,
+                "Key": check_key(key),
+                "ResponseContentType": content_type,
+                "ResponseContentDisposition": f'attachment; filename="{filename}"',
+            },
+        )
 
     def check(self) -> None:
         """Readiness: the bucket answers; created here first when PANO3D_S3_CREATE_BUCKET is on."""
@@ -135,7 +160,8 @@ class S3Storage(Storage):
                 self.client.head_bucket(Bucket=self.bucket)
         except NotFound:
             if not self.create_bucket:
-                raise StorageError(f"S3 bucket {self.bucket!r} does not exist; create it, or set "
-                                   "PANO3D_S3_CREATE_BUCKET=true") from None
+                raise StorageError(
+                    f"S3 bucket {self.bucket!r} does not exist; create it, or set PANO3D_S3_CREATE_BUCKET=true"
+                ) from None
             with _errors(f"creating bucket {self.bucket}"):
                 self.client.create_bucket(Bucket=self.bucket)

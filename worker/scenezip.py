@@ -43,12 +43,12 @@ RATIO_SLACK = 1 << 20
 
 @dataclass(frozen=True)
 class ZipLimits:
-    max_bytes: int    # total uncompressed size
+    max_bytes: int  # total uncompressed size
     max_files: int
     max_ratio: float = 200.0  # uncompressed / compressed size of one member
 
     @classmethod
-    def from_settings(cls, settings: Settings) -> "ZipLimits":
+    def from_settings(cls, settings: Settings) -> ZipLimits:
         return cls(settings.max_zip_bytes, settings.max_zip_files, settings.max_zip_ratio)
 
     def member_bound(self, info: zipfile.ZipInfo) -> int:
@@ -57,15 +57,21 @@ class ZipLimits:
 
 
 def _too_large(total: int, limits: ZipLimits) -> SceneZipError:
-    return SceneZipError("zip_too_large", f"scene zip unpacks to more than {total / 2**20:.0f} MiB, over the limit "
-                                          f"of {limits.max_bytes / 2**20:.0f} MiB (PANO3D_MAX_ZIP_BYTES); send a "
-                                          "smaller scene")
+    return SceneZipError(
+        "zip_too_large",
+        f"scene zip unpacks to more than {total / 2**20:.0f} MiB, over the limit "
+        f"of {limits.max_bytes / 2**20:.0f} MiB (PANO3D_MAX_ZIP_BYTES); send a "
+        "smaller scene",
+    )
 
 
 def _too_compressed(info: zipfile.ZipInfo, limits: ZipLimits) -> SceneZipError:
-    return SceneZipError("zip_too_large", f"scene zip member {info.filename!r} inflates more than {limits.max_ratio:g} "
-                                          "times its compressed size (PANO3D_MAX_ZIP_RATIO), as zip bombs do; "
-                                          "send the scene's real files")
+    return SceneZipError(
+        "zip_too_large",
+        f"scene zip member {info.filename!r} inflates more than {limits.max_ratio:g} "
+        "times its compressed size (PANO3D_MAX_ZIP_RATIO), as zip bombs do; "
+        "send the scene's real files",
+    )
 
 
 class _Counter:
@@ -90,24 +96,31 @@ class _Counter:
                     if out is not None:
                         out.write(chunk)
         except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, RuntimeError) as exc:
-            raise SceneZipError("invalid_request", f"scene zip member {info.filename!r} cannot be unpacked ({exc}); "
-                                                   "zip the scene folder again (deflate or store)") from None
+            raise SceneZipError(
+                "invalid_request",
+                f"scene zip member {info.filename!r} cannot be unpacked ({exc}); "
+                "zip the scene folder again (deflate or store)",
+            ) from None
 
 
 def _open(source: str | Path | BinaryIO) -> zipfile.ZipFile:
     try:
         return zipfile.ZipFile(source)
     except (zipfile.BadZipFile, OSError):
-        raise SceneZipError("invalid_request", "scene is not a zip file; zip a scene folder (panoramas/, masks/, "
-                                           "depth/)") from None
+        raise SceneZipError(
+            "invalid_request", "scene is not a zip file; zip a scene folder (panoramas/, masks/, depth/)"
+        ) from None
 
 
 def safe_members(zf: zipfile.ZipFile, limits: ZipLimits) -> list[zipfile.ZipInfo]:
     """The zip's members, or SceneZipError naming the first unsafe one or the bound exceeded."""
     infos = zf.infolist()
     if len(infos) > limits.max_files:
-        raise SceneZipError("zip_too_large", f"scene zip has {len(infos)} members, more than the limit of "
-                                             f"{limits.max_files}; send only the scene folder")
+        raise SceneZipError(
+            "zip_too_large",
+            f"scene zip has {len(infos)} members, more than the limit of "
+            f"{limits.max_files}; send only the scene folder",
+        )
     for info in infos:  # before the total: a bomb is named as one
         if info.file_size > limits.member_bound(info):
             raise _too_compressed(info, limits)
@@ -118,11 +131,11 @@ def safe_members(zf: zipfile.ZipFile, limits: ZipLimits) -> list[zipfile.ZipInfo
         name = info.filename
         path = PurePosixPath(name)
         if name.startswith("/") or "\\" in name or ".." in path.parts or (path.parts and ":" in path.parts[0]):
-            raise SceneZipError("unsafe_zip", f"scene zip member {name!r} has an absolute or parent path; zip the "
-                                              "folder's contents")
+            raise SceneZipError(
+                "unsafe_zip", f"scene zip member {name!r} has an absolute or parent path; zip the folder's contents"
+            )
         if stat.S_ISLNK(info.external_attr >> 16):
-            raise SceneZipError("unsafe_zip", f"scene zip member {name!r} is a symbolic link; zip the files "
-                                              "themselves")
+            raise SceneZipError("unsafe_zip", f"scene zip member {name!r} is a symbolic link; zip the files themselves")
     return infos
 
 
@@ -137,16 +150,21 @@ def scene_root(names: list[str]) -> str:
         if len(parts) >= 2 and parts[-2] == "panoramas" and parts[-1].lower().endswith(_IMAGE_SUFFIXES):
             roots.add("/".join(parts[:-2]))
     if not roots:
-        raise SceneZipError("invalid_request", "scene zip has no panoramas/<view>.png|.jpg; it must hold a scene "
-                                           "folder (panoramas/, masks/<view>/, optional depth/)")
+        raise SceneZipError(
+            "invalid_request",
+            "scene zip has no panoramas/<view>.png|.jpg; it must hold a scene "
+            "folder (panoramas/, masks/<view>/, optional depth/)",
+        )
     if len(roots) > 1:
-        raise SceneZipError("invalid_request", f"scene zip holds several scene folders ({', '.join(sorted(roots))}); "
-                                           "send one")
+        raise SceneZipError(
+            "invalid_request", f"scene zip holds several scene folders ({', '.join(sorted(roots))}); send one"
+        )
     return roots.pop()
 
 
-def check_scene_zip(source: str | Path | BinaryIO, limits: ZipLimits,
-                    check_image: Callable[[str, str, BinaryIO], None] | None = None) -> None:
+def check_scene_zip(
+    source: str | Path | BinaryIO, limits: ZipLimits, check_image: Callable[[str, str, BinaryIO], None] | None = None
+) -> None:
     """SceneZipError unless `source` is a safe zip of one scene folder; `check_image(kind,
     name, file)` is called for each file in its panoramas/, masks/ and depth/ folders
     (kind "panorama", "mask" or "depth")."""

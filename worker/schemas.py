@@ -42,8 +42,10 @@ class ObjectState(_Model):
     source: str | None = Field(None, description="where its shape came from, e.g. library:<asset id>")
     seconds: dict[str, float] = Field(default_factory=dict, description="wall time per stage")
     support: str | None = Field(None, description="what it stands on: floor, wall or another object's name")
-    warnings: list[str] = Field(default_factory=list, description="what makes its placement doubtful (floating, "
-                                                                  "outside the room, size outside its range...)")
+    warnings: list[str] = Field(
+        default_factory=list,
+        description="what makes its placement doubtful (floating, outside the room, size outside its range...)",
+    )
 
 
 class OutputFile(_Model):
@@ -75,7 +77,8 @@ class TextRequestInfo(_Model):
     seed: int
     size: int
     parsed: dict[str, Any] | None = Field(
-        None, description="room_type, objects, labels, unknown_words, not_placed (set once the layout is made)")
+        None, description="room_type, objects, labels, unknown_words, not_placed (set once the layout is made)"
+    )
 
 
 class JobUrls(_Model):
@@ -99,11 +102,16 @@ class Job(_Model):
     inputs: list[InputFile] = Field(default_factory=list)
     options: dict[str, Any] = Field(default_factory=dict, description="pipeline config overrides as submitted")
     text: TextRequestInfo | None = None
-    warnings: list[str] = Field(default_factory=list, description="what input validation changed or skipped; once "
-                                 "done also the stages' fallbacks and the summary of doubtful objects")
+    warnings: list[str] = Field(
+        default_factory=list,
+        description="what input validation changed or skipped; once "
+        "done also the stages' fallbacks and the summary of doubtful objects",
+    )
     attempts: int = Field(0, description="times a worker started this job")
-    owner: str = Field(ANONYMOUS, description="id of the API key that submitted the job (its files and events "
-                                              "are visible to that key only)")
+    owner: str = Field(
+        ANONYMOUS,
+        description="id of the API key that submitted the job (its files and events are visible to that key only)",
+    )
     created_at: str
     started_at: str | None = None
     finished_at: str | None = None

@@ -33,39 +33,70 @@ class Settings(BaseModel):
     event_retention: int = Field(7 * 24 * 3600, ge=60, description="seconds a finished job's event stream is kept")
     idempotency_ttl: int = Field(24 * 3600, ge=60, description="seconds an Idempotency-Key is remembered")
     sse_keepalive: float = Field(15.0, gt=0, le=120, description="seconds between SSE keep-alive comments")
-    sse_max_streams: int = Field(500, ge=1, description="open event streams per API process; each holds one "
-                                                        "connection of a Redis pool of their own (more: 503 busy)")
-    sse_max_streams_per_key: int = Field(20, ge=0, description="open event streams per API key and API process "
-                                                               "(more: 429; 0: no limit)")
-    redis_max_connections: int = Field(100, ge=1, description="Redis connections of each API process's pool for "
-                                                              "requests; a request waits for one up to "
-                                                              "redis_pool_timeout")
-    redis_pool_timeout: float = Field(5.0, gt=0, description="seconds a request waits for a free Redis "
-                                                             "connection before it is answered 503 busy")
+    sse_max_streams: int = Field(
+        500,
+        ge=1,
+        description="open event streams per API process; each holds one "
+        "connection of a Redis pool of their own (more: 503 busy)",
+    )
+    sse_max_streams_per_key: int = Field(
+        20, ge=0, description="open event streams per API key and API process (more: 429; 0: no limit)"
+    )
+    redis_max_connections: int = Field(
+        100,
+        ge=1,
+        description="Redis connections of each API process's pool for "
+        "requests; a request waits for one up to "
+        "redis_pool_timeout",
+    )
+    redis_pool_timeout: float = Field(
+        5.0, gt=0, description="seconds a request waits for a free Redis connection before it is answered 503 busy"
+    )
     heartbeat_interval: float = Field(10.0, gt=0, description="seconds between worker heartbeats")
-    lease_ttl: float = Field(30.0, ge=1, description="seconds a running job's lease lasts without a refresh; "
-                                                     "a job whose lease lapsed has lost its worker and is requeued")
-    asset_library: Path | None = Field(None, description="asset folder with catalogue.json the worker's library "
-                                                         "generators use (unset: the shipped library); jobs cannot "
-                                                         "choose a folder")
-    retention: int = Field(7 * 24 * 3600, ge=0, description="seconds a finished job (its files and record) is "
-                                                             "kept after it ended; 0: until deleted")
-    quota_bytes: int = Field(10 * 1024 * MIB, ge=0, description="stored bytes (inputs + outputs) one API key's "
-                                                                "jobs may hold; 0: no quota")
-    web_modules: Path | None = Field(None, description="node_modules of tools/web (the page's JavaScript, the API "
-                                                       "docs); unset: the source checkout's")
+    lease_ttl: float = Field(
+        30.0,
+        ge=1,
+        description="seconds a running job's lease lasts without a refresh; "
+        "a job whose lease lapsed has lost its worker and is requeued",
+    )
+    asset_library: Path | None = Field(
+        None,
+        description="asset folder with catalogue.json the worker's library "
+        "generators use (unset: the shipped library); jobs cannot "
+        "choose a folder",
+    )
+    retention: int = Field(
+        7 * 24 * 3600,
+        ge=0,
+        description="seconds a finished job (its files and record) is kept after it ended; 0: until deleted",
+    )
+    quota_bytes: int = Field(
+        10 * 1024 * MIB, ge=0, description="stored bytes (inputs + outputs) one API key's jobs may hold; 0: no quota"
+    )
+    web_modules: Path | None = Field(
+        None,
+        description="node_modules of tools/web (the page's JavaScript, the API docs); unset: the source checkout's",
+    )
     # Access and limits (API).
-    keys_file: Path | None = Field(None, description="API keys file (`pano3d keys create`); unset: no keys, "
-                                                     "localhost only")
+    keys_file: Path | None = Field(
+        None, description="API keys file (`pano3d keys create`); unset: no keys, localhost only"
+    )
     max_body_bytes: int = Field(100 * MIB, ge=1024, description="largest request body, counted while it streams")
     max_image_pixels: int = Field(16384 * 8192, ge=1, description="largest image (width x height) accepted")
     max_zip_bytes: int = Field(1024 * MIB, ge=1, description="largest total uncompressed size of a scene zip")
     max_zip_files: int = Field(2000, ge=1, description="most members of a scene zip")
-    max_zip_ratio: float = Field(200.0, ge=1, description="largest uncompressed / compressed size of a scene zip "
-                                                          "member, counted while it is decompressed")
-    disk_reserve_bytes: int = Field(256 * MIB, ge=0, description="free space the data folder keeps: uploads and job "
-                                                                 "stages that would go below it are refused "
-                                                                 "(507 insufficient_storage)")
+    max_zip_ratio: float = Field(
+        200.0,
+        ge=1,
+        description="largest uncompressed / compressed size of a scene zip member, counted while it is decompressed",
+    )
+    disk_reserve_bytes: int = Field(
+        256 * MIB,
+        ge=0,
+        description="free space the data folder keeps: uploads and job "
+        "stages that would go below it are refused "
+        "(507 insufficient_storage)",
+    )
     rate_limit: float = Field(20.0, ge=0, description="requests per second per API key, sustained (0: no limit)")
     rate_burst: int = Field(200, ge=1, description="requests per API key allowed at once above the sustained rate")
     max_active_jobs: int = Field(8, ge=0, description="queued + running jobs per API key (0: no limit)")
@@ -73,13 +104,17 @@ class Settings(BaseModel):
     # S3 storage (storage = s3); credentials come from boto3's usual chain (AWS_ACCESS_KEY_ID, ...).
     s3_bucket: str | None = Field(None, description="bucket for job files")
     s3_endpoint_url: str | None = Field(None, description="S3 API endpoint the service uses (unset: AWS)")
-    s3_public_endpoint_url: str | None = Field(None, description="endpoint presigned download URLs are signed "
-                                                                 "for, as clients reach it (unset: s3_endpoint_url)")
+    s3_public_endpoint_url: str | None = Field(
+        None,
+        description="endpoint presigned download URLs are signed for, as clients reach it (unset: s3_endpoint_url)",
+    )
     s3_region: str = Field("us-east-1", description="region the requests are signed for")
-    s3_addressing_style: Literal["path", "virtual", "auto"] = Field("path", description="path style suits "
-                                                                    "S3-compatible stores and local endpoints")
+    s3_addressing_style: Literal["path", "virtual", "auto"] = Field(
+        "path", description="path style suits S3-compatible stores and local endpoints"
+    )
     s3_checksums: Literal["when_required", "when_supported"] = Field(
-        "when_required", description="when boto3 adds CRC checksums; many S3-compatible stores reject them")
+        "when_required", description="when boto3 adds CRC checksums; many S3-compatible stores reject them"
+    )
     s3_presign_seconds: int = Field(600, ge=1, le=7 * 24 * 3600, description="lifetime of a download URL")
     s3_multipart_bytes: int = Field(8 * MIB, ge=5 * MIB, description="files from this size upload in parts of it")
     s3_create_bucket: bool = Field(False, description="create the bucket at API start when it is missing")
@@ -93,7 +128,7 @@ class Settings(BaseModel):
         return value
 
     @model_validator(mode="after")
-    def _limits_fit(self) -> "Settings":
+    def _limits_fit(self) -> Settings:
         # Celery's Redis transport redelivers an unacked job after visibility_timeout;
         # it must outlast the hard limit or a long job would run twice.
         if self.visibility_timeout <= self.hard_time_limit:
@@ -134,7 +169,7 @@ class Settings(BaseModel):
         return env
 
     @classmethod
-    def from_env(cls, environ: dict[str, str] | None = None, **overrides) -> "Settings":
+    def from_env(cls, environ: dict[str, str] | None = None, **overrides) -> Settings:
         env = os.environ if environ is None else environ
         values = {name: env[ENV_PREFIX + name.upper()] for name in cls.model_fields if ENV_PREFIX + name.upper() in env}
         values.update({k: v for k, v in overrides.items() if v is not None})

@@ -62,7 +62,8 @@ def check_free_space(path: str | Path, need: int, reserve: int, what: str) -> No
         raise InsufficientStorage(
             f"the server's disk has {free / 2**20:.0f} MiB free, too little for {what} ({need / 2**20:.1f} MiB) "
             f"and its reserve of {reserve / 2**20:.0f} MiB (PANO3D_DISK_RESERVE_BYTES); try again once space "
-            "has been freed")
+            "has been freed"
+        )
 
 
 def is_disk_full(exc: BaseException) -> bool:
@@ -70,8 +71,9 @@ def is_disk_full(exc: BaseException) -> bool:
     seen = set()
     while exc is not None and id(exc) not in seen:
         seen.add(id(exc))
-        if isinstance(exc, InsufficientStorage) or (isinstance(exc, OSError) and exc.errno in (errno.ENOSPC,
-                                                                                                  errno.EDQUOT)):
+        if isinstance(exc, InsufficientStorage) or (
+            isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
+        ):
             return True
         exc = exc.__cause__ or exc.__context__
     return False
@@ -102,8 +104,8 @@ def job_key(job_id: str, area: str, name: str) -> str:
 class ObjectInfo:
     key: str
     size: int
-    etag: str          # quoted, as sent in the ETag header
-    modified: float    # POSIX seconds
+    etag: str  # quoted, as sent in the ETag header
+    modified: float  # POSIX seconds
 
 
 class Storage(ABC):
@@ -185,8 +187,10 @@ class LocalStorage(Storage):
         except BaseException as exc:
             Path(tmp).unlink(missing_ok=True)
             if is_disk_full(exc):
-                raise InsufficientStorage(f"the server's disk is full; {key.rsplit('/', 1)[-1]} could not be "
-                                          "stored; try again once space has been freed") from None
+                raise InsufficientStorage(
+                    f"the server's disk is full; {key.rsplit('/', 1)[-1]} could not be "
+                    "stored; try again once space has been freed"
+                ) from None
             raise
         return self.stat(key)
 

@@ -40,7 +40,7 @@ class Child:
     last_exit: str | None = None
     delay: float = FIRST_DELAY
     started_at: float = field(default_factory=time.monotonic)
-    restart_at: float | None = None   # set while it is down: when the next start is due
+    restart_at: float | None = None  # set while it is down: when the next start is due
 
     def describe(self) -> tuple[bool, str]:
         if self.restart_at is not None:
@@ -63,7 +63,7 @@ def kill_group(proc: subprocess.Popen) -> None:
 class Supervisor:
     def __init__(self, children: list[Child]):
         self.children = children
-        self._lock = threading.Lock()   # a restart and the final stop never overlap
+        self._lock = threading.Lock()  # a restart and the final stop never overlap
         self._stopping = threading.Event()
         self._closed = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="pano3d-supervisor", daemon=True)
@@ -107,8 +107,13 @@ class Supervisor:
             if child.cleanup is not None:
                 child.cleanup(child.proc)
             child.restart_at = now + child.delay
-            log.error("%s %s; starting it again in %g s (restart %d)", child.name, child.last_exit, child.delay,
-                      child.restarts + 1)
+            log.error(
+                "%s %s; starting it again in %g s (restart %d)",
+                child.name,
+                child.last_exit,
+                child.delay,
+                child.restarts + 1,
+            )
             return
         if now < child.restart_at:
             return

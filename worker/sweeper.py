@@ -97,8 +97,12 @@ class Sweeper:
 
     def _broker_messages(self) -> list[bytes]:
         """Every message waiting in a job queue or delivered and not yet acknowledged."""
-        raw = [m for q in (CPU_QUEUE, GPU_QUEUE) for suffix in _PRIORITY_SUFFIXES
-               for m in self.client.lrange(q + suffix, 0, -1)]
+        raw = [
+            m
+            for q in (CPU_QUEUE, GPU_QUEUE)
+            for suffix in _PRIORITY_SUFFIXES
+            for m in self.client.lrange(q + suffix, 0, -1)
+        ]
         return raw + self.client.hvals(_UNACKED)
 
     def _requeue_orphans(self) -> list[str]:
@@ -120,8 +124,15 @@ class Sweeper:
             # Two sweepers may see the same orphan; one sends (the marker lasts one grace period).
             if not self.client.set(f"{record_key(job.id)}:requeued", 1, nx=True, ex=max(1, int(grace))):
                 continue
-            if self.jobs.transition(job.id, "queued", expect={"queued"}, event={
-                    "message": "its queue message was lost (the broker failed to save?); queued again"}) is None:
+            if (
+                self.jobs.transition(
+                    job.id,
+                    "queued",
+                    expect={"queued"},
+                    event={"message": "its queue message was lost (the broker failed to save?); queued again"},
+                )
+                is None
+            ):
                 continue
             self.app.send_task(RUN_JOB, args=[job.id], queue=job.queue)
             log.warning("job %s was queued without a queue message; sent a new one", job.id)
@@ -136,17 +147,29 @@ class Sweeper:
         ttl = self.settings.lease_ttl
         why = "its process is gone" if holder_gone else f"no lease renewal for {ttl:g} s"
         if job.attempts >= self.settings.max_attempts:
-            failed = self.jobs.transition(job_id, "failed", expect={"running"}, finished_at=now_iso(), error=JobError(
-                code="worker_lost", retryable=True,
-                message=f"the job's worker stopped answering ({why}) in each of its "
-                        f"{job.attempts} attempts (killed, or out of memory?); submit it again, with fewer "
-                        "objects or a smaller panorama if it keeps failing"))
+            failed = self.jobs.transition(
+                job_id,
+                "failed",
+                expect={"running"},
+                finished_at=now_iso(),
+                error=JobError(
+                    code="worker_lost",
+                    retryable=True,
+                    message=f"the job's worker stopped answering ({why}) in each of its "
+                    f"{job.attempts} attempts (killed, or out of memory?); submit it again, with fewer "
+                    "objects or a smaller panorama if it keeps failing",
+                ),
+            )
             if failed is not None:
                 shutil.rmtree(self.settings.work_dir / job_id, ignore_errors=True)
                 log.warning("job %s failed: its worker was lost %d times", job_id, job.attempts)
             return failed is not None
-        queued = self.jobs.transition(job_id, "queued", expect={"running"}, event={
-            "message": f"its worker stopped answering ({why}); queued again"})
+        queued = self.jobs.transition(
+            job_id,
+            "queued",
+            expect={"running"},
+            event={"message": f"its worker stopped answering ({why}); queued again"},
+        )
         if queued is None:
             return False
         self.app.send_task(RUN_JOB, args=[job_id], queue=job.queue)

@@ -23,23 +23,36 @@ router = APIRouter(prefix="/v1/jobs", tags=["files"], dependencies=[Depends(call
 
 _PATH = "/{job_id}/files/{name:path}"
 _FILE = {t: {"schema": {"type": "string", "format": "binary"}} for t in MEDIA_TYPES}
-_RESPONSES = {**errors(404, 416),
-              200: {"description": "the file, with the media type of its name", "content": _FILE},
-              206: {"description": "the requested byte range (Content-Range)", "content": _FILE},
-              304: {"description": "the client's copy (If-None-Match) is current"},
-              307: {"description": "S3 storage: a short-lived presigned URL of the file"}}
+_RESPONSES = {
+    **errors(404, 416),
+    200: {"description": "the file, with the media type of its name", "content": _FILE},
+    206: {"description": "the requested byte range (Content-Range)", "content": _FILE},
+    304: {"description": "the client's copy (If-None-Match) is current"},
+    307: {"description": "S3 storage: a short-lived presigned URL of the file"},
+}
 
 
 @router.head(_PATH, include_in_schema=False)
-@router.get(_PATH, response_class=Response, responses=_RESPONSES,
-            summary="A stored output: scene.glb, scene.ply, transforms.json, objects/<name>.glb, preview/*.png, "
-                    "scene.zip (made on its first download; HEAD, Range, If-Range and If-None-Match supported)")
-def get_file(name: str, request: Request, job: Job = Depends(existing_job), svc: Services = Depends(services),
-             byte_range: str | None = Header(None, alias="Range", description="one byte range: bytes=FIRST-LAST, "
-                                             "bytes=FIRST- or bytes=-SUFFIX (others: the whole file)"),
-             if_range: str | None = Header(None, description="an ETag: the range only if the file still has it"),
-             if_none_match: str | None = Header(None, description="ETags of the client's copy: 304 if current")
-             ) -> Response:
+@router.get(
+    _PATH,
+    response_class=Response,
+    responses=_RESPONSES,
+    summary="A stored output: scene.glb, scene.ply, transforms.json, objects/<name>.glb, preview/*.png, "
+    "scene.zip (made on its first download; HEAD, Range, If-Range and If-None-Match supported)",
+)
+def get_file(
+    name: str,
+    request: Request,
+    job: Job = Depends(existing_job),
+    svc: Services = Depends(services),
+    byte_range: str | None = Header(
+        None,
+        alias="Range",
+        description="one byte range: bytes=FIRST-LAST, bytes=FIRST- or bytes=-SUFFIX (others: the whole file)",
+    ),
+    if_range: str | None = Header(None, description="an ETag: the range only if the file still has it"),
+    if_none_match: str | None = Header(None, description="ETags of the client's copy: 304 if current"),
+) -> Response:
     output = next((o for o in job.outputs if o.name == name), None)
     if output is None and name == ZIP_NAME and job.status == "succeeded":
         build_scene_zip(job.id, job.outputs, svc.storage)  # made by its first download, then kept
@@ -47,8 +60,10 @@ def get_file(name: str, request: Request, job: Job = Depends(existing_job), svc:
     if output is None:
         if job.status != "succeeded":
             raise not_found(f"job {job.id} is {job.status}; its files appear when it has succeeded")
-        raise not_found(f"job {job.id} has no file {name!r}; it has {', '.join(o.name for o in job.outputs)} "
-                        f"and {ZIP_NAME} (all of them)")
+        raise not_found(
+            f"job {job.id} has no file {name!r}; it has {', '.join(o.name for o in job.outputs)} "
+            f"and {ZIP_NAME} (all of them)"
+        )
     key = job_key(job.id, "outputs", output.name)
     try:
         info = svc.storage.stat(key)
@@ -58,8 +73,12 @@ def get_file(name: str, request: Request, job: Job = Depends(existing_job), svc:
     direct = svc.storage.url(key, filename, output.content_type)
     if direct is not None:
         return RedirectResponse(direct, status_code=307)
-    headers = {"ETag": info.etag, "Accept-Ranges": "bytes", "Cache-Control": "private, max-age=3600",
-               "Content-Disposition": f'attachment; filename="{filename}"'}
+    headers = {
+        "ETag": info.etag,
+        "Accept-Ranges": "bytes",
+        "Cache-Control": "private, max-age=3600",
+        "Content-Disposition": f'attachment; filename="{filename}"',
+    }
     if {info.etag, "*"} & _etags(if_none_match):
         return Response(status_code=304, headers=headers)
     wanted = byte_range

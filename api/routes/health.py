@@ -22,8 +22,11 @@ def redis_persistence(svc: Services) -> tuple[bool, str]:
     """Whether Redis can still save: a failed RDB save or AOF write makes it refuse
     every write (MISCONF) while PING still answers."""
     info = svc.redis.info("persistence")
-    failed = [f"{name} {info[name]}" for name in ("rdb_last_bgsave_status", "aof_last_write_status")
-              if info.get(name, "ok") != "ok"]
+    failed = [
+        f"{name} {info[name]}"
+        for name in ("rdb_last_bgsave_status", "aof_last_write_status")
+        if info.get(name, "ok") != "ok"
+    ]
     if failed:
         return False, f"cannot save its data ({', '.join(failed)}; disk full?) and refuses writes"
     return True, "ok"
@@ -41,9 +44,12 @@ def live_workers(svc: Services) -> int:
     return sum(1 for _ in svc.redis.scan_iter(match=HEARTBEAT_PREFIX + "*", count=100))
 
 
-@router.get("/readyz", summary="Redis reachable and saving, storage reachable, disk above its reserve, a worker "
-                               "alive, Redis pools not full, supervised processes up",
-            responses={503: {"description": "not ready: {code, message, checks}"}})
+@router.get(
+    "/readyz",
+    summary="Redis reachable and saving, storage reachable, disk above its reserve, a worker "
+    "alive, Redis pools not full, supervised processes up",
+    responses={503: {"description": "not ready: {code, message, checks}"}},
+)
 def readyz(request: Request, svc: Services = Depends(services)) -> JSONResponse:
     checks: dict[str, tuple[bool, str]] = {}
     if request.app.state.supervision is not None:  # pano3d serve: its worker and embedded Redis
@@ -56,8 +62,10 @@ def readyz(request: Request, svc: Services = Depends(services)) -> JSONResponse:
     except Exception as exc:  # readiness reports every failure as text, it never raises
         # A Redis whose last save failed answers even PING with MISCONF.
         misconf = str(exc).startswith("MISCONF")
-        checks["redis"] = (False, f"cannot save its data and refuses writes ({exc})" if misconf else
-                           f"unreachable: {exc}")
+        checks["redis"] = (
+            False,
+            f"cannot save its data and refuses writes ({exc})" if misconf else f"unreachable: {exc}",
+        )
     pool = svc.aredis.connection_pool
     checks["redis_pool"] = (pool.in_use < pool.max_connections, svc.request_pool())
     checks["streams"] = (True, svc.streams.describe())  # a full stream pool leaves requests working
@@ -76,5 +84,6 @@ def readyz(request: Request, svc: Services = Depends(services)) -> JSONResponse:
 
 @router.get("/metrics", response_class=PlainTextResponse, summary="Prometheus text format")
 def metrics(svc: Services = Depends(services)) -> PlainTextResponse:
-    return PlainTextResponse(render_metrics(svc.redis, live_workers(svc)),
-                             media_type="text/plain; version=0.0.4; charset=utf-8")
+    return PlainTextResponse(
+        render_metrics(svc.redis, live_workers(svc)), media_type="text/plain; version=0.0.4; charset=utf-8"
+    )

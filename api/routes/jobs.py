@@ -36,10 +36,10 @@ _WHEN = {
     401: "no API key, or not a valid one (when the service has keys)",
     404: "no such job for this API key",
     409: "the Idempotency-Key is in use by a request still running, or its job is gone; or the job cannot be "
-         "canceled any more",
+    "canceled any more",
     413: "the request body is larger than PANO3D_MAX_BODY_BYTES, or this API key's storage quota is used up",
     415: "a file is not in an accepted format (identified by its bytes, not its name), or the body is not "
-         "multipart/form-data",
+    "multipart/form-data",
     416: "the Range lies outside the file",
     422: "a parameter, field or option is invalid (the message names it), or the inputs do not fit together",
     429: "too many requests (Retry-After), or this API key has its most active jobs",
@@ -63,9 +63,14 @@ def errors(*statuses: int, stream: bool = False) -> dict[int | str, dict]:
 
 # Optional headers and queries are documented as the strings they are (FastAPI would
 # add a JSON null, which a header cannot carry), with the form the route accepts.
-IdempotencyKey = Annotated[str | None, Header(description="makes a retried submission return the first one's job "
-                                                          "(24 h); 1-255 printable ASCII characters, e.g. a UUID"),
-                           WithJsonSchema(KEY_SCHEMA)]
+IdempotencyKey = Annotated[
+    str | None,
+    Header(
+        description="makes a retried submission return the first one's job "
+        "(24 h); 1-255 printable ASCII characters, e.g. a UUID"
+    ),
+    WithJsonSchema(KEY_SCHEMA),
+]
 #: A stream position: an event id (the form worker.events.is_stream_id accepts) or
 #: empty, for the start; another is 422.
 _STREAM_ID_SCHEMA = {"type": "string", "pattern": r"^([0-9]{1,20}-[0-9]{1,20})?$"}
@@ -73,10 +78,16 @@ _IMAGE_TYPES = "image/jpeg, image/png, image/webp, image/x-exr"
 _FORM_SCHEMA = {
     "type": "object",
     "properties": {
-        "panorama": {"type": "string", "format": "binary", "description": "equirectangular 2:1 image (JPEG, PNG, "
-                     "WebP, OpenEXR), at most PANO3D_MAX_IMAGE_PIXELS"},
-        "masks": {"type": "array", "items": {"type": "string", "format": "binary"},
-                  "description": "one <instance>.png per object (white inside)"},
+        "panorama": {
+            "type": "string",
+            "format": "binary",
+            "description": "equirectangular 2:1 image (JPEG, PNG, WebP, OpenEXR), at most PANO3D_MAX_IMAGE_PIXELS",
+        },
+        "masks": {
+            "type": "array",
+            "items": {"type": "string", "format": "binary"},
+            "description": "one <instance>.png per object (white inside)",
+        },
         "label_map": {"type": "string", "format": "binary", "description": "instance id map PNG, 0 = background"},
         "labels": {"type": "string", "description": "JSON labels for label_map"},
         "coco": {"type": "string", "description": "COCO RLE JSON masks"},
@@ -88,10 +99,14 @@ _FORM_SCHEMA = {
     "additionalProperties": False,
     "oneOf": [{"required": ["panorama"]}, {"required": ["scene"]}],
 }
-_FORM_ENCODING = {"panorama": {"contentType": _IMAGE_TYPES}, "masks": {"contentType": "image/png"},
-                  "label_map": {"contentType": "image/png"},
-                  "depth": {"contentType": "image/png, image/x-exr, application/octet-stream"},
-                  "scene": {"contentType": "application/zip"}, "options": {"contentType": "application/json"}}
+_FORM_ENCODING = {
+    "panorama": {"contentType": _IMAGE_TYPES},
+    "masks": {"contentType": "image/png"},
+    "label_map": {"contentType": "image/png"},
+    "depth": {"contentType": "image/png, image/x-exr, application/octet-stream"},
+    "scene": {"contentType": "application/zip"},
+    "options": {"contentType": "application/json"},
+}
 
 
 class JobList(BaseModel):
@@ -106,33 +121,64 @@ def _accepted(response: Response, job: Job, created: bool) -> Job:
     return job
 
 
-@router.post("", status_code=202, response_model=Job, responses=errors(400, 409, 413, 415, 422, 507),
-             summary="Submit a panorama (with masks, label map, COCO masks or boxes) or a scene zip",
-             openapi_extra={"requestBody": {"required": True, "content": {
-                 "multipart/form-data": {"schema": _FORM_SCHEMA, "encoding": _FORM_ENCODING}}}})
-async def create_job(request: Request, response: Response, svc: Services = Depends(services),
-                     who: Caller = Depends(caller), idempotency_key: IdempotencyKey = None) -> Job:
+@router.post(
+    "",
+    status_code=202,
+    response_model=Job,
+    responses=errors(400, 409, 413, 415, 422, 507),
+    summary="Submit a panorama (with masks, label map, COCO masks or boxes) or a scene zip",
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {"multipart/form-data": {"schema": _FORM_SCHEMA, "encoding": _FORM_ENCODING}},
+        }
+    },
+)
+async def create_job(
+    request: Request,
+    response: Response,
+    svc: Services = Depends(services),
+    who: Caller = Depends(caller),
+    idempotency_key: IdempotencyKey = None,
+) -> Job:
     if not request.headers.get("content-type", "").startswith("multipart/form-data"):
-        raise ApiError(415, "unsupported_media_type", "POST /v1/jobs takes multipart/form-data with the fields "
-                       f"{', '.join(FIELDS)}; text-to-scene is POST /v1/jobs/text with JSON")
+        raise ApiError(
+            415,
+            "unsupported_media_type",
+            "POST /v1/jobs takes multipart/form-data with the fields "
+            f"{', '.join(FIELDS)}; text-to-scene is POST /v1/jobs/text with JSON",
+        )
     async with request.form(max_files=MAX_FILES, max_fields=MAX_FILES + len(FIELDS)) as form:
         upload = await run_in_threadpool(parse_scene_form, form, svc.settings)
         job, created = await run_in_threadpool(submit_scene, svc, who, upload, idempotency_key)
     return _accepted(response, job, created)
 
 
-@router.post("/text", status_code=202, response_model=Job, responses=errors(400, 409, 413, 422, 507),
-             summary="Text to scene: a procedural room from an English prompt, then the same pipeline")
-def create_text_job(body: TextJobRequest, response: Response, svc: Services = Depends(services),
-                    who: Caller = Depends(caller), idempotency_key: IdempotencyKey = None) -> Job:
+@router.post(
+    "/text",
+    status_code=202,
+    response_model=Job,
+    responses=errors(400, 409, 413, 422, 507),
+    summary="Text to scene: a procedural room from an English prompt, then the same pipeline",
+)
+def create_text_job(
+    body: TextJobRequest,
+    response: Response,
+    svc: Services = Depends(services),
+    who: Caller = Depends(caller),
+    idempotency_key: IdempotencyKey = None,
+) -> Job:
     job, created = submit_text(svc, who, body, idempotency_key)
     return _accepted(response, job, created)
 
 
 @router.get("", response_model=JobList, responses=errors(422), summary="This key's jobs, newest first")
-def list_jobs(svc: Services = Depends(services), who: Caller = Depends(caller), limit: int = Query(20, ge=1, le=100),
-              cursor: str | None = Query(None, pattern=JOB_ID_PATTERN,
-                                         description="next_cursor of the previous page (a job id)")) -> JobList:
+def list_jobs(
+    svc: Services = Depends(services),
+    who: Caller = Depends(caller),
+    limit: int = Query(20, ge=1, le=100),
+    cursor: str | None = Query(None, pattern=JOB_ID_PATTERN, description="next_cursor of the previous page (a job id)"),
+) -> JobList:
     jobs, next_cursor = svc.jobs.list(limit, cursor, owner=who.owner)
     return JobList(jobs=jobs, next_cursor=next_cursor)
 
@@ -149,12 +195,18 @@ async def get_job(job: Job = Depends(existing_job)) -> Job:
     return job
 
 
-@router.delete("/{job_id}", response_model=Job, responses={**errors(404, 409), 200: {"description": "canceled"},
-                                                           202: {"model": Job, "description": "stopping (it was "
-                                                                                               "running)"},
-                                                           204: {"description": "deleted (it had finished)"}},
-               summary="Cancel a queued or running job (its files go once it has stopped); delete a finished "
-                       "one, its files and its record")
+@router.delete(
+    "/{job_id}",
+    response_model=Job,
+    responses={
+        **errors(404, 409),
+        200: {"description": "canceled"},
+        202: {"model": Job, "description": "stopping (it was running)"},
+        204: {"description": "deleted (it had finished)"},
+    },
+    summary="Cancel a queued or running job (its files go once it has stopped); delete a finished "
+    "one, its files and its record",
+)
 def delete_job(response: Response, job: Job = Depends(existing_job), svc: Services = Depends(services)) -> Response:
     if job.status in ("succeeded", "failed"):
         remove_job(svc.jobs, svc.storage, job)
@@ -164,17 +216,26 @@ def delete_job(response: Response, job: Job = Depends(existing_job), svc: Servic
     return current
 
 
-def stream_position(last_event_id: Annotated[str | None, Header(description="id of the last event received: "
-                                                                          "the stream continues after it"),
-                                             WithJsonSchema(_STREAM_ID_SCHEMA)] = None,
-                    after: Annotated[str | None, Query(description="stream id to continue after (for clients that "
-                                                                   "cannot send Last-Event-ID)"),
-                                     WithJsonSchema(_STREAM_ID_SCHEMA)] = None) -> str:
+def stream_position(
+    last_event_id: Annotated[
+        str | None,
+        Header(description="id of the last event received: the stream continues after it"),
+        WithJsonSchema(_STREAM_ID_SCHEMA),
+    ] = None,
+    after: Annotated[
+        str | None,
+        Query(description="stream id to continue after (for clients that cannot send Last-Event-ID)"),
+        WithJsonSchema(_STREAM_ID_SCHEMA),
+    ] = None,
+) -> str:
     """Where a stream starts; checked before the response starts, so a bad one is a 422 answer."""
     position = last_event_id or after or START
     if not is_stream_id(position):
-        raise ApiError(422, "invalid_request", "Last-Event-ID (or after) must be the id of an event of this stream, "
-                       "e.g. 1700000000000-0")
+        raise ApiError(
+            422,
+            "invalid_request",
+            "Last-Event-ID (or after) must be the id of an event of this stream, e.g. 1700000000000-0",
+        )
     return position
 
 
@@ -184,11 +245,18 @@ async def stream_slot(svc: Services = Depends(services), who: Caller = Depends(c
         yield
 
 
-@router.get("/{job_id}/events", response_class=EventSourceResponse, responses=errors(404, 422, stream=True),
-            summary="Server-Sent Events: status, progress, then done with the final job object")
-async def job_events(job: Job = Depends(existing_job), position: str = Depends(stream_position),
-                     _: None = Depends(stream_slot), svc: Services = Depends(services)
-                     ) -> AsyncIterator[ServerSentEvent]:
+@router.get(
+    "/{job_id}/events",
+    response_class=EventSourceResponse,
+    responses=errors(404, 422, stream=True),
+    summary="Server-Sent Events: status, progress, then done with the final job object",
+)
+async def job_events(
+    job: Job = Depends(existing_job),
+    position: str = Depends(stream_position),
+    _: None = Depends(stream_slot),
+    svc: Services = Depends(services),
+) -> AsyncIterator[ServerSentEvent]:
     block_ms = int(svc.settings.sse_keepalive * 1000)
     while True:
         batch = await svc.events.read(job.id, position, block_ms)

@@ -78,19 +78,25 @@ def _router(modules: Path, openapi_url: str) -> APIRouter:
     def swagger() -> HTMLResponse:
         if not (modules / "swagger-ui-dist" / "swagger-ui-bundle.js").is_file():
             return HTMLResponse(_MISSING.format(title="Pano3DComposer API docs", what="Swagger UI"))
-        return get_swagger_ui_html(openapi_url=openapi_url, title="Pano3DComposer API",
-                                   swagger_js_url="/static/vendor/swagger-ui/swagger-ui-bundle.js",
-                                   swagger_css_url="/static/vendor/swagger-ui/swagger-ui.css",
-                                   swagger_favicon_url="/static/vendor/swagger-ui/favicon-32x32.png")
+        return get_swagger_ui_html(
+            openapi_url=openapi_url,
+            title="Pano3DComposer API",
+            swagger_js_url="/static/vendor/swagger-ui/swagger-ui-bundle.js",
+            swagger_css_url="/static/vendor/swagger-ui/swagger-ui.css",
+            swagger_favicon_url="/static/vendor/swagger-ui/favicon-32x32.png",
+        )
 
     @router.get("/redoc", response_class=HTMLResponse)
     def redoc() -> HTMLResponse:
         if not (modules / "redoc" / "bundles" / "redoc.standalone.js").is_file():
             return HTMLResponse(_MISSING.format(title="Pano3DComposer API reference", what="ReDoc"))
-        page = get_redoc_html(openapi_url=openapi_url, title="Pano3DComposer API",
-                              redoc_js_url="/static/vendor/redoc/redoc.standalone.js",
-                              redoc_favicon_url="/static/vendor/swagger-ui/favicon-32x32.png",
-                              with_google_fonts=False)
+        page = get_redoc_html(
+            openapi_url=openapi_url,
+            title="Pano3DComposer API",
+            redoc_js_url="/static/vendor/redoc/redoc.standalone.js",
+            redoc_favicon_url="/static/vendor/swagger-ui/favicon-32x32.png",
+            with_google_fonts=False,
+        )
         # ReDoc's sidebar shows a logo from its CDN; images from elsewhere stay unasked for.
         page.headers["Content-Security-Policy"] = "img-src 'self' data: blob:"
         return page

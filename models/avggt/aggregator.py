@@ -56,8 +56,9 @@ class Aggregator(nn.Module):
         c = cfg.embed_dim
         self.cfg = cfg
         if cfg.patch_embed == "dinov2":
-            self.patch_embed = DinoPatchEmbed(c, cfg.dino_depth, cfg.dino_heads, cfg.patch_size, cfg.dino_grid,
-                                              cfg.dino_registers, cfg.mlp_ratio)
+            self.patch_embed = DinoPatchEmbed(
+                c, cfg.dino_depth, cfg.dino_heads, cfg.patch_size, cfg.dino_grid, cfg.dino_registers, cfg.mlp_ratio
+            )
         else:
             self.patch_embed = ConvPatchEmbed(c, cfg.patch_size)
         self.rope = Rope2D(cfg.rope_base)
@@ -85,15 +86,18 @@ class Aggregator(nn.Module):
 
     def _block(self) -> Block:
         cfg = self.cfg
-        return Block(cfg.embed_dim, cfg.num_heads, mlp_ratio=cfg.mlp_ratio, qk_norm=True, norm_eps=1e-5,
-                     init_values=0.01)
+        return Block(
+            cfg.embed_dim, cfg.num_heads, mlp_ratio=cfg.mlp_ratio, qk_norm=True, norm_eps=1e-5, init_values=0.01
+        )
 
     def _special_tokens(self, b: int, s: int) -> torch.Tensor:
         """[B, S, 1 + R, C]: slot 0 for frame 0, slot 1 for frames 1..S-1."""
+
         def per_frame(token: torch.Tensor) -> torch.Tensor:
             first = token[:, :1].expand(b, 1, -1, -1)
             rest = token[:, 1:].expand(b, s - 1, -1, -1)
             return torch.cat([first, rest], dim=1)
+
         return torch.cat([per_frame(self.camera_token), per_frame(self.register_token)], dim=2)
 
     def _run(self, block: Block, x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
@@ -101,9 +105,15 @@ class Aggregator(nn.Module):
             return checkpoint(block, x, pos, self.rope, use_reentrant=False)
         return block(x, pos, self.rope)
 
-    def forward(self, images: torch.Tensor, pose_enc: torch.Tensor | None = None, pose_known: torch.Tensor | None = None,
-                depth: torch.Tensor | None = None, depth_known: torch.Tensor | None = None,
-                return_all: bool = False) -> tuple[list[torch.Tensor], int]:
+    def forward(
+        self,
+        images: torch.Tensor,
+        pose_enc: torch.Tensor | None = None,
+        pose_known: torch.Tensor | None = None,
+        depth: torch.Tensor | None = None,
+        depth_known: torch.Tensor | None = None,
+        return_all: bool = False,
+    ) -> tuple[list[torch.Tensor], int]:
         """images [B, S, 3, H, W] in [0, 1]; pose_enc [B, S, 9] known cameras (absT_quaR_FoV,
         in the frame `decode.condition_encodings` defines) with pose_known [B, S] bool;
         depth [B, S, H, W] with depth_known [B, S] bool. The conditioning inputs are
@@ -143,23 +153,25 @@ class Aggregator(nn.Module):
                 outputs.append(torch.cat([frame_out, global_out], dim=-1))
         return outputs, self.patch_start_idx
 
-    def _pose_inputs(self, b: int, s: int, pose_enc: torch.Tensor | None, pose_known: torch.Tensor | None,
-                     like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _pose_inputs(
+        self, b: int, s: int, pose_enc: torch.Tensor | None, pose_known: torch.Tensor | None, like: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """(encodings [B, S, 9] with unknown frames zeroed, known [B, S, 1] float)."""
         if pose_enc is None:
             return like.new_zeros(b, s, self.cfg.pose_dim), like.new_zeros(b, s, 1)
-        known = (torch.ones(b, s, dtype=torch.bool, device=like.device) if pose_known is None else pose_known)
+        known = torch.ones(b, s, dtype=torch.bool, device=like.device) if pose_known is None else pose_known
         known = known.to(like.dtype)[..., None]
         return pose_enc.to(like.dtype) * known, known
 
-    def _depth_tokens(self, b: int, s: int, height: int, width: int, depth: torch.Tensor | None,
-                      depth_known: torch.Tensor | None) -> torch.Tensor:
+    def _depth_tokens(
+        self, b: int, s: int, height: int, width: int, depth: torch.Tensor | None, depth_known: torch.Tensor | None
+    ) -> torch.Tensor:
         """[B, S, h*w, C] added to the patch tokens: embedded depth where known, the placeholder elsewhere."""
         n_patch = (height // self.cfg.patch_size) * (width // self.cfg.patch_size)
         placeholder = self.depth_placeholder.expand(b * s, n_patch, -1).reshape(b, s, n_patch, -1)
         if depth is None:
             return placeholder
-        known = (torch.ones(b, s, dtype=torch.bool, device=depth.device) if depth_known is None else depth_known)
+        known = torch.ones(b, s, dtype=torch.bool, device=depth.device) if depth_known is None else depth_known
         d, valid = normalise_depth(depth, known)
         embedded = self.depth_patch_embed(torch.stack([d, valid], dim=2).reshape(b * s, 2, height, width))
         embedded = embedded.reshape(b, s, n_patch, -1)

@@ -31,8 +31,9 @@ class Augment:
     gain: float = 0.1
     depth_dropout: float = 0.1
 
-    def __call__(self, image: np.ndarray, mask: np.ndarray, depth: np.ndarray,
-                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def __call__(
+        self, image: np.ndarray, mask: np.ndarray, depth: np.ndarray, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """image (H, W, 3) float [0, 1], mask (H, W) bool, depth (H, W) NaN unknown -> augmented copies."""
         image, mask, depth = image.copy(), mask.copy(), depth.copy()
         if rng.random() < self.colour and mask.any():
@@ -57,7 +58,7 @@ class Augment:
             top = int(rng.integers(r0, max(r0 + 1, r1 - h + 1)))
             left = int(rng.integers(c0, max(c0 + 1, c1 - w + 1)))
             hidden = np.zeros_like(mask)
-            hidden[top:top + h, left:left + w] = True
+            hidden[top : top + h, left : left + w] = True
             if (mask & ~hidden).sum() >= 0.3 * mask.sum():
                 mask &= ~hidden
         image[~mask] = 1.0

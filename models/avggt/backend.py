@@ -37,8 +37,10 @@ def weights_path(setting: str | None) -> Path:
 def model_for(path: Path, device: str):
     """The checkpoint's model, loaded once per (file, modification time, device)."""
     if not path.is_file():
-        raise Pano3DError(f"align.backend=a-vggt: no checkpoint at {path}; train one (python -m models.avggt.train) "
-                          "and put it there or set align.avggt_weights")
+        raise Pano3DError(
+            f"align.backend=a-vggt: no checkpoint at {path}; train one (python -m models.avggt.train) "
+            "and put it there or set align.avggt_weights"
+        )
     key = (str(path.resolve()), path.stat().st_mtime, device)
     with _lock:
         if key not in _cache:
@@ -64,8 +66,14 @@ def predict(model, views: list[dict[str, np.ndarray]], device: str) -> np.ndarra
     """[B, 4, 4] object transforms of B objects' `inputs.object_views`."""
     f64 = lambda key: torch.as_tensor(np.stack([v[key] for v in views]), dtype=torch.float64)  # noqa: E731
     crop_c2w, crop_fov, render_c2w, render_fov = f64("crop_c2w"), f64("crop_fov"), f64("render_c2w"), f64("render_fov")
-    inputs = network_inputs(np.stack([v["images"] for v in views]), np.stack([v["depths"] for v in views]),
-                            crop_fov, render_c2w, render_fov, device)
+    inputs = network_inputs(
+        np.stack([v["images"] for v in views]),
+        np.stack([v["depths"] for v in views]),
+        crop_fov,
+        render_c2w,
+        render_fov,
+        device,
+    )
     out = model(**inputs)
     scale = out.scale.double().cpu() if out.scale_list else torch.ones(len(views), 3, dtype=torch.float64)
     # The head's ReLU can give a zero scale, which would flatten the object to nothing.

@@ -39,8 +39,10 @@ class AVGGTConfig:
         if self.img_size % self.patch_size:
             problems.append(f"img_size {self.img_size} is not a multiple of patch_size {self.patch_size}")
         if self.embed_dim % self.num_heads or (self.embed_dim // self.num_heads) % 4:
-            problems.append(f"embed_dim {self.embed_dim} / num_heads {self.num_heads} must be a multiple of 4 "
-                            "(2-D RoPE splits each head in two rotate-half parts)")
+            problems.append(
+                f"embed_dim {self.embed_dim} / num_heads {self.num_heads} must be a multiple of 4 "
+                "(2-D RoPE splits each head in two rotate-half parts)"
+            )
         if (2 * self.embed_dim) % self.head_heads:
             problems.append(f"camera-head width {2 * self.embed_dim} is not divisible by head_heads {self.head_heads}")
         if self.patch_embed == "dinov2" and self.embed_dim % self.dino_heads:
@@ -60,7 +62,7 @@ class AVGGTConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "AVGGTConfig":
+    def from_dict(cls, data: dict[str, Any]) -> AVGGTConfig:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
@@ -73,10 +75,12 @@ AVGGT_1B = AVGGTConfig()
 #: VGGT-1B's aggregator + camera head exactly (1,125,286,930 parameters).
 VGGT_1B = replace(AVGGT_1B, conditioning=False, scale_head=False)
 #: A model that trains on a CPU (conv patch embedding, 4 + 4 blocks, 224-px views).
-SMALL = AVGGTConfig(img_size=224, embed_dim=192, depth=4, num_heads=4, patch_embed="conv",
-                    head_depth=2, head_heads=4, head_iterations=4)
+SMALL = AVGGTConfig(
+    img_size=224, embed_dim=192, depth=4, num_heads=4, patch_embed="conv", head_depth=2, head_heads=4, head_iterations=4
+)
 #: For tests: seconds to build and run.
-TINY = AVGGTConfig(img_size=56, embed_dim=32, depth=2, num_heads=2, patch_embed="conv",
-                   head_depth=1, head_heads=2, head_iterations=2)
+TINY = AVGGTConfig(
+    img_size=56, embed_dim=32, depth=2, num_heads=2, patch_embed="conv", head_depth=1, head_heads=2, head_iterations=2
+)
 
 PRESETS: dict[str, AVGGTConfig] = {"avggt-1b": AVGGT_1B, "vggt-1b": VGGT_1B, "small": SMALL, "tiny": TINY}

@@ -67,11 +67,12 @@ class Samples:
         return len(self.T)
 
     @staticmethod
-    def concat(parts: list["Samples"]) -> "Samples":
+    def concat(parts: list[Samples]) -> Samples:
         parts = [p for p in parts if len(p)]
         if not parts:
-            raise Pano3DError("no training samples: the rooms had no object the generator could place; "
-                              "use more room seeds")
+            raise Pano3DError(
+                "no training samples: the rooms had no object the generator could place; use more room seeds"
+            )
         return Samples(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(Samples)})
 
     def save(self, path: Path) -> None:
@@ -80,7 +81,7 @@ class Samples:
         tmp.replace(path)
 
     @staticmethod
-    def load(path: Path) -> "Samples":
+    def load(path: Path) -> Samples:
         with np.load(path) as z:
             return Samples(**{f.name: z[f.name] for f in fields(Samples)})
 
@@ -97,8 +98,9 @@ class RoomSettings:
     fit_iterations: int = 40
 
     def key(self, seed: int, generator: str) -> str:
-        digest = zlib.crc32(json.dumps([self.side, self.pano_size, self.n_objects, self.fit_starts,
-                                        self.fit_iterations]).encode())
+        digest = zlib.crc32(
+            json.dumps([self.side, self.pano_size, self.n_objects, self.fit_starts, self.fit_iterations]).encode()
+        )
         return f"room-{seed}-{generator}-{digest:08x}.npz"
 
 
@@ -118,21 +120,24 @@ def _exact_oracle_label(gt_local, asset_mesh, T_gt: np.ndarray) -> np.ndarray | 
     return T_gt @ np.linalg.inv(M)
 
 
-def _label(generator: str, asset_mesh, gt_local, T_gt: np.ndarray, gt_world, settings: RoomSettings,
-           seed: int) -> tuple[np.ndarray, bool]:
+def _label(
+    generator: str, asset_mesh, gt_local, T_gt: np.ndarray, gt_world, settings: RoomSettings, seed: int
+) -> tuple[np.ndarray, bool]:
     if generator == "oracle":
         T = _exact_oracle_label(gt_local, asset_mesh, T_gt)
         if T is not None:
             return T, True
     from pipeline.pseudo_geometry import FitSettings, fit_to_mesh
 
-    fit = FitSettings(starts=settings.fit_starts, coarse_iterations=settings.fit_iterations,
-                      fine_iterations=settings.fit_iterations)
+    fit = FitSettings(
+        starts=settings.fit_starts, coarse_iterations=settings.fit_iterations, fine_iterations=settings.fit_iterations
+    )
     return fit_to_mesh(asset_mesh, gt_world, seed=seed, settings=fit).T, False
 
 
 def build_room(seed: int, generator: str, settings: RoomSettings) -> Samples:
     """The samples of one room seed with one generator (rendering and labelling them)."""
+    from models.avggt.inputs import object_views
     from pipeline.assets import AssetLibrary
     from pipeline.config import load_config
     from pipeline.geometry.transforms import transform_points
@@ -140,17 +145,16 @@ def build_room(seed: int, generator: str, settings: RoomSettings) -> Samples:
     from pipeline.metrics import sample_surface
     from pipeline.runner import Pipeline
     from pipeline.synth.scene import generate_scene, write_scene
-    from models.avggt.inputs import object_views
 
     if generator not in GENERATORS:
         raise Pano3DError(f"unknown training generator {generator!r}; use one of {', '.join(GENERATORS)}")
     lib = AssetLibrary.default()
     # The crop stage's smallest side is 64; smaller views are resized from it.
-    cfg = load_config(None, [f"generate.backend={generator}", f"crops.size={max(settings.side, 64)}",
-                             f"seed={seed}"])
+    cfg = load_config(None, [f"generate.backend={generator}", f"crops.size={max(settings.side, 64)}", f"seed={seed}"])
     with tempfile.TemporaryDirectory(prefix="avggt-room-") as tmp:
-        folder = write_scene(generate_scene(seed, n_objects=settings.n_objects, size=settings.pano_size),
-                             Path(tmp) / "scene")
+        folder = write_scene(
+            generate_scene(seed, n_objects=settings.n_objects, size=settings.pano_size), Path(tmp) / "scene"
+        )
         inputs = load_inputs(str(folder), config=cfg.inputs)
         state, _ = Pipeline(cfg).run_stages(inputs, Path(tmp) / "work", until="generate")
     gt = {i["name"]: i for i in inputs.gt["instances"]}
@@ -178,8 +182,7 @@ def build_room(seed: int, generator: str, settings: RoomSettings) -> Samples:
     return Samples(**{k: np.asarray(v, dtype=dtypes.get(k, np.float32)) for k, v in rows.items()})
 
 
-def room_samples(seeds: list[int], generators: list[str], settings: RoomSettings, cache: Path,
-                 log=print) -> Samples:
+def room_samples(seeds: list[int], generators: list[str], settings: RoomSettings, cache: Path, log=print) -> Samples:
     """The samples of every (seed, generator), built once and then read from `cache`."""
     cache.mkdir(parents=True, exist_ok=True)
     parts = []

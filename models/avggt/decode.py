@@ -53,8 +53,9 @@ def split_transform(T: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return rigid, S
 
 
-def target_encodings(T: torch.Tensor, crop_c2w: torch.Tensor, crop_fov: torch.Tensor, render_c2w: torch.Tensor,
-                     render_fov: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def target_encodings(
+    T: torch.Tensor, crop_c2w: torch.Tensor, crop_fov: torch.Tensor, render_c2w: torch.Tensor, render_fov: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The outputs a perfect network gives for the true T: (poses [B, 1 + V, 9], scale [B, 3])."""
     rigid, S = split_transform(T)
     crop_local = invert_rigid(rigid) @ crop_c2w  # P_0^L
@@ -67,8 +68,9 @@ def target_encodings(T: torch.Tensor, crop_c2w: torch.Tensor, crop_fov: torch.Te
     return encode(w2c, fov), S
 
 
-def decode_transform(poses: torch.Tensor, scale: torch.Tensor, crop_c2w: torch.Tensor,
-                     render_c2w: torch.Tensor) -> torch.Tensor:
+def decode_transform(
+    poses: torch.Tensor, scale: torch.Tensor, crop_c2w: torch.Tensor, render_c2w: torch.Tensor
+) -> torch.Tensor:
     """Predicted poses [B, 1 + V, >= 7] (frame 0 the crop, frame 1 the first render) and
     scale [B, 3] -> T [B, 4, 4] local -> world: T = P_0^W inv(P_1^L inv(Q^_1) Q^_0) diag(S, 1)."""
     s_norm = render_scale(render_c2w)

@@ -31,8 +31,12 @@ class CameraHead(nn.Module):
         dim = 2 * cfg.embed_dim
         self.cfg = cfg
         self.token_norm = nn.LayerNorm(dim, eps=1e-5)
-        self.trunk = nn.Sequential(*(Block(dim, cfg.head_heads, mlp_ratio=cfg.mlp_ratio, qk_norm=False, norm_eps=1e-5,
-                                           init_values=0.01) for _ in range(cfg.head_depth)))
+        self.trunk = nn.Sequential(
+            *(
+                Block(dim, cfg.head_heads, mlp_ratio=cfg.mlp_ratio, qk_norm=False, norm_eps=1e-5, init_values=0.01)
+                for _ in range(cfg.head_depth)
+            )
+        )
         self.trunk_norm = nn.LayerNorm(dim, eps=1e-5)
         self.empty_pose_tokens = nn.Parameter(torch.zeros(1, 1, cfg.pose_dim))
         self.embed_pose = nn.Linear(cfg.pose_dim, dim)

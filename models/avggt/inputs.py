@@ -51,13 +51,21 @@ def object_views(view, mesh, side: int) -> dict[str, np.ndarray]:
     }
 
 
-def network_inputs(images: np.ndarray, depths: np.ndarray, crop_fov: torch.Tensor, render_c2w: torch.Tensor,
-                   render_fov: torch.Tensor, device: str | torch.device) -> dict[str, torch.Tensor]:
+def network_inputs(
+    images: np.ndarray,
+    depths: np.ndarray,
+    crop_fov: torch.Tensor,
+    render_c2w: torch.Tensor,
+    render_fov: torch.Tensor,
+    device: str | torch.device,
+) -> dict[str, torch.Tensor]:
     """images [B, S, side, side, 3], depths [B, S, side, side] (numpy), the cameras as
     float64 tensors -> keyword arguments of `AlignmentVGGT.forward`."""
     b, s = images.shape[:2]
-    return {"images": torch.as_tensor(images, dtype=torch.float32, device=device).permute(0, 1, 4, 2, 3).contiguous(),
-            "pose_enc": condition_encodings(crop_fov, render_c2w, render_fov).float().to(device),
-            "pose_known": torch.ones(b, s, dtype=torch.bool, device=device),
-            "depth": torch.as_tensor(depths, dtype=torch.float32, device=device),
-            "depth_known": torch.as_tensor(np.isfinite(depths).any(axis=(-1, -2)), device=device)}
+    return {
+        "images": torch.as_tensor(images, dtype=torch.float32, device=device).permute(0, 1, 4, 2, 3).contiguous(),
+        "pose_enc": condition_encodings(crop_fov, render_c2w, render_fov).float().to(device),
+        "pose_known": torch.ones(b, s, dtype=torch.bool, device=device),
+        "depth": torch.as_tensor(depths, dtype=torch.float32, device=device),
+        "depth_known": torch.as_tensor(np.isfinite(depths).any(axis=(-1, -2)), device=device),
+    }

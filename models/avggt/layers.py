@@ -98,8 +98,16 @@ class Attention(nn.Module):
 class Block(nn.Module):
     """Pre-norm ViT block: x + ls1(attn(norm1 x)), then + ls2(mlp(norm2 x))."""
 
-    def __init__(self, dim: int, num_heads: int, *, mlp_ratio: float = 4.0, qk_norm: bool = False,
-                 norm_eps: float = 1e-5, init_values: float = 0.01):
+    def __init__(
+        self,
+        dim: int,
+        num_heads: int,
+        *,
+        mlp_ratio: float = 4.0,
+        qk_norm: bool = False,
+        norm_eps: float = 1e-5,
+        init_values: float = 0.01,
+    ):
         super().__init__()
         self.norm1 = nn.LayerNorm(dim, eps=norm_eps)
         self.attn = Attention(dim, num_heads, qk_norm=qk_norm, norm_eps=1e-5)

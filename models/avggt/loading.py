@@ -21,9 +21,15 @@ from models.avggt.model import AlignmentVGGT
 from pipeline.errors import Pano3DError
 
 #: Keys an A-VGGT has and VGGT-1B does not (they keep their initialisation when starting from VGGT-1B).
-NEW_KEY_PREFIXES = ("aggregator.pose_embeddings.", "aggregator.camera_adapters.", "aggregator.depth_patch_embed.",
-                    "aggregator.depth_placeholder", "camera_head.empty_scale_tokens", "camera_head.embed_scale.",
-                    "camera_head.scale_branch.")
+NEW_KEY_PREFIXES = (
+    "aggregator.pose_embeddings.",
+    "aggregator.camera_adapters.",
+    "aggregator.depth_patch_embed.",
+    "aggregator.depth_placeholder",
+    "camera_head.empty_scale_tokens",
+    "camera_head.embed_scale.",
+    "camera_head.scale_branch.",
+)
 #: VGGT-1B heads this model does not have.
 OTHER_HEAD_PREFIXES = ("point_head.", "depth_head.", "track_head.")
 
@@ -45,8 +51,14 @@ def _limited(keys: list[str], n: int = 6) -> str:
     return shown + (f" and {len(keys) - n} more" if len(keys) > n else "")
 
 
-def check_state(model: torch.nn.Module, state: Mapping[str, torch.Tensor], *, allow_missing: tuple[str, ...] = (),
-                ignore_unexpected: tuple[str, ...] = (), source: str = "checkpoint") -> list[str]:
+def check_state(
+    model: torch.nn.Module,
+    state: Mapping[str, torch.Tensor],
+    *,
+    allow_missing: tuple[str, ...] = (),
+    ignore_unexpected: tuple[str, ...] = (),
+    source: str = "checkpoint",
+) -> list[str]:
     """Raise CheckpointError unless `state` has exactly the model's keys and shapes.
 
     allow_missing / ignore_unexpected: key prefixes exempt from the check. Returns the
@@ -55,8 +67,11 @@ def check_state(model: torch.nn.Module, state: Mapping[str, torch.Tensor], *, al
     expected = model.state_dict()
     missing = sorted(k for k in expected if k not in state)
     unexpected = sorted(k for k in state if k not in expected and not k.startswith(ignore_unexpected))
-    wrong = sorted(f"{k} {tuple(state[k].shape)} (model {tuple(v.shape)})" for k, v in expected.items()
-                   if k in state and tuple(state[k].shape) != tuple(v.shape))
+    wrong = sorted(
+        f"{k} {tuple(state[k].shape)} (model {tuple(v.shape)})"
+        for k, v in expected.items()
+        if k in state and tuple(state[k].shape) != tuple(v.shape)
+    )
     tolerated = [k for k in missing if k.startswith(allow_missing)]
     missing = [k for k in missing if not k.startswith(allow_missing)]
     problems = []
@@ -67,8 +82,10 @@ def check_state(model: torch.nn.Module, state: Mapping[str, torch.Tensor], *, al
     if wrong:
         problems.append(f"{len(wrong)} key(s) of the wrong shape: {_limited(wrong, 3)}")
     if problems:
-        raise CheckpointError(f"{source} does not fit the A-VGGT model ({'; '.join(problems)}); "
-                              "check that the file and the configuration belong together")
+        raise CheckpointError(
+            f"{source} does not fit the A-VGGT model ({'; '.join(problems)}); "
+            "check that the file and the configuration belong together"
+        )
     return tolerated
 
 
@@ -103,8 +120,11 @@ def save(model: AlignmentVGGT, path: str | Path, card: Mapping[str, Any] | None 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
-    metadata = {"config": json.dumps(model.cfg.to_dict()), "card": json.dumps(dict(card or {}), default=str),
-                "format": "pano3d-avggt/1"}
+    metadata = {
+        "config": json.dumps(model.cfg.to_dict()),
+        "card": json.dumps(dict(card or {}), default=str),
+        "format": "pano3d-avggt/1",
+    }
     tmp = path.with_name(path.name + ".tmp")
     save_file(tensors, str(tmp), metadata=metadata)
     tmp.replace(path)  # a crash mid-write never leaves a truncated checkpoint behind

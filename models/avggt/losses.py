@@ -76,17 +76,25 @@ def _weights(n: int) -> list[float]:
 def losses(pose_list: list[torch.Tensor], scale_list: list[torch.Tensor], y: Targets) -> dict[str, torch.Tensor]:
     """The terms and their weighted sum ("loss"), each a scalar tensor."""
     weights = _weights(len(pose_list))
-    cam = sum(w * ((p[..., :3] - y.poses[..., :3]).abs().clamp(max=T_CLAMP).mean()
-                   + aligned_quaternion_l1(p[..., 3:7], y.poses[..., 3:7])
-                   + FOV_WEIGHT * (p[..., 7:9] - y.poses[..., 7:9]).abs().mean())
-              for w, p in zip(weights, pose_list))
+    cam = sum(
+        w
+        * (
+            (p[..., :3] - y.poses[..., :3]).abs().clamp(max=T_CLAMP).mean()
+            + aligned_quaternion_l1(p[..., 3:7], y.poses[..., 3:7])
+            + FOV_WEIGHT * (p[..., 7:9] - y.poses[..., 7:9]).abs().mean()
+        )
+        for w, p in zip(weights, pose_list)
+    )
     scale = sum(w * (s[:, 0] - y.scale).abs().mean() for w, s in zip(weights, scale_list)) if scale_list else 0.0
     S_hat = scale_list[-1][:, 0] if scale_list else torch.ones_like(y.scale)
     T_hat = decode_transform(pose_list[-1], S_hat, y.crop_c2w, y.render_c2w)
     rigid_hat, _ = split_transform(T_hat)
     rigid, _ = split_transform(y.T)
-    pgd = (aligned_quaternion_l1(matrix_to_quat(rigid_hat[:, :3, :3]), matrix_to_quat(rigid[:, :3, :3]))
-           + (T_hat[:, :3, 3] - y.T[:, :3, 3]).abs().mean() + (S_hat - y.scale).abs().mean())
+    pgd = (
+        aligned_quaternion_l1(matrix_to_quat(rigid_hat[:, :3, :3]), matrix_to_quat(rigid[:, :3, :3]))
+        + (T_hat[:, :3, 3] - y.T[:, :3, 3]).abs().mean()
+        + (S_hat - y.scale).abs().mean()
+    )
     placed = y.asset_points @ T_hat[:, :3, :3].transpose(1, 2) + T_hat[:, None, :3, 3]
     cd = chamfer(placed, y.gt_points)
     total = cam + scale + LAMBDA_PGD * pgd + LAMBDA_CD * cd
@@ -104,5 +112,9 @@ def placement_errors(T_hat: torch.Tensor, T: torch.Tensor, asset_points: torch.T
     cos = ((rel.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1, 1)
     a = asset_points @ T_hat[:, :3, :3].transpose(1, 2) + T_hat[:, None, :3, 3]
     b = asset_points @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
-    return {"rot_deg": torch.rad2deg(torch.arccos(cos)), "centre_m": (T_hat[:, :3, 3] - T[:, :3, 3]).norm(dim=-1),
-            "scale_rel": ((s_hat - s).abs() / s).mean(-1), "points_m": (a - b).norm(dim=-1).mean(-1)}
+    return {
+        "rot_deg": torch.rad2deg(torch.arccos(cos)),
+        "centre_m": (T_hat[:, :3, 3] - T[:, :3, 3]).norm(dim=-1),
+        "scale_rel": ((s_hat - s).abs() / s).mean(-1),
+        "points_m": (a - b).norm(dim=-1).mean(-1),
+    }

@@ -42,9 +42,14 @@ class AlignmentVGGT(nn.Module):
         self.aggregator = Aggregator(cfg)
         self.camera_head = CameraHead(cfg)
 
-    def forward(self, images: torch.Tensor, pose_enc: torch.Tensor | None = None,
-                pose_known: torch.Tensor | None = None, depth: torch.Tensor | None = None,
-                depth_known: torch.Tensor | None = None) -> AVGGTOutput:
+    def forward(
+        self,
+        images: torch.Tensor,
+        pose_enc: torch.Tensor | None = None,
+        pose_known: torch.Tensor | None = None,
+        depth: torch.Tensor | None = None,
+        depth_known: torch.Tensor | None = None,
+    ) -> AVGGTOutput:
         """images [B, S, 3, H, W] in [0, 1]; pose_enc [B, S, 9] / pose_known [B, S];
         depth [B, S, H, W] / depth_known [B, S] (see `Aggregator.forward`)."""
         tokens, _ = self.aggregator(images, pose_enc, pose_known, depth, depth_known)

@@ -47,8 +47,16 @@ class DinoPatchEmbed(nn.Module):
     after CLS, run the blocks, final LayerNorm, drop CLS and registers.
     """
 
-    def __init__(self, dim: int, depth: int, num_heads: int, patch: int, base_grid: int,
-                 num_registers: int = 4, mlp_ratio: float = 4.0):
+    def __init__(
+        self,
+        dim: int,
+        depth: int,
+        num_heads: int,
+        patch: int,
+        base_grid: int,
+        num_registers: int = 4,
+        mlp_ratio: float = 4.0,
+    ):
         super().__init__()
         self.base_grid = base_grid
         self.num_registers = num_registers
@@ -58,8 +66,10 @@ class DinoPatchEmbed(nn.Module):
         # Unused at inference; kept (frozen) because the checkpoint stores it.
         self.mask_token = nn.Parameter(torch.zeros(1, dim), requires_grad=False)
         self.patch_embed = PatchProj(3, dim, patch)
-        self.blocks = nn.ModuleList(Block(dim, num_heads, mlp_ratio=mlp_ratio, qk_norm=False, norm_eps=1e-6,
-                                          init_values=1.0) for _ in range(depth))
+        self.blocks = nn.ModuleList(
+            Block(dim, num_heads, mlp_ratio=mlp_ratio, qk_norm=False, norm_eps=1e-6, init_values=1.0)
+            for _ in range(depth)
+        )
         self.norm = nn.LayerNorm(dim, eps=1e-6)
         if not self.pos_embed.is_meta:
             nn.init.trunc_normal_(self.pos_embed, std=0.02)
@@ -85,4 +95,4 @@ class DinoPatchEmbed(nn.Module):
         tokens = torch.cat([tokens[:, :1], self.register_tokens.expand(n, -1, -1), tokens[:, 1:]], dim=1)
         for block in self.blocks:
             tokens = block(tokens)
-        return self.norm(tokens)[:, 1 + self.num_registers:]
+        return self.norm(tokens)[:, 1 + self.num_registers :]

@@ -20,9 +20,15 @@ def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
     x, y, z, w = q.unbind(-1)
     s = 2.0 / (q * q).sum(-1).clamp(min=1e-12)
     rows = [
-        1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w),
-        s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w),
-        s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y),
+        1 - s * (y * y + z * z),
+        s * (x * y - z * w),
+        s * (x * z + y * w),
+        s * (x * y + z * w),
+        1 - s * (x * x + z * z),
+        s * (y * z - x * w),
+        s * (x * z - y * w),
+        s * (y * z + x * w),
+        1 - s * (x * x + y * y),
     ]
     return torch.stack(rows, dim=-1).reshape(*q.shape[:-1], 3, 3)
 
@@ -37,15 +43,21 @@ def matrix_to_quat(R: torch.Tensor) -> torch.Tensor:
     m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
     m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
     m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
-    twice = torch.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22],
-                        dim=-1).clamp(min=1e-12).sqrt()  # 2|w|, 2|x|, 2|y|, 2|z| (finite gradients at 0)
+    twice = (
+        torch.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], dim=-1)
+        .clamp(min=1e-12)
+        .sqrt()
+    )  # 2|w|, 2|x|, 2|y|, 2|z| (finite gradients at 0)
     # Candidate (w, x, y, z) from each divisor, rows: divide by w, x, y, z.
-    cand = torch.stack([
-        torch.stack([twice[..., 0] ** 2, m21 - m12, m02 - m20, m10 - m01], dim=-1),
-        torch.stack([m21 - m12, twice[..., 1] ** 2, m10 + m01, m02 + m20], dim=-1),
-        torch.stack([m02 - m20, m10 + m01, twice[..., 2] ** 2, m12 + m21], dim=-1),
-        torch.stack([m10 - m01, m20 + m02, m21 + m12, twice[..., 3] ** 2], dim=-1),
-    ], dim=-2) / (2 * twice[..., None].clamp(min=1e-12))
+    cand = torch.stack(
+        [
+            torch.stack([twice[..., 0] ** 2, m21 - m12, m02 - m20, m10 - m01], dim=-1),
+            torch.stack([m21 - m12, twice[..., 1] ** 2, m10 + m01, m02 + m20], dim=-1),
+            torch.stack([m02 - m20, m10 + m01, twice[..., 2] ** 2, m12 + m21], dim=-1),
+            torch.stack([m10 - m01, m20 + m02, m21 + m12, twice[..., 3] ** 2], dim=-1),
+        ],
+        dim=-2,
+    ) / (2 * twice[..., None].clamp(min=1e-12))
     best = twice.argmax(dim=-1)
     wxyz = torch.gather(cand, -2, best[..., None, None].expand(*best.shape, 1, 4)).squeeze(-2)
     wxyz = wxyz / wxyz.norm(dim=-1, keepdim=True)

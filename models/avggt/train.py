@@ -29,9 +29,9 @@ import math
 import shlex
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -89,8 +89,9 @@ def _tensor(a, device, dtype=torch.float32) -> torch.Tensor:
     return torch.as_tensor(np.asarray(a), dtype=dtype, device=device)
 
 
-def make_batch(samples: Samples, index: np.ndarray, augment: Augment, rng: np.random.Generator,
-               device: str) -> tuple[dict[str, torch.Tensor], Targets]:
+def make_batch(
+    samples: Samples, index: np.ndarray, augment: Augment, rng: np.random.Generator, device: str
+) -> tuple[dict[str, torch.Tensor], Targets]:
     """Network inputs (images [B, S, 3, H, W], pose_enc, pose_known, depth, depth_known)
     and targets of the samples `index`, with frame 0 augmented."""
     images, depths = samples.images[index].copy(), samples.depths[index].copy()
@@ -102,8 +103,15 @@ def make_batch(samples: Samples, index: np.ndarray, augment: Augment, rng: np.ra
     T = f64(samples.T[index])
     poses, scale = target_encodings(T, crop_c2w, crop_fov, render_c2w, render_fov)
     inputs = network_inputs(images, depths, crop_fov, render_c2w, render_fov, device)
-    targets = Targets(poses.float(), scale.float(), T.float(), crop_c2w.float(), render_c2w.float(),
-                      _tensor(samples.asset_points[index], device), _tensor(samples.gt_points[index], device))
+    targets = Targets(
+        poses.float(),
+        scale.float(),
+        T.float(),
+        crop_c2w.float(),
+        render_c2w.float(),
+        _tensor(samples.asset_points[index], device),
+        _tensor(samples.gt_points[index], device),
+    )
     return inputs, targets
 
 
@@ -130,8 +138,12 @@ def validate(model, samples: Samples, device: str, batch: int = 8) -> dict[str, 
         out = model(**inputs)
         for k, v in losses(out.pose_list, out.scale_list, y).items():
             terms.setdefault(k, []).append(float(v.detach()) * len(index))
-        T_hat = decode_transform(out.poses.double(), out.scale.double() if out.scale_list else
-                                 torch.ones_like(y.scale).double(), y.crop_c2w.double(), y.render_c2w.double())
+        T_hat = decode_transform(
+            out.poses.double(),
+            out.scale.double() if out.scale_list else torch.ones_like(y.scale).double(),
+            y.crop_c2w.double(),
+            y.render_c2w.double(),
+        )
         for k, v in placement_errors(T_hat, y.T.double(), y.asset_points.double()).items():
             errors.setdefault(k, []).append(v)
     model.train(was_training)
@@ -147,8 +159,9 @@ def _freeze(model, names: list[str]) -> None:
     for name in names:
         module = getattr(model.aggregator, name, None)
         if module is None:
-            raise Pano3DError(f"--freeze {name}: the aggregator has no part {name!r} (patch_embed, frame_blocks, "
-                              "global_blocks)")
+            raise Pano3DError(
+                f"--freeze {name}: the aggregator has no part {name!r} (patch_embed, frame_blocks, global_blocks)"
+            )
         module.requires_grad_(False)
 
 
@@ -192,8 +205,11 @@ def train(s: TrainSettings, log: Callable[[str], None] = print) -> dict:
         history = resume["history"]
     augment = Augment() if s.augment else NONE
     end = min(s.steps, s.stop_at) if s.stop_at is not None else s.steps
-    amp = torch.autocast("cuda", dtype=torch.bfloat16) if s.device.startswith("cuda") else torch.autocast(
-        "cpu", enabled=False)
+    amp = (
+        torch.autocast("cuda", dtype=torch.bfloat16)
+        if s.device.startswith("cuda")
+        else torch.autocast("cpu", enabled=False)
+    )
     t0, step = time.perf_counter(), start
 
     def checkpoint() -> None:
@@ -220,27 +236,48 @@ def train(s: TrainSettings, log: Callable[[str], None] = print) -> dict:
         done = step + 1
         if done % s.log_every == 0 or done == end:
             rate = (time.perf_counter() - t0) / (done - start)
-            log(f"step {done}/{s.steps} loss {values['loss']:.4f} (cam {values['cam']:.3f} scale {values['scale']:.3f} "
+            log(
+                f"step {done}/{s.steps} loss {values['loss']:.4f} (cam {values['cam']:.3f} scale {values['scale']:.3f} "
                 f"pgd {values['pgd']:.3f} cd {values['cd']:.4f}) lr {lr_at(step, s):.2e} "
-                f"{rate:.2f} s/step, ETA {rate * (end - done) / 60:.1f} min")
+                f"{rate:.2f} s/step, ETA {rate * (end - done) / 60:.1f} min"
+            )
         if done % s.val_every == 0 or done == s.steps:
             v = validate(model, val_set, s.device)
             history["val"].append({"step": done, **{k: round(x, 6) for k, x in v.items()}})
-            log(f"validation at step {done}: loss {v['val_loss']:.4f}, rotation {v['val_rot_deg_median']:.1f} deg "
-                f"(median), centre {v['val_centre_m_mean']:.3f} m, scale {100 * v['val_scale_rel_mean']:.1f} %")
+            log(
+                f"validation at step {done}: loss {v['val_loss']:.4f}, rotation {v['val_rot_deg_median']:.1f} deg "
+                f"(median), centre {v['val_centre_m_mean']:.3f} m, scale {100 * v['val_scale_rel_mean']:.1f} %"
+            )
         if done % s.save_every == 0 or done == end:
             step = done
             checkpoint()
     step = max(end, start)
-    summary = {"config": cfg.to_dict(), "preset": s.preset, "step": step, "steps": s.steps,
-               "data": {"train_seeds": s.train_seeds, "val_seeds": s.val_seeds, "generators": s.generators,
-                        "rooms": asdict(rooms), "train_samples": len(train_set), "val_samples": len(val_set),
-                        "exact_labels": int(train_set.exact.sum())},
-               "training": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(s).items()
-                            if k not in ("config", "train_seeds", "val_seeds", "generators")},
-               "command": s.command, "validation": history["val"][-1] if history["val"] else None,
-               "val_curve": history["val"], "train_curve": history["train"][:: max(1, len(history["train"]) // 200)],
-               "seconds_this_run": round(time.perf_counter() - t0, 1), "torch": torch.__version__}
+    summary = {
+        "config": cfg.to_dict(),
+        "preset": s.preset,
+        "step": step,
+        "steps": s.steps,
+        "data": {
+            "train_seeds": s.train_seeds,
+            "val_seeds": s.val_seeds,
+            "generators": s.generators,
+            "rooms": asdict(rooms),
+            "train_samples": len(train_set),
+            "val_samples": len(val_set),
+            "exact_labels": int(train_set.exact.sum()),
+        },
+        "training": {
+            k: (str(v) if isinstance(v, Path) else v)
+            for k, v in asdict(s).items()
+            if k not in ("config", "train_seeds", "val_seeds", "generators")
+        },
+        "command": s.command,
+        "validation": history["val"][-1] if history["val"] else None,
+        "val_curve": history["val"],
+        "train_curve": history["train"][:: max(1, len(history["train"]) // 200)],
+        "seconds_this_run": round(time.perf_counter() - t0, 1),
+        "torch": torch.__version__,
+    }
     if step >= s.steps:
         save(model, out / "model.safetensors", summary)
         (out / "model_card.json").write_text(json.dumps(summary, indent=1, default=str))
@@ -249,7 +286,7 @@ def train(s: TrainSettings, log: Callable[[str], None] = print) -> dict:
 
 
 def _seeds(text: str) -> list[int]:
-    """"0:40" (range) or "1,2,5"."""
+    """ "0:40" (range) or "1,2,5"."""
     try:
         if ":" in text:
             a, b = text.split(":")
@@ -261,34 +298,56 @@ def _seeds(text: str) -> list[int]:
 
 def parser() -> argparse.ArgumentParser:
     d = TrainSettings(out=Path("."), data=Path("."))
-    p = argparse.ArgumentParser(prog="python -m models.avggt.train", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog="Resume: rerun with the same --out. See docs/avggt.md.")
+    p = argparse.ArgumentParser(
+        prog="python -m models.avggt.train",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Resume: rerun with the same --out. See docs/avggt.md.",
+    )
     p.add_argument("--out", type=Path, required=True, help="run folder (checkpoints, model.safetensors, card)")
-    p.add_argument("--data", type=Path, default=Path("~/.cache/pano3d/avggt-data").expanduser(),
-                   help="sample cache folder (default %(default)s)")
+    p.add_argument(
+        "--data",
+        type=Path,
+        default=Path("~/.cache/pano3d/avggt-data").expanduser(),
+        help="sample cache folder (default %(default)s)",
+    )
     p.add_argument("--preset", default=d.preset, choices=sorted(PRESETS), help="model size (default %(default)s)")
-    p.add_argument("--set", dest="config", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override a configuration field, e.g. --set depth=2 (JSON values)")
+    p.add_argument(
+        "--set",
+        dest="config",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a configuration field, e.g. --set depth=2 (JSON values)",
+    )
     p.add_argument("--train-seeds", type=_seeds, default=d.train_seeds, help="room seeds, A:B or a,b (default 0:40)")
     p.add_argument("--val-seeds", type=_seeds, default=d.val_seeds, help="held-out room seeds (default 1000:1005)")
     p.add_argument("--generators", default=",".join(d.generators), help="oracle and/or library-loo (default both)")
     p.add_argument("--pano-size", type=int, default=d.pano_size, help="panorama height of the rooms")
     p.add_argument("--objects", type=int, default=d.n_objects, help="objects asked for per room")
     for name in ("steps", "batch", "seed", "save_every", "val_every", "log_every"):
-        p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(d, name),
-                       help=f"(default {getattr(d, name)})")
+        p.add_argument(
+            "--" + name.replace("_", "-"), type=int, default=getattr(d, name), help=f"(default {getattr(d, name)})"
+        )
     p.add_argument("--stop-at", type=int, default=None, help="end this run at this step (checkpointed); rerun resumes")
     for name in ("lr", "weight_decay", "warmup", "clip"):
-        p.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(d, name),
-                       help=f"(default {getattr(d, name)})")
+        p.add_argument(
+            "--" + name.replace("_", "-"), type=float, default=getattr(d, name), help=f"(default {getattr(d, name)})"
+        )
     p.add_argument("--no-augment", action="store_true", help="train without crop augmentation")
     p.add_argument("--device", default="cpu", help="cpu or cuda (bf16 autocast for the aggregator on cuda)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    p.add_argument("--init", type=Path, default=None,
-                   help="start from VGGT-1B weights (model.pt or .safetensors; needs --preset avggt-1b)")
-    p.add_argument("--checkpointing", action="store_true",
-                   help="activation checkpointing of the aggregator blocks (less memory, for large models)")
+    p.add_argument(
+        "--init",
+        type=Path,
+        default=None,
+        help="start from VGGT-1B weights (model.pt or .safetensors; needs --preset avggt-1b)",
+    )
+    p.add_argument(
+        "--checkpointing",
+        action="store_true",
+        help="activation checkpointing of the aggregator blocks (less memory, for large models)",
+    )
     p.add_argument("--freeze", default="", help="aggregator parts to freeze, e.g. patch_embed,frame_blocks")
     return p
 
@@ -305,13 +364,34 @@ def settings_from_args(argv: list[str]) -> TrainSettings:
         except json.JSONDecodeError:
             overrides[key] = value
     return TrainSettings(
-        out=a.out, data=a.data, preset=a.preset, config=overrides, train_seeds=a.train_seeds,
-        val_seeds=a.val_seeds, generators=[g for g in a.generators.split(",") if g], pano_size=a.pano_size,
-        n_objects=a.objects, steps=a.steps, stop_at=a.stop_at, batch=a.batch, lr=a.lr, weight_decay=a.weight_decay,
-        warmup=a.warmup, clip=a.clip, seed=a.seed, save_every=a.save_every, val_every=a.val_every,
-        log_every=a.log_every, augment=not a.no_augment, device=a.device, threads=a.threads, init=a.init,
-        freeze=[f for f in a.freeze.split(",") if f], checkpointing=a.checkpointing,
-        command=" ".join(["python -m models.avggt.train", *map(shlex.quote, argv)]))
+        out=a.out,
+        data=a.data,
+        preset=a.preset,
+        config=overrides,
+        train_seeds=a.train_seeds,
+        val_seeds=a.val_seeds,
+        generators=[g for g in a.generators.split(",") if g],
+        pano_size=a.pano_size,
+        n_objects=a.objects,
+        steps=a.steps,
+        stop_at=a.stop_at,
+        batch=a.batch,
+        lr=a.lr,
+        weight_decay=a.weight_decay,
+        warmup=a.warmup,
+        clip=a.clip,
+        seed=a.seed,
+        save_every=a.save_every,
+        val_every=a.val_every,
+        log_every=a.log_every,
+        augment=not a.no_augment,
+        device=a.device,
+        threads=a.threads,
+        init=a.init,
+        freeze=[f for f in a.freeze.split(",") if f],
+        checkpointing=a.checkpointing,
+        command=" ".join(["python -m models.avggt.train", *map(shlex.quote, argv)]),
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

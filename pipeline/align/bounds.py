@@ -43,7 +43,7 @@ def bound_transform(T: np.ndarray, extents: np.ndarray, bounds: SizeRange | None
         return np.asarray(T, dtype=np.float64)
     # In the object's axes, keep the face nearest to the camera on each horizontal axis
     # (the centre when the camera is between the faces), the bottom on the vertical one.
-    camera = R.T @ (-np.asarray(t))           # the camera in the box's (unscaled) axes
+    camera = R.T @ (-np.asarray(t))  # the camera in the box's (unscaled) axes
     half, new_half = sides / 2, new / 2
     shift = np.zeros(3)
     for k in range(2):
@@ -66,8 +66,14 @@ def bound_log_scale(log_scale: torch.Tensor, extents: np.ndarray, bounds: SizeRa
 
     def per_axis(major: float, minor: float, z: float) -> torch.Tensor:
         major_t, minor_t = torch.full_like(sides[:, 0], major), torch.full_like(sides[:, 0], minor)
-        return torch.stack([torch.where(x_major, major_t, minor_t), torch.where(x_major, minor_t, major_t),
-                            torch.full_like(sides[:, 2], z)], dim=1)
+        return torch.stack(
+            [
+                torch.where(x_major, major_t, minor_t),
+                torch.where(x_major, minor_t, major_t),
+                torch.full_like(sides[:, 2], z),
+            ],
+            dim=1,
+        )
 
     lo = per_axis(major_lo / f, minor_lo / f, float(bounds.lo[2]) / f)
     hi = per_axis(major_hi * f, minor_hi * f, float(bounds.hi[2]) * f)

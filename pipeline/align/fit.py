@@ -32,8 +32,15 @@ class Steps:
     bound_size: bool = False
 
 
-def fit(samples: SurfaceSamples, extents: np.ndarray, T0: np.ndarray, target: AlignTarget, weights: Weights,
-        steps: Steps, upright: bool = True) -> tuple[np.ndarray, Terms]:
+def fit(
+    samples: SurfaceSamples,
+    extents: np.ndarray,
+    T0: np.ndarray,
+    target: AlignTarget,
+    weights: Weights,
+    steps: Steps,
+    upright: bool = True,
+) -> tuple[np.ndarray, Terms]:
     """Optimise B placements from T0 (B, 4, 4); returns the best T (B, 4, 4) each
     reached and its Terms (evaluated at that T)."""
     pose = SoftPose.around(T0, rotation="yaw" if upright else "full")

@@ -38,14 +38,15 @@ def uniform_yaws(count: int) -> np.ndarray:
 def visible_scale(points: np.ndarray, yaw: float, extents: np.ndarray) -> float:
     """Uniform scale at which the asset's box (sides `extents`) just holds the points'
     robust extent along its thickest-bounding axis, at this yaw."""
-    q = points @ yaw_matrix(yaw)          # rows: R^T p, the points in the object's axes
+    q = points @ yaw_matrix(yaw)  # rows: R^T p, the points in the object's axes
     span = np.percentile(q, HI_PCT, axis=0) - np.percentile(q, LO_PCT, axis=0)
     usable = extents >= THIN * extents.max()
     return float(np.max(span[usable] / extents[usable]))
 
 
-def box_placement(points: np.ndarray, yaw: float, extents: np.ndarray, scale: float,
-                  bottom_z: float | None = None) -> np.ndarray:
+def box_placement(
+    points: np.ndarray, yaw: float, extents: np.ndarray, scale: float, bottom_z: float | None = None
+) -> np.ndarray:
     """(4, 4) T of the asset's box (sides `extents`, centred) at `yaw` and uniform `scale`,
     placed behind its visible points (N, 3) as seen from the camera at the origin.
 

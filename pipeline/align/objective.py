@@ -111,28 +111,38 @@ class Terms:
     iou: torch.Tensor
     values: dict[str, torch.Tensor]
 
-    def detached(self) -> "Terms":
+    def detached(self) -> Terms:
         return Terms(self.total.detach(), self.iou.detach(), {k: v.detach() for k, v in self.values.items()})
 
-    def where(self, mask: torch.Tensor, other: "Terms") -> "Terms":
+    def where(self, mask: torch.Tensor, other: Terms) -> Terms:
         """Per hypothesis: `other`'s terms where mask (B,) is true, these elsewhere."""
-        return Terms(torch.where(mask, other.total, self.total), torch.where(mask, other.iou, self.iou),
-                     {k: torch.where(mask, other.values[k], v) for k, v in self.values.items()})
+        return Terms(
+            torch.where(mask, other.total, self.total),
+            torch.where(mask, other.iou, self.iou),
+            {k: torch.where(mask, other.values[k], v) for k, v in self.values.items()},
+        )
 
     def row(self, b: int) -> dict[str, float]:
         """Hypothesis b's terms as plain floats."""
         return {"loss": float(self.total[b]), "mask_iou": float(self.iou[b])} | {
-            k: float(v[b]) for k, v in self.values.items()}
+            k: float(v[b]) for k, v in self.values.items()
+        }
 
 
-def evaluate(samples: SurfaceSamples, extents: np.ndarray, pose: SoftPose, target: AlignTarget, weights: Weights,
-             chamfer_stride: int = 2) -> Terms:
+def evaluate(
+    samples: SurfaceSamples,
+    extents: np.ndarray,
+    pose: SoftPose,
+    target: AlignTarget,
+    weights: Weights,
+    chamfer_stride: int = 2,
+) -> Terms:
     """Objective terms of B placements (pose) of the sampled asset, whose local
     bounding box has sides `extents` (3,), against the target; the Chamfer terms use
     every `chamfer_stride`-th sample."""
     # Colour is only compared by the photometric term; unlit splatting is cheaper.
     render = soft_render(samples, pose, target.camera, light=HEADLIGHT if weights.photo else None)
-    r2 = target.scale_m ** 2
+    r2 = target.scale_m**2
     values: dict[str, torch.Tensor] = {}
     iou = soft_iou(render.silhouette, target.mask, target.valid)
     if weights.mask:

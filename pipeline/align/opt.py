@@ -33,16 +33,23 @@ def naive_start(points: np.ndarray, extents: np.ndarray) -> np.ndarray:
     return affine_from_rts(np.eye(3), points.mean(axis=0), float(span.max() / extents.max()))
 
 
-def align_opt(mesh: trimesh.Trimesh, target: AlignTarget, iterations: int = 40, upright: bool = True,
-              samples: int = 1024, seed: int = 0) -> tuple[np.ndarray, dict[str, float]]:
+def align_opt(
+    mesh: trimesh.Trimesh,
+    target: AlignTarget,
+    iterations: int = 40,
+    upright: bool = True,
+    samples: int = 1024,
+    seed: int = 0,
+) -> tuple[np.ndarray, dict[str, float]]:
     """T (4, 4) local -> world and its scores (objective terms, mask_iou)."""
     if target.points is None or len(target.points) < MIN_POINTS:
-        raise Pano3DError("the opt aligner starts from the object's depth points and this object has none "
-                          "(no depth and no floor prior); use align.backend=render-compare")
+        raise Pano3DError(
+            "the opt aligner starts from the object's depth points and this object has none "
+            "(no depth and no floor prior); use align.backend=render-compare"
+        )
     extents = local_extents(mesh)
     surface = sample_surface(mesh, samples, seed=seed)
     T0 = naive_start(target.points.numpy().astype(np.float64), extents)
     steps = Steps(iterations=iterations, lr_rotation=0.05, lr_translation=0.02, lr_scale=0.03)
     T, terms = fit(surface, extents, T0[None], target, OPT_WEIGHTS, steps, upright=upright)
     return T[0], terms.row(0)
-

@@ -68,7 +68,7 @@ class C2FStep:
 def one_way_chamfer(points: np.ndarray, surface_local: np.ndarray, T: np.ndarray) -> float:
     """Mean squared distance (m^2) from points (N, 3) to the local surface points (M, 3) placed by T."""
     d, _ = cKDTree(transform_points(T, surface_local)).query(points)
-    return float(np.mean(d ** 2))
+    return float(np.mean(d**2))
 
 
 def rigid(dT: np.ndarray) -> np.ndarray:
@@ -83,8 +83,15 @@ def rigid(dT: np.ndarray) -> np.ndarray:
     return out
 
 
-def coarse_to_fine(T0: np.ndarray, target: AlignTarget, samples: SurfaceSamples, surface_local: np.ndarray,
-                   refiner: Refiner, max_steps: int = 5, tau: float = 0.001) -> tuple[np.ndarray, list[C2FStep]]:
+def coarse_to_fine(
+    T0: np.ndarray,
+    target: AlignTarget,
+    samples: SurfaceSamples,
+    surface_local: np.ndarray,
+    refiner: Refiner,
+    max_steps: int = 5,
+    tau: float = 0.001,
+) -> tuple[np.ndarray, list[C2FStep]]:
     """Refine T0 (4, 4) against target (module docstring); target.points is the pseudo
     point cloud P_pseudo, surface_local (M, 3) the asset's surface points for the
     Chamfer. Returns the final T and every step."""

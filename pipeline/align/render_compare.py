@@ -52,8 +52,9 @@ def weights_for(target: AlignTarget) -> Weights:
     return MEASURED if target.measured else PRIOR_ONLY
 
 
-def initial_placements(target: AlignTarget, extents: np.ndarray, hint_yaws: list[float],
-                       hint_T: np.ndarray | None, yaws: int) -> np.ndarray:
+def initial_placements(
+    target: AlignTarget, extents: np.ndarray, hint_yaws: list[float], hint_T: np.ndarray | None, yaws: int
+) -> np.ndarray:
     """(B, 4, 4) upright hypotheses (module docstring, step 1)."""
     all_yaws = list(hint_yaws) + list(uniform_yaws(yaws))
     out = [] if hint_T is None else [np.asarray(hint_T, dtype=np.float64)]
@@ -81,15 +82,22 @@ def _prior_placement(target: AlignTarget, extents: np.ndarray, yaw: float, scale
     return affine_from_rts(yaw_matrix(yaw), centre, s)
 
 
-def align_render_compare(mesh: trimesh.Trimesh, target: AlignTarget, hint_yaws: list[float] = (),
-                         hint_T: np.ndarray | None = None, upright: bool = True,
-                         settings: RenderCompareSettings = RenderCompareSettings(),
-                         seed: int = 0) -> tuple[np.ndarray, dict[str, float]]:
+def align_render_compare(
+    mesh: trimesh.Trimesh,
+    target: AlignTarget,
+    hint_yaws: list[float] = (),
+    hint_T: np.ndarray | None = None,
+    upright: bool = True,
+    settings: RenderCompareSettings = RenderCompareSettings(),
+    seed: int = 0,
+) -> tuple[np.ndarray, dict[str, float]]:
     """T (4, 4) local -> world of the local-frame `mesh` that best explains `target`,
     and its scores (objective terms, mask_iou, hypotheses)."""
     if target.mask.sum() < 1.0:
-        raise Pano3DError("the mask covers less than one pixel of the compare view; the object is too small "
-                          "to align (drop it or give a larger mask)")
+        raise Pano3DError(
+            "the mask covers less than one pixel of the compare view; the object is too small "
+            "to align (drop it or give a larger mask)"
+        )
     extents = local_extents(mesh)
     samples = sample_surface(mesh, settings.samples, seed=seed)
     weights = weights_for(target)

@@ -87,8 +87,16 @@ def _area_downsample(img: np.ndarray, res: int) -> np.ndarray:
     return cv2.resize(img.astype(np.float32), (res, res), interpolation=cv2.INTER_AREA)
 
 
-def front_depth(depth: np.ndarray, own_hi: np.ndarray, cam_hi: PinholeCamera, crop: CropView, fov: float,
-                res: int, mask: np.ndarray, samples: int) -> torch.Tensor:
+def front_depth(
+    depth: np.ndarray,
+    own_hi: np.ndarray,
+    cam_hi: PinholeCamera,
+    crop: CropView,
+    fov: float,
+    res: int,
+    mask: np.ndarray,
+    samples: int,
+) -> torch.Tensor:
     """(res, res) z-depth target of the compare view, rendered like the placed object is:
     the measured surface inside the mask splatted by the soft renderer, with kernels as
     wide as those of an asset drawn with `samples` samples (0 where the pixel is not
@@ -99,8 +107,7 @@ def front_depth(depth: np.ndarray, own_hi: np.ndarray, cam_hi: PinholeCamera, cr
     on slanted faces it is a little nearer than the surface); a target rendered the same
     way has the same envelope, so the two compare without bias.
     """
-    ray, _ = perspective_crop(depth.astype(np.float32), crop.lon_deg, crop.lat_deg, fov, cam_hi.width,
-                              interp="nearest")
+    ray, _ = perspective_crop(depth.astype(np.float32), crop.lon_deg, crop.lat_deg, fov, cam_hi.width, interp="nearest")
     z = ray_length_to_zdepth(ray, cam_hi)
     inside = own_hi & np.isfinite(z) & (z > 0)
     if not inside.any():
@@ -113,8 +120,9 @@ def front_depth(depth: np.ndarray, own_hi: np.ndarray, cam_hi: PinholeCamera, cr
     f = cam_hi.K[0, 0] * res / cam_hi.width
     a_px = LAYERS * float(mask.sum()) / samples
     areas = a_px * (z[inside] / f) ** 2
-    splat = SurfaceSamples(*(torch.as_tensor(np.asarray(a), dtype=torch.float32)
-                             for a in (world, normals, np.zeros_like(world), areas)))
+    splat = SurfaceSamples(
+        *(torch.as_tensor(np.asarray(a), dtype=torch.float32) for a in (world, normals, np.zeros_like(world), areas))
+    )
     zero = torch.zeros(1, 3)
     with torch.no_grad():
         r = soft_render(splat, SoftPose(zero, zero.clone()), cam_hi.scaled(res), light=None)
@@ -145,10 +153,21 @@ def object_points(crop: CropView, prior: ObjectPrior | None, seed: int) -> tuple
     return None, False
 
 
-def build_target(name: str, crop: CropView, pano_rgb: np.ndarray, own_mask: np.ndarray, others_mask: np.ndarray,
-                 depth: np.ndarray | None, prior: ObjectPrior | None, camera_height: float,
-                 size_prior: np.ndarray | None, res: int, seed: int, samples: int = 1024,
-                 size_bounds: SizeRange | None = None) -> AlignTarget:
+def build_target(
+    name: str,
+    crop: CropView,
+    pano_rgb: np.ndarray,
+    own_mask: np.ndarray,
+    others_mask: np.ndarray,
+    depth: np.ndarray | None,
+    prior: ObjectPrior | None,
+    camera_height: float,
+    size_prior: np.ndarray | None,
+    res: int,
+    seed: int,
+    samples: int = 1024,
+    size_bounds: SizeRange | None = None,
+) -> AlignTarget:
     """The AlignTarget of one instance.
 
     crop: its CropView (direction, points). pano_rgb (H, 2H, 3) uint8; own_mask,
@@ -187,8 +206,20 @@ def build_target(name: str, crop: CropView, pano_rgb: np.ndarray, own_mask: np.n
     def tensor(a):
         return None if a is None else torch.as_tensor(np.asarray(a), dtype=torch.float32)
 
-    return AlignTarget(name, camera, tensor(mask), tensor(valid), tensor(image), depth_lr, tensor(pts), measured,
-                       contacts, bottom_z, size_prior, size_bounds)
+    return AlignTarget(
+        name,
+        camera,
+        tensor(mask),
+        tensor(valid),
+        tensor(image),
+        depth_lr,
+        tensor(pts),
+        measured,
+        contacts,
+        bottom_z,
+        size_prior,
+        size_bounds,
+    )
 
 
 def angular_size(target: AlignTarget) -> float:

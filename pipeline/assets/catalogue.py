@@ -67,7 +67,7 @@ class AssetEntry(BaseModel):
         return canonical_axis(v)
 
     @model_validator(mode="after")
-    def _consistent(self) -> "AssetEntry":
+    def _consistent(self) -> AssetEntry:
         rotation_to_local(self.up, self.front)  # raises when front is parallel to up
         for lo, typ, hi in zip(self.size_min, self.size, self.size_max):
             if not 0.0 < lo <= typ <= hi:
@@ -86,7 +86,7 @@ class Catalogue(BaseModel):
     assets: tuple[AssetEntry, ...]
 
     @model_validator(mode="after")
-    def _unique_ids(self) -> "Catalogue":
+    def _unique_ids(self) -> Catalogue:
         ids = [a.id for a in self.assets]
         duplicates = sorted({i for i in ids if ids.count(i) > 1})
         if duplicates:

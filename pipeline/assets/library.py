@@ -42,12 +42,12 @@ class AssetLibrary:
         self._lock = threading.Lock()
 
     @classmethod
-    def default(cls) -> "AssetLibrary":
+    def default(cls) -> AssetLibrary:
         """The shipped library (one shared instance, so its cache is shared too)."""
         return _default_library()
 
     @classmethod
-    def from_folder(cls, path: str | Path, cache_size: int = 64) -> "AssetLibrary":
+    def from_folder(cls, path: str | Path, cache_size: int = 64) -> AssetLibrary:
         """A library over path/catalogue.json and the mesh files it lists."""
         folder = Path(path)
         return cls(folder, read_catalogue(folder), cache_size)
@@ -72,9 +72,7 @@ class AssetLibrary:
         """Ids whose label, then whose synonyms, equal label (case and hyphen insensitive)."""
         key = _key(label)
         by_label = [a.id for a in self._entries.values() if _key(a.label) == key]
-        by_synonym = [
-            a.id for a in self._entries.values() if a.id not in by_label and key in map(_key, a.synonyms)
-        ]
+        by_synonym = [a.id for a in self._entries.values() if a.id not in by_label and key in map(_key, a.synonyms)]
         return by_label + by_synonym
 
     def load(self, asset_id: str) -> trimesh.Trimesh:

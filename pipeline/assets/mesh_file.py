@@ -42,9 +42,7 @@ def load_mesh_file(path: str | Path) -> trimesh.Trimesh:
         raise Pano3DError(f"mesh file {p} does not exist")
     suffix = p.suffix.lower()
     if suffix not in SUPPORTED_SUFFIXES:
-        raise Pano3DError(
-            f"{p.name}: unsupported mesh format {suffix!r}; use one of {', '.join(SUPPORTED_SUFFIXES)}"
-        )
+        raise Pano3DError(f"{p.name}: unsupported mesh format {suffix!r}; use one of {', '.join(SUPPORTED_SUFFIXES)}")
     try:
         # process=False: merging vertices would mix the colours of touching parts.
         scene = trimesh.load(p, force="scene", process=False)

@@ -21,5 +21,13 @@ from pipeline.background.layout import box_layout, estimate_layout, layout_from_
 from pipeline.background.robust import RoomLayout, room_layout
 from pipeline.background.surfaces import layout_depth, ray_lengths
 
-__all__ = ["RoomLayout", "box_layout", "estimate_layout", "layout_depth", "layout_from_depth", "occlusion_mask",
-           "ray_lengths", "room_layout"]
+__all__ = [
+    "RoomLayout",
+    "box_layout",
+    "estimate_layout",
+    "layout_depth",
+    "layout_from_depth",
+    "occlusion_mask",
+    "ray_lengths",
+    "room_layout",
+]

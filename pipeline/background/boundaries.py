@@ -142,7 +142,7 @@ def _vertical_edges(lab: np.ndarray, visible: np.ndarray) -> np.ndarray:
     g = np.minimum(_step(lab, 2, np.mean), _step(lab, EDGE_WIDE, np.median))
     hidden = ~visible
     near = np.zeros_like(hidden)
-    for k in range(-2, 2):                                       # rows v-2 .. v+1 feed the 2-row step
+    for k in range(-2, 2):  # rows v-2 .. v+1 feed the 2-row step
         near |= np.roll(hidden, -k, axis=0)
     ok = ~near
     scale = max(float(np.percentile(g[ok], 90)) if ok.any() else 1.0, 1.0)
@@ -211,8 +211,9 @@ def _band_unary(edges: np.ndarray, p_cap: np.ndarray, visible: np.ndarray, separ
     return region - EDGE_WEIGHT * edges
 
 
-def _ratio_cost(floor_u: np.ndarray, ceiling_u: np.ndarray, floor_lat: np.ndarray, ceiling_lat: np.ndarray,
-                ratio: float) -> np.ndarray:
+def _ratio_cost(
+    floor_u: np.ndarray, ceiling_u: np.ndarray, floor_lat: np.ndarray, ceiling_lat: np.ndarray, ratio: float
+) -> np.ndarray:
     """(n_f, W) joint cost of a wall whose floor boundary is at floor-band row i: the
     floor cost there plus the ceiling cost where that wall meets the ceiling, for
     (ceiling z) / (camera height) = ratio: tan(lat_c) = ratio tan(-lat_f)."""
@@ -226,8 +227,14 @@ def _ratio_cost(floor_u: np.ndarray, ceiling_u: np.ndarray, floor_lat: np.ndarra
     return floor_u + c
 
 
-def _best_ratio(floor_u: np.ndarray, ceiling_u: np.ndarray, floor_lat: np.ndarray,
-                ceiling_lat: np.ndarray, slope: float, jump: float) -> float:
+def _best_ratio(
+    floor_u: np.ndarray,
+    ceiling_u: np.ndarray,
+    floor_lat: np.ndarray,
+    ceiling_lat: np.ndarray,
+    slope: float,
+    jump: float,
+) -> float:
     """The ratio whose best joint path over the columns, plus the ratio's prior
     (RATIO_PRIOR), costs least (grid search in log ratio on every RATIO_STRIDE-th
     column, then a finer grid around the best). Scoring
@@ -263,8 +270,9 @@ def _refine(rows: np.ndarray, fine: np.ndarray, lat: np.ndarray) -> np.ndarray:
     fine (n, W): edge strength before each band row; lat (n,): the band's latitudes."""
     n, W = fine.shape
     cols = np.arange(W)
-    cand = np.clip(np.round(rows).astype(np.int64)[None, :] + np.arange(-REFINE_ROWS, REFINE_ROWS + 1)[:, None],
-                   0, n - 1)
+    cand = np.clip(
+        np.round(rows).astype(np.int64)[None, :] + np.arange(-REFINE_ROWS, REFINE_ROWS + 1)[:, None], 0, n - 1
+    )
     best = cand[np.argmax(fine[cand, cols], axis=0), cols]
     e0, e1, e2 = fine[np.clip(best - 1, 0, n - 1), cols], fine[best, cols], fine[np.clip(best + 1, 0, n - 1), cols]
     den = e0 - 2.0 * e1 + e2
@@ -273,8 +281,9 @@ def _refine(rows: np.ndarray, fine: np.ndarray, lat: np.ndarray) -> np.ndarray:
     return np.interp(best + offset, np.arange(n), lat)
 
 
-def _measured_ratio(floor_lat: np.ndarray, ceiling_lat: np.ndarray, floor_w: np.ndarray, ceiling_w: np.ndarray,
-                    fallback: float) -> float:
+def _measured_ratio(
+    floor_lat: np.ndarray, ceiling_lat: np.ndarray, floor_w: np.ndarray, ceiling_w: np.ndarray, fallback: float
+) -> float:
     """Median of tan(lat_c) / tan(-lat_f) over the columns where both boundaries are
     well seen (fallback with fewer than 16 such columns)."""
     both = (floor_w > 0.5) & (ceiling_w > 0.5)
@@ -319,6 +328,7 @@ def _band(sign: float, lat: np.ndarray, edges: np.ndarray, fine: np.ndarray, vis
 def _trace_joint(floor: _Band, ceiling: _Band, models: dict | None, h: int) -> tuple[np.ndarray, np.ndarray, float]:
     """One joint trace: (W,) floor-band rows, (W,) continuous ceiling-band rows and the
     ratio. models: {"floor": (p_cap, separability), "ceiling": ...} or None (edges only)."""
+
     def unaries(hidden_edge: float) -> tuple[np.ndarray, np.ndarray]:
         out = []
         for name, band in (("floor", floor), ("ceiling", ceiling)):
@@ -331,7 +341,7 @@ def _trace_joint(floor: _Band, ceiling: _Band, models: dict | None, h: int) -> t
     joint = _ratio_cost(*unaries(HIDDEN_EDGE), floor.lat, ceiling.lat, ratio)
     W = joint.shape[1]
     pad = int(W * WRAP_PAD)
-    path = _trace(_wrap(joint, pad), slope, JUMP_COST)[pad:pad + W]
+    path = _trace(_wrap(joint, pad), slope, JUMP_COST)[pad : pad + W]
     c_rows = np.interp(np.arctan(ratio * np.tan(-floor.lat[path])), ceiling.lat, np.arange(len(ceiling.lat)))
     return path, c_rows, ratio
 
@@ -346,8 +356,9 @@ def _models(feat: np.ndarray, floor: np.ndarray, wall: np.ndarray, ceiling: np.n
     return out
 
 
-def _segment_samples(visible: np.ndarray, lat: np.ndarray, floor_lat: np.ndarray,
-                     ceiling_lat: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _segment_samples(
+    visible: np.ndarray, lat: np.ndarray, floor_lat: np.ndarray, ceiling_lat: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Samples from a traced segmentation of every column: floor below its floor
     boundary, ceiling above its ceiling boundary, wall between, each kept
     SAMPLE_MARGIN_DEG clear of the boundaries."""
@@ -363,8 +374,9 @@ def _finish(floor: _Band, ceiling: _Band, path: np.ndarray, c_rows: np.ndarray, 
     fe, ce = np.nan_to_num(floor.edges, nan=0.0), np.nan_to_num(ceiling.edges, nan=0.0)
     floor_w, ceiling_w = _weights(path, fe, floor.visible), _weights(c_rows, ce, ceiling.visible)
     floor_lat, ceiling_lat = _refine(path, floor.fine, floor.lat), _refine(c_rows, ceiling.fine, ceiling.lat)
-    return Boundaries(floor_lat, floor_w, ceiling_lat, ceiling_w,
-                      _measured_ratio(floor_lat, ceiling_lat, floor_w, ceiling_w, ratio))
+    return Boundaries(
+        floor_lat, floor_w, ceiling_lat, ceiling_w, _measured_ratio(floor_lat, ceiling_lat, floor_w, ceiling_w, ratio)
+    )
 
 
 def detect_boundaries(rgb: np.ndarray, occluded: np.ndarray) -> tuple[Boundaries, Boundaries]:

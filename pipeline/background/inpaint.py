@@ -20,7 +20,7 @@ the fill and blend it into the full-resolution panorama inside the hole only:
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -74,8 +74,12 @@ def push_pull(image: np.ndarray, known: np.ndarray) -> np.ndarray:
     while min(levels[-1][1].shape) > 1 and (levels[-1][1] <= 1e-6).any():
         v, w = levels[-1]
         size = (max(1, v.shape[1] // 2), max(1, v.shape[0] // 2))
-        levels.append((cv2.resize(v, size, interpolation=cv2.INTER_AREA).reshape(size[1], size[0], -1),
-                       cv2.resize(w, size, interpolation=cv2.INTER_AREA)))
+        levels.append(
+            (
+                cv2.resize(v, size, interpolation=cv2.INTER_AREA).reshape(size[1], size[0], -1),
+                cv2.resize(w, size, interpolation=cv2.INTER_AREA),
+            )
+        )
     v, w = levels[-1]
     # The coarsest level may still have empty cells (a 1-pixel-high pyramid top): they
     # take the mean of the known pixels.
@@ -90,8 +94,9 @@ def push_pull(image: np.ndarray, known: np.ndarray) -> np.ndarray:
     return np.where(known[..., None], image, estimate)
 
 
-def inpaint_opencv(rgb: np.ndarray, hole: np.ndarray, surfaces: np.ndarray | None, *, height: int = 256,
-                   method: str = "telea") -> np.ndarray:
+def inpaint_opencv(
+    rgb: np.ndarray, hole: np.ndarray, surfaces: np.ndarray | None, *, height: int = 256, method: str = "telea"
+) -> np.ndarray:
     """`opencv` inpainter (Telea, or Navier-Stokes with method="ns") at working height."""
     flags = {"telea": cv2.INPAINT_TELEA, "ns": cv2.INPAINT_NS}.get(method)
     if flags is None:
@@ -102,12 +107,15 @@ def inpaint_opencv(rgb: np.ndarray, hole: np.ndarray, surfaces: np.ndarray | Non
     return blend(rgb, _telea(small, small_hole, flags), hole)
 
 
-def inpaint_structured(rgb: np.ndarray, hole: np.ndarray, surfaces: np.ndarray | None, *,
-                       height: int = 256) -> np.ndarray:
+def inpaint_structured(
+    rgb: np.ndarray, hole: np.ndarray, surfaces: np.ndarray | None, *, height: int = 256
+) -> np.ndarray:
     """`structured` inpainter: each room surface filled from itself (module docstring)."""
     if surfaces is None:
-        raise Pano3DError("background.inpaint=structured needs the room layout; use a layout backend that "
-                          "gives one, or background.inpaint=opencv")
+        raise Pano3DError(
+            "background.inpaint=structured needs the room layout; use a layout backend that "
+            "gives one, or background.inpaint=opencv"
+        )
     h = min(height, rgb.shape[0])
     small = _resize(rgb, h, cv2.INTER_AREA).astype(np.float32)
     small_hole = _resize(hole.astype(np.float32), h, cv2.INTER_AREA) > 0
@@ -133,8 +141,15 @@ def inpaint_structured(rgb: np.ndarray, hole: np.ndarray, surfaces: np.ndarray |
 INPAINTERS: dict[str, Callable[..., np.ndarray]] = {"opencv": inpaint_opencv, "structured": inpaint_structured}
 
 
-def inpaint(rgb: np.ndarray, hole: np.ndarray, surfaces: np.ndarray | None = None, *, backend: str = "structured",
-            height: int = 256, method: str = "telea") -> np.ndarray:
+def inpaint(
+    rgb: np.ndarray,
+    hole: np.ndarray,
+    surfaces: np.ndarray | None = None,
+    *,
+    backend: str = "structured",
+    height: int = 256,
+    method: str = "telea",
+) -> np.ndarray:
     """Fill `hole` ((H, 2H) bool, already dilated) in the (H, 2H, 3) uint8 panorama with
     the named backend at working height `height`; method: telea or ns (opencv only)."""
     rgb = np.asarray(rgb)

@@ -56,8 +56,9 @@ def mask_union(masks: list[np.ndarray], shape: tuple[int, int]) -> np.ndarray:
     for m in masks:
         m = np.asarray(m, bool)
         if m.shape != shape:
-            raise Pano3DError(f"mask of shape {m.shape} does not match the panorama's {shape}; "
-                              "masks must have the panorama's size")
+            raise Pano3DError(
+                f"mask of shape {m.shape} does not match the panorama's {shape}; masks must have the panorama's size"
+            )
         union |= m
     return union
 
@@ -107,7 +108,7 @@ def camera_height_from_priors(ratio: float) -> float:
     CEILING_HEIGHT_PRIOR)."""
     (mh, sh), (mc, sc) = CAMERA_HEIGHT_PRIOR, CEILING_HEIGHT_PRIOR
     k = 1.0 + ratio
-    return (mh / sh ** 2 + k * mc / sc ** 2) / (1.0 / sh ** 2 + k * k / sc ** 2)
+    return (mh / sh**2 + k * mc / sc**2) / (1.0 / sh**2 + k * k / sc**2)
 
 
 @dataclass(frozen=True)
@@ -139,8 +140,9 @@ def trace_boundaries(pano_rgb: np.ndarray, masks: list[np.ndarray], working_heig
     return Traced(lon, tuple(detect_boundaries(_resize(rgb, h), small_occluded)), occluded)
 
 
-def scale_of(b: Boundaries, occluded: np.ndarray, camera_height: float | None,
-             depth: np.ndarray | None) -> tuple[float, str]:
+def scale_of(
+    b: Boundaries, occluded: np.ndarray, camera_height: float | None, depth: np.ndarray | None
+) -> tuple[float, str]:
     """(camera height in metres, source) for a layout traced as `b`: the given height
     ("estimate"), else measured from the depth's floor ("estimate+depth"), else the
     priors combined with the measured ratio ("estimate+priors")."""
@@ -153,9 +155,16 @@ def scale_of(b: Boundaries, occluded: np.ndarray, camera_height: float | None,
     return camera_height_from_priors(b.ratio), "estimate+priors"
 
 
-def estimate_layout(pano_rgb: np.ndarray, masks: list[np.ndarray], camera_height: float | None = None, *,
-                    depth: np.ndarray | None = None, manhattan: bool = True,
-                    working_height: int = WORKING_HEIGHT, traced: Traced | None = None) -> Layout:
+def estimate_layout(
+    pano_rgb: np.ndarray,
+    masks: list[np.ndarray],
+    camera_height: float | None = None,
+    *,
+    depth: np.ndarray | None = None,
+    manhattan: bool = True,
+    working_height: int = WORKING_HEIGHT,
+    traced: Traced | None = None,
+) -> Layout:
     """The room layout of an (H, 2H, 3) uint8 panorama (see the module docstring).
 
     masks: (H, 2H) bool object masks (their pixels are ignored). camera_height: metres,
@@ -178,12 +187,17 @@ def estimate_layout(pano_rgb: np.ndarray, masks: list[np.ndarray], camera_height
         raise failures[-1]
     fit, b = min(fits, key=lambda f: f[0].misfit)
     camera_height, source = scale_of(b, traced.occluded, camera_height, depth)
-    return Layout(camera_height=float(camera_height), ceiling_height=float(camera_height * (1.0 + b.ratio)),
-                  polygon=fit.polygon * camera_height, source=source)
+    return Layout(
+        camera_height=float(camera_height),
+        ceiling_height=float(camera_height * (1.0 + b.ratio)),
+        polygon=fit.polygon * camera_height,
+        source=source,
+    )
 
 
-def layout_from_depth(depth: np.ndarray, masks: list[np.ndarray], *, manhattan: bool = True,
-                      working_height: int = WORKING_HEIGHT) -> Layout:
+def layout_from_depth(
+    depth: np.ndarray, masks: list[np.ndarray], *, manhattan: bool = True, working_height: int = WORKING_HEIGHT
+) -> Layout:
     """The room layout read off an (H, 2H) ray-length depth map (metres, NaN unknown):
     the floor and ceiling are the median heights of the visible depth near the nadir
     and the zenith (LAYOUT_CAP_DEG), and in every column the farthest visible point
@@ -207,12 +221,15 @@ def layout_from_depth(depth: np.ndarray, masks: list[np.ndarray], *, manhattan: 
     floor_px = valid & (lat[:, None] < -cap)
     ceiling_px = valid & (lat[:, None] > cap)
     if floor_px.sum() < 16 or ceiling_px.sum() < 16:
-        raise Pano3DError("the depth map shows too little floor or ceiling to fit a room; use "
-                          "background.layout=estimate or box")
+        raise Pano3DError(
+            "the depth map shows too little floor or ceiling to fit a room; use background.layout=estimate or box"
+        )
     floor_z, ceiling_z = float(np.median(z[floor_px])), float(np.median(z[ceiling_px]))
     if not floor_z < 0 < ceiling_z:
-        raise Pano3DError(f"depth gives a floor at z = {floor_z:.2f} m and a ceiling at {ceiling_z:.2f} m; the "
-                          "camera must be between them (is the depth ray length in metres?)")
+        raise Pano3DError(
+            f"depth gives a floor at z = {floor_z:.2f} m and a ceiling at {ceiling_z:.2f} m; the "
+            "camera must be between them (is the depth ray length in metres?)"
+        )
     on_wall = valid & (z > floor_z + WALL_CLEARANCE) & (z < ceiling_z - WALL_CLEARANCE)
     r = np.where(on_wall, horizontal, -np.inf).max(axis=0)
     seen = on_wall.sum(axis=0) >= 3
@@ -221,8 +238,10 @@ def layout_from_depth(depth: np.ndarray, masks: list[np.ndarray], *, manhattan: 
         weight = np.where(seen & np.isfinite(r) & (r > 0), 1.0, 0.0)
         r_h = np.where(weight > 0, r / h_cam, 1.0)
     ratio = ceiling_z / h_cam
-    observations = [Observation(-1.0, np.arctan2(-1.0, r_h), weight),
-                    Observation(ratio, np.arctan2(ratio, r_h), weight)]
+    observations = [
+        Observation(-1.0, np.arctan2(-1.0, r_h), weight),
+        Observation(ratio, np.arctan2(ratio, r_h), weight),
+    ]
     polygon = fit_floor_polygon(lon, observations, math.pi / h, manhattan).polygon
     return Layout(camera_height=h_cam, ceiling_height=ceiling_z - floor_z, polygon=polygon * h_cam, source="given")
 
@@ -241,4 +260,3 @@ def box_layout(footprints: list[np.ndarray], camera_height: float, ceiling_heigh
     polygon = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
     ceiling = max(ceiling_height or CEILING_HEIGHT_PRIOR[0], camera_height + 0.5)
     return Layout(camera_height=float(camera_height), ceiling_height=float(ceiling), polygon=polygon, source="box")
-

@@ -53,8 +53,12 @@ def in_view(gaussians: Gaussians, camera: PinholeCamera) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         margin = reach * camera.K[0, 0] / np.maximum(z, 1e-6)
     front = z + reach > 0.01
-    inside = ((uv[:, 0] > -margin) & (uv[:, 0] < camera.width + margin)
-              & (uv[:, 1] > -margin) & (uv[:, 1] < camera.height + margin))
+    inside = (
+        (uv[:, 0] > -margin)
+        & (uv[:, 0] < camera.width + margin)
+        & (uv[:, 1] > -margin)
+        & (uv[:, 1] < camera.height + margin)
+    )
     return front & (inside | (z <= 0.01))
 
 
@@ -66,15 +70,22 @@ def thinned(gaussians: Gaussians, keep: np.ndarray, budget: int, seed: int = 0) 
     if len(index) > budget:
         index = np.sort(np.random.default_rng(seed).choice(index, budget, replace=False))
         scale = 0.5 * math.log(keep.sum() / budget)
-    pick = {f: np.asarray(getattr(gaussians, f))[index] for f in
-            ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest")}
+    pick = {
+        f: np.asarray(getattr(gaussians, f))[index]
+        for f in ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest")
+    }
     pick["log_scales"] = pick["log_scales"] + scale
     return Gaussians(**pick)
 
 
-def novel_view(background: Gaussians, objects: Gaussians | None, layout: Layout | None,
-               size: tuple[int, int] = SIZE, budget: int = OBJECT_BUDGET,
-               camera: PinholeCamera | None = None) -> np.ndarray:
+def novel_view(
+    background: Gaussians,
+    objects: Gaussians | None,
+    layout: Layout | None,
+    size: tuple[int, int] = SIZE,
+    budget: int = OBJECT_BUDGET,
+    camera: PinholeCamera | None = None,
+) -> np.ndarray:
     """(h, w, 3) uint8 render from `camera` (default `novel_camera`) of the world-frame
     background and object Gaussians together (the content of scene.ply; objects thinned
     to `budget`)."""

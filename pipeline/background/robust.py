@@ -29,8 +29,14 @@ import numpy as np
 from shapely import contains_xy
 from shapely.geometry import Point, Polygon
 
-from pipeline.background.layout import (_observations, box_layout, estimate_layout, scale_of, trace_boundaries,
-                                        WORKING_HEIGHT)
+from pipeline.background.layout import (
+    WORKING_HEIGHT,
+    _observations,
+    box_layout,
+    estimate_layout,
+    scale_of,
+    trace_boundaries,
+)
 from pipeline.background.walls import MIN_AREA, _local_lines, _points, dominant_yaw
 from pipeline.errors import Pano3DError
 from pipeline.scene import Layout
@@ -87,8 +93,14 @@ def check_layout(layout: Layout, contacts: np.ndarray | None = None) -> str | No
     return None
 
 
-def rectangle_layout(lon: np.ndarray, observations: list, camera_height: float, ratio: float, pixel: float,
-                     contacts: np.ndarray | None = None) -> Layout:
+def rectangle_layout(
+    lon: np.ndarray,
+    observations: list,
+    camera_height: float,
+    ratio: float,
+    pixel: float,
+    contacts: np.ndarray | None = None,
+) -> Layout:
     """The Manhattan rectangle fallback (module docstring) from per-column boundary
     `observations` (`walls.Observation`, units of h) over column longitudes lon (W,);
     metres at `camera_height`, ceiling at (1 + ratio) h. Raises Pano3DError without
@@ -117,8 +129,12 @@ def rectangle_layout(lon: np.ndarray, observations: list, camera_height: float, 
         a, b = yaw + 0.5 * math.pi * k, yaw + 0.5 * math.pi * (k + 1)
         M = np.array([[math.cos(a), math.sin(a)], [math.cos(b), math.sin(b)]])
         corners.append(np.linalg.solve(M, np.array([offsets[k], offsets[(k + 1) % 4]])))
-    return Layout(camera_height=float(camera_height), ceiling_height=float(camera_height * (1.0 + ratio)),
-                  polygon=np.array(corners), source="rectangle")
+    return Layout(
+        camera_height=float(camera_height),
+        ceiling_height=float(camera_height * (1.0 + ratio)),
+        polygon=np.array(corners),
+        source="rectangle",
+    )
 
 
 def _weighted_median(x: np.ndarray, w: np.ndarray) -> float:
@@ -127,10 +143,18 @@ def _weighted_median(x: np.ndarray, w: np.ndarray) -> float:
     return float(x[order][np.searchsorted(cw, 0.5 * cw[-1])])
 
 
-def room_layout(pano_rgb: np.ndarray, masks: list[np.ndarray], camera_height: float | None = None, *,
-                depth: np.ndarray | None = None, manhattan: bool = True, working_height: int = WORKING_HEIGHT,
-                contacts: np.ndarray | None = None, footprints: list[np.ndarray] | None = None,
-                default_camera_height: float = 1.6) -> RoomLayout:
+def room_layout(
+    pano_rgb: np.ndarray,
+    masks: list[np.ndarray],
+    camera_height: float | None = None,
+    *,
+    depth: np.ndarray | None = None,
+    manhattan: bool = True,
+    working_height: int = WORKING_HEIGHT,
+    contacts: np.ndarray | None = None,
+    footprints: list[np.ndarray] | None = None,
+    default_camera_height: float = 1.6,
+) -> RoomLayout:
     """The checked layout of an (H, 2H, 3) uint8 panorama (module docstring).
 
     masks: (H, 2H) bool object masks. camera_height: metres when known (every fallback
@@ -143,10 +167,11 @@ def room_layout(pano_rgb: np.ndarray, masks: list[np.ndarray], camera_height: fl
     warnings: list[str] = []
     reasons: list[str] = []
     height, scale_source = camera_height, "estimate"
-    for manhattan_fit in ([manhattan] if manhattan else [False, True]):
+    for manhattan_fit in [manhattan] if manhattan else [False, True]:
         try:
-            layout = estimate_layout(pano_rgb, masks, camera_height, depth=depth, manhattan=manhattan_fit,
-                                     traced=traced)
+            layout = estimate_layout(
+                pano_rgb, masks, camera_height, depth=depth, manhattan=manhattan_fit, traced=traced
+            )
         except Pano3DError as exc:
             reasons.append(str(exc))
             continue
@@ -160,23 +185,27 @@ def room_layout(pano_rgb: np.ndarray, masks: list[np.ndarray], camera_height: fl
     b = traced.hypotheses[-1]
     try:
         # The estimate's scale when it gave one (and its source says how it was found).
-        rect_height, scale = (height, scale_source) if height is not None else scale_of(b, traced.occluded,
-                                                                                        None, depth)
+        rect_height, scale = (height, scale_source) if height is not None else scale_of(b, traced.occluded, None, depth)
         rect = rectangle_layout(traced.lon, _observations(b), rect_height, b.ratio, traced.pixel, contacts)
         rect.source += scale.removeprefix("estimate")
         why = check_layout(rect, contacts)
         if why is None:
-            warnings.append(f"room layout: {reasons[-1]}; using a rectangle fitted to the floor boundary instead "
-                            f"(layout.source {rect.source})")
+            warnings.append(
+                f"room layout: {reasons[-1]}; using a rectangle fitted to the floor boundary instead "
+                f"(layout.source {rect.source})"
+            )
             return RoomLayout(rect, warnings)
         reasons.append(f"the rectangle fitted to the boundaries is implausible: {why}")
     except Pano3DError as exc:
         reasons.append(str(exc))
     # The box: the camera height fixed so far (given, or the estimate's), else the default.
     height = float(height if height is not None else default_camera_height)
-    box = box_layout(list(footprints or []) + ([np.asarray(contacts)] if contacts is not None and len(contacts)
-                                               else []), height)
+    box = box_layout(
+        list(footprints or []) + ([np.asarray(contacts)] if contacts is not None and len(contacts) else []), height
+    )
     why = reasons[-1] if reasons else "no boundaries"
-    warnings.append(f"room layout estimation failed ({why}); using a box around the camera and the objects "
-                    "instead (layout.source box)")
+    warnings.append(
+        f"room layout estimation failed ({why}); using a box around the camera and the objects "
+        "instead (layout.source box)"
+    )
     return RoomLayout(box, warnings)

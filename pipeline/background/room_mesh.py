@@ -75,14 +75,14 @@ def room_mesh(layout: Layout, texture: np.ndarray) -> trimesh.Trimesh:
     top = lat_c[:, None] + (math.pi / 2 - lat_c[:, None]) * np.linspace(1.0, 0.0, CEILING_ROWS, endpoint=False)[None, :]
     walls = lat_c[:, None] + (lat_f - lat_c)[:, None] * np.linspace(0.0, 1.0, WALL_ROWS, endpoint=False)[None, :]
     bottom = lat_f[:, None] + (-math.pi / 2 - lat_f[:, None]) * np.linspace(0.0, 1.0, FLOOR_ROWS + 1)[None, :]
-    lat = np.concatenate([top, walls, bottom], axis=1)                   # (M, R)
+    lat = np.concatenate([top, walls, bottom], axis=1)  # (M, R)
     part = np.concatenate([np.zeros(CEILING_ROWS), np.ones(WALL_ROWS), np.full(FLOOR_ROWS + 1, 2)])
     M, R = lat.shape
     L = np.broadcast_to(lon[:, None], (M, R))
     horizontal = np.stack([np.sin(L), np.cos(L)], axis=-1)
     with np.errstate(divide="ignore", invalid="ignore"):
         t_cap = np.where(part[None, :] == 0, ceiling_z / np.sin(lat), floor_z / np.sin(lat))
-    dist = np.where(part[None, :] == 1, r[:, None], t_cap * np.cos(lat))      # horizontal distance
+    dist = np.where(part[None, :] == 1, r[:, None], t_cap * np.cos(lat))  # horizontal distance
     z = np.where(part[None, :] == 1, r[:, None] * np.tan(lat), np.where(part[None, :] == 0, ceiling_z, floor_z))
     vertices = np.concatenate([horizontal * dist[..., None], z[..., None]], axis=-1).reshape(-1, 3)
     uv = np.stack([L / (2 * math.pi) + 0.5, 0.5 + lat / math.pi], axis=-1).reshape(-1, 2)
@@ -93,12 +93,17 @@ def room_mesh(layout: Layout, texture: np.ndarray) -> trimesh.Trimesh:
     tri = vertices[faces]
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     area = np.linalg.norm(normal, axis=1)
-    faces = faces[area > 1e-12]                                          # the pole fans' degenerate halves
+    faces = faces[area > 1e-12]  # the pole fans' degenerate halves
     normal = normal[area > 1e-12]
     away = np.einsum("ij,ij->i", normal, vertices[faces].mean(axis=1)) > 0
     faces[away] = faces[away][:, ::-1]
-    material = PBRMaterial(name="room", baseColorTexture=Image.fromarray(np.asarray(texture, np.uint8)),
-                           baseColorFactor=[255, 255, 255, 255], metallicFactor=0.0, roughnessFactor=1.0)
+    material = PBRMaterial(
+        name="room",
+        baseColorTexture=Image.fromarray(np.asarray(texture, np.uint8)),
+        baseColorFactor=[255, 255, 255, 255],
+        metallicFactor=0.0,
+        roughnessFactor=1.0,
+    )
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
     mesh.visual = TextureVisuals(uv=uv, material=material)
     return mesh

@@ -69,8 +69,9 @@ def sample_panorama(image: np.ndarray, directions: np.ndarray, interpolation: in
     my = np.zeros(rows * 1024, np.float32)
     mx[:n] = u - 0.5 + pad
     my[:n] = v - 0.5
-    out = cv2.remap(padded, mx.reshape(rows, 1024), my.reshape(rows, 1024), interpolation,
-                    borderMode=cv2.BORDER_REPLICATE)
+    out = cv2.remap(
+        padded, mx.reshape(rows, 1024), my.reshape(rows, 1024), interpolation, borderMode=cv2.BORDER_REPLICATE
+    )
     return out.reshape((rows * 1024,) + image.shape[2:])[:n]
 
 
@@ -100,14 +101,21 @@ def disc_frames(directions: np.ndarray, normals: np.ndarray) -> np.ndarray:
     length = np.linalg.norm(slope, axis=1, keepdims=True)
     helper = np.where(np.abs(n[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
     fallback = np.cross(helper, n)
-    slope = np.where(length > 1e-6, slope / np.maximum(length, 1e-12), fallback / np.linalg.norm(fallback, axis=1,
-                                                                                                   keepdims=True))
+    slope = np.where(
+        length > 1e-6, slope / np.maximum(length, 1e-12), fallback / np.linalg.norm(fallback, axis=1, keepdims=True)
+    )
     across = np.cross(n, slope)
     return np.stack([slope, across, n], axis=2)
 
 
-def background_gaussians(rgb: np.ndarray, layout: Layout, *, height: int = 512, depth: np.ndarray | None = None,
-                         hole: np.ndarray | None = None) -> Gaussians:
+def background_gaussians(
+    rgb: np.ndarray,
+    layout: Layout,
+    *,
+    height: int = 512,
+    depth: np.ndarray | None = None,
+    hole: np.ndarray | None = None,
+) -> Gaussians:
     """World-frame background Gaussians (module docstring) from the (H, 2H, 3) uint8
     inpainted panorama and the layout; with `depth` ((H', 2H') ray length, metres, NaN
     unknown) the Gaussians follow it instead, except inside `hole` ((H', 2H') bool: the

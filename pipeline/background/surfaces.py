@@ -24,14 +24,18 @@ _BLOCK = 1 << 16
 def check_layout(layout: Layout) -> tuple[np.ndarray, float, float]:
     """(N, 2) CCW polygon, floor z and ceiling z of a complete layout, or a Pano3DError."""
     if layout.polygon is None or layout.ceiling_height is None:
-        raise Pano3DError(f"layout from {layout.source or 'an unknown source'} has no floor polygon or no ceiling "
-                          "height; use background.layout=estimate or box to get a complete one")
+        raise Pano3DError(
+            f"layout from {layout.source or 'an unknown source'} has no floor polygon or no ceiling "
+            "height; use background.layout=estimate or box to get a complete one"
+        )
     polygon = np.asarray(layout.polygon, dtype=np.float64)
     if polygon.ndim != 2 or polygon.shape[1] != 2 or len(polygon) < 3:
         raise Pano3DError(f"layout polygon must be (N >= 3, 2) world x-y metres, got shape {polygon.shape}")
     if layout.ceiling_height <= layout.camera_height or layout.camera_height <= 0:
-        raise Pano3DError(f"layout ceiling height {layout.ceiling_height:.2f} m must exceed the camera height "
-                          f"{layout.camera_height:.2f} m > 0")
+        raise Pano3DError(
+            f"layout ceiling height {layout.ceiling_height:.2f} m must exceed the camera height "
+            f"{layout.camera_height:.2f} m > 0"
+        )
     return polygon, -float(layout.camera_height), float(layout.ceiling_height - layout.camera_height)
 
 
@@ -43,12 +47,12 @@ def wall_hits(polygon: np.ndarray, directions_xy: np.ndarray) -> tuple[np.ndarra
     origin is outside) and that edge's index (M,) (-1 if none).
     """
     a = polygon
-    e = np.roll(polygon, -1, axis=0) - polygon                       # (N, 2) edge vectors
+    e = np.roll(polygon, -1, axis=0) - polygon  # (N, 2) edge vectors
     dist = np.full(len(directions_xy), np.inf)
     edge = np.full(len(directions_xy), -1, np.int64)
-    cross_ae = a[:, 0] * e[:, 1] - a[:, 1] * e[:, 0]                  # (N,)
+    cross_ae = a[:, 0] * e[:, 1] - a[:, 1] * e[:, 0]  # (N,)
     for start in range(0, len(directions_xy), _BLOCK):
-        d = directions_xy[start:start + _BLOCK]
+        d = directions_xy[start : start + _BLOCK]
         # r d = a + s e  ->  r = (a x e) / (d x e), s = (a x d) / (d x e)
         den = d[:, None, 0] * e[None, :, 1] - d[:, None, 1] * e[None, :, 0]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -58,8 +62,8 @@ def wall_hits(polygon: np.ndarray, directions_xy: np.ndarray) -> tuple[np.ndarra
         r = np.where(ok, r, np.inf)
         k = np.argmin(r, axis=1)
         best = r[np.arange(len(d)), k]
-        dist[start:start + _BLOCK] = best
-        edge[start:start + _BLOCK] = np.where(np.isfinite(best), k, -1)
+        dist[start : start + _BLOCK] = best
+        edge[start : start + _BLOCK] = np.where(np.isfinite(best), k, -1)
     return dist, edge
 
 
@@ -77,8 +81,9 @@ def surface_normals(layout: Layout, surface: np.ndarray) -> np.ndarray:
     return table[np.asarray(surface)]
 
 
-def _combine(r_wall: np.ndarray, wall: np.ndarray, cos_lat: np.ndarray, sin_lat: np.ndarray, floor_z: float,
-             ceiling_z: float) -> tuple[np.ndarray, np.ndarray]:
+def _combine(
+    r_wall: np.ndarray, wall: np.ndarray, cos_lat: np.ndarray, sin_lat: np.ndarray, floor_z: float, ceiling_z: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Ray length and surface id from the horizontal wall distance and the ray's latitude."""
     with np.errstate(divide="ignore", invalid="ignore"):
         t_wall = np.where(cos_lat > 1e-12, r_wall / cos_lat, np.inf)
@@ -87,8 +92,10 @@ def _combine(r_wall: np.ndarray, wall: np.ndarray, cos_lat: np.ndarray, sin_lat:
     t = np.where(cap, t_cap, t_wall)
     surface = np.where(cap, np.where(sin_lat < 0, FLOOR, CEILING), WALL0 + wall)
     if not np.all(np.isfinite(t)):
-        raise Pano3DError("the camera (the origin) is outside the layout's floor polygon; a panorama's layout "
-                          "must enclose its optical centre")
+        raise Pano3DError(
+            "the camera (the origin) is outside the layout's floor polygon; a panorama's layout "
+            "must enclose its optical centre"
+        )
     return t, surface.astype(np.int64)
 
 
@@ -109,6 +116,7 @@ def layout_depth(layout: Layout, height: int) -> tuple[np.ndarray, np.ndarray]:
     lon, lat = pixel_grid_lonlat(height)
     # The wall distance depends on the longitude alone: one ray per column.
     r_wall, wall = wall_hits(polygon, np.stack([np.sin(lon), np.cos(lon)], axis=1))
-    t, surface = _combine(r_wall[None, :], wall[None, :], np.cos(lat)[:, None], np.sin(lat)[:, None], floor_z,
-                          ceiling_z)
+    t, surface = _combine(
+        r_wall[None, :], wall[None, :], np.cos(lat)[:, None], np.sin(lat)[:, None], floor_z, ceiling_z
+    )
     return t.astype(np.float32), surface

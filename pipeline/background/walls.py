@@ -115,8 +115,8 @@ def _local_lines(points: np.ndarray, weights: np.ndarray, pixel: float) -> tuple
     line by more than one pixel's worth of distance there (corners, clutter)."""
     K, W, _ = points.shape
     offsets = range(-LOCAL_HALF, LOCAL_HALF + 1)
-    P = np.concatenate([np.roll(points, -o, axis=1) for o in offsets], axis=0)      # (K*(2k+1), W, 2)
-    w = np.concatenate([np.roll(weights, -o, axis=1) for o in offsets], axis=0)     # (K*(2k+1), W)
+    P = np.concatenate([np.roll(points, -o, axis=1) for o in offsets], axis=0)  # (K*(2k+1), W, 2)
+    w = np.concatenate([np.roll(weights, -o, axis=1) for o in offsets], axis=0)  # (K*(2k+1), W)
     sw = np.maximum(w.sum(axis=0), 1e-12)
     mean = (w[..., None] * P).sum(axis=0) / sw[:, None]
     X = P - mean[None]
@@ -125,7 +125,7 @@ def _local_lines(points: np.ndarray, weights: np.ndarray, pixel: float) -> tuple
     cxy = (w * X[..., 0] * X[..., 1]).sum(0) / sw
     # Normal = eigenvector of the smaller eigenvalue of the 2x2 covariance.
     phi = 0.5 * np.arctan2(2 * cxy, cxx - cyy) + 0.5 * math.pi
-    small = 0.5 * (cxx + cyy) - np.sqrt(0.25 * (cxx - cyy) ** 2 + cxy ** 2)
+    small = 0.5 * (cxx + cyy) - np.sqrt(0.25 * (cxx - cyy) ** 2 + cxy**2)
     c = mean[:, 0] * np.cos(phi) + mean[:, 1] * np.sin(phi)
     phi = np.where(c < 0, phi + math.pi, phi)
     c = np.abs(c)
@@ -133,7 +133,7 @@ def _local_lines(points: np.ndarray, weights: np.ndarray, pixel: float) -> tuple
     # pixel * (1 + r^2): far walls are noisier and must not be judged as near ones.
     r = np.linalg.norm(mean, axis=1)
     noise = pixel * (1.0 + r * r)
-    quality = np.exp(-0.5 * np.maximum(small, 0.0) / noise ** 2) * np.minimum(sw / (len(offsets) * 0.5), 1.0)
+    quality = np.exp(-0.5 * np.maximum(small, 0.0) / noise**2) * np.minimum(sw / (len(offsets) * 0.5), 1.0)
     # A line seen almost edge-on (passing the camera much closer than its points, as
     # across an occlusion jump) says nothing about where a wall is.
     quality = np.where((c > OFFSET_RANGE[0]) & (c > MIN_INCIDENCE_COS * r), quality, 0.0)
@@ -169,8 +169,9 @@ def _peaks_1d(hist: np.ndarray, min_sep_bins: int) -> list[int]:
     return taken
 
 
-def candidate_lines(phi: np.ndarray, c: np.ndarray, quality: np.ndarray, yaw: float | None,
-                    points: np.ndarray, weights: np.ndarray) -> list[Line]:
+def candidate_lines(
+    phi: np.ndarray, c: np.ndarray, quality: np.ndarray, yaw: float | None, points: np.ndarray, weights: np.ndarray
+) -> list[Line]:
     """Candidate walls (see the module docstring); yaw: the Manhattan yaw, or None for
     walls of any orientation. Samples are the columns' local lines and, for Manhattan
     rooms, also every floor-plan point (points (K, W, 2), weights (K, W)) projected on
@@ -179,8 +180,10 @@ def candidate_lines(phi: np.ndarray, c: np.ndarray, quality: np.ndarray, yaw: fl
     more, in proportion to its distance."""
     total = float(quality.sum())
     if total <= 0:
-        raise Pano3DError("no wall boundary was found in the panorama; the room layout cannot be estimated "
-                          "(use background.layout=box or given)")
+        raise Pano3DError(
+            "no wall boundary was found in the panorama; the room layout cannot be estimated "
+            "(use background.layout=box or given)"
+        )
     manhattan = yaw is not None
     if manhattan:
         angles = yaw + 0.5 * math.pi * np.arange(4)
@@ -189,7 +192,7 @@ def candidate_lines(phi: np.ndarray, c: np.ndarray, quality: np.ndarray, yaw: fl
         keep = np.abs(diff[np.arange(len(phi)), a_bin]) < math.radians(20.0)
         a_bin, c, quality, phi = a_bin[keep], c[keep], quality[keep], phi[keep]
         normals = np.stack([np.cos(angles), np.sin(angles)], axis=1)
-        proj = points.reshape(-1, 2) @ normals.T                         # (K*W, 4)
+        proj = points.reshape(-1, 2) @ normals.T  # (K*W, 4)
         pw = np.repeat(weights.reshape(-1, 1), 4, axis=1) * POINT_SHARE
         ok = (proj > OFFSET_RANGE[0]) & (pw > 0)
         a_bin = np.concatenate([a_bin, np.nonzero(ok)[1]])
@@ -224,8 +227,9 @@ def candidate_lines(phi: np.ndarray, c: np.ndarray, quality: np.ndarray, yaw: fl
     return [line for _, line in _suppress_repeats(found)[:MAX_CANDIDATES]]
 
 
-def enclose(lines: list[Line], lon: np.ndarray, points: np.ndarray, weights: np.ndarray,
-            yaw: float | None) -> list[Line]:
+def enclose(
+    lines: list[Line], lon: np.ndarray, points: np.ndarray, weights: np.ndarray, yaw: float | None
+) -> list[Line]:
     """`lines` plus walls for the columns whose ray meets none of them (a wall with too
     little evidence to be a candidate): one facing the middle of those columns (at the
     nearest Manhattan orientation), at the median distance of their points, or of all
@@ -257,8 +261,11 @@ def _suppress_repeats(found: list[tuple[float, Line]]) -> list[tuple[float, Line
     half MIN_SEPARATION in log) once refinement has moved them."""
     kept: list[tuple[float, Line]] = []
     for score, line in found:
-        if all(abs(np.angle(np.exp(1j * (line.phi - k.phi)))) > math.radians(PARALLEL_DEG)
-               or abs(math.log(line.c / k.c)) > 0.5 * MIN_SEPARATION for _, k in kept):
+        if all(
+            abs(np.angle(np.exp(1j * (line.phi - k.phi)))) > math.radians(PARALLEL_DEG)
+            or abs(math.log(line.c / k.c)) > 0.5 * MIN_SEPARATION
+            for _, k in kept
+        ):
             kept.append((score, line))
     return kept
 
@@ -277,8 +284,8 @@ def _circular_mean(phi: np.ndarray, w: np.ndarray, default: float) -> float:
 def _hits(lines: list[Line], d: np.ndarray) -> np.ndarray:
     """(L, W) distance along each column's direction to each line (inf behind, or
     beyond OFFSET_RANGE)."""
-    n = np.stack([l.normal for l in lines])                    # (L, 2)
-    c = np.array([l.c for l in lines])
+    n = np.stack([line.normal for line in lines])  # (L, 2)
+    c = np.array([line.c for line in lines])
     nd = n @ d.T
     with np.errstate(divide="ignore"):
         t = c[:, None] / nd
@@ -291,7 +298,7 @@ def _misfit(lines: list[Line], d: np.ndarray, observations: list[Observation], p
     t = _hits(lines, d)
     cost = np.zeros_like(t)
     for ob in observations:
-        pred = np.arctan2(ob.z, t)                              # inf -> 0 lat: a line behind is never right
+        pred = np.arctan2(ob.z, t)  # inf -> 0 lat: a line behind is never right
         err = np.minimum(np.abs(pred - ob.lat[None, :]) / pixel, TRUNCATE_PX)
         cost += ob.weight[None, :] * np.nan_to_num(err, nan=TRUNCATE_PX)
     return np.where(np.isfinite(t), cost, _INF)
@@ -334,7 +341,7 @@ def _transition_costs(lines: list[Line], lon: np.ndarray) -> np.ndarray:
     corner where the two walls meet, or an occlusion where `_occlusion_ok` allows one
     (parallel walls on opposite sides can never follow each other)."""
     L, W = len(lines), len(lon)
-    switch = lon - math.pi / W                                   # half a column before each centre
+    switch = lon - math.pi / W  # half a column before each centre
     cost = np.zeros((W, L, L))
     for i, a in enumerate(lines):
         for j, b in enumerate(lines):
@@ -363,7 +370,7 @@ def _viterbi(unary: np.ndarray, trans: np.ndarray) -> np.ndarray:
     back = np.zeros((2 * W, L), np.int64)
     for k in range(1, 2 * W):
         u = k % W
-        total = acc[:, None] + trans[u]                           # (from, to)
+        total = acc[:, None] + trans[u]  # (from, to)
         back[k] = np.argmin(total, axis=0)
         acc = total[back[k], np.arange(L)] + unary[:, u]
     label = np.empty(2 * W, np.int64)
@@ -395,7 +402,7 @@ def close_openings(labels: np.ndarray, lines: list[Line], d: np.ndarray) -> np.n
             return labels
         closed = False
         for i, (a, _) in enumerate(runs):
-            end = runs[(i + 1) % len(runs)][1]                       # first column after run i
+            end = runs[(i + 1) % len(runs)][1]  # first column after run i
             for k in range(2, len(runs)):
                 b, start = runs[(i + k) % len(runs)]
                 if b != a:
@@ -433,8 +440,9 @@ def _switch_corners(a: Line, b: Line, switch_lon: float, W: int) -> list[np.ndar
     # Not parallel: leave a perpendicular to a at its end, reach b perpendicular to it.
     ta = np.array([-a.normal[1], a.normal[0]])
     tb = np.array([-b.normal[1], b.normal[0]])
-    hidden = _intersection(Line(math.atan2(ta[1], ta[0]), float(ta @ qa)),
-                           Line(math.atan2(tb[1], tb[0]), float(tb @ qb)))
+    hidden = _intersection(
+        Line(math.atan2(ta[1], ta[0]), float(ta @ qa)), Line(math.atan2(tb[1], tb[0]), float(tb @ qb))
+    )
     return [qa, hidden, qb] if hidden is not None else [qa, qb]
 
 
@@ -442,14 +450,16 @@ def polygon_from_walls(lines: list[Line], labels: np.ndarray, lon: np.ndarray) -
     """(N, 2) counter-clockwise polygon from each column's wall (see the module docstring)."""
     runs = _runs(labels)
     if len(runs) < 3:
-        raise Pano3DError(f"only {len(runs)} wall(s) found around the camera; a room needs at least 3 "
-                          "(use background.layout=box or given)")
+        raise Pano3DError(
+            f"only {len(runs)} wall(s) found around the camera; a room needs at least 3 "
+            "(use background.layout=box or given)"
+        )
     W = len(lon)
     step = 2 * math.pi / W
     corners: list[np.ndarray] = []
     for k, (j, start) in enumerate(runs):
         corners += _switch_corners(lines[runs[k - 1][0]], lines[j], float(lon[start] - 0.5 * step), W)
-    poly = np.array(corners)[::-1]                                # lon order is clockwise seen from above
+    poly = np.array(corners)[::-1]  # lon order is clockwise seen from above
     return _clean(poly)
 
 
@@ -492,8 +502,9 @@ class WallFit:
     misfit: float
 
 
-def fit_floor_polygon(lon: np.ndarray, observations: list[Observation], pixel: float,
-                      manhattan: bool = True) -> WallFit:
+def fit_floor_polygon(
+    lon: np.ndarray, observations: list[Observation], pixel: float, manhattan: bool = True
+) -> WallFit:
     """The floor polygon (camera at the origin, world x-y) from per-column boundary
     observations; `pixel` is the working panorama's angular pixel size (radians).
     Raises Pano3DError when no valid room can be formed."""
@@ -502,8 +513,10 @@ def fit_floor_polygon(lon: np.ndarray, observations: list[Observation], pixel: f
     yaw = dominant_yaw(phi, quality) if manhattan else None
     lines = enclose(candidate_lines(phi, c, quality, yaw, points, weights), lon, points, weights, yaw)
     if len(lines) < 3:
-        raise Pano3DError(f"only {len(lines)} candidate wall(s) in the panorama; a room needs at least 3 "
-                          "(use background.layout=box or given)")
+        raise Pano3DError(
+            f"only {len(lines)} candidate wall(s) in the panorama; a room needs at least 3 "
+            "(use background.layout=box or given)"
+        )
     unary = _misfit(lines, d, observations, pixel)
     labels = close_openings(_viterbi(unary, _transition_costs(lines, lon)), lines, d)
     poly = polygon_from_walls(lines, labels, lon)

@@ -16,36 +16,65 @@ def add_parser(sub) -> None:
     from pipeline.benchmark import BUILTIN_METHODS, DEFAULT_METHODS, DEPTHS, GENERATORS
 
     p = sub.add_parser(
-        "bench", help="score pipeline configs against synthetic ground truth (the paper's Table 1)",
+        "bench",
+        help="score pipeline configs against synthetic ground truth (the paper's Table 1)",
         description="Run every method on every scene with ground-truth masks, score the placed objects "
-                    "(CD-S, CD-O, F-Score-S, F-Score-O, IoU-B; conventions section 8) and time every stage.")
+        "(CD-S, CD-O, F-Score-S, F-Score-O, IoU-B; conventions section 8) and time every stage.",
+    )
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--scenes", help="folder of scene folders made by pano3d synth (each with gt.json)")
     src.add_argument("--synth-count", type=int, help="benchmark N seeded synthetic rooms (rendered once, reused)")
     p.add_argument("--synth-seed", type=int, default=0, help="seed of the synthetic set (default 0)")
-    p.add_argument("--synth-dir", help="where the synthetic rooms are kept (default: next to --out, "
-                                       "synth-<count>-<seed>/)")
-    p.add_argument("--methods", nargs="+", metavar="NAME[=CONFIG]", default=list(DEFAULT_METHODS),
-                   help=f"built-in: {', '.join(BUILTIN_METHODS)} (default: all); your own as NAME=file.yaml "
-                        "or NAME=key=value,key=value (pipeline --set overrides)")
-    p.add_argument("--depth", choices=list(DEPTHS), default="gt",
-                   help="depth source: gt (the rooms' exact depth), floor-prior (none: priors from the masks), "
-                        "given (the scene's depth file through the input path)")
-    p.add_argument("--generator", choices=list(GENERATORS), default="oracle",
-                   help="oracle: the true asset, stretched and turned; library: retrieval with the true asset "
-                        "in the library; library-loo: retrieval with it left out (shape discrepancy)")
+    p.add_argument(
+        "--synth-dir", help="where the synthetic rooms are kept (default: next to --out, synth-<count>-<seed>/)"
+    )
+    p.add_argument(
+        "--methods",
+        nargs="+",
+        metavar="NAME[=CONFIG]",
+        default=list(DEFAULT_METHODS),
+        help=f"built-in: {', '.join(BUILTIN_METHODS)} (default: all); your own as NAME=file.yaml "
+        "or NAME=key=value,key=value (pipeline --set overrides)",
+    )
+    p.add_argument(
+        "--depth",
+        choices=list(DEPTHS),
+        default="gt",
+        help="depth source: gt (the rooms' exact depth), floor-prior (none: priors from the masks), "
+        "given (the scene's depth file through the input path)",
+    )
+    p.add_argument(
+        "--generator",
+        choices=list(GENERATORS),
+        default="oracle",
+        help="oracle: the true asset, stretched and turned; library: retrieval with the true asset "
+        "in the library; library-loo: retrieval with it left out (shape discrepancy)",
+    )
     p.add_argument("--config", help="YAML pipeline config every method starts from")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override for every method (repeatable)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override for every method (repeatable)",
+    )
     p.add_argument("--limit", type=int, help="first N scenes only")
     p.add_argument("--jobs", type=int, default=1, help="scenes in parallel processes (default 1)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1: on a small "
-                                                          "machine more threads only contend)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads per process (default 1: on a small machine more threads only contend)",
+    )
     p.add_argument("--out", required=True, help="results JSON")
     p.add_argument("--markdown", help="also write the tables as Markdown here")
     p.add_argument("--plots", help="also write PNG plots to this folder (matplotlib)")
-    p.add_argument("--fresh", action="store_true", help="run every scene again, ignoring the results an earlier "
-                                                        "run with the same --out and settings saved")
+    p.add_argument(
+        "--fresh",
+        action="store_true",
+        help="run every scene again, ignoring the results an earlier run with the same --out and settings saved",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)
 
@@ -59,13 +88,20 @@ def scene_folders(args: argparse.Namespace) -> list[Path]:
         if not scenes and (root / "gt.json").is_file():
             scenes = [root]
         if not scenes:
-            raise Pano3DError(f"--scenes {root} holds no scene folders with gt.json; make some with "
-                              f"pano3d synth --count N --out {root}")
+            raise Pano3DError(
+                f"--scenes {root} holds no scene folders with gt.json; make some with "
+                f"pano3d synth --count N --out {root}"
+            )
         return scenes[: args.limit]
-    return synth_set(args.synth_count, args.synth_seed,
-                     Path(args.synth_dir) if args.synth_dir else
-                     Path(args.out).resolve().parent / f"synth-{args.synth_count}-{args.synth_seed}",
-                     args.jobs, quiet=args.quiet)[: args.limit]
+    return synth_set(
+        args.synth_count,
+        args.synth_seed,
+        Path(args.synth_dir)
+        if args.synth_dir
+        else Path(args.out).resolve().parent / f"synth-{args.synth_count}-{args.synth_seed}",
+        args.jobs,
+        quiet=args.quiet,
+    )[: args.limit]
 
 
 def synth_set(count: int, seed: int, folder: Path, jobs: int, quiet: bool = False) -> list[Path]:
@@ -90,8 +126,13 @@ def synth_set(count: int, seed: int, folder: Path, jobs: int, quiet: bool = Fals
         if not quiet:
             print(f"rendering {len(missing)} synthetic rooms into {folder} ...", file=sys.stderr, flush=True)
         # the set is written whole (cheap next to the benchmark); scenes are reproducible
-        write_scene_set(seed, count, folder, jobs=max(jobs, 1),
-                        log=(lambda line: None) if quiet else (lambda line: print(line, file=sys.stderr, flush=True)))
+        write_scene_set(
+            seed,
+            count,
+            folder,
+            jobs=max(jobs, 1),
+            log=(lambda line: None) if quiet else (lambda line: print(line, file=sys.stderr, flush=True)),
+        )
     return wanted
 
 
@@ -107,8 +148,10 @@ class Progress:
             return
         if kept:
             self.kept += 1
-            self.stream.write(f"[{'#' * int(20 * done / total):<20}] {done}/{total} {scene['scene']}: "
-                              "kept from the earlier run (--fresh runs it again)\n")
+            self.stream.write(
+                f"[{'#' * int(20 * done / total):<20}] {done}/{total} {scene['scene']}: "
+                "kept from the earlier run (--fresh runs it again)\n"
+            )
             self.stream.flush()
             return
         elapsed = time.perf_counter() - self.t0
@@ -118,8 +161,9 @@ class Progress:
         for name, r in scene.get("methods", {}).items():
             parts.append(f"{name} {r['metrics']['iou_b']:.2f}" if r.get("metrics") else f"{name} FAILED")
         what = ", ".join(parts) if scene["status"] == "ok" else f"FAILED: {scene['error']}"
-        self.stream.write(f"[{bar:<20}] {done}/{total} {elapsed:6.0f} s (about {eta:.0f} s left) "
-                          f"{scene['scene']}: {what}\n")
+        self.stream.write(
+            f"[{bar:<20}] {done}/{total} {elapsed:6.0f} s (about {eta:.0f} s left) {scene['scene']}: {what}\n"
+        )
         self.stream.flush()
 
 
@@ -129,8 +173,13 @@ def run(args: argparse.Namespace) -> int:
     if args.jobs < 1 or args.threads < 1:
         raise Pano3DError("--jobs and --threads must be at least 1")
     methods = [parse_method(m) for m in args.methods]
-    settings = BenchSettings(depth=args.depth, generator=args.generator, overrides=tuple(args.overrides),
-                             config_file=args.config, threads=args.threads)
+    settings = BenchSettings(
+        depth=args.depth,
+        generator=args.generator,
+        overrides=tuple(args.overrides),
+        config_file=args.config,
+        threads=args.threads,
+    )
     for method in methods:
         settings.config(method)  # a bad override fails now, before any room is rendered or run
     scenes = scene_folders(args)

@@ -13,9 +13,12 @@ from pipeline.progress import ProgressEvent
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("compose", help="reconstruct an editable 3D scene from a panorama or a scene folder",
-                       description="Reconstruct an editable 3D scene: one GLB node per object, Gaussian PLY, "
-                                   "transforms.json and previews in OUT.")
+    p = sub.add_parser(
+        "compose",
+        help="reconstruct an editable 3D scene from a panorama or a scene folder",
+        description="Reconstruct an editable 3D scene: one GLB node per object, Gaussian PLY, "
+        "transforms.json and previews in OUT.",
+    )
     p.add_argument("source", help="a scene folder (panoramas/, masks/, depth/) or a panorama image")
     p.add_argument("-o", "--out", required=True, help="output folder")
     m = p.add_mutually_exclusive_group()
@@ -25,11 +28,18 @@ def add_parser(sub) -> None:
     m.add_argument("--boxes", help="box prompts JSON {instance: [x0, y0, x1, y1]} in panorama pixels")
     p.add_argument("--labels", help="labels JSON for --label-map")
     p.add_argument("--depth", help="ray-length depth: 16-bit PNG in mm, .npy or .exr in metres")
-    p.add_argument("--assets", help="folder of your own meshes, <instance>.glb|obj|ply (used with "
-                                    "--set generate.backend=upload)")
+    p.add_argument(
+        "--assets", help="folder of your own meshes, <instance>.glb|obj|ply (used with --set generate.backend=upload)"
+    )
     p.add_argument("--config", help="YAML pipeline config")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config value, e.g. --set align.backend=icp (repeatable)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value, e.g. --set align.backend=icp (repeatable)",
+    )
     p.add_argument("--workdir", help="checkpoint folder; rerun with the same one to resume (default: a temp dir)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)
@@ -50,7 +60,8 @@ class ProgressPrinter:
             width = 30
             done = int(round(e.fraction * width))
             unit = f" {e.index + 1}/{e.total}" if e.index is not None and e.total else ""
-            line = f"\r[{'#' * done}{'.' * (width - done)}] {e.fraction * 100:5.1f}% {e.stage:<10} {e.status:<8}{unit} {e.message[:40]}"
+            bar = f"[{'#' * done}{'.' * (width - done)}] {e.fraction * 100:5.1f}%"
+            line = f"\r{bar} {e.stage:<10} {e.status:<8}{unit} {e.message[:40]}"
             self.stream.write(line.ljust(100)[:100])
             if e.stage == "export" and e.status == "finished":
                 self.stream.write("\n")
@@ -66,8 +77,16 @@ def run(args: argparse.Namespace) -> int:
     from pipeline.runner import Pipeline
 
     config = load_config(args.config, args.overrides)
-    inputs = load_inputs(args.source, masks=args.masks, label_map=args.label_map, labels=args.labels,
-                         coco=args.coco, boxes=args.boxes, depth=args.depth, config=config.inputs)
+    inputs = load_inputs(
+        args.source,
+        masks=args.masks,
+        label_map=args.label_map,
+        labels=args.labels,
+        coco=args.coco,
+        boxes=args.boxes,
+        depth=args.depth,
+        config=config.inputs,
+    )
     if args.assets:
         from pipeline.generators.upload import match_uploads
 
@@ -100,6 +119,8 @@ def summary_table(result, total_seconds: float, printed: list[str] = ()) -> str:
     lines += [f"warning: {w}" for w in result.warnings if w not in printed]
     lines.append("")
     lines.append("  ".join(f"{s} {t:.2f}s" for s, t in result.seconds.items()))
-    lines.append(f"placed {len(result.placed)} / {len(result.objects)} objects in {total_seconds:.1f} s; "
-                 f"files in {result.outputs.get('transforms.json', '?').rsplit('/', 1)[0]}")
+    lines.append(
+        f"placed {len(result.placed)} / {len(result.objects)} objects in {total_seconds:.1f} s; "
+        f"files in {result.outputs.get('transforms.json', '?').rsplit('/', 1)[0]}"
+    )
     return "\n".join(lines)

@@ -15,20 +15,34 @@ from pipeline.errors import Pano3DError
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("synth", help="render synthetic furnished rooms with exact ground truth (scene folders)",
-                       description="Render seeded synthetic rooms as scene folders (panorama, masks, depth, gt.json). "
-                                   "The same seed and options give byte-identical files.")
+    p = sub.add_parser(
+        "synth",
+        help="render synthetic furnished rooms with exact ground truth (scene folders)",
+        description="Render seeded synthetic rooms as scene folders (panorama, masks, depth, gt.json). "
+        "The same seed and options give byte-identical files.",
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--room", default=None, help="room type: bedroom, living room, office, dining room, kitchen, "
-                                                "bathroom (default: drawn from the seed)")
+    p.add_argument(
+        "--room",
+        default=None,
+        help="room type: bedroom, living room, office, dining room, kitchen, bathroom (default: drawn from the seed)",
+    )
     p.add_argument("--objects", type=int, default=8, help="objects to try to place (default 8)")
     p.add_argument("--size", type=int, default=512, help="panorama height in pixels, width is twice (default 512)")
     p.add_argument("--count", type=int, default=None, help="write N scenes to OUT/scene_0000 ... instead of one")
-    p.add_argument("--prompt", default=None, help="English description of the room, e.g. "
-                                                  "\"a bedroom with a double bed and two nightstands\"")
+    p.add_argument(
+        "--prompt",
+        default=None,
+        help='English description of the room, e.g. "a bedroom with a double bed and two nightstands"',
+    )
     p.add_argument("--jobs", type=int, default=None, help="parallel processes for --count (default: CPU count)")
-    p.add_argument("--roll", type=float, default=0.0, help="camera roll, degrees (default 0: level; the room and "
-                                                           "gt.json stay level, the panorama is the tilted camera's)")
+    p.add_argument(
+        "--roll",
+        type=float,
+        default=0.0,
+        help="camera roll, degrees (default 0: level; the room and "
+        "gt.json stay level, the panorama is the tilted camera's)",
+    )
     p.add_argument("--pitch", type=float, default=0.0, help="camera pitch, degrees (default 0)")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=run)
@@ -68,14 +82,25 @@ def run(args: argparse.Namespace) -> int:
     if args.count < 1:
         raise Pano3DError("--count must be at least 1")
     t0 = time.perf_counter()
-    write_scene_set(args.seed, args.count, out, jobs=args.jobs, room=room, objects=args.objects, size=args.size,
-                    tilt=tilt)
+    write_scene_set(
+        args.seed, args.count, out, jobs=args.jobs, room=room, objects=args.objects, size=args.size, tilt=tilt
+    )
     print(f"wrote {args.count} scenes to {out} in {time.perf_counter() - t0:.1f} s")
     return 0
 
 
-def write_scene_set(seed: int, count: int, out: Path, *, jobs: int | None = None, room: str | None = None,
-                    objects: int = 8, size: int = 512, log=None, tilt: tuple[float, float] = (0.0, 0.0)) -> list[Path]:
+def write_scene_set(
+    seed: int,
+    count: int,
+    out: Path,
+    *,
+    jobs: int | None = None,
+    room: str | None = None,
+    objects: int = 8,
+    size: int = 512,
+    log=None,
+    tilt: tuple[float, float] = (0.0, 0.0),
+) -> list[Path]:
     """Write `count` seeded scenes to out/scene_0000 ... in parallel processes; returns
     their folders. Scene i depends only on (seed, i): a set of 50 starts with the 20 of
     a set of 20 with the same seed. tilt: the camera's (roll, pitch) degrees, every scene."""

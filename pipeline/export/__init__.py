@@ -15,7 +15,17 @@ from pipeline.export.splats import gaussians_from_mesh
 from pipeline.export.transforms_file import transforms_document, write_transforms
 
 __all__ = [
-    "AXES", "export_scene", "gaussians_from_mesh", "points_to_axes", "read_ply", "transform_from_axes",
-    "transform_to_axes", "transforms_document", "world_to_axes", "write_object_glb", "write_ply",
-    "write_scene_glb", "write_transforms",
+    "AXES",
+    "export_scene",
+    "gaussians_from_mesh",
+    "points_to_axes",
+    "read_ply",
+    "transform_from_axes",
+    "transform_to_axes",
+    "transforms_document",
+    "world_to_axes",
+    "write_object_glb",
+    "write_ply",
+    "write_scene_glb",
+    "write_transforms",
 ]

@@ -34,7 +34,9 @@ def match_of(obj: ObjectResult) -> dict | None:
     if obj.asset is None:
         return None
     source = obj.asset.source
-    asset_id = obj.asset.hints.get(HINT_ASSET_ID) or (source.split(":", 1)[1] if source.startswith("library:") else None)
+    asset_id = obj.asset.hints.get(HINT_ASSET_ID) or (
+        source.split(":", 1)[1] if source.startswith("library:") else None
+    )
     lib = AssetLibrary.default()
     if asset_id is not None and asset_id in lib.ids():
         kind = lib.entry(asset_id).label
@@ -55,8 +57,10 @@ def weak_match(obj: ObjectResult) -> str | None:
         return "weak match: its shape is a depth-lift of the visible surface"
     if stand_in(obj):
         entry = AssetLibrary.default().entry(obj.asset.hints[HINT_ASSET_ID])
-        return (f"weak match: the library has no {obj.label!r} that fits; a {entry.label!r} stands in "
-                f"(score {obj.asset.score:.2f})")
+        return (
+            f"weak match: the library has no {obj.label!r} that fits; a {entry.label!r} stands in "
+            f"(score {obj.asset.score:.2f})"
+        )
     return None
 
 

@@ -47,8 +47,10 @@ def check_transform(T: np.ndarray | None, name: str) -> np.ndarray:
     if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]):
         raise Pano3DError(f"object {name!r}: T must be affine (last row 0 0 0 1), got {T[3].tolist()}")
     if np.linalg.det(T[:3, :3]) <= 0.0:
-        raise Pano3DError(f"object {name!r}: T mirrors or flattens the object (det <= 0); "
-                          "an object transform is a rotation times positive scales")
+        raise Pano3DError(
+            f"object {name!r}: T mirrors or flattens the object (det <= 0); "
+            "an object transform is a rotation times positive scales"
+        )
     return T
 
 
@@ -77,8 +79,9 @@ def gltf_mesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
         if isinstance(material, SimpleMaterial):
             material = material.to_pbr()
         if not isinstance(material, PBRMaterial):
-            raise Pano3DError(f"mesh material {type(material).__name__} cannot be exported; "
-                              "expected a PBR or simple material")
+            raise Pano3DError(
+                f"mesh material {type(material).__name__} cannot be exported; expected a PBR or simple material"
+            )
         colors = (visual.vertex_attributes or {}).get("color")
         out.visual = TextureVisuals(uv=visual.uv, material=_non_metallic(material))
         if colors is not None:
@@ -128,20 +131,32 @@ def scene_for_glb(objects: Sequence[ObjectResult], room_mesh: trimesh.Trimesh | 
     names: set[str] = set()
     for obj in exportable(objects):
         if obj.name in names or (obj.name == ROOM_NODE and room_mesh is not None):
-            raise Pano3DError(f"two nodes would be named {obj.name!r}; instance names must be unique "
-                              f"(and not {ROOM_NODE!r} when the scene has a room mesh)")
+            raise Pano3DError(
+                f"two nodes would be named {obj.name!r}; instance names must be unique "
+                f"(and not {ROOM_NODE!r} when the scene has a room mesh)"
+            )
         names.add(obj.name)
         T = check_transform(obj.T, obj.name)
-        scene.add_geometry(gltf_mesh(obj.asset.mesh), node_name=obj.name, geom_name=obj.name,
-                           transform=transform_to_axes(T, "y-up"), metadata=node_extras(obj, T))
+        scene.add_geometry(
+            gltf_mesh(obj.asset.mesh),
+            node_name=obj.name,
+            geom_name=obj.name,
+            transform=transform_to_axes(T, "y-up"),
+            metadata=node_extras(obj, T),
+        )
     if room_mesh is not None:
-        scene.add_geometry(gltf_mesh(room_mesh), node_name=ROOM_NODE, geom_name=ROOM_NODE,
-                           metadata={"label": ROOM_NODE, "instance": ROOM_NODE})
+        scene.add_geometry(
+            gltf_mesh(room_mesh),
+            node_name=ROOM_NODE,
+            geom_name=ROOM_NODE,
+            metadata={"label": ROOM_NODE, "instance": ROOM_NODE},
+        )
     return scene
 
 
-def write_scene_glb(objects: Sequence[ObjectResult], path: str | Path,
-                    room_mesh: trimesh.Trimesh | None = None) -> Path:
+def write_scene_glb(
+    objects: Sequence[ObjectResult], path: str | Path, room_mesh: trimesh.Trimesh | None = None
+) -> Path:
     """Write the scene GLB: one node per placed object with a mesh, plus a "room" node
     for a world-frame background mesh (an empty but valid scene when there is neither).
     Returns the path."""
@@ -158,6 +173,8 @@ def write_object_glb(obj: ObjectResult, path: str | Path) -> Path:
     """One placed object's GLB, with the scene GLB's node convention (mesh in the local
     frame, T_gltf as the node matrix), so it drops into place when imported."""
     if not exportable([obj]):
-        raise Pano3DError(f"object {obj.name!r} has no GLB: it is {obj.status}"
-                          f"{' (' + obj.error + ')' if obj.error else ''} or its asset has no mesh")
+        raise Pano3DError(
+            f"object {obj.name!r} has no GLB: it is {obj.status}"
+            f"{' (' + obj.error + ')' if obj.error else ''} or its asset has no mesh"
+        )
     return write_scene_glb([obj], path)

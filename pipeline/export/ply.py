@@ -33,9 +33,11 @@ _REST_COUNTS = {3 * ((d + 1) ** 2 - 1): d for d in range(4)}  # 0, 9, 24, 45 -> 
 def ply_properties(degree: int) -> list[str]:
     """The vertex property names of a degree-`degree` 3DGS PLY, in file order."""
     k = (degree + 1) ** 2 - 1
-    return (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
-            + [f"f_rest_{i}" for i in range(3 * k)]
-            + ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"])
+    return (
+        ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+        + [f"f_rest_{i}" for i in range(3 * k)]
+        + ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    )
 
 
 def ply_header(count: int, degree: int) -> bytes:
@@ -50,11 +52,18 @@ def gaussian_rows(g: Gaussians) -> np.ndarray:
     n = len(g)
     k = np.asarray(g.sh_rest).shape[1]
     rest = np.asarray(g.sh_rest).transpose(0, 2, 1).reshape(n, 3 * k)  # (N, K, 3) -> channel-major (N, 3K)
-    return np.concatenate([
-        np.asarray(g.means).reshape(n, 3), np.zeros((n, 3)), np.asarray(g.sh_dc).reshape(n, 3), rest,
-        np.asarray(g.opacity_logits).reshape(n, 1), np.asarray(g.log_scales).reshape(n, 3),
-        np.asarray(g.quats).reshape(n, 4),
-    ], axis=1).astype("<f4")
+    return np.concatenate(
+        [
+            np.asarray(g.means).reshape(n, 3),
+            np.zeros((n, 3)),
+            np.asarray(g.sh_dc).reshape(n, 3),
+            rest,
+            np.asarray(g.opacity_logits).reshape(n, 1),
+            np.asarray(g.log_scales).reshape(n, 3),
+            np.asarray(g.quats).reshape(n, 4),
+        ],
+        axis=1,
+    ).astype("<f4")
 
 
 def to_axes(g: Gaussians, axes: str) -> Gaussians:
@@ -71,8 +80,9 @@ def write_ply(gaussians: Gaussians, path: str | Path, axes: str = "y-up") -> Pat
     rows = gaussian_rows(to_axes(gaussians, axes))
     bad = int((~np.isfinite(rows)).any(axis=1).sum())
     if bad:
-        raise Pano3DError(f"{bad} of {len(rows)} Gaussians have NaN or infinite parameters; "
-                          "splat viewers cannot load such a PLY")
+        raise Pano3DError(
+            f"{bad} of {len(rows)} Gaussians have NaN or infinite parameters; splat viewers cannot load such a PLY"
+        )
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("wb") as f:
@@ -87,19 +97,24 @@ def _parse_header(lines: list[str], where: str) -> tuple[int, int]:
         raise Pano3DError(f"{where}: not a PLY file (it does not start with 'ply')")
     body = [ln for ln in lines[1:] if not ln.startswith(("comment", "obj_info"))]
     if not body or body[0] != _FORMAT:
-        raise Pano3DError(f"{where}: expected {_FORMAT!r}, got {body[0] if body else 'nothing'!r}; "
-                          "3DGS PLY files are binary little-endian")
+        raise Pano3DError(
+            f"{where}: expected {_FORMAT!r}, got {body[0] if body else 'nothing'!r}; "
+            "3DGS PLY files are binary little-endian"
+        )
     parts = body[1].split() if len(body) > 1 else []
     if len(parts) != 3 or parts[:2] != ["element", "vertex"] or not parts[2].isdigit():
-        raise Pano3DError(f"{where}: expected 'element vertex N' after the format line, got "
-                          f"{body[1] if len(body) > 1 else 'nothing'!r}")
+        raise Pano3DError(
+            f"{where}: expected 'element vertex N' after the format line, got "
+            f"{body[1] if len(body) > 1 else 'nothing'!r}"
+        )
     count = int(parts[2])
     props = []
     for line in body[2:]:
         fields = line.split()
         if len(fields) != 3 or fields[0] != "property":
-            raise Pano3DError(f"{where}: unexpected header line {line!r}; a 3DGS PLY has one vertex "
-                              "element of float properties only")
+            raise Pano3DError(
+                f"{where}: unexpected header line {line!r}; a 3DGS PLY has one vertex element of float properties only"
+            )
         if fields[1] != "float":
             raise Pano3DError(f"{where}: property {fields[2]} is {fields[1]!r}; every 3DGS property must be 'float'")
         props.append(fields[2])
@@ -112,8 +127,10 @@ def _parse_header(lines: list[str], where: str) -> tuple[int, int]:
         i = next((i for i, (a, b) in enumerate(zip(props, expected)) if a != b), min(len(props), len(expected)))
         got = props[i] if i < len(props) else "end of header"
         want = expected[i] if i < len(expected) else "end of header"
-        raise Pano3DError(f"{where}: property {i} is {got!r}, expected {want!r} (3DGS order: "
-                          f"x y z nx ny nz f_dc_0..2 f_rest_* opacity scale_0..2 rot_0..3)")
+        raise Pano3DError(
+            f"{where}: property {i} is {got!r}, expected {want!r} (3DGS order: "
+            f"x y z nx ny nz f_dc_0..2 f_rest_* opacity scale_0..2 rot_0..3)"
+        )
     return count, degree
 
 
@@ -124,18 +141,20 @@ def read_ply(path: str | Path) -> Gaussians:
     path = Path(path)
     data = path.read_bytes()
     end = data.find(b"\nend_header")
-    header = data[:end + len(b"\nend_header")] if end >= 0 else b""
-    after = data[len(header):len(header) + 1]
+    header = data[: end + len(b"\nend_header")] if end >= 0 else b""
+    after = data[len(header) : len(header) + 1]
     if end >= 0 and (b"\r" in header or after == b"\r"):
         raise Pano3DError(f"{path.name}: the header has CR line endings; PLY headers end lines with LF only")
     if end < 0 or after != b"\n":
         raise Pano3DError(f"{path.name}: no 'end_header' line (not a PLY file, or a truncated header)")
     count, degree = _parse_header(header.decode("ascii", errors="replace").split("\n")[:-1], path.name)
     width = len(ply_properties(degree))
-    body = data[len(header) + 1:]
+    body = data[len(header) + 1 :]
     if len(body) != count * width * 4:
-        raise Pano3DError(f"{path.name}: {len(body)} data bytes, expected {count} x {width} floats = "
-                          f"{count * width * 4} (truncated or with trailing bytes)")
+        raise Pano3DError(
+            f"{path.name}: {len(body)} data bytes, expected {count} x {width} floats = "
+            f"{count * width * 4} (truncated or with trailing bytes)"
+        )
     rows = np.frombuffer(body, dtype="<f4").reshape(count, width)
     k = (degree + 1) ** 2 - 1
     o = 9 + 3 * k  # column of opacity
@@ -144,6 +163,11 @@ def read_ply(path: str | Path) -> Gaussians:
         return np.ascontiguousarray(rows[:, a:b], dtype=np.float32)
 
     rest = rows[:, 9:o].reshape(count, 3, k).transpose(0, 2, 1)  # channel-major -> (N, K, 3)
-    return Gaussians(means=cols(0, 3), log_scales=cols(o + 1, o + 4), quats=cols(o + 4, o + 8),
-                     opacity_logits=cols(o, o + 1)[:, 0].copy(), sh_dc=cols(6, 9),
-                     sh_rest=np.ascontiguousarray(rest, dtype=np.float32))
+    return Gaussians(
+        means=cols(0, 3),
+        log_scales=cols(o + 1, o + 4),
+        quats=cols(o + 4, o + 8),
+        opacity_logits=cols(o, o + 1)[:, 0].copy(),
+        sh_dc=cols(6, 9),
+        sh_rest=np.ascontiguousarray(rest, dtype=np.float32),
+    )

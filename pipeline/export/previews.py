@@ -44,7 +44,7 @@ class SceneCaster:
     caster: RayCaster
 
     @classmethod
-    def of(cls, result: SceneResult) -> "SceneCaster":
+    def of(cls, result: SceneResult) -> SceneCaster:
         parts = [(o.asset.mesh, check_transform(o.T, o.name), k) for k, o in shown_objects(result)]
         if result.background.mesh is not None:
             parts.append((result.background.mesh, np.eye(4), ROOM_ID))
@@ -92,8 +92,12 @@ def overlay_image(result: SceneResult, inputs: SceneInputs, instances: np.ndarra
     masks_by_name = {i.name: i.mask for i in inputs.instances}
     colors = palette(len(result.objects))
     empty = np.zeros((height, 2 * height), bool)
-    masks = [_fit(np.asarray(m, np.uint8), height, nearest=True) > 0 if (m := masks_by_name.get(o.name)) is not None
-             else empty for o in result.objects]
+    masks = [
+        _fit(np.asarray(m, np.uint8), height, nearest=True) > 0
+        if (m := masks_by_name.get(o.name)) is not None
+        else empty
+        for o in result.objects
+    ]
     small = _fit(instances, height, nearest=True)
     silhouettes = [small == k for k in range(len(result.objects))]
     out = mask_overlay(_fit(inputs.panorama.rgb, height), masks, colors)

@@ -43,8 +43,7 @@ from pipeline.errors import Pano3DError
 from pipeline.export.diagnostics import diagnose
 from pipeline.export.glb import check_transform, write_object_glb, write_scene_glb
 from pipeline.export.ply import write_ply
-from pipeline.export.previews import (RENDER_HEIGHT, SceneCaster, mask_iou, overlay_image, shown_objects,
-                                      topdown_image)
+from pipeline.export.previews import RENDER_HEIGHT, SceneCaster, mask_iou, overlay_image, shown_objects, topdown_image
 from pipeline.export.splats import empty_gaussians, gaussian_count, gaussians_from_mesh, raise_degree
 from pipeline.export.transforms_file import write_transforms
 from pipeline.export.viewpoint import objects_camera
@@ -75,17 +74,26 @@ def object_gaussians(obj: ObjectResult, index: int, config: ExportConfig, count:
         return transform_gaussians(asset.gaussians, T)
     if asset is None or asset.mesh is None:
         raise Pano3DError(f"object {obj.name!r} is placed but its asset has neither a mesh nor Gaussians")
-    return gaussians_from_mesh(asset.mesh, T, config.object_gaussians_per_m2,
-                               config.max_object_gaussians if count is None else count, seed=index)
+    return gaussians_from_mesh(
+        asset.mesh,
+        T,
+        config.object_gaussians_per_m2,
+        config.max_object_gaussians if count is None else count,
+        seed=index,
+    )
 
 
 def sampled_counts(placed: list[tuple[int, ObjectResult]], config: ExportConfig) -> dict[int, int]:
     """{object index: Gaussians to sample} for the placed objects sampled from their mesh:
     each one's own count, all thinned by one factor when they add up to more than
     `config.max_scene_gaussians` (so the total stays within it, give or take one per object)."""
-    counts = {k: gaussian_count(o.asset.mesh, check_transform(o.T, o.name), config.object_gaussians_per_m2,
-                                config.max_object_gaussians)
-              for k, o in placed if o.asset is not None and o.asset.gaussians is None and o.asset.mesh is not None}
+    counts = {
+        k: gaussian_count(
+            o.asset.mesh, check_transform(o.T, o.name), config.object_gaussians_per_m2, config.max_object_gaussians
+        )
+        for k, o in placed
+        if o.asset is not None and o.asset.gaussians is None and o.asset.mesh is not None
+    }
     total = sum(counts.values())
     if total <= config.max_scene_gaussians:
         return counts
@@ -115,8 +123,7 @@ def _save_png(image: np.ndarray, path: Path) -> Path:
     return path
 
 
-def export_scene(result: SceneResult, inputs: SceneInputs, out_dir: str | Path,
-                 config: ExportConfig) -> dict[str, str]:
+def export_scene(result: SceneResult, inputs: SceneInputs, out_dir: str | Path, config: ExportConfig) -> dict[str, str]:
     """Write every file of the module docstring into out_dir and set each placed
     object's `mask_iou` (input mask vs. its re-rendered visible silhouette at the
     panorama's resolution). Returns {relative name: absolute path}."""

@@ -29,8 +29,7 @@ from pipeline.render.mesh_gaussians import surface_gaussians
 from pipeline.render.meshscene import MeshScene, build_mesh_scene
 
 
-def gaussians_from_mesh(mesh: trimesh.Trimesh, T: np.ndarray, per_m2: float, max_n: int,
-                        seed: int = 0) -> Gaussians:
+def gaussians_from_mesh(mesh: trimesh.Trimesh, T: np.ndarray, per_m2: float, max_n: int, seed: int = 0) -> Gaussians:
     """Degree-0 Gaussians (world frame) on the local-frame `mesh` placed by (4, 4) T."""
     scene, area = _placed(mesh, T)
     return surface_gaussians(scene, _count(area, per_m2, max_n), seed=seed)
@@ -68,5 +67,11 @@ def raise_degree(g: Gaussians, degree: int) -> Gaussians:
 
 def empty_gaussians(degree: int = 0) -> Gaussians:
     """No Gaussians, with the array shapes of `degree`."""
-    return Gaussians(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0), np.zeros((0, 3)),
-                     np.zeros((0, (degree + 1) ** 2 - 1, 3)))
+    return Gaussians(
+        np.zeros((0, 3)),
+        np.zeros((0, 3)),
+        np.zeros((0, 4)),
+        np.zeros(0),
+        np.zeros((0, 3)),
+        np.zeros((0, (degree + 1) ** 2 - 1, 3)),
+    )

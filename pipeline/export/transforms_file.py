@@ -53,9 +53,12 @@ def layout_entry(layout: Layout | None) -> dict[str, Any] | None:
     if layout is None:
         return None
     polygon = None if layout.polygon is None else [[_number(x), _number(y)] for x, y in np.asarray(layout.polygon)]
-    return {"camera_height": _number(layout.camera_height),
-            "ceiling_height": None if layout.ceiling_height is None else _number(layout.ceiling_height),
-            "polygon": polygon, "source": layout.source}
+    return {
+        "camera_height": _number(layout.camera_height),
+        "ceiling_height": None if layout.ceiling_height is None else _number(layout.ceiling_height),
+        "polygon": polygon,
+        "source": layout.source,
+    }
 
 
 def object_entry(obj: ObjectResult, axes: str, files: dict[str, str] | None = None) -> dict[str, Any]:
@@ -72,8 +75,10 @@ def object_entry(obj: ObjectResult, axes: str, files: dict[str, str] | None = No
         entry["error"] = obj.error or f"no stage placed this object (status {obj.status!r})"
     entry["T_world"] = _matrix(obj.T) if placed else None
     entry["T_export"] = _matrix(transform_to_axes(obj.T, axes)) if placed else None
-    entry["stages"] = [{"stage": s.stage, "T_world": _matrix(s.T), "score": {k: _number(v) for k, v in s.score.items()}}
-                       for s in obj.history]
+    entry["stages"] = [
+        {"stage": s.stage, "T_world": _matrix(s.T), "score": {k: _number(v) for k, v in s.score.items()}}
+        for s in obj.history
+    ]
     entry["mask_iou"] = None if obj.mask_iou is None else _number(obj.mask_iou)
     entry["support"] = obj.support
     match = match_of(obj)
@@ -85,8 +90,9 @@ def object_entry(obj: ObjectResult, axes: str, files: dict[str, str] | None = No
     return entry
 
 
-def transforms_document(result: SceneResult, axes: str,
-                        files: dict[str, dict[str, str]] | None = None) -> dict[str, Any]:
+def transforms_document(
+    result: SceneResult, axes: str, files: dict[str, dict[str, str]] | None = None
+) -> dict[str, Any]:
     """The transforms.json content; files: per instance name, its {glb, ply} paths."""
     files = files or {}
     return {
@@ -101,8 +107,9 @@ def transforms_document(result: SceneResult, axes: str,
     }
 
 
-def write_transforms(result: SceneResult, path: str | Path, axes: str,
-                     files: dict[str, dict[str, str]] | None = None) -> Path:
+def write_transforms(
+    result: SceneResult, path: str | Path, axes: str, files: dict[str, dict[str, str]] | None = None
+) -> Path:
     """Write transforms.json (see `transforms_document`). Returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

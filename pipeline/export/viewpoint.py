@@ -27,14 +27,15 @@ MIN_FOV_DEG, MAX_FOV_DEG = 60.0, 110.0
 SIZE = (384, 256)
 
 
-def objects_camera(layout: Layout | None, boxes: list[OrientedBox], camera_height: float,
-                   size: tuple[int, int] = SIZE) -> PinholeCamera | None:
+def objects_camera(
+    layout: Layout | None, boxes: list[OrientedBox], camera_height: float, size: tuple[int, int] = SIZE
+) -> PinholeCamera | None:
     """The preview camera (module docstring); world frame, Z up, camera at the origin."""
     if not boxes:
         return None
     corners = np.concatenate([_box_corners(b) for b in boxes])
     target = corners.mean(axis=0)
-    ceiling = (layout.ceiling_height if layout is not None and layout.ceiling_height else DEFAULT_CEILING)
+    ceiling = layout.ceiling_height if layout is not None and layout.ceiling_height else DEFAULT_CEILING
     z = -camera_height + max(float(ceiling) - CEILING_GAP, camera_height)
     if layout is not None and layout.polygon is not None:
         spots = []
@@ -48,12 +49,13 @@ def objects_camera(layout: Layout | None, boxes: list[OrientedBox], camera_heigh
     return min(cameras, key=lambda c: (c[0], -np.linalg.norm(c[1].c2w[:3, 3] - target)))[1]
 
 
-def _looking_at(position: np.ndarray, target: np.ndarray, corners: np.ndarray,
-                size: tuple[int, int]) -> tuple[float, PinholeCamera]:
+def _looking_at(
+    position: np.ndarray, target: np.ndarray, corners: np.ndarray, size: tuple[int, int]
+) -> tuple[float, PinholeCamera]:
     """(needed horizontal field of view in degrees, the camera at `position` looking at
     `target` with that field of view, clipped to [MIN_FOV_DEG, MAX_FOV_DEG])."""
     view = target - position
-    for k in range(3):  # look at the target, then twice at the middle of the boxes' extent in the view
+    for _ in range(3):  # look at the target, then twice at the middle of the boxes' extent in the view
         lon = math.degrees(math.atan2(view[0], view[1]))
         lat = math.degrees(math.atan2(view[2], math.hypot(view[0], view[1])))
         camera = PinholeCamera.look(lon, lat, 90.0, size[0], size[1], position=position)

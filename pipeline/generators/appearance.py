@@ -66,14 +66,15 @@ def region(image: np.ndarray, x: int, y: int, w: int, h: int) -> np.ndarray:
     out = np.zeros((h, w) + image.shape[2:], dtype=image.dtype)
     sx0, sy0, sx1, sy1 = max(x, 0), max(y, 0), min(x + w, W), min(y + h, H)
     if sx1 > sx0 and sy1 > sy0:
-        out[sy0 - y:sy1 - y, sx0 - x:sx1 - x] = image[sy0:sy1, sx0:sx1]
+        out[sy0 - y : sy1 - y, sx0 - x : sx1 - x] = image[sy0:sy1, sx0:sx1]
     return out
 
 
 def resize(image: np.ndarray, width: int, height: int | None = None) -> np.ndarray:
     """Area resampling (the mean over each output cell) to width x height, float32."""
-    return cv2.resize(np.ascontiguousarray(image, dtype=np.float32), (width, height or width),
-                      interpolation=cv2.INTER_AREA)
+    return cv2.resize(
+        np.ascontiguousarray(image, dtype=np.float32), (width, height or width), interpolation=cv2.INTER_AREA
+    )
 
 
 def rgb_to_lab(rgb: np.ndarray) -> np.ndarray:
@@ -96,8 +97,15 @@ def unit_colour(rgb: np.ndarray) -> np.ndarray:
     return rgb.astype(np.float32) / (255.0 if rgb.dtype == np.uint8 else 1.0)
 
 
-def describe(alpha: np.ndarray, rgb: np.ndarray, known: np.ndarray | None = None, *, grid: int = GRID,
-             colour_grid: int = COLOUR_GRID, square: tuple[int, int, int] | None = None) -> Appearance:
+def describe(
+    alpha: np.ndarray,
+    rgb: np.ndarray,
+    known: np.ndarray | None = None,
+    *,
+    grid: int = GRID,
+    colour_grid: int = COLOUR_GRID,
+    square: tuple[int, int, int] | None = None,
+) -> Appearance:
     """Descriptor of one view.
 
     alpha (h, w) float coverage in [0, 1] (a bool mask works); rgb (h, w, 3) float in
@@ -114,9 +122,9 @@ def describe(alpha: np.ndarray, rgb: np.ndarray, known: np.ndarray | None = None
     return Appearance(resize(a, grid), weight, lab, cover, (x, y, side))
 
 
-
-def relief(depth: np.ndarray, mask: np.ndarray, square: tuple[int, int, int], side: float,
-           grid: int) -> tuple[np.ndarray, np.ndarray]:
+def relief(
+    depth: np.ndarray, mask: np.ndarray, square: tuple[int, int, int], side: float, grid: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Depth relief of a view in its descriptor square: (grid, grid) mean of
     (z - median z) / side over the mask's pixels in each cell (0 where empty), and the
     (grid, grid) coverage. `side` is the square's side in the units of z, so the relief

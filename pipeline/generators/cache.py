@@ -54,8 +54,12 @@ def _save(path: Path, templates: AssetTemplates) -> None:
     os.replace(tmp, path)
 
 
-def library_templates(library: AssetLibrary, settings: TemplateSettings, ids: Iterable[str] | None = None,
-                      cache_dir: str | Path | None = None) -> dict[str, AssetTemplates]:
+def library_templates(
+    library: AssetLibrary,
+    settings: TemplateSettings,
+    ids: Iterable[str] | None = None,
+    cache_dir: str | Path | None = None,
+) -> dict[str, AssetTemplates]:
     """Templates of the given assets (default: all), from the cache or rendered and cached."""
     folder = cache_root(cache_dir) / "templates" / settings.key()
     out = {}
@@ -67,7 +71,9 @@ def library_templates(library: AssetLibrary, settings: TemplateSettings, ids: It
             try:
                 _save(path, templates)
             except OSError as exc:
-                raise Pano3DError(f"cannot write the template cache {folder} ({exc}); set PANO3D_CACHE "
-                                  "or generate.cache_dir to a writable folder") from exc
+                raise Pano3DError(
+                    f"cannot write the template cache {folder} ({exc}); set PANO3D_CACHE "
+                    "or generate.cache_dir to a writable folder"
+                ) from exc
         out[asset_id] = templates
     return out

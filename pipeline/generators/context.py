@@ -72,26 +72,29 @@ def known_room(room_types: Sequence[str], room: str) -> RoomBelief:
     library knows no such room type."""
     key = room_key(room)
     if not room_types:
-        raise Pano3DError(f"generate.room={room!r} needs room types in the asset library's catalogue, and its "
-                          "entries list none (`rooms`, docs/assets.md); add them or leave generate.room unset")
+        raise Pano3DError(
+            f"generate.room={room!r} needs room types in the asset library's catalogue, and its "
+            "entries list none (`rooms`, docs/assets.md); add them or leave generate.room unset"
+        )
     if key not in room_types:
-        raise Pano3DError(f"generate.room={room!r} is not a room type of the asset library; use one of "
-                          f"{', '.join(sorted(room_types))}, or leave it unset to infer it from the objects")
+        raise Pano3DError(
+            f"generate.room={room!r} is not a room type of the asset library; use one of "
+            f"{', '.join(sorted(room_types))}, or leave it unset to infer it from the objects"
+        )
     return RoomBelief({r: float(r == key) for r in room_types})
 
 
 def leave_one_out(votes: Mapping[str, Mapping[str, float]], room_types: Sequence[str]) -> dict[str, RoomBelief]:
     """Each object's belief from the votes of every other object (votes by object name)."""
-    return {name: belief_from_votes(room_types, (v for other, v in votes.items() if other != name))
-            for name in votes}
+    return {name: belief_from_votes(room_types, (v for other, v in votes.items() if other != name)) for name in votes}
 
 
-def rerank(matches: Sequence[Match], rooms_of: Callable[[str], Sequence[str]], belief: RoomBelief | None,
-           head: int) -> list[Match]:
+def rerank(
+    matches: Sequence[Match], rooms_of: Callable[[str], Sequence[str]], belief: RoomBelief | None, head: int
+) -> list[Match]:
     """The first `head` matches (the verified ones) ordered by score times context
     factor, then the rest unchanged; scores are kept as they are."""
     if belief is None:
         return list(matches)
     first = sorted(matches[:head], key=lambda m: -m.score * belief.factor(rooms_of(m.asset_id)))
     return first + list(matches[head:])
-

@@ -51,7 +51,7 @@ def _grid(view: CropView, max_samples: int) -> tuple[np.ndarray, np.ndarray, np.
     z = np.asarray(view.depth, dtype=np.float64)[np.ix_(rows, cols)]
     ok = mask[np.ix_(rows, cols)] & np.isfinite(z) & (z > 0)
     z = np.where(ok, z, np.nan)
-    rays_cam = cam.pixel_rays()[np.ix_(rows, cols)]                     # z = 1
+    rays_cam = cam.pixel_rays()[np.ix_(rows, cols)]  # z = 1
     rays = rays_cam @ cam.c2w[:3, :3].T
     points = cam.center + rays * z[..., None]
     unit = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
@@ -60,12 +60,14 @@ def _grid(view: CropView, max_samples: int) -> tuple[np.ndarray, np.ndarray, np.
 
 def _cells(z: np.ndarray, step_px: float) -> np.ndarray:
     """(gh-1, gw-1) bool: cells with four valid corners and no discontinuous edge."""
+
     def smooth(a, b):
         spacing = np.fmin(a, b) * step_px
         with np.errstate(invalid="ignore"):
             return np.abs(a - b) <= SLANT * spacing
-    h = smooth(z[:, :-1], z[:, 1:])                                     # (gh, gw-1)
-    v = smooth(z[:-1, :], z[1:, :])                                     # (gh-1, gw)
+
+    h = smooth(z[:, :-1], z[:, 1:])  # (gh, gw-1)
+    v = smooth(z[:-1, :], z[1:, :])  # (gh-1, gw)
     return h[:-1, :] & h[1:, :] & v[:, :-1] & v[:, 1:]
 
 
@@ -102,21 +104,26 @@ def _boundary(faces: np.ndarray) -> np.ndarray:
     return edges[counts[inverse.ravel()] == 1]
 
 
-def lift_surface(view: CropView, thickness: float | None = None, thickness_fraction: float = 0.5,
-                 max_samples: int = MAX_SAMPLES) -> tuple[trimesh.Trimesh, int, float]:
+def lift_surface(
+    view: CropView, thickness: float | None = None, thickness_fraction: float = 0.5, max_samples: int = MAX_SAMPLES
+) -> tuple[trimesh.Trimesh, int, float]:
     """The closed mesh in world metres, how many of its first faces are the visible
     surface, and the share of the mask's samples it covers.
 
     thickness: metres along the view rays (None: thickness_fraction of the surface's width).
     """
     if view.depth is None:
-        raise Pano3DError("depth-lift needs depth: give the panorama's depth (--depth FILE) or choose a depth "
-                          "backend that estimates it, or use another generator")
+        raise Pano3DError(
+            "depth-lift needs depth: give the panorama's depth (--depth FILE) or choose a depth "
+            "backend that estimates it, or use another generator"
+        )
     points, unit, z, colours, stride = _grid(view, max_samples)
     cells = _cells(z, stride / float(view.camera.K[0, 0]))
     if cells.sum() < MIN_CELLS:
-        raise Pano3DError("depth-lift: the depth inside this mask is unknown or too fragmented to lift a surface "
-                          f"({int(cells.sum())} usable cells); check the depth map or use the library generator")
+        raise Pano3DError(
+            "depth-lift: the depth inside this mask is unknown or too fragmented to lift a surface "
+            f"({int(cells.sum())} usable cells); check the depth map or use the library generator"
+        )
     gh, gw = z.shape
     faces, copies = _front_faces(cells, gw)
     grid_index = np.concatenate([np.arange(gh * gw), copies])
@@ -136,9 +143,12 @@ def lift_surface(view: CropView, thickness: float | None = None, thickness_fract
     sides = np.concatenate([np.stack([b, a, a + n], 1), np.stack([b, a + n, b + n], 1)])
     back = faces[:, [0, 2, 1]] + n
     rgba = np.concatenate([colours.reshape(-1, 3)[src], np.full((n, 1), 255, np.uint8)], axis=1)
-    mesh = trimesh.Trimesh(vertices=np.concatenate([front, front + thickness * rays]),
-                           faces=np.concatenate([faces, back, sides]),
-                           vertex_colors=np.concatenate([rgba, rgba]), process=False)
+    mesh = trimesh.Trimesh(
+        vertices=np.concatenate([front, front + thickness * rays]),
+        faces=np.concatenate([faces, back, sides]),
+        vertex_colors=np.concatenate([rgba, rgba]),
+        process=False,
+    )
     valid = np.isfinite(z)
     coverage = float(np.isin(np.flatnonzero(valid.ravel()), src).mean()) if valid.any() else 0.0
     return mesh, len(faces), coverage
@@ -148,7 +158,7 @@ def to_local_frame(mesh: trimesh.Trimesh, lon_deg: float) -> tuple[trimesh.Trime
     """The world-frame mesh in the asset local frame with -Y back along world longitude
     lon_deg (the crop's viewing direction), and T (4, 4) local -> world."""
     R = yaw_matrix(math.radians(-lon_deg))
-    q = np.asarray(mesh.vertices) @ R            # R^T p, row-wise
+    q = np.asarray(mesh.vertices) @ R  # R^T p, row-wise
     lo, hi = q.min(axis=0), q.max(axis=0)
     centre = (lo + hi) / 2.0
     side = float((hi - lo).max())
@@ -170,16 +180,19 @@ class DepthLiftGenerator:
 
     name = "depth-lift"
 
-    def __init__(self, library: AssetLibrary | None = None, thickness_fraction: float = 0.5,
-                 max_samples: int = MAX_SAMPLES) -> None:
+    def __init__(
+        self, library: AssetLibrary | None = None, thickness_fraction: float = 0.5, max_samples: int = MAX_SAMPLES
+    ) -> None:
         self.library = library
         self.thickness_fraction = thickness_fraction
         self.max_samples = max_samples
 
     def generate(self, view: CropView, label: str | None, seed: int) -> list[Asset]:
-        mesh, _, coverage = lift_surface(view, thickness_prior(self.library, label), self.thickness_fraction,
-                                         self.max_samples)
+        mesh, _, coverage = lift_surface(
+            view, thickness_prior(self.library, label), self.thickness_fraction, self.max_samples
+        )
         local, T = to_local_frame(mesh, view.lon_deg)
         size = tuple(float(e) for e in local.extents * np.linalg.norm(T[:3, 0]))
-        return [Asset(source="depth-lift", mesh=local, score=coverage,
-                      hints={HINT_T: T, HINT_SIZE: size, HINT_YAW: 0.0})]
+        return [
+            Asset(source="depth-lift", mesh=local, score=coverage, hints={HINT_T: T, HINT_SIZE: size, HINT_YAW: 0.0})
+        ]

@@ -22,13 +22,13 @@ from pathlib import Path
 
 from pipeline.assets import AssetLibrary
 from pipeline.errors import Pano3DError
+from pipeline.generators import verify as verification
 from pipeline.generators.base import HINT_ASSET_ID, HINT_SIZE, HINT_YAW
 from pipeline.generators.cache import library_templates
 from pipeline.generators.context import RoomBelief, rerank, room_votes
 from pipeline.generators.query import crop_query
 from pipeline.generators.retrieval import Match, TemplateIndex, asset_terms, coarse_rank
 from pipeline.generators.templates import AssetTemplates, TemplateSettings
-from pipeline.generators import verify as verification
 from pipeline.render.raycast import RayCaster
 from pipeline.scene import Asset, CropView
 
@@ -45,9 +45,15 @@ class LibraryGenerator:
 
     name = "library"
 
-    def __init__(self, library: AssetLibrary, settings: TemplateSettings | None = None,
-                 cache_dir: str | Path | None = None, candidates: int = 3, shortlist: int = SHORTLIST,
-                 casters: int = 32) -> None:
+    def __init__(
+        self,
+        library: AssetLibrary,
+        settings: TemplateSettings | None = None,
+        cache_dir: str | Path | None = None,
+        candidates: int = 3,
+        shortlist: int = SHORTLIST,
+        casters: int = 32,
+    ) -> None:
         self.library = library
         self.settings = settings or TemplateSettings()
         self.cache_dir = cache_dir
@@ -59,7 +65,7 @@ class LibraryGenerator:
         self._max_casters = casters
         self._lock = threading.Lock()
 
-    def prepare(self, ids: list[str] | None = None) -> "LibraryGenerator":
+    def prepare(self, ids: list[str] | None = None) -> LibraryGenerator:
         """Load or render the templates of `ids` (default: every asset) now, not on first use."""
         missing = [i for i in (self.library.ids() if ids is None else ids) if i not in self._templates]
         if missing:
@@ -87,24 +93,29 @@ class LibraryGenerator:
         """The asset ids ranked for an instance label (see the module docstring), less
         `exclude` (a benchmark's left-out asset)."""
         ids = [i for i in self.library.find(label) if i not in exclude] if label else []
-        return ids or [i for i in self.library.ids()
-                       if self.library.entry(i).category != STRUCTURE and i not in exclude]
+        return ids or [
+            i for i in self.library.ids() if self.library.entry(i).category != STRUCTURE and i not in exclude
+        ]
 
     def rank(self, view: CropView, ids: list[str]) -> list[Match]:
         """Appearance ranking of `ids` against the crop, best first (verified shortlist, then the rest)."""
         query = crop_query(view, self.settings)
         coarse = coarse_rank(self.index(ids), query.appearance, query.cues)
-        verified = [verification.verify(self._caster(m.asset_id), m, asset_terms(self.library, m.asset_id),
-                                        query, view.lat_deg) for m in coarse[:self.shortlist]]
+        verified = [
+            verification.verify(self._caster(m.asset_id), m, asset_terms(self.library, m.asset_id), query, view.lat_deg)
+            for m in coarse[: self.shortlist]
+        ]
         verified.sort(key=lambda m: -m.score)
-        return verified + coarse[self.shortlist:]
+        return verified + coarse[self.shortlist :]
 
     def matches(self, view: CropView, label: str | None, exclude: Collection[str] = ()) -> list[Match]:
         """The ranking of the instance's pool (`pool`), best first (no context)."""
         ids = self.pool(label, exclude)
         if not ids:
-            raise Pano3DError(f"the library {self.library.folder} has no assets to choose from; "
-                              "add assets to its catalogue.json (docs/assets.md)")
+            raise Pano3DError(
+                f"the library {self.library.folder} has no assets to choose from; "
+                "add assets to its catalogue.json (docs/assets.md)"
+            )
         return self.rank(view, ids)
 
     def rooms_of(self, asset_id: str) -> tuple[str, ...]:
@@ -118,7 +129,7 @@ class LibraryGenerator:
 
     def assets(self, matches: list[Match], belief: RoomBelief | None = None) -> list[Asset]:
         """The best `candidates` of a ranking, ordered with the room belief when given."""
-        return [self._asset(m) for m in rerank(matches, self.rooms_of, belief, self.shortlist)[:self.candidates]]
+        return [self._asset(m) for m in rerank(matches, self.rooms_of, belief, self.shortlist)[: self.candidates]]
 
     def generate(self, view: CropView, label: str | None, seed: int) -> list[Asset]:
         """The best `candidates` assets of one object, without room context (deterministic:
@@ -127,8 +138,12 @@ class LibraryGenerator:
 
     def _asset(self, m: Match) -> Asset:
         entry = self.library.entry(m.asset_id)
-        return Asset(source=f"library:{m.asset_id}", mesh=self.library.load(m.asset_id), score=m.score,
-                     hints={HINT_ASSET_ID: m.asset_id, HINT_YAW: m.yaw_deg, HINT_SIZE: tuple(entry.size)})
+        return Asset(
+            source=f"library:{m.asset_id}",
+            mesh=self.library.load(m.asset_id),
+            score=m.score,
+            hints={HINT_ASSET_ID: m.asset_id, HINT_YAW: m.yaw_deg, HINT_SIZE: tuple(entry.size)},
+        )
 
     def _caster(self, asset_id: str) -> RayCaster:
         with self._lock:

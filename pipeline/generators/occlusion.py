@@ -25,8 +25,16 @@ from pipeline.generators.retrieval import colour_similarity, relief_similarity
 SLACK_CELLS = 2
 
 
-def occluded_score(query: Query, silhouette: np.ndarray, lab: np.ndarray, cover: np.ndarray, side: float,
-                   scale: float, rel: np.ndarray | None = None, rel_cover: np.ndarray | None = None) -> float | None:
+def occluded_score(
+    query: Query,
+    silhouette: np.ndarray,
+    lab: np.ndarray,
+    cover: np.ndarray,
+    side: float,
+    scale: float,
+    rel: np.ndarray | None = None,
+    rel_cover: np.ndarray | None = None,
+) -> float | None:
     """Score in [0, 1] of one view (silhouette (G, G), lab (Gc, Gc, 3), cover (Gc, Gc),
     side in asset units) against an occluded query; None when the view would not be
     larger than the visible part (the bounding-box score applies then) or without depth.
@@ -53,13 +61,17 @@ def occluded_score(query: Query, silhouette: np.ndarray, lab: np.ndarray, cover:
     iou = inter / np.maximum(wq.sum() + area - inter, 1e-6)
     oy, ox = np.unravel_index(int(np.argmax(iou)), iou.shape)
     wx, wy, side_px = X + int(round(ox * W / nx)), Y + int(round(oy * H / ny)), max(int(round(L)), 1)
-    q_lab, q_cover = mean_lab(region(query.mask.astype(np.float32), wx, wy, side_px, side_px),
-                              region(query.image, wx, wy, side_px, side_px), lab.shape[0])
+    q_lab, q_cover = mean_lab(
+        region(query.mask.astype(np.float32), wx, wy, side_px, side_px),
+        region(query.image, wx, wy, side_px, side_px),
+        lab.shape[0],
+    )
     colour = colour_similarity(lab.reshape(-1, 3), cover.reshape(-1), q_lab.reshape(-1, 3), q_cover.reshape(-1))
     out = float(iou[oy, ox] * colour)
     if rel is not None and query.depth is not None:
         inside = query.mask & np.isfinite(query.depth) & (query.depth > 0)
-        q_rel, q_cover = relief(query.depth, inside, (wx, wy, side_px), side_px * query.depth_m / query.focal_px,
-                                rel.shape[0])
+        q_rel, q_cover = relief(
+            query.depth, inside, (wx, wy, side_px), side_px * query.depth_m / query.focal_px, rel.shape[0]
+        )
         out *= relief_similarity(rel, rel_cover, q_rel, q_cover)
     return out

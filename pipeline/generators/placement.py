@@ -32,8 +32,9 @@ def placement_iou(mesh: trimesh.Trimesh, T: np.ndarray, view: CropView, resoluti
     return float((rendered & mask).sum()) / union if union else 0.0
 
 
-def align_top_k(obj: ObjectResult, candidates: Sequence[Asset], k: int, view: CropView,
-                align: Callable[[ObjectResult], None]) -> None:
+def align_top_k(
+    obj: ObjectResult, candidates: Sequence[Asset], k: int, view: CropView, align: Callable[[ObjectResult], None]
+) -> None:
     """Align each of the first k candidates with `align` (which places obj using
     obj.asset) and keep the placement whose silhouette matches the mask best; obj ends
     as that trial left it. Raises the first candidate's error when none can be placed."""

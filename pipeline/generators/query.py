@@ -134,5 +134,17 @@ def crop_query(view: CropView, settings: TemplateSettings) -> Query:
     rel = rel_cover = None
     if depth_m is not None:
         rel, rel_cover = relief(view.depth, measured, d.square, d.side_px * depth_m / focal, RELIEF_GRID)
-    return Query(d, mask, known, unit_colour(view.image), focal, depth_m, occluded, rel, rel_cover,
-                 None if depth_m is None else np.asarray(view.depth, np.float32), elevation_m, height_m)
+    return Query(
+        d,
+        mask,
+        known,
+        unit_colour(view.image),
+        focal,
+        depth_m,
+        occluded,
+        rel,
+        rel_cover,
+        None if depth_m is None else np.asarray(view.depth, np.float32),
+        elevation_m,
+        height_m,
+    )

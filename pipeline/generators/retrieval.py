@@ -178,19 +178,23 @@ class TemplateIndex:
     descriptors: Descriptors
 
     @classmethod
-    def build(cls, library: AssetLibrary, templates: dict[str, AssetTemplates],
-              settings: TemplateSettings) -> "TemplateIndex":
+    def build(
+        cls, library: AssetLibrary, templates: dict[str, AssetTemplates], settings: TemplateSettings
+    ) -> TemplateIndex:
         ids = tuple(templates)
         views = np.asarray(settings.views(), dtype=np.float64)
         n, t = len(ids), len(views)
         items = [templates[i] for i in ids]
         scale, support, height = np.asarray([asset_terms(library, i) for i in ids], np.float32).reshape(n, 3).T
-        d = Descriptors(np.stack([x.silhouette for x in items]).reshape(n, t, -1).astype(np.float32),
-                        np.stack([x.lab for x in items]).reshape(n, t, -1, 3).astype(np.float32),
-                        np.stack([x.cover for x in items]).reshape(n, t, -1).astype(np.float32),
-                        np.stack([x.side for x in items]).astype(np.float32),
-                        np.repeat(scale[:, None], t, axis=1), np.repeat(support[:, None], t, axis=1),
-                        np.repeat(height[:, None], t, axis=1))
+        d = Descriptors(
+            np.stack([x.silhouette for x in items]).reshape(n, t, -1).astype(np.float32),
+            np.stack([x.lab for x in items]).reshape(n, t, -1, 3).astype(np.float32),
+            np.stack([x.cover for x in items]).reshape(n, t, -1).astype(np.float32),
+            np.stack([x.side for x in items]).astype(np.float32),
+            np.repeat(scale[:, None], t, axis=1),
+            np.repeat(support[:, None], t, axis=1),
+            np.repeat(height[:, None], t, axis=1),
+        )
         return cls(ids, views[:, 0], d)
 
 

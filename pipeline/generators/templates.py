@@ -53,9 +53,13 @@ class TemplateSettings:
 
     def cameras(self) -> list[PinholeCamera]:
         """The T template cameras (c2w in the asset local frame), in `views()` order."""
-        return [cam for p in self.pitches_deg
-                for cam in reference_cameras(self.resolution, azimuths_deg=self.yaws_deg, pitch_deg=p,
-                                             fov_deg=self.fov_deg, radius=self.radius)]
+        return [
+            cam
+            for p in self.pitches_deg
+            for cam in reference_cameras(
+                self.resolution, azimuths_deg=self.yaws_deg, pitch_deg=p, fov_deg=self.fov_deg, radius=self.radius
+            )
+        ]
 
 
 @dataclass(frozen=True)

@@ -20,10 +20,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from pipeline.generators import retrieval
 from pipeline.generators.appearance import describe, relief
 from pipeline.generators.occlusion import occluded_score
 from pipeline.generators.query import Query
-from pipeline.generators import retrieval
 from pipeline.generators.retrieval import Descriptors, Match, relief_similarity, scores, shape_cues_similarity
 from pipeline.geometry.camera import PinholeCamera
 from pipeline.render.lighting import UNLIT
@@ -45,17 +45,22 @@ def crop_distance(match: Match, query: Query) -> float:
     return max(match.side * query.focal_px / query.appearance.side_px, 1.05 * _BOUNDING_RADIUS)
 
 
-def verification_cameras(yaws_deg: Sequence[float], pitch_deg: float, distance: float,
-                         resolution: int = RESOLUTION) -> list[PinholeCamera]:
+def verification_cameras(
+    yaws_deg: Sequence[float], pitch_deg: float, distance: float, resolution: int = RESOLUTION
+) -> list[PinholeCamera]:
     """Cameras looking at the local origin from `distance` at the given azimuths and
     pitch (reference-camera convention), with a field of view that holds the asset."""
     fov = 2.0 * math.degrees(math.asin(min(_BOUNDING_RADIUS / distance, 0.99)))
-    return reference_cameras(resolution, azimuths_deg=yaws_deg, pitch_deg=float(np.clip(pitch_deg, -85.0, 85.0)),
-                             fov_deg=min(fov * 1.05, 150.0), radius=distance)  # 5 % margin to the border
+    return reference_cameras(
+        resolution,
+        azimuths_deg=yaws_deg,
+        pitch_deg=float(np.clip(pitch_deg, -85.0, 85.0)),
+        fov_deg=min(fov * 1.05, 150.0),
+        radius=distance,
+    )  # 5 % margin to the border
 
 
-def verify(caster: RayCaster, match: Match, terms: tuple[float, float, float], query: Query,
-           pitch_deg: float) -> Match:
+def verify(caster: RayCaster, match: Match, terms: tuple[float, float, float], query: Query, pitch_deg: float) -> Match:
     """The asset's best view from the crop's viewpoint (score and yaw replace the template's);
     terms: its (scale, support, height) from the catalogue (`retrieval.asset_terms`)."""
     scale, support, height = terms
@@ -67,11 +72,22 @@ def verify(caster: RayCaster, match: Match, terms: tuple[float, float, float], q
     for yaw, cam, view in zip(yaws, cameras, caster.render_views(cameras, light=UNLIT)):
         if not view.mask.any():
             continue
-        d = describe(view.alpha, view.albedo, grid=query.appearance.silhouette.shape[0],
-                     colour_grid=query.appearance.cover.shape[0])
+        d = describe(
+            view.alpha,
+            view.albedo,
+            grid=query.appearance.silhouette.shape[0],
+            colour_grid=query.appearance.cover.shape[0],
+        )
         side = d.side_px * float(np.median(view.depth[view.mask])) / cam.K[0, 0]
-        desc = Descriptors(d.silhouette.reshape(-1), d.lab.reshape(-1, 3), d.cover.reshape(-1), np.float32(side),
-                           np.float32(scale), np.float32(support), np.float32(height))
+        desc = Descriptors(
+            d.silhouette.reshape(-1),
+            d.lab.reshape(-1, 3),
+            d.cover.reshape(-1),
+            np.float32(side),
+            np.float32(scale),
+            np.float32(support),
+            np.float32(height),
+        )
         s = float(scores(desc, query.appearance, query.cues))
         rel = rel_cover = None
         if query.relief is not None and retrieval.RELIEF_SCALE > 0:

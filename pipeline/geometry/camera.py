@@ -52,8 +52,15 @@ class PinholeCamera:
     # -- constructors ------------------------------------------------------------------
 
     @classmethod
-    def look(cls, lon_deg: float, lat_deg: float, fov_deg: float, width: int, height: int | None = None,
-             position=(0.0, 0.0, 0.0)) -> "PinholeCamera":
+    def look(
+        cls,
+        lon_deg: float,
+        lat_deg: float,
+        fov_deg: float,
+        width: int,
+        height: int | None = None,
+        position=(0.0, 0.0, 0.0),
+    ) -> PinholeCamera:
         """Pi_persp(lon, lat, fov) at `position` (default the panorama centre)."""
         height = width if height is None else height
         c2w = np.eye(4)
@@ -83,7 +90,7 @@ class PinholeCamera:
         """Horizontal field of view in degrees."""
         return math.degrees(2.0 * math.atan((self.width / 2.0) / self.K[0, 0]))
 
-    def scaled(self, width: int, height: int | None = None) -> "PinholeCamera":
+    def scaled(self, width: int, height: int | None = None) -> PinholeCamera:
         """Same camera at another resolution (intrinsics scaled to keep the field of view)."""
         height = round(self.height * width / self.width) if height is None else height
         S = np.diag([width / self.width, height / self.height, 1.0])
@@ -118,7 +125,7 @@ class PinholeCamera:
         return {"K": self.K.tolist(), "c2w": self.c2w.tolist(), "width": self.width, "height": self.height}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "PinholeCamera":
+    def from_dict(cls, d: dict) -> PinholeCamera:
         return cls(np.array(d["K"]), np.array(d["c2w"]), d["width"], d["height"])
 
 

@@ -63,8 +63,14 @@ def _check_pano(pano: np.ndarray) -> tuple[int, int]:
     return H, W
 
 
-def perspective_crop(pano: np.ndarray, lon_deg: float, lat_deg: float, fov_deg: float,
-                     out_hw: int | tuple[int, int], interp: str = "bilinear") -> tuple[np.ndarray, PinholeCamera]:
+def perspective_crop(
+    pano: np.ndarray,
+    lon_deg: float,
+    lat_deg: float,
+    fov_deg: float,
+    out_hw: int | tuple[int, int],
+    interp: str = "bilinear",
+) -> tuple[np.ndarray, PinholeCamera]:
     """Pinhole view Pi_persp(lon, lat, fov) of a panorama.
 
     Args:
@@ -155,8 +161,8 @@ def crop_sample_map(camera: PinholeCamera, pano_height: int) -> tuple[np.ndarray
         # cv2.resize (half-pixel centres) maps fine index X to coarse (X + 0.5)/s - 0.5,
         # so fine index X is output pixel X - s.
         size = ((nx + 2) * s, (ny + 2) * s)
-        lon = cv2.resize(lon_rel.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[s:s + h, s:s + w] + theta
-        lat = cv2.resize(lat_c.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[s:s + h, s:s + w]
+        lon = cv2.resize(lon_rel.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[s : s + h, s : s + w] + theta
+        lat = cv2.resize(lat_c.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[s : s + h, s : s + w]
     lon = lon.astype(np.float32, copy=False)
     lat = lat.astype(np.float32, copy=False)
     map_x = np.mod(lon * np.float32(W / TWO_PI) + np.float32(W / 2.0 - 0.5), np.float32(W))
@@ -171,10 +177,14 @@ def _footprint_box(camera: PinholeCamera, H: int) -> tuple[np.ndarray, np.ndarra
     n = 64
     t = np.linspace(0.0, 1.0, n)
     w, h = camera.width, camera.height
-    edge = np.concatenate([
-        np.stack([t * w, np.zeros(n)], 1), np.stack([t * w, np.full(n, h)], 1),
-        np.stack([np.zeros(n), t * h], 1), np.stack([np.full(n, w), t * h], 1),
-    ])
+    edge = np.concatenate(
+        [
+            np.stack([t * w, np.zeros(n)], 1),
+            np.stack([t * w, np.full(n, h)], 1),
+            np.stack([np.zeros(n), t * h], 1),
+            np.stack([np.full(n, w), t * h], 1),
+        ]
+    )
     K = camera.K
     rays = np.stack([(edge[:, 0] - K[0, 2]) / K[0, 0], (edge[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(edge))], 1)
     d = rays @ camera.c2w[:3, :3].T
@@ -204,8 +214,13 @@ def _footprint_box(camera: PinholeCamera, H: int) -> tuple[np.ndarray, np.ndarra
     return np.unique(cols) if u1 - u0 >= W else cols, rows
 
 
-def paste_to_equirect(image: np.ndarray, camera: PinholeCamera, pano_height: int | None = None,
-                      canvas: np.ndarray | None = None, interp: str = "bilinear") -> tuple[np.ndarray, np.ndarray]:
+def paste_to_equirect(
+    image: np.ndarray,
+    camera: PinholeCamera,
+    pano_height: int | None = None,
+    canvas: np.ndarray | None = None,
+    interp: str = "bilinear",
+) -> tuple[np.ndarray, np.ndarray]:
     """Inverse of `perspective_crop`: resample a pinhole image into an equirect canvas.
 
     Args:
@@ -256,8 +271,9 @@ def paste_to_equirect(image: np.ndarray, camera: PinholeCamera, pano_height: int
     return canvas, footprint
 
 
-def crop_for_mask(mask: np.ndarray, margin: float = 0.1, min_fov_deg: float = MIN_FOV_DEG,
-                  max_fov_deg: float = MAX_FOV_DEG) -> tuple[float, float, float]:
+def crop_for_mask(
+    mask: np.ndarray, margin: float = 0.1, min_fov_deg: float = MIN_FOV_DEG, max_fov_deg: float = MAX_FOV_DEG
+) -> tuple[float, float, float]:
     """Crop parameters (lon_deg, lat_deg, fov_deg) for a square crop around a panorama mask.
 
     The direction centres the mask: first the solid-angle-weighted mean of its pixel
@@ -285,8 +301,10 @@ def crop_for_mask(mask: np.ndarray, margin: float = 0.1, min_fov_deg: float = MI
     d = np.stack([cl * np.sin(lon), cl * np.cos(lon), np.sin(lat)], axis=1)
     centre = (d * cl[:, None]).sum(axis=0)
     if np.linalg.norm(centre) < 1e-9 * rows.size:
-        raise Pano3DError("the mask surrounds the camera (its directions average to nothing); "
-                          f"objects wider than {max_fov_deg:.0f} deg cannot be cropped - split the mask")
+        raise Pano3DError(
+            "the mask surrounds the camera (its directions average to nothing); "
+            f"objects wider than {max_fov_deg:.0f} deg cannot be cropped - split the mask"
+        )
     centre /= np.linalg.norm(centre)
     half = np.inf
     for _ in range(4):
@@ -320,5 +338,7 @@ def crop_for_mask(mask: np.ndarray, margin: float = 0.1, min_fov_deg: float = MI
 
 
 def _too_wide(need: float, limit: float) -> str:
-    return (f"the mask spans {need:.0f} deg after centring, more than the {limit:.0f} deg a crop can hold; "
-            "split it into several instances (e.g. one per wall section) or drop it")
+    return (
+        f"the mask spans {need:.0f} deg after centring, more than the {limit:.0f} deg a crop can hold; "
+        "split it into several instances (e.g. one per wall section) or drop it"
+    )

@@ -23,8 +23,15 @@ from pipeline.geometry.transforms import matrix_to_quat, polar_rotation, quat_mu
 SH_C0 = 0.28209479177387814
 _C1 = 0.4886025119029199
 _C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
-_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
-       -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
+_C3 = (
+    -0.5900435899266435,
+    2.890611442640554,
+    -0.4570457994644658,
+    0.3731763325901154,
+    -0.4570457994644658,
+    1.445305721320277,
+    -0.5900435899266435,
+)
 
 
 def rgb_to_sh_dc(rgb: np.ndarray) -> np.ndarray:
@@ -104,11 +111,11 @@ def sh_rotation_matrices(R: np.ndarray, degree: int) -> list[np.ndarray]:
     since each band is closed under rotation).
     """
     d = _fit_dirs()
-    Y = sh_basis(d, degree)              # Y(d)
+    Y = sh_basis(d, degree)  # Y(d)
     Yr = sh_basis(d @ np.asarray(R, dtype=np.float64), degree)  # Y(R^T d), row-vector form
     mats = []
-    for l in range(1, degree + 1):
-        sl = slice(l * l, (l + 1) ** 2)
+    for band in range(1, degree + 1):  # band l of the comments
+        sl = slice(band * band, (band + 1) ** 2)
         # Y_l(R^T d) = M_l Y_l(d), so f(R^T e) = c . M_l Y_l(e) and c' = M_l^T c. In row
         # form Y_rows M_l^T = Yr_rows: least squares gives M_l^T directly.
         M_T, *_ = np.linalg.lstsq(Y[:, sl], Yr[:, sl], rcond=None)
@@ -123,8 +130,8 @@ def rotate_sh(sh_rest: np.ndarray, R: np.ndarray) -> np.ndarray:
         return sh_rest.copy()
     degree = sh_degree_from_rest(sh_rest.shape[1])
     out = np.empty_like(sh_rest)
-    for l, D in enumerate(sh_rotation_matrices(R, degree), start=1):
-        sl = slice(l * l - 1, (l + 1) ** 2 - 1)
+    for band, D in enumerate(sh_rotation_matrices(R, degree), start=1):
+        sl = slice(band * band - 1, (band + 1) ** 2 - 1)
         out[:, sl, :] = np.einsum("jk,nkc->njc", D, sh_rest[:, sl, :])
     return out
 
@@ -154,12 +161,16 @@ class Gaussians:
         return np.einsum("nij,nj,nkj->nik", R, s2, R)
 
     @staticmethod
-    def concatenate(parts: "list[Gaussians]") -> "Gaussians":
+    def concatenate(parts: list[Gaussians]) -> Gaussians:
         degrees = {p.degree for p in parts}
         if len(degrees) > 1:
             raise ValueError(f"cannot concatenate Gaussians of different SH degrees {sorted(degrees)}")
-        return Gaussians(*(np.concatenate([getattr(p, f) for p in parts], axis=0) for f in
-                           ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest")))
+        return Gaussians(
+            *(
+                np.concatenate([getattr(p, f) for p in parts], axis=0)
+                for f in ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest")
+            )
+        )
 
 
 def transform_gaussians(g: Gaussians, T: np.ndarray) -> Gaussians:
@@ -183,8 +194,13 @@ def transform_gaussians(g: Gaussians, T: np.ndarray) -> Gaussians:
         quats = quat_multiply(matrix_to_quat(R), np.asarray(g.quats, dtype=np.float64))
         quats /= np.linalg.norm(quats, axis=1, keepdims=True)
         sh_rest = rotate_sh(g.sh_rest, R) if g.sh_rest.shape[1] else g.sh_rest.copy()
-        return replace(g, means=means, log_scales=np.asarray(g.log_scales, dtype=np.float64) + math.log(c),
-                       quats=quats, sh_rest=sh_rest)
+        return replace(
+            g,
+            means=means,
+            log_scales=np.asarray(g.log_scales, dtype=np.float64) + math.log(c),
+            quats=quats,
+            sh_rest=sh_rest,
+        )
     M = np.einsum("ij,njk->nik", A, quat_to_matrix(g.quats)) * np.exp(g.log_scales)[:, None, :]
     U, sv, _ = np.linalg.svd(M)
     # Sigma' = U diag(sv^2) U^T; flip one column where U is a reflection.

@@ -84,17 +84,45 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     # Branch per largest component; each row takes exactly one branch.
     s = 0.5 / r
     i = k == 0
-    q[i] = np.stack([0.5 * r[i], (m[i, 2, 1] - m[i, 1, 2]) * s[i], (m[i, 0, 2] - m[i, 2, 0]) * s[i],
-                     (m[i, 1, 0] - m[i, 0, 1]) * s[i]], axis=1)
+    q[i] = np.stack(
+        [
+            0.5 * r[i],
+            (m[i, 2, 1] - m[i, 1, 2]) * s[i],
+            (m[i, 0, 2] - m[i, 2, 0]) * s[i],
+            (m[i, 1, 0] - m[i, 0, 1]) * s[i],
+        ],
+        axis=1,
+    )
     i = k == 1
-    q[i] = np.stack([(m[i, 2, 1] - m[i, 1, 2]) * s[i], 0.5 * r[i], (m[i, 0, 1] + m[i, 1, 0]) * s[i],
-                     (m[i, 0, 2] + m[i, 2, 0]) * s[i]], axis=1)
+    q[i] = np.stack(
+        [
+            (m[i, 2, 1] - m[i, 1, 2]) * s[i],
+            0.5 * r[i],
+            (m[i, 0, 1] + m[i, 1, 0]) * s[i],
+            (m[i, 0, 2] + m[i, 2, 0]) * s[i],
+        ],
+        axis=1,
+    )
     i = k == 2
-    q[i] = np.stack([(m[i, 0, 2] - m[i, 2, 0]) * s[i], (m[i, 0, 1] + m[i, 1, 0]) * s[i], 0.5 * r[i],
-                     (m[i, 1, 2] + m[i, 2, 1]) * s[i]], axis=1)
+    q[i] = np.stack(
+        [
+            (m[i, 0, 2] - m[i, 2, 0]) * s[i],
+            (m[i, 0, 1] + m[i, 1, 0]) * s[i],
+            0.5 * r[i],
+            (m[i, 1, 2] + m[i, 2, 1]) * s[i],
+        ],
+        axis=1,
+    )
     i = k == 3
-    q[i] = np.stack([(m[i, 1, 0] - m[i, 0, 1]) * s[i], (m[i, 0, 2] + m[i, 2, 0]) * s[i],
-                     (m[i, 1, 2] + m[i, 2, 1]) * s[i], 0.5 * r[i]], axis=1)
+    q[i] = np.stack(
+        [
+            (m[i, 1, 0] - m[i, 0, 1]) * s[i],
+            (m[i, 0, 2] + m[i, 2, 0]) * s[i],
+            (m[i, 1, 2] + m[i, 2, 1]) * s[i],
+            0.5 * r[i],
+        ],
+        axis=1,
+    )
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     q[q[:, 0] < 0] *= -1
     return q.reshape(R.shape[:-2] + (4,))
@@ -104,12 +132,15 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product a * b of (..., 4) (w, x, y, z) quaternions (rotation b first, then a)."""
     aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
     bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
-    return np.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], axis=-1)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
 
 
 def yaw_matrix(yaw: float) -> np.ndarray:

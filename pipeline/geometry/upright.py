@@ -118,8 +118,9 @@ def segment_normals(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         Kinv = np.linalg.inv(cam.K)
         R = cam.c2w[:3, :3]
         # LSD's coordinates put pixel centres at integers; the camera's at + 0.5.
-        ends = [np.stack([seg[:, i] + 0.5, seg[:, i + 1] + 0.5, np.ones(len(seg))], axis=1) @ Kinv.T @ R.T
-                for i in (0, 2)]
+        ends = [
+            np.stack([seg[:, i] + 0.5, seg[:, i + 1] + 0.5, np.ones(len(seg))], axis=1) @ Kinv.T @ R.T for i in (0, 2)
+        ]
         n = np.cross(ends[0], ends[1])
         normals.append(n / np.linalg.norm(n, axis=1, keepdims=True))
         lengths.append(length)
@@ -153,7 +154,7 @@ def level(image: np.ndarray, rotation: np.ndarray, interp: str = "bilinear") -> 
     under a rotation about the camera, but must not be blended across edges)."""
     img = np.asarray(image)
     H = img.shape[0]
-    d = pixel_grid_directions(H) @ np.asarray(rotation, np.float64)        # rows: (C^T d)^T = d^T C
+    d = pixel_grid_directions(H) @ np.asarray(rotation, np.float64)  # rows: (C^T d)^T = d^T C
     u, v = direction_to_pixel(d, H)
     # One wrapped column on either side so bilinear reads across the seam.
     src = np.concatenate([img[:, -1:], img, img[:, :1]], axis=1)
@@ -195,8 +196,9 @@ def cap_mask(shape: tuple[int, int], caps: tuple[int, int]) -> np.ndarray:
     return out
 
 
-def level_box(box: tuple[float, float, float, float], rotation: np.ndarray, height: int,
-              samples: int = 32) -> tuple[float, float, float, float]:
+def level_box(
+    box: tuple[float, float, float, float], rotation: np.ndarray, height: int, samples: int = 32
+) -> tuple[float, float, float, float]:
     """A box prompt (x0, y0, x1, y1) in pixels of the tilted panorama (x0 > x1 when it
     wraps across the seam) as the box around its outline in the levelled one."""
     from pipeline.geometry.equirect import TWO_PI, direction_to_lonlat, pixel_to_direction
@@ -214,8 +216,12 @@ def level_box(box: tuple[float, float, float, float], rotation: np.ndarray, heig
     rel = np.angle(np.exp(1j * (lon - centre)))
     u = lambda a: float(np.mod((a / TWO_PI + 0.5) * W, W))  # noqa: E731
     v = (0.5 - lat / math.pi) * height
-    return u(centre + rel.min()), float(np.clip(v.min(), 0, height)), u(centre + rel.max()), float(
-        np.clip(v.max(), 0, height))
+    return (
+        u(centre + rel.min()),
+        float(np.clip(v.min(), 0, height)),
+        u(centre + rel.max()),
+        float(np.clip(v.max(), 0, height)),
+    )
 
 
 def upright_inputs(inputs, enabled: bool = True):
@@ -228,8 +234,14 @@ def upright_inputs(inputs, enabled: bool = True):
     pano = inputs.panorama
     caps = pole_caps(pano.rgb)
     void = cap_mask(pano.rgb.shape[:2], caps) if any(caps) else None
-    record = {"roll_deg": 0.0, "pitch_deg": 0.0, "rotation": np.eye(3).tolist(), "applied": False,
-              "lines": 0, "pole_caps": list(caps)}
+    record = {
+        "roll_deg": 0.0,
+        "pitch_deg": 0.0,
+        "rotation": np.eye(3).tolist(),
+        "applied": False,
+        "lines": 0,
+        "pole_caps": list(caps),
+    }
     if not enabled:
         record["skipped"] = "inputs.upright is off"
         return replace(inputs, panorama=replace(pano, void=void), upright=record)
@@ -237,22 +249,32 @@ def upright_inputs(inputs, enabled: bool = True):
     tilt = estimate_tilt(np.where(void[..., None], 0, pano.rgb).astype(np.uint8) if void is not None else pano.rgb)
     if tilt is None:
         record["skipped"] = "too few vertical lines to measure the tilt"
-        warnings.append("the panorama shows too few vertical lines to check that the camera was level; "
-                        "it is used as it is")
+        warnings.append(
+            "the panorama shows too few vertical lines to check that the camera was level; it is used as it is"
+        )
         return replace(inputs, panorama=replace(pano, void=void), upright=record, warnings=warnings)
     R = tilt.rotation
-    record.update(roll_deg=round(tilt.roll_deg, 3), pitch_deg=round(tilt.pitch_deg, 3), rotation=R.tolist(),
-                  lines=tilt.lines)
+    record.update(
+        roll_deg=round(tilt.roll_deg, 3), pitch_deg=round(tilt.pitch_deg, 3), rotation=R.tolist(), lines=tilt.lines
+    )
     if tilt.degrees <= LEVEL_MIN_DEG:
         return replace(inputs, panorama=replace(pano, void=void), upright=record)
     record["applied"] = True
-    warnings.append(f"the camera was tilted by {tilt.degrees:.1f} degrees (roll {tilt.roll_deg:+.1f}, pitch "
-                    f"{tilt.pitch_deg:+.1f}); the panorama, its depth and masks were levelled before "
-                    "reconstruction (transforms.json upright)")
+    warnings.append(
+        f"the camera was tilted by {tilt.degrees:.1f} degrees (roll {tilt.roll_deg:+.1f}, pitch "
+        f"{tilt.pitch_deg:+.1f}); the panorama, its depth and masks were levelled before "
+        "reconstruction (transforms.json upright)"
+    )
     depth = None if pano.depth is None else level(pano.depth, R, "nearest")
-    levelled = replace(pano, rgb=level(pano.rgb, R), depth=depth,
-                       void=None if void is None else level(void, R, "nearest"))
-    instances = [replace(i, mask=None if i.mask is None else level(np.asarray(i.mask, bool), R, "nearest"),
-                         box=None if i.box is None else level_box(i.box, R, pano.height))
-                 for i in inputs.instances]
+    levelled = replace(
+        pano, rgb=level(pano.rgb, R), depth=depth, void=None if void is None else level(void, R, "nearest")
+    )
+    instances = [
+        replace(
+            i,
+            mask=None if i.mask is None else level(np.asarray(i.mask, bool), R, "nearest"),
+            box=None if i.box is None else level_box(i.box, R, pano.height),
+        )
+        for i in inputs.instances
+    ]
     return replace(inputs, panorama=levelled, instances=instances, upright=record, warnings=warnings)

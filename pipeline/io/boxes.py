@@ -54,20 +54,24 @@ def mask_box(mask: np.ndarray) -> Box:
 
 
 def _parse_box(name: str, value, width: int, height: int, where: str) -> Box:
-    ok = (isinstance(value, (list, tuple)) and len(value) == 4
-          and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value))
+    ok = (
+        isinstance(value, (list, tuple))
+        and len(value) == 4
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
+    )
     if not ok:
         raise Pano3DError(f"{where}: box of {name!r} is {value!r}; give [x0, y0, x1, y1] in panorama pixels")
     x0, y0, x1, y1 = map(float, value)
     if not (0 <= x0 <= width and 0 <= x1 <= width and 0 <= y0 < y1 <= height) or x0 == x1:
-        raise Pano3DError(f"{where}: box of {name!r} is {list(value)}, outside the {width} x {height} panorama or "
-                          f"empty; need 0 <= x <= {width}, 0 <= y0 < y1 <= {height}, x0 != x1 (x0 > x1 wraps "
-                          "across the seam)")
+        raise Pano3DError(
+            f"{where}: box of {name!r} is {list(value)}, outside the {width} x {height} panorama or "
+            f"empty; need 0 <= x <= {width}, 0 <= y0 < y1 <= {height}, x0 != x1 (x0 > x1 wraps "
+            "across the seam)"
+        )
     return x0, y0, x1, y1
 
 
-def instances_from_boxes(data, file_shape: tuple[int, int], height: int,
-                         where: str = "boxes JSON") -> list[Instance]:
+def instances_from_boxes(data, file_shape: tuple[int, int], height: int, where: str = "boxes JSON") -> list[Instance]:
     """Box-prompt Instances (mask None) from parsed boxes.json.
 
     file_shape: (h, w) of the panorama file the boxes were drawn on; height: H of the
@@ -75,14 +79,13 @@ def instances_from_boxes(data, file_shape: tuple[int, int], height: int,
     stay right when the panorama was resampled to exact 2:1.
     """
     if not isinstance(data, dict) or not data:
-        raise Pano3DError(f"{where} must be a non-empty object {{\"instance\": [x0, y0, x1, y1], ...}}")
+        raise Pano3DError(f'{where} must be a non-empty object {{"instance": [x0, y0, x1, y1], ...}}')
     h, w = file_shape
     sx, sy = 2 * height / w, height / h
     instances = []
     for name, value in data.items():
         x0, y0, x1, y1 = _parse_box(name, value, w, h, where)
-        instances.append(Instance(name=name, label=label_from_name(name),
-                                  box=(x0 * sx, y0 * sy, x1 * sx, y1 * sy)))
+        instances.append(Instance(name=name, label=label_from_name(name), box=(x0 * sx, y0 * sy, x1 * sx, y1 * sy)))
     return instances
 
 

@@ -34,13 +34,18 @@ def _pick_image(data: dict, annotations: list[dict], view: str, where: str) -> l
     image_ids = {a.get("image_id") for a in annotations}
     if len(image_ids) <= 1:
         return annotations
-    stems = {img.get("id"): PurePath(str(img.get("file_name", ""))).stem for img in data.get("images", [])
-             if isinstance(img, dict)}
+    stems = {
+        img.get("id"): PurePath(str(img.get("file_name", ""))).stem
+        for img in data.get("images", [])
+        if isinstance(img, dict)
+    }
     chosen = [i for i in image_ids if stems.get(i) == view]
     if len(chosen) != 1:
-        raise Pano3DError(f"{where} has annotations for {len(image_ids)} images and none (or several) named "
-                          f"'{view}'; keep only this panorama's annotations, or name its image entry after the "
-                          "panorama file")
+        raise Pano3DError(
+            f"{where} has annotations for {len(image_ids)} images and none (or several) named "
+            f"'{view}'; keep only this panorama's annotations, or name its image entry after the "
+            "panorama file"
+        )
     return [a for a in annotations if a.get("image_id") == chosen[0]]
 
 
@@ -49,12 +54,16 @@ def _records(data: Any, view: str, where: str) -> list[tuple[dict, str | None, s
     if isinstance(data, dict) and isinstance(data.get("annotations"), list):
         annotations = [a for a in data["annotations"] if isinstance(a, dict)]
         categories = {c.get("id"): c.get("name") for c in data.get("categories", []) if isinstance(c, dict)}
-        return [(a.get("segmentation"), None, categories.get(a.get("category_id")))
-                for a in _pick_image(data, annotations, view, where)]
+        return [
+            (a.get("segmentation"), None, categories.get(a.get("category_id")))
+            for a in _pick_image(data, annotations, view, where)
+        ]
     if isinstance(data, list) and all(isinstance(r, dict) for r in data):
         return [(r.get("segmentation"), r.get("name"), r.get("label")) for r in data]
-    raise Pano3DError(f"{where} is neither a COCO annotations file (an object with \"annotations\") nor a list of "
-                      "SAM records with \"segmentation\"; export COCO JSON with RLE masks")
+    raise Pano3DError(
+        f'{where} is neither a COCO annotations file (an object with "annotations") nor a list of '
+        'SAM records with "segmentation"; export COCO JSON with RLE masks'
+    )
 
 
 def instances_from_coco(data: Any, view: str = "pano", where: str = "COCO JSON") -> list[Instance]:
@@ -64,8 +73,9 @@ def instances_from_coco(data: Any, view: str = "pano", where: str = "COCO JSON")
         raise Pano3DError(f"{where} has no annotation for this panorama; add one RLE mask per object")
     masks = [decode_rle(seg, f"{where} annotation {i}") for i, (seg, _, _) in enumerate(records)]
     names = [_text(name) for _, name, _ in records]
-    labels = [_text(label) or (label_from_name(name) if name else "object")
-              for (_, _, label), name in zip(records, names)]
+    labels = [
+        _text(label) or (label_from_name(name) if name else "object") for (_, _, label), name in zip(records, names)
+    ]
     unnamed = [i for i, name in enumerate(names) if name is None]
     for i, name in zip(unnamed, numbered_names([labels[i] for i in unnamed])):
         names[i] = name

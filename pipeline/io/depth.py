@@ -23,31 +23,42 @@ def _read_npy(path: Path) -> np.ndarray:
     except FileNotFoundError:
         raise Pano3DError(f"depth {path} does not exist; check the path") from None
     except (ValueError, OSError) as exc:
-        raise Pano3DError(f"depth {path} is not a readable .npy array ({exc}); save it with numpy.save "
-                          "as float32 metres") from None
+        raise Pano3DError(
+            f"depth {path} is not a readable .npy array ({exc}); save it with numpy.save as float32 metres"
+        ) from None
     if not np.issubdtype(arr.dtype, np.floating):
-        raise Pano3DError(f"depth {path} holds {arr.dtype} values; .npy depth must be float metres "
-                          "(divide millimetres by 1000 and save as float32)")
+        raise Pano3DError(
+            f"depth {path} holds {arr.dtype} values; .npy depth must be float metres "
+            "(divide millimetres by 1000 and save as float32)"
+        )
     return arr
 
 
 def _read_image_depth(path: Path) -> np.ndarray:
     img = decode_image(path, "depth")
-    if img.ndim == 3 and img.shape[2] > 1 and not all(np.array_equal(img[..., 0], img[..., c])
-                                                      for c in range(1, img.shape[2])):
-        raise Pano3DError(f"depth {path} has {img.shape[2]} different channels; depth must be a single-channel "
-                          "image (16-bit PNG in millimetres)")
+    if (
+        img.ndim == 3
+        and img.shape[2] > 1
+        and not all(np.array_equal(img[..., 0], img[..., c]) for c in range(1, img.shape[2]))
+    ):
+        raise Pano3DError(
+            f"depth {path} has {img.shape[2]} different channels; depth must be a single-channel "
+            "image (16-bit PNG in millimetres)"
+        )
     img = img[..., 0] if img.ndim == 3 else img
     if img.dtype == np.uint16:
         return np.where(img == 0, np.nan, img.astype(np.float32) / 1000.0)
     if img.dtype in (np.float32, np.float64):
         return img
-    raise Pano3DError(f"depth {path} is a {img.dtype} image; 8 bits cannot hold millimetres - save a 16-bit "
-                      "PNG in millimetres (0 = unknown) or a .npy in metres")
+    raise Pano3DError(
+        f"depth {path} is a {img.dtype} image; 8 bits cannot hold millimetres - save a 16-bit "
+        "PNG in millimetres (0 = unknown) or a .npy in metres"
+    )
 
 
-def load_depth(source: str | Path, shape: tuple[int, int], *,
-               aspect_tolerance: float = 0.01) -> tuple[np.ndarray, list[str]]:
+def load_depth(
+    source: str | Path, shape: tuple[int, int], *, aspect_tolerance: float = 0.01
+) -> tuple[np.ndarray, list[str]]:
     """Read panorama depth and fit it to the panorama.
 
     Args:
@@ -67,8 +78,10 @@ def load_depth(source: str | Path, shape: tuple[int, int], *,
     if depth.shape != (H, W):
         h, w = depth.shape
         if aspect_deviation(h, w) > aspect_tolerance:
-            raise Pano3DError(f"depth {path} is {w} x {h} pixels but the panorama is {W} x {H}; depth must be an "
-                              "equirectangular 2:1 map of the same view")
+            raise Pano3DError(
+                f"depth {path} is {w} x {h} pixels but the panorama is {W} x {H}; depth must be an "
+                "equirectangular 2:1 map of the same view"
+            )
         depth = resize_nearest(depth, H, W)
         warnings.append(f"depth {path} is {w} x {h} pixels; resized to the panorama's {W} x {H} (nearest)")
     return depth, warnings

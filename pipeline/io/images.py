@@ -63,10 +63,14 @@ def decode_image(source: ImageSource, what: str) -> np.ndarray:
         img = None
     if img is None:
         if data[:4] == _EXR_MAGIC:
-            raise Pano3DError(f"{what} {source_name(source)} is OpenEXR, which this OpenCV build cannot read; "
-                              "convert it to a 16-bit PNG (or .npy for depth)")
-        raise Pano3DError(f"{what} {source_name(source)} is not an image that can be read; "
-                          "save it as PNG or JPEG (WebP, TIFF and EXR also work)")
+            raise Pano3DError(
+                f"{what} {source_name(source)} is OpenEXR, which this OpenCV build cannot read; "
+                "convert it to a 16-bit PNG (or .npy for depth)"
+            )
+        raise Pano3DError(
+            f"{what} {source_name(source)} is not an image that can be read; "
+            "save it as PNG or JPEG (WebP, TIFF and EXR also work)"
+        )
     if img.ndim == 3 and img.shape[2] == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     elif img.ndim == 3 and img.shape[2] == 4:

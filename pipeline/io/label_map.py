@@ -39,16 +39,21 @@ def read_label_map(path: str | Path) -> np.ndarray:
     except FileNotFoundError:
         raise Pano3DError(f"label map {path} does not exist; check the path") from None
     except (UnidentifiedImageError, OSError) as exc:
-        raise Pano3DError(f"label map {path} is not a readable image ({exc}); save it as an 8- or 16-bit "
-                          "single-channel PNG (0 = background)") from None
+        raise Pano3DError(
+            f"label map {path} is not a readable image ({exc}); save it as an 8- or 16-bit "
+            "single-channel PNG (0 = background)"
+        ) from None
     if arr.ndim == 3:
         if not all(np.array_equal(arr[..., 0], arr[..., c]) for c in range(1, min(arr.shape[2], 3))):
-            raise Pano3DError(f"label map {path} is a colour image ({mode}); a label map must be a single-channel "
-                              "8/16-bit PNG whose value is the instance id (0 = background), not colour-coded")
+            raise Pano3DError(
+                f"label map {path} is a colour image ({mode}); a label map must be a single-channel "
+                "8/16-bit PNG whose value is the instance id (0 = background), not colour-coded"
+            )
         arr = arr[..., 0]
     if not np.issubdtype(arr.dtype, np.integer):
-        raise Pano3DError(f"label map {path} has {arr.dtype} values; instance ids must be integers in an "
-                          "8- or 16-bit PNG")
+        raise Pano3DError(
+            f"label map {path} has {arr.dtype} values; instance ids must be integers in an 8- or 16-bit PNG"
+        )
     arr = arr.astype(np.int64)
     if arr.min() < 0:
         raise Pano3DError(f"label map {path} has negative ids; use 0 for background and 1, 2, ... for instances")
@@ -59,16 +64,19 @@ def _entry(key: str, value, path) -> tuple[int, LabelEntry]:
     try:
         k = int(key)
     except ValueError:
-        raise Pano3DError(f"labels JSON {path}: key {key!r} is not an instance id; keys are the label map's "
-                          "values as strings, e.g. \"1\"") from None
+        raise Pano3DError(
+            f"labels JSON {path}: key {key!r} is not an instance id; keys are the label map's "
+            'values as strings, e.g. "1"'
+        ) from None
     if isinstance(value, str) and value.strip():
         return k, (None, value.strip())
     if isinstance(value, dict) and set(value) <= {"name", "label"} and value:
         name, label = value.get("name"), value.get("label")
         if all(v is None or (isinstance(v, str) and v.strip()) for v in (name, label)):
             return k, (name.strip() if name else None, label.strip() if label else None)
-    raise Pano3DError(f"labels JSON {path}: id {key} has {value!r}; give a label (\"chair\") or "
-                      "{\"name\": \"chair_1\", \"label\": \"chair\"}")
+    raise Pano3DError(
+        f'labels JSON {path}: id {key} has {value!r}; give a label ("chair") or {{"name": "chair_1", "label": "chair"}}'
+    )
 
 
 def load_labels_json(path: str | Path) -> dict[int, LabelEntry]:
@@ -80,12 +88,13 @@ def load_labels_json(path: str | Path) -> dict[int, LabelEntry]:
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise Pano3DError(f"labels JSON {path} is not valid JSON ({exc}); fix the file") from None
     if not isinstance(data, dict):
-        raise Pano3DError(f"labels JSON {path} must be an object mapping ids to labels, e.g. {{\"1\": \"chair\"}}")
+        raise Pano3DError(f'labels JSON {path} must be an object mapping ids to labels, e.g. {{"1": "chair"}}')
     return dict(_entry(k, v, path) for k, v in data.items())
 
 
-def instances_from_label_map(ids: np.ndarray, labels: dict[int, LabelEntry] | None = None,
-                             where: str = "label map") -> tuple[list[Instance], list[str]]:
+def instances_from_label_map(
+    ids: np.ndarray, labels: dict[int, LabelEntry] | None = None, where: str = "label map"
+) -> tuple[list[Instance], list[str]]:
     """One Instance per non-zero id of an (h, w) id map, in id order (masks at the map's size)."""
     present = [int(k) for k in np.unique(ids) if k != 0]
     if not present:
@@ -97,8 +106,9 @@ def instances_from_label_map(ids: np.ndarray, labels: dict[int, LabelEntry] | No
         warnings.append(f"labels JSON names id(s) {', '.join(map(str, unused))} that {where} does not contain; ignored")
     missing = [k for k in present if k not in labels] if labels else []
     if missing:
-        warnings.append(f"{where} id(s) {', '.join(map(str, missing))} have no entry in the labels JSON; "
-                        "labelled 'object'")
+        warnings.append(
+            f"{where} id(s) {', '.join(map(str, missing))} have no entry in the labels JSON; labelled 'object'"
+        )
     entries = {k: labels.get(k, (f"object_{k}", "object")) for k in present}
     # Ids with a label but no name are numbered per label, in id order.
     unnamed = [k for k in present if entries[k][0] is None]

@@ -24,22 +24,32 @@ from pipeline.scene import Instance, SceneInputs
 MASK_SOURCES = {"masks": "--masks", "label_map": "--label-map", "coco": "--coco", "boxes": "--boxes"}
 
 
-def _instances(kind: str, path: str | Path, labels: str | Path | None, view: str,
-               file_shape: tuple[int, int], height: int) -> tuple[list[Instance], list[str]]:
+def _instances(
+    kind: str, path: str | Path, labels: str | Path | None, view: str, file_shape: tuple[int, int], height: int
+) -> tuple[list[Instance], list[str]]:
     """Instances from one mask source (masks at the source's size; boxes scaled)."""
     if kind == "masks":
         return read_mask_folder(path)
     if kind == "label_map":
-        return instances_from_label_map(read_label_map(path), load_labels_json(labels) if labels else None,
-                                        f"label map {path}")
+        return instances_from_label_map(
+            read_label_map(path), load_labels_json(labels) if labels else None, f"label map {path}"
+        )
     if kind == "coco":
         return load_coco(path, view), []
     return load_boxes(path, file_shape, height), []
 
 
-def load_inputs(source: ImageSource, *, masks: str | Path | None = None, label_map: str | Path | None = None,
-                labels: str | Path | None = None, coco: str | Path | None = None, boxes: str | Path | None = None,
-                depth: str | Path | None = None, config: InputConfig | None = None) -> SceneInputs:
+def load_inputs(
+    source: ImageSource,
+    *,
+    masks: str | Path | None = None,
+    label_map: str | Path | None = None,
+    labels: str | Path | None = None,
+    coco: str | Path | None = None,
+    boxes: str | Path | None = None,
+    depth: str | Path | None = None,
+    config: InputConfig | None = None,
+) -> SceneInputs:
     """Load and validate everything a run starts from.
 
     source: a scene folder (its masks/<view>/ is the mask source unless one of the
@@ -52,13 +62,13 @@ def load_inputs(source: ImageSource, *, masks: str | Path | None = None, label_m
     Raises Pano3DError with what is wrong and what to do, for every bad input.
     """
     config = config or InputConfig()
-    given = {k: v for k, v in (("masks", masks), ("label_map", label_map), ("coco", coco), ("boxes", boxes))
-             if v is not None}
+    given = {
+        k: v for k, v in (("masks", masks), ("label_map", label_map), ("coco", coco), ("boxes", boxes)) if v is not None
+    }
     if labels is not None and label_map is None:
         raise Pano3DError("a labels JSON names the ids of a label map; add --label-map or drop --labels")
     if len(given) > 1:
-        raise Pano3DError(f"several mask sources given ({', '.join(MASK_SOURCES[k] for k in given)}); "
-                          "give exactly one")
+        raise Pano3DError(f"several mask sources given ({', '.join(MASK_SOURCES[k] for k in given)}); give exactly one")
     warnings: list[str] = []
     gt = None
     is_folder = not isinstance(source, (bytes, bytearray, memoryview)) and Path(source).is_dir()
@@ -70,14 +80,18 @@ def load_inputs(source: ImageSource, *, masks: str | Path | None = None, label_m
         if given:
             warnings.append(f"using {MASK_SOURCES[next(iter(given))]} instead of the scene folder's masks")
         elif folder.masks is None:
-            raise Pano3DError(f"scene folder {source} has no masks/{view}/ folder; add one PNG per instance there, "
-                              "or give --masks, --label-map, --coco or --boxes")
+            raise Pano3DError(
+                f"scene folder {source} has no masks/{view}/ folder; add one PNG per instance there, "
+                "or give --masks, --label-map, --coco or --boxes"
+            )
         else:
             given = {"masks": folder.masks}
     else:
         if not given:
-            raise Pano3DError("a panorama needs its instances: give one of --masks DIR, --label-map PNG, "
-                              "--coco JSON or --boxes JSON (or pass a scene folder)")
+            raise Pano3DError(
+                "a panorama needs its instances: give one of --masks DIR, --label-map PNG, "
+                "--coco JSON or --boxes JSON (or pass a scene folder)"
+            )
         pano_source, view = source, None
     panorama, file_shape, more = read_panorama(pano_source, aspect_tolerance=config.aspect_tolerance, name=view)
     warnings += more
@@ -90,9 +104,14 @@ def load_inputs(source: ImageSource, *, masks: str | Path | None = None, label_m
     warnings += more
     instances, more, skipped = validate_instances(found, (H, W), config)
     camera_height = gt.get("camera_height") if gt else None
-    return SceneInputs(panorama=panorama, instances=instances,
-                       camera_height=float(camera_height) if isinstance(camera_height, (int, float)) else None,
-                       gt=gt, warnings=warnings + more, skipped=skipped)
+    return SceneInputs(
+        panorama=panorama,
+        instances=instances,
+        camera_height=float(camera_height) if isinstance(camera_height, (int, float)) else None,
+        gt=gt,
+        warnings=warnings + more,
+        skipped=skipped,
+    )
 
 
 def load_scene_folder(path: str | Path, config: InputConfig | None = None) -> SceneInputs:

@@ -40,13 +40,16 @@ def read_mask_folder(folder: str | Path) -> tuple[list[Instance], list[str]]:
     label = the stem without a trailing _<n>. Other files are listed in a warning."""
     folder = Path(folder)
     if not folder.is_dir():
-        raise Pano3DError(f"mask folder {folder} does not exist or is not a folder; give a folder with one PNG "
-                          "per instance (255 inside)")
+        raise Pano3DError(
+            f"mask folder {folder} does not exist or is not a folder; give a folder with one PNG "
+            "per instance (255 inside)"
+        )
     files = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
     masks = [p for p in files if p.suffix.lower() in MASK_SUFFIXES]
     others = [p.name for p in files if p.suffix.lower() not in MASK_SUFFIXES]
     warnings = [f"ignored {len(others)} non-PNG file(s) in {folder}: {', '.join(others)}"] if others else []
     if not masks:
-        raise Pano3DError(f"mask folder {folder} holds no PNG masks; put one <instance>.png per object in it "
-                          "(255 inside, 0 outside)")
+        raise Pano3DError(
+            f"mask folder {folder} holds no PNG masks; put one <instance>.png per object in it (255 inside, 0 outside)"
+        )
     return [Instance(name=p.stem, label=label_from_name(p.stem), mask=read_mask(p)) for p in masks], warnings

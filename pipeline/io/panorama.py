@@ -44,8 +44,9 @@ def to_rgb8(img: np.ndarray, name: str) -> tuple[np.ndarray, list[str]]:
         alpha = img[..., -1]
         opaque = {np.dtype(np.uint8): 255, np.dtype(np.uint16): 65535}.get(alpha.dtype, 1.0)
         if np.any(alpha < opaque):
-            warnings.append(f"panorama {name} has transparent pixels; the alpha channel is ignored and their "
-                            "stored colour is used")
+            warnings.append(
+                f"panorama {name} has transparent pixels; the alpha channel is ignored and their stored colour is used"
+            )
         img = img[..., :-1]
     if img.shape[2] == 1:
         img = np.repeat(img, 3, axis=2)
@@ -57,8 +58,10 @@ def to_rgb8(img: np.ndarray, name: str) -> tuple[np.ndarray, list[str]]:
         finite = np.nan_to_num(img.astype(np.float32), nan=0.0, posinf=1.0, neginf=0.0)
         bright = float(np.mean(finite.max(axis=2) > 1.0))
         if bright > _CLIP_REPORT:
-            warnings.append(f"panorama {name}: {bright:.0%} of the pixels are brighter than 1.0 and were clipped; "
-                            "tone-map the HDR image to 8-bit yourself for better colours")
+            warnings.append(
+                f"panorama {name}: {bright:.0%} of the pixels are brighter than 1.0 and were clipped; "
+                "tone-map the HDR image to 8-bit yourself for better colours"
+            )
         rgb = _srgb_encode(np.clip(finite, 0.0, 1.0))
         return np.round(rgb * 255.0).astype(np.uint8), warnings
     raise Pano3DError(f"panorama {name} has {img.dtype} pixels; save it as 8- or 16-bit PNG or JPEG")
@@ -78,14 +81,16 @@ def to_equirect(rgb: np.ndarray, name: str, aspect_tolerance: float) -> tuple[np
             f"panorama {name} is {w} x {h} pixels ({w / h:.3f}:1); an equirectangular 360 x 180 deg panorama "
             f"must be 2:1 (width = 2 x height, within {aspect_tolerance:.0%}), e.g. {2 * h} x {h}; export the "
             "full equirectangular image from your camera or stitcher (cube maps, crops and partial "
-            "panoramas are not supported)")
+            "panoramas are not supported)"
+        )
     interp = cv2.INTER_AREA if w > 2 * h else cv2.INTER_LINEAR
     out = cv2.resize(rgb, (2 * h, h), interpolation=interp)
     return out, [f"panorama {name} is {w} x {h} pixels, {dev:.2%} off 2:1; resampled to {2 * h} x {h}"]
 
 
-def read_panorama(source: ImageSource, *, aspect_tolerance: float = 0.01,
-                  name: str | None = None) -> tuple[Panorama, tuple[int, int], list[str]]:
+def read_panorama(
+    source: ImageSource, *, aspect_tolerance: float = 0.01, name: str | None = None
+) -> tuple[Panorama, tuple[int, int], list[str]]:
     """`load_panorama`, also returning the file's own (h, w) (box prompts are drawn on it)."""
     label = source_name(source)
     raw = decode_image(source, "panorama")
@@ -95,8 +100,9 @@ def read_panorama(source: ImageSource, *, aspect_tolerance: float = 0.01,
     return Panorama(rgb=rgb, name=view, source=label), raw.shape[:2], warnings + more
 
 
-def load_panorama(source: ImageSource, *, aspect_tolerance: float = 0.01,
-                  name: str | None = None) -> tuple[Panorama, list[str]]:
+def load_panorama(
+    source: ImageSource, *, aspect_tolerance: float = 0.01, name: str | None = None
+) -> tuple[Panorama, list[str]]:
     """Read a panorama file or upload (JPEG, PNG 8/16-bit, WebP, TIFF, EXR where OpenCV
     has it, HDR) as a `Panorama` with (H, 2H, 3) uint8 RGB.
 

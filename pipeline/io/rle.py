@@ -71,8 +71,7 @@ def encode_rle(mask: np.ndarray, compressed: bool = True) -> dict:
     if mask.ndim != 2:
         raise ValueError(f"a mask must be (h, w), got shape {mask.shape}")
     runs = _runs(mask)
-    return {"size": [int(mask.shape[0]), int(mask.shape[1])],
-            "counts": counts_to_string(runs) if compressed else runs}
+    return {"size": [int(mask.shape[0]), int(mask.shape[1])], "counts": counts_to_string(runs) if compressed else runs}
 
 
 def decode_rle(rle: dict, where: str = "RLE") -> np.ndarray:
@@ -83,8 +82,10 @@ def decode_rle(rle: dict, where: str = "RLE") -> np.ndarray:
             `where` names the record in the message.
     """
     if not isinstance(rle, dict) or "size" not in rle or "counts" not in rle:
-        raise Pano3DError(f"{where}: a segmentation must be an RLE object {{\"size\": [h, w], \"counts\": ...}}; "
-                          "polygon segmentations are not supported - export the masks as RLE")
+        raise Pano3DError(
+            f'{where}: a segmentation must be an RLE object {{"size": [h, w], "counts": ...}}; '
+            "polygon segmentations are not supported - export the masks as RLE"
+        )
     size = rle["size"]
     if not (isinstance(size, (list, tuple)) and len(size) == 2 and all(isinstance(s, int) and s > 0 for s in size)):
         raise Pano3DError(f"{where}: RLE size must be [height, width] in pixels, got {size!r}")
@@ -96,12 +97,15 @@ def decode_rle(rle: dict, where: str = "RLE") -> np.ndarray:
         elif not (isinstance(counts, list) and all(isinstance(c, int) for c in counts)):
             raise ValueError("counts must be a string or a list of integers")
     except (ValueError, UnicodeDecodeError) as exc:
-        raise Pano3DError(f"{where}: unreadable RLE counts ({exc}); write them with pycocotools or SAM's "
-                          "coco_rle output") from None
+        raise Pano3DError(
+            f"{where}: unreadable RLE counts ({exc}); write them with pycocotools or SAM's coco_rle output"
+        ) from None
     runs = np.asarray(counts, dtype=np.int64)
     if runs.size and (runs.min() < 0 or runs.sum() != h * w):
-        raise Pano3DError(f"{where}: RLE counts cover {int(runs.sum())} pixels with {int((runs < 0).sum())} negative "
-                          f"runs, but size {h} x {w} has {h * w}; the size and counts do not belong together")
+        raise Pano3DError(
+            f"{where}: RLE counts cover {int(runs.sum())} pixels with {int((runs < 0).sum())} negative "
+            f"runs, but size {h} x {w} has {h * w}; the size and counts do not belong together"
+        )
     if not runs.size and h * w:
         raise Pano3DError(f"{where}: RLE counts are empty for a {h} x {w} mask; give at least one run")
     values = np.arange(runs.size) % 2 == 1

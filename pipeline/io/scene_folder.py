@@ -47,7 +47,7 @@ def _read_json(path: Path, what: str):
 def _check_poses(path: Path, view: str) -> list[str]:
     poses = _read_json(path, "poses")
     if not isinstance(poses, dict):
-        raise Pano3DError(f"poses {path} must map view names to 4x4 matrices, e.g. {{\"{view}\": [[1,0,0,0], ...]}}")
+        raise Pano3DError(f'poses {path} must map view names to 4x4 matrices, e.g. {{"{view}": [[1,0,0,0], ...]}}')
     if view not in poses:
         return [f"{path} has no pose for view '{view}'; the view is taken as the world origin"]
     try:
@@ -55,11 +55,14 @@ def _check_poses(path: Path, view: str) -> list[str]:
     except (TypeError, ValueError):
         pose = np.zeros(0)
     if pose.shape != (4, 4):
-        raise Pano3DError(f"poses {path}: the pose of '{view}' must be a 4x4 panorama-to-world matrix, "
-                          f"got shape {pose.shape}")
+        raise Pano3DError(
+            f"poses {path}: the pose of '{view}' must be a 4x4 panorama-to-world matrix, got shape {pose.shape}"
+        )
     if not np.allclose(pose, np.eye(4), atol=1e-6):
-        return [f"{path}: the pose of '{view}' is not the identity; poses are ignored for a single view "
-                "(the panorama centre is the world origin)"]
+        return [
+            f"{path}: the pose of '{view}' is not the identity; poses are ignored for a single view "
+            "(the panorama centre is the world origin)"
+        ]
     return []
 
 
@@ -68,21 +71,31 @@ def scan_scene_folder(path: str | Path) -> SceneFolder:
     root = Path(path)
     pano_dir = root / "panoramas"
     if not pano_dir.is_dir():
-        raise Pano3DError(f"{root} is not a scene folder: it has no panoramas/ folder; expected "
-                          "panoramas/<view>.png, masks/<view>/<instance>.png (see docs/conventions.md section 7), "
-                          "or give a panorama file with --masks/--label-map/--coco/--boxes")
+        raise Pano3DError(
+            f"{root} is not a scene folder: it has no panoramas/ folder; expected "
+            "panoramas/<view>.png, masks/<view>/<instance>.png (see docs/conventions.md section 7), "
+            "or give a panorama file with --masks/--label-map/--coco/--boxes"
+        )
     panoramas = sorted(p for p in pano_dir.iterdir() if p.is_file() and p.suffix.lower() in PANORAMA_SUFFIXES)
     if not panoramas:
         raise Pano3DError(f"{pano_dir} holds no panorama; put the equirectangular image there as <view>.png or .jpg")
     first = panoramas[0]
     folder = SceneFolder(root=root, view=first.stem, panorama=first)
     if len(panoramas) > 1:
-        folder.warnings.append(f"{root} has {len(panoramas)} panoramas; multi-panorama support is not there yet, "
-                               f"so only the first, {first.name}, is used")
+        folder.warnings.append(
+            f"{root} has {len(panoramas)} panoramas; multi-panorama support is not there yet, "
+            f"so only the first, {first.name}, is used"
+        )
     masks = root / "masks" / first.stem
     folder.masks = masks if masks.is_dir() else None
-    folder.depth = next((root / "depth" / f"{first.stem}{s}" for s in DEPTH_SUFFIXES
-                         if (root / "depth" / f"{first.stem}{s}").is_file()), None)
+    folder.depth = next(
+        (
+            root / "depth" / f"{first.stem}{s}"
+            for s in DEPTH_SUFFIXES
+            if (root / "depth" / f"{first.stem}{s}").is_file()
+        ),
+        None,
+    )
     if (root / "poses.json").is_file():
         folder.warnings += _check_poses(root / "poses.json", first.stem)
     if (root / "gt.json").is_file():

@@ -38,14 +38,18 @@ def _fit_masks(instances: list[Instance], shape: tuple[int, int], tolerance: flo
             if mask.shape != (H, W):
                 h, w = mask.shape
                 if aspect_deviation(h, w) > tolerance:
-                    raise Pano3DError(f"mask of {inst.name!r} is {w} x {h} pixels but the panorama is {W} x {H}; "
-                                      "masks must cover the whole panorama (2:1), at its size or scaled")
+                    raise Pano3DError(
+                        f"mask of {inst.name!r} is {w} x {h} pixels but the panorama is {W} x {H}; "
+                        "masks must cover the whole panorama (2:1), at its size or scaled"
+                    )
                 mask = resize_nearest(mask.astype(bool), H, W)
                 resized.setdefault((w, h), []).append(inst.name)
             mask = mask.astype(bool, copy=False)
         out.append(Instance(inst.name, inst.label, mask, inst.box))
-    warnings = [f"{len(names)} mask(s) of {w} x {h} pixels resized to the panorama's {W} x {H} (nearest): "
-                f"{', '.join(names)}" for (w, h), names in resized.items()]
+    warnings = [
+        f"{len(names)} mask(s) of {w} x {h} pixels resized to the panorama's {W} x {H} (nearest): {', '.join(names)}"
+        for (w, h), names in resized.items()
+    ]
     return out, warnings
 
 
@@ -75,8 +79,9 @@ def _unique(names: list[str]) -> tuple[list[str], list[str]]:
     return out, warnings
 
 
-def validate_instances(instances: list[Instance], shape: tuple[int, int],
-                       config: InputConfig) -> tuple[list[Instance], list[str], list[tuple[str, str]]]:
+def validate_instances(
+    instances: list[Instance], shape: tuple[int, int], config: InputConfig
+) -> tuple[list[Instance], list[str], list[tuple[str, str]]]:
     """Apply the module's rules to instances of an (H, 2H) panorama.
 
     Returns (kept instances with (H, 2H) bool masks or boxes, warnings, skipped (name, reason)).
@@ -90,8 +95,10 @@ def validate_instances(instances: list[Instance], shape: tuple[int, int],
             renamed.append(f"{inst.name!r} -> {name!r}")
             inst.name = name
     if renamed:
-        warnings.append("instance names may only use letters, digits, '_', '.' and '-' (they become file names); "
-                        f"renamed {', '.join(renamed)}")
+        warnings.append(
+            "instance names may only use letters, digits, '_', '.' and '-' (they become file names); "
+            f"renamed {', '.join(renamed)}"
+        )
     kept, skipped = [], []
     for inst in instances:
         n = _pixels(inst, shape[0])
@@ -103,8 +110,10 @@ def validate_instances(instances: list[Instance], shape: tuple[int, int],
         else:
             kept.append(inst)
     if len(kept) > config.max_instances:
-        raise Pano3DError(f"{len(kept)} instances, more than inputs.max_instances = {config.max_instances}; merge or "
-                          "drop instances, or raise the limit (e.g. --set inputs.max_instances=128)")
+        raise Pano3DError(
+            f"{len(kept)} instances, more than inputs.max_instances = {config.max_instances}; merge or "
+            "drop instances, or raise the limit (e.g. --set inputs.max_instances=128)"
+        )
     names, more = _unique([inst.name for inst in kept])
     for inst, name in zip(kept, names):
         inst.name = name

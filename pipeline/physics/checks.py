@@ -56,8 +56,11 @@ class ObjectCheck:
 
 
 def _placed_boxes(objects: list[ObjectResult]) -> dict[str, OrientedBox]:
-    return {o.name: oriented_box_of_mesh(o.asset.mesh, o.T) for o in objects
-            if o.status == "placed" and o.T is not None and o.asset is not None and o.asset.mesh is not None}
+    return {
+        o.name: oriented_box_of_mesh(o.asset.mesh, o.T)
+        for o in objects
+        if o.status == "placed" and o.T is not None and o.asset is not None and o.asset.mesh is not None
+    }
 
 
 def _bottom(b: OrientedBox) -> float:
@@ -69,7 +72,7 @@ def _top(b: OrientedBox) -> float:
 
 
 def resting_on(name: str, boxes: dict[str, OrientedBox], floor_z: float) -> str | None:
-    """"floor", the name of the object whose top carries it, or None."""
+    """ "floor", the name of the object whose top carries it, or None."""
     b = boxes[name]
     bottom = _bottom(b)
     if abs(bottom - floor_z) <= SUPPORT_TOL:
@@ -85,8 +88,9 @@ def resting_on(name: str, boxes: dict[str, OrientedBox], floor_z: float) -> str 
     return best
 
 
-def on_wall(name: str, boxes: dict[str, OrientedBox], placements: dict[str, str | None],
-            polygon: np.ndarray | None) -> bool:
+def on_wall(
+    name: str, boxes: dict[str, OrientedBox], placements: dict[str, str | None], polygon: np.ndarray | None
+) -> bool:
     """Whether the object's footprint is within WALL_TOL of a layout wall, or its back,
     along the ray through its centre, within WALL_TOL of the far side of an against-wall
     object (`pipeline.physics.support.wall_distances`)."""
@@ -128,8 +132,7 @@ def scene_checks(objects: list[ObjectResult], layout: Layout | None, camera_heig
     for o in objects:
         b = boxes.get(o.name)
         if b is None:
-            out.append(ObjectCheck(o.name, o.label, False, False, False, False,
-                                   reasons=[o.error or "not placed"]))
+            out.append(ObjectCheck(o.name, o.label, False, False, False, False, reasons=[o.error or "not placed"]))
             continue
         reasons = []
         visible = None if o.mask_iou is None else bool(o.mask_iou >= VISIBLE_IOU)
@@ -146,8 +149,13 @@ def scene_checks(objects: list[ObjectResult], layout: Layout | None, camera_heig
         wall = r is not None and r.placement == "wall-mounted" and on_wall(o.name, boxes, placements, polygon)
         support = "wall" if wall else resting_on(o.name, boxes, floor_z)
         ceiling = None if layout is None or layout.ceiling_height is None else floor_z + float(layout.ceiling_height)
-        if support is None and r is not None and r.placement == "ceiling" and ceiling is not None \
-                and abs(_top(b) - ceiling) <= SUPPORT_TOL:
+        if (
+            support is None
+            and r is not None
+            and r.placement == "ceiling"
+            and ceiling is not None
+            and abs(_top(b) - ceiling) <= SUPPORT_TOL
+        ):
             support = "ceiling"
         if support is None:
             reasons.append(f"floating: bottom {_bottom(b) - floor_z:.2f} m above the floor, on nothing")

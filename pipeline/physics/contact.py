@@ -104,8 +104,7 @@ def _bounded(moves: np.ndarray, max_move: float) -> tuple[np.ndarray, np.ndarray
     return moves * scale[:, None], over
 
 
-def settle(boxes: list[OrientedBox], floor_z: float, max_move: float = 0.3,
-           room: np.ndarray | None = None) -> Settled:
+def settle(boxes: list[OrientedBox], floor_z: float, max_move: float = 0.3, room: np.ndarray | None = None) -> Settled:
     """Moves of every box (module docstring); room: (N, 2) floor polygon or None."""
     from shapely.geometry import Polygon
 

@@ -70,8 +70,9 @@ def back_distance(b: OrientedBox, direction: np.ndarray) -> float:
     return float(np.max(corners @ direction))
 
 
-def wall_distances(name: str, boxes: dict[str, OrientedBox], placements: dict[str, str | None],
-                   polygon: np.ndarray | None) -> list[float]:
+def wall_distances(
+    name: str, boxes: dict[str, OrientedBox], placements: dict[str, str | None], polygon: np.ndarray | None
+) -> list[float]:
     """Distances along the horizontal ray through the object's centre to what can be the
     wall behind it: the layout's wall when there is a layout, else the far side of every
     against-wall object the ray crosses."""
@@ -81,9 +82,11 @@ def wall_distances(name: str, boxes: dict[str, OrientedBox], placements: dict[st
     if direction is None:
         return []
     ray = LineString([(0.0, 0.0), tuple(100.0 * direction)])
-    shapes = ([Polygon(np.asarray(polygon, dtype=np.float64)).exterior] if polygon is not None else
-              [boxes[n].footprint().exterior for n in boxes
-               if n != name and placements.get(n) == "against-wall"])
+    shapes = (
+        [Polygon(np.asarray(polygon, dtype=np.float64)).exterior]
+        if polygon is not None
+        else [boxes[n].footprint().exterior for n in boxes if n != name and placements.get(n) == "against-wall"]
+    )
     out = []
     for shape in shapes:
         hit = shape.intersection(ray)
@@ -140,8 +143,15 @@ def _flush(b: OrientedBox, C: np.ndarray, wall: tuple[np.ndarray, np.ndarray]) -
     return M @ C
 
 
-def _hang_on_wall(name: str, b: OrientedBox, label: str, walls: list[float], scale: bool = True,
-                  floor_z: float | None = None, ceiling_z: float | None = None) -> Support | None:
+def _hang_on_wall(
+    name: str,
+    b: OrientedBox,
+    label: str,
+    walls: list[float],
+    scale: bool = True,
+    floor_z: float | None = None,
+    ceiling_z: float | None = None,
+) -> Support | None:
     direction = centre_direction(b)
     if direction is None or not walls:
         return None
@@ -158,7 +168,7 @@ def _hang_on_wall(name: str, b: OrientedBox, label: str, walls: list[float], sca
     if k > 1.0 and floor_z is not None and bottom < -1e-6:
         k = max(1.0, min(k, floor_z / bottom))
     C = np.diag([k, k, k, 1.0])
-    C[:2, 3] = (wall - k * back) * direction   # what scaling about the camera did not cover
+    C[:2, 3] = (wall - k * back) * direction  # what scaling about the camera did not cover
     bounds = size_range(label)
     if bounds is not None:
         C = _within_bounds(b, C, bounds, direction) @ C
@@ -188,9 +198,14 @@ def _within_bounds(b: OrientedBox, C: np.ndarray, bounds, direction: np.ndarray)
     return A
 
 
-def decide_supports(boxes: dict[str, OrientedBox], labels: dict[str, str], floor_z: float,
-                    polygon: np.ndarray | None = None, max_move: float | None = None,
-                    ceiling_z: float | None = None) -> dict[str, Support]:
+def decide_supports(
+    boxes: dict[str, OrientedBox],
+    labels: dict[str, str],
+    floor_z: float,
+    polygon: np.ndarray | None = None,
+    max_move: float | None = None,
+    ceiling_z: float | None = None,
+) -> dict[str, Support]:
     """Support of every object of `boxes` (module docstring). labels: name -> label.
     max_move: with measured depth, the objects' distances are measured, not guessed: a
     correction that would move an object farther than this (m) is not made (its
@@ -200,13 +215,20 @@ def decide_supports(boxes: dict[str, OrientedBox], labels: dict[str, str], floor
         return out
     for name, s in out.items():
         if float(np.linalg.norm(s.correction[:3, 3])) > max_move + 1e-9:
-            out[name] = Support(None, np.eye(4), f"{s.reason}: more than {max_move:g} m from the measured placement, "
-                                                 "not moved")
+            out[name] = Support(
+                None, np.eye(4), f"{s.reason}: more than {max_move:g} m from the measured placement, not moved"
+            )
     return out
 
 
-def _supports(boxes: dict[str, OrientedBox], labels: dict[str, str], floor_z: float,
-              polygon: np.ndarray | None, measured: bool, ceiling_z: float | None) -> dict[str, Support]:
+def _supports(
+    boxes: dict[str, OrientedBox],
+    labels: dict[str, str],
+    floor_z: float,
+    polygon: np.ndarray | None,
+    measured: bool,
+    ceiling_z: float | None,
+) -> dict[str, Support]:
     placements = {n: (r.placement if (r := size_range(labels[n])) is not None else None) for n in boxes}
     out: dict[str, Support] = {}
     for name, b in boxes.items():
@@ -217,13 +239,26 @@ def _supports(boxes: dict[str, OrientedBox], labels: dict[str, str], floor_z: fl
             turn = _square_to_wall(b, polygon)
             if turn is not None:
                 turned = OrientedBox(b.centre, b.extents, b.yaw + turn[1])
-                s = _hang_on_wall(name, turned, labels[name], wall_distances(name, {**boxes, name: turned}, placements,
-                                                                             polygon),
-                                  scale=not measured, floor_z=floor_z, ceiling_z=ceiling_z)
+                s = _hang_on_wall(
+                    name,
+                    turned,
+                    labels[name],
+                    wall_distances(name, {**boxes, name: turned}, placements, polygon),
+                    scale=not measured,
+                    floor_z=floor_z,
+                    ceiling_z=ceiling_z,
+                )
                 s = None if s is None else Support(s.support, _flush(b, s.correction @ turn[0], turn[2]), s.reason)
             else:
-                s = _hang_on_wall(name, b, labels[name], wall_distances(name, boxes, placements, polygon),
-                                  scale=not measured, floor_z=floor_z, ceiling_z=ceiling_z)
+                s = _hang_on_wall(
+                    name,
+                    b,
+                    labels[name],
+                    wall_distances(name, boxes, placements, polygon),
+                    scale=not measured,
+                    floor_z=floor_z,
+                    ceiling_z=ceiling_z,
+                )
             out[name] = s or Support(None, np.eye(4), "no wall found behind it")
             continue
         on = resting_on(name, boxes, floor_z)
@@ -232,9 +267,13 @@ def _supports(boxes: dict[str, OrientedBox], labels: dict[str, str], floor_z: fl
             continue
         bottom, fp = _bottom(b), b.footprint()
         # Tops below its middle can carry it (one above its bottom: it sank into its support).
-        under = [(n, _top(o)) for n, o in boxes.items()
-                 if n != name and _top(o) < float(b.centre[2])
-                 and fp.intersection(o.footprint()).area >= UNDER_SHARE * max(fp.area, 1e-9)]
+        under = [
+            (n, _top(o))
+            for n, o in boxes.items()
+            if n != name
+            and _top(o) < float(b.centre[2])
+            and fp.intersection(o.footprint()).area >= UNDER_SHARE * max(fp.area, 1e-9)
+        ]
         target, z = max(under, key=lambda t: t[1]) if under else ("floor", floor_z)
         C = np.eye(4)
         C[2, 3] = z - bottom

@@ -140,7 +140,7 @@ def billboard(mask: np.ndarray, cols: np.ndarray, distances: np.ndarray, max_poi
     pick = np.unique(np.linspace(0, len(rows) - 1, min(max_points, len(rows))).astype(np.int64))
     rows, pcols = rows[pick], pcols[pick]
     u_all = unwrap_columns(np.r_[cols, pcols], W)
-    u_known, u_px = u_all[: len(cols)], u_all[len(cols):]
+    u_known, u_px = u_all[: len(cols)], u_all[len(cols) :]
     order = np.argsort(u_known)
     d = np.interp(u_px, u_known[order], np.asarray(distances, dtype=np.float64)[order])
     lon_c, lat_c = pixel_grid_lonlat(H)
@@ -214,9 +214,13 @@ def layout_agrees(polygon: np.ndarray, priors: dict[str, ObjectPrior]) -> bool:
     return float(np.mean(contains_xy(Polygon(polygon).buffer(LAYOUT_MARGIN), xy[:, 0], xy[:, 1]))) >= LAYOUT_AGREEMENT
 
 
-def floor_prior(masks: dict[str, np.ndarray], camera_height: float, placements: dict[str, str | None],
-                size_priors: dict[str, np.ndarray | None],
-                wall_polygon: np.ndarray | None = None) -> dict[str, ObjectPrior]:
+def floor_prior(
+    masks: dict[str, np.ndarray],
+    camera_height: float,
+    placements: dict[str, str | None],
+    size_priors: dict[str, np.ndarray | None],
+    wall_polygon: np.ndarray | None = None,
+) -> dict[str, ObjectPrior]:
     """ObjectPrior of every instance (module docstring).
 
     masks: name -> (H, 2H) bool mask. placements: name -> the label's catalogue
@@ -252,22 +256,34 @@ def floor_prior(masks: dict[str, np.ndarray], camera_height: float, placements: 
             pending.append((name, "support", f"it rests on {names[support_id]}", names[support_id]))
         elif contacts is not None and not _too_far(contacts, mask, size_priors.get(name)):
             d = _horizontal(contacts)
-            out[name] = ObjectPrior("floor", float(d.min()), floor_z, contacts, billboard(mask, cols[keep], d),
-                                    reason=f"{int(keep.sum())} floor contacts")
+            out[name] = ObjectPrior(
+                "floor",
+                float(d.min()),
+                floor_z,
+                contacts,
+                billboard(mask, cols[keep], d),
+                reason=f"{int(keep.sum())} floor contacts",
+            )
         elif contacts is not None:
-            far = ("below it is floor far behind it (the floor there would make it over "
-                   f"{FLOOR_AGREEMENT:g} x its typical size)")
+            far = (
+                "below it is floor far behind it (the floor there would make it over "
+                f"{FLOOR_AGREEMENT:g} x its typical size)"
+            )
             if placement in ON_FLOOR:  # it cannot hang: something the masks miss hides its bottom
                 pending.append((name, "hidden-floor", f"{far}; its label stands on the floor", None))
             else:
                 pending.append((name, "free", f"{far}: it hangs or is hidden", None))
         elif occluded.any() or at_edge.any():
-            why = (f"its floor contact is hidden by {names[support_id]}" if support_id is not None
-                   else "it runs off the bottom of the panorama")
+            why = (
+                f"its floor contact is hidden by {names[support_id]}"
+                if support_id is not None
+                else "it runs off the bottom of the panorama"
+            )
             pending.append((name, "hidden-floor", why, names[support_id] if support_id is not None else None))
         elif placement in ON_FLOOR:
-            pending.append((name, "hidden-floor", "no floor below its lowest pixels, but its label stands on the "
-                                                  "floor", None))
+            pending.append(
+                (name, "hidden-floor", "no floor below its lowest pixels, but its label stands on the floor", None)
+            )
         else:
             pending.append((name, "free", "no floor below its lowest pixels", None))
     # Second pass: what depends on other objects (occluders' distances, supports' heights).
@@ -285,9 +301,15 @@ def floor_prior(masks: dict[str, np.ndarray], camera_height: float, placements: 
                 good = np.isfinite(contacts).all(axis=1)
                 if good.sum() >= MIN_CONTACTS:
                     d = _horizontal(contacts[good])
-                    out[name] = ObjectPrior("support", float(d.min()), bottom, contacts[good],
-                                            billboard(mask, cols[good], d), support=other,
-                                            reason=f"{why}, top at its typical height")
+                    out[name] = ObjectPrior(
+                        "support",
+                        float(d.min()),
+                        bottom,
+                        contacts[good],
+                        billboard(mask, cols[good], d),
+                        support=other,
+                        reason=f"{why}, top at its typical height",
+                    )
                     continue
                 kind, why = "free", f"{why}, but its top is at the camera's height"
         if kind == "hidden-floor":
@@ -308,8 +330,9 @@ def floor_prior(masks: dict[str, np.ndarray], camera_height: float, placements: 
     return {name: out[name] for name in names}
 
 
-def _at_distance(mask: np.ndarray, kind: str, distance: float | None, bottom_z: float | None,
-                 reason: str) -> ObjectPrior:
+def _at_distance(
+    mask: np.ndarray, kind: str, distance: float | None, bottom_z: float | None, reason: str
+) -> ObjectPrior:
     """A prior with no contacts: the pseudo cloud at one distance (none when unknown)."""
     if distance is None:
         return ObjectPrior(kind, None, bottom_z, np.zeros((0, 3)), np.zeros((0, 3)), reason=f"{reason}; no size prior")

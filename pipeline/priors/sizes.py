@@ -71,8 +71,13 @@ TABLE: dict[str, tuple[str | None, Span, Span, Span, tuple[str, ...]]] = {
     "toilet": ("against-wall", (0.33, 0.6), (0.45, 0.85), (0.35, 0.9), ()),
     "trash can": ("floor", (0.15, 0.6), (0.15, 0.6), (0.2, 1.0), ("trash bin",)),
     "mirror": ("wall-mounted", (0.25, 2.0), (0.01, 0.12), (0.3, 1.9), ("wall mirror",)),
-    "picture": ("wall-mounted", (0.12, 2.0), (0.01, 0.08), (0.12, 1.5),
-                ("painting", "poster", "picture frame", "frame", "artwork", "photo")),
+    "picture": (
+        "wall-mounted",
+        (0.12, 2.0),
+        (0.01, 0.08),
+        (0.12, 1.5),
+        ("painting", "poster", "picture frame", "frame", "artwork", "photo"),
+    ),
     "clock": ("wall-mounted", (0.15, 0.7), (0.02, 0.12), (0.15, 0.7), ("wall clock",)),
     "whiteboard": ("wall-mounted", (0.5, 2.5), (0.01, 0.1), (0.4, 1.3), ("blackboard", "board")),
     "radiator": ("wall-mounted", (0.35, 2.2), (0.04, 0.3), (0.25, 1.0), ("heater",)),
@@ -87,8 +92,13 @@ TABLE: dict[str, tuple[str | None, Span, Span, Span, tuple[str, ...]]] = {
     "backpack": ("floor", (0.22, 0.5), (0.1, 0.4), (0.3, 0.65), ("rucksack", "school bag", "bag")),
     "suitcase": ("floor", (0.3, 0.85), (0.18, 0.4), (0.45, 0.85), ("luggage",)),
     "box": ("floor", (0.15, 0.9), (0.15, 0.8), (0.1, 0.8), ("cardboard box", "storage box", "carton", "crate")),
-    "storage container": ("floor", (0.25, 0.9), (0.2, 0.65), (0.12, 0.8),
-                          ("container", "storage bin", "tote", "plastic box")),
+    "storage container": (
+        "floor",
+        (0.25, 0.9),
+        (0.2, 0.65),
+        (0.12, 0.8),
+        ("container", "storage bin", "tote", "plastic box"),
+    ),
     "basket": ("floor", (0.2, 0.7), (0.2, 0.6), (0.15, 0.7), ("laundry basket", "hamper")),
     "plant": ("floor", (0.12, 1.3), (0.12, 1.3), (0.15, 2.3), ("potted plant", "houseplant", "flower")),
     "lamp": (None, (0.12, 0.7), (0.12, 0.7), (0.2, 2.0), ()),
@@ -197,8 +207,14 @@ def size_table() -> dict[str, SizeRange]:
         if row is None:
             out[label] = cat
         else:
-            out[label] = SizeRange(label, cat.typical, np.minimum(row.lo, cat.lo), np.maximum(row.hi, cat.hi),
-                                   row.placement or cat.placement, "table + catalogue")
+            out[label] = SizeRange(
+                label,
+                cat.typical,
+                np.minimum(row.lo, cat.lo),
+                np.maximum(row.hi, cat.hi),
+                row.placement or cat.placement,
+                "table + catalogue",
+            )
     return dict(sorted(out.items()))
 
 
@@ -239,11 +255,12 @@ def typical_size(label: str) -> np.ndarray | None:
 
 def markdown_table() -> str:
     """The table as Markdown (docs/backends.md holds it; a test keeps the two equal)."""
-    lines = ["| label | placement | width m | depth m | height m | typical w x d x h m | from |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| label | placement | width m | depth m | height m | typical w x d x h m | from |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for label, r in size_table().items():
-        def span(k: int) -> str:
-            return f"{r.lo[k]:.2f}-{r.hi[k]:.2f}"
+        spans = " | ".join(f"{r.lo[k]:.2f}-{r.hi[k]:.2f}" for k in range(3))
         t = " x ".join(f"{v:.2f}" for v in r.typical)
-        lines.append(f"| {label} | {r.placement or 'any'} | {span(0)} | {span(1)} | {span(2)} | {t} | {r.source} |")
+        lines.append(f"| {label} | {r.placement or 'any'} | {spans} | {t} | {r.source} |")
     return "\n".join(lines)

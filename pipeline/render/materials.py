@@ -2,8 +2,9 @@
 vertex colours and UVs, and bilinear sampling of base-colour textures.
 
 glTF semantics: base colour = baseColorFactor x baseColorTexture(uv) x COLOR_0; a
-missing factor is white. Simple (OBJ/MTL) materials: the image if there is one, else Kd. trimesh stores UVs with v flipped to a lower-left origin, so
-texel row = (1 - v) * height. Textures repeat (the glTF default sampler wrap mode).
+missing factor is white. Simple (OBJ/MTL) materials: the image if there is one, else
+Kd. trimesh stores UVs with v flipped to a lower-left origin, so texel row =
+(1 - v) * height. Textures repeat (the glTF default sampler wrap mode).
 """
 
 from __future__ import annotations
@@ -63,8 +64,10 @@ def mesh_colors(mesh: trimesh.Trimesh) -> MeshColors:
             # An image texture is the base colour on its own (as Blender imports OBJ
             # map_Kd); multiplying by Kd would darken textures from MTL files without
             # a Kd, which trimesh fills with grey 0.4.
-            material = PBRMaterial(baseColorTexture=material.image,
-                                   baseColorFactor=None if material.image is not None else material.diffuse)
+            material = PBRMaterial(
+                baseColorTexture=material.image,
+                baseColorFactor=None if material.image is not None else material.diffuse,
+            )
         if not isinstance(material, PBRMaterial):
             raise ValueError(f"unsupported material type {type(material).__name__}; expected a PBR or simple material")
         factor = np.ones(4, np.float32) if material.baseColorFactor is None else unit_rgba(material.baseColorFactor)

@@ -33,9 +33,15 @@ def _tangent_frames(normals: np.ndarray) -> np.ndarray:
     return np.stack([t1, t2, normals], axis=2)
 
 
-def surface_gaussians(source: MeshScene | Geometry | Sequence[Instance], count: int, *, seed: int = 0,
-                      footprint: float = FOOTPRINT, thickness: float = THICKNESS,
-                      opacity: float = OPACITY) -> Gaussians:
+def surface_gaussians(
+    source: MeshScene | Geometry | Sequence[Instance],
+    count: int,
+    *,
+    seed: int = 0,
+    footprint: float = FOOTPRINT,
+    thickness: float = THICKNESS,
+    opacity: float = OPACITY,
+) -> Gaussians:
     """`count` flat Gaussians on the surface of a mesh, scene or instances (its frame)."""
     if not 0.0 < opacity < 1.0:
         raise ValueError(f"opacity must be in (0, 1), got {opacity}")

@@ -119,17 +119,31 @@ def build_mesh_scene(source: Geometry | Sequence[Instance]) -> MeshScene:
         offset += len(v)
     if not parts:
         empty = np.zeros((0, 3))
-        return MeshScene(empty, np.zeros((0, 3), np.int32), empty, np.zeros(0, np.int32),
-                         np.zeros((0, 4), np.float32), None, None, None, ())
+        return MeshScene(
+            empty,
+            np.zeros((0, 3), np.int32),
+            empty,
+            np.zeros(0, np.int32),
+            np.zeros((0, 4), np.float32),
+            None,
+            None,
+            None,
+            (),
+        )
     vertices = np.concatenate(vertices)
     faces = np.concatenate(faces).astype(np.int32)
     tri = vertices[faces]
     normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     length = np.linalg.norm(normals, axis=1, keepdims=True)
     normals = np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
-    return MeshScene(vertices, faces, normals, np.concatenate(instance_ids),
-                     np.concatenate([c.face_color for c in colors]).astype(np.float32),
-                     *_corner_arrays(colors))
+    return MeshScene(
+        vertices,
+        faces,
+        normals,
+        np.concatenate(instance_ids),
+        np.concatenate([c.face_color for c in colors]).astype(np.float32),
+        *_corner_arrays(colors),
+    )
 
 
 def _corner_arrays(colors: list[MeshColors]):
@@ -137,9 +151,12 @@ def _corner_arrays(colors: list[MeshColors]):
     neutral values (white, uv 0, texture -1), and dedupe shared texture images."""
     corner_color = None
     if any(c.corner_color is not None for c in colors):
-        corner_color = np.concatenate([
-            c.corner_color if c.corner_color is not None else np.ones((len(c.face_color), 3, 4), np.float32)
-            for c in colors])
+        corner_color = np.concatenate(
+            [
+                c.corner_color if c.corner_color is not None else np.ones((len(c.face_color), 3, 4), np.float32)
+                for c in colors
+            ]
+        )
     corner_uv = face_texture = None
     textures: list[np.ndarray] = []
     if any(c.texture is not None for c in colors):

@@ -52,8 +52,7 @@ class RayCaster:
             v = self.scene.vertices
             self._origin = 0.5 * (v.min(axis=0) + v.max(axis=0))
             self._embree = rtcore_scene.EmbreeScene()
-            TriangleMesh(scene=self._embree, vertices=(v - self._origin).astype(np.float32),
-                         indices=self.scene.faces)
+            TriangleMesh(scene=self._embree, vertices=(v - self._origin).astype(np.float32), indices=self.scene.faces)
 
     def intersect(self, origins: np.ndarray, directions: np.ndarray) -> Hits:
         """(N, 3) world origins and unit directions -> first hits."""
@@ -76,13 +75,15 @@ class RayCaster:
             bary[sl][hit] = np.stack([1.0 - u - v, u, v], axis=1)
         return Hits(face, t, bary)
 
-    def render(self, camera: Camera, *, light: Light = HEADLIGHT, supersample: int = 1,
-               background=(0.0, 0.0, 0.0)) -> RenderResult:
+    def render(
+        self, camera: Camera, *, light: Light = HEADLIGHT, supersample: int = 1, background=(0.0, 0.0, 0.0)
+    ) -> RenderResult:
         """Render one camera; see `render_views`."""
         return self.render_views([camera], light=light, supersample=supersample, background=background)[0]
 
-    def render_views(self, cameras: Sequence[Camera], *, light: Light = HEADLIGHT, supersample: int = 1,
-                     background=(0.0, 0.0, 0.0)) -> list[RenderResult]:
+    def render_views(
+        self, cameras: Sequence[Camera], *, light: Light = HEADLIGHT, supersample: int = 1, background=(0.0, 0.0, 0.0)
+    ) -> list[RenderResult]:
         """Render several cameras with one batch of rays per sampling pass.
 
         supersample: s > 1 averages rgb, albedo and alpha over an s x s grid of sub-pixel
@@ -107,12 +108,21 @@ class RayCaster:
                 rgb, albedo, alpha = surface.composite(background)
             else:
                 S = supersample * supersample
-                rgb, albedo, alpha = (a.reshape((S, H * W) + a.shape[1:]).mean(axis=0)
-                                      for a in self._surface(*sub[k], light).composite(background))
-            results.append(RenderResult(
-                rgb=rgb.reshape(H, W, 3), albedo=albedo.reshape(H, W, 3),
-                depth=depth.reshape(H, W).astype(np.float32), instance=instance.reshape(H, W),
-                normal=normal.reshape(H, W, 3), alpha=alpha.reshape(H, W), camera=camera))
+                rgb, albedo, alpha = (
+                    a.reshape((S, H * W) + a.shape[1:]).mean(axis=0)
+                    for a in self._surface(*sub[k], light).composite(background)
+                )
+            results.append(
+                RenderResult(
+                    rgb=rgb.reshape(H, W, 3),
+                    albedo=albedo.reshape(H, W, 3),
+                    depth=depth.reshape(H, W).astype(np.float32),
+                    instance=instance.reshape(H, W),
+                    normal=normal.reshape(H, W, 3),
+                    alpha=alpha.reshape(H, W),
+                    camera=camera,
+                )
+            )
         return results
 
     def _trace(self, cameras: Sequence[Camera], offsets: np.ndarray) -> list[tuple[np.ndarray, Hits]]:
@@ -127,7 +137,7 @@ class RayCaster:
             start += len(d)
         return out
 
-    def _surface(self, d: np.ndarray, hits: Hits, light: Light) -> "_Surface":
+    def _surface(self, d: np.ndarray, hits: Hits, light: Light) -> _Surface:
         hit = hits.face >= 0
         face = hits.face[hit]
         d_hit = d[hit]
@@ -160,15 +170,26 @@ class _Surface:
         return rgb, albedo, self.hit.astype(np.float32)
 
 
-def render_mesh(scene: MeshScene | Geometry | Sequence[Instance], camera: Camera, *, light: Light = HEADLIGHT,
-                supersample: int = 1, background=(0.0, 0.0, 0.0)) -> RenderResult:
+def render_mesh(
+    scene: MeshScene | Geometry | Sequence[Instance],
+    camera: Camera,
+    *,
+    light: Light = HEADLIGHT,
+    supersample: int = 1,
+    background=(0.0, 0.0, 0.0),
+) -> RenderResult:
     """Ray-cast a mesh, a scene or (geometry, 4x4 transform, instance id) instances into
     one pinhole or equirectangular camera (builds the BVH for this call)."""
     return RayCaster(scene).render(camera, light=light, supersample=supersample, background=background)
 
 
-def render_mesh_views(scene: MeshScene | Geometry | Sequence[Instance], cameras: Sequence[Camera], *,
-                      light: Light = HEADLIGHT, supersample: int = 1,
-                      background=(0.0, 0.0, 0.0)) -> list[RenderResult]:
+def render_mesh_views(
+    scene: MeshScene | Geometry | Sequence[Instance],
+    cameras: Sequence[Camera],
+    *,
+    light: Light = HEADLIGHT,
+    supersample: int = 1,
+    background=(0.0, 0.0, 0.0),
+) -> list[RenderResult]:
     """Like `render_mesh` for several cameras sharing one BVH and one ray batch."""
     return RayCaster(scene).render_views(cameras, light=light, supersample=supersample, background=background)

@@ -28,8 +28,8 @@ def ray_directions(camera: PinholeCamera | EquirectCamera, offsets: np.ndarray =
     H, W = camera.height, camera.width
     i = np.arange(W, dtype=np.float64)
     j = np.arange(H, dtype=np.float64)
-    x = i[None, None, :] + offsets[:, 0, None, None]        # (S, 1, W)
-    y = j[None, :, None] + offsets[:, 1, None, None]        # (S, H, 1)
+    x = i[None, None, :] + offsets[:, 0, None, None]  # (S, 1, W)
+    y = j[None, :, None] + offsets[:, 1, None, None]  # (S, H, 1)
     R = camera.c2w[:3, :3]
     if isinstance(camera, PinholeCamera):
         K = camera.K

@@ -29,9 +29,14 @@ RADIUS = 2.6
 RESOLUTION = 518
 
 
-def reference_cameras(resolution: int = RESOLUTION, *, azimuths_deg: Sequence[float] = AZIMUTHS_DEG,
-                      pitch_deg: float = PITCH_DEG, fov_deg: float = FOV_DEG,
-                      radius: float = RADIUS) -> list[PinholeCamera]:
+def reference_cameras(
+    resolution: int = RESOLUTION,
+    *,
+    azimuths_deg: Sequence[float] = AZIMUTHS_DEG,
+    pitch_deg: float = PITCH_DEG,
+    fov_deg: float = FOV_DEG,
+    radius: float = RADIUS,
+) -> list[PinholeCamera]:
     """The V reference cameras, c2w in the asset local frame, resolution x resolution
     pixels (intrinsics from the field of view, so any resolution sees the same view)."""
     if resolution < 1:
@@ -58,9 +63,15 @@ class ReferenceViews:
     cameras: tuple[PinholeCamera, ...]
 
 
-def render_reference_views(asset: Geometry, resolution: int = RESOLUTION, *, light: Light = HEADLIGHT,
-                           supersample: int = 1, background=(0.0, 0.0, 0.0),
-                           cameras: Sequence[PinholeCamera] | None = None) -> ReferenceViews:
+def render_reference_views(
+    asset: Geometry,
+    resolution: int = RESOLUTION,
+    *,
+    light: Light = HEADLIGHT,
+    supersample: int = 1,
+    background=(0.0, 0.0, 0.0),
+    cameras: Sequence[PinholeCamera] | None = None,
+) -> ReferenceViews:
     """Ray-cast an asset (mesh or scene in the local frame) from the reference cameras
     (`reference_cameras(resolution)` unless given) with one BVH and one ray batch."""
     cameras = reference_cameras(resolution) if cameras is None else list(cameras)

@@ -83,8 +83,9 @@ class SurfaceSamples:
         return int(self.points.shape[0])
 
 
-def sample_surface(source: MeshScene | Geometry | Sequence[Instance], count: int, *, seed: int = 0,
-                   dtype: torch.dtype = torch.float32) -> SurfaceSamples:
+def sample_surface(
+    source: MeshScene | Geometry | Sequence[Instance], count: int, *, seed: int = 0, dtype: torch.dtype = torch.float32
+) -> SurfaceSamples:
     """`count` area-uniform, evenly spread samples of a mesh's surface (see
     `surface.sample_surface_points`) as tensors for `soft_render`."""
     s = sample_surface_points(source, count, seed=seed)
@@ -116,16 +117,22 @@ class SoftPose:
         if self.yaw is not None and self.rotvec is not None:
             raise ValueError("give either yaw (upright prior) or rotvec (full rotation), not both")
         B = self.translation.shape[0]
-        shapes = {"translation": (self.translation, (B, 3)), "log_scale": (self.log_scale, (B, 3)),
-                  "yaw": (self.yaw, (B,)), "rotvec": (self.rotvec, (B, 3))}
+        shapes = {
+            "translation": (self.translation, (B, 3)),
+            "log_scale": (self.log_scale, (B, 3)),
+            "yaw": (self.yaw, (B,)),
+            "rotvec": (self.rotvec, (B, 3)),
+        }
         for name, (value, shape) in shapes.items():
             if value is not None and tuple(value.shape) != shape:
-                raise ValueError(f"SoftPose.{name} must have shape {shape} for B={B} hypotheses, "
-                                 f"got {tuple(value.shape)}")
+                raise ValueError(
+                    f"SoftPose.{name} must have shape {shape} for B={B} hypotheses, got {tuple(value.shape)}"
+                )
 
     @classmethod
-    def around(cls, T: np.ndarray, rotation: str = "yaw", *, dtype: torch.dtype = torch.float32,
-               requires_grad: bool = True) -> "SoftPose":
+    def around(
+        cls, T: np.ndarray, rotation: str = "yaw", *, dtype: torch.dtype = torch.float32, requires_grad: bool = True
+    ) -> SoftPose:
         """Poses at (B, 4, 4) or (4, 4) affine transforms T = [R | t] diag(s): R becomes
         base_rotation, t and log s the leaf parameters, and the rotation correction
         (`rotation` = "yaw" or "full") starts at zero."""
@@ -141,10 +148,13 @@ class SoftPose:
 
         B = len(T)
         delta = leaf(np.zeros(B)) if rotation == "yaw" else leaf(np.zeros((B, 3)))
-        return cls(translation=leaf(np.stack([t for _, t, _ in parts])),
-                   log_scale=leaf(np.log(np.stack([s for _, _, s in parts]))),
-                   yaw=delta if rotation == "yaw" else None, rotvec=delta if rotation == "full" else None,
-                   base_rotation=torch.as_tensor(np.stack([R for R, _, _ in parts]), dtype=dtype))
+        return cls(
+            translation=leaf(np.stack([t for _, t, _ in parts])),
+            log_scale=leaf(np.log(np.stack([s for _, _, s in parts]))),
+            yaw=delta if rotation == "yaw" else None,
+            rotvec=delta if rotation == "full" else None,
+            base_rotation=torch.as_tensor(np.stack([R for R, _, _ in parts]), dtype=dtype),
+        )
 
     @property
     def batch(self) -> int:
@@ -185,9 +195,15 @@ class SoftRender:
     coverage: torch.Tensor
 
 
-def soft_render(samples: SurfaceSamples, pose: SoftPose, camera: PinholeCamera, *,
-                light: Light | None = HEADLIGHT, background=(0.0, 0.0, 0.0),
-                kernel_scale: float = KERNEL_SCALE) -> SoftRender:
+def soft_render(
+    samples: SurfaceSamples,
+    pose: SoftPose,
+    camera: PinholeCamera,
+    *,
+    light: Light | None = HEADLIGHT,
+    background=(0.0, 0.0, 0.0),
+    kernel_scale: float = KERNEL_SCALE,
+) -> SoftRender:
     """Splat the samples, moved by each of the B poses, into the pinhole camera."""
     if not isinstance(camera, PinholeCamera):
         raise TypeError(f"the soft renderer needs a PinholeCamera (e.g. the crop camera), got {type(camera).__name__}")
@@ -197,14 +213,14 @@ def soft_render(samples: SurfaceSamples, pose: SoftPose, camera: PinholeCamera, 
     w2c = torch.as_tensor(camera.w2c, dtype=dtype)
     fx, fy, cx, cy = (float(camera.K[0, 0]), float(camera.K[1, 1]), float(camera.K[0, 2]), float(camera.K[1, 2]))
 
-    R = pose.rotation()                                   # (B, 3, 3)
-    s = torch.exp(pose.log_scale)                         # (B, 3)
+    R = pose.rotation()  # (B, 3, 3)
+    s = torch.exp(pose.log_scale)  # (B, 3)
     A = R * s[:, None, :]
     # Camera-frame points and normals: p_c = Rc (A p + t) + tc.
-    M = w2c[:3, :3] @ A                                   # (B, 3, 3)
+    M = w2c[:3, :3] @ A  # (B, 3, 3)
     offset = pose.translation @ w2c[:3, :3].T + w2c[:3, 3]
-    pc = samples.points @ M.transpose(1, 2) + offset[:, None, :]   # (B, N, 3)
-    n_scaled = samples.normals[None] / s[:, None, :]      # A^-T n up to the det factor
+    pc = samples.points @ M.transpose(1, 2) + offset[:, None, :]  # (B, N, 3)
+    n_scaled = samples.normals[None] / s[:, None, :]  # A^-T n up to the det factor
     nc = n_scaled @ (w2c[:3, :3] @ R).transpose(1, 2)
     nc = nc / torch.linalg.norm(nc, dim=-1, keepdim=True).clamp_min(1e-12)
     x, y, z = pc.unbind(-1)
@@ -236,8 +252,12 @@ def soft_render(samples: SurfaceSamples, pose: SoftPose, camera: PinholeCamera, 
         if light.direction is None:
             lambert = cos
         else:
-            to_light = torch.as_tensor(np.asarray(light.direction, dtype=np.float64) / np.linalg.norm(light.direction),
-                                       dtype=dtype) @ w2c[:3, :3].T
+            to_light = (
+                torch.as_tensor(
+                    np.asarray(light.direction, dtype=np.float64) / np.linalg.norm(light.direction), dtype=dtype
+                )
+                @ w2c[:3, :3].T
+            )
             # Normals turned to face the camera, as the ray caster does.
             facing = torch.where((nc * view).sum(-1, keepdim=True) > 0, -nc, nc)
             lambert = (facing * to_light).sum(-1).clamp_min(0.0)
@@ -251,17 +271,17 @@ def soft_render(samples: SurfaceSamples, pose: SoftPose, camera: PinholeCamera, 
     radius = CUT * max(sigma_max, SIGMA_MIN_PX)
     n = int(math.floor(2.0 * radius)) + 1
     taps = torch.arange(n, dtype=dtype)
-    px = torch.ceil(u.detach() - radius - 0.5).clamp(-n, W)[..., None] + taps      # (B, N, n) columns
-    py = torch.ceil(v.detach() - radius - 0.5).clamp(-n, H)[..., None] + taps      # (B, N, n) rows
+    px = torch.ceil(u.detach() - radius - 0.5).clamp(-n, W)[..., None] + taps  # (B, N, n) columns
+    py = torch.ceil(v.detach() - radius - 0.5).clamp(-n, H)[..., None] + taps  # (B, N, n) rows
     inv = 1.0 / (2.0 * sigma * sigma)
     gx = torch.exp(-((px + 0.5 - u[..., None]) ** 2) * inv[..., None])
     gy = torch.exp(-((py + 0.5 - v[..., None]) ** 2) * inv[..., None])
-    weight = (gy[..., :, None] * gx[..., None, :] - _TAIL).clamp_min(0.0)         # (B, N, n, n)
+    weight = (gy[..., :, None] * gx[..., None, :] - _TAIL).clamp_min(0.0)  # (B, N, n, n)
     Hp, Wp = H + 2 * n, W + 2 * n
-    rows = (torch.arange(B)[:, None, None] * Hp + (py.long() + n)) * Wp            # (B, N, n)
+    rows = (torch.arange(B)[:, None, None] * Hp + (py.long() + n)) * Wp  # (B, N, n)
     index = rows[..., :, None] + (px.long() + n)[..., None, :]
     acc = _Splat.apply(weight.reshape(B * N, -1), index.reshape(B * N, -1), channels.reshape(B * N, -1), B * Hp * Wp)
-    acc = acc.reshape(B, Hp, Wp, -1)[:, n:n + H, n:n + W]
+    acc = acc.reshape(B, Hp, Wp, -1)[:, n : n + H, n : n + W]
     coverage = acc[..., 0]
     silhouette = 1.0 - torch.exp(-BETA * coverage * coverage)
     norm = acc[..., 1]
@@ -291,7 +311,7 @@ class _Splat(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
         weight, index, channels = ctx.saved_tensors
-        g = grad.index_select(0, index.reshape(-1)).reshape(index.shape + (grad.shape[1],))   # (K, T, C)
+        g = grad.index_select(0, index.reshape(-1)).reshape(index.shape + (grad.shape[1],))  # (K, T, C)
         grad_weight = torch.bmm(g, channels[:, :, None])[..., 0] if ctx.needs_input_grad[0] else None
         grad_channels = torch.bmm(weight[:, None, :], g)[:, 0] if ctx.needs_input_grad[2] else None
         return grad_weight, None, grad_channels, None

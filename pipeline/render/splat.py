@@ -96,8 +96,15 @@ def _prepare(g: Gaussians, centre: np.ndarray) -> _World:
     return _World(torch.as_tensor(rel, dtype=f32), factors, log_opacity, torch.as_tensor(colors, dtype=f32))
 
 
-def render_gaussians(gaussians: Gaussians, camera: Camera, *, background=(0.0, 0.0, 0.0), blur: float = BLUR,
-                     antialiased: bool = False, tile: int = TILE) -> SplatRender:
+def render_gaussians(
+    gaussians: Gaussians,
+    camera: Camera,
+    *,
+    background=(0.0, 0.0, 0.0),
+    blur: float = BLUR,
+    antialiased: bool = False,
+    tile: int = TILE,
+) -> SplatRender:
     """Rasterize Gaussians (world frame) into a pinhole or equirectangular camera.
 
     antialiased: scale each opacity by sqrt(det Sigma_2D / det(Sigma_2D + blur I)) so
@@ -111,8 +118,9 @@ def render_gaussians(gaussians: Gaussians, camera: Camera, *, background=(0.0, 0
     background = np.asarray(background, dtype=np.float32).reshape(3)
     world = _prepare(gaussians, camera.center)
     if isinstance(camera, PinholeCamera):
-        rgb, alpha, depth = _rasterize(world, camera.c2w[:3, :3], camera.K, camera.width, camera.height, blur,
-                                       antialiased, tile)
+        rgb, alpha, depth = _rasterize(
+            world, camera.c2w[:3, :3], camera.K, camera.width, camera.height, blur, antialiased, tile
+        )
     elif isinstance(camera, EquirectCamera):
         rgb, alpha, depth = _equirect(world, camera, blur, antialiased, tile)
     else:
@@ -122,8 +130,9 @@ def render_gaussians(gaussians: Gaussians, camera: Camera, *, background=(0.0, 0
     return SplatRender(rgb.astype(np.float32), alpha.astype(np.float32), depth, camera)
 
 
-def _rasterize(world: _World, R_c2w: np.ndarray, K: np.ndarray, W: int, H: int, blur: float, antialiased: bool,
-               tile: int):
+def _rasterize(
+    world: _World, R_c2w: np.ndarray, K: np.ndarray, W: int, H: int, blur: float, antialiased: bool, tile: int
+):
     """One pinhole view -> premultiplied rgb (H, W, 3), alpha (H, W), alpha-weighted
     z-depth (H, W), as numpy float32."""
     f32 = torch.float32
@@ -134,7 +143,7 @@ def _rasterize(world: _World, R_c2w: np.ndarray, K: np.ndarray, W: int, H: int, 
     keep = z > NEAR
     idx = torch.nonzero(keep).squeeze(1)
     x, y, z = x[idx], y[idx], z[idx]
-    Mc = Rt @ world.factors[idx]                                   # (M, 3, 3) camera-frame factors
+    Mc = Rt @ world.factors[idx]  # (M, 3, 3) camera-frame factors
     lim_x = 1.3 * max(cx, W - cx) / fx
     lim_y = 1.3 * max(cy, H - cy) / fy
     tx = (x / z).clamp(-lim_x, lim_x)
@@ -152,7 +161,7 @@ def _rasterize(world: _World, R_c2w: np.ndarray, K: np.ndarray, W: int, H: int, 
     log_o = world.log_opacity[idx]
     if antialiased:
         log_o = log_o + 0.5 * torch.log(det_sharp.clamp_min(1e-30) / det)
-    reach = 2.0 * (log_o - _LOG_ALPHA_MIN)                         # q at which alpha = 1/255
+    reach = 2.0 * (log_o - _LOG_ALPHA_MIN)  # q at which alpha = 1/255
     rx = torch.sqrt(reach.clamp_min(0) * a)
     ry = torch.sqrt(reach.clamp_min(0) * c)
     px0 = torch.ceil(u - rx - 0.5)
@@ -167,8 +176,17 @@ def _rasterize(world: _World, R_c2w: np.ndarray, K: np.ndarray, W: int, H: int, 
         return np.zeros((H, W, 3), np.float32), np.zeros((H, W), np.float32), np.zeros((H, W), np.float32)
     # One row per Gaussian, gathered once per round: u, v, conic (3), log opacity, rgb, z.
     # The extra last row is a sentinel with zero opacity for padding slots.
-    params = torch.cat([u[sel, None], v[sel, None], torch.stack([c[sel], -b[sel], a[sel]], 1) / det[sel, None],
-                        log_o[sel, None], world.colors[idx[sel]], z[sel, None]], 1)
+    params = torch.cat(
+        [
+            u[sel, None],
+            v[sel, None],
+            torch.stack([c[sel], -b[sel], a[sel]], 1) / det[sel, None],
+            log_o[sel, None],
+            world.colors[idx[sel]],
+            z[sel, None],
+        ],
+        1,
+    )
     params = torch.cat([params, params.new_zeros(1, params.shape[1])])
     params[-1, 5] = -math.inf
     tx0 = (px0[sel].clamp(0, W - 1) // tile).long()
@@ -203,15 +221,15 @@ def _rasterize(world: _World, R_c2w: np.ndarray, K: np.ndarray, W: int, H: int, 
         for tb in torch.split(active, batch_tiles):
             k = r * _CHUNK + steps
             slot = (start[tb, None] + k[None, :]).clamp_max(last)
-            g = torch.where(k[None, :] < per_tile[tb, None], sorted_gid[slot], m)   # (nb, L), m: sentinel
-            q = params[g]                                              # (nb, L, 10)
-            xs = (tb % ntx).to(f32)[:, None] * tile + offs            # (nb, T) pixel-centre columns
+            g = torch.where(k[None, :] < per_tile[tb, None], sorted_gid[slot], m)  # (nb, L), m: sentinel
+            q = params[g]  # (nb, L, 10)
+            xs = (tb % ntx).to(f32)[:, None] * tile + offs  # (nb, T) pixel-centre columns
             ys = (tb // ntx).to(f32)[:, None] * tile + offs
-            dx = xs[:, None, :] - q[..., 0, None]                      # (nb, L, T)
+            dx = xs[:, None, :] - q[..., 0, None]  # (nb, L, T)
             dy = ys[:, None, :] - q[..., 1, None]
             col_term = -0.5 * q[..., 2, None] * dx * dx
             row_term = -0.5 * q[..., 4, None] * dy * dy + q[..., 5, None]
-            power = row_term[..., :, None] + col_term[..., None, :]    # (nb, L, T rows, T cols)
+            power = row_term[..., :, None] + col_term[..., None, :]  # (nb, L, T rows, T cols)
             power.addcmul_(dy[..., :, None], (q[..., 3, None] * dx)[..., None, :], value=-1.0)
             # Below 1/255 -> exactly 0 (3DGS's skip rule); also keeps exp() from producing
             # denormals, which are 10-20x slower on x86.
@@ -221,7 +239,7 @@ def _rasterize(world: _World, R_c2w: np.ndarray, K: np.ndarray, W: int, H: int, 
             weight = alpha  # reuse the buffer: w_l = T_{l-1} - T_l (transmittance within the round)
             weight[:, 0] = 1.0 - t_incl[:, 0]
             torch.sub(t_incl[:, :-1], t_incl[:, 1:], out=weight[:, 1:])
-            contrib = torch.bmm(weight.transpose(1, 2), q[..., 6:])    # (nb, P, 4): rgb, z
+            contrib = torch.bmm(weight.transpose(1, 2), q[..., 6:])  # (nb, P, 4): rgb, z
             acc[tb] += trans[tb, :, None] * contrib
             trans[tb] = (trans[tb] * t_incl[:, -1]).clamp_min_(_T_FLOOR)
         r += 1
@@ -266,12 +284,12 @@ def _equirect(world: _World, camera: EquirectCamera, blur: float, antialiased: b
         ray_length = zdepth * np.linalg.norm(cam.pixel_rays(np.float32), axis=-1)
         stack.append(np.concatenate([rgb, alpha[..., None], ray_length[..., None]], axis=-1))
     stack = np.stack(stack)
-    d = ray_directions(camera)[0]                                    # (H, W, 3) world
-    face = np.argmax(d @ np.stack([cam.c2w[:3, 2] for cam in faces]).T, axis=-1)   # largest forward component
+    d = ray_directions(camera)[0]  # (H, W, 3) world
+    face = np.argmax(d @ np.stack([cam.c2w[:3, 2] for cam in faces]).T, axis=-1)  # largest forward component
     dc = np.empty_like(d)
     for f, cam in enumerate(faces):
         sel = face == f
-        dc[sel] = d[sel] @ cam.c2w[:3, :3]                          # into that face's camera frame
+        dc[sel] = d[sel] @ cam.c2w[:3, :3]  # into that face's camera frame
     K = faces[0].K
     x = K[0, 0] * dc[..., 0] / dc[..., 2] + K[0, 2] - 0.5
     y = K[1, 1] * dc[..., 1] / dc[..., 2] + K[1, 2] - 0.5

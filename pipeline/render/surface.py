@@ -33,8 +33,9 @@ class SurfacePoints:
     area: float
 
 
-def sample_surface_points(source: MeshScene | Geometry | Sequence[Instance], count: int, *,
-                          seed: int = 0) -> SurfacePoints:
+def sample_surface_points(
+    source: MeshScene | Geometry | Sequence[Instance], count: int, *, seed: int = 0
+) -> SurfacePoints:
     """`count` samples of the surface of a mesh, scene or instances (deterministic per seed)."""
     scene = source if isinstance(source, MeshScene) else build_mesh_scene(source)
     if count < 1:

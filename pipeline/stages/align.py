@@ -66,9 +66,21 @@ class Targets:
         if crop is None or obj.asset is None or obj.asset.mesh is None:
             raise Pano3DError("no crop or asset to align (an earlier stage did not produce one)")
         own = self.masks[obj.name]
-        return build_target(obj.name, crop, self.state.inputs.panorama.rgb, own, self.union & ~own, self.depth,
-                            self.prior(obj.name), self.state.camera_height, size_prior(obj), self.resolution,
-                            self.seed, self.samples, size_range(obj.label))
+        return build_target(
+            obj.name,
+            crop,
+            self.state.inputs.panorama.rgb,
+            own,
+            self.union & ~own,
+            self.depth,
+            self.prior(obj.name),
+            self.state.camera_height,
+            size_prior(obj),
+            self.resolution,
+            self.seed,
+            self.samples,
+            size_range(obj.label),
+        )
 
 
 def hint_yaws(obj: ObjectResult, crop) -> list[float]:
@@ -88,13 +100,21 @@ def render_compare(state, ctx) -> dict:
 
     cfg = ctx.config.align
     targets = Targets(state, cfg.resolution, cfg.samples, ctx.config.seed)
-    settings = RenderCompareSettings(samples=cfg.samples, yaws=cfg.yaws, keep=cfg.keep,
-                                     steps=Steps(iterations=cfg.iterations, bound_size=True))
+    settings = RenderCompareSettings(
+        samples=cfg.samples, yaws=cfg.yaws, keep=cfg.keep, steps=Steps(iterations=cfg.iterations, bound_size=True)
+    )
 
     def one(obj):
         target = targets(obj)
-        T, scores = align_render_compare(obj.asset.mesh, target, hint_yaws(obj, state.crops[obj.name]),
-                                         obj.asset.hints.get(HINT_T), cfg.upright, settings, ctx.config.seed)
+        T, scores = align_render_compare(
+            obj.asset.mesh,
+            target,
+            hint_yaws(obj, state.crops[obj.name]),
+            obj.asset.hints.get(HINT_T),
+            cfg.upright,
+            settings,
+            ctx.config.seed,
+        )
         obj.mask_iou = scores["mask_iou"]
         obj.place("align", T, **scores)
 
@@ -111,8 +131,9 @@ def opt(state, ctx) -> dict:
     targets = Targets(state, cfg.resolution, cfg.samples, ctx.config.seed)
 
     def one(obj):
-        T, scores = align_opt(obj.asset.mesh, targets(obj), cfg.opt_iterations, cfg.upright, cfg.samples,
-                              ctx.config.seed)
+        T, scores = align_opt(
+            obj.asset.mesh, targets(obj), cfg.opt_iterations, cfg.upright, cfg.samples, ctx.config.seed
+        )
         obj.mask_iou = scores["mask_iou"]
         obj.place("align", T, **scores)
 

@@ -44,12 +44,19 @@ def fit_icp(P: np.ndarray, Q: np.ndarray, upright: bool = True) -> tuple[np.ndar
     for k in range(YAW_STARTS):
         init = np.eye(4)
         init[:3, :3] = yaw_matrix(2 * math.pi * k / YAW_STARTS)
-        res = small_gicp.align(Pn, Qn, init_T_target_source=init, registration_type="ICP",
-                               downsampling_resolution=0.02, max_correspondence_distance=0.5, max_iterations=40)
+        res = small_gicp.align(
+            Pn,
+            Qn,
+            init_T_target_source=init,
+            registration_type="ICP",
+            downsampling_resolution=0.02,
+            max_correspondence_distance=0.5,
+            max_iterations=40,
+        )
         T = np.asarray(res.T_target_source)
         moved = Qn @ T[:3, :3].T + T[:3, 3]
         d, _ = cKDTree(moved).query(Pn)
-        err = float((d ** 2).mean())
+        err = float((d**2).mean())
         if best is None or err < best[0]:
             best = (err, T)
     err, Tn = best
@@ -64,8 +71,8 @@ def fit_icp(P: np.ndarray, Q: np.ndarray, upright: bool = True) -> tuple[np.ndar
 
 
 def icp(state, ctx) -> dict:
-    from pipeline.runner import run_per_object
     from pipeline.generators.placement import per_object_top_k
+    from pipeline.runner import run_per_object
 
     upright = ctx.config.align.upright
 
@@ -80,11 +87,15 @@ def icp(state, ctx) -> dict:
         elif prior is not None and len(prior.points):
             pts = prior.points  # without depth: the floor prior's pseudo point cloud
         else:
-            raise Pano3DError("the icp aligner needs depth or the floor prior's points: pass --depth FILE with "
-                              "the panorama, use depth.backend=floor-prior, or choose align.backend=render-compare")
+            raise Pano3DError(
+                "the icp aligner needs depth or the floor prior's points: pass --depth FILE with "
+                "the panorama, use depth.backend=floor-prior, or choose align.backend=render-compare"
+            )
         if len(pts) < MIN_POINTS:
-            raise Pano3DError(f"only {len(pts)} depth points inside the mask (need {MIN_POINTS}); "
-                              "the depth map has no values on this object")
+            raise Pano3DError(
+                f"only {len(pts)} depth points inside the mask (need {MIN_POINTS}); "
+                "the depth map has no values on this object"
+            )
         rng = np.random.default_rng(ctx.config.seed)
         if len(pts) > N_DEPTH:
             pts = pts[rng.choice(len(pts), N_DEPTH, replace=False)]

@@ -58,17 +58,26 @@ def choose_layout(state, ctx, masks: list[np.ndarray], camera_height: float | No
     depth = state.depth if state.depth_source in MEASURED_DEPTH else None
     if cfg.layout == "given":
         if depth is None:
-            raise Pano3DError("background.layout=given needs a depth map; pass --depth FILE or use "
-                              "background.layout=estimate")
+            raise Pano3DError(
+                "background.layout=given needs a depth map; pass --depth FILE or use background.layout=estimate"
+            )
         return layout_from_depth(depth, masks, manhattan=cfg.manhattan, working_height=cfg.working_height), []
     footprints = _footprints(state)
     if cfg.layout == "box":
         return box_layout(footprints, camera_height or ctx.config.default_camera_height), []
     # Footprints of placed objects stand on (or above) the floor: the room must hold them.
     contacts = np.concatenate(footprints) if footprints else None
-    found = room_layout(state.inputs.panorama.rgb, masks, camera_height, depth=depth, manhattan=cfg.manhattan,
-                        working_height=cfg.working_height, contacts=contacts, footprints=footprints,
-                        default_camera_height=ctx.config.default_camera_height)
+    found = room_layout(
+        state.inputs.panorama.rgb,
+        masks,
+        camera_height,
+        depth=depth,
+        manhattan=cfg.manhattan,
+        working_height=cfg.working_height,
+        contacts=contacts,
+        footprints=footprints,
+        default_camera_height=ctx.config.default_camera_height,
+    )
     return found.layout, found.warnings
 
 
@@ -100,13 +109,19 @@ def classical(state, ctx) -> dict:
     ctx.report(0.3, "inpainting")
     hole = occlusion_mask(masks, pano.rgb.shape[:2], cfg.mask_dilation)
     _, surfaces = layout_depth(layout, pano.height)
-    inpainted = inpaint(pano.rgb, hole, surfaces, backend=cfg.inpaint, height=cfg.working_height,
-                        method=cfg.inpaint_method)
+    inpainted = inpaint(
+        pano.rgb, hole, surfaces, backend=cfg.inpaint, height=cfg.working_height, method=cfg.inpaint_method
+    )
     ctx.check_cancel()
     ctx.report(0.5, "background Gaussians")
     follow = state.depth if layout.source == "given" and state.depth_source in MEASURED_DEPTH else None
-    gaussians = background_gaussians(inpainted, layout, height=min(cfg.gaussian_height, pano.height), depth=follow,
-                                     hole=hole if follow is not None else None)
+    gaussians = background_gaussians(
+        inpainted,
+        layout,
+        height=min(cfg.gaussian_height, pano.height),
+        depth=follow,
+        hole=hole if follow is not None else None,
+    )
     ctx.report(0.8, "room mesh")
     mesh = room_mesh(layout, inpainted) if cfg.room_mesh else None
     delta: dict = {"background": Background(inpainted=inpainted, layout=layout, gaussians=gaussians, mesh=mesh)}

@@ -9,6 +9,11 @@ def run(state, ctx) -> dict:
     objects = list(state.objects.values())
     warnings = list(state.inputs.warnings)
     warnings += [f"skipped instance {name}: {why}" for name, why in state.inputs.skipped]
-    result = SceneResult(objects=objects, background=state.background, camera_height=state.camera_height,
-                         warnings=warnings, upright=state.inputs.upright)
+    result = SceneResult(
+        objects=objects,
+        background=state.background,
+        camera_height=state.camera_height,
+        warnings=warnings,
+        upright=state.inputs.upright,
+    )
     return {"result": result}

@@ -14,8 +14,15 @@ from pipeline.geometry import crop_for_mask, perspective_crop, ray_length_to_zde
 from pipeline.scene import CropView
 
 
-def crop_instance(rgb: np.ndarray, mask: np.ndarray, depth: np.ndarray | None, size: int, margin: float,
-                  fill: float, camera_height: float | None = None) -> CropView:
+def crop_instance(
+    rgb: np.ndarray,
+    mask: np.ndarray,
+    depth: np.ndarray | None,
+    size: int,
+    margin: float,
+    fill: float,
+    camera_height: float | None = None,
+) -> CropView:
     """Crops of one instance; `rgb` (H, 2H, 3) uint8, `mask` (H, 2H) bool, `depth` ray length or None;
     camera_height (metres above the floor) is kept with the depth (see `CropView`)."""
     lon, lat, fov = crop_for_mask(mask, margin=margin)
@@ -33,8 +40,9 @@ def crop_instance(rgb: np.ndarray, mask: np.ndarray, depth: np.ndarray | None, s
     g_rgb, g_cam = perspective_crop(rgb, glon, glat, gfov, size)
     g_m, _ = perspective_crop(mask, glon, glat, gfov, size, interp="nearest")
     rgba = np.concatenate([g_rgb, (g_m * 255).astype(np.uint8)[..., None]], axis=2)
-    return CropView(lon, lat, fov, camera, image, m, rgba, g_cam, crop_depth,
-                    None if crop_depth is None else camera_height)
+    return CropView(
+        lon, lat, fov, camera, image, m, rgba, g_cam, crop_depth, None if crop_depth is None else camera_height
+    )
 
 
 def run(state, ctx) -> dict:
@@ -44,8 +52,9 @@ def run(state, ctx) -> dict:
     crops = {}
 
     def one(obj):
-        crops[obj.name] = crop_instance(pano.rgb, masks[obj.name], state.depth, cfg.size, cfg.margin, cfg.fill,
-                                        state.camera_height)
+        crops[obj.name] = crop_instance(
+            pano.rgb, masks[obj.name], state.depth, cfg.size, cfg.margin, cfg.fill, state.camera_height
+        )
 
     from pipeline.runner import run_per_object
 

@@ -19,7 +19,6 @@ import numpy as np
 from pipeline.errors import Pano3DError
 from pipeline.scene import Background
 
-
 #: Latitude below which a level panorama sees mostly floor (the nadir region).
 NADIR_LAT_DEG = -50.0
 
@@ -42,8 +41,10 @@ def camera_height_of(state, ctx, depth: np.ndarray) -> float | None:
 def given(state, ctx) -> dict:
     depth = state.inputs.panorama.depth
     if depth is None:
-        raise Pano3DError("depth.backend=given needs a depth input; pass --depth FILE (16-bit PNG in mm, "
-                          ".npy or .exr in metres) or use depth.backend=auto")
+        raise Pano3DError(
+            "depth.backend=given needs a depth input; pass --depth FILE (16-bit PNG in mm, "
+            ".npy or .exr in metres) or use depth.backend=auto"
+        )
     out = {"depth": depth, "depth_source": "given"}
     height = camera_height_of(state, ctx, depth)
     if height is not None:
@@ -57,11 +58,14 @@ def none(state, ctx) -> dict:
 
 def gt(state, ctx) -> dict:
     if not state.inputs.gt:
-        raise Pano3DError("depth.backend=gt reads a synthetic scene's ground-truth depth and is for benchmarks; "
-                          "this input is not a synthetic scene folder (no gt.json) - use depth.backend=auto")
+        raise Pano3DError(
+            "depth.backend=gt reads a synthetic scene's ground-truth depth and is for benchmarks; "
+            "this input is not a synthetic scene folder (no gt.json) - use depth.backend=auto"
+        )
     if state.inputs.panorama.depth is None:
-        raise Pano3DError("depth.backend=gt: the synthetic scene folder has no depth/ file; regenerate it with "
-                          "pano3d synth")
+        raise Pano3DError(
+            "depth.backend=gt: the synthetic scene folder has no depth/ file; regenerate it with pano3d synth"
+        )
     return {"depth": state.inputs.panorama.depth, "depth_source": "gt"}
 
 
@@ -76,10 +80,16 @@ def _layout(state, ctx, camera_height: float | None, contacts: np.ndarray | None
     cfg = ctx.config.background
     masks = [i.mask for i in state.inputs.instances if i.mask is not None]
     if state.inputs.panorama.void is not None:
-        masks.append(state.inputs.panorama.void)        # pole caps: no evidence
-    return room_layout(state.inputs.panorama.rgb, masks, camera_height, manhattan=cfg.manhattan,
-                       working_height=cfg.working_height, contacts=contacts,
-                       default_camera_height=ctx.config.default_camera_height), ""
+        masks.append(state.inputs.panorama.void)  # pole caps: no evidence
+    return room_layout(
+        state.inputs.panorama.rgb,
+        masks,
+        camera_height,
+        manhattan=cfg.manhattan,
+        working_height=cfg.working_height,
+        contacts=contacts,
+        default_camera_height=ctx.config.default_camera_height,
+    ), ""
 
 
 def _floor_contacts(constraints: dict) -> np.ndarray:
@@ -123,13 +133,25 @@ def floor_prior(state, ctx) -> dict:
             # A box has no wall evidence: it must not bound the hidden objects' distances.
             constraints = prior(masks, height, placements, sizes, found.layout.polygon)
     layout = found.layout if found is not None else None
-    record = {name: {"kind": p.kind, "distance": p.distance, "bottom_z": p.bottom_z, "support": p.support,
-                     "contacts": len(p.contacts), "points": len(p.points), "reason": p.reason}
-              for name, p in constraints.items()}
+    record = {
+        name: {
+            "kind": p.kind,
+            "distance": p.distance,
+            "bottom_z": p.bottom_z,
+            "support": p.support,
+            "contacts": len(p.contacts),
+            "points": len(p.points),
+            "reason": p.reason,
+        }
+        for name, p in constraints.items()
+    }
     folder = ctx.workdir / "depth"
     folder.mkdir(parents=True, exist_ok=True)
-    summary = {"camera_height": height, "layout": layout.source if layout is not None else f"none: {no_layout}",
-               "objects": record}
+    summary = {
+        "camera_height": height,
+        "layout": layout.source if layout is not None else f"none: {no_layout}",
+        "objects": record,
+    }
     (folder / "floor_prior.json").write_text(json.dumps(summary, indent=1))
     out = {"depth": None, "depth_source": "floor-prior", "constraints": constraints, "camera_height": height}
     if layout is not None:

@@ -65,8 +65,9 @@ def _run(state, ctx, pick, span: tuple[float, float] = (0.0, 1.0)) -> dict:
     return {"objects": state.objects, "candidates": candidates}
 
 
-def _lift_first(found: list[Asset], view: CropView, label: str | None, lift: DepthLiftGenerator, below: float,
-                seed: int) -> list[Asset]:
+def _lift_first(
+    found: list[Asset], view: CropView, label: str | None, lift: DepthLiftGenerator, below: float, seed: int
+) -> list[Asset]:
     """found, with a depth-lift put first when its best score is under `below` and there is depth."""
     if view.depth is not None and found[0].score < below:
         try:
@@ -76,8 +77,9 @@ def _lift_first(found: list[Asset], view: CropView, label: str | None, lift: Dep
     return found
 
 
-def room_beliefs(gen: LibraryGenerator, matches: dict[str, list[Match]], known: RoomBelief | None = None
-                 ) -> dict[str, RoomBelief]:
+def room_beliefs(
+    gen: LibraryGenerator, matches: dict[str, list[Match]], known: RoomBelief | None = None
+) -> dict[str, RoomBelief]:
     """Each ranked object's room belief: `known` when given, else from the other objects' votes."""
     if known is not None:
         return {name: known for name in matches}
@@ -88,8 +90,12 @@ def room_beliefs(gen: LibraryGenerator, matches: dict[str, list[Match]], known: 
 RANK_SHARE = 0.9
 
 
-def run_library(state, ctx, exclude_of: Callable[[str], tuple[str, ...]] = lambda name: (),
-                own: Mapping[str, Callable[[ObjectResult, CropView], list[Asset]]] | None = None) -> dict:
+def run_library(
+    state,
+    ctx,
+    exclude_of: Callable[[str], tuple[str, ...]] = lambda name: (),
+    own: Mapping[str, Callable[[ObjectResult, CropView], list[Asset]]] | None = None,
+) -> dict:
     """The library backend's two passes: rank every object (its pool less
     exclude_of(name)), then order each with its room belief, load its candidates and
     put a depth-lift first where the best score is low. Objects in `own` get their
@@ -134,8 +140,9 @@ def upload(state, ctx) -> dict:
     cfg = ctx.config.generate
 
     def uploaded(path: str):
-        return lambda obj, view: UploadGenerator(path, cfg.upload_up, cfg.upload_front).generate(view, obj.label,
-                                                                                               ctx.config.seed)
+        return lambda obj, view: UploadGenerator(path, cfg.upload_up, cfg.upload_front).generate(
+            view, obj.label, ctx.config.seed
+        )
 
     return run_library(state, ctx, own={name: uploaded(path) for name, path in state.inputs.assets.items()})
 
@@ -147,10 +154,19 @@ def library_label(state, ctx) -> dict:
     def pick(obj, view: CropView) -> list[Asset]:
         ids = lib.find(obj.label)
         if not ids:
-            raise Pano3DError(f"no library asset has the label or synonym {obj.label!r}; rename the instance "
-                              f"(e.g. chair_1.png), add an asset with that label to the library, or choose "
-                              f"another generator (--set generate.backend=library ranks the whole library)")
-        return [Asset(source=f"library:{i}", mesh=lib.load(i), score=1.0,
-                      hints={"size": tuple(lib.entry(i).size), "asset_id": i}) for i in ids[:cfg.candidates]]
+            raise Pano3DError(
+                f"no library asset has the label or synonym {obj.label!r}; rename the instance "
+                f"(e.g. chair_1.png), add an asset with that label to the library, or choose "
+                f"another generator (--set generate.backend=library ranks the whole library)"
+            )
+        return [
+            Asset(
+                source=f"library:{i}",
+                mesh=lib.load(i),
+                score=1.0,
+                hints={"size": tuple(lib.entry(i).size), "asset_id": i},
+            )
+            for i in ids[: cfg.candidates]
+        ]
 
     return _run(state, ctx, pick)

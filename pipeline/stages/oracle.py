@@ -57,15 +57,18 @@ def gt_assets(state, backend: str, purpose: str, instead: str) -> dict[str, str]
     for an input that is not a synthetic scene folder."""
     gt = state.inputs.gt
     if not gt or "instances" not in gt:
-        raise Pano3DError(f"generate.backend={backend} {purpose} of a synthetic scene folder (gt.json); it is for "
-                          f"benchmarks - {instead}")
+        raise Pano3DError(
+            f"generate.backend={backend} {purpose} of a synthetic scene folder (gt.json); it is for "
+            f"benchmarks - {instead}"
+        )
     return {i["name"]: i["asset"] for i in gt["instances"]}
 
 
 def _asset_of(assets: dict[str, str], name: str) -> str:
     if name not in assets:
-        raise Pano3DError(f"gt.json has no instance {name!r}; a benchmark generator only knows the scene's own "
-                          "instances")
+        raise Pano3DError(
+            f"gt.json has no instance {name!r}; a benchmark generator only knows the scene's own instances"
+        )
     return assets[name]
 
 
@@ -88,6 +91,7 @@ def oracle(state, ctx) -> dict:
 def library_loo(state, ctx) -> dict:
     from pipeline.stages.generate import run_library
 
-    assets = gt_assets(state, "library-loo", "leaves out the ground-truth asset of each instance",
-                       "use generate.backend=library")
+    assets = gt_assets(
+        state, "library-loo", "leaves out the ground-truth asset of each instance", "use generate.backend=library"
+    )
     return run_library(state, ctx, lambda name: (_asset_of(assets, name),))

@@ -32,15 +32,21 @@ def render_compare_step(state, ctx) -> dict:
             return
         target = targets(obj)
         mesh = obj.asset.mesh
-        refiner = RenderCompareStep(sample_surface(mesh, ctx.config.align.samples, seed=seed), local_extents(mesh),
-                                    weights_for(target), cfg.iterations, ctx.config.align.upright)
+        refiner = RenderCompareStep(
+            sample_surface(mesh, ctx.config.align.samples, seed=seed),
+            local_extents(mesh),
+            weights_for(target),
+            cfg.iterations,
+            ctx.config.align.upright,
+        )
         surface = metric_samples(mesh, CHAMFER_SAMPLES, seed=seed)
         _, steps = coarse_to_fine(obj.T, target, refiner.samples, surface, refiner, cfg.max_steps, cfg.tau)
         kept = obj.T
         for s in steps:
             kept = s.T if s.accepted else kept
-            obj.place("refine", kept, step=s.k, chamfer_before=s.chamfer_before, chamfer=s.chamfer,
-                      accepted=float(s.accepted))
+            obj.place(
+                "refine", kept, step=s.k, chamfer_before=s.chamfer_before, chamfer=s.chamfer, accepted=float(s.accepted)
+            )
 
     run_per_object(ctx, state, one)
     return {"objects": state.objects}

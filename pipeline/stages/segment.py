@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -53,8 +53,9 @@ def _crop_side(fov_deg: float, pano_height: int) -> int:
     return int(min(max(round(side), MIN_SIDE), MAX_SIDE))
 
 
-def _run_grabcut(crop: np.ndarray, labels: np.ndarray, rect: tuple[int, int, int, int] | None,
-                 iterations: int) -> np.ndarray:
+def _run_grabcut(
+    crop: np.ndarray, labels: np.ndarray, rect: tuple[int, int, int, int] | None, iterations: int
+) -> np.ndarray:
     """One cv2.grabCut call (rect mode when `rect` is given, else mask mode on `labels`);
     returns the (h, w) bool foreground."""
     cv2.setRNGSeed(SEED)
@@ -96,8 +97,12 @@ def grabcut_box(rgb: np.ndarray, box: Box, iterations: int) -> np.ndarray:
 
 def grabcut(panorama: Panorama, instances: list[Instance], config: SegmentConfig) -> list[Instance]:
     """The `grabcut` backend: a mask for every box-prompt instance (mask None)."""
-    return [dataclasses.replace(inst, mask=grabcut_box(panorama.rgb, inst.box, config.iterations))
-            if inst.mask is None and inst.box is not None else inst for inst in instances]
+    return [
+        dataclasses.replace(inst, mask=grabcut_box(panorama.rgb, inst.box, config.iterations))
+        if inst.mask is None and inst.box is not None
+        else inst
+        for inst in instances
+    ]
 
 
 #: Box-to-mask backends by name; each takes and returns what `segment` does.
@@ -113,8 +118,10 @@ def segment(panorama: Panorama, instances: list[Instance], config: SegmentConfig
     try:
         backend = SEGMENTERS[config.backend]
     except KeyError:
-        raise Pano3DError(f"unknown segment backend {config.backend!r}; available: {', '.join(SEGMENTERS)} "
-                          "(set it with --set segment.backend=NAME)") from None
+        raise Pano3DError(
+            f"unknown segment backend {config.backend!r}; available: {', '.join(SEGMENTERS)} "
+            "(set it with --set segment.backend=NAME)"
+        ) from None
     return backend(panorama, instances, config)
 
 
@@ -135,8 +142,10 @@ def run(state, ctx) -> dict:
         done = segment(state.inputs.panorama, [inst], ctx.config.segment)[0]
         n = int(done.mask.sum())
         if n < min_pixels:
-            raise Pano3DError(f"{ctx.config.segment.backend} found {n} object pixel(s) in the box, fewer than "
-                              f"inputs.min_mask_pixels = {min_pixels}; draw a tighter box or give a mask")
+            raise Pano3DError(
+                f"{ctx.config.segment.backend} found {n} object pixel(s) in the box, fewer than "
+                f"inputs.min_mask_pixels = {min_pixels}; draw a tighter box or give a mask"
+            )
         by_name[obj.name] = done
 
     run_per_object(ctx, state, one)

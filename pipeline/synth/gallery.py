@@ -19,7 +19,11 @@ def gallery_sheet(scene_dir: str | Path) -> np.ndarray:
     masks = [np.asarray(Image.open(scene_dir / i["mask"])) > 127 for i in gt["instances"]]
     over = mask_overlay(pano, masks)
     H = pano.shape[0]
-    plan = topdown(np.array(gt["room"]["polygon"]), [i["box"] for i in gt["instances"]],
-                   [i["name"] for i in gt["instances"]], size=2 * H)
+    plan = topdown(
+        np.array(gt["room"]["polygon"]),
+        [i["box"] for i in gt["instances"]],
+        [i["name"] for i in gt["instances"]],
+        size=2 * H,
+    )
     left = np.concatenate([pano, over], axis=0)
     return np.concatenate([left, plan], axis=1)

@@ -27,24 +27,90 @@ from pipeline.synth.room_types import ROOM_TYPES
 
 #: Labels requested for random rooms, in placement priority order: (label, probability).
 ROOM_TEMPLATES: dict[str, list[tuple[str, float]]] = {
-    "bedroom": [("bed", 1.0), ("nightstand", 0.9), ("nightstand", 0.7), ("wardrobe", 0.7), ("table lamp", 0.6),
-                ("desk", 0.4), ("office chair", 0.4), ("floor lamp", 0.4), ("potted plant", 0.4),
-                ("bookcase", 0.4), ("television", 0.2), ("ottoman", 0.2), ("coat rack", 0.2)],
-    "living room": [("sofa", 1.0), ("coffee table", 0.9), ("tv cabinet", 0.8), ("television", 0.8),
-                    ("armchair", 0.7), ("armchair", 0.4), ("floor lamp", 0.5), ("bookcase", 0.5),
-                    ("potted plant", 0.5), ("speaker", 0.3), ("console table", 0.3), ("small plant", 0.3)],
-    "office": [("desk", 1.0), ("office chair", 1.0), ("computer monitor", 0.8), ("bookcase", 0.7),
-               ("bookcase", 0.4), ("potted plant", 0.5), ("floor lamp", 0.4), ("trash can", 0.4),
-               ("shelving unit", 0.4), ("desk", 0.3), ("office chair", 0.3), ("coat rack", 0.2)],
-    "dining room": [("dining table", 1.0), ("dining chair", 1.0), ("dining chair", 1.0), ("dining chair", 0.8),
-                    ("dining chair", 0.8), ("console table", 0.5), ("potted plant", 0.5), ("table lamp", 0.3),
-                    ("bench", 0.3), ("shelving unit", 0.3), ("dining chair", 0.3), ("dining chair", 0.3)],
-    "kitchen": [("fridge", 1.0), ("stove", 0.9), ("kitchen sink", 0.9), ("kitchen cabinet", 0.9),
-                ("kitchen cabinet", 0.6), ("dining table", 0.5), ("dining chair", 0.5), ("dining chair", 0.5),
-                ("microwave", 0.5), ("range hood", 0.4), ("kitchen island", 0.3), ("bar stool", 0.3),
-                ("trash can", 0.3), ("coffee machine", 0.3)],
-    "bathroom": [("toilet", 1.0), ("sink", 0.9), ("bathtub", 0.7), ("shower", 0.4), ("mirror", 0.6),
-                 ("washing machine", 0.4), ("trash can", 0.4), ("bathroom cabinet", 0.3), ("small plant", 0.2)],
+    "bedroom": [
+        ("bed", 1.0),
+        ("nightstand", 0.9),
+        ("nightstand", 0.7),
+        ("wardrobe", 0.7),
+        ("table lamp", 0.6),
+        ("desk", 0.4),
+        ("office chair", 0.4),
+        ("floor lamp", 0.4),
+        ("potted plant", 0.4),
+        ("bookcase", 0.4),
+        ("television", 0.2),
+        ("ottoman", 0.2),
+        ("coat rack", 0.2),
+    ],
+    "living room": [
+        ("sofa", 1.0),
+        ("coffee table", 0.9),
+        ("tv cabinet", 0.8),
+        ("television", 0.8),
+        ("armchair", 0.7),
+        ("armchair", 0.4),
+        ("floor lamp", 0.5),
+        ("bookcase", 0.5),
+        ("potted plant", 0.5),
+        ("speaker", 0.3),
+        ("console table", 0.3),
+        ("small plant", 0.3),
+    ],
+    "office": [
+        ("desk", 1.0),
+        ("office chair", 1.0),
+        ("computer monitor", 0.8),
+        ("bookcase", 0.7),
+        ("bookcase", 0.4),
+        ("potted plant", 0.5),
+        ("floor lamp", 0.4),
+        ("trash can", 0.4),
+        ("shelving unit", 0.4),
+        ("desk", 0.3),
+        ("office chair", 0.3),
+        ("coat rack", 0.2),
+    ],
+    "dining room": [
+        ("dining table", 1.0),
+        ("dining chair", 1.0),
+        ("dining chair", 1.0),
+        ("dining chair", 0.8),
+        ("dining chair", 0.8),
+        ("console table", 0.5),
+        ("potted plant", 0.5),
+        ("table lamp", 0.3),
+        ("bench", 0.3),
+        ("shelving unit", 0.3),
+        ("dining chair", 0.3),
+        ("dining chair", 0.3),
+    ],
+    "kitchen": [
+        ("fridge", 1.0),
+        ("stove", 0.9),
+        ("kitchen sink", 0.9),
+        ("kitchen cabinet", 0.9),
+        ("kitchen cabinet", 0.6),
+        ("dining table", 0.5),
+        ("dining chair", 0.5),
+        ("dining chair", 0.5),
+        ("microwave", 0.5),
+        ("range hood", 0.4),
+        ("kitchen island", 0.3),
+        ("bar stool", 0.3),
+        ("trash can", 0.3),
+        ("coffee machine", 0.3),
+    ],
+    "bathroom": [
+        ("toilet", 1.0),
+        ("sink", 0.9),
+        ("bathtub", 0.7),
+        ("shower", 0.4),
+        ("mirror", 0.6),
+        ("washing machine", 0.4),
+        ("trash can", 0.4),
+        ("bathroom cabinet", 0.3),
+        ("small plant", 0.2),
+    ],
 }
 assert tuple(ROOM_TEMPLATES) == ROOM_TYPES, "templates must cover exactly the room types of room_types.py"
 
@@ -84,9 +150,9 @@ class Placed:
     asset: str
     label: str
     T: np.ndarray
-    centre: np.ndarray      # (3,) world box centre
-    extents: np.ndarray     # (3,) metric box size along the object's own axes
-    yaw: float              # radians about +Z
+    centre: np.ndarray  # (3,) world box centre
+    extents: np.ndarray  # (3,) metric box size along the object's own axes
+    yaw: float  # radians about +Z
     footprint: Polygon
     support: str | None = None
 
@@ -105,8 +171,9 @@ class Placed:
 
 
 def _footprint(cx: float, cy: float, ex: float, ey: float, yaw: float) -> Polygon:
-    return affinity.rotate(box(cx - ex / 2, cy - ey / 2, cx + ex / 2, cy + ey / 2), yaw, origin=(cx, cy),
-                           use_radians=True)
+    return affinity.rotate(
+        box(cx - ex / 2, cy - ey / 2, cx + ex / 2, cy + ey / 2), yaw, origin=(cx, cy), use_radians=True
+    )
 
 
 def yaw_facing(direction: np.ndarray) -> float:
@@ -161,16 +228,34 @@ class LayoutEngine:
                 return False
         return True
 
-    def _commit(self, asset: str, label: str, s: float, cx: float, cy: float, z0: float, yaw: float,
-                support: Placed | None = None) -> Placed:
+    def _commit(
+        self,
+        asset: str,
+        label: str,
+        s: float,
+        cx: float,
+        cy: float,
+        z0: float,
+        yaw: float,
+        support: Placed | None = None,
+    ) -> Placed:
         ext = self._extents(asset) * s
         centre = np.array([cx, cy, z0 + ext[2] / 2])
         T = affine_from_rts(yaw_matrix(yaw), centre, s)
         n = self._counts.get(label, 0)
         self._counts[label] = n + 1
         name = f"{label.replace(' ', '_')}_{n}"
-        p = Placed(name, asset, label, T, centre, ext, yaw, _footprint(cx, cy, ext[0], ext[1], yaw),
-                   support.name if support else None)
+        p = Placed(
+            name,
+            asset,
+            label,
+            T,
+            centre,
+            ext,
+            yaw,
+            _footprint(cx, cy, ext[0], ext[1], yaw),
+            support.name if support else None,
+        )
         self.placed.append(p)
         return p
 

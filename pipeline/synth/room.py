@@ -90,8 +90,12 @@ def _quad(corners: np.ndarray, image: np.ndarray, name: str) -> trimesh.Trimesh:
 
 def _textured(uv: np.ndarray, image: np.ndarray) -> TextureVisuals:
     # An explicit white factor: trimesh's SimpleMaterial would tint the texture grey.
-    material = PBRMaterial(baseColorTexture=Image.fromarray(image), baseColorFactor=[255, 255, 255, 255],
-                           metallicFactor=0.0, roughnessFactor=1.0)
+    material = PBRMaterial(
+        baseColorTexture=Image.fromarray(image),
+        baseColorFactor=[255, 255, 255, 255],
+        metallicFactor=0.0,
+        roughnessFactor=1.0,
+    )
     return TextureVisuals(uv=uv, material=material)
 
 
@@ -131,11 +135,20 @@ def room_meshes(room: Room, rng: np.random.Generator) -> list[trimesh.Trimesh]:
         floor_img = textures.tiles(rng, size[0], size[1])
     meshes = [
         _polygon_surface(poly, room.floor_z, floor_img, up=True, name="floor"),
-        _polygon_surface(poly, room.ceiling_z, textures.plaster(rng, size[0], size[1], base=np.array(
-            [246, 246, 244], np.float32)), up=False, name="ceiling"),
+        _polygon_surface(
+            poly,
+            room.ceiling_z,
+            textures.plaster(rng, size[0], size[1], base=np.array([246, 246, 244], np.float32)),
+            up=False,
+            name="ceiling",
+        ),
     ]
-    wall_base = rng.choice(np.array([[236, 230, 218], [222, 226, 230], [240, 236, 226], [214, 222, 208],
-                                     [230, 214, 200], [200, 210, 222]], dtype=np.float32))
+    wall_base = rng.choice(
+        np.array(
+            [[236, 230, 218], [222, 226, 230], [240, 236, 226], [214, 222, 208], [230, 214, 200], [200, 210, 222]],
+            dtype=np.float32,
+        )
+    )
     z0, z1 = room.floor_z, room.ceiling_z
     for i, (a, b, _) in enumerate(room.walls()):
         length = float(np.linalg.norm(b - a))

@@ -17,9 +17,9 @@ from shapely.geometry import Point
 from pipeline.assets import AssetLibrary
 from pipeline.errors import Pano3DError
 from pipeline.geometry.camera import EquirectCamera
-from pipeline.geometry.upright import level, tilt_rotation
 from pipeline.geometry.equirect import direction_to_lonlat, pixel_grid_lonlat, wrap_lon
 from pipeline.geometry.transforms import transform_points
+from pipeline.geometry.upright import level, tilt_rotation
 from pipeline.render.lighting import Light
 from pipeline.render.raycast import RayCaster
 from pipeline.synth.layout import ROOM_TYPES, LayoutEngine, Placed, template_labels
@@ -34,10 +34,29 @@ MIN_VISIBLE_PX_512 = 200
 ROOM_LIGHT = Light(ambient=0.55, diffuse=0.45)
 
 _PRIORITY = {  # anchors first, satellites next, things that hang or stand on others last
-    "bed": 0, "single bed": 0, "bunk bed": 0, "sofa": 0, "corner sofa": 0, "chaise sofa": 0, "loveseat": 0,
-    "dining table": 0, "round table": 0, "desk": 0, "corner desk": 0, "kitchen island": 0,
-    "tv cabinet": 1, "fridge": 1, "stove": 1, "kitchen sink": 1, "kitchen cabinet": 1, "sink": 1, "vanity": 1,
-    "bathtub": 1, "toilet": 1, "shower": 1, "wardrobe": 1,
+    "bed": 0,
+    "single bed": 0,
+    "bunk bed": 0,
+    "sofa": 0,
+    "corner sofa": 0,
+    "chaise sofa": 0,
+    "loveseat": 0,
+    "dining table": 0,
+    "round table": 0,
+    "desk": 0,
+    "corner desk": 0,
+    "kitchen island": 0,
+    "tv cabinet": 1,
+    "fridge": 1,
+    "stove": 1,
+    "kitchen sink": 1,
+    "kitchen cabinet": 1,
+    "sink": 1,
+    "vanity": 1,
+    "bathtub": 1,
+    "toilet": 1,
+    "shower": 1,
+    "wardrobe": 1,
 }
 
 
@@ -55,11 +74,11 @@ class SynthScene:
     room_type: str
     room: Room
     objects: list[Placed]
-    rgb: np.ndarray            # (H, W, 3) uint8, anti-aliased
-    depth: np.ndarray          # (H, W) float32 ray length, metres
-    instance: np.ndarray       # (H, W) int32 object index into `objects`, -1 for room surfaces
-    amodal: list[np.ndarray]   # per object (H, W) bool: the full silhouette, occluders removed
-    requested: list[str]       # labels asked for (some may not have fitted or been visible)
+    rgb: np.ndarray  # (H, W, 3) uint8, anti-aliased
+    depth: np.ndarray  # (H, W) float32 ray length, metres
+    instance: np.ndarray  # (H, W) int32 object index into `objects`, -1 for room surfaces
+    amodal: list[np.ndarray]  # per object (H, W) bool: the full silhouette, occluders removed
+    requested: list[str]  # labels asked for (some may not have fitted or been visible)
     room_meshes: list[trimesh.Trimesh] = field(default_factory=list)  # floor, ceiling, walls, openings (world)
     tilt: tuple[float, float] = (0.0, 0.0)  # camera (roll, pitch) degrees, pipeline.geometry.upright's frames
 
@@ -97,9 +116,16 @@ def _amodal_mask(lib: AssetLibrary, p: Placed, H: int) -> np.ndarray:
     return out
 
 
-def generate_scene(seed: int, room_type: str | None = None, n_objects: int = 8, size: int = 512,
-                   labels: list[str] | None = None, library: AssetLibrary | None = None,
-                   roll: float = 0.0, pitch: float = 0.0) -> SynthScene:
+def generate_scene(
+    seed: int,
+    room_type: str | None = None,
+    n_objects: int = 8,
+    size: int = 512,
+    labels: list[str] | None = None,
+    library: AssetLibrary | None = None,
+    roll: float = 0.0,
+    pitch: float = 0.0,
+) -> SynthScene:
     """A furnished room for `seed`: same seed and arguments, same scene.
 
     room_type: one of ROOM_TYPES (random when None). labels: exact objects to place
@@ -126,6 +152,7 @@ def generate_scene(seed: int, room_type: str | None = None, n_objects: int = 8, 
     keep_out = []
     walls = room.walls()
     from shapely.geometry import Polygon as _Poly
+
     for kind, wi, centre, width, _, _ in room.openings:
         if kind == "door":
             a, b, n = walls[wi]
@@ -166,8 +193,19 @@ def generate_scene(seed: int, room_type: str | None = None, n_objects: int = 8, 
     if roll or pitch:
         # The level silhouettes seen from the tilted camera: pixel d reads the level mask at C d.
         amodal = [level(m, c2w[:3, :3].T, interp="nearest") for m in amodal]
-    return SynthScene(seed, room_type, room, objects, rgb, result.depth.astype(np.float32), instance, amodal,
-                      requested, [m for m, _, _ in room_parts], (float(roll), float(pitch)))
+    return SynthScene(
+        seed,
+        room_type,
+        room,
+        objects,
+        rgb,
+        result.depth.astype(np.float32),
+        instance,
+        amodal,
+        requested,
+        [m for m, _, _ in room_parts],
+        (float(roll), float(pitch)),
+    )
 
 
 def render_empty_room(scene: SynthScene) -> tuple[np.ndarray, np.ndarray]:
@@ -217,18 +255,20 @@ def write_scene(scene: SynthScene, out: str | Path, extra: dict | None = None, e
         Image.fromarray((scene.amodal[k] * 255).astype(np.uint8)).save(out / "masks_amodal" / "pano" / f"{p.name}.png")
         n_vis = int(vis.sum())
         n_full = int(scene.amodal[k].sum())
-        instances.append({
-            "name": p.name,
-            "asset": p.asset,
-            "label": p.label,
-            "T": [_r(row) for row in p.T],
-            "box": {"centre": _r(p.centre), "extents": _r(p.extents), "yaw": round(float(p.yaw), 6)},
-            "support": p.support,
-            "visible_pixels": n_vis,
-            "occluded_fraction": round(1.0 - n_vis / n_full, 6) if n_full else 0.0,
-            "mask": f"masks/pano/{p.name}.png",
-            "amodal_mask": f"masks_amodal/pano/{p.name}.png",
-        })
+        instances.append(
+            {
+                "name": p.name,
+                "asset": p.asset,
+                "label": p.label,
+                "T": [_r(row) for row in p.T],
+                "box": {"centre": _r(p.centre), "extents": _r(p.extents), "yaw": round(float(p.yaw), 6)},
+                "support": p.support,
+                "visible_pixels": n_vis,
+                "occluded_fraction": round(1.0 - n_vis / n_full, 6) if n_full else 0.0,
+                "mask": f"masks/pano/{p.name}.png",
+                "amodal_mask": f"masks_amodal/pano/{p.name}.png",
+            }
+        )
     gt = {
         "format": "pano3d-synth",
         "generator_version": GENERATOR_VERSION,
@@ -241,8 +281,17 @@ def write_scene(scene: SynthScene, out: str | Path, extra: dict | None = None, e
         "room": {
             "polygon": [_r(c) for c in scene.room.polygon],
             "height": round(scene.room.height, 6),
-            "openings": [{"kind": k, "wall": w, "centre": round(c, 6), "width": round(wd, 6),
-                          "z0": round(z0, 6), "z1": round(z1, 6)} for k, w, c, wd, z0, z1 in scene.room.openings],
+            "openings": [
+                {
+                    "kind": k,
+                    "wall": w,
+                    "centre": round(c, 6),
+                    "width": round(wd, 6),
+                    "z0": round(z0, 6),
+                    "z1": round(z1, 6),
+                }
+                for k, w, c, wd, z0, z1 in scene.room.openings
+            ],
         },
         "requested": scene.requested,
         "instances": instances,
@@ -262,8 +311,9 @@ def write_scene(scene: SynthScene, out: str | Path, extra: dict | None = None, e
 PROMPT_ATTEMPTS = 6
 
 
-def scene_from_prompt(prompt: str, seed: int, size: int = 512,
-                      library: AssetLibrary | None = None) -> tuple[SynthScene, dict]:
+def scene_from_prompt(
+    prompt: str, seed: int, size: int = 512, library: AssetLibrary | None = None
+) -> tuple[SynthScene, dict]:
     """Text-to-scene on the CPU: parse the prompt, then render a room with exactly those
     objects. Tries a few seeded layouts and keeps the first where everything fits and
     is visible (else the one that placed the most). Returns the scene and the parse."""
@@ -273,12 +323,15 @@ def scene_from_prompt(prompt: str, seed: int, size: int = 512,
     layout = layout_from_text(prompt, lib)
     labels = [label for label, count in layout.objects for _ in range(count)]
     if not labels:
-        raise Pano3DError(f"the prompt names no object the library has; words not understood: "
-                          f"{', '.join(layout.unknown_words) or '(none)'}")
+        raise Pano3DError(
+            f"the prompt names no object the library has; words not understood: "
+            f"{', '.join(layout.unknown_words) or '(none)'}"
+        )
     best = None
     for attempt in range(PROMPT_ATTEMPTS):
-        scene = generate_scene(seed * PROMPT_ATTEMPTS + attempt, room_type=layout.room_type, size=size,
-                               labels=labels, library=lib)
+        scene = generate_scene(
+            seed * PROMPT_ATTEMPTS + attempt, room_type=layout.room_type, size=size, labels=labels, library=lib
+        )
         if best is None or len(scene.objects) > len(best.objects):
             best = scene
         if len(scene.objects) == len(labels):
@@ -287,6 +340,11 @@ def scene_from_prompt(prompt: str, seed: int, size: int = 512,
     not_placed = list(labels)
     for label in placed:
         not_placed.remove(label)
-    parsed = {"room_type": layout.room_type, "objects": [list(o) for o in layout.objects],
-              "labels": labels, "unknown_words": layout.unknown_words, "not_placed": not_placed}
+    parsed = {
+        "room_type": layout.room_type,
+        "objects": [list(o) for o in layout.objects],
+        "labels": labels,
+        "unknown_words": layout.unknown_words,
+        "not_placed": not_placed,
+    }
     return best, parsed

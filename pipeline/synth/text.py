@@ -36,11 +36,33 @@ class TextLayout:
 
 
 _NUMBERS = {
-    "a": 1, "an": 1, "one": 1, "single": 1, "another": 1, "two": 2, "three": 3, "four": 4, "five": 5,
-    "six": 6, "seven": 7, "eight": 8, "nine": 9, "ten": 10, "eleven": 11, "twelve": 12,
-    "pair": 2, "couple": 2, "both": 2, "few": 3, "several": 3, "dozen": 12, "no": 0, "without": 0,
+    "a": 1,
+    "an": 1,
+    "one": 1,
+    "single": 1,
+    "another": 1,
+    "two": 2,
+    "three": 3,
+    "four": 4,
+    "five": 5,
+    "six": 6,
+    "seven": 7,
+    "eight": 8,
+    "nine": 9,
+    "ten": 10,
+    "eleven": 11,
+    "twelve": 12,
+    "pair": 2,
+    "couple": 2,
+    "both": 2,
+    "few": 3,
+    "several": 3,
+    "dozen": 12,
+    "no": 0,
+    "without": 0,
 }
-_STOP_WORDS = frozenset("""
+_STOP_WORDS = frozenset(
+    """
     the and or plus also with of in on at by for to from into onto near next beside besides behind between
     under over above below against along around across opposite facing front back left right side middle
     center centre corner wall walls floor ceiling area space room rooms place home house apartment is are
@@ -48,8 +70,10 @@ _STOP_WORDS = frozenset("""
     want like would please make create generate render show give me us design scene featuring containing
     contains including includes style very quite really so too lots lot each every other some many more
     just only all any as well set up furnished interior
-""".split())
-_ADJECTIVES = frozenset("""
+""".split()
+)
+_ADJECTIVES = frozenset(
+    """
     cozy cosy comfy small large big little tiny huge giant wide narrow long short tall low high new old
     modern contemporary classic vintage retro rustic minimalist minimal industrial scandinavian nordic
     bohemian elegant luxury luxurious simple plain fancy bright dark light sunny warm cool cold airy open
@@ -61,7 +85,8 @@ _ADJECTIVES = frozenset("""
     standard regular traditional japanese italian french american english rectangular square round oval
     circular upholstered padded cushioned tufted flat shiny glossy roomy homey trendy funky quirky classy
     fluffy silky dusty rusty
-""".split())
+""".split()
+)
 _ADJECTIVE_SUFFIXES = ("ful", "ous", "ish", "ive", "less", "ible", "ed", "ly")
 _MIN_SUFFIX_WORD = 5  # shorter words ending in -ed / -ly are too often nouns ("bed", "fly")
 _IRREGULAR_PLURALS = {"mouse": "mice", "shelf": "shelves", "bookshelf": "bookshelves"}

@@ -22,13 +22,18 @@ def _low_freq_noise(rng: np.random.Generator, h: int, w: int, cells: int) -> np.
     return np.clip(cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC), -1.0, 1.0)
 
 
-def plaster(rng: np.random.Generator, width_m: float, height_m: float, px_per_m: float = 48.0,
-            base: np.ndarray | None = None) -> np.ndarray:
+def plaster(
+    rng: np.random.Generator, width_m: float, height_m: float, px_per_m: float = 48.0, base: np.ndarray | None = None
+) -> np.ndarray:
     """Painted plaster: one colour with low-frequency shading variation and fine grain."""
     h, w = _size(width_m, height_m, px_per_m)
     if base is None:
-        base = rng.choice(np.array([[236, 230, 218], [222, 226, 230], [240, 236, 226], [214, 222, 208],
-                                    [230, 214, 200], [200, 210, 222]], dtype=np.float32))
+        base = rng.choice(
+            np.array(
+                [[236, 230, 218], [222, 226, 230], [240, 236, 226], [214, 222, 208], [230, 214, 200], [200, 210, 222]],
+                dtype=np.float32,
+            )
+        )
     shade = 1.0 + 0.05 * _low_freq_noise(rng, h, w, 6) + 0.015 * rng.standard_normal((h, w)).astype(np.float32)
     return np.clip(base[None, None, :] * shade[..., None], 0, 255).astype(np.uint8)
 
@@ -52,14 +57,18 @@ def wood_floor(rng: np.random.Generator, width_m: float, depth_m: float, px_per_
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
-def tiles(rng: np.random.Generator, width_m: float, height_m: float, px_per_m: float = 64.0,
-          tile_m: float | None = None) -> np.ndarray:
+def tiles(
+    rng: np.random.Generator, width_m: float, height_m: float, px_per_m: float = 64.0, tile_m: float | None = None
+) -> np.ndarray:
     """Square ceramic tiles with light grout lines and slight per-tile variation."""
     h, w = _size(width_m, height_m, px_per_m)
     tile_m = tile_m or float(rng.choice([0.2, 0.3, 0.45, 0.6]))
     t = max(4, int(tile_m * px_per_m))
-    base = rng.choice(np.array([[226, 226, 220], [180, 186, 190], [214, 204, 186], [120, 130, 138],
-                                [238, 240, 242]], dtype=np.float32))
+    base = rng.choice(
+        np.array(
+            [[226, 226, 220], [180, 186, 190], [214, 204, 186], [120, 130, 138], [238, 240, 242]], dtype=np.float32
+        )
+    )
     ty, tx = np.arange(h)[:, None] // t, np.arange(w)[None, :] // t
     tone = rng.uniform(0.94, 1.04, ((h // t) + 2, (w // t) + 2)).astype(np.float32)[ty, tx]
     img = base[None, None, :] * tone[..., None]
@@ -79,9 +88,9 @@ def door(rng: np.random.Generator, width_m: float = 0.9, height_m: float = 2.05,
     img[:, -f:] *= 0.7
     for y0, y1 in ((0.1, 0.45), (0.55, 0.92)):
         a, b = int(y0 * h), int(y1 * h)
-        img[a:b, int(0.18 * w):int(0.82 * w)] *= 0.88
+        img[a:b, int(0.18 * w) : int(0.82 * w)] *= 0.88
     knob_y, knob_x = int(0.5 * h), int(0.85 * w)
-    img[knob_y - 2:knob_y + 2, knob_x - 2:knob_x + 2] = [200, 190, 120]
+    img[knob_y - 2 : knob_y + 2, knob_x - 2 : knob_x + 2] = [200, 190, 120]
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
@@ -95,6 +104,6 @@ def window(rng: np.random.Generator, width_m: float = 1.2, height_m: float = 1.2
     f = max(2, int(0.05 * px_per_m))
     img = img.copy()
     img[:f], img[-f:], img[:, :f], img[:, -f:] = frame, frame, frame, frame
-    img[h // 2 - f // 2:h // 2 + f // 2 + 1] = frame
-    img[:, w // 2 - f // 2:w // 2 + f // 2 + 1] = frame
+    img[h // 2 - f // 2 : h // 2 + f // 2 + 1] = frame
+    img[:, w // 2 - f // 2 : w // 2 + f // 2 + 1] = frame
     return np.clip(img, 0, 255).astype(np.uint8)

@@ -42,8 +42,9 @@ def redis_url(tmp_path_factory) -> Iterator[str]:
 
 @pytest.fixture(scope="session")
 def settings(redis_url, tmp_path_factory) -> Settings:
-    return Settings(redis_url=redis_url, data_dir=tmp_path_factory.mktemp("data"), sse_keepalive=KEEPALIVE,
-                    heartbeat_interval=1.0)
+    return Settings(
+        redis_url=redis_url, data_dir=tmp_path_factory.mktemp("data"), sse_keepalive=KEEPALIVE, heartbeat_interval=1.0
+    )
 
 
 @pytest.fixture(scope="session")
@@ -52,9 +53,26 @@ def server(settings, tmp_path_factory) -> Iterator[str]:
     port = free_port()
     log = open(tmp_path_factory.mktemp("logs") / "serve.log", "wb")
     env = {**os.environ, **settings.to_env()}
-    proc = spawn([sys.executable, "-m", "pipeline.cli", "serve", "--port", str(port), "--data-dir",
-                  str(settings.data_dir), "--redis-url", settings.redis_url, "--log-level", "warning"],
-                 env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+    proc = spawn(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "serve",
+            "--port",
+            str(port),
+            "--data-dir",
+            str(settings.data_dir),
+            "--redis-url",
+            settings.redis_url,
+            "--log-level",
+            "warning",
+        ],
+        env=env,
+        cwd=REPO,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     base = f"http://127.0.0.1:{port}"
     try:
         wait_ready(base, proc)
@@ -102,19 +120,47 @@ def deployment(moto, tmp_path_factory) -> Iterator[Deployment]:
     keys_file.write_text("# test keys\n" + "".join(hash_line(k, name) + "\n" for name, k in keys.items()))
     server = EmbeddedRedis(root / "redis", persistent=False)
     url = server.start()
-    settings = Settings(redis_url=url, data_dir=root / "data", keys_file=keys_file, storage="s3", s3_bucket=BUCKET,
-                        s3_endpoint_url=moto, s3_public_endpoint_url=moto.replace("127.0.0.1", "localhost"),
-                        s3_create_bucket=True, cors_origins=[CORS_ORIGIN], sse_keepalive=KEEPALIVE,
-                        heartbeat_interval=1.0, **LIMITS)
+    settings = Settings(
+        redis_url=url,
+        data_dir=root / "data",
+        keys_file=keys_file,
+        storage="s3",
+        s3_bucket=BUCKET,
+        s3_endpoint_url=moto,
+        s3_public_endpoint_url=moto.replace("127.0.0.1", "localhost"),
+        s3_create_bucket=True,
+        cors_origins=[CORS_ORIGIN],
+        sse_keepalive=KEEPALIVE,
+        heartbeat_interval=1.0,
+        **LIMITS,
+    )
     credentials = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing"}
     env = {**os.environ, **settings.to_env(), **credentials}
     client = redis.Redis.from_url(url)
     workers = WorkerPool(env, root, client)
     port = free_port()
     log = open(root / "api.log", "wb")
-    api = spawn([sys.executable, "-m", "pipeline.cli", "serve", "--api-only", "--port", str(port),
-                 "--redis-url", url, "--data-dir", str(settings.data_dir), "--log-level", "warning"],
-                env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+    api = spawn(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "serve",
+            "--api-only",
+            "--port",
+            str(port),
+            "--redis-url",
+            url,
+            "--data-dir",
+            str(settings.data_dir),
+            "--log-level",
+            "warning",
+        ],
+        env=env,
+        cwd=REPO,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     base = f"http://127.0.0.1:{port}"
     try:
         with pytest.MonkeyPatch.context() as mp:  # for the tests' own S3 client

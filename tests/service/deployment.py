@@ -26,8 +26,16 @@ from worker.settings import MIB, Settings
 KEY_NAMES = ("alice", "bob", "corpus", "rate", "cap", "cancel", "kill", "s3")
 BUCKET = "pano3d-test"
 #: Limits of the deployment, small so the tests can reach them cheaply.
-LIMITS = {"max_body_bytes": 2 * MIB, "max_image_pixels": 1024 * 512, "max_zip_bytes": 4 * MIB, "max_zip_files": 50,
-          "rate_limit": 50.0, "rate_burst": 60, "max_active_jobs": 2, "lease_ttl": 3.0}
+LIMITS = {
+    "max_body_bytes": 2 * MIB,
+    "max_image_pixels": 1024 * 512,
+    "max_zip_bytes": 4 * MIB,
+    "max_zip_files": 50,
+    "rate_limit": 50.0,
+    "rate_burst": 60,
+    "max_active_jobs": 2,
+    "lease_ttl": 3.0,
+}
 CORS_ORIGIN = "https://app.example"
 
 
@@ -48,8 +56,11 @@ class MotoServer:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self._log = open(log, "wb")
-        self.proc = spawn([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(self.port)],
-                          stdout=self._log, stderr=subprocess.STDOUT)
+        self.proc = spawn(
+            [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(self.port)],
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+        )
 
     def wait(self) -> None:
         def up() -> bool:
@@ -78,9 +89,31 @@ class WorkerPool:
     def start(self) -> subprocess.Popen:
         name = f"test{len(self.procs)}"
         log = open(self.logs / f"{name}.log", "wb")
-        proc = spawn([sys.executable, "-m", "celery", "-A", "worker.celery_app", "worker", "-Q", "cpu,gpu", "-c", "1",
-                      "--prefetch-multiplier", "1", "-n", f"{name}@%h", "--without-gossip", "--without-mingle",
-                      "-l", "WARNING"], env=self.env, stdout=log, stderr=subprocess.STDOUT)
+        proc = spawn(
+            [
+                sys.executable,
+                "-m",
+                "celery",
+                "-A",
+                "worker.celery_app",
+                "worker",
+                "-Q",
+                "cpu,gpu",
+                "-c",
+                "1",
+                "--prefetch-multiplier",
+                "1",
+                "-n",
+                f"{name}@%h",
+                "--without-gossip",
+                "--without-mingle",
+                "-l",
+                "WARNING",
+            ],
+            env=self.env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
         log.close()
         self.procs.append(proc)
         wait_for(lambda: any(self.redis.scan_iter(match=f"{HEARTBEAT_PREFIX}{name}@*")), 120, f"worker {name} ready")
@@ -100,8 +133,8 @@ class WorkerPool:
 class Deployment:
     base: str
     settings: Settings
-    keys: dict[str, str]      # name -> key
-    key_ids: dict[str, str]   # name -> key id (the jobs' owner)
+    keys: dict[str, str]  # name -> key
+    key_ids: dict[str, str]  # name -> key id (the jobs' owner)
     keys_file: Path
     workers: WorkerPool
     redis: redis.Redis

@@ -19,8 +19,12 @@ REPO = Path(__file__).resolve().parents[2]
 EXAMPLE = REPO / "examples" / "bedroom"
 #: Pipeline options that keep a job to a few seconds on a CPU: no previews, small crops,
 #: the ICP aligner and no refinement (render-and-compare alignment takes tens of seconds).
-FAST = {"crops": {"size": 128}, "export": {"previews": False, "max_object_gaussians": 1000},
-        "align": {"backend": "icp"}, "refine": {"backend": "none"}}
+FAST = {
+    "crops": {"size": 128},
+    "export": {"previews": False, "max_object_gaussians": 1000},
+    "align": {"backend": "icp"},
+    "refine": {"backend": "none"},
+}
 READY_TIMEOUT = 120.0
 
 
@@ -32,21 +36,29 @@ def service_env() -> dict[str, str]:
 
 
 def example_files(masks: bool = True) -> list[tuple[str, tuple[str, bytes]]]:
-    files = [("panorama", ("pano.png", (EXAMPLE / "panoramas" / "pano.png").read_bytes())),
-             ("depth", ("pano.png", (EXAMPLE / "depth" / "pano.png").read_bytes()))]
+    files = [
+        ("panorama", ("pano.png", (EXAMPLE / "panoramas" / "pano.png").read_bytes())),
+        ("depth", ("pano.png", (EXAMPLE / "depth" / "pano.png").read_bytes())),
+    ]
     if masks:
         files += [("masks", (m.name, m.read_bytes())) for m in sorted((EXAMPLE / "masks" / "pano").glob("*.png"))]
     return files
 
 
-def events(client: httpx.Client, job_id: str, last_event_id: str | None = None, limit: int | None = None,
-           timeout: float = 120.0) -> list[SseEvent]:
+def events(
+    client: httpx.Client,
+    job_id: str,
+    last_event_id: str | None = None,
+    limit: int | None = None,
+    timeout: float = 120.0,
+) -> list[SseEvent]:
     """The job's events from the start (or after last_event_id) until `done`, or the
     first `limit` of them."""
     headers = {"Last-Event-ID": last_event_id} if last_event_id else {}
     got: list[SseEvent] = []
-    with client.stream("GET", f"/v1/jobs/{job_id}/events", headers=headers,
-                       timeout=httpx.Timeout(10.0, read=timeout)) as r:
+    with client.stream(
+        "GET", f"/v1/jobs/{job_id}/events", headers=headers, timeout=httpx.Timeout(10.0, read=timeout)
+    ) as r:
         assert r.status_code == 200, r.read()
         assert r.headers["content-type"].startswith("text/event-stream")
         assert r.headers["x-accel-buffering"] == "no"  # proxies must pass events on at once

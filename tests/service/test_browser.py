@@ -26,13 +26,16 @@ from service_helpers import FAST, REPO
 from api.routes.web import SOURCE_MODULES
 from pipeline.io.boxes import mask_box
 
-playwright = pytest.importorskip("playwright.sync_api", reason="the browser tests need the playwright package "
-                                                               "(pip install -e '.[dev]')")
+playwright = pytest.importorskip(
+    "playwright.sync_api", reason="the browser tests need the playwright package (pip install -e '.[dev]')"
+)
 CHROMIUM = Path("/usr/bin/chromium")
 pytestmark = [
     pytest.mark.skipif(not CHROMIUM.exists(), reason="no /usr/bin/chromium (apt-get install chromium; .ci/run does)"),
-    pytest.mark.skipif(not (SOURCE_MODULES / "three").is_dir(),
-                       reason="no tools/web/node_modules (make install runs npm install --prefix tools/web)"),
+    pytest.mark.skipif(
+        not (SOURCE_MODULES / "three").is_dir(),
+        reason="no tools/web/node_modules (make install runs npm install --prefix tools/web)",
+    ),
 ]
 ARTIFACTS = REPO / "out" / "browser"
 #: The page's width is capped (72rem), so a wide window leaves room to drag past the panorama's edges.
@@ -46,8 +49,27 @@ def room(tmp_path_factory) -> tuple[Path, dict[str, tuple[float, float, float, f
     """A synthetic bedroom's panorama turned so that the bed crosses the seam, and the
     tight boxes of its objects there ({instance: (x0, y0, x1, y1)}, x0 > x1 wraps)."""
     out = tmp_path_factory.mktemp("room")
-    subprocess.run([sys.executable, "-m", "pipeline.cli", "synth", "--seed", "3", "--room", "bedroom", "--objects", "3",
-                    "--size", "256", "--out", str(out / "scene")], check=True, cwd=REPO, capture_output=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "synth",
+            "--seed",
+            "3",
+            "--room",
+            "bedroom",
+            "--objects",
+            "3",
+            "--size",
+            "256",
+            "--out",
+            str(out / "scene"),
+        ],
+        check=True,
+        cwd=REPO,
+        capture_output=True,
+    )
     masks = {m.stem: np.asarray(Image.open(m)) > 0 for m in sorted((out / "scene" / "masks" / "pano").glob("*.png"))}
     assert "bed_0" in masks, sorted(masks)
     W = masks["bed_0"].shape[1]
@@ -66,7 +88,9 @@ def shot(page, name: str) -> None:
 
 
 def canvas_pixels(page) -> np.ndarray:
-    url = page.evaluate("() => { window.pano3dViewer.draw(); return window.pano3dViewer.renderer.domElement.toDataURL(); }")
+    url = page.evaluate(
+        "() => { window.pano3dViewer.draw(); return window.pano3dViewer.renderer.domElement.toDataURL(); }"
+    )
     return np.asarray(Image.open(io.BytesIO(base64.b64decode(url.split(",", 1)[1]))).convert("RGB")).astype(int)
 
 
@@ -81,8 +105,10 @@ def drag(page, start: tuple[float, float], end: tuple[float, float]) -> None:
 def test_draw_boxes_follow_the_job_view_it_in_3d_and_delete_it(server, client, settings, room):
     pano, boxes = room
     with playwright.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=[
-            "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+        browser = p.chromium.launch(
+            executable_path=str(CHROMIUM),
+            args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"],
+        )
         try:
             context = browser.new_context(viewport=VIEWPORT)
             elsewhere: list[str] = []
@@ -119,8 +145,9 @@ def _draw_and_submit(page, pano: Path, boxes: dict) -> dict:
     page.set_input_files("#panorama", str(pano))
     page.wait_for_function("() => document.getElementById('pano-img').naturalWidth > 0")
     img = page.locator("#pano-img").bounding_box()
-    W, H = page.evaluate("() => [document.getElementById('pano-img').naturalWidth, "
-                         "document.getElementById('pano-img').naturalHeight]")
+    W, H = page.evaluate(
+        "() => [document.getElementById('pano-img').naturalWidth, document.getElementById('pano-img').naturalHeight]"
+    )
 
     def at(x: float, y: float) -> tuple[float, float]:  # panorama pixels -> page coordinates
         return img["x"] + x / W * img["width"], img["y"] + y / H * img["height"]
@@ -141,8 +168,11 @@ def _draw_and_submit(page, pano: Path, boxes: dict) -> dict:
     after = page.locator("#box-list li").nth(2).locator("code").text_content()
     assert before != after, "resizing changed nothing"
     lamp = page.locator(".box.selected").bounding_box()
-    drag(page, (lamp["x"] + lamp["width"] / 2, lamp["y"] + lamp["height"] / 2),
-         (lamp["x"] + lamp["width"] / 2 + 40, lamp["y"] + lamp["height"] / 2))
+    drag(
+        page,
+        (lamp["x"] + lamp["width"] / 2, lamp["y"] + lamp["height"] / 2),
+        (lamp["x"] + lamp["width"] / 2 + 40, lamp["y"] + lamp["height"] / 2),
+    )
     moved = json.loads(page.locator("#box-list li").nth(2).locator("code").text_content().split(" ", 1)[1])
     assert abs(moved[0] - json.loads(after.split(" ", 1)[1])[0] - 40 * W / img["width"]) < 1.5, (after, moved)
     shot(page, "1-boxes")
@@ -166,8 +196,9 @@ def _draw_and_submit(page, pano: Path, boxes: dict) -> dict:
 
 
 def _watch(page, job: dict) -> None:
-    page.wait_for_selector(", ".join(f"#title[data-status={s}]" for s in ("succeeded", "failed", "canceled")),
-                           timeout=300_000)  # a loaded 2-core machine is slow
+    page.wait_for_selector(
+        ", ".join(f"#title[data-status={s}]" for s in ("succeeded", "failed", "canceled")), timeout=300_000
+    )  # a loaded 2-core machine is slow
     shot(page, "2-done")
     assert page.get_attribute("#title", "data-status") == "succeeded", page.text_content("#log")
     assert page.url.endswith(f"/jobs/{job['id']}")
@@ -177,8 +208,10 @@ def _watch(page, job: dict) -> None:
     assert stages[:2] == ["segment", "depth"] and "export" in stages, stages
     objects = page.locator("#objects tbody tr").all_text_contents()
     assert len(objects) == 2 and all("placed" in o for o in objects), objects
-    page.wait_for_function("() => document.querySelectorAll('#previews img').length >= 3 && "
-                           "[...document.querySelectorAll('#previews img')].every(i => i.naturalWidth > 0)")
+    page.wait_for_function(
+        "() => document.querySelectorAll('#previews img').length >= 3 && "
+        "[...document.querySelectorAll('#previews img')].every(i => i.naturalWidth > 0)"
+    )
 
 
 def _viewer(page, job: dict) -> None:

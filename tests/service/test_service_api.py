@@ -42,12 +42,15 @@ def test_non_image_panorama_is_415(client):
     assert_error(r, 415, "unsupported_media_type", "damaged or truncated")
 
 
-@pytest.mark.parametrize("options, words", [
-    ({"align": {"backendd": "icp"}}, ["align.backendd"]),
-    ({"nope": 1}, ["nope"]),
-    ({"align": {"backend": "magic"}}, ["magic", "icp"]),
-    ({"crops": {"size": 1}}, ["crops.size"]),
-])
+@pytest.mark.parametrize(
+    "options, words",
+    [
+        ({"align": {"backendd": "icp"}}, ["align.backendd"]),
+        ({"nope": 1}, ["nope"]),
+        ({"align": {"backend": "magic"}}, ["magic", "icp"]),
+        ({"crops": {"size": 1}}, ["crops.size"]),
+    ],
+)
 def test_bad_options_are_422_with_the_reason(client, options, words):
     r = client.post("/v1/jobs", files=example_files(), data={"options": json.dumps(options)})
     assert_error(r, 422, "invalid_options", *words)
@@ -56,20 +59,50 @@ def test_bad_options_are_422_with_the_reason(client, options, words):
 BAD, UNSUPPORTED = "invalid_request", "unsupported_media_type"
 
 
-@pytest.mark.parametrize("files, data, status, code, words", [
-    ([("masks", ("a.png", png(64, 128)))], {}, 422, BAD, ["either a panorama"]),
-    ([("panorama", ("p.png", png(64, 128))), ("mask", ("a.png", png(64, 128)))], {}, 422, BAD, ["'mask'"]),
-    ([("panorama", ("p.png", png(64, 128))), ("masks", ("../x.png", png(64, 128)))], {}, 422, BAD, ["<instance>.png"]),
-    ([("panorama", ("p.png", png(64, 128))), ("masks", ("a.png", b"GIF89a..."))], {}, 415, UNSUPPORTED, ["mask a.png"]),
-    ([("panorama", ("p.png", png(64, 128))), ("boxes", ("b.json", b"{not"))], {}, 422, BAD, ["boxes is not valid"]),
-    ([("panorama", ("p.png", png(64, 128))), ("masks", ("a.png", png(64, 128)))], {"options": "[1, 2]"}, 422,
-     "invalid_options", ["JSON object"]),
-    ([("scene", ("s.zip", b"PK not really"))], {}, 422, BAD, ["not a zip"]),
-    ([("panorama", ("p.png", png(64, 128))), ("masks", ("a.png", png(64, 128))), ("depth", ("d.txt", b"1 2 3"))], {},
-     415, UNSUPPORTED, ["depth d.txt", "must be"]),
-    ([("panorama", ("p.png", png(64, 128))), ("masks", ("a.png", png(64, 128))), ("boxes", ("b.json", b"{}"))], {},
-     422, BAD, ["one way"]),
-])
+@pytest.mark.parametrize(
+    "files, data, status, code, words",
+    [
+        ([("masks", ("a.png", png(64, 128)))], {}, 422, BAD, ["either a panorama"]),
+        ([("panorama", ("p.png", png(64, 128))), ("mask", ("a.png", png(64, 128)))], {}, 422, BAD, ["'mask'"]),
+        (
+            [("panorama", ("p.png", png(64, 128))), ("masks", ("../x.png", png(64, 128)))],
+            {},
+            422,
+            BAD,
+            ["<instance>.png"],
+        ),
+        (
+            [("panorama", ("p.png", png(64, 128))), ("masks", ("a.png", b"GIF89a..."))],
+            {},
+            415,
+            UNSUPPORTED,
+            ["mask a.png"],
+        ),
+        ([("panorama", ("p.png", png(64, 128))), ("boxes", ("b.json", b"{not"))], {}, 422, BAD, ["boxes is not valid"]),
+        (
+            [("panorama", ("p.png", png(64, 128))), ("masks", ("a.png", png(64, 128)))],
+            {"options": "[1, 2]"},
+            422,
+            "invalid_options",
+            ["JSON object"],
+        ),
+        ([("scene", ("s.zip", b"PK not really"))], {}, 422, BAD, ["not a zip"]),
+        (
+            [("panorama", ("p.png", png(64, 128))), ("masks", ("a.png", png(64, 128))), ("depth", ("d.txt", b"1 2 3"))],
+            {},
+            415,
+            UNSUPPORTED,
+            ["depth d.txt", "must be"],
+        ),
+        (
+            [("panorama", ("p.png", png(64, 128))), ("masks", ("a.png", png(64, 128))), ("boxes", ("b.json", b"{}"))],
+            {},
+            422,
+            BAD,
+            ["one way"],
+        ),
+    ],
+)
 def test_bad_uploads_say_what_to_fix(client, files, data, status, code, words):
     assert_error(client.post("/v1/jobs", files=files, data=data), status, code, *words)
 
@@ -89,8 +122,9 @@ def test_unknown_jobs_and_bad_stream_positions(client):
 def test_a_job_the_pipeline_rejects_fails_with_its_message(client):
     # The API checks a boxes field only as JSON; the pipeline finds the box outside the panorama.
     boxes = {"bed_0": [0, 0, 5000, 5000]}
-    job = client.post("/v1/jobs", files=example_files(masks=False),
-                      data={"boxes": json.dumps(boxes), "options": json.dumps(FAST)}).json()
+    job = client.post(
+        "/v1/jobs", files=example_files(masks=False), data={"boxes": json.dumps(boxes), "options": json.dumps(FAST)}
+    ).json()
     assert_error(client.get(f"/v1/jobs/{job['id']}/files/scene.glb"), 404, "not_found")
     final = wait_job(client, job["id"])
     assert final["status"] == "failed" and final["outputs"] == []
@@ -106,10 +140,15 @@ def test_job_errors_and_warnings_name_uploads_not_server_paths(client, settings)
     label_map[10:30, 20:60] = 1
     buf = io.BytesIO()
     Image.fromarray(label_map).save(buf, "PNG")
-    job = client.post("/v1/jobs", files=[("panorama", ("room.png", png(64, 128))),
-                                         ("label_map", ("ids.png", buf.getvalue())),
-                                         ("labels", ("names.json", b'{"chair": 1}'))],
-                      data={"options": json.dumps(FAST)}).json()
+    job = client.post(
+        "/v1/jobs",
+        files=[
+            ("panorama", ("room.png", png(64, 128))),
+            ("label_map", ("ids.png", buf.getvalue())),
+            ("labels", ("names.json", b'{"chair": 1}')),
+        ],
+        data={"options": json.dumps(FAST)},
+    ).json()
     final = wait_job(client, job["id"])
     message = final["error"]["message"]
     assert final["status"] == "failed" and final["error"]["code"] == "invalid_input", final["error"]

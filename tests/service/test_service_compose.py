@@ -61,7 +61,8 @@ def test_the_deployment_shape():
     gpu = services["worker-gpu"]
     assert gpu["profiles"] == ["gpu"]
     assert gpu["deploy"]["resources"]["reservations"]["devices"] == [
-        {"driver": "nvidia", "count": 1, "capabilities": ["gpu"]}]
+        {"driver": "nvidia", "count": 1, "capabilities": ["gpu"]}
+    ]
     assert services["api"]["environment"]["PANO3D_KEYS_FILE"] == "/run/secrets/pano3d_keys"
     assert services["api"]["environment"]["PANO3D_STORAGE"] == "s3"
     assert services["worker"]["volumes"] == services["worker-gpu"]["volumes"]  # one shared work area
@@ -88,6 +89,11 @@ def test_docker_compose_config_accepts_the_file(profile):
     command = compose_command()
     if command is None:
         pytest.skip("no docker compose (v2) here")
-    r = subprocess.run(command + ["-f", str(COMPOSE), *profile, "config", "--quiet"], capture_output=True,
-                       text=True, cwd=REPO, timeout=60)
+    r = subprocess.run(
+        command + ["-f", str(COMPOSE), *profile, "config", "--quiet"],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr

@@ -70,13 +70,31 @@ def disk_service(small_disk, tmp_path_factory):
     logs = tmp_path_factory.mktemp("disk-logs")
     server = EmbeddedRedis(small_disk / "redis", persistent=True)  # its AOF is on the small disk too
     url = server.start()
-    settings = Settings(redis_url=url, data_dir=small_disk / "data", disk_reserve_bytes=RESERVE, lease_ttl=2.0,
-                        heartbeat_interval=1.0)
+    settings = Settings(
+        redis_url=url, data_dir=small_disk / "data", disk_reserve_bytes=RESERVE, lease_ttl=2.0, heartbeat_interval=1.0
+    )
     port = free_port()
     log = open(logs / "serve.log", "wb")
-    proc = spawn([sys.executable, "-m", "pipeline.cli", "serve", "--port", str(port), "--data-dir",
-                  str(settings.data_dir), "--redis-url", url, "--log-level", "warning"],
-                 env={**os.environ, **settings.to_env()}, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+    proc = spawn(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "serve",
+            "--port",
+            str(port),
+            "--data-dir",
+            str(settings.data_dir),
+            "--redis-url",
+            url,
+            "--log-level",
+            "warning",
+        ],
+        env={**os.environ, **settings.to_env()},
+        cwd=REPO,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     base = f"http://127.0.0.1:{port}"
     client = redis.Redis.from_url(url)
     filler = Filler(small_disk)
@@ -122,10 +140,14 @@ def test_below_the_reserve_uploads_and_text_jobs_are_507_and_nothing_is_kept(dis
 def test_a_job_that_cannot_write_fails_with_insufficient_storage(disk_service):
     _, settings, client, filler = disk_service
     ctx = WorkerContext(settings, client, JobStore(client), LocalStorage(settings.storage_dir))
-    pano, = [data for slot, (_, data) in example_files(masks=False) if slot == "panorama"]
-    job = ctx.jobs.new(kind="panorama", queue="cpu", owner="disk-test", options=FAST,
-                       inputs=[InputFile(slot="panorama", filename="pano.png", stored_as="panorama.png",
-                                         size=len(pano))])
+    (pano,) = [data for slot, (_, data) in example_files(masks=False) if slot == "panorama"]
+    job = ctx.jobs.new(
+        kind="panorama",
+        queue="cpu",
+        owner="disk-test",
+        options=FAST,
+        inputs=[InputFile(slot="panorama", filename="pano.png", stored_as="panorama.png", size=len(pano))],
+    )
     ctx.storage.put(job_key(job.id, "inputs", "panorama.png"), pano)
     filler.leave(RESERVE // 2)
     try:
@@ -144,8 +166,9 @@ def test_a_queued_job_without_a_queue_message_is_sent_again(disk_service, http):
     # As if the API had died between the record and the message (or Redis lost the message).
     _, _, client, _ = disk_service
     jobs = JobStore(client)
-    job = jobs.new(kind="text", queue="cpu", owner="anonymous", options=FAST,
-                   text=TextRequestInfo(prompt=PROMPT, seed=0, size=128))
+    job = jobs.new(
+        kind="text", queue="cpu", owner="anonymous", options=FAST, text=TextRequestInfo(prompt=PROMPT, seed=0, size=128)
+    )
     jobs.create(job)
     final = wait_job(http, job.id)
     assert final["status"] == "succeeded", final["error"]
@@ -155,6 +178,7 @@ def test_a_redis_that_cannot_save_is_not_ready(disk_service, http):
     _, _, client, filler = disk_service
     filler.leave(0)
     try:
+
         def save_failed() -> bool:
             try:  # each write goes to the append-only file, on the full disk
                 client.set("pano3d:test:fill", "x" * 65536)

@@ -222,8 +222,9 @@ def test_box_prompts_sent_as_a_text_field(client):
 
     masks = sorted((EXAMPLE / "masks" / "pano").glob("*.png"))
     boxes = {m.stem: list(mask_box(np.asarray(Image.open(m)) > 127)) for m in masks}
-    r = client.post("/v1/jobs", files=example_files(masks=False),
-                    data={"boxes": json.dumps(boxes), "options": json.dumps(FAST)})
+    r = client.post(
+        "/v1/jobs", files=example_files(masks=False), data={"boxes": json.dumps(boxes), "options": json.dumps(FAST)}
+    )
     assert r.status_code == 202, r.text
     assert sorted(i["slot"] for i in r.json()["inputs"]) == ["boxes", "depth", "panorama"]
     final = wait_job(client, r.json()["id"])

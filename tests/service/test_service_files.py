@@ -9,7 +9,7 @@ import signal
 import subprocess
 import sys
 import time
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import httpx
@@ -64,7 +64,7 @@ def private(tmp_path):
 
 
 def _stamp(seconds_ago: float) -> str:
-    return (datetime.now(timezone.utc) - timedelta(seconds=seconds_ago)).isoformat().replace("+00:00", "Z")
+    return (datetime.now(UTC) - timedelta(seconds=seconds_ago)).isoformat().replace("+00:00", "Z")
 
 
 def _finished(jobs: JobStore, storage: LocalStorage, ended_ago: float, status: str = "succeeded") -> str:
@@ -72,7 +72,9 @@ def _finished(jobs: JobStore, storage: LocalStorage, ended_ago: float, status: s
     created = time.time() - ended_ago - 1
     job_id = f"j_{int(created * 1000):012x}_{secrets.token_hex(5)}"
     job = jobs.new(kind="text", queue="cpu", text=TextRequestInfo(prompt="a bed", seed=0, size=128))
-    job = jobs.create(job.model_copy(update={"id": job_id, "urls": job_urls(job_id), "created_at": _stamp(ended_ago + 1)}))
+    job = jobs.create(
+        job.model_copy(update={"id": job_id, "urls": job_urls(job_id), "created_at": _stamp(ended_ago + 1)})
+    )
     storage.put(job_key(job.id, "outputs", "scene.glb"), b"x" * 1000)
     ended = _stamp(ended_ago)
     jobs.transition(job.id, "running")
@@ -106,9 +108,9 @@ def test_retention_counts_from_the_end_of_a_job(private):
     settings, client = private
     jobs, storage = JobStore(client), LocalStorage(settings.storage_dir)
     job = _finished(jobs, storage, ended_ago=30)  # created 31 s ago
-    assert sweep_expired(jobs, storage, 60) == []          # ended 30 s ago: kept for 30 s more
-    assert sweep_expired(jobs, storage, 0) == []           # 0: kept until deleted
-    assert sweep_expired(jobs, storage, 30.5) == []        # created before the cut-off, ended after it
+    assert sweep_expired(jobs, storage, 60) == []  # ended 30 s ago: kept for 30 s more
+    assert sweep_expired(jobs, storage, 0) == []  # 0: kept until deleted
+    assert sweep_expired(jobs, storage, 30.5) == []  # created before the cut-off, ended after it
     assert sweep_expired(jobs, storage, 20) == [job]
     assert jobs.get(job) is None and storage.list(f"jobs/{job}/") == []
 
@@ -122,17 +124,36 @@ def small_quota(tmp_path):
     settings = Settings(redis_url=url, data_dir=tmp_path / "data", quota_bytes=int(upload * 1.5))
     port = free_port()
     log = open(tmp_path / "api.log", "wb")
-    proc = spawn([sys.executable, "-m", "pipeline.cli", "serve", "--api-only", "--port", str(port), "--redis-url", url,
-                  "--data-dir", str(settings.data_dir), "--log-level", "warning"],
-                 env={**settings.to_env(), "PATH": "/usr/bin:/bin", "PANO3D_ALLOW_ROOT": "1"}, cwd=REPO, stdout=log,
-                 stderr=subprocess.STDOUT)
+    proc = spawn(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "serve",
+            "--api-only",
+            "--port",
+            str(port),
+            "--redis-url",
+            url,
+            "--data-dir",
+            str(settings.data_dir),
+            "--log-level",
+            "warning",
+        ],
+        env={**settings.to_env(), "PATH": "/usr/bin:/bin", "PANO3D_ALLOW_ROOT": "1"},
+        cwd=REPO,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     base = f"http://127.0.0.1:{port}"
     try:
+
         def up() -> bool:
             try:
                 return httpx.get(base + "/healthz", timeout=2).status_code == 200
             except httpx.TransportError:
                 return proc.poll() is not None and pytest.fail((tmp_path / "api.log").read_text())
+
         wait_for(up, 60, "the API starting")
         with httpx.Client(base_url=base, timeout=30) as c:
             yield c
@@ -146,8 +167,14 @@ def test_a_key_past_its_storage_quota_gets_a_clear_error(small_quota):
     c = small_quota
     first = c.post("/v1/jobs", files=example_files(), data={"options": json.dumps(FAST)})
     assert first.status_code == 202, first.text
-    message = assert_error(c.post("/v1/jobs", files=example_files()), 413, "quota_exceeded", "quota",
-                           "DELETE /v1/jobs/{id}", "PANO3D_RETENTION")
+    message = assert_error(
+        c.post("/v1/jobs", files=example_files()),
+        413,
+        "quota_exceeded",
+        "quota",
+        "DELETE /v1/jobs/{id}",
+        "PANO3D_RETENTION",
+    )
     assert "GiB" in message
     # A canceled job's files are deleted, and so they count no more.
     assert c.delete(f"/v1/jobs/{first.json()['id']}").status_code == 200

@@ -83,6 +83,7 @@ def test_the_same_upload_with_a_key_is_replayed(client):
     a = client.post("/v1/jobs", files=example_files(), data=data, headers={"Idempotency-Key": key})
     b = client.post("/v1/jobs", files=list(reversed(example_files())), data=data, headers={"Idempotency-Key": key})
     assert a.status_code == b.status_code == 202 and a.json()["id"] == b.json()["id"]
-    c = client.post("/v1/jobs", files=example_files(masks=False) + example_files()[2:3], data=data,
-                    headers={"Idempotency-Key": key})
+    c = client.post(
+        "/v1/jobs", files=example_files(masks=False) + example_files()[2:3], data=data, headers={"Idempotency-Key": key}
+    )
     assert c.status_code == 422 and c.json()["code"] == "idempotency_key_reused"

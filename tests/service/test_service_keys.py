@@ -3,7 +3,6 @@ the keys file, `pano3d keys create`, and no public bind without keys."""
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 
@@ -37,18 +36,31 @@ def alices_job(deployment):
 def test_no_key_or_a_wrong_key_is_401(deployment, alices_job):
     job_url = f"/v1/jobs/{alices_job['id']}"
     with deployment.client(None) as anonymous:
-        for method, url in [("GET", "/v1/jobs"), ("GET", job_url), ("GET", job_url + "/events"),
-                            ("GET", job_url + "/files/scene.glb"), ("DELETE", job_url), ("POST", "/v1/jobs/text")]:
+        for method, url in [
+            ("GET", "/v1/jobs"),
+            ("GET", job_url),
+            ("GET", job_url + "/events"),
+            ("GET", job_url + "/files/scene.glb"),
+            ("DELETE", job_url),
+            ("POST", "/v1/jobs/text"),
+        ]:
             assert_401(anonymous.request(method, url))
         forged = new_key()  # well-formed, never issued
         alice_id = deployment.key_ids["alice"]
         same_id = f"p3d_{alice_id}_{forged.split('_', 2)[2]}"  # alice's id with another secret
-        for header in (f"Bearer {forged}", f"Bearer {same_id}", "Bearer nope", "Basic YWxpY2U6eA==",
-                       f"bearer{deployment.keys['alice']}"):
+        for header in (
+            f"Bearer {forged}",
+            f"Bearer {same_id}",
+            "Bearer nope",
+            "Basic YWxpY2U6eA==",
+            f"bearer{deployment.keys['alice']}",
+        ):
             r = anonymous.get(job_url, headers={"Authorization": header})
             assert_401(r)
-        assert 'error="invalid_token"' in anonymous.get(job_url, headers={"Authorization": f"Bearer {forged}"}
-                                                        ).headers["www-authenticate"]
+        assert (
+            'error="invalid_token"'
+            in anonymous.get(job_url, headers={"Authorization": f"Bearer {forged}"}).headers["www-authenticate"]
+        )
     # Health and docs stay open (probes and scrapers carry no key).
     with deployment.client(None) as anonymous:
         assert anonymous.get("/healthz").status_code == 200 and anonymous.get("/readyz").status_code == 200
@@ -62,9 +74,13 @@ def test_another_keys_job_is_404_everywhere(deployment, alices_job):
         assert alice.get(f"/v1/jobs/{job_id}/files/scene.glb", follow_redirects=True).status_code == 200
         assert job_id in [j["id"] for j in alice.get("/v1/jobs").json()["jobs"]]
         missing = bob.get("/v1/jobs/j_000000000000_0000000000").json()
-        for method, url in [("GET", f"/v1/jobs/{job_id}"), ("GET", f"/v1/jobs/{job_id}/events"),
-                            ("GET", f"/v1/jobs/{job_id}/files/scene.glb"), ("HEAD", f"/v1/jobs/{job_id}/files/scene.glb"),
-                            ("DELETE", f"/v1/jobs/{job_id}")]:
+        for method, url in [
+            ("GET", f"/v1/jobs/{job_id}"),
+            ("GET", f"/v1/jobs/{job_id}/events"),
+            ("GET", f"/v1/jobs/{job_id}/files/scene.glb"),
+            ("HEAD", f"/v1/jobs/{job_id}/files/scene.glb"),
+            ("DELETE", f"/v1/jobs/{job_id}"),
+        ]:
             r = bob.request(method, url)
             assert r.status_code == 404, (method, url, r.text)
             if method != "HEAD":  # the same answer as for a job that does not exist
@@ -96,8 +112,13 @@ def test_a_key_added_to_the_file_works_without_a_restart(deployment):
 
 
 def test_keys_create_prints_the_key_then_its_line(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "keys", "create", "--name", "ci-bot"],
-                       capture_output=True, text=True, timeout=60, cwd=REPO)
+    r = subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", "keys", "create", "--name", "ci-bot"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+    )
     assert r.returncode == 0, r.stderr
     key, line = r.stdout.splitlines()
     secret = key.split("_", 2)[2]  # the secret itself may contain "_"
@@ -109,14 +130,30 @@ def test_keys_create_prints_the_key_then_its_line(tmp_path):
 
 def test_a_public_bind_needs_keys(tmp_path):
     env = service_env()
-    command = [sys.executable, "-m", "pipeline.cli", "serve", "--host", "0.0.0.0", "--port", str(free_port()),
-               "--data-dir", str(tmp_path / "data")]
+    command = [
+        sys.executable,
+        "-m",
+        "pipeline.cli",
+        "serve",
+        "--host",
+        "0.0.0.0",
+        "--port",
+        str(free_port()),
+        "--data-dir",
+        str(tmp_path / "data"),
+    ]
     r = subprocess.run(command, capture_output=True, text=True, timeout=60, cwd=REPO, env=env)
     assert r.returncode == 1 and "refusing to listen on 0.0.0.0 without API keys" in r.stderr
     assert not (tmp_path / "data").exists()  # refused before starting anything
     (tmp_path / "keys.txt").write_text("# no keys yet\n")
-    r = subprocess.run(command + ["--keys-file", str(tmp_path / "keys.txt")], capture_output=True, text=True,
-                       timeout=60, cwd=REPO, env=env)
+    r = subprocess.run(
+        command + ["--keys-file", str(tmp_path / "keys.txt")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+        env=env,
+    )
     assert r.returncode == 1 and "holds no keys" in r.stderr
     (tmp_path / "keys.txt").write_text(hash_line(new_key(), "ops") + "\n")
     for host in ("0.0.0.0", "::", "192.0.2.7", "example.com"):

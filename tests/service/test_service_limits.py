@@ -51,8 +51,12 @@ def chunk(kind: bytes, data: bytes) -> bytes:
 def short_png(width: int, height: int, rows: int) -> bytes:
     """A PNG with valid chunks and checksums whose image data holds `rows` of its `height` rows."""
     raw = b"".join(b"\0" + bytes(3 * width) for _ in range(rows))
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
-            + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
+        + chunk(b"IDAT", zlib.compress(raw))
+        + chunk(b"IEND", b"")
+    )
 
 
 def _deflated_zeros(size: int) -> tuple[bytes, int]:
@@ -71,14 +75,37 @@ def _deflated_zeros(size: int) -> tuple[bytes, int]:
 
 def zip_bomb(size: int) -> bytes:
     """A scene zip (panorama, mask) whose depth member is `size` zero bytes, deflated."""
-    members = [(name.encode(), data, 0, zlib.crc32(data), len(data))
-               for name, data in (("panoramas/pano.png", PANO), ("masks/pano/bed_0.png", MASK))]
+    members = [
+        (name.encode(), data, 0, zlib.crc32(data), len(data))
+        for name, data in (("panoramas/pano.png", PANO), ("masks/pano/bed_0.png", MASK))
+    ]
     deflated, crc = _deflated_zeros(size)
     members.append((b"depth/pano.npy", deflated, 8, crc, size))
     out, central = bytearray(), bytearray()
     for name, data, method, crc, usize in members:
-        central += struct.pack("<4s6H3I5H2I", b"PK\x01\x02", 20, 20, 0, method, 0, 0, crc, len(data), usize,
-                               len(name), 0, 0, 0, 0, 0, len(out)) + name
+        central += (
+            struct.pack(
+                "<4s6H3I5H2I",
+                b"PK\x01\x02",
+                20,
+                20,
+                0,
+                method,
+                0,
+                0,
+                crc,
+                len(data),
+                usize,
+                len(name),
+                0,
+                0,
+                0,
+                0,
+                0,
+                len(out),
+            )
+            + name
+        )
         out += struct.pack("<4s5H3I2H", b"PK\x03\x04", 20, 0, method, 0, 0, crc, len(data), usize, len(name), 0)
         out += name + data
     end = struct.pack("<4s4H2IH", b"PK\x05\x06", 0, 0, len(members), len(members), len(central), len(out), 0)
@@ -111,85 +138,273 @@ def multipart_stream(size: int):
 
 # (case, path, request arguments, status, code, words in the message)
 CORPUS = [
-    ("not an image", "/v1/jobs", upload(b"this is not an image at all"), 415, "unsupported_media_type",
-     ["panorama is not an image"]),
-    ("truncated JPEG", "/v1/jobs", upload(JPEG[: len(JPEG) * 3 // 5]), 415, "unsupported_media_type",
-     ["JPEG", "truncated"]),
+    (
+        "not an image",
+        "/v1/jobs",
+        upload(b"this is not an image at all"),
+        415,
+        "unsupported_media_type",
+        ["panorama is not an image"],
+    ),
+    (
+        "truncated JPEG",
+        "/v1/jobs",
+        upload(JPEG[: len(JPEG) * 3 // 5]),
+        415,
+        "unsupported_media_type",
+        ["JPEG", "truncated"],
+    ),
     ("truncated PNG", "/v1/jobs", upload(PANO[:-100]), 415, "unsupported_media_type", ["PNG", "truncated"]),
     ("TIFF panorama", "/v1/jobs", upload(image(256, 512, "TIFF")), 415, "unsupported_media_type", ["it is TIFF"]),
     ("decompression bomb", "/v1/jobs", upload(BOMB), 422, "image_too_large", ["524,288"]),
     ("just over the pixel cap", "/v1/jobs", upload(image(550, 1100)), 422, "image_too_large", ["limit"]),
     ("3:1 panorama", "/v1/jobs", upload(image(128, 384)), 422, "not_equirectangular", ["384 x 128", "2:1"]),
-    ("mask of another size", "/v1/jobs", upload(masks=(("bed_0.png", image(100, 100)),)), 422, "mask_size",
-     ["100 x 100"]),
-    ("mask named ../x.png", "/v1/jobs", upload(masks=(("../x.png", MASK),)), 422, "invalid_request",
-     ["<instance>.png"]),
+    (
+        "mask of another size",
+        "/v1/jobs",
+        upload(masks=(("bed_0.png", image(100, 100)),)),
+        422,
+        "mask_size",
+        ["100 x 100"],
+    ),
+    (
+        "mask named ../x.png",
+        "/v1/jobs",
+        upload(masks=(("../x.png", MASK),)),
+        422,
+        "invalid_request",
+        ["<instance>.png"],
+    ),
     ("zip with an absolute path", "/v1/jobs", scene({**SCENE, "/tmp/x.png": MASK}), 422, "unsafe_zip", ["absolute"]),
-    ("zip with a parent path", "/v1/jobs", scene({**SCENE, "masks/../../x.png": MASK}), 422, "unsafe_zip",
-     ["parent"]),
-    ("zip with a symlink", "/v1/jobs", scene(SCENE, symlink="masks/pano/link.png"), 422, "unsafe_zip",
-     ["symbolic link"]),
-    ("zip of 8 MiB zeros", "/v1/jobs", scene({**SCENE, "depth/pano.npy": b"\0" * (8 * MIB)}), 422, "zip_too_large",
-     ["times its compressed size"]),
-    ("1 GiB zip bomb", "/v1/jobs", {"files": [("scene", ("bomb.zip", BOMB_ZIP))]}, 422, "zip_too_large",
-     ["'depth/pano.npy'", "times its compressed size"]),
-    ("zip over the total size", "/v1/jobs", scene({**SCENE, "extra.bin": DENSE}), 422, "zip_too_large",
-     ["over the limit of 4 MiB"]),
+    ("zip with a parent path", "/v1/jobs", scene({**SCENE, "masks/../../x.png": MASK}), 422, "unsafe_zip", ["parent"]),
+    (
+        "zip with a symlink",
+        "/v1/jobs",
+        scene(SCENE, symlink="masks/pano/link.png"),
+        422,
+        "unsafe_zip",
+        ["symbolic link"],
+    ),
+    (
+        "zip of 8 MiB zeros",
+        "/v1/jobs",
+        scene({**SCENE, "depth/pano.npy": b"\0" * (8 * MIB)}),
+        422,
+        "zip_too_large",
+        ["times its compressed size"],
+    ),
+    (
+        "1 GiB zip bomb",
+        "/v1/jobs",
+        {"files": [("scene", ("bomb.zip", BOMB_ZIP))]},
+        422,
+        "zip_too_large",
+        ["'depth/pano.npy'", "times its compressed size"],
+    ),
+    (
+        "zip over the total size",
+        "/v1/jobs",
+        scene({**SCENE, "extra.bin": DENSE}),
+        422,
+        "zip_too_large",
+        ["over the limit of 4 MiB"],
+    ),
     ("zip without masks", "/v1/jobs", scene({"panoramas/pano.png": PANO}), 422, "no_instances", ["masks/<view>/"]),
-    ("zip with an empty mask", "/v1/jobs", scene({**SCENE, "masks/pano/lamp_0.png": EMPTY_MASK}), 422, "empty_mask",
-     ["masks/pano/lamp_0.png"]),
-    ("PNG with short image data", "/v1/jobs", upload(short_png(512, 256, 100)), 415, "unsupported_media_type",
-     ["PNG", "truncated"]),
+    (
+        "zip with an empty mask",
+        "/v1/jobs",
+        scene({**SCENE, "masks/pano/lamp_0.png": EMPTY_MASK}),
+        422,
+        "empty_mask",
+        ["masks/pano/lamp_0.png"],
+    ),
+    (
+        "PNG with short image data",
+        "/v1/jobs",
+        upload(short_png(512, 256, 100)),
+        415,
+        "unsupported_media_type",
+        ["PNG", "truncated"],
+    ),
     ("no instances", "/v1/jobs", upload(masks=()), 422, "no_instances", ["masks", "label_map", "coco", "boxes"]),
-    ("empty mask", "/v1/jobs", upload(masks=(("bed_0.png", MASK), ("lamp_0.png", EMPTY_MASK))), 422, "empty_mask",
-     ["lamp_0.png"]),
-    ("65 masks", "/v1/jobs", upload(masks=tuple((f"m{k}.png", MASK) for k in range(65))), 422,
-     "too_many_instances", ["65", "inputs.max_instances = 64"]),
-    ("more masks than the job's cap", "/v1/jobs",
-     upload(masks=(("a.png", MASK), ("b.png", MASK)), options=json.dumps({"inputs": {"max_instances": 1}})), 422,
-     "too_many_instances", ["inputs.max_instances = 1"]),
-    ("negative depth", "/v1/jobs", {**upload(), "files": upload()["files"] + [
-        ("depth", ("d.npy", npy(np.full(DEPTH_SHAPE, -1.0, np.float32))))]}, 422, "invalid_depth",
-     ["d.npy", "negative"]),
-    ("depth without a valid value", "/v1/jobs", {**upload(), "files": upload()["files"] + [
-        ("depth", ("d.npy", npy(np.full(DEPTH_SHAPE, np.nan, np.float32))))]}, 422, "invalid_depth",
-     ["d.npy", "no valid value"]),
-    ("depth of another aspect", "/v1/jobs", {**upload(), "files": upload()["files"] + [
-        ("depth", ("d.npy", npy(np.ones((100, 100), np.float32))))]}, 422, "invalid_depth", ["100 x 100", "2:1"]),
-    ("integer depth", "/v1/jobs", {**upload(), "files": upload()["files"] + [
-        ("depth", ("d.npy", npy(np.ones(DEPTH_SHAPE, np.int32))))]}, 422, "invalid_depth", ["int32"]),
-    ("truncated depth", "/v1/jobs", {**upload(), "files": upload()["files"] + [
-        ("depth", ("d.npy", npy(np.ones(DEPTH_SHAPE, np.float32))[:-1000]))]}, 422, "invalid_depth", ["d.npy"]),
-    ("Infinity in options", "/v1/jobs", upload(options='{"crops": {"size": Infinity}}'), 422, "invalid_request",
-     ["Infinity", "finite"]),
-    ("NaN in boxes", "/v1/jobs", {"files": [("panorama", ("pano", PANO)), ("boxes", ("b.json", b'{"bed_0": [0, 0, NaN, 9]}'))]},
-     422, "invalid_request", ["boxes", "NaN"]),
-    ("1e999 in coco", "/v1/jobs", {"files": [("panorama", ("pano", PANO)), ("coco", ("c.json", b'{"x": 1e999}'))]},
-     422, "invalid_request", ["coco", "finite"]),
-    ("NaN in a text job's options", "/v1/jobs/text",
-     {"content": b'{"prompt": "a bed", "options": {"crops": {"size": NaN}}}',
-      "headers": {"Content-Type": "application/json"}}, 422, "invalid_options", ["crops.size", "finite"]),
-    ("zip of too many files", "/v1/jobs", scene({**SCENE, **{f"masks/pano/m{k}.png": MASK for k in range(60)}}),
-     422, "zip_too_large", ["members"]),
-    ("zip hiding a decompression bomb", "/v1/jobs", scene({"panoramas/pano.png": BOMB}), 422, "image_too_large",
-     ["panoramas/pano.png"]),
-    ("oversize body with Content-Length", "/v1/jobs", upload(b"\x89PNG\r\n\x1a\n" + b"\0" * (3 * MIB)), 413,
-     "too_large", ["2 MiB"]),
-    ("oversize body without Content-Length", "/v1/jobs",
-     {"content": multipart_stream(3 * MIB), "headers": {"Content-Type": "multipart/form-data; boundary=b"}}, 413,
-     "too_large", ["2 MiB"]),
-    ("oversize JSON without Content-Length", "/v1/jobs/text",
-     {"content": (b"x" * 65536 for _ in range(48)), "headers": {"Content-Type": "application/json"}}, 413,
-     "too_large", ["2 MiB"]),
-    ("malformed options", "/v1/jobs", upload(options="{not json"), 422, "invalid_request",
-     ["options is not valid JSON"]),
-    ("unknown option keys", "/v1/jobs", upload(options=json.dumps({"alignn": {"upright": True}})), 422,
-     "invalid_options", ["alignn"]),
-    ("unknown option keys (text)", "/v1/jobs/text", {"json": {"prompt": "a bed", "options": {"crops": {"sise": 1}}}},
-     422, "invalid_options", ["crops.sise"]),
+    (
+        "empty mask",
+        "/v1/jobs",
+        upload(masks=(("bed_0.png", MASK), ("lamp_0.png", EMPTY_MASK))),
+        422,
+        "empty_mask",
+        ["lamp_0.png"],
+    ),
+    (
+        "65 masks",
+        "/v1/jobs",
+        upload(masks=tuple((f"m{k}.png", MASK) for k in range(65))),
+        422,
+        "too_many_instances",
+        ["65", "inputs.max_instances = 64"],
+    ),
+    (
+        "more masks than the job's cap",
+        "/v1/jobs",
+        upload(masks=(("a.png", MASK), ("b.png", MASK)), options=json.dumps({"inputs": {"max_instances": 1}})),
+        422,
+        "too_many_instances",
+        ["inputs.max_instances = 1"],
+    ),
+    (
+        "negative depth",
+        "/v1/jobs",
+        {**upload(), "files": upload()["files"] + [("depth", ("d.npy", npy(np.full(DEPTH_SHAPE, -1.0, np.float32))))]},
+        422,
+        "invalid_depth",
+        ["d.npy", "negative"],
+    ),
+    (
+        "depth without a valid value",
+        "/v1/jobs",
+        {
+            **upload(),
+            "files": upload()["files"] + [("depth", ("d.npy", npy(np.full(DEPTH_SHAPE, np.nan, np.float32))))],
+        },
+        422,
+        "invalid_depth",
+        ["d.npy", "no valid value"],
+    ),
+    (
+        "depth of another aspect",
+        "/v1/jobs",
+        {**upload(), "files": upload()["files"] + [("depth", ("d.npy", npy(np.ones((100, 100), np.float32))))]},
+        422,
+        "invalid_depth",
+        ["100 x 100", "2:1"],
+    ),
+    (
+        "integer depth",
+        "/v1/jobs",
+        {**upload(), "files": upload()["files"] + [("depth", ("d.npy", npy(np.ones(DEPTH_SHAPE, np.int32))))]},
+        422,
+        "invalid_depth",
+        ["int32"],
+    ),
+    (
+        "truncated depth",
+        "/v1/jobs",
+        {
+            **upload(),
+            "files": upload()["files"] + [("depth", ("d.npy", npy(np.ones(DEPTH_SHAPE, np.float32))[:-1000]))],
+        },
+        422,
+        "invalid_depth",
+        ["d.npy"],
+    ),
+    (
+        "Infinity in options",
+        "/v1/jobs",
+        upload(options='{"crops": {"size": Infinity}}'),
+        422,
+        "invalid_request",
+        ["Infinity", "finite"],
+    ),
+    (
+        "NaN in boxes",
+        "/v1/jobs",
+        {"files": [("panorama", ("pano", PANO)), ("boxes", ("b.json", b'{"bed_0": [0, 0, NaN, 9]}'))]},
+        422,
+        "invalid_request",
+        ["boxes", "NaN"],
+    ),
+    (
+        "1e999 in coco",
+        "/v1/jobs",
+        {"files": [("panorama", ("pano", PANO)), ("coco", ("c.json", b'{"x": 1e999}'))]},
+        422,
+        "invalid_request",
+        ["coco", "finite"],
+    ),
+    (
+        "NaN in a text job's options",
+        "/v1/jobs/text",
+        {
+            "content": b'{"prompt": "a bed", "options": {"crops": {"size": NaN}}}',
+            "headers": {"Content-Type": "application/json"},
+        },
+        422,
+        "invalid_options",
+        ["crops.size", "finite"],
+    ),
+    (
+        "zip of too many files",
+        "/v1/jobs",
+        scene({**SCENE, **{f"masks/pano/m{k}.png": MASK for k in range(60)}}),
+        422,
+        "zip_too_large",
+        ["members"],
+    ),
+    (
+        "zip hiding a decompression bomb",
+        "/v1/jobs",
+        scene({"panoramas/pano.png": BOMB}),
+        422,
+        "image_too_large",
+        ["panoramas/pano.png"],
+    ),
+    (
+        "oversize body with Content-Length",
+        "/v1/jobs",
+        upload(b"\x89PNG\r\n\x1a\n" + b"\0" * (3 * MIB)),
+        413,
+        "too_large",
+        ["2 MiB"],
+    ),
+    (
+        "oversize body without Content-Length",
+        "/v1/jobs",
+        {"content": multipart_stream(3 * MIB), "headers": {"Content-Type": "multipart/form-data; boundary=b"}},
+        413,
+        "too_large",
+        ["2 MiB"],
+    ),
+    (
+        "oversize JSON without Content-Length",
+        "/v1/jobs/text",
+        {"content": (b"x" * 65536 for _ in range(48)), "headers": {"Content-Type": "application/json"}},
+        413,
+        "too_large",
+        ["2 MiB"],
+    ),
+    (
+        "malformed options",
+        "/v1/jobs",
+        upload(options="{not json"),
+        422,
+        "invalid_request",
+        ["options is not valid JSON"],
+    ),
+    (
+        "unknown option keys",
+        "/v1/jobs",
+        upload(options=json.dumps({"alignn": {"upright": True}})),
+        422,
+        "invalid_options",
+        ["alignn"],
+    ),
+    (
+        "unknown option keys (text)",
+        "/v1/jobs/text",
+        {"json": {"prompt": "a bed", "options": {"crops": {"sise": 1}}}},
+        422,
+        "invalid_options",
+        ["crops.sise"],
+    ),
     ("empty prompt", "/v1/jobs/text", {"json": {"prompt": ""}}, 422, "invalid_request", ["prompt"]),
-    ("1 MB prompt", "/v1/jobs/text", {"json": {"prompt": "a bed " * 180_000}}, 422, "invalid_request",
-     ["prompt", "2000 characters"]),
+    (
+        "1 MB prompt",
+        "/v1/jobs/text",
+        {"json": {"prompt": "a bed " * 180_000}},
+        422,
+        "invalid_request",
+        ["prompt", "2000 characters"],
+    ),
 ]
 
 
@@ -234,6 +449,7 @@ def test_the_corpus_wrote_nothing_and_the_next_job_succeeds(corpus, deployment):
 
 def test_rate_limit_is_429_with_retry_after(deployment):
     with deployment.client("rate") as c:
+
         def one(_):
             return c.get("/v1/jobs", params={"limit": 1})
 

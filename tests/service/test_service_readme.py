@@ -25,8 +25,9 @@ def walkthrough() -> str:
 def test_readme_curl_walkthrough_works_as_written(server, tmp_path):
     (tmp_path / "examples").symlink_to(REPO / "examples")
     script = walkthrough().replace(README_SERVER, server)
-    r = subprocess.run(["bash", "-euo", "pipefail", "-c", script], cwd=tmp_path, capture_output=True, text=True,
-                       timeout=240)
+    r = subprocess.run(
+        ["bash", "-euo", "pipefail", "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=240
+    )
     assert r.returncode == 0, r.stderr
     assert "event: done" in r.stdout and '"status":"succeeded"' in r.stdout.rsplit("event: done", 1)[1]
     assert not (tmp_path / "scene.glb").exists()  # the walk-through writes into out/, not the repository root
@@ -36,16 +37,35 @@ def test_readme_curl_walkthrough_works_as_written(server, tmp_path):
 
 def test_pano3d_submit_a_scene_folder_and_download(server, tmp_path):
     out = tmp_path / "out"
-    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "submit", str(REPO / "examples" / "bedroom"),
-                        "--server", server, "--options", json.dumps(FAST), "--out", str(out)],
-                       capture_output=True, text=True, timeout=240)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "submit",
+            str(REPO / "examples" / "bedroom"),
+            "--server",
+            server,
+            "--options",
+            json.dumps(FAST),
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert r.returncode == 0, r.stderr
     assert "succeeded" in r.stdout and "export" in r.stderr  # progress lines go to stderr
     listed, written = re.search(r"succeeded: (\d+) files", r.stdout), re.search(r"wrote (\d+) files", r.stdout)
     assert listed and written and listed.group(1) == written.group(1), r.stdout  # the files it lists, it writes
     assert (out / "scene.glb").is_file() and (out / "transforms.json").is_file()
     assert sorted(p.name for p in (out / "objects").glob("*.glb")) == [
-        "bed_0.glb", "nightstand_0.glb", "nightstand_1.glb", "wardrobe_0.glb"]
+        "bed_0.glb",
+        "nightstand_0.glb",
+        "nightstand_1.glb",
+        "wardrobe_0.glb",
+    ]
 
 
 def test_pano3d_submit_reports_service_errors(server, tmp_path):

@@ -86,8 +86,8 @@ def test_a_killed_worker_s_job_is_finished_by_another_exactly_once(deployment):
     progress = [json.loads(e.data) for e in evs if e.event == "progress"]
     finished = Counter(p["stage"] for p in progress if p["status"] == "finished")
     assert sorted(finished) == sorted(STAGES) and set(finished.values()) == {1}, finished
-    second = progress[next(k for k, p in enumerate(progress) if p["status"] == "skipped"):]
-    assert {p["stage"] for p in second if p["status"] == "skipped"} == set(STAGES[:STAGES.index(SLOW)])
+    second = progress[next(k for k, p in enumerate(progress) if p["status"] == "skipped") :]
+    assert {p["stage"] for p in second if p["status"] == "skipped"} == set(STAGES[: STAGES.index(SLOW)])
     assert [s["name"] for s in final["stages"]] == STAGES
     outputs = sorted(f"jobs/{job['id']}/outputs/{o['name']}" for o in final["outputs"])
     assert [k for k in stored(deployment, job["id"]) if "/outputs/" in k] == outputs
@@ -97,8 +97,15 @@ def test_a_killed_worker_s_job_is_finished_by_another_exactly_once(deployment):
 def test_a_running_job_whose_worker_never_returns_fails_after_its_attempts(deployment):
     jobs = JobStore(deployment.redis)
     text = TextRequestInfo(prompt="a bed", seed=0, size=128)
-    job = jobs.create(jobs.new(kind="text", queue="cpu", text=text, owner=deployment.key_ids["kill"],
-                               attempts=deployment.settings.max_attempts))
+    job = jobs.create(
+        jobs.new(
+            kind="text",
+            queue="cpu",
+            text=text,
+            owner=deployment.key_ids["kill"],
+            attempts=deployment.settings.max_attempts,
+        )
+    )
     jobs.transition(job.id, "running")  # as if its worker had died holding it: no lease, no message
     with deployment.client("kill") as c:
         final = wait_job(c, job.id)
@@ -108,8 +115,14 @@ def test_a_running_job_whose_worker_never_returns_fails_after_its_attempts(deplo
 
 def test_a_second_delivery_does_not_run_a_job_while_its_lease_is_held(deployment):
     ctx = WorkerContext.create(deployment.settings)
-    job = ctx.jobs.create(ctx.jobs.new(kind="text", queue="cpu", text=TextRequestInfo(prompt="a bed", seed=0, size=128),
-                                       owner=deployment.key_ids["kill"]))
+    job = ctx.jobs.create(
+        ctx.jobs.new(
+            kind="text",
+            queue="cpu",
+            text=TextRequestInfo(prompt="a bed", seed=0, size=128),
+            owner=deployment.key_ids["kill"],
+        )
+    )
     lease = Lease(ctx.redis, job.id, deployment.settings.lease_ttl, "test")
     assert lease.acquire()
     try:
@@ -147,8 +160,14 @@ def test_cancel_a_queued_and_a_running_job(deployment):
 
 def test_deleting_a_failed_job_removes_its_record(deployment):
     jobs = JobStore(deployment.redis)
-    job = jobs.create(jobs.new(kind="text", queue="cpu", text=TextRequestInfo(prompt="a bed", seed=0, size=128),
-                               owner=deployment.key_ids["cancel"]))
+    job = jobs.create(
+        jobs.new(
+            kind="text",
+            queue="cpu",
+            text=TextRequestInfo(prompt="a bed", seed=0, size=128),
+            owner=deployment.key_ids["cancel"],
+        )
+    )
     jobs.transition(job.id, "failed", error={"code": "internal", "message": "test", "retryable": False})
     with deployment.client("cancel") as c:
         assert c.delete(f"/v1/jobs/{job.id}").status_code == 204
@@ -214,6 +233,7 @@ def _child(serve_pid: int, program: str) -> int:
 
 def _final(c: httpx.Client, job_id: str, timeout: float = 240.0) -> dict:
     """The job once it is terminal, read through the outage (503s and refused connections)."""
+
     def terminal():
         try:
             r = c.get(f"/v1/jobs/{job_id}")
@@ -231,9 +251,24 @@ def supervised(tmp_path_factory) -> Iterator[tuple[str, subprocess.Popen, Path]]
     port = free_port()
     env = service_env() | {"PANO3D_LEASE_TTL": "3", "PANO3D_HEARTBEAT_INTERVAL": "1"}
     log = open(root / "serve.log", "wb")
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "serve", "--port", str(port), "--data-dir",
-                             str(root / "data"), "--log-level", "warning"], cwd=REPO, env=env, stdout=log,
-                            stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "serve",
+            "--port",
+            str(port),
+            "--data-dir",
+            str(root / "data"),
+            "--log-level",
+            "warning",
+        ],
+        cwd=REPO,
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     base = f"http://127.0.0.1:{port}"
     try:
         wait_ready(base, proc)
@@ -287,9 +322,11 @@ def test_serve_restarts_a_killed_worker_or_redis_and_the_job_finishes_once(super
 
 def _holder(url: str, job_id: str) -> subprocess.Popen:
     """Another process holding job_id's lease (a long one) until it is killed."""
-    code = ("import sys, time, redis; from worker.lease import Lease; "
-            f"lease = Lease(redis.Redis.from_url({url!r}), {job_id!r}, 600, 'test'); "
-            "assert lease.acquire(); print('held', flush=True); time.sleep(600)")
+    code = (
+        "import sys, time, redis; from worker.lease import Lease; "
+        f"lease = Lease(redis.Redis.from_url({url!r}), {job_id!r}, 600, 'test'); "
+        "assert lease.acquire(); print('held', flush=True); time.sleep(600)"
+    )
     holder = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, text=True)
     assert holder.stdout.readline().strip() == "held"
     return holder

@@ -49,10 +49,26 @@ def keyed(tmp_path_factory) -> Iterator[Keyed]:
     (root / "keys.txt").write_text(hash_line(key, "schema") + "\n")
     port = free_port()
     log = open(root / "serve.log", "wb")
-    proc = spawn([sys.executable, "-m", "pipeline.cli", "serve", "--port", str(port), "--data-dir", str(root / "data"),
-                  "--keys-file", str(root / "keys.txt"), "--log-level", "warning"],
-                 env=service_env() | {"PANO3D_RATE_LIMIT": "0", "PANO3D_SSE_KEEPALIVE": "0.5"}, cwd=REPO, stdout=log,
-                 stderr=subprocess.STDOUT)
+    proc = spawn(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "serve",
+            "--port",
+            str(port),
+            "--data-dir",
+            str(root / "data"),
+            "--keys-file",
+            str(root / "keys.txt"),
+            "--log-level",
+            "warning",
+        ],
+        env=service_env() | {"PANO3D_RATE_LIMIT": "0", "PANO3D_SSE_KEEPALIVE": "0.5"},
+        cwd=REPO,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     base = f"http://127.0.0.1:{port}"
     try:
         wait_ready(base, proc)
@@ -93,8 +109,12 @@ def test_an_option_out_of_range_is_refused_naming_it(keyed, options, key):
 
 def test_the_bounds_leave_room_for_real_use():
     # The largest values are accepted: the bounds refuse only what no room needs.
-    config = config_from_dict({"seed": 2**31 - 1, "export": {"max_object_gaussians": MAX_OBJECT_GAUSSIANS,
-                                                              "max_scene_gaussians": MAX_SCENE_GAUSSIANS}})
+    config = config_from_dict(
+        {
+            "seed": 2**31 - 1,
+            "export": {"max_object_gaussians": MAX_OBJECT_GAUSSIANS, "max_scene_gaussians": MAX_SCENE_GAUSSIANS},
+        }
+    )
     assert config.export.max_object_gaussians == MAX_OBJECT_GAUSSIANS
     config_from_dict(FAST)  # what the service tests and bench/api_bench.py submit
 
@@ -152,10 +172,15 @@ def test_the_schema_states_what_the_api_enforces(keyed, openapi):
     r = keyed.client.post("/v1/jobs/text", json={"prompt": PROMPT}, headers={"Idempotency-Key": "two words"})
     assert_error(r, 400, "invalid_idempotency_key")
     post = openapi["paths"]["/v1/jobs"]["post"]
-    assert "415" in post["responses"] and "image/png" in post["requestBody"]["content"]["multipart/form-data"][
-        "encoding"]["panorama"]["contentType"]
-    r = keyed.client.post("/v1/jobs", files={"panorama": ("p.png", b"not an image at all")},
-                          data={"boxes": json.dumps({"bed": [0, 0, 10, 10]})})
+    assert (
+        "415" in post["responses"]
+        and "image/png" in post["requestBody"]["content"]["multipart/form-data"]["encoding"]["panorama"]["contentType"]
+    )
+    r = keyed.client.post(
+        "/v1/jobs",
+        files={"panorama": ("p.png", b"not an image at all")},
+        data={"boxes": json.dumps({"bed": [0, 0, 10, 10]})},
+    )
     assert_error(r, 415, "unsupported_media_type")
 
 
@@ -208,12 +233,31 @@ def test_schemathesis_finds_no_server_error_and_no_schema_violation(keyed, tmp_p
     job = wait_job(keyed.client, r.json()["id"])
     assert job["status"] == "succeeded" and "scene.glb" in {o["name"] for o in job["outputs"]}, job
     key = keyed.client.headers["Authorization"]
-    cmd = [str(ST), "--no-color", "--config-file", str(Path(__file__).with_name("schemathesis.toml")), "run",
-           keyed.base + "/openapi.json", "--header", f"Authorization: {key}",
-           "--max-examples", str(EXAMPLES), "--seed", str(SEED), "--phases", "examples,coverage,fuzzing",
-           "--workers", "1", "--request-timeout", "30", "--output-truncate", "false"]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path,
-                       env=service_env() | {"SCHEMA_JOB_ID": job["id"]})
+    cmd = [
+        str(ST),
+        "--no-color",
+        "--config-file",
+        str(Path(__file__).with_name("schemathesis.toml")),
+        "run",
+        keyed.base + "/openapi.json",
+        "--header",
+        f"Authorization: {key}",
+        "--max-examples",
+        str(EXAMPLES),
+        "--seed",
+        str(SEED),
+        "--phases",
+        "examples,coverage,fuzzing",
+        "--workers",
+        "1",
+        "--request-timeout",
+        "30",
+        "--output-truncate",
+        "false",
+    ]
+    r = subprocess.run(
+        cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path, env=service_env() | {"SCHEMA_JOB_ID": job["id"]}
+    )
     out = r.stdout + r.stderr
     assert r.returncode == 0, out[-20000:]
     operations = sum(len(ops) for ops in keyed.client.get("/openapi.json").json()["paths"].values())

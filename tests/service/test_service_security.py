@@ -43,8 +43,14 @@ def test_a_path_option_is_refused_before_anything_is_stored(client, tmp_path, te
 def test_the_worker_refuses_a_path_in_a_stored_record(client, jobs, settings, tmp_path):
     # A record written by something other than the API (or by an older API) is still the
     # worker's input: it must not create or read the folder either.
-    job = jobs.create(jobs.new(kind="text", queue="cpu", options={"generate": {"cache_dir": str(tmp_path / "c")}},
-                               text={"prompt": "a bedroom with a bed", "seed": 0, "size": 128}))
+    job = jobs.create(
+        jobs.new(
+            kind="text",
+            queue="cpu",
+            options={"generate": {"cache_dir": str(tmp_path / "c")}},
+            text={"prompt": "a bedroom with a bed", "seed": 0, "size": 128},
+        )
+    )
     make_celery(settings).send_task(RUN_JOB, args=[job.id], queue="cpu")
     final = wait_job(client, job.id)
     assert final["status"] == "failed" and final["error"]["code"] == "invalid_input", final["error"]
@@ -69,7 +75,22 @@ def test_the_service_refuses_root_unless_allowed():
 @pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() != 0, reason="needs to run as root")
 def test_serve_as_root_stops_before_starting_anything(tmp_path):
     env = {k: v for k, v in service_env().items() if k != "PANO3D_ALLOW_ROOT"}
-    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "serve", "--port", str(free_port()), "--data-dir",
-                        str(tmp_path / "data")], capture_output=True, text=True, timeout=60, cwd=REPO, env=env)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "serve",
+            "--port",
+            str(free_port()),
+            "--data-dir",
+            str(tmp_path / "data"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+        env=env,
+    )
     assert r.returncode == 1 and "refusing to run the service as root" in r.stderr
     assert "Traceback" not in r.stderr and not (tmp_path / "data").exists()

@@ -58,13 +58,38 @@ def service(tmp_path_factory) -> Iterator[StreamService]:
     keys_file.write_text("".join(hash_line(k, name) + "\n" for name, k in keys.items()))
     server = EmbeddedRedis(root / "redis", persistent=False)
     url = server.start()
-    settings = Settings(redis_url=url, data_dir=root / "data", keys_file=keys_file, rate_limit=0, sse_keepalive=1.0,
-                        sse_max_streams=MAX_STREAMS, sse_max_streams_per_key=PER_KEY)
+    settings = Settings(
+        redis_url=url,
+        data_dir=root / "data",
+        keys_file=keys_file,
+        rate_limit=0,
+        sse_keepalive=1.0,
+        sse_max_streams=MAX_STREAMS,
+        sse_max_streams_per_key=PER_KEY,
+    )
     port = free_port()
     log = open(root / "api.log", "wb")
-    api = spawn([sys.executable, "-m", "pipeline.cli", "serve", "--api-only", "--port", str(port), "--redis-url", url,
-                 "--data-dir", str(settings.data_dir), "--log-level", "warning"],
-                env={**os.environ, **settings.to_env()}, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+    api = spawn(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "serve",
+            "--api-only",
+            "--port",
+            str(port),
+            "--redis-url",
+            url,
+            "--data-dir",
+            str(settings.data_dir),
+            "--log-level",
+            "warning",
+        ],
+        env={**os.environ, **settings.to_env()},
+        cwd=REPO,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     base = f"http://127.0.0.1:{port}"
     client = redis.Redis.from_url(url)
 
@@ -86,8 +111,9 @@ def service(tmp_path_factory) -> Iterator[StreamService]:
     assert "Traceback" not in (root / "api.log").read_text(), (root / "api.log").read_text()[-3000:]
 
 
-async def _open_streams(c: httpx.AsyncClient, svc: StreamService, name: str, n: int,
-                        opened: list, refused: list) -> None:
+async def _open_streams(
+    c: httpx.AsyncClient, svc: StreamService, name: str, n: int, opened: list, refused: list
+) -> None:
     """Open n event streams of key `name`; open ones go to `opened` (left open), the
     others' (status, headers, body) to `refused`."""
     job = svc.job(name)
@@ -113,8 +139,9 @@ async def _flood(svc: StreamService) -> dict:
         flood_open, flood_refused = len(opened), list(refused)
         # The flood holds its streams open (a keep-alive every second) while another key works.
         other = svc.job("other")
-        answers = await asyncio.gather(*(c.get(url, headers=svc.headers("other")) for url in
-                                         ["/v1/jobs", f"/v1/jobs/{other.id}"] * 10))
+        answers = await asyncio.gather(
+            *(c.get(url, headers=svc.headers("other")) for url in ["/v1/jobs", f"/v1/jobs/{other.id}"] * 10)
+        )
         # A third key fills the process's remaining streams: the next one is 503 busy.
         refused.clear()
         await _open_streams(c, svc, "third", MAX_STREAMS - flood_open + 5, opened, refused)
@@ -125,14 +152,21 @@ async def _flood(svc: StreamService) -> dict:
         # Closed streams free their slots again (the server sees the disconnect at its next keep-alive).
         again = None
         for _ in range(40):
-            again = await c.send(c.build_request("GET", f"/v1/jobs/{other.id}/events", headers=svc.headers("other")),
-                                 stream=True)
+            again = await c.send(
+                c.build_request("GET", f"/v1/jobs/{other.id}/events", headers=svc.headers("other")), stream=True
+            )
             await again.aclose()
             if again.status_code == 200:
                 break
             await asyncio.sleep(0.25)
-    return {"flood_open": flood_open, "flood_refused": flood_refused, "answers": answers,
-            "third_refused": third_refused, "ready": ready, "again": again}
+    return {
+        "flood_open": flood_open,
+        "flood_refused": flood_refused,
+        "answers": answers,
+        "third_refused": third_refused,
+        "ready": ready,
+        "again": again,
+    }
 
 
 def test_many_streams_of_one_key_leave_other_keys_requests_working(service):
@@ -173,8 +207,9 @@ def test_a_full_request_pool_is_503_busy_and_not_ready(tmp_path):
     from api.app import create_app
 
     server = EmbeddedRedis(tmp_path / "redis", persistent=False)
-    settings = Settings(redis_url=server.start(), data_dir=tmp_path / "data", redis_max_connections=1,
-                        redis_pool_timeout=0.2)
+    settings = Settings(
+        redis_url=server.start(), data_dir=tmp_path / "data", redis_max_connections=1, redis_pool_timeout=0.2
+    )
     try:
         with TestClient(create_app(settings)) as c:
             svc = c.app.state.services

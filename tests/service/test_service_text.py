@@ -30,15 +30,18 @@ def test_text_job_completes_and_records_the_parsed_layout(client):
     assert png.headers["content-type"] == "image/png" and png.content.startswith(b"\x89PNG")
 
 
-@pytest.mark.parametrize("body, code, words", [
-    ({"prompt": ""}, "invalid_request", ["prompt"]),
-    ({"prompt": "   "}, "invalid_prompt", ["empty"]),
-    ({"prompt": "zxqv blorp"}, "invalid_prompt", ["zxqv"]),
-    ({"prompt": "a kitchen"}, "invalid_prompt", ["no furniture"]),
-    ({"prompt": "a bed", "size": 10}, "invalid_request", ["size"]),
-    ({"prompt": "a bed", "colour": "red"}, "invalid_request", ["colour"]),
-    ({"prompt": "a bed", "options": {"align": {"upright": "sideways"}}}, "invalid_options", ["align.upright"]),
-])
+@pytest.mark.parametrize(
+    "body, code, words",
+    [
+        ({"prompt": ""}, "invalid_request", ["prompt"]),
+        ({"prompt": "   "}, "invalid_prompt", ["empty"]),
+        ({"prompt": "zxqv blorp"}, "invalid_prompt", ["zxqv"]),
+        ({"prompt": "a kitchen"}, "invalid_prompt", ["no furniture"]),
+        ({"prompt": "a bed", "size": 10}, "invalid_request", ["size"]),
+        ({"prompt": "a bed", "colour": "red"}, "invalid_request", ["colour"]),
+        ({"prompt": "a bed", "options": {"align": {"upright": "sideways"}}}, "invalid_options", ["align.upright"]),
+    ],
+)
 def test_bad_text_requests_are_422(client, body, code, words):
     r = client.post("/v1/jobs/text", json=body)
     assert r.status_code == 422 and r.json()["code"] == code, r.text

@@ -36,8 +36,9 @@ def test_local_storage_put_stat_stream_list_delete(tmp_path):
     assert not any(p.name.startswith(".put-") for p in tmp_path.rglob("*"))
 
 
-@pytest.mark.parametrize("key", ["", "/etc/passwd", "jobs/../x", "jobs/./x", "jobs//x", "jobs/.hidden", "a\\b",
-                                 "jobs/x/", "jobs/a b"])
+@pytest.mark.parametrize(
+    "key", ["", "/etc/passwd", "jobs/../x", "jobs/./x", "jobs//x", "jobs/.hidden", "a\\b", "jobs/x/", "jobs/a b"]
+)
 def test_unsafe_keys_are_rejected(key):
     with pytest.raises(ValueError):
         check_key(key)
@@ -51,10 +52,21 @@ def test_job_keys_only_use_known_areas():
         job_key("j_1", "inputs", "../outputs/x")
 
 
-@pytest.mark.parametrize("header, expected", [
-    (None, None), ("bytes=0-9", (0, 9)), ("bytes=5-", (5, 99)), ("bytes=-10", (90, 99)), ("bytes=90-500", (90, 99)),
-    ("bytes=-500", (0, 99)), ("items=0-1", None), ("bytes=0-1,5-6", None), ("bytes=9-3", None), ("bytes=-", None),
-])
+@pytest.mark.parametrize(
+    "header, expected",
+    [
+        (None, None),
+        ("bytes=0-9", (0, 9)),
+        ("bytes=5-", (5, 99)),
+        ("bytes=-10", (90, 99)),
+        ("bytes=90-500", (90, 99)),
+        ("bytes=-500", (0, 99)),
+        ("items=0-1", None),
+        ("bytes=0-1,5-6", None),
+        ("bytes=9-3", None),
+        ("bytes=-", None),
+    ],
+)
 def test_parse_range(header, expected):
     assert parse_range(header, 100) == expected
 
@@ -74,8 +86,14 @@ LIMITS = ZipLimits(max_bytes=1 << 20, max_files=10)
 
 
 def test_scene_zip_root_folder_or_contents(tmp_path):
-    nested = _zip({"room/panoramas/pano.png": b"x", "room/masks/pano/bed_0.png": b"y", "__MACOSX/room/._x": b"",
-                   "other/masks/x.png": b"z"})
+    nested = _zip(
+        {
+            "room/panoramas/pano.png": b"x",
+            "room/masks/pano/bed_0.png": b"y",
+            "__MACOSX/room/._x": b"",
+            "other/masks/x.png": b"z",
+        }
+    )
     seen = []
     assert check_scene_zip(nested, LIMITS, lambda kind, name, f: seen.append((kind, name, f.read()))) is None
     assert seen == [("panorama", "room/panoramas/pano.png", b"x"), ("mask", "room/masks/pano/bed_0.png", b"y")]
@@ -86,13 +104,16 @@ def test_scene_zip_root_folder_or_contents(tmp_path):
     check_scene_zip(_zip({"panoramas/pano.jpg": b"x"}), LIMITS)
 
 
-@pytest.mark.parametrize("members, symlink, words", [
-    ({"/abs/panoramas/p.png": b""}, None, "absolute"),
-    ({"../panoramas/p.png": b""}, None, "parent"),
-    ({"panoramas/p.png": b""}, "panoramas/link.png", "symbolic link"),
-    ({"masks/pano/a.png": b""}, None, "no panoramas"),
-    ({"a/panoramas/p.png": b"", "b/panoramas/p.png": b""}, None, "several"),
-])
+@pytest.mark.parametrize(
+    "members, symlink, words",
+    [
+        ({"/abs/panoramas/p.png": b""}, None, "absolute"),
+        ({"../panoramas/p.png": b""}, None, "parent"),
+        ({"panoramas/p.png": b""}, "panoramas/link.png", "symbolic link"),
+        ({"masks/pano/a.png": b""}, None, "no panoramas"),
+        ({"a/panoramas/p.png": b"", "b/panoramas/p.png": b""}, None, "several"),
+    ],
+)
 def test_unsafe_or_wrong_scene_zips(members, symlink, words):
     with pytest.raises(Pano3DError, match=words):
         check_scene_zip(_zip(members, symlink), LIMITS)
@@ -112,7 +133,7 @@ def _lying_zip(size: int, declared: int) -> bytes:
     data = bytearray(scene_zip({"panoramas/pano.png": b"x", "masks/pano/a.png": b"y", "depth/pano.npy": bytes(size)}))
     local = data.rindex(b"PK\x03\x04")  # the depth member's local header (written last)
     central = data.rindex(b"PK\x01\x02")  # and its central directory entry (last too)
-    assert data[central + 46:central + 60] == b"depth/pano.npy"
+    assert data[central + 46 : central + 60] == b"depth/pano.npy"
     struct.pack_into("<I", data, local + 22, declared)
     struct.pack_into("<I", data, central + 24, declared)
     return bytes(data)
@@ -129,11 +150,17 @@ def test_a_zip_that_lies_about_its_sizes_never_unpacks_more(tmp_path):
     assert sum(p.stat().st_size for p in (tmp_path / "out").rglob("*") if p.is_file()) <= 1002
 
 
-@pytest.mark.parametrize("members, code, words", [
-    ({"panoramas/p.png": b"x", "depth/p.npy": bytes(4 << 20)}, "zip_too_large", "times its compressed size"),
-    ({"panoramas/p.png": b"x", **{f"masks/p/{k}.png": bytes(300_000) for k in range(5)}}, "zip_too_large",
-     "over the limit"),
-])
+@pytest.mark.parametrize(
+    "members, code, words",
+    [
+        ({"panoramas/p.png": b"x", "depth/p.npy": bytes(4 << 20)}, "zip_too_large", "times its compressed size"),
+        (
+            {"panoramas/p.png": b"x", **{f"masks/p/{k}.png": bytes(300_000) for k in range(5)}},
+            "zip_too_large",
+            "over the limit",
+        ),
+    ],
+)
 def test_zip_ratio_and_total_are_bounded(tmp_path, members, code, words):
     limits = ZipLimits(max_bytes=1 << 20, max_files=10, max_ratio=200)
     with pytest.raises(SceneZipError, match=words) as err:
@@ -149,16 +176,19 @@ def _png(array: np.ndarray, mode: str | None = None, **info) -> io.BytesIO:
     return buf
 
 
-@pytest.mark.parametrize("make, inside", [
-    (lambda: _png(np.zeros((8, 16), np.uint8)), False),
-    (lambda: _png(np.full((8, 16), 127, np.uint8)), False),
-    (lambda: _png(np.pad(np.full((1, 1), 128, np.uint8), ((0, 7), (0, 15)))), True),
-    (lambda: _png(np.eye(8, 16, dtype=bool)), True),
-    (lambda: _png(np.full((8, 16, 4), (255, 255, 255, 0), np.uint8)), False),  # white but transparent
-    (lambda: _png(np.full((8, 16, 3), (0, 200, 0), np.uint8)), True),  # the brightest channel counts
-    (lambda: _png(np.full((8, 16), 127 * 257, np.uint16)), False),
-    (lambda: _png(np.full((8, 16), 40000, np.uint16)), True),
-])
+@pytest.mark.parametrize(
+    "make, inside",
+    [
+        (lambda: _png(np.zeros((8, 16), np.uint8)), False),
+        (lambda: _png(np.full((8, 16), 127, np.uint8)), False),
+        (lambda: _png(np.pad(np.full((1, 1), 128, np.uint8), ((0, 7), (0, 15)))), True),
+        (lambda: _png(np.eye(8, 16, dtype=bool)), True),
+        (lambda: _png(np.full((8, 16, 4), (255, 255, 255, 0), np.uint8)), False),  # white but transparent
+        (lambda: _png(np.full((8, 16, 3), (0, 200, 0), np.uint8)), True),  # the brightest channel counts
+        (lambda: _png(np.full((8, 16), 127 * 257, np.uint16)), False),
+        (lambda: _png(np.full((8, 16), 40000, np.uint16)), True),
+    ],
+)
 def test_mask_inside_follows_the_pipelines_rule(make, inside):
     from api.images import mask_has_inside
     from pipeline.io.masks import read_mask

@@ -37,8 +37,12 @@ def test_docs_load_only_local_files(client):
 
 def test_only_the_listed_package_folders_are_served(client):
     assert client.get("/static/vendor/three/build/three.module.js").status_code == 200
-    for path in ("/static/vendor/three/package.json", "/static/vendor/three/build/../package.json",
-                 "/static/vendor/three/build/%2e%2e/%2e%2e/redoc/package.json", "/static/vendor/core-js/index.js"):
+    for path in (
+        "/static/vendor/three/package.json",
+        "/static/vendor/three/build/../package.json",
+        "/static/vendor/three/build/%2e%2e/%2e%2e/redoc/package.json",
+        "/static/vendor/core-js/index.js",
+    ):
         assert client.get(path).status_code == 404, path
 
 
