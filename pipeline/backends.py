@@ -4,7 +4,16 @@ Each entry names its factory as "module:attribute" so that importing this file l
 nothing heavy. Later modules add their backends here, one block per stage.
 """
 
-from pipeline.registry import Backend, register
+from pipeline.registry import Backend, ModelWeights, register
+
+# --- published models (docs/models.md): folders under $PANO3D_MODELS_DIR ---------------
+GROUNDING_DINO = ModelWeights(
+    "grounding-dino-tiny",
+    "IDEA-Research/grounding-dino-tiny",
+    "Apache-2.0",
+    check="models.perception.backend:check_detector",
+)
+SAM = ModelWeights("sam-vit-base", "facebook/sam-vit-base", "Apache-2.0", check="models.perception.backend:check_sam")
 
 register(
     Backend(
@@ -96,6 +105,20 @@ register(
         "(seam-safe); masks given as input pass through",
         "pipeline.stages.segment:run",
         modules=("cv2",),
+    )
+)
+
+register(
+    Backend(
+        "segment",
+        "grounded-sam",
+        "learned: Grounding DINO finds the objects on perspective tiles covering the sphere (prompted by "
+        "the size priors' labels and segment.labels) when no instance is given, SAM masks them and every "
+        "box prompt; masks given as input pass through (models/perception, docs/models.md)",
+        "models.perception.backend:run",
+        device="any",
+        modules=("torch", "transformers"),
+        weights=(GROUNDING_DINO, SAM),
     )
 )
 

@@ -66,9 +66,42 @@ class InputConfig(_Section):
     )
 
 
+#: Longest list of extra detection labels, and longest label (characters).
+MAX_LABELS, MAX_LABEL_CHARS = 64, 40
+
+
 class SegmentConfig(_Section):
-    backend: str = Field("grabcut", description="box prompts -> masks")
+    backend: str = Field(
+        "grabcut", description="box prompts -> masks; grounded-sam also finds the objects when no instance is given"
+    )
     iterations: int = Field(5, ge=1, le=20, description="GrabCut iterations")
+    labels: list[str] = Field(
+        default_factory=list,
+        max_length=MAX_LABELS,
+        description="grounded-sam: labels to detect besides the size priors' labels (e.g. ['piano', 'aquarium'])",
+    )
+    tile_fov: float = Field(
+        90.0, ge=45, le=120, description="grounded-sam: horizontal field of view of the detection tiles, degrees"
+    )
+    tile_overlap: float = Field(
+        0.25, ge=0.1, le=0.6, description="grounded-sam: share of a tile's field of view its neighbours overlap"
+    )
+    tile_size: int = Field(800, ge=128, le=1536, description="grounded-sam: detection tile side, pixels")
+    box_threshold: float = Field(0.35, gt=0, lt=1, description="grounded-sam: least detection score kept")
+    nms_iou: float = Field(
+        0.5, gt=0, lt=1, description="grounded-sam: spherical IoU above which two detections are one object"
+    )
+
+    @field_validator("labels")
+    @classmethod
+    def _labels(cls, v: list[str]) -> list[str]:
+        out = [" ".join(label.lower().split()) for label in v]
+        bad = [label for label in out if not label or len(label) > MAX_LABEL_CHARS or "." in label]
+        if bad:
+            raise ValueError(
+                f"labels must be 1-{MAX_LABEL_CHARS} characters without '.', got {', '.join(map(repr, bad))}"
+            )
+        return out
 
 
 class DepthConfig(_Section):

@@ -59,13 +59,49 @@ def models_dir() -> Path:
 
 
 @dataclass(frozen=True)
+class ModelWeights:
+    """A published model a backend loads, in the layout its library saves (one folder).
+
+    path: the folder, absolute or relative to `models_dir()`.
+    source: where it is published (a Hugging Face repository id).
+    licence: the weights' licence, as the model card states it.
+    check: "module:function" that loads the folder on the CPU and raises when it cannot
+        (``pano3d models`` runs it); imported only when called.
+    """
+
+    path: str
+    source: str
+    licence: str
+    check: str = ""
+
+    def fetch_command(self) -> str:
+        """The shell command that fetches it on a machine with internet, into the folder expected here."""
+        target = self.path if Path(self.path).is_absolute() else f"${MODELS_DIR_ENV}/{self.path}"
+        return f"hf download {self.source} --local-dir {target}"
+
+    def loads(self, folder: Path) -> Availability:
+        """Whether `folder` loads with the model's own check (no check: whether it exists)."""
+        if not folder.exists():
+            return Availability(False, f"missing {folder}")
+        if not self.check:
+            return Availability(True)
+        module_name, _, attr = self.check.partition(":")
+        try:
+            getattr(importlib.import_module(module_name), attr)(folder)
+        except Exception as exc:  # the report names why, whatever the loader raised
+            return Availability(False, f"{type(exc).__name__}: {exc}")
+        return Availability(True)
+
+
+@dataclass(frozen=True)
 class Backend:
     """One backend of one stage.
 
     device: where it runs; "cuda" backends send their jobs to the gpu queue, "any" ones
     run wherever the job runs.
     modules: Python packages it imports (checked without importing them).
-    weights: files or folders it loads, absolute or relative to `models_dir()`.
+    weights: files or folders it loads, absolute or relative to `models_dir()`; a
+        `ModelWeights` for a published model (``pano3d models`` lists its source and licence).
     probe: any further check; the declarations above are checked first.
     """
 
@@ -76,7 +112,7 @@ class Backend:
     probe: Callable[[], Availability] = field(default=_always)
     device: Device = "cpu"
     modules: tuple[str, ...] = ()
-    weights: tuple[str, ...] = ()
+    weights: tuple[str | ModelWeights, ...] = ()
 
     def available(self) -> Availability:
         try:
@@ -100,7 +136,8 @@ class Backend:
         return Availability(True)
 
     def weight_paths(self) -> list[Path]:
-        return [p if p.is_absolute() else models_dir() / p for p in map(Path, self.weights)]
+        paths = [Path(w.path if isinstance(w, ModelWeights) else w) for w in self.weights]
+        return [p if p.is_absolute() else models_dir() / p for p in paths]
 
     def load(self):
         module_name, _, attr = self.factory.partition(":")

@@ -125,9 +125,10 @@ def segment(panorama: Panorama, instances: list[Instance], config: SegmentConfig
     return backend(panorama, instances, config)
 
 
-def run(state, ctx) -> dict:
-    """Stage function: segment each box-prompt object; one that yields fewer than
-    inputs.min_mask_pixels pixels (or cannot be cropped) fails alone."""
+def run(state, ctx, segmenter: Callable[[Panorama, list[Instance], SegmentConfig], list[Instance]] = segment) -> dict:
+    """Stage function: segment each box-prompt object with `segmenter` (default: the
+    backend of `segment.backend` in SEGMENTERS; a learned backend passes its own); one
+    that yields fewer than inputs.min_mask_pixels pixels (or cannot be cropped) fails alone."""
     from pipeline.runner import run_per_object
 
     by_name = {inst.name: inst for inst in state.inputs.instances}
@@ -139,7 +140,7 @@ def run(state, ctx) -> dict:
         inst = by_name[obj.name]
         if inst.mask is not None or inst.box is None:
             return
-        done = segment(state.inputs.panorama, [inst], ctx.config.segment)[0]
+        done = segmenter(state.inputs.panorama, [inst], ctx.config.segment)[0]
         n = int(done.mask.sum())
         if n < min_pixels:
             raise Pano3DError(

@@ -1,0 +1,74 @@
+"""``pano3d models``: every backend that loads weights, where it expects them, whether
+they are there and load, their licence, and the command that fetches them."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from pipeline.errors import Pano3DError
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "models",
+        help="list the learned backends' weights: expected folder, present and loading, licence, fetch command",
+        description="List every backend that loads weights (from the registry), the folder it expects under "
+        "$PANO3D_MODELS_DIR, whether it is there and loads, its licence and the command that fetches it on a "
+        "machine with internet. Nothing is downloaded.",
+    )
+    p.add_argument("--json", action="store_true", help="print the table as JSON")
+    p.add_argument("--no-load", action="store_true", help="only check that the folders exist (no model is loaded)")
+    p.set_defaults(func=_cmd_models)
+
+
+def model_rows(load: bool = True) -> list[dict]:
+    """One row per (backend, weights) of every registered backend that declares weights."""
+    from pipeline import registry
+
+    rows = []
+    for b in registry.backends():
+        for w, path in zip(b.weights, b.weight_paths()):
+            card = w if isinstance(w, registry.ModelWeights) else None
+            if not path.exists():
+                status = registry.Availability(False, "missing")
+            elif card is not None and load:
+                status = card.loads(path)
+            else:
+                status = registry.Availability(True, "present")
+            rows.append(
+                {
+                    "stage": b.stage,
+                    "backend": b.name,
+                    "device": b.device,
+                    "folder": str(path),
+                    "ok": status.ok,
+                    "status": ("loads" if load and card is not None else "present") if status.ok else status.reason,
+                    "source": card.source if card else None,
+                    "licence": card.licence if card else None,
+                    "fetch": card.fetch_command() if card else None,
+                }
+            )
+    return rows
+
+
+def _cmd_models(args: argparse.Namespace) -> int:
+    from pipeline.registry import MODELS_DIR_ENV, models_dir
+
+    rows = model_rows(load=not args.no_load)
+    if args.json:
+        print(json.dumps({"models_dir": str(models_dir()), "models": rows}, indent=2))
+        return 0
+    print(f"Models folder: {models_dir()}  (set {MODELS_DIR_ENV} to change it; nothing is downloaded)")
+    if not rows:
+        raise Pano3DError("no registered backend declares weights")
+    for r in rows:
+        mark = "x" if r["ok"] else " "
+        print(f"\n[{mark}] {r['stage']}.backend={r['backend']}  (device {r['device']})")
+        print(f"    folder   {r['folder']}  -- {r['status']}")
+        if r["source"]:
+            print(f"    model    {r['source']}, licence {r['licence']}")
+            print(f"    fetch    {r['fetch']}")
+        else:
+            print("    model    trained here (see the backend's docs); no public download")
+    return 0
