@@ -10,7 +10,9 @@ each has an inside pixel, and counted against the job's `inputs.max_instances`;
 depth maps are read and checked as the pipeline reads them (pipeline.io.depth); JSON
 fields may hold only finite numbers. Scene zips are checked for unsafe members, their
 bounds while they inflate (worker.scenezip), masks, and the same image checks on the
-panoramas, masks and depth maps inside. A panorama without any instances is refused.
+panoramas, masks and depth maps inside. A panorama (or scene zip) without any instances
+is refused unless the job's segment backend finds the objects itself and can run here
+(`automatic_segmenter`).
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from api.images import (
     mask_has_inside,
 )
 from api.options import checked_config
+from pipeline.config import PipelineConfig
 from worker.inputs import MASK_NAME
 from worker.scenezip import SceneZipError, ZipLimits, check_scene_zip
 from worker.settings import Settings
@@ -118,7 +121,8 @@ def non_finite(value: Any, where: str = "") -> str | None:
 class _Checker:
     """The rules of one request: pixel cap, the config's aspect tolerance and instance cap."""
 
-    def __init__(self, settings: Settings, tolerance: float, max_instances: int):
+    def __init__(self, settings: Settings, tolerance: float, max_instances: int, config: PipelineConfig):
+        self.config = config
         self.max_pixels = settings.max_image_pixels
         self.zip_limits = ZipLimits.from_settings(settings)
         self.tolerance = tolerance
@@ -245,7 +249,9 @@ def parse_scene_form(form: FormData, settings: Settings) -> SceneUpload:
     _check_combination(values)
     options = _options(values.get("options", [None])[0])
     config, queue = checked_config(options)
-    checker = _Checker(settings, config.inputs.aspect_tolerance, config.inputs.max_instances)
+    if "panorama" in values and not any(s in values for s in MASK_SOURCES):
+        automatic_segmenter(config, "the panorama has no instances")
+    checker = _Checker(settings, config.inputs.aspect_tolerance, config.inputs.max_instances, config)
     if "masks" in values:
         checker.count("the masks field", len(values["masks"]))
     parts = []
@@ -264,19 +270,39 @@ def _check_combination(values: dict[str, list]) -> None:
     if ("panorama" in values) == ("scene" in values):
         raise invalid("send either a panorama (with masks, label_map, coco or boxes) or a scene zip")
     sources = [s for s in MASK_SOURCES if s in values]
-    if "panorama" in values and not sources:
-        raise invalid(
-            "the panorama has no instances: add the form field masks (one <instance>.png per object, "
-            "repeated), label_map (with labels), coco or boxes; or send a scene zip with "
-            "masks/<view>/",
-            "no_instances",
-        )
     if "scene" in values and (sources or "depth" in values or "labels" in values):
         raise invalid("a scene zip carries its own masks and depth; send it alone (with options if needed)")
     if len(sources) > 1:
         raise invalid(f"give the instances one way: {' or '.join(sources)}, not several")
     if "labels" in values and "label_map" not in values:
         raise invalid("labels goes with label_map")
+
+
+def automatic_segmenter(config: PipelineConfig, what: str) -> None:
+    """422 `no_instances` unless the job's segment backend finds the objects and can run
+    here; the message names the fields that give instances and the backend that finds them."""
+    from pipeline import registry
+    from pipeline.config import DETECTING_SEGMENTERS
+
+    fields = (
+        "add the form field masks (one <instance>.png per object, repeated), label_map (with labels), "
+        "coco or boxes; or send a scene zip with masks/<view>/"
+    )
+    name = config.segment.backend
+    if not config.segment.detects:
+        raise invalid(
+            f"{what}: {fields}; or let the server find the objects with the options "
+            f'{{"segment": {{"backend": "{DETECTING_SEGMENTERS[0]}"}}}} where its models are installed '
+            f"(`pano3d models`, docs/models.md); segment.backend={name} only segments boxes",
+            "no_instances",
+        )
+    found = registry.get("segment", name).available()
+    if not found.ok:
+        raise invalid(
+            f"{what} and segment.backend={name}, which would find the objects, cannot run on this server "
+            f"({found.reason}); {fields}",
+            "no_instances",
+        )
 
 
 def _options(value: UploadFile | str | None) -> dict[str, Any]:
@@ -326,10 +352,10 @@ def _part(slot: str, index: int, value: UploadFile | str, checker: _Checker) -> 
         finally:
             f.seek(0)
         if not checker.zip_masks:
-            raise invalid(
-                "the scene zip has no masks: put one <instance>.png per object in masks/<view>/ next to "
-                "panoramas/<view>.png",
-                "no_instances",
+            automatic_segmenter(
+                checker.config,
+                "the scene zip has no masks (one <instance>.png per object in masks/<view>/ next to "
+                "panoramas/<view>.png)",
             )
         for view, n in checker.zip_masks.items():
             checker.count(f"scene zip folder masks/{view}/", n)

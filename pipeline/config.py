@@ -66,6 +66,8 @@ class InputConfig(_Section):
     )
 
 
+#: Segment backends that find the objects themselves when the inputs name none.
+DETECTING_SEGMENTERS = ("grounded-sam",)
 #: Longest list of extra detection labels, and longest label (characters).
 MAX_LABELS, MAX_LABEL_CHARS = 64, 40
 
@@ -91,6 +93,11 @@ class SegmentConfig(_Section):
     nms_iou: float = Field(
         0.5, gt=0, lt=1, description="grounded-sam: spherical IoU above which two detections are one object"
     )
+
+    @property
+    def detects(self) -> bool:
+        """Whether the backend finds the objects when the inputs give neither masks nor boxes."""
+        return self.backend in DETECTING_SEGMENTERS
 
     @field_validator("labels")
     @classmethod

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,6 +26,7 @@ from pipeline.io.boxes import box_region
 from pipeline.scene import Instance, Panorama
 
 SIDE = 128
+EXAMPLE_PANO = Path(__file__).resolve().parents[1] / "examples" / "bedroom" / "panoramas" / "pano.png"
 
 
 @pytest.fixture(scope="module")
@@ -187,3 +189,13 @@ def test_pano3d_models_lists_every_weighted_backend(tmp_path, monkeypatch, capsy
     assert main(["models"]) == 0
     text = capsys.readouterr().out
     assert "[x] segment.backend=grounded-sam" in text and "[ ] segment.backend=grounded-sam" in text
+
+
+def test_a_panorama_alone_loads_with_no_instance_only_for_a_detecting_segmenter():
+    from pipeline.io import load_inputs
+
+    with pytest.raises(Pano3DError, match="segment.backend=grounded-sam"):
+        load_inputs(str(EXAMPLE_PANO))
+    assert SegmentConfig(backend="grounded-sam").detects and not SegmentConfig().detects
+    inputs = load_inputs(str(EXAMPLE_PANO), detect=True)
+    assert inputs.instances == [] and inputs.panorama.rgb.ndim == 3

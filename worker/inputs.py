@@ -117,7 +117,7 @@ def _prepare(
                 kwargs[item.slot] = str(local)
         if source is None:
             raise Pano3DError("the job has neither a panorama nor a scene zip")
-    return load_inputs(str(source), config=config.inputs, **kwargs)
+    return load_inputs(str(source), config=config.inputs, detect=config.segment.detects, **kwargs)
 
 
 def render_prompt(text: TextRequestInfo, folder: Path, on_text: Callable[[TextRequestInfo], None]) -> Path:

@@ -86,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
         boxes=args.boxes,
         depth=args.depth,
         config=config.inputs,
+        detect=config.segment.detects,
     )
     if args.assets:
         from pipeline.generators.upload import match_uploads

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pipeline.config import InputConfig
+from pipeline.config import DETECTING_SEGMENTERS, InputConfig
 from pipeline.errors import Pano3DError
 from pipeline.io.boxes import load_boxes
 from pipeline.io.coco import load_coco
@@ -49,6 +49,7 @@ def load_inputs(
     boxes: str | Path | None = None,
     depth: str | Path | None = None,
     config: InputConfig | None = None,
+    detect: bool = False,
 ) -> SceneInputs:
     """Load and validate everything a run starts from.
 
@@ -59,6 +60,8 @@ def load_inputs(
     Returns SceneInputs whose panorama is (H, 2H, 3) uint8 (depth (H, 2H) float32 m when
     given) and whose instances have (H, 2H) bool masks, or boxes with mask None (box
     prompts; the segment stage makes their masks).
+    detect: the segment backend finds the objects (`SegmentConfig.detects`), so a
+    panorama (or scene folder) without any mask source is loaded with no instance.
     Raises Pano3DError with what is wrong and what to do, for every bad input.
     """
     config = config or InputConfig()
@@ -79,18 +82,19 @@ def load_inputs(
         depth = depth if depth is not None else folder.depth
         if given:
             warnings.append(f"using {MASK_SOURCES[next(iter(given))]} instead of the scene folder's masks")
-        elif folder.masks is None:
+        elif folder.masks is None and not detect:
             raise Pano3DError(
                 f"scene folder {source} has no masks/{view}/ folder; add one PNG per instance there, "
                 "or give --masks, --label-map, --coco or --boxes"
             )
-        else:
+        elif folder.masks is not None:
             given = {"masks": folder.masks}
     else:
-        if not given:
+        if not given and not detect:
             raise Pano3DError(
                 "a panorama needs its instances: give one of --masks DIR, --label-map PNG, "
-                "--coco JSON or --boxes JSON (or pass a scene folder)"
+                "--coco JSON or --boxes JSON (or pass a scene folder), or let a detecting segmenter "
+                f"find them (--set segment.backend={DETECTING_SEGMENTERS[0]}, docs/models.md)"
             )
         pano_source, view = source, None
     panorama, file_shape, more = read_panorama(pano_source, aspect_tolerance=config.aspect_tolerance, name=view)
@@ -99,17 +103,21 @@ def load_inputs(
     if depth is not None:
         panorama.depth, more = load_depth(depth, (H, W), aspect_tolerance=config.aspect_tolerance)
         warnings += more
-    kind, path = next(iter(given.items()))
-    found, more = _instances(kind, path, labels, panorama.name, file_shape, H)
-    warnings += more
-    instances, more, skipped = validate_instances(found, (H, W), config)
+    instances: list[Instance] = []
+    skipped: list[tuple[str, str]] = []
+    if given:  # else the segment stage finds the instances
+        kind, path = next(iter(given.items()))
+        found, more = _instances(kind, path, labels, panorama.name, file_shape, H)
+        warnings += more
+        instances, more, skipped = validate_instances(found, (H, W), config)
+        warnings += more
     camera_height = gt.get("camera_height") if gt else None
     return SceneInputs(
         panorama=panorama,
         instances=instances,
         camera_height=float(camera_height) if isinstance(camera_height, (int, float)) else None,
         gt=gt,
-        warnings=warnings + more,
+        warnings=warnings,
         skipped=skipped,
     )
 
