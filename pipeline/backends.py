@@ -14,6 +14,12 @@ GROUNDING_DINO = ModelWeights(
     check="models.perception.backend:check_detector",
 )
 SAM = ModelWeights("sam-vit-base", "facebook/sam-vit-base", "Apache-2.0", check="models.perception.backend:check_sam")
+DEPTH_ANYTHING = ModelWeights(
+    "depth-anything-v2-metric-indoor-small",
+    "depth-anything/Depth-Anything-V2-Metric-Indoor-Small-hf",
+    "Apache-2.0",
+    check="models.perception.depth:check",
+)
 
 register(
     Backend(
@@ -30,6 +36,19 @@ register(
 register(Backend("depth", "auto", "the input's depth when given, else floor-prior", "pipeline.stages.depth:auto"))
 register(Backend("depth", "given", "the input depth file (ray length)", "pipeline.stages.depth:given"))
 register(Backend("depth", "none", "no depth", "pipeline.stages.depth:none"))
+
+register(
+    Backend(
+        "depth",
+        "depth-anything",
+        "learned metric depth: Depth Anything on perspective tiles covering the sphere, z-depth to ray length, "
+        "per-tile scales fitted on the overlaps, blended without seams (models/perception, docs/models.md)",
+        "models.perception.depth:run",
+        device="any",
+        modules=("torch", "transformers"),
+        weights=(DEPTH_ANYTHING,),
+    )
+)
 
 # --- generate ----------------------------------------------------------------------
 register(

@@ -113,11 +113,25 @@ class SegmentConfig(_Section):
 
 class DepthConfig(_Section):
     backend: str = Field("auto", description="auto: given when the input has depth, else the CPU prior")
+    tile_fov: float = Field(
+        90.0, ge=45, le=120, description="depth-anything: horizontal field of view of the tiles, degrees"
+    )
+    tile_overlap: float = Field(
+        0.25, ge=0.1, le=0.6, description="depth-anything: share of a tile's field of view its neighbours overlap"
+    )
+    tile_size: int = Field(518, ge=56, le=1036, description="depth-anything: tile side, pixels (a multiple of 14)")
     layout: bool = Field(
         True,
         description="floor-prior: estimate the room layout (camera height when not "
         "given, walls for wall-mounted objects, the room for physics)",
     )
+
+    @field_validator("tile_size")
+    @classmethod
+    def _patches(cls, v: int) -> int:
+        if v % 14:
+            raise ValueError(f"tile_size must be a multiple of 14 (the model's patch), got {v}")
+        return v
 
 
 class CropConfig(_Section):

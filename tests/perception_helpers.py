@@ -94,10 +94,39 @@ def save_sam(folder: Path, seed: int = 0) -> Path:
     return folder
 
 
+def save_depth_anything(folder: Path, seed: int = 0) -> Path:
+    import torch
+    import transformers as T
+
+    torch.manual_seed(seed)
+    backbone = T.Dinov2Config(
+        hidden_size=16,
+        num_hidden_layers=4,
+        num_attention_heads=2,
+        intermediate_size=32,
+        image_size=56,
+        patch_size=14,
+        out_features=["stage1", "stage2", "stage3", "stage4"],
+        reshape_hidden_states=False,
+    )
+    config = T.DepthAnythingConfig(
+        backbone_config=backbone,
+        reassemble_hidden_size=16,
+        neck_hidden_sizes=[8, 8, 16, 16],
+        fusion_hidden_size=8,
+        head_hidden_size=8,
+        depth_estimation_type="metric",
+        max_depth=20,
+    )
+    T.DepthAnythingForDepthEstimation(config).save_pretrained(folder)
+    return folder
+
+
 def save_perception_models(models_dir: Path) -> Path:
-    """The tiny Grounding DINO and SAM in the folders `segment.backend=grounded-sam` expects."""
-    from pipeline.backends import GROUNDING_DINO, SAM
+    """The tiny Grounding DINO, SAM and Depth Anything in the folders the learned backends expect."""
+    from pipeline.backends import DEPTH_ANYTHING, GROUNDING_DINO, SAM
 
     save_grounding_dino(models_dir / GROUNDING_DINO.path)
     save_sam(models_dir / SAM.path)
+    save_depth_anything(models_dir / DEPTH_ANYTHING.path)
     return models_dir

@@ -1,0 +1,139 @@
+"""GPU check of the learned models: each one's forward pass on `--device` and on the CPU,
+same inputs, printing the largest difference of their outputs and the speed-up.
+
+The models are those in $PANO3D_MODELS_DIR (docs/models.md); `--tiny` builds the test
+suite's tiny random-initialised ones in a temporary folder instead (for a machine
+without the weights). With `--device cpu` it compares the CPU with itself and says so:
+the differences are then 0 and the speed-up about 1, which checks the script, not a GPU.
+
+The soft renderer, render-and-compare and the Gaussian rasterizer create their tensors
+on the CPU today; they join this check when they honour a device setting.
+
+    python bench/gpu_check.py --device cuda [--tiny] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _inputs(name: str, model, rng: np.random.Generator) -> dict:
+    """The model's forward inputs at its usual size (tiny models: their own)."""
+    if name == "grounding-dino":
+        from models.perception import grounding, loading
+        from pipeline.backends import GROUNDING_DINO
+
+        side = 128 if model.config.d_model <= 64 else 800
+        tokenizer = loading.load_tokenizer(GROUNDING_DINO)
+        prompt = grounding.prompts(tokenizer, ["chair", "table", "sofa"], int(model.config.max_text_len))[0]
+        image = rng.integers(0, 255, (side, side, 3), dtype=np.uint8)
+        return {
+            "pixel_values": grounding.normalised(image),
+            "pixel_mask": torch.ones((1, side, side), dtype=torch.long),
+            "input_ids": prompt.input_ids,
+            "attention_mask": prompt.attention_mask,
+            "token_type_ids": prompt.token_type_ids,
+        }
+    if name == "sam":
+        size = int(model.config.vision_config.image_size)
+        boxes = torch.tensor([[[0.1, 0.1, 0.6, 0.7], [0.3, 0.2, 0.9, 0.9]]]) * size
+        return {"pixel_values": torch.rand(1, 3, size, size), "input_boxes": boxes, "multimask_output": False}
+    side = 56 if model.config.backbone_config.hidden_size <= 64 else 518
+    return {"pixel_values": torch.rand(1, 3, side, side)}
+
+
+def _outputs(name: str, out) -> list[torch.Tensor]:
+    if name == "grounding-dino":
+        return [out.logits, out.pred_boxes]
+    if name == "sam":
+        return [out.pred_masks, out.iou_scores]
+    return [out.predicted_depth]
+
+
+def _difference(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Largest |a - b| over finite entries (Grounding DINO's logits are -inf past the prompt);
+    inf when the two disagree on which entries are finite."""
+    a, b = a.float().cpu(), b.float().cpu()
+    finite = torch.isfinite(a)
+    if not torch.equal(finite, torch.isfinite(b)):
+        return float("inf")
+    return float((a[finite] - b[finite]).abs().max()) if finite.any() else 0.0
+
+
+def _timed(model, inputs: dict, device: str, repeats: int) -> tuple[list[torch.Tensor], float]:
+    moved = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in inputs.items()}
+    times = []
+    with torch.no_grad():
+        for k in range(repeats + 1):  # the first run warms up (kernels, allocator)
+            t = time.perf_counter()
+            out = model(**moved)
+            if device.startswith("cuda"):
+                torch.cuda.synchronize()
+            if k:
+                times.append(time.perf_counter() - t)
+    return out, statistics.median(times)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--device", default="cuda", help="device to compare with the CPU (cuda, cuda:N, cpu)")
+    parser.add_argument("--tiny", action="store_true", help="use tiny random-initialised models (no weights needed)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs per model and device (median)")
+    args = parser.parse_args(argv)
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        print("no CUDA device here; run with --device cpu to check the script", file=sys.stderr)
+        return 2
+    if args.tiny:
+        sys.path.insert(0, str(REPO / "tests"))
+        from perception_helpers import save_perception_models
+
+        with tempfile.TemporaryDirectory(prefix="pano3d-tiny-") as folder:
+            os.environ["PANO3D_MODELS_DIR"] = str(save_perception_models(Path(folder)))
+            return _compare(args)
+    return _compare(args)
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from models.perception import loading
+    from pipeline.backends import DEPTH_ANYTHING, GROUNDING_DINO, SAM
+    from pipeline.errors import Pano3DError
+
+    if args.device == "cpu":
+        print(
+            "--device cpu: comparing the CPU with itself (differences 0, speed-up about 1): this checks the script only"
+        )
+    print(f"torch {torch.__version__}, models from {os.environ.get('PANO3D_MODELS_DIR', '(default folder)')}")
+    print(f"{'model':<16} {'max |diff|':>12} {'cpu ms':>10} {args.device + ' ms':>12} {'speed-up':>9}")
+    models = [
+        ("grounding-dino", GROUNDING_DINO, "GroundingDinoForObjectDetection"),
+        ("sam", SAM, "SamModel"),
+        ("depth-anything", DEPTH_ANYTHING, "DepthAnythingForDepthEstimation"),
+    ]
+    for name, weights, cls in models:
+        try:
+            cpu_model = loading.load_model(weights, cls, on="cpu")
+            dev_model = loading.load_model(weights, cls, on=args.device)
+        except Pano3DError as exc:
+            print(f"{name:<16} skipped: {exc}")
+            continue
+        inputs = _inputs(name, cpu_model, np.random.default_rng(0))
+        cpu_out, cpu_s = _timed(cpu_model, inputs, "cpu", args.repeats)
+        dev_out, dev_s = _timed(dev_model, inputs, args.device, args.repeats)
+        diff = max(_difference(a, b) for a, b in zip(_outputs(name, cpu_out), _outputs(name, dev_out)))
+        print(f"{name:<16} {diff:>12.3g} {cpu_s * 1e3:>10.1f} {dev_s * 1e3:>12.1f} {cpu_s / dev_s:>8.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
