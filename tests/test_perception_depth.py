@@ -97,3 +97,22 @@ def test_the_tiny_model_gives_a_metric_panorama_through_the_production_path(tmp_
 def test_the_tile_size_must_be_whole_patches():
     with pytest.raises(ValueError, match="multiple of 14"):
         DepthConfig(tile_size=100)
+
+
+def test_the_depth_stage_gives_the_pipeline_a_depth_and_a_camera_height(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from pipeline.config import config_from_dict
+    from pipeline.io import load_inputs
+    from pipeline.runner import Pipeline
+
+    monkeypatch.setenv(registry.MODELS_DIR_ENV, str(tmp_path / "models"))
+    save_depth_anything(tmp_path / "models" / DEPTH_ANYTHING.path)
+    example = Path(__file__).resolve().parents[1] / "examples" / "bedroom"
+    inputs = load_inputs(str(example / "panoramas" / "pano.png"), masks=str(example / "masks" / "pano"))
+    config = config_from_dict({"depth": {"backend": "depth-anything", "tile_size": 56}})
+    state, _ = Pipeline(config).run_stages(inputs, tmp_path / "work", until="depth")
+    H = inputs.panorama.height
+    assert state.depth_source == "depth-anything" and state.depth.shape == (H, 2 * H)
+    assert np.isfinite(state.depth).all() and (state.depth > 0).all()
+    assert state.camera_height > 0
