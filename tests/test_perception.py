@@ -199,3 +199,32 @@ def test_a_panorama_alone_loads_with_no_instance_only_for_a_detecting_segmenter(
     assert SegmentConfig(backend="grounded-sam").detects and not SegmentConfig().detects
     inputs = load_inputs(str(EXAMPLE_PANO), detect=True)
     assert inputs.instances == [] and inputs.panorama.rgb.ndim == 3
+
+
+def test_the_segment_stage_sends_box_prompts_to_sam_and_detects_without_instances(with_models, tmp_path):
+    from pipeline.config import config_from_dict
+    from pipeline.io import load_inputs
+    from pipeline.runner import Pipeline
+
+    boxes = tmp_path / "boxes.json"
+    boxes.write_text(json.dumps({"bed_0": [50, 150, 200, 225], "lamp_0": [490, 120, 20, 165]}))  # lamp wraps
+    config = config_from_dict(
+        {"segment": {"backend": "grounded-sam", "tile_size": SIDE}, "inputs": {"min_mask_pixels": 1}}
+    )
+    inputs = load_inputs(str(EXAMPLE_PANO), boxes=str(boxes), config=config.inputs)
+    state, _ = Pipeline(config).run_stages(inputs, tmp_path / "boxes", until="segment")
+    H = inputs.panorama.height
+    for inst in state.inputs.instances:
+        assert inst.mask.shape == (H, 2 * H)
+        assert not (inst.mask & ~box_region(inst.box, H)).any()
+        assert state.objects[inst.name].status == "failed" or inst.mask.sum() >= 1
+    config = config_from_dict(
+        {
+            "segment": {"backend": "grounded-sam", "tile_size": SIDE, "box_threshold": 0.05},
+            "inputs": {"max_instances": 3, "min_mask_pixels": 1},
+        }
+    )
+    alone = load_inputs(str(EXAMPLE_PANO), config=config.inputs, detect=True)
+    state, _ = Pipeline(config).run_stages(alone, tmp_path / "alone", until="segment")
+    names = [i.name for i in state.inputs.instances]
+    assert 1 <= len(names) <= 3 and set(state.objects) == set(names)
