@@ -48,10 +48,12 @@ def add_parser(sub) -> None:
 class ProgressPrinter:
     """A one-line progress bar on a terminal; one line per stage event otherwise."""
 
-    def __init__(self, stream=sys.stderr, quiet: bool = False):
-        self.stream = stream
+    def __init__(self, stream=None, quiet: bool = False):
+        # sys.stderr when called, not when this module was imported (a test's capture
+        # may have replaced it then, and closed it since).
+        self.stream = stream or sys.stderr
         self.quiet = quiet
-        self.tty = stream.isatty()
+        self.tty = self.stream.isatty()
 
     def __call__(self, e: ProgressEvent) -> None:
         if self.quiet:
