@@ -4,7 +4,22 @@ Each entry names its factory as "module:attribute" so that importing this file l
 nothing heavy. Later modules add their backends here, one block per stage.
 """
 
-from pipeline.registry import Backend, register
+from pipeline.registry import Backend, ModelWeights, register
+
+# --- published models (docs/models.md): folders under $PANO3D_MODELS_DIR ---------------
+GROUNDING_DINO = ModelWeights(
+    "grounding-dino-tiny",
+    "IDEA-Research/grounding-dino-tiny",
+    "Apache-2.0",
+    check="models.perception.backend:check_detector",
+)
+SAM = ModelWeights("sam-vit-base", "facebook/sam-vit-base", "Apache-2.0", check="models.perception.backend:check_sam")
+DEPTH_ANYTHING = ModelWeights(
+    "depth-anything-v2-metric-indoor-small",
+    "depth-anything/Depth-Anything-V2-Metric-Indoor-Small-hf",
+    "Apache-2.0",
+    check="models.perception.depth:check",
+)
 
 register(
     Backend(
@@ -21,6 +36,19 @@ register(
 register(Backend("depth", "auto", "the input's depth when given, else floor-prior", "pipeline.stages.depth:auto"))
 register(Backend("depth", "given", "the input depth file (ray length)", "pipeline.stages.depth:given"))
 register(Backend("depth", "none", "no depth", "pipeline.stages.depth:none"))
+
+register(
+    Backend(
+        "depth",
+        "depth-anything",
+        "learned metric depth: Depth Anything on perspective tiles covering the sphere, z-depth to ray length, "
+        "per-tile scales fitted on the overlaps, blended without seams (models/perception, docs/models.md)",
+        "models.perception.depth:run",
+        device="any",
+        modules=("torch", "transformers"),
+        weights=(DEPTH_ANYTHING,),
+    )
+)
 
 # --- generate ----------------------------------------------------------------------
 register(
@@ -96,6 +124,20 @@ register(
         "(seam-safe); masks given as input pass through",
         "pipeline.stages.segment:run",
         modules=("cv2",),
+    )
+)
+
+register(
+    Backend(
+        "segment",
+        "grounded-sam",
+        "learned: Grounding DINO finds the objects on perspective tiles covering the sphere (prompted by "
+        "the size priors' labels and segment.labels) when no instance is given, SAM masks them and every "
+        "box prompt; masks given as input pass through (models/perception, docs/models.md)",
+        "models.perception.backend:run",
+        device="any",
+        modules=("torch", "transformers"),
+        weights=(GROUNDING_DINO, SAM),
     )
 )
 
