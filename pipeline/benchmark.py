@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import Pano3DError
+from pipeline.threads import DEFAULT_THREADS
 
 PSEUDO = "pseudo-geometry"
 
@@ -106,7 +107,7 @@ class BenchSettings:
     generator: str = "oracle"
     overrides: tuple[str, ...] = ()
     config_file: str | None = None
-    threads: int = 1
+    threads: int = DEFAULT_THREADS
 
     def __post_init__(self):
         if self.depth not in DEPTHS:
@@ -326,9 +327,9 @@ def _worker_init(threads: int, parent: int | None = None) -> None:
     killed `pano3d bench` leaves no orphans computing on."""
     import threading
 
-    import torch
+    from pipeline.threads import set_threads
 
-    torch.set_num_threads(threads)
+    set_threads(threads)
     if parent is not None:
 
         def watch() -> None:

@@ -21,9 +21,13 @@ log = logging.getLogger("pano3d.worker")
 
 @worker_process_init.connect
 def _preload(**_) -> None:
-    """Import the pipeline and its default backends in each child, once, so the first
-    job does not pay for it and nothing CUDA-related exists before the fork."""
+    """Set the child's compute threads, and import the pipeline and its default backends
+    in it, once, so the first job does not pay for it and nothing CUDA-related exists
+    before the fork."""
     try:
+        from pipeline.threads import set_threads
+
+        set_threads(Settings.from_env().worker_threads)
         import pipeline.io  # noqa: F401  (load_inputs and its decoders)
         from pipeline import registry
         from pipeline.assets import AssetLibrary

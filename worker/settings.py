@@ -14,6 +14,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from pipeline.errors import Pano3DError
+from pipeline.threads import DEFAULT_THREADS, MAX_THREADS
 
 #: Default data directory (relative to the working directory), ignored by git.
 DEFAULT_DATA_DIR = ".pano3d-data"
@@ -29,6 +30,13 @@ class Settings(BaseModel):
     job_time_limit: int = Field(3600, ge=10, description="seconds a job may run before it fails with 'timeout'")
     max_attempts: int = Field(3, ge=1, description="deliveries of one job (worker lost) before it is failed")
     worker_max_tasks_per_child: int = Field(50, ge=1, description="recycle a worker process after this many jobs")
+    worker_threads: int = Field(
+        DEFAULT_THREADS,
+        ge=1,
+        le=MAX_THREADS,
+        description="torch and OpenCV threads of each worker process (one job each); more jobs at once come "
+        "from more worker processes (docs/service.md, 'Concurrency')",
+    )
     event_stream_maxlen: int = Field(10_000, ge=100, description="events kept per job stream (approximate)")
     event_retention: int = Field(7 * 24 * 3600, ge=60, description="seconds a finished job's event stream is kept")
     idempotency_ttl: int = Field(24 * 3600, ge=60, description="seconds an Idempotency-Key is remembered")

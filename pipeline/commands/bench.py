@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 from pipeline.errors import Pano3DError
+from pipeline.threads import DEFAULT_THREADS
 
 
 def add_parser(sub) -> None:
@@ -64,8 +65,9 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--threads",
         type=int,
-        default=1,
-        help="torch threads per process (default 1: on a small machine more threads only contend)",
+        default=DEFAULT_THREADS,
+        help=f"torch and OpenCV threads per process (default {DEFAULT_THREADS}: on a small machine more threads "
+        "only contend)",
     )
     p.add_argument("--out", required=True, help="results JSON")
     p.add_argument("--markdown", help="also write the tables as Markdown here")

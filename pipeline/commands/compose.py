@@ -9,7 +9,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from pipeline.errors import Pano3DError
 from pipeline.progress import ProgressEvent
+from pipeline.threads import DEFAULT_THREADS, MAX_THREADS, set_threads
 
 
 def add_parser(sub) -> None:
@@ -42,6 +44,13 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--workdir", help="checkpoint folder; rerun with the same one to resume (default: a temp dir)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=DEFAULT_THREADS,
+        help=f"torch and OpenCV threads (default {DEFAULT_THREADS}: on a shared or small machine more threads "
+        "spin against each other; see docs/benchmarks.md)",
+    )
     p.set_defaults(func=run)
 
 
@@ -76,6 +85,9 @@ def run(args: argparse.Namespace) -> int:
     from pipeline.io import load_inputs
     from pipeline.runner import Pipeline
 
+    if not 1 <= args.threads <= MAX_THREADS:
+        raise Pano3DError(f"--threads must be 1 .. {MAX_THREADS}, got {args.threads}")
+    set_threads(args.threads)
     config = load_config(args.config, args.overrides)
     inputs = load_inputs(
         args.source,
