@@ -31,6 +31,7 @@ import torch
 import trimesh
 from scipy.spatial import cKDTree
 
+from pipeline.align.adam import Adam
 from pipeline.errors import Pano3DError
 from pipeline.geometry.transforms import affine_from_rts, yaw_matrix
 from pipeline.metrics import sample_surface
@@ -145,27 +146,23 @@ def _split(offset: torch.Tensor, normal: torch.Tensor, tangential: float) -> tor
     return (along.square() + tangential * across).mean(1)
 
 
-def _adam(pose: SoftPose, settings: FitSettings, iterations: int, floor: float):
+def _adam(pose: SoftPose, settings: FitSettings) -> Adam:
     rot = pose.yaw if pose.yaw is not None else pose.rotvec
-    opt = torch.optim.Adam(
+    return Adam(
         [
-            {"params": [rot], "lr": settings.lr_rotation},
-            {"params": [pose.translation], "lr": settings.lr_translation},
-            {"params": [pose.log_scale], "lr": settings.lr_scale},
+            ([rot], settings.lr_rotation),
+            ([pose.translation], settings.lr_translation),
+            ([pose.log_scale], settings.lr_scale),
         ]
     )
-    # Cosine decay to `floor` x the rate: long steps find the basin, short ones settle in it.
-    decay = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda k: floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(k / max(iterations - 1, 1), 1.0)))
-    )
-    return opt, decay
 
 
-def _step(opt, decay, loss: torch.Tensor) -> None:
+def _step(opt: Adam, k: int, iterations: int, floor: float, loss: torch.Tensor) -> None:
+    """Adam step k of `iterations`, at the rate of a cosine decay to `floor` x the rate:
+    long steps find the basin, short ones settle in it."""
     opt.zero_grad()
     loss.sum().backward()
-    opt.step()
-    decay.step()
+    opt.step(floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(k / max(iterations - 1, 1), 1.0))))
 
 
 def fit_to_mesh(
@@ -203,9 +200,9 @@ def fit_to_mesh(
     pose = SoftPose.around(start_transforms(local, world, yaws), rotation=rotation)
     a, b = local_t[draw(settings.coarse_points)], world_t[draw(settings.coarse_points)]
     b = b.expand(len(yaws), -1, -1)
-    opt, decay = _adam(pose, settings, settings.coarse_iterations, 0.1)
-    for _ in range(settings.coarse_iterations):
-        _step(opt, decay, _chamfer(_place(pose, a), b))
+    opt = _adam(pose, settings)
+    for k in range(settings.coarse_iterations):
+        _step(opt, k, settings.coarse_iterations, 0.1, _chamfer(_place(pose, a), b))
     with torch.no_grad():
         # Judged on a larger fresh draw: a start turned by 90 deg with its scales swapped
         # can come close on the few coarse points.
@@ -217,10 +214,10 @@ def fit_to_mesh(
 
     # Fine: the best start on the surface form, fresh samples each step.
     pose = SoftPose.around(T_best[None], rotation=rotation)
-    opt, decay = _adam(pose, settings, settings.fine_iterations, 0.01)
+    opt = _adam(pose, settings)
     n = settings.fine_points
     world_tree = cKDTree(world)
-    for _ in range(settings.fine_iterations):
+    for step in range(settings.fine_iterations):
         x = _place(pose, local_t[draw(n)])[0]  # (n, 3) asset samples, placed
         j = torch.as_tensor(world_tree.query(x.detach().numpy())[1])
         loss = _split((x - world_t[j])[None], world_nt[j][None], settings.tangential)
@@ -229,7 +226,7 @@ def fit_to_mesh(
         y = world_t[draw(n)]  # (n, 3) ground-truth samples
         k = torch.as_tensor(cKDTree(placed_pool).query(y.numpy())[1])
         loss = loss + _split((y - _place(pose, local_t[k])[0])[None], _normals(pose, local_nt[k]), settings.tangential)
-        _step(opt, decay, loss)
+        _step(opt, step, settings.fine_iterations, 0.01, loss)
     with torch.no_grad():
         T = pose.matrix()[0].double().numpy()
         final = float(_chamfer(_place(pose, local_t[draw(n)]), world_t[draw(n)][None])[0])

@@ -10,6 +10,7 @@ from pipeline.geometry.camera import PinholeCamera
 from pipeline.geometry.transforms import affine_from_rts, euler_zyx, quat_to_matrix, so3_exp
 from pipeline.geometry.transforms import yaw_matrix as yaw_np
 from pipeline.render import RayCaster, SoftPose, reference_cameras, sample_surface, soft_render
+from pipeline.render import soft as soft_module
 from pipeline.render.torch_rotations import quat_matrix, rotvec_matrix, yaw_matrix
 
 
@@ -89,6 +90,32 @@ def test_gradients_match_finite_differences(rotation):
             fd = (f(SoftPose(**{**params, name: plus})) - f(SoftPose(**{**params, name: minus}))).item() / (2 * eps)
             g = leaves[name].grad.view(-1)[i].item()
             assert abs(g - fd) <= 0.05 * abs(fd) + 1e-6, (name, i, g, fd)
+
+
+def test_window_buckets_equal_one_window_for_the_largest_kernel(monkeypatch):
+    # Hypotheses from near (35-tap kernels) to far (5 taps), so the batch fills every
+    # bucket of _WINDOWS; the reference is one window sized by the largest kernel.
+    box = trimesh.creation.box([0.9, 0.5, 0.7])
+    box.visual.face_colors = np.random.default_rng(2).integers(0, 256, (12, 4), dtype=np.uint8)
+    samples = sample_surface(box, 128, dtype=torch.float64)
+    cam = PinholeCamera.look(0.0, -10.0, 50.0, 48, 48, position=(0.0, -2.5, 0.5))
+    t = torch.tensor([[0.0, 0.0, 0.0], [0.0, 1.0, 0.2], [0.0, -2.2, 0.5], [0.3, 6.0, 0.5]], dtype=torch.float64)
+    ls = torch.tensor([[0.0, 0.0, 0.0], [0.2, -0.1, 0.0], [-1.5, -1.5, -1.5], [0.5, 0.5, 0.5]], dtype=torch.float64)
+    yaw = torch.tensor([0.0, 0.7, -1.2, 2.0], dtype=torch.float64)
+
+    def render_and_grads():
+        leaves = [x.clone().requires_grad_(True) for x in (t, ls, yaw)]
+        r = soft_render(samples, SoftPose(*leaves[:2], yaw=leaves[2]), cam)
+        weights = torch.linspace(0.5, 1.5, 48, dtype=torch.float64)
+        (r.silhouette * weights + r.depth * weights[:, None] + r.color.sum(-1)).sum().backward()
+        return [r.silhouette, r.depth, r.color, r.coverage] + [x.grad for x in leaves]
+
+    bucketed = render_and_grads()
+    monkeypatch.setattr(soft_module, "_WINDOWS", ())
+    single = render_and_grads()
+    for a, b in zip(bucketed, single, strict=True):
+        assert torch.allclose(a, b, rtol=1e-9, atol=1e-9)
+    assert bucketed[0][0].max() > 0.9 and bucketed[0][3].max() > 0.9
 
 
 def test_batched_hypotheses_equal_single_renders():

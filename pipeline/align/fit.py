@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from pipeline.align.adam import Adam
 from pipeline.align.bounds import bound_log_scale
 from pipeline.align.objective import Terms, Weights, evaluate
 from pipeline.align.target import AlignTarget
@@ -45,15 +46,13 @@ def fit(
     reached and its Terms (evaluated at that T)."""
     pose = SoftPose.around(T0, rotation="yaw" if upright else "full")
     rot = pose.yaw if upright else pose.rotvec
-    groups = [{"params": [rot], "lr": steps.lr_rotation}, {"params": [pose.translation], "lr": steps.lr_translation}]
+    groups = [([rot], steps.lr_rotation), ([pose.translation], steps.lr_translation)]
     if steps.fit_scale:
-        groups.append({"params": [pose.log_scale], "lr": steps.lr_scale})
+        groups.append(([pose.log_scale], steps.lr_scale))
     else:
         pose.log_scale.requires_grad_(False)
-    opt = torch.optim.Adam(groups)
+    opt = Adam(groups)
     bound = steps.bound_size and target.size_bounds is not None
-    # Linear decay to a tenth: large first steps reach the basin, small last ones settle.
-    decay = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 1.0 - 0.9 * k / max(steps.iterations - 1, 1))
     best_T = torch.as_tensor(np.asarray(T0, dtype=np.float32)).clone()
     best: Terms | None = None
     # iterations + 1 evaluations: the last update is scored too, and never stepped from.
@@ -71,8 +70,8 @@ def fit(
             break
         opt.zero_grad()
         terms.total.sum().backward()
-        opt.step()
-        decay.step()
+        # Linear decay to a tenth: large first steps reach the basin, small last ones settle.
+        opt.step(1.0 - 0.9 * k / max(steps.iterations - 1, 1))
         if bound and steps.fit_scale:
             with torch.no_grad():
                 pose.log_scale.copy_(bound_log_scale(pose.log_scale, extents, target.size_bounds))

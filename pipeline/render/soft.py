@@ -67,6 +67,10 @@ NEAR = 1e-3
 _TAIL = math.exp(-0.5 * CUT * CUT)
 # Integral of the truncated, shifted kernel over the plane, in units of 2 pi sigma^2.
 _MASS = 1.0 - _TAIL * (1.0 + 0.5 * CUT * CUT)
+#: Upper bounds of the splat-window buckets, in taps per side (odd: 2 CUT sigma + 1).
+#: Fine steps where most samples are (5-9 taps at the aligners' 48-64 px views), coarse
+#: above; each bucket is one gather and one index_add.
+_WINDOWS = (3, 5, 7, 9, 11, 15, 21, 29)
 
 
 @dataclass(frozen=True)
@@ -264,24 +268,42 @@ def soft_render(
         color = color * (light.ambient + light.diffuse * lambert)[..., None]
     channels = torch.cat([mass[..., None], front[..., None], (front * z)[..., None], front[..., None] * color], dim=-1)
 
-    # Taps: the n x n pixel centres around each sample that its largest possible kernel
-    # can reach, accumulated on a canvas padded by n so no tap needs a bounds test. A
-    # window clamped into the padding belongs to a sample whose kernel misses the image.
-    sigma_max = float(torch.where(visible, sigma, torch.zeros_like(sigma)).detach().max()) if N else 0.0
-    radius = CUT * max(sigma_max, SIGMA_MIN_PX)
-    n = int(math.floor(2.0 * radius)) + 1
-    taps = torch.arange(n, dtype=dtype)
-    px = torch.ceil(u.detach() - radius - 0.5).clamp(-n, W)[..., None] + taps  # (B, N, n) columns
-    py = torch.ceil(v.detach() - radius - 0.5).clamp(-n, H)[..., None] + taps  # (B, N, n) rows
-    inv = 1.0 / (2.0 * sigma * sigma)
-    gx = torch.exp(-((px + 0.5 - u[..., None]) ** 2) * inv[..., None])
-    gy = torch.exp(-((py + 0.5 - v[..., None]) ** 2) * inv[..., None])
-    weight = (gy[..., :, None] * gx[..., None, :] - _TAIL).clamp_min(0.0)  # (B, N, n, n)
-    Hp, Wp = H + 2 * n, W + 2 * n
-    rows = (torch.arange(B)[:, None, None] * Hp + (py.long() + n)) * Wp  # (B, N, n)
-    index = rows[..., :, None] + (px.long() + n)[..., None, :]
-    acc = _Splat.apply(weight.reshape(B * N, -1), index.reshape(B * N, -1), channels.reshape(B * N, -1), B * Hp * Wp)
-    acc = acc.reshape(B, Hp, Wp, -1)[:, n : n + H, n : n + W]
+    # Taps: the n x n pixel centres around each sample that its kernel can reach, with n
+    # set per bucket of samples of similar sigma (`_WINDOWS`): a window sized by the
+    # batch's largest kernel made every sample pay for the nearest one (a 41 px window
+    # for samples that need 5-9). A tap outside a sample's own CUT radius weighs exactly 0,
+    # so the bucketing changes no value, only the order of the sums. The canvas is padded
+    # by the largest n so no tap needs a bounds test; a window clamped into the padding
+    # belongs to a sample whose kernel misses the image.
+    radius = CUT * torch.where(visible, sigma, torch.zeros_like(sigma)).detach().clamp_min(SIGMA_MIN_PX)
+    need = (torch.floor(2.0 * radius) + 1).reshape(-1)  # (B N,) taps each sample needs
+    pad = int(need.max()) if N else 1
+    Hp, Wp = H + 2 * pad, W + 2 * pad
+    owner = torch.arange(B).repeat_interleave(N)  # hypothesis of each flattened sample
+    u, v, sigma, radius = (a.reshape(-1) for a in (u, v, sigma, radius))
+    channels = channels.reshape(B * N, -1)
+    parts: list[torch.Tensor] = []
+    lo = 0.0
+    for hi in (*_WINDOWS, math.inf):
+        pick = torch.nonzero((need > lo) & (need <= hi)).reshape(-1)
+        lo = hi
+        if len(pick) == 0:
+            continue
+        r = float(radius[pick].max())
+        n = int(math.floor(2.0 * r)) + 1
+        taps = torch.arange(n, dtype=dtype)
+        uk, vk = u[pick], v[pick]
+        px = torch.ceil(uk.detach() - r - 0.5).clamp(-n, W)[:, None] + taps  # (K, n) columns
+        py = torch.ceil(vk.detach() - r - 0.5).clamp(-n, H)[:, None] + taps  # (K, n) rows
+        inv = 1.0 / (2.0 * sigma[pick] * sigma[pick])
+        gx = torch.exp(-((px + 0.5 - uk[:, None]) ** 2) * inv[:, None])
+        gy = torch.exp(-((py + 0.5 - vk[:, None]) ** 2) * inv[:, None])
+        weight = (gy[:, :, None] * gx[:, None, :] - _TAIL).clamp_min(0.0)  # (K, n, n)
+        rows = (owner[pick, None] * Hp + (py.long() + pad)) * Wp  # (K, n)
+        index = rows[:, :, None] + (px.long() + pad)[:, None, :]
+        parts += [weight.reshape(len(pick), -1), index.reshape(len(pick), -1), channels[pick]]
+    acc = _Splat.apply(B * Hp * Wp, *parts)
+    acc = acc.reshape(B, Hp, Wp, -1)[:, pad : pad + H, pad : pad + W]
     coverage = acc[..., 0]
     silhouette = 1.0 - torch.exp(-BETA * coverage * coverage)
     norm = acc[..., 1]
@@ -295,23 +317,32 @@ def soft_render(
 
 
 class _Splat(torch.autograd.Function):
-    """acc[index[k, t]] += weight[k, t] * channels[k]: K samples, T taps, C channels.
+    """acc[index[k, t]] += weight[k, t] * channels[k] over buckets of samples, each given
+    as three tensors: weight (K, T), index (K, T), channels (K, C), with T the bucket's
+    taps per sample and C the same for all.
 
     The same as an index_add of the (K, T, C) products, with a backward written as two
     batched matrix products so the (K, T, C) gradient is never reduced by broadcasting.
     """
 
     @staticmethod
-    def forward(ctx, weight: torch.Tensor, index: torch.Tensor, channels: torch.Tensor, size: int) -> torch.Tensor:
-        ctx.save_for_backward(weight, index, channels)
-        values = weight[:, :, None] * channels[:, None, :]
-        out = torch.zeros(size, channels.shape[1], dtype=channels.dtype)
-        return out.index_add_(0, index.reshape(-1), values.reshape(-1, channels.shape[1]))
+    def forward(ctx, size: int, *parts: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(*parts)
+        C = parts[2].shape[1]
+        out = torch.zeros(size, C, dtype=parts[2].dtype)
+        for weight, index, channels in zip(parts[0::3], parts[1::3], parts[2::3], strict=True):
+            values = weight[:, :, None] * channels[:, None, :]
+            out.index_add_(0, index.reshape(-1), values.reshape(-1, C))
+        return out
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
-        weight, index, channels = ctx.saved_tensors
-        g = grad.index_select(0, index.reshape(-1)).reshape(index.shape + (grad.shape[1],))  # (K, T, C)
-        grad_weight = torch.bmm(g, channels[:, :, None])[..., 0] if ctx.needs_input_grad[0] else None
-        grad_channels = torch.bmm(weight[:, None, :], g)[:, 0] if ctx.needs_input_grad[2] else None
-        return grad_weight, None, grad_channels, None
+        parts = ctx.saved_tensors
+        grads: list[torch.Tensor | None] = [None]
+        for k in range(0, len(parts), 3):
+            weight, index, channels = parts[k : k + 3]
+            g = grad.index_select(0, index.reshape(-1)).reshape(index.shape + (grad.shape[1],))  # (K, T, C)
+            gw = torch.bmm(g, channels[:, :, None])[..., 0] if ctx.needs_input_grad[1 + k] else None
+            gc = torch.bmm(weight[:, None, :], g)[:, 0] if ctx.needs_input_grad[3 + k] else None
+            grads += [gw, None, gc]
+        return tuple(grads)
