@@ -32,11 +32,11 @@ SERVER_PATH: dict[str, Any] = {"x-server-path": True}
 MAX_SEED = 2**31 - 1
 MAX_INSTANCES = 256
 MAX_MASK_PIXELS_THRESHOLD = 1_000_000
-#: Memory (peak, while sampling and writing) and disk (a row in objects/<stem>.ply and
-#: one in scene.ply) per object Gaussian, measured on 1-3 objects of 1e6 Gaussians.
+#: Memory (peak, while sampling and writing) and disk (a row in scene.ply; twice that
+#: with export.object_plys) per object Gaussian, measured on 1-3 objects of 1e6 Gaussians.
 GAUSSIAN_MEMORY_BYTES = 560
-GAUSSIAN_DISK_BYTES = 136
-MAX_GAUSSIANS_PER_M2 = 1e6
+GAUSSIAN_DISK_BYTES = 68
+MAX_GAUSSIANS_PER_PIXEL = 64.0
 MAX_OBJECT_GAUSSIANS = 1_000_000
 MAX_SCENE_GAUSSIANS = 4_000_000
 
@@ -210,13 +210,17 @@ class ExportConfig(_Section):
     ply_axes: Literal["y-up", "z-up", "y-down"] = Field(
         "y-up", description="axes of PLY files: y-up (glTF, overlays the GLB), z-up (world), y-down (3DGS/SuperSplat)"
     )
-    object_gaussians_per_m2: float = Field(
-        40000.0,
-        ge=100,
-        le=MAX_GAUSSIANS_PER_M2,
-        description="surface density of Gaussians sampled on object meshes (40000: 5 mm apart); from 100 (10 cm "
-        f"apart) to {MAX_GAUSSIANS_PER_M2:.0f} (1 mm apart, finer than a pixel of the largest accepted "
-        "panorama at 2 m)",
+    object_gaussians_per_pixel: float = Field(
+        1.0,
+        gt=0,
+        le=MAX_GAUSSIANS_PER_PIXEL,
+        description="Gaussians sampled on an object mesh per pixel its surface covers in the input panorama, seen "
+        "head-on from the camera at its distance (1: the panorama's own detail, which is all it can show; "
+        "the former 40000 per m^2 was 3-14 per pixel at 1.5-3 m on a 512-row panorama); "
+        f"at most {MAX_GAUSSIANS_PER_PIXEL:.0f}",
+    )
+    object_plys: bool = Field(
+        False, description="also write objects/<instance>.ply, each object's Gaussians alone (scene.ply has them all)"
     )
     max_object_gaussians: int = Field(
         200_000,
@@ -224,7 +228,7 @@ class ExportConfig(_Section):
         le=MAX_OBJECT_GAUSSIANS,
         description=f"cap per object; at most {MAX_OBJECT_GAUSSIANS} (a dense 3DGS capture of one piece of "
         f"furniture; each Gaussian costs about {GAUSSIAN_MEMORY_BYTES} B of memory while exporting and "
-        f"{GAUSSIAN_DISK_BYTES} B on disk, in objects/*.ply and scene.ply)",
+        f"{GAUSSIAN_DISK_BYTES} B on disk in scene.ply)",
     )
     max_scene_gaussians: int = Field(
         2_000_000,

@@ -8,7 +8,11 @@ and backend); a rerun with the same workdir restores finished stages whose
 fingerprint still matches and runs the rest. That is what lets a killed worker resume.
 
 Checkpoints are Python pickles: a workdir is the pipeline's private scratch space and
-must not be shared with untrusted parties.
+must not be shared with untrusted parties. A stage's checkpoint holds what the stage
+returned, with every earlier stage's output it refers to (the compose and export
+stages' SceneResult holds the background) stored as a reference to that stage's
+checkpoint, restored as the same object: each array is stored once. That relies on
+the rule every stage follows: it returns each state field it changes.
 """
 
 from __future__ import annotations
@@ -231,7 +235,7 @@ class Pipeline:
             )
             fingerprint = hashlib.sha256((fingerprint + spec).encode()).hexdigest()
             stage_dir = workdir / stage
-            restored = _restore(stage_dir, fingerprint)
+            restored = _restore(stage_dir, fingerprint, state)
             if restored is not None:
                 delta, secs = restored
                 _apply(state, delta)
@@ -260,8 +264,9 @@ class Pipeline:
                 tracker.emit(stage, "failed", 0.0, f"{type(exc).__name__}: {exc}")
                 raise StageFailed(f"{stage} ({name}) failed: {type(exc).__name__}: {exc}") from exc
             seconds[stage] = round(time.perf_counter() - t0, 4)
+            earlier = _earlier_outputs(state, delta)
             _apply(state, delta)
-            _save(stage_dir, fingerprint, delta, seconds[stage])
+            _save(stage_dir, fingerprint, delta, seconds[stage], earlier)
             tracker.emit(stage, "finished", 1.0, f"{seconds[stage]:.2f} s")
         return state, seconds
 
@@ -273,23 +278,55 @@ def _apply(state: PipelineState, delta: dict) -> None:
         setattr(state, key, value)
 
 
-def _save(stage_dir: Path, fingerprint: str, delta: dict, seconds: float) -> None:
+def _earlier_outputs(state: PipelineState, delta: dict) -> dict[int, str]:
+    """{id(value): field} of the state's fields that this stage did not return (so did
+    not change): what its checkpoint stores as references."""
+    return {
+        id(value): name
+        for name in state.__dataclass_fields__
+        if name not in delta and not isinstance(value := getattr(state, name), str | int | float | type(None))
+    }
+
+
+class _Pickler(pickle.Pickler):
+    def __init__(self, file, earlier: dict[int, str]):
+        super().__init__(file, protocol=pickle.HIGHEST_PROTOCOL)
+        self.earlier = earlier
+
+    def persistent_id(self, obj):
+        return self.earlier.get(id(obj))
+
+
+class _Unpickler(pickle.Unpickler):
+    def __init__(self, file, state: PipelineState):
+        super().__init__(file)
+        self.state = state
+
+    def persistent_load(self, pid):
+        if pid not in self.state.__dataclass_fields__:
+            raise pickle.UnpicklingError(f"checkpoint refers to an unknown state field {pid!r}")
+        return getattr(self.state, pid)
+
+
+def _save(stage_dir: Path, fingerprint: str, delta: dict, seconds: float, earlier: dict[int, str]) -> None:
     stage_dir.mkdir(parents=True, exist_ok=True)
     tmp = stage_dir / "output.pkl.tmp"
     with open(tmp, "wb") as f:
-        pickle.dump(delta, f, protocol=pickle.HIGHEST_PROTOCOL)
+        _Pickler(f, earlier).dump(delta)
     os.replace(tmp, stage_dir / "output.pkl")  # atomic: a kill never leaves half a checkpoint
     (stage_dir / "fingerprint.json").write_text(
         json.dumps({"fingerprint": fingerprint, "seconds": seconds, "version": CHECKPOINT_VERSION})
     )
 
 
-def _restore(stage_dir: Path, fingerprint: str) -> tuple[dict, float] | None:
+def _restore(stage_dir: Path, fingerprint: str, state: PipelineState) -> tuple[dict, float] | None:
+    """The stage's checkpoint when its fingerprint matches; its references resolve to
+    the state's fields, which the earlier stages (restored or run) have just set."""
     try:
         meta = json.loads((stage_dir / "fingerprint.json").read_text())
         if meta.get("fingerprint") != fingerprint:
             return None
         with open(stage_dir / "output.pkl", "rb") as f:
-            return pickle.load(f), float(meta.get("seconds", 0.0))
+            return _Unpickler(f, state).load(), float(meta.get("seconds", 0.0))
     except (OSError, ValueError, pickle.UnpicklingError, EOFError, AttributeError):
         return None

@@ -283,7 +283,7 @@ def exported(staged, tmp_path_factory):
     result = SceneResult(objects, delta["background"], delta["camera_height"])
     inputs = SceneInputs(Panorama(scene.rgb), [Instance(p.name, p.label, mask=m) for p, m in zip(scene.objects, masks)])
     out = tmp_path_factory.mktemp("background-export")
-    return result, out, export_scene(result, inputs, out, ExportConfig(object_gaussians_per_m2=500.0))
+    return result, out, export_scene(result, inputs, out, ExportConfig(object_gaussians_per_pixel=1.0))
 
 
 def test_export_writes_background_files_and_layout(exported):

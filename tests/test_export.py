@@ -35,10 +35,10 @@ from pipeline.export import (
 )
 from pipeline.export.previews import SceneCaster, mask_iou
 from pipeline.export.scene_export import file_stems
-from pipeline.export.splats import gaussian_count, raise_degree
+from pipeline.export.splats import MIN_DISTANCE, gaussian_count, raise_degree, screen_density
 from pipeline.geometry.camera import PinholeCamera
 from pipeline.geometry.gaussians import sh_dc_to_rgb, transform_gaussians
-from pipeline.geometry.transforms import quat_to_matrix, transform_points, yaw_matrix
+from pipeline.geometry.transforms import affine_from_rts, quat_to_matrix, transform_points, yaw_matrix
 from pipeline.preview import palette
 from pipeline.render.mesh_gaussians import FOOTPRINT, OPACITY, THICKNESS
 from pipeline.render.raycast import RayCaster
@@ -52,7 +52,8 @@ VALIDATOR = ROOT / "tools" / "gltf-validate"
 SCHEMA = json.loads((ROOT / "docs" / "transforms.schema.json").read_text())
 GLTF = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]], float)  # (x, y, z) -> (x, z, -y)
 FAILED = 2  # index of the object forced to fail
-DENSITY = 3000.0
+#: Object Gaussians per panorama pixel: about 3000 per m^2 at 2 m on the 128-row panorama.
+PER_PIXEL = 8.0
 
 
 # --- fixtures --------------------------------------------------------------------------
@@ -91,7 +92,7 @@ def synth():
 def exported(synth, tmp_path_factory):
     _, result, inputs = synth
     out = tmp_path_factory.mktemp("export")
-    files = export_scene(result, inputs, out, ExportConfig(object_gaussians_per_m2=DENSITY))
+    files = export_scene(result, inputs, out, ExportConfig(object_gaussians_per_pixel=PER_PIXEL, object_plys=True))
     return out, files
 
 
@@ -344,19 +345,44 @@ def test_plys_parse_and_lie_on_the_placed_meshes(synth, exported):
     assert f"objects/{result.objects[FAILED].name}.ply" not in files
 
 
+def test_by_default_object_gaussians_are_written_once_in_scene_ply(synth, exported, tmp_path):
+    _, result, inputs = synth
+    files = export_scene(result, inputs, tmp_path, ExportConfig(object_gaussians_per_pixel=PER_PIXEL, previews=False))
+    assert not any(name.endswith(".ply") and name.startswith("objects/") for name in files)
+    doc = json.loads((tmp_path / "transforms.json").read_text())
+    assert all("ply" not in (e.get("files") or {}) for e in doc["objects"])
+    out, _ = exported  # the same objects with object_plys: the same scene.ply
+    assert (tmp_path / "scene.ply").read_bytes() == (out / "scene.ply").read_bytes()
+
+
+def test_screen_density_follows_the_size_on_screen():
+    box = trimesh.creation.box([0.5, 0.5, 0.5])
+
+    def at(distance: float, height: int = 512) -> float:
+        return screen_density(box, affine_from_rts(np.eye(3), [distance, 0.0, 0.0], [1.0, 1.0, 1.0]), height, 2.0)
+
+    # A square metre at 2 m covers (512 / (2 pi))^2 pixels of a 512-row panorama.
+    assert at(2.0) == pytest.approx(2.0 * (512 / (2.0 * math.pi)) ** 2)
+    assert at(4.0) == pytest.approx(at(2.0) / 4) and at(2.0, 1024) == pytest.approx(4 * at(2.0))
+    assert at(0.01) == at(MIN_DISTANCE)
+
+
 def test_the_scene_budget_thins_every_sampled_object_alike(synth, exported, tmp_path):
     _, result, inputs = synth
     out, _ = exported
     own = {o.name: len(read_ply(out / "objects" / f"{o.name}.ply")) for o in placed(result)}
     for o in placed(result):  # within the budget: each object's own count (area x density, capped)
-        assert own[o.name] == gaussian_count(o.asset.mesh, o.T, DENSITY, ExportConfig().max_object_gaussians)
+        density = screen_density(o.asset.mesh, o.T, inputs.panorama.height, PER_PIXEL)
+        assert own[o.name] == gaussian_count(o.asset.mesh, o.T, density, ExportConfig().max_object_gaussians)
     total = sum(own.values())
     budget = total // 3
     export_scene(
         result,
         inputs,
         tmp_path,
-        ExportConfig(object_gaussians_per_m2=DENSITY, max_scene_gaussians=budget, previews=False),
+        ExportConfig(
+            object_gaussians_per_pixel=PER_PIXEL, max_scene_gaussians=budget, previews=False, object_plys=True
+        ),
     )
     thinned = {name: len(read_ply(tmp_path / "objects" / f"{name}.ply")) for name in own}
     assert budget - len(own) <= sum(thinned.values()) <= budget
@@ -390,7 +416,7 @@ def test_object_plys_render_like_their_meshes(synth, exported):
 def test_ply_axes_option(synth, exported, tmp_path, axes):
     _, result, inputs = synth
     files = export_scene(
-        result, inputs, tmp_path, ExportConfig(object_gaussians_per_m2=DENSITY, ply_axes=axes, previews=False)
+        result, inputs, tmp_path, ExportConfig(object_gaussians_per_pixel=PER_PIXEL, ply_axes=axes, previews=False)
     )
     assert not any(name.startswith("preview/") for name in files)
     out, _ = exported

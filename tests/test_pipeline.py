@@ -43,7 +43,7 @@ def test_every_output_file_exists(composed):
     ):
         assert must in names, must
     for o in result.placed:
-        assert f"objects/{o.name}.glb" in names and f"objects/{o.name}.ply" in names
+        assert f"objects/{o.name}.glb" in names and f"objects/{o.name}.ply" not in names  # in scene.ply
     for path in result.outputs.values():
         assert (out / "out").resolve() in __import__("pathlib").Path(path).resolve().parents
 
@@ -109,6 +109,20 @@ def test_resume_after_interruption_gives_the_same_outputs(composed, tmp_path):
     events = []
     Pipeline().run(inputs, work, progress=events.append, out_dir=tmp_path / "out")
     assert all(e.status == "skipped" for e in events)
+
+
+def test_checkpoints_store_the_background_once_and_restore_it_shared(composed):
+    room, out, first, _ = composed
+    work = out / "work"
+    background = (work / "background" / "output.pkl").stat().st_size
+    for stage in ("compose", "export"):  # their SceneResult refers to the background stage's
+        assert (work / stage / "output.pkl").stat().st_size < 0.05 * background, stage
+    events = []
+    state, _ = Pipeline().run_stages(load_inputs(str(room)), work, events.append, out_dir=out / "out")
+    assert all(e.status == "skipped" for e in events)
+    assert state.result.background is state.background
+    for field in ("means", "quats", "sh_dc"):
+        assert np.array_equal(getattr(state.background.gaussians, field), getattr(first.background.gaussians, field))
 
 
 def test_one_failing_object_does_not_stop_the_scene(room, tmp_path):

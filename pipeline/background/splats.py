@@ -142,11 +142,13 @@ def background_gaussians(
     cos_inc = np.maximum(np.abs(np.einsum("ij,ij->i", dirs, normals)), MIN_COS)
     across = FOOTPRINT * t * spacing
     scales = np.stack([across / cos_inc, across, THICKNESS * across], axis=1)
+    # float32, the precision of the PLY files they go to: half the memory and the
+    # checkpoint of the largest array set of a job.
     return Gaussians(
-        means=dirs * t[:, None],
-        log_scales=np.log(scales),
-        quats=matrix_to_quat(disc_frames(dirs, normals)),
-        opacity_logits=np.full(n, math.log(OPACITY / (1.0 - OPACITY))),
-        sh_dc=rgb_to_sh_dc(np.clip(colors, 0.0, 1.0).astype(np.float64)),
-        sh_rest=np.zeros((n, 0, 3)),
+        means=(dirs * t[:, None]).astype(np.float32),
+        log_scales=np.log(scales).astype(np.float32),
+        quats=matrix_to_quat(disc_frames(dirs, normals)).astype(np.float32),
+        opacity_logits=np.full(n, math.log(OPACITY / (1.0 - OPACITY)), np.float32),
+        sh_dc=rgb_to_sh_dc(np.clip(colors, 0.0, 1.0).astype(np.float64)).astype(np.float32),
+        sh_rest=np.zeros((n, 0, 3), np.float32),
     )

@@ -23,7 +23,9 @@ from pipeline.render.raycast import RayCaster
 from pipeline.scene import ObjectResult, SceneInputs, SceneResult
 
 ROOM_ID = 1 << 20
-#: Largest preview heights: outlines want detail, the shaded render is a quick look.
+#: Largest preview heights: outlines want detail, the shaded render is a quick look,
+#: ray cast once per pixel (the web page shows it at most 24rem tall, under 512 device
+#: pixels on most screens: 2 x 2 supersampling cost 4 x the rays for detail not shown).
 OVERLAY_HEIGHT = 1024
 RENDER_HEIGHT = 512
 RENDER_BACKGROUND = (0.85, 0.85, 0.85)
@@ -62,7 +64,7 @@ class SceneCaster:
 
     def render(self, height: int) -> np.ndarray:
         """(height, 2 height, 3) uint8 shaded panorama of the composed scene."""
-        rgb = self.caster.render(EquirectCamera(np.eye(4), height), supersample=2, background=RENDER_BACKGROUND).rgb
+        rgb = self.caster.render(EquirectCamera(np.eye(4), height), background=RENDER_BACKGROUND).rgb
         return np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8)
 
 

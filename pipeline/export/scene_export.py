@@ -2,7 +2,8 @@
 
     scene.glb                  placed objects (one node each) + room node (glTF axes)
     objects/<stem>.glb         one placed object, same node convention
-    objects/<stem>.ply         its Gaussians (export axes)
+    objects/<stem>.ply         its Gaussians (export axes), with export.object_plys only: they
+                               are in scene.ply, and a second copy doubled the job's files
     scene.ply                  all placed objects' Gaussians + background Gaussians
     background.ply             background Gaussians, only when they exist
     transforms.json            every object, placed and failed (docs/transforms.schema.json)
@@ -24,7 +25,8 @@ maps each instance to its files.
 
 Object Gaussians are the asset's own (moved by T) when the generator made some, else
 sampled from the placed mesh (`gaussians_from_mesh`, seed = the object's index, so
-re-exports are identical), all sampled objects within `max_scene_gaussians` together
+re-exports are identical) at `object_gaussians_per_pixel` of its size on screen
+(`splats.screen_density`), all sampled objects within `max_scene_gaussians` together
 (`sampled_counts`). Sets of different SH degrees are raised to the highest degree so
 scene.ply holds them all.
 """
@@ -44,7 +46,7 @@ from pipeline.export.diagnostics import diagnose
 from pipeline.export.glb import check_transform, write_object_glb, write_scene_glb
 from pipeline.export.ply import write_ply
 from pipeline.export.previews import RENDER_HEIGHT, SceneCaster, mask_iou, overlay_image, shown_objects, topdown_image
-from pipeline.export.splats import empty_gaussians, gaussian_count, gaussians_from_mesh, raise_degree
+from pipeline.export.splats import empty_gaussians, gaussian_count, gaussians_from_mesh, raise_degree, screen_density
 from pipeline.export.transforms_file import write_transforms
 from pipeline.export.viewpoint import objects_camera
 from pipeline.geometry.gaussians import Gaussians, transform_gaussians
@@ -65,35 +67,32 @@ def file_stems(names: list[str]) -> dict[str, str]:
     return stems
 
 
-def object_gaussians(obj: ObjectResult, index: int, config: ExportConfig, count: int | None = None) -> Gaussians:
-    """World-frame Gaussians of a placed object (see the module docstring); `count`:
-    how many to sample on its mesh (default: its own count, `gaussian_count`)."""
+def object_gaussians(obj: ObjectResult, index: int, config: ExportConfig, height: int, count: int) -> Gaussians:
+    """World-frame Gaussians of a placed object (see the module docstring): its asset's
+    own, or `count` (`sampled_counts`) sampled on its mesh."""
     T = check_transform(obj.T, obj.name)
     asset = obj.asset
     if asset is not None and asset.gaussians is not None:
         return transform_gaussians(asset.gaussians, T)
     if asset is None or asset.mesh is None:
         raise Pano3DError(f"object {obj.name!r} is placed but its asset has neither a mesh nor Gaussians")
-    return gaussians_from_mesh(
-        asset.mesh,
-        T,
-        config.object_gaussians_per_m2,
-        config.max_object_gaussians if count is None else count,
-        seed=index,
-    )
+    density = screen_density(asset.mesh, T, height, config.object_gaussians_per_pixel)
+    return gaussians_from_mesh(asset.mesh, T, density, count, seed=index)
 
 
-def sampled_counts(placed: list[tuple[int, ObjectResult]], config: ExportConfig) -> dict[int, int]:
+def sampled_counts(placed: list[tuple[int, ObjectResult]], config: ExportConfig, height: int) -> dict[int, int]:
     """{object index: Gaussians to sample} for the placed objects sampled from their mesh:
-    each one's own count, all thinned by one factor when they add up to more than
+    each one's own count (`config.object_gaussians_per_pixel` at its size on screen in a
+    panorama `height` rows tall, `splats.screen_density`; capped at
+    `config.max_object_gaussians`), all thinned by one factor when they add up to more than
     `config.max_scene_gaussians` (so the total stays within it, give or take one per object)."""
-    counts = {
-        k: gaussian_count(
-            o.asset.mesh, check_transform(o.T, o.name), config.object_gaussians_per_m2, config.max_object_gaussians
-        )
-        for k, o in placed
-        if o.asset is not None and o.asset.gaussians is None and o.asset.mesh is not None
-    }
+    counts = {}
+    for k, o in placed:
+        if o.asset is None or o.asset.gaussians is not None or o.asset.mesh is None:
+            continue
+        T = check_transform(o.T, o.name)
+        density = screen_density(o.asset.mesh, T, height, config.object_gaussians_per_pixel)
+        counts[k] = gaussian_count(o.asset.mesh, T, density, config.max_object_gaussians)
     total = sum(counts.values())
     if total <= config.max_scene_gaussians:
         return counts
@@ -146,18 +145,19 @@ def export_scene(result: SceneResult, inputs: SceneInputs, out_dir: str | Path, 
     stems = file_stems([o.name for o in result.objects])
     files: dict[str, dict[str, str]] = {}
     splats = []
-    counts = sampled_counts(placed, config)
+    counts = sampled_counts(placed, config, inputs.panorama.height)
     for k, obj in placed:
         entry = files.setdefault(obj.name, {})
         if obj.asset is not None and obj.asset.mesh is not None:
             path = write_object_glb(obj, out / "objects" / f"{stems[obj.name]}.glb")
             keep(path)
             entry["glb"] = path.relative_to(out).as_posix()
-        g = object_gaussians(obj, k, config, counts.get(k))
+        g = object_gaussians(obj, k, config, inputs.panorama.height, counts.get(k, 0))
         splats.append(g)
-        path = write_ply(g, out / "objects" / f"{stems[obj.name]}.ply", config.ply_axes)
-        keep(path)
-        entry["ply"] = path.relative_to(out).as_posix()
+        if config.object_plys:
+            path = write_ply(g, out / "objects" / f"{stems[obj.name]}.ply", config.ply_axes)
+            keep(path)
+            entry["ply"] = path.relative_to(out).as_posix()
 
     keep(write_scene_glb(result.objects, out / "scene.glb", result.background.mesh))
     background = result.background.gaussians

@@ -28,6 +28,23 @@ from pipeline.geometry.gaussians import Gaussians
 from pipeline.render.mesh_gaussians import surface_gaussians
 from pipeline.render.meshscene import MeshScene, build_mesh_scene
 
+#: Nearest distance `screen_density` assumes (metres): closer, an object fills the view
+#: and more Gaussians would only cost file size.
+MIN_DISTANCE = 0.5
+
+
+def screen_density(mesh: trimesh.Trimesh, T: np.ndarray, height: int, per_pixel: float) -> float:
+    """Gaussians per m^2 that put `per_pixel` of them on each pixel the placed surface
+    covers, seen head-on from the panorama centre (the world origin), in a panorama
+    `height` rows tall: an equirectangular panorama has height / pi pixels per radian,
+    so at the distance d of the placed mesh's bounding-box centre (at least
+    MIN_DISTANCE) a square metre covers (height / (pi d))^2 pixels. Detail finer than
+    the input panorama cannot be recovered from it, so a far object needs no more."""
+    lo, hi = np.asarray(mesh.bounds, dtype=np.float64)
+    centre = np.asarray(T, dtype=np.float64)[:3] @ np.append(0.5 * (lo + hi), 1.0)
+    d = max(float(np.linalg.norm(centre)), MIN_DISTANCE)
+    return per_pixel * (height / (math.pi * d)) ** 2
+
 
 def gaussians_from_mesh(mesh: trimesh.Trimesh, T: np.ndarray, per_m2: float, max_n: int, seed: int = 0) -> Gaussians:
     """Degree-0 Gaussians (world frame) on the local-frame `mesh` placed by (4, 4) T."""

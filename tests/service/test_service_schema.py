@@ -91,7 +91,7 @@ def openapi(keyed) -> dict:
 OUT_OF_RANGE = [
     ({"seed": -1}, "seed"),
     ({"export": {"max_object_gaussians": 2e7}}, "export.max_object_gaussians"),  # as the issue sent it
-    ({"export": {"object_gaussians_per_m2": 1e9}}, "export.object_gaussians_per_m2"),
+    ({"export": {"object_gaussians_per_pixel": 1e9}}, "export.object_gaussians_per_pixel"),
     ({"export": {"max_scene_gaussians": MAX_SCENE_GAUSSIANS + 1}}, "export.max_scene_gaussians"),
     ({"inputs": {"max_instances": 100_000}}, "inputs.max_instances"),
     ({"physics": {"max_move": 1e6}}, "physics.max_move"),
