@@ -11,6 +11,8 @@ $(STAMP): pyproject.toml tools/gltf-validate/package-lock.json tools/web/package
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	@# The shipped library's retrieval templates, so no job renders them (50-150 s on 2 cores).
+	$(BIN)/pano3d cache
 	@# The Khronos glTF-Validator for tests/test_export.py (skipped silently without npm).
 	@if command -v npm >/dev/null 2>&1; then npm install --prefix tools/gltf-validate --no-audit --no-fund; fi
 	@# The page's JavaScript and the offline API docs (three.js, Spark, Swagger UI, ReDoc), served

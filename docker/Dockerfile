@@ -25,6 +25,9 @@ RUN pip install --no-cache-dir --extra-index-url https://download.pytorch.org/wh
 RUN useradd --create-home --uid 1000 pano3d && mkdir /data && chown pano3d /data
 USER pano3d
 ENV PANO3D_DATA_DIR=/data PYTHONUNBUFFERED=1
+# The shipped library's retrieval templates, in the image (~/.cache/pano3d of user
+# pano3d), so no job renders them (50-150 s on 2 cores).
+RUN pano3d cache
 
 FROM base AS api
 COPY --from=web /web/node_modules /opt/pano3d-web/node_modules

@@ -79,7 +79,12 @@ def _subcommand_registrars():
 
 
 #: The library's modules that add subcommands (kept light at import time).
-COMMAND_MODULES: tuple[str, ...] = ("pipeline.commands.compose", "pipeline.commands.synth", "pipeline.commands.bench")
+COMMAND_MODULES: tuple[str, ...] = (
+    "pipeline.commands.compose",
+    "pipeline.commands.synth",
+    "pipeline.commands.bench",
+    "pipeline.commands.cache",
+)
 #: Entry-point group of ``add_parser(subparsers)`` functions of other packages.
 COMMAND_ENTRY_POINTS = "pano3d.commands"
 

@@ -122,6 +122,21 @@ def test_templates_are_cached_per_asset_content_and_settings(tiny_library, tmp_p
     assert TemplateSettings(resolution=64).key() != settings.key()
 
 
+def test_the_cache_command_fills_the_cache_a_job_then_reads(tiny_library, tmp_path, monkeypatch, capsys):
+    from pipeline.cli import main
+
+    assert main(["cache", "--library", str(tiny_library.folder), "--cache-dir", str(tmp_path)]) == 0
+    assert f"templates of {len(tiny_library.ids())} assets" in capsys.readouterr().out
+    files = list((tmp_path / "templates" / TemplateSettings().key()).glob("*.npz"))
+    assert len(files) == len(tiny_library.ids())
+
+    def no_render(*_):
+        raise AssertionError("a job rendered templates the cache command had made")
+
+    monkeypatch.setattr(template_cache, "render_templates", no_render)
+    LibraryGenerator(tiny_library, cache_dir=tmp_path).prepare()
+
+
 def test_asset_hash_follows_the_mesh_bytes_and_the_entry(tiny_library, tmp_path):
     folder = tmp_path / "lib"
     shutil.copytree(tiny_library.folder, folder)
