@@ -118,7 +118,9 @@ def _same_degree(a: Gaussians, b: Gaussians | None) -> tuple[Gaussians, Gaussian
 
 def _save_png(image: np.ndarray, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(image).save(path)
+    # zlib level 1: the 8-object room's five previews encode in 0.12 s of CPU instead of
+    # 0.49 s at Pillow's default 6, for 1.57 MB instead of 1.31 MB.
+    Image.fromarray(image).save(path, compress_level=1)
     return path
 
 
