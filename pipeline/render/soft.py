@@ -302,7 +302,7 @@ def soft_render(
         rows = (owner[pick, None] * Hp + (py.long() + pad)) * Wp  # (K, n)
         index = rows[:, :, None] + (px.long() + pad)[:, None, :]
         parts += [weight.reshape(len(pick), -1), index.reshape(len(pick), -1), channels[pick]]
-    acc = _Splat.apply(B * Hp * Wp, *parts)
+    acc = _Splat.apply(B * Hp * Wp, channels.shape[1], channels.dtype, *parts)
     acc = acc.reshape(B, Hp, Wp, -1)[:, pad : pad + H, pad : pad + W]
     coverage = acc[..., 0]
     silhouette = 1.0 - torch.exp(-BETA * coverage * coverage)
@@ -317,19 +317,18 @@ def soft_render(
 
 
 class _Splat(torch.autograd.Function):
-    """acc[index[k, t]] += weight[k, t] * channels[k] over buckets of samples, each given
-    as three tensors: weight (K, T), index (K, T), channels (K, C), with T the bucket's
-    taps per sample and C the same for all.
+    """acc[index[k, t]] += weight[k, t] * channels[k] into a (size, C) canvas of `dtype`,
+    over buckets of samples, each given as three tensors: weight (K, T), index (K, T),
+    channels (K, C), with T the bucket's taps per sample (no buckets: no samples).
 
     The same as an index_add of the (K, T, C) products, with a backward written as two
     batched matrix products so the (K, T, C) gradient is never reduced by broadcasting.
     """
 
     @staticmethod
-    def forward(ctx, size: int, *parts: torch.Tensor) -> torch.Tensor:
+    def forward(ctx, size: int, C: int, dtype: torch.dtype, *parts: torch.Tensor) -> torch.Tensor:
         ctx.save_for_backward(*parts)
-        C = parts[2].shape[1]
-        out = torch.zeros(size, C, dtype=parts[2].dtype)
+        out = torch.zeros(size, C, dtype=dtype)
         for weight, index, channels in zip(parts[0::3], parts[1::3], parts[2::3], strict=True):
             values = weight[:, :, None] * channels[:, None, :]
             out.index_add_(0, index.reshape(-1), values.reshape(-1, C))
@@ -338,11 +337,11 @@ class _Splat(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
         parts = ctx.saved_tensors
-        grads: list[torch.Tensor | None] = [None]
+        grads: list[torch.Tensor | None] = [None, None, None]
         for k in range(0, len(parts), 3):
             weight, index, channels = parts[k : k + 3]
             g = grad.index_select(0, index.reshape(-1)).reshape(index.shape + (grad.shape[1],))  # (K, T, C)
-            gw = torch.bmm(g, channels[:, :, None])[..., 0] if ctx.needs_input_grad[1 + k] else None
-            gc = torch.bmm(weight[:, None, :], g)[:, 0] if ctx.needs_input_grad[3 + k] else None
+            gw = torch.bmm(g, channels[:, :, None])[..., 0] if ctx.needs_input_grad[3 + k] else None
+            gc = torch.bmm(weight[:, None, :], g)[:, 0] if ctx.needs_input_grad[5 + k] else None
             grads += [gw, None, gc]
         return tuple(grads)
