@@ -84,6 +84,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "pipeline.commands.synth",
     "pipeline.commands.bench",
     "pipeline.commands.models",
+    "pipeline.commands.cache",
 )
 #: Entry-point group of ``add_parser(subparsers)`` functions of other packages.
 COMMAND_ENTRY_POINTS = "pano3d.commands"
