@@ -6,31 +6,38 @@ transition: when a worker has just started it, the worker's transition wins and 
 flag stops it), and its stored inputs are deleted. A running job stops
 cooperatively: the worker checks the flag between stages and between objects, then
 deletes the job's stored files and marks it `canceled` (its `done` event follows).
+A job whose record disappears meanwhile (it finished and was deleted) is answered 404,
+like one that never existed.
 """
 
 from __future__ import annotations
 
-from api.errors import ApiError
-from api.services import Services
-from worker.jobs import now_iso
+from api.errors import ApiError, not_found
+from worker.jobs import JobStore, now_iso
 from worker.schemas import Job
-from worker.storage import job_prefix
+from worker.storage import Storage, job_prefix
 
 
-def cancel_job(svc: Services, job: Job) -> tuple[Job, bool]:
-    """(job, stopped): stopped is False while a running job has yet to stop."""
+def cancel_job(jobs: JobStore, storage: Storage, job: Job) -> tuple[Job, bool]:
+    """(job, stopped): stopped is False while a running job has yet to stop. `job` is the
+    record as the request read it; the store may have moved on since."""
     _check_cancelable(job)
     if job.status == "canceled":
         return job, True
-    svc.jobs.request_cancel(job.id)
-    canceled = svc.jobs.transition(job.id, "canceled", expect={"queued"}, finished_at=now_iso())
+    jobs.request_cancel(job.id)
+    try:
+        canceled = jobs.transition(job.id, "canceled", expect={"queued"}, finished_at=now_iso())
+    except KeyError:  # the record is gone: the job ended and was deleted since the request read it
+        raise _gone(job) from None
     if canceled is not None:
-        svc.storage.delete_prefix(job_prefix(job.id))
+        storage.delete_prefix(job_prefix(job.id))
         return canceled, True
-    current = svc.jobs.get(job.id)  # a worker has started it (or it ended meanwhile)
+    current = jobs.get(job.id)  # a worker has started it (or it ended meanwhile)
+    if current is None:
+        raise _gone(job)
     _check_cancelable(current)
     if current.status == "running":
-        svc.jobs.append_event(
+        jobs.append_event(
             job.id,
             "status",
             {
@@ -40,6 +47,10 @@ def cancel_job(svc: Services, job: Job) -> tuple[Job, bool]:
             },
         )
     return current, current.status == "canceled"
+
+
+def _gone(job: Job) -> ApiError:
+    return not_found(f"no job {job.id!r}")
 
 
 def _check_cancelable(job: Job) -> None:

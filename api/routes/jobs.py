@@ -211,7 +211,7 @@ def delete_job(response: Response, job: Job = Depends(existing_job), svc: Servic
     if job.status in ("succeeded", "failed"):
         remove_job(svc.jobs, svc.storage, job)
         return Response(status_code=204)
-    current, stopped = cancel_job(svc, job)
+    current, stopped = cancel_job(svc.jobs, svc.storage, job)
     response.status_code = 200 if stopped else 202
     return current
 

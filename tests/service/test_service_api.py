@@ -11,8 +11,11 @@ import pytest
 from PIL import Image
 from service_helpers import EXAMPLE, FAST, assert_error, events, example_files, wait_job
 
+from api.cancel import cancel_job
+from api.errors import ApiError
 from worker.jobs import events_key
 from worker.queue import RUN_JOB, make_celery
+from worker.storage import LocalStorage
 
 
 def png(h: int, w: int) -> bytes:
@@ -174,6 +177,19 @@ def test_an_expired_stream_still_ends_with_the_job(client, jobs, rclient):
     rclient.delete(events_key(job.id))
     evs = events(client, job.id)
     assert [e.event for e in evs] == ["done"] and json.loads(evs[0].data)["status"] == "failed"
+
+
+def test_cancel_of_a_job_whose_record_vanished_is_404(jobs, settings):
+    """A DELETE reads the job, then the job finishes and its record is deleted (retention,
+    or another DELETE) before the cancel runs: the answer is 404, as for any missing job."""
+    job = jobs.create(jobs.new(kind="panorama", queue="cpu"))
+    jobs.transition(job.id, "running")
+    read_by_the_request = jobs.get(job.id)
+    jobs.transition(job.id, "succeeded")
+    assert jobs.delete(job)
+    with pytest.raises(ApiError) as err:
+        cancel_job(jobs, LocalStorage(settings.data_dir), read_by_the_request)
+    assert (err.value.status, err.value.code) == (404, "not_found") and job.id in err.value.message
 
 
 def test_worker_honours_cancel_and_attempt_limits(client, jobs, settings):
