@@ -49,13 +49,14 @@ import trimesh
 from PIL import Image
 from scipy.spatial import cKDTree
 
+from pipeline.assets import library_for
 from pipeline.config import CropConfig, GenerateConfig
 from pipeline.errors import Pano3DError
 from pipeline.generators import LibraryGenerator, object_yaw
 from pipeline.generators.depth_lift import lift_surface, thickness_prior
 from pipeline.metrics import sample_surface
 from pipeline.stages.crops import crop_instance
-from pipeline.stages.generate import library_for, room_beliefs
+from pipeline.stages.generate import room_beliefs
 
 
 def ensure_scenes(folder: Path, count: int, seed: int) -> list[Path]:

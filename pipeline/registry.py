@@ -21,7 +21,10 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
+
+if TYPE_CHECKING:  # the stage API imports numpy and the config; the registry stays light
+    from pipeline.stages.base import StageFunction
 
 #: Stage order of the pipeline (paper section 3.1, plus the product's extra stages).
 STAGES: tuple[str, ...] = (
@@ -102,9 +105,11 @@ class Backend:
     def weight_paths(self) -> list[Path]:
         return [p if p.is_absolute() else models_dir() / p for p in map(Path, self.weights)]
 
-    def load(self):
+    def load(self) -> StageFunction:
+        """The stage function (`pipeline.stages.base`), importing its module."""
         module_name, _, attr = self.factory.partition(":")
-        return getattr(importlib.import_module(module_name), attr)
+        fn: StageFunction = getattr(importlib.import_module(module_name), attr)
+        return fn
 
 
 _REGISTRY: dict[tuple[str, str], Backend] = {}

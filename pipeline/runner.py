@@ -19,7 +19,7 @@ import os
 import pickle
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -28,10 +28,10 @@ from pipeline import __version__, registry
 from pipeline.config import PipelineConfig
 from pipeline.errors import Pano3DError
 from pipeline.progress import ProgressCallback, ProgressTracker
-from pipeline.scene import Asset, Background, CropView, ObjectResult, SceneInputs, SceneResult
+from pipeline.registry import STAGES
+from pipeline.scene import ObjectResult, SceneInputs, SceneResult
+from pipeline.stages.base import PipelineState, StageContext, StageOutput
 
-#: Stage order: the registry's, the one place it is written.
-STAGE_ORDER = registry.STAGES
 #: The share of a typical run's time each stage takes (for progress).
 STAGE_WEIGHTS: dict[str, float] = {
     "segment": 2,
@@ -57,61 +57,6 @@ class Cancelled(Exception):
 
 class StageFailed(Pano3DError):
     """A whole stage failed (not a single object); the message names the stage."""
-
-
-@dataclass
-class PipelineState:
-    """What the stages have produced so far (fields are filled in stage order)."""
-
-    inputs: SceneInputs
-    camera_height: float = 1.6
-    depth: np.ndarray | None = None  # (H, 2H) ray length metres, NaN unknown
-    depth_source: str = "none"
-    constraints: dict = field(default_factory=dict)  # per-object depth priors (depth stage)
-    crops: dict[str, CropView] = field(default_factory=dict)
-    objects: dict[str, ObjectResult] = field(default_factory=dict)
-    candidates: dict[str, list[Asset]] = field(default_factory=dict)  # per object, best first (generate stage)
-    background: Background = field(default_factory=Background)
-    result: SceneResult | None = None
-    outputs: dict[str, str] = field(default_factory=dict)
-
-
-@dataclass
-class StageContext:
-    """What a stage backend may use besides the state."""
-
-    stage: str
-    config: PipelineConfig
-    workdir: Path
-    out_dir: Path | None
-    report: Callable[[float, str, int | None, int | None], None]
-    check_cancel: Callable[[], None]
-
-    def objects(self, state: PipelineState, only_placeable: bool = True, span: tuple[float, float] = (0.0, 1.0)):
-        """Iterate (index, total, ObjectResult) with progress and cancellation checks;
-        span: the part of the stage's progress the loop covers (a stage of two passes)."""
-        items = [o for o in state.objects.values() if not only_placeable or o.status != "failed"]
-        lo, hi = span
-        for k, obj in enumerate(items):
-            self.check_cancel()
-            self.report(lo + (hi - lo) * k / max(len(items), 1), obj.name, k, len(items))
-            yield k, len(items), obj
-
-
-def run_per_object(
-    ctx: StageContext, state: PipelineState, fn: Callable[[ObjectResult], None], span: tuple[float, float] = (0.0, 1.0)
-) -> None:
-    """Apply fn to every not-yet-failed object; an exception fails that object only.
-    span: as in StageContext.objects."""
-    for _, _, obj in ctx.objects(state, span=span):
-        t = time.perf_counter()
-        try:
-            fn(obj)
-        except Pano3DError as exc:
-            obj.fail(ctx.stage, str(exc))
-        except Exception as exc:  # per-object isolation: one bad object never aborts the scene
-            obj.fail(ctx.stage, f"{type(exc).__name__}: {exc}")
-        obj.seconds[ctx.stage] = round(obj.seconds.get(ctx.stage, 0.0) + time.perf_counter() - t, 4)
 
 
 def _digest_inputs(inputs: SceneInputs) -> str:
@@ -142,7 +87,7 @@ class Pipeline:
 
     def check_backends(self) -> None:
         """Fail early, before any work, when a configured backend is unknown or cannot run here."""
-        for stage in STAGE_ORDER:
+        for stage in STAGES:
             name = self.backend_name(stage)
             try:
                 b = registry.get(stage, name)
@@ -188,9 +133,9 @@ class Pipeline:
         it took when it ran). Arguments as `run`. Runs that share a workdir and differ
         only in later stages reuse the earlier stages' checkpoints (the benchmark runs
         every method this way)."""
-        if until is not None and until not in STAGE_ORDER:
-            raise Pano3DError(f"unknown stage {until!r}; stages are {', '.join(STAGE_ORDER)}")
-        stages = STAGE_ORDER if until is None else STAGE_ORDER[: STAGE_ORDER.index(until) + 1]
+        if until is not None and until not in STAGES:
+            raise Pano3DError(f"unknown stage {until!r}; stages are {', '.join(STAGES)}")
+        stages = STAGES if until is None else STAGES[: STAGES.index(until) + 1]
         self.check_backends()
         workdir = Path(workdir)
         workdir.mkdir(parents=True, exist_ok=True)
@@ -244,7 +189,7 @@ class Pipeline:
                 self.config,
                 workdir,
                 out,
-                lambda f, msg="", i=None, n=None, _s=stage: tracker.emit(_s, "progress", f, msg, i, n),
+                partial(tracker.emit, stage, "progress"),
                 check_cancel,
             )
             t0 = time.perf_counter()
@@ -266,14 +211,14 @@ class Pipeline:
         return state, seconds
 
 
-def _apply(state: PipelineState, delta: dict) -> None:
+def _apply(state: PipelineState, delta: StageOutput) -> None:
     for key, value in delta.items():
         if not hasattr(state, key):
             raise AttributeError(f"stage output {key!r} is not a PipelineState field")
         setattr(state, key, value)
 
 
-def _save(stage_dir: Path, fingerprint: str, delta: dict, seconds: float) -> None:
+def _save(stage_dir: Path, fingerprint: str, delta: StageOutput, seconds: float) -> None:
     stage_dir.mkdir(parents=True, exist_ok=True)
     tmp = stage_dir / "output.pkl.tmp"
     with open(tmp, "wb") as f:
@@ -284,7 +229,7 @@ def _save(stage_dir: Path, fingerprint: str, delta: dict, seconds: float) -> Non
     )
 
 
-def _restore(stage_dir: Path, fingerprint: str) -> tuple[dict, float] | None:
+def _restore(stage_dir: Path, fingerprint: str) -> tuple[StageOutput, float] | None:
     try:
         meta = json.loads((stage_dir / "fingerprint.json").read_text())
         if meta.get("fingerprint") != fingerprint:

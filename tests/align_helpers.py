@@ -15,8 +15,8 @@ from pipeline.geometry.camera import EquirectCamera
 from pipeline.geometry.transforms import affine_from_rts, yaw_matrix
 from pipeline.render.lighting import Light
 from pipeline.render.raycast import RayCaster
-from pipeline.runner import PipelineState, StageContext
 from pipeline.scene import Asset, Instance, ObjectResult, Panorama, SceneInputs
+from pipeline.stages.base import PipelineState, StageContext
 
 CAMERA_HEIGHT = 1.5
 _FLOOR_ID = 1000

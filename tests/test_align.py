@@ -6,6 +6,7 @@ the generate stage is replaced by the exact asset so the true T is known.
 
 import json
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -22,8 +23,8 @@ from pipeline.geometry.transforms import affine_from_rts, decompose_affine, yaw_
 from pipeline.metrics import sample_surface as metric_samples
 from pipeline.priors.floor import floor_prior, lower_envelope, lowest_pixels, unwrap_columns
 from pipeline.render.soft import sample_surface
-from pipeline.runner import StageContext
 from pipeline.stages.align import Targets
+from pipeline.stages.base import StageContext
 from pipeline.stages.oracle import distort
 from pipeline.stages.refine import render_compare_step
 
@@ -105,7 +106,7 @@ def test_c2f_never_worsens_the_chamfer_stops_by_rule_and_records_its_steps(tmp_p
     off[:3, 3] += [0.08, -0.06, 0.0]  # a coarse placement, 10 cm off
     obj.place("align", off)
     config = PipelineConfig()
-    target = Targets(state, config.refine.resolution, config.align.samples, 0)(obj)
+    target = Targets(state, config.refine.resolution, config.align.samples, 0, library=AssetLibrary.default())(obj)
     mesh = obj.asset.mesh
     refiner = RenderCompareStep(sample_surface(mesh, 1024), local_extents(mesh), weights_for(target))
     surface = metric_samples(mesh, 4000, seed=0)
@@ -250,6 +251,27 @@ def test_depth_auto_uses_given_depth_else_the_floor_prior(tmp_path):
     assert state.constraints["chair_0"].kind == "floor"
     record = json.loads((tmp_path / "depth" / "floor_prior.json").read_text())
     assert record["objects"]["chair_0"]["kind"] == "floor"
+
+
+def test_the_floor_prior_reads_the_selected_library(tmp_path):
+    """generate.library is the library of every stage: a library whose chair hangs on
+    the wall makes the floor prior leave the chair off the floor."""
+    shipped = AssetLibrary.default()
+    entry = json.loads(shipped.entry("chair").model_dump_json()) | {"placement": "wall-mounted"}
+    folder = tmp_path / "library"
+    folder.mkdir()
+    shutil.copy(shipped.folder / entry["file"], folder / entry["file"])
+    (folder / "catalogue.json").write_text(
+        json.dumps({"format": "pano3d-asset-catalogue", "version": 1, "assets": [entry]})
+    )
+    inputs = render_inputs([("chair_0", "chair", placed_on_floor("chair", 0.0, 2.0, 0.0))])
+    inputs.panorama.depth = None
+    config = PipelineConfig.model_validate({"generate": {"library": str(folder)}})
+    state = run_stages(inputs, config, {"depth": "floor-prior"}, tmp_path / "work")
+    assert state.constraints["chair_0"].kind == "free"
+    assert "wall-mounted" in state.constraints["chair_0"].reason
+    state = run_stages(inputs, PipelineConfig(), {"depth": "floor-prior"}, tmp_path / "shipped")
+    assert state.constraints["chair_0"].kind == "floor"
 
 
 def test_oracle_distortion_is_seeded_and_stays_in_the_local_frame():

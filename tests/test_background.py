@@ -37,9 +37,9 @@ from pipeline.geometry.gaussians import transform_gaussians
 from pipeline.render.lighting import UNLIT
 from pipeline.render.raycast import RayCaster
 from pipeline.render.splat import render_gaussians
-from pipeline.runner import PipelineState, StageContext
 from pipeline.scene import Asset, Background, Instance, Layout, ObjectResult, Panorama, SceneInputs, SceneResult
 from pipeline.stages.background import classical
+from pipeline.stages.base import PipelineState, StageContext
 from pipeline.synth.room import Room, room_meshes
 from pipeline.synth.scene import ROOM_LIGHT, generate_scene, render_empty_room, write_scene
 

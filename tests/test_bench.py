@@ -206,7 +206,7 @@ def test_pseudo_geometry_with_rgbd_places_the_object_near_its_depth(tmp_path, on
         inputs, config, {"depth": "given", "crops": "perspective"}, tmp_path, assets={"table_0": "sideTable"}
     )
     obj = state.objects["table_0"]
-    target = Targets(state, config.align.resolution, config.align.samples, 0)(obj)
+    target = Targets(state, config.align.resolution, config.align.samples, 0, library=AssetLibrary.default())(obj)
     fit = fit_to_depth(obj.asset.mesh, target, starts=4, iterations=40)
     assert np.linalg.norm(fit.T[:3, 3] - T[:3, 3]) < 0.05
     _, _, s = decompose_affine(fit.T)

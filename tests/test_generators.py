@@ -33,9 +33,9 @@ from pipeline.geometry.camera import EquirectCamera
 from pipeline.metrics import sample_surface
 from pipeline.render.lighting import Light
 from pipeline.render.raycast import RayCaster
-from pipeline.runner import PipelineState, StageContext
 from pipeline.scene import Asset, Instance, ObjectResult, Panorama, SceneInputs
 from pipeline.stages import generate as generate_stage
+from pipeline.stages.base import PipelineState, StageContext
 from pipeline.stages.crops import crop_instance
 
 SUBSET = ("chair", "chairRounded", "loungeSofa", "tableCoffee", "pottedPlant", "bedDouble")

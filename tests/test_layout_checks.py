@@ -15,9 +15,9 @@ from test_background import render_room
 from pipeline.background import room_layout
 from pipeline.background.robust import check_layout
 from pipeline.config import PipelineConfig
-from pipeline.runner import PipelineState, StageContext
 from pipeline.scene import Asset, Layout, ObjectResult, Panorama, SceneInputs
 from pipeline.stages.background import classical
+from pipeline.stages.base import PipelineState, StageContext
 
 SQUARE = np.array([[-2.0, -2.0], [2.0, -2.0], [2.0, 2.0], [-2.0, 2.0]])
 RECT = np.array([[-2.0, -1.5], [3.0, -1.5], [3.0, 2.5], [-2.0, 2.5]])

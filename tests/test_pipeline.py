@@ -11,7 +11,8 @@ from pipeline.cli import main
 from pipeline.config import PipelineConfig
 from pipeline.io import load_inputs
 from pipeline.metrics import OrientedBox, box_iou, oriented_box_of_mesh
-from pipeline.runner import STAGE_ORDER, Pipeline
+from pipeline.registry import STAGES
+from pipeline.runner import Pipeline
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +78,7 @@ def test_progress_is_monotonic_and_complete(composed):
     _, _, _, events = composed
     fractions = [e.fraction for e in events]
     assert fractions == sorted(fractions) and fractions[0] == 0.0 and fractions[-1] == 1.0
-    for stage in STAGE_ORDER:
+    for stage in STAGES:
         statuses = [e.status for e in events if e.stage == stage]
         assert statuses[0] == "started" and statuses[-1] == "finished", (stage, statuses)
 
@@ -96,7 +97,7 @@ def test_resume_after_interruption_gives_the_same_outputs(composed, tmp_path):
     events = []
     second = Pipeline().run(inputs, work, progress=events.append, out_dir=tmp_path / "out")
     skipped = [e.stage for e in events if e.status == "skipped"]
-    assert skipped == list(STAGE_ORDER[: STAGE_ORDER.index("align")])
+    assert skipped == list(STAGES[: STAGES.index("align")])
     assert "align" in [e.stage for e in events if e.status == "started"]
     a = json.loads(open(first.outputs["transforms.json"]).read())
     b = json.loads(open(second.outputs["transforms.json"]).read())

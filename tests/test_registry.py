@@ -3,6 +3,8 @@ and the import boundaries between the library, the worker and the web package.""
 
 from __future__ import annotations
 
+import ast
+import importlib.util
 import subprocess
 import sys
 import textwrap
@@ -13,7 +15,7 @@ import pytest
 from pipeline import registry
 from pipeline.config import config_from_dict
 from pipeline.registry import Availability, Backend
-from pipeline.runner import STAGE_ORDER, STAGE_WEIGHTS
+from pipeline.runner import STAGE_WEIGHTS
 from worker.queue import CPU_QUEUE, GPU_QUEUE, queue_for
 
 REPO = Path(__file__).resolve().parents[1]
@@ -75,8 +77,7 @@ def test_availability_checks_the_declarations_in_order(tmp_path, monkeypatch):
 
 
 def test_one_stage_order_with_a_weight_for_each_stage():
-    assert STAGE_ORDER == registry.STAGES
-    assert set(STAGE_WEIGHTS) == set(STAGE_ORDER)
+    assert set(STAGE_WEIGHTS) == set(registry.STAGES)
     assert {b.stage for b in registry.backends()} <= set(registry.STAGES)
 
 
@@ -127,6 +128,22 @@ def test_the_library_never_imports_the_web_or_queue_packages():
     # `pano3d --help` lists the service's commands (an entry point) without loading the service.
     loaded = _loaded_modules("import pipeline.cli; pipeline.cli.build_parser()")
     assert not loaded & SERVICE_PACKAGES, loaded & SERVICE_PACKAGES
+
+
+def test_stages_never_import_the_runner_that_loads_them():
+    """Stage backends (a model package's too) build on pipeline.stages.base; an import of
+    the runner, even inside a function, would run back up the layers."""
+    modules = {b.factory.partition(":")[0] for b in registry.backends()}
+    modules |= {f"pipeline.stages.{p.stem}" for p in (REPO / "pipeline" / "stages").glob("*.py")}
+    offenders = []
+    for module in sorted(modules):
+        spec = importlib.util.find_spec(module)
+        assert spec is not None and spec.origin is not None, module
+        for node in ast.walk(ast.parse(Path(spec.origin).read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            names += [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            offenders += [f"{module}:{node.lineno}" for n in names if n == "pipeline.runner"]
+    assert "models.avggt.backend" in modules and not offenders, offenders
 
 
 def test_the_api_never_imports_torch_or_the_pipeline_stages():

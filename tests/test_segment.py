@@ -11,8 +11,8 @@ from pipeline.cli import main
 from pipeline.config import PipelineConfig, SegmentConfig
 from pipeline.errors import Pano3DError
 from pipeline.io import load_inputs, load_scene_folder, mask_box
-from pipeline.runner import PipelineState, StageContext
 from pipeline.scene import Instance, ObjectResult, Panorama
+from pipeline.stages.base import PipelineState, StageContext
 from pipeline.stages.segment import run, segment
 
 N_ROOMS = 10

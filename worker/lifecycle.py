@@ -27,11 +27,11 @@ def _preload(**_) -> None:
         import pipeline.io  # noqa: F401  (load_inputs and its decoders)
         from pipeline import registry
         from pipeline.assets import AssetLibrary
-        from pipeline.runner import STAGE_ORDER, Pipeline
+        from pipeline.runner import Pipeline
         from worker.context import context
 
         pipe = Pipeline()
-        for stage in STAGE_ORDER:
+        for stage in registry.STAGES:
             backend = registry.get(stage, pipe.backend_name(stage))
             if backend.available().ok:
                 backend.load()

@@ -19,6 +19,8 @@ from models.avggt.decode import decode_transform
 from models.avggt.inputs import network_inputs, object_views
 from models.avggt.loading import load
 from pipeline.errors import Pano3DError
+from pipeline.scene import ObjectResult
+from pipeline.stages.base import PipelineState, StageContext, StageOutput, run_per_object
 
 #: Where the default checkpoint lives, relative to $PANO3D_MODELS_DIR.
 DEFAULT_WEIGHTS = "avggt/model.safetensors"
@@ -81,15 +83,14 @@ def predict(model, views: list[dict[str, np.ndarray]], device: str) -> np.ndarra
     return decode_transform(out.poses.double().cpu(), scale, crop_c2w, render_c2w).numpy()
 
 
-def align(state, ctx) -> dict:
+def align(state: PipelineState, ctx: StageContext) -> StageOutput:
     from pipeline.generators.placement import per_object_top_k
-    from pipeline.runner import run_per_object
 
     cfg = ctx.config.align
     device = "cuda" if torch.cuda.is_available() else "cpu"
     model = model_for(weights_path(cfg.avggt_weights), device)
 
-    def one(obj):
+    def one(obj: ObjectResult) -> None:
         view = state.crops.get(obj.name)
         if view is None or obj.asset is None or obj.asset.mesh is None:
             raise Pano3DError("no crop or asset to align (an earlier stage did not produce one)")

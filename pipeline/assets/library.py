@@ -11,7 +11,7 @@ from __future__ import annotations
 import difflib
 import threading
 from collections import OrderedDict
-from functools import cache
+from functools import cache, lru_cache
 from importlib.resources import files
 from pathlib import Path
 
@@ -110,6 +110,13 @@ class AssetLibrary:
         mesh = self.load(asset_id)
         mesh.apply_transform(np.diag([*self.metric_scale(asset_id), 1.0]))
         return mesh
+
+
+@lru_cache(maxsize=4)
+def library_for(folder: str | None) -> AssetLibrary:
+    """The library a config selects (`generate.library`): the shipped one for None, else
+    the folder's. One instance per folder per process, so their mesh caches are shared."""
+    return AssetLibrary.default() if folder is None else AssetLibrary.from_folder(folder)
 
 
 @cache

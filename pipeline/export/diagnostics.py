@@ -42,7 +42,7 @@ def match_of(obj: ObjectResult) -> dict | None:
         kind = lib.entry(asset_id).label
     else:
         kind = source.split(":", 1)[0]
-    return {"kind": kind, "score": float(obj.asset.score), "stand_in": bool(stand_in(obj))}
+    return {"kind": kind, "score": float(obj.asset.score), "stand_in": bool(stand_in(obj, lib))}
 
 
 def weak_match(obj: ObjectResult) -> str | None:
@@ -55,8 +55,9 @@ def weak_match(obj: ObjectResult) -> str | None:
         return None
     if obj.asset.source.startswith("depth-lift"):
         return "weak match: its shape is a depth-lift of the visible surface"
-    if stand_in(obj):
-        entry = AssetLibrary.default().entry(obj.asset.hints[HINT_ASSET_ID])
+    lib = AssetLibrary.default()
+    if stand_in(obj, lib):
+        entry = lib.entry(obj.asset.hints[HINT_ASSET_ID])
         return (
             f"weak match: the library has no {obj.label!r} that fits; a {entry.label!r} stands in "
             f"(score {obj.asset.score:.2f})"

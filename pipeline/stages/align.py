@@ -14,13 +14,14 @@ from pipeline.assets import AssetLibrary
 from pipeline.errors import Pano3DError
 from pipeline.priors.floor import ObjectPrior
 from pipeline.priors.sizes import size_range, typical_size
-from pipeline.scene import ObjectResult
+from pipeline.scene import CropView, ObjectResult
+from pipeline.stages.base import PipelineState, StageContext, StageOutput, asset_mesh, run_per_object
 
 #: Depth sources that are measurements (not priors).
 MEASURED_SOURCES = ("given", "gt")
 
 
-def size_prior(obj: ObjectResult) -> np.ndarray | None:
+def size_prior(obj: ObjectResult, lib: AssetLibrary) -> np.ndarray | None:
     """(3,) typical (w, d, h) metres: the generator's size hint, else the library entry of
     the label, else the label's row of the size table (`pipeline.priors.sizes`). A
     library asset of another kind than the label (a stand-in) brings its own kind's
@@ -28,28 +29,28 @@ def size_prior(obj: ObjectResult) -> np.ndarray | None:
     from pipeline.generators.base import HINT_SIZE
 
     hint = obj.asset.hints.get(HINT_SIZE) if obj.asset is not None else None
-    if hint is not None and not stand_in(obj):
+    if hint is not None and not stand_in(obj, lib):
         return np.asarray(hint, dtype=np.float64)
-    lib = AssetLibrary.default()
     ids = lib.find(obj.label)
     return np.asarray(lib.entry(ids[0]).size, dtype=np.float64) if ids else typical_size(obj.label)
 
 
-def stand_in(obj: ObjectResult) -> bool:
-    """Whether the object's shape is a library asset of another kind than its label (the
+def stand_in(obj: ObjectResult, lib: AssetLibrary) -> bool:
+    """Whether the object's shape is an asset of `lib` of another kind than its label (the
     library's lookup of the label by name and synonym does not hold it)."""
     from pipeline.generators.base import HINT_ASSET_ID
 
     asset_id = obj.asset.hints.get(HINT_ASSET_ID) if obj.asset is not None else None
-    lib = AssetLibrary.default()
     return asset_id is not None and asset_id in lib.ids() and asset_id not in lib.find(obj.label)
 
 
 class Targets:
-    """Builds the AlignTarget of any instance of a state at one compare resolution."""
+    """Builds the AlignTarget of any instance of a state at one compare resolution; the
+    size priors of labels come from `library` (the stage context's)."""
 
-    def __init__(self, state, resolution: int, samples: int, seed: int):
+    def __init__(self, state: PipelineState, resolution: int, samples: int, seed: int, *, library: AssetLibrary):
         self.state = state
+        self.library = library
         self.resolution = resolution
         self.samples = samples
         self.seed = seed
@@ -66,16 +67,17 @@ class Targets:
         if crop is None or obj.asset is None or obj.asset.mesh is None:
             raise Pano3DError("no crop or asset to align (an earlier stage did not produce one)")
         own = self.masks[obj.name]
+        others = self.union & ~own if self.union is not None else np.zeros_like(own)
         return build_target(
             obj.name,
             crop,
             self.state.inputs.panorama.rgb,
             own,
-            self.union & ~own,
+            others,
             self.depth,
             self.prior(obj.name),
             self.state.camera_height,
-            size_prior(obj),
+            size_prior(obj, self.library),
             self.resolution,
             self.seed,
             self.samples,
@@ -83,7 +85,7 @@ class Targets:
         )
 
 
-def hint_yaws(obj: ObjectResult, crop) -> list[float]:
+def hint_yaws(obj: ObjectResult, crop: CropView) -> list[float]:
     """World yaws (radians) the generator suggests (its yaw_deg hint), if any."""
     from pipeline.generators.base import HINT_YAW, object_yaw
 
@@ -91,26 +93,26 @@ def hint_yaws(obj: ObjectResult, crop) -> list[float]:
     return [] if hint is None else [object_yaw(crop, float(hint))]
 
 
-def render_compare(state, ctx) -> dict:
+def render_compare(state: PipelineState, ctx: StageContext) -> StageOutput:
     from pipeline.align.fit import Steps
     from pipeline.align.render_compare import RenderCompareSettings, align_render_compare
     from pipeline.generators.base import HINT_T
     from pipeline.generators.placement import per_object_top_k
-    from pipeline.runner import run_per_object
 
     cfg = ctx.config.align
-    targets = Targets(state, cfg.resolution, cfg.samples, ctx.config.seed)
+    targets = Targets(state, cfg.resolution, cfg.samples, ctx.config.seed, library=ctx.library)
     settings = RenderCompareSettings(
         samples=cfg.samples, yaws=cfg.yaws, keep=cfg.keep, steps=Steps(iterations=cfg.iterations, bound_size=True)
     )
 
-    def one(obj):
+    def one(obj: ObjectResult) -> None:
         target = targets(obj)
+        mesh = asset_mesh(obj)
         T, scores = align_render_compare(
-            obj.asset.mesh,
+            mesh,
             target,
             hint_yaws(obj, state.crops[obj.name]),
-            obj.asset.hints.get(HINT_T),
+            obj.asset.hints.get(HINT_T) if obj.asset is not None else None,
             cfg.upright,
             settings,
             ctx.config.seed,
@@ -122,18 +124,16 @@ def render_compare(state, ctx) -> dict:
     return {"objects": state.objects}
 
 
-def opt(state, ctx) -> dict:
+def opt(state: PipelineState, ctx: StageContext) -> StageOutput:
     from pipeline.align.opt import align_opt
     from pipeline.generators.placement import per_object_top_k
-    from pipeline.runner import run_per_object
 
     cfg = ctx.config.align
-    targets = Targets(state, cfg.resolution, cfg.samples, ctx.config.seed)
+    targets = Targets(state, cfg.resolution, cfg.samples, ctx.config.seed, library=ctx.library)
 
-    def one(obj):
-        T, scores = align_opt(
-            obj.asset.mesh, targets(obj), cfg.opt_iterations, cfg.upright, cfg.samples, ctx.config.seed
-        )
+    def one(obj: ObjectResult) -> None:
+        target = targets(obj)
+        T, scores = align_opt(asset_mesh(obj), target, cfg.opt_iterations, cfg.upright, cfg.samples, ctx.config.seed)
         obj.mask_iou = scores["mask_iou"]
         obj.place("align", T, **scores)
 

@@ -21,6 +21,8 @@ from pipeline.errors import Pano3DError
 from pipeline.geometry import affine_from_rts, backproject_pinhole, yaw_matrix
 from pipeline.geometry.transforms import yaw_of
 from pipeline.metrics import sample_surface
+from pipeline.scene import ObjectResult
+from pipeline.stages.base import PipelineState, StageContext, StageOutput, run_per_object
 
 MIN_POINTS = 30
 N_SURFACE = 4000
@@ -36,11 +38,11 @@ def _normalise(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     return (points - c) / r, c, r
 
 
-def fit_icp(P: np.ndarray, Q: np.ndarray, upright: bool = True) -> tuple[np.ndarray, dict]:
+def fit_icp(P: np.ndarray, Q: np.ndarray, upright: bool = True) -> tuple[np.ndarray, dict[str, float]]:
     """T (4,4) mapping local points Q (M,3) onto world points P (N,3), and scores."""
     Pn, cP, rP = _normalise(P)
     Qn, cQ, rQ = _normalise(Q)
-    best = None
+    best: tuple[float, np.ndarray] | None = None
     for k in range(YAW_STARTS):
         init = np.eye(4)
         init[:3, :3] = yaw_matrix(2 * math.pi * k / YAW_STARTS)
@@ -59,6 +61,7 @@ def fit_icp(P: np.ndarray, Q: np.ndarray, upright: bool = True) -> tuple[np.ndar
         err = float((d**2).mean())
         if best is None or err < best[0]:
             best = (err, T)
+    assert best is not None  # YAW_STARTS > 0
     err, Tn = best
     s = rP / rQ
     R = Tn[:3, :3]
@@ -70,16 +73,16 @@ def fit_icp(P: np.ndarray, Q: np.ndarray, upright: bool = True) -> tuple[np.ndar
     return T, {"icp_error": err * rP * rP, "points": float(len(P))}
 
 
-def icp(state, ctx) -> dict:
+def icp(state: PipelineState, ctx: StageContext) -> StageOutput:
     from pipeline.generators.placement import per_object_top_k
-    from pipeline.runner import run_per_object
 
     upright = ctx.config.align.upright
 
-    def one(obj):
+    def one(obj: ObjectResult) -> None:
         crop = state.crops.get(obj.name)
         if crop is None or obj.asset is None or obj.asset.mesh is None:
             raise Pano3DError("no crop or asset to align")
+        mesh = obj.asset.mesh
         prior = state.constraints.get(obj.name)
         if crop.depth is not None:
             pts = backproject_pinhole(crop.depth, crop.camera)[crop.mask]
@@ -99,7 +102,7 @@ def icp(state, ctx) -> dict:
         rng = np.random.default_rng(ctx.config.seed)
         if len(pts) > N_DEPTH:
             pts = pts[rng.choice(len(pts), N_DEPTH, replace=False)]
-        Q = sample_surface(obj.asset.mesh, N_SURFACE, seed=ctx.config.seed)
+        Q = sample_surface(mesh, N_SURFACE, seed=ctx.config.seed)
         T, scores = fit_icp(pts, Q, upright=upright)
         obj.place("align", T, **scores)
 

@@ -33,6 +33,7 @@ from pipeline.background.surfaces import layout_depth
 from pipeline.errors import Pano3DError
 from pipeline.metrics import oriented_box_of_mesh
 from pipeline.scene import Background, Layout
+from pipeline.stages.base import PipelineState, StageContext, StageOutput, asset_mesh, placement
 
 #: Depth sources that measure the room (the input's depth file, a synthetic scene's
 #: ground truth). Only these fix the scale or carry a `given` layout: an estimated
@@ -40,16 +41,19 @@ from pipeline.scene import Background, Layout
 MEASURED_DEPTH = ("given", "gt")
 
 
-def _footprints(state) -> list[np.ndarray]:
+def _footprints(state: PipelineState) -> list[np.ndarray]:
     """World x-y footprint corners of the placed objects (for the box fallback)."""
     out = []
     for obj in state.objects.values():
         if obj.status == "placed" and obj.T is not None and obj.asset is not None and obj.asset.mesh is not None:
-            out.append(np.asarray(oriented_box_of_mesh(obj.asset.mesh, obj.T).footprint().exterior.coords))
+            box = oriented_box_of_mesh(asset_mesh(obj), placement(obj))
+            out.append(np.asarray(box.footprint().exterior.coords))
     return out
 
 
-def choose_layout(state, ctx, masks: list[np.ndarray], camera_height: float | None) -> tuple[Layout, list[str]]:
+def choose_layout(
+    state: PipelineState, ctx: StageContext, masks: list[np.ndarray], camera_height: float | None
+) -> tuple[Layout, list[str]]:
     """The layout this stage uses and any warnings (see the module docstring).
     camera_height: the one the objects stand at, when fixed; every layout keeps it."""
     if state.background.layout is not None:
@@ -81,7 +85,7 @@ def choose_layout(state, ctx, masks: list[np.ndarray], camera_height: float | No
     return found.layout, found.warnings
 
 
-def fixed_camera_height(state, ctx) -> float | None:
+def fixed_camera_height(state: PipelineState, ctx: StageContext) -> float | None:
     """The camera height the room must use: the config's or the input's, else the one
     the objects were placed at (the depth stage's, in `state.camera_height`) once any
     object is placed, so objects, room and physics share one number; None when nothing
@@ -94,7 +98,7 @@ def fixed_camera_height(state, ctx) -> float | None:
     return None
 
 
-def classical(state, ctx) -> dict:
+def classical(state: PipelineState, ctx: StageContext) -> StageOutput:
     """The `classical` background (module docstring): a `background` field, plus the
     camera height when none was given and the inputs when there are warnings."""
     cfg = ctx.config.background
@@ -124,7 +128,7 @@ def classical(state, ctx) -> dict:
     )
     ctx.report(0.8, "room mesh")
     mesh = room_mesh(layout, inpainted) if cfg.room_mesh else None
-    delta: dict = {"background": Background(inpainted=inpainted, layout=layout, gaussians=gaussians, mesh=mesh)}
+    delta: StageOutput = {"background": Background(inpainted=inpainted, layout=layout, gaussians=gaussians, mesh=mesh)}
     if given_height is None:
         delta["camera_height"] = float(layout.camera_height)
     if warnings:

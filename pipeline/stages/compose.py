@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from pipeline.scene import SceneResult
+from pipeline.stages.base import PipelineState, StageContext, StageOutput
 
 
-def run(state, ctx) -> dict:
+def run(state: PipelineState, ctx: StageContext) -> StageOutput:
     objects = list(state.objects.values())
     warnings = list(state.inputs.warnings)
     warnings += [f"skipped instance {name}: {why}" for name, why in state.inputs.skipped]

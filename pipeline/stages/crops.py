@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.geometry import crop_for_mask, perspective_crop, ray_length_to_zdepth
-from pipeline.scene import CropView
+from pipeline.scene import CropView, ObjectResult
+from pipeline.stages.base import PipelineState, StageContext, StageOutput, run_per_object
 
 
 def crop_instance(
@@ -45,18 +46,17 @@ def crop_instance(
     )
 
 
-def run(state, ctx) -> dict:
+def run(state: PipelineState, ctx: StageContext) -> StageOutput:
     cfg = ctx.config.crops
     pano = state.inputs.panorama
-    masks = {i.name: i.mask for i in state.inputs.instances}
-    crops = {}
+    # the segment stage gave every instance a mask
+    masks = {i.name: i.mask for i in state.inputs.instances if i.mask is not None}
+    crops: dict[str, CropView] = {}
 
-    def one(obj):
+    def one(obj: ObjectResult) -> None:
         crops[obj.name] = crop_instance(
             pano.rgb, masks[obj.name], state.depth, cfg.size, cfg.margin, cfg.fill, state.camera_height
         )
-
-    from pipeline.runner import run_per_object
 
     run_per_object(ctx, state, one)
     return {"crops": crops, "objects": state.objects}

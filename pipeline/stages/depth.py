@@ -13,17 +13,23 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pipeline.errors import Pano3DError
 from pipeline.scene import Background
+from pipeline.stages.base import PipelineState, StageContext, StageOutput
+
+if TYPE_CHECKING:
+    from pipeline.background.robust import RoomLayout
+    from pipeline.priors.floor import ObjectPrior
 
 #: Latitude below which a level panorama sees mostly floor (the nadir region).
 NADIR_LAT_DEG = -50.0
 
 
-def camera_height_of(state, ctx, depth: np.ndarray) -> float | None:
+def camera_height_of(state: PipelineState, ctx: StageContext, depth: np.ndarray) -> float | None:
     """The camera height: the config's or the input's, else measured from the depth map's
     floor around the nadir (pixels of no instance below NADIR_LAT_DEG), so that the
     stages before the background's layout (crops, generate, physics) stand objects on
@@ -38,25 +44,25 @@ def camera_height_of(state, ctx, depth: np.ndarray) -> float | None:
     return height if height is not None and 0.3 < height < 5.0 else None
 
 
-def given(state, ctx) -> dict:
+def given(state: PipelineState, ctx: StageContext) -> StageOutput:
     depth = state.inputs.panorama.depth
     if depth is None:
         raise Pano3DError(
             "depth.backend=given needs a depth input; pass --depth FILE (16-bit PNG in mm, "
             ".npy or .exr in metres) or use depth.backend=auto"
         )
-    out = {"depth": depth, "depth_source": "given"}
+    out: StageOutput = {"depth": depth, "depth_source": "given"}
     height = camera_height_of(state, ctx, depth)
     if height is not None:
         out["camera_height"] = height
     return out
 
 
-def none(state, ctx) -> dict:
+def none(state: PipelineState, ctx: StageContext) -> StageOutput:
     return {"depth": None, "depth_source": "none"}
 
 
-def gt(state, ctx) -> dict:
+def gt(state: PipelineState, ctx: StageContext) -> StageOutput:
     if not state.inputs.gt:
         raise Pano3DError(
             "depth.backend=gt reads a synthetic scene's ground-truth depth and is for benchmarks; "
@@ -69,12 +75,11 @@ def gt(state, ctx) -> dict:
     return {"depth": state.inputs.panorama.depth, "depth_source": "gt"}
 
 
-def _layout(state, ctx, camera_height: float | None, contacts: np.ndarray | None = None):
-    """(RoomLayout or None, why not): the background's checked room layout
-    (`pipeline.background.room_layout`: an estimate or a fallback, never absurd) when
-    depth.layout is on; the prior works without one."""
-    if not ctx.config.depth.layout:
-        return None, "depth.layout is off"
+def _layout(
+    state: PipelineState, ctx: StageContext, camera_height: float | None, contacts: np.ndarray | None = None
+) -> RoomLayout:
+    """The background's checked room layout (`pipeline.background.room_layout`: an
+    estimate or a fallback, never absurd), for depth.layout on."""
     from pipeline.background import room_layout
 
     cfg = ctx.config.background
@@ -89,32 +94,34 @@ def _layout(state, ctx, camera_height: float | None, contacts: np.ndarray | None
         working_height=cfg.working_height,
         contacts=contacts,
         default_camera_height=ctx.config.default_camera_height,
-    ), ""
+    )
 
 
-def _floor_contacts(constraints: dict) -> np.ndarray:
+def _floor_contacts(constraints: dict[str, ObjectPrior]) -> np.ndarray:
     """(K, 2) world x-y floor contacts of the objects standing on the floor."""
     xy = [p.contacts[:, :2] for p in constraints.values() if p.kind == "floor" and len(p.contacts)]
     return np.concatenate(xy) if xy else np.zeros((0, 2))
 
 
-def floor_prior(state, ctx) -> dict:
+def floor_prior(state: PipelineState, ctx: StageContext) -> StageOutput:
     """The floor prior's constraints, the camera height and the room layout: one camera
     height for all of them. The layout is checked against the objects' floor contacts
     found at that height; when it fails, the room falls back (a rectangle, then a box)
     at the same height and a warning says so."""
-    from pipeline.assets import AssetLibrary
     from pipeline.background.robust import check_layout
     from pipeline.priors.floor import floor_prior as prior
     from pipeline.priors.sizes import placement_of, typical_size
 
     known = ctx.config.camera_height or state.inputs.camera_height
-    found, no_layout = _layout(state, ctx, known)
+    # the prior works without a layout
+    found = _layout(state, ctx, known) if ctx.config.depth.layout else None
     height = state.camera_height
     if found is not None and not known:
         height = float(found.layout.camera_height)
-    lib = AssetLibrary.default()
-    masks, placements, sizes = {}, {}, {}
+    lib = ctx.library
+    masks: dict[str, np.ndarray] = {}
+    placements: dict[str, str | None] = {}
+    sizes: dict[str, np.ndarray | None] = {}
     for inst in state.inputs.instances:
         if inst.mask is None or inst.name not in state.objects or state.objects[inst.name].status == "failed":
             continue
@@ -128,7 +135,7 @@ def floor_prior(state, ctx) -> dict:
     if found is not None:
         contacts = _floor_contacts(constraints)
         if check_layout(found.layout, contacts) is not None:
-            found, _ = _layout(state, ctx, height, contacts)
+            found = _layout(state, ctx, height, contacts)
         if found.layout.source != "box":
             # A box has no wall evidence: it must not bound the hidden objects' distances.
             constraints = prior(masks, height, placements, sizes, found.layout.polygon)
@@ -149,20 +156,25 @@ def floor_prior(state, ctx) -> dict:
     folder.mkdir(parents=True, exist_ok=True)
     summary = {
         "camera_height": height,
-        "layout": layout.source if layout is not None else f"none: {no_layout}",
+        "layout": layout.source if layout is not None else "none: depth.layout is off",
         "objects": record,
     }
     (folder / "floor_prior.json").write_text(json.dumps(summary, indent=1))
-    out = {"depth": None, "depth_source": "floor-prior", "constraints": constraints, "camera_height": height}
-    if layout is not None:
+    out: StageOutput = {
+        "depth": None,
+        "depth_source": "floor-prior",
+        "constraints": constraints,
+        "camera_height": height,
+    }
+    if found is not None:
         # The layout is the background's; physics reads it from there to keep objects in the room.
-        out["background"] = Background(layout=layout)
+        out["background"] = Background(layout=found.layout)
         if found.warnings:
             out["inputs"] = replace(state.inputs, warnings=list(state.inputs.warnings) + found.warnings)
     return out
 
 
-def auto(state, ctx) -> dict:
+def auto(state: PipelineState, ctx: StageContext) -> StageOutput:
     if state.inputs.panorama.depth is not None:
         return given(state, ctx)
     return floor_prior(state, ctx)

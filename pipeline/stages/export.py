@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+from pipeline.errors import Pano3DError
+from pipeline.stages.base import PipelineState, StageContext, StageOutput
 
-def files(state, ctx) -> dict:
+
+def files(state: PipelineState, ctx: StageContext) -> StageOutput:
     from pipeline.export import export_scene
 
+    if state.result is None or ctx.out_dir is None:
+        raise Pano3DError("the export stage needs the compose stage's result and an output folder")
     outputs = export_scene(state.result, state.inputs, ctx.out_dir, ctx.config.export)
     return {"outputs": outputs, "result": state.result}

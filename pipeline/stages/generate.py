@@ -21,17 +21,16 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from functools import lru_cache
 
-from pipeline.assets import AssetLibrary
+from pipeline.assets import library_for
 from pipeline.errors import Pano3DError
 from pipeline.generators import DepthLiftGenerator, LibraryGenerator, UploadGenerator
 from pipeline.generators.context import RoomBelief, known_room, leave_one_out
 from pipeline.generators.retrieval import Match
 from pipeline.scene import Asset, CropView, ObjectResult
+from pipeline.stages.base import PipelineState, StageContext, StageOutput, run_per_object
 
-
-@lru_cache(maxsize=4)
-def library_for(folder: str | None) -> AssetLibrary:
-    return AssetLibrary.default() if folder is None else AssetLibrary.from_folder(folder)
+#: What a generate backend does for one object: its candidates, best first.
+Pick = Callable[[ObjectResult, CropView], list[Asset]]
 
 
 @lru_cache(maxsize=4)
@@ -41,20 +40,18 @@ def library_generator(folder: str | None, cache_dir: str | None, candidates: int
     return LibraryGenerator(library_for(folder), cache_dir=cache_dir, candidates=candidates)
 
 
-def _view(state, obj) -> CropView:
+def _view(state: PipelineState, obj: ObjectResult) -> CropView:
     view = state.crops.get(obj.name)
     if view is None:
         raise Pano3DError("no crop of this instance (the crops stage failed for it)")
     return view
 
 
-def _run(state, ctx, pick, span: tuple[float, float] = (0.0, 1.0)) -> dict:
+def _run(state: PipelineState, ctx: StageContext, pick: Pick, span: tuple[float, float] = (0.0, 1.0)) -> StageOutput:
     """Run pick(obj, view) -> list[Asset] for every object; store candidates and obj.asset."""
-    from pipeline.runner import run_per_object
-
     candidates: dict[str, list[Asset]] = {}
 
-    def one(obj):
+    def one(obj: ObjectResult) -> None:
         found = pick(obj, _view(state, obj))
         if not found:
             raise Pano3DError("the generator returned no candidate")
@@ -91,17 +88,15 @@ RANK_SHARE = 0.9
 
 
 def run_library(
-    state,
-    ctx,
+    state: PipelineState,
+    ctx: StageContext,
     exclude_of: Callable[[str], tuple[str, ...]] = lambda name: (),
-    own: Mapping[str, Callable[[ObjectResult, CropView], list[Asset]]] | None = None,
-) -> dict:
+    own: Mapping[str, Pick] | None = None,
+) -> StageOutput:
     """The library backend's two passes: rank every object (its pool less
     exclude_of(name)), then order each with its room belief, load its candidates and
     put a depth-lift first where the best score is low. Objects in `own` get their
     candidates from own[name](obj, view) instead (uploads)."""
-    from pipeline.runner import run_per_object
-
     cfg = ctx.config.generate
     gen = library_generator(cfg.library, cfg.cache_dir, cfg.candidates)
     own = own or {}
@@ -109,7 +104,7 @@ def run_library(
     known = known_room(gen.library.room_types(), cfg.room) if cfg.context and cfg.room else None
     ranked: dict[str, list[Match]] = {}
 
-    def rank(obj):
+    def rank(obj: ObjectResult) -> None:
         if obj.name not in own:
             ranked[obj.name] = gen.matches(_view(state, obj), obj.label, exclude_of(obj.name))
 
@@ -117,7 +112,7 @@ def run_library(
     beliefs = room_beliefs(gen, ranked, known) if cfg.context else {}
     lift = DepthLiftGenerator(gen.library, cfg.lift_thickness)
 
-    def pick(obj, view: CropView) -> list[Asset]:
+    def pick(obj: ObjectResult, view: CropView) -> list[Asset]:
         if obj.name in own:
             return own[obj.name](obj, view)
         found = gen.assets(ranked[obj.name], beliefs.get(obj.name))
@@ -126,20 +121,20 @@ def run_library(
     return _run(state, ctx, pick, (RANK_SHARE, 1.0))
 
 
-def library(state, ctx) -> dict:
+def library(state: PipelineState, ctx: StageContext) -> StageOutput:
     return run_library(state, ctx)
 
 
-def depth_lift(state, ctx) -> dict:
+def depth_lift(state: PipelineState, ctx: StageContext) -> StageOutput:
     cfg = ctx.config.generate
-    lift = DepthLiftGenerator(library_for(cfg.library), cfg.lift_thickness)
+    lift = DepthLiftGenerator(ctx.library, cfg.lift_thickness)
     return _run(state, ctx, lambda obj, view: lift.generate(view, obj.label, ctx.config.seed))
 
 
-def upload(state, ctx) -> dict:
+def upload(state: PipelineState, ctx: StageContext) -> StageOutput:
     cfg = ctx.config.generate
 
-    def uploaded(path: str):
+    def uploaded(path: str) -> Pick:
         return lambda obj, view: UploadGenerator(path, cfg.upload_up, cfg.upload_front).generate(
             view, obj.label, ctx.config.seed
         )
@@ -147,11 +142,11 @@ def upload(state, ctx) -> dict:
     return run_library(state, ctx, own={name: uploaded(path) for name, path in state.inputs.assets.items()})
 
 
-def library_label(state, ctx) -> dict:
+def library_label(state: PipelineState, ctx: StageContext) -> StageOutput:
     cfg = ctx.config.generate
-    lib = library_for(cfg.library)
+    lib = ctx.library
 
-    def pick(obj, view: CropView) -> list[Asset]:
+    def pick(obj: ObjectResult, view: CropView) -> list[Asset]:
         ids = lib.find(obj.label)
         if not ids:
             raise Pano3DError(

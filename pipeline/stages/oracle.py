@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import zlib
+from typing import Any
 
 import numpy as np
 import trimesh
@@ -34,12 +35,13 @@ from pipeline.assets import AssetLibrary
 from pipeline.assets.frame import normalize_to_local_frame
 from pipeline.errors import Pano3DError
 from pipeline.geometry.transforms import yaw_matrix
-from pipeline.scene import Asset
+from pipeline.scene import Asset, ObjectResult
+from pipeline.stages.base import PipelineState, StageContext, StageOutput, run_per_object
 
 STRETCH_RANGE = (0.8, 1.25)
 
 
-def distort(mesh: trimesh.Trimesh, rng: np.random.Generator) -> tuple[trimesh.Trimesh, dict]:
+def distort(mesh: trimesh.Trimesh, rng: np.random.Generator) -> tuple[trimesh.Trimesh, dict[str, Any]]:
     """The local-frame mesh stretched per axis, turned by a quarter turn and
     re-normalised; returns it and what was drawn ({"stretch": (3,), "turn_deg": k*90})."""
     stretch = rng.uniform(*STRETCH_RANGE, size=3)
@@ -52,7 +54,7 @@ def distort(mesh: trimesh.Trimesh, rng: np.random.Generator) -> tuple[trimesh.Tr
     return normalize_to_local_frame(out, up="+z", front="-y"), {"stretch": stretch.tolist(), "turn_deg": turn}
 
 
-def gt_assets(state, backend: str, purpose: str, instead: str) -> dict[str, str]:
+def gt_assets(state: PipelineState, backend: str, purpose: str, instead: str) -> dict[str, str]:
     """Instance name -> ground-truth asset id from the scene's gt.json; a clear error
     for an input that is not a synthetic scene folder."""
     gt = state.inputs.gt
@@ -72,13 +74,11 @@ def _asset_of(assets: dict[str, str], name: str) -> str:
     return assets[name]
 
 
-def oracle(state, ctx) -> dict:
-    from pipeline.runner import run_per_object
-
+def oracle(state: PipelineState, ctx: StageContext) -> StageOutput:
     assets = gt_assets(state, "oracle", "reads the ground-truth assets", "use another generator for real panoramas")
     lib = AssetLibrary.default()
 
-    def one(obj):
+    def one(obj: ObjectResult) -> None:
         asset_id = _asset_of(assets, obj.name)
         rng = np.random.default_rng([ctx.config.seed, zlib.crc32(obj.name.encode())])
         mesh, drawn = distort(lib.load(asset_id), rng)
@@ -88,7 +88,7 @@ def oracle(state, ctx) -> dict:
     return {"objects": state.objects}
 
 
-def library_loo(state, ctx) -> dict:
+def library_loo(state: PipelineState, ctx: StageContext) -> StageOutput:
     from pipeline.stages.generate import run_library
 
     assets = gt_assets(

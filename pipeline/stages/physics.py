@@ -14,20 +14,26 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.metrics import oriented_box_of_mesh
+from pipeline.metrics import OrientedBox, oriented_box_of_mesh
 from pipeline.physics.contact import settle
 from pipeline.physics.support import decide_supports
+from pipeline.scene import ObjectResult
 from pipeline.stages.align import MEASURED_SOURCES
+from pipeline.stages.base import PipelineState, StageContext, StageOutput, asset_mesh, placement
 
 
-def contact(state, ctx) -> dict:
+def _box(obj: ObjectResult) -> OrientedBox:
+    return oriented_box_of_mesh(asset_mesh(obj), placement(obj))
+
+
+def contact(state: PipelineState, ctx: StageContext) -> StageOutput:
     placed = [o for o in state.objects.values() if o.status == "placed" and o.T is not None and o.asset is not None]
     if not placed:
         return {}
-    layout = state.background.layout if state.background is not None else None
+    layout = state.background.layout
     room = layout.polygon if layout is not None else None
     supports = decide_supports(
-        {o.name: oriented_box_of_mesh(o.asset.mesh, o.T) for o in placed},
+        {o.name: _box(o) for o in placed},
         {o.name: o.label for o in placed},
         -state.camera_height,
         room,
@@ -40,21 +46,21 @@ def contact(state, ctx) -> dict:
         if not np.allclose(s.correction, np.eye(4)):
             obj.place(
                 "physics",
-                s.correction @ obj.T,
+                s.correction @ placement(obj),
                 support=1.0,
                 dx=s.correction[0, 3],
                 dy=s.correction[1, 3],
                 dz=s.correction[2, 3],
                 scale=float(s.correction[0, 0]),
             )
-    boxes = [oriented_box_of_mesh(o.asset.mesh, o.T) for o in placed]
+    boxes = [_box(o) for o in placed]
     result = settle(boxes, -state.camera_height, ctx.config.physics.max_move, room)
     still = {i for pair in result.overlaps for i in pair}
     for k, obj in enumerate(placed):
         move = result.moves[k]
         if np.linalg.norm(move) < 1e-9 and k not in still:
             continue
-        T = obj.T.copy()
+        T = placement(obj).copy()
         T[:3, 3] += move
         obj.place(
             "physics",

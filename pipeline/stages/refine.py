@@ -14,24 +14,24 @@ from pipeline.align.refine import RenderCompareStep, coarse_to_fine
 from pipeline.align.render_compare import weights_for
 from pipeline.metrics import sample_surface as metric_samples
 from pipeline.render.soft import sample_surface
+from pipeline.scene import ObjectResult
+from pipeline.stages.align import Targets
+from pipeline.stages.base import PipelineState, StageContext, StageOutput, asset_mesh, run_per_object
 
 #: Surface points of the Chamfer that decides acceptance.
 CHAMFER_SAMPLES = 4000
 
 
-def render_compare_step(state, ctx) -> dict:
-    from pipeline.runner import run_per_object
-    from pipeline.stages.align import Targets
-
+def render_compare_step(state: PipelineState, ctx: StageContext) -> StageOutput:
     cfg = ctx.config.refine
     seed = ctx.config.seed
-    targets = Targets(state, cfg.resolution, ctx.config.align.samples, seed)
+    targets = Targets(state, cfg.resolution, ctx.config.align.samples, seed, library=ctx.library)
 
-    def one(obj):
+    def one(obj: ObjectResult) -> None:
         if obj.T is None:
             return
         target = targets(obj)
-        mesh = obj.asset.mesh
+        mesh = asset_mesh(obj)
         refiner = RenderCompareStep(
             sample_surface(mesh, ctx.config.align.samples, seed=seed),
             local_extents(mesh),

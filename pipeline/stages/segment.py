@@ -9,7 +9,7 @@ projection into the crop (retried with a seed at the box centre when the colour
 models find almost nothing), then pasted back into the panorama (nearest) and clipped to
 the box. A GPU SAM 2 backend will sit behind the same function signature.
 
-`run(state, ctx)` is the runner's stage function: it segments object by object, so one
+`run(state, ctx)` is the stage function: it segments object by object, so one
 box that cannot be segmented fails that object only.
 """
 
@@ -26,7 +26,8 @@ from pipeline.config import SegmentConfig
 from pipeline.errors import Pano3DError
 from pipeline.geometry import crop_for_mask, paste_to_equirect, perspective_crop
 from pipeline.io.boxes import Box, box_region
-from pipeline.scene import Instance, Panorama
+from pipeline.scene import Instance, ObjectResult, Panorama
+from pipeline.stages.base import PipelineState, StageContext, StageOutput, run_per_object
 
 #: Field of view added around the box so GrabCut sees background on every side.
 CONTEXT_MARGIN = 0.5
@@ -60,8 +61,9 @@ def _run_grabcut(
     returns the (h, w) bool foreground."""
     cv2.setRNGSeed(SEED)
     mode = cv2.GC_INIT_WITH_RECT if rect is not None else cv2.GC_INIT_WITH_MASK
-    cv2.grabCut(crop, labels, rect, np.zeros((1, 65)), np.zeros((1, 65)), iterations, mode)
-    return (labels == cv2.GC_FGD) | (labels == cv2.GC_PR_FGD)
+    # In mask mode OpenCV reads no rectangle; its stub wants one all the same.
+    cv2.grabCut(crop, labels, rect or (0, 0, 0, 0), np.zeros((1, 65)), np.zeros((1, 65)), iterations, mode)
+    return np.isin(labels, (cv2.GC_FGD, cv2.GC_PR_FGD))
 
 
 def grabcut_box(rgb: np.ndarray, box: Box, iterations: int) -> np.ndarray:
@@ -92,7 +94,8 @@ def grabcut_box(rgb: np.ndarray, box: Box, iterations: int) -> np.ndarray:
         labels[seed & inside] = cv2.GC_FGD
         fg = _run_grabcut(crop, labels, None, iterations)
     mask, _ = paste_to_equirect(fg, camera, pano_height=H, interp="nearest")
-    return mask & region
+    inside_box: np.ndarray = mask & region
+    return inside_box
 
 
 def grabcut(panorama: Panorama, instances: list[Instance], config: SegmentConfig) -> list[Instance]:
@@ -125,22 +128,20 @@ def segment(panorama: Panorama, instances: list[Instance], config: SegmentConfig
     return backend(panorama, instances, config)
 
 
-def run(state, ctx) -> dict:
+def run(state: PipelineState, ctx: StageContext) -> StageOutput:
     """Stage function: segment each box-prompt object; one that yields fewer than
     inputs.min_mask_pixels pixels (or cannot be cropped) fails alone."""
-    from pipeline.runner import run_per_object
-
     by_name = {inst.name: inst for inst in state.inputs.instances}
     if all(inst.mask is not None or inst.box is None for inst in by_name.values()):
         return {}
     min_pixels = ctx.config.inputs.min_mask_pixels
 
-    def one(obj) -> None:
+    def one(obj: ObjectResult) -> None:
         inst = by_name[obj.name]
         if inst.mask is not None or inst.box is None:
             return
         done = segment(state.inputs.panorama, [inst], ctx.config.segment)[0]
-        n = int(done.mask.sum())
+        n = int(np.count_nonzero(done.mask)) if done.mask is not None else 0
         if n < min_pixels:
             raise Pano3DError(
                 f"{ctx.config.segment.backend} found {n} object pixel(s) in the box, fewer than "

@@ -1,0 +1,126 @@
+"""The stage API: what a stage backend receives and returns.
+
+A stage backend is a function `(state, ctx) -> StageOutput`: it reads the
+`PipelineState` the earlier stages produced and returns the fields of it that it
+produced; the runner applies them to the state and checkpoints exactly that dict.
+`StageContext` is everything else a backend may use (its config, folders, progress,
+cancellation, the selected asset library). `run_per_object` is the per-object loop most
+stages are made of: one object's failure fails that object only.
+
+The stage order is `pipeline.registry.STAGES`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol
+
+import numpy as np
+
+from pipeline.config import PipelineConfig
+from pipeline.errors import Pano3DError
+from pipeline.scene import Asset, Background, CropView, ObjectResult, SceneInputs, SceneResult
+
+if TYPE_CHECKING:  # the library (trimesh) loads when a stage first asks for it
+    import trimesh
+
+    from pipeline.assets import AssetLibrary
+
+#: A stage's outputs: PipelineState field name -> new value.
+StageOutput = dict[str, Any]
+
+
+@dataclass
+class PipelineState:
+    """What the stages have produced so far (fields are filled in stage order)."""
+
+    inputs: SceneInputs
+    camera_height: float = 1.6
+    depth: np.ndarray | None = None  # (H, 2H) ray length metres, NaN unknown
+    depth_source: str = "none"
+    constraints: dict[str, Any] = field(default_factory=dict)  # per-object depth priors (depth stage)
+    crops: dict[str, CropView] = field(default_factory=dict)
+    objects: dict[str, ObjectResult] = field(default_factory=dict)
+    candidates: dict[str, list[Asset]] = field(default_factory=dict)  # per object, best first (generate stage)
+    background: Background = field(default_factory=Background)
+    result: SceneResult | None = None
+    outputs: dict[str, str] = field(default_factory=dict)
+
+
+class Report(Protocol):
+    """Progress inside a stage: `fraction` of the stage done in [0, 1], what it is doing,
+    and which unit (object) of how many when it works unit by unit."""
+
+    def __call__(
+        self, fraction: float, message: str = "", index: int | None = None, total: int | None = None
+    ) -> None: ...
+
+
+@dataclass
+class StageContext:
+    """What a stage backend may use besides the state."""
+
+    stage: str
+    config: PipelineConfig
+    workdir: Path
+    out_dir: Path | None
+    report: Report
+    check_cancel: Callable[[], None]
+
+    @property
+    def library(self) -> AssetLibrary:
+        """The asset library the config selects (`generate.library`; the shipped one by
+        default): the generator's candidates and the size and placement priors of labels
+        all come from it."""
+        from pipeline.assets import library_for
+
+        return library_for(self.config.generate.library)
+
+    def objects(
+        self, state: PipelineState, only_placeable: bool = True, span: tuple[float, float] = (0.0, 1.0)
+    ) -> Iterator[tuple[int, int, ObjectResult]]:
+        """Iterate (index, total, ObjectResult) with progress and cancellation checks;
+        span: the part of the stage's progress the loop covers (a stage of two passes)."""
+        items = [o for o in state.objects.values() if not only_placeable or o.status != "failed"]
+        lo, hi = span
+        for k, obj in enumerate(items):
+            self.check_cancel()
+            self.report(lo + (hi - lo) * k / max(len(items), 1), obj.name, k, len(items))
+            yield k, len(items), obj
+
+
+StageFunction = Callable[[PipelineState, StageContext], StageOutput]
+
+
+def asset_mesh(obj: ObjectResult) -> trimesh.Trimesh:
+    """The object's asset mesh (local frame); a Pano3DError, which fails that object in
+    `run_per_object`, when the generate stage produced none."""
+    if obj.asset is None or obj.asset.mesh is None:
+        raise Pano3DError("no asset mesh (the generate stage did not produce one)")
+    return obj.asset.mesh
+
+
+def placement(obj: ObjectResult) -> np.ndarray:
+    """The object's (4, 4) local-to-world T; a Pano3DError when no aligner placed it."""
+    if obj.T is None:
+        raise Pano3DError("not placed (the align stage did not place it)")
+    return obj.T
+
+
+def run_per_object(
+    ctx: StageContext, state: PipelineState, fn: Callable[[ObjectResult], None], span: tuple[float, float] = (0.0, 1.0)
+) -> None:
+    """Apply fn to every not-yet-failed object; an exception fails that object only.
+    span: as in StageContext.objects."""
+    for _, _, obj in ctx.objects(state, span=span):
+        t = time.perf_counter()
+        try:
+            fn(obj)
+        except Pano3DError as exc:
+            obj.fail(ctx.stage, str(exc))
+        except Exception as exc:  # per-object isolation: one bad object never aborts the scene
+            obj.fail(ctx.stage, f"{type(exc).__name__}: {exc}")
+        obj.seconds[ctx.stage] = round(obj.seconds.get(ctx.stage, 0.0) + time.perf_counter() - t, 4)
