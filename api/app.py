@@ -3,14 +3,13 @@ PANO3D_* environment) or `pano3d serve`."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
-from starlette.exceptions import HTTPException
 from starlette.routing import BaseRoute, Match, Mount, Route
 from starlette.types import Scope
 
@@ -66,7 +65,7 @@ def _routes(routes: list[BaseRoute]) -> Iterator[BaseRoute]:
         yield from _routes(inner.routes) if inner is not None else (route,)
 
 
-async def _method_not_allowed(request: Request, _: HTTPException) -> JSONResponse:
+async def _method_not_allowed(request: Request, _: Exception) -> JSONResponse:
     allow = ", ".join(allowed_methods(request.app, request.scope))
     return JSONResponse(
         {
@@ -86,7 +85,7 @@ def create_app(
     install_pillow_limits(settings.max_image_pixels)
 
     @asynccontextmanager
-    async def lifespan(app: FastAPI):
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.services = Services.create(settings)
         try:
             yield

@@ -14,7 +14,7 @@ from worker.settings import DEFAULT_DATA_DIR, ENV_PREFIX
 DEFAULT_SERVER = "http://127.0.0.1:8000"
 
 
-def add_parser(sub) -> None:
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "serve",
         help="run the web service: API, a worker and (if needed) an embedded Redis",

@@ -4,6 +4,7 @@ connection) and download the results."""
 
 from __future__ import annotations
 
+import argparse
 import io
 import json
 import sys
@@ -12,6 +13,7 @@ import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
+from typing import Any
 
 import httpx
 
@@ -30,7 +32,9 @@ class SseEvent:
 
 def iter_sse(lines: Iterator[str]) -> Iterator[SseEvent]:
     """Parse a text/event-stream (comments skipped, multi-line data joined)."""
-    eid, event, data = None, "message", []
+    eid: str | None = None
+    event = "message"
+    data: list[str] = []
     for line in lines:
         if line == "":
             if data:
@@ -58,7 +62,7 @@ def zip_folder(folder: Path) -> bytes:
     return buf.getvalue()
 
 
-def _files(args) -> tuple[list[tuple[str, tuple[str, bytes]]], dict[str, str]]:
+def _files(args: argparse.Namespace) -> tuple[list[tuple[str, tuple[str, bytes]]], dict[str, str]]:
     source = Path(args.source)
     if not source.exists():
         raise Pano3DError(f"{source} does not exist; give a panorama image, a scene folder or a scene zip")
@@ -82,7 +86,7 @@ def _files(args) -> tuple[list[tuple[str, tuple[str, bytes]]], dict[str, str]]:
     return files, data
 
 
-def submit(args) -> int:
+def submit(args: argparse.Namespace) -> int:
     server = args.server.rstrip("/")
     headers = {"Authorization": f"Bearer {args.api_key}"} if args.api_key else {}
     # Redirects are followed for S3 downloads (presigned URLs); httpx drops the
@@ -118,9 +122,9 @@ def submit(args) -> int:
         return 0 if final["status"] == "succeeded" else 1
 
 
-def _json_or_error(r: httpx.Response) -> dict:
+def _json_or_error(r: httpx.Response) -> dict[str, Any]:
     try:
-        body = r.json()
+        body: dict[str, Any] = r.json()
     except ValueError:
         raise Pano3DError(f"the service answered {r.status_code} without JSON: {r.text[:200]}") from None
     if r.status_code >= 400:
@@ -128,7 +132,7 @@ def _json_or_error(r: httpx.Response) -> dict:
     return body
 
 
-def follow(client: httpx.Client, job: dict) -> dict:
+def follow(client: httpx.Client, job: dict[str, Any]) -> dict[str, Any]:
     """Draw the job's progress until its done event; returns the final job object."""
     from pipeline.commands.compose import ProgressPrinter
     from pipeline.progress import ProgressEvent
@@ -147,7 +151,8 @@ def follow(client: httpx.Client, job: dict) -> dict:
                     if e.event == "progress":
                         printer(ProgressEvent(**json.loads(e.data)))
                     elif e.event == "done":
-                        return json.loads(e.data)
+                        final: dict[str, Any] = json.loads(e.data)
+                        return final
         except httpx.TransportError as exc:
             print(f"\nevent stream interrupted ({exc}); reconnecting", file=sys.stderr)
             time.sleep(min(2**attempt, 10) * 0.5)
@@ -156,7 +161,7 @@ def follow(client: httpx.Client, job: dict) -> dict:
     )
 
 
-def _report(job: dict) -> None:
+def _report(job: dict[str, Any]) -> None:
     for o in job["objects"]:
         note = o["error"] or o["source"] or ""
         print(f"  {o['name']:<24} {o['label']:<16} {o['status']:<8} {note}")
@@ -166,7 +171,7 @@ def _report(job: dict) -> None:
         print(f"job {job['id']} {job['status']}: {len(job['outputs'])} files")
 
 
-def download(client: httpx.Client, job: dict, out: Path) -> None:
+def download(client: httpx.Client, job: dict[str, Any], out: Path) -> None:
     """Every output into `out` (the job's scene.zip, made on request, holds the same files)."""
     written = 0
     for f in job["outputs"]:

@@ -56,7 +56,8 @@ class IdempotencyStore:
                 "idempotency_key_reused",
                 "this Idempotency-Key was used with a different request body; use a new key per request",
             )
-        return record["job_id"]
+        job_id: str = record["job_id"]
+        return job_id
 
     @contextmanager
     def claim(self, key: str | None, fingerprint: str) -> Iterator[str | None]:

@@ -27,7 +27,7 @@ import struct
 import warnings
 import zlib
 from dataclasses import dataclass
-from typing import BinaryIO
+from typing import IO
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
@@ -73,7 +73,7 @@ def sniff(head: bytes) -> str | None:
     return None
 
 
-def image_info(what: str, f: BinaryIO, allowed: tuple[str, ...], max_pixels: int) -> ImageInfo:
+def image_info(what: str, f: IO[bytes], allowed: tuple[str, ...], max_pixels: int) -> ImageInfo:
     """Format and size of the image in `f` (left at its start); 415 for another format or
     a header that does not parse, 422 `image_too_large` over `max_pixels`."""
     head = f.read(64)
@@ -114,7 +114,7 @@ def check_two_to_one(what: str, info: ImageInfo, tolerance: float, code: str, ru
         )
 
 
-def _pillow_check(f: BinaryIO, ext: str) -> tuple[int, int]:
+def _pillow_check(f: IO[bytes], ext: str) -> tuple[int, int]:
     """(width, height) of a complete PNG, JPEG or WebP; raises on a damaged or truncated one."""
     with Image.open(f, formats=[_PILLOW_FORMATS[ext]]) as im:
         width, height = im.size
@@ -151,7 +151,7 @@ def _png_raw_size(width: int, height: int, depth: int, colour: int, interlace: i
     return total
 
 
-def _png_data_complete(f: BinaryIO) -> None:
+def _png_data_complete(f: IO[bytes]) -> None:
     """ValueError unless the PNG's IDAT stream inflates to exactly the rows its header
     promises (inflated in bounded pieces, kept nowhere)."""
     f.seek(8)
@@ -176,7 +176,7 @@ def _png_data_complete(f: BinaryIO) -> None:
         raise ValueError("PNG image data is incomplete")
 
 
-def _exr_size(f: BinaryIO) -> tuple[int, int]:
+def _exr_size(f: IO[bytes]) -> tuple[int, int]:
     """(width, height) of the data window of an OpenEXR header; ValueError when there is none."""
     data = f.read(_EXR_HEADER)
     pos = 8  # magic and version
@@ -203,15 +203,14 @@ def _too_large(what: str, size: tuple[int, int] | None, max_pixels: int) -> ApiE
     )
 
 
-def _pixels(f: BinaryIO) -> tuple[np.ndarray, str]:
+def _pixels(f: IO[bytes]) -> tuple[np.ndarray, str]:
     """The decoded pixels of a PNG (already checked) and its Pillow mode; palettes expanded."""
-    with Image.open(f) as im:
-        if im.mode == "P":
-            im = im.convert("RGBA" if "transparency" in im.info else "RGB")
+    with Image.open(f) as opened:
+        im = opened.convert("RGBA" if "transparency" in opened.info else "RGB") if opened.mode == "P" else opened
         return np.asarray(im), im.mode
 
 
-def mask_has_inside(f: BinaryIO) -> bool:
+def mask_has_inside(f: IO[bytes]) -> bool:
     """Whether a mask PNG has a pixel inside: its brightest colour channel > 127 (of 255,
     or the same level of 16 bits), and its alpha > 127 where it has one."""
     px, mode = _pixels(f)
@@ -226,7 +225,7 @@ def mask_has_inside(f: BinaryIO) -> bool:
     return bool(inside.any())
 
 
-def label_ids(f: BinaryIO) -> int:
+def label_ids(f: IO[bytes]) -> int:
     """How many instance ids (non-zero values) a label map PNG holds."""
     px, _ = _pixels(f)
     ids = px[..., 0] if px.ndim == 3 else px
@@ -237,7 +236,7 @@ class DepthError(ValueError):
     """Depth values the pipeline would refuse; the message says why."""
 
 
-def depth_values(what: str, f: BinaryIO, ext: str) -> np.ndarray | None:
+def depth_values(what: str, f: IO[bytes], ext: str) -> np.ndarray | None:
     """(h, w) float32 metres (NaN unknown) of a depth .npy or 16-bit PNG, checked as the
     pipeline checks them; None for EXR (Pillow cannot decode it; the worker checks it)."""
     if ext == "exr":

@@ -97,7 +97,7 @@ class KeyRing:
         self._stamp: tuple[int, int] | None = None
         self._checked = 0.0
         if path is not None:
-            self._load(self._read_stamp())
+            self._load(path, self._read_stamp(path))
 
     @property
     def enabled(self) -> bool:
@@ -118,33 +118,35 @@ class KeyRing:
             return None
         return record
 
-    def _read_stamp(self) -> tuple[int, int]:
+    @staticmethod
+    def _read_stamp(path: Path) -> tuple[int, int]:
         try:
-            st = self.path.stat()
+            st = path.stat()
         except OSError as exc:
             raise Pano3DError(
-                f"keys file {self.path} cannot be read ({exc.strerror}); create it with "
+                f"keys file {path} cannot be read ({exc.strerror}); create it with "
                 "`pano3d keys create | tee /dev/stderr | tail -n 1 >> FILE`"
             ) from None
         return st.st_mtime_ns, st.st_size
 
-    def _load(self, stamp: tuple[int, int]) -> None:
+    def _load(self, path: Path, stamp: tuple[int, int]) -> None:
         try:
-            text = self.path.read_text()
+            text = path.read_text()
         except OSError as exc:
-            raise Pano3DError(f"keys file {self.path} cannot be read ({exc.strerror})") from None
-        self._keys = parse_keys(text, str(self.path))
+            raise Pano3DError(f"keys file {path} cannot be read ({exc.strerror})") from None
+        self._keys = parse_keys(text, str(path))
         self._stamp = stamp
 
     def _maybe_reload(self) -> None:
         now = time.monotonic()
-        if self.path is None or now - self._checked < RELOAD_INTERVAL:
+        path = self.path
+        if path is None or now - self._checked < RELOAD_INTERVAL:
             return
         self._checked = now
         try:
-            stamp = self._read_stamp()
+            stamp = self._read_stamp(path)
             if stamp != self._stamp:
-                self._load(stamp)
+                self._load(path, stamp)
                 log.info("keys file %s reloaded: %d keys", self.path, len(self._keys))
         except Pano3DError as exc:
             log.error("%s; keeping the %d keys read before", exc, len(self._keys))

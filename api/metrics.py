@@ -6,9 +6,11 @@ that run the stages are not the process that is scraped.
 
 from __future__ import annotations
 
+from typing import get_args
+
 import redis
 
-from worker.jobs import STAGE_COUNT, STAGE_SECONDS, STATUS_COUNTS
+from worker.jobs import STAGE_COUNT, STAGE_SECONDS, STATUS_COUNTS, text
 from worker.queue import CPU_QUEUE, GPU_QUEUE
 from worker.schemas import JobStatus
 
@@ -22,9 +24,9 @@ def _label(value: str) -> str:
 
 
 def render_metrics(client: redis.Redis, workers: int) -> str:
-    statuses = {k.decode(): int(v) for k, v in client.hgetall(STATUS_COUNTS).items()}
-    seconds = {k.decode(): float(v) for k, v in client.hgetall(STAGE_SECONDS).items()}
-    counts = {k.decode(): int(v) for k, v in client.hgetall(STAGE_COUNT).items()}
+    statuses = {text(k): int(v) for k, v in client.hgetall(STATUS_COUNTS).items()}
+    seconds = {text(k): float(v) for k, v in client.hgetall(STAGE_SECONDS).items()}
+    counts = {text(k): int(v) for k, v in client.hgetall(STAGE_COUNT).items()}
     with client.pipeline(transaction=False) as p:
         for queue in (CPU_QUEUE, GPU_QUEUE):
             for suffix in _PRIORITY_SUFFIXES:
@@ -33,7 +35,7 @@ def render_metrics(client: redis.Redis, workers: int) -> str:
     n = len(_PRIORITY_SUFFIXES)
     depth = {CPU_QUEUE: sum(lengths[:n]), GPU_QUEUE: sum(lengths[n:])}
     lines = ["# HELP pano3d_jobs Jobs by status.", "# TYPE pano3d_jobs gauge"]
-    lines += [f'pano3d_jobs{{status="{s}"}} {statuses.get(s, 0)}' for s in JobStatus.__args__]
+    lines += [f'pano3d_jobs{{status="{s}"}} {statuses.get(s, 0)}' for s in get_args(JobStatus)]
     lines += [
         "# HELP pano3d_queue_depth Jobs waiting in a Celery queue (not yet taken by a worker).",
         "# TYPE pano3d_queue_depth gauge",

@@ -15,7 +15,7 @@ import json
 
 from api.errors import ApiError
 from api.services import Services
-from worker.jobs import owner_index, record_key
+from worker.jobs import owner_index, record_key, text
 
 GIB = 1024**3
 
@@ -25,7 +25,8 @@ def stored_bytes(svc: Services, owner: str) -> int:
     ids = svc.redis.zrange(owner_index(owner), 0, -1)
     with svc.redis.pipeline(transaction=False) as p:
         for raw in ids:
-            p.hmget(record_key(raw.decode()), "status", "inputs", "outputs")
+            # without withscores the reply is members only; redis-py's type adds (member, score) pairs
+            p.hmget(record_key(text(raw)), "status", "inputs", "outputs")  # type: ignore[arg-type]
         rows = p.execute()
     total = 0
     for status, *lists in rows:

@@ -23,6 +23,7 @@ import signal
 import subprocess
 import sys
 from pathlib import Path
+from types import FrameType
 
 import uvicorn
 
@@ -42,7 +43,7 @@ class _Stop(Exception):
     """A stop signal arrived outside uvicorn's own handling."""
 
 
-def _raise_stop(signum, frame) -> None:
+def _raise_stop(signum: int, frame: FrameType | None) -> None:
     raise _Stop(signal.Signals(signum).name)
 
 
@@ -141,7 +142,7 @@ def serve(
             ]
             env = {**os.environ, **settings.to_env()}
 
-            def start_worker() -> subprocess.Popen:
+            def start_worker() -> subprocess.Popen[bytes]:
                 return spawn(command, env=env)
 
             worker = Child("worker", start_worker, start_worker(), cleanup=kill_group)

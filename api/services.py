@@ -12,11 +12,13 @@ from __future__ import annotations
 import asyncio
 import logging
 from dataclasses import dataclass
+from typing import Any
 
 import redis
 import redis.asyncio as aioredis
 from celery import Celery
 from fastapi import Request
+from redis.asyncio.connection import AbstractConnection
 
 from api.keys import KeyRing
 from api.ratelimit import RateLimiter
@@ -37,9 +39,12 @@ class PoolBusy(redis.exceptions.MaxConnectionsError):
 class WaitingPool(aioredis.BlockingConnectionPool):
     """A bounded pool whose full state is told apart from an unreachable Redis."""
 
-    async def get_connection(self, *args, **kwargs):
+    async def get_connection(self, *args: Any, **kwargs: Any) -> AbstractConnection:
         try:
-            return await super().get_connection(*args, **kwargs)
+            # redis-py leaves BlockingConnectionPool.get_connection unannotated (through super(),
+            # untyped_calls_exclude does not reach it)
+            connection: AbstractConnection = await super().get_connection(*args, **kwargs)  # type: ignore[no-untyped-call]
+            return connection
         except redis.ConnectionError as exc:
             if isinstance(exc.__cause__, asyncio.TimeoutError):  # no free connection in time
                 raise PoolBusy(
@@ -57,6 +62,7 @@ class Services:
     settings: Settings
     redis: redis.Redis  # sync client: handlers that run in the thread pool
     aredis: aioredis.Redis  # async client of requests: job reads, the rate limit
+    requests_pool: WaitingPool  # aredis's connections
     stream_redis: aioredis.Redis  # async client of event streams only
     jobs: JobStore
     events: AsyncEventReader
@@ -96,6 +102,7 @@ class Services:
             settings,
             client,
             aclient,
+            requests,
             sclient,
             JobStore(client, settings.event_stream_maxlen, settings.event_retention),
             AsyncEventReader(sclient),
@@ -108,7 +115,7 @@ class Services:
 
     def request_pool(self) -> str:
         """For /readyz: how full the requests' Redis pool is."""
-        pool = self.aredis.connection_pool
+        pool = self.requests_pool
         return f"{pool.in_use} of {pool.max_connections} connections in use"
 
     async def close(self) -> None:
@@ -119,4 +126,5 @@ class Services:
 
 def services(request: Request) -> Services:
     """FastAPI dependency: the app's Services."""
-    return request.app.state.services
+    svc: Services = request.app.state.services
+    return svc

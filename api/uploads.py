@@ -20,7 +20,7 @@ import io
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Any, BinaryIO
+from typing import IO, Any
 
 from starlette.datastructures import FormData, UploadFile
 
@@ -62,7 +62,7 @@ class Part:
     slot: str
     filename: str | None
     stored_as: str
-    data: BinaryIO
+    data: IO[bytes]
     size: int
     sha256: str
 
@@ -125,12 +125,12 @@ class _Checker:
         self.max_instances = max_instances
         self.zip_masks: dict[str, int] = {}  # masks per view folder of a scene zip
 
-    def panorama(self, what: str, f: BinaryIO) -> str:
+    def panorama(self, what: str, f: IO[bytes]) -> str:
         info = image_info(what, f, PANORAMA_FORMATS, self.max_pixels)
         check_two_to_one(what, info, self.tolerance, "not_equirectangular", _PANORAMA_RULE)
         return info.ext
 
-    def mask(self, what: str, f: BinaryIO, inside: bool = True) -> str:
+    def mask(self, what: str, f: IO[bytes], inside: bool = True) -> str:
         """Checks a mask (or, inside=False, a label map): format, shape and, for a
         mask, at least one pixel inside (the pipeline's rule: brightest channel > 127)."""
         info = image_info(what, f, ("png",), self.max_pixels)
@@ -148,7 +148,7 @@ class _Checker:
                 )
         return info.ext
 
-    def depth(self, what: str, f: BinaryIO) -> str:
+    def depth(self, what: str, f: IO[bytes]) -> str:
         head = f.read(8)
         f.seek(0)
         if head.startswith(b"\x93NUMPY"):
@@ -181,7 +181,7 @@ class _Checker:
             )
         return ext
 
-    def label_map(self, what: str, f: BinaryIO) -> str:
+    def label_map(self, what: str, f: IO[bytes]) -> str:
         ext = self.mask(what, f, inside=False)
         try:
             n = label_ids(f)
@@ -203,7 +203,7 @@ class _Checker:
                 "too_many_instances",
             )
 
-    def zipped(self, kind: str, name: str, f: BinaryIO) -> None:
+    def zipped(self, kind: str, name: str, f: IO[bytes]) -> None:
         check = {"panorama": self.panorama, "mask": self.mask, "depth": self.depth}[kind]
         check(f"scene zip member {name!r}", f)
         parts = name.split("/")
@@ -211,9 +211,9 @@ class _Checker:
             self.zip_masks[parts[-2]] = self.zip_masks.get(parts[-2], 0) + 1
 
 
-def _read_part(value: UploadFile | str) -> tuple[BinaryIO, int, str]:
+def _read_part(value: UploadFile | str) -> tuple[IO[bytes], int, str]:
     """(file object at 0, size, sha256) of an uploaded file or text field."""
-    f: BinaryIO = value.file if isinstance(value, UploadFile) else io.BytesIO(value.encode())
+    f: IO[bytes] = value.file if isinstance(value, UploadFile) else io.BytesIO(value.encode())
     f.seek(0)
     h, size = hashlib.sha256(), 0
     for chunk in iter(lambda: f.read(1 << 20), b""):
@@ -223,7 +223,7 @@ def _read_part(value: UploadFile | str) -> tuple[BinaryIO, int, str]:
     return f, size, h.hexdigest()
 
 
-def _json_value(slot: str, f: BinaryIO) -> Any:
+def _json_value(slot: str, f: IO[bytes]) -> Any:
     try:
         return loads_finite(f.read().decode("utf-8"))
     except (UnicodeDecodeError, ValueError) as exc:  # JSONDecodeError is a ValueError
@@ -260,7 +260,7 @@ def parse_scene_form(form: FormData, settings: Settings) -> SceneUpload:
     return SceneUpload(parts, queue, options)
 
 
-def _check_combination(values: dict[str, list]) -> None:
+def _check_combination(values: dict[str, list[Any]]) -> None:
     if ("panorama" in values) == ("scene" in values):
         raise invalid("send either a panorama (with masks, label_map, coco or boxes) or a scene zip")
     sources = [s for s in MASK_SOURCES if s in values]

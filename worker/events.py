@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import redis.asyncio as aioredis
 
-from worker.jobs import events_key, record_key
+from worker.jobs import events_key, record_key, text
 
 _STREAM_ID = re.compile(r"^\d{1,20}-\d{1,20}$")
 #: Read position before the first entry.
@@ -38,11 +38,13 @@ class AsyncEventReader:
 
     async def read(self, job_id: str, after: str, block_ms: int | None = None, count: int = 100) -> list[StreamEvent]:
         """Entries after `after`; with block_ms, wait up to that long for the first one."""
-        reply = await self.r.xread({events_key(job_id): after}, count=count, block=block_ms)
+        # [(stream key, [(entry id, {field: value})])]: redis-py types the reply of RESP2 and
+        # RESP3 at once; this client speaks RESP2.
+        reply: list[tuple[bytes, list[tuple[bytes, dict[bytes, bytes]]]]] = await self.r.xread(  # type: ignore[assignment]
+            {events_key(job_id): after}, count=count, block=block_ms
+        )
         return [
-            StreamEvent(eid.decode(), f[b"type"].decode(), f[b"data"].decode())
-            for _, entries in reply
-            for eid, f in entries
+            StreamEvent(text(eid), text(f[b"type"]), text(f[b"data"])) for _, entries in reply for eid, f in entries
         ]
 
     async def stream_exists(self, job_id: str) -> bool:
@@ -50,4 +52,5 @@ class AsyncEventReader:
 
     async def status(self, job_id: str) -> str | None:
         """The job's current status (None: no record)."""
-        return json.loads(await self.r.hget(record_key(job_id), "status") or "null")
+        status: str | None = json.loads(await self.r.hget(record_key(job_id), "status") or "null")
+        return status

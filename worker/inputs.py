@@ -13,12 +13,16 @@ from __future__ import annotations
 import re
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from pipeline.config import PipelineConfig
 from pipeline.errors import Pano3DError
 from worker.scenezip import ZipLimits, extract_scene_zip, unpacked_size
 from worker.schemas import Job, TextRequestInfo
 from worker.storage import Storage, check_free_space, job_key
+
+if TYPE_CHECKING:
+    from pipeline.scene import SceneInputs
 
 #: A mask upload's file name: the instance name + .png (conventions, scene folders).
 MASK_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}\.png$")
@@ -62,7 +66,7 @@ def prepare_inputs(
     on_text: Callable[[TextRequestInfo], None],
     zip_limits: ZipLimits,
     disk_reserve: int = 0,
-):
+) -> SceneInputs:
     """SceneInputs of `job`, its files copied (or, for text, rendered) into `folder`;
     their warnings and errors name the files as uploaded.
 
@@ -91,11 +95,13 @@ def _prepare(
     on_text: Callable[[TextRequestInfo], None],
     zip_limits: ZipLimits,
     disk_reserve: int,
-):
+) -> SceneInputs:
     from pipeline.io import load_inputs
 
     kwargs: dict[str, str] = {}
     if job.kind == "text":
+        if job.text is None:
+            raise Pano3DError("a text job without its text request")
         source = render_prompt(job.text, folder / "scene", on_text)
     else:
         source = None

@@ -29,12 +29,13 @@ import json
 import re
 import secrets
 import time
-from collections.abc import Collection
+from collections.abc import Collection, Mapping
 from datetime import UTC, datetime
 from typing import Any
 
 import redis
 import redis.asyncio as aioredis
+from redis.typing import EncodableT, FieldT
 
 from worker.schemas import TERMINAL, Job, job_urls
 
@@ -96,11 +97,17 @@ def is_job_id(text: str) -> bool:
     return bool(_JOB_ID.match(text))
 
 
+def text(reply: bytes | str) -> str:
+    """A Redis reply as text. The service's clients leave replies undecoded (bytes);
+    redis-py's types cannot tell such a client from a decoding one."""
+    return reply.decode() if isinstance(reply, bytes) else reply
+
+
 def now_iso() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
-def _encode(fields: dict[str, Any]) -> dict[str, str]:
+def _encode(fields: dict[str, Any]) -> dict[FieldT, EncodableT]:
     return {k: json.dumps(v, separators=(",", ":")) for k, v in fields.items()}
 
 
@@ -141,7 +148,7 @@ class JobStore:
         """Newest first (of one owner's jobs, or all); returns (jobs, cursor of the next page or None)."""
         high = f"({cursor}" if cursor else "+"
         index = JOBS_INDEX if owner is None else owner_index(owner)
-        ids = [i.decode() for i in self.r.zrevrangebylex(index, high, "-", start=0, num=limit + 1)]
+        ids = [text(i) for i in self.r.zrevrangebylex(index, high, "-", start=0, num=limit + 1)]
         page, more = ids[:limit], len(ids) > limit
         jobs = [j for j in (self.get(i) for i in page) if j is not None]
         return jobs, (page[-1] if more and page else None)
@@ -163,7 +170,7 @@ class JobStore:
         self,
         job_id: str,
         status: str,
-        event: dict | None = None,
+        event: dict[str, Any] | None = None,
         expect: Collection[str] | None = None,
         unless_canceled: bool = False,
         **fields: Any,
@@ -186,7 +193,7 @@ class JobStore:
                         raise KeyError(f"job {job_id} does not exist")
                     if unless_canceled and p.exists(cancel_key(job_id)):
                         return None
-                    current = {k.decode(): json.loads(v) for k, v in raw.items()}
+                    current = {text(k): json.loads(v) for k, v in raw.items()}
                     if expect is not None and current["status"] not in expect:
                         return None  # leaving the block unwatches
                     job = Job.model_validate(current | json.loads(json.dumps(fields, default=_jsonable)))
@@ -210,11 +217,12 @@ class JobStore:
                 except redis.WatchError:
                     continue
 
-    def append_event(self, job_id: str, kind: str, data: dict) -> str:
+    def append_event(self, job_id: str, kind: str, data: dict[str, Any]) -> str:
         """Append one event to the job's stream; returns its stream id."""
-        return self._append(self.r, job_id, kind, data).decode()
+        return text(self._append(self.r, job_id, kind, data))
 
-    def _append(self, target, job_id: str, kind: str, data: dict):
+    def _append(self, target: redis.Redis | redis.client.Pipeline, job_id: str, kind: str, data: dict[str, Any]) -> Any:
+        """XADD on the client (the reply: the new id) or queued on a transaction's pipeline."""
         return target.xadd(
             events_key(job_id),
             {"type": kind, "data": json.dumps(data, separators=(",", ":"))},
@@ -267,10 +275,10 @@ async def get_job_async(client: aioredis.Redis, job_id: str) -> Job | None:
     return _decode(await client.hgetall(record_key(job_id)) if is_job_id(job_id) else {})
 
 
-def _decode(raw: dict[bytes, bytes]) -> Job | None:
+def _decode(raw: Mapping[bytes | str, bytes | str] | Mapping[bytes, bytes]) -> Job | None:
     if not raw:
         return None
-    return Job.model_validate({k.decode(): json.loads(v) for k, v in raw.items()})
+    return Job.model_validate({text(k): json.loads(v) for k, v in raw.items()})
 
 
 def _jsonable(value: Any) -> Any:

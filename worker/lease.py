@@ -29,7 +29,7 @@ from pathlib import Path
 
 import redis
 
-from worker.jobs import lease_key
+from worker.jobs import lease_key, text
 
 log = logging.getLogger("pano3d.worker")
 
@@ -90,7 +90,7 @@ class Lease:
         """Take the lease (and start renewing it); False when someone else holds it."""
         if not self.r.set(self.key, self.token, nx=True, px=self.ttl_ms):
             held = self.r.get(self.key)
-            if held is None or not holder_is_gone(held.decode()):
+            if held is None or not holder_is_gone(text(held)):
                 return False
             # Compare-and-delete: only that dead holder's lease goes, then it is taken as usual.
             if not self._release(keys=[self.key], args=[held]) or not self.r.set(
@@ -100,7 +100,7 @@ class Lease:
             log.warning(
                 "job %s: its lease holder %s no longer runs; taking the job over",
                 self.job_id,
-                held.decode().split("|")[0],
+                text(held).split("|")[0],
             )
             self.took_over = True
         self._thread = threading.Thread(target=self._keep, name=f"pano3d-lease-{self.job_id}", daemon=True)

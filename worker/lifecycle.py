@@ -8,6 +8,7 @@ import json
 import logging
 import os
 import threading
+from typing import Any
 
 import redis
 from celery.signals import worker_process_init, worker_ready, worker_shutdown
@@ -19,8 +20,8 @@ from worker.sweeper import Sweeper
 log = logging.getLogger("pano3d.worker")
 
 
-@worker_process_init.connect
-def _preload(**_) -> None:
+@worker_process_init.connect  # type: ignore[untyped-decorator]  # celery ships no type information
+def _preload(**_: object) -> None:
     """Import the pipeline and its default backends in each child, once, so the first
     job does not pay for it and nothing CUDA-related exists before the fork."""
     try:
@@ -78,8 +79,8 @@ _heartbeat: Heartbeat | None = None
 _sweeper: Sweeper | None = None
 
 
-@worker_ready.connect
-def _start_heartbeat(sender, **_) -> None:
+@worker_ready.connect  # type: ignore[untyped-decorator]  # celery ships no type information
+def _start_heartbeat(sender: Any, **_: object) -> None:  # sender: the celery WorkController
     global _heartbeat, _sweeper
     settings = Settings.from_env()
     queues = sorted(q.name for q in sender.app.amqp.queues.consume_from.values())
@@ -89,8 +90,8 @@ def _start_heartbeat(sender, **_) -> None:
     _sweeper.start()
 
 
-@worker_shutdown.connect
-def _stop_heartbeat(**_) -> None:
+@worker_shutdown.connect  # type: ignore[untyped-decorator]  # celery ships no type information
+def _stop_heartbeat(**_: object) -> None:
     if _sweeper is not None:
         _sweeper.stop()
     if _heartbeat is not None:

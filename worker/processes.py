@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 _PR_SET_PDEATHSIG = 1
 
@@ -20,17 +21,18 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec
     # Linux only: the kernel sends SIGTERM to the child when its parent dies, even by
     # SIGKILL, so `pano3d serve` never leaves an orphaned Redis or worker behind. The
     # "parent" is the thread that started the child: that thread must outlive it.
-    _prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    if _prctl is not None:
+        _prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
-def spawn(args: Sequence[str], **kwargs) -> subprocess.Popen:
+def spawn(args: Sequence[str], **kwargs: Any) -> subprocess.Popen[bytes]:
     """Start a child in its own session (a terminal's Ctrl-C reaches only the parent,
     which then stops the children in order) that dies with its parent on Linux."""
     preexec = _die_with_parent if sys.platform.startswith("linux") else None
     return subprocess.Popen(list(args), start_new_session=True, preexec_fn=preexec, **kwargs)
 
 
-def stop(proc: subprocess.Popen, steps: Sequence[tuple[int, float]]) -> int | None:
+def stop(proc: subprocess.Popen[bytes], steps: Sequence[tuple[int, float]]) -> int | None:
     """Send each (signal, seconds to wait) in turn until the process has exited, then
     SIGKILL; returns its exit code."""
     for sig, wait in steps:

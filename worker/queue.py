@@ -7,10 +7,15 @@ The worker's app is `worker.celery_app.app`; the API builds its own producer wit
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from celery import Celery
 from kombu import Exchange, Queue
 
 from worker.settings import Settings
+
+if TYPE_CHECKING:
+    from pipeline.config import PipelineConfig
 
 #: The task that runs one job; the API sends it by this name.
 RUN_JOB = "pano3d.run_job"
@@ -57,7 +62,7 @@ def make_celery(settings: Settings) -> Celery:
     return app
 
 
-def queue_for(config) -> str:
+def queue_for(config: PipelineConfig) -> str:
     """`gpu` when any backend the config selects declares `device="cuda"`, else `cpu`.
 
     Raises Pano3DError naming the alternatives when a backend name is unknown, so a

@@ -3,6 +3,8 @@ and updates the job record (current stage, overall progress, per-stage status)."
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from pipeline.progress import ProgressEvent
 from worker.jobs import JobStore
 from worker.schemas import StageState
@@ -19,7 +21,7 @@ _STAGE_STATUS = {
 class ProgressReporter:
     """The `progress` callback of `Pipeline.run` for one job."""
 
-    def __init__(self, jobs: JobStore, job_id: str, stages: list[StageState] = (), progress: float = 0.0):
+    def __init__(self, jobs: JobStore, job_id: str, stages: Sequence[StageState] = (), progress: float = 0.0):
         self.jobs = jobs
         self.job_id = job_id
         self.stages: dict[str, StageState] = {s.name: s for s in stages}

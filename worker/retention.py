@@ -12,7 +12,7 @@ import logging
 import time
 from datetime import datetime
 
-from worker.jobs import JOBS_INDEX, JobStore
+from worker.jobs import JOBS_INDEX, JobStore, text
 from worker.schemas import TERMINAL, Job
 from worker.storage import Storage, job_prefix
 
@@ -47,7 +47,7 @@ def sweep_expired(jobs: JobStore, storage: Storage, retention: int, now: float |
     high = f"(j_{int(cutoff * 1000):012x}"
     removed = []
     for raw in jobs.r.zrangebylex(JOBS_INDEX, "-", high, start=0, num=BATCH):
-        job = jobs.get(raw.decode())
+        job = jobs.get(text(raw))
         if job is None:  # an index entry without a record: nothing else to remove
             jobs.r.zrem(JOBS_INDEX, raw)
             continue

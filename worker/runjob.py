@@ -15,6 +15,7 @@ import logging
 import shutil
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from celery.exceptions import SoftTimeLimitExceeded
 
@@ -28,6 +29,10 @@ from worker.reporter import ProgressReporter
 from worker.scenezip import ZipLimits
 from worker.schemas import TERMINAL, Frame, Job, JobError, ObjectState, TextRequestInfo
 from worker.storage import InsufficientStorage, check_free_space, is_disk_full, job_prefix
+
+if TYPE_CHECKING:
+    from pipeline.config import PipelineConfig
+    from pipeline.scene import SceneInputs
 
 #: What `execute` returns for a delivery it did not run.
 DUPLICATE, LEASE_LOST, MISSING = "duplicate", "lease_lost", "missing"
@@ -79,7 +84,8 @@ def _execute(job_id: str, ctx: WorkerContext, lease: Lease) -> str:
         event={"message": f"attempt {attempt} of at most {ctx.settings.max_attempts}"},
     )
     if started is None:  # canceled through the API while this delivery was starting
-        return ctx.jobs.get(job_id).status
+        current = ctx.jobs.get(job_id)
+        return current.status if current is not None else MISSING
     try:
         return _run(job, ctx, area, lease)
     except Exception as exc:  # the job record must always end terminal, whatever broke
@@ -166,7 +172,9 @@ def _run(job: Job, ctx: WorkerContext, area: Path, lease: Lease) -> str:
     )
 
 
-def _prepare(job: Job, ctx: WorkerContext, area: Path, config, reporter: ProgressReporter):
+def _prepare(
+    job: Job, ctx: WorkerContext, area: Path, config: PipelineConfig, reporter: ProgressReporter
+) -> SceneInputs:
     """The SceneInputs; text jobs first render their panorama (reported as stage `text`)."""
     from worker.inputs import prepare_inputs
 
@@ -182,13 +190,16 @@ def _prepare(job: Job, ctx: WorkerContext, area: Path, config, reporter: Progres
 
     def on_text(text: TextRequestInfo) -> None:
         ctx.jobs.update(job.id, text=text.model_dump(mode="json"))
-        placed = len(text.parsed["labels"]) - len(text.parsed["not_placed"])
+        parsed = text.parsed
+        if parsed is None:  # called once the prompt's layout is known, so never
+            raise Pano3DError("the text request reached the worker unparsed")
+        placed = len(parsed["labels"]) - len(parsed["not_placed"])
         reporter(
             ProgressEvent(
                 "text",
                 "finished",
                 0.0,
-                f"{text.parsed['room_type']}, {placed} objects",
+                f"{parsed['room_type']}, {placed} objects",
                 elapsed=round(time.perf_counter() - t0, 3),
             )
         )
@@ -196,7 +207,7 @@ def _prepare(job: Job, ctx: WorkerContext, area: Path, config, reporter: Progres
     return prepare_inputs(job, ctx.storage, folder, config, on_text=on_text, zip_limits=limits, disk_reserve=reserve)
 
 
-def _finish(ctx: WorkerContext, job_id: str, area: Path, status: str, **fields) -> str:
+def _finish(ctx: WorkerContext, job_id: str, area: Path, status: str, **fields: Any) -> str:
     active = {"queued", "running"}
     # A cancel asked for at any moment before the job ends wins over its success (in
     # one transaction with the cancel flag: the API's 202 "stopping" always holds).

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import BinaryIO
+from typing import IO, Any
 
 import boto3
 from boto3.s3.transfer import TransferConfig
@@ -53,8 +53,8 @@ class S3Storage(Storage):
     def __init__(
         self,
         bucket: str,
-        client,
-        presigner,
+        client: Any,  # boto3 S3 clients (untyped)
+        presigner: Any,
         presign_seconds: int,
         transfer: TransferConfig,
         create_bucket: bool = False,
@@ -68,6 +68,8 @@ class S3Storage(Storage):
 
     @classmethod
     def from_settings(cls, settings: Settings) -> S3Storage:
+        if not settings.s3_bucket:  # Settings refuses storage "s3" without one
+            raise StorageError("S3 storage needs a bucket (PANO3D_S3_BUCKET)")
         config = Config(
             signature_version="s3v4",
             s3={"addressing_style": settings.s3_addressing_style},
@@ -77,7 +79,7 @@ class S3Storage(Storage):
         )
         session = boto3.session.Session()  # sessions are not thread-safe; the clients made from one are
 
-        def client(endpoint: str | None):
+        def client(endpoint: str | None) -> Any:
             return session.client("s3", endpoint_url=endpoint, region_name=settings.s3_region, config=config)
 
         transfer = TransferConfig(
@@ -92,7 +94,7 @@ class S3Storage(Storage):
             settings.s3_create_bucket,
         )
 
-    def put(self, key: str, data: bytes | BinaryIO) -> ObjectInfo:
+    def put(self, key: str, data: bytes | IO[bytes]) -> ObjectInfo:
         check_key(key)
         with _errors(key):
             if isinstance(data, (bytes, bytearray, memoryview)):
@@ -115,7 +117,7 @@ class S3Storage(Storage):
         return self._chunks(key, body)
 
     @staticmethod
-    def _chunks(key: str, body) -> Iterator[bytes]:
+    def _chunks(key: str, body: Any) -> Iterator[bytes]:  # botocore's StreamingBody
         with _errors(key), body:
             yield from body.iter_chunks(CHUNK)
 
@@ -142,7 +144,7 @@ class S3Storage(Storage):
         return len(keys)
 
     def url(self, key: str, filename: str, content_type: str) -> str | None:
-        return self.presigner.generate_presigned_url(
+        signed: str = self.presigner.generate_presigned_url(
             "get_object",
             ExpiresIn=self.presign_seconds,
             Params={
@@ -152,6 +154,7 @@ class S3Storage(Storage):
                 "ResponseContentDisposition": f'attachment; filename="{filename}"',
             },
         )
+        return signed
 
     def check(self) -> None:
         """Readiness: the bucket answers; created here first when PANO3D_S3_CREATE_BUCKET is on."""

@@ -19,7 +19,7 @@ import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
-from typing import BinaryIO
+from typing import IO, BinaryIO
 
 from pipeline.errors import Pano3DError
 from worker.settings import Settings
@@ -103,7 +103,7 @@ class _Counter:
             ) from None
 
 
-def _open(source: str | Path | BinaryIO) -> zipfile.ZipFile:
+def _open(source: str | Path | IO[bytes]) -> zipfile.ZipFile:
     try:
         return zipfile.ZipFile(source)
     except (zipfile.BadZipFile, OSError):
@@ -163,7 +163,7 @@ def scene_root(names: list[str]) -> str:
 
 
 def check_scene_zip(
-    source: str | Path | BinaryIO, limits: ZipLimits, check_image: Callable[[str, str, BinaryIO], None] | None = None
+    source: str | Path | IO[bytes], limits: ZipLimits, check_image: Callable[[str, str, IO[bytes]], None] | None = None
 ) -> None:
     """SceneZipError unless `source` is a safe zip of one scene folder; `check_image(kind,
     name, file)` is called for each file in its panoramas/, masks/ and depth/ folders

@@ -8,6 +8,7 @@ the storage and the limits without a config file.
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Literal
 
@@ -121,7 +122,7 @@ class Settings(BaseModel):
 
     @field_validator("cors_origins", mode="before")
     @classmethod
-    def _comma_separated(cls, value):
+    def _comma_separated(cls, value: object) -> object:
         # The environment holds one string: "https://a.example,https://b.example".
         if isinstance(value, str):
             return [v.strip() for v in value.split(",") if v.strip()]
@@ -169,9 +170,11 @@ class Settings(BaseModel):
         return env
 
     @classmethod
-    def from_env(cls, environ: dict[str, str] | None = None, **overrides) -> Settings:
+    def from_env(cls, environ: Mapping[str, str] | None = None, **overrides: object) -> Settings:
         env = os.environ if environ is None else environ
-        values = {name: env[ENV_PREFIX + name.upper()] for name in cls.model_fields if ENV_PREFIX + name.upper() in env}
+        values: dict[str, object] = {
+            name: env[ENV_PREFIX + name.upper()] for name in cls.model_fields if ENV_PREFIX + name.upper() in env
+        }
         values.update({k: v for k, v in overrides.items() if v is not None})
         try:
             return cls.model_validate(values)
@@ -183,5 +186,5 @@ class Settings(BaseModel):
 ENV_PREFIX = "PANO3D_"
 
 
-def _env_name(loc: tuple) -> str:
+def _env_name(loc: tuple[int | str, ...]) -> str:
     return ENV_PREFIX + str(loc[0]).upper() if loc else "settings"

@@ -20,7 +20,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
+from typing import IO, BinaryIO
 
 from worker.settings import Settings
 
@@ -66,7 +66,7 @@ def check_free_space(path: str | Path, need: int, reserve: int, what: str) -> No
         )
 
 
-def is_disk_full(exc: BaseException) -> bool:
+def is_disk_full(exc: BaseException | None) -> bool:
     """True for a write that failed because the disk (or the user's quota) is full."""
     seen = set()
     while exc is not None and id(exc) not in seen:
@@ -112,7 +112,7 @@ class Storage(ABC):
     """Put, get, stream byte ranges, list, delete, and a direct URL where one exists."""
 
     @abstractmethod
-    def put(self, key: str, data: bytes | BinaryIO) -> ObjectInfo:
+    def put(self, key: str, data: bytes | IO[bytes]) -> ObjectInfo:
         """Store bytes or the rest of a binary file object under `key` (replacing it)."""
 
     def put_file(self, key: str, path: str | Path) -> ObjectInfo:
@@ -173,7 +173,7 @@ class LocalStorage(Storage):
     def _path(self, key: str) -> Path:
         return self.root / check_key(key)
 
-    def put(self, key: str, data: bytes | BinaryIO) -> ObjectInfo:
+    def put(self, key: str, data: bytes | IO[bytes]) -> ObjectInfo:
         path = self._path(key)
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".put-")

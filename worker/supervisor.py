@@ -33,9 +33,9 @@ class Child:
     """A supervised process: `start()` launches it, `cleanup(proc)` runs after it died."""
 
     name: str
-    start: Callable[[], subprocess.Popen]
-    proc: subprocess.Popen | None = None
-    cleanup: Callable[[subprocess.Popen], None] | None = None
+    start: Callable[[], subprocess.Popen[bytes]]
+    proc: subprocess.Popen[bytes] | None = None
+    cleanup: Callable[[subprocess.Popen[bytes]], None] | None = None
     restarts: int = 0
     last_exit: str | None = None
     delay: float = FIRST_DELAY
@@ -51,7 +51,7 @@ class Child:
         return True, f"running; restarted {self.restarts} time{'s' * (self.restarts > 1)} (last: {self.last_exit})"
 
 
-def kill_group(proc: subprocess.Popen) -> None:
+def kill_group(proc: subprocess.Popen[bytes]) -> None:
     """SIGKILL what is left of a dead child's process group (it was started in a session
     of its own, so its group id is its pid, which stays unused while members remain)."""
     try:

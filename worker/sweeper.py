@@ -31,7 +31,7 @@ from datetime import datetime
 import redis
 from celery import Celery
 
-from worker.jobs import PREFIX, RUNNING, JobStore, lease_key, now_iso, record_key
+from worker.jobs import PREFIX, RUNNING, JobStore, lease_key, now_iso, record_key, text
 from worker.lease import Lease, holder_name
 from worker.queue import CPU_QUEUE, GPU_QUEUE, RUN_JOB
 from worker.retention import sweep_expired
@@ -82,7 +82,7 @@ class Sweeper:
         """Recover every running job without a lease; returns their ids."""
         recovered = []
         for raw in self.client.smembers(RUNNING):
-            job_id = raw.decode()
+            job_id = text(raw)
             lease = Lease(self.client, job_id, self.settings.lease_ttl, holder_name("sweeper"))
             if not lease.acquire():
                 continue  # a live worker (or another sweeper) holds it
@@ -103,7 +103,7 @@ class Sweeper:
             for suffix in _PRIORITY_SUFFIXES
             for m in self.client.lrange(q + suffix, 0, -1)
         ]
-        return raw + self.client.hvals(_UNACKED)
+        return [m if isinstance(m, bytes) else m.encode() for m in (*raw, *self.client.hvals(_UNACKED))]
 
     def _requeue_orphans(self) -> list[str]:
         """Send a new message for each queued job the broker holds none for."""
@@ -111,7 +111,7 @@ class Sweeper:
         waiting = []
         for key in self.client.scan_iter(match=f"{PREFIX}owner:*:active", count=100):
             for raw in self.client.smembers(key):
-                job = self.jobs.get(raw.decode())
+                job = self.jobs.get(text(raw))
                 if job is not None and job.status == "queued" and _age(job.updated_at) > grace:
                     waiting.append(job)
         if not waiting:
@@ -179,7 +179,7 @@ class Sweeper:
     def _prune_active(self) -> None:
         for key in self.client.scan_iter(match=f"{PREFIX}owner:*:active", count=100):
             for raw in self.client.smembers(key):
-                if not self.client.exists(record_key(raw.decode())):
+                if not self.client.exists(record_key(text(raw))):
                     self.client.srem(key, raw)
 
 

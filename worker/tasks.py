@@ -7,8 +7,8 @@ from worker.celery_app import app
 from worker.queue import RUN_JOB
 
 
-@app.task(name=RUN_JOB, ignore_result=False)
-def run_job(job_id: str) -> dict:
+@app.task(name=RUN_JOB, ignore_result=False)  # type: ignore[untyped-decorator]  # celery ships no type information
+def run_job(job_id: str) -> dict[str, str]:
     """Run one job; its state is in the job record, the result only says how it ended."""
     from worker.context import context
     from worker.runjob import execute

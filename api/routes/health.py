@@ -66,7 +66,7 @@ def readyz(request: Request, svc: Services = Depends(services)) -> JSONResponse:
             False,
             f"cannot save its data and refuses writes ({exc})" if misconf else f"unreachable: {exc}",
         )
-    pool = svc.aredis.connection_pool
+    pool = svc.requests_pool
     checks["redis_pool"] = (pool.in_use < pool.max_connections, svc.request_pool())
     checks["streams"] = (True, svc.streams.describe())  # a full stream pool leaves requests working
     try:

@@ -7,7 +7,7 @@ another key is answered exactly like a job that does not exist (404).
 from __future__ import annotations
 
 from collections.abc import AsyncIterator
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
 from fastapi.sse import EventSourceResponse, ServerSentEvent
@@ -50,10 +50,11 @@ _WHEN = {
 _COMMON = (401, 429, 503)
 
 
-def errors(*statuses: int, stream: bool = False) -> dict[int | str, dict]:
+def errors(*statuses: int, stream: bool = False) -> dict[int | str, dict[str, Any]]:
     """OpenAPI `responses` entries of these error statuses and the common ones. Errors are
     ErrorBody JSON; on a `stream` route (whose own media type FastAPI would give them) the
     JSON content is spelled out."""
+    body: dict[str, Any]
     if stream:  # the component exists: the other routes' errors use the model
         body = {"content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}}}
     else:
@@ -207,7 +208,9 @@ async def get_job(job: Job = Depends(existing_job)) -> Job:
     summary="Cancel a queued or running job (its files go once it has stopped); delete a finished "
     "one, its files and its record",
 )
-def delete_job(response: Response, job: Job = Depends(existing_job), svc: Services = Depends(services)) -> Response:
+def delete_job(
+    response: Response, job: Job = Depends(existing_job), svc: Services = Depends(services)
+) -> Job | Response:
     if job.status in ("succeeded", "failed"):
         remove_job(svc.jobs, svc.storage, job)
         return Response(status_code=204)
@@ -268,7 +271,8 @@ async def job_events(
                 if not batch:
                     if not await svc.events.stream_exists(job.id):  # expired: still end with the job
                         final = await run_in_threadpool(svc.jobs.get, job.id)
-                        yield ServerSentEvent(event="done", raw_data=final.model_dump_json())
+                        if final is not None:  # the record outlives its stream, unless deleted meanwhile
+                            yield ServerSentEvent(event="done", raw_data=final.model_dump_json())
                     return
             else:
                 yield ServerSentEvent(comment="keep-alive")

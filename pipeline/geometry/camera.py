@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+from numpy.typing import DTypeLike
 
 from pipeline.geometry.equirect import lonlat_to_direction
 
@@ -29,7 +31,7 @@ def look_rotation(lon: float, lat: float) -> np.ndarray:
     Columns: x_c = (cos lon, -sin lon, 0), z_c = d(lon, lat), y_c = z_c x x_c.
     """
     x_c = np.array([math.cos(lon), -math.sin(lon), 0.0])
-    z_c = lonlat_to_direction(np.float64(lon), np.float64(lat))
+    z_c = lonlat_to_direction(lon, lat)
     y_c = np.cross(z_c, x_c)
     return np.stack([x_c, y_c, z_c], axis=1)
 
@@ -43,7 +45,7 @@ class PinholeCamera:
     width: int
     height: int
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         object.__setattr__(self, "K", np.asarray(self.K, dtype=np.float64).reshape(3, 3))
         object.__setattr__(self, "c2w", np.asarray(self.c2w, dtype=np.float64).reshape(4, 4))
         object.__setattr__(self, "width", int(self.width))
@@ -59,7 +61,7 @@ class PinholeCamera:
         fov_deg: float,
         width: int,
         height: int | None = None,
-        position=(0.0, 0.0, 0.0),
+        position: tuple[float, float, float] | np.ndarray = (0.0, 0.0, 0.0),
     ) -> PinholeCamera:
         """Pi_persp(lon, lat, fov) at `position` (default the panorama centre)."""
         height = width if height is None else height
@@ -96,7 +98,7 @@ class PinholeCamera:
         S = np.diag([width / self.width, height / self.height, 1.0])
         return PinholeCamera(S @ self.K, self.c2w, width, height)
 
-    def pixel_rays(self, dtype=np.float64) -> np.ndarray:
+    def pixel_rays(self, dtype: DTypeLike = np.float64) -> np.ndarray:
         """(H, W, 3) camera-frame rays of the pixel centres with z = 1."""
         K = self.K
         i = (np.arange(self.width, dtype=dtype) + 0.5 - K[0, 2]) / K[0, 0]
@@ -107,7 +109,7 @@ class PinholeCamera:
         rays[..., 2] = 1.0
         return rays
 
-    def world_rays(self, dtype=np.float64) -> tuple[np.ndarray, np.ndarray]:
+    def world_rays(self, dtype: DTypeLike = np.float64) -> tuple[np.ndarray, np.ndarray]:
         """Ray origins (3,) and unit world directions (H, W, 3) of the pixel centres."""
         d = self.pixel_rays(dtype) @ self.c2w[:3, :3].T.astype(dtype)
         d /= np.linalg.norm(d, axis=-1, keepdims=True)
@@ -121,11 +123,11 @@ class PinholeCamera:
             uv = (p[:, :2] / z[:, None]) * self.K[[0, 1], [0, 1]] + self.K[[0, 1], [2, 2]]
         return uv, z
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"K": self.K.tolist(), "c2w": self.c2w.tolist(), "width": self.width, "height": self.height}
 
     @classmethod
-    def from_dict(cls, d: dict) -> PinholeCamera:
+    def from_dict(cls, d: dict[str, Any]) -> PinholeCamera:
         return cls(np.array(d["K"]), np.array(d["c2w"]), d["width"], d["height"])
 
 
@@ -136,7 +138,7 @@ class EquirectCamera:
     c2w: np.ndarray
     height: int
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         object.__setattr__(self, "c2w", np.asarray(self.c2w, dtype=np.float64).reshape(4, 4))
         object.__setattr__(self, "height", int(self.height))
 
@@ -148,7 +150,7 @@ class EquirectCamera:
     def center(self) -> np.ndarray:
         return self.c2w[:3, 3].copy()
 
-    def world_rays(self, dtype=np.float64) -> tuple[np.ndarray, np.ndarray]:
+    def world_rays(self, dtype: DTypeLike = np.float64) -> tuple[np.ndarray, np.ndarray]:
         """Ray origin (3,) and unit world directions (H, W, 3) of the pixel centres."""
         from pipeline.geometry.equirect import pixel_grid_directions
 

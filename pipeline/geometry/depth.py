@@ -13,19 +13,22 @@ from pipeline.geometry.equirect import pixel_grid_directions
 
 
 def _valid(depth: np.ndarray) -> np.ndarray:
-    return np.isfinite(depth) & (depth > 0)
+    out: np.ndarray = np.isfinite(depth) & (depth > 0)
+    return out
 
 
 def ray_length_to_zdepth(ray_length: np.ndarray, camera: PinholeCamera) -> np.ndarray:
     """(H, W) ray-length depth of a pinhole view -> (H, W) z-depth."""
     rays = camera.pixel_rays()
-    return np.asarray(ray_length, dtype=np.float64) / np.linalg.norm(rays, axis=-1)
+    out: np.ndarray = np.asarray(ray_length, dtype=np.float64) / np.linalg.norm(rays, axis=-1)
+    return out
 
 
 def zdepth_to_ray_length(zdepth: np.ndarray, camera: PinholeCamera) -> np.ndarray:
     """(H, W) z-depth of a pinhole view -> (H, W) ray length."""
     rays = camera.pixel_rays()
-    return np.asarray(zdepth, dtype=np.float64) * np.linalg.norm(rays, axis=-1)
+    out: np.ndarray = np.asarray(zdepth, dtype=np.float64) * np.linalg.norm(rays, axis=-1)
+    return out
 
 
 def backproject_equirect(depth: np.ndarray, c2w: np.ndarray | None = None) -> np.ndarray:
@@ -51,4 +54,5 @@ def backproject_pinhole(zdepth: np.ndarray, camera: PinholeCamera) -> np.ndarray
     if zdepth.shape != (camera.height, camera.width):
         raise ValueError(f"depth is {zdepth.shape}, camera is {camera.height} x {camera.width}")
     cam_pts = camera.pixel_rays() * np.where(_valid(zdepth), zdepth, np.nan)[..., None]
-    return cam_pts @ camera.c2w[:3, :3].T + camera.c2w[:3, 3]
+    out: np.ndarray = cam_pts @ camera.c2w[:3, :3].T + camera.c2w[:3, 3]
+    return out

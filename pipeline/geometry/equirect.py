@@ -14,19 +14,25 @@ such as ``cv2.remap`` use (centre of pixel k at k).
 from __future__ import annotations
 
 import math
+from typing import TypeVar
 
 import numpy as np
 import torch
+from numpy.typing import DTypeLike
 
 TWO_PI = 2.0 * math.pi
 
 
-def wrap_lon(lon):
+Lon = TypeVar("Lon", float, np.ndarray, torch.Tensor)
+
+
+def wrap_lon(lon: Lon) -> Lon:
     """Longitude wrapped into [-pi, pi). Works on floats, numpy arrays and torch tensors."""
-    return (lon + math.pi) % TWO_PI - math.pi
+    wrapped: Lon = (lon + math.pi) % TWO_PI - math.pi
+    return wrapped
 
 
-def lonlat_to_direction(lon: np.ndarray, lat: np.ndarray) -> np.ndarray:
+def lonlat_to_direction(lon: np.ndarray | float, lat: np.ndarray | float) -> np.ndarray:
     """(...) lon, lat in radians -> (..., 3) unit directions in the world frame."""
     lon, lat = np.broadcast_arrays(np.asarray(lon), np.asarray(lat))
     cl = np.cos(lat)
@@ -69,7 +75,7 @@ def direction_to_pixel(d: np.ndarray, height: int) -> tuple[np.ndarray, np.ndarr
     return lonlat_to_pixel(*direction_to_lonlat(d), height)
 
 
-def pixel_grid_lonlat(height: int, dtype=np.float64) -> tuple[np.ndarray, np.ndarray]:
+def pixel_grid_lonlat(height: int, dtype: DTypeLike = np.float64) -> tuple[np.ndarray, np.ndarray]:
     """Per-column longitudes (W,) and per-row latitudes (H,) of the pixel centres."""
     width = 2 * height
     lon = TWO_PI * ((np.arange(width, dtype=dtype) + 0.5) / width - 0.5)
@@ -77,7 +83,7 @@ def pixel_grid_lonlat(height: int, dtype=np.float64) -> tuple[np.ndarray, np.nda
     return lon, lat
 
 
-def pixel_grid_directions(height: int, dtype=np.float64) -> np.ndarray:
+def pixel_grid_directions(height: int, dtype: DTypeLike = np.float64) -> np.ndarray:
     """(H, W, 3) unit directions of every pixel centre of an H x 2H panorama."""
     lon, lat = pixel_grid_lonlat(height, dtype)
     return lonlat_to_direction(lon[None, :], lat[:, None]).astype(dtype, copy=False)

@@ -83,7 +83,8 @@ def eval_sh(sh_dc: np.ndarray, sh_rest: np.ndarray | None, dirs: np.ndarray) -> 
     degree = sh_degree_from_rest(sh_rest.shape[1])
     basis = sh_basis(dirs, degree)
     coeffs = np.concatenate([sh_dc[:, None, :], sh_rest], axis=1)  # (N, (deg+1)^2, 3)
-    return np.einsum("nk,nkc->nc", basis, coeffs) + 0.5
+    out: np.ndarray = np.einsum("nk,nkc->nc", basis, coeffs) + 0.5
+    return out
 
 
 # Fixed, well-spread directions for fitting the per-band rotation matrices; any set on
@@ -158,7 +159,8 @@ class Gaussians:
         """(N, 3, 3) world covariances."""
         R = quat_to_matrix(self.quats)
         s2 = np.exp(2.0 * np.asarray(self.log_scales, dtype=np.float64))
-        return np.einsum("nij,nj,nkj->nik", R, s2, R)
+        out: np.ndarray = np.einsum("nij,nj,nkj->nik", R, s2, R)
+        return out
 
     @staticmethod
     def concatenate(parts: list[Gaussians]) -> Gaussians:

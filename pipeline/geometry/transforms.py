@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 
-def affine_from_rts(R: np.ndarray, t: np.ndarray, s) -> np.ndarray:
+def affine_from_rts(R: np.ndarray, t: np.ndarray, s: float | np.ndarray) -> np.ndarray:
     """(3,3) rotation, (3,) translation, scalar or (3,) scale -> (4,4) T = [R|t] diag(s, 1)."""
     T = np.eye(4)
     T[:3, :3] = np.asarray(R, dtype=np.float64) * np.broadcast_to(np.asarray(s, dtype=np.float64), (3,))[None, :]
@@ -43,7 +43,7 @@ def decompose_affine(T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
 def polar_rotation(A: np.ndarray) -> np.ndarray:
     """Rotation part of the polar decomposition of a (3,3) linear map with det > 0."""
     U, _, Vt = np.linalg.svd(np.asarray(A, dtype=np.float64))
-    R = U @ Vt
+    R: np.ndarray = U @ Vt
     if np.linalg.det(R) < 0:
         U[:, -1] = -U[:, -1]
         R = U @ Vt
@@ -155,7 +155,8 @@ def euler_zyx(yaw: float, pitch: float, roll: float) -> np.ndarray:
     cx, sx = math.cos(roll), math.sin(roll)
     Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
     Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    return yaw_matrix(yaw) @ Ry @ Rx
+    out: np.ndarray = yaw_matrix(yaw) @ Ry @ Rx
+    return out
 
 
 def yaw_of(R: np.ndarray) -> float:
@@ -196,8 +197,10 @@ def so3_exp(w: np.ndarray) -> np.ndarray:
     th = float(np.linalg.norm(w))
     W = _hat(w)
     if th < 1e-8:
-        return np.eye(3) + W + 0.5 * W @ W
-    return np.eye(3) + math.sin(th) / th * W + (1 - math.cos(th)) / th**2 * W @ W
+        out: np.ndarray = np.eye(3) + W + 0.5 * W @ W
+        return out
+    out = np.eye(3) + math.sin(th) / th * W + (1 - math.cos(th)) / th**2 * W @ W
+    return out
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
@@ -225,8 +228,10 @@ def _left_jacobian(w: np.ndarray) -> np.ndarray:
     th = float(np.linalg.norm(w))
     W = _hat(w)
     if th < 1e-8:
-        return np.eye(3) + 0.5 * W + W @ W / 6.0
-    return np.eye(3) + (1 - math.cos(th)) / th**2 * W + (th - math.sin(th)) / th**3 * W @ W
+        out: np.ndarray = np.eye(3) + 0.5 * W + W @ W / 6.0
+        return out
+    out = np.eye(3) + (1 - math.cos(th)) / th**2 * W + (th - math.sin(th)) / th**3 * W @ W
+    return out
 
 
 def se3_exp(xi: np.ndarray) -> np.ndarray:
@@ -250,7 +255,9 @@ def se3_log(P: np.ndarray) -> np.ndarray:
 # --- pose chaining ---------------------------------------------------------------------
 
 
-def local_to_world(P_ref_local: np.ndarray, P_pred: np.ndarray, P_crop_world: np.ndarray, scale) -> np.ndarray:
+def local_to_world(
+    P_ref_local: np.ndarray, P_pred: np.ndarray, P_crop_world: np.ndarray, scale: float | np.ndarray
+) -> np.ndarray:
     """Object transform T (local -> world) from the alignment network's pose predictions.
 
     Args:
@@ -274,10 +281,12 @@ def local_to_world(P_ref_local: np.ndarray, P_pred: np.ndarray, P_crop_world: np
     P0_local = P_ref_local @ se3_inverse(P_pred[1]) @ P_pred[0]
     S = np.eye(4)
     S[:3, :3] = np.diag(np.broadcast_to(np.asarray(scale, dtype=np.float64), (3,)))
-    return np.asarray(P_crop_world, dtype=np.float64) @ se3_inverse(P0_local) @ S
+    out: np.ndarray = np.asarray(P_crop_world, dtype=np.float64) @ se3_inverse(P0_local) @ S
+    return out
 
 
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """(4,4) affine T applied to (N,3) points -> (N,3)."""
     T = np.asarray(T, dtype=np.float64)
-    return np.asarray(points, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+    out: np.ndarray = np.asarray(points, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+    return out

@@ -29,12 +29,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from pipeline.geometry.crop import perspective_crop
 from pipeline.geometry.equirect import direction_to_pixel, pixel_grid_directions
+
+if TYPE_CHECKING:  # pipeline.scene builds on this package
+    from pipeline.scene import SceneInputs
 
 #: Perspective tiles: TILE_COUNT around the horizon, each TILE_FOV_DEG wide (they
 #: overlap a little), TILE_SIZE pixels square.
@@ -70,7 +74,8 @@ def ry(angle: float) -> np.ndarray:
 
 def tilt_rotation(roll_deg: float, pitch_deg: float) -> np.ndarray:
     """C (3, 3), camera frame -> world frame, of a camera with this roll and pitch."""
-    return rx(math.radians(pitch_deg)) @ ry(math.radians(roll_deg))
+    out: np.ndarray = rx(math.radians(pitch_deg)) @ ry(math.radians(roll_deg))
+    return out
 
 
 def roll_pitch_of_up(up: np.ndarray) -> tuple[float, float]:
@@ -214,7 +219,10 @@ def level_box(
     lon, lat = direction_to_lonlat(d)
     centre = float(np.angle(np.exp(1j * lon).mean()))
     rel = np.angle(np.exp(1j * (lon - centre)))
-    u = lambda a: float(np.mod((a / TWO_PI + 0.5) * W, W))  # noqa: E731
+
+    def u(a: float) -> float:
+        return float(np.mod((a / TWO_PI + 0.5) * W, W))
+
     v = (0.5 - lat / math.pi) * height
     return (
         u(centre + rel.min()),
@@ -224,7 +232,7 @@ def level_box(
     )
 
 
-def upright_inputs(inputs, enabled: bool = True):
+def upright_inputs(inputs: SceneInputs, enabled: bool = True) -> SceneInputs:
     """`SceneInputs` levelled before any stage (module docstring): the tilt estimated
     from the panorama, and when over LEVEL_MIN_DEG the panorama, its depth, masks and
     box prompts resampled as the level camera's, with a warning. Pole caps become
