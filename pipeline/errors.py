@@ -7,3 +7,8 @@ The CLI prints them as one line without a traceback; the service turns them into
 
 class Pano3DError(ValueError):
     """Bad input or configuration, explained in the message."""
+
+
+#: The depth input as messages name it. Messages name config keys (`depth.backend=auto`),
+#: which the CLI's --set and the service's options share, and inputs by both their names.
+DEPTH_INPUT = "the panorama's depth (--depth FILE; the service's depth field)"

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from pipeline.errors import Pano3DError
 from pipeline.geometry.camera import PinholeCamera
 from pipeline.geometry.gaussians import Gaussians
 
@@ -152,6 +153,19 @@ class ObjectResult:
     mask_iou: float | None = None
     support: str | None = None
     warnings: list[str] = field(default_factory=list)
+
+    def asset_mesh(self) -> trimesh.Trimesh:
+        """The asset's mesh (local frame); a Pano3DError, which fails this object in a
+        per-object stage, when the generate stage produced none."""
+        if self.asset is None or self.asset.mesh is None:
+            raise Pano3DError("no asset mesh (the generate stage did not produce one)")
+        return self.asset.mesh
+
+    def world_T(self) -> np.ndarray:
+        """T (4, 4), local -> world; a Pano3DError when no aligner placed the object."""
+        if self.T is None:
+            raise Pano3DError("not placed (the align stage did not place it)")
+        return self.T
 
     def fail(self, stage: str, message: str) -> None:
         self.status = "failed"

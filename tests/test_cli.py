@@ -1,5 +1,6 @@
 import subprocess
 import sys
+from pathlib import Path
 
 import pipeline
 from pipeline import registry
@@ -31,6 +32,13 @@ def test_unknown_backend_error_names_the_alternatives():
         assert "perspective" in str(exc)
     else:
         raise AssertionError("expected KeyError")
+
+
+def test_a_panorama_without_instances_is_told_the_flags(tmp_path):
+    """The library names the inputs by keyword (the service's fields); the CLI by its flags."""
+    pano = Path(__file__).resolve().parents[1] / "examples" / "bedroom" / "panoramas" / "pano.png"
+    r = run("compose", str(pano), "--out", str(tmp_path / "out"))
+    assert r.returncode != 0 and "give one of --masks, --label-map, --coco or --boxes" in r.stderr, r.stderr
 
 
 def test_no_command_prints_help():

@@ -23,6 +23,7 @@ from pipeline.io import (
     load_scene_folder,
     mask_box,
 )
+from pipeline.io.load import CLI_FLAGS
 from pipeline.io.rle import counts_to_string, string_to_counts
 
 
@@ -329,7 +330,7 @@ def test_empty_and_tiny_masks_are_skipped(tmp_path, room, ref):
 def test_too_many_instances(room):
     n = len(list((room / "masks" / "pano").iterdir()))
     expect_error(
-        [f"{n} instances", "max_instances = 3", "--set inputs.max_instances"],
+        [f"{n} instances", "max_instances = 3", "e.g. inputs.max_instances=128"],
         load_inputs,
         room,
         config=InputConfig(max_instances=3),
@@ -354,9 +355,11 @@ def test_names_sanitised_and_made_unique(tmp_path, room, ref):
 
 def test_mask_source_errors(tmp_path, room):
     pano = room / "panoramas" / "pano.png"
-    expect_error(["--masks", "--boxes"], load_inputs, pano)
+    expect_error(["--masks", "--boxes"], load_inputs, pano, names=CLI_FLAGS)
+    expect_error(["give one of masks, label_map, coco or boxes"], load_inputs, pano)
     expect_error(["several", "exactly one"], load_inputs, pano, masks=room / "masks" / "pano", coco=tmp_path / "c.json")
-    expect_error(["--label-map"], load_inputs, pano, labels=tmp_path / "l.json")
+    expect_error(["--label-map"], load_inputs, pano, labels=tmp_path / "l.json", names=CLI_FLAGS)
+    expect_error(["add label_map or drop labels"], load_inputs, pano, labels=tmp_path / "l.json")
     expect_error(["does not exist"], load_inputs, tmp_path / "nothing.png", masks=room / "masks" / "pano")
     (tmp_path / "empty").mkdir()
     expect_error(["no PNG masks"], load_inputs, pano, masks=tmp_path / "empty")
@@ -384,13 +387,16 @@ def test_scene_folder_variants(tmp_path, room, ref):
     (tmp_path / "boxes.json").write_text(json.dumps(boxes))
     with_boxes = load_inputs(scene, boxes=tmp_path / "boxes.json")
     assert all(i.mask is None for i in with_boxes.instances) and with_boxes.gt == ref.gt
-    assert with_boxes.panorama.depth is not None and any("--boxes instead" in w for w in with_boxes.warnings)
+    assert with_boxes.panorama.depth is not None and any("using boxes instead" in w for w in with_boxes.warnings)
     # depth PNG only (no .npy): millimetres
     (scene / "depth" / "pano.npy").unlink()
     png_depth = load_scene_folder(scene).panorama.depth
     assert np.nanmax(np.abs(png_depth - ref.panorama.depth)) <= 0.0005 + 1e-6
     shutil.rmtree(scene / "masks")
-    expect_error(["no masks/pano/", "--boxes"], load_scene_folder, scene)
+    # messages name the inputs as the caller does: keywords (the service's fields), or the CLI's flags
+    msg = expect_error(["no masks/pano/", "masks, label_map, coco or boxes"], load_scene_folder, scene)
+    assert "--" not in msg
+    expect_error(["--masks, --label-map, --coco or --boxes"], load_inputs, scene, names=CLI_FLAGS)
     expect_error(["does not exist"], load_scene_folder, tmp_path / "nope")
 
 

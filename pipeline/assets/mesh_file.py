@@ -45,7 +45,7 @@ def load_mesh_file(path: str | Path) -> trimesh.Trimesh:
         raise Pano3DError(f"{p.name}: unsupported mesh format {suffix!r}; use one of {', '.join(SUPPORTED_SUFFIXES)}")
     try:
         # process=False: merging vertices would mix the colours of touching parts.
-        scene = trimesh.load(p, force="scene", process=False)
+        scene = trimesh.load_scene(p, process=False)
     except Exception as exc:  # parsers of user files fail in many ways; all mean "broken file"
         raise Pano3DError(
             f"{p.name}: could not be read as {suffix[1:].upper()} ({type(exc).__name__}: {exc}); "
@@ -73,6 +73,15 @@ def _flatten(scene: trimesh.Scene) -> list[trimesh.Trimesh]:
     return parts
 
 
+def colour_visuals(mesh: trimesh.Trimesh) -> ColorVisuals:
+    """The colours of an untextured mesh: trimesh gives every Trimesh without a texture a
+    ColorVisuals (its default colour when the file has none)."""
+    visual = mesh.visual
+    if not isinstance(visual, ColorVisuals):
+        raise Pano3DError(f"the mesh has {type(visual).__name__} where colours were expected")
+    return visual
+
+
 def _texture_image(mesh: trimesh.Trimesh) -> Image.Image | None:
     visual = mesh.visual
     if not isinstance(visual, TextureVisuals) or visual.uv is None:
@@ -95,12 +104,13 @@ def _vertex_coloured(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     if isinstance(visual, TextureVisuals):
         colours = np.tile(_material_colour(visual.material), (len(mesh.vertices), 1))
         return _with_colours(mesh, colours)
-    if visual.kind == "face":
+    colours = colour_visuals(mesh)
+    if colours.kind == "face":
         mesh = mesh.copy()
-        face_colours = mesh.visual.face_colors
+        face_colours = colour_visuals(mesh).face_colors
         mesh.unmerge_vertices()  # one vertex per face corner, so a face's colour stays its own
         return _with_colours(mesh, np.repeat(face_colours, 3, axis=0))
-    return _with_colours(mesh, np.asarray(visual.vertex_colors, np.uint8))
+    return _with_colours(mesh, np.asarray(colours.vertex_colors, np.uint8))
 
 
 def _with_colours(mesh: trimesh.Trimesh, colours: np.ndarray) -> trimesh.Trimesh:
@@ -118,7 +128,7 @@ def _as_texture(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     if _texture_image(mesh) is not None:
         return mesh
     coloured = _vertex_coloured(mesh)
-    rgba = tuple(int(c) for c in coloured.visual.vertex_colors.mean(axis=0).round())
+    rgba = tuple(int(c) for c in colour_visuals(coloured).vertex_colors.mean(axis=0).round())
     out = coloured.copy()
     out.visual = TextureVisuals(
         uv=np.full((len(out.vertices), 2), 0.5),
@@ -130,13 +140,16 @@ def _as_texture(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
 def _merge(parts: list[trimesh.Trimesh]) -> trimesh.Trimesh:
     if any(_texture_image(p) is not None for p in parts):
         textured = [_as_texture(p) for p in parts]
-        return textured[0] if len(textured) == 1 else trimesh.util.concatenate(textured)
+        if len(textured) == 1:
+            return textured[0]
+        merged: trimesh.Trimesh = trimesh.util.concatenate(textured)
+        return merged
     coloured = [_vertex_coloured(p) for p in parts]
     offsets = np.cumsum([0] + [len(p.vertices) for p in coloured[:-1]])
     return trimesh.Trimesh(
         vertices=np.concatenate([p.vertices for p in coloured]),
         faces=np.concatenate([p.faces + o for p, o in zip(coloured, offsets)]),
         vertex_normals=np.concatenate([p.vertex_normals for p in coloured]),
-        vertex_colors=np.concatenate([p.visual.vertex_colors for p in coloured]),
+        vertex_colors=np.concatenate([colour_visuals(p).vertex_colors for p in coloured]),
         process=False,
     )

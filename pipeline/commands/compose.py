@@ -74,6 +74,7 @@ class ProgressPrinter:
 def run(args: argparse.Namespace) -> int:
     from pipeline.config import load_config
     from pipeline.io import load_inputs
+    from pipeline.io.load import CLI_FLAGS
     from pipeline.runner import Pipeline
 
     config = load_config(args.config, args.overrides)
@@ -86,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
         boxes=args.boxes,
         depth=args.depth,
         config=config.inputs,
+        names=CLI_FLAGS,
     )
     if args.assets:
         from pipeline.generators.upload import match_uploads

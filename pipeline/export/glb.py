@@ -27,6 +27,7 @@ from trimesh.visual.color import ColorVisuals
 from trimesh.visual.material import PBRMaterial, SimpleMaterial
 from trimesh.visual.texture import TextureVisuals
 
+from pipeline.assets.mesh_file import colour_visuals
 from pipeline.errors import Pano3DError
 from pipeline.export.axes import transform_to_axes, world_to_axes
 from pipeline.scene import ObjectResult
@@ -89,12 +90,12 @@ def gltf_mesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     elif isinstance(visual, ColorVisuals) and visual.kind in ("vertex", "face"):
         if visual.kind == "face":
             out.unmerge_vertices()
-        colors = np.asarray(out.visual.vertex_colors)
+        colors = np.asarray(colour_visuals(out).vertex_colors)
         out.visual = TextureVisuals(material=_non_metallic())
         out.visual.vertex_attributes["color"] = colors
     else:
         material = _non_metallic()
-        material.baseColorFactor = np.asarray(out.visual.face_colors[0], dtype=np.uint8)
+        material.baseColorFactor = np.asarray(colour_visuals(out).face_colors[0], dtype=np.uint8)
         out.visual = TextureVisuals(material=material)
     out.apply_transform(world_to_axes("y-up"))
     return out
@@ -138,7 +139,7 @@ def scene_for_glb(objects: Sequence[ObjectResult], room_mesh: trimesh.Trimesh | 
         names.add(obj.name)
         T = check_transform(obj.T, obj.name)
         scene.add_geometry(
-            gltf_mesh(obj.asset.mesh),
+            gltf_mesh(obj.asset_mesh()),
             node_name=obj.name,
             geom_name=obj.name,
             transform=transform_to_axes(T, "y-up"),

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import trimesh
 
 from pipeline.errors import Pano3DError
 from pipeline.export.glb import check_transform, exportable
@@ -45,7 +46,9 @@ class SceneCaster:
 
     @classmethod
     def of(cls, result: SceneResult) -> SceneCaster:
-        parts = [(o.asset.mesh, check_transform(o.T, o.name), k) for k, o in shown_objects(result)]
+        parts: list[tuple[trimesh.Trimesh | trimesh.Scene, np.ndarray, int]] = [
+            (o.asset_mesh(), check_transform(o.T, o.name), k) for k, o in shown_objects(result)
+        ]
         if result.background.mesh is not None:
             parts.append((result.background.mesh, np.eye(4), ROOM_ID))
         return cls(RayCaster(parts))
@@ -109,7 +112,7 @@ def topdown_image(result: SceneResult) -> np.ndarray:
     oriented boxes labelled with their instance names, and the camera at the origin."""
     colors = palette(len(result.objects))
     shown = shown_objects(result)
-    boxes = [oriented_box_of_mesh(o.asset.mesh, check_transform(o.T, o.name)) for _, o in shown]
+    boxes = [oriented_box_of_mesh(o.asset_mesh(), check_transform(o.T, o.name)) for _, o in shown]
     layout = result.background.layout
     if layout is not None and layout.polygon is not None:
         polygon = np.asarray(layout.polygon, dtype=np.float64)

@@ -176,7 +176,7 @@ def export_scene(result: SceneResult, inputs: SceneInputs, out_dir: str | Path, 
             keep(_save_png(result.background.inpainted, out / "preview" / "background.png"))
         if background is not None:
             objects = merge_gaussians(splats[:-1]) if len(splats) > 1 else None
-            shown = [oriented_box_of_mesh(o.asset.mesh, o.T) for _, o in shown_objects(result)]
+            shown = [oriented_box_of_mesh(o.asset_mesh(), o.world_T()) for _, o in shown_objects(result)]
             camera = objects_camera(result.background.layout, shown, result.camera_height)
             view = novel_view(*_same_degree(background, objects), result.background.layout, camera=camera)
             keep(_save_png(view, out / "preview" / "novel_view.png"))

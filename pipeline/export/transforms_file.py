@@ -73,8 +73,8 @@ def object_entry(obj: ObjectResult, axes: str, files: dict[str, str] | None = No
     }
     if not placed:
         entry["error"] = obj.error or f"no stage placed this object (status {obj.status!r})"
-    entry["T_world"] = _matrix(obj.T) if placed else None
-    entry["T_export"] = _matrix(transform_to_axes(obj.T, axes)) if placed else None
+    entry["T_world"] = _matrix(obj.world_T()) if placed else None
+    entry["T_export"] = _matrix(transform_to_axes(obj.world_T(), axes)) if placed else None
     entry["stages"] = [
         {"stage": s.stage, "T_world": _matrix(s.T), "score": {k: _number(v) for k, v in s.score.items()}}
         for s in obj.history

@@ -28,7 +28,7 @@ import numpy as np
 import trimesh
 
 from pipeline.assets import AssetLibrary
-from pipeline.errors import Pano3DError
+from pipeline.errors import DEPTH_INPUT, Pano3DError
 from pipeline.generators.base import HINT_SIZE, HINT_T, HINT_YAW
 from pipeline.geometry import affine_from_rts, yaw_matrix
 from pipeline.scene import Asset, CropView
@@ -114,7 +114,7 @@ def lift_surface(
     """
     if view.depth is None:
         raise Pano3DError(
-            "depth-lift needs depth: give the panorama's depth (--depth FILE) or choose a depth "
+            f"depth-lift needs depth: give {DEPTH_INPUT} or choose a depth "
             "backend that estimates it, or use another generator"
         )
     points, unit, z, colours, stride = _grid(view, max_samples)

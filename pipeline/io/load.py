@@ -5,6 +5,7 @@ depth; everything validated (pipeline.io.validate) into `SceneInputs`.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 
 from pipeline.config import InputConfig
@@ -20,8 +21,24 @@ from pipeline.io.scene_folder import scan_scene_folder
 from pipeline.io.validate import validate_instances
 from pipeline.scene import Instance, SceneInputs
 
-#: The mask sources, by keyword of `load_inputs`, with the CLI flag used in messages.
-MASK_SOURCES = {"masks": "--masks", "label_map": "--label-map", "coco": "--coco", "boxes": "--boxes"}
+#: The mask sources, by keyword of `load_inputs`.
+MASK_SOURCES = ("masks", "label_map", "coco", "boxes")
+#: How messages name the inputs (the `names` of `load_inputs`): by default their keywords,
+#: which are also the service's form fields; the command line names them by its flags.
+INPUT_NAMES: dict[str, str] = {k: k for k in (*MASK_SOURCES, "labels")}
+CLI_FLAGS: dict[str, str] = {
+    "masks": "--masks",
+    "label_map": "--label-map",
+    "labels": "--labels",
+    "coco": "--coco",
+    "boxes": "--boxes",
+}
+
+
+def _one_of(names: Mapping[str, str]) -> str:
+    """The mask sources as the caller names them: "a, b, c or d"."""
+    sources = [names[k] for k in MASK_SOURCES]
+    return ", ".join(sources[:-1]) + " or " + sources[-1]
 
 
 def _instances(
@@ -49,6 +66,7 @@ def load_inputs(
     boxes: str | Path | None = None,
     depth: str | Path | None = None,
     config: InputConfig | None = None,
+    names: Mapping[str, str] = INPUT_NAMES,
 ) -> SceneInputs:
     """Load and validate everything a run starts from.
 
@@ -59,6 +77,8 @@ def load_inputs(
     Returns SceneInputs whose panorama is (H, 2H, 3) uint8 (depth (H, 2H) float32 m when
     given) and whose instances have (H, 2H) bool masks, or boxes with mask None (box
     prompts; the segment stage makes their masks).
+    names: what the caller calls the mask sources and `labels` (INPUT_NAMES, or the CLI's
+        CLI_FLAGS), so that messages name what the user can give.
     Raises Pano3DError with what is wrong and what to do, for every bad input.
     """
     config = config or InputConfig()
@@ -66,32 +86,31 @@ def load_inputs(
         k: v for k, v in (("masks", masks), ("label_map", label_map), ("coco", coco), ("boxes", boxes)) if v is not None
     }
     if labels is not None and label_map is None:
-        raise Pano3DError("a labels JSON names the ids of a label map; add --label-map or drop --labels")
+        raise Pano3DError(
+            f"a labels JSON names the ids of a label map; add {names['label_map']} or drop {names['labels']}"
+        )
     if len(given) > 1:
-        raise Pano3DError(f"several mask sources given ({', '.join(MASK_SOURCES[k] for k in given)}); give exactly one")
+        raise Pano3DError(f"several mask sources given ({', '.join(names[k] for k in given)}); give exactly one")
     warnings: list[str] = []
     gt = None
     is_folder = not isinstance(source, (bytes, bytearray, memoryview)) and Path(source).is_dir()
     if is_folder:
-        folder = scan_scene_folder(source)
+        folder = scan_scene_folder(source, _one_of(names))
         warnings += folder.warnings
         pano_source, view, gt = folder.panorama, folder.view, folder.gt
         depth = depth if depth is not None else folder.depth
         if given:
-            warnings.append(f"using {MASK_SOURCES[next(iter(given))]} instead of the scene folder's masks")
+            warnings.append(f"using {names[next(iter(given))]} instead of the scene folder's masks")
         elif folder.masks is None:
             raise Pano3DError(
                 f"scene folder {source} has no masks/{view}/ folder; add one PNG per instance there, "
-                "or give --masks, --label-map, --coco or --boxes"
+                f"or give {_one_of(names)}"
             )
         else:
             given = {"masks": folder.masks}
     else:
         if not given:
-            raise Pano3DError(
-                "a panorama needs its instances: give one of --masks DIR, --label-map PNG, "
-                "--coco JSON or --boxes JSON (or pass a scene folder)"
-            )
+            raise Pano3DError(f"a panorama needs its instances: give one of {_one_of(names)} (or pass a scene folder)")
         pano_source, view = source, None
     panorama, file_shape, more = read_panorama(pano_source, aspect_tolerance=config.aspect_tolerance, name=view)
     warnings += more

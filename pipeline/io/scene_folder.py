@@ -66,15 +66,16 @@ def _check_poses(path: Path, view: str) -> list[str]:
     return []
 
 
-def scan_scene_folder(path: str | Path) -> SceneFolder:
-    """Locate the first view's panorama, masks, depth, poses and gt.json; nothing is decoded."""
+def scan_scene_folder(path: str | Path, mask_sources: str) -> SceneFolder:
+    """Locate the first view's panorama, masks, depth, poses and gt.json; nothing is decoded.
+    mask_sources: how the caller names the other ways to give instances (for messages)."""
     root = Path(path)
     pano_dir = root / "panoramas"
     if not pano_dir.is_dir():
         raise Pano3DError(
             f"{root} is not a scene folder: it has no panoramas/ folder; expected "
             "panoramas/<view>.png, masks/<view>/<instance>.png (see docs/conventions.md section 7), "
-            "or give a panorama file with --masks/--label-map/--coco/--boxes"
+            f"or give a panorama file with {mask_sources}"
         )
     panoramas = sorted(p for p in pano_dir.iterdir() if p.is_file() and p.suffix.lower() in PANORAMA_SUFFIXES)
     if not panoramas:

@@ -112,7 +112,7 @@ def validate_instances(
     if len(kept) > config.max_instances:
         raise Pano3DError(
             f"{len(kept)} instances, more than inputs.max_instances = {config.max_instances}; merge or "
-            "drop instances, or raise the limit (e.g. --set inputs.max_instances=128)"
+            "drop instances, or raise the limit (e.g. inputs.max_instances=128)"
         )
     names, more = _unique([inst.name for inst in kept])
     for inst, name in zip(kept, names):

@@ -17,6 +17,8 @@ from trimesh.visual.color import ColorVisuals
 from trimesh.visual.material import PBRMaterial, SimpleMaterial
 from trimesh.visual.texture import TextureVisuals
 
+from pipeline.assets.mesh_file import colour_visuals
+
 
 def unit_rgba(color) -> np.ndarray:
     """Colours (..., 3 or 4) -> (..., 4) float32 RGBA in [0, 1] (alpha 1 where missing).
@@ -85,7 +87,7 @@ def mesh_colors(mesh: trimesh.Trimesh) -> MeshColors:
     if isinstance(visual, ColorVisuals) and visual.kind == "vertex":
         return MeshColors(np.ones((F, 4), np.float32), unit_rgba(visual.vertex_colors)[faces])
     # Face colours, or trimesh's default colour for a mesh without any.
-    return MeshColors(unit_rgba(visual.face_colors))
+    return MeshColors(unit_rgba(colour_visuals(mesh).face_colors))
 
 
 def texture_array(image) -> np.ndarray:

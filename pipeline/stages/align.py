@@ -15,7 +15,7 @@ from pipeline.errors import Pano3DError
 from pipeline.priors.floor import ObjectPrior
 from pipeline.priors.sizes import size_range, typical_size
 from pipeline.scene import CropView, ObjectResult
-from pipeline.stages.base import PipelineState, StageContext, StageOutput, asset_mesh, run_per_object
+from pipeline.stages.base import PipelineState, StageContext, StageOutput, run_per_object
 
 #: Depth sources that are measurements (not priors).
 MEASURED_SOURCES = ("given", "gt")
@@ -107,7 +107,7 @@ def render_compare(state: PipelineState, ctx: StageContext) -> StageOutput:
 
     def one(obj: ObjectResult) -> None:
         target = targets(obj)
-        mesh = asset_mesh(obj)
+        mesh = obj.asset_mesh()
         T, scores = align_render_compare(
             mesh,
             target,
@@ -133,7 +133,7 @@ def opt(state: PipelineState, ctx: StageContext) -> StageOutput:
 
     def one(obj: ObjectResult) -> None:
         target = targets(obj)
-        T, scores = align_opt(asset_mesh(obj), target, cfg.opt_iterations, cfg.upright, cfg.samples, ctx.config.seed)
+        T, scores = align_opt(obj.asset_mesh(), target, cfg.opt_iterations, cfg.upright, cfg.samples, ctx.config.seed)
         obj.mask_iou = scores["mask_iou"]
         obj.place("align", T, **scores)
 

@@ -17,7 +17,7 @@ import numpy as np
 import small_gicp
 from scipy.spatial import cKDTree
 
-from pipeline.errors import Pano3DError
+from pipeline.errors import DEPTH_INPUT, Pano3DError
 from pipeline.geometry import affine_from_rts, backproject_pinhole, yaw_matrix
 from pipeline.geometry.transforms import yaw_of
 from pipeline.metrics import sample_surface
@@ -91,8 +91,8 @@ def icp(state: PipelineState, ctx: StageContext) -> StageOutput:
             pts = prior.points  # without depth: the floor prior's pseudo point cloud
         else:
             raise Pano3DError(
-                "the icp aligner needs depth or the floor prior's points: pass --depth FILE with "
-                "the panorama, use depth.backend=floor-prior, or choose align.backend=render-compare"
+                f"the icp aligner needs depth or the floor prior's points: give {DEPTH_INPUT}, "
+                "use depth.backend=floor-prior, or choose align.backend=render-compare"
             )
         if len(pts) < MIN_POINTS:
             raise Pano3DError(

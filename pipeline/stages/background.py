@@ -30,10 +30,10 @@ from pipeline.background.robust import room_layout
 from pipeline.background.room_mesh import room_mesh
 from pipeline.background.splats import background_gaussians
 from pipeline.background.surfaces import layout_depth
-from pipeline.errors import Pano3DError
+from pipeline.errors import DEPTH_INPUT, Pano3DError
 from pipeline.metrics import oriented_box_of_mesh
 from pipeline.scene import Background, Layout
-from pipeline.stages.base import PipelineState, StageContext, StageOutput, asset_mesh, placement
+from pipeline.stages.base import PipelineState, StageContext, StageOutput
 
 #: Depth sources that measure the room (the input's depth file, a synthetic scene's
 #: ground truth). Only these fix the scale or carry a `given` layout: an estimated
@@ -46,7 +46,7 @@ def _footprints(state: PipelineState) -> list[np.ndarray]:
     out = []
     for obj in state.objects.values():
         if obj.status == "placed" and obj.T is not None and obj.asset is not None and obj.asset.mesh is not None:
-            box = oriented_box_of_mesh(asset_mesh(obj), placement(obj))
+            box = oriented_box_of_mesh(obj.asset_mesh(), obj.world_T())
             out.append(np.asarray(box.footprint().exterior.coords))
     return out
 
@@ -63,7 +63,7 @@ def choose_layout(
     if cfg.layout == "given":
         if depth is None:
             raise Pano3DError(
-                "background.layout=given needs a depth map; pass --depth FILE or use background.layout=estimate"
+                f"background.layout=given needs a depth map; give {DEPTH_INPUT} or use background.layout=estimate"
             )
         return layout_from_depth(depth, masks, manhattan=cfg.manhattan, working_height=cfg.working_height), []
     footprints = _footprints(state)

@@ -25,8 +25,6 @@ from pipeline.errors import Pano3DError
 from pipeline.scene import Asset, Background, CropView, ObjectResult, SceneInputs, SceneResult
 
 if TYPE_CHECKING:  # the library (trimesh) loads when a stage first asks for it
-    import trimesh
-
     from pipeline.assets import AssetLibrary
 
 #: A stage's outputs: PipelineState field name -> new value.
@@ -93,21 +91,6 @@ class StageContext:
 
 
 StageFunction = Callable[[PipelineState, StageContext], StageOutput]
-
-
-def asset_mesh(obj: ObjectResult) -> trimesh.Trimesh:
-    """The object's asset mesh (local frame); a Pano3DError, which fails that object in
-    `run_per_object`, when the generate stage produced none."""
-    if obj.asset is None or obj.asset.mesh is None:
-        raise Pano3DError("no asset mesh (the generate stage did not produce one)")
-    return obj.asset.mesh
-
-
-def placement(obj: ObjectResult) -> np.ndarray:
-    """The object's (4, 4) local-to-world T; a Pano3DError when no aligner placed it."""
-    if obj.T is None:
-        raise Pano3DError("not placed (the align stage did not place it)")
-    return obj.T
 
 
 def run_per_object(

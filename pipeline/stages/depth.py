@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipeline.errors import Pano3DError
+from pipeline.errors import DEPTH_INPUT, Pano3DError
 from pipeline.scene import Background
 from pipeline.stages.base import PipelineState, StageContext, StageOutput
 
@@ -48,7 +48,7 @@ def given(state: PipelineState, ctx: StageContext) -> StageOutput:
     depth = state.inputs.panorama.depth
     if depth is None:
         raise Pano3DError(
-            "depth.backend=given needs a depth input; pass --depth FILE (16-bit PNG in mm, "
+            f"depth.backend=given needs a depth input; give {DEPTH_INPUT} (16-bit PNG in mm, "
             ".npy or .exr in metres) or use depth.backend=auto"
         )
     out: StageOutput = {"depth": depth, "depth_source": "given"}

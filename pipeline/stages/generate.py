@@ -152,7 +152,7 @@ def library_label(state: PipelineState, ctx: StageContext) -> StageOutput:
             raise Pano3DError(
                 f"no library asset has the label or synonym {obj.label!r}; rename the instance "
                 f"(e.g. chair_1.png), add an asset with that label to the library, or choose "
-                f"another generator (--set generate.backend=library ranks the whole library)"
+                f"another generator (generate.backend=library ranks the whole library)"
             )
         return [
             Asset(

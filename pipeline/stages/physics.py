@@ -19,11 +19,11 @@ from pipeline.physics.contact import settle
 from pipeline.physics.support import decide_supports
 from pipeline.scene import ObjectResult
 from pipeline.stages.align import MEASURED_SOURCES
-from pipeline.stages.base import PipelineState, StageContext, StageOutput, asset_mesh, placement
+from pipeline.stages.base import PipelineState, StageContext, StageOutput
 
 
 def _box(obj: ObjectResult) -> OrientedBox:
-    return oriented_box_of_mesh(asset_mesh(obj), placement(obj))
+    return oriented_box_of_mesh(obj.asset_mesh(), obj.world_T())
 
 
 def contact(state: PipelineState, ctx: StageContext) -> StageOutput:
@@ -46,7 +46,7 @@ def contact(state: PipelineState, ctx: StageContext) -> StageOutput:
         if not np.allclose(s.correction, np.eye(4)):
             obj.place(
                 "physics",
-                s.correction @ placement(obj),
+                s.correction @ obj.world_T(),
                 support=1.0,
                 dx=s.correction[0, 3],
                 dy=s.correction[1, 3],
@@ -60,7 +60,7 @@ def contact(state: PipelineState, ctx: StageContext) -> StageOutput:
         move = result.moves[k]
         if np.linalg.norm(move) < 1e-9 and k not in still:
             continue
-        T = placement(obj).copy()
+        T = obj.world_T().copy()
         T[:3, 3] += move
         obj.place(
             "physics",

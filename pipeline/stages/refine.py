@@ -16,7 +16,7 @@ from pipeline.metrics import sample_surface as metric_samples
 from pipeline.render.soft import sample_surface
 from pipeline.scene import ObjectResult
 from pipeline.stages.align import Targets
-from pipeline.stages.base import PipelineState, StageContext, StageOutput, asset_mesh, run_per_object
+from pipeline.stages.base import PipelineState, StageContext, StageOutput, run_per_object
 
 #: Surface points of the Chamfer that decides acceptance.
 CHAMFER_SAMPLES = 4000
@@ -31,7 +31,7 @@ def render_compare_step(state: PipelineState, ctx: StageContext) -> StageOutput:
         if obj.T is None:
             return
         target = targets(obj)
-        mesh = asset_mesh(obj)
+        mesh = obj.asset_mesh()
         refiner = RenderCompareStep(
             sample_surface(mesh, ctx.config.align.samples, seed=seed),
             local_extents(mesh),
