@@ -27,10 +27,11 @@ run: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
-# Lint and format check (settings in pyproject.toml); `ruff format .` fixes the format.
+# Lint, format and type checks (settings in pyproject.toml); `ruff format .` fixes the format.
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/mypy
 
 bench: $(STAMP)
 	$(BIN)/python bench/crop_bench.py

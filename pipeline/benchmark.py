@@ -181,9 +181,10 @@ def scene_metrics_of(objects: dict, truth: _Truth):
     """pipeline.metrics.SceneMetrics of ObjectResults (by name) against the truth; an
     object that is missing or not placed counts as failed."""
     from pipeline.geometry.transforms import transform_points
-    from pipeline.metrics import oriented_box_of_mesh, sample_surface, scene_metrics
+    from pipeline.metrics import OrientedBox, oriented_box_of_mesh, sample_surface, scene_metrics
 
-    pred_points, pred_boxes = [], []
+    pred_points: list[np.ndarray | None] = []
+    pred_boxes: list[OrientedBox | None] = []
     for name in truth.names:
         obj = objects.get(name)
         if obj is None or obj.status != "placed" or obj.T is None or obj.asset is None or obj.asset.mesh is None:
@@ -218,7 +219,7 @@ def score(objects: dict, truth: _Truth, skipped: dict[str, str] | None = None) -
                 "precision": om.precision,
                 "recall": om.recall,
                 "iou_b": om.iou,
-                "T": np.round(obj.T, 6).tolist() if om.placed else None,
+                "T": np.round(obj.world_T(), 6).tolist() if om.placed and obj is not None else None,
                 "seconds": {k: round(v, 4) for k, v in (obj.seconds if obj is not None else {}).items()},
             }
         )

@@ -7,6 +7,7 @@ so a typo in a YAML file or a ``--set`` never passes silently.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -309,7 +310,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return key.strip().split("."), yaml.safe_load(value) if value.strip() else None
 
 
-def load_config(path: str | Path | None = None, overrides: list[str] = ()) -> PipelineConfig:
+def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -> PipelineConfig:
     """YAML file (optional) then `--set key=value` overrides, validated together."""
     data: dict[str, Any] = {}
     if path is not None:

@@ -221,7 +221,7 @@ def scene_metrics(
     (NaN if none); CD-S / F-Score-S compare the placed objects' points with all
     ground-truth points (NaN / 0 when nothing was placed)."""
     objects = object_metrics(pred_points, gt_points, pred_boxes, gt_boxes, tau)
-    placed = [p for p, o in zip(pred_points, objects) if o.placed]
+    placed = [p for p, o in zip(pred_points, objects) if o.placed and p is not None]  # placed ones have points
     if placed:
         scene = point_metrics(np.concatenate(placed), np.concatenate([np.asarray(g) for g in gt_points]), tau)
         cd_s, f_s = scene.chamfer, scene.f_score

@@ -192,9 +192,9 @@ def fit_to_mesh(
         yaws = [base + 2 * math.pi * k / settings.starts for k in range(settings.starts)]
     rotation = "yaw" if upright else "full"
     rng = np.random.default_rng(seed)
-    f32 = {"dtype": torch.float32}
-    local_t, local_nt = torch.as_tensor(local, **f32), torch.as_tensor(local_n, **f32)
-    world_t, world_nt = torch.as_tensor(world, **f32), torch.as_tensor(world_n, **f32)
+    f32 = torch.float32
+    local_t, local_nt = torch.as_tensor(local, dtype=f32), torch.as_tensor(local_n, dtype=f32)
+    world_t, world_nt = torch.as_tensor(world, dtype=f32), torch.as_tensor(world_n, dtype=f32)
 
     def draw(n: int) -> torch.Tensor:
         return torch.as_tensor(rng.choice(settings.pool, n, replace=False))

@@ -98,7 +98,7 @@ def _prepare(
 ) -> SceneInputs:
     from pipeline.io import load_inputs
 
-    kwargs: dict[str, str] = {}
+    files: dict[str, str] = {}  # load_inputs keyword (a form field of the upload) -> local path
     if job.kind == "text":
         if job.text is None:
             raise Pano3DError("a text job without its text request")
@@ -118,12 +118,21 @@ def _prepare(
                     raise Pano3DError(f"mask file name {item.filename!r} is not <instance>.png")
                 masks.mkdir(parents=True, exist_ok=True)
                 local.replace(masks / item.filename)
-                kwargs["masks"] = str(masks)
+                files["masks"] = str(masks)
             elif item.slot in FILE_SLOTS:
-                kwargs[item.slot] = str(local)
+                files[item.slot] = str(local)
         if source is None:
             raise Pano3DError("the job has neither a panorama nor a scene zip")
-    return load_inputs(str(source), config=config.inputs, **kwargs)
+    return load_inputs(
+        str(source),
+        masks=files.get("masks"),
+        label_map=files.get("label_map"),
+        labels=files.get("labels"),
+        coco=files.get("coco"),
+        boxes=files.get("boxes"),
+        depth=files.get("depth"),
+        config=config.inputs,
+    )
 
 
 def render_prompt(text: TextRequestInfo, folder: Path, on_text: Callable[[TextRequestInfo], None]) -> Path:

@@ -51,10 +51,14 @@ class Aggregator(nn.Module):
     along channels; only the last is returned unless `return_all`.
     """
 
+    _resnet_mean: torch.Tensor  # buffers (register_buffer in __init__)
+    _resnet_std: torch.Tensor
+
     def __init__(self, cfg: AVGGTConfig):
         super().__init__()
         c = cfg.embed_dim
         self.cfg = cfg
+        self.patch_embed: DinoPatchEmbed | ConvPatchEmbed
         if cfg.patch_embed == "dinov2":
             self.patch_embed = DinoPatchEmbed(
                 c, cfg.dino_depth, cfg.dino_heads, cfg.patch_size, cfg.dino_grid, cfg.dino_registers, cfg.mlp_ratio
@@ -69,7 +73,8 @@ class Aggregator(nn.Module):
         self.patch_start_idx = 1 + cfg.num_register_tokens
         if cfg.conditioning:
             self.pose_embeddings = nn.ModuleList(nn.Linear(cfg.pose_dim, c) for _ in range(cfg.depth + 1))
-            self.camera_adapters = nn.ModuleList(nn.Linear(c, c) for _ in range(cfg.depth + 1))
+            adapters = [nn.Linear(c, c) for _ in range(cfg.depth + 1)]
+            self.camera_adapters = nn.ModuleList(adapters)
             self.depth_patch_embed = PatchProj(2, c, cfg.patch_size)
             self.depth_placeholder = nn.Parameter(torch.zeros(1, 1, c))
         self.register_buffer("_resnet_mean", torch.tensor(IMAGENET_MEAN).view(1, 1, 3, 1, 1), persistent=False)
@@ -80,7 +85,7 @@ class Aggregator(nn.Module):
             nn.init.normal_(self.register_token, std=1e-6)
             if cfg.conditioning:
                 # Zero adapters: the conditioned model starts as the unconditioned one (spec 7.7).
-                for adapter in self.camera_adapters:
+                for adapter in adapters:
                     nn.init.zeros_(adapter.weight)
                     nn.init.zeros_(adapter.bias)
 
@@ -100,7 +105,7 @@ class Aggregator(nn.Module):
 
         return torch.cat([per_frame(self.camera_token), per_frame(self.register_token)], dim=2)
 
-    def _run(self, block: Block, x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+    def _run(self, block: nn.Module, x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
         if self.gradient_checkpointing and self.training:
             return checkpoint(block, x, pos, self.rope, use_reentrant=False)
         return block(x, pos, self.rope)

@@ -157,6 +157,8 @@ def build_room(seed: int, generator: str, settings: RoomSettings) -> Samples:
         )
         inputs = load_inputs(str(folder), config=cfg.inputs)
         state, _ = Pipeline(cfg).run_stages(inputs, Path(tmp) / "work", until="generate")
+    if inputs.gt is None:  # write_scene always writes gt.json
+        raise Pano3DError(f"the synthetic room of seed {seed} has no gt.json")
     gt = {i["name"]: i for i in inputs.gt["instances"]}
     rows: dict[str, list] = {f.name: [] for f in fields(Samples)}
     for name, obj in sorted(state.objects.items()):

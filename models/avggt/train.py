@@ -148,8 +148,8 @@ def validate(model, samples: Samples, device: str, batch: int = 8) -> dict[str, 
             errors.setdefault(k, []).append(v)
     model.train(was_training)
     result = {f"val_{k}": sum(v) / len(samples) for k, v in terms.items()}
-    for k, v in errors.items():
-        cat = torch.cat(v)
+    for k, values in errors.items():
+        cat = torch.cat(values)
         result[f"val_{k}_mean"] = float(cat.mean())
         result[f"val_{k}_median"] = float(cat.median())
     return result
@@ -199,7 +199,7 @@ def train(s: TrainSettings, log: Callable[[str], None] = print) -> dict:
     _freeze(model, s.freeze)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=s.lr, weight_decay=s.weight_decay)
-    history = {"train": [], "val": []}
+    history: dict[str, list[dict[str, float]]] = {"train": [], "val": []}
     if resume is not None:
         opt.load_state_dict(resume["optimizer"])
         history = resume["history"]

@@ -51,7 +51,7 @@ def fit(
     else:
         pose.log_scale.requires_grad_(False)
     opt = torch.optim.Adam(groups)
-    bound = steps.bound_size and target.size_bounds is not None
+    bounds = target.size_bounds if steps.bound_size else None
     # Linear decay to a tenth: large first steps reach the basin, small last ones settle.
     decay = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 1.0 - 0.9 * k / max(steps.iterations - 1, 1))
     best_T = torch.as_tensor(np.asarray(T0, dtype=np.float32)).clone()
@@ -73,7 +73,8 @@ def fit(
         terms.total.sum().backward()
         opt.step()
         decay.step()
-        if bound and steps.fit_scale:
+        if bounds is not None and steps.fit_scale:
             with torch.no_grad():
-                pose.log_scale.copy_(bound_log_scale(pose.log_scale, extents, target.size_bounds))
+                pose.log_scale.copy_(bound_log_scale(pose.log_scale, extents, bounds))
+    assert best is not None  # the loop evaluates at least once
     return best_T.double().numpy(), best

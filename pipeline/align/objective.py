@@ -148,18 +148,18 @@ def evaluate(
     if weights.mask:
         values["mask"] = mask_loss(render.silhouette, target.mask, target.valid)
     need_points = (weights.chamfer and target.points is not None) or weights.bottom or weights.contact
-    world, normals = placed_points(samples, pose, chamfer_stride) if need_points else (None, None)
-    if weights.chamfer and target.points is not None:
-        values["chamfer"] = surface_chamfer(target.points, world, normals, CHAMFER_CAP * r2) / r2
+    placed = placed_points(samples, pose, chamfer_stride) if need_points else None
+    if placed is not None and weights.chamfer and target.points is not None:
+        values["chamfer"] = surface_chamfer(target.points, *placed, CHAMFER_CAP * r2) / r2
     if weights.depth and target.depth is not None:
         inside = (target.depth > 0).float() * render.silhouette.detach()
         err = ((render.depth - target.depth).abs() - DEPTH_SLACK).clamp(0.0, DEPTH_CAP * target.scale_m)
         err = err / target.scale_m
         values["depth"] = (err * inside).sum((-1, -2)) / inside.sum((-1, -2)).clamp_min(1.0)
-    if weights.bottom and target.bottom_z is not None:
-        values["bottom"] = (world[..., 2].amin(dim=-1) - target.bottom_z) ** 2 / r2
-    if weights.contact and target.contacts is not None:
-        values["contact"] = surface_chamfer(target.contacts, world, normals, CHAMFER_CAP * r2) / r2
+    if placed is not None and weights.bottom and target.bottom_z is not None:
+        values["bottom"] = (placed[0][..., 2].amin(dim=-1) - target.bottom_z) ** 2 / r2
+    if placed is not None and weights.contact and target.contacts is not None:
+        values["contact"] = surface_chamfer(target.contacts, *placed, CHAMFER_CAP * r2) / r2
     log_s = pose.log_scale
     if weights.shape:
         values["shape"] = (((log_s - log_s.mean(dim=1, keepdim=True)) ** 2) * thinness(extents)).sum(dim=1)

@@ -17,6 +17,7 @@ bottom height, and the size prior). Deterministic for a given seed.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -53,7 +54,7 @@ def weights_for(target: AlignTarget) -> Weights:
 
 
 def initial_placements(
-    target: AlignTarget, extents: np.ndarray, hint_yaws: list[float], hint_T: np.ndarray | None, yaws: int
+    target: AlignTarget, extents: np.ndarray, hint_yaws: Sequence[float], hint_T: np.ndarray | None, yaws: int
 ) -> np.ndarray:
     """(B, 4, 4) upright hypotheses (module docstring, step 1)."""
     all_yaws = list(hint_yaws) + list(uniform_yaws(yaws))
@@ -85,7 +86,7 @@ def _prior_placement(target: AlignTarget, extents: np.ndarray, yaw: float, scale
 def align_render_compare(
     mesh: trimesh.Trimesh,
     target: AlignTarget,
-    hint_yaws: list[float] = (),
+    hint_yaws: Sequence[float] = (),
     hint_T: np.ndarray | None = None,
     upright: bool = True,
     settings: RenderCompareSettings = RenderCompareSettings(),

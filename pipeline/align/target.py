@@ -195,7 +195,7 @@ def build_target(
         depth_lr = front_depth(depth, own.astype(bool), cam_hi, crop, fov, res, mask, samples)
     contacts = None
     bottom_z = None
-    if measured:
+    if measured and pts is not None:  # measured points always exist
         if float(np.min(pts[:, 2])) < -camera_height + FLOOR_BAND:
             bottom_z = -float(camera_height)
     elif prior is not None:

@@ -19,6 +19,7 @@ uint8 RGBA; a glTF material without a baseColorFactor is white, as the glTF spec
 from __future__ import annotations
 
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import trimesh
@@ -104,13 +105,13 @@ def _vertex_coloured(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     if isinstance(visual, TextureVisuals):
         colours = np.tile(_material_colour(visual.material), (len(mesh.vertices), 1))
         return _with_colours(mesh, colours)
-    colours = colour_visuals(mesh)
-    if colours.kind == "face":
+    visuals = colour_visuals(mesh)
+    if visuals.kind == "face":
         mesh = mesh.copy()
         face_colours = colour_visuals(mesh).face_colors
         mesh.unmerge_vertices()  # one vertex per face corner, so a face's colour stays its own
         return _with_colours(mesh, np.repeat(face_colours, 3, axis=0))
-    return _with_colours(mesh, np.asarray(colours.vertex_colors, np.uint8))
+    return _with_colours(mesh, np.asarray(visuals.vertex_colors, np.uint8))
 
 
 def _with_colours(mesh: trimesh.Trimesh, colours: np.ndarray) -> trimesh.Trimesh:
@@ -142,8 +143,8 @@ def _merge(parts: list[trimesh.Trimesh]) -> trimesh.Trimesh:
         textured = [_as_texture(p) for p in parts]
         if len(textured) == 1:
             return textured[0]
-        merged: trimesh.Trimesh = trimesh.util.concatenate(textured)
-        return merged
+        # Trimeshes concatenate to a Trimesh; trimesh types the result as any Geometry.
+        return cast(trimesh.Trimesh, trimesh.util.concatenate(textured))
     coloured = [_vertex_coloured(p) for p in parts]
     offsets = np.cumsum([0] + [len(p.vertices) for p in coloured[:-1]])
     return trimesh.Trimesh(

@@ -70,7 +70,7 @@ def push_pull(image: np.ndarray, known: np.ndarray) -> np.ndarray:
     """(h, w, C) float image with every pixel replaced where `known` (h, w) is False by
     a normalised-pyramid interpolation of the known pixels (coarser levels fill what
     finer ones cannot reach); known pixels keep their value."""
-    levels = [(image * known[..., None], known.astype(np.float32))]
+    levels: list[tuple[np.ndarray, np.ndarray]] = [(image * known[..., None], known.astype(np.float32))]
     while min(levels[-1][1].shape) > 1 and (levels[-1][1] <= 1e-6).any():
         v, w = levels[-1]
         size = (max(1, v.shape[1] // 2), max(1, v.shape[0] // 2))

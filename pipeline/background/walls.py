@@ -185,7 +185,7 @@ def candidate_lines(
             "(use background.layout=box or given)"
         )
     manhattan = yaw is not None
-    if manhattan:
+    if yaw is not None:
         angles = yaw + 0.5 * math.pi * np.arange(4)
         diff = np.angle(np.exp(1j * (phi[:, None] - angles[None, :])))
         a_bin = np.argmin(np.abs(diff), axis=1)
@@ -436,7 +436,8 @@ def _switch_corners(a: Line, b: Line, switch_lon: float, W: int) -> list[np.ndar
         near, q = (a, qa) if a.c < b.c else (b, qb)
         tangent = np.array([-near.normal[1], near.normal[0]])
         join = Line(math.atan2(tangent[1], tangent[0]), float(tangent @ q))
-        return [_intersection(a, join), _intersection(join, b)]
+        ends = [_intersection(a, join), _intersection(join, b)]  # both exist: join crosses a and b
+        return [p for p in ends if p is not None]
     # Not parallel: leave a perpendicular to a at its end, reach b perpendicular to it.
     ta = np.array([-a.normal[1], a.normal[0]])
     tb = np.array([-b.normal[1], b.normal[0]])
@@ -473,7 +474,7 @@ def _clean(poly: np.ndarray) -> np.ndarray:
         if np.linalg.norm(e1) < 1e-6:
             continue
         cross = e1[0] * e2[1] - e1[1] * e2[0]
-        if abs(cross) < 1e-9 * max(np.linalg.norm(e1) * np.linalg.norm(e2), 1e-12) and float(e1 @ e2) > 0:
+        if abs(cross) < 1e-9 * max(float(np.linalg.norm(e1) * np.linalg.norm(e2)), 1e-12) and float(e1 @ e2) > 0:
             continue
         keep.append(p1)
     return np.array(keep)

@@ -7,6 +7,7 @@ import argparse
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from pipeline.progress import ProgressEvent
@@ -109,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def summary_table(result, total_seconds: float, printed: list[str] = ()) -> str:
+def summary_table(result, total_seconds: float, printed: Sequence[str] = ()) -> str:
     """The per-object table, every object's warnings and the scene's (less those already
     `printed`), the stage times and the totals."""
     lines = [f"{'object':<24} {'label':<16} {'status':<8} {'seconds':>8}  note"]

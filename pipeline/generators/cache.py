@@ -50,7 +50,8 @@ def _load(path: Path) -> AssetTemplates | None:
 def _save(path: Path, templates: AssetTemplates) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
-    np.savez_compressed(tmp, **templates.arrays())
+    # numpy's stub reads a **dict as if it could hold its allow_pickle keyword
+    np.savez_compressed(tmp, **templates.arrays())  # type: ignore[arg-type]
     os.replace(tmp, path)
 
 

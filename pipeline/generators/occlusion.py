@@ -68,7 +68,7 @@ def occluded_score(
     )
     colour = colour_similarity(lab.reshape(-1, 3), cover.reshape(-1), q_lab.reshape(-1, 3), q_cover.reshape(-1))
     out = float(iou[oy, ox] * colour)
-    if rel is not None and query.depth is not None:
+    if rel is not None and rel_cover is not None and query.depth is not None:  # given together
         inside = query.mask & np.isfinite(query.depth) & (query.depth > 0)
         q_rel, q_cover = relief(
             query.depth, inside, (wx, wy, side_px), side_px * query.depth_m / query.focal_px, rel.shape[0]

@@ -52,7 +52,7 @@ def align_top_k(
             continue
         if trial.T is None:
             continue
-        iou = placement_iou(asset.mesh, trial.T, view)
+        iou = placement_iou(trial.asset_mesh(), trial.T, view)
         if iou > best_iou:
             best, best_iou = trial, iou
     if best is None:

@@ -82,6 +82,8 @@ def _outline_occluded(mask: np.ndarray, occluder: np.ndarray) -> float:
 def floor_heights(view: CropView, inside: np.ndarray) -> np.ndarray:
     """(h, w) height above the floor (metres) of the `inside` pixels lifted by the crop
     depth, NaN elsewhere."""
+    if view.depth is None or view.camera_height is None:
+        raise ValueError("floor heights need the crop's depth and camera height")
     out = np.full(inside.shape, np.nan, np.float32)
     rays = view.camera.pixel_rays(np.float32)[inside] * view.depth[inside][:, None]
     out[inside] = rays @ view.camera.c2w[2, :3].astype(np.float32) + float(view.camera.c2w[2, 3] + view.camera_height)
@@ -128,11 +130,11 @@ def crop_query(view: CropView, settings: TemplateSettings) -> Query:
             if view.camera_height is not None:
                 heights = floor_heights(view, measured)
                 elevation_m, top = vertical_extent(heights, occluder)
-                height_m = None if top is None else top - elevation_m
+                height_m = None if top is None or elevation_m is None else top - elevation_m
     d = describe(mask, view.image, known, grid=settings.grid, colour_grid=settings.colour_grid)
     focal = float(view.camera.K[0, 0])
     rel = rel_cover = None
-    if depth_m is not None:
+    if depth_m is not None and view.depth is not None:
         rel, rel_cover = relief(view.depth, measured, d.square, d.side_px * depth_m / focal, RELIEF_GRID)
     return Query(
         d,

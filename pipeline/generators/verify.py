@@ -83,14 +83,14 @@ def verify(caster: RayCaster, match: Match, terms: tuple[float, float, float], q
             d.silhouette.reshape(-1),
             d.lab.reshape(-1, 3),
             d.cover.reshape(-1),
-            np.float32(side),
-            np.float32(scale),
-            np.float32(support),
-            np.float32(height),
+            np.asarray(side, np.float32),
+            np.asarray(scale, np.float32),
+            np.asarray(support, np.float32),
+            np.asarray(height, np.float32),
         )
         s = float(scores(desc, query.appearance, query.cues))
         rel = rel_cover = None
-        if query.relief is not None and retrieval.RELIEF_SCALE > 0:
+        if query.relief is not None and query.relief_cover is not None and retrieval.RELIEF_SCALE > 0:
             rel, rel_cover = relief(view.depth, view.mask, d.square, side, query.relief.shape[0])
             s *= relief_similarity(rel, rel_cover, query.relief, query.relief_cover)
         if query.occluded:

@@ -49,7 +49,7 @@ def _pick_image(data: dict, annotations: list[dict], view: str, where: str) -> l
     return [a for a in annotations if a.get("image_id") == chosen[0]]
 
 
-def _records(data: Any, view: str, where: str) -> list[tuple[dict, str | None, str | None]]:
+def _records(data: Any, view: str, where: str) -> list[tuple[Any, Any, Any]]:
     """(segmentation, name, label) per annotation of either JSON shape."""
     if isinstance(data, dict) and isinstance(data.get("annotations"), list):
         annotations = [a for a in data["annotations"] if isinstance(a, dict)]
@@ -77,9 +77,11 @@ def instances_from_coco(data: Any, view: str = "pano", where: str = "COCO JSON")
         _text(label) or (label_from_name(name) if name else "object") for (_, _, label), name in zip(records, names)
     ]
     unnamed = [i for i, name in enumerate(names) if name is None]
-    for i, name in zip(unnamed, numbered_names([labels[i] for i in unnamed])):
-        names[i] = name
-    return [Instance(name=n, label=lb, mask=m) for n, lb, m in zip(names, labels, masks)]
+    numbered = dict(zip(unnamed, numbered_names([labels[i] for i in unnamed])))
+    return [
+        Instance(name=n if n is not None else numbered[i], label=lb, mask=m)
+        for i, (n, lb, m) in enumerate(zip(names, labels, masks))
+    ]
 
 
 def load_coco(path: str | Path, view: str = "pano") -> list[Instance]:

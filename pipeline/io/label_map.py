@@ -112,7 +112,7 @@ def instances_from_label_map(
     entries = {k: labels.get(k, (f"object_{k}", "object")) for k in present}
     # Ids with a label but no name are numbered per label, in id order.
     unnamed = [k for k in present if entries[k][0] is None]
-    auto = dict(zip(unnamed, numbered_names([entries[k][1] for k in unnamed])))
+    auto = dict(zip(unnamed, numbered_names([entries[k][1] or "object" for k in unnamed])))
     instances = []
     for k in present:
         name, label = entries[k]

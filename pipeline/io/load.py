@@ -93,8 +93,8 @@ def load_inputs(
         raise Pano3DError(f"several mask sources given ({', '.join(names[k] for k in given)}); give exactly one")
     warnings: list[str] = []
     gt = None
-    is_folder = not isinstance(source, (bytes, bytearray, memoryview)) and Path(source).is_dir()
-    if is_folder:
+    pano_source: ImageSource
+    if not isinstance(source, (bytes, bytearray, memoryview)) and Path(source).is_dir():
         folder = scan_scene_folder(source, _one_of(names))
         warnings += folder.warnings
         pano_source, view, gt = folder.panorama, folder.view, folder.gt

@@ -96,7 +96,7 @@ def read_panorama(
     raw = decode_image(source, "panorama")
     rgb, warnings = to_rgb8(raw, label)
     rgb, more = to_equirect(rgb, label, aspect_tolerance)
-    view = name or (Path(source).stem if label != "upload" else "pano")
+    view = name or (Path(source).stem if not isinstance(source, (bytes, bytearray, memoryview)) else "pano")
     return Panorama(rgb=rgb, name=view, source=label), raw.shape[:2], warnings + more
 
 

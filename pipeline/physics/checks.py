@@ -144,8 +144,8 @@ def scene_checks(objects: list[ObjectResult], layout: Layout | None, camera_heig
         else:
             bad = r.violations(np.asarray(b.extents))
             size = not bad
-        if bad:
-            reasons.append(f"size outside the range of {r.label!r}: " + "; ".join(bad))
+            if bad:
+                reasons.append(f"size outside the range of {r.label!r}: " + "; ".join(bad))
         wall = r is not None and r.placement == "wall-mounted" and on_wall(o.name, boxes, placements, polygon)
         support = "wall" if wall else resting_on(o.name, boxes, floor_z)
         ceiling = None if layout is None or layout.ceiling_height is None else floor_z + float(layout.ceiling_height)

@@ -98,10 +98,13 @@ def wall_distances(
     return out
 
 
-def _square_to_wall(b: OrientedBox, polygon: np.ndarray | None) -> tuple[np.ndarray, float] | None:
+def _square_to_wall(
+    b: OrientedBox, polygon: np.ndarray | None
+) -> tuple[np.ndarray, float, tuple[np.ndarray, np.ndarray]] | None:
     """(4, 4) turn about the box's vertical centre line that puts its sides parallel to
-    the layout wall its centre ray meets (at most 45 degrees), and that angle; None
-    without a layout or a hit."""
+    the layout wall its centre ray meets (at most 45 degrees), that angle, and the wall
+    hit (the wall's (2,) edge vector, the (2,) ray to the hit); None without a layout or
+    a hit."""
     direction = centre_direction(b)
     if polygon is None or direction is None:
         return None

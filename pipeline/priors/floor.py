@@ -237,7 +237,7 @@ def floor_prior(
         ids[masks[name]] = k
     floor_z = -float(camera_height)
     out: dict[str, ObjectPrior] = {}
-    pending = []
+    pending: list[tuple[str, str, str, str | None]] = []  # (name, kind, why, the other object)
     for k, name in enumerate(names):
         mask = masks[name]
         cols, rows = lowest_pixels(mask)
@@ -291,7 +291,7 @@ def floor_prior(
         mask, size = masks[name], size_priors.get(name)
         occluder = out.get(other) if other is not None else None
         if kind == "support":
-            top = size_priors.get(other)
+            top = size_priors.get(other) if other is not None else None
             if top is None:
                 kind, why = "free", f"{why}, whose height is unknown"
             else:
@@ -313,20 +313,20 @@ def floor_prior(
                     continue
                 kind, why = "free", f"{why}, but its top is at the camera's height"
         if kind == "hidden-floor":
-            d = _hidden_distance(mask, camera_height, size)
-            if d is not None and occluder is not None and occluder.distance is not None:
-                d = max(d, occluder.distance + BEHIND)
-            out[name] = _at_distance(mask, "hidden-floor", d, floor_z, why)
+            dist = _hidden_distance(mask, camera_height, size)
+            if dist is not None and occluder is not None and occluder.distance is not None:
+                dist = max(dist, occluder.distance + BEHIND)
+            out[name] = _at_distance(mask, "hidden-floor", dist, floor_z, why)
             continue
-        d = _size_distance(mask, size)
+        dist = _size_distance(mask, size)
         wall = wall_distance(mask, wall_polygon) if wall_polygon is not None and size is not None else None
-        if wall is not None:
+        if wall is not None and size is not None:
             front = max(wall - float(min(size[0], size[1])), MIN_DISTANCE)  # a depth off the wall
             # The wall is the better measure, unless it and the size prior disagree: then
             # the layout is wrong here (a typical size is rarely off by half).
-            if d is None or 1.0 / WALL_AGREEMENT <= front / d <= WALL_AGREEMENT:
-                d, why = front, f"{why}, on the layout's wall"
-        out[name] = _at_distance(mask, "free", d, None, why)
+            if dist is None or 1.0 / WALL_AGREEMENT <= front / dist <= WALL_AGREEMENT:
+                dist, why = front, f"{why}, on the layout's wall"
+        out[name] = _at_distance(mask, "free", dist, None, why)
     return {name: out[name] for name in names}
 
 

@@ -59,7 +59,7 @@ class MeshScene:
         color = self.face_color[face].copy()
         if self.corner_color is not None:
             color *= np.einsum("nk,nkc->nc", bary, self.corner_color[face])
-        if self.face_texture is not None:
+        if self.face_texture is not None and self.corner_uv is not None:  # set together
             tex_id = self.face_texture[face]
             for k in np.unique(tex_id[tex_id >= 0]):
                 sel = np.flatnonzero(tex_id == k)
@@ -108,12 +108,14 @@ def build_mesh_scene(source: Geometry | Sequence[Instance]) -> MeshScene:
     for geometry, transform, instance_id in as_instances(source):
         parts += [(mesh, T, instance_id) for mesh, T in _flatten(geometry, transform)]
 
-    vertices, faces, instance_ids, colors = [], [], [], []
+    vertex_parts: list[np.ndarray] = []
+    face_parts: list[np.ndarray] = []
+    instance_ids, colors = [], []
     offset = 0
     for mesh, T, instance_id in parts:
         v = np.asarray(mesh.vertices, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
-        vertices.append(v)
-        faces.append(np.asarray(mesh.faces, dtype=np.int64) + offset)
+        vertex_parts.append(v)
+        face_parts.append(np.asarray(mesh.faces, dtype=np.int64) + offset)
         instance_ids.append(np.full(len(mesh.faces), instance_id, np.int32))
         colors.append(mesh_colors(mesh))
         offset += len(v)
@@ -130,8 +132,8 @@ def build_mesh_scene(source: Geometry | Sequence[Instance]) -> MeshScene:
             None,
             (),
         )
-    vertices = np.concatenate(vertices)
-    faces = np.concatenate(faces).astype(np.int32)
+    vertices = np.concatenate(vertex_parts)
+    faces = np.concatenate(face_parts).astype(np.int32)
     tri = vertices[faces]
     normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     length = np.linalg.norm(normals, axis=1, keepdims=True)
@@ -164,7 +166,7 @@ def _corner_arrays(colors: list[MeshColors]):
         uvs, ids = [], []
         for c in colors:
             F = len(c.face_color)
-            if c.texture is None:
+            if c.texture is None or c.corner_uv is None:  # a texture comes with its uvs
                 uvs.append(np.zeros((F, 3, 2), np.float32))
                 ids.append(np.full(F, -1, np.int32))
                 continue

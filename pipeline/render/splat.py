@@ -278,12 +278,12 @@ def _equirect(world: _World, camera: EquirectCamera, blur: float, antialiased: b
     for lon, lat in _FACES:
         R = camera.c2w[:3, :3] @ look_rotation(math.radians(lon), math.radians(lat))
         faces.append(PinholeCamera(intrinsics_from_fov(fov, size, size), _pose(R, camera.center), size, size))
-    stack = []
+    layers = []
     for cam in faces:
         rgb, alpha, zdepth = _rasterize(world, cam.c2w[:3, :3], cam.K, size, size, blur, antialiased, tile)
         ray_length = zdepth * np.linalg.norm(cam.pixel_rays(np.float32), axis=-1)
-        stack.append(np.concatenate([rgb, alpha[..., None], ray_length[..., None]], axis=-1))
-    stack = np.stack(stack)
+        layers.append(np.concatenate([rgb, alpha[..., None], ray_length[..., None]], axis=-1))
+    stack = np.stack(layers)
     d = ray_directions(camera)[0]  # (H, W, 3) world
     face = np.argmax(d @ np.stack([cam.c2w[:3, 2] for cam in faces]).T, axis=-1)  # largest forward component
     dc = np.empty_like(d)

@@ -14,6 +14,7 @@ All geometry is in the world frame (camera at the origin, +Z up).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -184,7 +185,7 @@ def yaw_facing(direction: np.ndarray) -> float:
 class LayoutEngine:
     """Places labelled assets into a room, one at a time, without collisions."""
 
-    def __init__(self, room: Room, library: AssetLibrary, rng: np.random.Generator, keep_out: list[Polygon] = ()):
+    def __init__(self, room: Room, library: AssetLibrary, rng: np.random.Generator, keep_out: Sequence[Polygon] = ()):
         self.room = room
         self.lib = library
         self.rng = rng

@@ -105,16 +105,17 @@ def _polygon_surface(polygon: np.ndarray, z: float, image: np.ndarray, up: bool,
 
     poly = Polygon(polygon)
     tris = [t for t in triangulate(poly) if poly.contains(t.representative_point())]
-    verts, faces = [], []
+    corners: list[np.ndarray] = []
+    faces: list[list[int]] = []
     for t in tris:
         c = np.asarray(t.exterior.coords)[:3]
         # counter-clockwise from above faces up; reverse for the ceiling (faces down)
         e1, e2 = c[1] - c[0], c[2] - c[0]
         if (e1[0] * e2[1] - e1[1] * e2[0] > 0) != up:
             c = c[::-1]
-        faces.append([len(verts), len(verts) + 1, len(verts) + 2])
-        verts.extend(c)
-    verts = np.asarray(verts)
+        faces.append([len(corners), len(corners) + 1, len(corners) + 2])
+        corners.extend(c)
+    verts = np.asarray(corners)
     lo, hi = verts.min(0), verts.max(0)
     uv = (verts - lo) / (hi - lo)
     mesh = trimesh.Trimesh(np.column_stack([verts, np.full(len(verts), z)]), faces, process=False)

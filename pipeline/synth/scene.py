@@ -8,6 +8,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import trimesh
@@ -327,7 +328,7 @@ def scene_from_prompt(
             f"the prompt names no object the library has; words not understood: "
             f"{', '.join(layout.unknown_words) or '(none)'}"
         )
-    best = None
+    best: SynthScene | None = None
     for attempt in range(PROMPT_ATTEMPTS):
         scene = generate_scene(
             seed * PROMPT_ATTEMPTS + attempt, room_type=layout.room_type, size=size, labels=labels, library=lib
@@ -336,11 +337,12 @@ def scene_from_prompt(
             best = scene
         if len(scene.objects) == len(labels):
             break
+    assert best is not None  # PROMPT_ATTEMPTS >= 1
     placed = [p.label for p in best.objects]
     not_placed = list(labels)
     for label in placed:
         not_placed.remove(label)
-    parsed = {
+    parsed: dict[str, Any] = {
         "room_type": layout.room_type,
         "objects": [list(o) for o in layout.objects],
         "labels": labels,
