@@ -148,6 +148,7 @@ def _split(offset: torch.Tensor, normal: torch.Tensor, tangential: float) -> tor
 
 def _adam(pose: SoftPose, settings: FitSettings) -> Adam:
     rot = pose.yaw if pose.yaw is not None else pose.rotvec
+    assert rot is not None  # SoftPose.around sets one of the two
     return Adam(
         [
             ([rot], settings.lr_rotation),
@@ -189,9 +190,9 @@ def fit_to_mesh(
         yaws = [base + 2 * math.pi * k / settings.starts for k in range(settings.starts)]
     rotation = "yaw" if upright else "full"
     rng = np.random.default_rng(seed)
-    f32 = {"dtype": torch.float32}
-    local_t, local_nt = torch.as_tensor(local, **f32), torch.as_tensor(local_n, **f32)
-    world_t, world_nt = torch.as_tensor(world, **f32), torch.as_tensor(world_n, **f32)
+    f32 = torch.float32
+    local_t, local_nt = torch.as_tensor(local, dtype=f32), torch.as_tensor(local_n, dtype=f32)
+    world_t, world_nt = torch.as_tensor(world, dtype=f32), torch.as_tensor(world_n, dtype=f32)
 
     def draw(n: int) -> torch.Tensor:
         return torch.as_tensor(rng.choice(settings.pool, n, replace=False))
@@ -224,8 +225,10 @@ def fit_to_mesh(
         with torch.no_grad():
             placed_pool = _place(pose, local_t)[0].numpy()
         y = world_t[draw(n)]  # (n, 3) ground-truth samples
-        k = torch.as_tensor(cKDTree(placed_pool).query(y.numpy())[1])
-        loss = loss + _split((y - _place(pose, local_t[k])[0])[None], _normals(pose, local_nt[k]), settings.tangential)
+        near = torch.as_tensor(cKDTree(placed_pool).query(y.numpy())[1])
+        loss = loss + _split(
+            (y - _place(pose, local_t[near])[0])[None], _normals(pose, local_nt[near]), settings.tangential
+        )
         _step(opt, step, settings.fine_iterations, 0.01, loss)
     with torch.no_grad():
         T = pose.matrix()[0].double().numpy()

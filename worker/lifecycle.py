@@ -8,6 +8,7 @@ import json
 import logging
 import os
 import threading
+from typing import Any
 
 import redis
 from celery.signals import worker_process_init, worker_ready, worker_shutdown
@@ -19,8 +20,8 @@ from worker.sweeper import Sweeper
 log = logging.getLogger("pano3d.worker")
 
 
-@worker_process_init.connect
-def _preload(**_) -> None:
+@worker_process_init.connect  # type: ignore[untyped-decorator]  # celery ships no type information
+def _preload(**_: object) -> None:
     """Set the child's compute threads, and import the pipeline and its default backends
     in it, once, so the first job does not pay for it and nothing CUDA-related exists
     before the fork."""
@@ -31,11 +32,11 @@ def _preload(**_) -> None:
         import pipeline.io  # noqa: F401  (load_inputs and its decoders)
         from pipeline import registry
         from pipeline.assets import AssetLibrary
-        from pipeline.runner import STAGE_ORDER, Pipeline
+        from pipeline.runner import Pipeline
         from worker.context import context
 
         pipe = Pipeline()
-        for stage in STAGE_ORDER:
+        for stage in registry.STAGES:
             backend = registry.get(stage, pipe.backend_name(stage))
             if backend.available().ok:
                 backend.load()
@@ -82,8 +83,8 @@ _heartbeat: Heartbeat | None = None
 _sweeper: Sweeper | None = None
 
 
-@worker_ready.connect
-def _start_heartbeat(sender, **_) -> None:
+@worker_ready.connect  # type: ignore[untyped-decorator]  # celery ships no type information
+def _start_heartbeat(sender: Any, **_: object) -> None:  # sender: the celery WorkController
     global _heartbeat, _sweeper
     settings = Settings.from_env()
     queues = sorted(q.name for q in sender.app.amqp.queues.consume_from.values())
@@ -93,8 +94,8 @@ def _start_heartbeat(sender, **_) -> None:
     _sweeper.start()
 
 
-@worker_shutdown.connect
-def _stop_heartbeat(**_) -> None:
+@worker_shutdown.connect  # type: ignore[untyped-decorator]  # celery ships no type information
+def _stop_heartbeat(**_: object) -> None:
     if _sweeper is not None:
         _sweeper.stop()
     if _heartbeat is not None:

@@ -46,13 +46,17 @@ def fit(
     reached and its Terms (evaluated at that T)."""
     pose = SoftPose.around(T0, rotation="yaw" if upright else "full")
     rot = pose.yaw if upright else pose.rotvec
-    groups = [([rot], steps.lr_rotation), ([pose.translation], steps.lr_translation)]
+    assert rot is not None  # SoftPose.around sets the one its rotation asks for
+    groups: list[tuple[list[torch.Tensor], float]] = [
+        ([rot], steps.lr_rotation),
+        ([pose.translation], steps.lr_translation),
+    ]
     if steps.fit_scale:
         groups.append(([pose.log_scale], steps.lr_scale))
     else:
         pose.log_scale.requires_grad_(False)
     opt = Adam(groups)
-    bound = steps.bound_size and target.size_bounds is not None
+    bounds = target.size_bounds if steps.bound_size else None
     best_T = torch.as_tensor(np.asarray(T0, dtype=np.float32)).clone()
     best: Terms | None = None
     # iterations + 1 evaluations: the last update is scored too, and never stepped from.
@@ -72,7 +76,8 @@ def fit(
         terms.total.sum().backward()
         # Linear decay to a tenth: large first steps reach the basin, small last ones settle.
         opt.step(1.0 - 0.9 * k / max(steps.iterations - 1, 1))
-        if bound and steps.fit_scale:
+        if bounds is not None and steps.fit_scale:
             with torch.no_grad():
-                pose.log_scale.copy_(bound_log_scale(pose.log_scale, extents, target.size_bounds))
+                pose.log_scale.copy_(bound_log_scale(pose.log_scale, extents, bounds))
+    assert best is not None  # the loop evaluates at least once
     return best_T.double().numpy(), best

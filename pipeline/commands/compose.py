@@ -7,6 +7,7 @@ import argparse
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from pipeline.errors import Pano3DError
@@ -85,6 +86,7 @@ class ProgressPrinter:
 def run(args: argparse.Namespace) -> int:
     from pipeline.config import load_config
     from pipeline.io import load_inputs
+    from pipeline.io.load import CLI_FLAGS
     from pipeline.runner import Pipeline
 
     if not 1 <= args.threads <= MAX_THREADS:
@@ -101,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
         depth=args.depth,
         config=config.inputs,
         detect=config.segment.detects,
+        names=CLI_FLAGS,
     )
     if args.assets:
         from pipeline.generators.upload import match_uploads
@@ -122,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def summary_table(result, total_seconds: float, printed: list[str] = ()) -> str:
+def summary_table(result, total_seconds: float, printed: Sequence[str] = ()) -> str:
     """The per-object table, every object's warnings and the scene's (less those already
     `printed`), the stage times and the totals."""
     lines = [f"{'object':<24} {'label':<16} {'status':<8} {'seconds':>8}  note"]
