@@ -48,13 +48,18 @@ class Panorama:
 class Instance:
     """One object to reconstruct: name (unique, e.g. "chair_1"), label ("chair"), its
     visible (H, 2H) bool mask in the panorama (None until the segment stage has run for
-    box prompts), and the optional box prompt (x0, y0, x1, y1) in panorama pixels (x0 > x1
-    when it wraps across the seam)."""
+    box prompts), and the optional box prompt (x0, y0, x1, y1) in pixels of the panorama
+    it was drawn on (x0 > x1 when it wraps across the seam). region: (H, 2H) bool, the box
+    prompt's pixels in this panorama when they are not the box's: a box drawn on a tilted
+    panorama, levelled with it (`pipeline.geometry.upright`; a box's outline through a
+    rotation is no lon/lat box: near a pole its bounds span half the sphere); None: the
+    box's own pixels."""
 
     name: str
     label: str
     mask: np.ndarray | None = None
     box: tuple[float, float, float, float] | None = None
+    region: np.ndarray | None = None
 
 
 @dataclass

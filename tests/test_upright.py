@@ -13,16 +13,18 @@ from PIL import Image
 
 from pipeline.cli import main
 from pipeline.commands.synth import scene_seed
+from pipeline.config import SegmentConfig
 from pipeline.geometry.upright import (
     LEVEL_MIN_DEG,
     estimate_tilt,
     level,
-    level_box,
     pole_caps,
     tilt_rotation,
     upright_inputs,
 )
+from pipeline.io.boxes import box_region, mask_box
 from pipeline.scene import Instance, Panorama, SceneInputs
+from pipeline.stages.segment import segment
 from pipeline.synth.scene import generate_scene
 
 SIZE = 256
@@ -83,12 +85,30 @@ def test_levelling_a_tilted_room_gives_its_level_twin(level_twin, tilted):
         twin = level_twin.instance == k
         iou = (inst.mask & twin).sum() / max((inst.mask | twin).sum(), 1)
         assert inst.mask.dtype == bool and iou > 0.8, (inst.name, iou)
-    # A box prompt becomes the box around its levelled outline.
-    lb = up.instances[-1].box
-    assert lb == pytest.approx(level_box(box, tilt_rotation(rec["roll_deg"], rec["pitch_deg"]), SIZE), abs=0.05)
-    assert lb[2] > lb[0] and lb[3] > lb[1]
+    # A box prompt keeps its box as drawn; its pixels are levelled with the panorama.
+    boxed = up.instances[-1]
+    assert boxed.box == box and boxed.mask is None
+    R = tilt_rotation(rec["roll_deg"], rec["pitch_deg"])
+    np.testing.assert_array_equal(boxed.region, level(box_region(box, SIZE), R, "nearest"))
     off = upright_inputs(inputs, enabled=False)
     assert off.upright["applied"] is False and off.panorama.rgb is tilted.rgb
+
+
+def test_box_prompts_on_a_steeply_tilted_panorama_segment_as_on_the_level_one():
+    """Boxes drawn on a panorama pitched 30 degrees down, around objects low in the view:
+    their levelled pixels (not a box around a levelled outline, which near the nadir
+    takes in much of the floor) give GrabCut masks that match the level twin's objects."""
+    seed = scene_seed(300, 2)
+    twin = generate_scene(seed, n_objects=4, size=SIZE)
+    steep = generate_scene(seed, n_objects=4, size=SIZE, roll=0.0, pitch=-30.0)
+    prompts = [Instance(p.name, p.label, box=mask_box(steep.instance == k)) for k, p in enumerate(steep.objects)]
+    up = upright_inputs(SceneInputs(Panorama(steep.rgb), prompts))
+    assert up.upright["applied"] and abs(up.upright["pitch_deg"] + 30.0) < 1.0
+    done = segment(up.panorama, up.instances, SegmentConfig())
+    ious = [
+        float((d.mask & (twin.instance == k)).sum() / (d.mask | (twin.instance == k)).sum()) for k, d in enumerate(done)
+    ]
+    assert min(ious) > 0.8, ious
 
 
 def test_level_then_tilt_back_is_the_identity():

@@ -196,38 +196,12 @@ def cap_mask(shape: tuple[int, int], caps: tuple[int, int]) -> np.ndarray:
     return out
 
 
-def level_box(
-    box: tuple[float, float, float, float], rotation: np.ndarray, height: int, samples: int = 32
-) -> tuple[float, float, float, float]:
-    """A box prompt (x0, y0, x1, y1) in pixels of the tilted panorama (x0 > x1 when it
-    wraps across the seam) as the box around its outline in the levelled one."""
-    from pipeline.geometry.equirect import TWO_PI, direction_to_lonlat, pixel_to_direction
-
-    W = 2 * height
-    x0, y0, x1, y1 = (float(b) for b in box)
-    if x1 < x0:
-        x1 += W
-    t = np.linspace(0.0, 1.0, samples)
-    xs = np.concatenate([x0 + (x1 - x0) * t, np.full(samples, x1), x1 - (x1 - x0) * t, np.full(samples, x0)])
-    ys = np.concatenate([np.full(samples, y0), y0 + (y1 - y0) * t, np.full(samples, y1), y1 - (y1 - y0) * t])
-    d = pixel_to_direction(np.mod(xs, W), ys, height) @ np.asarray(rotation, np.float64).T
-    lon, lat = direction_to_lonlat(d)
-    centre = float(np.angle(np.exp(1j * lon).mean()))
-    rel = np.angle(np.exp(1j * (lon - centre)))
-    u = lambda a: float(np.mod((a / TWO_PI + 0.5) * W, W))  # noqa: E731
-    v = (0.5 - lat / math.pi) * height
-    return (
-        u(centre + rel.min()),
-        float(np.clip(v.min(), 0, height)),
-        u(centre + rel.max()),
-        float(np.clip(v.max(), 0, height)),
-    )
-
-
 def upright_inputs(inputs, enabled: bool = True):
     """`SceneInputs` levelled before any stage (module docstring): the tilt estimated
     from the panorama, and when over LEVEL_MIN_DEG the panorama, its depth, masks and
-    box prompts resampled as the level camera's, with a warning. Pole caps become
+    box prompts' regions resampled as the level camera's, with a warning (a box prompt
+    keeps its box as drawn; `Instance.region` holds its levelled pixels, which the
+    segment stage uses). Pole caps become
     `Panorama.void`. Returns new inputs whose `upright` records what was found and done."""
     from dataclasses import replace
 
@@ -269,11 +243,13 @@ def upright_inputs(inputs, enabled: bool = True):
     levelled = replace(
         pano, rgb=level(pano.rgb, R), depth=depth, void=None if void is None else level(void, R, "nearest")
     )
+    from pipeline.io.boxes import box_region
+
     instances = [
         replace(
             i,
             mask=None if i.mask is None else level(np.asarray(i.mask, bool), R, "nearest"),
-            box=None if i.box is None else level_box(i.box, R, pano.height),
+            region=None if i.box is None else level(box_region(i.box, pano.height), R, "nearest"),
         )
         for i in inputs.instances
     ]

@@ -3,11 +3,12 @@ pass through untouched).
 
 Interface: `segment(panorama, instances, config) -> instances`, the backend chosen by
 `config.backend`. CPU backend `grabcut`: OpenCV GrabCut on a distortion-free
-perspective crop around each box (so the object is not bent by the equirectangular
-projection and a box across the seam is one piece), initialised with the box's
-projection into the crop (retried with a seed at the box centre when the colour
-models find almost nothing), then pasted back into the panorama (nearest) and clipped to
-the box. A GPU SAM 2 backend will sit behind the same function signature.
+perspective crop around each box prompt's region (`prompt_region`: the box's pixels,
+or for a box drawn on a tilted panorama those pixels levelled with it), so the object
+is not bent by the equirectangular projection and a box across the seam is one piece,
+initialised with the region's projection into the crop (retried with a seed at its
+centre when the colour models find almost nothing), then pasted back into the panorama
+(nearest) and clipped to the region. A GPU SAM 2 backend will sit behind the same function signature.
 
 `run(state, ctx)` is the runner's stage function: it segments object by object, so one
 box that cannot be segmented fails that object only.
@@ -25,7 +26,7 @@ import numpy as np
 from pipeline.config import SegmentConfig
 from pipeline.errors import Pano3DError
 from pipeline.geometry import crop_for_mask, paste_to_equirect, perspective_crop
-from pipeline.io.boxes import Box, box_region
+from pipeline.io.boxes import box_region
 from pipeline.scene import Instance, Panorama
 
 #: Field of view added around the box so GrabCut sees background on every side.
@@ -64,14 +65,19 @@ def _run_grabcut(
     return (labels == cv2.GC_FGD) | (labels == cv2.GC_PR_FGD)
 
 
-def grabcut_box(rgb: np.ndarray, box: Box, iterations: int) -> np.ndarray:
-    """(H, 2H) bool mask of the object in `box` ((x0, y0, x1, y1) panorama pixels, x0 > x1
-    across the seam) of an (H, 2H, 3) uint8 panorama.
+def prompt_region(inst: Instance, height: int) -> np.ndarray:
+    """(H, 2H) bool: the pixels of a box-prompt instance's prompt in the panorama the
+    stages see (its levelled region when the panorama was levelled, else its box's)."""
+    return inst.region if inst.region is not None else box_region(inst.box, height)
 
-    Raises Pano3DError when the box is too wide for one perspective crop.
+
+def grabcut_region(rgb: np.ndarray, region: np.ndarray, iterations: int) -> np.ndarray:
+    """(H, 2H) bool mask of the object in a box prompt's `region` ((H, 2H) bool,
+    `prompt_region`) of an (H, 2H, 3) uint8 panorama.
+
+    Raises Pano3DError when the region is too wide for one perspective crop.
     """
     H = rgb.shape[0]
-    region = box_region(box, H)
     lon, lat, fov = crop_for_mask(region, margin=CONTEXT_MARGIN)
     side = _crop_side(fov, H)
     crop, camera = perspective_crop(rgb, lon, lat, fov, side)
@@ -98,7 +104,9 @@ def grabcut_box(rgb: np.ndarray, box: Box, iterations: int) -> np.ndarray:
 def grabcut(panorama: Panorama, instances: list[Instance], config: SegmentConfig) -> list[Instance]:
     """The `grabcut` backend: a mask for every box-prompt instance (mask None)."""
     return [
-        dataclasses.replace(inst, mask=grabcut_box(panorama.rgb, inst.box, config.iterations))
+        dataclasses.replace(
+            inst, mask=grabcut_region(panorama.rgb, prompt_region(inst, panorama.height), config.iterations)
+        )
         if inst.mask is None and inst.box is not None
         else inst
         for inst in instances
