@@ -13,7 +13,7 @@ from pipeline.errors import Pano3DError
 from pipeline.io import load_inputs, load_scene_folder, mask_box
 from pipeline.runner import PipelineState, StageContext
 from pipeline.scene import Instance, ObjectResult, Panorama
-from pipeline.stages.segment import run, segment
+from pipeline.stages.segment import grabcut_region, run, segment
 
 N_ROOMS = 10
 
@@ -107,3 +107,23 @@ def test_stage_fails_only_the_object_it_cannot_segment(rooms, tmp_path):
     assert delta["objects"]["wide"].status == "failed" and "split it" in delta["objects"]["wide"].error
     assert delta["objects"][good.name].status != "failed"
     assert run(dataclasses.replace(state, inputs=ref), ctx) == {}  # masks only: nothing to do
+
+
+def test_grabcut_keeps_out_what_the_region_leaves_out():
+    """A prompt region that does not fill its bounding rectangle (a levelled box is a
+    trapezoid in its crop): a blue patch fills the rectangle around a red object, and the
+    triangle the user marked holds the object and some of the patch. The patch outside
+    the triangle is background, so the patch inside it is too: the mask is the object."""
+    H, W = 256, 512
+    jj, ii = np.mgrid[:H, :W] + 0.5
+    u, v = (ii - 226) / 60, (jj - 98) / 60
+    rectangle = (u >= 0) & (u <= 1) & (v >= 0) & (v <= 1)
+    triangle = rectangle & (v >= u)
+    red = (u - 0.3) ** 2 + (v - 0.7) ** 2 < 0.2**2
+    rgb = np.full((H, W, 3), 128, np.int64)
+    rgb[rectangle] = (40, 60, 200)
+    rgb[red] = (200, 40, 40)
+    rgb = np.clip(rgb + np.random.default_rng(0).integers(-10, 10, rgb.shape), 0, 255).astype(np.uint8)
+    mask = grabcut_region(rgb, triangle, SegmentConfig().iterations)
+    assert not (mask & ~triangle).any()
+    assert iou(mask, red) > 0.8

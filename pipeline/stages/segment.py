@@ -54,14 +54,11 @@ def _crop_side(fov_deg: float, pano_height: int) -> int:
     return int(min(max(round(side), MIN_SIDE), MAX_SIDE))
 
 
-def _run_grabcut(
-    crop: np.ndarray, labels: np.ndarray, rect: tuple[int, int, int, int] | None, iterations: int
-) -> np.ndarray:
-    """One cv2.grabCut call (rect mode when `rect` is given, else mask mode on `labels`);
-    returns the (h, w) bool foreground."""
+def _run_grabcut(crop: np.ndarray, labels: np.ndarray, iterations: int) -> np.ndarray:
+    """One cv2.grabCut call in mask mode on `labels` (updated in place); returns the
+    (h, w) bool foreground."""
     cv2.setRNGSeed(SEED)
-    mode = cv2.GC_INIT_WITH_RECT if rect is not None else cv2.GC_INIT_WITH_MASK
-    cv2.grabCut(crop, labels, rect, np.zeros((1, 65)), np.zeros((1, 65)), iterations, mode)
+    cv2.grabCut(crop, labels, None, np.zeros((1, 65)), np.zeros((1, 65)), iterations, cv2.GC_INIT_WITH_MASK)
     return (labels == cv2.GC_FGD) | (labels == cv2.GC_PR_FGD)
 
 
@@ -82,21 +79,22 @@ def grabcut_region(rgb: np.ndarray, region: np.ndarray, iterations: int) -> np.n
     side = _crop_side(fov, H)
     crop, camera = perspective_crop(rgb, lon, lat, fov, side)
     inside, _ = perspective_crop(region, lon, lat, fov, side, interp="nearest")
-    x, y, w, h = cv2.boundingRect(inside.astype(np.uint8))
-    # GrabCut needs background pixels: keep a 1-pixel frame outside the rectangle even
-    # when the crop's fov hit its upper bound and the box fills it.
-    x0, y0 = max(x, 1), max(y, 1)
-    x1, y1 = min(x + w, side - 1), min(y + h, side - 1)
-    labels = np.zeros((side, side), np.uint8)
-    fg = _run_grabcut(crop, labels, (x0, y0, x1 - x0, y1 - y0), iterations)
+    # GrabCut needs background pixels: keep a 1-pixel frame outside the region even
+    # when the crop's fov hit its upper bound and the region fills it.
+    inside[[0, -1], :] = False
+    inside[:, [0, -1]] = False
+    # The region itself is the probable foreground, not its bounding rectangle: in the
+    # crop a box prompt's region is curved (a levelled one much), and what lies outside
+    # it is what the user left out.
+    labels = np.where(inside, cv2.GC_PR_FGD, cv2.GC_BGD).astype(np.uint8)
+    fg = _run_grabcut(crop, labels.copy(), iterations)
     if fg.sum() < RETRY_SHARE * inside.sum():
-        labels = np.full((side, side), cv2.GC_BGD, np.uint8)
-        labels[y0:y1, x0:x1][inside[y0:y1, x0:x1]] = cv2.GC_PR_FGD
+        x0, y0, w, h = cv2.boundingRect(inside.astype(np.uint8))
         jj, ii = np.mgrid[:side, :side] + 0.5
-        rx, ry = SEED_FRACTION * (x1 - x0) / 2, SEED_FRACTION * (y1 - y0) / 2
-        seed = ((ii - (x0 + x1) / 2) / rx) ** 2 + ((jj - (y0 + y1) / 2) / ry) ** 2 <= 1.0
+        rx, ry = SEED_FRACTION * w / 2, SEED_FRACTION * h / 2
+        seed = ((ii - (x0 + w / 2)) / rx) ** 2 + ((jj - (y0 + h / 2)) / ry) ** 2 <= 1.0
         labels[seed & inside] = cv2.GC_FGD
-        fg = _run_grabcut(crop, labels, None, iterations)
+        fg = _run_grabcut(crop, labels, iterations)
     mask, _ = paste_to_equirect(fg, camera, pano_height=H, interp="nearest")
     return mask & region
 
