@@ -13,7 +13,7 @@ from pipeline.errors import Pano3DError
 from pipeline.io import load_inputs, load_scene_folder, mask_box
 from pipeline.runner import PipelineState, StageContext
 from pipeline.scene import Instance, ObjectResult, Panorama
-from pipeline.stages.segment import grabcut_region, run, segment
+from pipeline.stages.segment import grabcut_region, run, segment, without_specks
 
 N_ROOMS = 10
 
@@ -127,3 +127,16 @@ def test_grabcut_keeps_out_what_the_region_leaves_out():
     mask = grabcut_region(rgb, triangle, SegmentConfig().iterations)
     assert not (mask & ~triangle).any()
     assert iou(mask, red) > 0.8
+
+
+def test_specks_of_a_grabcut_mask_are_dropped_across_the_seam_too():
+    """A few pixels of the object's colour apart from it are no part of the object (one
+    such pixel low in the view would be a floor contact metres away)."""
+    H, W = 128, 256
+    mask = np.zeros((H, W), bool)
+    mask[40:80, 100:140] = True  # the object
+    mask[90, 60] = mask[91, 61] = True  # a speck
+    mask[20:60, :10] = mask[20:60, -10:] = True  # a second object piece, across the seam
+    out = without_specks(mask)
+    assert not out[90, 60] and not out[91, 61]
+    np.testing.assert_array_equal(out, mask & ~((np.arange(H)[:, None] >= 90) & (np.arange(W) < 70)))

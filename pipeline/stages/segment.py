@@ -42,6 +42,11 @@ MIN_SIDE, MAX_SIDE = 96, 768
 RETRY_SHARE = 0.15
 #: Size of that certain-foreground ellipse, as a fraction of the box's width and height.
 SEED_FRACTION = 1.0 / 3.0
+#: Connected pieces of a GrabCut mask smaller than this share of it are specks (a
+#: pixel of the object's colour elsewhere in the region), not parts of the object:
+#: they are dropped, since one stray pixel low in the view is a floor contact far
+#: away that can move a wall of the room (`pipeline.priors.floor`).
+SPECK_SHARE = 0.01
 #: GrabCut draws its colour-model initialisation at random; a fixed seed makes masks
 #: reproducible (and checkpoints meaningful).
 SEED = 0
@@ -96,7 +101,22 @@ def grabcut_region(rgb: np.ndarray, region: np.ndarray, iterations: int) -> np.n
         labels[seed & inside] = cv2.GC_FGD
         fg = _run_grabcut(crop, labels, iterations)
     mask, _ = paste_to_equirect(fg, camera, pano_height=H, interp="nearest")
-    return mask & region
+    return without_specks(mask & region)
+
+
+def without_specks(mask: np.ndarray) -> np.ndarray:
+    """(H, 2H) bool mask less its connected pieces (8-connected, across the seam too)
+    smaller than SPECK_SHARE of its pixels."""
+    total = int(mask.sum())
+    if total == 0:
+        return mask
+    W = mask.shape[1]
+    # Two copies side by side, so a piece across the seam is one piece.
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(np.tile(mask, (1, 2)).astype(np.uint8), connectivity=8)
+    big = stats[:, cv2.CC_STAT_AREA] >= SPECK_SHARE * total
+    big[0] = False
+    keep = big[labels]
+    return keep[:, :W] | keep[:, W:]
 
 
 def grabcut(panorama: Panorama, instances: list[Instance], config: SegmentConfig) -> list[Instance]:
