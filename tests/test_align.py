@@ -20,7 +20,7 @@ from pipeline.assets import AssetLibrary
 from pipeline.config import PipelineConfig, load_config
 from pipeline.geometry.transforms import affine_from_rts, decompose_affine, yaw_of
 from pipeline.metrics import sample_surface as metric_samples
-from pipeline.priors.floor import floor_prior, lower_envelope, lowest_pixels, unwrap_columns
+from pipeline.priors.floor import floor_prior, lower_envelope, lowest_pixels, under_object, unwrap_columns
 from pipeline.render.soft import sample_surface
 from pipeline.runner import StageContext
 from pipeline.stages.align import Targets
@@ -370,3 +370,17 @@ def test_render_compare_keeps_a_proportion_mismatched_shape_within_its_labels_si
     obj = state.objects["television_0"]
     box = oriented_box_of_mesh(obj.asset.mesh, obj.T)
     assert size_range("television").violations(np.asarray(box.extents)) == [], box.extents
+
+
+def test_floor_seen_below_an_overhang_at_an_objects_side_is_not_its_contact():
+    # A cabinet whose mask has one column at its side reaching only down to the horizon's
+    # vicinity (its counter top's edge): the floor below that pixel lies metres behind it.
+    H = 128
+    cabinet = _pano_mask(H, slice(120, 140), slice(60, 92))
+    cabinet[60:67, 119] = True  # the overhang's edge column, its bottom 3 rows below the horizon
+    size = {"sink_cabinet_0": np.array([1.0, 0.55, 0.85])}
+    p = floor_prior({"sink_cabinet_0": cabinet}, 1.5, {"sink_cabinet_0": "against-wall"}, size)["sink_cabinet_0"]
+    assert p.kind == "floor"
+    reach = np.hypot(p.contacts[:, 0], p.contacts[:, 1])
+    assert reach.max() < 2.0 * reach.min()  # no contact near the horizon, ~10 m away
+    assert under_object(p.contacts, None).all()

@@ -10,7 +10,9 @@ object (its contacts). Per instance, on the H x 2H panorama:
    the object rests on it), the panorama's bottom edge, or - above the horizon -
    nothing the floor can explain.
 2. Contacts between legs are dropped: there the lowest pixel is the table top's edge,
-   whose floor point lies behind the table (`lower_envelope`).
+   whose floor point lies behind the table (`lower_envelope`); so are contacts too far
+   from the nearest one to lie under the object's typical footprint (`under_object`:
+   floor seen below an overhang at its side).
 3. The kind: "floor" (enough contacts, at a distance the size prior does not rule
    out), "support" (resting on the instance below it: its bottom at that object's
    typical height, contacts on that plane), "hidden-floor" (on the floor behind a
@@ -166,6 +168,19 @@ def _size_distance(mask: np.ndarray, size: np.ndarray | None) -> float | None:
     return max(float(max(size[0], size[1])) / (2.0 * math.tan(min(angular_width(mask), 3.0) / 2.0)), MIN_DISTANCE)
 
 
+def under_object(contacts: np.ndarray, size: np.ndarray | None) -> np.ndarray:
+    """(K,) bool: the floor contacts (K, 3) within FLOOR_AGREEMENT x the typical
+    footprint's diagonal (size (3,): w, d, h) of the nearest one. An object's contacts
+    lie under its footprint; one farther out is floor seen past it, below an overhang at
+    its side (a counter top, a table top past its legs), and a single one metres away
+    would stretch the room's layout to hold it. All kept without a size."""
+    if size is None or not len(contacts):
+        return np.ones(len(contacts), bool)
+    xy = contacts[:, :2]
+    nearest = xy[int(np.argmin(_horizontal(contacts)))]
+    return np.hypot(*(xy - nearest).T) <= FLOOR_AGREEMENT * math.hypot(float(size[0]), float(size[1]))
+
+
 def _too_far(contacts: np.ndarray, mask: np.ndarray, size: np.ndarray | None) -> bool:
     """Whether floor contacts put the object so far that it would be over
     FLOOR_AGREEMENT times its typical size (its lowest pixels then see floor behind it:
@@ -249,6 +264,8 @@ def floor_prior(
         placement = placements.get(name)
         keep = free & lower_envelope(cols, rows, W) if free.any() else free
         support_id = int(np.bincount(below[occluded]).argmax()) if occluded.any() else None
+        if keep.sum() >= MIN_CONTACTS:
+            keep[keep] = under_object(plane_points(cols[keep], rows[keep] + 1.0, H, floor_z), size_priors.get(name))
         contacts = plane_points(cols[keep], rows[keep] + 1.0, H, floor_z) if keep.sum() >= MIN_CONTACTS else None
         if placement in OFF_FLOOR:
             pending.append((name, "free", f"its label is {placement}", None))
