@@ -115,7 +115,10 @@ def test_the_stage_uses_the_layout_when_there_is_one(tmp_path):
     T = affine_from_rts(np.eye(3), [0.7, 2.0, FLOOR + 0.5], 1.0)  # 0.2 m through x = 1
     state = _state([("a", T)], Layout(camera_height=-FLOOR, polygon=room))
     contact(state, StageContext("physics", PipelineConfig(), tmp_path, None, lambda *a, **k: None, lambda: None))
-    assert state.objects["a"].T[0, 3] == pytest.approx(0.5, abs=1e-6)
+    a = oriented_box_of_mesh(state.objects["a"].asset.mesh, state.objects["a"].T)
+    # Against the wall x = 1 behind it, its front (x = 0.2, what the image shows) kept.
+    assert a.centre[0] - a.extents[0] / 2 == pytest.approx(0.2, abs=1e-6)
+    assert a.centre[0] + a.extents[0] / 2 == pytest.approx(1.0, abs=1e-6)
 
 
 def test_an_object_far_outside_the_room_leaves_the_layout_in_doubt_not_the_object():
@@ -214,3 +217,45 @@ def test_a_mirror_at_a_slant_is_turned_flat_against_the_layout_wall():
     assert abs(math.remainder(hung.yaw, math.pi / 2)) < 1e-6  # square to the wall y = 2
     corners = np.asarray(hung.footprint().exterior.coords)
     assert corners[:, 1].max() == pytest.approx(2.0, abs=1e-6)  # flush, nothing through it
+
+
+def _corrected(b: OrientedBox, correction: np.ndarray) -> OrientedBox:
+    unit = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    return oriented_box_of_mesh(unit, correction @ affine_from_rts(yaw_matrix(b.yaw), b.centre, b.extents))
+
+
+def test_a_standing_object_seen_against_a_wall_but_reaching_through_it_is_set_inside_against_it():
+    """Without depth, an object whose front is in the room but whose back reaches through
+    the wall behind it (it is seen in front of that wall) is set against the wall: an
+    against-wall label turned with its width along the wall, the side across the wall
+    shrunk about the front within the label's range, then moved the rest of the way,
+    however far that is. With measured depth, or with its front beyond the wall too
+    (the layout is in doubt there), it is left where it is."""
+    from pipeline.physics.support import decide_supports
+    from pipeline.priors.sizes import size_range
+
+    room = np.array([[-2.0, -2.0], [2.75, -2.0], [2.75, 2.0], [-2.0, 2.0]])
+    bathtub = OrientedBox((2.66, -0.53, FLOOR + 0.35), (1.95, 0.97, 0.7), math.radians(92))  # 0.4 m through x = 2.75
+    cabinet = OrientedBox((0.0, 1.8, FLOOR + 0.3), (2.0, 0.5, 0.6), math.radians(40))  # 0.63 m through y = 2
+    chair = OrientedBox((0.0, -1.95, FLOOR + 0.45), (0.6, 0.6, 0.9), 0.0)  # a floor object 0.25 m through y = -2
+    boxes = {"bathtub_0": bathtub, "tv_cabinet_0": cabinet, "chair_0": chair}
+    labels = {"bathtub_0": "bathtub", "tv_cabinet_0": "tv cabinet", "chair_0": "chair"}
+    s = decide_supports(boxes, labels, FLOOR, room)
+    for name, wall_axis, wall in (("bathtub_0", 0, 2.75), ("tv_cabinet_0", 1, 2.0), ("chair_0", 1, -2.0)):
+        before, after = boxes[name], _corrected(boxes[name], s[name].correction)
+        assert s[name].support == "floor" and "through the wall" in s[name].reason
+        reach = np.asarray(after.footprint().exterior.coords)[:4, wall_axis] * np.sign(wall)
+        assert reach.max() == pytest.approx(abs(wall), abs=1e-6), name  # flush against it, inside
+        assert not size_range(labels[name]).violations(np.asarray(after.extents)), name
+        front = (np.asarray(before.footprint().exterior.coords)[:4, wall_axis] * np.sign(wall)).min()
+        if name != "tv_cabinet_0":  # turned little or not at all: its front, what the image shows, stays
+            assert reach.min() == pytest.approx(front, abs=0.05), name
+        assert after.centre[2] == pytest.approx(before.centre[2])
+    assert abs(math.remainder(_corrected(bathtub, s["bathtub_0"].correction).yaw, math.pi)) == pytest.approx(
+        math.pi / 2, abs=1e-6
+    )  # its width along the wall x = 2.75
+    assert abs(math.remainder(_corrected(cabinet, s["tv_cabinet_0"].correction).yaw, math.pi)) < 1e-6
+    measured = decide_supports(boxes, labels, FLOOR, room, max_move=0.3)
+    assert all(np.allclose(measured[n].correction, np.eye(4)) for n in boxes)
+    beyond = {"bathtub_0": OrientedBox((3.4, -0.53, FLOOR + 0.37), (1.95, 0.97, 0.74), math.radians(92))}
+    assert np.allclose(decide_supports(beyond, labels, FLOOR, room)["bathtub_0"].correction, np.eye(4))

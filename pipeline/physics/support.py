@@ -13,6 +13,16 @@ and the boxes of the placed objects (world frame, Z up, camera at the origin):
   rest of the way; on a layout wall it is first turned (at most 45 degrees) to lie
   flat against it.
 - ceiling labels (a pendant lamp, a ceiling fan) are left where they are;
+- a standing object (any but on-top-of labels) whose front is inside the room but
+  whose footprint reaches through the layout wall behind it (the one its centre ray
+  meets) is seen in front of that wall, so it stands inside: the image shows its
+  front, not how deep it is. Without measured depth it is set against that wall,
+  however far: an against-wall label first turned (at most 90 degrees) to put its
+  width, the side across its front, along the wall; then the side most across the
+  wall shrunk about the front face down to its label's lower bound; then moved along
+  the wall's normal the rest of the way. An object whose front too is beyond the
+  wall leaves the layout in doubt there and is not moved (physics may still push it
+  by up to physics.max_move);
 - every other object rests on the floor or on the top of an object under it (that
   covers UNDER_SHARE of its footprint); one that rests on neither is set on the
   highest such top below its middle, else on the floor (a chair tucked under a table stands on
@@ -34,6 +44,8 @@ from pipeline.priors.sizes import size_range
 
 #: A wall is looked for up to this far (m) behind a wall-mounted object's back.
 WALL_REACH = 4.0
+#: A standing object reaching less than this (m) through the wall behind it touches it.
+CONTACT_TOL = 0.02
 #: Scaling about the camera to reach a wall stays within these factors.
 MIN_SCALE, MAX_SCALE = 0.5, 3.0
 
@@ -98,9 +110,9 @@ def wall_distances(
     return out
 
 
-def _square_to_wall(b: OrientedBox, polygon: np.ndarray | None) -> tuple[np.ndarray, float] | None:
-    """(4, 4) turn about the box's vertical centre line that puts its sides parallel to
-    the layout wall its centre ray meets (at most 45 degrees), and that angle; None
+def wall_behind(b: OrientedBox, polygon: np.ndarray | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """The layout wall the horizontal ray through the box's centre meets first (the wall
+    the object is seen against): (edge vector (2,), the ray's hit point (2,)); None
     without a layout or a hit."""
     direction = centre_direction(b)
     if polygon is None or direction is None:
@@ -116,16 +128,81 @@ def _square_to_wall(b: OrientedBox, polygon: np.ndarray | None) -> tuple[np.ndar
         s = (a[0] * direction[1] - a[1] * direction[0]) / den
         if r > 0 and -1e-9 <= s <= 1 + 1e-9 and (best is None or r < best[0]):
             best = (r, e)
-    if best is None:
-        return None
-    wall_angle = float(np.arctan2(best[1][1], best[1][0]))
-    delta = (wall_angle - b.yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4
+    return None if best is None else (best[1], best[0] * direction)
+
+
+def _turn(b: OrientedBox, delta: float) -> np.ndarray:
+    """(4, 4) turn by delta (radians) about the box's vertical centre line."""
     c, s = np.cos(delta), np.sin(delta)
     C = np.eye(4)
     C[:2, :2] = [[c, -s], [s, c]]
     centre = np.asarray(b.centre[:2], dtype=np.float64)
     C[:2, 3] = centre - C[:2, :2] @ centre
-    return C, float(delta), (best[1], best[0] * direction)
+    return C
+
+
+def _square_to_wall(b: OrientedBox, polygon: np.ndarray | None) -> tuple[np.ndarray, float, tuple] | None:
+    """(4, 4) turn about the box's vertical centre line that puts its sides parallel to
+    the layout wall behind it (`wall_behind`; at most 45 degrees), that angle and the
+    wall; None without a layout or a hit."""
+    wall = wall_behind(b, polygon)
+    if wall is None:
+        return None
+    wall_angle = float(np.arctan2(wall[0][1], wall[0][0]))
+    delta = (wall_angle - b.yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4
+    return _turn(b, delta), float(delta), wall
+
+
+def _into_room(b: OrientedBox, label: str, polygon: np.ndarray | None) -> tuple[np.ndarray, OrientedBox, str] | None:
+    """(correction (4, 4), the corrected box, reason) for a standing object whose
+    footprint reaches more than CONTACT_TOL through the layout wall behind it while its
+    front is inside the room (module docstring); None otherwise."""
+    wall = wall_behind(b, polygon)
+    if wall is None:
+        return None
+    edge, point = wall
+    n = np.array([edge[1], -edge[0]]) / max(float(np.linalg.norm(edge)), 1e-12)
+    if float(n @ point) < 0:
+        n = -n  # the normal pointing away from the camera
+    w = float(n @ point)
+    reach = np.asarray(b.footprint().exterior.coords)[:4] @ n
+    if reach.max() - w <= CONTACT_TOL or reach.min() >= w:
+        return None
+    r = size_range(label)
+    C, yaw, turned = np.eye(4), b.yaw, 0.0
+    if r is not None and r.placement == "against-wall":
+        # Its back to the wall: its width (the box's x, the asset's side across its front)
+        # along the wall.
+        turned = (float(np.arctan2(edge[1], edge[0])) - b.yaw + np.pi / 2) % np.pi - np.pi / 2
+        C, yaw = _turn(b, turned), b.yaw + turned
+    centre = np.r_[C[:2, :2] @ np.asarray(b.centre[:2]) + C[:2, 3], b.centre[2]]
+    sides = np.asarray(b.extents, dtype=np.float64)
+    box = OrientedBox(tuple(centre), tuple(sides), yaw)
+    beyond = float((np.asarray(box.footprint().exterior.coords)[:4] @ n).max()) - w
+    # The side most across the wall shrinks first (about the front face, which the image
+    # shows), down to the label's lower bound; a move along the normal does the rest.
+    axes = np.array([[np.cos(yaw), np.sin(yaw)], [-np.sin(yaw), np.cos(yaw)]])
+    k = int(np.argmax(np.abs(axes @ n)))
+    a = axes[k] * np.sign(axes[k] @ n)
+    lo = r.bounds_for(sides)[0][k] if r is not None else sides[k]
+    shrink = float(np.clip(beyond / float(a @ n), 0.0, max(sides[k] - lo, 0.0)))
+    a3 = np.r_[a, 0.0]
+    A = np.eye(4)
+    A[:3, :3] -= (shrink / sides[k]) * np.outer(a3, a3)
+    front = centre - a3 * sides[k] / 2
+    A[:3, 3] = front - A[:3, :3] @ front
+    move = beyond - shrink * float(a @ n)
+    M = np.eye(4)
+    M[:2, 3] = -move * n
+    new_sides = sides.copy()
+    new_sides[k] -= shrink
+    new_centre = centre - a3 * shrink / 2 + M[:3, 3]
+    reason = (
+        f"{beyond:.2f} m through the wall behind it, its front inside the room: set against that wall "
+        f"(turned {np.degrees(turned):+.0f} deg, {sides[k]:.2f} m across the wall -> {new_sides[k]:.2f} m, "
+        f"moved {move:.2f} m)"
+    )
+    return M @ A @ C, OrientedBox(tuple(new_centre), tuple(new_sides), yaw), reason
 
 
 def _flush(b: OrientedBox, C: np.ndarray, wall: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
@@ -261,9 +338,12 @@ def _supports(
                 )
             out[name] = s or Support(None, np.eye(4), "no wall found behind it")
             continue
-        on = resting_on(name, boxes, floor_z)
+        into = None if measured or placements[name] == "on-top-of" else _into_room(b, labels[name], polygon)
+        C0, b = (np.eye(4), b) if into is None else into[:2]
+        note = "" if into is None else f"{into[2]}; "
+        on = resting_on(name, {**boxes, name: b}, floor_z)
         if on is not None:
-            out[name] = Support(on, np.eye(4), "rests there")
+            out[name] = Support(on, C0, f"{note}rests there")
             continue
         bottom, fp = _bottom(b), b.footprint()
         # Tops below its middle can carry it (one above its bottom: it sank into its support).
@@ -277,5 +357,5 @@ def _supports(
         target, z = max(under, key=lambda t: t[1]) if under else ("floor", floor_z)
         C = np.eye(4)
         C[2, 3] = z - bottom
-        out[name] = Support(target, C, f"set down {bottom - z:.2f} m onto {target}")
+        out[name] = Support(target, C @ C0, f"{note}set down {bottom - z:.2f} m onto {target}")
     return out

@@ -1,7 +1,8 @@
 """Physics stage backend `contact`: first decide what each object stands on
 (pipeline.physics.support: floor, another object's top, or a wall for wall-mounted
-labels; recorded as `ObjectResult.support`, a correction as a "physics" step with
-support 1; with measured depth only corrections within physics.max_move), then
+labels, and a standing object that reaches through the wall it is seen against set
+inside against it; recorded as `ObjectResult.support`, a correction as a "physics"
+step with support 1; with measured depth only corrections within physics.max_move), then
 (pipeline.physics.contact) set near-floor objects on the floor, separate interpenetrating
 ones with minimal, order-independent, bounded moves, keep them inside the room polygon when a layout exists.
 
