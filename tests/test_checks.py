@@ -115,3 +115,7 @@ def test_a_stand_in_of_another_kind_is_a_weak_match_with_its_kind_and_score():
     assert "'trash can' stands in" in weak_match(o)
     o.label = "trash can"
     assert weak_match(o) is None and match_of(o)["stand_in"] is False
+    o.label = "filing cabinet"
+    o.asset = Asset("proxy:box", mesh=o.asset.mesh, score=0.0)
+    assert match_of(o) == {"kind": "proxy", "score": 0.0, "stand_in": False}
+    assert "no 'filing cabinet'; a box at its typical size" in weak_match(o)

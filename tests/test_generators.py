@@ -31,6 +31,7 @@ from pipeline.generators.upload import match_uploads
 from pipeline.geometry import affine_from_rts, yaw_matrix
 from pipeline.geometry.camera import EquirectCamera
 from pipeline.metrics import sample_surface
+from pipeline.priors.sizes import typical_size
 from pipeline.render.lighting import Light
 from pipeline.render.raycast import RayCaster
 from pipeline.runner import PipelineState, StageContext
@@ -314,14 +315,43 @@ def test_match_uploads_by_instance_name(tmp_path):
     assert unmatched == ["lamp_9.ply"]
 
 
-def test_library_stage_stores_candidates_and_falls_back_to_depth_lift(tiny_library, cache_dir, generator, tmp_path):
-    state = stage_state(tiny_library, {"sofa_0": "loungeSofa"}, {})
-    out = generate_stage.library(state, stage_context(tmp_path, tiny_library, cache_dir))
-    assert [a.hints["asset_id"] for a in out["candidates"]["sofa_0"]][0] == "loungeSofa"
-    assert out["objects"]["sofa_0"].asset is out["candidates"]["sofa_0"][0]
-    state = stage_state(tiny_library, {"sofa_0": "loungeSofa"}, {})
+def test_library_stage_ranks_within_the_labels_kind_and_never_substitutes_another(
+    tiny_library, cache_dir, generator, tmp_path
+):
+    """A label the library has gets its own kind, whatever the scores (lift_below = 1
+    lifts none of them). A label the size table knows and the library lacks (a filing
+    cabinet) gets a proxy: the depth-lift of its crop's depth, then a box at its typical
+    size coloured from the crop; no depth, the box alone. Only a label nothing knows is
+    ranked against the whole library, a depth-lift first when the best score is low."""
+    names = {"sofa_0": "loungeSofa", "filing_cabinet_0": "chair", "gizmo_0": "chair"}
+    state = stage_state(tiny_library, names, {})
     out = generate_stage.library(state, stage_context(tmp_path, tiny_library, cache_dir, lift_below=1.0))
-    assert [a.source for a in out["candidates"]["sofa_0"]][:2] == ["depth-lift", "library:loungeSofa"]
+    found = out["candidates"]
+    assert found["sofa_0"][0].hints["asset_id"] == "loungeSofa"
+    assert all(a.source.startswith("library:") for a in found["sofa_0"])
+    assert out["objects"]["sofa_0"].asset is found["sofa_0"][0]
+    assert [a.source for a in found["filing_cabinet_0"]] == ["depth-lift", "proxy:box"]
+    assert found["gizmo_0"][0].source == "depth-lift" and found["gizmo_0"][1].source.startswith("library:")
+    state = stage_state(tiny_library, names, {})
+    state.crops = {n: dataclasses.replace(v, depth=None) for n, v in state.crops.items()}
+    out = generate_stage.library(state, stage_context(tmp_path, tiny_library, cache_dir, lift_below=1.0))
+    assert [a.source for a in out["candidates"]["filing_cabinet_0"]] == ["proxy:box"]
+    assert out["candidates"]["gizmo_0"][0].source.startswith("library:")
+
+
+def test_the_box_proxy_has_the_labels_proportions_and_the_crops_colours(tiny_library):
+    from pipeline.generators.proxy import box_proxy
+
+    view, _ = crop_of(tiny_library, "chair", (1.0, 1.5), 0.5)
+    size = typical_size("filing cabinet")
+    asset = box_proxy(view, size)
+    mesh = asset.mesh
+    np.testing.assert_allclose(mesh.extents, size / size.max(), atol=1e-9)
+    assert mesh.is_watertight and asset.hints["size"] == pytest.approx(tuple(size)) and asset.score == 0.0
+    alpha = view.rgba[..., 3] > 127
+    front = np.isclose(mesh.vertices[:, 1], mesh.vertices[:, 1].min())
+    shown = mesh.visual.vertex_colors[front, :3].astype(float).mean(axis=0)
+    assert np.abs(shown - view.rgba[alpha][:, :3].astype(float).mean(axis=0)).max() < 40
 
 
 def test_generate_backends_are_registered_and_library_is_the_default():

@@ -9,8 +9,10 @@ Per placed object (`ObjectResult.warnings`), from the checks of
 - "size outside its range": a side outside its label's bound (or "no size range" for a
   label the size table does not know);
 - "floating": it rests on nothing;
-- "weak match": its shape is a stand-in, a library asset of another kind than its
-  label, or a depth-lift of the visible surface.
+- "weak match": its shape is a stand-in: a box proxy at its label's typical size (the
+  library has no asset of its kind), a library asset of another kind than its label
+  (for a label the size table does not know either), or a depth-lift of the visible
+  surface.
 
 Scene warnings (`SceneResult.warnings`, after the inputs' and stages' own, such as a
 layout fallback): one line naming the doubtful objects and, when the room is the box
@@ -19,6 +21,7 @@ fallback, that the room's walls are not measured.
 
 from __future__ import annotations
 
+from pipeline.generators.proxy import SOURCE as PROXY
 from pipeline.physics.checks import scene_checks
 from pipeline.scene import ObjectResult, SceneResult
 
@@ -55,6 +58,11 @@ def weak_match(obj: ObjectResult) -> str | None:
         return None
     if obj.asset.source.startswith("depth-lift"):
         return "weak match: its shape is a depth-lift of the visible surface"
+    if obj.asset.source == PROXY:
+        return (
+            f"weak match: the library has no {obj.label!r}; a box at its typical size, coloured from the "
+            "photo, stands in"
+        )
     if stand_in(obj):
         entry = AssetLibrary.default().entry(obj.asset.hints[HINT_ASSET_ID])
         return (

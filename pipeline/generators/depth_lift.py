@@ -17,7 +17,8 @@
    crop's viewing direction; the hint T maps it back where the crop saw it.
 
 The thickness is the smaller horizontal side of the label's library entries (median),
-or `thickness_fraction` of the lifted surface's width when the label has none.
+else of its typical size (the size table), or `thickness_fraction` of the lifted
+surface's width when neither knows the label.
 """
 
 from __future__ import annotations
@@ -168,11 +169,18 @@ def to_local_frame(mesh: trimesh.Trimesh, lon_deg: float) -> tuple[trimesh.Trime
 
 
 def thickness_prior(library: AssetLibrary | None, label: str | None) -> float | None:
-    """Median smaller horizontal side (metres) of the library entries matching label."""
-    if library is None or not label:
+    """Median smaller horizontal side (metres) of the library entries matching label,
+    else that of the label's typical size (`pipeline.priors.sizes`); None when neither
+    knows the label."""
+    from pipeline.priors.sizes import typical_size
+
+    if not label:
         return None
-    sizes = [min(library.entry(i).size[:2]) for i in library.find(label)]
-    return float(np.median(sizes)) if sizes else None
+    sizes = [min(library.entry(i).size[:2]) for i in library.find(label)] if library is not None else []
+    if sizes:
+        return float(np.median(sizes))
+    typical = typical_size(label)
+    return None if typical is None else float(min(typical[:2]))
 
 
 class DepthLiftGenerator:

@@ -89,11 +89,15 @@ class LibraryGenerator:
                 self._indexes.popitem(last=False)
         return index
 
+    def kind(self, label: str | None, exclude: Collection[str] = ()) -> list[str]:
+        """The assets of the label's kind (by name or synonym), less `exclude` (a
+        benchmark's left-out asset); [] without a label."""
+        return [i for i in self.library.find(label) if i not in exclude] if label else []
+
     def pool(self, label: str | None, exclude: Collection[str] = ()) -> list[str]:
         """The asset ids ranked for an instance label (see the module docstring), less
-        `exclude` (a benchmark's left-out asset)."""
-        ids = [i for i in self.library.find(label) if i not in exclude] if label else []
-        return ids or [
+        `exclude`."""
+        return self.kind(label, exclude) or [
             i for i in self.library.ids() if self.library.entry(i).category != STRUCTURE and i not in exclude
         ]
 

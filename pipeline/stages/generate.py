@@ -2,12 +2,17 @@
 the asset local frame, through the generator interface of `pipeline.generators`.
 
 Backends:
-- `library`: catalogue assets ranked by appearance against the crop (label matches
-  first), in two passes: every object is ranked, then each object's verified
-  candidates are ordered with the room type the other objects point to
-  (`pipeline.generators.context`; `generate.context`, `generate.room`); a depth-lift
-  is put first when the best score is below `generate.lift_below` and the crop has
-  depth;
+- `library`: catalogue assets ranked by appearance against the crop, in two passes:
+  every object is ranked, then each object's verified candidates are ordered with the
+  room type the other objects point to (`pipeline.generators.context`;
+  `generate.context`, `generate.room`). A label whose kind the library has is ranked
+  within that kind only, whatever the scores (appearance scores of real photos sit on
+  another scale than of our renders: no absolute cut-off). A label whose kind the
+  library lacks never gets an asset of another kind: when the size table knows it,
+  its shape is a proxy, the depth-lift of the crop's depth when there is depth, else
+  a box at its typical size coloured from the crop (`pipeline.generators.proxy`);
+  only a label nothing knows is ranked against the whole library, with a depth-lift
+  put first when the best score is below `generate.lift_below` and there is depth;
 - `depth-lift`: the crop's depth lifted to a closed mesh;
 - `upload`: the user's mesh for the instance (`SceneInputs.assets`, by instance
   name); instances without one use `library`;
@@ -21,11 +26,15 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from functools import lru_cache
 
+import numpy as np
+
 from pipeline.assets import AssetLibrary
 from pipeline.errors import Pano3DError
 from pipeline.generators import DepthLiftGenerator, LibraryGenerator, UploadGenerator
 from pipeline.generators.context import RoomBelief, known_room, leave_one_out
+from pipeline.generators.proxy import box_proxy
 from pipeline.generators.retrieval import Match
+from pipeline.priors.sizes import typical_size
 from pipeline.scene import Asset, CropView, ObjectResult
 
 
@@ -77,6 +86,19 @@ def _lift_first(
     return found
 
 
+def _proxy(view: CropView, label: str, size: np.ndarray, lift: DepthLiftGenerator, seed: int) -> list[Asset]:
+    """A proxy for a label whose kind the library lacks: the depth-lift of the crop's
+    depth (its body the label's typical depth) when there is depth, and the box at the
+    label's typical size (`pipeline.generators.proxy`)."""
+    box = [box_proxy(view, size)]
+    if view.depth is None:
+        return box
+    try:
+        return lift.generate(view, label, seed) + box
+    except Pano3DError:
+        return box  # the depth is too poor to lift
+
+
 def room_beliefs(
     gen: LibraryGenerator, matches: dict[str, list[Match]], known: RoomBelief | None = None
 ) -> dict[str, RoomBelief]:
@@ -109,8 +131,12 @@ def run_library(
     known = known_room(gen.library.room_types(), cfg.room) if cfg.context and cfg.room else None
     ranked: dict[str, list[Match]] = {}
 
+    def proxied(obj) -> np.ndarray | None:
+        """The typical size of a label the size table knows and the library has no asset of."""
+        return None if not obj.label or gen.kind(obj.label, exclude_of(obj.name)) else typical_size(obj.label)
+
     def rank(obj):
-        if obj.name not in own:
+        if obj.name not in own and proxied(obj) is None:
             ranked[obj.name] = gen.matches(_view(state, obj), obj.label, exclude_of(obj.name))
 
     run_per_object(ctx, state, rank, (0.0, RANK_SHARE))
@@ -120,7 +146,12 @@ def run_library(
     def pick(obj, view: CropView) -> list[Asset]:
         if obj.name in own:
             return own[obj.name](obj, view)
+        size = proxied(obj)
+        if size is not None:
+            return _proxy(view, obj.label, size, lift, ctx.config.seed)
         found = gen.assets(ranked[obj.name], beliefs.get(obj.name))
+        if gen.kind(obj.label, exclude_of(obj.name)):
+            return found
         return _lift_first(found, view, obj.label, lift, cfg.lift_below, ctx.config.seed)
 
     return _run(state, ctx, pick, (RANK_SHARE, 1.0))
