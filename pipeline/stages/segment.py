@@ -8,7 +8,8 @@ or for a box drawn on a tilted panorama those pixels levelled with it), so the o
 is not bent by the equirectangular projection and a box across the seam is one piece,
 initialised with the region's projection into the crop (retried with a seed at its
 centre when the colour models find almost nothing), then pasted back into the panorama
-(nearest) and clipped to the region. A GPU SAM 2 backend will sit behind the same function signature.
+(nearest), clipped to the region and cleared of specks. A GPU SAM 2 backend will sit
+behind the same function signature.
 
 `run(state, ctx)` is the runner's stage function: it segments object by object, so one
 box that cannot be segmented fails that object only.
