@@ -114,8 +114,7 @@ class GenerateConfig(_Section):
         0.2,
         ge=0,
         le=1,
-        description="library, for a label neither the library nor the size table knows: put a depth-lift first "
-        "when the best score is below this and there is depth (0: never)",
+        description="library: put a depth-lift first when the best score is below this and there is depth (0: never)",
     )
     lift_thickness: float = Field(
         0.5,

@@ -318,17 +318,17 @@ def test_match_uploads_by_instance_name(tmp_path):
 def test_library_stage_ranks_within_the_labels_kind_and_never_substitutes_another(
     tiny_library, cache_dir, generator, tmp_path
 ):
-    """A label the library has gets its own kind, whatever the scores (lift_below = 1
-    lifts none of them). A label the size table knows and the library lacks (a filing
-    cabinet) gets a proxy: the depth-lift of its crop's depth, then a box at its typical
-    size coloured from the crop; no depth, the box alone. Only a label nothing knows is
-    ranked against the whole library, a depth-lift first when the best score is low."""
+    """A label the library has gets its own kind (after a depth-lift when the best
+    score is under lift_below = 1). A label the size table knows and the library lacks
+    (a filing cabinet) gets a proxy: the depth-lift of its crop's depth, then a box at
+    its typical size coloured from the crop; no depth, the box alone. Only a label
+    nothing knows is ranked against the whole library."""
     names = {"sofa_0": "loungeSofa", "filing_cabinet_0": "chair", "gizmo_0": "chair"}
     state = stage_state(tiny_library, names, {})
     out = generate_stage.library(state, stage_context(tmp_path, tiny_library, cache_dir, lift_below=1.0))
     found = out["candidates"]
-    assert found["sofa_0"][0].hints["asset_id"] == "loungeSofa"
-    assert all(a.source.startswith("library:") for a in found["sofa_0"])
+    assert [a.source for a in found["sofa_0"]][:2] == ["depth-lift", "library:loungeSofa"]
+    assert all(a.source.startswith("library:") for a in found["sofa_0"][1:])
     assert out["objects"]["sofa_0"].asset is found["sofa_0"][0]
     assert [a.source for a in found["filing_cabinet_0"]] == ["depth-lift", "proxy:box"]
     assert found["gizmo_0"][0].source == "depth-lift" and found["gizmo_0"][1].source.startswith("library:")
@@ -337,6 +337,7 @@ def test_library_stage_ranks_within_the_labels_kind_and_never_substitutes_anothe
     out = generate_stage.library(state, stage_context(tmp_path, tiny_library, cache_dir, lift_below=1.0))
     assert [a.source for a in out["candidates"]["filing_cabinet_0"]] == ["proxy:box"]
     assert out["candidates"]["gizmo_0"][0].source.startswith("library:")
+    assert out["candidates"]["sofa_0"][0].hints["asset_id"] == "loungeSofa"
 
 
 def test_the_box_proxy_has_the_labels_proportions_and_the_crops_colours(tiny_library):
