@@ -3,11 +3,13 @@ pass through untouched).
 
 Interface: `segment(panorama, instances, config) -> instances`, the backend chosen by
 `config.backend`. CPU backend `grabcut`: OpenCV GrabCut on a distortion-free
-perspective crop around each box (so the object is not bent by the equirectangular
-projection and a box across the seam is one piece), initialised with the box's
-projection into the crop (retried with a seed at the box centre when the colour
-models find almost nothing), then pasted back into the panorama (nearest) and clipped to
-the box. A GPU SAM 2 backend will sit behind the same function signature.
+perspective crop around each box prompt's region (`prompt_region`: the box's pixels,
+or for a box drawn on a tilted panorama those pixels levelled with it), so the object
+is not bent by the equirectangular projection and a box across the seam is one piece,
+initialised with the region's projection into the crop (retried with a seed at its
+centre when the colour models find almost nothing), then pasted back into the panorama
+(nearest), clipped to the region and cleared of specks. A GPU SAM 2 backend will sit
+behind the same function signature.
 
 `run(state, ctx)` is the stage function: it segments object by object, so one
 box that cannot be segmented fails that object only.
@@ -25,7 +27,7 @@ import numpy as np
 from pipeline.config import SegmentConfig
 from pipeline.errors import Pano3DError
 from pipeline.geometry import crop_for_mask, paste_to_equirect, perspective_crop
-from pipeline.io.boxes import Box, box_region
+from pipeline.io.boxes import box_region
 from pipeline.scene import Instance, ObjectResult, Panorama
 from pipeline.stages.base import PipelineState, StageContext, StageOutput, run_per_object
 
@@ -42,6 +44,11 @@ MIN_SIDE, MAX_SIDE = 96, 768
 RETRY_SHARE = 0.15
 #: Size of that certain-foreground ellipse, as a fraction of the box's width and height.
 SEED_FRACTION = 1.0 / 3.0
+#: Connected pieces of a GrabCut mask smaller than this share of it are specks (a
+#: pixel of the object's colour elsewhere in the region), not parts of the object:
+#: they are dropped, since one stray pixel low in the view is a floor contact far
+#: away that can move a wall of the room (`pipeline.priors.floor`).
+SPECK_SHARE = 0.01
 #: GrabCut draws its colour-model initialisation at random; a fixed seed makes masks
 #: reproducible (and checkpoints meaningful).
 SEED = 0
@@ -54,54 +61,78 @@ def _crop_side(fov_deg: float, pano_height: int) -> int:
     return int(min(max(round(side), MIN_SIDE), MAX_SIDE))
 
 
-def _run_grabcut(
-    crop: np.ndarray, labels: np.ndarray, rect: tuple[int, int, int, int] | None, iterations: int
-) -> np.ndarray:
-    """One cv2.grabCut call (rect mode when `rect` is given, else mask mode on `labels`);
-    returns the (h, w) bool foreground."""
+def _run_grabcut(crop: np.ndarray, labels: np.ndarray, iterations: int) -> np.ndarray:
+    """One cv2.grabCut call in mask mode on `labels` (updated in place); returns the
+    (h, w) bool foreground."""
     cv2.setRNGSeed(SEED)
-    mode = cv2.GC_INIT_WITH_RECT if rect is not None else cv2.GC_INIT_WITH_MASK
     # In mask mode OpenCV reads no rectangle; its stub wants one all the same.
-    cv2.grabCut(crop, labels, rect or (0, 0, 0, 0), np.zeros((1, 65)), np.zeros((1, 65)), iterations, mode)
+    cv2.grabCut(crop, labels, (0, 0, 0, 0), np.zeros((1, 65)), np.zeros((1, 65)), iterations, cv2.GC_INIT_WITH_MASK)
     return np.isin(labels, (cv2.GC_FGD, cv2.GC_PR_FGD))
 
 
-def grabcut_box(rgb: np.ndarray, box: Box, iterations: int) -> np.ndarray:
-    """(H, 2H) bool mask of the object in `box` ((x0, y0, x1, y1) panorama pixels, x0 > x1
-    across the seam) of an (H, 2H, 3) uint8 panorama.
+def prompt_region(inst: Instance, height: int) -> np.ndarray:
+    """(H, 2H) bool: the pixels of a box-prompt instance's prompt in the panorama the
+    stages see (its levelled region when the panorama was levelled, else its box's)."""
+    if inst.region is not None:
+        return inst.region
+    if inst.box is None:
+        raise Pano3DError(f"{inst.name}: a box-prompt instance without its box")
+    return box_region(inst.box, height)
 
-    Raises Pano3DError when the box is too wide for one perspective crop.
+
+def grabcut_region(rgb: np.ndarray, region: np.ndarray, iterations: int) -> np.ndarray:
+    """(H, 2H) bool mask of the object in a box prompt's `region` ((H, 2H) bool,
+    `prompt_region`) of an (H, 2H, 3) uint8 panorama.
+
+    Raises Pano3DError when the region is too wide for one perspective crop.
     """
     H = rgb.shape[0]
-    region = box_region(box, H)
     lon, lat, fov = crop_for_mask(region, margin=CONTEXT_MARGIN)
     side = _crop_side(fov, H)
     crop, camera = perspective_crop(rgb, lon, lat, fov, side)
     inside, _ = perspective_crop(region, lon, lat, fov, side, interp="nearest")
-    x, y, w, h = cv2.boundingRect(inside.astype(np.uint8))
-    # GrabCut needs background pixels: keep a 1-pixel frame outside the rectangle even
-    # when the crop's fov hit its upper bound and the box fills it.
-    x0, y0 = max(x, 1), max(y, 1)
-    x1, y1 = min(x + w, side - 1), min(y + h, side - 1)
-    labels = np.zeros((side, side), np.uint8)
-    fg = _run_grabcut(crop, labels, (x0, y0, x1 - x0, y1 - y0), iterations)
+    # GrabCut needs background pixels: keep a 1-pixel frame outside the region even
+    # when the crop's fov hit its upper bound and the region fills it.
+    inside[[0, -1], :] = False
+    inside[:, [0, -1]] = False
+    # The region itself is the probable foreground, not its bounding rectangle: in the
+    # crop a box prompt's region is curved (a levelled one much), and what lies outside
+    # it is what the user left out.
+    labels = np.where(inside, cv2.GC_PR_FGD, cv2.GC_BGD).astype(np.uint8)
+    fg = _run_grabcut(crop, labels.copy(), iterations)
     if fg.sum() < RETRY_SHARE * inside.sum():
-        labels = np.full((side, side), cv2.GC_BGD, np.uint8)
-        labels[y0:y1, x0:x1][inside[y0:y1, x0:x1]] = cv2.GC_PR_FGD
+        x0, y0, w, h = cv2.boundingRect(inside.astype(np.uint8))
         jj, ii = np.mgrid[:side, :side] + 0.5
-        rx, ry = SEED_FRACTION * (x1 - x0) / 2, SEED_FRACTION * (y1 - y0) / 2
-        seed = ((ii - (x0 + x1) / 2) / rx) ** 2 + ((jj - (y0 + y1) / 2) / ry) ** 2 <= 1.0
+        rx, ry = SEED_FRACTION * w / 2, SEED_FRACTION * h / 2
+        seed = ((ii - (x0 + w / 2)) / rx) ** 2 + ((jj - (y0 + h / 2)) / ry) ** 2 <= 1.0
         labels[seed & inside] = cv2.GC_FGD
-        fg = _run_grabcut(crop, labels, None, iterations)
+        fg = _run_grabcut(crop, labels, iterations)
     mask, _ = paste_to_equirect(fg, camera, pano_height=H, interp="nearest")
-    inside_box: np.ndarray = mask & region
-    return inside_box
+    return without_specks(mask & region)
+
+
+def without_specks(mask: np.ndarray) -> np.ndarray:
+    """(H, 2H) bool mask less its connected pieces (8-connected, across the seam too)
+    smaller than SPECK_SHARE of its pixels."""
+    total = int(mask.sum())
+    if total == 0:
+        return mask
+    W = mask.shape[1]
+    # Two copies side by side, so a piece across the seam is one piece.
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(np.tile(mask, (1, 2)).astype(np.uint8), connectivity=8)
+    big = stats[:, cv2.CC_STAT_AREA] >= SPECK_SHARE * total
+    big[0] = False
+    keep: np.ndarray = big[labels]
+    kept: np.ndarray = keep[:, :W] | keep[:, W:]
+    return kept
 
 
 def grabcut(panorama: Panorama, instances: list[Instance], config: SegmentConfig) -> list[Instance]:
     """The `grabcut` backend: a mask for every box-prompt instance (mask None)."""
     return [
-        dataclasses.replace(inst, mask=grabcut_box(panorama.rgb, inst.box, config.iterations))
+        dataclasses.replace(
+            inst, mask=grabcut_region(panorama.rgb, prompt_region(inst, panorama.height), config.iterations)
+        )
         if inst.mask is None and inst.box is not None
         else inst
         for inst in instances
