@@ -238,10 +238,14 @@ def score(objects: dict, truth: _Truth, skipped: dict[str, str] | None = None) -
     }
 
 
-def _pseudo_geometry(state, truth: _Truth, seed: int) -> float:
+def _pseudo_geometry(state, truth: _Truth, seed: int, device: str) -> float:
     """Place every generated asset by its pseudo-geometry fit to the ground-truth mesh
-    (the objects' T and history record it); returns the seconds it took."""
+    on `device` (the config's setting; the objects' T and history record it); returns
+    the seconds it took."""
+    from pipeline.device import resolve_device
     from pipeline.pseudo_geometry import fit_to_mesh
+
+    on = resolve_device(device)
 
     t0 = time.perf_counter()
     meshes = dict(zip(truth.names, truth.meshes))
@@ -250,7 +254,7 @@ def _pseudo_geometry(state, truth: _Truth, seed: int) -> float:
             continue
         t = time.perf_counter()
         try:
-            fit = fit_to_mesh(obj.asset.mesh, meshes[obj.name], seed=seed)
+            fit = fit_to_mesh(obj.asset.mesh, meshes[obj.name], seed=seed, device=on)
             obj.place(PSEUDO, fit.T, chamfer=fit.loss)
         except Pano3DError as exc:
             obj.fail(PSEUDO, str(exc))
@@ -290,7 +294,10 @@ def run_scene(
                 until = "generate" if method.is_pseudo else STAGES[-1]
                 state, seconds = pipeline.run_stages(copy.deepcopy(inputs), tmp, until=until)
                 if method.is_pseudo:
-                    seconds = {**seconds, PSEUDO: _pseudo_geometry(state, truth, configs[method.name].seed)}
+                    seconds = {
+                        **seconds,
+                        PSEUDO: _pseudo_geometry(state, truth, configs[method.name].seed, configs[method.name].device),
+                    }
                 result = {
                     "status": "ok",
                     "error": None,

@@ -14,6 +14,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from pipeline.device import DEVICE_PATTERN
 from pipeline.errors import Pano3DError
 
 
@@ -298,6 +299,13 @@ class ExportConfig(_Section):
 
 
 class PipelineConfig(_Section):
+    device: str = Field(
+        "auto",
+        pattern=DEVICE_PATTERN,
+        description="torch device of every torch code path (renderer, aligners, fits, learned models): "
+        "auto (the first GPU when torch sees one, else the CPU), cpu, cuda or cuda:N; "
+        "CUDA where there is none is an error before any stage runs (pipeline.device)",
+    )
     camera_height: float | None = Field(None, gt=0.3, lt=5.0, description="metres; None: input, estimate or 1.6")
     default_camera_height: float = Field(1.6, gt=0.3, lt=5.0, description="used when nothing else gives one")
     seed: int = Field(

@@ -174,12 +174,17 @@ def fit_to_mesh(
     settings: FitSettings = FitSettings(),
     yaws: list[float] | None = None,
     seed: int = 0,
+    device: torch.device | str = "cpu",
 ) -> PseudoFit:
     """Fit the local-frame asset to the ground-truth world mesh, from `yaws` (radians,
     world; default: `settings.starts` turns from the target's principal footprint axis)
     with the box-spanning scale of each. Returns the PseudoFit with loss = the
     bidirectional squared Chamfer (m^2) of `fine_points` fresh samples of each at the
-    fitted T (never zero: the samples are finite)."""
+    fitted T (never zero: the samples are finite).
+
+    The fit runs on `device`; the fine pass's nearest neighbours come from k-d trees on
+    the CPU (exact, as on the CPU path), so each fine step copies its (n, 3) placed
+    samples to the host and the neighbour indices back."""
     t0 = time.perf_counter()
     if len(target.faces) == 0 or len(asset.faces) == 0:
         raise Pano3DError("the pseudo-geometry fit needs meshes with faces (the asset and the ground truth)")
@@ -191,14 +196,14 @@ def fit_to_mesh(
     rotation = "yaw" if upright else "full"
     rng = np.random.default_rng(seed)
     f32 = torch.float32
-    local_t, local_nt = torch.as_tensor(local, dtype=f32), torch.as_tensor(local_n, dtype=f32)
-    world_t, world_nt = torch.as_tensor(world, dtype=f32), torch.as_tensor(world_n, dtype=f32)
+    local_t, local_nt = (torch.as_tensor(a, dtype=f32, device=device) for a in (local, local_n))
+    world_t, world_nt = (torch.as_tensor(a, dtype=f32, device=device) for a in (world, world_n))
 
     def draw(n: int) -> torch.Tensor:
-        return torch.as_tensor(rng.choice(settings.pool, n, replace=False))
+        return torch.as_tensor(rng.choice(settings.pool, n, replace=False), device=device)
 
     # Coarse: every start, plain Chamfer on one fixed subset.
-    pose = SoftPose.around(start_transforms(local, world, yaws), rotation=rotation)
+    pose = SoftPose.around(start_transforms(local, world, yaws), rotation=rotation, device=device)
     a, b = local_t[draw(settings.coarse_points)], world_t[draw(settings.coarse_points)]
     b = b.expand(len(yaws), -1, -1)
     opt = _adam(pose, settings)
@@ -211,27 +216,27 @@ def fit_to_mesh(
         best = int(
             torch.argmin(_chamfer(_place(pose, local_t[draw(judge)]), world_t[draw(judge)].expand(len(yaws), -1, -1)))
         )
-        T_best = pose.matrix()[best].double().numpy()
+        T_best = pose.matrix()[best].double().cpu().numpy()
 
     # Fine: the best start on the surface form, fresh samples each step.
-    pose = SoftPose.around(T_best[None], rotation=rotation)
+    pose = SoftPose.around(T_best[None], rotation=rotation, device=device)
     opt = _adam(pose, settings)
     n = settings.fine_points
     world_tree = cKDTree(world)
     for step in range(settings.fine_iterations):
         x = _place(pose, local_t[draw(n)])[0]  # (n, 3) asset samples, placed
-        j = torch.as_tensor(world_tree.query(x.detach().numpy())[1])
+        j = torch.as_tensor(world_tree.query(x.detach().cpu().numpy())[1], device=device)
         loss = _split((x - world_t[j])[None], world_nt[j][None], settings.tangential)
         with torch.no_grad():
-            placed_pool = _place(pose, local_t)[0].numpy()
+            placed_pool = _place(pose, local_t)[0].cpu().numpy()
         y = world_t[draw(n)]  # (n, 3) ground-truth samples
-        near = torch.as_tensor(cKDTree(placed_pool).query(y.numpy())[1])
+        near = torch.as_tensor(cKDTree(placed_pool).query(y.cpu().numpy())[1], device=device)
         loss = loss + _split(
             (y - _place(pose, local_t[near])[0])[None], _normals(pose, local_nt[near]), settings.tangential
         )
         _step(opt, step, settings.fine_iterations, 0.01, loss)
     with torch.no_grad():
-        T = pose.matrix()[0].double().numpy()
+        T = pose.matrix()[0].double().cpu().numpy()
         final = float(_chamfer(_place(pose, local_t[draw(n)]), world_t[draw(n)][None])[0])
     return PseudoFit(T, final, math.degrees(yaws[best]), time.perf_counter() - t0)
 
@@ -250,7 +255,8 @@ def fit_to_depth(
     """Fit the local-frame asset to an object's RGBD evidence: `target` is its
     `pipeline.align.target.AlignTarget` (crop camera, mask, back-projected depth
     points). Objective: single-directional Chamfer from the points to the placed
-    surface + lambda_mask x L_MASK; loss is that objective at the returned T."""
+    surface + lambda_mask x L_MASK; loss is that objective at the returned T. Runs on
+    the target's device."""
     from pipeline.align.fit import Steps, fit
     from pipeline.align.hypotheses import local_extents
     from pipeline.align.objective import Weights
@@ -262,14 +268,14 @@ def fit_to_depth(
         raise Pano3DError(
             f"the RGBD pseudo-geometry fit needs the object's depth points; this object has fewer than {MIN_POINTS}"
         )
-    points = target.points.numpy().astype(np.float64)
+    points = target.points.cpu().numpy().astype(np.float64)
     local = sample_surface(asset, 5000, seed=seed)
     base = principal_yaw(points)
     yaws = [base + 2 * math.pi * k / starts for k in range(starts)]
     T0 = start_transforms(local, points, yaws)
     weights = Weights(mask=lambda_mask, chamfer=1.0, depth=0.0, bottom=0.0, contact=0.0, shape=0.0, size=0.0, photo=0.0)
     T, terms = fit(
-        soft_samples(asset, samples, seed=seed),
+        soft_samples(asset, samples, seed=seed, device=target.device),
         local_extents(asset),
         T0,
         target,

@@ -91,7 +91,11 @@ class Pipeline:
         return getattr(self.config, stage).backend
 
     def check_backends(self) -> None:
-        """Fail early, before any work, when a configured backend is unknown or cannot run here."""
+        """Fail early, before any work, when a configured backend is unknown or cannot run
+        here, or the `device` setting names a CUDA device this machine does not have."""
+        from pipeline.device import resolve_device  # imports torch: not at the runner's import
+
+        resolve_device(self.config.device)
         for stage in STAGES:
             name = self.backend_name(stage)
             try:

@@ -63,7 +63,8 @@ def make_celery(settings: Settings) -> Celery:
 
 
 def queue_for(config: PipelineConfig) -> str:
-    """`gpu` when any backend the config selects declares `device="cuda"`, else `cpu`.
+    """`gpu` when any backend the config selects declares `device="cuda"` or the config's
+    `device` setting asks for CUDA, else `cpu` (`device=auto` runs wherever it lands).
 
     Raises Pano3DError naming the alternatives when a backend name is unknown, so a
     typo in `options` is a 422 at submission instead of a failed job.
@@ -71,7 +72,7 @@ def queue_for(config: PipelineConfig) -> str:
     from pipeline import registry
     from pipeline.errors import Pano3DError
 
-    queue = CPU_QUEUE
+    queue = GPU_QUEUE if config.device.startswith("cuda") else CPU_QUEUE
     for stage in registry.STAGES:
         name = getattr(getattr(config, stage, None), "backend", None)
         if name is None:

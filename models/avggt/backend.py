@@ -87,7 +87,7 @@ def align(state: PipelineState, ctx: StageContext) -> StageOutput:
     from pipeline.generators.placement import per_object_top_k
 
     cfg = ctx.config.align
-    device = "cuda" if torch.cuda.is_available() else "cpu"
+    device = str(ctx.device)
     model = model_for(weights_path(cfg.avggt_weights), device)
 
     def one(obj: ObjectResult) -> None:

@@ -13,16 +13,18 @@
 - Masks given as input pass through.
 
 The models come from `$PANO3D_MODELS_DIR` (`pipeline.backends.GROUNDING_DINO`, `SAM`),
-loaded once per process and device (`loading`); they run on CUDA when there is one.
+loaded once per process and device (`loading`), on the run's device (`ctx.device`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 
 from models.perception import grounding, loading, sam, tiles
 from pipeline.backends import GROUNDING_DINO, SAM
@@ -69,10 +71,11 @@ class Detection:
 
 
 def detect_all(
-    rgb: np.ndarray, config: SegmentConfig, check_cancel=lambda: None
+    rgb: np.ndarray, config: SegmentConfig, check_cancel=lambda: None, *, on: torch.device | str = "cpu"
 ) -> tuple[list[tuple[tiles.Tile, np.ndarray]], list[Detection]]:
-    """The tiles of an (H, 2H, 3) uint8 panorama and every detection on them."""
-    model = loading.load_model(GROUNDING_DINO, DETECTOR_CLASS)
+    """The tiles of an (H, 2H, 3) uint8 panorama and every detection on them (the
+    detector on device `on`)."""
+    model = loading.load_model(GROUNDING_DINO, DETECTOR_CLASS, on)
     tokenizer = loading.load_tokenizer(GROUNDING_DINO)
     chunks = grounding.prompts(tokenizer, detection_labels(config), int(model.config.max_text_len))
     covering = tiles.make_tiles(rgb, config.tile_fov, config.tile_overlap, config.tile_size)
@@ -97,12 +100,18 @@ def merge(found: list[Detection], config: SegmentConfig, side: int) -> list[Dete
 
 
 def detect_instances(
-    rgb: np.ndarray, config: SegmentConfig, min_pixels: int, max_instances: int, check_cancel=lambda: None
+    rgb: np.ndarray,
+    config: SegmentConfig,
+    min_pixels: int,
+    max_instances: int,
+    check_cancel=lambda: None,
+    *,
+    on: torch.device | str = "cpu",
 ) -> tuple[list[Instance], list[str]]:
     """Instances found in an (H, 2H, 3) uint8 panorama, with (H, 2H) bool masks, and
-    warnings for the user (what was dropped and why)."""
+    warnings for the user (what was dropped and why); the models run on device `on`."""
     H = rgb.shape[0]
-    covering, found = detect_all(rgb, config, check_cancel)
+    covering, found = detect_all(rgb, config, check_cancel, on=on)
     merged = merge(found, config, config.tile_size)
     warnings = []
     if len(merged) > max_instances:
@@ -110,7 +119,7 @@ def detect_instances(
             f"grounded-sam found {len(merged)} objects; kept the {max_instances} best (inputs.max_instances)"
         )
         merged = merged[:max_instances]
-    sam_model = loading.load_model(SAM, SAM_CLASS)
+    sam_model = loading.load_model(SAM, SAM_CLASS, on)
     masks: dict[int, np.ndarray] = {}
     for k in sorted({d.tile for d in merged}):
         check_cancel()
@@ -131,10 +140,12 @@ def detect_instances(
     return out, warnings
 
 
-def sam_boxes(panorama: Panorama, instances: list[Instance], config: SegmentConfig) -> list[Instance]:
+def sam_boxes(
+    panorama: Panorama, instances: list[Instance], config: SegmentConfig, *, on: torch.device | str = "cpu"
+) -> list[Instance]:
     """A SAM mask for every box-prompt instance (mask None), the others as they are
-    (the signature of `pipeline.stages.segment.SEGMENTERS`)."""
-    model = loading.load_model(SAM, SAM_CLASS)
+    (the signature of `pipeline.stages.segment.SEGMENTERS`, plus SAM's device `on`)."""
+    model = loading.load_model(SAM, SAM_CLASS, on)
     H = panorama.height
     out = []
     for inst in instances:
@@ -157,13 +168,14 @@ def run(state, ctx) -> dict:
     """Stage function: detect and mask the objects when the inputs name none, else SAM
     for each box prompt (one that fails fails alone)."""
     if state.inputs.instances:
-        return segment_stage.run(state, ctx, segmenter=sam_boxes)
+        return segment_stage.run(state, ctx, segmenter=functools.partial(sam_boxes, on=ctx.device))
     found, warnings = detect_instances(
         state.inputs.panorama.rgb,
         ctx.config.segment,
         ctx.config.inputs.min_mask_pixels,
         ctx.config.inputs.max_instances,
         ctx.check_cancel,
+        on=ctx.device,
     )
     if not found:
         raise Pano3DError(

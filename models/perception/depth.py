@@ -98,9 +98,11 @@ def blend(cameras: list[PinholeCamera], zdepths: list[np.ndarray], scales: np.nd
         return np.where(total > 0, np.exp(acc / total), np.nan).astype(np.float32)
 
 
-def estimate(rgb: np.ndarray, config: DepthConfig, check_cancel=lambda: None) -> np.ndarray:
-    """(H, 2H) float32 metric ray length of an (H, 2H, 3) uint8 panorama."""
-    model = loading.load_model(DEPTH_ANYTHING, DEPTH_CLASS)
+def estimate(
+    rgb: np.ndarray, config: DepthConfig, check_cancel=lambda: None, *, on: torch.device | str = "cpu"
+) -> np.ndarray:
+    """(H, 2H) float32 metric ray length of an (H, 2H, 3) uint8 panorama (the model on device `on`)."""
+    model = loading.load_model(DEPTH_ANYTHING, DEPTH_CLASS, on)
     cameras, zdepths = [], []
     for tile, image in tiles.make_tiles(rgb, config.tile_fov, config.tile_overlap, config.tile_size):
         check_cancel()
@@ -115,7 +117,7 @@ def run(state, ctx) -> dict:
     """Stage function: the panorama's depth from the model; the camera height from its floor."""
     from pipeline.stages.depth import camera_height_of
 
-    depth = estimate(state.inputs.panorama.rgb, ctx.config.depth, ctx.check_cancel)
+    depth = estimate(state.inputs.panorama.rgb, ctx.config.depth, ctx.check_cancel, on=ctx.device)
     out = {"depth": depth, "depth_source": "depth-anything"}
     height = camera_height_of(state, ctx, depth)
     if height is not None:

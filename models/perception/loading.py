@@ -1,5 +1,6 @@
 """Loading `transformers` models from local folders (the `save_pretrained` layout), once
-per process and device.
+per process and device (the run's `device` setting, `pipeline.device`): a worker
+process keeps every model it has loaded in `_cache`, warm between jobs.
 
 Nothing is downloaded: every load is `local_files_only`, and a folder that is missing,
 incomplete or not the expected model is a `Pano3DError` that names the folder and the
@@ -26,13 +27,6 @@ def folder_of(weights: ModelWeights) -> Path:
     return p if p.is_absolute() else models_dir() / p
 
 
-def device() -> str:
-    """ "cuda" when torch sees a GPU, else "cpu"."""
-    import torch
-
-    return "cuda" if torch.cuda.is_available() else "cpu"
-
-
 def _check_layout(folder: Path, weights: ModelWeights) -> None:
     fetch = f"fetch it on a machine with internet: `{weights.fetch_command()}`"
     if not folder.is_dir():
@@ -50,15 +44,19 @@ def _model_type(folder: Path) -> str:
         raise Pano3DError(f"{folder}/config.json is not a model config ({type(exc).__name__}: {exc})") from None
 
 
-def load_model(weights: ModelWeights, class_name: str, on: str | None = None) -> Any:
+def load_model(weights: ModelWeights, class_name: str, on: Any) -> Any:
     """The `transformers` model `class_name` saved in `weights`' folder, in eval mode on
-    device `on` (default `device()`); cached per (folder, class, config time, device)."""
+    the torch device `on` (a torch.device or its name: "cpu", "cuda:0"); cached per
+    (folder, class, config time, device), so "cuda" and "cuda:0" are one entry."""
+    import torch
     import transformers
 
     folder = folder_of(weights)
     _check_layout(folder, weights)
-    on = on or device()
-    key = (str(folder.resolve()), class_name, (folder / "config.json").stat().st_mtime, on)
+    on = torch.device(on)
+    if on.type == "cuda" and on.index is None:
+        on = torch.device("cuda", torch.cuda.current_device())
+    key = (str(folder.resolve()), class_name, (folder / "config.json").stat().st_mtime, str(on))
     with _lock:
         if key not in _cache:
             cls = getattr(transformers, class_name)

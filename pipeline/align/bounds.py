@@ -58,7 +58,7 @@ def bound_transform(T: np.ndarray, extents: np.ndarray, bounds: SizeRange | None
 def bound_log_scale(log_scale: torch.Tensor, extents: np.ndarray, bounds: SizeRange) -> torch.Tensor:
     """(B, 3) log scales with every hypothesis' sides brought into the bound (flat axes
     kept); no gradient: a projection after an optimiser step."""
-    ext = torch.as_tensor(np.maximum(extents, FLAT), dtype=log_scale.dtype)
+    ext = torch.as_tensor(np.maximum(extents, FLAT), dtype=log_scale.dtype, device=log_scale.device)
     sides = torch.exp(log_scale) * ext
     (major_lo, major_hi), (minor_lo, minor_hi) = bounds.horizontal()
     f = HARD_FACTOR
@@ -78,5 +78,5 @@ def bound_log_scale(log_scale: torch.Tensor, extents: np.ndarray, bounds: SizeRa
     lo = per_axis(major_lo / f, minor_lo / f, float(bounds.lo[2]) / f)
     hi = per_axis(major_hi * f, minor_hi * f, float(bounds.hi[2]) * f)
     bounded = torch.log(torch.minimum(torch.maximum(sides, lo), hi) / ext)
-    flat = torch.as_tensor(np.asarray(extents) < FLAT)
+    flat = torch.as_tensor(np.asarray(extents) < FLAT, device=log_scale.device)
     return torch.where(flat[None, :], log_scale, bounded)

@@ -43,8 +43,9 @@ def fit(
     upright: bool = True,
 ) -> tuple[np.ndarray, Terms]:
     """Optimise B placements from T0 (B, 4, 4); returns the best T (B, 4, 4) each
-    reached and its Terms (evaluated at that T)."""
-    pose = SoftPose.around(T0, rotation="yaw" if upright else "full")
+    reached and its Terms (evaluated at that T), on the samples' device."""
+    device = samples.points.device
+    pose = SoftPose.around(T0, rotation="yaw" if upright else "full", device=device)
     rot = pose.yaw if upright else pose.rotvec
     assert rot is not None  # SoftPose.around sets the one its rotation asks for
     groups: list[tuple[list[torch.Tensor], float]] = [
@@ -57,7 +58,7 @@ def fit(
         pose.log_scale.requires_grad_(False)
     opt = Adam(groups)
     bounds = target.size_bounds if steps.bound_size else None
-    best_T = torch.as_tensor(np.asarray(T0, dtype=np.float32)).clone()
+    best_T = torch.as_tensor(np.asarray(T0, dtype=np.float32), device=device).clone()
     best: Terms | None = None
     # iterations + 1 evaluations: the last update is scored too, and never stepped from.
     for k in range(steps.iterations + 1):
@@ -80,4 +81,4 @@ def fit(
             with torch.no_grad():
                 pose.log_scale.copy_(bound_log_scale(pose.log_scale, extents, bounds))
     assert best is not None  # the loop evaluates at least once
-    return best_T.double().numpy(), best
+    return best_T.double().cpu().numpy(), best

@@ -57,10 +57,10 @@ class Weights:
     photo: float = 0.0
 
 
-def thinness(extents: np.ndarray) -> torch.Tensor:
+def thinness(extents: np.ndarray, device: torch.device | str = "cpu") -> torch.Tensor:
     """(3,) per-axis weight of the shape term: largest side / side, at most 10."""
     e = np.asarray(extents, dtype=np.float64)
-    return torch.as_tensor(e.max() / np.maximum(e, 0.1 * e.max()), dtype=torch.float32)
+    return torch.as_tensor(e.max() / np.maximum(e, 0.1 * e.max()), dtype=torch.float32, device=device)
 
 
 def soft_iou(silhouette: torch.Tensor, mask: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -162,7 +162,9 @@ def evaluate(
         values["contact"] = surface_chamfer(target.contacts, *placed, CHAMFER_CAP * r2) / r2
     log_s = pose.log_scale
     if weights.shape:
-        values["shape"] = (((log_s - log_s.mean(dim=1, keepdim=True)) ** 2) * thinness(extents)).sum(dim=1)
+        values["shape"] = (((log_s - log_s.mean(dim=1, keepdim=True)) ** 2) * thinness(extents, log_s.device)).sum(
+            dim=1
+        )
     if weights.size and target.size_prior is not None:
         log_height = log_s[:, 2] + math.log(max(float(extents[2]), 1e-3))
         values["size"] = (log_height - math.log(float(target.size_prior[2]))) ** 2

@@ -48,8 +48,8 @@ def align_opt(
             "(no depth and no floor prior); use align.backend=render-compare"
         )
     extents = local_extents(mesh)
-    surface = sample_surface(mesh, samples, seed=seed)
-    T0 = naive_start(target.points.numpy().astype(np.float64), extents)
+    surface = sample_surface(mesh, samples, seed=seed, device=target.device)
+    T0 = naive_start(target.points.cpu().numpy().astype(np.float64), extents)
     steps = Steps(iterations=iterations, lr_rotation=0.05, lr_translation=0.02, lr_scale=0.03)
     T, terms = fit(surface, extents, T0[None], target, OPT_WEIGHTS, steps, upright=upright)
     return T[0], terms.row(0)

@@ -97,13 +97,14 @@ def coarse_to_fine(
     Chamfer. Returns the final T and every step."""
     if target.points is None or len(target.points) == 0:
         return T0, []
-    points = target.points.numpy().astype(np.float64)
+    points = target.points.cpu().numpy().astype(np.float64)
     T = np.asarray(T0, dtype=np.float64)
     loss = one_way_chamfer(points, surface_local, T)
     steps: list[C2FStep] = []
     for k in range(max_steps):
         with torch.no_grad():
-            render = soft_render(samples, SoftPose.around(T, requires_grad=False), target.camera, light=None)
+            pose = SoftPose.around(T, requires_grad=False, device=target.device)
+            render = soft_render(samples, pose, target.camera, light=None)
         candidate = rigid(refiner(render, target, T)) @ T
         cand_loss = one_way_chamfer(points, surface_local, candidate)
         accepted = cand_loss < loss

@@ -59,7 +59,7 @@ def initial_placements(
     """(B, 4, 4) upright hypotheses (module docstring, step 1)."""
     all_yaws = list(hint_yaws) + list(uniform_yaws(yaws))
     out = [] if hint_T is None else [np.asarray(hint_T, dtype=np.float64)]
-    points = None if target.points is None else target.points.numpy().astype(np.float64)
+    points = None if target.points is None else target.points.cpu().numpy().astype(np.float64)
     prior_scale = None
     if target.size_prior is not None and extents[2] > 1e-3:
         prior_scale = float(target.size_prior[2]) / float(extents[2])
@@ -100,12 +100,14 @@ def align_render_compare(
             "to align (drop it or give a larger mask)"
         )
     extents = local_extents(mesh)
-    samples = sample_surface(mesh, settings.samples, seed=seed)
+    samples = sample_surface(mesh, settings.samples, seed=seed, device=target.device)
     weights = weights_for(target)
     T0 = initial_placements(target, extents, hint_yaws, hint_T, settings.yaws)
     T0 = np.stack([bound_transform(T, extents, target.size_bounds) for T in T0])
     with torch.no_grad():
-        terms = evaluate(samples, extents, SoftPose.around(T0, requires_grad=False), target, weights)
+        terms = evaluate(
+            samples, extents, SoftPose.around(T0, requires_grad=False, device=target.device), target, weights
+        )
     order = torch.argsort(terms.total)[: settings.keep].tolist()
     T_fit, fitted = fit(samples, extents, T0[order], target, weights, settings.steps, upright=upright)
     b = int(torch.argmin(fitted.total))

@@ -82,6 +82,11 @@ class AlignTarget:
             return float(np.linalg.norm(self.size_prior)) / 2.0
         return 0.5
 
+    @property
+    def device(self) -> torch.device:
+        """Where its tensors are (`build_target`'s device): the aligners render there."""
+        return self.mask.device
+
 
 def _area_downsample(img: np.ndarray, res: int) -> np.ndarray:
     return cv2.resize(img.astype(np.float32), (res, res), interpolation=cv2.INTER_AREA)
@@ -96,6 +101,7 @@ def front_depth(
     res: int,
     mask: np.ndarray,
     samples: int,
+    device: torch.device | str = "cpu",
 ) -> torch.Tensor:
     """(res, res) z-depth target of the compare view, rendered like the placed object is:
     the measured surface inside the mask splatted by the soft renderer, with kernels as
@@ -105,13 +111,13 @@ def front_depth(
     The soft depth is a front envelope (a nearer surface wins up to ~2 kernel widths
     into a farther one: through the gaps of open shelves it shows the shelves' fronts,
     on slanted faces it is a little nearer than the surface); a target rendered the same
-    way has the same envelope, so the two compare without bias.
+    way has the same envelope, so the two compare without bias. Rendered on `device`.
     """
     ray, _ = perspective_crop(depth.astype(np.float32), crop.lon_deg, crop.lat_deg, fov, cam_hi.width, interp="nearest")
     z = ray_length_to_zdepth(ray, cam_hi)
     inside = own_hi & np.isfinite(z) & (z > 0)
     if not inside.any():
-        return torch.zeros(res, res)
+        return torch.zeros(res, res, device=device)
     rays = cam_hi.pixel_rays()[inside]
     pts_cam = rays * z[inside][:, None]
     world = pts_cam @ cam_hi.c2w[:3, :3].T + cam_hi.c2w[:3, 3]
@@ -121,13 +127,16 @@ def front_depth(
     a_px = LAYERS * float(mask.sum()) / samples
     areas = a_px * (z[inside] / f) ** 2
     splat = SurfaceSamples(
-        *(torch.as_tensor(np.asarray(a), dtype=torch.float32) for a in (world, normals, np.zeros_like(world), areas))
+        *(
+            torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)
+            for a in (world, normals, np.zeros_like(world), areas)
+        )
     )
-    zero = torch.zeros(1, 3)
+    zero = torch.zeros(1, 3, device=device)
     with torch.no_grad():
         r = soft_render(splat, SoftPose(zero, zero.clone()), cam_hi.scaled(res), light=None)
-    keep = (mask > 0.999) & (r.silhouette[0].numpy() > 0.5)
-    return torch.where(torch.as_tensor(keep), r.depth[0], torch.zeros(()))
+    keep = torch.as_tensor(mask > 0.999, device=device) & (r.silhouette[0] > 0.5)
+    return torch.where(keep, r.depth[0], torch.zeros((), device=device))
 
 
 def measured_points(crop: CropView, seed: int, max_points: int = MAX_POINTS) -> np.ndarray | None:
@@ -167,6 +176,7 @@ def build_target(
     seed: int,
     samples: int = 1024,
     size_bounds: SizeRange | None = None,
+    device: torch.device | str = "cpu",
 ) -> AlignTarget:
     """The AlignTarget of one instance.
 
@@ -175,7 +185,7 @@ def build_target(
     (H, 2H) measured ray length or None. prior: the depth prior's ObjectPrior or None.
     res: side of the compare view in pixels. samples: the asset's soft-render samples
     (the depth target is drawn with kernels of the same width). size_bounds: the
-    label's size range, or None.
+    label's size range, or None. device: where its tensors go (the aligners render there).
     """
     fov = min(crop.fov_deg * WIDEN, MAX_FOV_DEG)
     hi = res * SUPERSAMPLE
@@ -192,7 +202,7 @@ def build_target(
     depth_lr = None
     pts, measured = object_points(crop, prior, seed)
     if depth is not None and measured:
-        depth_lr = front_depth(depth, own.astype(bool), cam_hi, crop, fov, res, mask, samples)
+        depth_lr = front_depth(depth, own.astype(bool), cam_hi, crop, fov, res, mask, samples, device)
     contacts = None
     bottom_z = None
     if measured and pts is not None:  # measured points always exist
@@ -201,10 +211,10 @@ def build_target(
     elif prior is not None:
         bottom_z = prior.bottom_z
         if len(prior.contacts):
-            contacts = torch.as_tensor(prior.contacts, dtype=torch.float32)
+            contacts = torch.as_tensor(prior.contacts, dtype=torch.float32, device=device)
 
     def tensor(a):
-        return None if a is None else torch.as_tensor(np.asarray(a), dtype=torch.float32)
+        return None if a is None else torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)
 
     return AlignTarget(
         name,
@@ -224,7 +234,7 @@ def build_target(
 
 def angular_size(target: AlignTarget) -> float:
     """Angular diameter (radians) of the mask in the compare view (its larger side)."""
-    m = target.mask.numpy() > 0.5
+    m = target.mask.cpu().numpy() > 0.5
     if not m.any():
         return 0.0
     rows, cols = np.nonzero(m)

@@ -88,14 +88,20 @@ class SurfaceSamples:
 
 
 def sample_surface(
-    source: MeshScene | Geometry | Sequence[Instance], count: int, *, seed: int = 0, dtype: torch.dtype = torch.float32
+    source: MeshScene | Geometry | Sequence[Instance],
+    count: int,
+    *,
+    seed: int = 0,
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str = "cpu",
 ) -> SurfaceSamples:
     """`count` area-uniform, evenly spread samples of a mesh's surface (see
-    `surface.sample_surface_points`) as tensors for `soft_render`."""
+    `surface.sample_surface_points`) as tensors on `device` for `soft_render` (drawn on the
+    CPU with numpy, so every device renders the same samples)."""
     s = sample_surface_points(source, count, seed=seed)
 
     def t(a):
-        return torch.as_tensor(np.asarray(a), dtype=dtype)
+        return torch.as_tensor(np.asarray(a), dtype=dtype, device=device)
 
     return SurfaceSamples(t(s.points), t(s.normals), t(s.colors), t(np.full(count, s.area)))
 
@@ -135,11 +141,17 @@ class SoftPose:
 
     @classmethod
     def around(
-        cls, T: np.ndarray, rotation: str = "yaw", *, dtype: torch.dtype = torch.float32, requires_grad: bool = True
+        cls,
+        T: np.ndarray,
+        rotation: str = "yaw",
+        *,
+        dtype: torch.dtype = torch.float32,
+        requires_grad: bool = True,
+        device: torch.device | str = "cpu",
     ) -> SoftPose:
         """Poses at (B, 4, 4) or (4, 4) affine transforms T = [R | t] diag(s): R becomes
-        base_rotation, t and log s the leaf parameters, and the rotation correction
-        (`rotation` = "yaw" or "full") starts at zero."""
+        base_rotation, t and log s the leaf parameters (on `device`), and the rotation
+        correction (`rotation` = "yaw" or "full") starts at zero."""
         if rotation not in ("yaw", "full"):
             raise ValueError(f"rotation must be 'yaw' (upright prior) or 'full', got {rotation!r}")
         T = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
@@ -148,7 +160,7 @@ class SoftPose:
             raise ValueError("SoftPose needs transforms with positive scales (no reflections)")
 
         def leaf(a):
-            return torch.tensor(np.asarray(a), dtype=dtype, requires_grad=requires_grad)
+            return torch.tensor(np.asarray(a), dtype=dtype, device=device, requires_grad=requires_grad)
 
         B = len(T)
         delta = leaf(np.zeros(B)) if rotation == "yaw" else leaf(np.zeros((B, 3)))
@@ -157,7 +169,7 @@ class SoftPose:
             log_scale=leaf(np.log(np.stack([s for _, _, s in parts]))),
             yaw=delta if rotation == "yaw" else None,
             rotvec=delta if rotation == "full" else None,
-            base_rotation=torch.as_tensor(np.stack([R for R, _, _ in parts]), dtype=dtype),
+            base_rotation=torch.as_tensor(np.stack([R for R, _, _ in parts]), dtype=dtype, device=device),
         )
 
     @property
@@ -175,12 +187,12 @@ class SoftPose:
         elif self.rotvec is not None:
             R = rotvec_matrix(self.rotvec)
         else:
-            R = torch.eye(3, dtype=self.translation.dtype).expand(self.batch, 3, 3)
+            R = torch.eye(3, dtype=self.translation.dtype, device=self.translation.device).expand(self.batch, 3, 3)
         return R if self.base_rotation is None else R @ self.base_rotation
 
     def matrix(self) -> torch.Tensor:
         """(B, 4, 4) T."""
-        T = torch.zeros(self.batch, 4, 4, dtype=self.translation.dtype)
+        T = torch.zeros(self.batch, 4, 4, dtype=self.translation.dtype, device=self.translation.device)
         T[:, :3, :3] = self.rotation() * torch.exp(self.log_scale)[:, None, :]
         T[:, :3, 3] = self.translation
         T[:, 3, 3] = 1.0
@@ -208,13 +220,14 @@ def soft_render(
     background=(0.0, 0.0, 0.0),
     kernel_scale: float = KERNEL_SCALE,
 ) -> SoftRender:
-    """Splat the samples, moved by each of the B poses, into the pinhole camera."""
+    """Splat the samples, moved by each of the B poses, into the pinhole camera, on the
+    samples' device (the poses must be on it too)."""
     if not isinstance(camera, PinholeCamera):
         raise TypeError(f"the soft renderer needs a PinholeCamera (e.g. the crop camera), got {type(camera).__name__}")
-    dtype = samples.points.dtype
+    dtype, device = samples.points.dtype, samples.points.device
     H, W = camera.height, camera.width
     B, N = pose.batch, len(samples)
-    w2c = torch.as_tensor(camera.w2c, dtype=dtype)
+    w2c = torch.as_tensor(camera.w2c, dtype=dtype, device=device)
     fx, fy, cx, cy = (float(camera.K[0, 0]), float(camera.K[1, 1]), float(camera.K[0, 2]), float(camera.K[1, 2]))
 
     R = pose.rotation()  # (B, 3, 3)
@@ -258,7 +271,9 @@ def soft_render(
         else:
             to_light = (
                 torch.as_tensor(
-                    np.asarray(light.direction, dtype=np.float64) / np.linalg.norm(light.direction), dtype=dtype
+                    np.asarray(light.direction, dtype=np.float64) / np.linalg.norm(light.direction),
+                    dtype=dtype,
+                    device=device,
                 )
                 @ w2c[:3, :3].T
             )
@@ -279,7 +294,7 @@ def soft_render(
     need = (torch.floor(2.0 * radius) + 1).reshape(-1)  # (B N,) taps each sample needs
     pad = int(need.max()) if N else 1
     Hp, Wp = H + 2 * pad, W + 2 * pad
-    owner = torch.arange(B).repeat_interleave(N)  # hypothesis of each flattened sample
+    owner = torch.arange(B, device=device).repeat_interleave(N)  # hypothesis of each flattened sample
     u, v, sigma, radius = (a.reshape(-1) for a in (u, v, sigma, radius))
     channels = channels.reshape(B * N, -1)
     parts: list[torch.Tensor] = []
@@ -291,7 +306,7 @@ def soft_render(
             continue
         r = float(radius[pick].max())
         n = int(math.floor(2.0 * r)) + 1
-        taps = torch.arange(n, dtype=dtype)
+        taps = torch.arange(n, dtype=dtype, device=device)
         uk, vk = u[pick], v[pick]
         px = torch.ceil(uk.detach() - r - 0.5).clamp(-n, W)[:, None] + taps  # (K, n) columns
         py = torch.ceil(vk.detach() - r - 0.5).clamp(-n, H)[:, None] + taps  # (K, n) rows
@@ -302,7 +317,7 @@ def soft_render(
         rows = (owner[pick, None] * Hp + (py.long() + pad)) * Wp  # (K, n)
         index = rows[:, :, None] + (px.long() + pad)[:, None, :]
         parts += [weight.reshape(len(pick), -1), index.reshape(len(pick), -1), channels[pick]]
-    acc = _Splat.apply(B * Hp * Wp, channels.shape[1], channels.dtype, *parts)
+    acc = _Splat.apply(B * Hp * Wp, channels.shape[1], channels.dtype, device, *parts)
     acc = acc.reshape(B, Hp, Wp, -1)[:, pad : pad + H, pad : pad + W]
     coverage = acc[..., 0]
     silhouette = 1.0 - torch.exp(-BETA * coverage * coverage)
@@ -311,13 +326,13 @@ def soft_render(
     norm = torch.where(reached, norm, torch.ones_like(norm))
     depth = torch.where(reached, acc[..., 2] / norm, torch.zeros_like(norm))
     surface = acc[..., 3:] / norm[..., None]
-    bg = torch.as_tensor(background, dtype=dtype)
+    bg = torch.as_tensor(background, dtype=dtype, device=device)
     rgb = silhouette[..., None] * surface + (1.0 - silhouette[..., None]) * bg
     return SoftRender(silhouette, depth, rgb, coverage)
 
 
 class _Splat(torch.autograd.Function):
-    """acc[index[k, t]] += weight[k, t] * channels[k] into a (size, C) canvas of `dtype`,
+    """acc[index[k, t]] += weight[k, t] * channels[k] into a (size, C) canvas of `dtype` on `device`,
     over buckets of samples, each given as three tensors: weight (K, T), index (K, T),
     channels (K, C), with T the bucket's taps per sample (no buckets: no samples).
 
@@ -326,9 +341,9 @@ class _Splat(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, size: int, C: int, dtype: torch.dtype, *parts: torch.Tensor) -> torch.Tensor:
+    def forward(ctx, size: int, C: int, dtype: torch.dtype, device: torch.device, *parts: torch.Tensor) -> torch.Tensor:
         ctx.save_for_backward(*parts)
-        out = torch.zeros(size, C, dtype=dtype)
+        out = torch.zeros(size, C, dtype=dtype, device=device)
         for weight, index, channels in zip(parts[0::3], parts[1::3], parts[2::3], strict=True):
             values = weight[:, :, None] * channels[:, None, :]
             out.index_add_(0, index.reshape(-1), values.reshape(-1, C))
@@ -337,11 +352,11 @@ class _Splat(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
         parts = ctx.saved_tensors
-        grads: list[torch.Tensor | None] = [None, None, None]
+        grads: list[torch.Tensor | None] = [None, None, None, None]
         for k in range(0, len(parts), 3):
             weight, index, channels = parts[k : k + 3]
             g = grad.index_select(0, index.reshape(-1)).reshape(index.shape + (grad.shape[1],))  # (K, T, C)
-            gw = torch.bmm(g, channels[:, :, None])[..., 0] if ctx.needs_input_grad[3 + k] else None
-            gc = torch.bmm(weight[:, None, :], g)[:, 0] if ctx.needs_input_grad[5 + k] else None
+            gw = torch.bmm(g, channels[:, :, None])[..., 0] if ctx.needs_input_grad[4 + k] else None
+            gc = torch.bmm(weight[:, None, :], g)[:, 0] if ctx.needs_input_grad[6 + k] else None
             grads += [gw, None, gc]
         return tuple(grads)

@@ -1,4 +1,4 @@
-"""Tile-based CPU Gaussian rasterizer (torch): 3D Gaussians (conventions section 5)
+"""Tile-based Gaussian rasterizer (torch, on any device): 3D Gaussians (conventions section 5)
 into a pinhole camera, and into an equirectangular one through six cube faces.
 
 Pinhole, following the 3DGS reference rasterizer's image model:
@@ -84,16 +84,19 @@ class _World:
     colors: torch.Tensor
 
 
-def _prepare(g: Gaussians, centre: np.ndarray) -> _World:
+def _prepare(g: Gaussians, centre: np.ndarray, device: torch.device | str) -> _World:
     rel = np.asarray(g.means, dtype=np.float64) - centre
     dist = np.linalg.norm(rel, axis=1, keepdims=True)
     dirs = rel / np.where(dist > 0, dist, 1.0)
     colors = np.maximum(eval_sh(g.sh_dc, g.sh_rest if g.sh_rest.shape[1] else None, dirs), 0.0)
-    f32 = torch.float32
-    R = quat_matrix(torch.as_tensor(np.asarray(g.quats), dtype=f32))
-    factors = R * torch.exp(torch.as_tensor(np.asarray(g.log_scales), dtype=f32))[:, None, :]
-    log_opacity = torch.nn.functional.logsigmoid(torch.as_tensor(np.asarray(g.opacity_logits), dtype=f32).reshape(-1))
-    return _World(torch.as_tensor(rel, dtype=f32), factors, log_opacity, torch.as_tensor(colors, dtype=f32))
+
+    def t(a) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)
+
+    R = quat_matrix(t(g.quats))
+    factors = R * torch.exp(t(g.log_scales))[:, None, :]
+    log_opacity = torch.nn.functional.logsigmoid(t(g.opacity_logits).reshape(-1))
+    return _World(t(rel), factors, log_opacity, t(colors))
 
 
 def render_gaussians(
@@ -104,19 +107,21 @@ def render_gaussians(
     blur: float = BLUR,
     antialiased: bool = False,
     tile: int = TILE,
+    device: torch.device | str = "cpu",
 ) -> SplatRender:
     """Rasterize Gaussians (world frame) into a pinhole or equirectangular camera.
 
     antialiased: scale each opacity by sqrt(det Sigma_2D / det(Sigma_2D + blur I)) so
     the low-pass keeps a splat's integrated opacity instead of inflating sub-pixel
     splats (gsplat's "antialiased" mode). Off by default, as 3DGS-trained splats expect.
+    device: where the rasterizer's tensors live (the images come back as numpy).
     """
     n = len(gaussians)
     for name in ("log_scales", "quats", "opacity_logits", "sh_dc"):
         if len(getattr(gaussians, name)) != n:
             raise ValueError(f"Gaussians.{name} has {len(getattr(gaussians, name))} rows for {n} means")
     background = np.asarray(background, dtype=np.float32).reshape(3)
-    world = _prepare(gaussians, camera.center)
+    world = _prepare(gaussians, camera.center, device)
     if isinstance(camera, PinholeCamera):
         rgb, alpha, depth = _rasterize(
             world, camera.c2w[:3, :3], camera.K, camera.width, camera.height, blur, antialiased, tile
@@ -134,9 +139,9 @@ def _rasterize(
     world: _World, R_c2w: np.ndarray, K: np.ndarray, W: int, H: int, blur: float, antialiased: bool, tile: int
 ):
     """One pinhole view -> premultiplied rgb (H, W, 3), alpha (H, W), alpha-weighted
-    z-depth (H, W), as numpy float32."""
-    f32 = torch.float32
-    Rt = torch.as_tensor(R_c2w.T, dtype=f32)
+    z-depth (H, W), as numpy float32; on the device of `world`."""
+    f32, device = torch.float32, world.means.device
+    Rt = torch.as_tensor(R_c2w.T, dtype=f32, device=device)
     fx, fy, cx, cy = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
     p = world.means @ Rt.T
     x, y, z = p.unbind(-1)
@@ -198,21 +203,21 @@ def _rasterize(
     nx = tx1 - tx0 + 1
     counts = nx * (ty1 - ty0 + 1)
     m = len(sel)
-    gid = torch.repeat_interleave(torch.arange(m), counts)
-    local = torch.arange(len(gid)) - torch.repeat_interleave(torch.cumsum(counts, 0) - counts, counts)
+    gid = torch.repeat_interleave(torch.arange(m, device=device), counts)
+    local = torch.arange(len(gid), device=device) - torch.repeat_interleave(torch.cumsum(counts, 0) - counts, counts)
     tiles = (ty0[gid] + local // nx[gid]) * ntx + tx0[gid] + local % nx[gid]
-    rank = torch.empty(m, dtype=torch.long)
-    rank[torch.argsort(z[sel])] = torch.arange(m)
+    rank = torch.empty(m, dtype=torch.long, device=device)
+    rank[torch.argsort(z[sel])] = torch.arange(m, device=device)
     key, order = torch.sort(tiles * m + rank[gid])
     sorted_gid = gid[order]
     per_tile = torch.bincount(tiles, minlength=ntx * nty)
     start = torch.cumsum(per_tile, 0) - per_tile
 
     P = tile * tile
-    trans = torch.ones(ntx * nty, P)
-    acc = torch.zeros(ntx * nty, P, 4)
-    offs = torch.arange(tile, dtype=f32) + 0.5
-    steps = torch.arange(_CHUNK)
+    trans = torch.ones(ntx * nty, P, device=device)
+    acc = torch.zeros(ntx * nty, P, 4, device=device)
+    offs = torch.arange(tile, dtype=f32, device=device) + 0.5
+    steps = torch.arange(_CHUNK, device=device)
     batch_tiles = max(1, _BUDGET // (_CHUNK * P))
     active = torch.nonzero(per_tile > 0).squeeze(1)
     last = len(sorted_gid) - 1
@@ -248,7 +253,7 @@ def _rasterize(
     def image(t: torch.Tensor) -> np.ndarray:
         C = t.shape[-1]
         full = t.reshape(nty, ntx, tile, tile, C).permute(0, 2, 1, 3, 4).reshape(nty * tile, ntx * tile, C)
-        return full[:H, :W].numpy()
+        return full[:H, :W].cpu().numpy()
 
     out = image(acc)
     alpha_img = 1.0 - image(trans[..., None])[..., 0]

@@ -7,6 +7,8 @@ constraints (`floor-prior`), and place the asset with the resulting T.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from pipeline.align.target import AlignTarget, build_target
@@ -16,6 +18,9 @@ from pipeline.priors.floor import ObjectPrior
 from pipeline.priors.sizes import size_range, typical_size
 from pipeline.scene import CropView, ObjectResult
 from pipeline.stages.base import PipelineState, StageContext, StageOutput, run_per_object
+
+if TYPE_CHECKING:
+    import torch
 
 #: Depth sources that are measurements (not priors).
 MEASURED_SOURCES = ("given", "gt")
@@ -45,11 +50,21 @@ def stand_in(obj: ObjectResult, lib: AssetLibrary) -> bool:
 
 
 class Targets:
-    """Builds the AlignTarget of any instance of a state at one compare resolution; the
-    size priors of labels come from `library` (the stage context's)."""
+    """Builds the AlignTarget of any instance of a state at one compare resolution, its
+    tensors on `device`; the size priors of labels come from `library` (the stage context's)."""
 
-    def __init__(self, state: PipelineState, resolution: int, samples: int, seed: int, *, library: AssetLibrary):
+    def __init__(
+        self,
+        state: PipelineState,
+        resolution: int,
+        samples: int,
+        seed: int,
+        *,
+        library: AssetLibrary,
+        device: torch.device | str = "cpu",
+    ):
         self.state = state
+        self.device = device
         self.library = library
         self.resolution = resolution
         self.samples = samples
@@ -82,6 +97,7 @@ class Targets:
             self.seed,
             self.samples,
             size_range(obj.label),
+            self.device,
         )
 
 
@@ -100,7 +116,7 @@ def render_compare(state: PipelineState, ctx: StageContext) -> StageOutput:
     from pipeline.generators.placement import per_object_top_k
 
     cfg = ctx.config.align
-    targets = Targets(state, cfg.resolution, cfg.samples, ctx.config.seed, library=ctx.library)
+    targets = Targets(state, cfg.resolution, cfg.samples, ctx.config.seed, library=ctx.library, device=ctx.device)
     settings = RenderCompareSettings(
         samples=cfg.samples, yaws=cfg.yaws, keep=cfg.keep, steps=Steps(iterations=cfg.iterations, bound_size=True)
     )
@@ -129,7 +145,7 @@ def opt(state: PipelineState, ctx: StageContext) -> StageOutput:
     from pipeline.generators.placement import per_object_top_k
 
     cfg = ctx.config.align
-    targets = Targets(state, cfg.resolution, cfg.samples, ctx.config.seed, library=ctx.library)
+    targets = Targets(state, cfg.resolution, cfg.samples, ctx.config.seed, library=ctx.library, device=ctx.device)
 
     def one(obj: ObjectResult) -> None:
         target = targets(obj)

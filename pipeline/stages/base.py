@@ -24,7 +24,9 @@ from pipeline.config import PipelineConfig
 from pipeline.errors import Pano3DError
 from pipeline.scene import Asset, Background, CropView, ObjectResult, SceneInputs, SceneResult
 
-if TYPE_CHECKING:  # the library (trimesh) loads when a stage first asks for it
+if TYPE_CHECKING:  # the library (trimesh) and torch load when a stage first asks for them
+    import torch
+
     from pipeline.assets import AssetLibrary
 
 #: A stage's outputs: PipelineState field name -> new value.
@@ -76,6 +78,14 @@ class StageContext:
         from pipeline.assets import library_for
 
         return library_for(self.config.generate.library)
+
+    @property
+    def device(self) -> torch.device:
+        """The torch device of the config's `device` setting (`pipeline.device`): every
+        tensor a stage makes is created there."""
+        from pipeline.device import resolve_device
+
+        return resolve_device(self.config.device)
 
     def objects(
         self, state: PipelineState, only_placeable: bool = True, span: tuple[float, float] = (0.0, 1.0)

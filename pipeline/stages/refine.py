@@ -25,7 +25,7 @@ CHAMFER_SAMPLES = 4000
 def render_compare_step(state: PipelineState, ctx: StageContext) -> StageOutput:
     cfg = ctx.config.refine
     seed = ctx.config.seed
-    targets = Targets(state, cfg.resolution, ctx.config.align.samples, seed, library=ctx.library)
+    targets = Targets(state, cfg.resolution, ctx.config.align.samples, seed, library=ctx.library, device=ctx.device)
 
     def one(obj: ObjectResult) -> None:
         if obj.T is None:
@@ -33,7 +33,7 @@ def render_compare_step(state: PipelineState, ctx: StageContext) -> StageOutput:
         target = targets(obj)
         mesh = obj.asset_mesh()
         refiner = RenderCompareStep(
-            sample_surface(mesh, ctx.config.align.samples, seed=seed),
+            sample_surface(mesh, ctx.config.align.samples, seed=seed, device=ctx.device),
             local_extents(mesh),
             weights_for(target),
             cfg.iterations,
