@@ -1,13 +1,19 @@
-"""GPU check of the learned models: each one's forward pass on `--device` and on the CPU,
-same inputs, printing the largest difference of their outputs and the speed-up.
+"""GPU check of the torch parts: each one on `--device` and on the CPU, same inputs,
+printing the largest difference of their outputs and the speed-up.
 
-The models are those in $PANO3D_MODELS_DIR (docs/models.md); `--tiny` builds the test
-suite's tiny random-initialised ones in a temporary folder instead (for a machine
-without the weights). With `--device cpu` it compares the CPU with itself and says so:
-the differences are then 0 and the speed-up about 1, which checks the script, not a GPU.
+- the soft renderer: forward and backward of 8 poses of a 4096-sample box at 64 px
+  (outputs: silhouette, depth, the translation gradient);
+- render-compare: `align_render_compare` of a chair seen with depth in a ray-cast
+  panorama (the test suite's scene, tests/align_helpers.py) at the default settings
+  (output: the placement T; a GPU's other summation order may end the Adam run
+  a little apart, so compare its difference with the centimetres that matter);
+- the Gaussian rasterizer: 20 000 random Gaussians into a 256 px pinhole (rgb, alpha);
+- the learned models in $PANO3D_MODELS_DIR (docs/models.md); `--tiny` builds the test
+  suite's tiny random-initialised ones in a temporary folder instead (for a machine
+  without the weights).
 
-The soft renderer, render-and-compare and the Gaussian rasterizer create their tensors
-on the CPU today; they join this check when they honour a device setting.
+With `--device cpu` it compares the CPU with itself and says so: the differences are
+then 0 and the speed-up about 1, which checks the script, not a GPU.
 
     python bench/gpu_check.py --device cuda [--tiny] [--repeats 5]
 """
@@ -104,6 +110,100 @@ def main(argv: list[str] | None = None) -> int:
     return _compare(args)
 
 
+def _synchronise(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def _median_time(run, device: str, repeats: int):
+    """run()'s last result and its median wall time over `repeats` runs after one warm-up."""
+    times = []
+    for k in range(repeats + 1):
+        t = time.perf_counter()
+        out = run()
+        _synchronise(device)
+        if k:
+            times.append(time.perf_counter() - t)
+    return out, statistics.median(times)
+
+
+def _soft_render(device: str):
+    import trimesh
+
+    from pipeline.geometry.camera import PinholeCamera
+    from pipeline.geometry.transforms import affine_from_rts, yaw_matrix
+    from pipeline.render.soft import SoftPose, sample_surface, soft_render
+
+    box = trimesh.creation.box([0.8, 0.5, 0.6])
+    camera = PinholeCamera.look(20.0, -15.0, 40.0, 64, 64, position=(-0.9, -2.3, 0.7))
+    T = np.stack([affine_from_rts(yaw_matrix(0.3 * k), [0.02 * k, 0.0, 0.0], 1.0) for k in range(8)])
+    samples = sample_surface(box, 4096, device=device)
+
+    def run() -> list[torch.Tensor]:
+        pose = SoftPose.around(T, device=device)
+        r = soft_render(samples, pose, camera)
+        (r.silhouette.sum() + r.depth.sum()).backward()
+        assert pose.translation.grad is not None
+        return [r.silhouette.detach(), r.depth.detach(), pose.translation.grad]
+
+    return run
+
+
+def _render_compare(device: str):
+    sys.path.insert(0, str(REPO / "tests"))
+    from align_helpers import placed_on_floor, render_inputs, run_stages
+
+    from pipeline.align.render_compare import RenderCompareSettings, align_render_compare
+    from pipeline.assets import AssetLibrary
+    from pipeline.config import PipelineConfig
+    from pipeline.scene import Asset
+    from pipeline.stages.align import Targets
+
+    inputs = render_inputs([("object_0", "chair", placed_on_floor("chair", 30.0, 2.2, 20.0))])
+    with tempfile.TemporaryDirectory(prefix="pano3d-gpu-check-") as work:
+        state = run_stages(inputs, PipelineConfig(), {"depth": "given", "crops": "perspective"}, Path(work))
+    lib = AssetLibrary.default()
+    mesh = lib.load("chair")
+    obj = state.objects["object_0"]
+    obj.asset = Asset("library:chair", mesh)
+    config = PipelineConfig().align
+    target = Targets(state, config.resolution, config.samples, 0, library=lib, device=device)(obj)
+
+    def run() -> list[torch.Tensor]:
+        T, _ = align_render_compare(mesh, target, settings=RenderCompareSettings())
+        return [torch.as_tensor(T)]
+
+    return run
+
+
+def _gaussians(device: str):
+    from pipeline.geometry.camera import PinholeCamera
+    from pipeline.geometry.gaussians import Gaussians
+    from pipeline.render.splat import render_gaussians
+
+    rng = np.random.default_rng(0)
+    n = 20_000
+    g = Gaussians(
+        means=rng.uniform([-1, 2, -1], [1, 4, 1], (n, 3)),
+        log_scales=np.log(rng.uniform(0.005, 0.05, (n, 3))),
+        quats=rng.normal(size=(n, 4)) / 2.0,
+        opacity_logits=rng.normal(0.0, 2.0, (n, 1)),
+        sh_dc=rng.normal(0.0, 1.0, (n, 3)),
+        sh_rest=np.zeros((n, 0, 3)),
+    )
+    camera = PinholeCamera.look(0.0, 0.0, 60.0, 256)
+
+    def run() -> list[torch.Tensor]:
+        r = render_gaussians(g, camera, device=device)
+        return [torch.as_tensor(r.rgb), torch.as_tensor(r.alpha)]
+
+    return run
+
+
+#: The torch parts that are not learned models: name -> builder of a run on one device.
+PARTS = {"soft-render": _soft_render, "render-compare": _render_compare, "gaussian-splat": _gaussians}
+
+
 def _compare(args: argparse.Namespace) -> int:
     from models.perception import loading
     from pipeline.backends import DEPTH_ANYTHING, GROUNDING_DINO, SAM
@@ -114,7 +214,12 @@ def _compare(args: argparse.Namespace) -> int:
             "--device cpu: comparing the CPU with itself (differences 0, speed-up about 1): this checks the script only"
         )
     print(f"torch {torch.__version__}, models from {os.environ.get('PANO3D_MODELS_DIR', '(default folder)')}")
-    print(f"{'model':<16} {'max |diff|':>12} {'cpu ms':>10} {args.device + ' ms':>12} {'speed-up':>9}")
+    print(f"{'part':<16} {'max |diff|':>12} {'cpu ms':>10} {args.device + ' ms':>12} {'speed-up':>9}")
+    for name, build in PARTS.items():
+        cpu_out, cpu_s = _median_time(build("cpu"), "cpu", args.repeats)
+        dev_out, dev_s = _median_time(build(args.device), args.device, args.repeats)
+        diff = max(_difference(a, b) for a, b in zip(cpu_out, dev_out))
+        print(f"{name:<16} {diff:>12.3g} {cpu_s * 1e3:>10.1f} {dev_s * 1e3:>12.1f} {cpu_s / dev_s:>8.2f}x")
     models = [
         ("grounding-dino", GROUNDING_DINO, "GroundingDinoForObjectDetection"),
         ("sam", SAM, "SamModel"),
