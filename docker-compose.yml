@@ -6,6 +6,10 @@
 #   docker compose up -d                                             # CPU
 #   docker compose --profile gpu up -d                               # and a GPU worker
 #
+# The GPU worker reads the learned models' folders (docs/models.md) from the `models`
+# volume, read-only; fill it once from a folder of fetched weights:
+#   docker run --rm -v pano3d_models:/models -v "$PWD/weights:/src:ro" alpine cp -r /src/. /models
+#
 # Secrets and addresses come from the environment or a .env file next to this one:
 # set PANO3D_S3_SECRET_KEY (and PANO3D_S3_ACCESS_KEY) before exposing anything.
 name: pano3d
@@ -74,8 +78,12 @@ services:
     profiles: [gpu]
     build: {context: ., dockerfile: docker/Dockerfile.gpu}
     image: pano3d-worker-gpu
-    environment: *service-env
-    volumes: ["work:/data"]
+    environment:
+      <<: *service-env
+      # Loaded once per pool process after the fork, kept warm between jobs.
+      PANO3D_WARM_BACKENDS: ${PANO3D_WARM_BACKENDS:-segment.grounded-sam,depth.depth-anything}
+    # PANO3D_MODELS_DIR=/models is the image's (docker/Dockerfile.gpu).
+    volumes: ["work:/data", "models:/models:ro"]
     depends_on:
       redis: {condition: service_healthy}
       s3: {condition: service_healthy}
@@ -132,3 +140,4 @@ volumes:
   redis-data:
   s3-data:
   work:
+  models:

@@ -68,8 +68,10 @@ class ModelWeights:
     path: the folder, absolute or relative to `models_dir()`.
     source: where it is published (a Hugging Face repository id).
     licence: the weights' licence, as the model card states it.
-    check: "module:function" that loads the folder on the CPU and raises when it cannot
-        (``pano3d models`` runs it); imported only when called.
+    check: "module:function" `(folder, on="cpu")` that loads the folder on torch device
+        `on` into its loader's per-process cache and raises when it cannot (``pano3d
+        models`` runs it on the CPU; a worker warms its models with it); imported only
+        when called.
     """
 
     path: str
@@ -82,15 +84,19 @@ class ModelWeights:
         target = self.path if Path(self.path).is_absolute() else f"${MODELS_DIR_ENV}/{self.path}"
         return f"hf download {self.source} --local-dir {target}"
 
+    def load(self, folder: Path, on: str = "cpu") -> None:
+        """Load `folder` on device `on` with the model's own check (kept in its loader's
+        cache); raises what the loader raises. No check: nothing to load."""
+        if self.check:
+            module_name, _, attr = self.check.partition(":")
+            getattr(importlib.import_module(module_name), attr)(folder, on=on)
+
     def loads(self, folder: Path) -> Availability:
-        """Whether `folder` loads with the model's own check (no check: whether it exists)."""
+        """Whether `folder` loads on the CPU with the model's own check (no check: whether it exists)."""
         if not folder.exists():
             return Availability(False, f"missing {folder}")
-        if not self.check:
-            return Availability(True)
-        module_name, _, attr = self.check.partition(":")
         try:
-            getattr(importlib.import_module(module_name), attr)(folder)
+            self.load(folder)
         except Exception as exc:  # the report names why, whatever the loader raised
             return Availability(False, f"{type(exc).__name__}: {exc}")
         return Availability(True)
@@ -141,6 +147,17 @@ class Backend:
     def weight_paths(self) -> list[Path]:
         paths = [Path(w.path if isinstance(w, ModelWeights) else w) for w in self.weights]
         return [p if p.is_absolute() else models_dir() / p for p in paths]
+
+    def warm(self, on: str) -> list[str]:
+        """Load every published model the backend declares on device `on`, once per
+        process (the loaders cache them), so its jobs find them in memory; returns the
+        folders loaded. Raises what a loader raises."""
+        loaded = []
+        for w, path in zip(self.weights, self.weight_paths()):
+            if isinstance(w, ModelWeights) and w.check:
+                w.load(path, on=on)
+                loaded.append(str(path))
+        return loaded
 
     def load(self) -> StageFunction:
         """The stage function (`pipeline.stages.base`), importing its module."""

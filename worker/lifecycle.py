@@ -1,6 +1,7 @@
-"""Worker process hooks: load the heavy parts once per child process (after the fork),
-keep a heartbeat key in Redis while the worker runs (`/readyz` looks for it), and run
-the sweeper that requeues jobs whose worker vanished (worker.sweeper)."""
+"""Worker process hooks: load the heavy parts once per child process (after the fork:
+the pipeline, its default backends and the models of `PANO3D_WARM_BACKENDS`), keep a
+heartbeat key in Redis while the worker runs (`/readyz` looks for it), and run the
+sweeper that requeues jobs whose worker vanished (worker.sweeper)."""
 
 from __future__ import annotations
 
@@ -22,13 +23,14 @@ log = logging.getLogger("pano3d.worker")
 
 @worker_process_init.connect  # type: ignore[untyped-decorator]  # celery ships no type information
 def _preload(**_: object) -> None:
-    """Set the child's compute threads, and import the pipeline and its default backends
-    in it, once, so the first job does not pay for it and nothing CUDA-related exists
-    before the fork."""
+    """Set the child's compute threads, import the pipeline and its default backends in
+    it and load the models of the warm backends, once, so the first job does not pay
+    for them and nothing CUDA-related exists before the fork."""
     try:
         from pipeline.threads import set_threads
 
-        set_threads(Settings.from_env().worker_threads)
+        settings = Settings.from_env()
+        set_threads(settings.worker_threads)
         import pipeline.io  # noqa: F401  (load_inputs and its decoders)
         from pipeline import registry
         from pipeline.assets import AssetLibrary
@@ -44,6 +46,32 @@ def _preload(**_: object) -> None:
         context()
     except Exception:  # a job will report the same problem with its own error
         log.exception("preloading the pipeline failed")
+        return
+    warm_models(settings.warm_backends)
+
+
+def warm_models(names: list[str]) -> dict[str, list[str]]:
+    """Load the published models of the backends `names` ("stage.name") on device auto
+    (`pipeline.device`: the GPU when there is one) into this process's model caches,
+    where the jobs' own loads find them (same folder, class and device); returns the
+    folders loaded per backend. A backend that cannot load is logged and skipped: its
+    jobs report the same error themselves."""
+    loaded: dict[str, list[str]] = {}
+    if not names:
+        return loaded
+    from pipeline import registry
+    from pipeline.device import resolve_device
+
+    on = str(resolve_device("auto"))
+    for item in names:
+        stage, _, name = item.partition(".")
+        try:
+            loaded[item] = registry.get(stage, name).warm(on)
+        except Exception:  # logged with its cause; the worker still serves every other job
+            log.exception("warming %s on %s failed", item, on)
+            continue
+        log.info("warmed %s on %s: %s", item, on, ", ".join(loaded[item]) or "no published model")
+    return loaded
 
 
 class Heartbeat:

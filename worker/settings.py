@@ -38,6 +38,12 @@ class Settings(BaseModel):
         description="torch and OpenCV threads of each worker process (one job each); more jobs at once come "
         "from more worker processes (docs/service.md, 'Concurrency')",
     )
+    warm_backends: list[str] = Field(
+        [],
+        description="learned backends (stage.name, comma-separated: segment.grounded-sam,depth.depth-anything) "
+        "whose models each worker process loads after the fork, on device auto, and keeps for its jobs; "
+        "empty (the default, a CPU worker): none",
+    )
     event_stream_maxlen: int = Field(10_000, ge=100, description="events kept per job stream (approximate)")
     event_retention: int = Field(7 * 24 * 3600, ge=60, description="seconds a finished job's event stream is kept")
     idempotency_ttl: int = Field(24 * 3600, ge=60, description="seconds an Idempotency-Key is remembered")
@@ -128,7 +134,7 @@ class Settings(BaseModel):
     s3_multipart_bytes: int = Field(8 * MIB, ge=5 * MIB, description="files from this size upload in parts of it")
     s3_create_bucket: bool = Field(False, description="create the bucket at API start when it is missing")
 
-    @field_validator("cors_origins", mode="before")
+    @field_validator("cors_origins", "warm_backends", mode="before")
     @classmethod
     def _comma_separated(cls, value: object) -> object:
         # The environment holds one string: "https://a.example,https://b.example".

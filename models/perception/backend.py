@@ -186,13 +186,14 @@ def run(state, ctx) -> dict:
     return {"inputs": inputs, "objects": {i.name: ObjectResult(i.name, i.label) for i in found}}
 
 
-def check_detector(folder: Path) -> None:
-    """Loads Grounding DINO and its tokenizer from `folder` on the CPU (``pano3d models``)."""
+def check_detector(folder: Path, on: torch.device | str = "cpu") -> None:
+    """Loads Grounding DINO and its tokenizer from `folder` on device `on` (``pano3d
+    models``, a worker's warm-up; `pipeline.registry.ModelWeights.check`)."""
     weights = dataclasses.replace(GROUNDING_DINO, path=str(folder))
-    loading.load_model(weights, DETECTOR_CLASS, on="cpu")
+    loading.load_model(weights, DETECTOR_CLASS, on)
     loading.load_tokenizer(weights)
 
 
-def check_sam(folder: Path) -> None:
-    """Loads SAM from `folder` on the CPU (``pano3d models``)."""
-    loading.load_model(dataclasses.replace(SAM, path=str(folder)), SAM_CLASS, on="cpu")
+def check_sam(folder: Path, on: torch.device | str = "cpu") -> None:
+    """Loads SAM from `folder` on device `on` (as `check_detector`)."""
+    loading.load_model(dataclasses.replace(SAM, path=str(folder)), SAM_CLASS, on)

@@ -125,8 +125,9 @@ def run(state, ctx) -> dict:
     return out
 
 
-def check(folder) -> None:
-    """Loads the depth model from `folder` on the CPU (``pano3d models``)."""
+def check(folder, on: torch.device | str = "cpu") -> None:
+    """Loads the depth model from `folder` on device `on` (``pano3d models``, a worker's
+    warm-up; `pipeline.registry.ModelWeights.check`)."""
     import dataclasses
 
-    loading.load_model(dataclasses.replace(DEPTH_ANYTHING, path=str(folder)), DEPTH_CLASS, on="cpu")
+    loading.load_model(dataclasses.replace(DEPTH_ANYTHING, path=str(folder)), DEPTH_CLASS, on)

@@ -65,7 +65,11 @@ def test_the_deployment_shape():
     ]
     assert services["api"]["environment"]["PANO3D_KEYS_FILE"] == "/run/secrets/pano3d_keys"
     assert services["api"]["environment"]["PANO3D_STORAGE"] == "s3"
-    assert services["worker"]["volumes"] == services["worker-gpu"]["volumes"]  # one shared work area
+    assert "work:/data" in services["worker"]["volumes"] and "work:/data" in services["worker-gpu"]["volumes"]
+    assert "models:/models:ro" in services["worker-gpu"]["volumes"]  # the weights, read-only
+    assert "ENV PANO3D_DATA_DIR=/data PANO3D_MODELS_DIR=/models" in (REPO / "docker" / "Dockerfile.gpu").read_text()
+    assert 'ARG EXTRAS="[gpu]"' in (REPO / "docker" / "Dockerfile.gpu").read_text()
+    assert "PANO3D_WARM_BACKENDS" not in services["worker"]["environment"]  # the CPU worker loads no model
     for service in services.values():  # every image that is built exists, with its target
         build = service.get("build")
         if build:
