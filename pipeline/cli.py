@@ -30,7 +30,23 @@ def _cmd_info(args: argparse.Namespace) -> int:
             mark = "x" if av.ok else " "
             reason = f"  -- {av.reason}" if av.reason else ""
             print(f"    [{mark}] {b.name:<20} {b.description}{reason}")
+    print()
+    print(learned_summary())
     return 0
+
+
+def learned_summary() -> str:
+    """Which learned backends are ready here (`pipeline.registry.learned_readiness`: files
+    and packages checked, no model loaded)."""
+    from pipeline import registry
+
+    lines = [
+        f"Learned backends (packages importable and weights under {registry.models_dir()} present; "
+        "files checked, nothing loaded: `pano3d models` loads them):"
+    ]
+    for b, av in registry.learned_readiness():
+        lines.append(f"  {b.stage}.backend={b.name:<16} " + ("ready" if av.ok else f"not ready: {av.reason}"))
+    return "\n".join(lines)
 
 
 def _runtime_line() -> str:

@@ -84,6 +84,17 @@ class ModelWeights:
         target = self.path if Path(self.path).is_absolute() else f"${MODELS_DIR_ENV}/{self.path}"
         return f"hf download {self.source} --local-dir {target}"
 
+    def present(self, folder: Path) -> Availability:
+        """Whether `folder` holds what the library's `save_pretrained` writes (config.json
+        and *.safetensors): files only, no model loaded (`loads` loads it)."""
+        if not folder.is_dir():
+            return Availability(False, f"missing {folder}")
+        if not (folder / "config.json").is_file():
+            return Availability(False, f"{folder} has no config.json")
+        if not any(folder.glob("*.safetensors")):
+            return Availability(False, f"{folder} has no .safetensors weights")
+        return Availability(True)
+
     def load(self, folder: Path, on: str = "cpu") -> None:
         """Load `folder` on device `on` with the model's own check (kept in its loader's
         cache); raises what the loader raises. No check: nothing to load."""
@@ -142,7 +153,18 @@ class Backend:
             return Availability(
                 False, f"missing weights: {', '.join(missing)} (set {MODELS_DIR_ENV} or put them there)"
             )
+        for w, path in zip(self.weights, self.weight_paths()):
+            found = w.present(path) if isinstance(w, ModelWeights) else Availability(True)
+            if not found.ok:
+                return Availability(
+                    False, f"incomplete weights: {found.reason} (`pano3d models` says how to fetch them)"
+                )
         return Availability(True)
+
+    @property
+    def learned(self) -> bool:
+        """Whether it loads a published model (a `ModelWeights` among its weights)."""
+        return any(isinstance(w, ModelWeights) for w in self.weights)
 
     def weight_paths(self) -> list[Path]:
         paths = [Path(w.path if isinstance(w, ModelWeights) else w) for w in self.weights]
@@ -196,6 +218,14 @@ def get(stage: str, name: str) -> Backend:
     except KeyError:
         known = ", ".join(b.name for b in backends(stage)) or "none"
         raise KeyError(f"no backend {name!r} for stage {stage!r}; available: {known}") from None
+
+
+def learned_readiness() -> list[tuple[Backend, Availability]]:
+    """Every backend that loads a published model, and whether it can run here: its
+    packages importable (found, not imported), its device, and its weight folders
+    holding what their library saves. Files only: no model is loaded, so a probe costs a
+    few file lookups (``pano3d models`` loads each one to check it reads)."""
+    return [(b, b.available()) for b in backends() if b.learned]
 
 
 def requires_modules(*modules: str) -> Callable[[], Availability]:

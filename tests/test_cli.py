@@ -23,6 +23,7 @@ def test_info_lists_every_stage_and_backend():
     for b in registry.backends():
         assert b.name in r.stdout
     assert "[x] perspective" in r.stdout
+    assert "Learned backends" in r.stdout and "segment.backend=grounded-sam" in r.stdout
 
 
 def test_unknown_backend_error_names_the_alternatives():

@@ -1,6 +1,8 @@
-"""Warm models on workers (issue 19): the worker process hook (`worker.lifecycle._preload`,
-run after the fork) loads the models of `PANO3D_WARM_BACKENDS` once, where the jobs'
-own loads find them; a worker without the setting (the CPU worker) loads none. Tiny
+"""Warm models on workers and readiness (issue 19): the worker process hook
+(`worker.lifecycle._preload`, run after the fork) loads the models of
+`PANO3D_WARM_BACKENDS` once, where the jobs' own loads find them; a worker without the
+setting (the CPU worker) loads none; `pano3d info`'s and /readyz's readiness of the
+learned backends checks files and packages without loading a model. Tiny
 random-initialised models of the published classes, nothing downloaded."""
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from models.perception.backend import DETECTOR_CLASS, SAM_CLASS
 from models.perception.depth import DEPTH_CLASS
 from pipeline import registry
 from pipeline.backends import DEPTH_ANYTHING, GROUNDING_DINO, SAM
+from pipeline.cli import learned_summary
 from worker.lifecycle import _preload, warm_models
 from worker.settings import Settings
 
@@ -77,3 +80,20 @@ def test_a_backend_that_cannot_warm_is_skipped_and_the_others_still_load(worker_
     assert loaded == {}
     assert "warming segment.grounded-sam on cpu failed" in caplog.text
     assert "warming segment.no-such-backend on cpu failed" in caplog.text
+
+
+def test_readiness_checks_files_and_packages_and_loads_no_model(worker_env, models_dir, tmp_path):
+    summary = learned_summary()
+    assert "segment.backend=grounded-sam     ready" in summary
+    assert "depth.backend=depth-anything   ready" in summary
+    assert loading._cache == {}  # nothing loaded
+    # A folder without its weights file is not ready, and says which folder.
+    broken = tmp_path / "broken"
+    (broken / GROUNDING_DINO.path).mkdir(parents=True)
+    (broken / GROUNDING_DINO.path / "config.json").write_text("{}")
+    (broken / SAM.path).mkdir()
+    worker_env.setenv(registry.MODELS_DIR_ENV, str(broken))
+    ready = {f"{b.stage}.{b.name}": av for b, av in registry.learned_readiness()}
+    assert not ready["segment.grounded-sam"].ok
+    assert "has no .safetensors weights" in ready["segment.grounded-sam"].reason
+    assert "missing weights" in ready["depth.depth-anything"].reason

@@ -44,10 +44,24 @@ def live_workers(svc: Services) -> int:
     return sum(1 for _ in svc.redis.scan_iter(match=HEARTBEAT_PREFIX + "*", count=100))
 
 
+def learned_backends() -> str:
+    """Which learned backends this API process sees as ready (`pipeline.registry.
+    learned_readiness`: packages found and weight files present, no model loaded, so a
+    probe costs a few file lookups). Information, never a failure: the CPU defaults need
+    none; it is what the check of an upload with no instances sees."""
+    from pipeline import registry
+
+    parts = [
+        f"{b.stage}.{b.name} " + ("ready" if av.ok else f"not ready ({av.reason})")
+        for b, av in registry.learned_readiness()
+    ]
+    return "; ".join(parts) or "none registered"
+
+
 @router.get(
     "/readyz",
     summary="Redis reachable and saving, storage reachable, disk above its reserve, a worker "
-    "alive, Redis pools not full, supervised processes up",
+    "alive, Redis pools not full, supervised processes up; which learned backends are ready",
     responses={503: {"description": "not ready: {code, message, checks}"}},
 )
 def readyz(request: Request, svc: Services = Depends(services)) -> JSONResponse:
@@ -75,6 +89,7 @@ def readyz(request: Request, svc: Services = Depends(services)) -> JSONResponse:
     except StorageError as exc:
         checks["storage"] = (False, str(exc))
     checks["disk"] = disk(svc)
+    checks["learned_backends"] = (True, learned_backends())
     body = {name: text for name, (_, text) in checks.items()}
     failing = [f"{name}: {text}" for name, (ok, text) in checks.items() if not ok]
     if failing:

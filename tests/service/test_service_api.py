@@ -32,6 +32,7 @@ def test_health_ready_docs_and_page(client):
     assert client.get("/healthz").json() == {"status": "ok"}
     ready = client.get("/readyz").json()
     assert ready["status"] == "ready" and ready["checks"]["workers"].endswith("alive")
+    assert "segment.grounded-sam" in ready["checks"]["learned_backends"]  # information, ready or not
     assert "/v1/jobs/{job_id}/events" in client.get("/openapi.json").json()["paths"]
     assert client.get("/docs").status_code == 200
     assert "<form" in client.get("/").text

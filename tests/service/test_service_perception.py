@@ -60,6 +60,16 @@ def models_client(tmp_path_factory) -> Iterator[httpx.Client]:
         log.close()
 
 
+def test_readyz_shows_the_learned_backends_the_server_can_run(models_client, client):
+    learned = models_client.get("/readyz").json()["checks"]["learned_backends"]
+    assert "segment.grounded-sam ready" in learned and "depth.depth-anything ready" in learned
+    if not registry.get("segment", "grounded-sam").available().ok:  # the shared server's models folder
+        assert (
+            "segment.grounded-sam not ready (missing weights"
+            in client.get("/readyz").json()["checks"]["learned_backends"]
+        )
+
+
 def test_no_instances_and_no_detector_is_refused_naming_the_fields_and_the_backend(models_client):
     r = models_client.post("/v1/jobs", files=example_files(masks=False), data={"options": json.dumps(FAST)})
     assert_error(r, 422, "no_instances", "masks", "label_map", "coco", "boxes", '"backend": "grounded-sam"')
