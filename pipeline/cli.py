@@ -45,7 +45,7 @@ def learned_summary() -> str:
         "files checked, nothing loaded: `pano3d models` loads them):"
     ]
     for b, av in registry.learned_readiness():
-        lines.append(f"  {b.stage}.backend={b.name:<16} " + ("ready" if av.ok else f"not ready: {av.reason}"))
+        lines.append(f"  {f'{b.stage}.backend={b.name}':<32} " + ("ready" if av.ok else f"not ready: {av.reason}"))
     return "\n".join(lines)
 
 

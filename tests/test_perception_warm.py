@@ -85,7 +85,7 @@ def test_a_backend_that_cannot_warm_is_skipped_and_the_others_still_load(worker_
 def test_readiness_checks_files_and_packages_and_loads_no_model(worker_env, models_dir, tmp_path):
     summary = learned_summary()
     assert "segment.backend=grounded-sam     ready" in summary
-    assert "depth.backend=depth-anything   ready" in summary
+    assert "depth.backend=depth-anything     ready" in summary
     assert loading._cache == {}  # nothing loaded
     # A folder without its weights file is not ready, and says which folder.
     broken = tmp_path / "broken"
