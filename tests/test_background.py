@@ -288,12 +288,12 @@ def exported(staged, tmp_path_factory):
 
 def test_export_writes_background_files_and_layout(exported):
     result, out, files = exported
-    for name in ("background.ply", "scene.ply", "scene.glb", "preview/background.png", "preview/novel_view.png"):
+    for name in ("scene.ply", "scene.glb", "preview/background.png", "preview/novel_view.png"):
         assert name in files
-    assert len(read_ply(out / "background.ply")) == len(result.background.gaussians)
     assert len(read_ply(out / "scene.ply")) > len(result.background.gaussians)
     doc = json.loads((out / "transforms.json").read_text())
     jsonschema.Draft202012Validator(SCHEMA).validate(doc)
+    assert doc["scene_ply"]["background"] == [0, len(result.background.gaussians)]
     layout = doc["layout"]
     assert layout["source"] == "estimate+depth"
     np.testing.assert_allclose(layout["polygon"], result.background.layout.polygon, atol=1e-9)

@@ -31,6 +31,7 @@ from pipeline.export import (
     transform_from_axes,
     transform_to_axes,
     world_to_axes,
+    write_ply,
     write_scene_glb,
 )
 from pipeline.export.previews import SceneCaster, mask_iou
@@ -338,11 +339,29 @@ def test_plys_parse_and_lie_on_the_placed_meshes(synth, exported):
         tri = transform_points(obj.T, obj.asset.mesh.vertices)[obj.asset.mesh.faces]
         dist, _ = on_surface(world[:200], tri, tol=1e-5)
         assert dist.max() < 1e-5  # float32 file precision at room scale
-    background = read_ply(out / "background.ply")
-    assert background.degree == 3 and len(background) == len(result.background.gaussians)
     scene = read_ply(out / "scene.ply")
-    assert scene.degree == 3 and len(scene) == total + len(background)
+    n_background = len(result.background.gaussians)
+    assert scene.degree == 3 and len(scene) == total + n_background
     assert f"objects/{result.objects[FAILED].name}.ply" not in files
+    assert "background.ply" not in files  # the background is scene.ply's first rows, not a second copy
+
+
+def test_transforms_name_each_part_of_scene_ply(synth, exported, tmp_path):
+    _, result, _ = synth
+    out, _ = exported
+    rows = json.loads((out / "transforms.json").read_text())["scene_ply"]
+    scene = read_ply(out / "scene.ply")
+    assert rows["count"] == len(scene) and rows["background"] == [0, len(result.background.gaussians)]
+    assert list(rows["objects"]) == [o.name for o in placed(result)]
+    spans = [rows["background"], *rows["objects"].values()]
+    assert all(a[1] == b[0] for a, b in zip(spans, spans[1:])) and spans[-1][1] == len(scene)  # contiguous, in order
+    alone = read_ply(write_ply(result.background.gaussians, tmp_path / "background.ply", "y-up"))
+    np.testing.assert_array_equal(scene.means[: rows["background"][1]], alone.means)
+    np.testing.assert_array_equal(scene.sh_rest[: rows["background"][1]], alone.sh_rest)
+    for obj in placed(result):
+        start, stop = rows["objects"][obj.name]
+        own = read_ply(out / "objects" / f"{obj.name}.ply")  # the same object's file (object_plys)
+        np.testing.assert_array_equal(scene.means[start:stop], own.means)
 
 
 def test_by_default_object_gaussians_are_written_once_in_scene_ply(synth, exported, tmp_path):
@@ -525,11 +544,12 @@ def test_scene_without_placed_objects_still_exports(synth, tmp_path):
     files = export_scene(
         replace(result, objects=failed, background=Background()), inputs, tmp_path, ExportConfig(previews=True)
     )
+    assert "scene.ply" in files and not any(name.startswith("objects/") for name in files)
     assert validate(tmp_path / "scene.glb")["issues"]["numErrors"] == 0
     assert len(read_ply(tmp_path / "scene.ply")) == 0
-    assert "background.ply" not in files
     doc = json.loads((tmp_path / "transforms.json").read_text())
     jsonschema.Draft202012Validator(SCHEMA).validate(doc)
+    assert doc["scene_ply"] == {"count": 0, "background": None, "objects": {}}
     assert doc["layout"] is None and all(e["status"] == "failed" for e in doc["objects"])
 
 

@@ -192,6 +192,35 @@ async function fetchBytes(url) {
   return r.arrayBuffer();
 }
 
+/** Bytes first..last (inclusive) of a file: a Range request (a server that sends the whole file is cut here). */
+async function fetchRange(url, first, last) {
+  const r = await api(url, { headers: { Range: `bytes=${first}-${last}` } });
+  if (!r.ok) throw new Error(`${url}: ${await errorText(r)}`);
+  const bytes = await r.arrayBuffer();
+  return r.status === 206 ? bytes : bytes.slice(first, last + 1);
+}
+
+/** The background Gaussians as a PLY of their own: the first rows of scene.ply
+ *  (transforms.json's scene_ply.background), fetched as one byte range after its header,
+ *  which gets their count. Null without background Gaussians. */
+async function backgroundPly(job) {
+  const ply = job.outputs.find((o) => o.name === "scene.ply");
+  const doc = job.outputs.find((o) => o.name === "transforms.json");
+  if (!ply || !doc) return null;
+  const rows = JSON.parse(new TextDecoder().decode(await fetchBytes(doc.url))).scene_ply?.background;
+  if (!rows || rows[1] === 0) return null;
+  const head = new TextDecoder("latin1").decode(await fetchRange(ply.url, 0, 16383));
+  const end = head.indexOf("end_header\n") + "end_header\n".length;
+  const header = head.slice(0, end);
+  const rowBytes = 4 * (header.match(/^property float /gm) || []).length;
+  const body = await fetchRange(ply.url, end, end + rows[1] * rowBytes - 1);
+  const own = new TextEncoder().encode(header.replace(/^element vertex \d+$/m, `element vertex ${rows[1]}`));
+  const out = new Uint8Array(own.length + body.byteLength);
+  out.set(own);
+  out.set(new Uint8Array(body), own.length);
+  return out.buffer;
+}
+
 async function showPreviews(job) {
   for (const f of job.outputs.filter((o) => o.name.startsWith("preview/") && o.name.endsWith(".png"))) {
     const fig = document.createElement("figure");
@@ -224,12 +253,13 @@ async function show3d(job) {
     viewer.show(part, box.checked);
   }
   const glb = job.outputs.find((o) => o.name === "scene.glb");
-  const ply = job.outputs.find((o) => o.name === "background.ply");
   try {
     status("loading scene.glb ...");
     if (glb) await viewer.loadGlb(await fetchBytes(glb.url));
-    if (ply) { status("loading the Gaussian background ..."); await viewer.loadSplats(await fetchBytes(ply.url)); }
-    status(ply ? "" : "(this job has no background.ply)");
+    status("loading the Gaussian background ...");
+    const ply = await backgroundPly(job);
+    if (ply) await viewer.loadSplats(ply);
+    status(ply ? "" : "(this job has no background Gaussians)");
     $("viewer-box").dataset.state = "ready";
   } catch (e) {
     status(`the scene could not be shown: ${e.message}`);

@@ -1,5 +1,6 @@
-// The finished scene in 3D: scene.glb (three.js GLTFLoader) and background.ply (Spark,
-// a Gaussian-splat renderer for three.js), both in the glTF frame (+Y up; world
+// The finished scene in 3D: scene.glb (three.js GLTFLoader) and the background rows of
+// scene.ply (Spark, a Gaussian-splat renderer for three.js; the objects are the GLB's
+// meshes), both in the glTF frame (+Y up; world
 // (x, y, z) -> (x, z, -y), docs/conventions.md). The camera starts where the panorama
 // was taken, the world origin, looking at the panorama's middle column (world +Y, glTF
 // -Z). Node extras (label, instance, asset) are the GLB's userData.
@@ -82,6 +83,7 @@ export class SceneViewer {
     }
     const mesh = new SplatMesh({ fileBytes: new Uint8Array(bytes) });
     await mesh.initialized;
+    this.splatCount = (this.splatCount || 0) + (mesh.packedSplats ?? mesh.extSplats)?.numSplats;  // for the tests
     this.splats.add(mesh);
     // Spark sorts splats between frames: draw a few more once it has.
     for (let i = 0; i < 10; i++) { await new Promise((ok) => requestAnimationFrame(ok)); this.draw(); }

@@ -4,8 +4,9 @@
     objects/<stem>.glb         one placed object, same node convention
     objects/<stem>.ply         its Gaussians (export axes), with export.object_plys only: they
                                are in scene.ply, and a second copy doubled the job's files
-    scene.ply                  all placed objects' Gaussians + background Gaussians
-    background.ply             background Gaussians, only when they exist
+    scene.ply                  every Gaussian of the scene, once: the background's first (when
+                               there are any), then each placed object's in transforms.json's
+                               order; transforms.json's `scene_ply` gives each part's rows
     transforms.json            every object, placed and failed (docs/transforms.schema.json)
     preview/overlay.png        input masks and re-rendered silhouettes, one colour per object
     preview/render_panorama.png  the composed scene re-rendered from the panorama centre
@@ -29,12 +30,19 @@ re-exports are identical) at `object_gaussians_per_pixel` of its size on screen
 (`splats.screen_density`), all sampled objects within `max_scene_gaussians` together
 (`sampled_counts`). Sets of different SH degrees are raised to the highest degree so
 scene.ply holds them all.
+
+One file, not a background.ply beside it: splat viewers (SuperSplat, Spark, Blender's
+3DGS add-ons) open one PLY as the scene, and a separate background file repeated 60 % of
+scene.ply's bytes. A part is a run of fixed-size rows, so a reader that wants only the
+background (the web viewer, which shows the objects as meshes) reads the header and the
+first `scene_ply.background[1]` rows: an HTTP byte range of scene.ply.
 """
 
 from __future__ import annotations
 
 import re
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -108,6 +116,18 @@ def merge_gaussians(parts: list[Gaussians]) -> Gaussians:
     return Gaussians.concatenate([raise_degree(p, degree) for p in parts])
 
 
+def scene_ply_rows(background: int | None, objects: dict[str, int]) -> dict[str, Any]:
+    """transforms.json's `scene_ply`: {count, background: [start, stop) or None,
+    objects: {name: [start, stop)}} rows of scene.ply, from the background's count (None:
+    no background) and each object's, in file order (background first)."""
+    start = background or 0
+    spans: dict[str, list[int]] = {}
+    for name, n in objects.items():
+        spans[name] = [start, start + n]
+        start += n
+    return {"count": start, "background": None if background is None else [0, background], "objects": spans}
+
+
 def _same_degree(a: Gaussians, b: Gaussians | None) -> tuple[Gaussians, Gaussians | None]:
     """Two sets raised to their common (highest) SH degree (b may be None)."""
     if b is None:
@@ -146,7 +166,8 @@ def export_scene(result: SceneResult, inputs: SceneInputs, out_dir: str | Path, 
     placed = [(k, o) for k, o in enumerate(result.objects) if o.status == "placed"]
     stems = file_stems([o.name for o in result.objects])
     files: dict[str, dict[str, str]] = {}
-    splats = []
+    splats: list[Gaussians] = []
+    names: list[str] = []
     counts = sampled_counts(placed, config, inputs.panorama.height)
     for k, obj in placed:
         entry = files.setdefault(obj.name, {})
@@ -156,6 +177,7 @@ def export_scene(result: SceneResult, inputs: SceneInputs, out_dir: str | Path, 
             entry["glb"] = path.relative_to(out).as_posix()
         g = object_gaussians(obj, k, config, inputs.panorama.height, counts.get(k, 0))
         splats.append(g)
+        names.append(obj.name)
         if config.object_plys:
             path = write_ply(g, out / "objects" / f"{stems[obj.name]}.ply", config.ply_axes)
             keep(path)
@@ -163,11 +185,10 @@ def export_scene(result: SceneResult, inputs: SceneInputs, out_dir: str | Path, 
 
     keep(write_scene_glb(result.objects, out / "scene.glb", result.background.mesh))
     background = result.background.gaussians
-    if background is not None:
-        keep(write_ply(background, out / "background.ply", config.ply_axes))
-        splats.append(background)
-    keep(write_ply(merge_gaussians(splats), out / "scene.ply", config.ply_axes))
-    keep(write_transforms(result, out / "transforms.json", config.ply_axes, files))
+    parts = ([background] if background is not None else []) + splats
+    keep(write_ply(merge_gaussians(parts), out / "scene.ply", config.ply_axes))
+    rows = scene_ply_rows(None if background is None else len(background), dict(zip(names, map(len, splats))))
+    keep(write_transforms(result, out / "transforms.json", config.ply_axes, files, rows))
 
     if config.previews:
         keep(_save_png(overlay_image(result, inputs, instances), out / "preview" / "overlay.png"))
@@ -177,7 +198,7 @@ def export_scene(result: SceneResult, inputs: SceneInputs, out_dir: str | Path, 
         if result.background.inpainted is not None:
             keep(_save_png(result.background.inpainted, out / "preview" / "background.png"))
         if background is not None:
-            objects = merge_gaussians(splats[:-1]) if len(splats) > 1 else None
+            objects = merge_gaussians(splats) if splats else None
             shown = [oriented_box_of_mesh(o.asset_mesh(), o.world_T()) for _, o in shown_objects(result)]
             camera = objects_camera(result.background.layout, shown, result.camera_height)
             view = novel_view(*_same_degree(background, objects), result.background.layout, camera=camera)

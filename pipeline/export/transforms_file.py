@@ -16,6 +16,9 @@ timing, failed objects included. Schema: docs/transforms.schema.json (draft 2020
                      the placement doubtful; pipeline/export/diagnostics.py),
                      seconds {stage: s}, files {glb, ply} (paths relative to the
                      folder, placed objects)
+    scene_ply        {count, background, objects {name: [start, stop]}}: which rows of
+                     scene.ply hold the background ([0, n], or null without one) and
+                     each placed object's Gaussians (pipeline/export/scene_export.py)
     warnings         the scene's warnings: inputs, stage fallbacks, the summary of
                      doubtful objects
 
@@ -91,11 +94,15 @@ def object_entry(obj: ObjectResult, axes: str, files: dict[str, str] | None = No
 
 
 def transforms_document(
-    result: SceneResult, axes: str, files: dict[str, dict[str, str]] | None = None
+    result: SceneResult,
+    axes: str,
+    files: dict[str, dict[str, str]] | None = None,
+    scene_ply: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The transforms.json content; files: per instance name, its {glb, ply} paths."""
+    """The transforms.json content; files: per instance name, its {glb, ply} paths;
+    scene_ply: the rows of scene.ply (`scene_export.scene_ply_rows`), left out when None."""
     files = files or {}
-    return {
+    doc: dict[str, Any] = {
         "version": TRANSFORMS_VERSION,
         "generator": f"Pano3DComposer {__version__}",
         "axes": {"world": "z-up", "export": axes, "world_to_export": _matrix(world_to_axes(axes))},
@@ -105,13 +112,21 @@ def transforms_document(
         "objects": [object_entry(o, axes, files.get(o.name)) for o in result.objects],
         "warnings": list(result.warnings),
     }
+    if scene_ply is not None:
+        doc["scene_ply"] = scene_ply
+    return doc
 
 
 def write_transforms(
-    result: SceneResult, path: str | Path, axes: str, files: dict[str, dict[str, str]] | None = None
+    result: SceneResult,
+    path: str | Path,
+    axes: str,
+    files: dict[str, dict[str, str]] | None = None,
+    scene_ply: dict[str, Any] | None = None,
 ) -> Path:
     """Write transforms.json (see `transforms_document`). Returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(transforms_document(result, axes, files), indent=1, allow_nan=False) + "\n")
+    doc = transforms_document(result, axes, files, scene_ply)
+    path.write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
     return path

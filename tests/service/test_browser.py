@@ -129,7 +129,7 @@ def test_draw_boxes_follow_the_job_view_it_in_3d_and_delete_it(server, client, s
             steps = {"draw": time.perf_counter() - t}
             _watch(page, job)
             steps["job"] = time.perf_counter() - t - sum(steps.values())
-            _viewer(page, job)
+            _viewer(page, client, job)
             steps["viewer"] = time.perf_counter() - t - sum(steps.values())
             _docs(context, server)
             steps["docs"] = time.perf_counter() - t - sum(steps.values())
@@ -214,13 +214,18 @@ def _watch(page, job: dict) -> None:
     )
 
 
-def _viewer(page, job: dict) -> None:
+def _viewer(page, client, job: dict) -> None:
     page.wait_for_selector("#viewer-box[data-state=ready]", timeout=60_000)
     page.locator("#viewer").scroll_into_view_if_needed()
     shot(page, "3-job")
     page.locator("#viewer-box").screenshot(path=str(ARTIFACTS / "4-viewer.png"))
     everything = canvas_pixels(page)
     assert everything.std() > 5, "the viewer drew a flat image"
+    # The splats shown are exactly the background rows of scene.ply (a byte range of it; the
+    # objects are the GLB's meshes), and the job has no second copy of them.
+    rows = client.get(f"/v1/jobs/{job['id']}/files/transforms.json").json()["scene_ply"]["background"]
+    assert rows[1] > 0 and page.evaluate("() => window.pano3dViewer.splatCount") == rows[1]
+    assert "background.ply" not in [o["name"] for o in client.get(f"/v1/jobs/{job['id']}").json()["outputs"]]
     page.uncheck("#show-room")
     page.uncheck("#show-splats")
     objects = canvas_pixels(page)
