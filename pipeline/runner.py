@@ -13,6 +13,11 @@ returned, with every earlier stage's output it refers to (the compose and export
 stages' SceneResult holds the background) stored as a reference to that stage's
 checkpoint, restored as the same object: each array is stored once. That relies on
 the rule every stage follows: it returns each state field it changes.
+
+Numeric arrays of at least `_PACK_BYTES` are stored losslessly compressed (their byte
+planes, zlib level 1: `_pack_array`); a stage's crops are mostly white and mask,
+background Gaussians share exponents and high bytes, so the 8-object room's
+checkpoints are less than half the pickled arrays' size, for a fraction of a second.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import json
 import os
 import pickle
 import time
+import zlib
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
@@ -234,6 +240,27 @@ def _earlier_outputs(state: PipelineState, delta: StageOutput) -> dict[int, str]
     }
 
 
+#: Arrays at least this large (bytes) are compressed in checkpoints; smaller ones are
+#: not worth a zlib call.
+_PACK_BYTES = 1 << 16
+
+
+def _pack_array(a: np.ndarray) -> tuple[str, tuple[int, ...], bytes]:
+    """(dtype, shape, zlib of the byte planes) of a numeric array: byte k of every
+    element together (a float's exponent bytes repeat, its low bytes do not), the
+    shuffle that makes zlib worth it on floats."""
+    a = np.ascontiguousarray(a)
+    planes = a.reshape(-1).view(np.uint8).reshape(-1, a.itemsize).T
+    return a.dtype.str, a.shape, zlib.compress(planes.tobytes(), 1)
+
+
+def _unpack_array(dtype: str, shape: tuple[int, ...], data: bytes) -> np.ndarray:
+    """The array `_pack_array` stored, bit for bit (C order, writeable)."""
+    itemsize = np.dtype(dtype).itemsize
+    planes = np.frombuffer(zlib.decompress(data), np.uint8).reshape(itemsize, -1)
+    return np.array(planes.T, order="C").view(dtype).reshape(shape)  # a copy: frombuffer's is read-only
+
+
 class _Pickler(pickle.Pickler):
     def __init__(self, file: BinaryIO, earlier: dict[int, str]) -> None:
         super().__init__(file, protocol=pickle.HIGHEST_PROTOCOL)
@@ -241,6 +268,12 @@ class _Pickler(pickle.Pickler):
 
     def persistent_id(self, obj: object) -> str | None:
         return self.earlier.get(id(obj))
+
+    def reducer_override(self, obj: object) -> Any:
+        # Called after the memo: an array referenced twice is still stored once.
+        if type(obj) is np.ndarray and obj.dtype.kind in "biufc" and obj.nbytes >= _PACK_BYTES:
+            return _unpack_array, _pack_array(obj)
+        return NotImplemented
 
 
 class _Unpickler(pickle.Unpickler):

@@ -1,6 +1,7 @@
 """End to end: a synthetic room through every stage, checkpoints, resume, isolation."""
 
 import json
+import pickle
 import shutil
 
 import numpy as np
@@ -12,7 +13,8 @@ from pipeline.config import PipelineConfig
 from pipeline.io import load_inputs
 from pipeline.metrics import OrientedBox, box_iou, oriented_box_of_mesh
 from pipeline.registry import STAGES
-from pipeline.runner import Pipeline
+from pipeline.runner import Pipeline, _restore, _save
+from pipeline.stages.base import PipelineState
 
 
 @pytest.fixture(scope="module")
@@ -122,8 +124,35 @@ def test_checkpoints_store_the_background_once_and_restore_it_shared(composed):
     state, _ = Pipeline().run_stages(load_inputs(str(room)), work, events.append, out_dir=out / "out")
     assert all(e.status == "skipped" for e in events)
     assert state.result.background is state.background
-    for field in ("means", "quats", "sh_dc"):
-        assert np.array_equal(getattr(state.background.gaussians, field), getattr(first.background.gaussians, field))
+    g = first.background.gaussians
+    for field in ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest"):
+        restored = getattr(state.background.gaussians, field)
+        assert restored.dtype == getattr(g, field).dtype and np.array_equal(restored, getattr(g, field)), field
+    # its arrays stored compressed: well under a plain pickle of the same background
+    assert background < 0.8 * len(pickle.dumps(first.background, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def test_checkpoint_arrays_come_back_bit_for_bit(tmp_path):
+    rng = np.random.default_rng(0)
+    floats = rng.normal(size=(300, 70)).astype(np.float32)
+    floats[0, :3] = [np.nan, -0.0, np.inf]
+    arrays = {
+        "floats": floats,
+        "fortran": np.asfortranarray(rng.normal(size=(200, 60))),
+        "strided": rng.integers(-(2**40), 2**40, size=(400, 50))[::2, 1:],
+        "mask": rng.random((512, 512)) > 0.7,
+        "image": rng.integers(0, 256, size=(256, 256, 3), dtype=np.uint8),
+        "small": np.arange(5.0),
+    }
+    delta = {"depth": arrays, "crops": {"again": arrays["floats"]}}
+    _save(tmp_path, "f", delta, 0.0, {})
+    back, _ = _restore(tmp_path, "f", PipelineState(inputs=None))
+    for name, a in arrays.items():
+        b = back["depth"][name]
+        assert b.dtype == a.dtype and b.shape == a.shape and b.tobytes() == np.ascontiguousarray(a).tobytes(), name
+        assert b.flags.writeable
+    assert back["crops"]["again"] is back["depth"]["floats"]  # one array, stored once
+    assert (tmp_path / "output.pkl").stat().st_size < sum(a.nbytes for a in arrays.values())
 
 
 def test_one_failing_object_does_not_stop_the_scene(room, tmp_path):
