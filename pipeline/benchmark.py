@@ -115,6 +115,14 @@ class BenchSettings:
         if self.generator not in GENERATORS:
             raise Pano3DError(f"--generator must be one of {', '.join(GENERATORS)}, got {self.generator!r}")
 
+    @property
+    def camera_height(self) -> str:
+        """Where the methods' camera height comes from: without depth (`floor-prior`) the
+        depth stage measures it from the image (the room layout), as it must for a real
+        photo, and gt.json's is hidden; with a depth map it is gt.json's (measuring it
+        from the rendered depth's floor gives the same to the millimetre)."""
+        return "image" if self.depth == "floor-prior" else "gt.json"
+
     def config(self, method: Method):
         """The method's PipelineConfig: file, then the common overrides, the bench's depth
         and generator, then the method's own overrides (so a method may change anything)."""
@@ -265,6 +273,7 @@ def run_scene(
     {"status", "error", "metrics", "seconds", "objects"}}}. Never raises for a scene
     problem: a failure is recorded (per method, or for the scene when it cannot load)."""
     import copy
+    import dataclasses
 
     from pipeline.io import load_inputs
     from pipeline.runner import Pipeline
@@ -279,6 +288,8 @@ def run_scene(
                 f"{scene} has no gt.json with instances: pano3d bench needs synthetic scene folders (pano3d synth)"
             )
         truth = ground_truth(inputs.gt)
+        if settings.camera_height == "image":
+            inputs = dataclasses.replace(inputs, camera_height=None)
     except Exception as exc:  # a broken scene is a result, not a crash of the whole run
         out.update(status="failed", error=_message(exc))
         return out
@@ -359,6 +370,7 @@ def _fingerprint(scene: Path, methods: list[Method], settings: BenchSettings) ->
     spec = {
         "version": __version__,
         "depth": settings.depth,
+        "camera_height": settings.camera_height,
         "generator": settings.generator,
         "overrides": list(settings.overrides),
         "config": text(settings.config_file),
@@ -514,6 +526,7 @@ def summarise(
             "load_average": [round(x, 2) for x in os.getloadavg()],
             "wall_seconds": round(wall_seconds, 1),
             "depth": settings.depth,
+            "camera_height": settings.camera_height,
             "generator": settings.generator,
             "overrides": list(settings.overrides),
             "config_file": settings.config_file,
@@ -532,11 +545,16 @@ def _fmt(v, digits: int) -> str:
     return "-" if v is None else f"{v:.{digits}f}"
 
 
+#: meta["camera_height"] -> the words of the report (results written before it: gt.json).
+_HEIGHT_FROM = {"image": "the image, gt.json's hidden", "gt.json": "gt.json"}
+
+
 def markdown(results: dict) -> str:
     """Table 1 (CD-S, CD-O, F-Score-S, F-Score-O, IoU-B) and the runtime table."""
     meta, methods = results["meta"], results["methods"]
     lines = [
-        f"Depth `{meta['depth']}`, generator `{meta['generator']}`, {meta['scenes']} scenes "
+        f"Depth `{meta['depth']}` (camera height from {_HEIGHT_FROM[meta.get('camera_height', 'gt.json')]}), "
+        f"generator `{meta['generator']}`, {meta['scenes']} scenes "
         f"({meta['failed_scenes']} failed); {meta['machine']}, {meta['jobs']} job(s), torch "
         f"{meta['torch_threads']} thread(s); {meta['wall_seconds']:.0f} s wall; {meta['date']}.",
         "",

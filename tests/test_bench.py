@@ -102,6 +102,26 @@ def test_tiny_bench_has_every_field_and_is_reproducible(rooms, tmp_path):
     assert _without_seconds(second) == _without_seconds(first)
 
 
+def test_floor_prior_rows_measure_the_camera_height_from_the_image(rooms, tmp_path):
+    from pipeline.benchmark import BenchSettings, parse_method, run_scene
+
+    assert BenchSettings(depth="gt").camera_height == "gt.json"
+    scene = sorted(p for p in rooms.iterdir() if p.is_dir())[0]
+    icp = [parse_method("icp")]
+    hidden = run_scene(scene, icp, BenchSettings(depth="floor-prior"))["methods"]["icp"]
+    given = run_scene(scene, icp, BenchSettings(depth="floor-prior", overrides=(f"camera_height={_height(scene)}",)))
+    # the same method with gt.json's height given places the objects elsewhere: the rows did not use it
+    placed = [o["T"] for o in hidden["objects"]]
+    assert hidden["status"] == "ok" and placed != [o["T"] for o in given["methods"]["icp"]["objects"]]
+    meta = _bench(rooms, tmp_path / "f.json", "--depth", "floor-prior", "--markdown", str(tmp_path / "f.md"))["meta"]
+    assert meta["camera_height"] == "image"
+    assert "camera height from the image, gt.json's hidden" in (tmp_path / "f.md").read_text()
+
+
+def _height(scene) -> float:
+    return json.loads((scene / "gt.json").read_text())["camera_height"]
+
+
 def test_a_failing_scene_is_recorded_and_the_others_scored(rooms, tmp_path):
     scenes = tmp_path / "scenes"
     scenes.mkdir()
