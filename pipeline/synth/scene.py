@@ -232,8 +232,13 @@ def _r(x, nd=6):
     return [round(float(v), nd) for v in np.asarray(x).ravel()]
 
 
-def write_scene(scene: SynthScene, out: str | Path, extra: dict | None = None, empty_room: bool = False) -> Path:
+def write_scene(
+    scene: SynthScene, out: str | Path, extra: dict | None = None, empty_room: bool = False, view: str = "pano"
+) -> Path:
     """Write the scene folder (conventions section 7) and gt.json; returns its path.
+
+    view: the file stem of the panorama, its masks and depth (`pipeline.synth.views`
+    names the reference view of a multi-view room `view_0`).
 
     empty_room: also write `empty/pano.png` and `empty/depth.npy` (`render_empty_room`),
     the furniture-free ground truth of the background benchmarks; the other files are
@@ -241,18 +246,18 @@ def write_scene(scene: SynthScene, out: str | Path, extra: dict | None = None, e
     """
     out = Path(out)
     (out / "panoramas").mkdir(parents=True, exist_ok=True)
-    (out / "masks" / "pano").mkdir(parents=True, exist_ok=True)
-    (out / "masks_amodal" / "pano").mkdir(parents=True, exist_ok=True)
+    (out / "masks" / view).mkdir(parents=True, exist_ok=True)
+    (out / "masks_amodal" / view).mkdir(parents=True, exist_ok=True)
     (out / "depth").mkdir(parents=True, exist_ok=True)
-    Image.fromarray(scene.rgb).save(out / "panoramas" / "pano.png", optimize=False)
+    Image.fromarray(scene.rgb).save(out / "panoramas" / f"{view}.png", optimize=False)
     mm = np.clip(np.round(np.nan_to_num(scene.depth, posinf=0.0) * 1000.0), 0, 65535).astype(np.uint16)
-    Image.fromarray(mm).save(out / "depth" / "pano.png")
-    np.save(out / "depth" / "pano.npy", scene.depth.astype(np.float32))
+    Image.fromarray(mm).save(out / "depth" / f"{view}.png")
+    np.save(out / "depth" / f"{view}.npy", scene.depth.astype(np.float32))
     instances = []
     for k, p in enumerate(scene.objects):
         vis = scene.instance == k
-        Image.fromarray((vis * 255).astype(np.uint8)).save(out / "masks" / "pano" / f"{p.name}.png")
-        Image.fromarray((scene.amodal[k] * 255).astype(np.uint8)).save(out / "masks_amodal" / "pano" / f"{p.name}.png")
+        Image.fromarray((vis * 255).astype(np.uint8)).save(out / "masks" / view / f"{p.name}.png")
+        Image.fromarray((scene.amodal[k] * 255).astype(np.uint8)).save(out / "masks_amodal" / view / f"{p.name}.png")
         n_vis = int(vis.sum())
         n_full = int(scene.amodal[k].sum())
         instances.append(
@@ -265,8 +270,8 @@ def write_scene(scene: SynthScene, out: str | Path, extra: dict | None = None, e
                 "support": p.support,
                 "visible_pixels": n_vis,
                 "occluded_fraction": round(1.0 - n_vis / n_full, 6) if n_full else 0.0,
-                "mask": f"masks/pano/{p.name}.png",
-                "amodal_mask": f"masks_amodal/pano/{p.name}.png",
+                "mask": f"masks/{view}/{p.name}.png",
+                "amodal_mask": f"masks_amodal/{view}/{p.name}.png",
             }
         )
     gt = {
@@ -274,7 +279,7 @@ def write_scene(scene: SynthScene, out: str | Path, extra: dict | None = None, e
         "generator_version": GENERATOR_VERSION,
         "seed": scene.seed,
         "room_type": scene.room_type,
-        "panorama": "panoramas/pano.png",
+        "panorama": f"panoramas/{view}.png",
         "size": [int(scene.rgb.shape[0]), int(scene.rgb.shape[1])],
         "camera_height": round(scene.room.camera_height, 6),
         **({"camera_tilt": {"roll_deg": scene.tilt[0], "pitch_deg": scene.tilt[1]}} if any(scene.tilt) else {}),
