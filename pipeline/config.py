@@ -238,6 +238,30 @@ class ExportConfig(_Section):
     previews: bool = Field(True, description="write preview/*.png")
 
 
+class RegistrationConfig(_Section):
+    """Relative pose of two panoramas of one room from their images (pipeline.multiview.register)."""
+
+    tile_fov: float = Field(80.0, ge=60.0, le=120.0, description="field of view (deg) of the feature tiles")
+    oversample: float = Field(2.0, ge=0.5, le=3.0, description="tile pixels per panorama pixel at a tile's centre")
+    max_features_per_tile: int = Field(3000, ge=50, le=20000, description="strongest SIFT keypoints kept per tile")
+    contrast: float = Field(0.005, gt=0.0, le=0.1, description="SIFT contrast threshold (OpenCV's default 0.04)")
+    ratio: float = Field(0.8, gt=0.0, lt=1.0, description="Lowe's ratio test of the descriptor matches")
+    threshold_px: float = Field(
+        1.0, gt=0.0, le=10.0, description="RANSAC inlier bound on the epipolar distance, panorama pixels"
+    )
+    iterations: int = Field(2000, ge=10, le=100000, description="most RANSAC samples per model")
+    min_inliers: int = Field(40, ge=8, le=10000, description="fewer upright inliers than this refuses the pair")
+    min_floor_points: int = Field(
+        12,
+        ge=3,
+        le=10000,
+        description="fewer floor points agreeing on the metric scale (and a weak sweep) refuses the pair",
+    )
+    min_sweep_correlation: float = Field(
+        0.1, gt=0.0, lt=1.0, description="the floor sweep sets the scale when its correlation reaches this"
+    )
+
+
 class PipelineConfig(_Section):
     camera_height: float | None = Field(None, gt=0.3, lt=5.0, description="metres; None: input, estimate or 1.6")
     default_camera_height: float = Field(1.6, gt=0.3, lt=5.0, description="used when nothing else gives one")
@@ -258,6 +282,7 @@ class PipelineConfig(_Section):
     physics: PhysicsConfig = PhysicsConfig()
     background: BackgroundConfig = BackgroundConfig()
     export: ExportConfig = ExportConfig()
+    registration: RegistrationConfig = RegistrationConfig()
 
     def section(self, stage: str) -> dict:
         """The config that affects one stage, for checkpoint fingerprints."""

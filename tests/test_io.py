@@ -372,7 +372,7 @@ def test_scene_folder_variants(tmp_path, room, ref):
     (scene / "poses.json").write_text(json.dumps({"pano": pose.tolist()}))
     got = load_scene_folder(scene)
     same_instances(got.instances, ref.instances)
-    assert any("2 panoramas" in w and "multi-panorama" in w and "pano.png" in w for w in got.warnings)
+    assert any("2 panoramas" in w and "pano.png, alone" in w and "zz_second.png not used" in w for w in got.warnings)
     assert any("poses are ignored" in w for w in got.warnings)
     (scene / "poses.json").write_text(json.dumps({"pano": np.eye(4).tolist()}))
     assert not any("pose" in w for w in load_scene_folder(scene).warnings)

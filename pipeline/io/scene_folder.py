@@ -3,10 +3,11 @@
     panoramas/<view>.png|.jpg    masks/<view>/<instance>.png    depth/<view>.npy|.png
     poses.json (optional)        gt.json (synthetic scenes)
 
-Only one view is used for now: the first panorama in sorted order (a warning says so
-when there are several). Depth prefers .npy (exact float metres) over .png when both
-exist. poses.json is checked but not used: a single view is the world origin, so a
-non-identity pose gets a warning that it is ignored.
+A run builds on one view: the first panorama in sorted order (a warning names it and
+the views left out when there are several; `pipeline.multiview.views` reads them all).
+Depth prefers .npy (exact float metres) over .png when both exist. poses.json is
+checked but not used: a single view is the world origin, so a non-identity pose gets
+a warning that it is ignored.
 """
 
 from __future__ import annotations
@@ -82,9 +83,11 @@ def scan_scene_folder(path: str | Path) -> SceneFolder:
     first = panoramas[0]
     folder = SceneFolder(root=root, view=first.stem, panorama=first)
     if len(panoramas) > 1:
+        others = ", ".join(p.name for p in panoramas[1:])
         folder.warnings.append(
-            f"{root} has {len(panoramas)} panoramas; multi-panorama support is not there yet, "
-            f"so only the first, {first.name}, is used"
+            f"{root} has {len(panoramas)} panoramas: this run builds the scene from the first, {first.name}, "
+            f"alone ({others} not used: objects are not fused across views yet; "
+            "pipeline.multiview reads and registers every view)"
         )
     masks = root / "masks" / first.stem
     folder.masks = masks if masks.is_dir() else None

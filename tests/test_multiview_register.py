@@ -1,0 +1,89 @@
+"""Registration of two panoramas without poses: the solvers on exact bearings and the
+robust pipeline on noisy matches with outliers (a rendered pair: test_multiview_views)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from pipeline.errors import Pano3DError
+from pipeline.multiview.epipolar import (
+    cheiral_pose,
+    decompose_essential,
+    eight_point,
+    epipolar_errors,
+    essential_from_pose,
+    upright_linear,
+    upright_three_point,
+    yaw_rotation,
+)
+from pipeline.multiview.register import register_bearings
+
+
+def _bearings(points: np.ndarray, R: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) world points (view 0's frame) -> unit bearings in view 0 and in view 1 (pose R, c)."""
+    b0 = points / np.linalg.norm(points, axis=1, keepdims=True)
+    q = (points - c) @ R
+    return b0, q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def _room_points(rng: np.random.Generator, n: int, h0: float) -> np.ndarray:
+    """Points on a 6 x 5 m room's floor (half of them) and walls, camera 0 at the origin."""
+    floor = np.column_stack([rng.uniform(-3, 3, n // 2), rng.uniform(-2.5, 2.5, n // 2), np.full(n // 2, -h0)])
+    k = n - n // 2
+    side = rng.integers(0, 4, k)
+    x = np.where(side == 0, -3.0, np.where(side == 1, 3.0, rng.uniform(-3, 3, k)))
+    y = np.where(side == 2, -2.5, np.where(side == 3, 2.5, rng.uniform(-2.5, 2.5, k)))
+    return np.vstack([floor, np.column_stack([x, y, rng.uniform(-h0, 1.2, k)])])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_solvers_recover_exact_poses(seed):
+    rng = np.random.default_rng(seed)
+    yaw = rng.uniform(-math.pi, math.pi)
+    c = np.array([rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(-0.3, 0.3)])
+    R = yaw_rotation(yaw)
+    b0, b1 = _bearings(rng.permutation(_room_points(rng, 40, 1.5)), R, c)  # floor and walls mixed: not planar
+    assert epipolar_errors(essential_from_pose(R, c), b0, b1).max() < 1e-12
+    unit = c / np.linalg.norm(c)
+    # minimal 3-match solver: one of its roots is the pose
+    sols = upright_three_point(b0[:3], b1[:3])
+    assert any(abs(math.remainder(y - yaw, 2 * math.pi)) < 1e-8 and abs(abs(u @ unit) - 1) < 1e-8 for y, u in sols)
+    # linear 5-match solver, sign by cheirality
+    y5, u5 = upright_linear(b0[:5], b1[:5])
+    Rc, uc = cheiral_pose([(yaw_rotation(y5), u5), (yaw_rotation(y5), -u5)], b0, b1)
+    assert np.allclose(Rc, R, atol=1e-8) and np.allclose(uc, unit, atol=1e-8)
+    # general 8-point with its four-fold decomposition
+    R8, u8 = cheiral_pose(decompose_essential(eight_point(b0, b1)), b0, b1)
+    assert np.allclose(R8, R, atol=1e-8) and np.allclose(u8, unit, atol=1e-8)
+
+
+def test_register_bearings_with_noise_and_outliers():
+    rng = np.random.default_rng(7)
+    h0, h1 = 1.55, 1.45
+    R = yaw_rotation(2.2)
+    c = np.array([1.7, -0.9, h1 - h0])
+    b0, b1 = _bearings(_room_points(rng, 600, h0), R, c)
+    noise = math.radians(0.03)
+    b1 = b1 + rng.normal(0, noise, b1.shape)
+    b1 /= np.linalg.norm(b1, axis=1, keepdims=True)
+    out = rng.random(len(b0)) < 0.4  # 40 % wrong matches
+    b1[out] = rng.normal(size=(out.sum(), 3))
+    b1 /= np.linalg.norm(b1, axis=1, keepdims=True)
+    reg = register_bearings(b0, b1, h0, h1, width=1024)
+    assert abs(math.degrees(math.remainder(math.atan2(reg.c2w[1, 0], reg.c2w[0, 0]) - 2.2, 2 * math.pi))) < 0.1
+    assert np.linalg.norm(reg.c2w[:3, 3] - c) < 0.02
+    assert reg.inliers <= int((~out).sum()) + 5 and reg.inliers > 0.8 * (~out).sum()
+    assert reg.floor_points >= 100 and reg.confidence == 1.0
+    assert reg.tilt_deg < 1.0 and not reg.warnings
+
+
+def test_unrelated_views_are_refused_with_how_to_give_poses():
+    rng = np.random.default_rng(3)
+    b0, b1 = rng.normal(size=(300, 3)), rng.normal(size=(300, 3))
+    b0 /= np.linalg.norm(b0, axis=1, keepdims=True)
+    b1 /= np.linalg.norm(b1, axis=1, keepdims=True)
+    with pytest.raises(Pano3DError, match="poses.json"):
+        register_bearings(b0, b1, 1.5, 1.5, width=1024)

@@ -1,0 +1,52 @@
+"""A multi-view scene folder: its views, heights and poses, given or registered from a
+rendered synthetic pair (`pano3d synth --views 2`)."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+from pipeline.io import load_scene_folder
+from pipeline.multiview.views import load_poses, scan_views
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pair") / "room"
+    assert main(["synth", "--seed", "3", "--views", "2", "--out", str(out)]) == 0
+    return out
+
+
+def test_views_and_given_poses(pair):
+    folder = scan_views(pair)
+    gt = json.loads((pair / "gt.json").read_text())
+    assert folder.names == ["view_0", "view_1"]
+    assert [v.camera_height for v in folder.views] == [gt["camera_height"], gt["views"]["view_1"]["camera_height"]]
+    assert all(v.masks is not None and v.depth is not None and v.depth.suffix == ".npy" for v in folder.views)
+    poses, reports = load_poses(folder)
+    assert reports == {}
+    assert np.allclose(poses["view_1"], json.loads((pair / "poses.json").read_text())["view_1"])
+    # a run still composes the first view, and says what it leaves out
+    got = load_scene_folder(pair)
+    assert got.panorama.name == "view_0"
+    assert any("view_0.png, alone" in w and "view_1.png not used" in w for w in got.warnings)
+
+
+def test_views_without_poses_are_registered(pair, tmp_path):
+    scene = tmp_path / "scene"
+    shutil.copytree(pair, scene)
+    (scene / "poses.json").unlink()
+    true = np.asarray(json.loads((pair / "poses.json").read_text())["view_1"])
+    poses, reports = load_poses(scan_views(scene))
+    est = poses["view_1"]
+    rot = math.degrees(2 * math.asin(np.linalg.norm(est[:3, :3] - true[:3, :3]) / (2 * math.sqrt(2))))
+    assert rot < 2.0
+    assert np.linalg.norm(est[:3, 3] - true[:3, 3]) < 0.05
+    report = reports["view_1"]
+    assert report["inliers"] >= 40 and 0 < report["confidence"] <= 1
+    assert report["scale_source"] in ("floor-sweep", "floor-points")
