@@ -107,6 +107,12 @@ def _table(rows: list[dict], args, load: str) -> str:
             f"translation {np.median([r['trans_cm'] for r in done]):.2f} cm; "
             f"{np.mean([r['seconds'] for r in rows]):.1f} s per pair.",
         ]
+    lines += [
+        "",
+        "The scale is as good as the camera heights: a height off by x % puts the baseline off by about x %. "
+        "Not measured yet: registration with estimated heights, and the fused scene's IoU-B "
+        "(objects are not fused across views yet; docs/multiview.md).",
+    ]
     return "\n".join(lines) + "\n"
 
 
