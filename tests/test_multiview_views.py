@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from pipeline.cli import main
+from pipeline.config import PipelineConfig
 from pipeline.io import load_scene_folder
-from pipeline.multiview.views import load_poses, scan_views
+from pipeline.multiview.views import load_poses, scan_views, view_height
 
 
 @pytest.fixture(scope="module")
@@ -38,11 +39,18 @@ def test_views_and_given_poses(pair):
 
 
 def test_views_without_poses_are_registered(pair, tmp_path):
+    """No poses.json and no gt.json: heights measured on each view's depth, poses registered."""
     scene = tmp_path / "scene"
     shutil.copytree(pair, scene)
     (scene / "poses.json").unlink()
+    (scene / "gt.json").unlink()
+    gt = json.loads((pair / "gt.json").read_text())
+    folder = scan_views(scene)
+    assert all(v.camera_height is None for v in folder.views)
+    measured = view_height(folder.views[1], (512, 1024), PipelineConfig())
+    assert measured == pytest.approx(gt["views"]["view_1"]["camera_height"], abs=0.01)
     true = np.asarray(json.loads((pair / "poses.json").read_text())["view_1"])
-    poses, reports = load_poses(scan_views(scene))
+    poses, reports = load_poses(folder)
     est = poses["view_1"]
     rot = math.degrees(2 * math.asin(np.linalg.norm(est[:3, :3] - true[:3, :3]) / (2 * math.sqrt(2))))
     assert rot < 2.0

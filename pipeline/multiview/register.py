@@ -1,16 +1,18 @@
 """Registration of two panoramas of one room without poses.
 
-1. SIFT on perspective tiles of each panorama, matches as unit bearings
-   (`pipeline.multiview.features`).
-2. A general spherical essential matrix (8-point RANSAC on bearings): a diagnostic of
-   how far the cameras are from level (its rotation's tilt) and of how many matches a
-   free rotation explains.
-3. The upright model (both cameras level: a yaw and a baseline direction, the 5-match
-   linear solver of `pipeline.multiview.epipolar`) by RANSAC, refined by robust least
-   squares on its inliers; the baseline's sign by cheirality.
-4. Metric scale from the floor, densely: the floor-plane sweep of
-   `pipeline.multiview.sweep` (panoramas at hand), else from matched floor points:
-   with a unit baseline, a floor point triangulated at ray
+1. SIFT on perspective tiles of each panorama, mutual ratio-test matches as unit
+   bearings (`pipeline.multiview.features`).
+2. The upright model (both cameras level: a yaw and a baseline direction) by adaptive
+   RANSAC with the minimal 3-match solver of `pipeline.multiview.epipolar`, started
+   for least squares by its 5-match linear solver, refined by robust (Huber) least
+   squares on the inliers; the baseline's sign by cheirality.
+3. Guided matching at that pose (`guided_matches`): the repeated textures the ratio
+   test dropped; the pose refined again on them.
+4. A general spherical essential matrix (8-point RANSAC on bearings) on the guided
+   matches: a diagnostic of how far the cameras are from level (its rotation's tilt).
+5. Metric scale from the floor: the dense floor-plane sweep of
+   `pipeline.multiview.sweep` (when the panoramas are at hand and it correlates),
+   else matched floor points: with a unit baseline, a floor point triangulated at ray
    lengths l0, l1 below both cameras satisfies s l0 (-b0z) = h0 and s l1 (-b1z) = h1
    (h the camera heights above the floor). Points on furniture at height p give
    s h / (h - p) > s, so the scale is the lowest well-populated mode of the per-point
@@ -61,8 +63,7 @@ SCALE_DISAGREE = 0.03
 #: Fewest inliers of the first (unguided) pose: the guided matches it leads to must
 #: then reach `RegistrationConfig.min_inliers`.
 INITIAL_INLIERS = 12
-#: The general model explaining this many times the upright model's inliers means the
-#: cameras are not level.
+#: The free model's rotation this far from a pure yaw (deg) means the cameras are not level.
 TILT_WARNING_DEG = 3.0
 
 

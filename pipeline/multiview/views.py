@@ -6,10 +6,11 @@
 Views are in sorted order; the first is the reference (the world origin unless
 poses.json says otherwise). Poses come from poses.json when it gives every view, else
 each further view is registered to the first from the images
-(`pipeline.multiview.register.register_pair`). Camera heights per view: the config's
-`camera_height`, else gt.json's (`views.<view>.camera_height`, or `camera_height` for
-the first view), else the default height (`default_camera_height`). Nothing is decoded
-until `load_poses`.
+(`pipeline.multiview.register.register_pair`). Camera heights per view, as the
+single-view depth stage finds them: the config's `camera_height`, else gt.json's
+(`views.<view>.camera_height`, or `camera_height` for the first view), else measured on
+the view's depth (the floor around the nadir, off its masks), else
+`default_camera_height`. Nothing is decoded until `load_poses`.
 """
 
 from __future__ import annotations
@@ -107,6 +108,26 @@ def scan_views(path: str | Path) -> MultiViewFolder:
     return folder
 
 
+def view_height(view: ViewFiles, rgb_shape: tuple[int, int], config: PipelineConfig) -> float:
+    """The camera height of one view (metres; see the module's docstring for the order)."""
+    known = config.camera_height or view.camera_height
+    if known:
+        return float(known)
+    if view.depth is not None:
+        from pipeline.background.layout import camera_height_from_depth, mask_union
+        from pipeline.io.depth import load_depth
+        from pipeline.io.masks import read_mask_folder
+        from pipeline.stages.depth import NADIR_LAT_DEG
+
+        depth, _ = load_depth(view.depth, rgb_shape, aspect_tolerance=config.inputs.aspect_tolerance)
+        masks = [i.mask for i in read_mask_folder(view.masks)[0]] if view.masks is not None else []
+        occupied = mask_union([m for m in masks if m.shape == rgb_shape], rgb_shape)
+        h = camera_height_from_depth(depth, np.full(1, np.radians(NADIR_LAT_DEG)), occupied)
+        if h is not None and 0.3 < h < 5.0:
+            return float(h)
+    return float(config.default_camera_height)
+
+
 def load_poses(
     folder: MultiViewFolder, config: PipelineConfig | None = None
 ) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
@@ -121,12 +142,13 @@ def load_poses(
     if all(n in folder.poses for n in names):
         ref = np.linalg.inv(folder.poses[names[0]])
         return {n: ref @ folder.poses[n] for n in names}, {}
-    heights = [config.camera_height or v.camera_height or config.default_camera_height for v in folder.views]
     rgb0 = read_panorama(folder.views[0].panorama, aspect_tolerance=config.inputs.aspect_tolerance)[0].rgb
+    h0 = view_height(folder.views[0], rgb0.shape[:2], config)
     poses, reports = {names[0]: np.eye(4)}, {}
-    for v, h in zip(folder.views[1:], heights[1:], strict=True):
+    for v in folder.views[1:]:
         rgb = read_panorama(v.panorama, aspect_tolerance=config.inputs.aspect_tolerance)[0].rgb
-        reg = register_pair(rgb0, rgb, heights[0], h, config.registration, (names[0], v.name), config.seed)
+        h = view_height(v, rgb.shape[:2], config)
+        reg = register_pair(rgb0, rgb, h0, h, config.registration, (names[0], v.name), config.seed)
         poses[v.name] = reg.c2w
         reports[v.name] = reg.to_dict()
     return poses, reports
