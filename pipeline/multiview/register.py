@@ -24,6 +24,7 @@ All poses are camera-to-world in view 0's frame (conventions sections 1 and 7).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -60,6 +61,8 @@ SCALE_WINDOW = 0.03
 SCALE_MODE_SHARE = 0.5
 #: The two scales differing by more than this (log ratio) is reported.
 SCALE_DISAGREE = 0.03
+#: With enough matched floor points the sweep searches within this (log) of their scale.
+SWEEP_AROUND = 0.06
 #: Fewest inliers of the first (unguided) pose: the guided matches it leads to must
 #: then reach `RegistrationConfig.min_inliers`.
 INITIAL_INLIERS = 12
@@ -205,28 +208,32 @@ def _metric(
     matches: int,
     tilt: float,
     general_inliers: int,
-    sweep: tuple[float, float] | None = None,
+    sweep: Callable[[float | None], tuple[float, float]] | None = None,
 ) -> Registration:
     """The Registration of a level pose (R, unit c) with inlier bearings b0, b1 (M, 3).
 
-    sweep: (baseline m, correlation) of `sweep_scale` when the images are at hand: the
-    scale when its correlation reaches `min_sweep_correlation`, else the matched floor
-    points' scale."""
+    sweep: `sweep_scale` on the images when they are at hand, called with the matched
+    floor points' scale when there are enough of them (the sweep then searches only
+    around it: a periodic floor, planks or tiles along the baseline, has other peaks)
+    or None (it searches every baseline); (baseline m, correlation). Its scale is used
+    when the correlation reaches `min_sweep_correlation`, else the floor points'."""
     n_in = len(b0)
     if n_in < cfg.min_inliers:
         raise _refuse(names, f"{n_in} of {matches} matches fit one level camera pair (need {cfg.min_inliers})")
     feature_scale, n_floor = floor_scale(R, c, b0, b1, h0, h1)
     floor_term = min(1.0, n_floor / (4.0 * cfg.min_floor_points))
-    if sweep is not None and sweep[1] >= cfg.min_sweep_correlation:
-        scale, source = sweep[0], "floor-sweep"
-        scale_term = max(floor_term, min(1.0, sweep[1] / (3.0 * cfg.min_sweep_correlation)))
-    elif feature_scale is not None and n_floor >= cfg.min_floor_points:
+    enough = feature_scale is not None and n_floor >= cfg.min_floor_points
+    swept = None if sweep is None else sweep(feature_scale if enough else None)
+    if swept is not None and swept[1] >= cfg.min_sweep_correlation:
+        scale, source = swept[0], "floor-sweep"
+        scale_term = max(floor_term, min(1.0, swept[1] / (3.0 * cfg.min_sweep_correlation)))
+    elif enough:
         scale, source, scale_term = feature_scale, "floor-points", floor_term
     else:
-        swept = "" if sweep is None else f", and the floor sweep correlates only {sweep[1]:.2f}"
+        weak = "" if swept is None else f", and the floor sweep correlates only {swept[1]:.2f}"
         raise _refuse(
             names,
-            f"only {n_floor} matched floor points agree on the scale (need {cfg.min_floor_points}){swept}; "
+            f"only {n_floor} matched floor points agree on the scale (need {cfg.min_floor_points}){weak}; "
             "the floor between the cameras shows too little texture",
         )
     c2w = np.eye(4)
@@ -280,8 +287,8 @@ def register_pair(
     """View 1's pose in view 0's frame from two level (H, 2H, 3) uint8 panoramas of one
     room (same size or not), their cameras h0, h1 m above the floor: unguided matches
     give a first pose, matches guided by it (`guided_matches`, twice the inlier bound)
-    the final one; the floor sweep (`sweep_scale`) its scale, the matched floor points
-    where the sweep finds too little."""
+    the final one; the floor sweep (`sweep_scale`, near the matched floor points' scale
+    when there are enough) its scale, the floor points' where the sweep finds too little."""
     cfg = config or RegistrationConfig()
     f0 = panorama_features(rgb0, cfg.tile_fov, cfg.oversample, cfg.max_features_per_tile, cfg.contrast)
     f1 = panorama_features(rgb1, cfg.tile_fov, cfg.oversample, cfg.max_features_per_tile, cfg.contrast)
@@ -292,5 +299,12 @@ def register_pair(
     g0, g1 = guided_matches(f0, f1, R, c, 2.0 * thr, cfg.ratio)
     R, c, inl = _level_pose(math.atan2(R[1, 0], R[0, 0]), c, g0, g1, thr)
     tilt, in8 = _tilt(g0, g1, thr, cfg, rng)
-    sweep = sweep_scale(rgb0, rgb1, R, c, h0, h1)
+
+    def sweep(around: float | None) -> tuple[float, float]:
+        if around is None:
+            return sweep_scale(rgb0, rgb1, R, c, h0, h1)
+        return sweep_scale(
+            rgb0, rgb1, R, c, h0, h1, (around * math.exp(-SWEEP_AROUND), around * math.exp(SWEEP_AROUND))
+        )
+
     return _metric(R, c, g0[inl], g1[inl], h0, h1, cfg, names, len(g0), tilt, in8, sweep)
