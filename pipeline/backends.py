@@ -20,6 +20,12 @@ DEPTH_ANYTHING = ModelWeights(
     "Apache-2.0",
     check="models.perception.depth:check",
 )
+BIG_LAMA = ModelWeights(
+    "big-lama/big-lama.pt",
+    "https://github.com/enesmsahin/simple-lama-inpainting/releases/download/v0.1.0/big-lama.pt",
+    "Apache-2.0",
+    check="models.generation.lama:check",
+)
 
 register(
     Backend(
@@ -240,5 +246,6 @@ register(
         "sphere, textured room mesh",
         "pipeline.stages.background:classical",
         modules=("cv2", "scipy", "shapely"),
+        option_weights=(("inpaint=lama", BIG_LAMA),),
     )
 )

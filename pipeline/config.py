@@ -244,8 +244,10 @@ class BackgroundConfig(_Section):
         "the camera and objects)",
     )
     manhattan: bool = Field(True, description="walls at right angles; false fits any polygon")
-    inpaint: Literal["structured", "opencv"] = Field(
-        "structured", description="object removal: structured (each room surface filled from itself), opencv"
+    inpaint: Literal["structured", "opencv", "lama"] = Field(
+        "structured",
+        description="object removal: structured (each room surface filled from itself), opencv, lama (Big-LaMa "
+        "from $PANO3D_MODELS_DIR, docs/models.md)",
     )
     inpaint_method: Literal["telea", "ns"] = Field("telea", description="OpenCV method of inpaint=opencv")
     working_height: int = Field(256, ge=64, le=1024, description="panorama height for layout and inpainting")

@@ -65,8 +65,8 @@ def models_dir() -> Path:
 class ModelWeights:
     """A published model a backend loads, in the layout its library saves (one folder).
 
-    path: the folder, absolute or relative to `models_dir()`.
-    source: where it is published (a Hugging Face repository id).
+    path: the folder (or the single file), absolute or relative to `models_dir()`.
+    source: where it is published: a Hugging Face repository id, or the URL of the file.
     licence: the weights' licence, as the model card states it.
     check: "module:function" that loads the folder on the CPU and raises when it cannot
         (``pano3d models`` runs it); imported only when called.
@@ -78,8 +78,11 @@ class ModelWeights:
     check: str = ""
 
     def fetch_command(self) -> str:
-        """The shell command that fetches it on a machine with internet, into the folder expected here."""
+        """The shell command that fetches it on a machine with internet, into the path expected
+        here: `hf download` of a Hugging Face repository, `curl` of a file published at a URL."""
         target = self.path if Path(self.path).is_absolute() else f"${MODELS_DIR_ENV}/{self.path}"
+        if self.source.startswith("https://"):
+            return f"curl -L --create-dirs -o {target} {self.source}"
         return f"hf download {self.source} --local-dir {target}"
 
     def loads(self, folder: Path) -> Availability:
@@ -106,6 +109,9 @@ class Backend:
     weights: files or folders it loads, absolute or relative to `models_dir()`; a
         `ModelWeights` for a published model (``pano3d models`` lists its source and licence).
     probe: any further check; the declarations above are checked first.
+    option_weights: (option, weights) pairs: weights loaded only when the stage's config
+        sets that option ("inpaint=lama"); checked before a run that sets it, and listed by
+        ``pano3d models``.
     """
 
     stage: str
@@ -116,6 +122,7 @@ class Backend:
     device: Device = "cpu"
     modules: tuple[str, ...] = ()
     weights: tuple[str | ModelWeights, ...] = ()
+    option_weights: tuple[tuple[str, ModelWeights], ...] = ()
 
     def available(self) -> Availability:
         try:
@@ -139,14 +146,30 @@ class Backend:
         return Availability(True)
 
     def weight_paths(self) -> list[Path]:
-        paths = [Path(w.path if isinstance(w, ModelWeights) else w) for w in self.weights]
-        return [p if p.is_absolute() else models_dir() / p for p in paths]
+        return [weight_path(w) for w in self.weights]
+
+    def options_available(self, section: object) -> Availability:
+        """Whether the weights of the options that config `section` sets are there."""
+        for option, w in self.option_weights:
+            key, _, value = option.partition("=")
+            path = weight_path(w)
+            if str(getattr(section, key, None)) == value and not path.exists():
+                return Availability(
+                    False, f"{option} needs {path} (set {MODELS_DIR_ENV} or fetch it: `{w.fetch_command()}`)"
+                )
+        return Availability(True)
 
     def load(self) -> StageFunction:
         """The stage function (`pipeline.stages.base`), importing its module."""
         module_name, _, attr = self.factory.partition(":")
         fn: StageFunction = getattr(importlib.import_module(module_name), attr)
         return fn
+
+
+def weight_path(weights: str | ModelWeights) -> Path:
+    """Where a backend's weights are expected: absolute, or under `models_dir()`."""
+    p = Path(weights.path if isinstance(weights, ModelWeights) else weights)
+    return p if p.is_absolute() else models_dir() / p
 
 
 _REGISTRY: dict[tuple[str, str], Backend] = {}

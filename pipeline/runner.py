@@ -99,6 +99,8 @@ class Pipeline:
             except KeyError as exc:
                 raise Pano3DError(str(exc.args[0]) + f" (set it with --set {stage}.backend=NAME)") from None
             av = b.available()
+            if av.ok:
+                av = b.options_available(getattr(self.config, stage, None))
             if not av.ok:
                 raise Pano3DError(f"backend {name!r} of stage {stage!r} cannot run here: {av.reason}")
 

@@ -1,17 +1,18 @@
-"""Removing the objects from a panorama (paper section 3.3, LaMa / DiT360 on GPU; here
-classical and CPU-only).
+"""Removing the objects from a panorama (paper section 3.3: LaMa; here classical ones on
+the CPU, and Big-LaMa where its checkpoint is installed).
 
 An inpainter maps (rgb (H, 2H, 3) uint8, hole (H, 2H) bool, surfaces (H, 2H) int or
 None) to the filled (H, 2H, 3) uint8 panorama; `surfaces` labels each pixel with the
 room surface behind it (`surfaces.layout_depth`), for inpainters that use the room's
-structure. `INPAINTERS` maps the `background.inpaint` names to them; a GPU network
-(LaMa) plugs in as one more entry with that signature.
+structure. `INPAINTERS` maps the `background.inpaint` names to them.
 
-Both built-ins fill at a working resolution on a panorama padded across the seam
+The classical ones fill at a working resolution on a panorama padded across the seam
 (its columns wrap, so a hole on the seam is filled from both sides), then upsample
 the fill and blend it into the full-resolution panorama inside the hole only:
 
 - `opencv`: OpenCV's Telea (fast marching) or Navier-Stokes inpainting.
+- `lama`: Big-LaMa (`models.generation.lama`, on the GPU when there is one), on the
+  panorama padded as a sphere (`sphere_pad`: across the seam and over the poles).
 - `structured`: each surface (floor, ceiling, every wall) is filled from its own
   visible pixels only, by a push-pull interpolation (a normalised image pyramid), so
   the floor never bleeds up a wall and a wall's colour and shading carry across the
@@ -37,11 +38,19 @@ RADIUS = 3
 FEATHER = 1.5
 
 
-def _pad(a: np.ndarray, pad: int) -> np.ndarray:
-    return np.concatenate([a[:, -pad:], a, a[:, :pad]], axis=1)
+def sphere_pad(a: np.ndarray, top: int, bottom: int, left: int, right: int) -> np.ndarray:
+    """An (H, 2H, ...) equirectangular array padded as the sphere it maps: `left` and
+    `right` columns wrap across the seam, and the `top` (`bottom`) rows continue over the
+    north (south) pole, where row -1-k at column u is row k at column u + W/2 (at most H
+    rows each)."""
+    half = a.shape[1] // 2
+    over_north = np.roll(a[:top][::-1], half, axis=1)
+    over_south = np.roll(a[a.shape[0] - bottom :][::-1], half, axis=1)
+    rows = np.concatenate([over_north, a, over_south], axis=0)
+    return np.concatenate([rows[:, rows.shape[1] - left :], rows, rows[:, :right]], axis=1)
 
 
-def _resize(a: np.ndarray, height: int, interpolation: int) -> np.ndarray:
+def resize(a: np.ndarray, height: int, interpolation: int) -> np.ndarray:
     if a.shape[0] == height:
         return a
     return cv2.resize(a, (2 * height, height), interpolation=interpolation)
@@ -52,7 +61,7 @@ def blend(rgb: np.ndarray, fill: np.ndarray, hole: np.ndarray) -> np.ndarray:
     hole, edges softened over FEATHER pixels; pixels outside the hole keep their value
     except within that soft edge."""
     H = rgb.shape[0]
-    up = _resize(fill, H, cv2.INTER_LINEAR).astype(np.float32)
+    up = resize(fill, H, cv2.INTER_LINEAR).astype(np.float32)
     sigma = FEATHER * H / 512.0
     alpha = np.clip(2.0 * cv2.GaussianBlur(hole.astype(np.float32), (0, 0), sigma), 0.0, 1.0)
     alpha = np.where(hole, alpha, 0.0)[..., None]
@@ -62,7 +71,9 @@ def blend(rgb: np.ndarray, fill: np.ndarray, hole: np.ndarray) -> np.ndarray:
 
 def _telea(small: np.ndarray, hole: np.ndarray, flags: int) -> np.ndarray:
     pad = max(1, int(small.shape[1] * WRAP_PAD))
-    filled = cv2.inpaint(_pad(small, pad), _pad(hole.astype(np.uint8), pad), RADIUS, flags)
+    filled = cv2.inpaint(
+        sphere_pad(small, 0, 0, pad, pad), sphere_pad(hole.astype(np.uint8), 0, 0, pad, pad), RADIUS, flags
+    )
     return filled[:, pad:-pad]
 
 
@@ -102,8 +113,8 @@ def inpaint_opencv(
     if flags is None:
         raise Pano3DError(f"unknown OpenCV inpainting method {method!r}; use telea or ns")
     h = min(height, rgb.shape[0])
-    small = _resize(rgb, h, cv2.INTER_AREA)
-    small_hole = _resize(hole.astype(np.float32), h, cv2.INTER_AREA) > 0
+    small = resize(rgb, h, cv2.INTER_AREA)
+    small_hole = resize(hole.astype(np.float32), h, cv2.INTER_AREA) > 0
     return blend(rgb, _telea(small, small_hole, flags), hole)
 
 
@@ -117,11 +128,11 @@ def inpaint_structured(
             "gives one, or background.inpaint=opencv"
         )
     h = min(height, rgb.shape[0])
-    small = _resize(rgb, h, cv2.INTER_AREA).astype(np.float32)
-    small_hole = _resize(hole.astype(np.float32), h, cv2.INTER_AREA) > 0
-    labels = _resize(surfaces.astype(np.int32), h, cv2.INTER_NEAREST)
+    small = resize(rgb, h, cv2.INTER_AREA).astype(np.float32)
+    small_hole = resize(hole.astype(np.float32), h, cv2.INTER_AREA) > 0
+    labels = resize(surfaces.astype(np.int32), h, cv2.INTER_NEAREST)
     pad = max(1, int(small.shape[1] * WRAP_PAD))
-    img, holes, lab = _pad(small, pad), _pad(small_hole, pad), _pad(labels, pad)
+    img, holes, lab = (sphere_pad(a, 0, 0, pad, pad) for a in (small, small_hole, labels))
     out = img.copy()
     for s in np.unique(lab[holes]):
         region = lab == s
@@ -138,7 +149,19 @@ def inpaint_structured(
     return blend(rgb, np.clip(filled, 0, 255).astype(np.uint8), hole)
 
 
-INPAINTERS: dict[str, Callable[..., np.ndarray]] = {"opencv": inpaint_opencv, "structured": inpaint_structured}
+def inpaint_lama(rgb: np.ndarray, hole: np.ndarray, surfaces: np.ndarray | None, *, height: int = 256) -> np.ndarray:
+    """`lama` inpainter: Big-LaMa from `$PANO3D_MODELS_DIR` (`models.generation.lama`,
+    imported only when chosen)."""
+    from models.generation.lama import inpaint_lama as run
+
+    return run(rgb, hole, surfaces, height=height)
+
+
+INPAINTERS: dict[str, Callable[..., np.ndarray]] = {
+    "opencv": inpaint_opencv,
+    "structured": inpaint_structured,
+    "lama": inpaint_lama,
+}
 
 
 def inpaint(

@@ -1,4 +1,4 @@
-"""``pano3d models``: every backend that loads weights, where it expects them, whether
+"""``pano3d models``: every backend (or backend option) that loads weights, where it expects them, whether
 they are there and load, their licence, and the command that fetches them."""
 
 from __future__ import annotations
@@ -28,7 +28,9 @@ def model_rows(load: bool = True) -> list[dict]:
 
     rows = []
     for b in registry.backends():
-        for w, path in zip(b.weights, b.weight_paths()):
+        listed = [(b.name, w) for w in b.weights] + [(f"{b.name} {o}", w) for o, w in b.option_weights]
+        for name, w in listed:
+            path = registry.weight_path(w)
             card = w if isinstance(w, registry.ModelWeights) else None
             if not path.exists():
                 status = registry.Availability(False, "missing")
@@ -39,7 +41,7 @@ def model_rows(load: bool = True) -> list[dict]:
             rows.append(
                 {
                     "stage": b.stage,
-                    "backend": b.name,
+                    "backend": name,
                     "device": b.device,
                     "folder": str(path),
                     "ok": status.ok,
