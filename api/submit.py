@@ -113,8 +113,9 @@ def submit_text(svc: Services, who: Caller, request: TextJobRequest, idempotency
     where = non_finite(request.options.root)
     if where:
         raise ApiError(422, "invalid_options", f"options.{where} is NaN or infinite; JSON numbers must be finite")
-    _, queue = checked_config(request.options.root)
-    check_prompt(request.prompt)
+    config, queue = checked_config(request.options.root)
+    if config.text.backend == "procedural":  # a diffusion model takes any prompt
+        check_prompt(request.prompt)
     body = json.dumps(request.model_dump(mode="json"), sort_keys=True)
     text = TextRequestInfo(prompt=request.prompt, seed=request.seed, size=request.size)
     job = svc.jobs.new(kind="text", queue=queue, options=request.options.root, text=text, owner=who.owner)

@@ -26,6 +26,15 @@ BIG_LAMA = ModelWeights(
     "Apache-2.0",
     check="models.generation.lama:check",
 )
+PANORAMA_DIFFUSION = ModelWeights(
+    "sd-t2i-360panoimage/sd-base",
+    "archerfmy0831/sd-t2i-360panoimage",
+    "CreativeML OpenRAIL-M (Stable Diffusion base; card: Apache-2.0)",
+    check="models.generation.diffusion:check",
+    subfolder="sd-base",
+)
+#: Weights of the `text.backend` values (text-to-scene makes the inputs: it is no stage).
+TEXT_WEIGHTS: tuple[tuple[str, ModelWeights], ...] = (("diffusion", PANORAMA_DIFFUSION),)
 
 register(
     Backend(

@@ -299,6 +299,17 @@ class ExportConfig(_Section):
     previews: bool = Field(True, description="write preview/*.png")
 
 
+class TextConfig(_Section):
+    backend: Literal["procedural", "diffusion"] = Field(
+        "procedural",
+        description="text-to-scene: procedural (a rendered room with the prompt's objects, CPU), diffusion (a "
+        "panorama from the text-to-image model in $PANO3D_MODELS_DIR, its objects found by a detecting "
+        "segment.backend; docs/models.md)",
+    )
+    steps: int = Field(30, ge=1, le=200, description="denoising steps of text.backend=diffusion")
+    guidance: float = Field(7.5, ge=0, le=30, description="classifier-free guidance scale of text.backend=diffusion")
+
+
 class PipelineConfig(_Section):
     camera_height: float | None = Field(None, gt=0.3, lt=5.0, description="metres; None: input, estimate or 1.6")
     default_camera_height: float = Field(1.6, gt=0.3, lt=5.0, description="used when nothing else gives one")
@@ -310,6 +321,7 @@ class PipelineConfig(_Section):
         f"0 to {MAX_SEED} (what every random generator takes)",
     )
     inputs: InputConfig = InputConfig()
+    text: TextConfig = TextConfig()
     segment: SegmentConfig = SegmentConfig()
     depth: DepthConfig = DepthConfig()
     crops: CropConfig = CropConfig()
@@ -319,6 +331,17 @@ class PipelineConfig(_Section):
     physics: PhysicsConfig = PhysicsConfig()
     background: BackgroundConfig = BackgroundConfig()
     export: ExportConfig = ExportConfig()
+
+    @model_validator(mode="after")
+    def _diffusion_needs_a_detector(self) -> PipelineConfig:
+        # A generated panorama comes without masks or boxes: only a detecting segmenter finds its objects.
+        if self.text.backend == "diffusion" and not self.segment.detects:
+            raise ValueError(
+                "text.backend=diffusion makes a panorama without masks or boxes, so segment.backend must find "
+                f"the objects: set segment.backend to {' or '.join(DETECTING_SEGMENTERS)} "
+                f"(not {self.segment.backend!r})"
+            )
+        return self
 
     def section(self, stage: str) -> dict:
         """The config that affects one stage, for checkpoint fingerprints."""

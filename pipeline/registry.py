@@ -70,12 +70,14 @@ class ModelWeights:
     licence: the weights' licence, as the model card states it.
     check: "module:function" that loads the folder on the CPU and raises when it cannot
         (``pano3d models`` runs it); imported only when called.
+    subfolder: the part of the repository used, when only one is; `path` then ends with it.
     """
 
     path: str
     source: str
     licence: str
     check: str = ""
+    subfolder: str = ""
 
     def fetch_command(self) -> str:
         """The shell command that fetches it on a machine with internet, into the path expected
@@ -83,6 +85,8 @@ class ModelWeights:
         target = self.path if Path(self.path).is_absolute() else f"${MODELS_DIR_ENV}/{self.path}"
         if self.source.startswith("https://"):
             return f"curl -L --create-dirs -o {target} {self.source}"
+        if self.subfolder:
+            return f"hf download {self.source} --include '{self.subfolder}/*' --local-dir {Path(target).parent}"
         return f"hf download {self.source} --local-dir {target}"
 
     def loads(self, folder: Path) -> Availability:

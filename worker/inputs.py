@@ -3,9 +3,10 @@
 The API stores uploads under server-chosen names (`InputFile.stored_as`); here they are
 copied into the job's work area, masks under their instance names (checked again, so a
 record edited by hand cannot smuggle a path in). Text jobs render their scene folder
-from the prompt here instead. The pipeline's messages name the files it read, which
-are work-area paths here: `public_text` puts the uploaded names back (the file name
-as uploaded, the field, or the zip member) so no message shows the server's folders.
+(or, with `text.backend=diffusion`, generate their panorama) from the prompt here
+instead. The pipeline's messages name the files it read, which are work-area paths
+here: `public_text` puts the uploaded names back (the file name as uploaded, the
+field, or the zip member) so no message shows the server's folders.
 """
 
 from __future__ import annotations
@@ -102,7 +103,7 @@ def _prepare(
     if job.kind == "text":
         if job.text is None:
             raise Pano3DError("a text job without its text request")
-        source = render_prompt(job.text, folder / "scene", on_text)
+        source = render_prompt(job.text, folder / "scene", on_text, config)
     else:
         source = None
         masks = folder / "masks"
@@ -136,8 +137,22 @@ def _prepare(
     )
 
 
-def render_prompt(text: TextRequestInfo, folder: Path, on_text: Callable[[TextRequestInfo], None]) -> Path:
-    """Text-to-scene on the CPU: the procedural room for the prompt, as a scene folder."""
+def render_prompt(
+    text: TextRequestInfo, folder: Path, on_text: Callable[[TextRequestInfo], None], config: PipelineConfig
+) -> Path:
+    """The job's input made from its prompt: with `text.backend=procedural` the procedural
+    room (CPU) as a scene folder; with `diffusion` the generated panorama alone (its
+    objects are found by the detecting segmenter the config must select)."""
+    if config.text.backend == "diffusion":
+        import cv2
+
+        from models.generation.diffusion import generate
+
+        rgb = generate(text.prompt, text.seed, text.size, steps=config.text.steps, guidance=config.text.guidance)
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / "panorama.png"
+        cv2.imwrite(str(path), rgb[..., ::-1])
+        return path
     from pipeline.synth.scene import scene_from_prompt, write_scene
 
     scene, parsed = scene_from_prompt(text.prompt, text.seed, size=text.size)

@@ -23,34 +23,40 @@ def add_parser(sub) -> None:
 
 
 def model_rows(load: bool = True) -> list[dict]:
-    """One row per (backend, weights) of every registered backend that declares weights."""
+    """One row per (backend, weights) of every registered backend (or backend option, or
+    text backend) that declares weights."""
     from pipeline import registry
+    from pipeline.backends import TEXT_WEIGHTS
 
+    # (stage, backend, device, weights): the stages' backends, then text-to-scene's (not a stage).
+    listed = [
+        (b.stage, name, b.device, w)
+        for b in registry.backends()
+        for name, w in [(b.name, w) for w in b.weights] + [(f"{b.name} {o}", w) for o, w in b.option_weights]
+    ] + [("text", name, "any", w) for name, w in TEXT_WEIGHTS]
     rows = []
-    for b in registry.backends():
-        listed = [(b.name, w) for w in b.weights] + [(f"{b.name} {o}", w) for o, w in b.option_weights]
-        for name, w in listed:
-            path = registry.weight_path(w)
-            card = w if isinstance(w, registry.ModelWeights) else None
-            if not path.exists():
-                status = registry.Availability(False, "missing")
-            elif card is not None and load:
-                status = card.loads(path)
-            else:
-                status = registry.Availability(True, "present")
-            rows.append(
-                {
-                    "stage": b.stage,
-                    "backend": name,
-                    "device": b.device,
-                    "folder": str(path),
-                    "ok": status.ok,
-                    "status": ("loads" if load and card is not None else "present") if status.ok else status.reason,
-                    "source": card.source if card else None,
-                    "licence": card.licence if card else None,
-                    "fetch": card.fetch_command() if card else None,
-                }
-            )
+    for stage, name, dev, w in listed:
+        path = registry.weight_path(w)
+        card = w if isinstance(w, registry.ModelWeights) else None
+        if not path.exists():
+            status = registry.Availability(False, "missing")
+        elif card is not None and load:
+            status = card.loads(path)
+        else:
+            status = registry.Availability(True, "present")
+        rows.append(
+            {
+                "stage": stage,
+                "backend": name,
+                "device": dev,
+                "folder": str(path),
+                "ok": status.ok,
+                "status": ("loads" if load and card is not None else "present") if status.ok else status.reason,
+                "source": card.source if card else None,
+                "licence": card.licence if card else None,
+                "fetch": card.fetch_command() if card else None,
+            }
+        )
     return rows
 
 
