@@ -71,7 +71,7 @@ def save_panorama_diffusion(folder: Path, seed: int = 0) -> Path:
         vae=vae,
         text_encoder=text,
         tokenizer=T.CLIPTokenizer.from_pretrained(folder / "tokenizer"),
-        scheduler=D.DDIMScheduler(clip_sample=False),
+        scheduler=D.DDIMScheduler(clip_sample=False, steps_offset=1),
         safety_checker=None,
         feature_extractor=None,
         requires_safety_checker=False,

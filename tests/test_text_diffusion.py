@@ -96,7 +96,7 @@ def test_worker_writes_the_generated_panorama(with_models, tmp_path):
     seen = []
     path = render_prompt(TextRequestInfo(prompt="a kitchen", seed=1, size=64), tmp_path / "scene", seen.append, config)
     rgb = cv2.imread(str(path))
-    assert path.name == "panorama.png" and rgb.shape == (64, 128, 3) and not seen
+    assert path == tmp_path / "scene" / "panoramas" / "pano.png" and rgb.shape == (64, 128, 3) and not seen
 
 
 def test_pano3d_models_lists_and_loads_the_diffusion_model(with_models):

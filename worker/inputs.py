@@ -149,8 +149,9 @@ def render_prompt(
         from models.generation.diffusion import generate
 
         rgb = generate(text.prompt, text.seed, text.size, steps=config.text.steps, guidance=config.text.guidance)
-        folder.mkdir(parents=True, exist_ok=True)
-        path = folder / "panorama.png"
+        # Where a procedural scene folder has its panorama, which the job publishes as panorama.png.
+        path = folder / "panoramas" / "pano.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(path), rgb[..., ::-1])
         return path
     from pipeline.synth.scene import scene_from_prompt, write_scene

@@ -9,6 +9,8 @@ import stat
 import subprocess
 import time
 import zipfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -33,6 +35,39 @@ def service_env() -> dict[str, str]:
     that lets `pano3d serve` start as root, as these tests do in CI."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("PANO3D_")}
     return env | {"PANO3D_ALLOW_ROOT": "1"}
+
+
+@contextmanager
+def models_server(root: Path, models: Path) -> Iterator[httpx.Client]:
+    """A client of `pano3d serve` (embedded Redis, one worker) in `root` whose
+    $PANO3D_MODELS_DIR is `models`; the server stops on exit."""
+    import sys
+
+    from pipeline.registry import MODELS_DIR_ENV
+    from worker.redis_server import free_port
+
+    port = free_port()
+    log = open(root / "serve.log", "wb")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", "serve", "--port", str(port), "--data-dir", str(root / "data")]
+        + ["--log-level", "warning"],
+        cwd=REPO,
+        env=service_env() | {MODELS_DIR_ENV: str(models)},
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    base = f"http://127.0.0.1:{port}"
+    try:
+        wait_ready(base, proc)
+        with httpx.Client(base_url=base, timeout=httpx.Timeout(30.0, read=60.0)) as c:
+            yield c
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        log.close()
 
 
 def example_files(masks: bool = True) -> list[tuple[str, tuple[str, bytes]]]:

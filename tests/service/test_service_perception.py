@@ -7,7 +7,6 @@ would), accepted and run to the end by a real worker when the job selects
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 from collections.abc import Iterator
 
@@ -16,13 +15,12 @@ import pytest
 
 pytest.importorskip("transformers", reason="grounded-sam needs the `models` extra (transformers)")
 
-from service_helpers import FAST, REPO, assert_error, example_files, service_env, wait_job, wait_ready
+from service_helpers import FAST, REPO, assert_error, example_files, models_server, wait_job
 
 sys.path.insert(0, str(REPO / "tests"))  # the tiny models' helpers, shared with tests/test_perception.py
 from perception_helpers import save_perception_models
 
 from pipeline import registry
-from worker.redis_server import free_port
 
 #: A job that lets grounded-sam find the objects on small tiles, keeping two.
 DETECT = FAST | {
@@ -35,29 +33,8 @@ DETECT = FAST | {
 def models_client(tmp_path_factory) -> Iterator[httpx.Client]:
     """A client of `pano3d serve` (embedded Redis, one worker) whose models folder holds the tiny models."""
     root = tmp_path_factory.mktemp("perception-service")
-    models = save_perception_models(root / "models")
-    port = free_port()
-    log = open(root / "serve.log", "wb")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "pipeline.cli", "serve", "--port", str(port), "--data-dir", str(root / "data")]
-        + ["--log-level", "warning"],
-        cwd=REPO,
-        env=service_env() | {registry.MODELS_DIR_ENV: str(models)},
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
-    base = f"http://127.0.0.1:{port}"
-    try:
-        wait_ready(base, proc)
-        with httpx.Client(base_url=base, timeout=httpx.Timeout(30.0, read=60.0)) as c:
-            yield c
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(60)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        log.close()
+    with models_server(root, save_perception_models(root / "models")) as c:
+        yield c
 
 
 def test_no_instances_and_no_detector_is_refused_naming_the_fields_and_the_backend(models_client):
