@@ -33,6 +33,13 @@ PANORAMA_DIFFUSION = ModelWeights(
     check="models.generation.diffusion:check",
     subfolder="sd-base",
 )
+TRELLIS_IMAGE_LARGE = ModelWeights("trellis-image-large", "microsoft/TRELLIS-image-large", "MIT")
+HUNYUAN3D = ModelWeights(
+    "hunyuan3d-2/hunyuan3d-dit-v2-0",
+    "tencent/Hunyuan3D-2",
+    "Tencent Hunyuan 3D 2.0 Community License (not licensed in the EU, UK and South Korea)",
+    subfolder="hunyuan3d-dit-v2-0",
+)
 #: Weights of the `text.backend` values (text-to-scene makes the inputs: it is no stage).
 TEXT_WEIGHTS: tuple[tuple[str, ModelWeights], ...] = (("diffusion", PANORAMA_DIFFUSION),)
 
@@ -99,6 +106,32 @@ register(
         "upload",
         "the user's mesh per instance (GLB/OBJ/PLY), library for the rest",
         "pipeline.stages.generate:upload",
+    )
+)
+
+register(
+    Backend(
+        "generate",
+        "trellis",
+        "learned: TRELLIS-image-large on each crop's RGBA (mesh + Gaussians, unit cube, Z up, any yaw), "
+        "cached per crop and seed, the library ranked behind it and standing in where it fails "
+        "(models/generation/image_to_3d.py, docs/models.md)",
+        "models.generation.image_to_3d:trellis",
+        device="cuda",
+        modules=("trellis", "spconv", "embreex", "scipy"),
+        weights=(TRELLIS_IMAGE_LARGE,),
+    )
+)
+register(
+    Backend(
+        "generate",
+        "hunyuan3d",
+        "learned: Hunyuan3D-2 shape (hy3dgen) on each crop's RGBA, cached per crop and seed, the library "
+        "ranked behind it and standing in where it fails (models/generation/image_to_3d.py, docs/models.md)",
+        "models.generation.image_to_3d:hunyuan3d",
+        device="cuda",
+        modules=("hy3dgen", "embreex", "scipy"),
+        weights=(HUNYUAN3D,),
     )
 )
 

@@ -56,17 +56,12 @@ def rotation_to_local(up: str = "+y", front: str | None = None) -> np.ndarray:
     return np.stack([np.cross(u, f), -f, u])
 
 
-def normalize_to_local_frame(mesh: trimesh.Trimesh, up: str = "+y", front: str | None = None) -> trimesh.Trimesh:
-    """A copy of mesh in the asset local frame; visuals (colours, uv, materials) are kept.
-
-    mesh: vertices in the file's own axes and units. up / front: the file's signed up
-    and front axes (see rotation_to_local). The result has +Z up, front -Y, its
-    bounding-box centre at the origin and its largest bounding-box side equal to 1.
-    """
-    if len(mesh.vertices) == 0 or len(mesh.faces) == 0:
-        raise Pano3DError("the mesh has no faces; a surface mesh is needed (point clouds are not assets)")
+def local_frame_transform(vertices: np.ndarray, up: str = "+y", front: str | None = None) -> np.ndarray:
+    """The (4, 4) similarity taking (V, 3) vertices in a file's axes (signed `up` and
+    `front`, see rotation_to_local) to the asset local frame: +Z up, front -Y,
+    bounding-box centre at the origin, largest bounding-box side 1."""
     R = rotation_to_local(up, front)
-    rotated = np.asarray(mesh.vertices, dtype=np.float64) @ R.T
+    rotated = np.asarray(vertices, dtype=np.float64) @ R.T
     lo, hi = rotated.min(axis=0), rotated.max(axis=0)
     side = float((hi - lo).max())
     if not np.isfinite(side) or side <= 0.0:
@@ -74,6 +69,14 @@ def normalize_to_local_frame(mesh: trimesh.Trimesh, up: str = "+y", front: str |
     T = np.eye(4)
     T[:3, :3] = R / side
     T[:3, 3] = -(lo + hi) / 2.0 / side
+    return T
+
+
+def normalize_to_local_frame(mesh: trimesh.Trimesh, up: str = "+y", front: str | None = None) -> trimesh.Trimesh:
+    """A copy of mesh in the asset local frame (`local_frame_transform`); visuals
+    (colours, uv, materials) are kept."""
+    if len(mesh.vertices) == 0 or len(mesh.faces) == 0:
+        raise Pano3DError("the mesh has no faces; a surface mesh is needed (point clouds are not assets)")
     out = mesh.copy()
-    out.apply_transform(T)
+    out.apply_transform(local_frame_transform(mesh.vertices, up, front))
     return out

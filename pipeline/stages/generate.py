@@ -92,11 +92,14 @@ def run_library(
     ctx: StageContext,
     exclude_of: Callable[[str], tuple[str, ...]] = lambda name: (),
     own: Mapping[str, Pick] | None = None,
+    first: Callable[[ObjectResult, CropView, Callable[[], list[Asset]]], list[Asset]] | None = None,
 ) -> StageOutput:
     """The library backend's two passes: rank every object (its pool less
     exclude_of(name)), then order each with its room belief, load its candidates and
     put a depth-lift first where the best score is low. Objects in `own` get their
-    candidates from own[name](obj, view) instead (uploads)."""
+    candidates from own[name](obj, view) instead (uploads). With `first`, each object's
+    candidates are first(obj, view, library) where library() gives the library's (a
+    learned generator putting its asset before them, or falling back to them)."""
     cfg = ctx.config.generate
     gen = library_generator(cfg.library, cfg.cache_dir, cfg.candidates)
     own = own or {}
@@ -115,8 +118,12 @@ def run_library(
     def pick(obj: ObjectResult, view: CropView) -> list[Asset]:
         if obj.name in own:
             return own[obj.name](obj, view)
-        found = gen.assets(ranked[obj.name], beliefs.get(obj.name))
-        return _lift_first(found, view, obj.label, lift, cfg.lift_below, ctx.config.seed)
+
+        def library() -> list[Asset]:
+            found = gen.assets(ranked[obj.name], beliefs.get(obj.name))
+            return _lift_first(found, view, obj.label, lift, cfg.lift_below, ctx.config.seed)
+
+        return first(obj, view, library) if first is not None else library()
 
     return _run(state, ctx, pick, (RANK_SHARE, 1.0))
 
