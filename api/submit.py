@@ -108,6 +108,29 @@ def submit_scene(svc: Services, who: Caller, upload: SceneUpload, idempotency_ke
     )
 
 
+def check_diffusion(config: PipelineConfig) -> None:
+    """422 before queueing when this server cannot run `text.backend=diffusion`: its model
+    folder is missing, or the segmenter that must find the objects cannot run."""
+    from pipeline import registry
+    from pipeline.backends import PANORAMA_DIFFUSION
+
+    if not registry.weight_path(PANORAMA_DIFFUSION).exists():
+        raise ApiError(
+            422,
+            "invalid_options",
+            f"text.backend=diffusion cannot run on this server: its model ({PANORAMA_DIFFUSION.source}) is not "
+            "installed (`pano3d models` on the server lists it; docs/models.md)",
+        )
+    found = registry.get("segment", config.segment.backend).available()
+    if not found.ok:
+        raise ApiError(
+            422,
+            "invalid_options",
+            f"text.backend=diffusion needs segment.backend={config.segment.backend} to find the objects, and it "
+            "cannot run on this server (`pano3d models` on the server lists its models; docs/models.md)",
+        )
+
+
 def submit_text(svc: Services, who: Caller, request: TextJobRequest, idempotency_key: str | None) -> tuple[Job, bool]:
     """(job, created) for a text-to-scene request."""
     where = non_finite(request.options.root)
@@ -116,6 +139,8 @@ def submit_text(svc: Services, who: Caller, request: TextJobRequest, idempotency
     config, queue = checked_config(request.options.root)
     if config.text.backend == "procedural":  # a diffusion model takes any prompt
         check_prompt(request.prompt)
+    else:
+        check_diffusion(config)
     body = json.dumps(request.model_dump(mode="json"), sort_keys=True)
     text = TextRequestInfo(prompt=request.prompt, seed=request.seed, size=request.size)
     job = svc.jobs.new(kind="text", queue=queue, options=request.options.root, text=text, owner=who.owner)

@@ -22,6 +22,7 @@ sys.path.insert(0, str(REPO / "tests"))  # the tiny models' helpers, shared with
 from generation_helpers import save_panorama_diffusion
 from perception_helpers import save_perception_models
 
+from pipeline import registry
 from pipeline.backends import PANORAMA_DIFFUSION
 
 DIFFUSION = FAST | {
@@ -60,3 +61,10 @@ def test_a_diffusion_text_job_completes_with_a_2_to_1_seamless_panorama(models_c
     # Seam-continuous: the first and last columns differ as neighbours across a latent cell border do.
     seam = np.abs(rgb[:, 0] - rgb[:, -1]).mean()
     assert seam <= max(np.abs(rgb[:, c] - rgb[:, c - 1]).mean() for c in range(4, 256, 4))
+
+
+def test_diffusion_without_its_model_is_refused_before_queueing(client):
+    if registry.weight_path(PANORAMA_DIFFUSION).exists():
+        pytest.skip("this machine's models folder holds a diffusion model")
+    body = {"prompt": "a bedroom", "options": DIFFUSION}
+    assert_error(client.post("/v1/jobs/text", json=body), 422, "invalid_options", "diffusion", "not installed")
