@@ -245,8 +245,10 @@ class BackgroundConfig(_Section):
         "the camera and objects)",
     )
     manhattan: bool = Field(True, description="walls at right angles; false fits any polygon")
-    inpaint: Literal["structured", "opencv"] = Field(
-        "structured", description="object removal: structured (each room surface filled from itself), opencv"
+    inpaint: Literal["structured", "opencv", "lama"] = Field(
+        "structured",
+        description="object removal: structured (each room surface filled from itself), opencv, lama (Big-LaMa "
+        "from $PANO3D_MODELS_DIR, docs/models.md)",
     )
     inpaint_method: Literal["telea", "ns"] = Field("telea", description="OpenCV method of inpaint=opencv")
     working_height: int = Field(256, ge=64, le=1024, description="panorama height for layout and inpainting")
@@ -322,6 +324,17 @@ class RegistrationConfig(_Section):
     )
 
 
+class TextConfig(_Section):
+    backend: Literal["procedural", "diffusion"] = Field(
+        "procedural",
+        description="text-to-scene: procedural (a rendered room with the prompt's objects, CPU), diffusion (a "
+        "panorama from the text-to-image model in $PANO3D_MODELS_DIR, its objects found by a detecting "
+        "segment.backend; docs/models.md)",
+    )
+    steps: int = Field(30, ge=1, le=200, description="denoising steps of text.backend=diffusion")
+    guidance: float = Field(7.5, ge=0, le=30, description="classifier-free guidance scale of text.backend=diffusion")
+
+
 class PipelineConfig(_Section):
     device: str = Field(
         "auto",
@@ -340,6 +353,7 @@ class PipelineConfig(_Section):
         f"0 to {MAX_SEED} (what every random generator takes)",
     )
     inputs: InputConfig = InputConfig()
+    text: TextConfig = TextConfig()
     segment: SegmentConfig = SegmentConfig()
     depth: DepthConfig = DepthConfig()
     crops: CropConfig = CropConfig()
@@ -350,6 +364,17 @@ class PipelineConfig(_Section):
     background: BackgroundConfig = BackgroundConfig()
     export: ExportConfig = ExportConfig()
     registration: RegistrationConfig = RegistrationConfig()
+
+    @model_validator(mode="after")
+    def _diffusion_needs_a_detector(self) -> PipelineConfig:
+        # A generated panorama comes without masks or boxes: only a detecting segmenter finds its objects.
+        if self.text.backend == "diffusion" and not self.segment.detects:
+            raise ValueError(
+                "text.backend=diffusion makes a panorama without masks or boxes, so segment.backend must find "
+                f"the objects: set segment.backend to {' or '.join(DETECTING_SEGMENTERS)} "
+                f"(not {self.segment.backend!r})"
+            )
+        return self
 
     def section(self, stage: str) -> dict:
         """The config that affects one stage, for checkpoint fingerprints."""

@@ -61,37 +61,56 @@ def models_dir() -> Path:
     return Path(os.environ.get(MODELS_DIR_ENV) or Path.home() / ".cache" / "pano3d" / "models")
 
 
+#: A ModelWeights path with one of these suffixes is a single checkpoint file, not a folder.
+WEIGHT_FILE_SUFFIXES = (".pt", ".pth", ".ckpt", ".safetensors", ".bin")
+#: The index file a saved model folder has, by library (any one will do).
+FOLDER_INDEXES = ("config.json", "model_index.json", "pipeline.json")
+
+
 @dataclass(frozen=True)
 class ModelWeights:
     """A published model a backend loads, in the layout its library saves (one folder).
 
-    path: the folder, absolute or relative to `models_dir()`.
-    source: where it is published (a Hugging Face repository id).
+    path: the folder (or the single file), absolute or relative to `models_dir()`.
+    source: where it is published: a Hugging Face repository id, or the URL of the file.
     licence: the weights' licence, as the model card states it.
     check: "module:function" `(folder, on="cpu")` that loads the folder on torch device
         `on` into its loader's per-process cache and raises when it cannot (``pano3d
         models`` runs it on the CPU; a worker warms its models with it); imported only
         when called.
+    subfolder: the part of the repository used, when only one is; `path` then ends with it.
     """
 
     path: str
     source: str
     licence: str
     check: str = ""
+    subfolder: str = ""
 
     def fetch_command(self) -> str:
-        """The shell command that fetches it on a machine with internet, into the folder expected here."""
+        """The shell command that fetches it on a machine with internet, into the path expected
+        here: `hf download` of a Hugging Face repository, `curl` of a file published at a URL."""
         target = self.path if Path(self.path).is_absolute() else f"${MODELS_DIR_ENV}/{self.path}"
+        if self.source.startswith("https://"):
+            return f"curl -L --create-dirs -o {target} {self.source}"
+        if self.subfolder:
+            return f"hf download {self.source} --include '{self.subfolder}/*' --local-dir {Path(target).parent}"
         return f"hf download {self.source} --local-dir {target}"
 
     def present(self, folder: Path) -> Availability:
-        """Whether `folder` holds what the library's `save_pretrained` writes (config.json
-        and *.safetensors): files only, no model loaded (`loads` loads it)."""
+        """Whether `folder` holds what its library saves, by files only, no model loaded
+        (`loads` loads it): a single checkpoint file is there and not empty; a folder has
+        its library's index (config.json of `save_pretrained`, model_index.json of a
+        diffusers pipeline, pipeline.json of TRELLIS) and .safetensors weights (below it,
+        for a pipeline's component folders)."""
+        if folder.suffix in WEIGHT_FILE_SUFFIXES:
+            ok = folder.is_file() and folder.stat().st_size > 0
+            return Availability(True) if ok else Availability(False, f"missing {folder}")
         if not folder.is_dir():
             return Availability(False, f"missing {folder}")
-        if not (folder / "config.json").is_file():
+        if not any((folder / index).is_file() for index in FOLDER_INDEXES):
             return Availability(False, f"{folder} has no config.json")
-        if not any(folder.glob("*.safetensors")):
+        if not any(folder.rglob("*.safetensors")):
             return Availability(False, f"{folder} has no .safetensors weights")
         return Availability(True)
 
@@ -123,6 +142,9 @@ class Backend:
     weights: files or folders it loads, absolute or relative to `models_dir()`; a
         `ModelWeights` for a published model (``pano3d models`` lists its source and licence).
     probe: any further check; the declarations above are checked first.
+    option_weights: (option, weights) pairs: weights loaded only when the stage's config
+        sets that option ("inpaint=lama"); checked before a run that sets it, and listed by
+        ``pano3d models``.
     """
 
     stage: str
@@ -133,6 +155,7 @@ class Backend:
     device: Device = "cpu"
     modules: tuple[str, ...] = ()
     weights: tuple[str | ModelWeights, ...] = ()
+    option_weights: tuple[tuple[str, ModelWeights], ...] = ()
 
     def available(self) -> Availability:
         try:
@@ -167,8 +190,18 @@ class Backend:
         return any(isinstance(w, ModelWeights) for w in self.weights)
 
     def weight_paths(self) -> list[Path]:
-        paths = [Path(w.path if isinstance(w, ModelWeights) else w) for w in self.weights]
-        return [p if p.is_absolute() else models_dir() / p for p in paths]
+        return [weight_path(w) for w in self.weights]
+
+    def options_available(self, section: object) -> Availability:
+        """Whether the weights of the options that config `section` sets are there."""
+        for option, w in self.option_weights:
+            key, _, value = option.partition("=")
+            path = weight_path(w)
+            if str(getattr(section, key, None)) == value and not path.exists():
+                return Availability(
+                    False, f"{option} needs {path} (set {MODELS_DIR_ENV} or fetch it: `{w.fetch_command()}`)"
+                )
+        return Availability(True)
 
     def warm(self, on: str) -> list[str]:
         """Load every published model the backend declares on device `on`, once per
@@ -186,6 +219,12 @@ class Backend:
         module_name, _, attr = self.factory.partition(":")
         fn: StageFunction = getattr(importlib.import_module(module_name), attr)
         return fn
+
+
+def weight_path(weights: str | ModelWeights) -> Path:
+    """Where a backend's weights are expected: absolute, or under `models_dir()`."""
+    p = Path(weights.path if isinstance(weights, ModelWeights) else weights)
+    return p if p.is_absolute() else models_dir() / p
 
 
 _REGISTRY: dict[tuple[str, str], Backend] = {}

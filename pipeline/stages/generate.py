@@ -15,7 +15,10 @@ Backends:
 - `depth-lift`: the crop's depth lifted to a closed mesh;
 - `upload`: the user's mesh for the instance (`SceneInputs.assets`, by instance
   name); instances without one use `library`;
-- `library-label`: the first library assets whose label matches, without ranking.
+- `library-label`: the first library assets whose label matches, without ranking;
+- `trellis`, `hunyuan3d` (GPU, `models/generation/image_to_3d.py`): the model's asset
+  from the crop first, the library's ranked candidates behind it (`run_library`'s
+  `first`), the library alone for an object the model fails on.
 
 Each object's candidates (best first) go to `state.candidates`; `obj.asset` is the first.
 """
@@ -113,11 +116,14 @@ def run_library(
     ctx: StageContext,
     exclude_of: Callable[[str], tuple[str, ...]] = lambda name: (),
     own: Mapping[str, Pick] | None = None,
+    first: Callable[[ObjectResult, CropView, Callable[[], list[Asset]]], list[Asset]] | None = None,
 ) -> StageOutput:
     """The library backend's two passes: rank every object (its pool less
     exclude_of(name)), then order each with its room belief, load its candidates and
     put a depth-lift first where the best score is low. Objects in `own` get their
-    candidates from own[name](obj, view) instead (uploads)."""
+    candidates from own[name](obj, view) instead (uploads). With `first`, each object's
+    candidates are first(obj, view, library) where library() gives the library's (a
+    learned generator putting its asset before them, or falling back to them)."""
     cfg = ctx.config.generate
     gen = library_generator(cfg.library, cfg.cache_dir, cfg.candidates)
     own = own or {}
@@ -146,8 +152,12 @@ def run_library(
         size = proxied(obj)
         if size is not None:
             return _proxy(view, obj.label, size, lift, ctx.config.seed)
-        found = gen.assets(ranked[obj.name], beliefs.get(obj.name))
-        return _lift_first(found, view, obj.label, lift, cfg.lift_below, ctx.config.seed)
+
+        def library() -> list[Asset]:
+            found = gen.assets(ranked[obj.name], beliefs.get(obj.name))
+            return _lift_first(found, view, obj.label, lift, cfg.lift_below, ctx.config.seed)
+
+        return first(obj, view, library) if first is not None else library()
 
     return _run(state, ctx, pick, (RANK_SHARE, 1.0))
 
