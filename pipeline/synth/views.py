@@ -130,7 +130,7 @@ def _in_view(p: Placed, c2w: np.ndarray) -> Placed:
 def render_views(scene: SynthScene, n_views: int, library: AssetLibrary | None = None) -> list[SynthView]:
     """The scene seen from `n_views` cameras (`view_poses`), rendered as `generate_scene`
     renders view 0 (2x2 supersampled RGB, pixel-centre instances, ray-length depth)."""
-    if any(scene.tilt):
+    if n_views > 1 and any(scene.tilt):
         raise Pano3DError("--views takes level cameras; drop --roll/--pitch")
     if not scene.room_meshes:
         raise Pano3DError("this SynthScene carries no room meshes; regenerate it with generate_scene")
