@@ -21,7 +21,6 @@ import logging
 import os
 import signal
 import subprocess
-import sys
 from pathlib import Path
 from types import FrameType
 
@@ -29,7 +28,7 @@ import uvicorn
 
 from api.keys import KeyRing
 from pipeline.errors import Pano3DError
-from worker.processes import spawn, stop
+from worker.processes import spawn, stop, worker_command
 from worker.redis_server import EmbeddedRedis, reachable
 from worker.settings import ENV_PREFIX, Settings
 from worker.supervisor import Child, Supervisor, kill_group
@@ -120,26 +119,7 @@ def serve(
         settings = base.model_copy(update={"redis_url": url})
         children = [Child("redis", embedded.restart, embedded.proc)] if embedded is not None else []
         if not api_only:
-            command = [
-                sys.executable,
-                "-m",
-                "celery",
-                "-A",
-                "worker.celery_app",
-                "worker",
-                "-Q",
-                "cpu,gpu",
-                "-c",
-                str(workers),
-                "--prefetch-multiplier",
-                "1",
-                "-n",
-                f"pano3d-{os.getpid()}@%h",
-                "--without-gossip",
-                "--without-mingle",
-                "-l",
-                log_level.upper(),
-            ]
+            command = worker_command(workers, f"pano3d-{os.getpid()}@%h", log_level)
             env = {**os.environ, **settings.to_env()}
 
             def start_worker() -> subprocess.Popen[bytes]:

@@ -44,7 +44,7 @@ sys.path.insert(0, str(REPO))
 
 from api.keys import hash_line, new_key  # noqa: E402
 from worker.jobs import HEARTBEAT_PREFIX  # noqa: E402
-from worker.processes import spawn, stop  # noqa: E402
+from worker.processes import spawn, stop, worker_command  # noqa: E402
 from worker.redis_server import EmbeddedRedis, free_port  # noqa: E402
 from worker.settings import Settings  # noqa: E402
 
@@ -193,26 +193,7 @@ class Service:
             stderr=open(root / "api.log", "wb"),
         )
         self.worker = spawn(
-            [
-                sys.executable,
-                "-m",
-                "celery",
-                "-A",
-                "worker.celery_app",
-                "worker",
-                "-Q",
-                "cpu,gpu",
-                "-c",
-                "1",
-                "--prefetch-multiplier",
-                "1",
-                "-n",
-                "bench@%h",
-                "--without-gossip",
-                "--without-mingle",
-                "-l",
-                "WARNING",
-            ],
+            worker_command(1, "bench@%h"),
             env=self.env,
             cwd=REPO,
             stdout=subprocess.DEVNULL,

@@ -32,6 +32,32 @@ def spawn(args: Sequence[str], **kwargs: Any) -> subprocess.Popen[bytes]:
     return subprocess.Popen(list(args), start_new_session=True, preexec_fn=preexec, **kwargs)
 
 
+def worker_command(concurrency: int, name: str, log_level: str = "warning") -> list[str]:
+    """The command line of a Celery worker process of this project: both queues,
+    `concurrency` job processes taking one job at a time, node `name` (`%h` is the host),
+    no gossip or mingle (the workers share nothing but Redis)."""
+    return [
+        sys.executable,
+        "-m",
+        "celery",
+        "-A",
+        "worker.celery_app",
+        "worker",
+        "-Q",
+        "cpu,gpu",
+        "-c",
+        str(concurrency),
+        "--prefetch-multiplier",
+        "1",
+        "-n",
+        name,
+        "--without-gossip",
+        "--without-mingle",
+        "-l",
+        log_level.upper(),
+    ]
+
+
 def stop(proc: subprocess.Popen[bytes], steps: Sequence[tuple[int, float]]) -> int | None:
     """Send each (signal, seconds to wait) in turn until the process has exited, then
     SIGKILL; returns its exit code."""

@@ -17,7 +17,7 @@ import httpx
 import redis
 
 from worker.jobs import HEARTBEAT_PREFIX
-from worker.processes import spawn, stop
+from worker.processes import spawn, stop, worker_command
 from worker.redis_server import free_port
 from worker.settings import MIB, Settings
 
@@ -90,26 +90,7 @@ class WorkerPool:
         name = f"test{len(self.procs)}"
         log = open(self.logs / f"{name}.log", "wb")
         proc = spawn(
-            [
-                sys.executable,
-                "-m",
-                "celery",
-                "-A",
-                "worker.celery_app",
-                "worker",
-                "-Q",
-                "cpu,gpu",
-                "-c",
-                "1",
-                "--prefetch-multiplier",
-                "1",
-                "-n",
-                f"{name}@%h",
-                "--without-gossip",
-                "--without-mingle",
-                "-l",
-                "WARNING",
-            ],
+            worker_command(1, f"{name}@%h"),
             env=self.env,
             stdout=log,
             stderr=subprocess.STDOUT,
