@@ -20,11 +20,10 @@ from typing import Any
 
 import numpy as np
 
-from models.perception.loading import folder_of
 from pipeline.backends import PANORAMA_DIFFUSION
 from pipeline.device import resolve_device
 from pipeline.errors import Pano3DError
-from pipeline.registry import ModelWeights
+from pipeline.registry import ModelWeights, weight_path
 
 _cache: dict[tuple[str, float, str], Any] = {}
 _lock = threading.Lock()
@@ -60,7 +59,7 @@ def load(weights: ModelWeights = PANORAMA_DIFFUSION, on: str | None = None) -> A
     import diffusers
     import torch
 
-    folder = folder_of(weights)
+    folder = weight_path(weights)
     fetch = f"fetch it on a machine with internet: `{weights.fetch_command()}`"
     index = folder / "model_index.json"
     if not index.is_file():

@@ -32,13 +32,12 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from models.perception.loading import folder_of
 from pipeline.assets import normalize_to_local_frame
 from pipeline.assets.frame import local_frame_transform
 from pipeline.errors import Pano3DError
 from pipeline.generators.cache import cache_root
 from pipeline.geometry.gaussians import Gaussians, transform_gaussians
-from pipeline.registry import ModelWeights
+from pipeline.registry import ModelWeights, weight_path
 from pipeline.scene import Asset, CropView, ObjectResult
 from pipeline.stages.base import PipelineState, StageContext, StageOutput
 from pipeline.stages.generate import run_library
@@ -162,7 +161,7 @@ def run_generator(model: ImageTo3D, state: PipelineState, ctx: StageContext) -> 
 
     def loaded() -> Any:
         if not pipelines:
-            pipelines.append(model.load(folder_of(model.weights)))
+            pipelines.append(model.load(weight_path(model.weights)))
         return pipelines[0]
 
     def first(obj: ObjectResult, view: CropView, library: Callable[[], list[Asset]]) -> list[Asset]:

@@ -23,12 +23,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-from models.perception.loading import folder_of
 from pipeline.backends import BIG_LAMA
 from pipeline.background.inpaint import WRAP_PAD, blend, resize, sphere_pad
 from pipeline.device import resolve_device
 from pipeline.errors import Pano3DError
-from pipeline.registry import ModelWeights
+from pipeline.registry import ModelWeights, weight_path
 
 #: LaMa's downsampling needs sides that are multiples of this.
 MULTIPLE = 8
@@ -44,7 +43,7 @@ def load(weights: ModelWeights = BIG_LAMA, on: str | None = None) -> Any:
     when there is one); cached per (file, modification time, device)."""
     import torch
 
-    path = folder_of(weights)
+    path = weight_path(weights)
     fetch = f"fetch it on a machine with internet: `{weights.fetch_command()}`"
     if not path.is_file():
         raise Pano3DError(f"no Big-LaMa checkpoint {path} ({weights.source}); {fetch}")

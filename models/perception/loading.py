@@ -15,16 +15,10 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.errors import Pano3DError
-from pipeline.registry import ModelWeights, models_dir
+from pipeline.registry import ModelWeights, weight_path
 
 _cache: dict[tuple[str, str, float, str], Any] = {}
 _lock = threading.Lock()
-
-
-def folder_of(weights: ModelWeights) -> Path:
-    """The folder `weights` is expected in."""
-    p = Path(weights.path)
-    return p if p.is_absolute() else models_dir() / p
 
 
 def _check_layout(folder: Path, weights: ModelWeights) -> None:
@@ -51,7 +45,7 @@ def load_model(weights: ModelWeights, class_name: str, on: Any) -> Any:
     import torch
     import transformers
 
-    folder = folder_of(weights)
+    folder = weight_path(weights)
     _check_layout(folder, weights)
     on = torch.device(on)
     if on.type == "cuda" and on.index is None:
@@ -88,7 +82,7 @@ def load_tokenizer(weights: ModelWeights) -> Any:
     """The tokenizer saved with the model in `weights`' folder (cached like the model)."""
     import transformers
 
-    folder = folder_of(weights)
+    folder = weight_path(weights)
     _check_layout(folder, weights)
     key = (str(folder.resolve()), "tokenizer", (folder / "config.json").stat().st_mtime, "")
     with _lock:
