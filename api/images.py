@@ -33,7 +33,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from api.errors import ApiError
-from pipeline.depth_values import checked_depth
+from pipeline.depth_values import checked_depth, npy_depth
 from pipeline.errors import Pano3DError
 
 _RASTER = {b"\x89PNG\r\n\x1a\n": "png", b"\xff\xd8\xff": "jpg", b"II*\x00": "tif", b"MM\x00*": "tif"}
@@ -241,33 +241,26 @@ def depth_values(what: str, f: IO[bytes], ext: str) -> np.ndarray | None:
     pipeline checks them; None for EXR (Pillow cannot decode it; the worker checks it)."""
     if ext == "exr":
         return None
-    if ext == "npy":
-        try:
-            arr = np.load(io.BytesIO(f.read()), allow_pickle=False)
-        except (ValueError, OSError, EOFError) as exc:
-            raise DepthError(
-                f"{what} is not a readable .npy array ({exc}); save it with numpy.save as float32 metres"
-            ) from None
-        if not np.issubdtype(arr.dtype, np.floating):
-            raise DepthError(
-                f"{what} holds {arr.dtype} values; .npy depth must be float metres (divide "
-                "millimetres by 1000 and save as float32)"
-            )
-    else:
-        px, mode = _pixels(f)
-        if px.ndim == 3 and not all(np.array_equal(px[..., 0], px[..., c]) for c in range(1, px.shape[2])):
-            raise DepthError(
-                f"{what} has {px.shape[2]} different channels; depth must be a single-channel image "
-                "(16-bit PNG in millimetres)"
-            )
-        px = px[..., 0] if px.ndim == 3 else px
-        if px.dtype == np.uint8 or px.dtype == np.bool_:
-            raise DepthError(
-                f"{what} is an 8-bit image; 8 bits cannot hold millimetres - send a 16-bit PNG in "
-                "millimetres (0 = unknown) or a .npy in metres"
-            )
-        arr = np.where(px == 0, np.nan, px.astype(np.float32) / 1000.0)
     try:
+        arr = npy_depth(io.BytesIO(f.read()), what) if ext == "npy" else _png_depth(what, f)
         return checked_depth(arr, what)
     except Pano3DError as exc:
         raise DepthError(str(exc)) from None
+
+
+def _png_depth(what: str, f: IO[bytes]) -> np.ndarray:
+    """(h, w) float32 metres, NaN where 0, of a single-channel 16-bit PNG in millimetres."""
+    px, _ = _pixels(f)
+    if px.ndim == 3 and not all(np.array_equal(px[..., 0], px[..., c]) for c in range(1, px.shape[2])):
+        raise DepthError(
+            f"{what} has {px.shape[2]} different channels; depth must be a single-channel image "
+            "(16-bit PNG in millimetres)"
+        )
+    px = px[..., 0] if px.ndim == 3 else px
+    if px.dtype == np.uint8 or px.dtype == np.bool_:
+        raise DepthError(
+            f"{what} is an 8-bit image; 8 bits cannot hold millimetres - send a 16-bit PNG in "
+            "millimetres (0 = unknown) or a .npy in metres"
+        )
+    depth: np.ndarray = np.where(px == 0, np.nan, px.astype(np.float32) / 1000.0)
+    return depth

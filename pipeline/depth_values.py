@@ -4,9 +4,31 @@ same rule without loading OpenCV or the pipeline's readers."""
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import IO
+
 import numpy as np
 
 from pipeline.errors import Pano3DError
+
+
+def npy_depth(source: str | Path | IO[bytes], what: str) -> np.ndarray:
+    """The float array (metres) of a depth .npy file or stream, for `checked_depth`.
+
+    Raises Pano3DError: not a readable .npy array, or not float values.
+    """
+    try:
+        arr = np.load(source, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise Pano3DError(
+            f"{what} is not a readable .npy array ({exc}); save it with numpy.save as float32 metres"
+        ) from None
+    if not np.issubdtype(arr.dtype, np.floating):
+        raise Pano3DError(
+            f"{what} holds {arr.dtype} values; .npy depth must be float metres (divide "
+            "millimetres by 1000 and save as float32)"
+        )
+    return arr
 
 
 def checked_depth(arr: np.ndarray, what: str) -> np.ndarray:

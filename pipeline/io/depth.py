@@ -12,26 +12,15 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.depth_values import checked_depth
+from pipeline.depth_values import checked_depth, npy_depth
 from pipeline.errors import Pano3DError
 from pipeline.io.images import aspect_deviation, decode_image, resize_nearest
 
 
 def _read_npy(path: Path) -> np.ndarray:
-    try:
-        arr = np.load(path, allow_pickle=False)
-    except FileNotFoundError:
-        raise Pano3DError(f"depth {path} does not exist; check the path") from None
-    except (ValueError, OSError) as exc:
-        raise Pano3DError(
-            f"depth {path} is not a readable .npy array ({exc}); save it with numpy.save as float32 metres"
-        ) from None
-    if not np.issubdtype(arr.dtype, np.floating):
-        raise Pano3DError(
-            f"depth {path} holds {arr.dtype} values; .npy depth must be float metres "
-            "(divide millimetres by 1000 and save as float32)"
-        )
-    return arr
+    if not path.exists():
+        raise Pano3DError(f"depth {path} does not exist; check the path")
+    return npy_depth(path, f"depth {path}")
 
 
 def _read_image_depth(path: Path) -> np.ndarray:
