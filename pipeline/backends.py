@@ -40,6 +40,16 @@ HUNYUAN3D = ModelWeights(
     "Tencent Hunyuan 3D 2.0 Community License (not licensed in the EU, UK and South Korea)",
     subfolder="hunyuan3d-dit-v2-0",
 )
+#: HorizonNet trained on MatterportLayout (the release's general-room model); the Google
+#: Drive link is the one the release's README_MP3D.md gives for resnet50_rnn__mp3d.pth.
+HORIZONNET = ModelWeights(
+    "horizonnet/resnet50_rnn__mp3d.pth",
+    "https://drive.google.com/open?id=1uEEhPVw6VbjwW3lO4btb8zExV8NqojTB",
+    "MIT",
+    check="models.layout.loading:check",
+)
+#: The function of `background.layout=horizon` (`models.layout.backend.horizon_layout`).
+HORIZON_LAYOUT = "models.layout.backend:horizon_layout"
 #: Weights of the `text.backend` values (text-to-scene makes the inputs: it is no stage).
 TEXT_WEIGHTS: tuple[tuple[str, ModelWeights], ...] = (("diffusion", PANORAMA_DIFFUSION),)
 
@@ -284,10 +294,10 @@ register(
         "background",
         "classical",
         "empty room on the CPU: seam-aware inpainting (OpenCV / per-surface "
-        "fill), room layout from floor and ceiling boundaries, background Gaussians on a Fibonacci "
-        "sphere, textured room mesh",
+        "fill), room layout from floor and ceiling boundaries (or HorizonNet: layout=horizon), background "
+        "Gaussians on a Fibonacci sphere, textured room mesh",
         "pipeline.stages.background:classical",
         modules=("cv2", "scipy", "shapely"),
-        option_weights=(("inpaint=lama", BIG_LAMA),),
+        option_weights=(("inpaint=lama", BIG_LAMA), ("layout=horizon", HORIZONNET)),
     )
 )

@@ -36,16 +36,17 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 
 def learned_summary() -> str:
-    """Which learned backends are ready here (`pipeline.registry.learned_readiness`: files
-    and packages checked, no model loaded)."""
+    """Which learned backends and backend options are ready here (`pipeline.registry.
+    learned_readiness`, `option_readiness`: files and packages checked, no model loaded)."""
     from pipeline import registry
 
     lines = [
         f"Learned backends (packages importable and weights under {registry.models_dir()} present; "
         "files checked, nothing loaded: `pano3d models` loads them):"
     ]
-    for b, av in registry.learned_readiness():
-        lines.append(f"  {f'{b.stage}.backend={b.name}':<32} " + ("ready" if av.ok else f"not ready: {av.reason}"))
+    named = [(f"{b.stage}.backend={b.name}", av) for b, av in registry.learned_readiness()]
+    for name, av in named + registry.option_readiness():
+        lines.append(f"  {name:<32} " + ("ready" if av.ok else f"not ready: {av.reason}"))
     return "\n".join(lines)
 
 

@@ -239,10 +239,11 @@ class PhysicsConfig(_Section):
 
 class BackgroundConfig(_Section):
     backend: str = Field("classical", description="empty-room reconstruction")
-    layout: Literal["estimate", "given", "box"] = Field(
+    layout: Literal["estimate", "given", "box", "horizon"] = Field(
         "estimate",
         description="room layout: estimate (from the image), given (from the depth map), box (around "
-        "the camera and objects)",
+        "the camera and objects), horizon (HorizonNet from $PANO3D_MODELS_DIR, docs/models.md; the "
+        "estimate where its room is implausible)",
     )
     manhattan: bool = Field(True, description="walls at right angles; false fits any polygon")
     inpaint: Literal["structured", "opencv", "lama"] = Field(

@@ -21,7 +21,7 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 if TYPE_CHECKING:  # the stage API imports numpy and the config; the registry stays light
     from pipeline.stages.base import StageFunction
@@ -89,8 +89,11 @@ class ModelWeights:
 
     def fetch_command(self) -> str:
         """The shell command that fetches it on a machine with internet, into the path expected
-        here: `hf download` of a Hugging Face repository, `curl` of a file published at a URL."""
+        here: `hf download` of a Hugging Face repository, `gdown` of a file shared on Google
+        Drive (a plain download gets Drive's confirmation page), `curl` of a file published at a URL."""
         target = self.path if Path(self.path).is_absolute() else f"${MODELS_DIR_ENV}/{self.path}"
+        if self.source.startswith("https://drive.google.com/"):
+            return f"mkdir -p {Path(target).parent} && gdown --fuzzy '{self.source}' -O {target}"
         if self.source.startswith("https://"):
             return f"curl -L --create-dirs -o {target} {self.source}"
         if self.subfolder:
@@ -118,8 +121,7 @@ class ModelWeights:
         """Load `folder` on device `on` with the model's own check (kept in its loader's
         cache); raises what the loader raises. No check: nothing to load."""
         if self.check:
-            module_name, _, attr = self.check.partition(":")
-            getattr(importlib.import_module(module_name), attr)(folder, on=on)
+            import_attr(self.check)(folder, on=on)
 
     def loads(self, folder: Path) -> Availability:
         """Whether `folder` loads on the CPU with the model's own check (no check: whether it exists)."""
@@ -196,11 +198,10 @@ class Backend:
         """Whether the weights of the options that config `section` sets are there."""
         for option, w in self.option_weights:
             key, _, value = option.partition("=")
-            path = weight_path(w)
-            if str(getattr(section, key, None)) == value and not path.exists():
-                return Availability(
-                    False, f"{option} needs {path} (set {MODELS_DIR_ENV} or fetch it: `{w.fetch_command()}`)"
-                )
+            if str(getattr(section, key, None)) == value:
+                found = option_ready(w)
+                if not found.ok:
+                    return Availability(False, f"{option} needs {found.reason}")
         return Availability(True)
 
     def warm(self, on: str) -> list[str]:
@@ -216,9 +217,26 @@ class Backend:
 
     def load(self) -> StageFunction:
         """The stage function (`pipeline.stages.base`), importing its module."""
-        module_name, _, attr = self.factory.partition(":")
-        fn: StageFunction = getattr(importlib.import_module(module_name), attr)
+        fn: StageFunction = import_attr(self.factory)
         return fn
+
+
+def import_attr(spec: str) -> Any:
+    """The attribute named by "module:attribute", importing the module."""
+    module_name, _, attr = spec.partition(":")
+    return getattr(importlib.import_module(module_name), attr)
+
+
+def option_ready(weights: ModelWeights) -> Availability:
+    """Whether an option's weights are present (files only, as `ModelWeights.present`);
+    the reason names the path and how to fetch it."""
+    path = weight_path(weights)
+    found = weights.present(path)
+    if found.ok:
+        return found
+    return Availability(
+        False, f"{path} ({found.reason}; set {MODELS_DIR_ENV} or fetch it: `{weights.fetch_command()}`)"
+    )
 
 
 def weight_path(weights: str | ModelWeights) -> Path:
@@ -265,6 +283,12 @@ def learned_readiness() -> list[tuple[Backend, Availability]]:
     holding what their library saves. Files only: no model is loaded, so a probe costs a
     few file lookups (``pano3d models`` loads each one to check it reads)."""
     return [(b, b.available()) for b in backends() if b.learned]
+
+
+def option_readiness() -> list[tuple[str, Availability]]:
+    """Every backend option that loads a published model ("background.inpaint=lama"), and
+    whether its weights are there (files only, like `learned_readiness`)."""
+    return [(f"{b.stage}.{option}", option_ready(w)) for b in backends() for option, w in b.option_weights]
 
 
 def requires_modules(*modules: str) -> Callable[[], Availability]:

@@ -45,15 +45,17 @@ def live_workers(svc: Services) -> int:
 
 
 def learned_backends() -> str:
-    """Which learned backends this API process sees as ready (`pipeline.registry.
-    learned_readiness`: packages found and weight files present, no model loaded, so a
-    probe costs a few file lookups). Information, never a failure: the CPU defaults need
+    """Which learned backends and backend options ("background.layout=horizon") this API
+    process sees as ready (`pipeline.registry.learned_readiness`, `option_readiness`:
+    packages found and weight files present, no model loaded, so a probe costs a few
+    file lookups). Information, never a failure: the CPU defaults need
     none; it is what the check of an upload with no instances sees."""
     from pipeline import registry
 
+    named = [(f"{b.stage}.{b.name}", av) for b, av in registry.learned_readiness()]
     parts = [
-        f"{b.stage}.{b.name} " + ("ready" if av.ok else f"not ready ({av.reason})")
-        for b, av in registry.learned_readiness()
+        f"{name} " + ("ready" if av.ok else f"not ready ({av.reason})")
+        for name, av in named + registry.option_readiness()
     ]
     return "; ".join(parts) or "none registered"
 
