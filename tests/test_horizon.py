@@ -212,13 +212,20 @@ def _compose(scene, out, extra=()):
     return json.loads((out / "transforms.json").read_text())
 
 
-def test_compose_with_horizon_runs_end_to_end_on_a_synthetic_scene(scene, tmp_path, monkeypatch):
+@pytest.mark.parametrize("depth", ["auto", "floor-prior"])
+def test_compose_with_horizon_runs_end_to_end_on_a_synthetic_scene(scene, tmp_path, monkeypatch, depth):
+    """With the scene's depth (auto: given) the background stage asks for the layout; without
+    it the floor prior does, and its layout is the one the background keeps."""
     # Every column a likely corner, the floor 8 h away and the ceiling 0.7 h above the
-    # camera: the general fit makes a round room 8 h across that holds every object.
+    # camera: the general fit makes a round room 8 h in radius that holds every object.
     floor, ceiling = math.atan(1 / 8), math.atan(0.7 / 8)
     monkeypatch.setenv(registry.MODELS_DIR_ENV, str(tmp_path / "models"))
     save_checkpoint(constant_net(floor=floor, ceiling=ceiling, corner_logit=10.0), tmp_path / "models")
-    tf = _compose(scene, tmp_path / "out", ["--set", "background.manhattan=false"])
+    extra = ["--set", "background.manhattan=false", "--set", f"depth.backend={depth}"]
+    tf = _compose(scene, tmp_path / "out", [*extra, "--workdir", str(tmp_path / "work")])
+    if depth == "floor-prior":
+        prior = json.loads((tmp_path / "work" / "depth" / "floor_prior.json").read_text())
+        assert prior["layout"].startswith("horizon")
     layout = tf["layout"]
     assert layout["source"].startswith("horizon"), tf["warnings"]
     h = layout["camera_height"]

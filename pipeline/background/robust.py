@@ -18,6 +18,10 @@ points, when given) lies inside it, within CONTACT_MARGIN.
 
 Every fallback says so: `Layout.source` names it ("rectangle+priors", "box", ...) and
 `RoomLayout.warnings` says what was wrong with the estimate.
+
+`background.layout=horizon` puts HorizonNet's layout (`pipeline.backends.HORIZON_LAYOUT`,
+reached through the registry) in front of that chain: `horizon_room_layout` checks it the
+same way and, when it is rejected, runs `room_layout`, with a warning saying why.
 """
 
 from __future__ import annotations
@@ -29,6 +33,8 @@ import numpy as np
 from shapely import contains_xy
 from shapely.geometry import Point, Polygon
 
+from pipeline import registry
+from pipeline.backends import HORIZON_LAYOUT
 from pipeline.background.layout import (
     WORKING_HEIGHT,
     _observations,
@@ -209,3 +215,43 @@ def room_layout(
         "instead (layout.source box)"
     )
     return RoomLayout(box, warnings)
+
+
+def horizon_room_layout(
+    pano_rgb: np.ndarray,
+    masks: list[np.ndarray],
+    camera_height: float | None = None,
+    *,
+    on: object = "cpu",
+    depth: np.ndarray | None = None,
+    manhattan: bool = True,
+    working_height: int = WORKING_HEIGHT,
+    contacts: np.ndarray | None = None,
+    footprints: list[np.ndarray] | None = None,
+    default_camera_height: float = 1.6,
+) -> RoomLayout:
+    """HorizonNet's layout of the panorama (its model on torch device `on`), checked as
+    `room_layout` checks the estimate; when rejected, `room_layout` with the same
+    arguments, and a warning naming why and the layout used instead. Raises what the
+    model's loader raises (a checkpoint that does not load: the run asked for it)."""
+    horizon_layout = registry.import_attr(HORIZON_LAYOUT)
+    learned = horizon_layout(pano_rgb, masks, camera_height, depth=depth, manhattan=manhattan, on=on)
+    why = learned if isinstance(learned, str) else check_layout(learned, contacts)
+    if why is None:
+        return RoomLayout(learned)
+    found = room_layout(
+        pano_rgb,
+        masks,
+        camera_height,
+        depth=depth,
+        manhattan=manhattan,
+        working_height=working_height,
+        contacts=contacts,
+        footprints=footprints,
+        default_camera_height=default_camera_height,
+    )
+    warning = (
+        f"room layout: HorizonNet's room was rejected ({why}); using the classical estimate instead "
+        f"(layout.source {found.layout.source})"
+    )
+    return RoomLayout(found.layout, [warning, *found.warnings])

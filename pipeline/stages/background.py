@@ -4,12 +4,12 @@
    stage, such as the depth stage's floor prior or an aligner, may compute one with
    `pipeline.background.estimate_layout` and hand it on as
    `{"background": Background(layout=...)}`); otherwise `estimate` (from the image),
-   `given` (from a measured depth map), `box` or `horizon` (HorizonNet,
-   `pipeline.backends.HORIZON_LAYOUT`, reached through the registry). `estimate` is
+   `given` (from a measured depth map), `box` or `horizon` (HorizonNet). `estimate` is
    checked and falls back (`pipeline.background.robust.room_layout`: a rectangle from the
    floor boundary, then a box around the camera and the placed objects), saying so in a
    warning and in `layout.source`; `horizon` is checked the same way and, when its room
-   is rejected, falls back to that whole chain, saying so as well.
+   is rejected, falls back to that whole chain, saying so as well
+   (`robust.horizon_room_layout`).
 2. Inpainting (`background.inpaint`): the objects' masks, dilated, are filled.
 3. Background Gaussians from the inpainted panorama placed on the layout, or on the
    depth map with `given` (objects' pixels take the layout's depth).
@@ -22,15 +22,14 @@ the layout's when none was given (config or input), so transforms.json and the l
 
 from __future__ import annotations
 
+import functools
 from dataclasses import replace
 
 import numpy as np
 
-from pipeline import registry
-from pipeline.backends import HORIZON_LAYOUT
 from pipeline.background.inpaint import inpaint
 from pipeline.background.layout import box_layout, layout_from_depth, occlusion_mask
-from pipeline.background.robust import check_layout, room_layout
+from pipeline.background.robust import horizon_room_layout, room_layout
 from pipeline.background.room_mesh import room_mesh
 from pipeline.background.splats import background_gaussians
 from pipeline.background.surfaces import layout_depth
@@ -75,17 +74,10 @@ def choose_layout(
         return box_layout(footprints, camera_height or ctx.config.default_camera_height), []
     # Footprints of placed objects stand on (or above) the floor: the room must hold them.
     contacts = np.concatenate(footprints) if footprints else None
-    warnings = []
+    find = room_layout
     if cfg.layout == "horizon":
-        horizon_layout = registry.import_attr(HORIZON_LAYOUT)
-        rgb = state.inputs.panorama.rgb
-        # A checkpoint that does not load raises: the user asked for this model.
-        learned = horizon_layout(rgb, masks, camera_height, depth=depth, manhattan=cfg.manhattan, on=ctx.device)
-        why = learned if isinstance(learned, str) else check_layout(learned, contacts)
-        if why is None:
-            return learned, []
-        warnings.append(f"room layout: HorizonNet's room was rejected ({why}); using the classical estimate instead")
-    found = room_layout(
+        find = functools.partial(horizon_room_layout, on=ctx.device)
+    found = find(
         state.inputs.panorama.rgb,
         masks,
         camera_height,
@@ -96,9 +88,7 @@ def choose_layout(
         footprints=footprints,
         default_camera_height=ctx.config.default_camera_height,
     )
-    if warnings:
-        warnings[-1] += f" (layout.source {found.layout.source})"
-    return found.layout, warnings + found.warnings
+    return found.layout, found.warnings
 
 
 def fixed_camera_height(state: PipelineState, ctx: StageContext) -> float | None:

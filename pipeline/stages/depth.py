@@ -79,14 +79,19 @@ def _layout(
     state: PipelineState, ctx: StageContext, camera_height: float | None, contacts: np.ndarray | None = None
 ) -> RoomLayout:
     """The background's checked room layout (`pipeline.background.room_layout`: an
-    estimate or a fallback, never absurd), for depth.layout on."""
+    estimate or a fallback, never absurd; HorizonNet's first with background.layout=horizon,
+    `robust.horizon_room_layout`), for depth.layout on."""
+    import functools
+
     from pipeline.background import room_layout
+    from pipeline.background.robust import horizon_room_layout
 
     cfg = ctx.config.background
     masks = [i.mask for i in state.inputs.instances if i.mask is not None]
     if state.inputs.panorama.void is not None:
         masks.append(state.inputs.panorama.void)  # pole caps: no evidence
-    return room_layout(
+    find = functools.partial(horizon_room_layout, on=ctx.device) if cfg.layout == "horizon" else room_layout
+    return find(
         state.inputs.panorama.rgb,
         masks,
         camera_height,
