@@ -8,9 +8,9 @@ printing the largest difference of their outputs and the speed-up.
   (output: the placement T; a GPU's other summation order may end the Adam run
   a little apart, so compare its difference with the centimetres that matter);
 - the Gaussian rasterizer: 20 000 random Gaussians into a 256 px pinhole (rgb, alpha);
-- the learned models in $PANO3D_MODELS_DIR (docs/models.md); `--tiny` builds the test
-  suite's tiny random-initialised ones in a temporary folder instead (for a machine
-  without the weights).
+- the learned models in $PANO3D_MODELS_DIR (docs/models.md), HorizonNet's on a
+  1024 x 512 panorama; `--tiny` builds the test suite's tiny random-initialised ones in
+  a temporary folder instead (for a machine without the weights).
 
 With `--device cpu` it compares the CPU with itself and says so: the differences are
 then 0 and the speed-up about 1, which checks the script, not a GPU.
@@ -55,6 +55,8 @@ def _inputs(name: str, model, rng: np.random.Generator) -> dict:
         size = int(model.config.vision_config.image_size)
         boxes = torch.tensor([[[0.1, 0.1, 0.6, 0.7], [0.3, 0.2, 0.9, 0.9]]]) * size
         return {"pixel_values": torch.rand(1, 3, size, size), "input_boxes": boxes, "multimask_output": False}
+    if name == "horizonnet":
+        return {"x": torch.rand(1, 3, 512, 1024, generator=torch.Generator().manual_seed(0))}
     side = 56 if model.config.backbone_config.hidden_size <= 64 else 518
     return {"pixel_values": torch.rand(1, 3, side, side)}
 
@@ -64,6 +66,8 @@ def _outputs(name: str, out) -> list[torch.Tensor]:
         return [out.logits, out.pred_boxes]
     if name == "sam":
         return [out.pred_masks, out.iou_scores]
+    if name == "horizonnet":
+        return list(out)  # bon, cor
     return [out.predicted_depth]
 
 
@@ -102,10 +106,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.tiny:
         sys.path.insert(0, str(REPO / "tests"))
+        from horizon_helpers import save_checkpoint, tiny_net
         from perception_helpers import save_perception_models
 
         with tempfile.TemporaryDirectory(prefix="pano3d-tiny-") as folder:
             os.environ["PANO3D_MODELS_DIR"] = str(save_perception_models(Path(folder)))
+            save_checkpoint(tiny_net(), Path(folder))
             return _compare(args)
     return _compare(args)
 
@@ -205,6 +211,7 @@ PARTS = {"soft-render": _soft_render, "render-compare": _render_compare, "gaussi
 
 
 def _compare(args: argparse.Namespace) -> int:
+    from models.layout import loading as layout_loading
     from models.perception import loading
     from pipeline.backends import DEPTH_ANYTHING, GROUNDING_DINO, SAM
     from pipeline.errors import Pano3DError
@@ -220,15 +227,20 @@ def _compare(args: argparse.Namespace) -> int:
         dev_out, dev_s = _median_time(build(args.device), args.device, args.repeats)
         diff = max(_difference(a, b) for a, b in zip(cpu_out, dev_out))
         print(f"{name:<16} {diff:>12.3g} {cpu_s * 1e3:>10.1f} {dev_s * 1e3:>12.1f} {cpu_s / dev_s:>8.2f}x")
+
+    def transformers_model(weights, cls):
+        return lambda on: loading.load_model(weights, cls, on=on)
+
     models = [
-        ("grounding-dino", GROUNDING_DINO, "GroundingDinoForObjectDetection"),
-        ("sam", SAM, "SamModel"),
-        ("depth-anything", DEPTH_ANYTHING, "DepthAnythingForDepthEstimation"),
+        ("grounding-dino", transformers_model(GROUNDING_DINO, "GroundingDinoForObjectDetection")),
+        ("sam", transformers_model(SAM, "SamModel")),
+        ("depth-anything", transformers_model(DEPTH_ANYTHING, "DepthAnythingForDepthEstimation")),
+        ("horizonnet", lambda on: layout_loading.load(on=on)),
     ]
-    for name, weights, cls in models:
+    for name, load in models:
         try:
-            cpu_model = loading.load_model(weights, cls, on="cpu")
-            dev_model = loading.load_model(weights, cls, on=args.device)
+            cpu_model = load("cpu")
+            dev_model = load(args.device)
         except Pano3DError as exc:
             print(f"{name:<16} skipped: {exc}")
             continue
