@@ -277,6 +277,24 @@ def get(stage: str, name: str) -> Backend:
         raise KeyError(f"no backend {name!r} for stage {stage!r}; available: {known}") from None
 
 
+def warm(item: str, on: str) -> list[str]:
+    """Load on device `on`, into the loaders' per-process caches, the published models of
+    `item`: a backend ("segment.grounded-sam", `Backend.warm`) or a backend option
+    ("background.layout=horizon"); returns the weights loaded. Raises KeyError for an
+    unknown item and what a loader raises."""
+    stage, _, name = item.partition(".")
+    if "=" not in name:
+        return get(stage, name).warm(on)
+    for b in backends(stage):
+        for option, w in b.option_weights:
+            if option == name:
+                path = weight_path(w)
+                w.load(path, on=on)
+                return [str(path)] if w.check else []
+    known = ", ".join(f"{b.stage}.{o}" for b in backends() for o, _ in b.option_weights) or "none"
+    raise KeyError(f"no option {name!r} of stage {stage!r} loads weights; options that do: {known}")
+
+
 def learned_readiness() -> list[tuple[Backend, Availability]]:
     """Every backend that loads a published model, and whether it can run here: its
     packages importable (found, not imported), its device, and its weight folders

@@ -160,6 +160,19 @@ def test_a_present_model_is_ready_listed_and_checked_by_pano3d_models(models_dir
     )
 
 
+def test_a_worker_warms_the_option_once_and_its_jobs_reuse_it(models_dir, monkeypatch):
+    from worker.lifecycle import warm_models
+
+    save_checkpoint(tiny_net(), models_dir)
+    monkeypatch.setattr(loading, "_cache", {})  # a fresh process's cache
+    loaded = warm_models(["background.layout=horizon"])
+    assert loaded == {"background.layout=horizon": [str(models_dir / HORIZONNET.path)]}
+    (net,) = loading._cache.values()
+    assert loading.load(on="cpu") is net
+    with pytest.raises(KeyError, match="layout=horizon"):
+        registry.warm("background.layout=nope", "cpu")
+
+
 @pytest.mark.parametrize(
     ("content", "message"),
     [

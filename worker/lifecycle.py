@@ -51,7 +51,8 @@ def _preload(**_: object) -> None:
 
 
 def warm_models(names: list[str]) -> dict[str, list[str]]:
-    """Load the published models of the backends `names` ("stage.name") on device auto
+    """Load the published models of the backends or backend options `names` ("stage.name",
+    "stage.key=value": `pipeline.registry.warm`) on device auto
     (`pipeline.device`: the GPU when there is one) into this process's model caches,
     where the jobs' own loads find them (same folder, class and device); returns the
     folders loaded per backend. A backend that cannot load is logged and skipped: its
@@ -64,9 +65,8 @@ def warm_models(names: list[str]) -> dict[str, list[str]]:
 
     on = str(resolve_device("auto"))
     for item in names:
-        stage, _, name = item.partition(".")
         try:
-            loaded[item] = registry.get(stage, name).warm(on)
+            loaded[item] = registry.warm(item, on)
         except Exception:  # logged with its cause; the worker still serves every other job
             log.exception("warming %s on %s failed", item, on)
             continue

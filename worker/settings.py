@@ -41,6 +41,7 @@ class Settings(BaseModel):
     warm_backends: list[str] = Field(
         [],
         description="learned backends (stage.name, comma-separated: segment.grounded-sam,depth.depth-anything) "
+        "and backend options (background.layout=horizon) "
         "whose models each worker process loads after the fork, on device auto, and keeps for its jobs; "
         "empty (the default, a CPU worker): none",
     )
