@@ -111,9 +111,9 @@ def test_corners_are_peaks_apart_and_a_manhattan_room_gets_at_least_four():
 
 def test_a_peak_across_the_seam_suppresses_its_neighbour_on_the_other_side():
     prob = np.full(W, 0.01)
-    prob[[2, W - 3, 300, 600, 800]] = [0.9, 0.85, 0.8, 0.8, 0.8]
+    prob[[2, W - 3, W - 20, 300, 600]] = [0.9, 0.85, 0.8, 0.8, 0.8]
     found = corner_columns(prob, manhattan=True)
-    assert 2 in found and W - 3 not in found
+    assert 2 in found and W - 3 not in found and W - 20 in found  # 5 and 22 columns apart
 
 
 def test_too_few_corners_is_a_clear_error():

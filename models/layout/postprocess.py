@@ -14,7 +14,7 @@ The room, as the release's post-processing does it (re-implemented here):
 1. The ceiling's height: every column sees the floor boundary at distance r = h / tan(-lat_f)
    and the ceiling boundary at height r tan(lat_c) above the camera; the ratio of that to h
    is averaged over the columns between its quartiles (robust to clutter).
-2. Corners: the peaks of the corner probability (sigmoid of `cor`), at least PEAK_RADIUS
+2. Corners: the peaks of the corner probability (sigmoid of `cor`), more than PEAK_RADIUS
    of the width apart and above MIN_CORNER_PROB; fewer than four (Manhattan) or three
    (general) and the four strongest are taken regardless.
 3. Between two corners is one wall; its floor points (r (sin lon, cos lon)) fit it.
@@ -35,11 +35,13 @@ import numpy as np
 
 from pipeline.errors import Pano3DError
 
-#: Corners: at least this share of the width apart, and more likely than this.
-PEAK_RADIUS = 0.025
+#: Corners: peaks of a window 2.5 % of the width wide (the release's `r=0.05` of half the
+#: width: 26 columns at 1024), so none closer than half that to a stronger one, and more
+#: likely than MIN_CORNER_PROB.
+PEAK_RADIUS = 0.0125
 MIN_CORNER_PROB = 0.05
 #: Boundaries are kept at least this many rows of the network's input from the horizon
-#: and the poles (the release clips them the same way).
+#: and the poles (the release clips them likewise, to rows 1 .. H/2 - 1 and H/2 + 1 .. H - 2).
 CLIP_ROWS = 1
 #: Neighbouring general walls closer than this angle (degrees) are treated as parallel.
 PARALLEL_DEG = 10.0
