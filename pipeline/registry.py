@@ -201,7 +201,7 @@ class Backend:
             if str(getattr(section, key, None)) == value:
                 found = option_ready(w)
                 if not found.ok:
-                    return Availability(False, f"{option} needs {found.reason}")
+                    return Availability(False, f"{option} needs its weights: {found.reason}")
         return Availability(True)
 
     def warm(self, on: str) -> list[str]:
@@ -229,14 +229,11 @@ def import_attr(spec: str) -> Any:
 
 def option_ready(weights: ModelWeights) -> Availability:
     """Whether an option's weights are present (files only, as `ModelWeights.present`);
-    the reason names the path and how to fetch it."""
-    path = weight_path(weights)
-    found = weights.present(path)
+    the reason names the path, what is wrong with it and how to fetch it."""
+    found = weights.present(weight_path(weights))
     if found.ok:
         return found
-    return Availability(
-        False, f"{path} ({found.reason}; set {MODELS_DIR_ENV} or fetch it: `{weights.fetch_command()}`)"
-    )
+    return Availability(False, f"{found.reason} (set {MODELS_DIR_ENV} or fetch it: `{weights.fetch_command()}`)")
 
 
 def weight_path(weights: str | ModelWeights) -> Path:

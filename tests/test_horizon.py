@@ -137,7 +137,9 @@ def test_boundaries_become_the_room_at_the_given_camera_height(models_dir):
 
 def test_a_missing_model_is_refused_before_the_run_and_named(models_dir):
     config = PipelineConfig.model_validate({"background": {"layout": "horizon"}})
-    with pytest.raises(Pano3DError, match=r"layout=horizon needs .*resnet50_rnn__mp3d\.pth.*missing.*gdown --fuzzy"):
+    with pytest.raises(
+        Pano3DError, match=r"layout=horizon needs its weights: missing .*resnet50_rnn__mp3d\.pth .*gdown --fuzzy"
+    ):
         Pipeline(config).check_backends()
     ready = dict(registry.option_readiness())
     assert not ready["background.layout=horizon"].ok
