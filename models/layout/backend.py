@@ -17,6 +17,7 @@ The caller checks the layout and falls back to the classical estimate
 
 from __future__ import annotations
 
+import hashlib
 from typing import Any
 
 import cv2
@@ -29,15 +30,28 @@ from pipeline.background.layout import occlusion_mask, scale_of
 from pipeline.errors import Pano3DError
 from pipeline.scene import Layout
 
+#: The last panorama's prediction, by (panorama digest, model), with the model itself (so
+#: its id is not reused while the entry stands): the floor prior asks again for the same
+#: panorama when its first room misses the objects' floor contacts.
+_last: dict[tuple[str, int], tuple[Any, postprocess.Columns]] = {}
+
 
 def predict(rgb: np.ndarray, on: Any = "cpu") -> postprocess.Columns:
     """HorizonNet's `Columns` for an (H, 2H, 3) uint8 panorama, the model on device `on`."""
-    import torch
-
-    rgb = np.asarray(rgb)
+    rgb = np.ascontiguousarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[1] != 2 * rgb.shape[0]:
         raise Pano3DError(f"panorama must be (H, 2H, 3), got shape {rgb.shape}")
     net = loading.load(on=on)
+    key = (hashlib.blake2b(rgb.tobytes(), digest_size=16).hexdigest() + str(rgb.shape), id(net))
+    if key not in _last:
+        _last.clear()
+        _last[key] = (net, _run(net, rgb))
+    return _last[key][1]
+
+
+def _run(net: Any, rgb: np.ndarray) -> postprocess.Columns:
+    import torch
+
     rows, cols = INPUT_SIZE
     shrink = rgb.shape[0] > rows
     image = cv2.resize(rgb, (cols, rows), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_CUBIC)
