@@ -42,5 +42,5 @@ def save_checkpoint(net: HorizonNet, models_dir: Path, kwargs: dict | None = Non
     return path
 
 
-#: Half a degree below the horizon: a floor boundary there is a room 100 camera heights wide.
+#: Half a degree below the horizon: a floor boundary there puts the walls 115 camera heights away.
 FAR_FLOOR = math.radians(0.5)

@@ -113,6 +113,7 @@ def test_a_saved_tiny_model_loads_once_and_predicts_in_our_frame(models_dir):
     assert c.lon[0] == pytest.approx(-math.pi + math.pi / 1024) and c.lon[512] == pytest.approx(math.pi / 1024)
     assert (c.floor_lat < 0).all() and (c.ceiling_lat > 0).all()
     assert ((c.corner > 0) & (c.corner < 1)).all()
+    assert predict(_pano(), on="cpu") is c  # the same panorama again: no second forward pass
     # The same network on the same 1024 x 512 image: predict adds only the resize and the signs.
     image = torch.from_numpy(_pano(height=512)).permute(2, 0, 1)[None].float() / 255.0
     with torch.inference_mode():
