@@ -117,6 +117,35 @@ def test_the_depth_stage_falls_back_when_the_room_cuts_through_an_object(room_rg
     assert any("floor contacts lie outside" in w for w in out["inputs"].warnings)
 
 
+def test_a_box_room_asked_for_is_not_replaced_by_the_floor_priors_estimate(room_rgb, tmp_path):
+    """background.layout=box without depth: the floor prior keeps the estimated room's camera
+    height (the image's measurement) but hands no room on, so the background stage builds the
+    box the user asked for, at that height."""
+    import json
+
+    from pipeline.scene import Instance
+    from pipeline.stages.depth import floor_prior
+
+    H = room_rgb.shape[0]
+    mask = np.zeros(room_rgb.shape[:2], bool)
+    row = int(round(H * (0.5 + math.radians(35.0) / math.pi)))
+    mask[row - 8 : row, H - 6 : H + 6] = True
+    heights = {}
+    for layout in ("estimate", "box"):
+        inputs = SceneInputs(Panorama(room_rgb), [Instance("thing_0", "thing", mask=mask)])
+        state = PipelineState(inputs=inputs, camera_height=1.6, objects={"thing_0": ObjectResult("thing_0", "thing")})
+        config = PipelineConfig(background={"layout": layout})
+        out = floor_prior(state, StageContext("depth", config, tmp_path / layout, None, lambda *a: None, lambda: None))
+        heights[layout] = out["camera_height"]
+        summary = json.loads((tmp_path / layout / "depth" / "floor_prior.json").read_text())
+        if layout == "box":
+            assert "background" not in out
+            assert summary["layout"] == "none: background.layout=box builds the room"
+        else:
+            assert out["background"].layout.source != "box"
+    assert heights["box"] == heights["estimate"] != 1.6
+
+
 def test_the_ratio_prior_settles_what_the_image_leaves_open():
     """No evidence at all (a flat cost): the ceiling/camera ratio is the prior's median,
     not an end of the searched range."""

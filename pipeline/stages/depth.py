@@ -102,10 +102,20 @@ def _layout(
     )
 
 
+#: background.layout values whose room is the estimated one, which the floor prior hands on.
+ROOM_LAYOUTS = ("estimate", "horizon")
+
+
 def _floor_contacts(constraints: dict[str, ObjectPrior]) -> np.ndarray:
     """(K, 2) world x-y floor contacts of the objects standing on the floor."""
     xy = [p.contacts[:, :2] for p in constraints.values() if p.kind == "floor" and len(p.contacts)]
     return np.concatenate(xy) if xy else np.zeros((0, 2))
+
+
+def _no_layout(ctx: StageContext) -> str:
+    if not ctx.config.depth.layout:
+        return "none: depth.layout is off"
+    return f"none: background.layout={ctx.config.background.layout} builds the room"
 
 
 def floor_prior(state: PipelineState, ctx: StageContext) -> StageOutput:
@@ -137,6 +147,10 @@ def floor_prior(state: PipelineState, ctx: StageContext) -> StageOutput:
         placements[inst.name] = entry.placement if entry else placement_of(inst.label)
         sizes[inst.name] = np.asarray(entry.size, dtype=np.float64) if entry else typical_size(inst.label)
     constraints = prior(masks, height, placements, sizes)
+    if found is not None and ctx.config.background.layout not in ROOM_LAYOUTS:
+        # background.layout=box or given: the user overrides the estimated room, so only
+        # its camera height is kept; the background stage builds the room at that height.
+        found = None
     if found is not None:
         contacts = _floor_contacts(constraints)
         if check_layout(found.layout, contacts) is not None:
@@ -161,7 +175,7 @@ def floor_prior(state: PipelineState, ctx: StageContext) -> StageOutput:
     folder.mkdir(parents=True, exist_ok=True)
     summary = {
         "camera_height": height,
-        "layout": layout.source if layout is not None else "none: depth.layout is off",
+        "layout": layout.source if layout is not None else _no_layout(ctx),
         "objects": record,
     }
     (folder / "floor_prior.json").write_text(json.dumps(summary, indent=1))
