@@ -21,10 +21,12 @@ DEPTH_ANYTHING = ModelWeights(
     check="models.perception.depth:check",
 )
 BIG_LAMA = ModelWeights(
-    "big-lama/big-lama.pt",
+    "big-lama",
     "https://github.com/enesmsahin/simple-lama-inpainting/releases/download/v0.1.0/big-lama.pt",
     "Apache-2.0",
     check="models.generation.lama:check",
+    # TorchScript, or the LaMa repository's Lightning checkpoint (big-lama.zip, with config.yaml)
+    files=("big-lama.pt", "models/best.ckpt"),
 )
 PANORAMA_DIFFUSION = ModelWeights(
     "sd-t2i-360panoimage/sd-base",

@@ -79,6 +79,8 @@ class ModelWeights:
         models`` runs it on the CPU; a worker warms its models with it); imported only
         when called.
     subfolder: the part of the repository used, when only one is; `path` then ends with it.
+    files: for a folder whose library writes no index (LaMa's): the checkpoint files,
+        relative to it, any one of which makes it complete; `source` publishes the first.
     """
 
     path: str
@@ -86,28 +88,35 @@ class ModelWeights:
     licence: str
     check: str = ""
     subfolder: str = ""
+    files: tuple[str, ...] = ()
 
     def fetch_command(self) -> str:
         """The shell command that fetches it on a machine with internet, into the path expected
         here: `hf download` of a Hugging Face repository, `curl` of a file published at a URL."""
         target = self.path if Path(self.path).is_absolute() else f"${MODELS_DIR_ENV}/{self.path}"
         if self.source.startswith("https://"):
-            return f"curl -L --create-dirs -o {target} {self.source}"
+            into = f"{target}/{self.files[0]}" if self.files else target
+            return f"curl -L --create-dirs -o {into} {self.source}"
         if self.subfolder:
             return f"hf download {self.source} --include '{self.subfolder}/*' --local-dir {Path(target).parent}"
         return f"hf download {self.source} --local-dir {target}"
 
     def present(self, folder: Path) -> Availability:
         """Whether `folder` holds what its library saves, by files only, no model loaded
-        (`loads` loads it): a single checkpoint file is there and not empty; a folder has
-        its library's index (config.json of `save_pretrained`, model_index.json of a
-        diffusers pipeline, pipeline.json of TRELLIS) and .safetensors weights (below it,
-        for a pipeline's component folders)."""
+        (`loads` loads it): a single checkpoint file is there and not empty; a folder with
+        `files` holds one of them, not empty; any other folder has its library's index
+        (config.json of `save_pretrained`, model_index.json of a diffusers pipeline,
+        pipeline.json of TRELLIS) and .safetensors weights (below it, for a pipeline's
+        component folders)."""
         if folder.suffix in WEIGHT_FILE_SUFFIXES:
             ok = folder.is_file() and folder.stat().st_size > 0
             return Availability(True) if ok else Availability(False, f"missing {folder}")
         if not folder.is_dir():
             return Availability(False, f"missing {folder}")
+        if self.files:
+            if any((folder / f).is_file() and (folder / f).stat().st_size > 0 for f in self.files):
+                return Availability(True)
+            return Availability(False, f"{folder} has none of {', '.join(self.files)}")
         if not any((folder / index).is_file() for index in FOLDER_INDEXES):
             return Availability(False, f"{folder} has no config.json")
         if not any(folder.rglob("*.safetensors")):
@@ -197,7 +206,7 @@ class Backend:
         for option, w in self.option_weights:
             key, _, value = option.partition("=")
             path = weight_path(w)
-            if str(getattr(section, key, None)) == value and not path.exists():
+            if str(getattr(section, key, None)) == value and not w.present(path).ok:
                 return Availability(
                     False, f"{option} needs {path} (set {MODELS_DIR_ENV} or fetch it: `{w.fetch_command()}`)"
                 )

@@ -52,7 +52,7 @@ def test_panorama_is_2_to_1_at_the_size_the_model_allows(with_models):
 
 
 def test_panorama_has_no_seam(with_models):
-    pipe = diffusion.load()
+    pipe = diffusion.load(PANORAMA_DIFFUSION, "cpu")
     latents = torch.randn(1, 4, 16, 32, generator=torch.Generator().manual_seed(0))
     image = _image(pipe, latents)
     # Longitude is periodic: starting from the noise turned by a quarter, the panorama turns
@@ -80,6 +80,21 @@ def test_missing_model_names_the_folder_and_the_fetch(tmp_path, monkeypatch):
     monkeypatch.setenv(registry.MODELS_DIR_ENV, str(tmp_path))
     with pytest.raises(Pano3DError, match=r"no diffusers pipeline in .*sd-base.*hf download .* --include 'sd-base/\*'"):
         diffusion.generate("a room", 0, 64)
+
+
+def test_the_job_device_setting_picks_the_device(with_models, tmp_path, monkeypatch):
+    monkeypatch.setattr(diffusion, "_cache", {})
+    config = PipelineConfig.model_validate({"device": "cpu", "text": {"backend": "diffusion", "steps": 1}} | DETECT)
+    render_prompt(TextRequestInfo(prompt="a hall", seed=0, size=64), tmp_path / "scene", lambda _: None, config)
+    assert [key[2] for key in diffusion._cache] == ["cpu"]
+    (pipe,) = diffusion._cache.values()
+    assert pipe.unet.device.type == "cpu" and pipe.unet.dtype == torch.float32
+    if torch.cuda.is_available():
+        return  # the refusal is for machines without CUDA
+    cuda = config.model_copy(update={"device": "cuda"})
+    with pytest.raises(Pano3DError, match=r"device=cuda but torch sees no CUDA device.*device=cpu"):
+        render_prompt(TextRequestInfo(prompt="a hall", seed=0, size=64), tmp_path / "other", lambda _: None, cuda)
+    assert len(diffusion._cache) == 1
 
 
 def test_diffusion_needs_a_detecting_segmenter():

@@ -148,7 +148,14 @@ def render_prompt(
 
         from models.generation.diffusion import generate
 
-        rgb = generate(text.prompt, text.seed, text.size, steps=config.text.steps, guidance=config.text.guidance)
+        rgb = generate(
+            text.prompt,
+            text.seed,
+            text.size,
+            steps=config.text.steps,
+            guidance=config.text.guidance,
+            device=config.device,
+        )
         # Where a procedural scene folder has its panorama, which the job publishes as panorama.png.
         path = folder / "panoramas" / "pano.png"
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -14,6 +14,7 @@ downsampling allows.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from pathlib import Path
 from typing import Any
@@ -53,9 +54,10 @@ def wrap_longitude(module: Any) -> int:
     return n
 
 
-def load(weights: ModelWeights = PANORAMA_DIFFUSION, on: str | None = None) -> Any:
-    """The diffusers pipeline in `weights`' folder on `on` (default: CUDA when there is one,
-    in float16 there), its convolutions wrapped in longitude; cached per (folder, time, device)."""
+def load(weights: ModelWeights, on: Any) -> Any:
+    """The diffusers pipeline in `weights`' folder on torch device `on` (a torch.device or
+    its name; float16 on CUDA), its convolutions wrapped in longitude; cached per
+    (folder, time, device)."""
     import diffusers
     import torch
 
@@ -64,11 +66,13 @@ def load(weights: ModelWeights = PANORAMA_DIFFUSION, on: str | None = None) -> A
     index = folder / "model_index.json"
     if not index.is_file():
         raise Pano3DError(f"no diffusers pipeline in {folder} (no model_index.json; {weights.source}); {fetch}")
-    on = on or str(resolve_device("auto"))  # the job's device setting is not passed down here yet
-    key = (str(folder.resolve()), index.stat().st_mtime, on)
+    on = torch.device(on)
+    if on.type == "cuda" and on.index is None:
+        on = torch.device("cuda", torch.cuda.current_device())
+    key = (str(folder.resolve()), index.stat().st_mtime, str(on))
     with _lock:
         if key not in _cache:
-            dtype = torch.float16 if on == "cuda" else torch.float32
+            dtype = torch.float16 if on.type == "cuda" else torch.float32
             try:
                 pipe = diffusers.StableDiffusionPipeline.from_pretrained(
                     folder, local_files_only=True, dtype=dtype, safety_checker=None, requires_safety_checker=False
@@ -87,7 +91,7 @@ def load(weights: ModelWeights = PANORAMA_DIFFUSION, on: str | None = None) -> A
 def check(folder: Path, on: str = "cpu") -> None:
     """``pano3d models``' check (and a worker's warm-up): the folder loads as a pipeline
     on device `on`, into the cache."""
-    load(ModelWeights(str(folder.resolve()), PANORAMA_DIFFUSION.source, PANORAMA_DIFFUSION.licence), on=on)
+    load(dataclasses.replace(PANORAMA_DIFFUSION, path=str(folder.resolve())), on)
 
 
 def panorama_size(pipe: Any, size: int) -> tuple[int, int]:
@@ -98,11 +102,14 @@ def panorama_size(pipe: Any, size: int) -> tuple[int, int]:
     return height, 2 * height
 
 
-def generate(prompt: str, seed: int, size: int, steps: int = 30, guidance: float = 7.5) -> np.ndarray:
-    """(h, 2h, 3) uint8 equirectangular panorama for `prompt` (h: `panorama_size`), seeded."""
+def generate(
+    prompt: str, seed: int, size: int, steps: int = 30, guidance: float = 7.5, device: str = "auto"
+) -> np.ndarray:
+    """(h, 2h, 3) uint8 equirectangular panorama for `prompt` (h: `panorama_size`), seeded,
+    on the `device` setting's torch device (`pipeline.device`)."""
     import torch
 
-    pipe = load()
+    pipe = load(PANORAMA_DIFFUSION, resolve_device(device))
     height, width = panorama_size(pipe, size)
     generator = torch.Generator(device="cpu").manual_seed(seed)
     out = pipe(

@@ -11,8 +11,9 @@ The classical ones fill at a working resolution on a panorama padded across the 
 the fill and blend it into the full-resolution panorama inside the hole only:
 
 - `opencv`: OpenCV's Telea (fast marching) or Navier-Stokes inpainting.
-- `lama`: Big-LaMa (`models.generation.lama`, on the GPU when there is one), on the
-  panorama padded as a sphere (`sphere_pad`: across the seam and over the poles).
+- `lama`: Big-LaMa (`models.generation.lama`, on the run's `device`), on the panorama
+  padded as a sphere (`sphere_pad`: across the seam and over the poles), its pole caps
+  filled again on perspective tiles.
 - `structured`: each surface (floor, ceiling, every wall) is filled from its own
   visible pixels only, by a push-pull interpolation (a normalised image pyramid), so
   the floor never bleeds up a wall and a wall's colour and shading carry across the
@@ -149,12 +150,14 @@ def inpaint_structured(
     return blend(rgb, np.clip(filled, 0, 255).astype(np.uint8), hole)
 
 
-def inpaint_lama(rgb: np.ndarray, hole: np.ndarray, surfaces: np.ndarray | None, *, height: int = 256) -> np.ndarray:
+def inpaint_lama(
+    rgb: np.ndarray, hole: np.ndarray, surfaces: np.ndarray | None, *, height: int = 256, device: str = "auto"
+) -> np.ndarray:
     """`lama` inpainter: Big-LaMa from `$PANO3D_MODELS_DIR` (`models.generation.lama`,
-    imported only when chosen)."""
+    imported only when chosen) on the `device` setting's torch device."""
     from models.generation.lama import inpaint_lama as run
 
-    return run(rgb, hole, surfaces, height=height)
+    return run(rgb, hole, surfaces, height=height, device=device)
 
 
 INPAINTERS: dict[str, Callable[..., np.ndarray]] = {
@@ -172,9 +175,11 @@ def inpaint(
     backend: str = "structured",
     height: int = 256,
     method: str = "telea",
+    device: str = "auto",
 ) -> np.ndarray:
     """Fill `hole` ((H, 2H) bool, already dilated) in the (H, 2H, 3) uint8 panorama with
-    the named backend at working height `height`; method: telea or ns (opencv only)."""
+    the named backend at working height `height`; method: telea or ns (opencv only);
+    device: the run's `device` setting (lama only: the others run on the CPU)."""
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[1] != 2 * rgb.shape[0] or rgb.dtype != np.uint8:
         raise Pano3DError(f"panorama to inpaint must be (H, 2H, 3) uint8, got {rgb.shape} {rgb.dtype}")
@@ -187,4 +192,6 @@ def inpaint(
         return rgb.copy()
     if backend == "opencv":
         return inpaint_opencv(rgb, hole, surfaces, height=height, method=method)
+    if backend == "lama":
+        return inpaint_lama(rgb, hole, surfaces, height=height, device=device)
     return INPAINTERS[backend](rgb, hole, surfaces, height=height)

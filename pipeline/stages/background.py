@@ -114,7 +114,13 @@ def classical(state: PipelineState, ctx: StageContext) -> StageOutput:
     hole = occlusion_mask(masks, pano.rgb.shape[:2], cfg.mask_dilation)
     _, surfaces = layout_depth(layout, pano.height)
     inpainted = inpaint(
-        pano.rgb, hole, surfaces, backend=cfg.inpaint, height=cfg.working_height, method=cfg.inpaint_method
+        pano.rgb,
+        hole,
+        surfaces,
+        backend=cfg.inpaint,
+        height=cfg.working_height,
+        method=cfg.inpaint_method,
+        device=ctx.config.device,
     )
     ctx.check_cancel()
     ctx.report(0.5, "background Gaussians")
