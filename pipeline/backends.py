@@ -4,7 +4,10 @@ Each entry names its factory as "module:attribute" so that importing this file l
 nothing heavy. Later modules add their backends here, one block per stage.
 """
 
-from pipeline.registry import Backend, ModelWeights, register
+import os
+from pathlib import Path
+
+from pipeline.registry import Availability, Backend, ModelWeights, register
 
 # --- published models (docs/models.md): folders under $PANO3D_MODELS_DIR ---------------
 GROUNDING_DINO = ModelWeights(
@@ -36,12 +39,53 @@ PANORAMA_DIFFUSION = ModelWeights(
     subfolder="sd-base",
 )
 TRELLIS_IMAGE_LARGE = ModelWeights("trellis-image-large", "microsoft/TRELLIS-image-large", "MIT")
-HUNYUAN3D = ModelWeights(
-    "hunyuan3d-2/hunyuan3d-dit-v2-0",
-    "tencent/Hunyuan3D-2",
-    "Tencent Hunyuan 3D 2.0 Community License (not licensed in the EU, UK and South Korea)",
-    subfolder="hunyuan3d-dit-v2-0",
+AMODAL3R = ModelWeights(
+    "amodal3r",
+    "Sm0kyWu/Amodal3R",
+    "CC-BY-4.0 (Hugging Face card; the GitHub repository has no licence file)",
 )
+_HUNYUAN_LICENCE = "Tencent Hunyuan 3D 2.0 Community License (not licensed in the EU, UK and South Korea)"
+HUNYUAN3D = ModelWeights(
+    "hunyuan3d-2/hunyuan3d-dit-v2-0", "tencent/Hunyuan3D-2", _HUNYUAN_LICENCE, subfolder="hunyuan3d-dit-v2-0"
+)
+#: Hunyuan3D-2's texture stage (multiview paint and delighting models, diffusers folders).
+HUNYUAN3D_PAINT = ModelWeights(
+    "hunyuan3d-2/hunyuan3d-paint-v2-0",
+    "tencent/Hunyuan3D-2",
+    _HUNYUAN_LICENCE,
+    subfolder="hunyuan3d-paint-v2-0",
+    files=("model_index.json",),
+)
+HUNYUAN3D_DELIGHT = ModelWeights(
+    "hunyuan3d-2/hunyuan3d-delight-v2-0",
+    "tencent/Hunyuan3D-2",
+    _HUNYUAN_LICENCE,
+    subfolder="hunyuan3d-delight-v2-0",
+    files=("model_index.json",),
+)
+
+
+def dinov2_in_torch_hub() -> Availability:
+    """TRELLIS and Amodal3R load their image encoder (DINOv2 ViT-L/14 with registers)
+    through torch.hub when they load; nothing is downloaded at run time, so the hub cache
+    must hold it (model_apis.md 1.3)."""
+    home = os.environ.get("TORCH_HOME") or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "torch"
+    hub = Path(home) / "hub"
+    needed = [
+        hub / "facebookresearch_dinov2_main" / "hubconf.py",
+        hub / "checkpoints" / "dinov2_vitl14_reg4_pretrain.pth",
+    ]
+    missing = [str(p) for p in needed if not p.is_file()]
+    if missing:
+        return Availability(
+            False,
+            f"missing DINOv2 in the torch hub cache: {', '.join(missing)}; on a machine with internet run "
+            "`python -c \"import torch; torch.hub.load('facebookresearch/dinov2', 'dinov2_vitl14_reg')\"` "
+            f"and copy its {hub} here (or set TORCH_HOME)",
+        )
+    return Availability(True)
+
+
 #: Weights of the `text.backend` values (text-to-scene makes the inputs: it is no stage).
 TEXT_WEIGHTS: tuple[tuple[str, ModelWeights], ...] = (("diffusion", PANORAMA_DIFFUSION),)
 
@@ -119,6 +163,7 @@ register(
         "cached per crop and seed, the library ranked behind it and standing in where it fails "
         "(models/generation/image_to_3d.py, docs/models.md)",
         "models.generation.image_to_3d:trellis",
+        probe=dinov2_in_torch_hub,
         device="cuda",
         modules=("trellis", "spconv", "embreex", "scipy"),
         weights=(TRELLIS_IMAGE_LARGE,),
@@ -127,13 +172,29 @@ register(
 register(
     Backend(
         "generate",
+        "amodal3r",
+        "learned: Amodal3R (TRELLIS fork for occluded objects) on each crop's RGB with its visibility mask "
+        "(the objects in front marked occluded), mesh + Gaussians as TRELLIS; cached per crop, mask and seed, "
+        "the library ranked behind it and standing in where it fails (models/generation/image_to_3d.py)",
+        "models.generation.image_to_3d:amodal3r",
+        probe=dinov2_in_torch_hub,
+        device="cuda",
+        modules=("amodal3r", "spconv", "embreex", "scipy"),
+        weights=(AMODAL3R,),
+    )
+)
+register(
+    Backend(
+        "generate",
         "hunyuan3d",
-        "learned: Hunyuan3D-2 shape (hy3dgen) on each crop's RGBA, cached per crop and seed, the library "
-        "ranked behind it and standing in where it fails (models/generation/image_to_3d.py, docs/models.md)",
+        "learned: Hunyuan3D-2 shape (hy3dgen) on each crop's RGBA, textured by hy3dgen.texgen where it runs, "
+        "cached per crop and seed, the library ranked behind it and standing in where it fails "
+        "(models/generation/image_to_3d.py, docs/models.md)",
         "models.generation.image_to_3d:hunyuan3d",
         device="cuda",
         modules=("hy3dgen", "embreex", "scipy"),
         weights=(HUNYUAN3D,),
+        optional_weights=(HUNYUAN3D_PAINT, HUNYUAN3D_DELIGHT),
     )
 )
 

@@ -154,6 +154,8 @@ class Backend:
     option_weights: (option, weights) pairs: weights loaded only when the stage's config
         sets that option ("inpaint=lama"); checked before a run that sets it, and listed by
         ``pano3d models``.
+    optional_weights: weights it uses when they are there and runs without (a texture
+        stage); listed by ``pano3d models``, never required.
     """
 
     stage: str
@@ -165,6 +167,7 @@ class Backend:
     modules: tuple[str, ...] = ()
     weights: tuple[str | ModelWeights, ...] = ()
     option_weights: tuple[tuple[str, ModelWeights], ...] = ()
+    optional_weights: tuple[ModelWeights, ...] = ()
 
     def available(self) -> Availability:
         try:

@@ -1,22 +1,35 @@
-"""Image-to-3D generators (`generate.backend=trellis`, `hunyuan3d`): the crop's
-`view.rgba` (object centred, background transparent) to an asset in the local frame.
+"""Image-to-3D generators (`generate.backend=trellis`, `amodal3r`, `hunyuan3d`): the
+crop's `view.rgba` (object centred, background transparent) to an asset in the local frame.
 
-Each model's package is imported only when its backend runs (TRELLIS is installed from
-its repository, Hunyuan3D-2 as `hy3dgen`); their registrations declare the packages and
-weights so `pano3d info` / `pano3d models` say what is missing. What this module adds,
-and what the suite tests on stand-ins of the packages' output types:
+Each model's package is imported only when its backend runs (TRELLIS and Amodal3R are
+installed from their repositories, Hunyuan3D-2 as `hy3dgen`); their registrations declare
+the packages and weights so `pano3d info` / `pano3d models` say what is missing. Models
+load once per stage run on the job's `device` setting (`ctx.device`). What this module
+adds, and what the suite tests on stand-ins of the packages' output types:
 
 - **Frames** (../shared/docs/model_apis.md section 1.8): TRELLIS decodes into the unit
   cube [-0.5, 0.5]^3 with +Z up and an arbitrary yaw (the aligner estimates the yaw:
   the asset's front is only nominal); its mesh is taken as is (+Z up) and its
   Gaussians (`get_xyz`, `get_scaling`, `get_rotation` w-first, `get_opacity`,
   `get_features` SH DC) go through the same similarity (`transform_gaussians`).
+  Amodal3R (a TRELLIS fork, model_apis.md 1.13) has TRELLIS' output types and frame.
   Hunyuan3D-2's shape pipeline returns a `trimesh.Trimesh`, taken as glTF axes (+Y up,
-  front +Z) like its exported GLBs (not checked against a run here).
+  front +Z) like its exported GLBs (not checked against a run here); its texture
+  pipeline's UV texture becomes vertex colours.
+- **Occlusion**: TRELLIS and Hunyuan3D-2 get the crop with everything but the object
+  transparent (occluders included). Amodal3R also gets its three-level visibility mask
+  (`amodal_mask`: 255 background, 188 visible, 0 occluded), the occluded pixels being the
+  other instances in front of this one (`occluded_in_view`).
+- **Texture** (Hunyuan3D-2): `hy3dgen.texgen`'s paint pipeline runs after the shape when
+  it imports (it needs compiled rasterizer extensions) and its two models are in
+  `$PANO3D_MODELS_DIR`; otherwise the asset is the untextured shape and each object says
+  why in a warning.
 - **Cache**: every generated asset is stored under $PANO3D_CACHE/generated/<model>/ by
-  (sha256 of the crop, model, seed), so a resumed job does not generate it again.
+  (sha256 of what the model is given: the crop, and its visibility mask for Amodal3R;
+  the model; the seed), so a resumed job does not generate it again, nor load the model.
 - **Fallback**: the library ranks every object too; an object whose generation fails
-  gets the library's candidates, with a warning naming the failure. A generated asset
+  gets the library's candidates, with a warning naming the failure (a model that fails
+  to load is tried once per stage run, then every object falls back). A generated asset
   comes first, the library's candidates after it (for `generate.top_k`).
 """
 
@@ -29,6 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import trimesh
 
@@ -36,6 +50,8 @@ from pipeline.assets import normalize_to_local_frame
 from pipeline.assets.frame import local_frame_transform
 from pipeline.errors import Pano3DError
 from pipeline.generators.cache import cache_root
+from pipeline.geometry import PinholeCamera
+from pipeline.geometry.crop import crop_sample_map
 from pipeline.geometry.gaussians import Gaussians, transform_gaussians
 from pipeline.registry import ModelWeights, weight_path
 from pipeline.scene import Asset, CropView, ObjectResult
@@ -61,13 +77,14 @@ def to_local(mesh: trimesh.Trimesh, up: str, front: str | None) -> tuple[trimesh
     return local, local_frame_transform(mesh.vertices, up, front)
 
 
-def trellis_asset(outputs: dict[str, list[Any]]) -> Asset:
-    """Asset from `TrellisImageTo3DPipeline.run(..., formats=["mesh", "gaussian"])`'s dict:
-    the first sample's mesh (vertex colours from `vertex_attrs[:, :3]` when given) and
-    Gaussians, both in the local frame (module docstring)."""
+def trellis_asset(outputs: dict[str, list[Any]], name: str = "trellis") -> Asset:
+    """Asset from `TrellisImageTo3DPipeline.run(..., formats=["mesh", "gaussian"])`'s dict
+    (or Amodal3R's `run_multi_image`, `name` "amodal3r"): the first sample's mesh (vertex
+    colours from `vertex_attrs[:, :3]` when given) and Gaussians, both in the local frame
+    (module docstring)."""
     result = outputs["mesh"][0]
     if not getattr(result, "success", True):
-        raise Pano3DError("TRELLIS decoded an empty mesh for this crop")
+        raise Pano3DError(f"{name} decoded an empty mesh for this crop")
     vertices, faces = _numpy(result.vertices), _numpy(result.faces).astype(np.int64)
     colours = None
     if getattr(result, "vertex_attrs", None) is not None:
@@ -86,31 +103,86 @@ def trellis_asset(outputs: dict[str, list[Any]]) -> Asset:
             sh_rest=np.zeros((len(_numpy(g.get_xyz)), 0, 3)),
         )
         gaussians = transform_gaussians(native, T)
-    return Asset(source="trellis:generated", mesh=local, gaussians=gaussians, score=1.0)
+    return Asset(source=f"{name}:generated", mesh=local, gaussians=gaussians, score=1.0)
 
 
 def hunyuan_asset(mesh: trimesh.Trimesh) -> Asset:
-    """Asset from the `trimesh.Trimesh` Hunyuan3D-2's shape pipeline returns (glTF axes)."""
+    """Asset from the `trimesh.Trimesh` Hunyuan3D-2's shape (or texture) pipeline returns
+    (glTF axes); a UV texture is sampled into vertex colours."""
+    if isinstance(mesh.visual, trimesh.visual.TextureVisuals):
+        mesh = trimesh.Trimesh(
+            mesh.vertices, mesh.faces, vertex_colors=mesh.visual.to_color().vertex_colors, process=False
+        )
     local, _ = to_local(mesh, up="+y", front="+z")
     return Asset(source="hunyuan3d:generated", mesh=local, score=1.0)
 
 
 @dataclass(frozen=True)
+class Crop:
+    """What a model is given for one object: `rgba` (h, w, 4) uint8 (`CropView.rgba`) and,
+    for a model that takes it, `occluded` (h, w) bool: pixels of objects in front of it."""
+
+    rgba: np.ndarray
+    occluded: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
 class ImageTo3D:
-    """One image-to-3D model: its weights, how to load them and how to run one crop."""
+    """One image-to-3D model: its weights, how to load them on a torch device and how to
+    run one crop; amodal: whether it takes the crop's occluded pixels."""
 
     name: str
     weights: ModelWeights
-    load: Callable[[Path], Any]
-    run: Callable[[Any, np.ndarray, int], Asset]
+    load: Callable[[Path, Any], Any]
+    run: Callable[[Any, Crop, int], Asset]
+    amodal: bool = False
 
 
-def crop_key(view: CropView, model: str, seed: int) -> str:
-    """sha256 of the crop's RGBA pixels and shape, the model and the seed (hex, 32 characters)."""
-    rgba = np.ascontiguousarray(view.rgba)
+def crop_key(crop: Crop, model: str, seed: int) -> str:
+    """sha256 of the crop's RGBA pixels and shape (and its occluded pixels when given),
+    the model and the seed (hex, 32 characters)."""
+    rgba = np.ascontiguousarray(crop.rgba)
     h = hashlib.sha256(f"{model}:{seed}:{rgba.shape}".encode())
     h.update(rgba.tobytes())
+    if crop.occluded is not None:
+        h.update(b"occluded:" + np.packbits(np.asarray(crop.occluded, bool)).tobytes())
     return h.hexdigest()[:32]
+
+
+def _nearness(mask: np.ndarray, depth: np.ndarray | None) -> float:
+    """How near an instance is (larger: nearer): minus its median ray length where the
+    depth measures it, else its lowest row (objects stand on the floor: the lower the
+    contact, the nearer)."""
+    if depth is not None:
+        inside = depth[mask & np.isfinite(depth) & (depth > 0)]
+        if len(inside):
+            return -float(np.median(inside))
+    rows = np.flatnonzero(mask.any(axis=1))
+    return float(rows[-1]) if len(rows) else -np.inf
+
+
+def occluded_in_view(state: PipelineState, name: str, camera: PinholeCamera) -> np.ndarray:
+    """(h, w) bool on `camera` (a crop's): the pixels of the other instances nearer than
+    `name` (`_nearness`, compared only when both measure the same way)."""
+    masks = {i.name: np.asarray(i.mask, bool) for i in state.inputs.instances if i.mask is not None}
+    H = next(iter(masks.values())).shape[0]
+    depth = state.depth if state.depth is not None and state.depth.shape == (H, 2 * H) else None
+    mine = _nearness(masks[name], depth)
+    front = np.zeros((H, 2 * H), bool)
+    for other, mask in masks.items():
+        if other != name and _nearness(mask, depth) > mine:
+            front |= mask
+    map_x, map_y = crop_sample_map(camera, H)
+    return cv2.remap(front.view(np.uint8), map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_WRAP) > 0
+
+
+def amodal_mask(visible: np.ndarray, occluded: np.ndarray) -> np.ndarray:
+    """(h, w) uint8 visibility mask in Amodal3R's levels: 188 the object's visible
+    pixels, 0 the pixels hidden by objects in front, 255 the background."""
+    out = np.full(visible.shape, 255, np.uint8)
+    out[occluded & ~visible] = 0
+    out[visible] = 188
+    return out
 
 
 def _save(asset: Asset, path: Path) -> None:
@@ -140,14 +212,14 @@ def _load(path: Path, source: str) -> Asset:
     return Asset(source=source, mesh=mesh, gaussians=gaussians, score=1.0)
 
 
-def generate_cached(model: ImageTo3D, view: CropView, seed: int, cache: Path, loaded: Callable[[], Any]) -> Asset:
+def generate_cached(model: ImageTo3D, crop: Crop, seed: int, cache: Path, loaded: Callable[[], Any]) -> Asset:
     """The model's asset for the crop: from `cache` when this (crop, model, seed) was made
-    before, else generated by `model.run(loaded(), view.rgba, seed)` and stored; its
-    source is "<model>:<crop key>"."""
-    key = crop_key(view, model.name, seed)
+    before, else generated by `model.run(loaded(), crop, seed)` and stored; its source is
+    "<model>:<crop key>"."""
+    key = crop_key(crop, model.name, seed)
     path = cache / "generated" / model.name / f"{key}.npz"
     if not path.is_file():
-        _save(model.run(loaded(), np.asarray(view.rgba), seed), path)
+        _save(model.run(loaded(), crop, seed), path)
     # Read back even when just made, so a fresh asset and a cached one are the same.
     return _load(path, f"{model.name}:{key}")
 
@@ -156,55 +228,132 @@ def run_generator(model: ImageTo3D, state: PipelineState, ctx: StageContext) -> 
     """The generate stage with `model` first and the library behind it, per object (module docstring)."""
     cfg = ctx.config.generate
     cache = cache_root(cfg.cache_dir)
+    on = ctx.device  # the device setting's errors (no CUDA here) are the job's, not one object's
     lock = threading.RLock()  # one model per process, one call at a time (the models seed global RNGs)
     pipelines: list[Any] = []
+    failed: list[Exception] = []
 
     def loaded() -> Any:
+        if failed:  # loading failed for an earlier object: it would fail again
+            raise failed[0]
         if not pipelines:
-            pipelines.append(model.load(weight_path(model.weights)))
+            try:
+                pipelines.append(model.load(weight_path(model.weights), on))
+            except Exception as exc:
+                failed.append(exc)
+                raise
         return pipelines[0]
 
     def first(obj: ObjectResult, view: CropView, library: Callable[[], list[Asset]]) -> list[Asset]:
         try:
             with lock:
-                asset = generate_cached(model, view, ctx.config.seed, cache, loaded)
+                occluded = occluded_in_view(state, obj.name, view.rgba_camera) if model.amodal else None
+                asset = generate_cached(model, Crop(np.asarray(view.rgba), occluded), ctx.config.seed, cache, loaded)
         except Exception as exc:  # whatever the model raised for this crop: the library stands in
             obj.warnings.append(
                 f"{model.name} could not generate this object ({type(exc).__name__}: {exc}); "
                 "the library's asset stands in"
             )
             return library()
+        note = getattr(pipelines[0], "note", "") if pipelines else ""
+        if note:
+            obj.warnings.append(f"{model.name}: {note}")
         return [asset, *library()]
 
     return run_library(state, ctx, first=first)
 
 
-def _trellis_load(folder: Path) -> Any:
+def _trellis_load(folder: Path, on: Any) -> Any:
     from trellis.pipelines import TrellisImageTo3DPipeline
 
     pipe = TrellisImageTo3DPipeline.from_pretrained(str(folder))
-    pipe.cuda()
+    pipe.to(on)
     return pipe
 
 
-def _trellis_run(pipe: Any, rgba: np.ndarray, seed: int) -> Asset:
+def _trellis_run(pipe: Any, crop: Crop, seed: int) -> Asset:
     from PIL import Image
 
     # RGBA with a transparent background: TRELLIS' preprocessing then skips rembg (model_apis.md 1.7).
-    return trellis_asset(pipe.run(Image.fromarray(rgba, "RGBA"), seed=seed, formats=["mesh", "gaussian"]))
+    return trellis_asset(pipe.run(Image.fromarray(crop.rgba, "RGBA"), seed=seed, formats=["mesh", "gaussian"]))
 
 
-def _hunyuan_load(folder: Path) -> Any:
+def _amodal3r_load(folder: Path, on: Any) -> Any:
+    from amodal3r.pipelines import Amodal3RImageTo3DPipeline
+
+    pipe = Amodal3RImageTo3DPipeline.from_pretrained(str(folder))
+    pipe.to(on)
+    return pipe
+
+
+def _amodal3r_run(pipe: Any, crop: Crop, seed: int) -> Asset:
+    from PIL import Image
+
+    assert crop.occluded is not None  # the stage computes it for an amodal model
+    mask = amodal_mask(crop.rgba[..., 3] > 127, crop.occluded)
+    # run_multi_image even for one view: its run() calls a preprocess_image the class lacks
+    # (model_apis.md 1.13); it zeroes the occluded and background pixels of the RGB itself.
+    outputs = pipe.run_multi_image(
+        [Image.fromarray(np.ascontiguousarray(crop.rgba[..., :3]), "RGB")],
+        [Image.fromarray(mask, "L")],
+        seed=seed,
+        formats=["mesh", "gaussian"],
+    )
+    return trellis_asset(outputs, "amodal3r")
+
+
+@dataclass(frozen=True)
+class HunyuanPipelines:
+    """Hunyuan3D-2's shape pipeline, its texture pipeline (None when it cannot run here)
+    and, then, why (the objects' note)."""
+
+    shape: Any
+    paint: Any | None
+    note: str = ""
+
+
+def _hunyuan_paint(on: Any) -> tuple[Any | None, str]:
+    """The texture pipeline on device `on`, or None and why not."""
+    from pipeline.backends import HUNYUAN3D_DELIGHT, HUNYUAN3D_PAINT
+
+    missing = [w for w in (HUNYUAN3D_PAINT, HUNYUAN3D_DELIGHT) if not w.present(weight_path(w)).ok]
+    if missing:
+        fetch = "; ".join(f"`{w.fetch_command()}`" for w in missing)
+        return None, f"shape only, untextured: no texture model at {weight_path(missing[0])} (fetch: {fetch})"
+    try:
+        from hy3dgen.texgen.pipelines import Hunyuan3DPaintPipeline, Hunyuan3DTexGenConfig
+    except ImportError as exc:
+        return None, (
+            f"shape only, untextured: hy3dgen.texgen does not import ({exc}); it needs the "
+            "custom_rasterizer and differentiable_renderer extensions of the Hunyuan3D-2 repository built"
+        )
+    # The config, not from_pretrained: that one looks the folders up in ~/.cache/hy3dgen or on the Hub.
+    config = Hunyuan3DTexGenConfig(str(weight_path(HUNYUAN3D_DELIGHT)), str(weight_path(HUNYUAN3D_PAINT)))
+    config.device = str(on)
+    return Hunyuan3DPaintPipeline(config), ""
+
+
+def _hunyuan_load(folder: Path, on: Any) -> HunyuanPipelines:
+    import torch
     from hy3dgen.shapegen import Hunyuan3DDiTFlowMatchingPipeline
 
-    return Hunyuan3DDiTFlowMatchingPipeline.from_pretrained(str(folder.parent), subfolder=folder.name)
+    dtype = torch.float16 if torch.device(on).type == "cuda" else torch.float32
+    shape = Hunyuan3DDiTFlowMatchingPipeline.from_pretrained(
+        str(folder.parent), subfolder=folder.name, device=str(on), dtype=dtype
+    )
+    paint, note = _hunyuan_paint(on)
+    return HunyuanPipelines(shape, paint, note)
 
 
-def _hunyuan_run(pipe: Any, rgba: np.ndarray, seed: int) -> Asset:
+def _hunyuan_run(pipes: HunyuanPipelines, crop: Crop, seed: int) -> Asset:
     import torch
     from PIL import Image
 
-    return hunyuan_asset(pipe(image=Image.fromarray(rgba, "RGBA"), generator=torch.manual_seed(seed))[0])
+    image = Image.fromarray(crop.rgba, "RGBA")
+    mesh = pipes.shape(image=image, generator=torch.manual_seed(seed))[0]
+    if pipes.paint is not None:
+        mesh = pipes.paint(mesh, image=image)
+    return hunyuan_asset(mesh)
 
 
 def trellis(state: PipelineState, ctx: StageContext) -> StageOutput:
@@ -212,6 +361,14 @@ def trellis(state: PipelineState, ctx: StageContext) -> StageOutput:
     from pipeline.backends import TRELLIS_IMAGE_LARGE
 
     return run_generator(ImageTo3D("trellis", TRELLIS_IMAGE_LARGE, _trellis_load, _trellis_run), state, ctx)
+
+
+def amodal3r(state: PipelineState, ctx: StageContext) -> StageOutput:
+    """`generate.backend=amodal3r`."""
+    from pipeline.backends import AMODAL3R
+
+    model = ImageTo3D("amodal3r", AMODAL3R, _amodal3r_load, _amodal3r_run, amodal=True)
+    return run_generator(model, state, ctx)
 
 
 def hunyuan3d(state: PipelineState, ctx: StageContext) -> StageOutput:

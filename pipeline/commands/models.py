@@ -23,8 +23,8 @@ def add_parser(sub) -> None:
 
 
 def model_rows(load: bool = True) -> list[dict]:
-    """One row per (backend, weights) of every registered backend (or backend option, or
-    text backend) that declares weights."""
+    """One row per (backend, weights) of every registered backend (or backend option,
+    optional weights, or text backend) that declares weights."""
     from pipeline import registry
     from pipeline.backends import TEXT_WEIGHTS
 
@@ -32,7 +32,9 @@ def model_rows(load: bool = True) -> list[dict]:
     listed = [
         (b.stage, name, b.device, w)
         for b in registry.backends()
-        for name, w in [(b.name, w) for w in b.weights] + [(f"{b.name} {o}", w) for o, w in b.option_weights]
+        for name, w in [(b.name, w) for w in b.weights]
+        + [(f"{b.name} {o}", w) for o, w in b.option_weights]
+        + [(f"{b.name} (optional)", w) for w in b.optional_weights]
     ] + [("text", name, "any", w) for name, w in TEXT_WEIGHTS]
     rows = []
     for stage, name, dev, w in listed:

@@ -16,7 +16,7 @@ Backends:
 - `upload`: the user's mesh for the instance (`SceneInputs.assets`, by instance
   name); instances without one use `library`;
 - `library-label`: the first library assets whose label matches, without ranking;
-- `trellis`, `hunyuan3d` (GPU, `models/generation/image_to_3d.py`): the model's asset
+- `trellis`, `amodal3r`, `hunyuan3d` (GPU, `models/generation/image_to_3d.py`): the model's asset
   from the crop first, the library's ranked candidates behind it (`run_library`'s
   `first`), the library alone for an object the model fails on.
 
