@@ -233,6 +233,12 @@ def test_a_checkpoint_that_does_not_fit_names_the_weights(lama_checkpoint):
     (lama_checkpoint / "config.yaml").write_text(TINY.replace("enable_lfu: false", "enable_lfu: true", 1))
     with pytest.raises(Pano3DError, match="enable_lfu=True, which is not built here"):
         inpaint(np.zeros((H, 2 * H, 3), np.uint8), hole, None, backend="lama", height=H)
+    (lama_checkpoint / "config.yaml").write_text(TINY.replace("init_conv_kwargs.ratio_gout", "init_conv_kwargs.nope"))
+    with pytest.raises(Pano3DError, match="not a LaMa config with a readable generator section.*nope"):
+        inpaint(np.zeros((H, 2 * H, 3), np.uint8), hole, None, backend="lama", height=H)
+    (lama_checkpoint / "config.yaml").write_text(TINY.replace("ffc_resnet", "pix2pixhd_global"))
+    with pytest.raises(Pano3DError, match="kind 'pix2pixhd_global'; only LaMa's ffc_resnet"):
+        inpaint(np.zeros((H, 2 * H, 3), np.uint8), hole, None, backend="lama", height=H)
 
 
 #: Big-LaMa's generator as we derived it from advimman/lama (saicinpainting/training/
@@ -279,3 +285,30 @@ def test_the_big_lama_config_has_the_checkpoints_key_names_and_shapes():
     assert not any("convg2l" in k for k in state if k.startswith(("generator.model.1.", "generator.model.4.")))
     params = sum(p.numel() for p in model.parameters())
     assert 50e6 < params < 52e6, params  # "Big LaMa ... 51M parameters" (LaMa paper, table 1)
+
+
+def test_the_background_stage_passes_the_job_device_to_lama(lama, monkeypatch):
+    from pathlib import Path
+
+    from pipeline.scene import Instance, Panorama, SceneInputs
+    from pipeline.stages.background import classical
+    from pipeline.stages.base import PipelineState, StageContext
+
+    monkeypatch.setattr(lama_module, "_cache", {})
+    rgb = np.full((H, 2 * H, 3), 128, np.uint8)
+    mask = np.zeros((H, 2 * H), bool)
+    mask[30:40, 60:70] = True
+    rgb[mask] = 250
+    state = PipelineState(inputs=SceneInputs(Panorama(rgb), [Instance("chair_0", "chair", mask=mask)]))
+    for device in ("cpu", "cuda"):
+        config = PipelineConfig.model_validate(
+            {"device": device, "background": {"backend": "classical", "inpaint": "lama", "layout": "box"}}
+        )
+        ctx = StageContext("background", config, Path("."), None, lambda *a: None, lambda: None)
+        if device == "cuda" and not torch.cuda.is_available():
+            with pytest.raises(Pano3DError, match="device=cuda but torch sees no CUDA device"):
+                classical(state, ctx)
+            continue
+        inpainted = classical(state, ctx)["background"].inpainted
+        assert inpainted[35, 65].max() < 200  # the object is gone
+        assert str(lama_module._device(device)) in [key[2] for key in lama_module._cache]

@@ -26,7 +26,7 @@ squeeze-excitation or output FFC; a config asking for them is refused.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -59,9 +59,14 @@ class LamaConfig:
         import yaml
 
         try:
-            gen = yaml.safe_load(path.read_text())["generator"]
-        except (OSError, yaml.YAMLError, KeyError, TypeError) as exc:
-            raise Pano3DError(f"{path} is not a LaMa config with a generator section ({exc})") from None
+            return cls._from_section(path, yaml.safe_load(path.read_text())["generator"])
+        except (OSError, yaml.YAMLError, KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise Pano3DError(
+                f"{path} is not a LaMa config with a readable generator section ({type(exc).__name__}: {exc})"
+            ) from None
+
+    @classmethod
+    def _from_section(cls, path: Path, gen: dict[str, Any]) -> LamaConfig:
 
         def value(v: Any) -> Any:
             while isinstance(v, str) and (m := re.fullmatch(r"\$\{generator\.([\w.]+)\}", v)):
@@ -92,13 +97,9 @@ class LamaConfig:
         unsupported += [f"ratio {r} (a part with no local channels)" for r in ratios if not 0 <= float(r) < 1]
         if unsupported:
             raise Pano3DError(f"{path}: this LaMa generator uses {', '.join(unsupported)}, which is not built here")
-        known = {f.name for f in fields(cls)}
+        sizes = ("input_nc", "output_nc", "ngf", "n_downsampling", "n_blocks", "max_features")
         return cls(
-            **{
-                k: gen[k]
-                for k in ("input_nc", "output_nc", "ngf", "n_downsampling", "n_blocks", "max_features")
-                if k in gen and k in known
-            },
+            **{k: int(value(gen[k])) for k in sizes if k in gen},
             init_ratio_gin=float(init.get("ratio_gin", 0)),
             init_ratio_gout=float(init.get("ratio_gout", 0)),
             down_ratio_gin=float(down.get("ratio_gin", 0)),
