@@ -348,27 +348,39 @@ def test_hunyuan_runs_the_texture_stage_when_there_is_one():
     colours = np.asarray(asset.mesh.visual.vertex_colors)[:, :3]
     left = asset.mesh.vertices[:, 0] < 0
     assert (colours[left] == (255, 0, 0)).all() and (colours[~left] == (0, 0, 255)).all()
-    untextured = image_to_3d._hunyuan_run(HunyuanPipelines(shape, None, "shape only"), Crop(rgba), 0)
+    untextured = image_to_3d._hunyuan_run(HunyuanPipelines(shape, None), Crop(rgba), 0)
     np.testing.assert_allclose(untextured.mesh.extents, [0.2, 0.4, 1.0], atol=1e-6)
 
 
 def test_hunyuan_without_its_texture_models_is_shape_only_and_says_why(tiny_library, tmp_path, monkeypatch):  # noqa: F811
     monkeypatch.setenv(registry.MODELS_DIR_ENV, str(tmp_path / "models"))
-    paint, note = image_to_3d._hunyuan_paint(torch.device("cpu"))
-    assert paint is None and "shape only" in note and "hunyuan3d-paint-v2-0" in note and "hf download" in note
+    note = image_to_3d.hunyuan_texture_missing()
+    assert "shape only" in note and "hunyuan3d-paint-v2-0" in note and "hf download" in note
     for w in (HUNYUAN3D_PAINT, HUNYUAN3D_DELIGHT):
         folder = registry.weight_path(w)
         folder.mkdir(parents=True)
         (folder / "model_index.json").write_text("{}")
-    paint, note = image_to_3d._hunyuan_paint(torch.device("cpu"))
-    assert paint is None and "hy3dgen.texgen does not import" in note  # hy3dgen is not installed here
-    # The note reaches every object the shape-only model made.
-    state = stage_state(tiny_library, {"chair_0": "chair"}, {})
+    note = image_to_3d.hunyuan_texture_missing()
+    assert "hy3dgen.texgen does not import" in note  # hy3dgen is not installed here
+    model = image_to_3d.hunyuan_model(ModelWeights("stand-in", "none", "none"))
+    assert model.note == note and model.variant == "untextured"
+    # The note reaches every object, generated or (a resumed job) from the cache; textured
+    # assets would be cached apart from these.
+    calls = []
 
     def load(folder, on):
-        return HunyuanPipelines(lambda image, generator: [trimesh.creation.box((0.4, 2.0, 0.8))], None, note)
+        return HunyuanPipelines(
+            lambda image, generator: calls.append(1) or [trimesh.creation.box((0.4, 2.0, 0.8))], None
+        )
 
-    model = ImageTo3D("hunyuan3d", ModelWeights("stand-in", "none", "none"), load, image_to_3d._hunyuan_run)
-    out = run_generator(model, state, stage_context(tmp_path, tiny_library, tmp_path / "cache"))
-    obj = out["objects"]["chair_0"]
-    assert obj.asset.source.startswith("hunyuan3d:") and any("hunyuan3d: shape only" in w for w in obj.warnings)
+    shape_only = dataclasses.replace(model, load=load)
+    for _ in range(2):
+        state = stage_state(tiny_library, {"chair_0": "chair"}, {})
+        obj = run_generator(shape_only, state, stage_context(tmp_path, tiny_library, tmp_path / "cache"))["objects"][
+            "chair_0"
+        ]
+        assert obj.asset.source.startswith("hunyuan3d:") and any("hunyuan3d: shape only" in w for w in obj.warnings)
+    assert len(calls) == 1
+    crop = Crop(state.crops["chair_0"].rgba)
+    textured = dataclasses.replace(shape_only, variant="textured")
+    assert generate_cached(textured, crop, 0, tmp_path / "cache", lambda: load(None, None)).source != obj.asset.source
