@@ -79,6 +79,8 @@ class ModelWeights:
         models`` runs it on the CPU; a worker warms its models with it); imported only
         when called.
     subfolder: the part of the repository used, when only one is; `path` then ends with it.
+    files: for a folder whose library writes no index (LaMa's): the checkpoint files,
+        relative to it, any one of which makes it complete; `source` publishes the first.
     """
 
     path: str
@@ -86,6 +88,7 @@ class ModelWeights:
     licence: str
     check: str = ""
     subfolder: str = ""
+    files: tuple[str, ...] = ()
 
     def fetch_command(self) -> str:
         """The shell command that fetches it on a machine with internet, into the path expected
@@ -95,22 +98,28 @@ class ModelWeights:
         if self.source.startswith("https://drive.google.com/"):
             return f"mkdir -p {Path(target).parent} && gdown --fuzzy '{self.source}' -O {target}"
         if self.source.startswith("https://"):
-            return f"curl -L --create-dirs -o {target} {self.source}"
+            into = f"{target}/{self.files[0]}" if self.files else target
+            return f"curl -L --create-dirs -o {into} {self.source}"
         if self.subfolder:
             return f"hf download {self.source} --include '{self.subfolder}/*' --local-dir {Path(target).parent}"
         return f"hf download {self.source} --local-dir {target}"
 
     def present(self, folder: Path) -> Availability:
         """Whether `folder` holds what its library saves, by files only, no model loaded
-        (`loads` loads it): a single checkpoint file is there and not empty; a folder has
-        its library's index (config.json of `save_pretrained`, model_index.json of a
-        diffusers pipeline, pipeline.json of TRELLIS) and .safetensors weights (below it,
-        for a pipeline's component folders)."""
+        (`loads` loads it): a single checkpoint file is there and not empty; a folder with
+        `files` holds one of them, not empty; any other folder has its library's index
+        (config.json of `save_pretrained`, model_index.json of a diffusers pipeline,
+        pipeline.json of TRELLIS) and .safetensors weights (below it, for a pipeline's
+        component folders)."""
         if folder.suffix in WEIGHT_FILE_SUFFIXES:
             ok = folder.is_file() and folder.stat().st_size > 0
             return Availability(True) if ok else Availability(False, f"missing {folder}")
         if not folder.is_dir():
             return Availability(False, f"missing {folder}")
+        if self.files:
+            if any((folder / f).is_file() and (folder / f).stat().st_size > 0 for f in self.files):
+                return Availability(True)
+            return Availability(False, f"{folder} has none of {', '.join(self.files)}")
         if not any((folder / index).is_file() for index in FOLDER_INDEXES):
             return Availability(False, f"{folder} has no config.json")
         if not any(folder.rglob("*.safetensors")):
@@ -147,6 +156,8 @@ class Backend:
     option_weights: (option, weights) pairs: weights loaded only when the stage's config
         sets that option ("inpaint=lama"); checked before a run that sets it, and listed by
         ``pano3d models``.
+    optional_weights: weights it uses when they are there and runs without (a texture
+        stage); listed by ``pano3d models``, never required.
     """
 
     stage: str
@@ -158,6 +169,7 @@ class Backend:
     modules: tuple[str, ...] = ()
     weights: tuple[str | ModelWeights, ...] = ()
     option_weights: tuple[tuple[str, ModelWeights], ...] = ()
+    optional_weights: tuple[ModelWeights, ...] = ()
 
     def available(self) -> Availability:
         try:
