@@ -52,6 +52,8 @@ HORIZONNET = ModelWeights(
     "MIT",
     check="models.layout.loading:check",
 )
+#: The function of `background.inpaint=lama` (`models.generation.lama.inpaint_lama`).
+LAMA_INPAINT = "models.generation.lama:inpaint_lama"
 #: The function of `background.layout=horizon` (`models.layout.backend.horizon_layout`).
 HORIZON_LAYOUT = "models.layout.backend:horizon_layout"
 

@@ -146,6 +146,20 @@ def test_stages_never_import_the_runner_that_loads_them():
     assert "models.avggt.backend" in modules and not offenders, offenders
 
 
+def test_the_library_reaches_the_models_only_through_the_registry():
+    """No pipeline module imports `models` (not even inside a function): the registry's
+    "module:attribute" strings (pipeline.backends) are the one way down, so the library
+    installs and runs without the model packages."""
+    offenders = []
+    for path in sorted((REPO / "pipeline").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            names += [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else []
+            rel = path.relative_to(REPO)
+            offenders += [f"{rel}:{node.lineno}" for n in names if n == "models" or n.startswith("models.")]
+    assert not offenders, offenders
+
+
 def test_the_api_never_imports_torch_or_the_pipeline_stages():
     loaded = _loaded_modules(
         "from api.app import create_app\nfrom worker.settings import Settings\ncreate_app(Settings())"

@@ -153,10 +153,13 @@ def inpaint_structured(
 def inpaint_lama(
     rgb: np.ndarray, hole: np.ndarray, surfaces: np.ndarray | None, *, height: int = 256, device: str = "auto"
 ) -> np.ndarray:
-    """`lama` inpainter: Big-LaMa from `$PANO3D_MODELS_DIR` (`models.generation.lama`,
-    imported only when chosen) on the `device` setting's torch device."""
-    from models.generation.lama import inpaint_lama as run
+    """`lama` inpainter: Big-LaMa from `$PANO3D_MODELS_DIR` (`pipeline.backends.LAMA_INPAINT`,
+    reached through the registry and imported only when chosen) on the `device` setting's
+    torch device."""
+    from pipeline import registry
+    from pipeline.backends import LAMA_INPAINT
 
+    run = registry.import_attr(LAMA_INPAINT)
     return run(rgb, hole, surfaces, height=height, device=device)
 
 
