@@ -9,7 +9,7 @@ truth asset with a seeded quarter turn and a per-axis stretch of 0.8-1.25), the
 camera height is the scene's. For each depth source the stages up to `generate` run
 once per scene; every aligner then places copies of the same assets, with the refine
 stage off ("-") and on ("C2F", backend render-compare-step), physics on. Metrics are
-conventions section 8 (pipeline.metrics): CD-O, CD-S (m^2), F-Score-O, F-Score-S
+conventions section 8 (pipeline.eval.metrics): CD-O, CD-S (m^2), F-Score-O, F-Score-S
 (tau = 0.1 m), IoU-B, means over scenes, and the seconds per object of align
 (+ refine): wall (the stages' own per-object times) and CPU (this process; on a shared
 machine wall time also counts waiting for a core). --write-docs puts the table into
@@ -33,10 +33,10 @@ import numpy as np
 import torch
 
 from pipeline import registry
-from pipeline.benchmark import ground_truth, scene_metrics_of
 from pipeline.config import PipelineConfig, load_config
+from pipeline.eval.benchmark import ground_truth, scene_metrics_of
+from pipeline.eval.metrics import mean_over_scenes
 from pipeline.io import load_inputs
-from pipeline.metrics import mean_over_scenes
 from pipeline.runner import PipelineState, StageContext
 from pipeline.scene import ObjectResult
 

@@ -43,9 +43,9 @@ from pipeline.background.inpaint import inpaint
 from pipeline.background.layout import estimate_layout, occlusion_mask
 from pipeline.background.splats import background_gaussians
 from pipeline.background.surfaces import layout_depth
-from pipeline.benchmark import write_doc_section
 from pipeline.commands.synth import scene_seed
 from pipeline.errors import Pano3DError
+from pipeline.eval.benchmark import write_doc_section
 from pipeline.synth.scene import generate_scene, render_empty_room
 
 REPO = Path(__file__).resolve().parents[1]

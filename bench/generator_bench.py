@@ -54,7 +54,7 @@ from pipeline.config import CropConfig, GenerateConfig
 from pipeline.errors import Pano3DError
 from pipeline.generators import LibraryGenerator, object_yaw
 from pipeline.generators.depth_lift import lift_surface, thickness_prior
-from pipeline.metrics import sample_surface
+from pipeline.geometry.surface import sample_surface
 from pipeline.stages.crops import crop_instance
 from pipeline.stages.generate import room_beliefs
 
@@ -225,7 +225,7 @@ def measure_lift(items: list[tuple[dict, object]]) -> dict:
         front = trimesh.Trimesh(closed.vertices, closed.faces[:n_front], process=False)
         truth = lib.load(inst["asset"])
         truth.apply_transform(np.asarray(inst["T"]))
-        d, _ = cKDTree(sample_surface(truth, 300_000)).query(sample_surface(front, 5000))
+        d, _ = cKDTree(sample_surface(truth, 300_000).points).query(sample_surface(front, 5000).points)
         medians.append(float(np.median(d)))
     return {
         "objects": len(items),

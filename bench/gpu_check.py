@@ -132,12 +132,12 @@ def _soft_render(device: str):
 
     from pipeline.geometry.camera import PinholeCamera
     from pipeline.geometry.transforms import affine_from_rts, yaw_matrix
-    from pipeline.render.soft import SoftPose, sample_surface, soft_render
+    from pipeline.render.soft import SoftPose, soft_render, soft_samples
 
     box = trimesh.creation.box([0.8, 0.5, 0.6])
     camera = PinholeCamera.look(20.0, -15.0, 40.0, 64, 64, position=(-0.9, -2.3, 0.7))
     T = np.stack([affine_from_rts(yaw_matrix(0.3 * k), [0.02 * k, 0.0, 0.0], 1.0) for k in range(8)])
-    samples = sample_surface(box, 4096, device=device)
+    samples = soft_samples(box, 4096, device=device)
 
     def run() -> list[torch.Tensor]:
         pose = SoftPose.around(T, device=device)

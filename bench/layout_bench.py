@@ -45,8 +45,8 @@ import numpy as np
 from PIL import Image
 from shapely.geometry import Polygon
 
-from pipeline.benchmark import write_doc_section
 from pipeline.errors import Pano3DError
+from pipeline.eval.benchmark import write_doc_section
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -261,8 +261,8 @@ def twin_rows(count: int, workdir: Path) -> list[dict]:
     """--twins: mean IoU-B of the default pipeline on level rooms and their tilted twins."""
     from pipeline.commands.synth import scene_seed
     from pipeline.config import PipelineConfig
+    from pipeline.geometry.boxes import OrientedBox, box_iou, oriented_box_of_mesh
     from pipeline.io import load_inputs
-    from pipeline.metrics import OrientedBox, box_iou, oriented_box_of_mesh
     from pipeline.runner import Pipeline
     from pipeline.synth.scene import generate_scene, write_scene
 

@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from pipeline.benchmark import write_doc_section
 from pipeline.errors import Pano3DError
+from pipeline.eval.benchmark import write_doc_section
 
 REPO = Path(__file__).resolve().parents[1]
 SECTION = "## Multi-view registration (issue 24)"

@@ -70,7 +70,7 @@ def write_topdown(result, checks: list[ObjectCheck], path: Path) -> None:
     from PIL import Image
 
     from pipeline.export.previews import shown_objects
-    from pipeline.metrics import oriented_box_of_mesh
+    from pipeline.geometry.boxes import oriented_box_of_mesh
     from pipeline.preview import topdown
 
     by_name = {c.name: c for c in checks}

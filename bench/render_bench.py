@@ -30,7 +30,7 @@ from trimesh.visual.material import PBRMaterial
 from trimesh.visual.texture import TextureVisuals
 
 from pipeline.assets.frame import rotation_to_local
-from pipeline.benchmark import write_doc_section
+from pipeline.eval.benchmark import write_doc_section
 from pipeline.geometry.camera import EquirectCamera
 from pipeline.render import (
     UNLIT,
@@ -40,8 +40,8 @@ from pipeline.render import (
     render_gaussians,
     render_mesh,
     render_reference_views,
-    sample_surface,
     soft_render,
+    soft_samples,
     surface_gaussians,
 )
 from pipeline.render.rays import ray_directions
@@ -174,7 +174,7 @@ def bench_soft(repeats):
 
     asset = normalize_to_local_frame(load_mesh_file(kenney_file("chairDesk")), up="+y")
     cam = reference_cameras(128)[0]
-    samples = sample_surface(asset, 4096)
+    samples = soft_samples(asset, 4096)
     out = {}
     for B in (1, 16):
         pose = SoftPose(
@@ -204,7 +204,7 @@ def soft_accuracy(counts=(4096, 16384)):
             caster = RayCaster(normalize_to_local_frame(load_mesh_file(folder / f"{name}.glb"), up="+y"))
             masks = np.stack([r.mask for r in caster.render_views(cams)])
             for n in counts:
-                samples = sample_surface(caster.scene, n)
+                samples = soft_samples(caster.scene, n)
                 pose = SoftPose(torch.zeros(1, 3), torch.zeros(1, 3))
                 sil = np.stack([soft_render(samples, pose, c).silhouette[0].numpy() > 0.5 for c in cams])
                 ious[n].append(((sil & masks).sum() / (sil | masks).sum(), name))

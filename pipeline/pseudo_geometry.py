@@ -33,8 +33,8 @@ from scipy.spatial import cKDTree
 
 from pipeline.align.adam import Adam
 from pipeline.errors import Pano3DError
+from pipeline.geometry.surface import sample_surface
 from pipeline.geometry.transforms import affine_from_rts, yaw_matrix
-from pipeline.metrics import sample_surface
 from pipeline.render.soft import SoftPose
 
 #: Default starting yaws: every 45 deg from the target's principal footprint axis.
@@ -261,7 +261,7 @@ def fit_to_depth(
     from pipeline.align.hypotheses import local_extents
     from pipeline.align.objective import Weights
     from pipeline.align.target import MIN_POINTS
-    from pipeline.render.soft import sample_surface as soft_samples
+    from pipeline.render.soft import soft_samples
 
     t0 = time.perf_counter()
     if target.points is None or len(target.points) < MIN_POINTS:
@@ -269,7 +269,7 @@ def fit_to_depth(
             f"the RGBD pseudo-geometry fit needs the object's depth points; this object has fewer than {MIN_POINTS}"
         )
     points = target.points.cpu().numpy().astype(np.float64)
-    local = sample_surface(asset, 5000, seed=seed)
+    local = sample_surface(asset, 5000, seed=seed).points
     base = principal_yaw(points)
     yaws = [base + 2 * math.pi * k / starts for k in range(starts)]
     T0 = start_transforms(local, points, yaws)

@@ -87,9 +87,10 @@ def run_stages(
 def symmetric_yaws(mesh: trimesh.Trimesh, tol: float = 0.04) -> list[float]:
     """Quarter turns (radians) that map the local-frame mesh onto itself (to tol, in
     units of its largest side; 3000 samples put the noise floor near 0.02)."""
-    from pipeline.metrics import chamfer_distance, sample_surface
+    from pipeline.eval.metrics import chamfer_distance
+    from pipeline.geometry.surface import sample_surface
 
-    p = sample_surface(mesh, 3000, seed=0)
+    p = sample_surface(mesh, 3000, seed=0).points
     out = []
     for k in range(4):
         q = p @ yaw_matrix(k * math.pi / 2).T

@@ -19,10 +19,10 @@ from pipeline.align.refine import RenderCompareStep, coarse_to_fine
 from pipeline.align.render_compare import weights_for
 from pipeline.assets import AssetLibrary
 from pipeline.config import PipelineConfig, load_config
+from pipeline.geometry.surface import sample_surface
 from pipeline.geometry.transforms import affine_from_rts, decompose_affine, yaw_of
-from pipeline.metrics import sample_surface as metric_samples
 from pipeline.priors.floor import floor_prior, lower_envelope, lowest_pixels, under_object, unwrap_columns
-from pipeline.render.soft import sample_surface
+from pipeline.render.soft import soft_samples
 from pipeline.stages.align import Targets
 from pipeline.stages.base import StageContext
 from pipeline.stages.oracle import distort
@@ -108,8 +108,8 @@ def test_c2f_never_worsens_the_chamfer_stops_by_rule_and_records_its_steps(tmp_p
     config = PipelineConfig()
     target = Targets(state, config.refine.resolution, config.align.samples, 0, library=AssetLibrary.default())(obj)
     mesh = obj.asset.mesh
-    refiner = RenderCompareStep(sample_surface(mesh, 1024), local_extents(mesh), weights_for(target))
-    surface = metric_samples(mesh, 4000, seed=0)
+    refiner = RenderCompareStep(soft_samples(mesh, 1024), local_extents(mesh), weights_for(target))
+    surface = sample_surface(mesh, 4000, seed=0).points
     for tau, k_max in ((0.0, 3), (1e-4, 5), (0.001, 5)):
         final, steps = coarse_to_fine(off, target, refiner.samples, surface, refiner, k_max, tau)
         assert 1 <= len(steps) <= k_max
@@ -360,7 +360,7 @@ def test_floor_far_behind_a_hanging_object_is_not_its_contact():
 
 def test_bound_transform_shrinks_the_unseen_back_and_keeps_the_near_face_and_bottom():
     from pipeline.align.bounds import bound_transform
-    from pipeline.metrics import oriented_box_of_mesh
+    from pipeline.geometry.boxes import oriented_box_of_mesh
     from pipeline.priors.sizes import size_range
 
     cube = trimesh.creation.box((1.0, 1.0, 1.0))
@@ -377,7 +377,7 @@ def test_bound_transform_shrinks_the_unseen_back_and_keeps_the_near_face_and_bot
 def test_render_compare_keeps_a_proportion_mismatched_shape_within_its_labels_size(tmp_path):
     """A closed box stands in for a flat television: fitted freely to the TV's silhouette
     and depth it comes out about as deep as it is wide; the label's bound keeps it thin."""
-    from pipeline.metrics import oriented_box_of_mesh
+    from pipeline.geometry.boxes import oriented_box_of_mesh
     from pipeline.priors.sizes import size_range
 
     inputs = render_inputs([("television_0", "televisionModern", placed_on_floor("televisionModern", 0, 2.5, 0))])

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from pipeline.assets import AssetLibrary
-from pipeline.benchmark import METRICS, PSEUDO, parse_method
 from pipeline.cli import main
 from pipeline.errors import Pano3DError
+from pipeline.eval.benchmark import METRICS, PSEUDO, parse_method
 from pipeline.geometry.transforms import affine_from_rts, decompose_affine, yaw_matrix
 from pipeline.pseudo_geometry import fit_to_depth, fit_to_mesh
 
@@ -103,7 +103,7 @@ def test_tiny_bench_has_every_field_and_is_reproducible(rooms, tmp_path):
 
 
 def test_floor_prior_rows_measure_the_camera_height_from_the_image(rooms, tmp_path):
-    from pipeline.benchmark import BenchSettings, parse_method, run_scene
+    from pipeline.eval.benchmark import BenchSettings, parse_method, run_scene
 
     assert BenchSettings(depth="gt").camera_height == "gt.json"
     scene = sorted(p for p in rooms.iterdir() if p.is_dir())[0]

@@ -12,7 +12,7 @@ from pipeline.config import PipelineConfig, config_from_dict, load_config
 from pipeline.device import resolve_device
 from pipeline.errors import Pano3DError
 from pipeline.geometry.camera import PinholeCamera
-from pipeline.render.soft import SoftPose, sample_surface, soft_render
+from pipeline.render.soft import SoftPose, soft_render, soft_samples
 from pipeline.runner import Pipeline
 from worker.queue import CPU_QUEUE, GPU_QUEUE, queue_for
 
@@ -90,7 +90,7 @@ def test_soft_render_on_cuda_matches_the_cpu_and_stays_there():
     T = np.eye(4)
     out = {}
     for dev in ("cpu", "cuda"):
-        samples = sample_surface(box, 2048, device=dev)
+        samples = soft_samples(box, 2048, device=dev)
         pose = SoftPose.around(T, device=dev)
         r = soft_render(samples, pose, cam)
         assert r.silhouette.device.type == dev

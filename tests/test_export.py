@@ -578,7 +578,7 @@ def test_transforms_json_says_what_each_object_stands_on_and_what_is_doubtful(sy
 
 def test_the_novel_view_looks_at_the_objects_from_a_top_corner(synth):
     from pipeline.export.viewpoint import _box_corners, objects_camera
-    from pipeline.metrics import oriented_box_of_mesh
+    from pipeline.geometry.boxes import oriented_box_of_mesh
 
     scene, result, _ = synth
     boxes = [oriented_box_of_mesh(o.asset.mesh, o.T) for o in placed(result)]

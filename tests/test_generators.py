@@ -18,19 +18,19 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from pipeline import registry
+from pipeline.align.placement import align_top_k, placement_iou
 from pipeline.assets import AssetLibrary
 from pipeline.config import PipelineConfig
 from pipeline.errors import Pano3DError
 from pipeline.generators import DepthLiftGenerator, LibraryGenerator, UploadGenerator, object_yaw
 from pipeline.generators import cache as template_cache
 from pipeline.generators.depth_lift import lift_surface
-from pipeline.generators.placement import align_top_k, placement_iou
 from pipeline.generators.query import crop_query
 from pipeline.generators.templates import TemplateSettings
 from pipeline.generators.upload import match_uploads
 from pipeline.geometry import affine_from_rts, yaw_matrix
 from pipeline.geometry.camera import EquirectCamera
-from pipeline.metrics import sample_surface
+from pipeline.geometry.surface import sample_surface
 from pipeline.priors.sizes import typical_size
 from pipeline.render.lighting import Light
 from pipeline.render.raycast import RayCaster
@@ -240,7 +240,7 @@ def test_depth_lift_is_watertight_and_on_the_visible_surface(tiny_library, asset
     front = trimesh.Trimesh(world.vertices, world.faces[:n_front], process=False)
     truth = tiny_library.load(asset_id)
     truth.apply_transform(T)
-    d, _ = cKDTree(sample_surface(truth, 300_000)).query(sample_surface(front, 5000))
+    d, _ = cKDTree(sample_surface(truth, 300_000).points).query(sample_surface(front, 5000).points)
     assert np.median(d) < 0.01
     # The visible side faces -Y: the camera is on the -Y side of the local frame.
     camera_local = np.linalg.solve(asset.hints["T"], np.r_[view.camera.center, 1.0])[:3]

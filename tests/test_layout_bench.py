@@ -12,7 +12,7 @@ import pytest
 from PIL import Image
 from test_background import render_room
 
-from pipeline.benchmark import write_doc_section
+from pipeline.eval.benchmark import write_doc_section
 
 REPO = Path(__file__).parents[1]
 SHARED_REAL = REPO.parent / "shared" / "real"

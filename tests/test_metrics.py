@@ -7,19 +7,15 @@ import pytest
 import trimesh
 
 from pipeline.errors import Pano3DError
-from pipeline.metrics import (
+from pipeline.eval.metrics import N_POINTS, chamfer_distance, f_score, mean_over_scenes, object_metrics, scene_metrics
+from pipeline.geometry.boxes import (
     OrientedBox,
     box_iou,
-    chamfer_distance,
-    f_score,
-    mean_over_scenes,
-    object_metrics,
     oriented_box_from_points,
     oriented_box_of_mesh,
-    sample_surface,
-    scene_metrics,
     yaw_of_transform,
 )
+from pipeline.geometry.surface import sample_surface
 
 
 def unit_box(x=0.0, y=0.0, z=0.0, yaw=0.0):
@@ -27,7 +23,7 @@ def unit_box(x=0.0, y=0.0, z=0.0, yaw=0.0):
 
 
 def test_identical_sets_give_cd_0_and_f_1():
-    X = sample_surface(trimesh.creation.icosphere(), 2000, seed=3)
+    X = sample_surface(trimesh.creation.icosphere(), 2000, seed=3).points
     assert chamfer_distance(X, X) == 0.0
     assert f_score(X, X) == (1.0, 1.0, 1.0)
 
@@ -81,7 +77,7 @@ def test_translated_random_plane_sampling():
     # Dense area-uniform samples of a square and the same samples 5 cm above it: any
     # other point is farther than the one straight across, so CD = 2 * 0.05^2.
     plane = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], [[0, 1, 2], [0, 2, 3]], process=False)
-    X = sample_surface(plane, 40000, seed=1)
+    X = sample_surface(plane, 40000, seed=1).points
     Y = X + [0.0, 0.0, 0.05]
     assert chamfer_distance(X, Y) == pytest.approx(2 * 0.05**2, abs=1e-6)
 
@@ -104,10 +100,10 @@ def test_sample_surface_is_deterministic_uniform_and_on_surface():
         [[0, 1, 2], [0, 2, 3], [1, 4, 5], [1, 5, 2]],
         process=False,
     )
-    a, b = sample_surface(mesh, 10000, seed=7), sample_surface(mesh, 10000, seed=7)
+    a, b = sample_surface(mesh, 10000, seed=7).points, sample_surface(mesh, 10000, seed=7).points
     assert a.shape == (10000, 3)
     np.testing.assert_array_equal(a, b)
-    assert not np.array_equal(a, sample_surface(mesh, 10000, seed=8))
+    assert not np.array_equal(a, sample_surface(mesh, 10000, seed=8).points)
     assert np.all(a[:, 2] == 0)
     assert a[:, :2].min() >= 0 and a[:, 0].max() <= 4 and a[:, 1].max() <= 1
     assert np.mean(a[:, 0] < 1.0) == pytest.approx(0.25, abs=0.015)
@@ -116,7 +112,7 @@ def test_sample_surface_is_deterministic_uniform_and_on_surface():
 def test_sample_surface_rejects_degenerate_mesh():
     flat = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [2, 0, 0]], [[0, 1, 2]], process=False)
     with pytest.raises(Pano3DError, match="area"):
-        sample_surface(flat)
+        sample_surface(flat, N_POINTS)
 
 
 def test_oriented_box_from_points_recovers_a_turned_box():

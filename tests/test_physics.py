@@ -8,8 +8,8 @@ import pytest
 import trimesh
 
 from pipeline.config import PipelineConfig
+from pipeline.geometry.boxes import OrientedBox, box_iou, oriented_box_of_mesh
 from pipeline.geometry.transforms import affine_from_rts, yaw_matrix
-from pipeline.metrics import OrientedBox, box_iou, oriented_box_of_mesh
 from pipeline.physics.contact import EPS, push, settle, shifted
 from pipeline.runner import PipelineState, StageContext
 from pipeline.scene import Asset, Background, Layout, ObjectResult, Panorama, SceneInputs

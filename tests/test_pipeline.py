@@ -10,8 +10,8 @@ import trimesh
 
 from pipeline.cli import main
 from pipeline.config import PipelineConfig
+from pipeline.geometry.boxes import OrientedBox, box_iou, oriented_box_of_mesh
 from pipeline.io import load_inputs
-from pipeline.metrics import OrientedBox, box_iou, oriented_box_of_mesh
 from pipeline.registry import STAGES
 from pipeline.runner import Pipeline, _restore, _save
 from pipeline.stages.base import PipelineState

@@ -9,7 +9,7 @@ from render_helpers import kenney_local, kenney_names
 from pipeline.geometry.camera import PinholeCamera
 from pipeline.geometry.transforms import affine_from_rts, euler_zyx, quat_to_matrix, so3_exp
 from pipeline.geometry.transforms import yaw_matrix as yaw_np
-from pipeline.render import RayCaster, SoftPose, reference_cameras, sample_surface, soft_render
+from pipeline.render import RayCaster, SoftPose, reference_cameras, soft_render, soft_samples
 from pipeline.render import soft as soft_module
 from pipeline.render.torch_rotations import quat_matrix, rotvec_matrix, yaw_matrix
 
@@ -32,7 +32,7 @@ def test_silhouette_iou_against_ray_cast_masks_of_kenney_models():
         for name in names[::14]:
             caster = RayCaster(kenney_local(name))
             masks = np.stack([r.mask for r in caster.render_views(cams)])
-            samples = sample_surface(caster.scene, 16384)
+            samples = soft_samples(caster.scene, 16384)
             soft = np.stack([soft_render(samples, identity(), c).silhouette[0].numpy() > 0.5 for c in cams])
             worst.append((iou(soft, masks), name))
     assert min(worst)[0] >= 0.9, sorted(worst)[:3]
@@ -42,7 +42,7 @@ def test_silhouette_and_depth_of_a_box_at_4k_samples():
     box = trimesh.creation.box([0.8, 0.5, 0.6])
     cam = PinholeCamera.look(20.0, -15.0, 40.0, 128, 128, position=(-0.9, -2.3, 0.7))
     ref = RayCaster(box).render(cam)
-    out = soft_render(sample_surface(box, 4096), identity(), cam)
+    out = soft_render(soft_samples(box, 4096), identity(), cam)
     sil = out.silhouette[0].detach().numpy()
     assert iou(sil > 0.5, ref.mask) > 0.95
     inner = (sil > 0.9) & ref.mask
@@ -65,7 +65,7 @@ def loss_fn(samples, cam, target):
 def test_gradients_match_finite_differences(rotation):
     box = trimesh.creation.box([0.9, 0.5, 0.7])
     box.visual.face_colors = np.random.default_rng(1).integers(0, 256, (12, 4), dtype=np.uint8)
-    samples = sample_surface(box, 4096, dtype=torch.float64)
+    samples = soft_samples(box, 4096, dtype=torch.float64)
     cam = PinholeCamera.look(10.0, -15.0, 45.0, 96, 96, position=(-0.6, -2.4, 0.8))
     target = torch.zeros(1, 96, 96, dtype=torch.float64)
     target[:, 25:70, 30:75] = 1.0
@@ -97,7 +97,7 @@ def test_window_buckets_equal_one_window_for_the_largest_kernel(monkeypatch):
     # bucket of _WINDOWS; the reference is one window sized by the largest kernel.
     box = trimesh.creation.box([0.9, 0.5, 0.7])
     box.visual.face_colors = np.random.default_rng(2).integers(0, 256, (12, 4), dtype=np.uint8)
-    samples = sample_surface(box, 128, dtype=torch.float64)
+    samples = soft_samples(box, 128, dtype=torch.float64)
     cam = PinholeCamera.look(0.0, -10.0, 50.0, 48, 48, position=(0.0, -2.5, 0.5))
     t = torch.tensor([[0.0, 0.0, 0.0], [0.0, 1.0, 0.2], [0.0, -2.2, 0.5], [0.3, 6.0, 0.5]], dtype=torch.float64)
     ls = torch.tensor([[0.0, 0.0, 0.0], [0.2, -0.1, 0.0], [-1.5, -1.5, -1.5], [0.5, 0.5, 0.5]], dtype=torch.float64)
@@ -120,7 +120,7 @@ def test_window_buckets_equal_one_window_for_the_largest_kernel(monkeypatch):
 
 def test_batched_hypotheses_equal_single_renders():
     box = trimesh.creation.box([0.9, 0.5, 0.7])
-    samples = sample_surface(box, 2048)
+    samples = soft_samples(box, 2048)
     cam = PinholeCamera.look(0.0, -10.0, 50.0, 64, 48, position=(0.0, -2.5, 0.5))
     t = torch.tensor([[0.0, 0.0, 0.0], [0.2, 0.3, -0.1], [-0.3, -0.2, 0.1]])
     ls = torch.tensor([[0.0, 0.0, 0.0], [0.2, -0.1, 0.0], [-0.2, 0.1, 0.3]])
@@ -143,8 +143,8 @@ def test_pose_matches_the_object_transform_and_around():
     moved = box.copy()
     moved.apply_transform(T)
     cam = PinholeCamera.look(0.0, -20.0, 60.0, 48, 48, position=(0.3, -3.0, 2.0))
-    a = soft_render(sample_surface(box, 3000, dtype=torch.float64), SoftPose.around(T, dtype=torch.float64), cam)
-    s = sample_surface(box, 3000, dtype=torch.float64)
+    a = soft_render(soft_samples(box, 3000, dtype=torch.float64), SoftPose.around(T, dtype=torch.float64), cam)
+    s = soft_samples(box, 3000, dtype=torch.float64)
     b_pts = s.points @ torch.as_tensor(T[:3, :3]).T + torch.as_tensor(T[:3, 3])
     A_inv_t = torch.as_tensor(np.linalg.inv(T[:3, :3]).T)
     n = s.normals @ A_inv_t.T
@@ -174,7 +174,7 @@ def test_torch_rotations_match_the_geometry_core():
 
 def test_surface_samples_are_area_uniform():
     box = trimesh.creation.box([2.0, 1.0, 0.5])
-    s = sample_surface(box, 7000, seed=3)
+    s = soft_samples(box, 7000, seed=3)
     pts = s.points.numpy()
     assert np.allclose(s.areas.sum().item(), box.area)
     # share of samples on each face pair equals its area share
@@ -183,5 +183,5 @@ def test_surface_samples_are_area_uniform():
         assert on == pytest.approx(area / box.area, abs=2e-3)
     assert np.allclose(np.linalg.norm(s.normals.numpy(), axis=1), 1.0)
     assert math.isclose(
-        float(sample_surface(box, 10, seed=3).points[0, 0]), float(sample_surface(box, 10, seed=3).points[0, 0])
+        float(soft_samples(box, 10, seed=3).points[0, 0]), float(soft_samples(box, 10, seed=3).points[0, 0])
     )

@@ -12,8 +12,8 @@ from pipeline.assets import AssetLibrary
 from pipeline.cli import main
 from pipeline.geometry.camera import EquirectCamera
 from pipeline.geometry.equirect import direction_to_pixel
+from pipeline.geometry.surface import sample_surface
 from pipeline.geometry.transforms import transform_points
-from pipeline.metrics import sample_surface
 from pipeline.render.raycast import RayCaster
 from pipeline.synth.layout import _footprint
 
@@ -123,7 +123,7 @@ def test_ground_truth_reprojects_into_masks(scenes):
         for inst in gt["instances"]:
             exact = np.asarray(Image.open(scene / inst["mask"])) > 127
             mask = cv2.dilate(exact.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-            pts = transform_points(np.array(inst["T"]), sample_surface(lib.load(inst["asset"]), 2000, seed=0))
+            pts = transform_points(np.array(inst["T"]), sample_surface(lib.load(inst["asset"]), 2000, seed=0).points)
             u, v = direction_to_pixel(pts, H)
             ui = np.clip(u.astype(int), 0, 2 * H - 1)
             vi = np.clip(v.astype(int), 0, H - 1)

@@ -84,7 +84,7 @@ def predict(model, views: list[dict[str, np.ndarray]], device: str) -> np.ndarra
 
 
 def align(state: PipelineState, ctx: StageContext) -> StageOutput:
-    from pipeline.generators.placement import per_object_top_k
+    from pipeline.align.placement import per_object_top_k
 
     cfg = ctx.config.align
     device = str(ctx.device)

@@ -140,9 +140,9 @@ def build_room(seed: int, generator: str, settings: RoomSettings) -> Samples:
     from models.avggt.inputs import object_views
     from pipeline.assets import AssetLibrary
     from pipeline.config import load_config
+    from pipeline.geometry.surface import sample_surface
     from pipeline.geometry.transforms import transform_points
     from pipeline.io import load_inputs
-    from pipeline.metrics import sample_surface
     from pipeline.runner import Pipeline
     from pipeline.synth.scene import generate_scene, write_scene
 
@@ -174,8 +174,8 @@ def build_room(seed: int, generator: str, settings: RoomSettings) -> Samples:
         for key, value in views.items():
             rows[key].append(value)
         rows["T"].append(T)
-        rows["asset_points"].append(sample_surface(obj.asset.mesh, n=POINTS, seed=0))
-        rows["gt_points"].append(transform_points(T_gt, sample_surface(gt_local, n=POINTS, seed=0)))
+        rows["asset_points"].append(sample_surface(obj.asset.mesh, POINTS, seed=0).points)
+        rows["gt_points"].append(transform_points(T_gt, sample_surface(gt_local, POINTS, seed=0).points))
         rows["room"].append(seed)
         rows["exact"].append(exact)
     if not rows["T"]:

@@ -21,7 +21,7 @@ from pipeline.align.objective import Weights
 from pipeline.align.target import MIN_POINTS, AlignTarget
 from pipeline.errors import Pano3DError
 from pipeline.geometry import affine_from_rts
-from pipeline.render.soft import sample_surface
+from pipeline.render.soft import soft_samples
 
 OPT_WEIGHTS = Weights(mask=1.0, chamfer=1.0, depth=0.0, bottom=0.0, contact=0.0, shape=0.0, size=0.0, photo=0.5)
 
@@ -48,7 +48,7 @@ def align_opt(
             "(no depth and no floor prior); use align.backend=render-compare"
         )
     extents = local_extents(mesh)
-    surface = sample_surface(mesh, samples, seed=seed, device=target.device)
+    surface = soft_samples(mesh, samples, seed=seed, device=target.device)
     T0 = naive_start(target.points.cpu().numpy().astype(np.float64), extents)
     steps = Steps(iterations=iterations, lr_rotation=0.05, lr_translation=0.02, lr_scale=0.03)
     T, terms = fit(surface, extents, T0[None], target, OPT_WEIGHTS, steps, upright=upright)

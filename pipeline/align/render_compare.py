@@ -31,7 +31,7 @@ from pipeline.align.objective import Weights, evaluate
 from pipeline.align.target import AlignTarget, angular_size
 from pipeline.errors import Pano3DError
 from pipeline.geometry import affine_from_rts, yaw_matrix
-from pipeline.render.soft import SoftPose, sample_surface
+from pipeline.render.soft import SoftPose, soft_samples
 
 #: Objective weights with measured depth, and with the depth prior only.
 MEASURED = Weights(mask=1.0, chamfer=1.0, depth=1.0, bottom=1.0, contact=0.0, shape=0.3, size=0.005)
@@ -100,7 +100,7 @@ def align_render_compare(
             "to align (drop it or give a larger mask)"
         )
     extents = local_extents(mesh)
-    samples = sample_surface(mesh, settings.samples, seed=seed, device=target.device)
+    samples = soft_samples(mesh, settings.samples, seed=seed, device=target.device)
     weights = weights_for(target)
     T0 = initial_placements(target, extents, hint_yaws, hint_T, settings.yaws)
     T0 = np.stack([bound_transform(T, extents, target.size_bounds) for T in T0])

@@ -1,5 +1,5 @@
 """``pano3d bench``: the paper's Table 1 (and runtime table) for any pipeline configs on
-seeded synthetic rooms (``pipeline.benchmark``)."""
+seeded synthetic rooms (``pipeline.eval.benchmark``)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from pipeline.threads import DEFAULT_THREADS
 
 
 def add_parser(sub) -> None:
-    from pipeline.benchmark import BUILTIN_METHODS, DEFAULT_METHODS, DEPTHS, GENERATORS
+    from pipeline.eval.benchmark import BUILTIN_METHODS, DEFAULT_METHODS, DEPTHS, GENERATORS
 
     p = sub.add_parser(
         "bench",
@@ -170,7 +170,7 @@ class Progress:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipeline.benchmark import BenchSettings, markdown, parse_method, plots, run_bench, write_json
+    from pipeline.eval.benchmark import BenchSettings, markdown, parse_method, plots, run_bench, write_json
 
     if args.jobs < 1 or args.threads < 1:
         raise Pano3DError("--jobs and --threads must be at least 1")

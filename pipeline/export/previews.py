@@ -17,8 +17,8 @@ import trimesh
 
 from pipeline.errors import Pano3DError
 from pipeline.export.glb import check_transform, exportable
+from pipeline.geometry.boxes import oriented_box_of_mesh
 from pipeline.geometry.camera import EquirectCamera
-from pipeline.metrics import oriented_box_of_mesh
 from pipeline.preview import mask_overlay, palette, topdown
 from pipeline.render.raycast import RayCaster
 from pipeline.scene import ObjectResult, SceneInputs, SceneResult

@@ -57,8 +57,8 @@ from pipeline.export.previews import RENDER_HEIGHT, SceneCaster, mask_iou, overl
 from pipeline.export.splats import empty_gaussians, gaussian_count, gaussians_from_mesh, raise_degree, screen_density
 from pipeline.export.transforms_file import write_transforms
 from pipeline.export.viewpoint import objects_camera
+from pipeline.geometry.boxes import oriented_box_of_mesh
 from pipeline.geometry.gaussians import Gaussians, transform_gaussians
-from pipeline.metrics import oriented_box_of_mesh
 from pipeline.scene import ObjectResult, SceneInputs, SceneResult
 
 

@@ -15,8 +15,8 @@ import math
 
 import numpy as np
 
+from pipeline.geometry.boxes import OrientedBox
 from pipeline.geometry.camera import PinholeCamera
-from pipeline.metrics import OrientedBox
 from pipeline.scene import Layout
 
 CORNER_INSET = 0.3

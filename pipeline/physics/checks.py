@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.metrics import OrientedBox, oriented_box_of_mesh
+from pipeline.geometry.boxes import OrientedBox, oriented_box_of_mesh
 from pipeline.priors.sizes import size_range
 from pipeline.scene import Layout, ObjectResult
 

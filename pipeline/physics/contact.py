@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.metrics import OrientedBox
+from pipeline.geometry.boxes import OrientedBox
 
 FLOOR_SNAP = 0.1
 #: Overlaps thinner than this (m) are contact, not interpenetration.

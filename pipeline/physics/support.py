@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.metrics import OrientedBox
+from pipeline.geometry.boxes import OrientedBox
 from pipeline.physics.checks import UNDER_SHARE, resting_on
 from pipeline.priors.sizes import size_range
 

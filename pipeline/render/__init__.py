@@ -15,9 +15,9 @@ from pipeline.render.meshscene import MeshScene, build_mesh_scene
 from pipeline.render.raycast import RayCaster, render_mesh, render_mesh_views
 from pipeline.render.reference import ReferenceViews, reference_cameras, render_reference_views
 from pipeline.render.result import RenderResult
-from pipeline.render.soft import SoftPose, SoftRender, SurfaceSamples, sample_surface, soft_render
+from pipeline.render.soft import SoftPose, SoftRender, SurfaceSamples, soft_render, soft_samples
 from pipeline.render.splat import SplatRender, render_gaussians
-from pipeline.render.surface import SurfacePoints, sample_surface_points
+from pipeline.render.surface import SurfacePoints, surface_points
 
 __all__ = [
     "HEADLIGHT",
@@ -35,11 +35,11 @@ __all__ = [
     "SoftPose",
     "SoftRender",
     "SurfaceSamples",
-    "sample_surface",
+    "soft_samples",
     "soft_render",
     "SplatRender",
     "render_gaussians",
     "surface_gaussians",
     "SurfacePoints",
-    "sample_surface_points",
+    "surface_points",
 ]

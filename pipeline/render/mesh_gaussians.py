@@ -17,7 +17,7 @@ import numpy as np
 from pipeline.geometry.gaussians import Gaussians, rgb_to_sh_dc
 from pipeline.geometry.transforms import matrix_to_quat
 from pipeline.render.meshscene import Geometry, Instance, MeshScene
-from pipeline.render.surface import sample_surface_points
+from pipeline.render.surface import surface_points
 
 FOOTPRINT = 0.7
 THICKNESS = 0.05
@@ -45,7 +45,7 @@ def surface_gaussians(
     """`count` flat Gaussians on the surface of a mesh, scene or instances (its frame)."""
     if not 0.0 < opacity < 1.0:
         raise ValueError(f"opacity must be in (0, 1), got {opacity}")
-    s = sample_surface_points(source, count, seed=seed)
+    s = surface_points(source, count, seed=seed)
     normals = s.normals.copy()
     degenerate = np.linalg.norm(normals, axis=1) < 0.5
     normals[degenerate] = [0.0, 0.0, 1.0]

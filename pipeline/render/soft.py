@@ -53,7 +53,7 @@ from pipeline.geometry.camera import PinholeCamera
 from pipeline.geometry.transforms import decompose_affine
 from pipeline.render.lighting import HEADLIGHT, Light
 from pipeline.render.meshscene import Geometry, Instance, MeshScene
-from pipeline.render.surface import sample_surface_points
+from pipeline.render.surface import surface_points
 from pipeline.render.torch_rotations import rotvec_matrix, yaw_matrix
 
 KERNEL_SCALE = 0.7
@@ -87,7 +87,7 @@ class SurfaceSamples:
         return int(self.points.shape[0])
 
 
-def sample_surface(
+def soft_samples(
     source: MeshScene | Geometry | Sequence[Instance],
     count: int,
     *,
@@ -96,9 +96,9 @@ def sample_surface(
     device: torch.device | str = "cpu",
 ) -> SurfaceSamples:
     """`count` area-uniform, evenly spread samples of a mesh's surface (see
-    `surface.sample_surface_points`) as tensors on `device` for `soft_render` (drawn on the
+    `pipeline.render.surface.surface_points`) as tensors on `device` for `soft_render` (drawn on the
     CPU with numpy, so every device renders the same samples)."""
-    s = sample_surface_points(source, count, seed=seed)
+    s = surface_points(source, count, seed=seed)
 
     def t(a):
         return torch.as_tensor(np.asarray(a), dtype=dtype, device=device)

@@ -111,9 +111,9 @@ def hint_yaws(obj: ObjectResult, crop: CropView) -> list[float]:
 
 def render_compare(state: PipelineState, ctx: StageContext) -> StageOutput:
     from pipeline.align.fit import Steps
+    from pipeline.align.placement import per_object_top_k
     from pipeline.align.render_compare import RenderCompareSettings, align_render_compare
     from pipeline.generators.base import HINT_T
-    from pipeline.generators.placement import per_object_top_k
 
     cfg = ctx.config.align
     targets = Targets(state, cfg.resolution, cfg.samples, ctx.config.seed, library=ctx.library, device=ctx.device)
@@ -142,7 +142,7 @@ def render_compare(state: PipelineState, ctx: StageContext) -> StageOutput:
 
 def opt(state: PipelineState, ctx: StageContext) -> StageOutput:
     from pipeline.align.opt import align_opt
-    from pipeline.generators.placement import per_object_top_k
+    from pipeline.align.placement import per_object_top_k
 
     cfg = ctx.config.align
     targets = Targets(state, cfg.resolution, cfg.samples, ctx.config.seed, library=ctx.library, device=ctx.device)

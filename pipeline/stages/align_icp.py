@@ -19,8 +19,8 @@ from scipy.spatial import cKDTree
 
 from pipeline.errors import DEPTH_INPUT, Pano3DError
 from pipeline.geometry import affine_from_rts, backproject_pinhole, yaw_matrix
+from pipeline.geometry.surface import sample_surface
 from pipeline.geometry.transforms import yaw_of
-from pipeline.metrics import sample_surface
 from pipeline.scene import ObjectResult
 from pipeline.stages.base import PipelineState, StageContext, StageOutput, run_per_object
 
@@ -74,7 +74,7 @@ def fit_icp(P: np.ndarray, Q: np.ndarray, upright: bool = True) -> tuple[np.ndar
 
 
 def icp(state: PipelineState, ctx: StageContext) -> StageOutput:
-    from pipeline.generators.placement import per_object_top_k
+    from pipeline.align.placement import per_object_top_k
 
     upright = ctx.config.align.upright
 
@@ -102,7 +102,7 @@ def icp(state: PipelineState, ctx: StageContext) -> StageOutput:
         rng = np.random.default_rng(ctx.config.seed)
         if len(pts) > N_DEPTH:
             pts = pts[rng.choice(len(pts), N_DEPTH, replace=False)]
-        Q = sample_surface(mesh, N_SURFACE, seed=ctx.config.seed)
+        Q = sample_surface(mesh, N_SURFACE, seed=ctx.config.seed).points
         T, scores = fit_icp(pts, Q, upright=upright)
         obj.place("align", T, **scores)
 

@@ -31,7 +31,7 @@ from pipeline.background.room_mesh import room_mesh
 from pipeline.background.splats import background_gaussians
 from pipeline.background.surfaces import layout_depth
 from pipeline.errors import DEPTH_INPUT, Pano3DError
-from pipeline.metrics import oriented_box_of_mesh
+from pipeline.geometry.boxes import oriented_box_of_mesh
 from pipeline.scene import Background, Layout
 from pipeline.stages.base import PipelineState, StageContext, StageOutput
 

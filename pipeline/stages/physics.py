@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.metrics import OrientedBox, oriented_box_of_mesh
+from pipeline.geometry.boxes import OrientedBox, oriented_box_of_mesh
 from pipeline.physics.contact import settle
 from pipeline.physics.support import decide_supports
 from pipeline.scene import ObjectResult

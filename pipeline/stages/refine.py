@@ -12,8 +12,8 @@ from __future__ import annotations
 from pipeline.align.hypotheses import local_extents
 from pipeline.align.refine import RenderCompareStep, coarse_to_fine
 from pipeline.align.render_compare import weights_for
-from pipeline.metrics import sample_surface as metric_samples
-from pipeline.render.soft import sample_surface
+from pipeline.geometry.surface import sample_surface
+from pipeline.render.soft import soft_samples
 from pipeline.scene import ObjectResult
 from pipeline.stages.align import Targets
 from pipeline.stages.base import PipelineState, StageContext, StageOutput, run_per_object
@@ -33,13 +33,13 @@ def render_compare_step(state: PipelineState, ctx: StageContext) -> StageOutput:
         target = targets(obj)
         mesh = obj.asset_mesh()
         refiner = RenderCompareStep(
-            sample_surface(mesh, ctx.config.align.samples, seed=seed, device=ctx.device),
+            soft_samples(mesh, ctx.config.align.samples, seed=seed, device=ctx.device),
             local_extents(mesh),
             weights_for(target),
             cfg.iterations,
             ctx.config.align.upright,
         )
-        surface = metric_samples(mesh, CHAMFER_SAMPLES, seed=seed)
+        surface = sample_surface(mesh, CHAMFER_SAMPLES, seed=seed).points
         _, steps = coarse_to_fine(obj.T, target, refiner.samples, surface, refiner, cfg.max_steps, cfg.tau)
         kept = obj.T
         for s in steps:

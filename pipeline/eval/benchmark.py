@@ -7,7 +7,7 @@ the user's YAML file or overrides), plus the `pseudo-geometry` row: the generate
 fitted to its ground-truth mesh (`pipeline.pseudo_geometry.fit_to_mesh`), the upper
 bound of any placement that keeps the generated shape. Methods of one scene share a
 checkpoint folder, so the stages they have in common (depth, crops, generate) run once
-per scene. Every placed object is scored against gt.json with `pipeline.metrics`
+per scene. Every placed object is scored against gt.json with `pipeline.eval.metrics`
 (conventions section 8); results are per object, per scene and means over scenes,
 with the wall seconds of every stage.
 
@@ -153,8 +153,10 @@ def ground_truth(gt: dict) -> _Truth:
     """World surface points (10,000 per object, conventions section 8), oriented boxes,
     world meshes and per-object facts (label, asset, distance, occlusion) of gt.json."""
     from pipeline.assets import AssetLibrary
+    from pipeline.eval.metrics import N_POINTS
+    from pipeline.geometry.boxes import OrientedBox
+    from pipeline.geometry.surface import sample_surface
     from pipeline.geometry.transforms import transform_points
-    from pipeline.metrics import OrientedBox, sample_surface
 
     lib = AssetLibrary.default()
     t = _Truth([], [], [], [], [])
@@ -165,7 +167,7 @@ def ground_truth(gt: dict) -> _Truth:
         world.apply_transform(T)
         b = inst["box"]
         t.names.append(inst["name"])
-        t.points.append(transform_points(T, sample_surface(mesh, seed=0)))
+        t.points.append(transform_points(T, sample_surface(mesh, N_POINTS, seed=0).points))
         t.boxes.append(OrientedBox(tuple(b["centre"]), tuple(b["extents"]), float(b["yaw"])))
         t.meshes.append(world)
         t.info.append(
@@ -187,10 +189,12 @@ def _finite(x):
 
 
 def scene_metrics_of(objects: dict, truth: _Truth):
-    """pipeline.metrics.SceneMetrics of ObjectResults (by name) against the truth; an
+    """pipeline.eval.metrics.SceneMetrics of ObjectResults (by name) against the truth; an
     object that is missing or not placed counts as failed."""
+    from pipeline.eval.metrics import N_POINTS, scene_metrics
+    from pipeline.geometry.boxes import OrientedBox, oriented_box_of_mesh
+    from pipeline.geometry.surface import sample_surface
     from pipeline.geometry.transforms import transform_points
-    from pipeline.metrics import OrientedBox, oriented_box_of_mesh, sample_surface, scene_metrics
 
     pred_points: list[np.ndarray | None] = []
     pred_boxes: list[OrientedBox | None] = []
@@ -200,7 +204,7 @@ def scene_metrics_of(objects: dict, truth: _Truth):
             pred_points.append(None)
             pred_boxes.append(None)
             continue
-        pred_points.append(transform_points(obj.T, sample_surface(obj.asset.mesh, seed=0)))
+        pred_points.append(transform_points(obj.T, sample_surface(obj.asset.mesh, N_POINTS, seed=0).points))
         pred_boxes.append(oriented_box_of_mesh(obj.asset.mesh, obj.T))
     return scene_metrics(pred_points, truth.points, pred_boxes, truth.boxes)
 
