@@ -141,7 +141,7 @@ register(
         "align",
         "icp",
         "the paper's ICP baseline: normalised point-to-point ICP on crop depth (small_gicp)",
-        "pipeline.stages.align_icp:icp",
+        "pipeline.stages.align:icp",
         modules=("small_gicp",),
     )
 )

@@ -12,8 +12,9 @@ from pipeline.config import PipelineConfig, SegmentConfig
 from pipeline.errors import Pano3DError
 from pipeline.io import load_inputs, load_scene_folder, mask_box
 from pipeline.scene import Instance, ObjectResult, Panorama
+from pipeline.segment.grabcut import grabcut_region, without_specks
 from pipeline.stages.base import PipelineState, StageContext
-from pipeline.stages.segment import grabcut_region, run, segment, without_specks
+from pipeline.stages.segment import run, segment
 
 N_ROOMS = 10
 

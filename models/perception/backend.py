@@ -33,6 +33,7 @@ from pipeline.errors import Pano3DError
 from pipeline.geometry import PinholeCamera, crop_for_mask, paste_to_equirect, perspective_crop
 from pipeline.io.boxes import box_region
 from pipeline.scene import Instance, ObjectResult, Panorama
+from pipeline.segment.grabcut import CONTEXT_MARGIN
 from pipeline.stages import segment as segment_stage
 
 DETECTOR_CLASS, SAM_CLASS = "GroundingDinoForObjectDetection", "SamModel"
@@ -153,7 +154,7 @@ def sam_boxes(
             out.append(inst)
             continue
         region = box_region(inst.box, H)
-        lon, lat, fov = crop_for_mask(region, margin=segment_stage.CONTEXT_MARGIN)
+        lon, lat, fov = crop_for_mask(region, margin=CONTEXT_MARGIN)
         crop, camera = perspective_crop(panorama.rgb, lon, lat, fov, config.tile_size)
         inside, _ = perspective_crop(region, lon, lat, fov, config.tile_size, interp="nearest")
         x, y, w, h = cv2.boundingRect(inside.astype(np.uint8))

@@ -1,8 +1,10 @@
-"""Align stage backends `render-compare` (default) and `opt` (the paper's OPT baseline).
+"""Align stage backends `render-compare` (default), `opt` (the paper's OPT baseline)
+and `icp` (its ICP baseline); the algorithms live in `pipeline.align`.
 
-Both build one `AlignTarget` per instance from its crop, the panorama, the other
-instances' masks, measured depth (depth sources `given` / `gt`) or the depth prior's
-constraints (`floor-prior`), and place the asset with the resulting T.
+`render-compare` and `opt` build one `AlignTarget` per instance from its crop, the
+panorama, the other instances' masks, measured depth (depth sources `given` / `gt`) or
+the depth prior's constraints (`floor-prior`); `icp` takes the crop depth's points or
+the floor prior's. Each places the asset with the resulting T.
 """
 
 from __future__ import annotations
@@ -13,7 +15,8 @@ import numpy as np
 
 from pipeline.align.target import AlignTarget, build_target
 from pipeline.assets import AssetLibrary
-from pipeline.errors import Pano3DError
+from pipeline.errors import DEPTH_INPUT, Pano3DError
+from pipeline.geometry import backproject_pinhole
 from pipeline.priors.floor import ObjectPrior
 from pipeline.priors.sizes import size_range, typical_size
 from pipeline.scene import CropView, ObjectResult
@@ -151,6 +154,34 @@ def opt(state: PipelineState, ctx: StageContext) -> StageOutput:
         target = targets(obj)
         T, scores = align_opt(obj.asset_mesh(), target, cfg.opt_iterations, cfg.upright, cfg.samples, ctx.config.seed)
         obj.mask_iou = scores["mask_iou"]
+        obj.place("align", T, **scores)
+
+    run_per_object(ctx, state, per_object_top_k(state, ctx, one))  # generate.top_k candidates, best kept
+    return {"objects": state.objects}
+
+
+def icp(state: PipelineState, ctx: StageContext) -> StageOutput:
+    from pipeline.align.icp import align_icp
+    from pipeline.align.placement import per_object_top_k
+
+    upright = ctx.config.align.upright
+
+    def one(obj: ObjectResult) -> None:
+        crop = state.crops.get(obj.name)
+        if crop is None or obj.asset is None or obj.asset.mesh is None:
+            raise Pano3DError("no crop or asset to align")
+        prior = state.constraints.get(obj.name)
+        if crop.depth is not None:
+            pts = backproject_pinhole(crop.depth, crop.camera)[crop.mask]
+            pts = pts[np.isfinite(pts).all(axis=1)]
+        elif prior is not None and len(prior.points):
+            pts = prior.points  # without depth: the floor prior's pseudo point cloud
+        else:
+            raise Pano3DError(
+                f"the icp aligner needs depth or the floor prior's points: give {DEPTH_INPUT}, "
+                "use depth.backend=floor-prior, or choose align.backend=render-compare"
+            )
+        T, scores = align_icp(obj.asset.mesh, pts, upright, ctx.config.seed)
         obj.place("align", T, **scores)
 
     run_per_object(ctx, state, per_object_top_k(state, ctx, one))  # generate.top_k candidates, best kept
