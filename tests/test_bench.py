@@ -9,12 +9,12 @@ import shutil
 import numpy as np
 import pytest
 
+from pipeline.align.pseudo_geometry import fit_to_depth, fit_to_mesh
 from pipeline.assets import AssetLibrary
 from pipeline.cli import main
 from pipeline.errors import Pano3DError
 from pipeline.eval.benchmark import METRICS, PSEUDO, parse_method
 from pipeline.geometry.transforms import affine_from_rts, decompose_affine, yaw_matrix
-from pipeline.pseudo_geometry import fit_to_depth, fit_to_mesh
 
 # A user-defined method (a cheaper render-compare) next to a built-in one.
 METHODS = ["icp", "quick=align.backend=render-compare,align.iterations=4,align.yaws=4,refine.backend=none"]

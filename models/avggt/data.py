@@ -11,7 +11,7 @@ transform of that asset:
   (quarter turn, per-axis stretch, re-normalisation), so the placement is T_gt inv(M);
   M is solved from the vertices, which the distortion keeps in order.
 - `library-loo`: the pseudo-geometry fit to the ground-truth mesh
-  (`pipeline.pseudo_geometry.fit_to_mesh`, the paper's label generator), which costs
+  (`pipeline.align.pseudo_geometry.fit_to_mesh`, the paper's label generator), which costs
   seconds per object, hence the cache.
 
 Every room's samples are cached in one .npz in the data folder, so a rerun, a resume or
@@ -127,7 +127,7 @@ def _label(
         T = _exact_oracle_label(gt_local, asset_mesh, T_gt)
         if T is not None:
             return T, True
-    from pipeline.pseudo_geometry import FitSettings, fit_to_mesh
+    from pipeline.align.pseudo_geometry import FitSettings, fit_to_mesh
 
     fit = FitSettings(
         starts=settings.fit_starts, coarse_iterations=settings.fit_iterations, fine_iterations=settings.fit_iterations

@@ -5,7 +5,8 @@ Terms, each (B,) and dimensionless (lengths over the target's `scale_m`):
 - mask: the paper's L_MASK = mean (M - M^)^2 + 1 - IoU(M, M^) of the soft silhouette,
   over the pixels where the silhouette may be compared;
 - chamfer: single-directional Chamfer from the target's points to the placed
-  surface (the paper's L_CD^si), squared distances capped so outliers stay bounded;
+  surface (the paper's L_CD^si), squared distances (split along and across the
+  nearest sample's normal) capped so outliers stay bounded;
 - depth: mean |z^ - z| (less a few centimetres of slack, capped) of the soft depth
   against the measured depth drawn the same way (target.front_depth), at pixels inside
   the mask (render and compare: the surface must sit where the depth says);
@@ -76,31 +77,53 @@ def mask_loss(silhouette: torch.Tensor, mask: torch.Tensor, valid: torch.Tensor)
     return l2 + 1.0 - soft_iou(silhouette, mask, valid)
 
 
-def surface_chamfer(points: torch.Tensor, surface: torch.Tensor, normals: torch.Tensor, cap: float) -> torch.Tensor:
-    """(B,) mean over points (N, 3) of the capped squared distance to the surface
-    sampled by points (B, M, 3) with unit normals (B, M, 3).
+def nearest(points: torch.Tensor, others: torch.Tensor) -> torch.Tensor:
+    """(B, N) index of the nearest of others (B, M, 3) to each of points (B, N, 3). Which
+    point is nearest is not differentiated, only the distances to it (`gather_rows`)."""
+    with torch.no_grad():
+        return torch.cdist(points, others).argmin(dim=-1)
 
-    The distance to the nearest sample is split along its normal and across it, and
-    the across part weighs TANGENTIAL only: the samples are some centimetres apart, and
-    a plain nearest-sample distance would reward shrinking the object (denser samples).
-    """
-    with torch.no_grad():  # which sample is nearest is not differentiated, only the distance to it
-        nearest = torch.cdist(points[None].expand(surface.shape[0], -1, -1), surface).argmin(dim=-1)  # (B, N)
-    index = nearest[..., None].expand(-1, -1, 3)
-    diff = points[None] - torch.gather(surface, 1, index)
-    along = (diff * torch.gather(normals, 1, index)).sum(-1) ** 2
-    across = (diff * diff).sum(-1) - along
-    return (along + TANGENTIAL * across).clamp_max(cap).mean(dim=-1)
+
+def gather_rows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """(B, N, C) rows of x (B, M, C) at index (B, N)."""
+    return torch.gather(x, 1, index[..., None].expand(-1, -1, x.shape[-1]))
+
+
+def split_distance(offset: torch.Tensor, normal: torch.Tensor, tangential: float) -> torch.Tensor:
+    """(B, N) squared length of offsets (B, N, 3) from surface samples with unit normals
+    (B, N, 3), the part across the normal weighted `tangential`: the samples are some
+    centimetres apart, and a plain nearest-sample distance would reward shrinking the
+    object (denser samples) and never reach zero between two sample sets."""
+    along = (offset * normal).sum(-1) ** 2
+    across = (offset * offset).sum(-1) - along
+    return along + tangential * across
+
+
+def surface_chamfer(points: torch.Tensor, surface: torch.Tensor, normals: torch.Tensor, cap: float) -> torch.Tensor:
+    """(B,) mean over points (N, 3) of the capped squared distance (`split_distance`,
+    across part weighted TANGENTIAL) to the nearest sample of the surface sampled by
+    points (B, M, 3) with unit normals (B, M, 3)."""
+    index = nearest(points[None].expand(surface.shape[0], -1, -1), surface)
+    diff = points[None] - gather_rows(surface, index)
+    return split_distance(diff, gather_rows(normals, index), TANGENTIAL).clamp_max(cap).mean(dim=-1)
+
+
+def place(pose: SoftPose, points: torch.Tensor) -> torch.Tensor:
+    """(B, N, 3) world positions of local points (N, 3) under each pose."""
+    T = pose.matrix()
+    return points @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
+
+
+def place_normals(pose: SoftPose, normals: torch.Tensor) -> torch.Tensor:
+    """(B, N, 3) world unit normals of local unit normals (N, 3) under each pose: they
+    transform with the inverse transpose, R diag(1 / s)."""
+    n = (normals[None] / torch.exp(pose.log_scale)[:, None, :]) @ pose.rotation().transpose(1, 2)
+    return n / torch.linalg.norm(n, dim=-1, keepdim=True).clamp_min(1e-12)
 
 
 def placed_points(samples: SurfaceSamples, pose: SoftPose, stride: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, M, 3) world positions and unit normals of every `stride`-th sample under each pose."""
-    T = pose.matrix()
-    p = samples.points[::stride]
-    world = p @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
-    # normals transform with the inverse transpose: R diag(1 / s)
-    n = (samples.normals[::stride][None] / torch.exp(pose.log_scale)[:, None, :]) @ pose.rotation().transpose(1, 2)
-    return world, n / torch.linalg.norm(n, dim=-1, keepdim=True).clamp_min(1e-12)
+    return place(pose, samples.points[::stride]), place_normals(pose, samples.normals[::stride])
 
 
 @dataclass

@@ -4,7 +4,7 @@ Every scene folder (``pano3d synth`` output: panorama, ground-truth masks, depth
 gt.json) is run through the pipeline's stages up to physics once per method, with the
 ground-truth masks. A *method* is a named pipeline configuration (`BUILTIN_METHODS`, or
 the user's YAML file or overrides), plus the `pseudo-geometry` row: the generated asset
-fitted to its ground-truth mesh (`pipeline.pseudo_geometry.fit_to_mesh`), the upper
+fitted to its ground-truth mesh (`pipeline.align.pseudo_geometry.fit_to_mesh`), the upper
 bound of any placement that keeps the generated shape. Methods of one scene share a
 checkpoint folder, so the stages they have in common (depth, crops, generate) run once
 per scene. Every placed object is scored against gt.json with `pipeline.eval.metrics`
@@ -254,8 +254,8 @@ def _pseudo_geometry(state, truth: _Truth, seed: int, device: str) -> float:
     """Place every generated asset by its pseudo-geometry fit to the ground-truth mesh
     on `device` (the config's setting; the objects' T and history record it); returns
     the seconds it took."""
+    from pipeline.align.pseudo_geometry import fit_to_mesh
     from pipeline.device import resolve_device
-    from pipeline.pseudo_geometry import fit_to_mesh
 
     on = resolve_device(device)
 

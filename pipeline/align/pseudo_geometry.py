@@ -32,6 +32,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from pipeline.align.adam import Adam
+from pipeline.align.objective import gather_rows, nearest, place, place_normals, split_distance
 from pipeline.errors import Pano3DError
 from pipeline.geometry.surface import sample_surface
 from pipeline.geometry.transforms import affine_from_rts, yaw_matrix
@@ -108,42 +109,12 @@ def surface_samples(mesh: trimesh.Trimesh, n: int, seed: int) -> tuple[np.ndarra
     return np.asarray(points, dtype=np.float64), np.asarray(mesh.face_normals[faces], dtype=np.float64)
 
 
-def _place(pose: SoftPose, points: torch.Tensor) -> torch.Tensor:
-    """Points (N, 3) in the local frame -> (B, N, 3) world under the poses."""
-    T = pose.matrix()
-    return points @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
-
-
-def _normals(pose: SoftPose, normals: torch.Tensor) -> torch.Tensor:
-    """Local unit normals (N, 3) -> (B, N, 3) world unit normals (inverse-transpose of R S)."""
-    A = pose.rotation() / torch.exp(pose.log_scale)[:, None, :]
-    n = normals @ A.transpose(1, 2)
-    return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-
-
-def _nearest(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Index (B, N) of the nearest point of b (B, M, 3) to each point of a (B, N, 3)."""
-    with torch.no_grad():
-        return torch.cdist(a, b).argmin(dim=2)
-
-
-def _gather(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    return torch.gather(x, 1, index[..., None].expand(-1, -1, x.shape[-1]))
-
-
 def _chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """(B,) bidirectional squared Chamfer of a (B, N, 3) and b (B, M, 3); the
-    correspondences are found without gradients, the distances carry them."""
-    ab = (a - _gather(b, _nearest(a, b))).square().sum(-1).mean(1)
-    ba = (b - _gather(a, _nearest(b, a))).square().sum(-1).mean(1)
+    """(B,) bidirectional squared Chamfer of a (B, N, 3) and b (B, M, 3) (conventions
+    section 8); the correspondences are found without gradients, the distances carry them."""
+    ab = (a - gather_rows(b, nearest(a, b))).square().sum(-1).mean(1)
+    ba = (b - gather_rows(a, nearest(b, a))).square().sum(-1).mean(1)
     return ab + ba
-
-
-def _split(offset: torch.Tensor, normal: torch.Tensor, tangential: float) -> torch.Tensor:
-    """Mean over N of |offset . n|^2 + tangential |offset - (offset . n) n|^2, (B,)."""
-    along = (offset * normal).sum(-1)
-    across = offset.square().sum(-1) - along.square()
-    return (along.square() + tangential * across).mean(1)
 
 
 def _adam(pose: SoftPose, settings: FitSettings) -> Adam:
@@ -208,13 +179,13 @@ def fit_to_mesh(
     b = b.expand(len(yaws), -1, -1)
     opt = _adam(pose, settings)
     for k in range(settings.coarse_iterations):
-        _step(opt, k, settings.coarse_iterations, 0.1, _chamfer(_place(pose, a), b))
+        _step(opt, k, settings.coarse_iterations, 0.1, _chamfer(place(pose, a), b))
     with torch.no_grad():
         # Judged on a larger fresh draw: a start turned by 90 deg with its scales swapped
         # can come close on the few coarse points.
         judge = 1024
         best = int(
-            torch.argmin(_chamfer(_place(pose, local_t[draw(judge)]), world_t[draw(judge)].expand(len(yaws), -1, -1)))
+            torch.argmin(_chamfer(place(pose, local_t[draw(judge)]), world_t[draw(judge)].expand(len(yaws), -1, -1)))
         )
         T_best = pose.matrix()[best].double().cpu().numpy()
 
@@ -224,20 +195,19 @@ def fit_to_mesh(
     n = settings.fine_points
     world_tree = cKDTree(world)
     for step in range(settings.fine_iterations):
-        x = _place(pose, local_t[draw(n)])[0]  # (n, 3) asset samples, placed
+        x = place(pose, local_t[draw(n)])[0]  # (n, 3) asset samples, placed
         j = torch.as_tensor(world_tree.query(x.detach().cpu().numpy())[1], device=device)
-        loss = _split((x - world_t[j])[None], world_nt[j][None], settings.tangential)
+        loss = split_distance((x - world_t[j])[None], world_nt[j][None], settings.tangential).mean(1)
         with torch.no_grad():
-            placed_pool = _place(pose, local_t)[0].cpu().numpy()
+            placed_pool = place(pose, local_t)[0].cpu().numpy()
         y = world_t[draw(n)]  # (n, 3) ground-truth samples
         near = torch.as_tensor(cKDTree(placed_pool).query(y.cpu().numpy())[1], device=device)
-        loss = loss + _split(
-            (y - _place(pose, local_t[near])[0])[None], _normals(pose, local_nt[near]), settings.tangential
-        )
+        offset = (y - place(pose, local_t[near])[0])[None]
+        loss = loss + split_distance(offset, place_normals(pose, local_nt[near]), settings.tangential).mean(1)
         _step(opt, step, settings.fine_iterations, 0.01, loss)
     with torch.no_grad():
         T = pose.matrix()[0].double().cpu().numpy()
-        final = float(_chamfer(_place(pose, local_t[draw(n)]), world_t[draw(n)][None])[0])
+        final = float(_chamfer(place(pose, local_t[draw(n)]), world_t[draw(n)][None])[0])
     return PseudoFit(T, final, math.degrees(yaws[best]), time.perf_counter() - t0)
 
 
