@@ -20,7 +20,7 @@ from api.routes import files as files_routes
 from api.routes import health, jobs, web
 from api.services import Services
 from pipeline import __version__
-from worker.settings import Settings
+from service.settings import Settings
 
 #: What a browser page on an allowed origin may send and read (CORS).
 _CORS_HEADERS = [

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from fastapi import Depends, Request
+from fastapi import Request
 
 from api.errors import ApiError
-from api.services import Services, services
-from worker.schemas import ANONYMOUS
+from api.services import services
+from service.schemas import ANONYMOUS
 
 _CHALLENGE = 'Bearer realm="pano3d"'
 
@@ -29,8 +29,9 @@ def _unauthorized(message: str, error: str | None = None) -> ApiError:
     return ApiError(401, "unauthorized", message, {"WWW-Authenticate": challenge})
 
 
-async def caller(request: Request, svc: Services = Depends(services)) -> Caller:
-    """FastAPI dependency of every /v1 route."""
+async def caller(request: Request) -> Caller:
+    """FastAPI dependency of every /v1 route (`api.deps.CallerDep`)."""
+    svc = services(request)
     if not svc.keys.enabled:
         who = Caller(ANONYMOUS, ANONYMOUS)
     else:

@@ -13,9 +13,9 @@ like one that never existed.
 from __future__ import annotations
 
 from api.errors import ApiError, not_found
-from worker.jobs import JobStore, now_iso
-from worker.schemas import Job
-from worker.storage import Storage, job_prefix
+from service.jobs import JobStore, now_iso
+from service.schemas import Job
+from service.storage import Storage, job_prefix
 
 
 def cancel_job(jobs: JobStore, storage: Storage, job: Job) -> tuple[Job, bool]:

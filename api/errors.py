@@ -12,7 +12,7 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from worker.storage import InsufficientStorage, StorageError
+from service.storage import InsufficientStorage, StorageError
 
 log = logging.getLogger("pano3d.api")
 

@@ -21,7 +21,7 @@ from contextlib import contextmanager
 import redis
 
 from api.errors import ApiError
-from worker.jobs import PREFIX
+from service.jobs import PREFIX
 
 #: Printable ASCII, as the header is a structured-field string; a UUID is typical.
 KEY_PATTERN = r"^[\x21-\x7e]{1,255}$"

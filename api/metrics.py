@@ -10,9 +10,9 @@ from typing import get_args
 
 import redis
 
-from worker.jobs import STAGE_COUNT, STAGE_SECONDS, STATUS_COUNTS, text
+from service.jobs import STAGE_COUNT, STAGE_SECONDS, STATUS_COUNTS, text
+from service.schemas import JobStatus
 from worker.queue import CPU_QUEUE, GPU_QUEUE
-from worker.schemas import JobStatus
 
 #: kombu's Redis transport keeps one list per queue and priority step; `<queue>` holds
 #: messages without a priority, `<queue>\x06\x16<n>` the others.

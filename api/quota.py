@@ -15,7 +15,7 @@ import json
 
 from api.errors import ApiError
 from api.services import Services
-from worker.jobs import owner_index, record_key, text
+from service.jobs import owner_index, record_key, text
 
 GIB = 1024**3
 

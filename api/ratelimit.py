@@ -15,7 +15,7 @@ import time
 import redis.asyncio as aioredis
 
 from api.errors import ApiError
-from worker.jobs import PREFIX
+from service.jobs import PREFIX
 
 _GCRA = """
 local now = tonumber(ARGV[1])

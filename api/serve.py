@@ -28,9 +28,9 @@ import uvicorn
 
 from api.keys import KeyRing
 from pipeline.errors import Pano3DError
+from service.settings import ENV_PREFIX, Settings
 from worker.processes import spawn, stop, worker_command
 from worker.redis_server import EmbeddedRedis, reachable
-from worker.settings import ENV_PREFIX, Settings
 from worker.supervisor import Child, Supervisor, kill_group
 
 log = logging.getLogger("pano3d.serve")

@@ -23,11 +23,11 @@ from redis.asyncio.connection import AbstractConnection
 from api.keys import KeyRing
 from api.ratelimit import RateLimiter
 from api.streams import StreamGate
+from service.jobs import JobStore
+from service.settings import Settings
+from service.storage import Storage, StorageError, make_storage
 from worker.events import AsyncEventReader
-from worker.jobs import JobStore
 from worker.queue import make_celery
-from worker.settings import Settings
-from worker.storage import Storage, StorageError, make_storage
 
 log = logging.getLogger("pano3d.api")
 

@@ -27,9 +27,9 @@ from api.services import Services
 from api.uploads import SceneUpload, non_finite
 from pipeline.config import PipelineConfig
 from pipeline.errors import Pano3DError
+from service.schemas import InputFile, Job, JobError, TextRequestInfo
+from service.storage import check_free_space, job_key
 from worker.queue import RUN_JOB
-from worker.schemas import InputFile, Job, JobError, TextRequestInfo
-from worker.storage import check_free_space, job_key
 
 log = logging.getLogger("pano3d.api")
 #: Retry-After (seconds) when a key has its maximum of active jobs: about a short job's run time.

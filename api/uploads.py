@@ -38,9 +38,9 @@ from api.images import (
 )
 from api.options import checked_config
 from pipeline.config import PipelineConfig
+from service.settings import Settings
 from worker.inputs import MASK_NAME
 from worker.scenezip import SceneZipError, ZipLimits, check_scene_zip
-from worker.settings import Settings
 
 #: Form fields and whether they may repeat.
 FIELDS = {

@@ -43,10 +43,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from api.keys import hash_line, new_key  # noqa: E402
-from worker.jobs import HEARTBEAT_PREFIX  # noqa: E402
+from service.jobs import HEARTBEAT_PREFIX  # noqa: E402
+from service.settings import Settings  # noqa: E402
 from worker.processes import spawn, stop, worker_command  # noqa: E402
 from worker.redis_server import EmbeddedRedis, free_port  # noqa: E402
-from worker.settings import Settings  # noqa: E402
 
 EXAMPLE = REPO / "examples" / "bedroom"
 #: Pipeline options of a job that runs in seconds (the ICP aligner, no refinement, no previews).

@@ -17,6 +17,7 @@ WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY pipeline pipeline
 COPY models models
+COPY service service
 COPY worker worker
 COPY api api
 # torch's CPU wheels (PyPI's Linux wheels are the CUDA build, several GB larger).

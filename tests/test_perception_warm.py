@@ -19,8 +19,8 @@ from models.perception.depth import DEPTH_CLASS
 from pipeline import registry
 from pipeline.backends import DEPTH_ANYTHING, GROUNDING_DINO, SAM
 from pipeline.cli import learned_summary
+from service.settings import Settings
 from worker.lifecycle import _preload, warm_models
-from worker.settings import Settings
 
 BOTH = "segment.grounded-sam,depth.depth-anything"
 

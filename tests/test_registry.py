@@ -124,7 +124,8 @@ def test_the_library_never_imports_the_web_or_queue_packages():
         "import pipeline, pipeline.cli, pipeline.runner, pipeline.stages.generate\n"
         "from pipeline import registry; registry.backends()"
     )
-    assert not loaded & (SERVICE_PACKAGES | {"api", "worker"}), loaded & (SERVICE_PACKAGES | {"api", "worker"})
+    ours = {"api", "service", "worker"}
+    assert not loaded & (SERVICE_PACKAGES | ours), loaded & (SERVICE_PACKAGES | ours)
     # `pano3d --help` lists the service's commands (an entry point) without loading the service.
     loaded = _loaded_modules("import pipeline.cli; pipeline.cli.build_parser()")
     assert not loaded & SERVICE_PACKAGES, loaded & SERVICE_PACKAGES
@@ -146,9 +147,20 @@ def test_stages_never_import_the_runner_that_loads_them():
     assert "models.avggt.backend" in modules and not offenders, offenders
 
 
+def test_the_service_core_imports_neither_the_api_nor_the_worker():
+    """api/ and worker/ both build on service/; an import of either from it would make
+    the two halves depend on each other again."""
+    loaded = _loaded_modules(
+        "import service, service.settings, service.schemas, service.jobs, service.storage, service.storage.s3\n"
+        "from service.storage import make_storage; from service.settings import Settings; make_storage(Settings())"
+    )
+    outside = {"api", "worker", "fastapi", "starlette", "celery", "uvicorn", "torch"}
+    assert not loaded & outside, loaded & outside
+
+
 def test_the_api_never_imports_torch_or_the_pipeline_stages():
     loaded = _loaded_modules(
-        "from api.app import create_app\nfrom worker.settings import Settings\ncreate_app(Settings())"
+        "from api.app import create_app\nfrom service.settings import Settings\ncreate_app(Settings())"
     )
     heavy = {"torch", "trimesh", "embreex", "cv2", "scipy"}
     assert not loaded & heavy, loaded & heavy

@@ -19,8 +19,8 @@ from pipeline import registry
 from pipeline.backends import PANORAMA_DIFFUSION
 from pipeline.config import PipelineConfig
 from pipeline.errors import Pano3DError
+from service.schemas import TextRequestInfo
 from worker.inputs import render_prompt
-from worker.schemas import TextRequestInfo
 
 DETECT = {"segment": {"backend": "grounded-sam"}}
 

@@ -11,9 +11,9 @@ from dataclasses import dataclass
 
 import redis
 
-from worker.jobs import JobStore
-from worker.settings import Settings
-from worker.storage import Storage, make_storage
+from service.jobs import JobStore
+from service.settings import Settings
+from service.storage import Storage, make_storage
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@
 Each entry has `type` (status, progress, done) and `data` (JSON). The SSE endpoint
 sends the entry id as the SSE `id`, so a client's `Last-Event-ID` is exactly the
 position to continue reading from: no event is lost or repeated on reconnect.
-Writing happens in `worker.jobs.JobStore` (in the same transaction as status changes).
+Writing happens in `service.jobs.JobStore` (in the same transaction as status changes).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import redis.asyncio as aioredis
 
-from worker.jobs import events_key, record_key, text
+from service.jobs import events_key, record_key, text
 
 _STREAM_ID = re.compile(r"^\d{1,20}-\d{1,20}$")
 #: Read position before the first entry.

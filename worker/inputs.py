@@ -18,9 +18,9 @@ from typing import TYPE_CHECKING
 
 from pipeline.config import PipelineConfig
 from pipeline.errors import Pano3DError
+from service.schemas import Job, TextRequestInfo
+from service.storage import Storage, check_free_space, job_key
 from worker.scenezip import ZipLimits, extract_scene_zip, unpacked_size
-from worker.schemas import Job, TextRequestInfo
-from worker.storage import Storage, check_free_space, job_key
 
 if TYPE_CHECKING:
     from pipeline.scene import SceneInputs

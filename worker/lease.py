@@ -29,7 +29,7 @@ from pathlib import Path
 
 import redis
 
-from worker.jobs import lease_key, text
+from service.jobs import lease_key, text
 
 log = logging.getLogger("pano3d.worker")
 

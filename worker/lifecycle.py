@@ -14,8 +14,8 @@ from typing import Any
 import redis
 from celery.signals import worker_process_init, worker_ready, worker_shutdown
 
-from worker.jobs import HEARTBEAT_PREFIX
-from worker.settings import Settings
+from service.jobs import HEARTBEAT_PREFIX
+from service.settings import Settings
 from worker.sweeper import Sweeper
 
 log = logging.getLogger("pano3d.worker")

@@ -7,8 +7,8 @@ import time
 import zipfile
 from pathlib import Path
 
-from worker.schemas import OutputFile
-from worker.storage import NotFound, Storage, job_key, sha256_file
+from service.schemas import OutputFile
+from service.storage import NotFound, Storage, job_key, sha256_file
 
 #: The archive of every other output, made on request.
 ZIP_NAME = "scene.zip"

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 from celery import Celery
 from kombu import Exchange, Queue
 
-from worker.settings import Settings
+from service.settings import Settings
 
 if TYPE_CHECKING:
     from pipeline.config import PipelineConfig

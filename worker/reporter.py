@@ -6,8 +6,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from pipeline.progress import ProgressEvent
-from worker.jobs import JobStore
-from worker.schemas import StageState
+from service.jobs import JobStore
+from service.schemas import StageState
 
 _STAGE_STATUS = {
     "started": "running",

@@ -12,9 +12,9 @@ import logging
 import time
 from datetime import datetime
 
-from worker.jobs import JOBS_INDEX, JobStore, text
-from worker.schemas import TERMINAL, Job
-from worker.storage import Storage, job_prefix
+from service.jobs import JOBS_INDEX, JobStore, text
+from service.schemas import TERMINAL, Job
+from service.storage import Storage, job_prefix
 
 log = logging.getLogger("pano3d.worker")
 #: Jobs looked at per round of the sweeper (the oldest first).

@@ -21,14 +21,14 @@ from celery.exceptions import SoftTimeLimitExceeded
 
 from pipeline.errors import Pano3DError
 from pipeline.progress import ProgressEvent
+from service.jobs import now_iso
+from service.schemas import TERMINAL, Frame, Job, JobError, ObjectState, TextRequestInfo
+from service.storage import InsufficientStorage, check_free_space, is_disk_full, job_prefix
 from worker.context import WorkerContext
-from worker.jobs import now_iso
 from worker.lease import Lease, holder_name
 from worker.outputs import publish_outputs
 from worker.reporter import ProgressReporter
 from worker.scenezip import ZipLimits
-from worker.schemas import TERMINAL, Frame, Job, JobError, ObjectState, TextRequestInfo
-from worker.storage import InsufficientStorage, check_free_space, is_disk_full, job_prefix
 
 if TYPE_CHECKING:
     from pipeline.config import PipelineConfig

@@ -22,7 +22,7 @@ from pathlib import Path, PurePosixPath
 from typing import IO, BinaryIO
 
 from pipeline.errors import Pano3DError
-from worker.settings import Settings
+from service.settings import Settings
 
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".tif", ".tiff", ".exr", ".hdr")
 #: Scene-folder subfolders whose files are checked like uploaded images.

@@ -31,13 +31,13 @@ from datetime import datetime
 import redis
 from celery import Celery
 
-from worker.jobs import PREFIX, RUNNING, JobStore, lease_key, now_iso, record_key, text
+from service.jobs import PREFIX, RUNNING, JobStore, lease_key, now_iso, record_key, text
+from service.schemas import JobError
+from service.settings import Settings
+from service.storage import StorageError, make_storage
 from worker.lease import Lease, holder_name
 from worker.queue import CPU_QUEUE, GPU_QUEUE, RUN_JOB
 from worker.retention import sweep_expired
-from worker.schemas import JobError
-from worker.settings import Settings
-from worker.storage import StorageError, make_storage
 
 log = logging.getLogger("pano3d.worker")
 #: Kombu's Redis transport: the list of each queue (and its priority lists) and the

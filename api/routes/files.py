@@ -10,13 +10,13 @@ from fastapi import APIRouter, Depends, Header, Request
 from fastapi.responses import RedirectResponse, Response, StreamingResponse
 
 from api.auth import caller
+from api.deps import JobDep, ServicesDep
 from api.errors import ApiError, not_found
 from api.ranges import parse_range
-from api.routes.jobs import errors, existing_job
-from api.services import Services, services
+from api.routes.jobs import errors
+from service.schemas import OutputFile
+from service.storage import NotFound, job_key
 from worker.outputs import MEDIA_TYPES, ZIP_NAME, build_scene_zip, content_type
-from worker.schemas import Job, OutputFile
-from worker.storage import NotFound, job_key
 
 router = APIRouter(prefix="/v1/jobs", tags=["files"], dependencies=[Depends(caller)])
 
@@ -43,8 +43,8 @@ _RESPONSES = {
 def get_file(
     name: str,
     request: Request,
-    job: Job = Depends(existing_job),
-    svc: Services = Depends(services),
+    job: JobDep,
+    svc: ServicesDep,
     byte_range: str | None = Header(
         None,
         alias="Range",

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, PlainTextResponse
 
+from api.deps import ServicesDep
 from api.metrics import render_metrics
-from api.services import Services, services
-from worker.jobs import HEARTBEAT_PREFIX
-from worker.storage import StorageError, free_bytes
+from api.services import Services
+from service.jobs import HEARTBEAT_PREFIX
+from service.storage import StorageError, free_bytes
 
 router = APIRouter(tags=["health"])
 
@@ -64,7 +65,7 @@ def learned_backends() -> str:
     "alive, Redis pools not full, supervised processes up; which learned backends are ready",
     responses={503: {"description": "not ready: {code, message, checks}"}},
 )
-def readyz(request: Request, svc: Services = Depends(services)) -> JSONResponse:
+def readyz(request: Request, svc: ServicesDep) -> JSONResponse:
     checks: dict[str, tuple[bool, str]] = {}
     if request.app.state.supervision is not None:  # pano3d serve: its worker and embedded Redis
         checks |= {f"supervised_{name}": state for name, state in request.app.state.supervision().items()}
@@ -98,7 +99,7 @@ def readyz(request: Request, svc: Services = Depends(services)) -> JSONResponse:
 
 
 @router.get("/metrics", response_class=PlainTextResponse, summary="Prometheus text format")
-def metrics(svc: Services = Depends(services)) -> PlainTextResponse:
+def metrics(svc: ServicesDep) -> PlainTextResponse:
     return PlainTextResponse(
         render_metrics(svc.redis, live_workers(svc)), media_type="text/plain; version=0.0.4; charset=utf-8"
     )

@@ -14,17 +14,17 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 from pydantic import BaseModel, WithJsonSchema
 from starlette.concurrency import run_in_threadpool
 
-from api.auth import Caller, caller
+from api.auth import caller
 from api.cancel import cancel_job
-from api.errors import ApiError, ErrorBody, not_found
+from api.deps import CallerDep, JobDep, ServicesDep
+from api.errors import ApiError, ErrorBody
 from api.idempotency import KEY_SCHEMA
-from api.services import Services, services
 from api.submit import TextJobRequest, submit_scene, submit_text
 from api.uploads import FIELDS, parse_scene_form
+from service.jobs import JOB_ID_PATTERN
+from service.schemas import TERMINAL, Job
 from worker.events import START, is_stream_id
-from worker.jobs import JOB_ID_PATTERN, get_job_async
 from worker.retention import remove_job
-from worker.schemas import TERMINAL, Job
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(caller)])
 #: Most files one upload may carry (masks are one file per instance).
@@ -138,8 +138,8 @@ def _accepted(response: Response, job: Job, created: bool) -> Job:
 async def create_job(
     request: Request,
     response: Response,
-    svc: Services = Depends(services),
-    who: Caller = Depends(caller),
+    svc: ServicesDep,
+    who: CallerDep,
     idempotency_key: IdempotencyKey = None,
 ) -> Job:
     if not request.headers.get("content-type", "").startswith("multipart/form-data"):
@@ -165,8 +165,8 @@ async def create_job(
 def create_text_job(
     body: TextJobRequest,
     response: Response,
-    svc: Services = Depends(services),
-    who: Caller = Depends(caller),
+    svc: ServicesDep,
+    who: CallerDep,
     idempotency_key: IdempotencyKey = None,
 ) -> Job:
     job, created = submit_text(svc, who, body, idempotency_key)
@@ -175,8 +175,8 @@ def create_text_job(
 
 @router.get("", response_model=JobList, responses=errors(422), summary="This key's jobs, newest first")
 def list_jobs(
-    svc: Services = Depends(services),
-    who: Caller = Depends(caller),
+    svc: ServicesDep,
+    who: CallerDep,
     limit: int = Query(20, ge=1, le=100),
     cursor: str | None = Query(None, pattern=JOB_ID_PATTERN, description="next_cursor of the previous page (a job id)"),
 ) -> JobList:
@@ -184,15 +184,8 @@ def list_jobs(
     return JobList(jobs=jobs, next_cursor=next_cursor)
 
 
-async def existing_job(job_id: str, svc: Services = Depends(services), who: Caller = Depends(caller)) -> Job:
-    job = await get_job_async(svc.aredis, job_id)
-    if job is None or job.owner != who.owner:  # another key's job does not exist for this one
-        raise not_found(f"no job {job_id!r}")
-    return job
-
-
 @router.get("/{job_id}", response_model=Job, responses=errors(404), summary="One job")
-async def get_job(job: Job = Depends(existing_job)) -> Job:
+async def get_job(job: JobDep) -> Job:
     return job
 
 
@@ -208,9 +201,7 @@ async def get_job(job: Job = Depends(existing_job)) -> Job:
     summary="Cancel a queued or running job (its files go once it has stopped); delete a finished "
     "one, its files and its record",
 )
-def delete_job(
-    response: Response, job: Job = Depends(existing_job), svc: Services = Depends(services)
-) -> Job | Response:
+def delete_job(response: Response, job: JobDep, svc: ServicesDep) -> Job | Response:
     if job.status in ("succeeded", "failed"):
         remove_job(svc.jobs, svc.storage, job)
         return Response(status_code=204)
@@ -242,7 +233,7 @@ def stream_position(
     return position
 
 
-async def stream_slot(svc: Services = Depends(services), who: Caller = Depends(caller)) -> AsyncIterator[None]:
+async def stream_slot(svc: ServicesDep, who: CallerDep) -> AsyncIterator[None]:
     """Holds one of the process's (and the key's) open-stream slots while the stream lasts."""
     async with svc.streams.admitted(who.owner):
         yield
@@ -255,10 +246,10 @@ async def stream_slot(svc: Services = Depends(services), who: Caller = Depends(c
     summary="Server-Sent Events: status, progress, then done with the final job object",
 )
 async def job_events(
-    job: Job = Depends(existing_job),
-    position: str = Depends(stream_position),
-    _: None = Depends(stream_slot),
-    svc: Services = Depends(services),
+    job: JobDep,
+    position: Annotated[str, Depends(stream_position)],
+    _: Annotated[None, Depends(stream_slot)],
+    svc: ServicesDep,
 ) -> AsyncIterator[ServerSentEvent]:
     block_ms = int(svc.settings.sse_keepalive * 1000)
     while True:

@@ -23,7 +23,7 @@ from pydantic import BaseModel, Field
 
 import pipeline
 from api.auth import caller
-from worker.settings import Settings
+from service.settings import Settings
 
 log = logging.getLogger("pano3d.api")
 

@@ -22,10 +22,10 @@ from deployment import BUCKET, CORS_ORIGIN, KEY_NAMES, LIMITS, Deployment, MotoS
 from service_helpers import REPO, wait_ready
 
 from api.keys import hash_line, new_key
-from worker.jobs import JobStore
+from service.jobs import JobStore
+from service.settings import Settings
 from worker.processes import spawn, stop
 from worker.redis_server import EmbeddedRedis, free_port
-from worker.settings import Settings
 
 # The suite runs as root in CI; every `pano3d serve` it starts inherits this.
 os.environ.setdefault("PANO3D_ALLOW_ROOT", "1")

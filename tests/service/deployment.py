@@ -16,10 +16,10 @@ from pathlib import Path
 import httpx
 import redis
 
-from worker.jobs import HEARTBEAT_PREFIX
+from service.jobs import HEARTBEAT_PREFIX
+from service.settings import MIB, Settings
 from worker.processes import spawn, stop, worker_command
 from worker.redis_server import free_port
-from worker.settings import MIB, Settings
 
 #: Key names of the deployment; each test uses its own, so rate limits and active-job
 #: caps of one never reach another.
@@ -126,6 +126,6 @@ class Deployment:
         return httpx.Client(base_url=self.base, headers=headers, timeout=httpx.Timeout(30.0, read=60.0), **kwargs)
 
     def storage(self):
-        from worker.s3storage import S3Storage
+        from service.storage.s3 import S3Storage
 
         return S3Storage.from_settings(self.settings)

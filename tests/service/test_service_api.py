@@ -13,9 +13,9 @@ from service_helpers import EXAMPLE, FAST, assert_error, events, example_files, 
 
 from api.cancel import cancel_job
 from api.errors import ApiError
-from worker.jobs import events_key
+from service.jobs import events_key
+from service.storage import LocalStorage
 from worker.queue import RUN_JOB, make_celery
-from worker.storage import LocalStorage
 
 
 def png(h: int, w: int) -> bytes:

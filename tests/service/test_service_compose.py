@@ -12,7 +12,7 @@ import pytest
 import yaml
 from service_helpers import REPO
 
-from worker.settings import ENV_PREFIX, Settings
+from service.settings import ENV_PREFIX, Settings
 
 COMPOSE = REPO / "docker-compose.yml"
 

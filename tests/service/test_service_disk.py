@@ -19,14 +19,14 @@ import redis
 from deployment import wait_for
 from service_helpers import FAST, REPO, assert_error, example_files, wait_job, wait_ready
 
+from service.jobs import JobStore
+from service.schemas import InputFile, TextRequestInfo
+from service.settings import Settings
+from service.storage import LocalStorage, free_bytes, job_key
 from worker.context import WorkerContext
-from worker.jobs import JobStore
 from worker.processes import spawn, stop
 from worker.redis_server import EmbeddedRedis, free_port
 from worker.runjob import execute
-from worker.schemas import InputFile, TextRequestInfo
-from worker.settings import Settings
-from worker.storage import LocalStorage, free_bytes, job_key
 
 MIB = 1 << 20
 RESERVE = 8 * MIB

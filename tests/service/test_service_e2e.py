@@ -23,7 +23,7 @@ from deployment import BUCKET
 from PIL import Image
 from service_helpers import EXAMPLE, FAST, events, example_files, wait_job
 
-from worker.storage import Storage, make_storage
+from service.storage import Storage, make_storage
 
 STAGES = ["segment", "depth", "crops", "generate", "align", "refine", "physics", "background", "compose", "export"]
 

@@ -18,14 +18,14 @@ import redis
 from deployment import wait_for
 from service_helpers import FAST, REPO, assert_error, example_files, wait_job
 
-from worker.jobs import JobStore
+from service.jobs import JobStore
+from service.schemas import TextRequestInfo, job_urls
+from service.settings import Settings
+from service.storage import LocalStorage, job_key
 from worker.processes import spawn, stop
 from worker.queue import make_celery
 from worker.redis_server import EmbeddedRedis, free_port
 from worker.retention import sweep_expired
-from worker.schemas import TextRequestInfo, job_urls
-from worker.settings import Settings
-from worker.storage import LocalStorage, job_key
 from worker.sweeper import Sweeper
 
 

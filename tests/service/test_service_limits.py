@@ -17,7 +17,7 @@ from deployment import CORS_ORIGIN, LIMITS
 from PIL import Image
 from service_helpers import EXAMPLE, FAST, assert_error, example_files, scene_zip, wait_job
 
-from worker.jobs import is_job_id
+from service.jobs import is_job_id
 
 MIB = 1 << 20
 

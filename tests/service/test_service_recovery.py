@@ -24,13 +24,13 @@ from deployment import wait_for
 from service_helpers import FAST, REPO, example_files, service_env, wait_job, wait_ready
 
 from api.client import SseEvent, iter_sse
+from service.jobs import JobStore
+from service.schemas import TERMINAL, TextRequestInfo
 from worker.context import WorkerContext
-from worker.jobs import JobStore
 from worker.lease import Lease
 from worker.processes import stop
 from worker.redis_server import EmbeddedRedis, free_port
 from worker.runjob import DUPLICATE, execute
-from worker.schemas import TERMINAL, TextRequestInfo
 
 STAGES = ["segment", "depth", "crops", "generate", "align", "refine", "physics", "background", "compose", "export"]
 #: The stage during which the tests kill a worker or cancel a job: with FAST's ICP

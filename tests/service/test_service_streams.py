@@ -25,11 +25,11 @@ from deployment import wait_for
 from service_helpers import REPO, assert_error
 
 from api.keys import hash_line, new_key
-from worker.jobs import JobStore
+from service.jobs import JobStore
+from service.schemas import Job
+from service.settings import Settings
 from worker.processes import spawn, stop
 from worker.redis_server import EmbeddedRedis, free_port
-from worker.schemas import Job
-from worker.settings import Settings
 
 #: Streams one process keeps open; of one key. Small, so that a test reaches them cheaply.
 MAX_STREAMS, PER_KEY = 60, 50

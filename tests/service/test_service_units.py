@@ -13,9 +13,9 @@ from service_helpers import scene_zip
 from api.errors import ApiError
 from api.ranges import parse_range
 from pipeline.errors import Pano3DError
+from service.settings import Settings
+from service.storage import LocalStorage, NotFound, check_key, job_key
 from worker.scenezip import SceneZipError, ZipLimits, check_scene_zip, extract_scene_zip
-from worker.settings import Settings
-from worker.storage import LocalStorage, NotFound, check_key, job_key
 
 
 def test_local_storage_put_stat_stream_list_delete(tmp_path):

@@ -8,7 +8,7 @@ import re
 from fastapi.testclient import TestClient
 
 from api.app import create_app
-from worker.settings import Settings
+from service.settings import Settings
 
 LOCAL = re.compile(r'(?:src|href)="([^"]+)"')
 

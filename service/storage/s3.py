@@ -26,8 +26,8 @@ from boto3.s3.transfer import TransferConfig
 from botocore.config import Config
 from botocore.exceptions import BotoCoreError, ClientError
 
-from worker.settings import Settings
-from worker.storage import CHUNK, NotFound, ObjectInfo, Storage, StorageError, check_key
+from service.settings import Settings
+from service.storage.base import CHUNK, NotFound, ObjectInfo, Storage, StorageError, check_key
 
 _MISSING = {"404", "NoSuchKey", "NotFound"}
 #: Most keys one DeleteObjects request may name.

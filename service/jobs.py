@@ -37,7 +37,7 @@ import redis
 import redis.asyncio as aioredis
 from redis.typing import EncodableT, FieldT
 
-from worker.schemas import TERMINAL, Job, job_urls
+from service.schemas import TERMINAL, Job, job_urls
 
 PREFIX = "pano3d:"
 JOBS_INDEX = PREFIX + "jobs"

@@ -1,0 +1,113 @@
+"""The local-filesystem storage backend: files under a root folder."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import stat
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, BinaryIO
+
+from service.storage.base import (
+    CHUNK,
+    InsufficientStorage,
+    NotFound,
+    ObjectInfo,
+    Storage,
+    StorageError,
+    check_key,
+    is_disk_full,
+)
+
+
+class LocalStorage(Storage):
+    """Files under a root folder; writes are atomic (temp file + rename)."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root).resolve()
+
+    def _path(self, key: str) -> Path:
+        return self.root / check_key(key)
+
+    def put(self, key: str, data: bytes | IO[bytes]) -> ObjectInfo:
+        path = self._path(key)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".put-")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                if isinstance(data, (bytes, bytearray, memoryview)):
+                    f.write(data)
+                else:
+                    shutil.copyfileobj(data, f, CHUNK)
+            os.replace(tmp, path)
+        except BaseException as exc:
+            Path(tmp).unlink(missing_ok=True)
+            if is_disk_full(exc):
+                raise InsufficientStorage(
+                    f"the server's disk is full; {key.rsplit('/', 1)[-1]} could not be "
+                    "stored; try again once space has been freed"
+                ) from None
+            raise
+        return self.stat(key)
+
+    def stat(self, key: str) -> ObjectInfo:
+        try:
+            st = self._path(key).stat()
+        except FileNotFoundError:
+            raise NotFound(key) from None
+        if not stat.S_ISREG(st.st_mode):
+            raise NotFound(key)
+        # Stored objects are never modified in place, so size + mtime identify a version.
+        return ObjectInfo(key, st.st_size, f'"{st.st_size:x}-{st.st_mtime_ns:x}"', st.st_mtime)
+
+    def stream(self, key: str, start: int = 0, end: int | None = None) -> Iterator[bytes]:
+        path = self._path(key)
+        try:
+            f = open(path, "rb")
+        except FileNotFoundError:
+            raise NotFound(key) from None
+        return _read_range(f, start, end)
+
+    def list(self, prefix: str) -> list[ObjectInfo]:
+        base = self.root / check_key(prefix.rstrip("/")) if prefix else self.root
+        if not base.is_dir():
+            return []
+        items = []
+        for path in base.rglob("*"):
+            if path.is_file() and not path.name.startswith(".put-"):
+                items.append(self.stat(path.relative_to(self.root).as_posix()))
+        return sorted(items, key=lambda i: i.key)
+
+    def delete(self, key: str) -> None:
+        self._path(key).unlink(missing_ok=True)
+
+    def delete_prefix(self, prefix: str) -> int:
+        n = super().delete_prefix(prefix)
+        shutil.rmtree(self.root / check_key(prefix.rstrip("/")), ignore_errors=True)
+        return n
+
+    def url(self, key: str, filename: str, content_type: str) -> str | None:
+        return None
+
+    def check(self) -> None:
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            with tempfile.NamedTemporaryFile(dir=self.root, prefix=".put-"):
+                pass
+        except OSError as exc:
+            raise StorageError(f"storage folder {self.root} is not writable: {exc.strerror}") from None
+
+
+def _read_range(f: BinaryIO, start: int, end: int | None) -> Iterator[bytes]:
+    with f:
+        f.seek(start)
+        left = None if end is None else end - start + 1
+        while left is None or left > 0:
+            chunk = f.read(CHUNK if left is None else min(CHUNK, left))
+            if not chunk:
+                return
+            if left is not None:
+                left -= len(chunk)
+            yield chunk
