@@ -1,2 +1,3 @@
-"""Celery worker: the job task, job records and events in Redis, object storage, the
-embedded Redis. See docs/service.md."""
+"""Celery worker: the job task, its inputs, outputs, events and lease, the sweeper and
+the embedded Redis; the settings, job store and storage it shares with the API are in
+`service`. See docs/service.md."""
