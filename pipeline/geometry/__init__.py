@@ -1,5 +1,7 @@
 """Geometry core: equirectangular mapping, pinhole crop cameras, crops, depth,
-transforms and Gaussians, exactly as in docs/conventions.md."""
+transforms and Gaussians, exactly as in docs/conventions.md. Oriented boxes
+(`pipeline.geometry.boxes`, on shapely) and the one surface sampler
+(`pipeline.geometry.surface`) are imported from their own modules."""
 
 from pipeline.geometry.camera import EquirectCamera, PinholeCamera, intrinsics_from_fov, look_rotation
 from pipeline.geometry.crop import crop_for_mask, paste_to_equirect, perspective_crop
