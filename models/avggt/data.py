@@ -11,7 +11,7 @@ transform of that asset:
   (quarter turn, per-axis stretch, re-normalisation), so the placement is T_gt inv(M);
   M is solved from the vertices, which the distortion keeps in order.
 - `library-loo`: the pseudo-geometry fit to the ground-truth mesh
-  (`pipeline.pseudo_geometry.fit_to_mesh`, the paper's label generator), which costs
+  (`pipeline.align.pseudo_geometry.fit_to_mesh`, the paper's label generator), which costs
   seconds per object, hence the cache.
 
 Every room's samples are cached in one .npz in the data folder, so a rerun, a resume or
@@ -127,7 +127,7 @@ def _label(
         T = _exact_oracle_label(gt_local, asset_mesh, T_gt)
         if T is not None:
             return T, True
-    from pipeline.pseudo_geometry import FitSettings, fit_to_mesh
+    from pipeline.align.pseudo_geometry import FitSettings, fit_to_mesh
 
     fit = FitSettings(
         starts=settings.fit_starts, coarse_iterations=settings.fit_iterations, fine_iterations=settings.fit_iterations
@@ -140,9 +140,9 @@ def build_room(seed: int, generator: str, settings: RoomSettings) -> Samples:
     from models.avggt.inputs import object_views
     from pipeline.assets import AssetLibrary
     from pipeline.config import load_config
+    from pipeline.geometry.surface import sample_surface
     from pipeline.geometry.transforms import transform_points
     from pipeline.io import load_inputs
-    from pipeline.metrics import sample_surface
     from pipeline.runner import Pipeline
     from pipeline.synth.scene import generate_scene, write_scene
 
@@ -174,8 +174,8 @@ def build_room(seed: int, generator: str, settings: RoomSettings) -> Samples:
         for key, value in views.items():
             rows[key].append(value)
         rows["T"].append(T)
-        rows["asset_points"].append(sample_surface(obj.asset.mesh, n=POINTS, seed=0))
-        rows["gt_points"].append(transform_points(T_gt, sample_surface(gt_local, n=POINTS, seed=0)))
+        rows["asset_points"].append(sample_surface(obj.asset.mesh, POINTS, seed=0).points)
+        rows["gt_points"].append(transform_points(T_gt, sample_surface(gt_local, POINTS, seed=0).points))
         rows["room"].append(seed)
         rows["exact"].append(exact)
     if not rows["T"]:
