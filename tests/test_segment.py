@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pipeline import registry
 from pipeline.cli import main
 from pipeline.config import PipelineConfig, SegmentConfig
-from pipeline.errors import Pano3DError
 from pipeline.io import load_inputs, load_scene_folder, mask_box
 from pipeline.scene import Instance, ObjectResult, Panorama
 from pipeline.segment.grabcut import grabcut_region, without_specks
@@ -79,12 +79,14 @@ def test_box_across_the_seam(rooms):
 
 def test_masks_pass_through_and_unknown_backend(rooms):
     ref = load_scene_folder(rooms[0])
-    out = segment(ref.panorama, ref.instances, SegmentConfig(backend="sam2"))  # nothing to segment
+    out = segment(ref.panorama, ref.instances, SegmentConfig())  # nothing to segment
     assert all(a is b for a, b in zip(out, ref.instances))
     prompt = [dataclasses.replace(ref.instances[0], mask=None, box=mask_box(ref.instances[0].mask))]
-    with pytest.raises(Pano3DError, match="unknown segment backend 'sam2'.*grabcut"):
-        segment(ref.panorama, prompt, SegmentConfig(backend="sam2"))
+    assert segment(ref.panorama, prompt, SegmentConfig())[0].mask is not None
     assert prompt[0].mask is None  # inputs are not modified
+    # The registry, the one place that knows the segment backends, refuses an unknown one.
+    with pytest.raises(KeyError, match="no backend 'sam2' for stage 'segment'.*grabcut"):
+        registry.get("segment", "sam2")
 
 
 def test_stage_fails_only_the_object_it_cannot_segment(rooms, tmp_path):

@@ -145,7 +145,7 @@ def sam_boxes(
     panorama: Panorama, instances: list[Instance], config: SegmentConfig, *, on: torch.device | str = "cpu"
 ) -> list[Instance]:
     """A SAM mask for every box-prompt instance (mask None), the others as they are
-    (the signature of `pipeline.stages.segment.SEGMENTERS`, plus SAM's device `on`)."""
+    (the signature of `pipeline.stages.segment.segment`, plus SAM's device `on`)."""
     model = loading.load_model(SAM, SAM_CLASS, on)
     H = panorama.height
     out = []

@@ -22,24 +22,15 @@ from pipeline.scene import Instance, ObjectResult, Panorama
 from pipeline.segment.grabcut import grabcut
 from pipeline.stages.base import PipelineState, StageContext, StageOutput, run_per_object
 
-#: Box-to-mask backends by name; each takes and returns what `segment` does.
-SEGMENTERS: dict[str, Callable[[Panorama, list[Instance], SegmentConfig], list[Instance]]] = {"grabcut": grabcut}
-
 
 def segment(panorama: Panorama, instances: list[Instance], config: SegmentConfig) -> list[Instance]:
-    """Instances with masks: box prompts (mask None, box set) get an (H, 2H) bool mask
-    from the backend `config.backend`; the others are returned as they are. The input
-    list and instances are not modified."""
+    """Instances with masks, by the CPU backend `grabcut`: box prompts (mask None, box
+    set) get an (H, 2H) bool mask; the others are returned as they are. The input list and
+    instances are not modified. (The registry chooses the backend; a learned one passes
+    its own segmenter to `run`.)"""
     if all(inst.mask is not None or inst.box is None for inst in instances):
         return list(instances)
-    try:
-        backend = SEGMENTERS[config.backend]
-    except KeyError:
-        raise Pano3DError(
-            f"unknown segment backend {config.backend!r}; available: {', '.join(SEGMENTERS)} "
-            "(set it with --set segment.backend=NAME)"
-        ) from None
-    return backend(panorama, instances, config)
+    return grabcut(panorama, instances, config)
 
 
 def run(
@@ -47,8 +38,8 @@ def run(
     ctx: StageContext,
     segmenter: Callable[[Panorama, list[Instance], SegmentConfig], list[Instance]] = segment,
 ) -> StageOutput:
-    """Stage function: segment each box-prompt object with `segmenter` (default: the
-    backend of `segment.backend` in SEGMENTERS; a learned backend passes its own); one
+    """Stage function: segment each box-prompt object with `segmenter` (default: GrabCut,
+    `segment`; a learned backend passes its own); one
     that yields fewer than inputs.min_mask_pixels pixels (or cannot be cropped) fails alone."""
     by_name = {inst.name: inst for inst in state.inputs.instances}
     if all(inst.mask is not None or inst.box is None for inst in by_name.values()):
