@@ -86,10 +86,15 @@ def _digest_inputs(inputs: SceneInputs) -> str:
 
 
 class Pipeline:
-    """Runs the stages with the backends named in `config`."""
+    """Runs the stages with the backends named in `config`; `processes`: how many
+    processes the per-object stages that can (align, refine) may fork to (1: none; the
+    results do not depend on it, so it is not part of any fingerprint)."""
 
-    def __init__(self, config: PipelineConfig | None = None):
+    def __init__(self, config: PipelineConfig | None = None, processes: int = 1):
+        if processes < 1:
+            raise ValueError(f"processes must be at least 1, got {processes}")
         self.config = config or PipelineConfig()
+        self.processes = processes
 
     def backend_name(self, stage: str) -> str:
         if stage in _FIXED_BACKEND:
@@ -208,6 +213,7 @@ class Pipeline:
                 out,
                 partial(tracker.emit, stage, "progress"),
                 check_cancel,
+                self.processes,
             )
             t0 = time.perf_counter()
             try:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from pipeline.errors import Pano3DError
 from pipeline.progress import ProgressEvent
-from pipeline.threads import DEFAULT_THREADS, MAX_THREADS, set_threads
+from pipeline.threads import DEFAULT_MAX_PROCESSES, DEFAULT_THREADS, MAX_THREADS, default_processes, set_threads
 
 
 def add_parser(sub) -> None:
@@ -51,6 +51,12 @@ def add_parser(sub) -> None:
         default=DEFAULT_THREADS,
         help=f"torch and OpenCV threads (default {DEFAULT_THREADS}: on a shared or small machine more threads "
         "spin against each other; see docs/benchmarks.md)",
+    )
+    p.add_argument(
+        "--processes",
+        type=int,
+        help="processes the align and refine stages spread the objects over (default: the usable cores "
+        f"divided by --threads, at most {DEFAULT_MAX_PROCESSES}; 1: no fork); the results do not depend on it",
     )
     p.set_defaults(func=run)
 
@@ -91,7 +97,10 @@ def run(args: argparse.Namespace) -> int:
 
     if not 1 <= args.threads <= MAX_THREADS:
         raise Pano3DError(f"--threads must be 1 .. {MAX_THREADS}, got {args.threads}")
+    if args.processes is not None and args.processes < 1:
+        raise Pano3DError(f"--processes must be at least 1, got {args.processes}")
     set_threads(args.threads)
+    processes = args.processes or default_processes(args.threads)
     config = load_config(args.config, args.overrides)
     inputs = load_inputs(
         args.source,
@@ -117,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="pano3d-") as tmp:
         workdir = Path(args.workdir) if args.workdir else Path(tmp)
-        result = Pipeline(config).run(inputs, workdir, ProgressPrinter(quiet=args.quiet), out_dir=out)
+        result = Pipeline(config, processes).run(inputs, workdir, ProgressPrinter(quiet=args.quiet), out_dir=out)
     print(summary_table(result, time.perf_counter() - t0, inputs.warnings))
     if not result.placed:
         print("pano3d: error: no object could be placed (see the table above)", file=sys.stderr)

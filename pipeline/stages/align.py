@@ -136,7 +136,7 @@ def render_compare(state: PipelineState, ctx: StageContext) -> StageOutput:
         obj.mask_iou = scores["mask_iou"]
         obj.place("align", T, **scores)
 
-    run_per_object(ctx, state, per_object_top_k(state, ctx, one))  # generate.top_k candidates, best kept
+    run_per_object(ctx, state, per_object_top_k(state, ctx, one), parallel=True)  # top_k candidates, best kept
     return {"objects": state.objects}
 
 
@@ -153,5 +153,5 @@ def opt(state: PipelineState, ctx: StageContext) -> StageOutput:
         obj.mask_iou = scores["mask_iou"]
         obj.place("align", T, **scores)
 
-    run_per_object(ctx, state, per_object_top_k(state, ctx, one))  # generate.top_k candidates, best kept
+    run_per_object(ctx, state, per_object_top_k(state, ctx, one), parallel=True)  # top_k candidates, best kept
     return {"objects": state.objects}

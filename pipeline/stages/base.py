@@ -5,16 +5,20 @@ A stage backend is a function `(state, ctx) -> StageOutput`: it reads the
 produced; the runner applies them to the state and checkpoints exactly that dict.
 `StageContext` is everything else a backend may use (its config, folders, progress,
 cancellation, the selected asset library). `run_per_object` is the per-object loop most
-stages are made of: one object's failure fails that object only.
+stages are made of: one object's failure fails that object only; the stages whose
+objects are independent and expensive (align, refine) let it run the objects in forked
+processes (`StageContext.processes`), with the serial run's results.
 
 The stage order is `pipeline.registry.STAGES`.
 """
 
 from __future__ import annotations
 
+import multiprocessing
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -69,6 +73,9 @@ class StageContext:
     out_dir: Path | None
     report: Report
     check_cancel: Callable[[], None]
+    #: Processes the parallel per-object loops may use (`pipeline.threads.default_processes`;
+    #: 1: every object in this process).
+    processes: int = 1
 
     @property
     def library(self) -> AssetLibrary:
@@ -104,16 +111,58 @@ StageFunction = Callable[[PipelineState, StageContext], StageOutput]
 
 
 def run_per_object(
-    ctx: StageContext, state: PipelineState, fn: Callable[[ObjectResult], None], span: tuple[float, float] = (0.0, 1.0)
+    ctx: StageContext,
+    state: PipelineState,
+    fn: Callable[[ObjectResult], None],
+    span: tuple[float, float] = (0.0, 1.0),
+    *,
+    parallel: bool = False,
 ) -> None:
     """Apply fn to every not-yet-failed object; an exception fails that object only.
-    span: as in StageContext.objects."""
-    for _, _, obj in ctx.objects(state, span=span):
-        t = time.perf_counter()
-        try:
-            fn(obj)
-        except Pano3DError as exc:
-            obj.fail(ctx.stage, str(exc))
-        except Exception as exc:  # per-object isolation: one bad object never aborts the scene
-            obj.fail(ctx.stage, f"{type(exc).__name__}: {exc}")
-        obj.seconds[ctx.stage] = round(obj.seconds.get(ctx.stage, 0.0) + time.perf_counter() - t, 4)
+    span: as in StageContext.objects. parallel: fn reads nothing another object's fn
+    writes, so the objects may run in up to `ctx.processes` forked processes (on the CPU
+    only: a CUDA context does not survive a fork), each sending its object back; the
+    results are those of the serial loop, object by object."""
+    pending = [o for o in state.objects.values() if o.status != "failed"]
+    processes = min(ctx.processes, len(pending)) if parallel and ctx.device.type == "cpu" else 1
+    if processes <= 1 or "fork" not in multiprocessing.get_all_start_methods():
+        for _, _, obj in ctx.objects(state, span=span):
+            _run_one(ctx.stage, fn, obj)
+        return
+    global _FORKED
+    _FORKED = (ctx.stage, fn, pending)  # what the forked processes find (nothing is pickled to them)
+    pool = ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("fork"))
+    try:
+        results = pool.map(_run_forked, range(len(pending)))
+        for (_, _, obj), changed in zip(ctx.objects(state, span=span), results, strict=True):
+            for name, value in changed.items():
+                setattr(obj, name, value)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)  # on cancel: only the objects in flight finish
+        _FORKED = None
+
+
+def _run_one(stage: str, fn: Callable[[ObjectResult], None], obj: ObjectResult) -> None:
+    t = time.perf_counter()
+    try:
+        fn(obj)
+    except Pano3DError as exc:
+        obj.fail(stage, str(exc))
+    except Exception as exc:  # per-object isolation: one bad object never aborts the scene
+        obj.fail(stage, f"{type(exc).__name__}: {exc}")
+    obj.seconds[stage] = round(obj.seconds.get(stage, 0.0) + time.perf_counter() - t, 4)
+
+
+#: (stage, fn, objects) of the parallel loop being run, set before its processes fork.
+_FORKED: tuple[str, Callable[[ObjectResult], None], list[ObjectResult]] | None = None
+
+
+def _run_forked(index: int) -> dict[str, Any]:
+    """In a forked process: run the loop's fn on its object `index`; returns the object's
+    fields, less its asset unless fn replaced it (the parent holds the same one)."""
+    assert _FORKED is not None, "run only by run_per_object's processes"
+    stage, fn, objects = _FORKED
+    obj = objects[index]
+    asset = obj.asset
+    _run_one(stage, fn, obj)
+    return {f.name: getattr(obj, f.name) for f in fields(obj) if f.name != "asset" or obj.asset is not asset}

@@ -48,5 +48,5 @@ def render_compare_step(state: PipelineState, ctx: StageContext) -> StageOutput:
                 "refine", kept, step=s.k, chamfer_before=s.chamfer_before, chamfer=s.chamfer, accepted=float(s.accepted)
             )
 
-    run_per_object(ctx, state, one)
+    run_per_object(ctx, state, one, parallel=True)
     return {"objects": state.objects}
