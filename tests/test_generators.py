@@ -679,3 +679,15 @@ def test_generator_bench_runs_rooms_as_the_stage_and_never_offers_the_removed_as
     ranked[inst["name"]] = [others[0], right] + others[1:]
     without = bench.rankings_without(gen, scene, ranked, inst["asset"], inst["name"])
     assert inst["asset"] not in [m.asset_id for m in without[inst["name"]]]
+
+
+def test_occlusion_correlation_is_scipys_valid_correlation():
+    from scipy.signal import correlate
+
+    from pipeline.generators.occlusion import correlate_valid
+
+    rng = np.random.default_rng(3)
+    image, kernel = rng.random((37, 29), dtype=np.float32), rng.random((16, 16), dtype=np.float32)
+    ours = correlate_valid(image, kernel)
+    assert ours.shape == (22, 14) and ours.dtype == np.float32
+    np.testing.assert_allclose(ours, correlate(image, kernel, mode="valid"), rtol=1e-5)

@@ -15,7 +15,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.signal import correlate
 
 from pipeline.generators.appearance import mask_box, mean_lab, region, relief, resize
 from pipeline.generators.query import Query
@@ -23,6 +22,14 @@ from pipeline.generators.retrieval import colour_similarity, relief_similarity
 
 #: Free cells of slack around the visible box (absorbs the size prior's error).
 SLACK_CELLS = 2
+
+
+def correlate_valid(image: np.ndarray, kernel: np.ndarray) -> np.ndarray:
+    """The cross-correlation of `image` with a smaller `kernel` where the kernel lies wholly
+    inside (scipy.signal.correlate's mode "valid"), in their dtype. Written out: the
+    windows are a few dozen cells, and scipy.signal's import alone costs a job 1.1 s."""
+    windows = np.lib.stride_tricks.sliding_window_view(image, kernel.shape)
+    return np.tensordot(windows, kernel, axes=((2, 3), (0, 1)))
 
 
 def occluded_score(
@@ -56,8 +63,8 @@ def occluded_score(
     mask = resize(region(query.mask.astype(np.float32), X, Y, W, H), nx, ny)
     known = resize(region(query.known.astype(np.float32), X, Y, W, H), nx, ny)  # 0 off the crop
     wq = mask * known
-    inter = correlate(wq, silhouette, mode="valid")
-    area = correlate(known, silhouette, mode="valid")
+    inter = correlate_valid(wq, silhouette)
+    area = correlate_valid(known, silhouette)
     iou = inter / np.maximum(wq.sum() + area - inter, 1e-6)
     oy, ox = np.unravel_index(int(np.argmax(iou)), iou.shape)
     wx, wy, side_px = X + int(round(ox * W / nx)), Y + int(round(oy * H / ny)), max(int(round(L)), 1)
