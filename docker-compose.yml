@@ -47,6 +47,9 @@ services:
       PANO3D_RATE_LIMIT: ${PANO3D_RATE_LIMIT:-20}
       PANO3D_MAX_ACTIVE_JOBS: ${PANO3D_MAX_ACTIVE_JOBS:-8}
       PANO3D_CORS_ORIGINS: ${PANO3D_CORS_ORIGINS:-}
+    # API processes sharing the port (docs/service.md, "Concurrency"): about one per core
+    # the API is to have.
+    command: ["--host", "0.0.0.0", "--port", "8000", "--api-workers", "${PANO3D_API_WORKERS:-1}"]
     secrets: [pano3d_keys]
     ports: ["${PANO3D_API_PORT:-8000}:8000"]
     depends_on:

@@ -37,6 +37,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )
     p.add_argument("--workers", type=int, default=1, help="worker processes, i.e. jobs run at once (default 1)")
     p.add_argument(
+        "--api-workers",
+        type=int,
+        default=1,
+        help="API (uvicorn) processes sharing the port (default 1; about one per core left to the API, "
+        "see docs/service.md, 'Concurrency')",
+    )
+    p.add_argument(
         "--keys-file",
         type=Path,
         help=f"API keys file (default ${ENV_PREFIX}KEYS_FILE; without keys the service only listens on localhost)",
@@ -106,7 +113,15 @@ def _serve(args: argparse.Namespace) -> int:
 
     check_user(args.allow_root)
     return serve(
-        args.host, args.port, args.data_dir, args.redis_url, args.workers, args.log_level, args.keys_file, args.api_only
+        args.host,
+        args.port,
+        args.data_dir,
+        args.redis_url,
+        args.workers,
+        args.log_level,
+        args.keys_file,
+        args.api_only,
+        args.api_workers,
     )
 
 

@@ -8,6 +8,11 @@ requests, the worker is asked for a warm shutdown (a running job's message goes 
 the queue when it has to be cut short; the job resumes from its checkpoints on the
 next start), then Redis flushes its append-only file and exits.
 
+`--api-workers N` above 1 runs N uvicorn processes on one listening socket (uvicorn's
+own supervisor, which starts a dead one again): the API is stateless (jobs, rate limits,
+idempotency and streams are in Redis), so they share the requests; their `/readyz`
+reads the worker's and Redis's state from a file this process rewrites on every change.
+
 `--api-only` runs uvicorn alone, against a Redis that must be reachable (a deployment
 runs its workers and Redis separately, e.g. docker compose). Without API keys the
 service only listens on a loopback address: anyone who can reach it could otherwise
@@ -17,14 +22,17 @@ read every job.
 from __future__ import annotations
 
 import ipaddress
+import json
 import logging
 import os
 import signal
 import subprocess
 from pathlib import Path
 from types import FrameType
+from typing import TYPE_CHECKING
 
 import uvicorn
+from uvicorn.supervisors import Multiprocess
 
 from api.keys import KeyRing
 from pipeline.errors import Pano3DError
@@ -33,9 +41,50 @@ from worker.redis_server import EmbeddedRedis, reachable
 from worker.settings import ENV_PREFIX, Settings
 from worker.supervisor import Child, Supervisor, kill_group
 
+if TYPE_CHECKING:
+    from fastapi import FastAPI
+
 log = logging.getLogger("pano3d.serve")
 #: Seconds a running job gets to finish when the service stops, before it is requeued.
 WORKER_GRACE = 10.0
+#: The supervised children's state for the API processes of `--api-workers` above 1,
+#: in the data directory.
+STATUS_FILE = "serve-status.json"
+#: Most API processes (`--api-workers`).
+MAX_API_WORKERS = 64
+
+
+class StatusFile:
+    """`Supervisor.status()` shared through a file: written (atomically, on change) by
+    `pano3d serve`, read by each `/readyz` of its API processes."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._last: dict[str, tuple[bool, str]] | None = None
+
+    def write(self, status: dict[str, tuple[bool, str]]) -> None:
+        if status == self._last:
+            return
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(status))
+        os.replace(tmp, self.path)
+        self._last = status
+
+    def read(self) -> dict[str, tuple[bool, str]]:
+        try:
+            status = json.loads(self.path.read_text())
+        except (OSError, ValueError):
+            return {"serve": (False, f"no state of the supervised processes in {self.path.name}")}
+        return {name: (bool(ok), str(text)) for name, (ok, text) in status.items()}
+
+
+def supervised_app() -> FastAPI:
+    """The app of one of several API processes (`--api-workers`): settings from the
+    environment `pano3d serve` set, supervision from its status file."""
+    from api.app import create_app
+
+    settings = Settings.from_env()
+    return create_app(settings, supervision=StatusFile(settings.data_dir / STATUS_FILE).read)
 
 
 class _Stop(Exception):
@@ -92,8 +141,11 @@ def serve(
     log_level: str = "info",
     keys_file: Path | None = None,
     api_only: bool = False,
+    api_workers: int = 1,
 ) -> int:
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if not 1 <= api_workers <= MAX_API_WORKERS:
+        raise Pano3DError(f"--api-workers must be 1 .. {MAX_API_WORKERS}, got {api_workers}")
     data_dir = data_dir.resolve()
     base = Settings.from_env(data_dir=data_dir, keys_file=keys_file)
     check_bind(host, KeyRing(base.keys_file))
@@ -127,16 +179,34 @@ def serve(
 
             worker = Child("worker", start_worker, start_worker(), cleanup=kill_group)
             children.append(worker)
-        supervisor = Supervisor(children)
-        from api.app import create_app
-
-        app = create_app(settings, supervision=supervisor.status if children else None)
-        server = uvicorn.Server(
-            uvicorn.Config(app, host=host, port=port, log_level=log_level, timeout_graceful_shutdown=5)
-        )
-        supervisor.start()
+        status = StatusFile(data_dir / STATUS_FILE) if api_workers > 1 and children else None
+        supervisor = Supervisor(children, publish=status.write if status is not None else None)
         log.info("serving on http://%s:%d (API docs at /docs, data in %s)", host, port, data_dir)
-        server.run()  # exits the process with 1 when it cannot bind (it logs why)
+        if api_workers == 1:
+            from api.app import create_app
+
+            app = create_app(settings, supervision=supervisor.status if children else None)
+            server = uvicorn.Server(
+                uvicorn.Config(app, host=host, port=port, log_level=log_level, timeout_graceful_shutdown=5)
+            )
+            supervisor.start()
+            server.run()  # exits the process with 1 when it cannot bind (it logs why)
+        else:
+            if status is not None:
+                status.write(supervisor.status())  # before the first API process can ask
+            os.environ.update(settings.to_env())  # the API processes' settings (they are spawned)
+            factory = "api.serve:supervised_app" if status is not None else "api.app:create_app"
+            config = uvicorn.Config(
+                factory,
+                factory=True,
+                host=host,
+                port=port,
+                log_level=log_level,
+                timeout_graceful_shutdown=5,
+                workers=api_workers,
+            )
+            supervisor.start()
+            Multiprocess(config, sockets=[config.bind_socket()]).run()  # until SIGINT or SIGTERM
     except _Stop:
         pass
     finally:
@@ -150,4 +220,5 @@ def serve(
             embedded.stop()
         if supervisor is not None:
             supervisor.close()
+        (data_dir / STATUS_FILE).unlink(missing_ok=True)
     return 0

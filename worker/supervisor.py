@@ -61,8 +61,12 @@ def kill_group(proc: subprocess.Popen[bytes]) -> None:
 
 
 class Supervisor:
-    def __init__(self, children: list[Child]):
+    """Keeps `children` alive; `publish(status())` after every poll, when given (the status
+    for API processes other than this one)."""
+
+    def __init__(self, children: list[Child], publish: Callable[[dict[str, tuple[bool, str]]], None] | None = None):
         self.children = children
+        self.publish = publish
         self._lock = threading.Lock()  # a restart and the final stop never overlap
         self._stopping = threading.Event()
         self._closed = threading.Event()
@@ -91,6 +95,8 @@ class Supervisor:
                     if self._stopping.is_set():
                         break
                     self._check(child)
+            if self.publish is not None:
+                self.publish(self.status())
         # The children this thread started die when it ends (PR_SET_PDEATHSIG follows the
         # thread that forked, worker.processes): it must outlive their orderly stop.
         self._closed.wait()

@@ -65,6 +65,8 @@ def test_the_deployment_shape():
     ]
     assert services["api"]["environment"]["PANO3D_KEYS_FILE"] == "/run/secrets/pano3d_keys"
     assert services["api"]["environment"]["PANO3D_STORAGE"] == "s3"
+    api = services["api"]["command"]
+    assert api[api.index("--api-workers") + 1] == "${PANO3D_API_WORKERS:-1}"  # `pano3d serve`'s option
     assert "work:/data" in services["worker"]["volumes"] and "work:/data" in services["worker-gpu"]["volumes"]
     assert "models:/models:ro" in services["worker-gpu"]["volumes"]  # the weights, read-only
     assert "ENV PANO3D_DATA_DIR=/data PANO3D_MODELS_DIR=/models" in (REPO / "docker" / "Dockerfile.gpu").read_text()

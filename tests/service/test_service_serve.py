@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import httpx
 import pytest
 from service_helpers import REPO, service_env, wait_ready
 
@@ -78,3 +81,53 @@ def test_serve_starts_clean_and_stops_without_leftovers(tmp_path, stop_signal):
         log.close()
     leftovers = {p for p in family if alive(p)}
     assert not leftovers, (tmp_path / "serve.log").read_text()[-2000:]
+
+
+def api_processes(pid: int) -> set[int]:
+    """The processes below `pid` that multiprocessing spawned (uvicorn's API processes)."""
+    found = set()
+    for p in descendants(pid):
+        try:
+            if b"spawn_main" in Path(f"/proc/{p}/cmdline").read_bytes() and alive(p):
+                found.add(p)
+        except OSError:
+            pass
+    return found
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the process tree from /proc")
+def test_serve_with_two_api_processes_keeps_both_and_stops_clean(tmp_path):
+    data = tmp_path / "data"
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    log = open(tmp_path / "serve.log", "wb")
+    command = [sys.executable, "-m", "pipeline.cli", "serve", "--port", str(port), "--data-dir", str(data)]
+    proc = subprocess.Popen(
+        [*command, "--api-workers", "2", "--log-level", "warning"],
+        cwd=REPO,
+        env=service_env(),
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    try:
+        wait_ready(base, proc)
+        first = api_processes(proc.pid)
+        assert len(first) == 2
+        for _ in range(10):  # fresh connections, spread over both; each sees the supervised worker
+            checks = httpx.get(base + "/readyz", timeout=5).json()["checks"]
+            assert checks["supervised_worker"].startswith("running")
+        os.kill(min(first), signal.SIGKILL)
+        assert httpx.get(base + "/healthz", timeout=5).status_code == 200  # the other one answers
+        deadline = time.monotonic() + 60
+        while len(api_processes(proc.pid) - {min(first)}) < 2 and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert len(api_processes(proc.pid) - {min(first)}) == 2  # uvicorn started a new one
+        family = descendants(proc.pid)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        log.close()
+    assert not {p for p in family if alive(p)}, (tmp_path / "serve.log").read_text()[-2000:]
+    assert not (data / "serve-status.json").exists()
