@@ -13,10 +13,18 @@ cap off, since one key sends everything), local storage, and one Celery worker.
    with `--clients` concurrent clients (asyncio + httpx, one keep-alive connection
    each, closed loop): text submissions, panorama uploads (the example room, about 160 kB with its
    masks and depth), `GET /v1/jobs/{id}` and `GET /v1/jobs/{id}/files/scene.glb`;
-   each phase runs `--requests` requests or `--seconds`, whichever comes first;
+   each phase runs `--requests` requests or `--seconds`, whichever comes first, after
+   4 unmeasured requests per client (each API process's first requests import what
+   they need);
 3. the same text submissions with one client: the uncontended latency.
 
-    python bench/api_bench.py [--clients 50] [--requests 1000] [--seconds 20]
+Every phase also reports the CPU seconds the API processes used in it (Linux /proc):
+requests per CPU second are the requests per second one core of API gives. With
+`--api-workers 1 2 4` the whole bench runs once per count of API processes
+(`pano3d serve --api-workers N`), each on a fresh deployment, and a last table shows
+the scaling.
+
+    python bench/api_bench.py [--clients 50] [--requests 1000] [--seconds 20] [--api-workers 1 2 4]
 
 Prints a markdown table (and JSON with --json). Load stays on 127.0.0.1 and stops by itself.
 """
@@ -154,7 +162,7 @@ async def load(base: str, headers: dict, clients: int, total: int, seconds: floa
 class Service:
     """Redis, the API process and a worker process, in a temporary folder."""
 
-    def __init__(self, root: Path):
+    def __init__(self, root: Path, api_workers: int = 1):
         self.root = root
         self.key = new_key()
         (root / "keys.txt").write_text(hash_line(self.key, "bench") + "\n")
@@ -184,6 +192,8 @@ class Service:
                 str(self.port),
                 "--redis-url",
                 url,
+                "--api-workers",
+                str(api_workers),
                 "--log-level",
                 "warning",
             ],
@@ -217,6 +227,25 @@ class Service:
         self.redis.stop()
 
 
+def family_cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of `pid` and every live process below it (Linux /proc)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    stats: dict[int, tuple[int, float]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            stats[int(entry.name)] = (int(fields[1]), (int(fields[11]) + int(fields[12])) / tick)
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        total += stats.get(p, (0, 0.0))[1]
+        todo += [c for c, (ppid, _) in stats.items() if ppid == p]
+    return total
+
+
 def queue_overhead(svc: Service, n: int) -> dict:
     """ms from submission to the first stage starting, with the worker idle."""
     samples = []
@@ -231,12 +260,18 @@ def queue_overhead(svc: Service, n: int) -> dict:
 
 
 def run(args) -> dict:
+    runs = {n: run_one(args, n) for n in args.api_workers}
+    return {"machine": next(iter(runs.values()))["machine"], "clients": args.clients, "runs": runs}
+
+
+def run_one(args, api_workers: int) -> dict:
     results: dict = {
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
         "clients": args.clients,
+        "api_workers": api_workers,
     }
     with tempfile.TemporaryDirectory(prefix="pano3d-bench-") as tmp:
-        svc = Service(Path(tmp))
+        svc = Service(Path(tmp), api_workers)
         try:
             results["load_before"] = os.getloadavg()[0]
             # One job first: it leaves files to download and warms the worker up (its
@@ -263,19 +298,21 @@ def run(args) -> dict:
             async def download(c, k):
                 return await c.get(glb["url"])
 
-            phases = {
-                "submit text (JSON)": submit_text,
-                "submit panorama upload (multipart)": submit_upload,
-                "GET job status": status,
-                "GET scene.glb": download,
-            }
-            for name, request in phases.items():
-                results[name] = asyncio.run(
-                    load(svc.base, svc.headers, args.clients, args.requests, args.seconds, request)
-                )
-            results["submit text, 1 client"] = asyncio.run(
-                load(svc.base, svc.headers, 1, args.requests // 4, args.seconds, submit_text)
-            )
+            phases = [
+                ("submit text (JSON)", args.clients, args.requests, submit_text),
+                ("submit panorama upload (multipart)", args.clients, args.requests, submit_upload),
+                ("GET job status", args.clients, args.requests, status),
+                ("GET scene.glb", args.clients, args.requests, download),
+                ("submit text, 1 client", 1, args.requests // 4, submit_text),
+            ]
+            for name, clients, total, request in phases:
+                # Unmeasured first: every API process's first requests import what they need.
+                asyncio.run(load(svc.base, svc.headers, clients, 4 * clients, args.seconds, request))
+                cpu = family_cpu_seconds(svc.api.pid)
+                r = asyncio.run(load(svc.base, svc.headers, clients, total, args.seconds, request))
+                r["api_cpu_s"] = family_cpu_seconds(svc.api.pid) - cpu
+                r["per_cpu_s"] = r["requests"] / max(r["api_cpu_s"], 1e-9)
+                results[name] = r
             results["load_after"] = os.getloadavg()[0]
         finally:
             svc.close()
@@ -283,26 +320,42 @@ def run(args) -> dict:
 
 
 def table(results: dict) -> str:
-    lines = [
-        f"{results['machine']}; load average {results['load_before']:.1f} before, {results['load_after']:.1f} after.",
-        "",
-        "| what | clients | requests | per second | p50 | p90 | p99 | errors |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for name, r in results.items():
-        if isinstance(r, dict) and "per_s" in r:
-            clients = 1 if name.endswith("1 client") else results["clients"]
-            lines.append(
-                f"| {name} | {clients} | {r['requests']} | {r['per_s']:.0f} | {r['p50_ms']:.1f} ms | "
-                f"{r['p90_ms']:.1f} ms | {r['p99_ms']:.1f} ms | {r['errors']} |"
-            )
-    q = results["queue_overhead"]
-    lines += [
-        "",
-        f"Queue overhead (submit to first stage started, idle worker, {q['jobs']} jobs): median "
-        f"{q['p50_ms']:.0f} ms, min {q['min_ms']:.0f} ms, max {q['max_ms']:.0f} ms. scene.glb: "
-        f"{results['glb_bytes'] / 1024:.0f} KiB.",
-    ]
+    lines = []
+    for n, one in results["runs"].items():
+        lines += [
+            f"{n} API process(es); {one['machine']}; load average {one['load_before']:.1f} before, "
+            f"{one['load_after']:.1f} after.",
+            "",
+            "| what | clients | requests | per second | p50 | p90 | p99 | errors | API CPU s | per API CPU s |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for name, r in one.items():
+            if isinstance(r, dict) and "per_s" in r:
+                clients = 1 if name.endswith("1 client") else one["clients"]
+                lines.append(
+                    f"| {name} | {clients} | {r['requests']} | {r['per_s']:.0f} | {r['p50_ms']:.1f} ms | "
+                    f"{r['p90_ms']:.1f} ms | {r['p99_ms']:.1f} ms | {r['errors']} | {r['api_cpu_s']:.1f} | "
+                    f"{r['per_cpu_s']:.0f} |"
+                )
+        q = one["queue_overhead"]
+        lines += [
+            "",
+            f"Queue overhead (submit to first stage started, idle worker, {q['jobs']} jobs): median "
+            f"{q['p50_ms']:.0f} ms, min {q['min_ms']:.0f} ms, max {q['max_ms']:.0f} ms. scene.glb: "
+            f"{one['glb_bytes'] / 1024:.0f} KiB.",
+            "",
+        ]
+    if len(results["runs"]) > 1:
+        name = "submit text (JSON)"
+        lines += [
+            f"Scaling, {name}, {results['clients']} clients:",
+            "",
+            "| API processes | per second | p99 | per API CPU s |",
+            "|---|---|---|---|",
+        ]
+        for n, one in results["runs"].items():
+            r = one[name]
+            lines.append(f"| {n} | {r['per_s']:.0f} | {r['p99_ms']:.1f} ms | {r['per_cpu_s']:.0f} |")
     return "\n".join(lines)
 
 
@@ -312,6 +365,9 @@ def main() -> None:
     p.add_argument("--requests", type=int, default=1000, help="requests per phase (at most)")
     p.add_argument("--seconds", type=float, default=20.0, help="seconds per phase (at most)")
     p.add_argument("--overhead-jobs", type=int, default=10)
+    p.add_argument(
+        "--api-workers", type=int, nargs="+", default=[1], help="API process counts to measure, e.g. 1 2 4 (default 1)"
+    )
     p.add_argument("--json", action="store_true", help="print the raw results as JSON too")
     args = p.parse_args()
     results = run(args)
