@@ -6,7 +6,8 @@ Measured on the 8-object room of docs/benchmarks.md (2-core machine): torch's de
 against the other processes (load 7-9: 130-152 s wall, 51-59 s CPU, against 39-48 s and
 18-20 s with one thread). Parallelism comes from processes instead: the service's
 `--workers`, the bench's `--jobs`, and in `pano3d compose` the align and refine stages'
-objects spread over `default_processes()` forked processes. Results do not depend on the count (the stages' torch
+objects and the export's novel view spread over `default_processes()` forked processes
+(`pipeline.forking`). Results do not depend on the count (the stages' torch
 and OpenCV work is deterministic for any thread count), so it is a process setting, not
 part of the pipeline config or of any checkpoint fingerprint; nor do they depend on the
 process count (each object's fit is seeded by itself).

@@ -55,8 +55,9 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--processes",
         type=int,
-        help="processes the align and refine stages spread the objects over (default: the usable cores "
-        f"divided by --threads, at most {DEFAULT_MAX_PROCESSES}; 1: no fork); the results do not depend on it",
+        help="processes for the align and refine stages' objects and the export's novel view (default: the "
+        f"usable cores divided by --threads, at most {DEFAULT_MAX_PROCESSES}; 1: no fork); the results do not "
+        "depend on it",
     )
     p.set_defaults(func=run)
 

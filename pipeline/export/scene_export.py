@@ -41,6 +41,8 @@ first `scene_ply.background[1]` rows: an HTTP byte range of scene.ply.
 from __future__ import annotations
 
 import re
+from collections.abc import Iterator
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +59,7 @@ from pipeline.export.previews import RENDER_HEIGHT, SceneCaster, mask_iou, overl
 from pipeline.export.splats import empty_gaussians, gaussian_count, gaussians_from_mesh, raise_degree, screen_density
 from pipeline.export.transforms_file import write_transforms
 from pipeline.export.viewpoint import objects_camera
+from pipeline.forking import Forked, can_fork
 from pipeline.geometry.gaussians import Gaussians, transform_gaussians
 from pipeline.metrics import oriented_box_of_mesh
 from pipeline.scene import ObjectResult, SceneInputs, SceneResult
@@ -144,10 +147,14 @@ def _save_png(image: np.ndarray, path: Path) -> Path:
     return path
 
 
-def export_scene(result: SceneResult, inputs: SceneInputs, out_dir: str | Path, config: ExportConfig) -> dict[str, str]:
+def export_scene(
+    result: SceneResult, inputs: SceneInputs, out_dir: str | Path, config: ExportConfig, processes: int = 1
+) -> dict[str, str]:
     """Write every file of the module docstring into out_dir and set each placed
     object's `mask_iou` (input mask vs. its re-rendered visible silhouette at the
-    panorama's resolution). Returns {relative name: absolute path}."""
+    panorama's resolution). Returns {relative name: absolute path}. processes: above 1,
+    the novel view (the costliest preview: 1 s of the 8-object room's 2.3 s) renders in a
+    forked process (`pipeline.forking`) while this one writes the other files."""
     out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, str] = {}
@@ -183,24 +190,34 @@ def export_scene(result: SceneResult, inputs: SceneInputs, out_dir: str | Path, 
             keep(path)
             entry["ply"] = path.relative_to(out).as_posix()
 
-    keep(write_scene_glb(result.objects, out / "scene.glb", result.background.mesh))
     background = result.background.gaussians
-    parts = ([background] if background is not None else []) + splats
-    keep(write_ply(merge_gaussians(parts), out / "scene.ply", config.ply_axes))
-    rows = scene_ply_rows(None if background is None else len(background), dict(zip(names, map(len, splats))))
-    keep(write_transforms(result, out / "transforms.json", config.ply_axes, files, rows))
 
-    if config.previews:
-        keep(_save_png(overlay_image(result, inputs, instances), out / "preview" / "overlay.png"))
-        render_height = min(inputs.panorama.height, RENDER_HEIGHT)
-        keep(_save_png(caster.render(render_height), out / "preview" / "render_panorama.png"))
-        keep(_save_png(topdown_image(result), out / "preview" / "topdown.png"))
-        if result.background.inpainted is not None:
-            keep(_save_png(result.background.inpainted, out / "preview" / "background.png"))
-        if background is not None:
-            objects = merge_gaussians(splats) if splats else None
-            shown = [oriented_box_of_mesh(o.asset_mesh(), o.world_T()) for _, o in shown_objects(result)]
-            camera = objects_camera(result.background.layout, shown, result.camera_height)
-            view = novel_view(*_same_degree(background, objects), result.background.layout, camera=camera)
-            keep(_save_png(view, out / "preview" / "novel_view.png"))
+    def novel_png(_: int = 0) -> Path:
+        assert background is not None
+        objects = merge_gaussians(splats) if splats else None
+        shown = [oriented_box_of_mesh(o.asset_mesh(), o.world_T()) for _, o in shown_objects(result)]
+        camera = objects_camera(result.background.layout, shown, result.camera_height)
+        view = novel_view(*_same_degree(background, objects), result.background.layout, camera=camera)
+        return _save_png(view, out / "preview" / "novel_view.png")
+
+    with ExitStack() as stack:
+        novel: Iterator[Path] = iter(())
+        if config.previews and background is not None:
+            forked = processes > 1 and can_fork()
+            novel = stack.enter_context(Forked(novel_png, 1, 1)).results() if forked else map(novel_png, [0])
+        keep(write_scene_glb(result.objects, out / "scene.glb", result.background.mesh))
+        parts = ([background] if background is not None else []) + splats
+        keep(write_ply(merge_gaussians(parts), out / "scene.ply", config.ply_axes))
+        rows = scene_ply_rows(None if background is None else len(background), dict(zip(names, map(len, splats))))
+        keep(write_transforms(result, out / "transforms.json", config.ply_axes, files, rows))
+
+        if config.previews:
+            keep(_save_png(overlay_image(result, inputs, instances), out / "preview" / "overlay.png"))
+            render_height = min(inputs.panorama.height, RENDER_HEIGHT)
+            keep(_save_png(caster.render(render_height), out / "preview" / "render_panorama.png"))
+            keep(_save_png(topdown_image(result), out / "preview" / "topdown.png"))
+            if result.background.inpainted is not None:
+                keep(_save_png(result.background.inpainted, out / "preview" / "background.png"))
+        for path in novel:
+            keep(path)
     return written

@@ -14,10 +14,8 @@ The stage order is `pipeline.registry.STAGES`.
 
 from __future__ import annotations
 
-import multiprocessing
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
@@ -26,6 +24,7 @@ import numpy as np
 
 from pipeline.config import PipelineConfig
 from pipeline.errors import Pano3DError
+from pipeline.forking import Forked, can_fork
 from pipeline.scene import Asset, Background, CropView, ObjectResult, SceneInputs, SceneResult
 
 if TYPE_CHECKING:  # the library (trimesh) and torch load when a stage first asks for them
@@ -120,26 +119,28 @@ def run_per_object(
 ) -> None:
     """Apply fn to every not-yet-failed object; an exception fails that object only.
     span: as in StageContext.objects. parallel: fn reads nothing another object's fn
-    writes, so the objects may run in up to `ctx.processes` forked processes (on the CPU
-    only: a CUDA context does not survive a fork), each sending its object back; the
-    results are those of the serial loop, object by object."""
+    writes, so the objects may run in up to `ctx.processes` forked processes
+    (`pipeline.forking`), each sending its object back; the results are those of the
+    serial loop, object by object."""
     pending = [o for o in state.objects.values() if o.status != "failed"]
-    processes = min(ctx.processes, len(pending)) if parallel and ctx.device.type == "cpu" else 1
-    if processes <= 1 or "fork" not in multiprocessing.get_all_start_methods():
+    processes = min(ctx.processes, len(pending)) if parallel else 1
+    if processes <= 1 or not can_fork(ctx.device.type):
         for _, _, obj in ctx.objects(state, span=span):
             _run_one(ctx.stage, fn, obj)
         return
-    global _FORKED
-    _FORKED = (ctx.stage, fn, pending)  # what the forked processes find (nothing is pickled to them)
-    pool = ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("fork"))
-    try:
-        results = pool.map(_run_forked, range(len(pending)))
-        for (_, _, obj), changed in zip(ctx.objects(state, span=span), results, strict=True):
+
+    def forked(index: int) -> dict[str, Any]:
+        """In a forked process: fn on object `index`; its fields back, less its asset
+        unless fn replaced it (the parent holds the same one)."""
+        obj = pending[index]
+        asset = obj.asset
+        _run_one(ctx.stage, fn, obj)
+        return {f.name: getattr(obj, f.name) for f in fields(obj) if f.name != "asset" or obj.asset is not asset}
+
+    with Forked(forked, len(pending), processes) as pool:  # on cancel: only the objects in flight finish
+        for (_, _, obj), changed in zip(ctx.objects(state, span=span), pool.results(), strict=True):
             for name, value in changed.items():
                 setattr(obj, name, value)
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)  # on cancel: only the objects in flight finish
-        _FORKED = None
 
 
 def _run_one(stage: str, fn: Callable[[ObjectResult], None], obj: ObjectResult) -> None:
@@ -151,18 +152,3 @@ def _run_one(stage: str, fn: Callable[[ObjectResult], None], obj: ObjectResult) 
     except Exception as exc:  # per-object isolation: one bad object never aborts the scene
         obj.fail(stage, f"{type(exc).__name__}: {exc}")
     obj.seconds[stage] = round(obj.seconds.get(stage, 0.0) + time.perf_counter() - t, 4)
-
-
-#: (stage, fn, objects) of the parallel loop being run, set before its processes fork.
-_FORKED: tuple[str, Callable[[ObjectResult], None], list[ObjectResult]] | None = None
-
-
-def _run_forked(index: int) -> dict[str, Any]:
-    """In a forked process: run the loop's fn on its object `index`; returns the object's
-    fields, less its asset unless fn replaced it (the parent holds the same one)."""
-    assert _FORKED is not None, "run only by run_per_object's processes"
-    stage, fn, objects = _FORKED
-    obj = objects[index]
-    asset = obj.asset
-    _run_one(stage, fn, obj)
-    return {f.name: getattr(obj, f.name) for f in fields(obj) if f.name != "asset" or obj.asset is not asset}
