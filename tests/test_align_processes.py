@@ -1,5 +1,6 @@
-"""The align and refine stages' objects in forked processes (`Pipeline(processes=N)`,
-`pano3d compose --processes`): the same placements, bit for bit, as the serial run."""
+"""The align and refine stages' objects and the export's novel view in forked processes
+(`Pipeline(processes=N)`, `pano3d compose --processes`): the same placements and files,
+bit for bit, as the serial run."""
 
 import os
 
@@ -32,12 +33,16 @@ def room(tmp_path_factory):
     return out
 
 
-def test_one_and_two_processes_place_every_object_identically(room, tmp_path):
+def test_one_and_two_processes_place_every_object_and_write_every_file_identically(room, tmp_path):
     inputs = load_inputs(str(room))
     states = {
-        n: Pipeline(PipelineConfig(), processes=n).run_stages(inputs, tmp_path / f"work{n}", until="refine")[0]
+        n: Pipeline(PipelineConfig(), processes=n).run_stages(
+            inputs, tmp_path / f"work{n}", out_dir=tmp_path / f"out{n}"
+        )[0]
         for n in (1, 2)
     }
+    for name in ("scene.ply", "scene.glb", "preview/novel_view.png", "preview/render_panorama.png"):
+        assert (tmp_path / "out1" / name).read_bytes() == (tmp_path / "out2" / name).read_bytes(), name
     serial, forked = states[1].objects, states[2].objects
     assert list(serial) == list(forked) and len(serial) >= 3
     for name, a in serial.items():
