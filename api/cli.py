@@ -9,7 +9,7 @@ import argparse
 import os
 from pathlib import Path
 
-from worker.settings import DEFAULT_DATA_DIR, ENV_PREFIX
+from worker.env import DEFAULT_DATA_DIR, ENV_PREFIX
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
 

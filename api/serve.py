@@ -36,9 +36,10 @@ from uvicorn.supervisors import Multiprocess
 
 from api.keys import KeyRing
 from pipeline.errors import Pano3DError
+from worker.env import ENV_PREFIX
 from worker.processes import spawn, stop, worker_command
 from worker.redis_server import EmbeddedRedis, reachable
-from worker.settings import ENV_PREFIX, Settings
+from worker.settings import Settings
 from worker.supervisor import Child, Supervisor, kill_group
 
 if TYPE_CHECKING:

@@ -16,9 +16,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from pipeline.errors import Pano3DError
 from pipeline.threads import DEFAULT_THREADS, MAX_THREADS
+from worker.env import DEFAULT_DATA_DIR, ENV_PREFIX
 
-#: Default data directory (relative to the working directory), ignored by git.
-DEFAULT_DATA_DIR = ".pano3d-data"
 MIB = 1024 * 1024
 
 
@@ -195,9 +194,6 @@ class Settings(BaseModel):
         except ValidationError as exc:
             where = "; ".join(f"{_env_name(e['loc'])}: {e['msg']}" for e in exc.errors())
             raise Pano3DError(f"invalid service settings: {where}") from None
-
-
-ENV_PREFIX = "PANO3D_"
 
 
 def _env_name(loc: tuple[int | str, ...]) -> str:

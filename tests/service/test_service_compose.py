@@ -12,7 +12,8 @@ import pytest
 import yaml
 from service_helpers import REPO
 
-from worker.settings import ENV_PREFIX, Settings
+from worker.env import ENV_PREFIX
+from worker.settings import Settings
 
 COMPOSE = REPO / "docker-compose.yml"
 
