@@ -44,7 +44,7 @@ from worker.settings import Settings
 
 #: Form fields and whether they may repeat.
 FIELDS = {
-    "panorama": False,
+    "panorama": True,  # repeated: one per view of a room (issue 24), with boxes keyed by view
     "masks": True,
     "label_map": False,
     "labels": False,
@@ -78,10 +78,12 @@ class SceneUpload:
 
     @property
     def fingerprint(self) -> str:
-        """Same fields, files and options -> same fingerprint (mask order does not matter)."""
+        """Same fields, files and options -> same fingerprint (mask order does not matter;
+        with several panoramas their file names, the view names, count too)."""
         h = hashlib.sha256()
+        named = ("masks", "panorama") if sum(p.slot == "panorama" for p in self.parts) > 1 else ("masks",)
         for p in sorted(self.parts, key=lambda p: (p.slot, p.filename or "", p.sha256)):
-            h.update(f"{p.slot}\0{p.filename if p.slot == 'masks' else ''}\0{p.sha256}\n".encode())
+            h.update(f"{p.slot}\0{p.filename if p.slot in named else ''}\0{p.sha256}\n".encode())
         h.update(json.dumps(self.options, sort_keys=True).encode())
         return h.hexdigest()
 
@@ -128,6 +130,7 @@ class _Checker:
         self.tolerance = tolerance
         self.max_instances = max_instances
         self.zip_masks: dict[str, int] = {}  # masks per view folder of a scene zip
+        self.zip_views: set[str] = set()  # the views of a scene zip's panoramas/
 
     def panorama(self, what: str, f: IO[bytes]) -> str:
         info = image_info(what, f, PANORAMA_FORMATS, self.max_pixels)
@@ -213,6 +216,8 @@ class _Checker:
         parts = name.split("/")
         if kind == "mask" and len(parts) >= 3 and parts[-3] == "masks":
             self.zip_masks[parts[-2]] = self.zip_masks.get(parts[-2], 0) + 1
+        if kind == "panorama" and len(parts) >= 2 and parts[-2] == "panoramas":
+            self.zip_views.add(parts[-1].rsplit(".", 1)[0])
 
 
 def _read_part(value: UploadFile | str) -> tuple[IO[bytes], int, str]:
@@ -249,11 +254,14 @@ def parse_scene_form(form: FormData, settings: Settings) -> SceneUpload:
     _check_combination(values)
     options = _options(values.get("options", [None])[0])
     config, queue = checked_config(options)
+    views = _check_views(values) if len(values.get("panorama", ())) > 1 else None
     if "panorama" in values and not any(s in values for s in MASK_SOURCES):
         automatic_segmenter(config, "the panorama has no instances")
     checker = _Checker(settings, config.inputs.aspect_tolerance, config.inputs.max_instances, config)
     if "masks" in values:
         checker.count("the masks field", len(values["masks"]))
+    for view, boxes in (views or {}).items():
+        checker.count(f"boxes of view {view!r}", len(boxes))
     parts = []
     for slot in FIELDS:  # a fixed order: panorama first
         if slot == "options":
@@ -276,6 +284,49 @@ def _check_combination(values: dict[str, list[Any]]) -> None:
         raise invalid(f"give the instances one way: {' or '.join(sources)}, not several")
     if "labels" in values and "label_map" not in values:
         raise invalid("labels goes with label_map")
+
+
+def _check_views(values: dict[str, list[Any]]) -> dict[str, dict[str, Any]]:
+    """Several `panorama` fields, one per view of one room: each named <view>.<ext> by its
+    file name, and `boxes` keyed by exactly those views ({view: {instance: box}}); the
+    parsed boxes per view, or 422 naming the fields to fix."""
+    others = [s for s in ("masks", "label_map", "labels", "coco", "depth") if s in values]
+    example = '{"<view>": {"chair_1": [x0, y0, x1, y1]}}'
+    if others:
+        raise invalid(
+            f"several panorama fields (one per view) take their instances from boxes keyed by view; "
+            f"{', '.join(others)} name one panorama's: send boxes {example}, or a scene zip with "
+            "panoramas/<view>.* and masks/<view>/<instance>.png"
+        )
+    views: list[str] = []
+    for value in values["panorama"]:
+        filename = value.filename if isinstance(value, UploadFile) else None
+        stem = (filename or "").rsplit(".", 1)[0]
+        if not filename or not MASK_NAME.match(stem + ".png"):
+            raise invalid(
+                f"panorama file name {filename!r}: with several panorama fields each file name is its view "
+                "name, <view>.png or .jpg (letters, digits, _ . -), the keys of boxes"
+            )
+        if stem in views:
+            raise invalid(f"two panorama fields have the view name {stem!r}; give each view its own file name")
+        views.append(stem)
+    if "boxes" not in values:
+        raise invalid(f"several panorama fields need boxes keyed by view, e.g. {example} (views: {', '.join(views)})")
+    f, _, _ = _read_part(values["boxes"][0])
+    boxes = _json_value("boxes", f)
+    if not isinstance(boxes, dict) or not all(isinstance(v, dict) for v in boxes.values()):
+        raise invalid(f"boxes of several panorama fields is keyed by view: {example} (views: {', '.join(views)})")
+    unknown, missing = sorted(set(boxes) - set(views)), [v for v in views if v not in boxes]
+    if unknown or missing:
+        raise invalid(
+            "boxes and the panorama fields name different views: "
+            + "; ".join(
+                ([f"boxes has {', '.join(unknown)}, which no panorama file is named after"] if unknown else [])
+                + ([f"no boxes for {', '.join(missing)}"] if missing else [])
+            )
+            + f" (panorama views: {', '.join(views)})"
+        )
+    return boxes
 
 
 def automatic_segmenter(config: PipelineConfig, what: str) -> None:
@@ -323,8 +374,8 @@ def _part(slot: str, index: int, value: UploadFile | str, checker: _Checker) -> 
     f, size, digest = _read_part(value)
     if size == 0:
         raise invalid(f"{slot} is empty")
-    if slot == "panorama":
-        stored = f"panorama.{checker.panorama(slot, f)}"
+    if slot == "panorama":  # the first as ever, further views numbered
+        stored = f"panorama{'' if index == 0 else f'_{index}'}.{checker.panorama(slot, f)}"
     elif slot == "masks":
         if not filename or not MASK_NAME.match(filename):
             raise invalid(
@@ -359,5 +410,11 @@ def _part(slot: str, index: int, value: UploadFile | str, checker: _Checker) -> 
             )
         for view, n in checker.zip_masks.items():
             checker.count(f"scene zip folder masks/{view}/", n)
+        strays = sorted(set(checker.zip_masks) - checker.zip_views)
+        if strays and len(checker.zip_views) > 1:  # one view: the worker names the missing folder, as ever
+            raise invalid(
+                f"scene zip: masks/{strays[0]}/ has no panorama panoramas/{strays[0]}.*; name each view's mask "
+                f"folder after its panorama (views: {', '.join(sorted(checker.zip_views))})"
+            )
         stored = "scene.zip"
     return Part(slot, filename, stored, f, size, digest)

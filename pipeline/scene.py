@@ -208,8 +208,10 @@ class Background:
 @dataclass
 class SceneResult:
     """The pipeline's output: objects (placed and failed), background, camera height,
-    wall seconds per stage, written files by name, warnings for the user, and the
-    camera tilt found in the panorama (`SceneInputs.upright`)."""
+    wall seconds per stage, written files by name, warnings for the user, the
+    camera tilt found in the panorama (`SceneInputs.upright`), and for a scene fused
+    from several panoramas its views and their poses (`pipeline.multiview.compose.views_entry`;
+    None for one panorama)."""
 
     objects: list[ObjectResult]
     background: Background
@@ -218,6 +220,7 @@ class SceneResult:
     outputs: dict[str, str] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     upright: dict | None = None
+    views: dict | None = None
 
     @property
     def placed(self) -> list[ObjectResult]:

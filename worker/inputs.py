@@ -6,7 +6,10 @@ record edited by hand cannot smuggle a path in). Text jobs render their scene fo
 (or, with `text.backend=diffusion`, generate their panorama) from the prompt here
 instead. The pipeline's messages name the files it read, which are work-area paths
 here: `public_text` puts the uploaded names back (the file name as uploaded, the
-field, or the zip member) so no message shows the server's folders.
+field, or the zip member) so no message shows the server's folders. A job of several
+views (a scene zip with several panoramas, or repeated panorama fields named by view with
+boxes keyed by view, laid out here as a scene folder) comes back as its
+`MultiViewFolder`, which the worker composes fused (`pipeline.multiview.compose`).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from worker.schemas import Job, TextRequestInfo
 from worker.storage import Storage, check_free_space, job_key
 
 if TYPE_CHECKING:
+    from pipeline.multiview.views import MultiViewFolder
     from pipeline.scene import SceneInputs
 
 #: A mask upload's file name: the instance name + .png (conventions, scene folders).
@@ -67,9 +71,10 @@ def prepare_inputs(
     on_text: Callable[[TextRequestInfo], None],
     zip_limits: ZipLimits,
     disk_reserve: int = 0,
-) -> SceneInputs:
-    """SceneInputs of `job`, its files copied (or, for text, rendered) into `folder`;
-    their warnings and errors name the files as uploaded.
+) -> SceneInputs | MultiViewFolder:
+    """SceneInputs of `job` (the MultiViewFolder of a job of several views), its files
+    copied (or, for text, rendered) into `folder`; their warnings and errors name the
+    files as uploaded.
 
     on_text: called with the text request once the prompt's layout is known.
     zip_limits: bounds of a scene zip (checked by the API already; again here, since
@@ -83,8 +88,11 @@ def prepare_inputs(
         inputs = _prepare(job, storage, folder, config, on_text, zip_limits, disk_reserve)
     except Pano3DError as exc:
         raise Pano3DError(public_text(str(exc), names)) from None
-    inputs.warnings[:] = [public_text(w, names) for w in inputs.warnings]
-    inputs.skipped[:] = [(n, public_text(why, names)) for n, why in inputs.skipped]
+    from pipeline.scene import SceneInputs
+
+    if isinstance(inputs, SceneInputs):
+        inputs.warnings[:] = [public_text(w, names) for w in inputs.warnings]
+        inputs.skipped[:] = [(n, public_text(why, names)) for n, why in inputs.skipped]
     return inputs
 
 
@@ -96,8 +104,9 @@ def _prepare(
     on_text: Callable[[TextRequestInfo], None],
     zip_limits: ZipLimits,
     disk_reserve: int,
-) -> SceneInputs:
+) -> SceneInputs | MultiViewFolder:
     from pipeline.io import load_inputs
+    from pipeline.multiview.views import is_multi_view, scan_views
 
     files: dict[str, str] = {}  # load_inputs keyword (a form field of the upload) -> local path
     if job.kind == "text":
@@ -107,9 +116,12 @@ def _prepare(
     else:
         source = None
         masks = folder / "masks"
+        views = sum(item.slot == "panorama" for item in job.inputs) > 1
         for item in job.inputs:
             local = storage.download(job_key(job.id, "inputs", item.stored_as), folder / item.stored_as)
-            if item.slot == "panorama":
+            if item.slot == "panorama" and views:
+                source = _view_folder(folder / "scene", item.filename, local)
+            elif item.slot == "panorama":
                 source = local
             elif item.slot == "scene":
                 check_free_space(folder, unpacked_size(local), disk_reserve, "the unpacked scene zip")
@@ -124,6 +136,10 @@ def _prepare(
                 files[item.slot] = str(local)
         if source is None:
             raise Pano3DError("the job has neither a panorama nor a scene zip")
+        if views and "boxes" in files:
+            Path(files.pop("boxes")).replace(Path(source) / "boxes.json")  # keyed by view (the API checked)
+        if is_multi_view(source):
+            return scan_views(source)
     return load_inputs(
         str(source),
         masks=files.get("masks"),
@@ -135,6 +151,17 @@ def _prepare(
         config=config.inputs,
         detect=config.segment.detects,
     )
+
+
+def _view_folder(scene: Path, filename: str | None, local: Path) -> Path:
+    """A multi-view upload's panorama moved to scene/panoramas/<view>.<ext> (the view is
+    its upload's file name, which the API checked); returns the scene folder."""
+    view = (filename or "").rsplit(".", 1)[0]
+    if not view or not MASK_NAME.match(view + ".png"):
+        raise Pano3DError(f"panorama file name {filename!r} is not <view>.png or .jpg")
+    (scene / "panoramas").mkdir(parents=True, exist_ok=True)
+    local.replace(scene / "panoramas" / f"{view}{local.suffix}")
+    return scene
 
 
 def render_prompt(

@@ -32,6 +32,7 @@ from worker.storage import InsufficientStorage, check_free_space, is_disk_full, 
 
 if TYPE_CHECKING:
     from pipeline.config import PipelineConfig
+    from pipeline.multiview.views import MultiViewFolder
     from pipeline.scene import SceneInputs
 
 #: What `execute` returns for a delivery it did not run.
@@ -98,6 +99,8 @@ def _execute(job_id: str, ctx: WorkerContext, lease: Lease) -> str:
 
 
 def _run(job: Job, ctx: WorkerContext, area: Path, lease: Lease) -> str:
+    from pipeline.multiview.compose import compose_views
+    from pipeline.multiview.views import MultiViewFolder  # noqa: F811 (the check below needs the class at run time)
     from pipeline.runner import Cancelled, Pipeline
     from worker.jobconfig import job_config
 
@@ -124,11 +127,14 @@ def _run(job: Job, ctx: WorkerContext, area: Path, lease: Lease) -> str:
         return past_deadline() or lease.lost.is_set() or ctx.jobs.cancel_requested(job.id) or out_of_space()
 
     inputs = _prepare(job, ctx, area, config, reporter)
-    ctx.jobs.update(job.id, warnings=list(inputs.warnings) + [f"{n}: {why}" for n, why in inputs.skipped])
     try:
-        result = Pipeline(config).run(
-            inputs, area / "checkpoints", progress=reporter, out_dir=area / "out", cancel=should_stop
-        )
+        if isinstance(inputs, MultiViewFolder):  # several panoramas of one room: one fused scene
+            result, _ = compose_views(inputs, config, area / "checkpoints", area / "out", reporter, should_stop)
+        else:
+            ctx.jobs.update(job.id, warnings=list(inputs.warnings) + [f"{n}: {why}" for n, why in inputs.skipped])
+            result = Pipeline(config).run(
+                inputs, area / "checkpoints", progress=reporter, out_dir=area / "out", cancel=should_stop
+            )
     except Cancelled:
         if lease.lost.is_set():
             # The job and its work area belong to whoever holds the lease now.
@@ -174,7 +180,7 @@ def _run(job: Job, ctx: WorkerContext, area: Path, lease: Lease) -> str:
 
 def _prepare(
     job: Job, ctx: WorkerContext, area: Path, config: PipelineConfig, reporter: ProgressReporter
-) -> SceneInputs:
+) -> SceneInputs | MultiViewFolder:
     """The SceneInputs; text jobs first render their panorama (reported as stage `text`)."""
     from worker.inputs import prepare_inputs
 

@@ -7,6 +7,7 @@ parameters can be frozen (the C2F step fixes the scale).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,7 +15,7 @@ import torch
 
 from pipeline.align.adam import Adam
 from pipeline.align.bounds import bound_log_scale
-from pipeline.align.objective import Terms, Weights, evaluate
+from pipeline.align.objective import Terms, Weights, evaluate_views
 from pipeline.align.target import AlignTarget
 from pipeline.render.soft import SoftPose, SurfaceSamples
 
@@ -37,13 +38,15 @@ def fit(
     samples: SurfaceSamples,
     extents: np.ndarray,
     T0: np.ndarray,
-    target: AlignTarget,
+    target: AlignTarget | Sequence[AlignTarget],
     weights: Weights,
     steps: Steps,
     upright: bool = True,
 ) -> tuple[np.ndarray, Terms]:
     """Optimise B placements from T0 (B, 4, 4); returns the best T (B, 4, 4) each
-    reached and its Terms (evaluated at that T), on the samples' device."""
+    reached and its Terms (evaluated at that T), on the samples' device. Several
+    targets (one object's views in one world frame) are fitted together
+    (`objective.evaluate_views`); the size bounds are the first's."""
     device = samples.points.device
     pose = SoftPose.around(T0, rotation="yaw" if upright else "full", device=device)
     rot = pose.yaw if upright else pose.rotvec
@@ -57,12 +60,13 @@ def fit(
     else:
         pose.log_scale.requires_grad_(False)
     opt = Adam(groups)
-    bounds = target.size_bounds if steps.bound_size else None
+    first = target if isinstance(target, AlignTarget) else target[0]
+    bounds = first.size_bounds if steps.bound_size else None
     best_T = torch.as_tensor(np.asarray(T0, dtype=np.float32), device=device).clone()
     best: Terms | None = None
     # iterations + 1 evaluations: the last update is scored too, and never stepped from.
     for k in range(steps.iterations + 1):
-        terms = evaluate(samples, extents, pose, target, weights)
+        terms = evaluate_views(samples, extents, pose, target, weights)
         with torch.no_grad():
             T = pose.matrix()
             if best is None:

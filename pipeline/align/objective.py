@@ -23,6 +23,7 @@ The total is the weighted sum; weights of 0 skip a term's computation.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -174,3 +175,27 @@ def evaluate(
     w = {f.name: getattr(weights, f.name) for f in fields(weights)}
     total = sum(w[k] * v for k, v in values.items())
     return Terms(total, iou, values)
+
+
+def evaluate_views(
+    samples: SurfaceSamples,
+    extents: np.ndarray,
+    pose: SoftPose,
+    targets: AlignTarget | Sequence[AlignTarget],
+    weights: Weights,
+) -> Terms:
+    """`evaluate` of one target, or the objective summed over several targets of one
+    object (its views from several panoramas, all in one world frame: issue 24) with
+    the mask IoU their mean: a view where the object is hidden or cut off weighs as one
+    view among others. One target gives `evaluate`'s Terms themselves."""
+    if isinstance(targets, AlignTarget):
+        return evaluate(samples, extents, pose, targets, weights)
+    parts = [evaluate(samples, extents, pose, t, weights) for t in targets]
+    if len(parts) == 1:
+        return parts[0]
+    keys = sorted(set().union(*(p.values for p in parts)))
+    return Terms(
+        torch.stack([p.total for p in parts]).sum(0),
+        torch.stack([p.iou for p in parts]).mean(0),
+        {k: torch.stack([p.values[k] for p in parts if k in p.values]).sum(0) for k in keys},
+    )

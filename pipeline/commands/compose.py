@@ -87,12 +87,15 @@ def run(args: argparse.Namespace) -> int:
     from pipeline.config import load_config
     from pipeline.io import load_inputs
     from pipeline.io.load import CLI_FLAGS
+    from pipeline.multiview.views import is_multi_view
     from pipeline.runner import Pipeline
 
     if not 1 <= args.threads <= MAX_THREADS:
         raise Pano3DError(f"--threads must be 1 .. {MAX_THREADS}, got {args.threads}")
     set_threads(args.threads)
     config = load_config(args.config, args.overrides)
+    if is_multi_view(args.source):
+        return run_views(args, config)
     inputs = load_inputs(
         args.source,
         masks=args.masks,
@@ -119,6 +122,51 @@ def run(args: argparse.Namespace) -> int:
         workdir = Path(args.workdir) if args.workdir else Path(tmp)
         result = Pipeline(config).run(inputs, workdir, ProgressPrinter(quiet=args.quiet), out_dir=out)
     print(summary_table(result, time.perf_counter() - t0, inputs.warnings))
+    if not result.placed:
+        print("pano3d: error: no object could be placed (see the table above)", file=sys.stderr)
+        return 1
+    return 0
+
+
+def run_views(args: argparse.Namespace, config) -> int:
+    """`pano3d compose FOLDER` for a folder of several panoramas: one fused scene
+    (`pipeline.multiview.compose`); masks, boxes and depth come from the folder, per view."""
+    from pipeline.multiview.compose import compose_views
+    from pipeline.multiview.views import scan_views
+
+    flags = [
+        f
+        for f, v in (
+            ("--masks", args.masks),
+            ("--label-map", args.label_map),
+            ("--coco", args.coco),
+            ("--boxes", args.boxes),
+            ("--labels", args.labels),
+            ("--depth", args.depth),
+        )
+        if v
+    ]
+    if flags:
+        raise Pano3DError(
+            f"{args.source} holds several panoramas: {', '.join(flags)} name one panorama's inputs; put each "
+            "view's masks in masks/<view>/ (or box prompts in boxes.json keyed by view) and its depth in "
+            "depth/<view>.npy"
+        )
+    folder = scan_views(args.source)
+    assets: dict[str, str] = {}
+    if args.assets:
+        from pipeline.generators.upload import match_uploads
+
+        names = sorted({p.stem for v in folder.views if v.masks is not None for p in v.masks.glob("*.png")})
+        assets, unmatched = match_uploads(args.assets, names)
+        for f in unmatched:
+            print(f"warning: --assets: {f} matches no instance name", file=sys.stderr)
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="pano3d-") as tmp:
+        workdir = Path(args.workdir) if args.workdir else Path(tmp)
+        result, _ = compose_views(folder, config, workdir, out, ProgressPrinter(quiet=args.quiet), assets=assets)
+    print(summary_table(result, time.perf_counter() - t0))
     if not result.placed:
         print("pano3d: error: no object could be placed (see the table above)", file=sys.stderr)
         return 1

@@ -21,6 +21,10 @@ timing, failed objects included. Schema: docs/transforms.schema.json (draft 2020
                      each placed object's Gaussians (pipeline/export/scene_export.py)
     warnings         the scene's warnings: inputs, stage fallbacks, the summary of
                      doubtful objects
+    views            only for a scene fused from several panoramas (pipeline/multiview/compose.py):
+                     {reference, poses ("poses.json" | "registered"), views [{name, panorama,
+                     c2w (4x4, reference frame), camera_height, registration}], objects
+                     {name: {views, asset_view}}}
 
 T_export = C T_world C^-1 (see `axes`): the placement for a local-frame mesh expressed
 in the export axes. Non-finite numbers become null (JSON has no NaN).
@@ -114,6 +118,8 @@ def transforms_document(
     }
     if scene_ply is not None:
         doc["scene_ply"] = scene_ply
+    if result.views is not None:
+        doc["views"] = result.views
     return doc
 
 

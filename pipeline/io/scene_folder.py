@@ -3,8 +3,8 @@
     panoramas/<view>.png|.jpg    masks/<view>/<instance>.png    depth/<view>.npy|.png
     poses.json (optional)        gt.json (synthetic scenes)
 
-A run builds on one view: the first panorama in sorted order (a warning names it and
-the views left out when there are several; `pipeline.multiview.views` reads them all).
+`load_inputs` builds on one view: the first panorama in sorted order (a warning names it
+and the views left out when there are several; `pipeline.multiview.compose` fuses them all).
 Depth prefers .npy (exact float metres) over .png when both exist. poses.json is
 checked but not used: a single view is the world origin, so a non-identity pose gets
 a warning that it is ignored.
@@ -87,8 +87,8 @@ def scan_scene_folder(path: str | Path, mask_sources: str) -> SceneFolder:
         others = ", ".join(p.name for p in panoramas[1:])
         folder.warnings.append(
             f"{root} has {len(panoramas)} panoramas: this run builds the scene from the first, {first.name}, "
-            f"alone ({others} not used: objects are not fused across views yet; "
-            "pipeline.multiview reads and registers every view)"
+            f"alone ({others} not used here; pano3d compose and the service fuse every view: "
+            "pipeline.multiview.compose)"
         )
     masks = root / "masks" / first.stem
     folder.masks = masks if masks.is_dir() else None

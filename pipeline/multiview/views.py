@@ -79,6 +79,14 @@ def _read_poses(path: Path, names: list[str]) -> dict[str, np.ndarray]:
     return out
 
 
+def is_multi_view(path: str | Path) -> bool:
+    """Whether `path` is a scene folder with several panoramas (composed fused, `compose_views`)."""
+    pano_dir = Path(path) / "panoramas"
+    if not pano_dir.is_dir():
+        return False
+    return sum(p.is_file() and p.suffix.lower() in PANORAMA_SUFFIXES for p in pano_dir.iterdir()) > 1
+
+
 def scan_views(path: str | Path) -> MultiViewFolder:
     """Every view's files, poses.json's poses and the camera heights gt.json gives."""
     root = Path(path)

@@ -1,0 +1,470 @@
+"""One scene from several panoramas of one room (issue 24, items 3 and 4).
+
+1. Poses: `views.load_poses` (poses.json, else registration to the reference view, the
+   first in sorted order, whose frame is the scene's world frame). The views' floors
+   are made to coincide: a level camera's height in the reference frame is the
+   difference of the two views' camera heights, taken as each view's depth stage
+   found them (a pose's own z is replaced by that), so every view's floor, contacts
+   and bottoms agree with the reference's.
+2. Each view runs the single-view stages up to the background (`Pipeline.run_stages`,
+   checkpointed in `<workdir>/<view>/`, so a rerun resumes them).
+3. Fused objects (`fuse_objects`): one object per instance name. Its asset is the one
+   generated in the view where its mask covers the largest solid angle (a view whose
+   crop was refused, e.g. over the 120-degree limit, or whose asset failed, is not
+   eligible). Every view whose crop of it exists gives an `AlignTarget`, brought into
+   the reference frame; the hypotheses are each view's placement (refined when the
+   refine stage ran) mapped there, bounded to the label's size range; the render-compare
+   objective summed over the targets (`objective.evaluate_views`) ranks them and the
+   best `align.keep` are fitted with Adam on it (`align.iterations`). So a view where the
+   object is occluded or cut off is helped by one where it is not. The history is the
+   asset view's (mapped to the reference frame) plus a "fuse" step.
+4. One room (`merge_backgrounds`): the union of the views' floor polygons in the
+   reference frame (the reference's alone, with a warning, when they do not overlap);
+   background Gaussians from every view, each kept only when its view's camera is the
+   nearest camera to it (nearer view wins; occlusion by the room is not tested); the
+   reference view's inpainted panorama, and the room mesh of the merged layout
+   textured with it.
+5. Physics, compose and export on the fused state, with transforms.json's `views`
+   (`views_entry`) and each further view's previews in preview/views/<view>/ (the
+   reference view's are preview/'s own).
+
+The fused steps (3-5) are not checkpointed: a rerun repeats them (seconds).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.config import PipelineConfig
+from pipeline.errors import Pano3DError
+from pipeline.multiview.views import MultiViewFolder, ViewFiles, load_poses, scan_views
+from pipeline.progress import ProgressCallback, ProgressEvent
+from pipeline.scene import Background, Layout, ObjectResult, SceneInputs, SceneResult, StageStep
+from pipeline.stages.base import PipelineState, StageContext
+
+#: The stage the per-view runs stop after; physics, compose and export run once, fused.
+PER_VIEW_UNTIL = "background"
+
+
+@dataclass
+class ViewRun:
+    """One view's single-view run: its files, pose (c2w in the reference frame), inputs
+    and the state after `PER_VIEW_UNTIL`."""
+
+    view: ViewFiles
+    pose: np.ndarray
+    inputs: SceneInputs
+    state: PipelineState
+
+
+def read_view_boxes(folder: MultiViewFolder) -> dict[str, dict]:
+    """boxes.json of a multi-view folder: {view: {instance: [x0, y0, x1, y1]}} (box prompts
+    per view, in that view's panorama pixels); {} without one."""
+    path = folder.root / "boxes.json"
+    if not path.is_file():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise Pano3DError(f"boxes JSON {path} is not valid JSON ({exc}); fix the file") from None
+    if not isinstance(data, dict) or not all(isinstance(v, dict) for v in data.values()):
+        raise Pano3DError(
+            f'boxes JSON {path} of a multi-view folder is keyed by view: {{"{folder.names[0]}": '
+            '{"chair_1": [x0, y0, x1, y1]}, ...}'
+        )
+    unknown = sorted(set(data) - set(folder.names))
+    if unknown:
+        raise Pano3DError(
+            f"boxes JSON {path} names views {', '.join(unknown)} that panoramas/ does not hold "
+            f"(views: {', '.join(folder.names)})"
+        )
+    return data
+
+
+def view_inputs(
+    view: ViewFiles, boxes: dict | None, config: PipelineConfig, scratch: Path, gt: dict | None = None
+) -> SceneInputs:
+    """One view's SceneInputs: its panorama, masks/<view>/ (else its boxes.json entry,
+    written to `scratch` for the box reader), its depth, its camera height when known,
+    and the folder's gt.json (synthetic rooms: the `gt` depth backend reads it)."""
+    from pipeline.io import load_inputs
+
+    source: dict[str, str] = {}
+    if view.masks is not None:
+        source["masks"] = str(view.masks)
+    elif boxes:
+        scratch.mkdir(parents=True, exist_ok=True)
+        (scratch / "boxes.json").write_text(json.dumps(boxes))
+        source["boxes"] = str(scratch / "boxes.json")
+    elif not config.segment.detects:
+        raise Pano3DError(
+            f"view '{view.name}' has neither masks/{view.name}/ nor an entry in boxes.json; give one PNG per "
+            f"instance in masks/{view.name}/ (the same instance names in every view) or its box prompts"
+        )
+    inputs = load_inputs(
+        str(view.panorama),
+        depth=view.depth,
+        config=config.inputs,
+        detect=config.segment.detects,
+        **source,  # type: ignore[arg-type]
+    )
+    inputs.panorama.name = view.name
+    inputs.camera_height = view.camera_height
+    inputs.gt = gt
+    inputs.warnings = [f"{view.name}: {w}" for w in inputs.warnings]
+    return inputs
+
+
+def level_pose(pose: np.ndarray, height: float, reference_height: float) -> np.ndarray:
+    """The pose with its height made the difference of the camera heights (module docstring, 1)."""
+    out = np.array(pose, dtype=np.float64)
+    out[2, 3] = height - reference_height
+    return out
+
+
+def visible_area(mask: np.ndarray) -> float:
+    """Solid angle (sr) an equirectangular (H, 2H) mask covers."""
+    H = mask.shape[0]
+    lat = (0.5 - (np.arange(H) + 0.5) / H) * np.pi
+    return float((np.asarray(mask, bool).sum(axis=1) * np.cos(lat)).sum() * (np.pi / H) ** 2)
+
+
+def target_in_frame(target, pose: np.ndarray):
+    """An AlignTarget of a view moved into the reference frame by the view's level c2w `pose`."""
+    import torch
+
+    from pipeline.geometry.camera import PinholeCamera
+
+    R = torch.as_tensor(pose[:3, :3], dtype=torch.float32, device=target.device)
+    t = torch.as_tensor(pose[:3, 3], dtype=torch.float32, device=target.device)
+
+    def move(p):
+        return None if p is None else p @ R.T + t
+
+    camera = PinholeCamera(target.camera.K, pose @ target.camera.c2w, target.camera.width, target.camera.height)
+    bottom = None if target.bottom_z is None else float(target.bottom_z + pose[2, 3])
+    return replace(target, camera=camera, points=move(target.points), contacts=move(target.contacts), bottom_z=bottom)
+
+
+def _mask_of(run: ViewRun, name: str) -> np.ndarray | None:
+    return next((i.mask for i in run.state.inputs.instances if i.name == name and i.mask is not None), None)
+
+
+def fuse_objects(runs: list[ViewRun], config: PipelineConfig, ctx: StageContext) -> dict[str, ObjectResult]:
+    """One ObjectResult per instance name across the views, in the reference frame
+    (module docstring, 3); `ctx` gives device, library, progress and cancellation."""
+    names = list(dict.fromkeys(n for r in runs for n in r.state.objects))
+    fused: dict[str, ObjectResult] = {}
+    for k, name in enumerate(names):
+        ctx.check_cancel()
+        ctx.report(k / max(len(names), 1), name, k, len(names))
+        t0 = time.perf_counter()
+        seen = [r for r in runs if name in r.state.objects]
+        try:
+            fused[name] = _fuse_one(name, seen, config, ctx)
+        except Pano3DError as exc:
+            obj = ObjectResult(name, seen[0].state.objects[name].label)
+            obj.fail("fuse", str(exc))
+            fused[name] = obj
+        seconds: dict[str, float] = {}
+        for r in seen:
+            for stage, s in r.state.objects[name].seconds.items():
+                seconds[stage] = round(seconds.get(stage, 0.0) + s, 4)
+        fused[name].seconds = seconds | {"fuse": round(time.perf_counter() - t0, 4)}
+    return fused
+
+
+def _fuse_one(name: str, seen: list[ViewRun], config: PipelineConfig, ctx: StageContext) -> ObjectResult:
+    import torch
+
+    from pipeline.align.bounds import bound_transform
+    from pipeline.align.fit import Steps, fit
+    from pipeline.align.hypotheses import local_extents
+    from pipeline.align.objective import evaluate_views
+    from pipeline.align.render_compare import weights_for
+    from pipeline.render.soft import SoftPose, sample_surface
+    from pipeline.stages.align import Targets
+
+    eligible = [
+        r
+        for r in seen
+        if name in r.state.crops
+        and (a := r.state.objects[name].asset) is not None
+        and a.mesh is not None
+        and _mask_of(r, name) is not None
+    ]
+    if not eligible:
+        errors = [f"{r.view.name}: {r.state.objects[name].error}" for r in seen if r.state.objects[name].error]
+        raise Pano3DError("no view has a crop and an asset of it (" + ("; ".join(errors) or "no error given") + ")")
+    best = max(eligible, key=lambda r: visible_area(_mask_of(r, name)))  # type: ignore[arg-type]
+    own = best.state.objects[name]
+    asset = own.asset
+    assert asset is not None and asset.mesh is not None  # eligible
+    cfg = config.align
+    device = ctx.device
+    proxy = ObjectResult(name, own.label, asset=asset)  # each view's target, sized for the chosen asset
+    targets = [
+        target_in_frame(
+            Targets(r.state, cfg.resolution, cfg.samples, config.seed, library=ctx.library, device=device)(proxy),
+            r.pose,
+        )
+        for r in eligible
+    ]
+    hypotheses = [r.pose @ r.state.objects[name].T for r in seen if r.state.objects[name].T is not None]
+    if not hypotheses:
+        raise Pano3DError(
+            "no view placed it (" + "; ".join(f"{r.view.name}: {r.state.objects[name].error}" for r in seen) + ")"
+        )
+    extents = local_extents(asset.mesh)
+    samples = sample_surface(asset.mesh, cfg.samples, seed=config.seed, device=device)
+    weights = weights_for(targets[0])
+    T0 = np.stack([bound_transform(T, extents, targets[0].size_bounds) for T in hypotheses])
+    with torch.no_grad():
+        pose = SoftPose.around(T0, requires_grad=False, device=device)
+        terms = evaluate_views(samples, extents, pose, targets, weights)
+    order = torch.argsort(terms.total)[: cfg.keep].tolist()
+    steps = Steps(iterations=cfg.iterations, bound_size=True)
+    T_fit, fitted = fit(samples, extents, T0[order], targets, weights, steps, upright=cfg.upright)
+    b = int(torch.argmin(fitted.total))
+    obj = ObjectResult(name, own.label, asset=asset)
+    obj.history = [StageStep(s.stage, best.pose @ s.T, dict(s.score)) for s in own.history]
+    scores = fitted.row(b) | {"views": float(len(targets)), "hypotheses": float(len(hypotheses))}
+    obj.place("fuse", T_fit[b], **scores)
+    obj.mask_iou = scores["mask_iou"]
+    return obj
+
+
+def _polygon_in(layout: Layout | None, pose: np.ndarray):
+    from shapely.geometry import Polygon
+
+    if layout is None or layout.polygon is None or len(layout.polygon) < 3:
+        return None
+    xy = np.asarray(layout.polygon, dtype=np.float64) @ pose[:2, :2].T + pose[:2, 3]
+    poly = Polygon(xy).buffer(0)
+    return poly if not poly.is_empty else None
+
+
+def merge_backgrounds(runs: list[ViewRun], config: PipelineConfig) -> tuple[Background, list[str]]:
+    """The one room of the views (module docstring, 4) and any warnings."""
+    from shapely.geometry import Polygon
+    from shapely.geometry.polygon import orient
+    from shapely.ops import unary_union
+
+    from pipeline.background.room_mesh import room_mesh
+    from pipeline.export.scene_export import merge_gaussians
+    from pipeline.geometry.gaussians import transform_gaussians
+
+    warnings: list[str] = []
+    ref = runs[0].state.background
+    layout = ref.layout
+    polys = [p for r in runs if (p := _polygon_in(r.state.background.layout, r.pose)) is not None]
+    if layout is not None and len(polys) > 1:
+        union = unary_union(polys)
+        if isinstance(union, Polygon):
+            shape = orient(union.simplify(0.01), sign=1.0)
+            sources = "+".join(
+                dict.fromkeys(r.state.background.layout.source for r in runs if r.state.background.layout)
+            )
+            layout = replace(layout, polygon=np.asarray(shape.exterior.coords)[:-1], source=f"merged:{sources}")
+        else:
+            warnings.append(
+                "the views' floor polygons do not overlap (check the poses): the room is the reference view's"
+            )
+    centres = np.stack([r.pose[:3, 3] for r in runs])
+    parts = []
+    for k, r in enumerate(runs):
+        g = r.state.background.gaussians
+        if g is None or len(g) == 0:
+            continue
+        g = transform_gaussians(g, r.pose)
+        d = np.linalg.norm(np.asarray(g.means)[:, None, :] - centres[None], axis=-1)
+        keep = np.flatnonzero(d.argmin(axis=1) == k)
+        parts.append(
+            replace(
+                g,
+                **{
+                    f: getattr(g, f)[keep]
+                    for f in ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest")
+                },
+            )
+        )
+    gaussians = merge_gaussians(parts) if parts else None
+    mesh = ref.mesh
+    if mesh is not None and layout is not ref.layout and layout is not None and ref.inpainted is not None:
+        mesh = room_mesh(layout, ref.inpainted)
+    return Background(inpainted=ref.inpainted, layout=layout, gaussians=gaussians, mesh=mesh), warnings
+
+
+def views_entry(runs: list[ViewRun], reports: dict[str, dict], objects: dict[str, ObjectResult]) -> dict:
+    """transforms.json's `views`: the reference, where the poses came from, each view's
+    c2w (reference frame), camera height and registration report, and per object the
+    views that saw it and the one its asset came from."""
+    by_object: dict[str, dict] = {}
+    for name, obj in objects.items():
+        seen = [r.view.name for r in runs if name in r.state.objects]
+        src = next(
+            (
+                r.view.name
+                for r in runs
+                if obj.asset is not None
+                and r.state.objects.get(name, None) is not None
+                and r.state.objects[name].asset is obj.asset
+            ),
+            None,
+        )
+        by_object[name] = {"views": seen, "asset_view": src}
+    return {
+        "reference": runs[0].view.name,
+        "poses": "registered" if reports else "poses.json",
+        "views": [
+            {
+                "name": r.view.name,
+                "panorama": r.view.panorama.name,
+                "c2w": [[float(v) for v in row] for row in r.pose],
+                "camera_height": float(r.state.camera_height),
+                "registration": reports.get(r.view.name),
+            }
+            for r in runs
+        ],
+        "objects": by_object,
+    }
+
+
+def view_previews(result: SceneResult, runs: list[ViewRun], out: Path) -> dict[str, str]:
+    """preview/views/<view>/overlay.png and render_panorama.png of every further view:
+    the fused objects seen from that view's camera (objects only, no room)."""
+    from pipeline.export.previews import RENDER_HEIGHT, SceneCaster, overlay_image
+    from pipeline.export.scene_export import _save_png
+
+    written = {}
+    for r in runs[1:]:
+        inv = np.linalg.inv(r.pose)
+        objects = [replace(o, T=None if o.T is None else inv @ o.T) for o in result.objects]
+        seen = SceneResult(objects=objects, background=Background(), camera_height=r.state.camera_height)
+        caster = SceneCaster.of(seen)
+        pano = r.state.inputs.panorama
+        folder = out / "preview" / "views" / r.view.name
+        for name, image in (
+            ("overlay.png", overlay_image(seen, r.state.inputs, caster.instance_map(pano.height))),
+            ("render_panorama.png", caster.render(min(pano.height, RENDER_HEIGHT))),
+        ):
+            path = _save_png(image, folder / name)
+            written[path.relative_to(out).as_posix()] = str(path)
+    return written
+
+
+def compose_views(
+    source: str | Path | MultiViewFolder,
+    config: PipelineConfig,
+    workdir: str | Path,
+    out_dir: str | Path | None = None,
+    progress: ProgressCallback | None = None,
+    cancel: Callable[[], bool] | None = None,
+    assets: dict[str, str] | None = None,
+    until: str | None = None,
+) -> tuple[SceneResult, list[ViewRun]]:
+    """The fused scene of a multi-view folder (module docstring) and each view's run.
+    until="physics": stop before compose and export (the benchmark scores the objects).
+    assets: user meshes by instance name (the `upload` generator), given to every view."""
+    from pipeline import registry
+    from pipeline.runner import Cancelled, Pipeline
+
+    folder = source if isinstance(source, MultiViewFolder) else scan_views(source)
+    if len(folder.views) < 2:
+        raise Pano3DError(f"{folder.root} has one panorama: compose it as a single view")
+    workdir = Path(workdir)
+    out = Path(out_dir) if out_dir is not None else workdir / "out"
+    pipeline = Pipeline(config)
+    pipeline.check_backends()
+    n = len(folder.views)
+    t_start = time.perf_counter()
+
+    def relay(k: int) -> ProgressCallback:
+        # Each view's run is one share of the bar, the fused steps the last share.
+        def emit(e: ProgressEvent) -> None:
+            if progress is not None:
+                progress(replace(e, fraction=(k + e.fraction) / (n + 1), message=f"{folder.names[k]}: {e.message}"))
+
+        return emit
+
+    boxes = read_view_boxes(folder)
+    gt_file = folder.root / "gt.json"
+    gt = json.loads(gt_file.read_text()) if gt_file.is_file() else None  # scan_views has checked it
+    poses, reports = load_poses(folder, config)
+    runs: list[ViewRun] = []
+    for k, view in enumerate(folder.views):
+        inputs = view_inputs(view, boxes.get(view.name), config, workdir / "boxes" / view.name, gt)
+        inputs.assets.update(assets or {})
+        state, _ = pipeline.run_stages(inputs, workdir / view.name, relay(k), out, cancel, until=PER_VIEW_UNTIL)
+        runs.append(ViewRun(view, poses[view.name], inputs, state))
+    h0 = runs[0].state.camera_height
+    for r in runs[1:]:
+        r.pose = level_pose(r.pose, r.state.camera_height, h0)
+
+    def emit(stage: str, status, fraction: float, message: str = "", index=None, total=None) -> None:
+        if progress is not None:
+            progress(
+                ProgressEvent(
+                    stage,
+                    status,
+                    (n + fraction) / (n + 1),
+                    message,
+                    index,
+                    total,
+                    round(time.perf_counter() - t_start, 3),
+                )
+            )
+
+    def check_cancel() -> None:
+        if cancel is not None and cancel():
+            raise Cancelled("the run was cancelled")
+
+    def context(stage: str, lo: float, hi: float) -> StageContext:
+        return StageContext(
+            stage,
+            config,
+            workdir,
+            out,
+            lambda f, m="", i=None, t=None: emit(stage, "progress", lo + (hi - lo) * f, m, i, t),
+            check_cancel,
+        )
+
+    t_fused = time.perf_counter()
+    emit("fuse", "started", 0.0, f"{n} views")
+    objects = fuse_objects(runs, config, context("fuse", 0.0, 0.5))
+    background, warnings = merge_backgrounds(runs, config)
+    ref = runs[0].state
+    ref_inputs = replace(
+        ref.inputs,
+        warnings=[w for r in runs for w in r.state.inputs.warnings] + warnings,
+        # an instance dropped in one view but fused from another is not skipped
+        skipped=[
+            (f"{r.view.name}/{name}", why) for r in runs for name, why in r.state.inputs.skipped if name not in objects
+        ],
+    )
+    state = replace(ref, inputs=ref_inputs, objects=objects, background=background, result=None, outputs={})
+    stages = ("physics",) if until == "physics" else ("physics", "compose", "export")
+    for k, stage in enumerate(stages):
+        ctx = context(stage, 0.5 + 0.5 * k / len(stages), 0.5 + 0.5 * (k + 1) / len(stages))
+        delta = registry.get(stage, pipeline.backend_name(stage)).load()(state, ctx) or {}
+        for key, value in delta.items():
+            setattr(state, key, value)
+        if stage == "compose" and state.result is not None:
+            state.result.views = views_entry(runs, reports, objects)  # before export writes transforms.json
+    if until == "physics":
+        return SceneResult(list(state.objects.values()), background, state.camera_height), runs
+    result = state.result
+    if result is None:
+        raise Pano3DError("the compose stage produced no result")
+    result.seconds = {"fuse": round(time.perf_counter() - t_fused, 4)}
+    result.outputs = dict(state.outputs)
+    if config.export.previews:
+        result.outputs |= view_previews(result, runs, out)
+    emit("fuse", "finished", 1.0, f"{len(result.placed)} / {len(result.objects)} objects")
+    return result, runs

@@ -1,0 +1,87 @@
+"""A two-view synthetic room through `pano3d compose`: one fused object per instance,
+the views and their poses in transforms.json, per-view previews (issue 24)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+
+SCHEMA = json.loads((Path(__file__).resolve().parents[1] / "docs" / "transforms.schema.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pair") / "room"
+    assert main(["synth", "--seed", "3", "--size", "128", "--views", "2", "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def composed(pair, tmp_path_factory):
+    out = tmp_path_factory.mktemp("composed")
+    assert main(["compose", str(pair), "-o", str(out), "--quiet"]) == 0
+    return out, json.loads((out / "transforms.json").read_text())
+
+
+def _names(folder):
+    return {p.stem for p in folder.glob("*.png")}
+
+
+def test_one_object_per_instance(pair, composed):
+    out, doc = composed
+    jsonschema.validate(doc, SCHEMA)
+    names = [o["name"] for o in doc["objects"]]
+    assert len(names) == len(set(names))
+    seen = doc["views"]["objects"]
+    view0, view1 = _names(pair / "masks" / "view_0"), _names(pair / "masks" / "view_1")
+    # every instance kept by some view's input validation is one object
+    assert set(names) == set(seen) and set(names) <= view0 | view1
+    for o in doc["objects"]:
+        assert o["status"] == "placed" and any(s["stage"] == "fuse" for s in o["stages"])
+        assert seen[o["name"]]["asset_view"] in seen[o["name"]]["views"]
+    both = [n for n, s in seen.items() if s["views"] == ["view_0", "view_1"]]
+    assert both, "some instance is seen by both views"
+    fuse = {o["name"]: next(s for s in o["stages"] if s["stage"] == "fuse") for o in doc["objects"]}
+    assert all(fuse[n]["score"]["views"] == 2 for n in both)
+    # the room of seed 3 at 128 px: an instance too small in the reference view is placed from the other
+    assert any(s["views"] == ["view_1"] for s in seen.values())
+    assert (out / "preview" / "views" / "view_1" / "overlay.png").is_file()
+    assert (out / "preview" / "views" / "view_1" / "render_panorama.png").is_file()
+    assert not (out / "preview" / "views" / "view_0").exists()  # the reference's previews are preview/'s own
+
+
+def test_views_and_poses_recorded(pair, composed):
+    _, doc = composed
+    poses = json.loads((pair / "poses.json").read_text())
+    gt = json.loads((pair / "gt.json").read_text())
+    views = doc["views"]
+    assert views["reference"] == "view_0" and views["poses"] == "poses.json"
+    assert [v["name"] for v in views["views"]] == ["view_0", "view_1"]
+    for v in views["views"]:
+        # heights from gt.json: the floor-levelled pose is poses.json's own
+        assert np.allclose(v["c2w"], poses[v["name"]], atol=1e-6)
+        assert v["registration"] is None
+    assert views["views"][1]["camera_height"] == pytest.approx(gt["views"]["view_1"]["camera_height"])
+    assert doc["layout"]["source"].startswith("merged:")
+
+
+def test_one_panorama_flags_refused_for_a_multi_view_folder(pair, tmp_path, capsys):
+    assert main(["compose", str(pair), "-o", str(tmp_path / "o"), "--masks", str(pair / "masks" / "view_0")]) == 1
+    err = capsys.readouterr().err
+    assert "--masks" in err and "masks/<view>/" in err
+
+
+def test_a_view_without_masks_is_named(pair, tmp_path, capsys):
+    import shutil
+
+    scene = tmp_path / "scene"
+    shutil.copytree(pair, scene)
+    shutil.rmtree(scene / "masks" / "view_1")
+    assert main(["compose", str(scene), "-o", str(tmp_path / "o"), "--quiet"]) == 1
+    assert "view 'view_1' has neither masks/view_1/" in capsys.readouterr().err
