@@ -51,10 +51,11 @@ FIELDS = {
     "coco": False,
     "boxes": False,
     "depth": False,
+    "poses": False,  # with several panoramas: {view: 4x4 camera-to-world}
     "scene": False,
     "options": False,
 }
-JSON_FIELDS = ("labels", "coco", "boxes")
+JSON_FIELDS = ("labels", "coco", "boxes", "poses")
 MASK_SOURCES = ("masks", "label_map", "coco", "boxes")
 _PANORAMA_RULE = "a panorama must be equirectangular, 2:1"
 _MASK_RULE = "a mask must cover the whole 2:1 panorama, at its size or the same shape scaled"
@@ -284,6 +285,11 @@ def _check_combination(values: dict[str, list[Any]]) -> None:
         raise invalid(f"give the instances one way: {' or '.join(sources)}, not several")
     if "labels" in values and "label_map" not in values:
         raise invalid("labels goes with label_map")
+    if "poses" in values and len(values.get("panorama", ())) < 2:
+        raise invalid(
+            "poses places several panorama fields (one per view) in one frame; drop it for one panorama "
+            "(a scene zip carries its own poses.json)"
+        )
 
 
 def _check_views(values: dict[str, list[Any]]) -> dict[str, dict[str, Any]]:
@@ -326,7 +332,29 @@ def _check_views(values: dict[str, list[Any]]) -> dict[str, dict[str, Any]]:
             )
             + f" (panorama views: {', '.join(views)})"
         )
+    if "poses" in values:
+        _check_poses(values["poses"][0], views)
     return boxes
+
+
+def _check_poses(value: UploadFile | str, views: list[str]) -> None:
+    """`poses`: every view's 4x4 camera-to-world (conventions section 7), or 422 naming the view."""
+    f, _, _ = _read_part(value)
+    poses = _json_value("poses", f)
+    if not isinstance(poses, dict) or sorted(poses) != sorted(views):
+        got = ", ".join(sorted(poses)) if isinstance(poses, dict) else type(poses).__name__
+        raise invalid(
+            f"poses must give every view's 4x4 camera-to-world, keyed by the panorama views {', '.join(views)} "
+            f"(got {got}); leave it out to register the views from the images"
+        )
+    for view, pose in poses.items():
+        rows = pose if isinstance(pose, list) and len(pose) == 4 else []
+        if not (
+            rows
+            and all(isinstance(r, list) and len(r) == 4 and all(isinstance(x, (int, float)) for x in r) for r in rows)
+            and rows[3] == [0, 0, 0, 1]
+        ):
+            raise invalid(f"poses of view {view!r} must be a 4x4 camera-to-world matrix with last row [0, 0, 0, 1]")
 
 
 def automatic_segmenter(config: PipelineConfig, what: str) -> None:

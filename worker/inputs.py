@@ -32,7 +32,7 @@ if TYPE_CHECKING:
 #: A mask upload's file name: the instance name + .png (conventions, scene folders).
 MASK_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}\.png$")
 #: load_inputs keyword of each single-file slot.
-FILE_SLOTS = ("label_map", "labels", "coco", "boxes", "depth")
+FILE_SLOTS = ("label_map", "labels", "coco", "boxes", "depth", "poses")
 
 
 def public_names(job: Job, folder: Path, data_dir: Path | None = None) -> list[tuple[str, str]]:
@@ -136,8 +136,9 @@ def _prepare(
                 files[item.slot] = str(local)
         if source is None:
             raise Pano3DError("the job has neither a panorama nor a scene zip")
-        if views and "boxes" in files:
-            Path(files.pop("boxes")).replace(Path(source) / "boxes.json")  # keyed by view (the API checked)
+        for slot in ("boxes", "poses") if views else ():  # keyed by view (the API checked)
+            if slot in files:
+                Path(files.pop(slot)).replace(Path(source) / f"{slot}.json")
         if is_multi_view(source):
             return scan_views(source)
     return load_inputs(

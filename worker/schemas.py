@@ -57,7 +57,7 @@ class OutputFile(_Model):
 
 
 class InputFile(_Model):
-    slot: str = Field(description="form field: panorama, masks, label_map, labels, coco, boxes, depth, scene")
+    slot: str = Field(description="form field: panorama, masks, label_map, labels, coco, boxes, depth, poses, scene")
     filename: str | None = Field(None, description="the uploaded file's name (masks: the instance name)")
     stored_as: str = Field(description="its name in the job's input area (chosen by the server)")
     size: int

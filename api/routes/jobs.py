@@ -82,7 +82,9 @@ _FORM_SCHEMA = {
         "panorama": {
             "type": "string",
             "format": "binary",
-            "description": "equirectangular 2:1 image (JPEG, PNG, WebP, OpenEXR), at most PANO3D_MAX_IMAGE_PIXELS",
+            "description": "equirectangular 2:1 image (JPEG, PNG, WebP, OpenEXR), at most PANO3D_MAX_IMAGE_PIXELS; "
+            "repeat the field for several views of one room (each file named <view>.<ext>, with boxes keyed "
+            "by view and optional poses): one fused scene",
         },
         "masks": {
             "type": "array",
@@ -92,7 +94,16 @@ _FORM_SCHEMA = {
         "label_map": {"type": "string", "format": "binary", "description": "instance id map PNG, 0 = background"},
         "labels": {"type": "string", "description": "JSON labels for label_map"},
         "coco": {"type": "string", "description": "COCO RLE JSON masks"},
-        "boxes": {"type": "string", "description": "JSON {instance: [x0, y0, x1, y1]} box prompts"},
+        "boxes": {
+            "type": "string",
+            "description": "JSON {instance: [x0, y0, x1, y1]} box prompts; with several panoramas "
+            "{view: {instance: [x0, y0, x1, y1]}}",
+        },
+        "poses": {
+            "type": "string",
+            "description": "with several panoramas only: JSON {view: 4x4 camera-to-world} (conventions section 7); "
+            "without it the views are registered from the images",
+        },
         "depth": {"type": "string", "format": "binary", "description": "ray-length depth: 16-bit PNG mm, .npy, .exr"},
         "scene": {"type": "string", "format": "binary", "description": "zip of a scene folder (instead of panorama)"},
         "options": {"$ref": "#/components/schemas/JobOptions"},

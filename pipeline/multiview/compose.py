@@ -1,11 +1,10 @@
 """One scene from several panoramas of one room (issue 24, items 3 and 4).
 
 1. Poses: `views.load_poses` (poses.json, else registration to the reference view, the
-   first in sorted order, whose frame is the scene's world frame). The views' floors
-   are made to coincide: a level camera's height in the reference frame is the
-   difference of the two views' camera heights, taken as each view's depth stage
-   found them (a pose's own z is replaced by that), so every view's floor, contacts
-   and bottoms agree with the reference's.
+   first in sorted order, whose frame is the scene's world frame). poses.json's poses
+   are used as given. A registered pose's height is the difference of the camera
+   heights registration assumed; it is replaced by the difference of the heights each
+   view's depth stage found, so the views' floors, contacts and bottoms coincide.
 2. Each view runs the single-view stages up to the background (`Pipeline.run_stages`,
    checkpointed in `<workdir>/<view>/`, so a rerun resumes them).
 3. Fused objects (`fuse_objects`): one object per instance name. Its asset is the one
@@ -405,7 +404,8 @@ def compose_views(
         runs.append(ViewRun(view, poses[view.name], inputs, state))
     h0 = runs[0].state.camera_height
     for r in runs[1:]:
-        r.pose = level_pose(r.pose, r.state.camera_height, h0)
+        if r.view.name in reports:  # a registered pose's height is the heights it assumed: use the found ones
+            r.pose = level_pose(r.pose, r.state.camera_height, h0)
 
     def emit(stage: str, status, fraction: float, message: str = "", index=None, total=None) -> None:
         if progress is not None:
