@@ -60,6 +60,14 @@ def add_parser(sub) -> None:
         metavar="KEY=VALUE",
         help="config override for every method (repeatable)",
     )
+    p.add_argument(
+        "--views",
+        type=int,
+        default=1,
+        help="panoramas per room (default 1); N > 1 scores fused scenes with poses given and estimated "
+        "against each view alone (pipeline/multiview/bench.py; --synth-count renders the rooms with N views)",
+    )
+    p.add_argument("--synth-size", type=int, default=512, help="panorama height of --synth-count rooms (default 512)")
     p.add_argument("--limit", type=int, help="first N scenes only")
     p.add_argument("--jobs", type=int, default=1, help="scenes in parallel processes (default 1)")
     p.add_argument(
@@ -95,20 +103,26 @@ def scene_folders(args: argparse.Namespace) -> list[Path]:
                 f"pano3d synth --count N --out {root}"
             )
         return scenes[: args.limit]
+    # the default set's folder name is kept; other views or sizes say theirs
+    shape = "" if (args.views, args.synth_size) == (1, 512) else f"-v{args.views}-{args.synth_size}"
     return synth_set(
         args.synth_count,
         args.synth_seed,
         Path(args.synth_dir)
         if args.synth_dir
-        else Path(args.out).resolve().parent / f"synth-{args.synth_count}-{args.synth_seed}",
+        else Path(args.out).resolve().parent / f"synth-{args.synth_count}-{args.synth_seed}{shape}",
         args.jobs,
         quiet=args.quiet,
+        views=args.views,
+        size=args.synth_size,
     )[: args.limit]
 
 
-def synth_set(count: int, seed: int, folder: Path, jobs: int, quiet: bool = False) -> list[Path]:
+def synth_set(
+    count: int, seed: int, folder: Path, jobs: int, quiet: bool = False, views: int = 1, size: int = 512
+) -> list[Path]:
     """The seeded set in `folder`, rendering only the scenes that are missing or were
-    made from another seed (scene i depends only on (seed, i))."""
+    made from another seed, view count or size (scene i depends only on (seed, i))."""
     import json
 
     from pipeline.commands.synth import scene_seed, write_scene_set
@@ -119,9 +133,15 @@ def synth_set(count: int, seed: int, folder: Path, jobs: int, quiet: bool = Fals
 
     def ok(i: int, path: Path) -> bool:
         try:
-            return json.loads((path / "gt.json").read_text()).get("seed") == scene_seed(seed, i)
+            gt = json.loads((path / "gt.json").read_text())
         except (OSError, ValueError):
             return False
+        # a single-view room has no "views"; gt.json's size is [height, width]
+        return (
+            gt.get("seed") == scene_seed(seed, i)
+            and len(gt.get("views") or {"": None}) == views
+            and (gt.get("size") or [size])[0] == size
+        )
 
     missing = [i for i, p in enumerate(wanted) if not ok(i, p)]
     if missing:
@@ -133,6 +153,8 @@ def synth_set(count: int, seed: int, folder: Path, jobs: int, quiet: bool = Fals
             count,
             folder,
             jobs=max(jobs, 1),
+            size=size,
+            views=views,
             log=(lambda line: None) if quiet else (lambda line: print(line, file=sys.stderr, flush=True)),
         )
     return wanted
@@ -172,8 +194,8 @@ class Progress:
 def run(args: argparse.Namespace) -> int:
     from pipeline.benchmark import BenchSettings, markdown, parse_method, plots, run_bench, write_json
 
-    if args.jobs < 1 or args.threads < 1:
-        raise Pano3DError("--jobs and --threads must be at least 1")
+    if args.jobs < 1 or args.threads < 1 or args.views < 1:
+        raise Pano3DError("--jobs, --threads and --views must be at least 1")
     methods = [parse_method(m) for m in args.methods]
     settings = BenchSettings(
         depth=args.depth,
@@ -185,6 +207,8 @@ def run(args: argparse.Namespace) -> int:
     for method in methods:
         settings.config(method)  # a bad override fails now, before any room is rendered or run
     scenes = scene_folders(args)
+    if args.views > 1:
+        return run_views(args, scenes, [m for m in methods if not m.is_pseudo], settings)
     # each finished scene is saved next to the results, so an interrupted run resumes
     parts = Path(str(args.out) + ".parts")
     if args.fresh and parts.is_dir():
@@ -202,6 +226,32 @@ def run(args: argparse.Namespace) -> int:
     print(f"results in {args.out}" + (f", tables in {args.markdown}" if args.markdown else ""))
     failed = results["meta"]["failed_scenes"]
     if failed == len(scenes):
+        print("pano3d: error: every scene failed (see the results file)", file=sys.stderr)
+        return 1
+    return 0
+
+
+def run_views(args: argparse.Namespace, scenes: list[Path], methods: list, settings) -> int:
+    """`--views N`: fused rooms against each view alone (pipeline.multiview.bench), one
+    process (the views of a room share checkpoints)."""
+    from pipeline.benchmark import write_json
+    from pipeline.multiview.bench import run_views_scene, summarise_views, views_markdown
+    from pipeline.threads import set_threads
+
+    if not methods:
+        raise Pano3DError("--views scores pipeline methods; pseudo-geometry has no fused counterpart")
+    set_threads(args.threads)
+    log = (lambda line: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    rows = [run_views_scene(scene, methods, settings, log) for scene in scenes]
+    results = summarise_views(rows, settings, args.views)
+    write_json(results, args.out)
+    table = views_markdown(results)
+    if args.markdown:
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.markdown).write_text(table)
+    print(table)
+    print(f"results in {args.out}")
+    if results["meta"]["failed_scenes"] == len(scenes):
         print("pano3d: error: every scene failed (see the results file)", file=sys.stderr)
         return 1
     return 0
