@@ -85,3 +85,50 @@ def test_a_view_without_masks_is_named(pair, tmp_path, capsys):
     shutil.rmtree(scene / "masks" / "view_1")
     assert main(["compose", str(scene), "-o", str(tmp_path / "o"), "--quiet"]) == 1
     assert "view 'view_1' has neither masks/view_1/" in capsys.readouterr().err
+
+
+def _run(name: str, pose: np.ndarray, polygon: np.ndarray, means: np.ndarray):
+    from pipeline.geometry.gaussians import Gaussians
+    from pipeline.multiview.compose import ViewRun
+    from pipeline.multiview.views import ViewFiles
+    from pipeline.scene import Background, Layout, Panorama, SceneInputs
+    from pipeline.stages.base import PipelineState
+
+    n = len(means)
+    g = Gaussians(
+        means, np.zeros((n, 3)), np.tile([1.0, 0, 0, 0], (n, 1)), np.zeros(n), np.zeros((n, 3)), np.zeros((n, 0, 3))
+    )
+    inputs = SceneInputs(Panorama(np.zeros((8, 16, 3), np.uint8), name), [])
+    state = PipelineState(
+        inputs=inputs, background=Background(layout=Layout(1.6, 2.6, polygon, "estimate"), gaussians=g)
+    )
+    return ViewRun(ViewFiles(name, Path(f"{name}.png"), None, None, None), pose, inputs, state)
+
+
+def test_one_room_from_two_views():
+    """The floor polygons' union in the reference frame; each Gaussian kept from the view
+    whose camera is nearest to it."""
+    from shapely.geometry import Polygon
+
+    from pipeline.config import PipelineConfig
+    from pipeline.multiview.compose import merge_backgrounds
+
+    square = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+    pose = np.eye(4)
+    pose[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]  # turned 90 degrees, 1.5 m along +x
+    pose[0, 3] = 1.5
+    points = np.array([[0.2, 0.0, 0.0], [1.4, 0.0, 0.0]])  # in each view's own frame
+    runs = [_run("a", np.eye(4), square, points), _run("b", pose, square, points)]
+    background, warnings = merge_backgrounds(runs, PipelineConfig())
+    assert warnings == []
+    merged = Polygon(background.layout.polygon)
+    assert merged.area == pytest.approx(4.0 + 4.0 - 0.5 * 2.0)  # two 2 x 2 squares overlapping by 0.5 x 2
+    assert merged.exterior.is_ccw and background.layout.source == "merged:estimate"
+    # a: (0.2, 0) is a's (kept), (1.4, 0) is nearer b's camera (dropped); b: (1.5, 0.2) kept,
+    # (1.5, 1.4) is nearer b than a too (kept)
+    kept = sorted(map(tuple, np.round(background.gaussians.means, 6)))
+    assert kept == [(0.2, 0.0, 0.0), (1.5, 0.2, 0.0), (1.5, 1.4, 0.0)]
+    apart = pose.copy()
+    apart[0, 3] = 10.0
+    _, warnings = merge_backgrounds([runs[0], _run("b", apart, square, points)], PipelineConfig())
+    assert warnings and "do not overlap" in warnings[0]
