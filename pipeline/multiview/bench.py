@@ -3,12 +3,16 @@
 Every scene is a `pano3d synth --views N` room; for each method it is composed fused
 (`compose.compose_views`, stopped after physics) twice: with poses.json's poses
 ("given") and with every view registered from the images ("estimated"; registration
-uses the views' camera heights as `views.view_height` finds them: gt.json's with `gt`
-depth, the depth file's floor with `floor-prior`, whose depth stage does not see them).
-The two fused runs share the per-view checkpoints, and each view's own single-view
-placements (the per-view runs' objects after physics, moved into the reference frame
-by the true pose) are scored too: "better single" is, per scene, the view with the
-higher IoU-B. Every score is `pipeline.benchmark.score` against gt.json (world = view
+uses the views' camera heights as `views.view_height` finds them).
+The two fused runs share the per-view checkpoints. Each view's own single-view
+placements (after physics, moved into the reference frame by the true pose) are scored
+too: the per-view runs' where the heights are known (`gt`: the fused runs use them
+unchanged), a run of the view alone with `floor-prior` (the fused runs share the
+views' measured heights, `compose.shared_heights`; alone, a view has only its own).
+"better single" is, per scene, the view with the higher IoU-B. With `floor-prior`
+no height is known: gt.json's are hidden and the depth files left out, so
+registration assumes `default_camera_height` and its scale comes from the heights
+the depth stages measure. Every score is `pipeline.benchmark.score` against gt.json (world = view
 0's frame). A method or a registration that fails is recorded with its message.
 """
 
@@ -35,6 +39,15 @@ def _pose_error(est: np.ndarray, true: np.ndarray) -> dict[str, float]:
     }
 
 
+def _alone(view, config, workdir: Path, gt: dict) -> dict:
+    """One view's objects from its own single-view run (its own camera height), after physics."""
+    from pipeline.multiview.compose import view_inputs
+    from pipeline.runner import Pipeline
+
+    state, _ = Pipeline(config).run_stages(view_inputs(view, None, config, workdir, gt), workdir, until="physics")
+    return state.objects
+
+
 def run_views_scene(
     scene: str | Path, methods: list[Method], settings: BenchSettings, log: Callable[[str], None] | None = None
 ) -> dict:
@@ -55,9 +68,8 @@ def run_views_scene(
         truth = ground_truth(gt)
         ref = np.linalg.inv(folder.poses[folder.names[0]])
         true = {n: ref @ folder.poses[n] for n in folder.names}
-        if settings.camera_height == "image":
-            for v in folder.views:
-                v.camera_height = None
+        if settings.camera_height == "image":  # nothing may tell the heights: no gt.json's, no depth file's
+            folder = replace(folder, views=[replace(v, camera_height=None, depth=None) for v in folder.views])
     except Exception as exc:
         out.update(status="failed", error=_message(exc))
         return out
@@ -69,15 +81,15 @@ def run_views_scene(
             with tempfile.TemporaryDirectory(prefix="pano3d-bench-views-") as tmp:
                 given, runs = compose_views(folder, config, tmp, until="physics")
                 row["given"] = score({o.name: o for o in given.objects}, truth)["metrics"]
+                alone = {r.view.name: r.state.objects for r in runs}
+                if settings.camera_height == "image":  # the fused runs' heights are shared: each view's own run
+                    alone = {v.name: _alone(v, config, Path(tmp) / f"alone-{v.name}", gt) for v in folder.views}
                 row["views"] = {
-                    r.view.name: score(
-                        {
-                            n: replace(o, T=None if o.T is None else true[r.view.name] @ o.T)
-                            for n, o in r.state.objects.items()
-                        },
+                    name: score(
+                        {n: replace(o, T=None if o.T is None else true[name] @ o.T) for n, o in objects.items()},
                         truth,
                     )["metrics"]
-                    for r in runs
+                    for name, objects in alone.items()
                 }
                 row["better_single"] = max(m["iou_b"] for m in row["views"].values())
                 try:

@@ -1,10 +1,15 @@
 """One scene from several panoramas of one room (issue 24, items 3 and 4).
 
-1. Poses: `views.load_poses` (poses.json, else registration to the reference view, the
-   first in sorted order, whose frame is the scene's world frame). poses.json's poses
-   are used as given. A registered pose's height is the difference of the camera
-   heights registration assumed; it is replaced by the difference of the heights each
-   view's depth stage found, so the views' floors, contacts and bottoms coincide.
+1. Poses and camera heights: `views.load_poses` (poses.json, else registration to the
+   reference view, the first in sorted order, whose frame is the scene's world frame).
+   The views must stand on one floor at one scale (a view whose floor prior assumed
+   a camera 10 % too high puts every object 10 % too far from that camera, which the
+   other view contradicts). Heights known from the config or gt.json are used; a view
+   without one runs its depth stage first (`<workdir>/<view>-height/`) to measure it,
+   and `shared_heights` makes them agree: given poses fix the height differences, so
+   one reference height (the mean over the views) gives every view's; registered
+   poses, metric in the heights registration assumed, are scaled to the measured ones.
+   Each view then runs with its shared height.
 2. Each view runs the single-view stages up to the background (`Pipeline.run_stages`,
    checkpointed in `<workdir>/<view>/`, so a rerun resumes them).
 3. Fused objects (`fuse_objects`): one object per instance name. Its asset is the one
@@ -120,11 +125,46 @@ def view_inputs(
     return inputs
 
 
-def level_pose(pose: np.ndarray, height: float, reference_height: float) -> np.ndarray:
-    """The pose with its height made the difference of the camera heights (module docstring, 1)."""
-    out = np.array(pose, dtype=np.float64)
-    out[2, 3] = height - reference_height
-    return out
+def shared_heights(
+    folder: MultiViewFolder,
+    poses: dict[str, np.ndarray],
+    registered: bool,
+    found: dict[str, float],
+    config: PipelineConfig,
+) -> tuple[dict[str, float], dict[str, np.ndarray]]:
+    """Every view's camera height and pose, agreeing on one floor (module docstring, 1).
+
+    found: the heights the views' depth stages measured where none was known. Given
+    poses fix the height differences (a level camera's z): one reference height, the
+    mean of (height - z) over the views, gives every view's. Registered poses are metric
+    in the heights registration assumed (`view_height`): they are scaled by the measured
+    heights' mean over the assumed ones (1 when every height is known), and their z set
+    to the difference of the heights. Known heights (config, gt.json) stay as they are.
+    """
+    from pipeline.io.panorama import read_panorama
+    from pipeline.multiview.views import view_height
+
+    known = {v.name: float(h) for v in folder.views if (h := config.camera_height or v.camera_height)}
+    measured = known | found
+    if not registered:
+        if not found:
+            return known, poses
+        z = {n: float(p[2, 3]) for n, p in poses.items()}
+        h0 = float(np.mean([measured[n] - z[n] for n in folder.names]))
+        return {n: known.get(n, h0 + z[n]) for n in folder.names}, poses
+    assumed = {}
+    for v in folder.views:
+        shape = read_panorama(v.panorama, aspect_tolerance=config.inputs.aspect_tolerance)[0].rgb.shape[:2]
+        assumed[v.name] = view_height(v, shape, config)
+    k = float(np.mean([measured[n] for n in folder.names]) / np.mean([assumed[n] for n in folder.names]))
+    heights = {n: known.get(n, assumed[n] * k) for n in folder.names}
+    scaled = {}
+    for n, p in poses.items():
+        q = np.array(p, dtype=np.float64)
+        q[:3, 3] *= k
+        q[2, 3] = heights[n] - heights[folder.names[0]]  # level cameras: z is the height difference
+        scaled[n] = q
+    return heights, scaled
 
 
 def visible_area(mask: np.ndarray) -> float:
@@ -396,16 +436,23 @@ def compose_views(
     gt_file = folder.root / "gt.json"
     gt = json.loads(gt_file.read_text()) if gt_file.is_file() else None  # scan_views has checked it
     poses, reports = load_poses(folder, config)
+    inputs = {v.name: view_inputs(v, boxes.get(v.name), config, workdir / "boxes" / v.name, gt) for v in folder.views}
+    found = {}
+    for view in folder.views:
+        if not (config.camera_height or view.camera_height):  # the view's depth stage measures it
+            state, _ = pipeline.run_stages(
+                inputs[view.name], workdir / f"{view.name}-height", None, out, cancel, until="depth"
+            )
+            found[view.name] = float(state.camera_height)
+    heights, poses = shared_heights(folder, poses, bool(reports), found, config)
     runs: list[ViewRun] = []
     for k, view in enumerate(folder.views):
-        inputs = view_inputs(view, boxes.get(view.name), config, workdir / "boxes" / view.name, gt)
-        inputs.assets.update(assets or {})
-        state, _ = pipeline.run_stages(inputs, workdir / view.name, relay(k), out, cancel, until=PER_VIEW_UNTIL)
-        runs.append(ViewRun(view, poses[view.name], inputs, state))
-    h0 = runs[0].state.camera_height
-    for r in runs[1:]:
-        if r.view.name in reports:  # a registered pose's height is the heights it assumed: use the found ones
-            r.pose = level_pose(r.pose, r.state.camera_height, h0)
+        inputs[view.name].camera_height = heights[view.name]
+        inputs[view.name].assets.update(assets or {})
+        state, _ = pipeline.run_stages(
+            inputs[view.name], workdir / view.name, relay(k), out, cancel, until=PER_VIEW_UNTIL
+        )
+        runs.append(ViewRun(view, poses[view.name], inputs[view.name], state))
 
     def emit(stage: str, status, fraction: float, message: str = "", index=None, total=None) -> None:
         if progress is not None:
