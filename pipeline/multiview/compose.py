@@ -125,6 +125,48 @@ def view_inputs(
     return inputs
 
 
+#: Views nearer than this (m, horizontally) to the reference tell too little of the floor's scale.
+MIN_SCALE_BASELINE = 0.5
+
+
+def floor_scale(
+    folder: MultiViewFolder, poses: dict[str, np.ndarray], heights: dict[str, float], config: PipelineConfig
+) -> float:
+    """How much the camera heights `heights` must be scaled for the floor to agree with
+    the given poses' metric baselines: registration's floor sweep (`register_pair`) finds
+    the baseline the images imply at those heights, which scales with them, so the
+    given baseline over the found one is the factor (the median over the further views;
+    1 where no view registers)."""
+    from pipeline.io.panorama import read_panorama
+    from pipeline.multiview.register import register_pair
+
+    def rgb(view: ViewFiles) -> np.ndarray:
+        return read_panorama(view.panorama, aspect_tolerance=config.inputs.aspect_tolerance)[0].rgb
+
+    ref = folder.views[0]
+    factors = []
+    for v in folder.views[1:]:
+        given = float(np.linalg.norm(poses[v.name][:2, 3]))
+        if given < MIN_SCALE_BASELINE:
+            continue
+        try:
+            reg = register_pair(
+                rgb(ref),
+                rgb(v),
+                heights[ref.name],
+                heights[v.name],
+                config.registration,
+                (ref.name, v.name),
+                config.seed,
+            )
+        except Pano3DError:
+            continue  # too little floor texture: the measured heights stand
+        found = float(np.linalg.norm(reg.c2w[:2, 3]))
+        if found > 1e-3:
+            factors.append(given / found)
+    return float(np.median(factors)) if factors else 1.0
+
+
 def shared_heights(
     folder: MultiViewFolder,
     poses: dict[str, np.ndarray],
@@ -136,7 +178,8 @@ def shared_heights(
 
     found: the heights the views' depth stages measured where none was known. Given
     poses fix the height differences (a level camera's z): one reference height, the
-    mean of (height - z) over the views, gives every view's. Registered poses are metric
+    mean of (height - z) over the views, gives every view's, and their metric baselines
+    correct its scale where the floor between the views shows enough (`floor_scale`). Registered poses are metric
     in the heights registration assumed (`view_height`): they are scaled by the measured
     heights' mean over the assumed ones (1 when every height is known), and their z set
     to the difference of the heights. Known heights (config, gt.json) stay as they are.
@@ -151,6 +194,7 @@ def shared_heights(
             return known, poses
         z = {n: float(p[2, 3]) for n, p in poses.items()}
         h0 = float(np.mean([measured[n] - z[n] for n in folder.names]))
+        h0 *= floor_scale(folder, poses, {n: h0 + z[n] for n in folder.names}, config)
         return {n: known.get(n, h0 + z[n]) for n in folder.names}, poses
     assumed = {}
     for v in folder.views:
