@@ -7,8 +7,9 @@
    other view contradicts). Heights known from the config or gt.json are used; a view
    without one runs its depth stage first (`<workdir>/<view>-height/`) to measure it,
    and `shared_heights` makes them agree: given poses fix the height differences, so
-   one reference height (the mean over the views) gives every view's; registered
-   poses, metric in the heights registration assumed, are scaled to the measured ones.
+   one reference height (the mean over the views) gives every view's, scaled by the
+   floor sweep against the given baselines (`floor_scale`); registered poses, metric
+   in the heights registration assumed, are scaled to the measured ones.
    Each view then runs with its shared height.
 2. Each view runs the single-view stages up to the background (`Pipeline.run_stages`,
    checkpointed in `<workdir>/<view>/`, so a rerun resumes them).
