@@ -234,7 +234,7 @@ def run(args: argparse.Namespace) -> int:
 def run_views(args: argparse.Namespace, scenes: list[Path], methods: list, settings) -> int:
     """`--views N`: fused rooms against each view alone (pipeline.multiview.bench), one
     process (the views of a room share checkpoints)."""
-    from pipeline.benchmark import write_json
+    from pipeline.eval.benchmark import write_json
     from pipeline.multiview.bench import run_views_scene, summarise_views, views_markdown
     from pipeline.threads import set_threads
 

@@ -12,7 +12,7 @@ views' measured heights, `compose.shared_heights`; alone, a view has only its ow
 "better single" is, per scene, the view with the higher IoU-B. With `floor-prior`
 no height is known: gt.json's are hidden and the depth files left out, so
 registration assumes `default_camera_height` and its scale comes from the heights
-the depth stages measure. Every score is `pipeline.benchmark.score` against gt.json (world = view
+the depth stages measure. Every score is `pipeline.eval.benchmark.score` against gt.json (world = view
 0's frame). A method or a registration that fails is recorded with its message.
 """
 
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.benchmark import BenchSettings, Method, _message, ground_truth, score
+from pipeline.eval.benchmark import BenchSettings, Method, _message, ground_truth, score
 
 
 def _pose_error(est: np.ndarray, true: np.ndarray) -> dict[str, float]:

@@ -272,7 +272,7 @@ def _fuse_one(name: str, seen: list[ViewRun], config: PipelineConfig, ctx: Stage
     from pipeline.align.hypotheses import local_extents
     from pipeline.align.objective import evaluate_views
     from pipeline.align.render_compare import weights_for
-    from pipeline.render.soft import SoftPose, sample_surface
+    from pipeline.render.soft import SoftPose, soft_samples
     from pipeline.stages.align import Targets
 
     eligible = [
@@ -306,7 +306,7 @@ def _fuse_one(name: str, seen: list[ViewRun], config: PipelineConfig, ctx: Stage
             "no view placed it (" + "; ".join(f"{r.view.name}: {r.state.objects[name].error}" for r in seen) + ")"
         )
     extents = local_extents(asset.mesh)
-    samples = sample_surface(asset.mesh, cfg.samples, seed=config.seed, device=device)
+    samples = soft_samples(asset.mesh, cfg.samples, seed=config.seed, device=device)
     weights = weights_for(targets[0])
     T0 = np.stack([bound_transform(T, extents, targets[0].size_bounds) for T in hypotheses])
     with torch.no_grad():
