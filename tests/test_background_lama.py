@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from models.cache import ModelCache, torch_device
 from models.generation import lama as lama_module
 from models.generation.lama_ffc import Inpainter, LamaConfig
 from pipeline import registry
@@ -124,7 +125,7 @@ def test_missing_lama_fails_before_the_run_and_at_the_call(tmp_path, monkeypatch
 
 
 def test_lama_runs_on_the_device_setting_and_refuses_a_missing_gpu(lama, monkeypatch):
-    monkeypatch.setattr(lama_module, "_cache", {})
+    monkeypatch.setattr(lama_module, "_cache", ModelCache())
     rgb = np.full((H, 2 * H, 3), 128, np.uint8)
     hole = np.zeros((H, 2 * H), bool)
     hole[20:30, 40:50] = True
@@ -202,7 +203,7 @@ def lama_checkpoint(tmp_path, monkeypatch):
     state = dict(model.state_dict()) | {"discriminator.model0.0.weight": torch.zeros(2, 3)}
     torch.save({"epoch": 3, "global_step": 10, "state_dict": state}, folder / "models" / "best.ckpt")
     monkeypatch.setenv(registry.MODELS_DIR_ENV, str(tmp_path))
-    monkeypatch.setattr(lama_module, "_cache", {})
+    monkeypatch.setattr(lama_module, "_cache", ModelCache())
     return folder
 
 
@@ -294,7 +295,7 @@ def test_the_background_stage_passes_the_job_device_to_lama(lama, monkeypatch):
     from pipeline.stages.background import classical
     from pipeline.stages.base import PipelineState, StageContext
 
-    monkeypatch.setattr(lama_module, "_cache", {})
+    monkeypatch.setattr(lama_module, "_cache", ModelCache())
     rgb = np.full((H, 2 * H, 3), 128, np.uint8)
     mask = np.zeros((H, 2 * H), bool)
     mask[30:40, 60:70] = True
@@ -311,4 +312,4 @@ def test_the_background_stage_passes_the_job_device_to_lama(lama, monkeypatch):
             continue
         inpainted = classical(state, ctx)["background"].inpainted
         assert inpainted[35, 65].max() < 200  # the object is gone
-        assert str(lama_module._device(device)) in [key[2] for key in lama_module._cache]
+        assert str(torch_device(device)) in [key[2] for key in lama_module._cache]

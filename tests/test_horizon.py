@@ -15,6 +15,7 @@ import pytest
 import torch
 from horizon_helpers import FAR_FLOOR, constant_net, save_checkpoint, tiny_net
 
+from models.cache import ModelCache
 from models.layout import loading
 from models.layout.backend import horizon_layout, predict
 from models.layout.horizonnet import HorizonNet, SeamConv2d
@@ -167,7 +168,7 @@ def test_a_worker_warms_the_option_once_and_its_jobs_reuse_it(models_dir, monkey
     from worker.lifecycle import warm_models
 
     save_checkpoint(tiny_net(), models_dir)
-    monkeypatch.setattr(loading, "_cache", {})  # a fresh process's cache
+    monkeypatch.setattr(loading, "_cache", ModelCache())  # a fresh process's cache
     loaded = warm_models(["background.layout=horizon"])
     assert loaded == {"background.layout=horizon": [str(models_dir / HORIZONNET.path)]}
     (net,) = loading._cache.values()

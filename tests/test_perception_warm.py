@@ -13,6 +13,7 @@ pytest.importorskip("transformers", reason="the learned backends need the `model
 
 from perception_helpers import save_perception_models
 
+from models.cache import ModelCache
 from models.perception import loading
 from models.perception.backend import DETECTOR_CLASS, SAM_CLASS
 from models.perception.depth import DEPTH_CLASS
@@ -35,7 +36,7 @@ def worker_env(models_dir, monkeypatch, tmp_path):
     monkeypatch.setenv(registry.MODELS_DIR_ENV, str(models_dir))
     monkeypatch.setenv("PANO3D_DATA_DIR", str(tmp_path / "data"))
     monkeypatch.delenv("PANO3D_WARM_BACKENDS", raising=False)
-    monkeypatch.setattr(loading, "_cache", {})  # a fresh process's cache
+    monkeypatch.setattr(loading, "_cache", ModelCache())  # a fresh process's cache
     return monkeypatch
 
 

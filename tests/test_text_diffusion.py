@@ -14,6 +14,7 @@ import torch
 from generation_helpers import save_panorama_diffusion
 from pydantic import ValidationError
 
+from models.cache import ModelCache
 from models.generation import diffusion
 from pipeline import registry
 from pipeline.backends import PANORAMA_DIFFUSION
@@ -83,7 +84,7 @@ def test_missing_model_names_the_folder_and_the_fetch(tmp_path, monkeypatch):
 
 
 def test_the_job_device_setting_picks_the_device(with_models, tmp_path, monkeypatch):
-    monkeypatch.setattr(diffusion, "_cache", {})
+    monkeypatch.setattr(diffusion, "_cache", ModelCache())
     config = PipelineConfig.model_validate({"device": "cpu", "text": {"backend": "diffusion", "steps": 1}} | DETECT)
     render_prompt(TextRequestInfo(prompt="a hall", seed=0, size=64), tmp_path / "scene", lambda _: None, config)
     assert [key[2] for key in diffusion._cache] == ["cpu"]

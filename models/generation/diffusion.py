@@ -15,19 +15,18 @@ downsampling allows.
 from __future__ import annotations
 
 import dataclasses
-import threading
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from models.cache import ModelCache, torch_device
 from pipeline.backends import PANORAMA_DIFFUSION
 from pipeline.device import resolve_device
 from pipeline.errors import Pano3DError
 from pipeline.registry import ModelWeights, weight_path
 
-_cache: dict[tuple[str, float, str], Any] = {}
-_lock = threading.Lock()
+_cache = ModelCache()
 
 
 def _seam_forward(conv: Any, x: Any) -> Any:
@@ -66,26 +65,25 @@ def load(weights: ModelWeights, on: Any) -> Any:
     index = folder / "model_index.json"
     if not index.is_file():
         raise Pano3DError(f"no diffusers pipeline in {folder} (no model_index.json; {weights.source}); {fetch}")
-    on = torch.device(on)
-    if on.type == "cuda" and on.index is None:
-        on = torch.device("cuda", torch.cuda.current_device())
+    on = torch_device(on)
     key = (str(folder.resolve()), index.stat().st_mtime, str(on))
-    with _lock:
-        if key not in _cache:
-            dtype = torch.float16 if on.type == "cuda" else torch.float32
-            try:
-                pipe = diffusers.StableDiffusionPipeline.from_pretrained(
-                    folder, local_files_only=True, dtype=dtype, safety_checker=None, requires_safety_checker=False
-                )
-            except Exception as exc:  # a missing component, a truncated file: the user must replace the folder
-                raise Pano3DError(
-                    f"{folder} does not load as a StableDiffusionPipeline ({type(exc).__name__}: {exc}); {fetch}"
-                ) from None
-            wrap_longitude(pipe.unet)
-            wrap_longitude(pipe.vae)
-            pipe.set_progress_bar_config(disable=True)
-            _cache[key] = pipe.to(on)
-        return _cache[key]
+
+    def read() -> Any:
+        dtype = torch.float16 if on.type == "cuda" else torch.float32
+        try:
+            pipe = diffusers.StableDiffusionPipeline.from_pretrained(
+                folder, local_files_only=True, dtype=dtype, safety_checker=None, requires_safety_checker=False
+            )
+        except Exception as exc:  # a missing component, a truncated file: the user must replace the folder
+            raise Pano3DError(
+                f"{folder} does not load as a StableDiffusionPipeline ({type(exc).__name__}: {exc}); {fetch}"
+            ) from None
+        wrap_longitude(pipe.unet)
+        wrap_longitude(pipe.vae)
+        pipe.set_progress_bar_config(disable=True)
+        return pipe.to(on)
+
+    return _cache.get_or_load(key, read)
 
 
 def check(folder: Path, on: str = "cpu") -> None:

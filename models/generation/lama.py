@@ -29,13 +29,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import threading
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
+from models.cache import ModelCache, torch_device
 from pipeline.backends import BIG_LAMA
 from pipeline.background.inpaint import WRAP_PAD, blend, resize, sphere_pad
 from pipeline.device import resolve_device
@@ -56,18 +56,7 @@ POLE_TILE_RADIUS_DEG = 45.0
 #: The TorchScript file and the Lightning checkpoint, relative to the folder.
 TORCHSCRIPT, CHECKPOINT, CONFIG = BIG_LAMA.files[0], BIG_LAMA.files[1], "config.yaml"
 
-_cache: dict[tuple[str, float, str], Any] = {}
-_lock = threading.Lock()
-
-
-def _device(on: Any) -> Any:
-    """torch.device of `on`, "cuda" made "cuda:<current>" (one cache entry per GPU)."""
-    import torch
-
-    on = torch.device(on)
-    if on.type == "cuda" and on.index is None:
-        on = torch.device("cuda", torch.cuda.current_device())
-    return on
+_cache = ModelCache()
 
 
 def _read(path: Path, on: Any, fetch: str) -> Any:
@@ -98,12 +87,9 @@ def load(weights: ModelWeights, on: Any) -> Any:
         raise Pano3DError(
             f"no Big-LaMa checkpoint in {folder} (neither {' nor '.join(weights.files)}; {weights.source}); {fetch}"
         )
-    path, on = found[0], _device(on)
+    path, on = found[0], torch_device(on)
     key = (str(path.resolve()), path.stat().st_mtime, str(on))
-    with _lock:
-        if key not in _cache:
-            _cache[key] = _read(path, on, fetch).eval()
-        return _cache[key]
+    return _cache.get_or_load(key, lambda: _read(path, on, fetch).eval())
 
 
 def check(folder: Path, on: str = "cpu") -> None:

@@ -14,17 +14,16 @@ loads each once and keeps it warm between jobs.
 
 from __future__ import annotations
 
-import threading
 from pathlib import Path
 from typing import Any
 
+from models.cache import ModelCache, torch_device
 from models.layout.horizonnet import HorizonNet
 from pipeline.backends import HORIZONNET
 from pipeline.errors import Pano3DError
 from pipeline.registry import ModelWeights, weight_path
 
-_cache: dict[tuple[str, float, str], HorizonNet] = {}
-_lock = threading.Lock()
+_cache = ModelCache()
 #: Constructor arguments a checkpoint's `kwargs` may carry (`HorizonNet`).
 KWARGS = ("backbone", "use_rnn", "width", "blocks", "rnn_hidden")
 
@@ -52,34 +51,32 @@ def _read(path: Path, fetch: str) -> tuple[dict[str, Any], dict[str, Any]]:
 def load(weights: ModelWeights = HORIZONNET, on: Any = "cpu") -> HorizonNet:
     """The HorizonNet in `weights`' file, in eval mode on torch device `on` (a
     torch.device or its name); cached per (file, modification time, device)."""
-    import torch
 
     path = weight_path(weights)
     fetch = f"fetch it on a machine with internet: `{weights.fetch_command()}`"
     if not path.is_file():
         raise Pano3DError(f"no HorizonNet checkpoint {path} ({weights.source}); {fetch}")
-    on = torch.device(on)
-    if on.type == "cuda" and on.index is None:
-        on = torch.device("cuda", torch.cuda.current_device())
+    on = torch_device(on)
     key = (str(path.resolve()), path.stat().st_mtime, str(on))
-    with _lock:
-        if key not in _cache:
-            kwargs, state = _read(path, fetch)
-            try:
-                net = HorizonNet(**kwargs)
-            except (TypeError, ValueError) as exc:
-                raise Pano3DError(f"{path}: {exc}; {fetch}") from None
-            # Forks of the release register the normalisation constants as buffers; they are fixed here.
-            for name in ("x_mean", "x_std"):
-                state.pop(name, None)
-            try:
-                net.load_state_dict(state, strict=True)
-            except RuntimeError as exc:
-                raise Pano3DError(
-                    f"{path} does not match the HorizonNet it describes ({str(exc).splitlines()[0]} ...); {fetch}"
-                ) from None
-            _cache[key] = net.to(on).eval()
-        return _cache[key]
+
+    def read() -> HorizonNet:
+        kwargs, state = _read(path, fetch)
+        try:
+            net = HorizonNet(**kwargs)
+        except (TypeError, ValueError) as exc:
+            raise Pano3DError(f"{path}: {exc}; {fetch}") from None
+        # Forks of the release register the normalisation constants as buffers; they are fixed here.
+        for name in ("x_mean", "x_std"):
+            state.pop(name, None)
+        try:
+            net.load_state_dict(state, strict=True)
+        except RuntimeError as exc:
+            raise Pano3DError(
+                f"{path} does not match the HorizonNet it describes ({str(exc).splitlines()[0]} ...); {fetch}"
+            ) from None
+        return net.to(on).eval()
+
+    return _cache.get_or_load(key, read)
 
 
 def check(path: Path, on: str = "cpu") -> None:

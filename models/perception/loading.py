@@ -10,15 +10,14 @@ command that fetches it (`pipeline.registry.ModelWeights.fetch_command`).
 from __future__ import annotations
 
 import json
-import threading
 from pathlib import Path
 from typing import Any
 
+from models.cache import ModelCache, torch_device
 from pipeline.errors import Pano3DError
 from pipeline.registry import ModelWeights, weight_path
 
-_cache: dict[tuple[str, str, float, str], Any] = {}
-_lock = threading.Lock()
+_cache = ModelCache()
 
 
 def _check_layout(folder: Path, weights: ModelWeights) -> None:
@@ -42,40 +41,38 @@ def load_model(weights: ModelWeights, class_name: str, on: Any) -> Any:
     """The `transformers` model `class_name` saved in `weights`' folder, in eval mode on
     the torch device `on` (a torch.device or its name: "cpu", "cuda:0"); cached per
     (folder, class, config time, device), so "cuda" and "cuda:0" are one entry."""
-    import torch
     import transformers
 
     folder = weight_path(weights)
     _check_layout(folder, weights)
-    on = torch.device(on)
-    if on.type == "cuda" and on.index is None:
-        on = torch.device("cuda", torch.cuda.current_device())
+    on = torch_device(on)
     key = (str(folder.resolve()), class_name, (folder / "config.json").stat().st_mtime, str(on))
-    with _lock:
-        if key not in _cache:
-            cls = getattr(transformers, class_name)
-            replace = f"replace it: `{weights.fetch_command()}`"
-            found = _model_type(folder)
-            if found != cls.config_class.model_type:
-                raise Pano3DError(
-                    f"{folder} holds a {found!r} model, not the {cls.config_class.model_type!r} model "
-                    f"{class_name} needs; {replace}"
-                )
-            try:
-                model, info = cls.from_pretrained(folder, local_files_only=True, output_loading_info=True)
-            except Exception as exc:  # a truncated file, an unreadable config: the user must replace the folder
-                raise Pano3DError(
-                    f"{folder} does not load as {class_name} ({type(exc).__name__}: {exc}); {replace}"
-                ) from None
-            # transformers fills weights missing from the file with random ones: refuse that.
-            bad = [*info.get("missing_keys", ()), *info.get("mismatched_keys", ())]
-            if bad:
-                raise Pano3DError(
-                    f"{folder} does not load as {class_name}: {len(bad)} weight(s) missing or of the wrong "
-                    f"shape (e.g. {sorted(map(str, bad))[0]}); {replace}"
-                )
-            _cache[key] = model.to(on).eval()
-        return _cache[key]
+
+    def read() -> Any:
+        cls = getattr(transformers, class_name)
+        replace = f"replace it: `{weights.fetch_command()}`"
+        found = _model_type(folder)
+        if found != cls.config_class.model_type:
+            raise Pano3DError(
+                f"{folder} holds a {found!r} model, not the {cls.config_class.model_type!r} model "
+                f"{class_name} needs; {replace}"
+            )
+        try:
+            model, info = cls.from_pretrained(folder, local_files_only=True, output_loading_info=True)
+        except Exception as exc:  # a truncated file, an unreadable config: the user must replace the folder
+            raise Pano3DError(
+                f"{folder} does not load as {class_name} ({type(exc).__name__}: {exc}); {replace}"
+            ) from None
+        # transformers fills weights missing from the file with random ones: refuse that.
+        bad = [*info.get("missing_keys", ()), *info.get("mismatched_keys", ())]
+        if bad:
+            raise Pano3DError(
+                f"{folder} does not load as {class_name}: {len(bad)} weight(s) missing or of the wrong "
+                f"shape (e.g. {sorted(map(str, bad))[0]}); {replace}"
+            )
+        return model.to(on).eval()
+
+    return _cache.get_or_load(key, read)
 
 
 def load_tokenizer(weights: ModelWeights) -> Any:
@@ -85,13 +82,14 @@ def load_tokenizer(weights: ModelWeights) -> Any:
     folder = weight_path(weights)
     _check_layout(folder, weights)
     key = (str(folder.resolve()), "tokenizer", (folder / "config.json").stat().st_mtime, "")
-    with _lock:
-        if key not in _cache:
-            try:
-                _cache[key] = transformers.AutoTokenizer.from_pretrained(folder, local_files_only=True)
-            except Exception as exc:
-                raise Pano3DError(
-                    f"{folder} has no loadable tokenizer ({type(exc).__name__}: {exc}); "
-                    f"replace it: `{weights.fetch_command()}`"
-                ) from None
-        return _cache[key]
+
+    def read() -> Any:
+        try:
+            return transformers.AutoTokenizer.from_pretrained(folder, local_files_only=True)
+        except Exception as exc:
+            raise Pano3DError(
+                f"{folder} has no loadable tokenizer ({type(exc).__name__}: {exc}); "
+                f"replace it: `{weights.fetch_command()}`"
+            ) from None
+
+    return _cache.get_or_load(key, read)
