@@ -78,9 +78,14 @@ VGGT_1B = replace(AVGGT_1B, conditioning=False, scale_head=False)
 SMALL = AVGGTConfig(
     img_size=224, embed_dim=192, depth=4, num_heads=4, patch_embed="conv", head_depth=2, head_heads=4, head_iterations=4
 )
+#: Trained on one loaded CPU thread in about 40 minutes (docs/avggt.md): 112-px views
+#: (8 x 8 patches), width 128, 4 + 4 blocks; 3.7 M parameters, about 1 s per step of 4.
+CPU = AVGGTConfig(
+    img_size=112, embed_dim=128, depth=4, num_heads=4, patch_embed="conv", head_depth=2, head_heads=4, head_iterations=4
+)
 #: For tests: seconds to build and run.
 TINY = AVGGTConfig(
     img_size=56, embed_dim=32, depth=2, num_heads=2, patch_embed="conv", head_depth=1, head_heads=2, head_iterations=2
 )
 
-PRESETS: dict[str, AVGGTConfig] = {"avggt-1b": AVGGT_1B, "vggt-1b": VGGT_1B, "small": SMALL, "tiny": TINY}
+PRESETS: dict[str, AVGGTConfig] = {"avggt-1b": AVGGT_1B, "vggt-1b": VGGT_1B, "small": SMALL, "cpu": CPU, "tiny": TINY}

@@ -57,6 +57,8 @@ class TrainSettings:
     generators: list[str] = field(default_factory=lambda: list(GENERATORS))
     pano_size: int = 512
     n_objects: int = 8
+    fit_starts: int = 4  # pseudo-geometry fit budget of the library-loo labels
+    fit_iterations: int = 40
     steps: int = 2000
     stop_at: int | None = None  # end this run (checkpointed) at this step; a rerun resumes
     batch: int = 4
@@ -82,7 +84,13 @@ class TrainSettings:
         return replace(PRESETS[self.preset], **self.config)
 
     def room_settings(self) -> RoomSettings:
-        return RoomSettings(side=self.model_config().img_size, pano_size=self.pano_size, n_objects=self.n_objects)
+        return RoomSettings(
+            side=self.model_config().img_size,
+            pano_size=self.pano_size,
+            n_objects=self.n_objects,
+            fit_starts=self.fit_starts,
+            fit_iterations=self.fit_iterations,
+        )
 
 
 def _tensor(a, device, dtype=torch.float32) -> torch.Tensor:
@@ -325,6 +333,15 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--generators", default=",".join(d.generators), help="oracle and/or library-loo (default both)")
     p.add_argument("--pano-size", type=int, default=d.pano_size, help="panorama height of the rooms")
     p.add_argument("--objects", type=int, default=d.n_objects, help="objects asked for per room")
+    p.add_argument(
+        "--fit-starts", type=int, default=d.fit_starts, help="library-loo label fit: starts (default %(default)s)"
+    )
+    p.add_argument(
+        "--fit-iterations",
+        type=int,
+        default=d.fit_iterations,
+        help="library-loo label fit: Adam steps per phase (default %(default)s)",
+    )
     for name in ("steps", "batch", "seed", "save_every", "val_every", "log_every"):
         p.add_argument(
             "--" + name.replace("_", "-"), type=int, default=getattr(d, name), help=f"(default {getattr(d, name)})"
@@ -373,6 +390,8 @@ def settings_from_args(argv: list[str]) -> TrainSettings:
         generators=[g for g in a.generators.split(",") if g],
         pano_size=a.pano_size,
         n_objects=a.objects,
+        fit_starts=a.fit_starts,
+        fit_iterations=a.fit_iterations,
         steps=a.steps,
         stop_at=a.stop_at,
         batch=a.batch,
