@@ -56,6 +56,13 @@ HORIZONNET = ModelWeights(
 LAMA_INPAINT = "models.generation.lama:inpaint_lama"
 #: The function of `background.layout=horizon` (`models.layout.backend.horizon_layout`).
 HORIZON_LAYOUT = "models.layout.backend:horizon_layout"
+#: The A-VGGT checkpoint trained here and shipped with the models package (relative to
+#: it; docs/avggt.md): the default of `align.avggt_weights`.
+AVGGT_SHIPPED = "avggt/weights/model.safetensors"
+#: One object's A-VGGT transform, for `align.init=a-vggt` (`models.avggt.backend.predict_transform`).
+AVGGT_PREDICT = "models.avggt.backend:predict_transform"
+#: What a checkpoint is, from its card (`models.avggt.backend.describe`), for `pano3d info`.
+AVGGT_DESCRIBE = "models.avggt.backend:describe"
 
 _HUNYUAN_LICENCE = "Tencent Hunyuan 3D 2.0 Community License (not licensed in the EU, UK and South Korea)"
 HUNYUAN3D = ModelWeights(
@@ -322,15 +329,37 @@ register(
         modules=("torch",),
     )
 )
+
+
+def _shipped_avggt() -> str:
+    """The A-VGGT checkpoint shipped in the models package (models/avggt/weights), found
+    without importing that package; "" where the model packages are not installed."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("models")
+    folders = list(spec.submodule_search_locations or []) if spec is not None else []
+    return str(Path(folders[0]) / AVGGT_SHIPPED) if folders else ""
+
+
+def _avggt_checkpoint() -> Availability:
+    """Which checkpoint `align.backend=a-vggt` / `align.init=a-vggt` load by default, from
+    its model card (`pano3d info` prints it); the packages and the file are checked first."""
+    from pipeline.registry import import_attr
+
+    describe = import_attr(AVGGT_DESCRIBE)
+    return Availability(True, describe(Path(_shipped_avggt())))
+
+
 register(
     Backend(
         "align",
         "a-vggt",
         "Alignment-VGGT (paper 3.2): T from one forward pass of the learned predictor (models/avggt, docs/avggt.md)",
         "models.avggt.backend:align",
+        probe=_avggt_checkpoint,
         device="any",
-        modules=("torch", "safetensors"),
-        weights=("avggt/model.safetensors",),
+        modules=("torch", "safetensors", "models"),
+        weights=tuple(p for p in [_shipped_avggt()] if p),
     )
 )
 register(

@@ -43,6 +43,15 @@ BUILTIN_METHODS: dict[str, list[str]] = {
     "opt": ["align.backend=opt", "refine.backend=none"],
     "render-compare": ["align.backend=render-compare", "refine.backend=none"],
     "render-compare+c2f": ["align.backend=render-compare", "refine.backend=render-compare-step"],
+    # Alignment-VGGT (issue 21; the shipped checkpoint unless align.avggt_weights says otherwise):
+    # feed-forward alone, with the paper's C2F, and as render-compare's hypotheses.
+    "a-vggt": ["align.backend=a-vggt", "refine.backend=none"],
+    "a-vggt+c2f": ["align.backend=a-vggt", "refine.backend=render-compare-step"],
+    "render-compare+c2f/a-vggt-init": [
+        "align.backend=render-compare",
+        "align.init=a-vggt",
+        "refine.backend=render-compare-step",
+    ],
     PSEUDO: [],
 }
 DEFAULT_METHODS = ("icp", "opt", "render-compare", "render-compare+c2f", PSEUDO)

@@ -209,9 +209,15 @@ class AlignConfig(_Section):
     keep: int = Field(2, ge=1, le=16, description="render-compare: best hypotheses refined by Adam")
     iterations: int = Field(24, ge=1, le=500, description="render-compare: Adam steps on the kept hypotheses")
     opt_iterations: int = Field(40, ge=1, le=2000, description="opt: the baseline's fixed Adam budget")
+    init: Literal["grid", "a-vggt"] = Field(
+        "grid",
+        description="render-compare: hypotheses from the uniform yaw grid (yaws), or a-vggt: the A-VGGT "
+        "prediction and the boxes at its yaw and the opposite one replace that grid",
+    )
     avggt_weights: str | None = Field(
         None,
-        description="a-vggt: checkpoint (.safetensors) path (default $PANO3D_MODELS_DIR/avggt/model.safetensors)",
+        description="a-vggt (backend or init): checkpoint (.safetensors) path (default the one shipped in "
+        "models/avggt/weights, docs/avggt.md)",
         json_schema_extra=SERVER_PATH,
     )
 

@@ -36,13 +36,26 @@ def _scene(tmp_path):
     return str(write_scene(generate_scene(3, n_objects=4, size=128), tmp_path / "scene"))
 
 
-def test_pipeline_places_every_object_with_the_models_prediction(tmp_path, checkpoint, monkeypatch):
+def _tiny_view():
+    """A 64-px crop of a grey disc 2 m ahead of the camera, with its depth."""
+    from pipeline.geometry.camera import PinholeCamera
+    from pipeline.scene import CropView
+
+    side = 64
+    camera = PinholeCamera.look(0.0, -10.0, 40.0, side)
+    yy, xx = np.mgrid[:side, :side]
+    mask = (yy - side / 2) ** 2 + (xx - side / 2) ** 2 < (side / 3) ** 2
+    image = np.full((side, side, 3), 255, np.uint8)
+    image[mask] = 120
+    depth = np.where(mask, 2.0, np.nan).astype(np.float32)
+    rgba = np.concatenate([image, 255 * mask[..., None].astype(np.uint8)], axis=2)
+    return CropView(0.0, -10.0, 40.0, camera, image, mask, rgba, camera, depth, 1.4)
+
+
+def test_pipeline_places_every_object_with_the_models_prediction(tmp_path, checkpoint):
     from pipeline.io import load_inputs
     from pipeline.runner import Pipeline
 
-    # The registry checks the declared default location; the setting picks the file used.
-    monkeypatch.setenv("PANO3D_MODELS_DIR", str(tmp_path / "models"))
-    save(build(TINY), tmp_path / "models" / "avggt" / "model.safetensors")  # not this one
     cfg = load_config(
         None, ["generate.backend=oracle", "align.backend=a-vggt", f"align.avggt_weights={checkpoint}", "crops.size=64"]
     )
@@ -74,16 +87,70 @@ def test_upright_keeps_scale_and_translation_and_takes_the_nearest_yaw():
     assert math.degrees(math.atan2(U[1, 0], U[0, 0])) == pytest.approx(30.0, abs=1e-6)
 
 
-def test_without_a_checkpoint_the_backend_says_what_is_missing(tmp_path, monkeypatch):
-    monkeypatch.setenv("PANO3D_MODELS_DIR", str(tmp_path))
-    backend = registry.get("align", "a-vggt")
-    assert backend.device == "any"
-    av = backend.available()
-    assert not av.ok and str(tmp_path / "avggt" / "model.safetensors") in av.reason
+def test_without_a_checkpoint_the_backend_says_what_is_missing(tmp_path):
     from pipeline.errors import Pano3DError
 
     with pytest.raises(Pano3DError, match="no checkpoint at"):
         model_for(tmp_path / "absent.safetensors", "cpu")
+
+
+def test_render_compare_with_a_vggt_init_starts_from_the_prediction_instead_of_the_yaw_grid(tmp_path, checkpoint):
+    from pipeline.io import load_inputs
+    from pipeline.runner import Pipeline
+
+    def run(*overrides):
+        cfg = load_config(
+            None,
+            ["generate.backend=oracle", f"align.avggt_weights={checkpoint}", "crops.size=64", "align.iterations=2"]
+            + list(overrides),
+        )
+        inputs = load_inputs(_scene(tmp_path), config=cfg.inputs)
+        state, _ = Pipeline(cfg).run_stages(inputs, tmp_path / "work" / "-".join(overrides), until="align")
+        return state
+
+    grid, learned = run("align.init=grid"), run("align.init=a-vggt")
+    for name, obj in learned.objects.items():
+        assert obj.status == "placed" and np.isfinite(obj.T).all()
+        seen = {s.stage: s for s in obj.history}["align"].score["hypotheses"]
+        in_grid = {s.stage: s for s in grid.objects[name].history}["align"].score["hypotheses"]
+        # The 8 uniform yaws (one box each, measured depth) give way to the prediction
+        # and the boxes at its yaw and the opposite one.
+        assert in_grid - seen == 8 - 3, (in_grid, seen)
+
+
+def test_the_shipped_checkpoint_is_committed_and_loads_through_the_backend():
+    """A clean clone has it: the file is tracked by git (not ignored), at most 20 MB with its
+    model card beside it, is what the registry declares, and the production path (the
+    default `align.avggt_weights`) loads it and predicts a finite transform."""
+    import json
+    import shutil
+    import subprocess
+
+    from models.avggt.backend import SHIPPED_WEIGHTS, describe, weights_path
+
+    assert weights_path(None) == SHIPPED_WEIGHTS and SHIPPED_WEIGHTS.is_file()
+    assert SHIPPED_WEIGHTS.stat().st_size <= 20 * 2**20
+    card = json.loads((SHIPPED_WEIGHTS.parent / "model_card.json").read_text())
+    assert card["step"] == card["steps"] and card["validation"] is not None
+    repo = SHIPPED_WEIGHTS.parents[3]
+    if shutil.which("git") and (repo / ".git").exists():
+        for f in (SHIPPED_WEIGHTS, SHIPPED_WEIGHTS.parent / "model_card.json"):
+            tracked = subprocess.run(
+                ["git", "-C", str(repo), "ls-files", "--error-unmatch", str(f)], capture_output=True
+            )
+            assert tracked.returncode == 0, f"{f} is not committed: {tracked.stderr.decode()}"
+    backend = registry.get("align", "a-vggt")
+    assert [str(p) for p in backend.weight_paths()] == [str(SHIPPED_WEIGHTS)]
+    found = backend.available()
+    assert found.ok and str(SHIPPED_WEIGHTS) in found.reason and found.reason == describe(SHIPPED_WEIGHTS)
+
+    import trimesh
+
+    from models.avggt.backend import predict_transform
+    from pipeline.config import AlignConfig
+
+    T = predict_transform(_tiny_view(), trimesh.creation.box((0.5, 0.4, 0.8)), AlignConfig(), "cpu")
+    assert T.shape == (4, 4) and np.isfinite(T).all() and np.all(np.linalg.norm(T[:3, :3], axis=0) > 0)
 
 
 def test_the_checkpoint_path_is_a_server_setting():

@@ -185,7 +185,9 @@ def test_pano3d_models_lists_every_weighted_backend(tmp_path, monkeypatch, capsy
     sam = rows[("grounded-sam", str(tmp_path / "sam-vit-base"))]
     assert not sam["ok"] and "config.json" in sam["status"]
     assert sam["fetch"] == "hf download facebook/sam-vit-base --local-dir $PANO3D_MODELS_DIR/sam-vit-base"
-    assert ("a-vggt", str(tmp_path / "avggt/model.safetensors")) in rows
+    from models.avggt.backend import SHIPPED_WEIGHTS
+
+    assert rows[("a-vggt", str(SHIPPED_WEIGHTS))]["source"] is None  # shipped, trained here: nothing to fetch
     assert main(["models"]) == 0
     text = capsys.readouterr().out
     assert "[x] segment.backend=grounded-sam" in text and "[ ] segment.backend=grounded-sam" in text

@@ -1,10 +1,12 @@
 """Align backend `a-vggt`: the object transform from one forward pass of Alignment-VGGT
 (paper section 3.2), batched over the scene's objects.
 
-The checkpoint is `align.avggt_weights` (a server path), default
-`$PANO3D_MODELS_DIR/avggt/model.safetensors`; it runs on CUDA when there is one, else on
-the CPU. With `align.upright` the rotation is projected to the nearest yaw about world
-+Z (scale and translation kept), the product's upright prior.
+The checkpoint is `align.avggt_weights` (a server path), by default the one trained
+here and shipped in `models/avggt/weights/` (docs/avggt.md); it runs on CUDA when there
+is one, else on the CPU. With `align.upright` the rotation is projected to the nearest
+yaw about world +Z (scale and translation kept), the product's upright prior.
+`predict_transform` is the same prediction for one object, which `align.init=a-vggt`
+gives render-compare as its hypothesis.
 """
 
 from __future__ import annotations
@@ -19,11 +21,12 @@ from models.avggt.decode import decode_transform
 from models.avggt.inputs import network_inputs, object_views
 from models.avggt.loading import load
 from pipeline.errors import Pano3DError
+from pipeline.geometry.transforms import upright
 from pipeline.scene import ObjectResult
 from pipeline.stages.base import PipelineState, StageContext, StageOutput, run_per_object
 
-#: Where the default checkpoint lives, relative to $PANO3D_MODELS_DIR.
-DEFAULT_WEIGHTS = "avggt/model.safetensors"
+#: The checkpoint shipped with the package (pipeline.backends.AVGGT_SHIPPED declares the same file).
+SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "model.safetensors"
 #: Smallest scale per axis the backend places an object with (asset units -> metres).
 MIN_SCALE = 1e-2
 _cache: dict[tuple[str, float, str], torch.nn.Module] = {}
@@ -31,9 +34,25 @@ _lock = threading.Lock()
 
 
 def weights_path(setting: str | None) -> Path:
-    from pipeline.registry import models_dir
+    return Path(setting).expanduser() if setting else SHIPPED_WEIGHTS
 
-    return Path(setting).expanduser() if setting else models_dir() / DEFAULT_WEIGHTS
+
+def describe(path: Path) -> str:
+    """One line on a checkpoint from its model card (no weights read): path, preset,
+    steps and the last validation figures."""
+    from models.avggt.loading import read_card
+
+    cfg, card = read_card(path)
+    val = card.get("validation") or {}
+    figures = (
+        f"; validation: rotation {val['val_rot_deg_median']:.1f} deg (median), centre {val['val_centre_m_mean']:.3f} m"
+        if "val_rot_deg_median" in val and "val_centre_m_mean" in val
+        else ""
+    )
+    return (
+        f"checkpoint {path} (preset {card.get('preset', '?')}, {cfg.img_size}-px views, width {cfg.embed_dim}, "
+        f"{card.get('step', '?')} step(s){figures}); align.avggt_weights picks another"
+    )
 
 
 def model_for(path: Path, device: str):
@@ -49,18 +68,6 @@ def model_for(path: Path, device: str):
             _cache.clear()  # one model at a time: a 1B checkpoint is 4.6 GB
             _cache[key] = load(path, device=device).eval()
         return _cache[key]
-
-
-def upright(T: np.ndarray) -> np.ndarray:
-    """T (4, 4) = [R | t] diag(S) with R replaced by the yaw about +Z nearest to it (max trace)."""
-    A = T[:3, :3]
-    S = np.linalg.norm(A, axis=0)
-    R = A / S
-    yaw = np.arctan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1])
-    c, s = np.cos(yaw), np.sin(yaw)
-    out = T.copy()
-    out[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ np.diag(S)
-    return out
 
 
 @torch.no_grad()
@@ -83,19 +90,28 @@ def predict(model, views: list[dict[str, np.ndarray]], device: str) -> np.ndarra
     return decode_transform(out.poses.double().cpu(), scale, crop_c2w, render_c2w).numpy()
 
 
+def predict_transform(view, mesh, cfg, device: str) -> np.ndarray:
+    """(4, 4) transform of one object (its CropView and local-frame asset mesh) under the
+    align config `cfg` (its checkpoint, `upright`)."""
+    model = model_for(weights_path(cfg.avggt_weights), device)
+    T = predict(model, [object_views(view, mesh, model.cfg.img_size)], device)[0]
+    return upright(T) if cfg.upright else T
+
+
 def align(state: PipelineState, ctx: StageContext) -> StageOutput:
     from pipeline.generators.placement import per_object_top_k
 
     cfg = ctx.config.align
     device = str(ctx.device)
-    model = model_for(weights_path(cfg.avggt_weights), device)
+    model_for(
+        weights_path(cfg.avggt_weights), device
+    )  # a missing or broken checkpoint fails the stage, not each object
 
     def one(obj: ObjectResult) -> None:
         view = state.crops.get(obj.name)
         if view is None or obj.asset is None or obj.asset.mesh is None:
             raise Pano3DError("no crop or asset to align (an earlier stage did not produce one)")
-        T = predict(model, [object_views(view, obj.asset.mesh, model.cfg.img_size)], device)[0]
-        obj.place("align", upright(T) if cfg.upright else T)
+        obj.place("align", predict_transform(view, obj.asset.mesh, cfg, device))
 
     run_per_object(ctx, state, per_object_top_k(state, ctx, one))  # generate.top_k candidates, best kept
     return {"objects": state.objects}

@@ -1,6 +1,7 @@
 """The `render-compare` aligner: multi-hypothesis render-and-compare (issue 7).
 
-1. Hypotheses: yaws from the generator's hints plus `yaws` uniform ones; for each,
+1. Hypotheses: the given transforms (a generator's or A-VGGT's, `align.init=a-vggt`),
+   and yaws from the hints plus `yaws` uniform ones; for each yaw,
    the box its visible points imply (`hypotheses.box_placement`: translation from the
    depth points or the floor prior's pseudo cloud, scale from their extent), and
    without measured depth also the box at the label's typical height.
@@ -54,11 +55,11 @@ def weights_for(target: AlignTarget) -> Weights:
 
 
 def initial_placements(
-    target: AlignTarget, extents: np.ndarray, hint_yaws: Sequence[float], hint_T: np.ndarray | None, yaws: int
+    target: AlignTarget, extents: np.ndarray, hint_yaws: Sequence[float], hint_Ts: Sequence[np.ndarray], yaws: int
 ) -> np.ndarray:
     """(B, 4, 4) upright hypotheses (module docstring, step 1)."""
     all_yaws = list(hint_yaws) + list(uniform_yaws(yaws))
-    out = [] if hint_T is None else [np.asarray(hint_T, dtype=np.float64)]
+    out = [np.asarray(T, dtype=np.float64) for T in hint_Ts]
     points = None if target.points is None else target.points.cpu().numpy().astype(np.float64)
     prior_scale = None
     if target.size_prior is not None and extents[2] > 1e-3:
@@ -87,7 +88,7 @@ def align_render_compare(
     mesh: trimesh.Trimesh,
     target: AlignTarget,
     hint_yaws: Sequence[float] = (),
-    hint_T: np.ndarray | None = None,
+    hint_Ts: Sequence[np.ndarray] = (),
     upright: bool = True,
     settings: RenderCompareSettings = RenderCompareSettings(),
     seed: int = 0,
@@ -102,7 +103,7 @@ def align_render_compare(
     extents = local_extents(mesh)
     samples = sample_surface(mesh, settings.samples, seed=seed, device=target.device)
     weights = weights_for(target)
-    T0 = initial_placements(target, extents, hint_yaws, hint_T, settings.yaws)
+    T0 = initial_placements(target, extents, hint_yaws, hint_Ts, settings.yaws)
     T0 = np.stack([bound_transform(T, extents, target.size_bounds) for T in T0])
     with torch.no_grad():
         terms = evaluate(

@@ -34,8 +34,8 @@ def add_parser(sub) -> None:
         nargs="+",
         metavar="NAME[=CONFIG]",
         default=list(DEFAULT_METHODS),
-        help=f"built-in: {', '.join(BUILTIN_METHODS)} (default: all); your own as NAME=file.yaml "
-        "or NAME=key=value,key=value (pipeline --set overrides)",
+        help=f"built-in: {', '.join(BUILTIN_METHODS)} (default: {' '.join(DEFAULT_METHODS)}); your own as "
+        "NAME=file.yaml or NAME=key=value,key=value (pipeline --set overrides)",
     )
     p.add_argument(
         "--depth",

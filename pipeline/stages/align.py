@@ -110,29 +110,45 @@ def hint_yaws(obj: ObjectResult, crop: CropView) -> list[float]:
 
 
 def render_compare(state: PipelineState, ctx: StageContext) -> StageOutput:
+    """With `align.init=a-vggt`, A-VGGT's prediction (through the registry's spec
+    `pipeline.backends.AVGGT_PREDICT`) and the boxes at its yaw and the opposite one (a
+    front / back confusion is the likeliest error of a learned pose) replace the uniform
+    yaw grid; the generator's hints stay."""
+    from pipeline import registry
     from pipeline.align.fit import Steps
     from pipeline.align.render_compare import RenderCompareSettings, align_render_compare
+    from pipeline.backends import AVGGT_PREDICT
     from pipeline.generators.base import HINT_T
     from pipeline.generators.placement import per_object_top_k
+    from pipeline.geometry.transforms import yaw_of
 
     cfg = ctx.config.align
     targets = Targets(state, cfg.resolution, cfg.samples, ctx.config.seed, library=ctx.library, device=ctx.device)
+    learned = cfg.init == "a-vggt"
+    if learned:
+        found = registry.get("align", "a-vggt").available()
+        if not found.ok:
+            raise Pano3DError(f"align.init=a-vggt needs the a-vggt backend: {found.reason}")
+    predict = registry.import_attr(AVGGT_PREDICT) if learned else None
     settings = RenderCompareSettings(
-        samples=cfg.samples, yaws=cfg.yaws, keep=cfg.keep, steps=Steps(iterations=cfg.iterations, bound_size=True)
+        samples=cfg.samples,
+        yaws=0 if learned else cfg.yaws,
+        keep=cfg.keep,
+        steps=Steps(iterations=cfg.iterations, bound_size=True),
     )
 
     def one(obj: ObjectResult) -> None:
         target = targets(obj)
         mesh = obj.asset_mesh()
-        T, scores = align_render_compare(
-            mesh,
-            target,
-            hint_yaws(obj, state.crops[obj.name]),
-            obj.asset.hints.get(HINT_T) if obj.asset is not None else None,
-            cfg.upright,
-            settings,
-            ctx.config.seed,
-        )
+        crop = state.crops[obj.name]
+        yaws = hint_yaws(obj, crop)
+        given = [obj.asset.hints[HINT_T]] if obj.asset is not None and HINT_T in obj.asset.hints else []
+        if predict is not None:
+            T_pred = predict(crop, mesh, cfg, str(ctx.device))
+            yaw = yaw_of(T_pred[:3, :3] / np.linalg.norm(T_pred[:3, :3], axis=0))
+            given.append(T_pred)
+            yaws += [yaw, yaw + np.pi]
+        T, scores = align_render_compare(mesh, target, yaws, given, cfg.upright, settings, ctx.config.seed)
         obj.mask_iou = scores["mask_iou"]
         obj.place("align", T, **scores)
 
