@@ -2,6 +2,7 @@
 bad input gives its documented warning or error (real files written and parsed back)."""
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -378,7 +379,8 @@ def test_scene_folder_variants(tmp_path, room, ref):
     assert any("2 panoramas" in w and "pano.png, alone" in w and "zz_second.png not used" in w for w in got.warnings)
     assert any("poses are ignored" in w for w in got.warnings)
     (scene / "poses.json").write_text(json.dumps({"pano": np.eye(4).tolist()}))
-    assert not any("pose" in w for w in load_scene_folder(scene).warnings)
+    # (a word match: the multi-view warning names pipeline.multiview.compose)
+    assert not any(re.search(r"\bposes?\b", w) for w in load_scene_folder(scene).warnings)
     (scene / "poses.json").write_text(json.dumps({"pano": [[1, 0], [0, 1]]}))
     expect_error(["4x4"], load_scene_folder, scene)
     (scene / "poses.json").unlink()
