@@ -40,7 +40,7 @@ from pipeline.config import PipelineConfig
 from pipeline.errors import Pano3DError
 from pipeline.progress import ProgressCallback, ProgressTracker
 from pipeline.registry import STAGES
-from pipeline.scene import ObjectResult, SceneInputs, SceneResult
+from pipeline.scene import Asset, ObjectResult, SceneInputs, SceneResult
 from pipeline.stages.base import PipelineState, StageContext, StageOutput
 
 #: The share of a typical run's time each stage takes (for progress).
@@ -186,16 +186,19 @@ class Pipeline:
         for stage in stages:
             check_cancel()
             name = self.backend_name(stage)
-            spec = json.dumps(
-                {
-                    "stage": stage,
-                    "backend": name,
-                    "config": self.config.section(stage),
-                    "out": str(out) if stage == "export" else None,
-                },
-                sort_keys=True,
-                default=str,
-            )
+            section: dict[str, Any] = {
+                "stage": stage,
+                "backend": name,
+                "config": self.config.section(stage),
+                "out": str(out) if stage == "export" else None,
+            }
+            # Only where given (a multi-view run), so a single view's fingerprints stay as they were.
+            if stage == "generate" and inputs.generate_only is not None:
+                section["generate_only"] = sorted(inputs.generate_only)
+            if stage == "align" and inputs.given_assets:
+                section["given_assets"] = _digest_assets(inputs.given_assets)
+                _give_assets(state, inputs.given_assets)
+            spec = json.dumps(section, sort_keys=True, default=str)
             fingerprint = hashlib.sha256((fingerprint + spec).encode()).hexdigest()
             stage_dir = workdir / stage
             restored = _restore(stage_dir, fingerprint, state)
@@ -233,6 +236,28 @@ class Pipeline:
             _save(stage_dir, fingerprint, delta, seconds[stage], earlier)
             tracker.emit(stage, "finished", 1.0, f"{seconds[stage]:.2f} s")
         return state, seconds
+
+
+def _digest_assets(given: dict[str, list[Asset]]) -> str:
+    """What identifies given candidates: each one's source, score, hints and mesh."""
+    h = hashlib.sha256()
+    for name in sorted(given):
+        for a in given[name]:
+            h.update(repr((name, a.source, a.score, sorted(a.hints.items(), key=str))).encode())
+            if a.mesh is not None:
+                h.update(np.ascontiguousarray(a.mesh.vertices).tobytes())
+                h.update(np.ascontiguousarray(a.mesh.faces).tobytes())
+    return h.hexdigest()
+
+
+def _give_assets(state: PipelineState, given: dict[str, list[Asset]]) -> None:
+    """Another view's candidates for the objects this run's generate stage did not make
+    (`SceneInputs.given_assets`), before the align stage, as if the generate stage had."""
+    for name, found in given.items():
+        obj = state.objects.get(name)
+        if obj is not None and obj.status != "failed" and obj.asset is None and found:
+            obj.asset = found[0]
+            state.candidates[name] = list(found)
 
 
 def _apply(state: PipelineState, delta: StageOutput) -> None:

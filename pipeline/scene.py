@@ -76,6 +76,10 @@ class SceneInputs:
     upright: the camera tilt found and whether the inputs were levelled
     (`pipeline.geometry.upright.upright_inputs`; transforms.json `upright`), None
     before that ran.
+    generate_only: the instances the generate stage makes assets for (None: all); a
+    multi-view run (`pipeline.multiview.compose`) generates each instance in one view.
+    given_assets: candidates (best first) by instance name that another view's run
+    generated; the runner gives them to the objects before the align stage.
     """
 
     panorama: Panorama
@@ -86,6 +90,8 @@ class SceneInputs:
     warnings: list[str] = field(default_factory=list)
     skipped: list[tuple[str, str]] = field(default_factory=list)
     upright: dict | None = None
+    generate_only: frozenset[str] | None = None
+    given_assets: dict[str, list[Asset]] = field(default_factory=dict)
 
 
 @dataclass

@@ -4,6 +4,7 @@ the views and their poses in transforms.json, per-view previews (issue 24)."""
 from __future__ import annotations
 
 import json
+import pickle
 from pathlib import Path
 
 import jsonschema
@@ -23,10 +24,22 @@ def pair(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def composed(pair, tmp_path_factory):
+def workdir(tmp_path_factory):
+    return tmp_path_factory.mktemp("work")
+
+
+@pytest.fixture(scope="module")
+def composed(pair, workdir, tmp_path_factory):
     out = tmp_path_factory.mktemp("composed")
-    assert main(["compose", str(pair), "-o", str(out), "--quiet"]) == 0
+    assert main(["compose", str(pair), "-o", str(out), "--workdir", str(workdir), "--quiet"]) == 0
     return out, json.loads((out / "transforms.json").read_text())
+
+
+class _Checkpoint(pickle.Unpickler):
+    """A stage checkpoint's own output; its references to earlier stages' outputs read as None."""
+
+    def persistent_load(self, pid):
+        return None
 
 
 def _names(folder):
@@ -54,6 +67,25 @@ def test_one_object_per_instance(pair, composed):
     assert (out / "preview" / "views" / "view_1" / "overlay.png").is_file()
     assert (out / "preview" / "views" / "view_1" / "render_panorama.png").is_file()
     assert not (out / "preview" / "views" / "view_0").exists()  # the reference's previews are preview/'s own
+
+
+def test_each_asset_is_generated_once(composed, workdir):
+    _, doc = composed
+    made: dict[str, list[str]] = {}
+    for view in ("view_0", "view_1"):
+        with open(workdir / view / "generate" / "output.pkl", "rb") as f:
+            generated = _Checkpoint(f).load()["candidates"]  # the instances this view's generate stage made
+        for name in generated:
+            made.setdefault(name, []).append(view)
+    seen = doc["views"]["objects"]
+    assert any(len(s["views"]) == 2 for s in seen.values())
+    # once per instance, in the view whose asset the fused object has
+    assert made == {name: [s["asset_view"]] for name, s in seen.items()}
+    with open(workdir / "view_1" / "align" / "output.pkl", "rb") as f:
+        aligned = _Checkpoint(f).load()["objects"]
+    given = [n for n, s in seen.items() if s["asset_view"] == "view_0" and "view_1" in s["views"]]
+    assert given, "view 1 aligns some instance with view 0's asset"
+    assert all(aligned[n].asset is not None and aligned[n].T is not None for n in given)
 
 
 def test_views_and_poses_recorded(pair, composed):

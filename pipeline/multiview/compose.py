@@ -12,11 +12,16 @@
    in the heights registration assumed, are scaled to the measured ones.
    Each view then runs with its shared height.
 2. Each view runs the single-view stages up to the background (`Pipeline.run_stages`,
-   checkpointed in `<workdir>/<view>/`, so a rerun resumes them).
-3. Fused objects (`fuse_objects`): one object per instance name. Its asset is the one
-   generated in the view where its mask covers the largest solid angle (a view whose
-   crop was refused, e.g. over the 120-degree limit, or whose asset failed, is not
-   eligible). Every view whose crop of it exists gives an `AlignTarget`, brought into
+   checkpointed in `<workdir>/<view>/`, so a rerun resumes them), in three passes so
+   that each instance's asset is generated once: every view to its crops; then each
+   view generates the instances whose asset view it is (`asset_views`: the view where
+   the mask covers the largest solid angle, among those with a crop; a crop refused,
+   e.g. over the 120-degree limit, does not count; where that view's generator fails,
+   the next one generates it); then every view runs on, the other views' assets given
+   before its align stage (`asset_for_view`), so its own placement of them is a
+   hypothesis of step 3.
+3. Fused objects (`fuse_objects`): one object per instance name, with the asset of its
+   asset view. Every view whose crop of it exists gives an `AlignTarget`, brought into
    the reference frame; the hypotheses are each view's placement (refined when the
    refine stage ran) mapped there, bounded to the label's size range; the render-compare
    objective summed over the targets (`objective.evaluate_views`) ranks them and the
@@ -50,7 +55,7 @@ from pipeline.config import PipelineConfig
 from pipeline.errors import Pano3DError
 from pipeline.multiview.views import MultiViewFolder, ViewFiles, load_poses, scan_views
 from pipeline.progress import ProgressCallback, ProgressEvent
-from pipeline.scene import Background, Layout, ObjectResult, SceneInputs, SceneResult, StageStep
+from pipeline.scene import Asset, Background, CropView, Layout, ObjectResult, SceneInputs, SceneResult, StageStep
 from pipeline.stages.base import PipelineState, StageContext
 
 #: The stage the per-view runs stop after; physics, compose and export run once, fused.
@@ -240,9 +245,60 @@ def _mask_of(run: ViewRun, name: str) -> np.ndarray | None:
     return next((i.mask for i in run.state.inputs.instances if i.name == name and i.mask is not None), None)
 
 
-def fuse_objects(runs: list[ViewRun], config: PipelineConfig, ctx: StageContext) -> dict[str, ObjectResult]:
+def _has_mesh(state: PipelineState, name: str) -> bool:
+    obj = state.objects.get(name)
+    return obj is not None and obj.asset is not None and obj.asset.mesh is not None
+
+
+def _candidates(state: PipelineState, name: str) -> list[Asset]:
+    """The instance's candidates, best first (a generator that ranks none, e.g. the
+    oracle, made its one asset)."""
+    asset = state.objects[name].asset
+    return state.candidates.get(name) or ([asset] if asset is not None else [])
+
+
+def asset_for_view(asset: Asset, crop: CropView, pose: np.ndarray, other: CropView, other_pose: np.ndarray) -> Asset:
+    """An asset generated from `crop` of the view at level c2w `pose`, for the view at
+    `other_pose` whose crop of the instance is `other`: its hints that depend on the
+    camera (the yaw the crop sees it from, a placement) are moved into that view's frame;
+    the mesh is the same object."""
+    from pipeline.generators.base import HINT_T, HINT_YAW, object_yaw
+    from pipeline.geometry.transforms import yaw_of
+
+    hints = dict(asset.hints)
+    if HINT_YAW in hints:
+        world = object_yaw(crop, float(hints[HINT_YAW])) + yaw_of(pose[:3, :3]) - yaw_of(other_pose[:3, :3])
+        hints[HINT_YAW] = float(np.degrees(world)) + other.lon_deg
+    if HINT_T in hints:
+        hints[HINT_T] = np.linalg.inv(other_pose) @ pose @ np.asarray(hints[HINT_T], dtype=np.float64)
+    return replace(asset, hints=hints)
+
+
+def asset_views(states: list[PipelineState]) -> dict[str, list[int]]:
+    """Per instance name, the views (indices into `states`, after their crops stage) that
+    may give its asset, the one where its mask covers the largest solid angle first: a
+    view whose crop was refused (e.g. over the 120-degree limit) or that failed the
+    object earlier has none to generate from."""
+    names = list(dict.fromkeys(n for s in states for n in s.objects))
+    ranked = {}
+    for name in names:
+        areas = []
+        for k, s in enumerate(states):
+            obj = s.objects.get(name)
+            mask = next((i.mask for i in s.inputs.instances if i.name == name and i.mask is not None), None)
+            if obj is not None and obj.status != "failed" and name in s.crops and mask is not None:
+                areas.append((visible_area(mask), k))
+        # the first of equal areas wins, as max() over the views in order does
+        ranked[name] = [k for _, k in sorted(areas, key=lambda a: (-a[0], a[1]))]
+    return ranked
+
+
+def fuse_objects(
+    runs: list[ViewRun], owners: dict[str, int], config: PipelineConfig, ctx: StageContext
+) -> dict[str, ObjectResult]:
     """One ObjectResult per instance name across the views, in the reference frame
-    (module docstring, 3); `ctx` gives device, library, progress and cancellation."""
+    (module docstring, 3), each with the asset of its view in `owners` (`asset_views`'
+    first that generated one); `ctx` gives device, library, progress and cancellation."""
     names = list(dict.fromkeys(n for r in runs for n in r.state.objects))
     fused: dict[str, ObjectResult] = {}
     for k, name in enumerate(names):
@@ -251,7 +307,8 @@ def fuse_objects(runs: list[ViewRun], config: PipelineConfig, ctx: StageContext)
         t0 = time.perf_counter()
         seen = [r for r in runs if name in r.state.objects]
         try:
-            fused[name] = _fuse_one(name, seen, config, ctx)
+            owner = runs[owners[name]] if name in owners else None
+            fused[name] = _fuse_one(name, seen, owner, config, ctx)
         except Pano3DError as exc:
             obj = ObjectResult(name, seen[0].state.objects[name].label)
             obj.fail("fuse", str(exc))
@@ -264,7 +321,9 @@ def fuse_objects(runs: list[ViewRun], config: PipelineConfig, ctx: StageContext)
     return fused
 
 
-def _fuse_one(name: str, seen: list[ViewRun], config: PipelineConfig, ctx: StageContext) -> ObjectResult:
+def _fuse_one(
+    name: str, seen: list[ViewRun], best: ViewRun | None, config: PipelineConfig, ctx: StageContext
+) -> ObjectResult:
     import torch
 
     from pipeline.align.bounds import bound_transform
@@ -275,18 +334,10 @@ def _fuse_one(name: str, seen: list[ViewRun], config: PipelineConfig, ctx: Stage
     from pipeline.render.soft import SoftPose, soft_samples
     from pipeline.stages.align import Targets
 
-    eligible = [
-        r
-        for r in seen
-        if name in r.state.crops
-        and (a := r.state.objects[name].asset) is not None
-        and a.mesh is not None
-        and _mask_of(r, name) is not None
-    ]
-    if not eligible:
+    eligible = [r for r in seen if name in r.state.crops and _has_mesh(r.state, name) and _mask_of(r, name) is not None]
+    if best is None or not eligible:
         errors = [f"{r.view.name}: {r.state.objects[name].error}" for r in seen if r.state.objects[name].error]
         raise Pano3DError("no view has a crop and an asset of it (" + ("; ".join(errors) or "no error given") + ")")
-    best = max(eligible, key=lambda r: visible_area(_mask_of(r, name)))  # type: ignore[arg-type]
     own = best.state.objects[name]
     asset = own.asset
     assert asset is not None and asset.mesh is not None  # eligible
@@ -385,23 +436,17 @@ def merge_backgrounds(runs: list[ViewRun], config: PipelineConfig) -> tuple[Back
     return Background(inpainted=ref.inpainted, layout=layout, gaussians=gaussians, mesh=mesh), warnings
 
 
-def views_entry(runs: list[ViewRun], reports: dict[str, dict], objects: dict[str, ObjectResult]) -> dict:
+def views_entry(
+    runs: list[ViewRun], reports: dict[str, dict], objects: dict[str, ObjectResult], owners: dict[str, int]
+) -> dict:
     """transforms.json's `views`: the reference, where the poses came from, each view's
     c2w (reference frame), camera height and registration report, and per object the
-    views that saw it and the one its asset came from."""
+    views that saw it and the one its asset came from (`owners`: the index of the view
+    that generated it)."""
     by_object: dict[str, dict] = {}
     for name, obj in objects.items():
         seen = [r.view.name for r in runs if name in r.state.objects]
-        src = next(
-            (
-                r.view.name
-                for r in runs
-                if obj.asset is not None
-                and r.state.objects.get(name, None) is not None
-                and r.state.objects[name].asset is obj.asset
-            ),
-            None,
-        )
+        src = runs[owners[name]].view.name if obj.asset is not None and name in owners else None
         by_object[name] = {"views": seen, "asset_view": src}
     return {
         "reference": runs[0].view.name,
@@ -469,11 +514,15 @@ def compose_views(
     n = len(folder.views)
     t_start = time.perf_counter()
 
+    done = [0.0] * n
+
     def relay(k: int) -> ProgressCallback:
-        # Each view's run is one share of the bar, the fused steps the last share.
+        # Each view's runs are one share of the bar (each view runs in three passes, so
+        # the bar is the sum of the views' progress), the fused steps the last share.
         def emit(e: ProgressEvent) -> None:
+            done[k] = max(done[k], e.fraction)
             if progress is not None:
-                progress(replace(e, fraction=(k + e.fraction) / (n + 1), message=f"{folder.names[k]}: {e.message}"))
+                progress(replace(e, fraction=sum(done) / (n + 1), message=f"{folder.names[k]}: {e.message}"))
 
         return emit
 
@@ -490,14 +539,42 @@ def compose_views(
             )
             found[view.name] = float(state.camera_height)
     heights, poses = shared_heights(folder, poses, bool(reports), found, config)
-    runs: list[ViewRun] = []
-    for k, view in enumerate(folder.views):
+    for view in folder.views:
         inputs[view.name].camera_height = heights[view.name]
         inputs[view.name].assets.update(assets or {})
-        state, _ = pipeline.run_stages(
-            inputs[view.name], workdir / view.name, relay(k), out, cancel, until=PER_VIEW_UNTIL
-        )
-        runs.append(ViewRun(view, poses[view.name], inputs[view.name], state))
+
+    def run(k: int, until: str) -> PipelineState:
+        view = folder.views[k]
+        return pipeline.run_stages(inputs[view.name], workdir / view.name, relay(k), out, cancel, until=until)[0]
+
+    # Each instance's asset is generated once, in its asset view, and given to the others
+    # before their align stage (module docstring, 2).
+    states = [run(k, "crops") for k in range(n)]
+    ranked = asset_views(states)
+    owners: dict[str, int] = {}
+    while True:
+        owners = {name: views[0] for name, views in ranked.items() if views}
+        for k, view in enumerate(folder.views):
+            inputs[view.name].generate_only = frozenset(name for name, o in owners.items() if o == k)
+            states[k] = run(k, "generate")
+        failed = [name for name, o in owners.items() if not _has_mesh(states[o], name)]
+        if not failed:
+            break
+        for name in failed:  # the next view by solid angle generates it, as if this one had no crop
+            ranked[name] = ranked[name][1:]
+    runs: list[ViewRun] = []
+    for k, view in enumerate(folder.views):
+        inputs[view.name].given_assets = {
+            name: [
+                asset_for_view(
+                    a, states[o].crops[name], poses[folder.names[o]], states[k].crops[name], poses[view.name]
+                )
+                for a in _candidates(states[o], name)
+            ]
+            for name, o in owners.items()
+            if o != k and name in states[k].crops
+        }
+        runs.append(ViewRun(view, poses[view.name], inputs[view.name], run(k, PER_VIEW_UNTIL)))
 
     def emit(stage: str, status, fraction: float, message: str = "", index=None, total=None) -> None:
         if progress is not None:
@@ -529,7 +606,7 @@ def compose_views(
 
     t_fused = time.perf_counter()
     emit("fuse", "started", 0.0, f"{n} views")
-    objects = fuse_objects(runs, config, context("fuse", 0.0, 0.5))
+    objects = fuse_objects(runs, owners, config, context("fuse", 0.0, 0.5))
     background, warnings = merge_backgrounds(runs, config)
     ref = runs[0].state
     ref_inputs = replace(
@@ -548,7 +625,7 @@ def compose_views(
         for key, value in delta.items():
             setattr(state, key, value)
         if stage == "compose" and state.result is not None:
-            state.result.views = views_entry(runs, reports, objects)  # before export writes transforms.json
+            state.result.views = views_entry(runs, reports, objects, owners)  # before export writes transforms.json
     if until == "physics":
         return SceneResult(list(state.objects.values()), background, state.camera_height), runs
     result = state.result

@@ -21,6 +21,8 @@ Backends:
   `first`), the library alone for an object the model fails on.
 
 Each object's candidates (best first) go to `state.candidates`; `obj.asset` is the first.
+Only the objects `SceneInputs.generate_only` names get them when it is set (a multi-view
+run's other views give theirs); the room belief of `context` then comes from those.
 """
 
 from __future__ import annotations
@@ -58,11 +60,20 @@ def _view(state: PipelineState, obj: ObjectResult) -> CropView:
     return view
 
 
+def generates(state: PipelineState, obj: ObjectResult) -> bool:
+    """Whether this run makes the object's asset (`SceneInputs.generate_only`: a
+    multi-view run gives the others the asset another view generated)."""
+    only = state.inputs.generate_only
+    return only is None or obj.name in only
+
+
 def _run(state: PipelineState, ctx: StageContext, pick: Pick, span: tuple[float, float] = (0.0, 1.0)) -> StageOutput:
     """Run pick(obj, view) -> list[Asset] for every object; store candidates and obj.asset."""
     candidates: dict[str, list[Asset]] = {}
 
     def one(obj: ObjectResult) -> None:
+        if not generates(state, obj):
+            return
         found = pick(obj, _view(state, obj))
         if not found:
             raise Pano3DError("the generator returned no candidate")
@@ -139,7 +150,7 @@ def run_library(
         return None if not obj.label or gen.library.find(obj.label) else typical_size(obj.label)
 
     def rank(obj: ObjectResult) -> None:
-        if obj.name not in own and proxied(obj) is None:
+        if generates(state, obj) and obj.name not in own and proxied(obj) is None:
             ranked[obj.name] = gen.matches(_view(state, obj), obj.label, exclude_of(obj.name))
 
     run_per_object(ctx, state, rank, (0.0, RANK_SHARE))

@@ -75,10 +75,14 @@ def _asset_of(assets: dict[str, str], name: str) -> str:
 
 
 def oracle(state: PipelineState, ctx: StageContext) -> StageOutput:
+    from pipeline.stages.generate import generates
+
     assets = gt_assets(state, "oracle", "reads the ground-truth assets", "use another generator for real panoramas")
     lib = AssetLibrary.default()
 
     def one(obj: ObjectResult) -> None:
+        if not generates(state, obj):
+            return
         asset_id = _asset_of(assets, obj.name)
         rng = np.random.default_rng([ctx.config.seed, zlib.crc32(obj.name.encode())])
         mesh, drawn = distort(lib.load(asset_id), rng)
