@@ -551,7 +551,6 @@ def compose_views(
     # before their align stage (module docstring, 2).
     states = [run(k, "crops") for k in range(n)]
     ranked = asset_views(states)
-    owners: dict[str, int] = {}
     while True:
         owners = {name: views[0] for name, views in ranked.items() if views}
         for k, view in enumerate(folder.views):
