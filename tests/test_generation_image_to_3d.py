@@ -190,6 +190,15 @@ def test_the_model_loads_on_the_device_setting_and_a_missing_gpu_fails_the_stage
         run_generator(Counting().model(), stage_state(tiny_library, {"chair_0": "chair"}, {}), ctx)
 
 
+def test_a_worker_loads_the_model_once_for_all_its_jobs(tiny_library, tmp_path):  # noqa: F811
+    """Two jobs in one process (different crops, different caches): one load, warm for the second."""
+    counting = Counting()
+    for job in ("a", "b"):
+        ctx = stage_context(tmp_path / job, tiny_library, tmp_path / job / "cache")
+        run_generator(counting.model(), stage_state(tiny_library, {"chair_0": "chair"}, {}), ctx)
+    assert counting.calls == 2 and len(counting.loads) == 1
+
+
 def test_a_model_that_fails_to_load_is_tried_once_and_the_library_stands_in(tiny_library, tmp_path):  # noqa: F811
     state = stage_state(tiny_library, {"chair_0": "chair", "chair_1": "chairRounded"}, {})
     broken = Counting(broken=True)

@@ -4,7 +4,8 @@ crop's `view.rgba` (object centred, background transparent) to an asset in the l
 Each model's package is imported only when its backend runs (TRELLIS and Amodal3R are
 installed from their repositories, Hunyuan3D-2 as `hy3dgen`); their registrations declare
 the packages and weights so `pano3d info` / `pano3d models` say what is missing. Models
-load once per stage run on the job's `device` setting (`ctx.device`). What this module
+load on the job's `device` setting (`ctx.device`) when the first object needs them, and
+stay loaded in the process for the worker's later jobs (`load_pipeline`). What this module
 adds, and what the suite tests on stand-ins of the packages' output types:
 
 - **Frames** (../shared/docs/model_apis.md section 1.8): TRELLIS decodes into the unit
@@ -46,6 +47,7 @@ import cv2
 import numpy as np
 import trimesh
 
+from models.cache import ModelCache, torch_device
 from pipeline.assets import normalize_to_local_frame
 from pipeline.assets.frame import local_frame_transform
 from pipeline.errors import Pano3DError
@@ -228,6 +230,21 @@ def generate_cached(model: ImageTo3D, crop: Crop, seed: int, cache: Path, loaded
     return _load(path, f"{model.name}:{key}")
 
 
+#: Loaded image-to-3D pipelines, warm between a worker's jobs; one at a time (each holds
+#: 1-2 B parameters on its device).
+_pipelines = ModelCache(keep=1)
+
+
+def load_pipeline(model: ImageTo3D, on: Any) -> Any:
+    """`model`'s pipeline on torch device `on`, loaded once per process per (model, its
+    loader, variant, folder, modification time, device)."""
+    folder = weight_path(model.weights)
+    stamp = folder.stat().st_mtime if folder.exists() else 0.0
+    device = torch_device(on)
+    key = (model.name, model.load, model.variant, str(folder.resolve()), stamp, str(device))
+    return _pipelines.get_or_load(key, lambda: model.load(folder, device))
+
+
 def run_generator(model: ImageTo3D, state: PipelineState, ctx: StageContext) -> StageOutput:
     """The generate stage with `model` first and the library behind it, per object (module docstring)."""
     cfg = ctx.config.generate
@@ -242,7 +259,7 @@ def run_generator(model: ImageTo3D, state: PipelineState, ctx: StageContext) -> 
             raise failed[0]
         if not pipelines:
             try:
-                pipelines.append(model.load(weight_path(model.weights), on))
+                pipelines.append(load_pipeline(model, on))
             except Exception as exc:
                 failed.append(exc)
                 raise
