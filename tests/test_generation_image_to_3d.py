@@ -254,6 +254,15 @@ def test_pano3d_models_lists_the_generators_and_hunyuans_optional_texture_models
     assert not amodal["ok"] and amodal["folder"] == str(tmp_path / "amodal3r") and "CC-BY-4.0" in amodal["licence"]
     assert amodal["fetch"] == "hf download Sm0kyWu/Amodal3R --local-dir $PANO3D_MODELS_DIR/amodal3r"
     assert rows["trellis"]["licence"] == "MIT"
+    # A folder that only exists is not "loads": without a loader of ours, the files are checked.
+    (tmp_path / "trellis-image-large").mkdir()
+    trellis = next(r for r in model_rows(load=True) if r["backend"] == "trellis")
+    assert not trellis["ok"] and "has no config.json" in trellis["status"]
+    (tmp_path / "trellis-image-large" / "pipeline.json").write_text("{}")
+    (tmp_path / "trellis-image-large" / "ckpts").mkdir()
+    (tmp_path / "trellis-image-large" / "ckpts" / "flow.safetensors").write_bytes(b"x")
+    trellis = next(r for r in model_rows(load=True) if r["backend"] == "trellis")
+    assert trellis["ok"] and trellis["status"].startswith("present (files only")
     texture = [r for r in model_rows(load=False) if r["backend"] == "hunyuan3d (optional)"]
     assert [r["folder"] for r in texture] == [str(tmp_path / "hunyuan3d-2" / f) for f in PAINT_FOLDERS]
     assert all(f"--include '{f}/*'" in r["fetch"] for r, f in zip(texture, PAINT_FOLDERS))

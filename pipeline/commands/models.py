@@ -40,10 +40,14 @@ def model_rows(load: bool = True) -> list[dict]:
     for stage, name, dev, w in listed:
         path = registry.weight_path(w)
         card = w if isinstance(w, registry.ModelWeights) else None
+        checked = load and card is not None and bool(card.check)
         if not path.exists():
             status = registry.Availability(False, "missing")
-        elif card is not None and load:
+        elif card is not None and checked:
             status = card.loads(path)
+        elif card is not None:
+            # No loader of ours to try (a package's own pipeline, e.g. TRELLIS): the files only.
+            status = card.present(path)
         else:
             status = registry.Availability(True, "present")
         rows.append(
@@ -53,7 +57,11 @@ def model_rows(load: bool = True) -> list[dict]:
                 "device": dev,
                 "folder": str(path),
                 "ok": status.ok,
-                "status": ("loads" if load and card is not None else "present") if status.ok else status.reason,
+                "status": (
+                    ("loads" if checked else "present (files only: its package loads it when a job runs)")
+                    if status.ok
+                    else status.reason
+                ),
                 "source": card.source if card else None,
                 "licence": card.licence if card else None,
                 "fetch": card.fetch_command() if card else None,
