@@ -241,8 +241,8 @@ def target_in_frame(target, pose: np.ndarray):
     return replace(target, camera=camera, points=move(target.points), contacts=move(target.contacts), bottom_z=bottom)
 
 
-def _mask_of(run: ViewRun, name: str) -> np.ndarray | None:
-    return next((i.mask for i in run.state.inputs.instances if i.name == name and i.mask is not None), None)
+def _mask_of(state: PipelineState, name: str) -> np.ndarray | None:
+    return next((i.mask for i in state.inputs.instances if i.name == name and i.mask is not None), None)
 
 
 def _has_mesh(state: PipelineState, name: str) -> bool:
@@ -285,7 +285,7 @@ def asset_views(states: list[PipelineState]) -> dict[str, list[int]]:
         areas = []
         for k, s in enumerate(states):
             obj = s.objects.get(name)
-            mask = next((i.mask for i in s.inputs.instances if i.name == name and i.mask is not None), None)
+            mask = _mask_of(s, name)
             if obj is not None and obj.status != "failed" and name in s.crops and mask is not None:
                 areas.append((visible_area(mask), k))
         # the first of equal areas wins, as max() over the views in order does
@@ -334,7 +334,9 @@ def _fuse_one(
     from pipeline.render.soft import SoftPose, soft_samples
     from pipeline.stages.align import Targets
 
-    eligible = [r for r in seen if name in r.state.crops and _has_mesh(r.state, name) and _mask_of(r, name) is not None]
+    eligible = [
+        r for r in seen if name in r.state.crops and _has_mesh(r.state, name) and _mask_of(r.state, name) is not None
+    ]
     if best is None or not eligible:
         errors = [f"{r.view.name}: {r.state.objects[name].error}" for r in seen if r.state.objects[name].error]
         raise Pano3DError("no view has a crop and an asset of it (" + ("; ".join(errors) or "no error given") + ")")
