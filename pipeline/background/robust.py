@@ -26,7 +26,9 @@ same way and, when it is rejected, runs `room_layout`, with a warning saying why
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -255,3 +257,9 @@ def horizon_room_layout(
         f"(layout.source {found.layout.source})"
     )
     return RoomLayout(found.layout, [warning, *found.warnings])
+
+
+def layout_finder(layout: str, device: object = "cpu") -> Callable[..., RoomLayout]:
+    """The checked-layout function of `background.layout` for the estimating values:
+    `horizon_room_layout` on torch device `device` for "horizon", else `room_layout`."""
+    return functools.partial(horizon_room_layout, on=device) if layout == "horizon" else room_layout

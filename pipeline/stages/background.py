@@ -22,14 +22,13 @@ the layout's when none was given (config or input), so transforms.json and the l
 
 from __future__ import annotations
 
-import functools
 from dataclasses import replace
 
 import numpy as np
 
 from pipeline.background.inpaint import inpaint
 from pipeline.background.layout import box_layout, layout_from_depth, occlusion_mask
-from pipeline.background.robust import horizon_room_layout, room_layout
+from pipeline.background.robust import layout_finder
 from pipeline.background.room_mesh import room_mesh
 from pipeline.background.splats import background_gaussians
 from pipeline.background.surfaces import layout_depth
@@ -74,10 +73,7 @@ def choose_layout(
         return box_layout(footprints, camera_height or ctx.config.default_camera_height), []
     # Footprints of placed objects stand on (or above) the floor: the room must hold them.
     contacts = np.concatenate(footprints) if footprints else None
-    find = room_layout
-    if cfg.layout == "horizon":
-        find = functools.partial(horizon_room_layout, on=ctx.device)
-    found = find(
+    found = layout_finder(cfg.layout, ctx.device)(
         state.inputs.panorama.rgb,
         masks,
         camera_height,

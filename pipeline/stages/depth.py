@@ -81,17 +81,13 @@ def _layout(
     """The background's checked room layout (`pipeline.background.room_layout`: an
     estimate or a fallback, never absurd; HorizonNet's first with background.layout=horizon,
     `robust.horizon_room_layout`), for depth.layout on."""
-    import functools
-
-    from pipeline.background import room_layout
-    from pipeline.background.robust import horizon_room_layout
+    from pipeline.background.robust import layout_finder
 
     cfg = ctx.config.background
     masks = [i.mask for i in state.inputs.instances if i.mask is not None]
     if state.inputs.panorama.void is not None:
         masks.append(state.inputs.panorama.void)  # pole caps: no evidence
-    find = functools.partial(horizon_room_layout, on=ctx.device) if cfg.layout == "horizon" else room_layout
-    return find(
+    return layout_finder(cfg.layout, ctx.device)(
         state.inputs.panorama.rgb,
         masks,
         camera_height,
