@@ -251,19 +251,16 @@ def run_generator(model: ImageTo3D, state: PipelineState, ctx: StageContext) -> 
     cache = cache_root(cfg.cache_dir)
     on = ctx.device  # the device setting's errors (no CUDA here) are the job's, not one object's
     lock = threading.RLock()  # one model per process, one call at a time (the models seed global RNGs)
-    pipelines: list[Any] = []
     failed: list[Exception] = []
 
     def loaded() -> Any:
         if failed:  # loading failed for an earlier object: it would fail again
             raise failed[0]
-        if not pipelines:
-            try:
-                pipelines.append(load_pipeline(model, on))
-            except Exception as exc:
-                failed.append(exc)
-                raise
-        return pipelines[0]
+        try:
+            return load_pipeline(model, on)  # the process's cache: loaded once
+        except Exception as exc:
+            failed.append(exc)
+            raise
 
     def first(obj: ObjectResult, view: CropView, library: Callable[[], list[Asset]]) -> list[Asset]:
         try:
