@@ -2,38 +2,19 @@
 their inputs and outputs as their records list them, may not pass the quota when a
 new job is submitted.
 
-The sum is taken from the job records (sizes are recorded when files are stored), so
-no counter can drift from the files; a key has at most a retention period of jobs, and
-one HMGET per job in one round trip is cheap next to an upload. Outputs of jobs still
-running are not known yet, so a key can pass its quota by those; its next submission
-is refused then.
+What a key holds is a counter (`service.jobs.JobStore.stored_bytes`, one GET) that
+moves in the same transaction as every record change that stores or deletes files;
+the sweeper sets it again from the records every round, so it cannot drift for long.
+Outputs of jobs still running are not known yet, so a key can pass its quota by
+those; its next submission is refused then.
 """
 
 from __future__ import annotations
 
-import json
-
 from api.errors import ApiError
 from api.services import Services
-from service.jobs import owner_index, record_key, text
 
 GIB = 1024**3
-
-
-def stored_bytes(svc: Services, owner: str) -> int:
-    """Bytes of inputs and outputs the owner's jobs list (canceled ones hold none)."""
-    ids = svc.redis.zrange(owner_index(owner), 0, -1)
-    with svc.redis.pipeline(transaction=False) as p:
-        for raw in ids:
-            # without withscores the reply is members only; redis-py's type adds (member, score) pairs
-            p.hmget(record_key(text(raw)), "status", "inputs", "outputs")  # type: ignore[arg-type]
-        rows = p.execute()
-    total = 0
-    for status, *lists in rows:
-        if status is None or json.loads(status) == "canceled":  # a canceled job's files are deleted
-            continue
-        total += sum(f["size"] for value in lists if value for f in json.loads(value))
-    return total
 
 
 def check_quota(svc: Services, owner: str, incoming: int) -> None:
@@ -41,7 +22,7 @@ def check_quota(svc: Services, owner: str, incoming: int) -> None:
     quota = svc.settings.quota_bytes
     if not quota:
         return
-    used = stored_bytes(svc, owner)
+    used = svc.jobs.stored_bytes(owner)
     if used + incoming > quota:
         raise ApiError(
             413,

@@ -10,6 +10,9 @@ Layout (all under the `pano3d:` prefix):
 - `job:<id>:lease`    the worker running the job (worker.lease), expiring unless renewed
 - `owner:<key id>:jobs`    sorted set like `jobs`, of one API key's jobs
 - `owner:<key id>:active`  set of that key's queued and running jobs (the active-job cap)
+- `owner:<key id>:stored`  bytes of inputs and outputs that key's jobs hold (the storage
+                      quota): moved with every change of a job's files in the same
+                      transaction, set again from the records by `reconcile_stored`
 - `running`           set of running jobs (the sweeper looks for lapsed leases there)
 - `stats:status`      hash status -> number of jobs in it (for /metrics)
 - `stats:stage_seconds`, `stats:stage_count`   hashes stage -> sum / count
@@ -17,7 +20,8 @@ Layout (all under the `pano3d:` prefix):
 - `rate:<key id>`     the key's rate-limit state (api.ratelimit)
 
 Status changes go through `transition`, a WATCH/MULTI transaction that moves the
-counters, the sets and appends the event atomically with the new status, so a reader
+counters (the owner's stored bytes too: outputs arrive with `succeeded`, a `canceled`
+job holds nothing), the sets and appends the event atomically with the new status, so a reader
 never sees a terminal status without its terminal event. With `expect` it changes
 the status only from the given ones: that is how the API's cancel of a queued job and
 a worker's start of the same job can race safely (exactly one of them wins).
@@ -26,6 +30,7 @@ a worker's start of the same job can race safely (exactly one of them wins).
 from __future__ import annotations
 
 import json
+import logging
 import re
 import secrets
 import time
@@ -39,6 +44,7 @@ from redis.typing import EncodableT, FieldT
 
 from service.schemas import TERMINAL, Job, job_urls
 
+log = logging.getLogger("pano3d.jobs")
 PREFIX = "pano3d:"
 JOBS_INDEX = PREFIX + "jobs"
 RUNNING = PREFIX + "running"
@@ -74,6 +80,31 @@ def owner_index(owner: str) -> str:
 
 def active_key(owner: str) -> str:
     return f"{PREFIX}owner:{owner}:active"
+
+
+def stored_key(owner: str) -> str:
+    return f"{PREFIX}owner:{owner}:stored"
+
+
+#: The record fields `held_bytes` reads.
+HELD_FIELDS = ("status", "inputs", "outputs")
+
+
+def held_bytes(status: str, inputs: list[Any], outputs: list[Any]) -> int:
+    """Bytes of stored files a job with these fields holds: its inputs and outputs as
+    listed (sizes are recorded when files are stored), none once canceled (a canceled
+    job's files are deleted). `inputs`/`outputs`: the records' JSON dicts or the models."""
+    if status == "canceled":
+        return 0
+    return sum(f["size"] if isinstance(f, dict) else f.size for files in (inputs, outputs) for f in files)
+
+
+def _held_raw(row: list[bytes | str | None]) -> int:
+    """`held_bytes` of a record's HMGET of HELD_FIELDS (all None: no record, nothing held)."""
+    status, inputs, outputs = row
+    if status is None:
+        return 0
+    return held_bytes(json.loads(status), json.loads(inputs or "[]"), json.loads(outputs or "[]"))
 
 
 # Adds the job to the owner's active set unless that holds `cap` others already
@@ -128,6 +159,9 @@ class JobStore:
             p.zadd(owner_index(job.owner), {job.id: 0})
             if job.status not in TERMINAL:
                 p.sadd(active_key(job.owner), job.id)
+            held = held_bytes(job.status, job.inputs, job.outputs)
+            if held:
+                p.incrby(stored_key(job.owner), held)
             p.hincrby(STATUS_COUNTS, job.status, 1)
             self._append(p, job.id, "status", {"status": job.status, "attempt": job.attempts})
             p.execute()
@@ -155,6 +189,8 @@ class JobStore:
 
     def update(self, job_id: str, **fields: Any) -> None:
         """Set fields that are not the status (progress, stages, objects, ...)."""
+        if not fields.keys().isdisjoint(HELD_FIELDS):  # the stored-bytes counter moves with these
+            raise ValueError(f"{', '.join(HELD_FIELDS)} change only through transition()")
         fields["updated_at"] = now_iso()
         self.r.hset(record_key(job_id), mapping=_encode(fields))
 
@@ -197,8 +233,13 @@ class JobStore:
                     if expect is not None and current["status"] not in expect:
                         return None  # leaving the block unwatches
                     job = Job.model_validate(current | json.loads(json.dumps(fields, default=_jsonable)))
+                    moved = held_bytes(job.status, job.inputs, job.outputs) - held_bytes(
+                        current["status"], current.get("inputs", []), current.get("outputs", [])
+                    )
                     p.multi()
                     p.hset(key, mapping=_encode(job.model_dump(mode="json", include=set(fields))))
+                    if moved:
+                        p.incrby(stored_key(job.owner), moved)
                     if current["status"] != status:
                         p.hincrby(STATUS_COUNTS, current["status"], -1)
                         p.hincrby(STATUS_COUNTS, status, 1)
@@ -250,16 +291,59 @@ class JobStore:
             while True:
                 try:
                     p.watch(key)
-                    status = p.hget(key, "status")
+                    row = p.hmget(key, HELD_FIELDS)
+                    status = row[0]
                     if status is None or json.loads(status) not in TERMINAL:
                         return False
+                    held = _held_raw(row)
                     p.multi()
                     p.delete(key, events_key(job.id), cancel_key(job.id))
                     p.zrem(JOBS_INDEX, job.id)
                     p.zrem(owner_index(job.owner), job.id)
+                    if held:
+                        p.decrby(stored_key(job.owner), held)
                     p.hincrby(STATUS_COUNTS, json.loads(status), -1)
                     p.execute()
                     return True
+                except redis.WatchError:
+                    continue
+
+    def stored_bytes(self, owner: str) -> int:
+        """Bytes of inputs and outputs the owner's jobs hold: the counter, one GET (set from
+        the records first when there is none yet, e.g. jobs stored before it existed)."""
+        raw = self.r.get(stored_key(owner))
+        return self.reconcile_stored(owner) if raw is None else int(raw)
+
+    def reconcile_stored(self, owner: str) -> int:
+        """Set the owner's stored-bytes counter to what its job records hold (the sweeper
+        does this every round, so a counter that drifted - a change made outside this
+        store - is right again within a round); returns it.
+
+        Every change of what a record holds moves the counter in its own transaction, so
+        watching the counter while the records are read makes the sum and the counter
+        agree: a change in between aborts the SET and the sum is taken again.
+        """
+        key = stored_key(owner)
+        with self.r.pipeline(transaction=True) as p:
+            while True:
+                try:
+                    p.watch(key)
+                    before = p.get(key)
+                    ids = p.zrange(owner_index(owner), 0, -1)
+                    with self.r.pipeline(transaction=False) as reads:
+                        for raw in ids:
+                            # without withscores the reply is members only; redis-py's type adds (member, score) pairs
+                            reads.hmget(record_key(text(raw)), HELD_FIELDS)  # type: ignore[arg-type]
+                        total = sum(_held_raw(row) for row in reads.execute())
+                    p.multi()
+                    if total or ids:
+                        p.set(key, total)
+                    else:  # a key without jobs keeps no counter (a later reconcile finds 0 again)
+                        p.delete(key)
+                    p.execute()
+                    if before is not None and int(before) != total:
+                        log.warning("stored bytes of key %s were %s, its jobs hold %d; corrected", owner, before, total)
+                    return total
                 except redis.WatchError:
                     continue
 

@@ -15,7 +15,9 @@ process sweeps when it starts and then every `lease_ttl` seconds:
   message is harmless (a delivery of a running or finished job does nothing);
 - an owner's active-job set loses ids that have no job record (an API process that
   died between reserving a slot and creating the job), so a key never stays locked out;
-- finished jobs older than `retention` are removed, files and record (worker.retention).
+- finished jobs older than `retention` are removed, files and record (worker.retention);
+- each owner's stored-bytes counter (the storage quota's) is set again from its job
+  records (`JobStore.reconcile_stored`), so a counter that drifted is right a round later.
 The sweeper takes the job's lease while it does this, so two sweepers (or a worker
 picking up a redelivery) never recover the same job twice.
 """
@@ -93,6 +95,7 @@ class Sweeper:
                 lease.release()
         recovered += self._requeue_orphans()
         self._prune_active()
+        self._reconcile_stored()
         return recovered
 
     def _broker_messages(self) -> list[bytes]:
@@ -181,6 +184,15 @@ class Sweeper:
             for raw in self.client.smembers(key):
                 if not self.client.exists(record_key(text(raw))):
                     self.client.srem(key, raw)
+
+    def _reconcile_stored(self) -> None:
+        owners = set()
+        for suffix in ("jobs", "stored"):  # a counter whose jobs are all gone is reconciled (to none) too
+            pattern = f"{PREFIX}owner:*:{suffix}"
+            for key in self.client.scan_iter(match=pattern, count=100):
+                owners.add(text(key)[len(PREFIX) + len("owner:") : -len(suffix) - 1])
+        for owner in owners:
+            self.jobs.reconcile_stored(owner)
 
 
 def _age(stamp: str) -> float:

@@ -1,5 +1,6 @@
 """Files a user can manage: deleting a finished job frees its bytes, the retention
-sweeper removes expired jobs, and a key's storage quota refuses uploads past it."""
+sweeper removes expired jobs, and a key's storage quota refuses uploads past it (its
+counter follows every change of a job's files, and the sweeper corrects it)."""
 
 from __future__ import annotations
 
@@ -18,8 +19,8 @@ import redis
 from deployment import wait_for
 from service_helpers import FAST, REPO, assert_error, example_files, wait_job
 
-from service.jobs import JobStore
-from service.schemas import TextRequestInfo, job_urls
+from service.jobs import JobStore, now_iso, stored_key
+from service.schemas import InputFile, OutputFile, TextRequestInfo, job_urls
 from service.settings import Settings
 from service.storage import LocalStorage, job_key
 from worker.processes import spawn, stop
@@ -117,7 +118,8 @@ def test_retention_counts_from_the_end_of_a_job(private):
 
 @pytest.fixture
 def small_quota(tmp_path):
-    """`pano3d serve --api-only` (no worker: jobs stay queued) with a quota of 1.5 uploads."""
+    """(client, job store) of `pano3d serve --api-only` (no worker: jobs stay queued) with a
+    quota of 1.5 uploads; the store plays the worker where a test needs a job to end."""
     server = EmbeddedRedis(tmp_path / "redis", persistent=False)
     url = server.start()
     upload = sum(len(data) for _, (_, data) in example_files())
@@ -155,8 +157,8 @@ def small_quota(tmp_path):
                 return proc.poll() is not None and pytest.fail((tmp_path / "api.log").read_text())
 
         wait_for(up, 60, "the API starting")
-        with httpx.Client(base_url=base, timeout=30) as c:
-            yield c
+        with httpx.Client(base_url=base, timeout=30) as c, redis.Redis.from_url(url) as r:
+            yield c, JobStore(r)
     finally:
         stop(proc, [(signal.SIGTERM, 10.0)])
         log.close()
@@ -164,7 +166,7 @@ def small_quota(tmp_path):
 
 
 def test_a_key_past_its_storage_quota_gets_a_clear_error(small_quota):
-    c = small_quota
+    c, _ = small_quota
     first = c.post("/v1/jobs", files=example_files(), data={"options": json.dumps(FAST)})
     assert first.status_code == 202, first.text
     message = assert_error(
@@ -179,3 +181,67 @@ def test_a_key_past_its_storage_quota_gets_a_clear_error(small_quota):
     # A canceled job's files are deleted, and so they count no more.
     assert c.delete(f"/v1/jobs/{first.json()['id']}").status_code == 200
     assert c.post("/v1/jobs", files=example_files()).status_code == 202
+
+
+def _succeed(jobs: JobStore, job_id: str, output_bytes: int) -> None:
+    """What a worker does to a job that ends well: running, then succeeded with its outputs."""
+    jobs.transition(job_id, "running")
+    output = OutputFile(
+        name="scene.glb", size=output_bytes, sha256="0" * 64, content_type="model/gltf-binary", url="/x"
+    )
+    jobs.transition(job_id, "succeeded", finished_at=now_iso(), outputs=[output])
+
+
+def test_deleting_a_finished_job_gives_its_bytes_back_to_the_quota(small_quota):
+    c, jobs = small_quota
+    upload = sum(len(data) for _, (_, data) in example_files())
+    first = c.post("/v1/jobs", files=example_files())
+    assert first.status_code == 202, first.text
+    # Its outputs take the key to the quota: nothing more fits, not even a prompt.
+    _succeed(jobs, first.json()["id"], output_bytes=upload // 2 + 1)
+    assert_error(c.post("/v1/jobs/text", json={"prompt": "a bedroom with a bed"}), 413, "quota_exceeded")
+    assert c.delete(f"/v1/jobs/{first.json()['id']}").status_code == 204
+    assert c.post("/v1/jobs", files=example_files()).status_code == 202
+
+
+def test_the_stored_bytes_follow_every_change_of_a_jobs_files(private):
+    settings, client = private
+    jobs = JobStore(client)
+
+    def new(owner: str, sizes: list[int]) -> str:
+        inputs = [InputFile(slot="masks", stored_as=f"m{i}.png", size=n) for i, n in enumerate(sizes)]
+        return jobs.create(jobs.new(kind="panorama", queue="cpu", owner=owner, inputs=inputs)).id
+
+    def held(owner: str) -> int:
+        counted = jobs.stored_bytes(owner)
+        assert jobs.reconcile_stored(owner) == counted  # the records agree with the counter
+        return counted
+
+    a, b = new("k1", [100, 20]), new("k1", [5])
+    new("k2", [7])
+    assert (held("k1"), held("k2")) == (125, 7)
+    _succeed(jobs, a, output_bytes=1000)
+    assert held("k1") == 1125
+    jobs.transition(b, "canceled", finished_at=now_iso())  # its files are deleted: it holds none
+    assert held("k1") == 1120
+    assert jobs.delete(jobs.get(b)) and held("k1") == 1120
+    assert jobs.delete(jobs.get(a)) and held("k1") == 0
+    assert held("k2") == 7
+    with pytest.raises(ValueError, match="transition"):  # a change the counter would miss
+        jobs.update(a, outputs=[])
+
+
+def test_the_sweeper_corrects_a_stored_bytes_counter(private):
+    settings, client = private
+    jobs = JobStore(client)
+    jobs.create(
+        jobs.new(kind="panorama", queue="cpu", owner="k1", inputs=[InputFile(slot="panorama", stored_as="p", size=300)])
+    )
+    client.set(stored_key("k1"), 5)  # drifted (changed behind the store's back)
+    client.set(stored_key("gone"), 40)  # a key whose jobs are all gone
+    Sweeper(settings, make_celery(settings)).sweep()
+    assert int(client.get(stored_key("k1"))) == 300
+    assert client.get(stored_key("gone")) is None and jobs.stored_bytes("gone") == 0
+    # Records from before the counter existed: the first quota check sums them.
+    client.delete(stored_key("k1"))
+    assert jobs.stored_bytes("k1") == 300 == int(client.get(stored_key("k1")))
