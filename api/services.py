@@ -108,7 +108,7 @@ class Services:
             AsyncEventReader(sclient),
             gate,
             storage,
-            make_celery(settings),
+            make_celery(settings, results=False),
             KeyRing(settings.keys_file),
             RateLimiter(aclient, settings.rate_limit, settings.rate_burst),
         )

@@ -22,8 +22,12 @@ RUN_JOB = "pano3d.run_job"
 CPU_QUEUE, GPU_QUEUE = "cpu", "gpu"
 
 
-def make_celery(settings: Settings) -> Celery:
-    app = Celery("pano3d", broker=settings.redis_url, backend=settings.redis_url)
+def make_celery(settings: Settings, results: bool = True) -> Celery:
+    """`results=False`: a producer that never reads task results (the API: a job's state is
+    its record). Celery's Redis result backend subscribes to every sent task's result
+    channel, and unsubscribes again, two more round trips per submission; without a
+    backend in the sending app there are none, and the worker's app still stores results."""
+    app = Celery("pano3d", broker=settings.redis_url, backend=settings.redis_url if results else None)
     # Celery reads the visibility timeout in three places; they must agree
     # (celery#7651, #9339) and exceed the hard time limit (see Settings).
     transport = {"visibility_timeout": settings.visibility_timeout}
