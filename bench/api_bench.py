@@ -10,16 +10,23 @@ cap off, since one key sends everything), local storage, and one Celery worker.
    of that progress event (Redis's clock, the same machine's: no SSE delivery time in
    it); each job is canceled after that and ended before the next, `--overhead-jobs`;
 2. the worker is stopped (so job runs do not share the 2 cores with the API), then
-   with `--clients` concurrent clients (asyncio + httpx, one keep-alive connection
-   each, closed loop): text submissions, panorama uploads (the example room, about 160 kB with its
-   masks and depth), `GET /v1/jobs/{id}` and `GET /v1/jobs/{id}/files/scene.glb`;
+   with `--clients` concurrent clients (asyncio streams sending prepared HTTP/1.1
+   requests, one keep-alive connection each, closed loop: a client sends its next
+   request as soon as the last answer has been read, with no pause): text
+   submissions, panorama uploads (the example room, about 160 kB with its masks and
+   depth), `GET /v1/jobs/{id}` and `GET /v1/jobs/{id}/files/scene.glb`;
    each phase runs `--requests` requests or `--seconds`, whichever comes first, after
    4 unmeasured requests per client (each API process's first requests import what
    they need);
 3. the same text submissions with one client: the uncontended latency.
 
+Percentiles are nearest-rank over every request of a phase, timed from writing the
+request to reading the last byte of its answer.
+
 Every phase also reports the CPU seconds the API processes used in it (Linux /proc):
-requests per CPU second are the requests per second one core of API gives. With
+requests per CPU second are the requests per second one core of API gives; and the CPU
+of the load generator (this process) and of Redis, which share the machine's cores with
+the API, so that what the cores allow at most is known: cores / (all CPU per request). With
 `--api-workers 1 2 4` the whole bench runs once per count of API processes
 (`pano3d serve --api-workers N`), each on a fresh deployment, and a last table shows
 the scaling.
@@ -131,32 +138,73 @@ def stats(latencies: list[float], wall: float, errors: int) -> dict:
     }
 
 
-async def load(base: str, headers: dict, clients: int, total: int, seconds: float, request) -> dict:
+def http_request(method: str, path: str, headers: dict[str, str], body: bytes = b"", content_type: str = "") -> bytes:
+    """One HTTP/1.1 request as the bytes a keep-alive connection sends."""
+    lines = [f"{method} {path} HTTP/1.1", "Host: 127.0.0.1", *(f"{k}: {v}" for k, v in headers.items())]
+    if body or method == "POST":
+        lines += [f"Content-Length: {len(body)}"] + ([f"Content-Type: {content_type}"] if content_type else [])
+    return ("\r\n".join(lines) + "\r\n\r\n").encode() + body
+
+
+class Connection:
+    """One keep-alive HTTP/1.1 connection that sends prepared requests and reads whole
+    answers (Content-Length or chunked bodies): the load generator. It costs a fraction
+    of a millisecond of CPU a request, where httpx cost more than the API's own (5 ms a
+    text submission, measured), and the load generator shares the cores with the API."""
+
+    def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter):
+        self.reader, self.writer = reader, writer
+
+    async def send(self, request: bytes) -> int:
+        """The answer's status, after its whole body has been read."""
+        self.writer.write(request)
+        head = await self.reader.readuntil(b"\r\n\r\n")
+        lines = head.split(b"\r\n")
+        fields = {}
+        for line in lines[1:]:
+            name, _, value = line.partition(b":")
+            fields[name.strip().lower()] = value.strip()
+        if b"content-length" in fields:
+            await self.reader.readexactly(int(fields[b"content-length"]))
+        elif fields.get(b"transfer-encoding") == b"chunked":
+            while True:
+                size = int((await self.reader.readline()).split(b";")[0], 16)
+                await self.reader.readexactly(size + 2)  # the chunk and its CRLF (the last: the end's CRLF)
+                if size == 0:
+                    break
+        return int(lines[0].split(b" ", 2)[1])
+
+
+async def load(base: str, clients: int, total: int, seconds: float, request) -> dict:
     """`total` requests (or `seconds`) from `clients` concurrent clients, each a closed
-    loop on its own keep-alive connection; request(client, k) sends one."""
+    loop (no pause between an answer and its next request) on its own keep-alive
+    connection; request(k) gives the bytes of the k-th request."""
     latencies: list[float] = []
     errors = 0
     issued = 0
     deadline = time.perf_counter() + seconds
-    pool = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
+    host, port = base.removeprefix("http://").split(":")
 
-    async def one_client(c: httpx.AsyncClient) -> None:
+    async def one_client(c: Connection) -> None:
         nonlocal issued, errors
         while issued < total and time.perf_counter() < deadline:
             k = issued
             issued += 1
+            data = request(k)
             t = time.perf_counter()
-            r = await request(c, k)
-            await r.aread()
-            if r.status_code >= 400:
+            if await c.send(data) >= 400:
                 errors += 1
             latencies.append(time.perf_counter() - t)
 
-    async with httpx.AsyncClient(base_url=base, headers=headers, timeout=60, limits=pool) as c:
-        await asyncio.gather(*(c.get("/healthz") for _ in range(clients)))  # open the connections first
+    connections = [Connection(*await asyncio.open_connection(host, int(port))) for _ in range(clients)]
+    try:
         t0 = time.perf_counter()
-        await asyncio.gather(*(one_client(c) for _ in range(clients)))
+        # A server that stops answering fails the bench instead of hanging it.
+        await asyncio.wait_for(asyncio.gather(*(one_client(c) for c in connections)), seconds + 120)
         return stats(latencies, time.perf_counter() - t0, errors)
+    finally:
+        for c in connections:
+            c.writer.close()
 
 
 class Service:
@@ -284,19 +332,23 @@ def run_one(args, api_workers: int) -> dict:
             glb = next(o for o in done["outputs"] if o["name"] == "scene.glb")
             results["glb_bytes"] = glb["size"]
             svc.stop_worker()
-            files = example_files()
 
-            async def submit_text(c, k):
-                return await c.post("/v1/jobs/text", json={"prompt": PROMPT, "seed": k, "size": 128})
+            auth = svc.headers
+            upload = httpx.Request("POST", svc.base + "/v1/jobs", files=example_files())
+            upload_body, upload_type = upload.read(), upload.headers["content-type"]
 
-            async def submit_upload(c, k):
-                return await c.post("/v1/jobs", files=files)
+            def submit_text(k: int) -> bytes:
+                body = json.dumps({"prompt": PROMPT, "seed": k, "size": 128}).encode()
+                return http_request("POST", "/v1/jobs/text", auth, body, "application/json")
 
-            async def status(c, k):
-                return await c.get(f"/v1/jobs/{done['id']}")
+            def submit_upload(k: int) -> bytes:
+                return http_request("POST", "/v1/jobs", auth, upload_body, upload_type)
 
-            async def download(c, k):
-                return await c.get(glb["url"])
+            def status(k: int) -> bytes:
+                return http_request("GET", f"/v1/jobs/{done['id']}", auth)
+
+            def download(k: int) -> bytes:
+                return http_request("GET", glb["url"], auth)
 
             phases = [
                 ("submit text (JSON)", args.clients, args.requests, submit_text),
@@ -307,11 +359,15 @@ def run_one(args, api_workers: int) -> dict:
             ]
             for name, clients, total, request in phases:
                 # Unmeasured first: every API process's first requests import what they need.
-                asyncio.run(load(svc.base, svc.headers, clients, 4 * clients, args.seconds, request))
+                asyncio.run(load(svc.base, clients, 4 * clients, args.seconds, request))
                 cpu = family_cpu_seconds(svc.api.pid)
-                r = asyncio.run(load(svc.base, svc.headers, clients, total, args.seconds, request))
+                redis_cpu, client_cpu = family_cpu_seconds(svc.redis.proc.pid), time.process_time()
+                r = asyncio.run(load(svc.base, clients, total, args.seconds, request))
                 r["api_cpu_s"] = family_cpu_seconds(svc.api.pid) - cpu
+                r["client_cpu_s"] = time.process_time() - client_cpu
+                r["redis_cpu_s"] = family_cpu_seconds(svc.redis.proc.pid) - redis_cpu
                 r["per_cpu_s"] = r["requests"] / max(r["api_cpu_s"], 1e-9)
+                r["uptime"] = os.getloadavg()
                 results[name] = r
             results["load_after"] = os.getloadavg()[0]
         finally:
@@ -326,16 +382,19 @@ def table(results: dict) -> str:
             f"{n} API process(es); {one['machine']}; load average {one['load_before']:.1f} before, "
             f"{one['load_after']:.1f} after.",
             "",
-            "| what | clients | requests | per second | p50 | p90 | p99 | errors | API CPU s | per API CPU s |",
-            "|---|---|---|---|---|---|---|---|---|---|",
+            "| what | clients | requests | per second | p50 | p90 | p99 | errors | API CPU ms per request | "
+            "per API CPU s | client + Redis CPU ms per request | load average |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for name, r in one.items():
             if isinstance(r, dict) and "per_s" in r:
                 clients = 1 if name.endswith("1 client") else one["clients"]
+                n = r["requests"]
                 lines.append(
-                    f"| {name} | {clients} | {r['requests']} | {r['per_s']:.0f} | {r['p50_ms']:.1f} ms | "
-                    f"{r['p90_ms']:.1f} ms | {r['p99_ms']:.1f} ms | {r['errors']} | {r['api_cpu_s']:.1f} | "
-                    f"{r['per_cpu_s']:.0f} |"
+                    f"| {name} | {clients} | {n} | {r['per_s']:.0f} | {r['p50_ms']:.1f} ms | "
+                    f"{r['p90_ms']:.1f} ms | {r['p99_ms']:.1f} ms | {r['errors']} | {1000 * r['api_cpu_s'] / n:.1f} | "
+                    f"{r['per_cpu_s']:.0f} | {1000 * r['client_cpu_s'] / n:.1f} + {1000 * r['redis_cpu_s'] / n:.1f} | "
+                    f"{r['uptime'][0]:.1f} |"
                 )
         q = one["queue_overhead"]
         lines += [
@@ -350,12 +409,15 @@ def table(results: dict) -> str:
         lines += [
             f"Scaling, {name}, {results['clients']} clients:",
             "",
-            "| API processes | per second | p99 | per API CPU s |",
-            "|---|---|---|---|",
+            "| API processes | per second | p50 | p99 | per API CPU s | load average |",
+            "|---|---|---|---|---|---|",
         ]
         for n, one in results["runs"].items():
             r = one[name]
-            lines.append(f"| {n} | {r['per_s']:.0f} | {r['p99_ms']:.1f} ms | {r['per_cpu_s']:.0f} |")
+            lines.append(
+                f"| {n} | {r['per_s']:.0f} | {r['p50_ms']:.1f} ms | {r['p99_ms']:.1f} ms | {r['per_cpu_s']:.0f} | "
+                f"{r['uptime'][0]:.1f} |"
+            )
     return "\n".join(lines)
 
 
