@@ -126,11 +126,14 @@ class JobList(BaseModel):
     next_cursor: str | None = None
 
 
-def _accepted(response: Response, job: Job, created: bool) -> Job:
-    response.headers["Location"] = job.urls.self
+def _accepted(job: Job, created: bool) -> Response:
+    """The 202 answer of a submission: the job's JSON, dumped once from the model the
+    submission built. (Returned as a model, FastAPI would validate it again against the
+    response model, and for a sync route in a second trip to the thread pool.)"""
+    headers = {"Location": job.urls.self}
     if not created:
-        response.headers["Idempotent-Replayed"] = "true"
-    return job
+        headers["Idempotent-Replayed"] = "true"
+    return Response(job.model_dump_json(), status_code=202, headers=headers, media_type="application/json")
 
 
 @router.post(
@@ -148,11 +151,10 @@ def _accepted(response: Response, job: Job, created: bool) -> Job:
 )
 async def create_job(
     request: Request,
-    response: Response,
     svc: ServicesDep,
     who: CallerDep,
     idempotency_key: IdempotencyKey = None,
-) -> Job:
+) -> Response:
     if not request.headers.get("content-type", "").startswith("multipart/form-data"):
         raise ApiError(
             415,
@@ -163,7 +165,7 @@ async def create_job(
     async with request.form(max_files=MAX_FILES, max_fields=MAX_FILES + len(FIELDS)) as form:
         upload = await run_in_threadpool(parse_scene_form, form, svc.settings)
         job, created = await run_in_threadpool(submit_scene, svc, who, upload, idempotency_key)
-    return _accepted(response, job, created)
+    return _accepted(job, created)
 
 
 @router.post(
@@ -175,13 +177,12 @@ async def create_job(
 )
 def create_text_job(
     body: TextJobRequest,
-    response: Response,
     svc: ServicesDep,
     who: CallerDep,
     idempotency_key: IdempotencyKey = None,
-) -> Job:
+) -> Response:
     job, created = submit_text(svc, who, body, idempotency_key)
-    return _accepted(response, job, created)
+    return _accepted(job, created)
 
 
 @router.get("", response_model=JobList, responses=errors(422), summary="This key's jobs, newest first")

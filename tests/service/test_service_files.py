@@ -245,3 +245,21 @@ def test_the_sweeper_corrects_a_stored_bytes_counter(private):
     # Records from before the counter existed: the first quota check sums them.
     client.delete(stored_key("k1"))
     assert jobs.stored_bytes("k1") == 300 == int(client.get(stored_key("k1")))
+
+
+def test_a_submission_answers_the_job_as_get_does(small_quota):
+    """The 202 body is dumped by the route itself: byte for byte what FastAPI's response
+    model gives GET for the same (still queued) job, with the same headers."""
+    c, _ = small_quota
+    headers = {"Idempotency-Key": secrets.token_hex(8)}
+    for r in (
+        c.post("/v1/jobs/text", json={"prompt": "a bedroom with a bed"}, headers=headers),
+        c.post("/v1/jobs", files=example_files()),
+    ):
+        assert r.status_code == 202, r.text
+        got = c.get(r.headers["location"])
+        assert r.content == got.content
+        assert r.headers["content-type"] == got.headers["content-type"] == "application/json"
+    again = c.post("/v1/jobs/text", json={"prompt": "a bedroom with a bed"}, headers=headers)
+    assert again.status_code == 202 and again.headers["idempotent-replayed"] == "true"
+    assert again.json()["id"] == c.get(again.headers["location"]).json()["id"]
