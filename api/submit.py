@@ -2,8 +2,8 @@
 
 A job belongs to the caller's key (`owner`). Before anything is stored the key's storage
 quota is checked (api.quota) and the job takes one of
-the key's active-job slots (at most `max_active_jobs` queued or running, else 429); a
-job that is then not created gives its slot back.
+the key's active-job slots (at most `max_active_jobs` queued or running, else 429), both
+in one Redis script (`JobStore.admit`); a job that is then not created gives its slot back.
 """
 
 from __future__ import annotations
@@ -22,11 +22,12 @@ from api.auth import Caller
 from api.errors import ApiError
 from api.idempotency import IdempotencyStore
 from api.options import checked_config
-from api.quota import check_quota
+from api.quota import quota_exceeded
 from api.services import Services
 from api.uploads import SceneUpload, non_finite
 from pipeline.config import PipelineConfig
 from pipeline.errors import Pano3DError
+from service.jobs import CAPPED, QUOTA
 from service.schemas import InputFile, Job, JobError, TextRequestInfo
 from service.storage import check_free_space, job_key
 from worker.queue import RUN_JOB
@@ -163,9 +164,11 @@ def _submit(
         # The data folder holds the stored files, the work areas and the embedded Redis: a
         # new job is accepted only while its files leave the reserve free.
         check_free_space(svc.settings.data_dir, need, svc.settings.disk_reserve_bytes, "this job's files")
-        check_quota(svc, who.owner, sum(i.size for i in job.inputs))
-        cap = svc.settings.max_active_jobs
-        if not svc.jobs.reserve_active(who.owner, job.id, cap):
+        cap, quota, incoming = svc.settings.max_active_jobs, svc.settings.quota_bytes, sum(i.size for i in job.inputs)
+        answer, used = svc.jobs.admit(who.owner, job.id, cap, quota, incoming)
+        if answer == QUOTA:
+            raise quota_exceeded(used, quota, incoming)
+        if answer == CAPPED:
             raise ApiError(
                 429,
                 "too_many_active_jobs",

@@ -107,16 +107,32 @@ def _held_raw(row: list[bytes | str | None]) -> int:
     return held_bytes(json.loads(status), json.loads(inputs or "[]"), json.loads(outputs or "[]"))
 
 
-# Adds the job to the owner's active set unless that holds `cap` others already
-# (cap 0: no limit); one script, so concurrent submissions cannot both pass the cap.
-_RESERVE = """
+# A submission's admission, one round trip: {QUOTA, used} when `incoming` more bytes
+# would take the owner past `quota` (0: none), {CAPPED, 0} when its active set holds
+# `cap` others already (0: no limit), {UNCOUNTED, 0} when the quota needs a stored-bytes
+# counter there is none of yet; else the job joins the active set: {ADMITTED, 0}. One
+# script, so concurrent submissions cannot both pass the cap.
+_ADMIT = """
+local quota = tonumber(ARGV[3])
+if quota > 0 then
+  local used = redis.call('GET', KEYS[2])
+  if not used then
+    return {2, 0}
+  end
+  if tonumber(used) + tonumber(ARGV[4]) > quota then
+    return {0, tonumber(used)}
+  end
+end
 local cap = tonumber(ARGV[2])
 if cap > 0 and redis.call('SISMEMBER', KEYS[1], ARGV[1]) == 0 and redis.call('SCARD', KEYS[1]) >= cap then
-  return 0
+  return {-1, 0}
 end
 redis.call('SADD', KEYS[1], ARGV[1])
-return 1
+return {1, 0}
 """
+#: `JobStore.admit`'s answers.
+ADMITTED, QUOTA, CAPPED = 1, 0, -1
+_UNCOUNTED = 2
 
 
 def new_job_id() -> str:
@@ -149,7 +165,7 @@ class JobStore:
         self.r = client
         self.stream_maxlen = stream_maxlen
         self.event_retention = event_retention
-        self._reserve = client.register_script(_RESERVE)
+        self._admit = client.register_script(_ADMIT)
 
     def create(self, job: Job) -> Job:
         fields = _encode(job.model_dump(mode="json"))
@@ -194,12 +210,19 @@ class JobStore:
         fields["updated_at"] = now_iso()
         self.r.hset(record_key(job_id), mapping=_encode(fields))
 
-    def reserve_active(self, owner: str, job_id: str, cap: int) -> bool:
-        """Count `job_id` among the owner's active jobs; False when `cap` are active already."""
-        return bool(self._reserve(keys=[active_key(owner)], args=[job_id, cap]))
+    def admit(self, owner: str, job_id: str, cap: int, quota: int = 0, incoming: int = 0) -> tuple[int, int]:
+        """(ADMITTED, 0) after counting `job_id` among the owner's active jobs; (QUOTA, bytes
+        the owner's jobs hold) when `incoming` more would pass `quota` (0: no quota);
+        (CAPPED, 0) when `cap` jobs are active already (0: no cap). The quota is checked first."""
+        keys = [active_key(owner), stored_key(owner)]
+        while True:
+            answer, used = self._admit(keys=keys, args=[job_id, cap, quota, incoming])
+            if answer != _UNCOUNTED:
+                return int(answer), int(used)
+            self.reconcile_stored(owner)  # jobs from before the counter: sum them once
 
     def release_active(self, owner: str, job_id: str) -> None:
-        """Undo `reserve_active` for a job that was never created."""
+        """Undo an `admit` of a job that was never created."""
         self.r.srem(active_key(owner), job_id)
 
     def transition(
@@ -308,12 +331,6 @@ class JobStore:
                 except redis.WatchError:
                     continue
 
-    def stored_bytes(self, owner: str) -> int:
-        """Bytes of inputs and outputs the owner's jobs hold: the counter, one GET (set from
-        the records first when there is none yet, e.g. jobs stored before it existed)."""
-        raw = self.r.get(stored_key(owner))
-        return self.reconcile_stored(owner) if raw is None else int(raw)
-
     def reconcile_stored(self, owner: str) -> int:
         """Set the owner's stored-bytes counter to what its job records hold (the sweeper
         does this every round, so a counter that drifted - a change made outside this
@@ -336,10 +353,7 @@ class JobStore:
                             reads.hmget(record_key(text(raw)), HELD_FIELDS)  # type: ignore[arg-type]
                         total = sum(_held_raw(row) for row in reads.execute())
                     p.multi()
-                    if total or ids:
-                        p.set(key, total)
-                    else:  # a key without jobs keeps no counter (a later reconcile finds 0 again)
-                        p.delete(key)
+                    p.set(key, total)
                     p.execute()
                     if before is not None and int(before) != total:
                         log.warning("stored bytes of key %s were %s, its jobs hold %d; corrected", owner, before, total)

@@ -187,7 +187,7 @@ class Sweeper:
 
     def _reconcile_stored(self) -> None:
         owners = set()
-        for suffix in ("jobs", "stored"):  # a counter whose jobs are all gone is reconciled (to none) too
+        for suffix in ("jobs", "stored"):  # a counter whose jobs are all gone is reconciled (to 0) too
             pattern = f"{PREFIX}owner:*:{suffix}"
             for key in self.client.scan_iter(match=pattern, count=100):
                 owners.add(text(key)[len(PREFIX) + len("owner:") : -len(suffix) - 1])

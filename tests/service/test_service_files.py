@@ -19,7 +19,7 @@ import redis
 from deployment import wait_for
 from service_helpers import FAST, REPO, assert_error, example_files, wait_job
 
-from service.jobs import JobStore, now_iso, stored_key
+from service.jobs import ADMITTED, QUOTA, JobStore, now_iso, stored_key
 from service.schemas import InputFile, OutputFile, TextRequestInfo, job_urls
 from service.settings import Settings
 from service.storage import LocalStorage, job_key
@@ -213,7 +213,7 @@ def test_the_stored_bytes_follow_every_change_of_a_jobs_files(private):
         return jobs.create(jobs.new(kind="panorama", queue="cpu", owner=owner, inputs=inputs)).id
 
     def held(owner: str) -> int:
-        counted = jobs.stored_bytes(owner)
+        counted = int(client.get(stored_key(owner)) or 0)
         assert jobs.reconcile_stored(owner) == counted  # the records agree with the counter
         return counted
 
@@ -241,10 +241,12 @@ def test_the_sweeper_corrects_a_stored_bytes_counter(private):
     client.set(stored_key("gone"), 40)  # a key whose jobs are all gone
     Sweeper(settings, make_celery(settings)).sweep()
     assert int(client.get(stored_key("k1"))) == 300
-    assert client.get(stored_key("gone")) is None and jobs.stored_bytes("gone") == 0
+    assert int(client.get(stored_key("gone"))) == 0
     # Records from before the counter existed: the first quota check sums them.
     client.delete(stored_key("k1"))
-    assert jobs.stored_bytes("k1") == 300 == int(client.get(stored_key("k1")))
+    assert jobs.admit("k1", "j_next", cap=0, quota=350, incoming=100) == (QUOTA, 300)
+    assert int(client.get(stored_key("k1"))) == 300
+    assert jobs.admit("k1", "j_next", cap=0, quota=400, incoming=100) == (ADMITTED, 0)
 
 
 def test_a_submission_answers_the_job_as_get_does(small_quota):
