@@ -10,6 +10,9 @@ Layout (all under the `pano3d:` prefix):
 - `job:<id>:lease`    the worker running the job (worker.lease), expiring unless renewed
 - `owner:<key id>:jobs`    sorted set like `jobs`, of one API key's jobs
 - `owner:<key id>:active`  set of that key's queued and running jobs (the active-job cap)
+- `owner:<key id>:stored`  bytes of inputs and outputs that key's jobs hold (the storage
+                      quota): moved with every change of a job's files in the same
+                      transaction, set again from the records by `reconcile_stored`
 - `running`           set of running jobs (the sweeper looks for lapsed leases there)
 - `stats:status`      hash status -> number of jobs in it (for /metrics)
 - `stats:stage_seconds`, `stats:stage_count`   hashes stage -> sum / count
@@ -17,7 +20,8 @@ Layout (all under the `pano3d:` prefix):
 - `rate:<key id>`     the key's rate-limit state (api.ratelimit)
 
 Status changes go through `transition`, a WATCH/MULTI transaction that moves the
-counters, the sets and appends the event atomically with the new status, so a reader
+counters (the owner's stored bytes too: outputs arrive with `succeeded`, a `canceled`
+job holds nothing), the sets and appends the event atomically with the new status, so a reader
 never sees a terminal status without its terminal event. With `expect` it changes
 the status only from the given ones: that is how the API's cancel of a queued job and
 a worker's start of the same job can race safely (exactly one of them wins).
@@ -26,6 +30,7 @@ a worker's start of the same job can race safely (exactly one of them wins).
 from __future__ import annotations
 
 import json
+import logging
 import re
 import secrets
 import time
@@ -39,6 +44,7 @@ from redis.typing import EncodableT, FieldT
 
 from service.schemas import TERMINAL, Job, job_urls
 
+log = logging.getLogger("pano3d.jobs")
 PREFIX = "pano3d:"
 JOBS_INDEX = PREFIX + "jobs"
 RUNNING = PREFIX + "running"
@@ -76,16 +82,57 @@ def active_key(owner: str) -> str:
     return f"{PREFIX}owner:{owner}:active"
 
 
-# Adds the job to the owner's active set unless that holds `cap` others already
-# (cap 0: no limit); one script, so concurrent submissions cannot both pass the cap.
-_RESERVE = """
+def stored_key(owner: str) -> str:
+    return f"{PREFIX}owner:{owner}:stored"
+
+
+#: The record fields `held_bytes` reads.
+HELD_FIELDS = ("status", "inputs", "outputs")
+
+
+def held_bytes(status: str, inputs: list[Any], outputs: list[Any]) -> int:
+    """Bytes of stored files a job with these fields holds: its inputs and outputs as
+    listed (sizes are recorded when files are stored), none once canceled (a canceled
+    job's files are deleted). `inputs`/`outputs`: the records' JSON dicts or the models."""
+    if status == "canceled":
+        return 0
+    return sum(f["size"] if isinstance(f, dict) else f.size for files in (inputs, outputs) for f in files)
+
+
+def _held_raw(row: list[bytes | str | None]) -> int:
+    """`held_bytes` of a record's HMGET of HELD_FIELDS (all None: no record, nothing held)."""
+    status, inputs, outputs = row
+    if status is None:
+        return 0
+    return held_bytes(json.loads(status), json.loads(inputs or "[]"), json.loads(outputs or "[]"))
+
+
+# A submission's admission, one round trip: {QUOTA, used} when `incoming` more bytes
+# would take the owner past `quota` (0: none), {CAPPED, 0} when its active set holds
+# `cap` others already (0: no limit), {UNCOUNTED, 0} when the quota needs a stored-bytes
+# counter there is none of yet; else the job joins the active set: {ADMITTED, 0}. One
+# script, so concurrent submissions cannot both pass the cap.
+_ADMIT = """
+local quota = tonumber(ARGV[3])
+if quota > 0 then
+  local used = redis.call('GET', KEYS[2])
+  if not used then
+    return {2, 0}
+  end
+  if tonumber(used) + tonumber(ARGV[4]) > quota then
+    return {0, tonumber(used)}
+  end
+end
 local cap = tonumber(ARGV[2])
 if cap > 0 and redis.call('SISMEMBER', KEYS[1], ARGV[1]) == 0 and redis.call('SCARD', KEYS[1]) >= cap then
-  return 0
+  return {-1, 0}
 end
 redis.call('SADD', KEYS[1], ARGV[1])
-return 1
+return {1, 0}
 """
+#: `JobStore.admit`'s answers.
+ADMITTED, QUOTA, CAPPED = 1, 0, -1
+_UNCOUNTED = 2
 
 
 def new_job_id() -> str:
@@ -118,7 +165,7 @@ class JobStore:
         self.r = client
         self.stream_maxlen = stream_maxlen
         self.event_retention = event_retention
-        self._reserve = client.register_script(_RESERVE)
+        self._admit = client.register_script(_ADMIT)
 
     def create(self, job: Job) -> Job:
         fields = _encode(job.model_dump(mode="json"))
@@ -128,6 +175,9 @@ class JobStore:
             p.zadd(owner_index(job.owner), {job.id: 0})
             if job.status not in TERMINAL:
                 p.sadd(active_key(job.owner), job.id)
+            held = held_bytes(job.status, job.inputs, job.outputs)
+            if held:
+                p.incrby(stored_key(job.owner), held)
             p.hincrby(STATUS_COUNTS, job.status, 1)
             self._append(p, job.id, "status", {"status": job.status, "attempt": job.attempts})
             p.execute()
@@ -155,15 +205,24 @@ class JobStore:
 
     def update(self, job_id: str, **fields: Any) -> None:
         """Set fields that are not the status (progress, stages, objects, ...)."""
+        if not fields.keys().isdisjoint(HELD_FIELDS):  # the stored-bytes counter moves with these
+            raise ValueError(f"{', '.join(HELD_FIELDS)} change only through transition()")
         fields["updated_at"] = now_iso()
         self.r.hset(record_key(job_id), mapping=_encode(fields))
 
-    def reserve_active(self, owner: str, job_id: str, cap: int) -> bool:
-        """Count `job_id` among the owner's active jobs; False when `cap` are active already."""
-        return bool(self._reserve(keys=[active_key(owner)], args=[job_id, cap]))
+    def admit(self, owner: str, job_id: str, cap: int, quota: int = 0, incoming: int = 0) -> tuple[int, int]:
+        """(ADMITTED, 0) after counting `job_id` among the owner's active jobs; (QUOTA, bytes
+        the owner's jobs hold) when `incoming` more would pass `quota` (0: no quota);
+        (CAPPED, 0) when `cap` jobs are active already (0: no cap). The quota is checked first."""
+        keys = [active_key(owner), stored_key(owner)]
+        while True:
+            answer, used = self._admit(keys=keys, args=[job_id, cap, quota, incoming])
+            if answer != _UNCOUNTED:
+                return int(answer), int(used)
+            self.reconcile_stored(owner)  # jobs from before the counter: sum them once
 
     def release_active(self, owner: str, job_id: str) -> None:
-        """Undo `reserve_active` for a job that was never created."""
+        """Undo an `admit` of a job that was never created."""
         self.r.srem(active_key(owner), job_id)
 
     def transition(
@@ -197,8 +256,13 @@ class JobStore:
                     if expect is not None and current["status"] not in expect:
                         return None  # leaving the block unwatches
                     job = Job.model_validate(current | json.loads(json.dumps(fields, default=_jsonable)))
+                    moved = held_bytes(job.status, job.inputs, job.outputs) - held_bytes(
+                        current["status"], current.get("inputs", []), current.get("outputs", [])
+                    )
                     p.multi()
                     p.hset(key, mapping=_encode(job.model_dump(mode="json", include=set(fields))))
+                    if moved:
+                        p.incrby(stored_key(job.owner), moved)
                     if current["status"] != status:
                         p.hincrby(STATUS_COUNTS, current["status"], -1)
                         p.hincrby(STATUS_COUNTS, status, 1)
@@ -250,16 +314,50 @@ class JobStore:
             while True:
                 try:
                     p.watch(key)
-                    status = p.hget(key, "status")
+                    row = p.hmget(key, HELD_FIELDS)
+                    status = row[0]
                     if status is None or json.loads(status) not in TERMINAL:
                         return False
+                    held = _held_raw(row)
                     p.multi()
                     p.delete(key, events_key(job.id), cancel_key(job.id))
                     p.zrem(JOBS_INDEX, job.id)
                     p.zrem(owner_index(job.owner), job.id)
+                    if held:
+                        p.decrby(stored_key(job.owner), held)
                     p.hincrby(STATUS_COUNTS, json.loads(status), -1)
                     p.execute()
                     return True
+                except redis.WatchError:
+                    continue
+
+    def reconcile_stored(self, owner: str) -> int:
+        """Set the owner's stored-bytes counter to what its job records hold (the sweeper
+        does this every round, so a counter that drifted - a change made outside this
+        store - is right again within a round); returns it.
+
+        Every change of what a record holds moves the counter in its own transaction, so
+        watching the counter while the records are read makes the sum and the counter
+        agree: a change in between aborts the SET and the sum is taken again.
+        """
+        key = stored_key(owner)
+        with self.r.pipeline(transaction=True) as p:
+            while True:
+                try:
+                    p.watch(key)
+                    before = p.get(key)
+                    ids = p.zrange(owner_index(owner), 0, -1)
+                    with self.r.pipeline(transaction=False) as reads:
+                        for raw in ids:
+                            # without withscores the reply is members only; redis-py's type adds (member, score) pairs
+                            reads.hmget(record_key(text(raw)), HELD_FIELDS)  # type: ignore[arg-type]
+                        total = sum(_held_raw(row) for row in reads.execute())
+                    p.multi()
+                    p.set(key, total)
+                    p.execute()
+                    if before is not None and int(before) != total:
+                        log.warning("stored bytes of key %s were %s, its jobs hold %d; corrected", owner, before, total)
+                    return total
                 except redis.WatchError:
                     continue
 
