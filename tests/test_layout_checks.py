@@ -13,6 +13,7 @@ from shapely.geometry import Point, Polygon
 from test_background import render_room
 
 from pipeline.background import room_layout
+from pipeline.background.layout import consensus_polygon
 from pipeline.background.robust import check_layout
 from pipeline.config import PipelineConfig
 from pipeline.scene import Asset, Layout, ObjectResult, Panorama, SceneInputs
@@ -39,6 +40,22 @@ def test_each_check_rejects_its_absurd_layout():
     inside, outside = np.array([[1.0, 1.0], [2.2, 0.0]]), np.array([[1.0, 1.0], [3.0, 0.0]])
     assert check_layout(Layout(1.5, 2.7, SQUARE), inside) is None  # within the margin of a wall
     assert "1 of the objects' 2 floor contacts" in check_layout(Layout(1.5, 2.7, SQUARE), outside)
+
+
+def test_two_traces_that_fit_alike_but_disagree_keep_the_floor_both_found():
+    # The second trace ran out through an opening: a 6 m lobe beyond the far wall.
+    lobe = np.array([[-2.0, -2.0], [2.0, -2.0], [2.0, 8.0], [-2.0, 8.0]])
+    kept = consensus_polygon([lobe, SQUARE], [1.0, 1.1])
+    assert Polygon(kept).area == pytest.approx(16.0)
+    assert Polygon(kept).symmetric_difference(Polygon(SQUARE)).area < 1e-9
+    assert Polygon(kept).exterior.is_ccw
+    # A rival that explains the image clearly worse, or one that agrees, changes nothing.
+    assert np.array_equal(consensus_polygon([lobe, SQUARE], [1.0, 1.5]), lobe)
+    near = SQUARE * np.array([1.0, 1.2])
+    assert np.array_equal(consensus_polygon([near, SQUARE], [1.0, 1.0]), near)
+    # No shared floor around the camera: the best fit stands.
+    beside = SQUARE + np.array([3.0, 0.0])
+    assert np.array_equal(consensus_polygon([SQUARE, beside], [1.0, 1.0]), SQUARE)
 
 
 def test_the_estimate_is_kept_when_it_passes(room_rgb):

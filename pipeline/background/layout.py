@@ -25,9 +25,11 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from shapely.geometry import Point, Polygon
+from shapely.geometry.polygon import orient
 
 from pipeline.background.boundaries import Boundaries, detect_boundaries
-from pipeline.background.walls import Observation, fit_floor_polygon
+from pipeline.background.walls import MIN_AREA, Observation, fit_floor_polygon
 from pipeline.errors import Pano3DError
 from pipeline.geometry.equirect import pixel_grid_lonlat
 from pipeline.scene import Layout
@@ -40,6 +42,14 @@ CAMERA_HEIGHT_PRIOR = (1.6, 0.15)
 CEILING_HEIGHT_PRIOR = (2.7, 0.3)
 #: Mask dilation, as a share of the panorama height (object edges bleed into the wall).
 MASK_DILATION = 0.006
+
+#: Two boundary hypotheses whose wall fits' misfits are within this factor explain the
+#: image about as well; when their rooms overlap by less than CONSENSUS_IOU, only the
+#: floor both agree on is kept (`consensus_polygon`).
+CONSENSUS_MISFIT = 1.25
+CONSENSUS_IOU = 0.5
+#: The intersection's outline is simplified to this tolerance (units of the camera height).
+CONSENSUS_SIMPLIFY = 0.01
 
 #: Depth layouts: floor and ceiling are sampled beyond this latitude (degrees); wall
 #: points keep this far (metres) from both.
@@ -185,14 +195,41 @@ def estimate_layout(
             failures.append(exc)
     if not fits:
         raise failures[-1]
-    fit, b = min(fits, key=lambda f: f[0].misfit)
+    fits.sort(key=lambda f: f[0].misfit)
+    fit, b = fits[0]
+    polygon = consensus_polygon([f.polygon for f, _ in fits], [f.misfit for f, _ in fits])
     camera_height, source = scale_of(b, traced.occluded, camera_height, depth)
     return Layout(
         camera_height=float(camera_height),
         ceiling_height=float(camera_height * (1.0 + b.ratio)),
-        polygon=fit.polygon * camera_height,
+        polygon=polygon * camera_height,
         source=source,
     )
+
+
+def consensus_polygon(polygons: list[np.ndarray], misfits: list[float]) -> np.ndarray:
+    """The floor polygon to keep from the fits of the boundary hypotheses, (N, 2) each
+    (camera at the origin), sorted by misfit: the best fit, unless a rival explains the
+    image about as well (misfit within CONSENSUS_MISFIT of it) and the two disagree on
+    the room (IoU below CONSENSUS_IOU). Then the floor both agree on, their intersection,
+    is kept: a wall that only one trace found (a far room seen through an opening, a
+    boundary run across a blank wall) is not confirmed by the image, and an unconfirmed
+    wall mostly adds floor the room does not have. The intersection's piece holding
+    the camera is used, when it is a plausible room (MIN_AREA); else the best fit."""
+    best = polygons[0]
+    if len(polygons) < 2 or misfits[1] > CONSENSUS_MISFIT * max(misfits[0], 1e-9):
+        return best
+    a, b = Polygon(best).buffer(0), Polygon(polygons[1]).buffer(0)
+    union = a.union(b).area
+    if union <= 0 or a.intersection(b).area / union >= CONSENSUS_IOU:
+        return best
+    pieces = a.intersection(b)
+    pieces = list(getattr(pieces, "geoms", [pieces]))
+    held = [p for p in pieces if isinstance(p, Polygon) and p.contains(Point(0.0, 0.0))]
+    if not held or held[0].area < MIN_AREA:
+        return best
+    ring = np.asarray(orient(held[0].simplify(CONSENSUS_SIMPLIFY), 1.0).exterior.coords)[:-1]
+    return ring.astype(np.float64)
 
 
 def layout_from_depth(
