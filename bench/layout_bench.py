@@ -179,7 +179,8 @@ def report(all_rows: list[dict], command: str) -> str:
     lines = [
         SECTION,
         "",
-        f"`{command}` on {platform.machine()} ({os.cpu_count()} CPUs shared with other jobs), "
+        f"`{command}` on {platform.machine()} ({os.cpu_count()} CPUs shared with other jobs, load average "
+        f"{os.getloadavg()[0]:.1f} at the end; OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}), "
         f"{time.strftime('%Y-%m-%d')}. Rooms: the {len(rows)} real panoramas with human layouts (ZInD, "
         "MatterportLayout; means over these) and the PanoAnnotator bathroom, no object masks; each through "
         "`pipeline.background.room_layout` (estimate, checks, fallbacks).",
