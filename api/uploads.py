@@ -132,6 +132,7 @@ class _Checker:
         self.max_instances = max_instances
         self.zip_masks: dict[str, int] = {}  # masks per view folder of a scene zip
         self.zip_views: set[str] = set()  # the views of a scene zip's panoramas/
+        self.zip_boxes: dict[str, dict[str, Any]] = {}  # a scene zip's boxes.json, keyed by view
 
     def panorama(self, what: str, f: IO[bytes]) -> str:
         info = image_info(what, f, PANORAMA_FORMATS, self.max_pixels)
@@ -212,6 +213,15 @@ class _Checker:
             )
 
     def zipped(self, kind: str, name: str, f: IO[bytes]) -> None:
+        if kind == "boxes":
+            boxes = _json_value(f"scene zip member {name!r}", f)
+            if not isinstance(boxes, dict) or not all(isinstance(v, dict) for v in boxes.values()):
+                raise invalid(
+                    f'scene zip member {name!r} holds box prompts keyed by view: {{"<view>": {{"chair_1": '
+                    "[x0, y0, x1, y1]}}, ...}} with <view> the name of panoramas/<view>.png"
+                )
+            self.zip_boxes = boxes
+            return
         check = {"panorama": self.panorama, "mask": self.mask, "depth": self.depth}[kind]
         check(f"scene zip member {name!r}", f)
         parts = name.split("/")
@@ -430,14 +440,22 @@ def _part(slot: str, index: int, value: UploadFile | str, checker: _Checker) -> 
             raise invalid(str(exc), exc.code) from None
         finally:
             f.seek(0)
-        if not checker.zip_masks:
+        if not checker.zip_masks and not checker.zip_boxes:
             automatic_segmenter(
                 checker.config,
                 "the scene zip has no masks (one <instance>.png per object in masks/<view>/ next to "
-                "panoramas/<view>.png)",
+                "panoramas/<view>.png) and no boxes.json (box prompts keyed by view)",
             )
         for view, n in checker.zip_masks.items():
             checker.count(f"scene zip folder masks/{view}/", n)
+        unknown = sorted(set(checker.zip_boxes) - checker.zip_views)
+        if unknown:
+            raise invalid(
+                f"scene zip: boxes.json names views {', '.join(unknown)} that panoramas/ does not hold "
+                f"(views: {', '.join(sorted(checker.zip_views))})"
+            )
+        for view, boxes in checker.zip_boxes.items():
+            checker.count(f"scene zip boxes.json, view {view!r}", len(boxes))
         strays = sorted(set(checker.zip_masks) - checker.zip_views)
         if strays and len(checker.zip_views) > 1:  # one view: the worker names the missing folder, as ever
             raise invalid(

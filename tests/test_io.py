@@ -395,6 +395,18 @@ def test_scene_folder_variants(tmp_path, room, ref):
     png_depth = load_scene_folder(scene).panorama.depth
     assert np.nanmax(np.abs(png_depth - ref.panorama.depth)) <= 0.0005 + 1e-6
     shutil.rmtree(scene / "masks")
+    # without masks/<view>/, the view's entry in boxes.json (keyed by view) gives the instances
+    (scene / "boxes.json").write_text(json.dumps({"pano": boxes}))
+    from_folder = load_scene_folder(scene)
+    assert [(i.name, i.box) for i in from_folder.instances] == [(i.name, i.box) for i in with_boxes.instances]
+    assert all(i.mask is None for i in from_folder.instances) and from_folder.gt == ref.gt
+    (scene / "boxes.json").write_text(json.dumps(boxes))
+    expect_error(["boxes.json", "keyed by view", '"pano"'], load_scene_folder, scene)
+    (scene / "boxes.json").write_text(json.dumps({"pano": boxes, "elsewhere": boxes}))
+    expect_error(["elsewhere", "views: pano, zz_second"], load_scene_folder, scene)
+    (scene / "boxes.json").write_text(json.dumps({"zz_second": boxes}))
+    expect_error(["no boxes.json entry for 'pano'"], load_scene_folder, scene)
+    (scene / "boxes.json").unlink()
     # messages name the inputs as the caller does: keywords (the service's fields), or the CLI's flags
     msg = expect_error(["no masks/pano/", "masks, label_map, coco or boxes"], load_scene_folder, scene)
     assert "--" not in msg

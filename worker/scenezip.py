@@ -163,11 +163,11 @@ def scene_root(names: list[str]) -> str:
 
 
 def check_scene_zip(
-    source: str | Path | IO[bytes], limits: ZipLimits, check_image: Callable[[str, str, IO[bytes]], None] | None = None
+    source: str | Path | IO[bytes], limits: ZipLimits, check_member: Callable[[str, str, IO[bytes]], None] | None = None
 ) -> None:
-    """SceneZipError unless `source` is a safe zip of one scene folder; `check_image(kind,
+    """SceneZipError unless `source` is a safe zip of one scene folder; `check_member(kind,
     name, file)` is called for each file in its panoramas/, masks/ and depth/ folders
-    (kind "panorama", "mask" or "depth")."""
+    (kind "panorama", "mask" or "depth") and for its boxes.json (kind "boxes")."""
     with _open(source) as zf:
         members = safe_members(zf, limits)
         root = scene_root([m.filename for m in members])
@@ -175,17 +175,20 @@ def check_scene_zip(
         for info in members:  # every byte inflated once, to nowhere, before any is looked at
             if not info.is_dir():
                 counter.copy(zf, info, None)
-        if check_image is None:
+        if check_member is None:
             return
         skip = len(PurePosixPath(root).parts)
         for info in members:
             parts = PurePosixPath(info.filename).parts
-            if info.is_dir() or (root and not info.filename.startswith(root + "/")) or len(parts) < skip + 2:
+            if info.is_dir() or (root and not info.filename.startswith(root + "/")):
                 continue
-            kind = _FOLDER_KINDS.get(parts[skip])
+            if len(parts) >= skip + 2:
+                kind = _FOLDER_KINDS.get(parts[skip])
+            else:
+                kind = "boxes" if parts[skip:] == ("boxes.json",) else None
             if kind is not None:
                 with zf.open(info) as member:
-                    check_image(kind, info.filename, member)
+                    check_member(kind, info.filename, member)
 
 
 def unpacked_size(source: str | Path) -> int:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -98,3 +99,26 @@ def load_boxes(path: str | Path, file_shape: tuple[int, int], height: int) -> li
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise Pano3DError(f"boxes JSON {path} is not valid JSON ({exc}); fix the file") from None
     return instances_from_boxes(data, file_shape, height, f"boxes JSON {path}")
+
+
+def load_view_boxes(path: str | Path, views: Sequence[str]) -> dict[str, dict]:
+    """A scene folder's boxes.json: box prompts per view, {view: {instance: [x0, y0, x1,
+    y1]}} in that view's panorama pixels, checked to name only the folder's `views`
+    (its panoramas' stems). Each entry is parsed by `instances_from_boxes` later, once
+    the view's panorama size is known."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise Pano3DError(f"boxes JSON {path} is not valid JSON ({exc}); fix the file") from None
+    if not isinstance(data, dict) or not all(isinstance(v, dict) for v in data.values()):
+        raise Pano3DError(
+            f'boxes JSON {path} of a scene folder is keyed by view: {{"{views[0]}": '
+            '{"chair_1": [x0, y0, x1, y1]}, ...}'
+        )
+    unknown = sorted(set(data) - set(views))
+    if unknown:
+        raise Pano3DError(
+            f"boxes JSON {path} names views {', '.join(unknown)} that panoramas/ does not hold "
+            f"(views: {', '.join(views)})"
+        )
+    return data

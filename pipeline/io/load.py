@@ -10,7 +10,7 @@ from pathlib import Path
 
 from pipeline.config import DETECTING_SEGMENTERS, InputConfig
 from pipeline.errors import Pano3DError
-from pipeline.io.boxes import load_boxes
+from pipeline.io.boxes import instances_from_boxes, load_boxes
 from pipeline.io.coco import load_coco
 from pipeline.io.depth import load_depth
 from pipeline.io.images import ImageSource
@@ -71,8 +71,9 @@ def load_inputs(
 ) -> SceneInputs:
     """Load and validate everything a run starts from.
 
-    source: a scene folder (its masks/<view>/ is the mask source unless one of the
-        keywords replaces it; its depth unless `depth` is given), or a panorama file
+    source: a scene folder (its masks/<view>/, else its boxes.json entry for the view, is
+        the mask source unless one of the keywords replaces it; its depth unless `depth`
+        is given), or a panorama file
         or its bytes, which needs exactly one of masks (a folder of <instance>.png),
         label_map (with optional `labels` JSON), coco, boxes.
     Returns SceneInputs whose panorama is (H, 2H, 3) uint8 (depth (H, 2H) float32 m when
@@ -96,6 +97,8 @@ def load_inputs(
         raise Pano3DError(f"several mask sources given ({', '.join(names[k] for k in given)}); give exactly one")
     warnings: list[str] = []
     gt = None
+    folder_boxes: dict | None = None  # the scene folder's boxes.json entry for its view
+    where = ""
     pano_source: ImageSource
     if not isinstance(source, (bytes, bytearray, memoryview)) and Path(source).is_dir():
         folder = scan_scene_folder(source, _one_of(names))
@@ -104,13 +107,15 @@ def load_inputs(
         depth = depth if depth is not None else folder.depth
         if given:
             warnings.append(f"using {names[next(iter(given))]} instead of the scene folder's masks")
-        elif folder.masks is None and not detect:
-            raise Pano3DError(
-                f"scene folder {source} has no masks/{view}/ folder; add one PNG per instance there, "
-                f"or give {_one_of(names)}"
-            )
         elif folder.masks is not None:
             given = {"masks": folder.masks}
+        elif folder.boxes is not None:
+            folder_boxes, where = folder.boxes, f"boxes JSON {folder.root / 'boxes.json'}, view '{view}'"
+        elif not detect:
+            raise Pano3DError(
+                f"scene folder {source} has no masks/{view}/ folder and no boxes.json entry for '{view}'; add one "
+                f"PNG per instance there (or box prompts in boxes.json keyed by view), or give {_one_of(names)}"
+            )
     else:
         if not given and not detect:
             raise Pano3DError(
@@ -126,10 +131,14 @@ def load_inputs(
         warnings += more
     instances: list[Instance] = []
     skipped: list[tuple[str, str]] = []
-    if given:  # else the segment stage finds the instances
+    found: list[Instance] | None = None
+    if given:  # else the scene folder's boxes, or the segment stage finds the instances
         kind, path = next(iter(given.items()))
         found, more = _instances(kind, path, labels, panorama.name, file_shape, H)
         warnings += more
+    elif folder_boxes is not None:
+        found = instances_from_boxes(folder_boxes, file_shape, H, where)
+    if found is not None:
         instances, more, skipped = validate_instances(found, (H, W), config)
         warnings += more
     camera_height = gt.get("camera_height") if gt else None

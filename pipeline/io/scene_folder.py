@@ -1,7 +1,10 @@
 """Finding the parts of a scene folder (conventions section 7):
 
     panoramas/<view>.png|.jpg    masks/<view>/<instance>.png    depth/<view>.npy|.png
-    poses.json (optional)        gt.json (synthetic scenes)
+    poses.json (optional)        boxes.json (optional)          gt.json (synthetic scenes)
+
+boxes.json holds box prompts keyed by view (`pipeline.io.boxes.load_view_boxes`); a
+view without masks/<view>/ takes its instances from its entry there.
 
 `load_inputs` builds on one view: the first panorama in sorted order (a warning names it
 and the views left out when there are several; `pipeline.multiview.compose` fuses them all).
@@ -19,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import Pano3DError
+from pipeline.io.boxes import load_view_boxes
 
 PANORAMA_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".exr")
 DEPTH_SUFFIXES = (".npy", ".exr", ".png")  # in order of preference
@@ -26,13 +30,14 @@ DEPTH_SUFFIXES = (".npy", ".exr", ".png")  # in order of preference
 
 @dataclass
 class SceneFolder:
-    """What a scene folder holds for its first view: file paths (None when absent), the
-    parsed gt.json, and warnings about what is not used."""
+    """What a scene folder holds for its first view: file paths (None when absent), its
+    boxes.json entry, the parsed gt.json, and warnings about what is not used."""
 
     root: Path
     view: str
     panorama: Path
     masks: Path | None = None
+    boxes: dict | None = None
     depth: Path | None = None
     gt: dict | None = None
     warnings: list[str] = field(default_factory=list)
@@ -92,6 +97,8 @@ def scan_scene_folder(path: str | Path, mask_sources: str) -> SceneFolder:
         )
     masks = root / "masks" / first.stem
     folder.masks = masks if masks.is_dir() else None
+    if (root / "boxes.json").is_file():
+        folder.boxes = load_view_boxes(root / "boxes.json", [p.stem for p in panoramas]).get(first.stem)
     folder.depth = next(
         (
             root / "depth" / f"{first.stem}{s}"

@@ -53,6 +53,7 @@ import numpy as np
 
 from pipeline.config import PipelineConfig
 from pipeline.errors import Pano3DError
+from pipeline.io.boxes import load_view_boxes
 from pipeline.multiview.views import MultiViewFolder, ViewFiles, load_poses, scan_views
 from pipeline.progress import ProgressCallback, ProgressEvent
 from pipeline.scene import Asset, Background, CropView, Layout, ObjectResult, SceneInputs, SceneResult, StageStep
@@ -74,27 +75,9 @@ class ViewRun:
 
 
 def read_view_boxes(folder: MultiViewFolder) -> dict[str, dict]:
-    """boxes.json of a multi-view folder: {view: {instance: [x0, y0, x1, y1]}} (box prompts
-    per view, in that view's panorama pixels); {} without one."""
+    """boxes.json of a multi-view folder (`pipeline.io.boxes.load_view_boxes`); {} without one."""
     path = folder.root / "boxes.json"
-    if not path.is_file():
-        return {}
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise Pano3DError(f"boxes JSON {path} is not valid JSON ({exc}); fix the file") from None
-    if not isinstance(data, dict) or not all(isinstance(v, dict) for v in data.values()):
-        raise Pano3DError(
-            f'boxes JSON {path} of a multi-view folder is keyed by view: {{"{folder.names[0]}": '
-            '{"chair_1": [x0, y0, x1, y1]}, ...}'
-        )
-    unknown = sorted(set(data) - set(folder.names))
-    if unknown:
-        raise Pano3DError(
-            f"boxes JSON {path} names views {', '.join(unknown)} that panoramas/ does not hold "
-            f"(views: {', '.join(folder.names)})"
-        )
-    return data
+    return load_view_boxes(path, folder.names) if path.is_file() else {}
 
 
 def view_inputs(

@@ -78,6 +78,21 @@ def test_a_two_view_scene_zip(client, pair):
         assert np.allclose(v["c2w"], poses[v["name"]], atol=1e-6)
 
 
+def test_a_two_view_scene_zip_with_box_prompts(client, pair):
+    # A user's folder with boxes.json keyed by view instead of masks.
+    members = {k: v for k, v in _members(pair).items() if "/masks/" not in k}
+    members["room/boxes.json"] = json.dumps(_boxes(pair)).encode()
+    r = client.post(
+        "/v1/jobs",
+        files={"scene": ("room.zip", scene_zip(members), "application/zip")},
+        data={"options": json.dumps(FAST)},
+    )
+    assert r.status_code == 202, r.text
+    final, doc = _scene(client, r.json())
+    _one_object_per_instance(final, doc)
+    assert {o["name"] for o in doc["objects"]} <= set(_boxes(pair)["view_0"]) | set(_boxes(pair)["view_1"])
+
+
 def test_repeated_panoramas_with_boxes_and_poses_per_view(client, pair):
     poses = json.loads((pair / "poses.json").read_text())
     r = client.post(
@@ -116,6 +131,13 @@ def test_mismatched_views_are_named(client, pair):
     assert_error(post(panoramas, boxes=boxes, poses=bad), 422, "invalid_request", "poses of view 'view_1'")
     assert_error(post(panoramas[:1], boxes=boxes["view_0"], poses=poses), 422, "invalid_request", "poses")
     members = _members(pair)
+    unmasked = {k: v for k, v in members.items() if "/masks/" not in k}
+    flat = {**unmasked, "room/boxes.json": json.dumps(boxes["view_0"]).encode()}
+    r = client.post("/v1/jobs", files={"scene": ("room.zip", scene_zip(flat), "application/zip")})
+    assert_error(r, 422, "invalid_request", "boxes.json", "keyed by view")
+    elsewhere = {**unmasked, "room/boxes.json": json.dumps({"view_0": boxes["view_0"], "view_7": {}}).encode()}
+    r = client.post("/v1/jobs", files={"scene": ("room.zip", scene_zip(elsewhere), "application/zip")})
+    assert_error(r, 422, "invalid_request", "boxes.json", "view_7")
     stray = {k.replace("masks/view_1/", "masks/view_9/"): v for k, v in members.items()}
     r = client.post("/v1/jobs", files={"scene": ("room.zip", scene_zip(stray), "application/zip")})
     assert_error(r, 422, "invalid_request", "masks/view_9/", "panoramas/view_9")
