@@ -265,6 +265,20 @@ class BackgroundConfig(_Section):
         le=2048,
         description="background Gaussians: as many as the equator pixels of a panorama this tall (capped by the input)",
     )
+    merge_levels: int = Field(
+        1,
+        ge=0,
+        le=3,
+        description="flat background regions (one surface, one colour) get one Gaussian per 4^k directions, k up "
+        "to this (0: one per direction everywhere; 1: 0.46 of the Gaussians on the 8-object room of "
+        "docs/benchmarks.md, issue 23, re-rendered panoramas 40.6 dB from those of 0)",
+    )
+    merge_tolerance: float = Field(
+        0.06,
+        ge=0,
+        le=1,
+        description="largest colour range (0-1, any channel) of the panorama pixels a merged Gaussian covers",
+    )
     mask_dilation: float = Field(
         0.006, ge=0, le=0.05, description="object masks grow by this share of the panorama height before inpainting"
     )

@@ -26,7 +26,7 @@ from pipeline.background.layout import (
     occlusion_mask,
 )
 from pipeline.background.room_mesh import room_mesh
-from pipeline.background.splats import count_for_height, fibonacci_directions
+from pipeline.background.splats import background_gaussians, count_for_height, fibonacci_directions
 from pipeline.background.surfaces import CEILING, FLOOR, WALL0, layout_depth, ray_lengths
 from pipeline.commands.synth import scene_seed
 from pipeline.config import ExportConfig, PipelineConfig
@@ -109,6 +109,37 @@ def test_fibonacci_directions_are_uniform_on_the_sphere():
     # Equal areas get equal counts: a polar cap of height 0.1 holds 5 % of the points.
     assert abs((d[:, 2] > 0.9).mean() - 0.05) < 0.002
     assert abs((d[:, 0] > 0).mean() - 0.5) < 0.01
+
+
+def test_flat_regions_merge_without_holes_and_detail_does_not():
+    H = 128
+    layout = Layout(1.5, 2.6, np.array([[-3.0, -2.0], [4.0, -2.0], [4.0, 3.0], [-3.0, 3.0]]), "box")
+    depth, surface = layout_depth(layout, H)
+    # One flat colour per surface, and the same room with per-pixel noise on every surface.
+    flat = np.array([[200, 180, 160], [240, 240, 240], [90, 120, 200], [150, 90, 60], [200, 200, 90], [60, 160, 90]])
+    flat_rgb = flat[surface].astype(np.uint8)
+    noisy_rgb = np.clip(flat_rgb + np.random.default_rng(0).normal(0, 20, flat_rgb.shape), 0, 255).astype(np.uint8)
+    n = count_for_height(H)
+    assert len(background_gaussians(flat_rgb, layout, height=H, merge_levels=0)) == n
+    camera = EquirectCamera(np.eye(4), H)
+    for levels in (1, 2):
+        merged = background_gaussians(flat_rgb, layout, height=H, merge_levels=levels, merge_tolerance=0.02)
+        # Most cells lie on one surface; those across an edge stay fine.
+        assert n / 4**levels < len(merged) < 0.6 * n
+        render = render_gaussians(merged, camera)
+        assert render.alpha.min() > 0.95  # no holes where coarse and fine Gaussians meet
+        unmerged = background_gaussians(flat_rgb, layout, height=H)
+        # The fine Gaussians that stay are the unmerged ones, bit for bit.
+        rows = {r.tobytes() for r in np.concatenate([unmerged.means, unmerged.log_scales, unmerged.sh_dc], 1)}
+        kept = np.concatenate([merged.means, merged.log_scales, merged.sh_dc], 1)
+        assert sum(r.tobytes() in rows for r in kept) > n / 4
+        reference = render_gaussians(unmerged, camera)
+        # Not drawn over the neighbouring surfaces (a floor disc sorted in front of a wall).
+        assert psnr(render.rgb * 255, reference.rgb * 255) > 40.0
+    # Noise far above the tolerance: nothing merges, the result is the unmerged one.
+    assert len(background_gaussians(noisy_rgb, layout, height=H, merge_levels=2, merge_tolerance=0.02)) == n
+    # A tolerance above any difference merges across the noise too.
+    assert len(background_gaussians(noisy_rgb, layout, height=H, merge_levels=1, merge_tolerance=1.0)) < 0.6 * n
 
 
 # --- layout estimation -----------------------------------------------------------------
@@ -224,7 +255,9 @@ def test_stage_fills_the_background(staged):
     scene, _, state, delta = staged
     bg = delta["background"]
     assert bg.inpainted.shape == scene.rgb.shape and bg.layout.source == "estimate+depth"
-    assert len(bg.gaussians) == count_for_height(SIZE) and bg.mesh is not None
+    # Flat walls, floor and ceiling merge (background.merge_levels 1): between a quarter
+    # and all of one Gaussian per direction.
+    assert count_for_height(SIZE) / 4 < len(bg.gaussians) < count_for_height(SIZE) and bg.mesh is not None
     assert delta["camera_height"] == pytest.approx(scene.room.camera_height, abs=0.05)
     assert "inputs" not in delta  # no warnings
 

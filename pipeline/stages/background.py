@@ -133,6 +133,8 @@ def classical(state: PipelineState, ctx: StageContext) -> StageOutput:
         height=min(cfg.gaussian_height, pano.height),
         depth=follow,
         hole=hole if follow is not None else None,
+        merge_levels=cfg.merge_levels,
+        merge_tolerance=cfg.merge_tolerance,
     )
     ctx.report(0.8, "room mesh")
     mesh = room_mesh(layout, inpainted) if cfg.room_mesh else None
