@@ -34,7 +34,7 @@ from pipeline.export import (
     write_ply,
     write_scene_glb,
 )
-from pipeline.export.previews import SceneCaster, mask_iou
+from pipeline.export.previews import RENDER_HEIGHT, SceneCaster, mask_iou
 from pipeline.export.scene_export import file_stems
 from pipeline.export.splats import MIN_DISTANCE, gaussian_count, raise_degree, screen_density
 from pipeline.geometry.camera import PinholeCamera
@@ -503,6 +503,18 @@ def test_mask_iou_of_ground_truth_placements_is_high_and_drops_when_moved(synth,
     moved[0].T[:3, 3] += [1.0, -1.0, 0.3]
     instances = SceneCaster.of(replace(result, objects=moved)).instance_map(inputs.panorama.height)
     assert mask_iou(inputs.instances[0].mask, instances == 0) < 0.5 * result.objects[0].mask_iou
+
+
+def test_one_ray_cast_gives_the_instance_map_and_the_shaded_render(synth):
+    _, result, inputs = synth
+    caster = SceneCaster.of(result)
+    height = inputs.panorama.height
+    for h in (height, 2 * RENDER_HEIGHT):  # one cast; an instance map above the render's height
+        instances, shaded = caster.views(h)
+        assert np.array_equal(instances, caster.instance_map(h))
+        assert shaded is not None and np.array_equal(shaded, caster.render(min(h, RENDER_HEIGHT)))
+        assert (instances >= 0).any()
+    assert caster.views(height, shaded=False)[1] is None
 
 
 def test_previews_show_the_objects_colours_on_their_masks(synth, exported):

@@ -21,6 +21,7 @@ from pipeline.geometry.boxes import oriented_box_of_mesh
 from pipeline.geometry.camera import EquirectCamera
 from pipeline.preview import mask_overlay, palette, topdown
 from pipeline.render.raycast import RayCaster
+from pipeline.render.rays import ray_directions
 from pipeline.scene import ObjectResult, SceneInputs, SceneResult
 
 ROOM_ID = 1 << 20
@@ -56,10 +57,10 @@ class SceneCaster:
         return cls(RayCaster(parts))
 
     def instance_map(self, height: int) -> np.ndarray:
-        """(height, 2 height) int32 id of the surface seen by each pixel-centre ray, -1 for none."""
-        origin, d = EquirectCamera(np.eye(4), height).world_rays(np.float32)
-        d = d.reshape(-1, 3)
-        hits = self.caster.intersect(np.broadcast_to(origin, d.shape), d)
+        """(height, 2 height) int32 id of the surface seen by each pixel-centre ray, -1 for
+        none; the rays of `render` (float32 directions of `ray_directions`), so the two agree."""
+        d = ray_directions(EquirectCamera(np.eye(4), height)).reshape(-1, 3).astype(np.float32)
+        hits = self.caster.intersect(np.zeros_like(d), d)  # the camera at the world origin
         ids = np.full(len(d), -1, np.int32)
         hit = hits.face >= 0
         ids[hit] = self.caster.scene.face_instance[hits.face[hit]]
@@ -67,8 +68,29 @@ class SceneCaster:
 
     def render(self, height: int) -> np.ndarray:
         """(height, 2 height, 3) uint8 shaded panorama of the composed scene."""
-        rgb = self.caster.render(EquirectCamera(np.eye(4), height), background=RENDER_BACKGROUND).rgb
-        return np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8)
+        return self._shaded(height).rgb
+
+    def views(self, height: int, shaded: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """`instance_map(height)` and, with `shaded`, `render(min(height, RENDER_HEIGHT))`:
+        one ray cast for both where the heights agree (a panorama of at most RENDER_HEIGHT
+        rows), since a render traces the same rays and keeps their ids."""
+        render_height = min(height, RENDER_HEIGHT)
+        if not shaded:
+            return self.instance_map(height), None
+        if render_height != height:
+            return self.instance_map(height), self.render(render_height)
+        both = self._shaded(height)
+        return both.instance, both.rgb
+
+    def _shaded(self, height: int) -> _Shaded:
+        r = self.caster.render(EquirectCamera(np.eye(4), height), background=RENDER_BACKGROUND)
+        return _Shaded(np.clip(np.round(r.rgb * 255.0), 0, 255).astype(np.uint8), r.instance)
+
+
+@dataclass(frozen=True)
+class _Shaded:
+    rgb: np.ndarray
+    instance: np.ndarray
 
 
 def mask_iou(mask: np.ndarray, silhouette: np.ndarray) -> float:

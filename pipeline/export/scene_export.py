@@ -55,7 +55,7 @@ from pipeline.errors import Pano3DError
 from pipeline.export.diagnostics import diagnose
 from pipeline.export.glb import check_transform, write_object_glb, write_scene_glb
 from pipeline.export.ply import write_ply
-from pipeline.export.previews import RENDER_HEIGHT, SceneCaster, mask_iou, overlay_image, shown_objects, topdown_image
+from pipeline.export.previews import SceneCaster, mask_iou, overlay_image, shown_objects, topdown_image
 from pipeline.export.splats import empty_gaussians, gaussian_count, gaussians_from_mesh, raise_degree, screen_density
 from pipeline.export.transforms_file import write_transforms
 from pipeline.export.viewpoint import objects_camera
@@ -163,7 +163,7 @@ def export_scene(
         written[path.relative_to(out).as_posix()] = str(path)
 
     caster = SceneCaster.of(result)
-    instances = caster.instance_map(inputs.panorama.height)
+    instances, shaded = caster.views(inputs.panorama.height, shaded=config.previews)
     masks = {i.name: i.mask for i in inputs.instances}
     for k, obj in shown_objects(result):
         if masks.get(obj.name) is not None:
@@ -213,8 +213,8 @@ def export_scene(
 
         if config.previews:
             keep(_save_png(overlay_image(result, inputs, instances), out / "preview" / "overlay.png"))
-            render_height = min(inputs.panorama.height, RENDER_HEIGHT)
-            keep(_save_png(caster.render(render_height), out / "preview" / "render_panorama.png"))
+            assert shaded is not None
+            keep(_save_png(shaded, out / "preview" / "render_panorama.png"))
             keep(_save_png(topdown_image(result), out / "preview" / "topdown.png"))
             if result.background.inpainted is not None:
                 keep(_save_png(result.background.inpainted, out / "preview" / "background.png"))

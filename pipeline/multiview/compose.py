@@ -470,7 +470,7 @@ def views_entry(
 def view_previews(result: SceneResult, runs: list[ViewRun], out: Path) -> dict[str, str]:
     """preview/views/<view>/overlay.png and render_panorama.png of every further view:
     the fused objects seen from that view's camera (objects only, no room)."""
-    from pipeline.export.previews import RENDER_HEIGHT, SceneCaster, overlay_image
+    from pipeline.export.previews import SceneCaster, overlay_image
     from pipeline.export.scene_export import _save_png
 
     written = {}
@@ -479,11 +479,12 @@ def view_previews(result: SceneResult, runs: list[ViewRun], out: Path) -> dict[s
         objects = [replace(o, T=None if o.T is None else inv @ o.T) for o in result.objects]
         seen = SceneResult(objects=objects, background=Background(), camera_height=r.state.camera_height)
         caster = SceneCaster.of(seen)
-        pano = r.state.inputs.panorama
+        instances, shaded = caster.views(r.state.inputs.panorama.height)
+        assert shaded is not None
         folder = out / "preview" / "views" / r.view.name
         for name, image in (
-            ("overlay.png", overlay_image(seen, r.state.inputs, caster.instance_map(pano.height))),
-            ("render_panorama.png", caster.render(min(pano.height, RENDER_HEIGHT))),
+            ("overlay.png", overlay_image(seen, r.state.inputs, instances)),
+            ("render_panorama.png", shaded),
         ):
             path = _save_png(image, folder / name)
             written[path.relative_to(out).as_posix()] = str(path)
