@@ -15,7 +15,7 @@ checkpoint, restored as the same object: each array is stored once. That relies 
 the rule every stage follows: it returns each state field it changes.
 
 Numeric arrays of at least `_PACK_BYTES` are stored losslessly compressed (their byte
-planes, zlib level 1: `_pack_array`); a stage's crops are mostly white and mask,
+planes, zlib level 1 where a sample compresses: `_pack_array`); a stage's crops are mostly white and mask,
 background Gaussians share exponents and high bytes, so the 8-object room's
 checkpoints are less than half the pickled arrays' size, for a fraction of a second.
 """
@@ -59,7 +59,7 @@ STAGE_WEIGHTS: dict[str, float] = {
 #: Stages whose backend is fixed (not chosen by config).
 _FIXED_BACKEND = {"crops": "perspective", "compose": "default", "export": "files"}
 #: Bumped when a checkpoint's content changes meaning.
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
 
 
 class Cancelled(Exception):
@@ -282,20 +282,34 @@ def _earlier_outputs(state: PipelineState, delta: StageOutput) -> dict[int, str]
 _PACK_BYTES = 1 << 16
 
 
-def _pack_array(a: np.ndarray) -> tuple[str, tuple[int, ...], bytes]:
-    """(dtype, shape, zlib of the byte planes) of a numeric array: byte k of every
-    element together (a float's exponent bytes repeat, its low bytes do not), the
-    shuffle that makes zlib worth it on floats."""
+#: A byte plane is stored as it is when zlib makes its sample (SAMPLES chunks of
+#: SAMPLE_BYTES spread over it) no smaller than this share: a float's low mantissa
+#: bytes are noise, which zlib takes as long over as over the rest, to save nothing.
+_SAMPLES, _SAMPLE_BYTES, _INCOMPRESSIBLE = 4, 4096, 0.9
+
+
+def _pack_plane(plane: bytes) -> tuple[bool, bytes]:
+    """(compressed, data) of one byte plane: zlib level 1 unless its sample says noise."""
+    step = max(len(plane) // _SAMPLES, _SAMPLE_BYTES)
+    sample = b"".join(plane[i : i + _SAMPLE_BYTES] for i in range(0, len(plane), step))
+    if len(zlib.compress(sample, 1)) >= _INCOMPRESSIBLE * len(sample):
+        return False, plane
+    return True, zlib.compress(plane, 1)
+
+
+def _pack_array(a: np.ndarray) -> tuple[str, tuple[int, ...], list[tuple[bool, bytes]]]:
+    """(dtype, shape, packed byte planes) of a numeric array: byte k of every element
+    together (a float's exponent bytes repeat, its low bytes do not), the shuffle that
+    makes zlib worth it on floats; each plane `_pack_plane`d."""
     a = np.ascontiguousarray(a)
     planes = a.reshape(-1).view(np.uint8).reshape(-1, a.itemsize).T
-    return a.dtype.str, a.shape, zlib.compress(planes.tobytes(), 1)
+    return a.dtype.str, a.shape, [_pack_plane(p.tobytes()) for p in planes]
 
 
-def _unpack_array(dtype: str, shape: tuple[int, ...], data: bytes) -> np.ndarray:
+def _unpack_array(dtype: str, shape: tuple[int, ...], planes: list[tuple[bool, bytes]]) -> np.ndarray:
     """The array `_pack_array` stored, bit for bit (C order, writeable)."""
-    itemsize = np.dtype(dtype).itemsize
-    planes = np.frombuffer(zlib.decompress(data), np.uint8).reshape(itemsize, -1)
-    return np.array(planes.T, order="C").view(dtype).reshape(shape)  # a copy: frombuffer's is read-only
+    stacked = np.stack([np.frombuffer(zlib.decompress(d) if packed else d, np.uint8) for packed, d in planes])
+    return np.array(stacked.T, order="C").view(dtype).reshape(shape)  # a copy: frombuffer's is read-only
 
 
 class _Pickler(pickle.Pickler):
