@@ -270,8 +270,8 @@ class BackgroundConfig(_Section):
         ge=0,
         le=3,
         description="flat background regions (one surface, one colour) get one Gaussian per 4^k directions, k up "
-        "to this (0: one per direction everywhere; 1: 0.46 of the Gaussians on the 8-object room of "
-        "docs/benchmarks.md, issue 23, re-rendered panoramas 40.6 dB from those of 0)",
+        "to this (0: one per direction everywhere; 1: 0.47-0.56 of the Gaussians on the rooms of "
+        "docs/benchmarks.md, issue 23, their panoramas re-rendered 40-46 dB from those of 0)",
     )
     merge_tolerance: float = Field(
         0.06,
