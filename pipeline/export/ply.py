@@ -52,18 +52,25 @@ def gaussian_rows(g: Gaussians) -> np.ndarray:
     n = len(g)
     k = np.asarray(g.sh_rest).shape[1]
     rest = np.asarray(g.sh_rest).transpose(0, 2, 1).reshape(n, 3 * k)  # (N, K, 3) -> channel-major (N, 3K)
-    return np.concatenate(
-        [
-            np.asarray(g.means).reshape(n, 3),
-            np.zeros((n, 3)),
-            np.asarray(g.sh_dc).reshape(n, 3),
-            rest,
-            np.asarray(g.opacity_logits).reshape(n, 1),
-            np.asarray(g.log_scales).reshape(n, 3),
-            np.asarray(g.quats).reshape(n, 4),
-        ],
-        axis=1,
-    ).astype("<f4")
+    parts = [
+        np.asarray(g.means).reshape(n, 3),
+        None,  # nx ny nz: zeros
+        np.asarray(g.sh_dc).reshape(n, 3),
+        rest,
+        np.asarray(g.opacity_logits).reshape(n, 1),
+        np.asarray(g.log_scales).reshape(n, 3),
+        np.asarray(g.quats).reshape(n, 4),
+    ]
+    # Filled column by column: each part cast straight to float32 (as a float64
+    # concatenation cast afterwards would round it), without that float64 copy.
+    rows = np.zeros((n, 17 + 3 * k), "<f4")
+    start = 0
+    for part in parts:
+        width = 3 if part is None else part.shape[1]
+        if part is not None:
+            rows[:, start : start + width] = part
+        start += width
+    return rows
 
 
 def to_axes(g: Gaussians, axes: str) -> Gaussians:
