@@ -80,6 +80,22 @@ def test_register_bearings_with_noise_and_outliers():
     assert reg.tilt_deg < 1.0 and not reg.warnings
 
 
+def test_an_unknown_second_height_follows_from_the_level_pose():
+    """Only h0 given: view 1's height is h0 + the pose's z, not assumed equal to h0 (which
+    would scale the baseline and the floor view 1 sees by the wrong factor)."""
+    rng = np.random.default_rng(11)
+    h0, h1 = 1.62, 1.41
+    R = yaw_rotation(-0.7)
+    c = np.array([1.3, 1.1, h1 - h0])
+    b0, b1 = _bearings(_room_points(rng, 600, h0), R, c)
+    b1 = b1 + rng.normal(0, math.radians(0.03), b1.shape)
+    b1 /= np.linalg.norm(b1, axis=1, keepdims=True)
+    reg = register_bearings(b0, b1, h0, None, width=1024)
+    assert np.linalg.norm(reg.c2w[:3, 3] - c) < 0.02
+    assert h0 + reg.c2w[2, 3] == pytest.approx(h1, abs=0.01)
+    assert reg.floor_points >= 100
+
+
 def test_unrelated_views_are_refused_with_how_to_give_poses():
     rng = np.random.default_rng(3)
     b0, b1 = rng.normal(size=(300, 3)), rng.normal(size=(300, 3))

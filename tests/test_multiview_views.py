@@ -13,6 +13,7 @@ import pytest
 from pipeline.cli import main
 from pipeline.config import PipelineConfig
 from pipeline.io import load_scene_folder
+from pipeline.multiview.compose import shared_heights
 from pipeline.multiview.views import load_poses, scan_views, view_height
 
 
@@ -58,3 +59,29 @@ def test_views_without_poses_are_registered(pair, tmp_path):
     report = reports["view_1"]
     assert report["inliers"] >= 40 and 0 < report["confidence"] <= 1
     assert report["scale_source"] in ("floor-sweep", "floor-points")
+
+
+def test_registered_poses_and_measured_heights_share_one_scale(pair, tmp_path):
+    """No height known to registration (no gt.json, no depth): it assumes the default for
+    the reference and derives the other view's from the pose; the measured heights then
+    scale poses and heights together, keeping the two views' height difference."""
+    scene = tmp_path / "scene"
+    shutil.copytree(pair, scene)
+    for name in ("poses.json", "gt.json"):
+        (scene / name).unlink()
+    shutil.rmtree(scene / "depth")
+    gt = json.loads((pair / "gt.json").read_text())
+    true_h = {"view_0": gt["camera_height"], "view_1": gt["views"]["view_1"]["camera_height"]}
+    assert abs(true_h["view_1"] - true_h["view_0"]) > 0.05  # the pair's cameras stand at different heights
+    folder = scan_views(scene)
+    config = PipelineConfig()
+    poses, reports = load_poses(folder, config)
+    # measured heights off by a common 4 %, as a floor prior's can be: the scene's one scale follows them
+    found = {n: 1.04 * h for n, h in true_h.items()}
+    heights, scaled = shared_heights(folder, poses, True, found, config)
+    assert heights["view_1"] - heights["view_0"] == pytest.approx(
+        1.04 * (true_h["view_1"] - true_h["view_0"]), abs=0.01
+    )
+    assert scaled["view_1"][2, 3] == pytest.approx(heights["view_1"] - heights["view_0"])
+    true = np.asarray(json.loads((pair / "poses.json").read_text())["view_1"])
+    assert np.linalg.norm(scaled["view_1"][:3, 3] - 1.04 * true[:3, 3]) < 0.05

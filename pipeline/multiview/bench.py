@@ -11,9 +11,11 @@ unchanged), a run of the view alone with `floor-prior` (the fused runs share the
 views' measured heights, `compose.shared_heights`; alone, a view has only its own).
 "better single" is, per scene, the view with the higher IoU-B. With `floor-prior`
 no height is known: gt.json's are hidden and the depth files left out, so
-registration assumes `default_camera_height` and its scale comes from the heights
-the depth stages measure. Every score is `pipeline.eval.benchmark.score` against gt.json (world = view
-0's frame). A method or a registration that fails is recorded with its message.
+registration assumes `default_camera_height` for view 0 and derives the others' from
+their registered z (level cameras), and the scale of poses and heights together
+comes from the heights the depth stages measure. Every score is
+`pipeline.eval.benchmark.score` against gt.json (world = view 0's frame). A method or
+a registration that fails is recorded with its message.
 """
 
 from __future__ import annotations

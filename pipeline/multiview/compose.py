@@ -186,9 +186,12 @@ def shared_heights(
     poses fix the height differences (a level camera's z): one reference height, the
     mean of (height - z) over the views, gives every view's, and their metric baselines
     correct its scale where the floor between the views shows enough (`floor_scale`). Registered poses are metric
-    in the heights registration assumed (`view_height`): they are scaled by the measured
-    heights' mean over the assumed ones (1 when every height is known), and their z set
-    to the difference of the heights. Known heights (config, gt.json) stay as they are.
+    in the heights registration assumed (`load_poses`: the reference's `view_height`, else
+    `default_camera_height`; a further view's own where known, else the reference's plus
+    its registered z): they are scaled by the measured heights' mean over the assumed ones
+    (1 when every height is known), and their z set to the difference of the heights, so
+    that one scale holds for the poses and every view's floor. Known heights (config,
+    gt.json) stay as they are.
     """
     from pipeline.io.panorama import read_panorama
     from pipeline.multiview.views import view_height
@@ -202,10 +205,14 @@ def shared_heights(
         h0 = float(np.mean([measured[n] - z[n] for n in folder.names]))
         h0 *= floor_scale(folder, poses, {n: h0 + z[n] for n in folder.names}, config)
         return {n: known.get(n, h0 + z[n]) for n in folder.names}, poses
-    assumed = {}
+    assumed: dict[str, float] = {}
     for v in folder.views:
         shape = read_panorama(v.panorama, aspect_tolerance=config.inputs.aspect_tolerance)[0].rgb.shape[:2]
-        assumed[v.name] = view_height(v, shape, config)
+        h = view_height(v, shape, config)
+        if h is None:  # as registration took it: the reference's the default, a further view's from its z
+            ref = assumed.get(folder.names[0])
+            h = config.default_camera_height if ref is None else ref + float(poses[v.name][2, 3])
+        assumed[v.name] = h
     k = float(np.mean([measured[n] for n in folder.names]) / np.mean([assumed[n] for n in folder.names]))
     heights = {n: known.get(n, assumed[n] * k) for n in folder.names}
     scaled = {}

@@ -16,7 +16,11 @@
    lengths l0, l1 below both cameras satisfies s l0 (-b0z) = h0 and s l1 (-b1z) = h1
    (h the camera heights above the floor). Points on furniture at height p give
    s h / (h - p) > s, so the scale is the lowest well-populated mode of the per-point
-   scales (the floor is the lowest surface), refined as their median.
+   scales (the floor is the lowest surface), refined as their median. Where view 1's
+   height is not known it is not assumed: both cameras are level, so it follows from
+   the pose, h1 = h0 + s cz (c the unit baseline), and the one height h0 sets the scale
+   of everything (a wrong h1 would tilt the floor the two views agree on and put view
+   1's camera at the wrong z).
 
 All poses are camera-to-world in view 0's frame (conventions sections 1 and 7).
 """
@@ -132,19 +136,24 @@ def refine_upright(yaw: float, c: np.ndarray, b0: np.ndarray, b1: np.ndarray, sc
 
 
 def floor_scale(
-    R: np.ndarray, c: np.ndarray, b0: np.ndarray, b1: np.ndarray, h0: float, h1: float
+    R: np.ndarray, c: np.ndarray, b0: np.ndarray, b1: np.ndarray, h0: float, h1: float | None
 ) -> tuple[float | None, int]:
     """Metric length of the unit baseline c (3,) from floor points among the inlier
-    matches b0, b1 (N, 3); h0, h1 camera heights (m). Returns (scale or None, points)."""
+    matches b0, b1 (N, 3); h0, h1 camera heights (m), h1 None: h0 + s cz (module
+    docstring, 5). Returns (scale or None, points)."""
     l0, l1 = triangulate(R, c, b0, b1)
     r1 = b1 @ R.T
     lim = math.sin(math.radians(FLOOR_LAT_DEG))
     parallax = np.arccos(np.clip(np.einsum("ij,ij->i", b0, r1), -1.0, 1.0))
+    below1 = l1 * -r1[:, 2]  # the floor's depth below camera 1 per unit baseline
+    if h1 is None:  # s below1 = h0 + s cz
+        below1, h1 = below1 - c[2], h0
     ok = (l0 > 0) & (l1 > 0) & (b0[:, 2] < lim) & (r1[:, 2] < lim) & (parallax > math.radians(MIN_PARALLAX_DEG))
+    ok &= below1 > 0
     if not ok.any():
         return None, 0
     ls0 = np.log(h0 / (l0[ok] * -b0[ok, 2]))
-    ls1 = np.log(h1 / (l1[ok] * -r1[ok, 2]))
+    ls1 = np.log(h1 / below1[ok])
     agree = np.abs(ls0 - ls1) < SCALE_AGREEMENT
     ls = np.sort(0.5 * (ls0 + ls1)[agree])
     if len(ls) == 0:
@@ -202,7 +211,7 @@ def _metric(
     b0: np.ndarray,
     b1: np.ndarray,
     h0: float,
-    h1: float,
+    h1: float | None,
     cfg: RegistrationConfig,
     names,
     matches: int,
@@ -258,7 +267,7 @@ def register_bearings(
     b0: np.ndarray,
     b1: np.ndarray,
     h0: float,
-    h1: float,
+    h1: float | None,
     width: int,
     config: RegistrationConfig | None = None,
     names: tuple[str, str] = ("view_0", "view_1"),
@@ -266,8 +275,8 @@ def register_bearings(
 ) -> Registration:
     """Upright metric relative pose from matched bearings b0, b1 (M, 3) of two level
     panoramas of `width` pixels (sets the inlier bound) whose cameras stand h0, h1 m
-    above the floor. Raises Pano3DError (saying how to give poses.json) when the
-    matches do not determine it."""
+    above the floor (h1 None: unknown, it follows from the pose). Raises Pano3DError
+    (saying how to give poses.json) when the matches do not determine it."""
     cfg = config or RegistrationConfig()
     thr = cfg.threshold_px * 2.0 * math.pi / width
     rng = np.random.default_rng(seed)
@@ -279,13 +288,14 @@ def register_pair(
     rgb0: np.ndarray,
     rgb1: np.ndarray,
     h0: float,
-    h1: float,
+    h1: float | None,
     config: RegistrationConfig | None = None,
     names: tuple[str, str] = ("view_0", "view_1"),
     seed: int = 0,
 ) -> Registration:
     """View 1's pose in view 0's frame from two level (H, 2H, 3) uint8 panoramas of one
-    room (same size or not), their cameras h0, h1 m above the floor: unguided matches
+    room (same size or not), their cameras h0, h1 m above the floor (h1 None: unknown,
+    h0 + the pose's z, module docstring 5): unguided matches
     give a first pose, matches guided by it (`guided_matches`, twice the inlier bound)
     the final one; the floor sweep (`sweep_scale`, near the matched floor points' scale
     when there are enough) its scale, the floor points' where the sweep finds too little."""

@@ -73,21 +73,29 @@ def sweep_scale(
     R: np.ndarray,
     c: np.ndarray,
     h0: float,
-    h1: float,
+    h1: float | None,
     s_range: tuple[float, float] = (0.2, 12.0),
 ) -> tuple[float, float]:
     """Baseline length (m) of the level pose (R (3, 3), unit c (3,)) of view 1 in view 0's
-    frame from two (H, 2H, 3) uint8 panoramas, cameras h0, h1 m above the floor; and the
-    best correlation (in [-1, 1], the sweep's evidence)."""
+    frame from two (H, 2H, 3) uint8 panoramas, cameras h0, h1 m above the floor (h1 None:
+    not known, h0 + s cz for each s, both cameras being level); and the best correlation
+    (in [-1, 1], the sweep's evidence)."""
     hp0, hp1 = _high_pass(rgb0), _high_pass(rgb1)
     d0, v0 = _samples(hp0)
     d1, v1 = _samples(hp1)
     X0 = d0 * (h0 / -d0[:, 2])[:, None]  # view 0's floor, view 0's frame
-    X1 = (d1 * (h1 / -d1[:, 2])[:, None]) @ R.T  # view 1's floor, view 0's axes, from camera 1
+
+    def floor1(h: float) -> np.ndarray:  # view 1's floor, view 0's axes, from camera 1
+        return (d1 * (h / -d1[:, 2])[:, None]) @ R.T
+
+    X1 = None if h1 is None else floor1(h1)
 
     def score(s: float) -> float:
+        h = h0 + s * float(c[2])
+        if X1 is None and h <= 0:  # camera 1 at or below the floor
+            return -2.0
         to1 = (X0 - s * c) @ R  # view 0's floor points in view 1's frame
-        to0 = X1 + s * c
+        to0 = (floor1(h) if X1 is None else X1) + s * c
         return _corr(v0, _sample(hp1, to1)) + _corr(v1, _sample(hp0, to0))
 
     coarse = np.exp(np.arange(math.log(s_range[0]), math.log(s_range[1]), COARSE_STEP))

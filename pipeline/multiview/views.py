@@ -9,8 +9,9 @@ each further view is registered to the first from the images
 (`pipeline.multiview.register.register_pair`). Camera heights per view, as the
 single-view depth stage finds them: the config's `camera_height`, else gt.json's
 (`views.<view>.camera_height`, or `camera_height` for the first view), else measured on
-the view's depth (the floor around the nadir, off its masks), else
-`default_camera_height`. Nothing is decoded until `load_poses`.
+the view's depth (the floor around the nadir, off its masks). Registration assumes
+`default_camera_height` for a reference view without one, and derives a further view's
+from its pose (`register_pair`: both cameras level). Nothing is decoded until `load_poses`.
 """
 
 from __future__ import annotations
@@ -116,8 +117,9 @@ def scan_views(path: str | Path) -> MultiViewFolder:
     return folder
 
 
-def view_height(view: ViewFiles, rgb_shape: tuple[int, int], config: PipelineConfig) -> float:
-    """The camera height of one view (metres; see the module's docstring for the order)."""
+def view_height(view: ViewFiles, rgb_shape: tuple[int, int], config: PipelineConfig) -> float | None:
+    """The camera height of one view (metres; see the module's docstring for the order),
+    None where nothing tells it."""
     known = config.camera_height or view.camera_height
     if known:
         return float(known)
@@ -134,7 +136,7 @@ def view_height(view: ViewFiles, rgb_shape: tuple[int, int], config: PipelineCon
         h = camera_height_from_depth(depth, np.full(1, np.radians(NADIR_LAT_DEG)), occupied)
         if h is not None and 0.3 < h < 5.0:
             return float(h)
-    return float(config.default_camera_height)
+    return None
 
 
 def load_poses(
@@ -152,7 +154,7 @@ def load_poses(
         ref = np.linalg.inv(folder.poses[names[0]])
         return {n: ref @ folder.poses[n] for n in names}, {}
     rgb0 = read_panorama(folder.views[0].panorama, aspect_tolerance=config.inputs.aspect_tolerance)[0].rgb
-    h0 = view_height(folder.views[0], rgb0.shape[:2], config)
+    h0 = view_height(folder.views[0], rgb0.shape[:2], config) or config.default_camera_height
     poses, reports = {names[0]: np.eye(4)}, {}
     for v in folder.views[1:]:
         rgb = read_panorama(v.panorama, aspect_tolerance=config.inputs.aspect_tolerance)[0].rgb
