@@ -164,3 +164,45 @@ def test_one_room_from_two_views():
     apart[0, 3] = 10.0
     _, warnings = merge_backgrounds([runs[0], _run("b", apart, square, points)], PipelineConfig())
     assert warnings and "do not overlap" in warnings[0]
+
+
+def test_fused_physics_sees_the_layouts_the_views_physics_saw(tmp_path):
+    """With measured depth a view's physics runs without a room layout (only the
+    background stage, after it, builds one): the fused physics must too, or the merged
+    room's walls move objects the views placed on measured surfaces (scene_0003 of
+    `pano3d bench --views 2 --synth-seed 0`, here at 128 px: a mirror hung on the merged
+    room's wall and shrunk to its label's depth bound, IoU-B 0.94 -> 0.43 at 512 px)."""
+    pair = tmp_path / "room"
+    assert main(["synth", "--seed", "2613022947", "--size", "128", "--views", "2", "--out", str(pair)]) == 0
+    import copy
+    from dataclasses import replace
+
+    from pipeline import registry
+    from pipeline.config import load_config
+    from pipeline.multiview.compose import compose_views, merge_layouts
+    from pipeline.scene import Background
+    from pipeline.stages.base import StageContext
+
+    config = load_config(None, ["depth.backend=gt", "generate.backend=oracle"])
+    fused, runs = compose_views(pair, config, tmp_path / "work", until="physics")
+    assert all(r.physics_layout is None and r.state.background.layout is not None for r in runs)
+
+    def physics(layout):
+        objects = {}
+        for o in fused.objects:
+            o = copy.deepcopy(o)
+            fuse = [s for s in o.history if s.stage == "fuse"]
+            if fuse:
+                o.T = fuse[-1].T
+            objects[o.name] = o
+        state = replace(runs[0].state, objects=objects, background=Background(layout=layout))
+        ctx = StageContext("physics", config, tmp_path, tmp_path, lambda *a: None, lambda: None)
+        registry.get("physics", config.physics.backend).load()(state, ctx)
+        return {n: o.T for n, o in state.objects.items() if o.T is not None}
+
+    got = {o.name: o.T for o in fused.objects if o.T is not None}
+    without = physics(None)
+    assert got.keys() == without.keys() and all(np.array_equal(got[n], without[n]) for n in got)
+    room, _ = merge_layouts([r.state.background.layout for r in runs], [r.pose for r in runs])
+    with_room = physics(room)
+    assert any(not np.allclose(got[n], with_room[n], atol=1e-4) for n in got)  # the room would have moved some
