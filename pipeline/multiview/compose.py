@@ -34,9 +34,7 @@
    nearest camera to it (nearer view wins; occlusion by the room is not tested); the
    reference view's inpainted panorama, and the room mesh of the merged layout
    textured with it.
-5. Physics, compose and export on the fused state (physics with the merge of the
-   layouts the views' own physics saw, `ViewRun.physics_layout`: none with measured
-   depth, the depth stage's with the floor prior), with transforms.json's `views`
+5. Physics, compose and export on the fused state, with transforms.json's `views`
    (`views_entry`) and each further view's previews in preview/views/<view>/ (the
    reference view's are preview/'s own).
 
@@ -66,15 +64,13 @@ PER_VIEW_UNTIL = "background"
 
 @dataclass
 class ViewRun:
-    """One view's single-view run: its files, pose (c2w in the reference frame), inputs,
-    the state after `PER_VIEW_UNTIL` and the room layout its physics stage saw (the
-    depth stage's, None where the room is built only by the background stage)."""
+    """One view's single-view run: its files, pose (c2w in the reference frame), inputs
+    and the state after `PER_VIEW_UNTIL`."""
 
     view: ViewFiles
     pose: np.ndarray
     inputs: SceneInputs
     state: PipelineState
-    physics_layout: Layout | None = None
 
 
 def read_view_boxes(folder: MultiViewFolder) -> dict[str, dict]:
@@ -398,34 +394,32 @@ def _polygon_in(layout: Layout | None, pose: np.ndarray):
     return poly if not poly.is_empty else None
 
 
-def merge_layouts(layouts: list[Layout | None], poses: list[np.ndarray]) -> tuple[Layout | None, list[str]]:
-    """The union of the views' floor polygons in the reference frame (the reference
-    view's layout, the first, with that polygon; its own alone, with a warning, when they
-    do not overlap) and any warnings."""
+def merge_backgrounds(runs: list[ViewRun], config: PipelineConfig) -> tuple[Background, list[str]]:
+    """The one room of the views (module docstring, 4) and any warnings."""
     from shapely.geometry import Polygon
     from shapely.geometry.polygon import orient
     from shapely.ops import unary_union
 
-    layout = layouts[0]
-    polys = [p for L, pose in zip(layouts, poses) if (p := _polygon_in(L, pose)) is not None]
-    if layout is None or len(polys) < 2:
-        return layout, []
-    union = unary_union(polys)
-    if not isinstance(union, Polygon):
-        return layout, ["the views' floor polygons do not overlap (check the poses): the room is the reference view's"]
-    shape = orient(union.simplify(0.01), sign=1.0)
-    sources = "+".join(dict.fromkeys(L.source for L in layouts if L is not None))
-    return replace(layout, polygon=np.asarray(shape.exterior.coords)[:-1], source=f"merged:{sources}"), []
-
-
-def merge_backgrounds(runs: list[ViewRun], config: PipelineConfig) -> tuple[Background, list[str]]:
-    """The one room of the views (module docstring, 4) and any warnings."""
     from pipeline.background.room_mesh import room_mesh
     from pipeline.export.scene_export import merge_gaussians
     from pipeline.geometry.gaussians import transform_gaussians
 
+    warnings: list[str] = []
     ref = runs[0].state.background
-    layout, warnings = merge_layouts([r.state.background.layout for r in runs], [r.pose for r in runs])
+    layout = ref.layout
+    polys = [p for r in runs if (p := _polygon_in(r.state.background.layout, r.pose)) is not None]
+    if layout is not None and len(polys) > 1:
+        union = unary_union(polys)
+        if isinstance(union, Polygon):
+            shape = orient(union.simplify(0.01), sign=1.0)
+            sources = "+".join(
+                dict.fromkeys(r.state.background.layout.source for r in runs if r.state.background.layout)
+            )
+            layout = replace(layout, polygon=np.asarray(shape.exterior.coords)[:-1], source=f"merged:{sources}")
+        else:
+            warnings.append(
+                "the views' floor polygons do not overlap (check the poses): the room is the reference view's"
+            )
     centres = np.stack([r.pose[:3, 3] for r in runs])
     parts = []
     for k, r in enumerate(runs):
@@ -588,9 +582,7 @@ def compose_views(
             for name, o in owners.items()
             if o != k and name in states[k].crops
         }
-        # The layout this view's physics saw (the background stage, after it, may build one).
-        physics_layout = run(k, "physics").background.layout
-        runs.append(ViewRun(view, poses[view.name], inputs[view.name], run(k, PER_VIEW_UNTIL), physics_layout))
+        runs.append(ViewRun(view, poses[view.name], inputs[view.name], run(k, PER_VIEW_UNTIL)))
 
     def emit(stage: str, status, fraction: float, message: str = "", index=None, total=None) -> None:
         if progress is not None:
@@ -635,13 +627,7 @@ def compose_views(
     )
     state = replace(ref, inputs=ref_inputs, objects=objects, background=background, result=None, outputs={})
     stages = ("physics",) if until == "physics" else ("physics", "compose", "export")
-    # The fused physics constrains the objects as each view's did: with the merge of the
-    # layouts those saw, not one that only the background stage built (with measured depth
-    # no layout bounds a view's physics; the merged room's walls and the labels' size
-    # bounds would move objects the views placed on measured surfaces).
-    physics_layout, _ = merge_layouts([r.physics_layout for r in runs], [r.pose for r in runs])
     for k, stage in enumerate(stages):
-        state.background = replace(background, layout=physics_layout) if stage == "physics" else background
         ctx = context(stage, 0.5 + 0.5 * k / len(stages), 0.5 + 0.5 * (k + 1) / len(stages))
         delta = registry.get(stage, pipeline.backend_name(stage)).load()(state, ctx) or {}
         for key, value in delta.items():
