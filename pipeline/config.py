@@ -211,8 +211,8 @@ class AlignConfig(_Section):
     opt_iterations: int = Field(40, ge=1, le=2000, description="opt: the baseline's fixed Adam budget")
     init: Literal["grid", "a-vggt"] = Field(
         "grid",
-        description="render-compare: hypotheses from the uniform yaw grid (yaws), or a-vggt: the A-VGGT "
-        "prediction and the boxes at its yaw and the opposite one replace that grid",
+        description="render-compare: hypotheses from the uniform yaw grid (yaws), or a-vggt: also the A-VGGT "
+        "prediction, the boxes at its yaw and the opposite one, and its translation and scale at every yaw",
     )
     avggt_weights: str | None = Field(
         None,

@@ -94,7 +94,7 @@ def test_without_a_checkpoint_the_backend_says_what_is_missing(tmp_path):
         model_for(tmp_path / "absent.safetensors", "cpu")
 
 
-def test_render_compare_with_a_vggt_init_starts_from_the_prediction_instead_of_the_yaw_grid(tmp_path, checkpoint):
+def test_render_compare_with_a_vggt_init_adds_the_prediction_at_every_yaw_to_the_grid(tmp_path, checkpoint):
     from pipeline.io import load_inputs
     from pipeline.runner import Pipeline
 
@@ -108,14 +108,32 @@ def test_render_compare_with_a_vggt_init_starts_from_the_prediction_instead_of_t
         state, _ = Pipeline(cfg).run_stages(inputs, tmp_path / "work" / "-".join(overrides), until="align")
         return state
 
+    from pipeline.stages.align import hint_yaws
+
     grid, learned = run("align.init=grid"), run("align.init=a-vggt")
     for name, obj in learned.objects.items():
         assert obj.status == "placed" and np.isfinite(obj.T).all()
         seen = {s.stage: s for s in obj.history}["align"].score["hypotheses"]
         in_grid = {s.stage: s for s in grid.objects[name].history}["align"].score["hypotheses"]
-        # The 8 uniform yaws (one box each, measured depth) give way to the prediction
-        # and the boxes at its yaw and the opposite one.
-        assert in_grid - seen == 8 - 3, (in_grid, seen)
+        hints = len(hint_yaws(obj, learned.crops[name]))
+        # The grid's hypotheses stay; the prediction joins them, with the boxes at its
+        # yaw and the opposite one (measured depth: one box each) and its translation
+        # and scale at the opposite yaw, the hints' and the 8 uniform ones.
+        assert seen - in_grid == 1 + 2 + (1 + hints + 8), (in_grid, seen, hints)
+
+
+def test_turned_keeps_a_predictions_translation_and_scale_at_each_yaw():
+    from pipeline.align.hypotheses import turned
+    from pipeline.geometry.transforms import affine_from_rts, decompose_affine, yaw_matrix, yaw_of
+
+    T = affine_from_rts(yaw_matrix(0.3), np.array([1.0, -2.0, 0.5]), np.array([0.5, 2.0, 1.2]))
+    yaws = [0.0, 1.0, math.pi]
+    out = turned(T, yaws)
+    assert len(out) == len(yaws)
+    for U, y in zip(out, yaws, strict=True):
+        R, t, s = decompose_affine(U)
+        assert np.allclose(t, [1.0, -2.0, 0.5]) and np.allclose(s, [0.5, 2.0, 1.2])
+        assert math.remainder(yaw_of(R) - y, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
 
 
 def test_the_shipped_checkpoint_is_committed_and_loads_through_the_backend():

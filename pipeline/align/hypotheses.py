@@ -12,11 +12,12 @@ bottom.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import trimesh
 
-from pipeline.geometry import affine_from_rts, yaw_matrix
+from pipeline.geometry import affine_from_rts, decompose_affine, yaw_matrix
 
 #: Robust extent of the visible points: these percentiles, not min / max (edge outliers).
 LO_PCT, HI_PCT = 2.0, 98.0
@@ -62,3 +63,11 @@ def box_placement(
     if bottom_z is not None:
         c[2] = bottom_z + L[2] / 2
     return affine_from_rts(R, R @ c, scale)
+
+
+def turned(T: np.ndarray, yaws: Sequence[float]) -> list[np.ndarray]:
+    """(4, 4) placements with T's translation and per-axis scale at each of `yaws`: a
+    prediction whose position and size are usable but whose heading is not (A-VGGT's,
+    docs/avggt.md) put on every yaw hypothesis."""
+    _, t, s = decompose_affine(T)
+    return [affine_from_rts(yaw_matrix(y), t, s) for y in yaws]

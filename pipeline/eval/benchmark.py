@@ -44,13 +44,22 @@ BUILTIN_METHODS: dict[str, list[str]] = {
     "render-compare": ["align.backend=render-compare", "refine.backend=none"],
     "render-compare+c2f": ["align.backend=render-compare", "refine.backend=render-compare-step"],
     # Alignment-VGGT (issue 21; the shipped checkpoint unless align.avggt_weights says otherwise):
-    # feed-forward alone, with the paper's C2F, and as render-compare's hypotheses.
+    # feed-forward alone, with the paper's C2F, and as render-compare's hypotheses, on the
+    # default budget and on the small one its placements allow (one hypothesis refined, 8
+    # Adam steps, no C2F: docs/benchmarks.md, "Alignment-VGGT rows of Table 1").
     "a-vggt": ["align.backend=a-vggt", "refine.backend=none"],
     "a-vggt+c2f": ["align.backend=a-vggt", "refine.backend=render-compare-step"],
     "render-compare+c2f/a-vggt-init": [
         "align.backend=render-compare",
         "align.init=a-vggt",
         "refine.backend=render-compare-step",
+    ],
+    "render-compare/a-vggt-init": [
+        "align.backend=render-compare",
+        "align.init=a-vggt",
+        "align.keep=1",
+        "align.iterations=8",
+        "refine.backend=none",
     ],
     PSEUDO: [],
 }

@@ -114,11 +114,14 @@ def hint_yaws(obj: ObjectResult, crop: CropView) -> list[float]:
 
 def render_compare(state: PipelineState, ctx: StageContext) -> StageOutput:
     """With `align.init=a-vggt`, A-VGGT's prediction (through the registry's spec
-    `pipeline.backends.AVGGT_PREDICT`) and the boxes at its yaw and the opposite one (a
-    front / back confusion is the likeliest error of a learned pose) replace the uniform
-    yaw grid; the generator's hints stay."""
+    `pipeline.backends.AVGGT_PREDICT`) joins the hypotheses, with the boxes at its yaw and
+    the opposite one (a front / back confusion is the likeliest error of a learned pose),
+    and its translation and scale at every yaw (its own, the opposite, the hints' and the
+    grid's, `hypotheses.turned`): the shipped model places and sizes objects usably but
+    did not learn their heading (docs/avggt.md), so the yaw grid stays."""
     from pipeline import registry
     from pipeline.align.fit import Steps
+    from pipeline.align.hypotheses import turned, uniform_yaws
     from pipeline.align.placement import per_object_top_k
     from pipeline.align.render_compare import RenderCompareSettings, align_render_compare
     from pipeline.backends import AVGGT_PREDICT
@@ -135,7 +138,7 @@ def render_compare(state: PipelineState, ctx: StageContext) -> StageOutput:
     predict = registry.import_attr(AVGGT_PREDICT) if learned else None
     settings = RenderCompareSettings(
         samples=cfg.samples,
-        yaws=0 if learned else cfg.yaws,
+        yaws=cfg.yaws,
         keep=cfg.keep,
         steps=Steps(iterations=cfg.iterations, bound_size=True),
     )
@@ -149,7 +152,7 @@ def render_compare(state: PipelineState, ctx: StageContext) -> StageOutput:
         if predict is not None:
             T_pred = predict(crop, mesh, cfg, str(ctx.device))
             yaw = yaw_of(T_pred[:3, :3] / np.linalg.norm(T_pred[:3, :3], axis=0))
-            given.append(T_pred)
+            given += [T_pred, *turned(T_pred, [yaw + np.pi, *yaws, *uniform_yaws(cfg.yaws)])]
             yaws += [yaw, yaw + np.pi]
         T, scores = align_render_compare(mesh, target, yaws, given, cfg.upright, settings, ctx.config.seed)
         obj.mask_iou = scores["mask_iou"]
