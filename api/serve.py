@@ -221,5 +221,22 @@ def serve(
             embedded.stop()
         if supervisor is not None:
             supervisor.close()
+        if api_workers > 1:
+            stop_resource_tracker()
         (data_dir / STATUS_FILE).unlink(missing_ok=True)
     return 0
+
+
+def stop_resource_tracker() -> None:
+    """Stop multiprocessing's resource tracker and wait for it. Spawning the API processes
+    (uvicorn's Multiprocess) starts it as a child of this process, and on its own it only
+    exits after noticing that this one has: `pano3d serve` would return with a child still
+    running, which a supervisor (systemd, docker) may count as a process left behind. The
+    tracker has no public stop; its private `_stop` closes the pipe and reaps it, and is
+    skipped where a Python lacks it."""
+    from multiprocessing import resource_tracker
+
+    tracker = getattr(resource_tracker, "_resource_tracker", None)
+    stop_tracker = getattr(tracker, "_stop", None)
+    if stop_tracker is not None:
+        stop_tracker()
