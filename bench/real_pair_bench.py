@@ -31,7 +31,6 @@ import shutil
 import sys
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +38,6 @@ import numpy as np
 from pipeline.config import PipelineConfig
 from pipeline.eval.benchmark import write_doc_section
 from pipeline.export.previews import SceneCaster, mask_iou
-from pipeline.scene import Background, SceneResult
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -69,12 +67,13 @@ def make_pair(panoramas: Path, folder: Path) -> dict[str, dict]:
 def silhouette_ious(objects, masks: dict[str, np.ndarray], pose_inv: np.ndarray, camera_height: float) -> dict:
     """{name: IoU} of each placed object's visible silhouette from a camera whose
     world-to-camera transform is pose_inv (4 x 4) with its view's (H, W) bool masks."""
-    moved = [replace(o, T=None if o.T is None else pose_inv @ o.T) for o in objects]
-    seen = SceneResult(objects=moved, background=Background(), camera_height=camera_height)
+    from pipeline.multiview.compose import seen_from
+
+    seen = seen_from(objects, pose_inv, camera_height)
     height = next(iter(masks.values())).shape[0]
     instances = SceneCaster.of(seen).instance_map(height)
     out = {}
-    for k, o in enumerate(moved):
+    for k, o in enumerate(seen.objects):
         if o.status == "placed" and o.name in masks:
             out[o.name] = mask_iou(masks[o.name], instances == k)
     return out

@@ -457,6 +457,13 @@ def views_entry(
     }
 
 
+def seen_from(objects: list[ObjectResult], world_to_view: np.ndarray, camera_height: float) -> SceneResult:
+    """The objects (no room) moved into a view's camera frame by `world_to_view` (4, 4),
+    as a scene that `export.previews.SceneCaster` renders from that view's camera."""
+    moved = [replace(o, T=None if o.T is None else world_to_view @ o.T) for o in objects]
+    return SceneResult(objects=moved, background=Background(), camera_height=camera_height)
+
+
 def view_previews(result: SceneResult, runs: list[ViewRun], out: Path) -> dict[str, str]:
     """preview/views/<view>/overlay.png and render_panorama.png of every further view:
     the fused objects seen from that view's camera (objects only, no room)."""
@@ -465,9 +472,7 @@ def view_previews(result: SceneResult, runs: list[ViewRun], out: Path) -> dict[s
 
     written = {}
     for r in runs[1:]:
-        inv = np.linalg.inv(r.pose)
-        objects = [replace(o, T=None if o.T is None else inv @ o.T) for o in result.objects]
-        seen = SceneResult(objects=objects, background=Background(), camera_height=r.state.camera_height)
+        seen = seen_from(result.objects, np.linalg.inv(r.pose), r.state.camera_height)
         caster = SceneCaster.of(seen)
         instances, shaded = caster.views(r.state.inputs.panorama.height)
         assert shaded is not None
