@@ -3,6 +3,8 @@ PANO3D_* environment) or `pano3d serve`."""
 
 from __future__ import annotations
 
+import gc
+
 from collections.abc import AsyncIterator, Callable, Iterator
 from contextlib import asynccontextmanager
 
@@ -87,6 +89,9 @@ def create_app(
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.services = Services.create(settings)
+        # Everything loaded so far lives as long as the process: out of the collector's
+        # sight, a full collection has far fewer objects to walk (a latency tail otherwise).
+        gc.freeze()
         try:
             yield
         finally:

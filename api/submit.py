@@ -198,7 +198,11 @@ def _existing(svc: Services, job_id: str) -> Job:
 
 def _enqueue(svc: Services, job: Job) -> None:
     try:
-        svc.celery.send_task(RUN_JOB, args=[job.id], queue=job.queue)
+        # The worker declares its queues; declaring them again and the args' saferepr for
+        # the message headers were a fifth of the enqueue's CPU.
+        svc.celery.send_task(
+            RUN_JOB, args=[job.id], queue=job.queue, declare=[], argsrepr=repr([job.id]), kwargsrepr="{}"
+        )
     except Exception as exc:  # broker down between the record and the message
         log.warning("queueing job %s failed: %s", job.id, exc)
         svc.jobs.transition(

@@ -178,3 +178,17 @@ def test_the_api_never_imports_torch_or_the_pipeline_stages():
     )
     heavy = {"torch", "trimesh", "embreex", "cv2", "scipy"}
     assert not loaded & heavy, loaded & heavy
+
+
+def test_the_api_reuses_the_config_of_equal_options_but_checks_each_time():
+    from api.errors import ApiError
+    from api.options import checked_config
+
+    a, queue = checked_config({"align": {"iterations": 7}, "seed": 3})
+    b, _ = checked_config({"seed": 3, "align": {"iterations": 7}})  # the same options, another key order
+    assert a is b and a.align.iterations == 7 and queue == CPU_QUEUE
+    assert checked_config({"seed": 4})[0] is not a
+    for _ in range(2):  # a refusal is not remembered as a success
+        with pytest.raises(ApiError) as refused:
+            checked_config({"generate": {"backend": "no-such-generator"}})
+        assert refused.value.status == 422

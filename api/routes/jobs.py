@@ -175,12 +175,15 @@ async def create_job(
     responses=errors(400, 409, 413, 422, 507),
     summary="Text to scene: a procedural room from an English prompt, then the same pipeline",
 )
-def create_text_job(
+async def create_text_job(
     body: TextJobRequest,
     svc: ServicesDep,
     who: CallerDep,
     idempotency_key: IdempotencyKey = None,
 ) -> Response:
+    # On the event loop, not in the thread pool: the submission is a few hundred microseconds
+    # of CPU and three short Redis round trips, less than the hop to a thread and back costs,
+    # and under load the pool's threads queued for the GIL and stretched the tail latency.
     job, created = submit_text(svc, who, body, idempotency_key)
     return _accepted(job, created)
 
