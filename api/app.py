@@ -4,7 +4,6 @@ PANO3D_* environment) or `pano3d serve`."""
 from __future__ import annotations
 
 import gc
-
 from collections.abc import AsyncIterator, Callable, Iterator
 from contextlib import asynccontextmanager
 
