@@ -6,7 +6,7 @@ import pytest
 
 from pipeline.errors import Pano3DError
 from pipeline.geometry import crop as C
-from pipeline.geometry import crop_for_mask, paste_to_equirect, perspective_crop
+from pipeline.geometry import crop_for_mask, paste_to_equirect, perspective_crop, perspective_crops
 from pipeline.geometry.camera import PinholeCamera
 from pipeline.geometry.equirect import pixel_grid_lonlat
 
@@ -219,3 +219,16 @@ def test_crop_for_mask_errors_are_clear():
         crop_for_mask(_mask_lonlat(H, -80, 80, -10, 10))
     with pytest.raises(Pano3DError, match="H x 2H"):
         crop_for_mask(np.ones((10, 10), bool))
+
+
+def test_crops_of_several_panoramas_equal_their_single_crops():
+    rng = np.random.default_rng(5)
+    rgb = rng.integers(0, 256, (64, 128, 3), dtype=np.uint8)
+    mask = rng.random((64, 128)) > 0.5
+    depth = rng.random((32, 64)).astype(np.float32)  # another height: its own sample map
+    views = [(rgb, "bilinear"), (mask, "nearest"), (depth, "nearest")]
+    crops, cam = perspective_crops(views, 30.0, -20.0, 70.0, (24, 32))
+    for (pano, interp), crop in zip(views, crops, strict=True):
+        single, single_cam = perspective_crop(pano, 30.0, -20.0, 70.0, (24, 32), interp=interp)
+        assert crop.dtype == pano.dtype and np.array_equal(crop, single)
+        assert np.allclose(cam.K, single_cam.K) and np.allclose(cam.c2w, single_cam.c2w)

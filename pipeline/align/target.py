@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from pipeline.errors import Pano3DError
-from pipeline.geometry import backproject_pinhole, perspective_crop, ray_length_to_zdepth
+from pipeline.geometry import backproject_pinhole, perspective_crop, perspective_crops, ray_length_to_zdepth
 from pipeline.geometry.camera import PinholeCamera
 from pipeline.priors.floor import ObjectPrior
 from pipeline.priors.sizes import SizeRange
@@ -189,11 +189,10 @@ def build_target(
     """
     fov = min(crop.fov_deg * WIDEN, MAX_FOV_DEG)
     hi = res * SUPERSAMPLE
-    own, cam_hi = perspective_crop(own_mask.astype(np.uint8), crop.lon_deg, crop.lat_deg, fov, hi, interp="nearest")
+    views = [(own_mask.astype(np.uint8), "nearest"), (others_mask.astype(np.uint8), "nearest"), (pano_rgb, "bilinear")]
+    (own, others, rgb), cam_hi = perspective_crops(views, crop.lon_deg, crop.lat_deg, fov, hi)
     if not own.any():
         raise Pano3DError("the instance mask is not visible in its own crop; the mask is probably empty or broken")
-    others, _ = perspective_crop(others_mask.astype(np.uint8), crop.lon_deg, crop.lat_deg, fov, hi, interp="nearest")
-    rgb, _ = perspective_crop(pano_rgb, crop.lon_deg, crop.lat_deg, fov, hi)
     camera = cam_hi.scaled(res)
     mask = _area_downsample(own, res)
     # A pixel partly covered by another instance may hide part of the object: not compared.

@@ -4,7 +4,7 @@ transforms and Gaussians, exactly as in docs/conventions.md. Oriented boxes
 (`pipeline.geometry.surface`) are imported from their own modules."""
 
 from pipeline.geometry.camera import EquirectCamera, PinholeCamera, intrinsics_from_fov, look_rotation
-from pipeline.geometry.crop import crop_for_mask, paste_to_equirect, perspective_crop
+from pipeline.geometry.crop import crop_for_mask, paste_to_equirect, perspective_crop, perspective_crops
 from pipeline.geometry.depth import (
     backproject_equirect,
     backproject_pinhole,
@@ -43,6 +43,7 @@ __all__ = [
     "crop_for_mask",
     "paste_to_equirect",
     "perspective_crop",
+    "perspective_crops",
     "backproject_equirect",
     "backproject_pinhole",
     "ray_length_to_zdepth",

@@ -9,6 +9,7 @@ number of channels and dtypes (uint8/uint16/float32/bool). Masks use nearest.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
@@ -84,12 +85,32 @@ def perspective_crop(
         The crop, (h, w[, C]) with the panorama's dtype, and its `PinholeCamera`
         (centred at the world origin, c2w with no roll).
     """
-    H, W = _check_pano(pano)
+    (crop,), cam = perspective_crops([(pano, interp)], lon_deg, lat_deg, fov_deg, out_hw)
+    return crop, cam
+
+
+def perspective_crops(
+    panos: Sequence[tuple[np.ndarray, str]],
+    lon_deg: float,
+    lat_deg: float,
+    fov_deg: float,
+    out_hw: int | tuple[int, int],
+) -> tuple[list[np.ndarray], PinholeCamera]:
+    """The same pinhole view of several panoramas (an image, its masks, its depth), each
+    given as (panorama, interp) as in `perspective_crop`: the crops in that order and the
+    view's camera. The sample map, most of a crop's cost, is computed once per panorama
+    height instead of once per panorama."""
     h, w = (out_hw, out_hw) if isinstance(out_hw, int) else out_hw
     cam = PinholeCamera.look(lon_deg, lat_deg, fov_deg, w, h)
-    map_x, map_y = crop_sample_map(cam, H)
-    crop = _remap(pano, map_x, map_y, _interp_flag(interp), cv2.BORDER_WRAP)
-    return crop, cam
+    maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    crops = []
+    for pano, interp in panos:
+        H, _ = _check_pano(pano)
+        flag = _interp_flag(interp)
+        if H not in maps:
+            maps[H] = crop_sample_map(cam, H)
+        crops.append(_remap(pano, *maps[H], flag, cv2.BORDER_WRAP))
+    return crops, cam
 
 
 #: Largest step (output pixels) of the grid on which a crop's sample map is evaluated

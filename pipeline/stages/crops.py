@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.geometry import crop_for_mask, perspective_crop, ray_length_to_zdepth
+from pipeline.geometry import crop_for_mask, perspective_crops, ray_length_to_zdepth
 from pipeline.scene import CropView, ObjectResult
 from pipeline.stages.base import PipelineState, StageContext, StageOutput, run_per_object
 
@@ -27,19 +27,15 @@ def crop_instance(
     """Crops of one instance; `rgb` (H, 2H, 3) uint8, `mask` (H, 2H) bool, `depth` ray length or None;
     camera_height (metres above the floor) is kept with the depth (see `CropView`)."""
     lon, lat, fov = crop_for_mask(mask, margin=margin)
-    image, camera = perspective_crop(rgb, lon, lat, fov, size)
-    m, _ = perspective_crop(mask, lon, lat, fov, size, interp="nearest")
+    # nearest for depth: bilinear would blend foreground and background across object edges
+    views = [(rgb, "bilinear"), (mask, "nearest")] + ([] if depth is None else [(depth.astype(np.float32), "nearest")])
+    (image, m, *ray), camera = perspective_crops(views, lon, lat, fov, size)
     image = image.copy()
     image[~m] = 255
-    crop_depth = None
-    if depth is not None:
-        # nearest: bilinear would blend foreground and background across object edges
-        ray, _ = perspective_crop(depth.astype(np.float32), lon, lat, fov, size, interp="nearest")
-        crop_depth = ray_length_to_zdepth(ray, camera).astype(np.float32)
+    crop_depth = None if depth is None else ray_length_to_zdepth(ray[0], camera).astype(np.float32)
     # generator crop: the same object filling `fill` of the frame
     glon, glat, gfov = crop_for_mask(mask, margin=1.0 / fill - 1.0)
-    g_rgb, g_cam = perspective_crop(rgb, glon, glat, gfov, size)
-    g_m, _ = perspective_crop(mask, glon, glat, gfov, size, interp="nearest")
+    (g_rgb, g_m), g_cam = perspective_crops([(rgb, "bilinear"), (mask, "nearest")], glon, glat, gfov, size)
     rgba = np.concatenate([g_rgb, (g_m * 255).astype(np.uint8)[..., None]], axis=2)
     return CropView(
         lon, lat, fov, camera, image, m, rgba, g_cam, crop_depth, None if crop_depth is None else camera_height
