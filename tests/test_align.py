@@ -406,3 +406,15 @@ def test_floor_seen_below_an_overhang_at_an_objects_side_is_not_its_contact():
     reach = np.hypot(p.contacts[:, 0], p.contacts[:, 1])
     assert reach.max() < 2.0 * reach.min()  # no contact near the horizon, ~10 m away
     assert under_object(p.contacts, None).all()
+
+
+def test_nearest_finds_the_closest_point_of_each_batch_member():
+    from pipeline.align.objective import nearest
+
+    g = torch.Generator().manual_seed(3)
+    points, others = torch.rand(3, 200, 3, generator=g), torch.rand(3, 500, 3, generator=g)
+    index = nearest(points.requires_grad_(), others)
+    assert index.shape == (3, 200) and index.dtype == torch.long
+    found = ((points - torch.gather(others, 1, index[..., None].expand(-1, -1, 3))) ** 2).sum(-1)
+    brute = torch.cdist(points, others).min(dim=-1).values ** 2
+    assert torch.allclose(found, brute, atol=1e-5)

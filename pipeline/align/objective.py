@@ -29,6 +29,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from pipeline.align.target import AlignTarget
 from pipeline.render.lighting import HEADLIGHT
@@ -82,7 +83,13 @@ def nearest(points: torch.Tensor, others: torch.Tensor) -> torch.Tensor:
     """(B, N) index of the nearest of others (B, M, 3) to each of points (B, N, 3). Which
     point is nearest is not differentiated, only the distances to it (`gather_rows`)."""
     with torch.no_grad():
-        return torch.cdist(points, others).argmin(dim=-1)
+        if points.device.type != "cpu":  # all pairs at once is what a GPU does fast
+            return torch.cdist(points, others).argmin(dim=-1)
+        # On the CPU a k-d tree of each batch member's others is 3-10x faster than the
+        # (N, M) distances for the align stage's sizes (hundreds to thousands of points).
+        p, o = points.detach().numpy(), others.detach().numpy()
+        index = [cKDTree(o[b]).query(p[b])[1] for b in range(len(p))]
+        return torch.as_tensor(np.stack(index) if index else np.zeros((0, p.shape[1])), dtype=torch.long)
 
 
 def gather_rows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
