@@ -184,6 +184,7 @@ async def create_text_job(
     # On the event loop, not in the thread pool: the submission is a few hundred microseconds
     # of CPU and three short Redis round trips, less than the hop to a thread and back costs,
     # and under load the pool's threads queued for the GIL and stretched the tail latency.
+    # A Redis that stops answering fails it after redis-py's socket timeout (5 s).
     job, created = submit_text(svc, who, body, idempotency_key)
     return _accepted(job, created)
 

@@ -228,3 +228,38 @@ def test_a_full_request_pool_is_503_busy_and_not_ready(tmp_path):
             assert c.get(f"/v1/jobs/{job.id}").status_code == 200
     finally:
         server.stop()
+
+
+@pytest.mark.filterwarnings("ignore:Using `httpx` with `starlette.testclient`")
+def test_a_redis_that_stops_answering_is_503_after_the_timeout(tmp_path):
+    """A Redis that accepts connections and never answers (stalled, or a network path that
+    drops packets): a text submission, whose Redis calls run on the event loop, is 503
+    `unavailable` after redis-py's socket timeout (5 s), instead of holding the loop and
+    every other request of the process for as long as Redis is silent."""
+    import socket
+    import threading
+
+    from fastapi.testclient import TestClient
+
+    from api.app import create_app
+
+    silent = socket.create_server(("127.0.0.1", 0))
+    held: list[socket.socket] = []
+    threading.Thread(target=lambda: held.extend(iter(lambda: silent.accept()[0], None)), daemon=True).start()
+    settings = Settings(redis_url=f"redis://127.0.0.1:{silent.getsockname()[1]}/0", data_dir=tmp_path / "data")
+    answers: list = []
+    try:
+        with TestClient(create_app(settings)) as c:
+
+            def submit() -> None:
+                answers.append(c.post("/v1/jobs/text", json={"prompt": "a bedroom with a bed"}))
+
+            worker = threading.Thread(target=submit, daemon=True)
+            worker.start()
+            worker.join(30)
+            assert answers, "the submission was still waiting for Redis after 30 s"
+            assert_error(answers[0], 503, "unavailable", "not reachable")
+    finally:
+        silent.close()
+        for s in held:
+            s.close()
