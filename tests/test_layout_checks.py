@@ -201,3 +201,50 @@ def test_a_gap_in_a_wall_is_closed_but_a_farther_room_part_is_kept():
     arm = base.copy()
     arm[(deg > 20) & (deg < 45)] = 1
     assert (close_openings(arm, lines, d) == arm).all()
+
+
+def _door_at_a_corner(lon: np.ndarray, door_from: float = 1.2):
+    """A 4 x 3.5 room (x in [-2, 2], y in [-1.5, 2], camera at the origin, units of h)
+    with a door at the right end of the wall ahead (x in [door_from, 2] of y = 2) into
+    a room beyond, whose far wall is y = 5: per column of longitude lon (W,) the
+    distance to the room's walls, the distance the floor boundary runs to, and whether
+    the column looks through the door."""
+    d = np.stack([np.sin(lon), np.cos(lon)], axis=1)
+    with np.errstate(divide="ignore"):
+        t = np.stack(
+            [
+                np.where(d[:, 1] > 0, 2.0 / d[:, 1], np.inf),
+                np.where(d[:, 0] > 0, 2.0 / d[:, 0], np.inf),
+                np.where(d[:, 1] < 0, -1.5 / d[:, 1], np.inf),
+                np.where(d[:, 0] < 0, -2.0 / d[:, 0], np.inf),
+            ]
+        )
+    room = t.min(axis=0)
+    door = (np.abs(room * d[:, 1] - 2.0) < 1e-9) & (room * d[:, 0] > door_from)
+    floor = np.where(door, 5.0 / np.maximum(d[:, 1], 1e-9), room)
+    return room, floor, door
+
+
+def test_the_ceiling_is_also_traced_on_its_own():
+    """A painted room whose floor runs through a door into the next room while the
+    ceiling line runs on above it: the joint trace (ceiling tied to the floor by the
+    ratio) leaves the ceiling line there in the colour pass, the ceiling traced on
+    its own keeps to it in both passes."""
+    from pipeline.background.boundaries import detect_boundaries
+    from pipeline.geometry.equirect import pixel_grid_lonlat
+
+    h, ratio = 128, 0.7
+    lon, lat = pixel_grid_lonlat(h)
+    room, floor, door = _door_at_a_corner(lon, door_from=0.6)
+    floor_lat, ceiling_lat = np.arctan2(-1.0, floor), np.arctan2(ratio, room)
+    rgb = np.empty((h, 2 * h, 3))
+    rgb[:] = (200, 190, 170)  # wall
+    rgb[lat[:, None] < floor_lat[None, :]] = (110, 80, 60)
+    rgb[lat[:, None] > ceiling_lat[None, :]] = (235, 235, 235)
+    rgb = np.clip(rgb + np.random.default_rng(0).normal(0.0, 2.0, rgb.shape), 0, 255).astype(np.uint8)
+    pixel = math.pi / h
+    edges, colour = detect_boundaries(rgb, np.zeros((h, 2 * h), bool))
+    assert np.median(np.abs(colour.ceiling_lat[door] - ceiling_lat[door])) > 3 * pixel
+    for b in (edges, colour):
+        assert np.abs(b.free_ceiling_lat - ceiling_lat).max() < 1.5 * pixel
+        assert (b.free_ceiling_weight[door] > 0.9).all()

@@ -80,6 +80,12 @@ class Boundaries:
     ceiling_lat: np.ndarray
     ceiling_weight: np.ndarray
     ratio: float
+    #: The ceiling boundary traced on its own, not tied to the floor's by the ratio
+    #: (`_trace_joint`): latitudes and weights (W,), or None when not traced. Where the
+    #: floor runs on through a door into the next room, the ceiling usually stops at the
+    #: wall above the door; the joint trace cannot tell, this one can.
+    free_ceiling_lat: np.ndarray | None = None
+    free_ceiling_weight: np.ndarray | None = None
 
 
 def _lab(rgb: np.ndarray) -> np.ndarray:
@@ -325,9 +331,12 @@ def _band(sign: float, lat: np.ndarray, edges: np.ndarray, fine: np.ndarray, vis
     return _Band(rows, math.pi * (0.5 - y / h), edges[across], fine[across], visible[rows])
 
 
-def _trace_joint(floor: _Band, ceiling: _Band, models: dict | None, h: int) -> tuple[np.ndarray, np.ndarray, float]:
-    """One joint trace: (W,) floor-band rows, (W,) continuous ceiling-band rows and the
-    ratio. models: {"floor": (p_cap, separability), "ceiling": ...} or None (edges only)."""
+def _trace_joint(
+    floor: _Band, ceiling: _Band, models: dict | None, h: int
+) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """One joint trace: (W,) floor-band rows, (W,) continuous ceiling-band rows, the
+    ratio, and (W,) ceiling-band rows of the ceiling traced alone (same costs, no
+    floor). models: {"floor": (p_cap, separability), "ceiling": ...} or None (edges only)."""
 
     def unaries(hidden_edge: float) -> tuple[np.ndarray, np.ndarray]:
         out = []
@@ -338,12 +347,14 @@ def _trace_joint(floor: _Band, ceiling: _Band, models: dict | None, h: int) -> t
 
     slope = SLOPE_COST * 256.0 / h
     ratio = _best_ratio(*unaries(0.0), floor.lat, ceiling.lat, slope, JUMP_COST)
-    joint = _ratio_cost(*unaries(HIDDEN_EDGE), floor.lat, ceiling.lat, ratio)
+    floor_u, ceiling_u = unaries(HIDDEN_EDGE)
+    joint = _ratio_cost(floor_u, ceiling_u, floor.lat, ceiling.lat, ratio)
     W = joint.shape[1]
     pad = int(W * WRAP_PAD)
     path = _trace(_wrap(joint, pad), slope, JUMP_COST)[pad : pad + W]
     c_rows = np.interp(np.arctan(ratio * np.tan(-floor.lat[path])), ceiling.lat, np.arange(len(ceiling.lat)))
-    return path, c_rows, ratio
+    free = _trace(_wrap(ceiling_u, pad), slope, JUMP_COST)[pad : pad + W]
+    return path, c_rows, ratio, free
 
 
 def _models(feat: np.ndarray, floor: np.ndarray, wall: np.ndarray, ceiling: np.ndarray) -> dict:
@@ -369,13 +380,22 @@ def _segment_samples(
     return visible & floor, visible & wall, visible & ceiling
 
 
-def _finish(floor: _Band, ceiling: _Band, path: np.ndarray, c_rows: np.ndarray, ratio: float) -> Boundaries:
-    """Weights, sub-row positions and the measured ratio of one joint trace."""
+def _finish(
+    floor: _Band, ceiling: _Band, path: np.ndarray, c_rows: np.ndarray, ratio: float, free: np.ndarray
+) -> Boundaries:
+    """Weights, sub-row positions and the measured ratio of one joint trace (and of its
+    free ceiling trace)."""
     fe, ce = np.nan_to_num(floor.edges, nan=0.0), np.nan_to_num(ceiling.edges, nan=0.0)
     floor_w, ceiling_w = _weights(path, fe, floor.visible), _weights(c_rows, ce, ceiling.visible)
     floor_lat, ceiling_lat = _refine(path, floor.fine, floor.lat), _refine(c_rows, ceiling.fine, ceiling.lat)
     return Boundaries(
-        floor_lat, floor_w, ceiling_lat, ceiling_w, _measured_ratio(floor_lat, ceiling_lat, floor_w, ceiling_w, ratio)
+        floor_lat,
+        floor_w,
+        ceiling_lat,
+        ceiling_w,
+        _measured_ratio(floor_lat, ceiling_lat, floor_w, ceiling_w, ratio),
+        _refine(free, ceiling.fine, ceiling.lat),
+        _weights(free, ce, ceiling.visible),
     )
 
 
@@ -397,7 +417,7 @@ def detect_boundaries(rgb: np.ndarray, occluded: np.ndarray) -> tuple[Boundaries
     fine = _step(lab, 1, np.mean)
     floor, ceiling = _band(-1.0, lat, edges, fine, visible), _band(1.0, lat, edges, fine, visible)
     first = _trace_joint(floor, ceiling, None, h)
-    path, c_rows, _ = first
+    path, c_rows, _, _ = first
     c_lat = np.interp(c_rows, np.arange(len(ceiling.lat)), ceiling.lat)
     second = _trace_joint(floor, ceiling, _models(feat, *_segment_samples(visible, lat, floor.lat[path], c_lat)), h)
     return _finish(floor, ceiling, *first), _finish(floor, ceiling, *second)
