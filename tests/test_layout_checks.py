@@ -248,3 +248,38 @@ def test_the_ceiling_is_also_traced_on_its_own():
     for b in (edges, colour):
         assert np.abs(b.free_ceiling_lat - ceiling_lat).max() < 1.5 * pixel
         assert (b.free_ceiling_weight[door] > 0.9).all()
+
+
+def test_a_door_at_a_walls_end_is_closed_where_the_ceiling_runs_on_above_it():
+    """The floor boundary runs through the door into the next room; the joint trace's
+    ceiling follows it. The ceiling traced on its own stops at the wall above the door
+    (at a height the ratio need not match): the wall runs across. Where the ceiling
+    line also runs into the farther part (an L-shaped room's other arm), it stays."""
+    from pipeline.background.walls import Observation, fit_floor_polygon
+
+    lon = np.radians(np.arange(360) + 0.5 - 180.0)
+    room, floor, door = _door_at_a_corner(lon)
+    ratio, ones = 0.7, np.ones(len(lon))
+    observations = [
+        Observation(-1.0, np.arctan2(-1.0, floor), ones),
+        Observation(ratio, np.arctan2(ratio, floor), ones),
+    ]
+    pixel = 2 * math.pi / len(lon)
+    truth = Polygon([(-2.0, -1.5), (2.0, -1.5), (2.0, 2.0), (-2.0, 2.0)])
+
+    def iou(poly):
+        p = Polygon(poly)
+        return p.intersection(truth).area / p.union(truth).area
+
+    seen_through = fit_floor_polygon(lon, observations, pixel)
+    assert iou(seen_through.polygon) < 0.9  # the next room's floor is taken in
+    # The ceiling line at 0.5 h (not the 0.7 the ratio says): above the door on the wall.
+    header = Observation(ratio, np.arctan2(0.5, room), ones)
+    bridged = fit_floor_polygon(lon, observations, pixel, header=header)
+    assert iou(bridged.polygon) > 0.98
+    assert bridged.misfit == pytest.approx(seen_through.misfit)
+    # The ceiling line running into the farther part too: no header, nothing closed.
+    arm = Observation(ratio, np.arctan2(0.5, floor), ones)
+    assert iou(fit_floor_polygon(lon, observations, pixel, header=arm).polygon) == pytest.approx(
+        iou(seen_through.polygon)
+    )

@@ -96,6 +96,13 @@ def _observations(b: Boundaries) -> list[Observation]:
     return [Observation(-1.0, b.floor_lat, b.floor_weight), Observation(b.ratio, b.ceiling_lat, b.ceiling_weight)]
 
 
+def _header(b: Boundaries) -> Observation | None:
+    """The ceiling boundary traced on its own, for `walls.bridge_headers`, when traced."""
+    if b.free_ceiling_lat is None or b.free_ceiling_weight is None:
+        return None
+    return Observation(b.ratio, b.free_ceiling_lat, b.free_ceiling_weight)
+
+
 def camera_height_from_depth(depth: np.ndarray, floor_lat: np.ndarray, occluded: np.ndarray) -> float | None:
     """Camera height (metres) from a (H, 2H) ray-length depth map: the median depth of
     the pixels below the floor boundary (floor_lat, (W',) radians per column of any
@@ -190,7 +197,7 @@ def estimate_layout(
     fits, failures = [], []
     for b in traced.hypotheses:
         try:
-            fits.append((fit_floor_polygon(traced.lon, _observations(b), traced.pixel, manhattan), b))
+            fits.append((fit_floor_polygon(traced.lon, _observations(b), traced.pixel, manhattan, _header(b)), b))
         except Pano3DError as exc:
             failures.append(exc)
     if not fits:

@@ -20,7 +20,9 @@ distance r along the column's direction meets that plane at tan(lat) = z / r.
    behind its end (`_occlusion_ok`): the path then runs behind the nearer wall,
    perpendicular to it (the part of the room hidden from the camera).
 4. Openings are closed (`close_openings`): a stretch of farther walls between two runs
-   of the same wall, which lies in front of them, was seen through a gap in it.
+   of the same wall, which lies in front of them, was seen through a gap in it. An
+   opening at a wall's end is closed when the ceiling boundary, traced on its own, runs
+   on along that wall above it (`bridge_headers`): the wall above a door.
 5. The walls' corners in order of longitude form the polygon (turned counter-clockwise).
 
 All distances scale with the camera height: the fit works in units of h and the
@@ -68,6 +70,18 @@ OCCLUSION_COST = 18.0
 CORNER_PLACE_COST = 3.0
 #: Walls closer than this angle (degrees) count as parallel.
 PARALLEL_DEG = 10.0
+#: Headers (`bridge_headers`): the ceiling line's height along a wall is measured on up
+#: to HEADER_COLUMNS columns of its run next to the opening, with at least HEADER_MIN of
+#: them well seen (weight above HEADER_WEIGHT); a column's ceiling follows a wall when
+#: its height there is within HEADER_TOL (log) of that; a header needs HEADER_SHARE of
+#: the opening's columns to follow the near wall, and the wall seen through the opening
+#: at least HEADER_GAP (log) farther, so the two are told apart.
+HEADER_COLUMNS = 24
+HEADER_MIN = 6
+HEADER_WEIGHT = 0.5
+HEADER_TOL = 0.08
+HEADER_SHARE = 0.6
+HEADER_GAP = 0.25
 #: Smallest plausible floor area, in units of h^2: a walk-in closet (0.6 m^2 at 1.6 m).
 MIN_AREA = 0.25
 _INF = 1e18
@@ -419,6 +433,65 @@ def close_openings(labels: np.ndarray, lines: list[Line], d: np.ndarray) -> np.n
     return labels
 
 
+def _header_height(lat: np.ndarray, weight: np.ndarray, t: np.ndarray) -> tuple[float, float]:
+    """(median height, share of columns within HEADER_TOL of it) of a ceiling line seen
+    at latitudes lat (n,) with weights (n,) on a wall t (n,) away, in units of h; (nan,
+    0) with fewer than HEADER_MIN well-seen columns."""
+    ok = (weight > HEADER_WEIGHT) & np.isfinite(t) & (lat > 0)
+    if ok.sum() < HEADER_MIN:
+        return math.nan, 0.0
+    g = np.tan(lat[ok]) * t[ok]
+    q = float(np.median(g))
+    return q, float(np.mean(np.abs(np.log(g / q)) < HEADER_TOL))
+
+
+def bridge_headers(labels: np.ndarray, lines: list[Line], d: np.ndarray, header: Observation) -> np.ndarray:
+    """(W,) labels with openings at a wall's end closed where a header shows: a run of
+    farther walls next to a run of wall b, with b's line in front of them, whose
+    ceiling boundary (header: traced on its own, latitudes and weights (W,)) runs on
+    at the height it has along b. Through a door the floor boundary runs on into the
+    next room, but the ceiling stops at the wall above the door: b runs across. The
+    height is measured along b's own run, so a ceiling/camera ratio that is off does
+    not matter; a recess or an L-shaped room's other arm has its ceiling line on its
+    own walls, and stays. d: (W, 2) column directions."""
+    labels = labels.copy()
+    t = _hits(lines, d)
+    W = len(labels)
+    for _ in range(W):
+        runs = _runs(labels)
+        if len(runs) < 3:
+            return labels
+        changed = False
+        for i, (a, start) in enumerate(runs):
+            end = runs[(i + 1) % len(runs)][1]
+            cols = np.arange(start, start + ((end - start) % W or W)) % W
+            for side in (-1, 1):
+                b, b_start = runs[(i + side) % len(runs)]
+                if b == a:
+                    continue
+                b_end = runs[(i + side + 1) % len(runs)][1]
+                b_cols = np.arange(b_start, b_start + ((b_end - b_start) % W or W)) % W
+                # The columns of b's run next to the opening.
+                near = b_cols[-HEADER_COLUMNS:] if side < 0 else b_cols[:HEADER_COLUMNS]
+                ta, tb = t[a, cols], t[b, cols]
+                if not (np.all(np.isfinite(tb) & (tb < ta)) and np.median(np.log(ta / tb)) > HEADER_GAP):
+                    continue
+                q, steady = _header_height(header.lat[near], header.weight[near], t[b, near])
+                if not (np.isfinite(q) and steady >= HEADER_SHARE):
+                    continue
+                seen = header.weight[cols] > HEADER_WEIGHT
+                on_b = seen & (np.abs(np.log(np.maximum(np.tan(header.lat[cols]), 1e-9) * tb / q)) < HEADER_TOL)
+                if on_b.sum() >= HEADER_SHARE * len(cols):
+                    labels[cols] = b
+                    changed = True
+                    break
+            if changed:
+                break
+        if not changed:
+            return labels
+    return labels
+
+
 def _switch_corners(a: Line, b: Line, switch_lon: float, W: int) -> list[np.ndarray]:
     """Corners where wall a (before the switch ray, in longitude order) hands over to
     wall b: their intersection, or for an occlusion a path hidden behind the nearer
@@ -504,10 +577,17 @@ class WallFit:
 
 
 def fit_floor_polygon(
-    lon: np.ndarray, observations: list[Observation], pixel: float, manhattan: bool = True
+    lon: np.ndarray,
+    observations: list[Observation],
+    pixel: float,
+    manhattan: bool = True,
+    header: Observation | None = None,
 ) -> WallFit:
     """The floor polygon (camera at the origin, world x-y) from per-column boundary
     observations; `pixel` is the working panorama's angular pixel size (radians).
+    header: the ceiling boundary traced on its own (its z unused), for
+    `bridge_headers`; None skips that step. The misfit is that of the walls before
+    headers bridge openings (a bridged opening's floor is another room's, not a misfit).
     Raises Pano3DError when no valid room can be formed."""
     points, weights, d = _points(lon, observations)
     phi, c, quality = _local_lines(points, weights, pixel)
@@ -523,4 +603,15 @@ def fit_floor_polygon(
     poly = polygon_from_walls(lines, labels, lon)
     check_polygon(poly, MIN_AREA)
     total = sum(float(ob.weight.sum()) for ob in observations)
-    return WallFit(poly, float(unary[labels, np.arange(len(lon))].sum()) / max(total, 1e-12))
+    fit = WallFit(poly, float(unary[labels, np.arange(len(lon))].sum()) / max(total, 1e-12))
+    if header is None:
+        return fit
+    bridged = bridge_headers(labels, lines, d, header)
+    if np.array_equal(bridged, labels):
+        return fit
+    try:
+        poly = polygon_from_walls(lines, bridged, lon)
+        check_polygon(poly, MIN_AREA)
+    except Pano3DError:
+        return fit  # walls run across the opening do not close a room: keep what was seen
+    return WallFit(poly, fit.misfit)
