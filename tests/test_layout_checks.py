@@ -283,3 +283,35 @@ def test_a_door_at_a_walls_end_is_closed_where_the_ceiling_runs_on_above_it():
     assert iou(fit_floor_polygon(lon, observations, pixel, header=arm).polygon) == pytest.approx(
         iou(seen_through.polygon)
     )
+
+
+def test_furniture_against_a_wall_gives_way_to_the_ceiling_that_runs_on_above_it():
+    """A cabinet 0.6 h deep along the left wall (x = -2) hides its floor-wall line: the
+    floor boundary runs along the cabinet's foot, and the joint trace's ceiling with
+    it, but the ceiling traced on its own keeps to the wall, at the room's height, so
+    the wall is kept. The same line read on the cabinet's front would stand at 0.7 x
+    the room's height: parallel walls are told apart by the ratio."""
+    from pipeline.background.walls import Observation, fit_floor_polygon
+
+    lon = np.radians(np.arange(360) + 0.5 - 180.0)
+    room, _, _ = _door_at_a_corner(lon, door_from=2.0)  # no door
+    d = np.stack([np.sin(lon), np.cos(lon)], axis=1)
+    y_at_wall = np.where(d[:, 0] < 0, -2.0 / np.minimum(d[:, 0], -1e-9), np.inf) * d[:, 1]
+    cabinet = (np.abs(room * d[:, 0] + 2.0) < 1e-9) & (y_at_wall > -0.6) & (y_at_wall < 1.2)
+    floor = np.where(cabinet, -1.4 / np.minimum(d[:, 0], -1e-9), room)
+    ratio, ones = 0.7, np.ones(len(lon))
+    observations = [
+        Observation(-1.0, np.arctan2(-1.0, floor), ones),
+        Observation(ratio, np.arctan2(ratio, floor), ones),
+    ]
+    pixel = 2 * math.pi / len(lon)
+    truth = Polygon([(-2.0, -1.5), (2.0, -1.5), (2.0, 2.0), (-2.0, 2.0)])
+
+    def iou(poly):
+        p = Polygon(poly)
+        return p.intersection(truth).area / p.union(truth).area
+
+    hidden = fit_floor_polygon(lon, observations, pixel)
+    assert iou(hidden.polygon) < 0.95  # the cabinet's front taken for the wall
+    kept = fit_floor_polygon(lon, observations, pixel, header=Observation(ratio, np.arctan2(ratio, room), ones))
+    assert iou(kept.polygon) > 0.98

@@ -97,7 +97,7 @@ def _observations(b: Boundaries) -> list[Observation]:
 
 
 def _header(b: Boundaries) -> Observation | None:
-    """The ceiling boundary traced on its own, for `walls.bridge_headers`, when traced."""
+    """The ceiling boundary traced on its own, for `walls.follow_ceiling`, when traced."""
     if b.free_ceiling_lat is None or b.free_ceiling_weight is None:
         return None
     return Observation(b.ratio, b.free_ceiling_lat, b.free_ceiling_weight)

@@ -20,9 +20,11 @@ distance r along the column's direction meets that plane at tan(lat) = z / r.
    behind its end (`_occlusion_ok`): the path then runs behind the nearer wall,
    perpendicular to it (the part of the room hidden from the camera).
 4. Openings are closed (`close_openings`): a stretch of farther walls between two runs
-   of the same wall, which lies in front of them, was seen through a gap in it. An
-   opening at a wall's end is closed when the ceiling boundary, traced on its own, runs
-   on along that wall above it (`bridge_headers`): the wall above a door.
+   of the same wall, which lies in front of them, was seen through a gap in it. Where
+   the floor boundary leaves a wall, for a farther one through a door or a nearer one
+   along furniture standing against it, but the ceiling boundary traced on its own runs
+   on along that wall (`follow_ceiling`), the wall runs on: the ceiling-wall line is
+   rarely hidden, and a door has the wall above it.
 5. The walls' corners in order of longitude form the polygon (turned counter-clockwise).
 
 All distances scale with the camera height: the fit works in units of h and the
@@ -70,18 +72,19 @@ OCCLUSION_COST = 18.0
 CORNER_PLACE_COST = 3.0
 #: Walls closer than this angle (degrees) count as parallel.
 PARALLEL_DEG = 10.0
-#: Headers (`bridge_headers`): the ceiling line's height along a wall is measured on up
-#: to HEADER_COLUMNS columns of its run next to the opening, with at least HEADER_MIN of
-#: them well seen (weight above HEADER_WEIGHT); a column's ceiling follows a wall when
-#: its height there is within HEADER_TOL (log) of that; a header needs HEADER_SHARE of
-#: the opening's columns to follow the near wall, and the wall seen through the opening
-#: at least HEADER_GAP (log) farther, so the two are told apart.
+#: Walls along the ceiling (`follow_ceiling`): the ceiling line's height along a wall is
+#: measured on up to HEADER_COLUMNS columns of its run next to a run of another wall,
+#: with at least HEADER_MIN of them well seen (weight above HEADER_WEIGHT); a column's
+#: ceiling follows a wall when its height there is within HEADER_TOL (log) of that; the
+#: other run is given to the wall when HEADER_SHARE of its columns follow it, and the
+#: two walls differ by at least HEADER_GAP (log, 1.5 HEADER_TOL) there, so the two
+#: readings are told apart.
 HEADER_COLUMNS = 24
 HEADER_MIN = 6
 HEADER_WEIGHT = 0.5
 HEADER_TOL = 0.08
 HEADER_SHARE = 0.6
-HEADER_GAP = 0.25
+HEADER_GAP = 0.12
 #: Smallest plausible floor area, in units of h^2: a walk-in closet (0.6 m^2 at 1.6 m).
 MIN_AREA = 0.25
 _INF = 1e18
@@ -445,15 +448,17 @@ def _header_height(lat: np.ndarray, weight: np.ndarray, t: np.ndarray) -> tuple[
     return q, float(np.mean(np.abs(np.log(g / q)) < HEADER_TOL))
 
 
-def bridge_headers(labels: np.ndarray, lines: list[Line], d: np.ndarray, header: Observation) -> np.ndarray:
-    """(W,) labels with openings at a wall's end closed where a header shows: a run of
-    farther walls next to a run of wall b, with b's line in front of them, whose
-    ceiling boundary (header: traced on its own, latitudes and weights (W,)) runs on
-    at the height it has along b. Through a door the floor boundary runs on into the
-    next room, but the ceiling stops at the wall above the door: b runs across. The
-    height is measured along b's own run, so a ceiling/camera ratio that is off does
-    not matter; a recess or an L-shaped room's other arm has its ceiling line on its
-    own walls, and stays. d: (W, 2) column directions."""
+def follow_ceiling(labels: np.ndarray, lines: list[Line], d: np.ndarray, header: Observation) -> np.ndarray:
+    """(W,) labels where the ceiling says the floor left a wall b that runs on: next to
+    a run of b, a run of another wall (farther: seen through a door; nearer: furniture
+    against b hiding the floor-wall line) whose ceiling boundary (header: traced on its
+    own, latitudes and weights (W,), z the room's ceiling/camera ratio) runs on at the
+    height it has along b. The run is given to b. Heights are measured along b's own
+    run, so a ratio that is somewhat off does not matter, except to tell two parallel
+    walls apart (they read one line at heights in proportion to their distances): b
+    must read the line nearer the room's ceiling height than the run's own wall does.
+    A recess or an L-shaped room's other arm has its ceiling line on its own walls,
+    and stays. d: (W, 2) column directions."""
     labels = labels.copy()
     t = _hits(lines, d)
     W = len(labels)
@@ -474,14 +479,19 @@ def bridge_headers(labels: np.ndarray, lines: list[Line], d: np.ndarray, header:
                 # The columns of b's run next to the opening.
                 near = b_cols[-HEADER_COLUMNS:] if side < 0 else b_cols[:HEADER_COLUMNS]
                 ta, tb = t[a, cols], t[b, cols]
-                if not (np.all(np.isfinite(tb) & (tb < ta)) and np.median(np.log(ta / tb)) > HEADER_GAP):
+                if not (np.all(np.isfinite(tb)) and abs(float(np.median(np.log(ta / tb)))) > HEADER_GAP):
                     continue
                 q, steady = _header_height(header.lat[near], header.weight[near], t[b, near])
                 if not (np.isfinite(q) and steady >= HEADER_SHARE):
                     continue
                 seen = header.weight[cols] > HEADER_WEIGHT
-                on_b = seen & (np.abs(np.log(np.maximum(np.tan(header.lat[cols]), 1e-9) * tb / q)) < HEADER_TOL)
-                if on_b.sum() >= HEADER_SHARE * len(cols):
+                tan = np.maximum(np.tan(header.lat[cols]), 1e-9)
+                on_b = seen & (np.abs(np.log(tan * tb / q)) < HEADER_TOL)
+                # Parallel walls read the same line at heights in proportion to their
+                # distances: the room's ceiling height (the ratio) tells which one it is on.
+                q_a = float(np.median(tan[seen] * ta[seen])) if seen.any() else math.nan
+                closer = abs(math.log(q / header.z)) < abs(math.log(q_a / header.z)) if q_a > 0 else False
+                if on_b.sum() >= HEADER_SHARE * len(cols) and closer:
                     labels[cols] = b
                     changed = True
                     break
@@ -586,7 +596,7 @@ def fit_floor_polygon(
     """The floor polygon (camera at the origin, world x-y) from per-column boundary
     observations; `pixel` is the working panorama's angular pixel size (radians).
     header: the ceiling boundary traced on its own (its z unused), for
-    `bridge_headers`; None skips that step. The misfit is that of the walls before
+    `follow_ceiling`; None skips that step. The misfit is that of the walls before
     headers bridge openings (a bridged opening's floor is another room's, not a misfit).
     Raises Pano3DError when no valid room can be formed."""
     points, weights, d = _points(lon, observations)
@@ -606,7 +616,7 @@ def fit_floor_polygon(
     fit = WallFit(poly, float(unary[labels, np.arange(len(lon))].sum()) / max(total, 1e-12))
     if header is None:
         return fit
-    bridged = bridge_headers(labels, lines, d, header)
+    bridged = follow_ceiling(labels, lines, d, header)
     if np.array_equal(bridged, labels):
         return fit
     try:
