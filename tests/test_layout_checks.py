@@ -315,3 +315,41 @@ def test_furniture_against_a_wall_gives_way_to_the_ceiling_that_runs_on_above_it
     assert iou(hidden.polygon) < 0.95  # the cabinet's front taken for the wall
     kept = fit_floor_polygon(lon, observations, pixel, header=Observation(ratio, np.arctan2(ratio, room), ones))
     assert iou(kept.polygon) > 0.98
+
+
+def test_the_rectangle_takes_the_wall_the_ceiling_shows_across_a_wide_opening():
+    """Through an opening over most of the right wall (x = 2) the floor boundary runs
+    on to the next room's wall (x = 5), and the joint trace's ceiling with it; the
+    ceiling traced on its own stops at the wall above the opening. The rectangle
+    fallback pools both readings (`layout.wall_evidence`), so the ceiling's carries
+    the wall; the floor and the joint ceiling alone put it in the next room."""
+    from pipeline.background.boundaries import Boundaries
+    from pipeline.background.layout import _observations, wall_evidence
+    from pipeline.background.robust import rectangle_layout
+
+    W, ratio = 512, 0.7
+    lon = np.radians((np.arange(W) + 0.5) * 360.0 / W - 180.0)
+    room, _, _ = _door_at_a_corner(lon, door_from=2.0)  # the plain 4 x 3.5 room
+    d = np.stack([np.sin(lon), np.cos(lon)], axis=1)
+    on_right = np.abs(room * d[:, 0] - 2.0) < 1e-9
+    y = room * d[:, 1]
+    opening = on_right & (y > -1.2) & (y < 1.8)
+    floor = np.where(opening, 5.0 / np.maximum(d[:, 0], 1e-9), room)
+    ones = np.ones(W)
+    b = Boundaries(
+        np.arctan2(-1.0, floor),
+        ones,
+        np.arctan2(ratio, floor),
+        ones,
+        ratio,
+        np.arctan2(ratio, room),
+        ones,
+    )
+    truth = Polygon([(-2.0, -1.5), (2.0, -1.5), (2.0, 2.0), (-2.0, 2.0)])
+
+    def iou(evidence):
+        p = Polygon(rectangle_layout(lon, evidence, 1.0, ratio, 2 * math.pi / W).polygon)
+        return p.intersection(truth).area / p.union(truth).area
+
+    assert iou(_observations(b)) < 0.8
+    assert iou(wall_evidence(b)) > 0.97

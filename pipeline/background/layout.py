@@ -103,6 +103,19 @@ def _header(b: Boundaries) -> Observation | None:
     return Observation(b.ratio, b.free_ceiling_lat, b.free_ceiling_weight)
 
 
+def wall_evidence(b: Boundaries) -> list[Observation]:
+    """The floor boundary and, when traced, the ceiling traced on its own: two readings
+    of the walls that can disagree (the joint trace's ceiling is tied to the floor by
+    the ratio and repeats it). Through a wide opening the floor runs into the next
+    room while the ceiling stops at the wall above it; cabinets hide the floor-wall
+    line but not, when they reach it, the ceiling's. For fits that pool the points
+    (`robust.rectangle_layout`); without a free ceiling, `_observations`."""
+    header = _header(b)
+    if header is None:
+        return _observations(b)
+    return [_observations(b)[0], header]
+
+
 def camera_height_from_depth(depth: np.ndarray, floor_lat: np.ndarray, occluded: np.ndarray) -> float | None:
     """Camera height (metres) from a (H, 2H) ray-length depth map: the median depth of
     the pixels below the floor boundary (floor_lat, (W',) radians per column of any

@@ -5,9 +5,10 @@ A layout must not be absurd (issue 18): `check_layout` says why one is, and
 
 1. `estimate`: `layout.estimate_layout` (walls fitted to the traced boundaries), and
    when general polygons were asked for, the Manhattan fit of the same boundaries.
-2. `rectangle`: a Manhattan-constrained rectangle from the floor boundary (each of the
-   four walls at the weighted median distance of the boundary points facing it, along
-   the room's dominant yaw), grown to hold the camera and the objects.
+2. `rectangle`: a Manhattan-constrained rectangle from the floor boundary and the
+   ceiling traced on its own (`layout.wall_evidence`; each of the four walls at the
+   weighted median distance of the boundary points facing it, along the room's
+   dominant yaw), grown to hold the camera and the objects.
 3. `box`: `layout.box_layout`, the axis-aligned box around the camera and the objects.
 
 The checks, each a reason a layout is rejected: the polygon is simple and holds the
@@ -39,11 +40,11 @@ from pipeline import registry
 from pipeline.backends import HORIZON_LAYOUT
 from pipeline.background.layout import (
     WORKING_HEIGHT,
-    _observations,
     box_layout,
     estimate_layout,
     scale_of,
     trace_boundaries,
+    wall_evidence,
 )
 from pipeline.background.walls import MIN_AREA, _local_lines, _points, dominant_yaw
 from pipeline.errors import Pano3DError
@@ -194,7 +195,7 @@ def room_layout(
     try:
         # The estimate's scale when it gave one (and its source says how it was found).
         rect_height, scale = (height, scale_source) if height is not None else scale_of(b, traced.occluded, None, depth)
-        rect = rectangle_layout(traced.lon, _observations(b), rect_height, b.ratio, traced.pixel, contacts)
+        rect = rectangle_layout(traced.lon, wall_evidence(b), rect_height, b.ratio, traced.pixel, contacts)
         rect.source += scale.removeprefix("estimate")
         why = check_layout(rect, contacts)
         if why is None:
