@@ -200,7 +200,7 @@ def room_layout(
         why = check_layout(rect, contacts)
         if why is None:
             warnings.append(
-                f"room layout: {reasons[-1]}; using a rectangle fitted to the floor boundary instead "
+                f"room layout: {reasons[-1]}; using a rectangle fitted to the floor and ceiling boundaries instead "
                 f"(layout.source {rect.source})"
             )
             return RoomLayout(rect, warnings)
