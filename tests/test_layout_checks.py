@@ -201,3 +201,155 @@ def test_a_gap_in_a_wall_is_closed_but_a_farther_room_part_is_kept():
     arm = base.copy()
     arm[(deg > 20) & (deg < 45)] = 1
     assert (close_openings(arm, lines, d) == arm).all()
+
+
+def _door_at_a_corner(lon: np.ndarray, door_from: float = 1.2):
+    """A 4 x 3.5 room (x in [-2, 2], y in [-1.5, 2], camera at the origin, units of h)
+    with a door at the right end of the wall ahead (x in [door_from, 2] of y = 2) into
+    a room beyond, whose far wall is y = 5: per column of longitude lon (W,) the
+    distance to the room's walls, the distance the floor boundary runs to, and whether
+    the column looks through the door."""
+    d = np.stack([np.sin(lon), np.cos(lon)], axis=1)
+    with np.errstate(divide="ignore"):
+        t = np.stack(
+            [
+                np.where(d[:, 1] > 0, 2.0 / d[:, 1], np.inf),
+                np.where(d[:, 0] > 0, 2.0 / d[:, 0], np.inf),
+                np.where(d[:, 1] < 0, -1.5 / d[:, 1], np.inf),
+                np.where(d[:, 0] < 0, -2.0 / d[:, 0], np.inf),
+            ]
+        )
+    room = t.min(axis=0)
+    door = (np.abs(room * d[:, 1] - 2.0) < 1e-9) & (room * d[:, 0] > door_from)
+    floor = np.where(door, 5.0 / np.maximum(d[:, 1], 1e-9), room)
+    return room, floor, door
+
+
+def test_the_ceiling_is_also_traced_on_its_own():
+    """A painted room whose floor runs through a door into the next room while the
+    ceiling line runs on above it: the joint trace (ceiling tied to the floor by the
+    ratio) leaves the ceiling line there in the colour pass, the ceiling traced on
+    its own keeps to it in both passes."""
+    from pipeline.background.boundaries import detect_boundaries
+    from pipeline.geometry.equirect import pixel_grid_lonlat
+
+    h, ratio = 128, 0.7
+    lon, lat = pixel_grid_lonlat(h)
+    room, floor, door = _door_at_a_corner(lon, door_from=0.6)
+    floor_lat, ceiling_lat = np.arctan2(-1.0, floor), np.arctan2(ratio, room)
+    rgb = np.empty((h, 2 * h, 3))
+    rgb[:] = (200, 190, 170)  # wall
+    rgb[lat[:, None] < floor_lat[None, :]] = (110, 80, 60)
+    rgb[lat[:, None] > ceiling_lat[None, :]] = (235, 235, 235)
+    rgb = np.clip(rgb + np.random.default_rng(0).normal(0.0, 2.0, rgb.shape), 0, 255).astype(np.uint8)
+    pixel = math.pi / h
+    edges, colour = detect_boundaries(rgb, np.zeros((h, 2 * h), bool))
+    assert np.median(np.abs(colour.ceiling_lat[door] - ceiling_lat[door])) > 3 * pixel
+    for b in (edges, colour):
+        assert np.abs(b.free_ceiling_lat - ceiling_lat).max() < 1.5 * pixel
+        assert (b.free_ceiling_weight[door] > 0.9).all()
+
+
+def test_a_door_at_a_walls_end_is_closed_where_the_ceiling_runs_on_above_it():
+    """The floor boundary runs through the door into the next room; the joint trace's
+    ceiling follows it. The ceiling traced on its own stops at the wall above the door
+    (at a height the ratio need not match): the wall runs across. Where the ceiling
+    line also runs into the farther part (an L-shaped room's other arm), it stays."""
+    from pipeline.background.walls import Observation, fit_floor_polygon
+
+    lon = np.radians(np.arange(360) + 0.5 - 180.0)
+    room, floor, door = _door_at_a_corner(lon)
+    ratio, ones = 0.7, np.ones(len(lon))
+    observations = [
+        Observation(-1.0, np.arctan2(-1.0, floor), ones),
+        Observation(ratio, np.arctan2(ratio, floor), ones),
+    ]
+    pixel = 2 * math.pi / len(lon)
+    truth = Polygon([(-2.0, -1.5), (2.0, -1.5), (2.0, 2.0), (-2.0, 2.0)])
+
+    def iou(poly):
+        p = Polygon(poly)
+        return p.intersection(truth).area / p.union(truth).area
+
+    seen_through = fit_floor_polygon(lon, observations, pixel)
+    assert iou(seen_through.polygon) < 0.9  # the next room's floor is taken in
+    # The ceiling line at 0.5 h (not the 0.7 the ratio says): above the door on the wall.
+    header = Observation(ratio, np.arctan2(0.5, room), ones)
+    bridged = fit_floor_polygon(lon, observations, pixel, header=header)
+    assert iou(bridged.polygon) > 0.98
+    assert bridged.misfit == pytest.approx(seen_through.misfit)
+    # The ceiling line running into the farther part too: no header, nothing closed.
+    arm = Observation(ratio, np.arctan2(0.5, floor), ones)
+    assert iou(fit_floor_polygon(lon, observations, pixel, header=arm).polygon) == pytest.approx(
+        iou(seen_through.polygon)
+    )
+
+
+def test_furniture_against_a_wall_gives_way_to_the_ceiling_that_runs_on_above_it():
+    """A cabinet 0.6 h deep along the left wall (x = -2) hides its floor-wall line: the
+    floor boundary runs along the cabinet's foot, and the joint trace's ceiling with
+    it, but the ceiling traced on its own keeps to the wall, at the room's height, so
+    the wall is kept. The same line read on the cabinet's front would stand at 0.7 x
+    the room's height: parallel walls are told apart by the ratio."""
+    from pipeline.background.walls import Observation, fit_floor_polygon
+
+    lon = np.radians(np.arange(360) + 0.5 - 180.0)
+    room, _, _ = _door_at_a_corner(lon, door_from=2.0)  # no door
+    d = np.stack([np.sin(lon), np.cos(lon)], axis=1)
+    y_at_wall = np.where(d[:, 0] < 0, -2.0 / np.minimum(d[:, 0], -1e-9), np.inf) * d[:, 1]
+    cabinet = (np.abs(room * d[:, 0] + 2.0) < 1e-9) & (y_at_wall > -0.6) & (y_at_wall < 1.2)
+    floor = np.where(cabinet, -1.4 / np.minimum(d[:, 0], -1e-9), room)
+    ratio, ones = 0.7, np.ones(len(lon))
+    observations = [
+        Observation(-1.0, np.arctan2(-1.0, floor), ones),
+        Observation(ratio, np.arctan2(ratio, floor), ones),
+    ]
+    pixel = 2 * math.pi / len(lon)
+    truth = Polygon([(-2.0, -1.5), (2.0, -1.5), (2.0, 2.0), (-2.0, 2.0)])
+
+    def iou(poly):
+        p = Polygon(poly)
+        return p.intersection(truth).area / p.union(truth).area
+
+    hidden = fit_floor_polygon(lon, observations, pixel)
+    assert iou(hidden.polygon) < 0.95  # the cabinet's front taken for the wall
+    kept = fit_floor_polygon(lon, observations, pixel, header=Observation(ratio, np.arctan2(ratio, room), ones))
+    assert iou(kept.polygon) > 0.98
+
+
+def test_the_rectangle_takes_the_wall_the_ceiling_shows_across_a_wide_opening():
+    """Through an opening over most of the right wall (x = 2) the floor boundary runs
+    on to the next room's wall (x = 5), and the joint trace's ceiling with it; the
+    ceiling traced on its own stops at the wall above the opening. The rectangle
+    fallback pools both readings (`layout.wall_evidence`), so the ceiling's carries
+    the wall; the floor and the joint ceiling alone put it in the next room."""
+    from pipeline.background.boundaries import Boundaries
+    from pipeline.background.layout import _observations, wall_evidence
+    from pipeline.background.robust import rectangle_layout
+
+    W, ratio = 512, 0.7
+    lon = np.radians((np.arange(W) + 0.5) * 360.0 / W - 180.0)
+    room, _, _ = _door_at_a_corner(lon, door_from=2.0)  # the plain 4 x 3.5 room
+    d = np.stack([np.sin(lon), np.cos(lon)], axis=1)
+    on_right = np.abs(room * d[:, 0] - 2.0) < 1e-9
+    y = room * d[:, 1]
+    opening = on_right & (y > -1.2) & (y < 1.8)
+    floor = np.where(opening, 5.0 / np.maximum(d[:, 0], 1e-9), room)
+    ones = np.ones(W)
+    b = Boundaries(
+        np.arctan2(-1.0, floor),
+        ones,
+        np.arctan2(ratio, floor),
+        ones,
+        ratio,
+        np.arctan2(ratio, room),
+        ones,
+    )
+    truth = Polygon([(-2.0, -1.5), (2.0, -1.5), (2.0, 2.0), (-2.0, 2.0)])
+
+    def iou(evidence):
+        p = Polygon(rectangle_layout(lon, evidence, 1.0, ratio, 2 * math.pi / W).polygon)
+        return p.intersection(truth).area / p.union(truth).area
+
+    assert iou(_observations(b)) < 0.8
+    assert iou(wall_evidence(b)) > 0.97
