@@ -595,8 +595,8 @@ def fit_floor_polygon(
 ) -> WallFit:
     """The floor polygon (camera at the origin, world x-y) from per-column boundary
     observations; `pixel` is the working panorama's angular pixel size (radians).
-    header: the ceiling boundary traced on its own (its z unused), for
-    `follow_ceiling`; None skips that step. The misfit is that of the walls before
+    header: the ceiling boundary traced on its own (z: the measured ceiling/camera
+    ratio, which tells parallel walls apart), for `follow_ceiling`; None skips that step. The misfit is that of the walls before
     headers bridge openings (a bridged opening's floor is another room's, not a misfit).
     Raises Pano3DError when no valid room can be formed."""
     points, weights, d = _points(lon, observations)
