@@ -60,7 +60,7 @@ class WaitingPool(aioredis.BlockingConnectionPool):
 @dataclass
 class Services:
     settings: Settings
-    redis: redis.Redis  # sync client: handlers that run in the thread pool
+    redis: redis.Redis  # sync client: the submit paths (the text route calls it on the event loop)
     aredis: aioredis.Redis  # async client of requests: job reads, the rate limit
     requests_pool: WaitingPool  # aredis's connections
     stream_redis: aioredis.Redis  # async client of event streams only
