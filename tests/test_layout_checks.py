@@ -225,6 +225,24 @@ def _door_at_a_corner(lon: np.ndarray, door_from: float = 1.2):
     return room, floor, door
 
 
+#: The 4 x 3.5 room of `_door_at_a_corner`, as a polygon.
+_ROOM = Polygon([(-2.0, -1.5), (2.0, -1.5), (2.0, 2.0), (-2.0, 2.0)])
+
+
+def _joint_trace(floor: np.ndarray, ratio: float) -> list:
+    """The two observations of a joint trace whose floor boundary runs to the distances
+    floor (W,) and whose ceiling, tied to it by the ratio, repeats it."""
+    from pipeline.background.walls import Observation
+
+    ones = np.ones(len(floor))
+    return [Observation(-1.0, np.arctan2(-1.0, floor), ones), Observation(ratio, np.arctan2(ratio, floor), ones)]
+
+
+def _room_iou(poly: np.ndarray) -> float:
+    p = Polygon(poly)
+    return p.intersection(_ROOM).area / p.union(_ROOM).area
+
+
 def test_the_ceiling_is_also_traced_on_its_own():
     """A painted room whose floor runs through a door into the next room while the
     ceiling line runs on above it: the joint trace (ceiling tied to the floor by the
@@ -260,16 +278,9 @@ def test_a_door_at_a_walls_end_is_closed_where_the_ceiling_runs_on_above_it():
     lon = np.radians(np.arange(360) + 0.5 - 180.0)
     room, floor, door = _door_at_a_corner(lon)
     ratio, ones = 0.7, np.ones(len(lon))
-    observations = [
-        Observation(-1.0, np.arctan2(-1.0, floor), ones),
-        Observation(ratio, np.arctan2(ratio, floor), ones),
-    ]
+    observations = _joint_trace(floor, ratio)
     pixel = 2 * math.pi / len(lon)
-    truth = Polygon([(-2.0, -1.5), (2.0, -1.5), (2.0, 2.0), (-2.0, 2.0)])
-
-    def iou(poly):
-        p = Polygon(poly)
-        return p.intersection(truth).area / p.union(truth).area
+    iou = _room_iou
 
     seen_through = fit_floor_polygon(lon, observations, pixel)
     assert iou(seen_through.polygon) < 0.9  # the next room's floor is taken in
@@ -300,16 +311,9 @@ def test_furniture_against_a_wall_gives_way_to_the_ceiling_that_runs_on_above_it
     cabinet = (np.abs(room * d[:, 0] + 2.0) < 1e-9) & (y_at_wall > -0.6) & (y_at_wall < 1.2)
     floor = np.where(cabinet, -1.4 / np.minimum(d[:, 0], -1e-9), room)
     ratio, ones = 0.7, np.ones(len(lon))
-    observations = [
-        Observation(-1.0, np.arctan2(-1.0, floor), ones),
-        Observation(ratio, np.arctan2(ratio, floor), ones),
-    ]
+    observations = _joint_trace(floor, ratio)
     pixel = 2 * math.pi / len(lon)
-    truth = Polygon([(-2.0, -1.5), (2.0, -1.5), (2.0, 2.0), (-2.0, 2.0)])
-
-    def iou(poly):
-        p = Polygon(poly)
-        return p.intersection(truth).area / p.union(truth).area
+    iou = _room_iou
 
     hidden = fit_floor_polygon(lon, observations, pixel)
     assert iou(hidden.polygon) < 0.95  # the cabinet's front taken for the wall

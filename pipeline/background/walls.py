@@ -34,6 +34,7 @@ caller scales the polygon.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -405,19 +406,27 @@ def _runs(labels: np.ndarray) -> list[tuple[int, int]]:
     return [(int(labels[u]), int(u)) for u in changes]
 
 
+def _relabel(labels: np.ndarray, step: Callable[[np.ndarray, list[tuple[int, int]]], bool]) -> np.ndarray:
+    """A copy of the (W,) labels after `step` (which changes one stretch of the copy in
+    place, given its runs, and says whether it did) has run until it changes nothing, or
+    fewer than three runs are left; at most W times."""
+    labels = labels.copy()
+    for _ in range(len(labels)):
+        runs = _runs(labels)
+        if len(runs) < 3 or not step(labels, runs):
+            break
+    return labels
+
+
 def close_openings(labels: np.ndarray, lines: list[Line], d: np.ndarray) -> np.ndarray:
     """(W,) labels with every opening closed: where the path leaves a wall and comes
     back to the same wall, and that wall's line lies in front of everything seen in
     between, the camera looked through a gap in it (a door, a window, a passage to
     another room) and the room's wall runs across. d: (W, 2) column directions."""
-    labels = labels.copy()
     t = _hits(lines, d)
     W = len(labels)
-    for _ in range(W):
-        runs = _runs(labels)
-        if len(runs) < 3:
-            return labels
-        closed = False
+
+    def close_one(labels: np.ndarray, runs: list[tuple[int, int]]) -> bool:
         for i, (a, _) in enumerate(runs):
             end = runs[(i + 1) % len(runs)][1]  # first column after run i
             for k in range(2, len(runs)):
@@ -427,13 +436,11 @@ def close_openings(labels: np.ndarray, lines: list[Line], d: np.ndarray) -> np.n
                 cols = np.arange(end, end + (start - end) % W) % W
                 if np.all(np.isfinite(t[a, cols]) & (t[a, cols] < t[labels[cols], cols])):
                     labels[cols] = a
-                    closed = True
+                    return True
                 break
-            if closed:
-                break
-        if not closed:
-            return labels
-    return labels
+        return False
+
+    return _relabel(labels, close_one)
 
 
 def _header_height(lat: np.ndarray, weight: np.ndarray, t: np.ndarray) -> tuple[float, float]:
@@ -459,14 +466,10 @@ def follow_ceiling(labels: np.ndarray, lines: list[Line], d: np.ndarray, header:
     must read the line nearer the room's ceiling height than the run's own wall does.
     A recess or an L-shaped room's other arm has its ceiling line on its own walls,
     and stays. d: (W, 2) column directions."""
-    labels = labels.copy()
     t = _hits(lines, d)
     W = len(labels)
-    for _ in range(W):
-        runs = _runs(labels)
-        if len(runs) < 3:
-            return labels
-        changed = False
+
+    def follow_one(labels: np.ndarray, runs: list[tuple[int, int]]) -> bool:
         for i, (a, start) in enumerate(runs):
             end = runs[(i + 1) % len(runs)][1]
             cols = np.arange(start, start + ((end - start) % W or W)) % W
@@ -493,13 +496,10 @@ def follow_ceiling(labels: np.ndarray, lines: list[Line], d: np.ndarray, header:
                 closer = abs(math.log(q / header.z)) < abs(math.log(q_a / header.z)) if q_a > 0 else False
                 if on_b.sum() >= HEADER_SHARE * len(cols) and closer:
                     labels[cols] = b
-                    changed = True
-                    break
-            if changed:
-                break
-        if not changed:
-            return labels
-    return labels
+                    return True
+        return False
+
+    return _relabel(labels, follow_one)
 
 
 def _switch_corners(a: Line, b: Line, switch_lon: float, W: int) -> list[np.ndarray]:
@@ -596,8 +596,9 @@ def fit_floor_polygon(
     """The floor polygon (camera at the origin, world x-y) from per-column boundary
     observations; `pixel` is the working panorama's angular pixel size (radians).
     header: the ceiling boundary traced on its own (z: the measured ceiling/camera
-    ratio, which tells parallel walls apart), for `follow_ceiling`; None skips that step. The misfit is that of the walls before
-    headers bridge openings (a bridged opening's floor is another room's, not a misfit).
+    ratio, which tells parallel walls apart), for `follow_ceiling`; None skips that
+    step. The misfit is that of the walls before headers bridge openings (a bridged
+    opening's floor is another room's, not a misfit).
     Raises Pano3DError when no valid room can be formed."""
     points, weights, d = _points(lon, observations)
     phi, c, quality = _local_lines(points, weights, pixel)
