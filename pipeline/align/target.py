@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from pipeline.errors import Pano3DError
-from pipeline.geometry import backproject_pinhole, perspective_crop, perspective_crops, ray_length_to_zdepth
+from pipeline.geometry import backproject_pinhole, perspective_crops, ray_length_to_zdepth
 from pipeline.geometry.camera import PinholeCamera
 from pipeline.priors.floor import ObjectPrior
 from pipeline.priors.sizes import SizeRange
@@ -93,17 +93,16 @@ def _area_downsample(img: np.ndarray, res: int) -> np.ndarray:
 
 
 def front_depth(
-    depth: np.ndarray,
+    ray_hi: np.ndarray,
     own_hi: np.ndarray,
     cam_hi: PinholeCamera,
-    crop: CropView,
-    fov: float,
     res: int,
     mask: np.ndarray,
     samples: int,
     device: torch.device | str = "cpu",
 ) -> torch.Tensor:
-    """(res, res) z-depth target of the compare view, rendered like the placed object is:
+    """(res, res) z-depth target of the compare view from the measured depth's crop by
+    cam_hi (ray_hi, ray length, the view's supersampled size), rendered like the placed object is:
     the measured surface inside the mask splatted by the soft renderer, with kernels as
     wide as those of an asset drawn with `samples` samples (0 where the pixel is not
     fully inside the mask).
@@ -113,8 +112,7 @@ def front_depth(
     on slanted faces it is a little nearer than the surface); a target rendered the same
     way has the same envelope, so the two compare without bias. Rendered on `device`.
     """
-    ray, _ = perspective_crop(depth.astype(np.float32), crop.lon_deg, crop.lat_deg, fov, cam_hi.width, interp="nearest")
-    z = ray_length_to_zdepth(ray, cam_hi)
+    z = ray_length_to_zdepth(ray_hi, cam_hi)
     inside = own_hi & np.isfinite(z) & (z > 0)
     if not inside.any():
         return torch.zeros(res, res, device=device)
@@ -189,8 +187,11 @@ def build_target(
     """
     fov = min(crop.fov_deg * WIDEN, MAX_FOV_DEG)
     hi = res * SUPERSAMPLE
+    pts, measured = object_points(crop, prior, seed)
     views = [(own_mask.astype(np.uint8), "nearest"), (others_mask.astype(np.uint8), "nearest"), (pano_rgb, "bilinear")]
-    (own, others, rgb), cam_hi = perspective_crops(views, crop.lon_deg, crop.lat_deg, fov, hi)
+    if depth is not None and measured:  # nearest: bilinear would blend foreground and background
+        views.append((depth.astype(np.float32), "nearest"))
+    (own, others, rgb, *ray_hi), cam_hi = perspective_crops(views, crop.lon_deg, crop.lat_deg, fov, hi)
     if not own.any():
         raise Pano3DError("the instance mask is not visible in its own crop; the mask is probably empty or broken")
     camera = cam_hi.scaled(res)
@@ -199,9 +200,8 @@ def build_target(
     valid = (_area_downsample(others, res) < 1e-3).astype(np.float32)
     image = _area_downsample(rgb, res) / 255.0
     depth_lr = None
-    pts, measured = object_points(crop, prior, seed)
-    if depth is not None and measured:
-        depth_lr = front_depth(depth, own.astype(bool), cam_hi, crop, fov, res, mask, samples, device)
+    if ray_hi:
+        depth_lr = front_depth(ray_hi[0], own.astype(bool), cam_hi, res, mask, samples, device)
     contacts = None
     bottom_z = None
     if measured and pts is not None:  # measured points always exist
