@@ -30,7 +30,6 @@ def crop_instance(
     # nearest for depth: bilinear would blend foreground and background across object edges
     views = [(rgb, "bilinear"), (mask, "nearest")] + ([] if depth is None else [(depth.astype(np.float32), "nearest")])
     (image, m, *ray), camera = perspective_crops(views, lon, lat, fov, size)
-    image = image.copy()
     image[~m] = 255
     crop_depth = None if depth is None else ray_length_to_zdepth(ray[0], camera).astype(np.float32)
     # generator crop: the same object filling `fill` of the frame
