@@ -12,9 +12,12 @@ from pipeline.cli import main
 
 def test_bench_views_scores_single_and_fused(tmp_path):
     scenes = tmp_path / "scenes"
-    assert main(["synth", "--count", "1", "--seed", "3", "--size", "128", "--views", "2", "--out", str(scenes)]) == 0
+    synth = ["synth", "--count", "1", "--seed", "3", "--size", "128", "--views", "2", "--objects", "4"]
+    assert main([*synth, "--out", str(scenes)]) == 0
     out = tmp_path / "views.json"
     args = ["bench", "--scenes", str(scenes), "--views", "2", "--methods", "render-compare", "--depth", "gt"]
+    # What is tested is the bench's bookkeeping, not the aligner: a short search will do.
+    args += ["--set", "align.iterations=8", "--set", "align.yaws=4"]
     assert main([*args, "--out", str(out), "--markdown", str(tmp_path / "views.md"), "--quiet"]) == 0
     results = json.loads(out.read_text())
     assert results["meta"]["views"] == 2 and results["meta"]["failed_scenes"] == 0

@@ -20,7 +20,7 @@ from pipeline.multiview.views import load_poses, scan_views, view_height
 @pytest.fixture(scope="module")
 def pair(tmp_path_factory):
     out = tmp_path_factory.mktemp("pair") / "room"
-    assert main(["synth", "--seed", "3", "--views", "2", "--out", str(out)]) == 0
+    assert main(["synth", "--seed", "3", "--views", "2", "--size", "384", "--out", str(out)]) == 0
     return out
 
 
@@ -48,7 +48,7 @@ def test_views_without_poses_are_registered(pair, tmp_path):
     gt = json.loads((pair / "gt.json").read_text())
     folder = scan_views(scene)
     assert all(v.camera_height is None for v in folder.views)
-    measured = view_height(folder.views[1], (512, 1024), PipelineConfig())
+    measured = view_height(folder.views[1], (384, 768), PipelineConfig())
     assert measured == pytest.approx(gt["views"]["view_1"]["camera_height"], abs=0.01)
     true = np.asarray(json.loads((pair / "poses.json").read_text())["view_1"])
     poses, reports = load_poses(folder)

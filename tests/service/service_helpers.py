@@ -20,11 +20,12 @@ from api.client import SseEvent, iter_sse
 REPO = Path(__file__).resolve().parents[2]
 EXAMPLE = REPO / "examples" / "bedroom"
 #: Pipeline options that keep a job to a few seconds on a CPU: no previews, small crops,
-#: the ICP aligner and no refinement (render-and-compare alignment takes tens of seconds).
+#: the default aligner with a short search (4 yaws, 4 steps: about half the time of ICP's
+#: eight full starts) and no refinement.
 FAST = {
     "crops": {"size": 128},
     "export": {"previews": False, "max_object_gaussians": 1000},
-    "align": {"backend": "icp"},
+    "align": {"iterations": 4, "yaws": 4},
     "refine": {"backend": "none"},
 }
 READY_TIMEOUT = 120.0
