@@ -17,7 +17,8 @@ from pipeline.eval.benchmark import METRICS, PSEUDO, parse_method
 from pipeline.geometry.transforms import affine_from_rts, decompose_affine, yaw_matrix
 
 # A user-defined method (a cheaper render-compare) next to a built-in one.
-METHODS = ["icp", "quick=align.backend=render-compare,align.iterations=4,align.yaws=4,refine.backend=none"]
+QUICK = "quick=align.backend=render-compare,align.iterations=4,align.yaws=4,refine.backend=none"
+METHODS = ["icp", QUICK]
 
 
 @pytest.fixture(scope="module")
@@ -28,8 +29,8 @@ def rooms(tmp_path_factory):
     return out
 
 
-def _bench(rooms, out, *extra) -> dict:
-    assert main(["bench", "--scenes", str(rooms), "--methods", *METHODS, "--out", str(out), "--quiet", *extra]) == 0
+def _bench(rooms, out, *extra, methods=METHODS) -> dict:
+    assert main(["bench", "--scenes", str(rooms), "--methods", *methods, "--out", str(out), "--quiet", *extra]) == 0
     return json.loads(out.read_text())
 
 
@@ -107,13 +108,14 @@ def test_floor_prior_rows_measure_the_camera_height_from_the_image(rooms, tmp_pa
 
     assert BenchSettings(depth="gt").camera_height == "gt.json"
     scene = sorted(p for p in rooms.iterdir() if p.is_dir())[0]
-    icp = [parse_method("icp")]
-    hidden = run_scene(scene, icp, BenchSettings(depth="floor-prior"))["methods"]["icp"]
-    given = run_scene(scene, icp, BenchSettings(depth="floor-prior", overrides=(f"camera_height={_height(scene)}",)))
+    quick = [parse_method(QUICK)]
+    hidden = run_scene(scene, quick, BenchSettings(depth="floor-prior"))["methods"]["quick"]
+    given = run_scene(scene, quick, BenchSettings(depth="floor-prior", overrides=(f"camera_height={_height(scene)}",)))
     # the same method with gt.json's height given places the objects elsewhere: the rows did not use it
     placed = [o["T"] for o in hidden["objects"]]
-    assert hidden["status"] == "ok" and placed != [o["T"] for o in given["methods"]["icp"]["objects"]]
-    meta = _bench(rooms, tmp_path / "f.json", "--depth", "floor-prior", "--markdown", str(tmp_path / "f.md"))["meta"]
+    assert hidden["status"] == "ok" and placed != [o["T"] for o in given["methods"]["quick"]["objects"]]
+    bench = ["--depth", "floor-prior", "--markdown", str(tmp_path / "f.md")]
+    meta = _bench(rooms, tmp_path / "f.json", *bench, methods=[QUICK])["meta"]
     assert meta["camera_height"] == "image"
     assert "camera height from the image, gt.json's hidden" in (tmp_path / "f.md").read_text()
 
@@ -129,16 +131,16 @@ def test_a_failing_scene_is_recorded_and_the_others_scored(rooms, tmp_path):
     broken = shutil.copytree(rooms / "scene_0001", scenes / "scene_0001")
     shutil.rmtree(broken / "depth")  # the gt depth stage raises inside the pipeline
     out = tmp_path / "r.json"
-    assert main(["bench", "--scenes", str(scenes), "--methods", "icp", "--out", str(out), "--quiet"]) == 0
+    assert main(["bench", "--scenes", str(scenes), "--methods", QUICK, "--out", str(out), "--quiet"]) == 0
     r = json.loads(out.read_text())
     by_name = {s["scene"]: s for s in r["scenes"]}
     assert by_name["scene_0001"]["status"] == "failed"
     assert "depth" in by_name["scene_0001"]["error"]
-    assert by_name["scene_0001"]["methods"]["icp"]["status"] == "failed"
+    assert by_name["scene_0001"]["methods"]["quick"]["status"] == "failed"
     assert by_name["scene_0000"]["status"] == "ok"
     assert r["meta"]["failed_scenes"] == 1
-    icp = r["methods"]["icp"]
-    assert icp["scenes"] == 1 and icp["failed_scenes"] == 1 and icp["objects"] == 3 and icp["iou_b"] > 0
+    quick = r["methods"]["quick"]
+    assert quick["scenes"] == 1 and quick["failed_scenes"] == 1 and quick["objects"] == 3 and quick["iou_b"] > 0
 
 
 def test_every_scene_failing_is_an_error_exit(rooms, tmp_path):
@@ -235,7 +237,7 @@ def test_pseudo_geometry_with_rgbd_places_the_object_near_its_depth(tmp_path, on
 
 
 def test_a_rerun_keeps_finished_scenes_and_fresh_runs_them_again(rooms, tmp_path, capsys):
-    args = ["bench", "--scenes", str(rooms), "--methods", "icp", "--limit", "1", "--out", str(tmp_path / "r.json")]
+    args = ["bench", "--scenes", str(rooms), "--methods", QUICK, "--limit", "1", "--out", str(tmp_path / "r.json")]
     assert main(args) == 0
     first = json.loads((tmp_path / "r.json").read_text())
     assert (tmp_path / "r.json.parts" / "scene_0000.json").is_file()
