@@ -79,8 +79,8 @@ WARM_PROMPT = "a bedroom with a double bed"
 
 def warm_up() -> None:
     """Do once, at start-up, what a process's first text submission would otherwise do
-    while its client waits: import the prompt parser (it reads the asset catalogue, and
-    the assets package brings trimesh: about 1.5 s) and build its vocabulary."""
+    while its client waits: import the prompt parser, read the asset catalogue and build
+    the parser's vocabulary."""
     check_prompt(WARM_PROMPT)
 
 

@@ -12,10 +12,14 @@ glTF -> world conversion (x, y, z) -> (x, -z, y).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import trimesh
 
 from pipeline.errors import Pano3DError
+
+if TYPE_CHECKING:
+    import trimesh
 
 _AXES = {"x": 0, "y": 1, "z": 2}
 

@@ -14,14 +14,16 @@ from collections import OrderedDict
 from functools import cache, lru_cache
 from importlib.resources import files
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 
 from pipeline.assets.catalogue import AssetEntry, Catalogue, read_catalogue
 from pipeline.assets.frame import normalize_to_local_frame
-from pipeline.assets.mesh_file import load_mesh_file
 from pipeline.errors import Pano3DError
+
+if TYPE_CHECKING:
+    import trimesh
 
 
 def _key(text: str) -> str:
@@ -87,6 +89,10 @@ class AssetLibrary:
             if mesh is not None:
                 self._cache.move_to_end(asset_id)
                 return mesh
+        # Here, not at the top: the catalogue alone (labels, sizes: the API's prompt check)
+        # needs no mesh reader, and trimesh with the scipy it loads takes a second to import.
+        from pipeline.assets.mesh_file import load_mesh_file
+
         mesh = normalize_to_local_frame(load_mesh_file(self.folder / entry.file), entry.up, entry.front)
         with self._lock:
             self._cache[asset_id] = mesh
