@@ -4,8 +4,6 @@ PANO3D_* environment) or `pano3d serve`."""
 from __future__ import annotations
 
 import gc
-import logging
-import threading
 from collections.abc import AsyncIterator, Callable, Iterator
 from contextlib import asynccontextmanager
 
@@ -22,7 +20,6 @@ from api.limits import BodySizeLimit
 from api.routes import files as files_routes
 from api.routes import health, jobs, web
 from api.services import Services
-from api.submit import warm_up
 from pipeline import __version__
 from service.settings import Settings
 
@@ -81,16 +78,6 @@ async def _method_not_allowed(request: Request, _: Exception) -> JSONResponse:
     )
 
 
-log = logging.getLogger("pano3d.api")
-
-
-def _warm_up() -> None:
-    try:
-        warm_up()
-    except Exception:  # the first submission meets and reports the same problem
-        log.exception("warming up the submit paths failed")
-
-
 def create_app(
     settings: Settings | None = None, supervision: Callable[[], dict[str, tuple[bool, str]]] | None = None
 ) -> FastAPI:
@@ -104,9 +91,6 @@ def create_app(
         # Everything loaded so far lives as long as the process: out of the collector's
         # sight, a full collection has far fewer objects to walk (a latency tail otherwise).
         gc.freeze()
-        # Beside serving, not before it: start-up stays quick, and a submission that comes
-        # first waits on the import lock for what is left instead of doing it all.
-        threading.Thread(target=_warm_up, name="warm-up", daemon=True).start()
         try:
             yield
         finally:

@@ -73,17 +73,6 @@ class TextJobRequest(BaseModel):
     options: JobOptions = Field(default_factory=lambda: JobOptions({}), description="pipeline config overrides")
 
 
-#: A prompt the procedural generator places, for `warm_up`.
-WARM_PROMPT = "a bedroom with a double bed"
-
-
-def warm_up() -> None:
-    """Do once, at start-up, what a process's first text submission would otherwise do
-    while its client waits: import the prompt parser, read the asset catalogue and build
-    the parser's vocabulary."""
-    check_prompt(WARM_PROMPT)
-
-
 def check_prompt(prompt: str) -> None:
     """422 for a prompt that names nothing the procedural generator can place."""
     from pipeline.synth.text import layout_from_text
