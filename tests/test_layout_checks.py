@@ -280,19 +280,18 @@ def test_a_door_at_a_walls_end_is_closed_where_the_ceiling_runs_on_above_it():
     ratio, ones = 0.7, np.ones(len(lon))
     observations = _joint_trace(floor, ratio)
     pixel = 2 * math.pi / len(lon)
-    iou = _room_iou
 
     seen_through = fit_floor_polygon(lon, observations, pixel)
-    assert iou(seen_through.polygon) < 0.9  # the next room's floor is taken in
+    assert _room_iou(seen_through.polygon) < 0.9  # the next room's floor is taken in
     # The ceiling line at 0.5 h (not the 0.7 the ratio says): above the door on the wall.
     header = Observation(ratio, np.arctan2(0.5, room), ones)
     bridged = fit_floor_polygon(lon, observations, pixel, header=header)
-    assert iou(bridged.polygon) > 0.98
+    assert _room_iou(bridged.polygon) > 0.98
     assert bridged.misfit == pytest.approx(seen_through.misfit)
     # The ceiling line running into the farther part too: no header, nothing closed.
     arm = Observation(ratio, np.arctan2(0.5, floor), ones)
-    assert iou(fit_floor_polygon(lon, observations, pixel, header=arm).polygon) == pytest.approx(
-        iou(seen_through.polygon)
+    assert _room_iou(fit_floor_polygon(lon, observations, pixel, header=arm).polygon) == pytest.approx(
+        _room_iou(seen_through.polygon)
     )
 
 
@@ -313,12 +312,11 @@ def test_furniture_against_a_wall_gives_way_to_the_ceiling_that_runs_on_above_it
     ratio, ones = 0.7, np.ones(len(lon))
     observations = _joint_trace(floor, ratio)
     pixel = 2 * math.pi / len(lon)
-    iou = _room_iou
 
     hidden = fit_floor_polygon(lon, observations, pixel)
-    assert iou(hidden.polygon) < 0.95  # the cabinet's front taken for the wall
+    assert _room_iou(hidden.polygon) < 0.95  # the cabinet's front taken for the wall
     kept = fit_floor_polygon(lon, observations, pixel, header=Observation(ratio, np.arctan2(ratio, room), ones))
-    assert iou(kept.polygon) > 0.98
+    assert _room_iou(kept.polygon) > 0.98
 
 
 def test_the_rectangle_takes_the_wall_the_ceiling_shows_across_a_wide_opening():
@@ -349,11 +347,9 @@ def test_the_rectangle_takes_the_wall_the_ceiling_shows_across_a_wide_opening():
         np.arctan2(ratio, room),
         ones,
     )
-    truth = Polygon([(-2.0, -1.5), (2.0, -1.5), (2.0, 2.0), (-2.0, 2.0)])
 
     def iou(evidence):
-        p = Polygon(rectangle_layout(lon, evidence, 1.0, ratio, 2 * math.pi / W).polygon)
-        return p.intersection(truth).area / p.union(truth).area
+        return _room_iou(rectangle_layout(lon, evidence, 1.0, ratio, 2 * math.pi / W).polygon)
 
     assert iou(_observations(b)) < 0.8
     assert iou(wall_evidence(b)) > 0.97

@@ -470,18 +470,21 @@ def follow_ceiling(labels: np.ndarray, lines: list[Line], d: np.ndarray, header:
     W = len(labels)
 
     def follow_one(labels: np.ndarray, runs: list[tuple[int, int]]) -> bool:
-        for i, (a, start) in enumerate(runs):
-            end = runs[(i + 1) % len(runs)][1]
-            cols = np.arange(start, start + ((end - start) % W or W)) % W
+        def columns(k: int) -> np.ndarray:
+            start, end = runs[k % len(runs)][1], runs[(k + 1) % len(runs)][1]
+            return np.arange(start, start + ((end - start) % W or W)) % W
+
+        for i, (a, _) in enumerate(runs):
+            cols = columns(i)
+            ta = t[a, cols]
             for side in (-1, 1):
-                b, b_start = runs[(i + side) % len(runs)]
+                b = runs[(i + side) % len(runs)][0]
                 if b == a:
                     continue
-                b_end = runs[(i + side + 1) % len(runs)][1]
-                b_cols = np.arange(b_start, b_start + ((b_end - b_start) % W or W)) % W
                 # The columns of b's run next to the opening.
+                b_cols = columns(i + side)
                 near = b_cols[-HEADER_COLUMNS:] if side < 0 else b_cols[:HEADER_COLUMNS]
-                ta, tb = t[a, cols], t[b, cols]
+                tb = t[b, cols]
                 if not (np.all(np.isfinite(tb)) and abs(float(np.median(np.log(ta / tb)))) > HEADER_GAP):
                     continue
                 q, steady = _header_height(header.lat[near], header.weight[near], t[b, near])
