@@ -13,7 +13,8 @@ from shapely.geometry import Point, Polygon
 from test_background import render_room
 
 from pipeline.background import room_layout
-from pipeline.background.layout import consensus_polygon
+from pipeline.background.doorway import doorway_room
+from pipeline.background.layout import consensus_polygon, trace_boundaries
 from pipeline.background.robust import check_layout
 from pipeline.config import PipelineConfig
 from pipeline.scene import Asset, Layout, ObjectResult, Panorama, SceneInputs
@@ -59,6 +60,7 @@ def test_two_traces_that_fit_alike_but_disagree_keep_the_floor_both_found():
 
 
 def test_the_estimate_is_kept_when_it_passes(room_rgb):
+    assert len(trace_boundaries(room_rgb, []).near_edges) == 0  # no doorway around the camera
     found = room_layout(room_rgb, [], 1.5)
     assert found.layout.source == "estimate" and found.warnings == []
     assert Polygon(found.layout.polygon).intersection(Polygon(RECT)).area / Polygon(RECT).area > 0.9
@@ -88,6 +90,51 @@ def test_no_boundaries_give_a_box_at_the_given_camera_height():
     assert room_layout(blank, []).layout.camera_height == 1.6
     with pytest.raises(Exception, match="must be"):
         room_layout(np.zeros((10, 10, 3), np.uint8), [])
+
+
+# A bedroom with a closet in its far wall; the camera stands in the closet's 1 m opening,
+# 3 cm inside it, as photographers take closets they cannot stand in.
+CLOSET = np.array([[-0.5, -0.03], [0.5, -0.03], [0.5, 0.77], [-0.5, 0.77]])
+BEDROOM_AND_CLOSET = np.array(
+    [[-1.8, -3.5], [2.2, -3.5], [2.2, -0.03], [0.5, -0.03], [0.5, 0.77], [-0.5, 0.77], [-0.5, -0.03], [-1.8, -0.03]]
+)
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    pa, pb = Polygon(a), Polygon(b)
+    return pa.intersection(pb).area / pa.union(pb).area
+
+
+def test_a_camera_in_a_closet_doorway_gets_the_closet_unless_objects_stand_outside_it():
+    rgb = render_room(BEDROOM_AND_CLOSET)
+    # Only the jambs, 0.5 m away on either side, and the closet's back corners are near.
+    edges = np.degrees(trace_boundaries(rgb, []).near_edges)
+    assert np.sort(np.abs(edges))[-2:] == pytest.approx([90.0, 90.0], abs=6.0)
+    found = room_layout(rgb, [], 1.5)
+    assert _iou(found.layout.polygon, CLOSET) > 0.9 and found.layout.source == "estimate"
+    assert "stands in an opening" in found.warnings[0] and "0.8 m^2 of the 14." in found.warnings[0]
+    # A bed in the bedroom: the room must hold it, so the union stays.
+    bed = np.array([[0.0, -2.0], [1.0, -2.5]])
+    kept = room_layout(rgb, [], 1.5, contacts=bed)
+    assert _iou(kept.layout.polygon, BEDROOM_AND_CLOSET) > 0.9 and kept.warnings == []
+
+
+def test_the_doorway_cut_needs_two_edges_apart_and_a_small_room_on_one_side():
+    def cut(edges_deg, polygon=BEDROOM_AND_CLOSET):
+        return doorway_room(polygon, np.radians(edges_deg), 1.5)
+
+    assert _iou(cut([-90.0, 90.0]), CLOSET) > 0.9
+    assert cut([90.0]) is None and cut([60.0, 90.0]) is None  # one edge, or both on one side
+    # The side in front is a 4 m^2 alcove of a hall, not a closet: nothing is cut.
+    alcove = np.array(
+        [[-2.0, -1.0], [2.0, -1.0], [2.0, 0.0], [4.0, 0.0], [4.0, 8.0], [-4.0, 8.0], [-4.0, 0.0], [-2.0, 0.0]]
+    )
+    assert cut([-90.0, 90.0], alcove) is None and cut([-90.0, 90.0], alcove * 0.85) is not None
+    # A small room cut in about two halves by edges inside it stays whole.
+    assert cut([-90.0, 90.0], np.array([[-0.8, -0.6], [0.8, -0.6], [0.8, 0.8], [-0.8, 0.8]])) is None
+    # Between two facing door frames in a corridor 1 m wide: the side 0.8 m deep is no room.
+    corridor = np.array([[-0.5, -0.8], [0.5, -0.8], [0.5, 3.2], [-0.5, 3.2]])
+    assert cut([-90.0, 90.0], corridor) is None
 
 
 def _placed_state(rgb: np.ndarray, camera_height: float) -> PipelineState:

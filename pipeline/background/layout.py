@@ -29,6 +29,7 @@ from shapely.geometry import Point, Polygon
 from shapely.geometry.polygon import orient
 
 from pipeline.background.boundaries import Boundaries, detect_boundaries
+from pipeline.background.doorway import near_edges
 from pipeline.background.walls import MIN_AREA, Observation, fit_floor_polygon
 from pipeline.errors import Pano3DError
 from pipeline.geometry.equirect import pixel_grid_lonlat
@@ -144,12 +145,14 @@ def camera_height_from_priors(ratio: float) -> float:
 @dataclass(frozen=True)
 class Traced:
     """The boundary hypotheses of a panorama at the working height: column longitudes
-    (W,), the hypotheses (`boundaries.detect_boundaries`) and the full-resolution
-    (H, 2H) bool occlusion mask of the objects."""
+    (W,), the hypotheses (`boundaries.detect_boundaries`), the full-resolution (H, 2H)
+    bool occlusion mask of the objects and the longitudes (K,) of the vertical edges
+    near the camera (`doorway.near_edges`)."""
 
     lon: np.ndarray
     hypotheses: tuple[Boundaries, ...]
     occluded: np.ndarray
+    near_edges: np.ndarray
 
     @property
     def pixel(self) -> float:
@@ -167,7 +170,8 @@ def trace_boundaries(pano_rgb: np.ndarray, masks: list[np.ndarray], working_heig
     h = min(working_height, rgb.shape[0])
     small_occluded = _resize(occluded.astype(np.uint8), h) > 0
     lon, _ = pixel_grid_lonlat(h)
-    return Traced(lon, tuple(detect_boundaries(_resize(rgb, h), small_occluded)), occluded)
+    small = _resize(rgb, h)
+    return Traced(lon, tuple(detect_boundaries(small, small_occluded)), occluded, near_edges(small, ~small_occluded))
 
 
 def scale_of(

@@ -11,6 +11,10 @@ A layout must not be absurd (issue 18): `check_layout` says why one is, and
    dominant yaw), grown to hold the camera and the objects.
 3. `box`: `layout.box_layout`, the axis-aligned box around the camera and the objects.
 
+An estimate that passes is cut down to the small room the camera looks into when it
+stands in a doorway (`doorway.doorway_room`: a closet photographed from its opening),
+unless that small room fails the checks; a warning says so.
+
 The checks, each a reason a layout is rejected: the polygon is simple and holds the
 camera; its area and reach are plausible for the camera height (a room is at least
 MIN_AREA_H2 h^2 and no corner is more than MAX_REACH_H h from the camera); the ceiling
@@ -30,7 +34,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from shapely import contains_xy
@@ -38,8 +42,10 @@ from shapely.geometry import Point, Polygon
 
 from pipeline import registry
 from pipeline.backends import HORIZON_LAYOUT
+from pipeline.background.doorway import doorway_room
 from pipeline.background.layout import (
     WORKING_HEIGHT,
+    Traced,
     box_layout,
     estimate_layout,
     scale_of,
@@ -146,6 +152,16 @@ def rectangle_layout(
     )
 
 
+def _small_room(layout: Layout, traced: Traced, contacts: np.ndarray | None) -> Layout | None:
+    """The small room of `doorway.doorway_room` when the camera stands in a doorway and
+    that room passes `check_layout` (the objects' contacts inside it), else None."""
+    polygon = None if layout.polygon is None else doorway_room(layout.polygon, traced.near_edges, layout.camera_height)
+    if polygon is None:
+        return None
+    small = replace(layout, polygon=polygon)
+    return small if check_layout(small, contacts) is None else None
+
+
 def _weighted_median(x: np.ndarray, w: np.ndarray) -> float:
     order = np.argsort(x)
     cw = np.cumsum(w[order])
@@ -189,6 +205,15 @@ def room_layout(
         if why is None:
             if reasons:
                 warnings.append(f"room layout: the general fit failed ({reasons[-1]}); using the Manhattan fit")
+            small = _small_room(layout, traced, contacts)
+            if small is not None:
+                warnings.append(
+                    f"room layout: the camera stands in an opening between two spaces (vertical edges close to it on "
+                    f"both sides); the room is taken as the small one it looks into ({Polygon(small.polygon).area:.1f} "
+                    f"m^2 of the {Polygon(layout.polygon).area:.1f} m^2 seen), closed across the opening; give the "
+                    "objects' masks or boxes in the larger space to keep it"
+                )
+                return RoomLayout(small, warnings)
             return RoomLayout(layout, warnings)
         reasons.append(f"the estimated room is implausible: {why}")
     b = traced.hypotheses[-1]
