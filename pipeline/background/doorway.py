@@ -140,11 +140,10 @@ def doorway_room(polygon: np.ndarray, edges: np.ndarray, camera_height: float) -
             continue
         d = _axis(lon_a, lon_b)
         n = np.array([-d[1], d[0]])
-        sides = [_held(room.intersection(_half_plane(d, sign * n, far))) for sign in (1.0, -1.0)]
-        if sides[0] is None or sides[1] is None:
+        front, back = (_held(room.intersection(_half_plane(d, sign * n, far))) for sign in (1.0, -1.0))
+        if front is None or back is None:
             continue
-        k = int(sides[1].area < sides[0].area)
-        small, large, toward = sides[k], sides[1 - k], n if k == 0 else -n
+        small, large, toward = (front, back, n) if front.area <= back.area else (back, front, -n)
         if small.area > min(MAX_SMALL_ROOM_H2 * camera_height**2, MAX_SMALL_SHARE * room.area):
             continue
         if _width(large, d, -toward, far) < MIN_WIDER * _width(small, d, toward, far):
