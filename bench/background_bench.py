@@ -160,7 +160,8 @@ def report(rows: list[dict], bath: dict | None, args) -> str:
         SECTION,
         "",
         f"`python bench/background_bench.py --count {args.count} --seed {args.seed}` on {platform.machine()} "
-        f"({os.cpu_count()} CPUs shared with other jobs, so times are pessimistic), "
+        f"({os.cpu_count()} CPUs shared with other jobs, load average {os.getloadavg()[0]:.1f} at the end; "
+        f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset: one thread per core')}), "
         f"{time.strftime('%Y-%m-%d')}. Rooms: `pano3d synth --count {args.count} --seed {args.seed}` "
         "(512 x 1024), ground truth from gt.json and the furniture-free render of each room.",
         "",
@@ -207,9 +208,9 @@ def report(rows: list[dict], bath: dict | None, args) -> str:
         "fills are smooth: they keep a surface's colour and shading, not its texture (planks, tiles).",
         "- The bathroom has no object masks (real panoramas come without them): the sink cabinet, bathtub and "
         "mirror stand in front of its walls, the mirror shows a second room (it becomes an alcove in the "
-        "fit), and the IoU is just above the target. Scale: the annotation's camera height (1.6 m).",
-        "- Times are wall-clock on 2 CPU cores shared with other sessions' jobs (load average 5-8 while "
-        "measuring), so they are pessimistic.",
+        "fit). Scale: the annotation's camera height (1.6 m).",
+        "- Times are wall-clock seconds per room under the load and thread setting above, not the product's "
+        "speed on an idle machine.",
     ]
     lines += [
         "",
