@@ -252,6 +252,11 @@ class BackgroundConfig(_Section):
         "estimate where its room is implausible)",
     )
     manhattan: bool = Field(True, description="walls at right angles; false fits any polygon")
+    doorway: bool = Field(
+        True,
+        description="a camera standing in a doorway (a closet photographed from its opening) gets the small room "
+        "it looks into, not that room and the one behind the camera together (docs/background.md)",
+    )
     inpaint: Literal["structured", "opencv", "lama"] = Field(
         "structured",
         description="object removal: structured (each room surface filled from itself), opencv, lama (Big-LaMa "

@@ -100,23 +100,40 @@ BEDROOM_AND_CLOSET = np.array(
 )
 
 
+@pytest.fixture(scope="module")
+def closet_rgb():
+    return render_room(BEDROOM_AND_CLOSET)
+
+
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
     pa, pb = Polygon(a), Polygon(b)
     return pa.intersection(pb).area / pa.union(pb).area
 
 
-def test_a_camera_in_a_closet_doorway_gets_the_closet_unless_objects_stand_outside_it():
-    rgb = render_room(BEDROOM_AND_CLOSET)
+def test_a_camera_in_a_closet_doorway_gets_the_closet_unless_objects_stand_outside_it(closet_rgb):
+    rgb = closet_rgb
     # Only the jambs, 0.5 m away on either side, and the closet's back corners are near.
     edges = np.degrees(trace_boundaries(rgb, []).near_edges)
     assert np.sort(np.abs(edges))[-2:] == pytest.approx([90.0, 90.0], abs=6.0)
     found = room_layout(rgb, [], 1.5)
     assert _iou(found.layout.polygon, CLOSET) > 0.9 and found.layout.source == "estimate"
     assert "stands in an opening" in found.warnings[0] and "0.8 m^2 of the 14." in found.warnings[0]
-    # A bed in the bedroom: the room must hold it, so the union stays.
+    # A bed in the bedroom: the room must hold it, so the union stays; so it does when asked.
     bed = np.array([[0.0, -2.0], [1.0, -2.5]])
-    kept = room_layout(rgb, [], 1.5, contacts=bed)
-    assert _iou(kept.layout.polygon, BEDROOM_AND_CLOSET) > 0.9 and kept.warnings == []
+    for kept in (room_layout(rgb, [], 1.5, contacts=bed), room_layout(rgb, [], 1.5, doorway=False)):
+        assert _iou(kept.layout.polygon, BEDROOM_AND_CLOSET) > 0.9 and kept.warnings == []
+
+
+@pytest.mark.parametrize("doorway", [True, False])
+def test_the_background_stage_takes_the_doorway_setting(closet_rgb, doorway):
+    config = PipelineConfig(
+        camera_height=1.5,
+        background={"backend": "classical", "gaussian_height": 64, "room_mesh": False, "doorway": doorway},
+    )
+    ctx = StageContext("background", config, Path("."), None, lambda *a: None, lambda: None)
+    state = PipelineState(inputs=SceneInputs(Panorama(closet_rgb), []), camera_height=1.5)
+    polygon = classical(state, ctx)["background"].layout.polygon
+    assert _iou(polygon, CLOSET if doorway else BEDROOM_AND_CLOSET) > 0.9
 
 
 def test_the_doorway_cut_needs_two_edges_apart_and_a_small_room_on_one_side():

@@ -179,6 +179,7 @@ def room_layout(
     contacts: np.ndarray | None = None,
     footprints: list[np.ndarray] | None = None,
     default_camera_height: float = 1.6,
+    doorway: bool = True,
 ) -> RoomLayout:
     """The checked layout of an (H, 2H, 3) uint8 panorama (module docstring).
 
@@ -186,7 +187,9 @@ def room_layout(
     keeps it); else measured from `depth` or from priors as `estimate_layout` does.
     contacts: (K, 2) world x-y floor contacts of the objects; footprints: their (M, 2)
     footprint corners, for the box. default_camera_height: the box's when nothing
-    measured one. Raises only for a panorama of the wrong shape: the box always stands.
+    measured one. doorway: cut the estimate down to the small room a camera standing in
+    a doorway looks into (`doorway.doorway_room`). Raises only for a panorama of the
+    wrong shape: the box always stands.
     """
     traced = trace_boundaries(pano_rgb, masks, working_height)
     warnings: list[str] = []
@@ -205,13 +208,13 @@ def room_layout(
         if why is None:
             if reasons:
                 warnings.append(f"room layout: the general fit failed ({reasons[-1]}); using the Manhattan fit")
-            small = _small_room(layout, traced, contacts)
+            small = _small_room(layout, traced, contacts) if doorway else None
             if small is not None:
                 warnings.append(
                     f"room layout: the camera stands in an opening between two spaces (vertical edges close to it on "
                     f"both sides); the room is taken as the small one it looks into ({Polygon(small.polygon).area:.1f} "
-                    f"m^2 of the {Polygon(layout.polygon).area:.1f} m^2 seen), closed across the opening; give the "
-                    "objects' masks or boxes in the larger space to keep it"
+                    f"m^2 of the {Polygon(layout.polygon).area:.1f} m^2 seen), closed across the opening; to keep "
+                    "both, give objects standing in the larger space or set background.doorway=false"
                 )
                 return RoomLayout(small, warnings)
             return RoomLayout(layout, warnings)
@@ -257,6 +260,7 @@ def horizon_room_layout(
     contacts: np.ndarray | None = None,
     footprints: list[np.ndarray] | None = None,
     default_camera_height: float = 1.6,
+    doorway: bool = True,
 ) -> RoomLayout:
     """HorizonNet's layout of the panorama (its model on torch device `on`), checked as
     `room_layout` checks the estimate; when rejected, `room_layout` with the same
@@ -277,6 +281,7 @@ def horizon_room_layout(
         contacts=contacts,
         footprints=footprints,
         default_camera_height=default_camera_height,
+        doorway=doorway,
     )
     warning = (
         f"room layout: HorizonNet's room was rejected ({why}); using the classical estimate instead "

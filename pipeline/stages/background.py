@@ -83,6 +83,7 @@ def choose_layout(
         contacts=contacts,
         footprints=footprints,
         default_camera_height=ctx.config.default_camera_height,
+        doorway=cfg.doorway,
     )
     return found.layout, found.warnings
 

@@ -95,6 +95,7 @@ def _layout(
         working_height=cfg.working_height,
         contacts=contacts,
         default_camera_height=ctx.config.default_camera_height,
+        doorway=cfg.doorway,
     )
 
 
