@@ -106,7 +106,7 @@ def _half_plane(d: np.ndarray, n: np.ndarray, far: float) -> Polygon:
     return Polygon([base - far * d, base + far * d, base + far * (d + n), base - far * (d - n)])
 
 
-def _held(shape: BaseGeometry) -> Polygon | None:
+def piece_holding_camera(shape: BaseGeometry) -> Polygon | None:
     """The polygon of `shape` (a polygon or a collection) that holds the camera, if any."""
     held = [p for p in getattr(shape, "geoms", [shape]) if isinstance(p, Polygon) and p.contains(Point(0.0, 0.0))]
     return held[0] if held else None
@@ -140,7 +140,7 @@ def doorway_room(polygon: np.ndarray, edges: np.ndarray, camera_height: float) -
             continue
         d = _axis(lon_a, lon_b)
         n = np.array([-d[1], d[0]])
-        front, back = (_held(room.intersection(_half_plane(d, sign * n, far))) for sign in (1.0, -1.0))
+        front, back = (piece_holding_camera(room.intersection(_half_plane(d, sign * n, far))) for sign in (1.0, -1.0))
         if front is None or back is None:
             continue
         small, large, toward = (front, back, n) if front.area <= back.area else (back, front, -n)
@@ -152,5 +152,5 @@ def doorway_room(polygon: np.ndarray, edges: np.ndarray, camera_height: float) -
             best = small
     if best is None:
         return None
-    opened = _held(best.buffer(-SLIVER, join_style="mitre").buffer(SLIVER, join_style="mitre"))
+    opened = piece_holding_camera(best.buffer(-SLIVER, join_style="mitre").buffer(SLIVER, join_style="mitre"))
     return np.asarray(orient(opened or best, 1.0).exterior.coords, np.float64)[:-1]

@@ -25,11 +25,11 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from shapely.geometry import Point, Polygon
+from shapely.geometry import Polygon
 from shapely.geometry.polygon import orient
 
 from pipeline.background.boundaries import Boundaries, detect_boundaries
-from pipeline.background.doorway import near_edges
+from pipeline.background.doorway import near_edges, piece_holding_camera
 from pipeline.background.walls import MIN_AREA, Observation, fit_floor_polygon
 from pipeline.errors import Pano3DError
 from pipeline.geometry.equirect import pixel_grid_lonlat
@@ -247,12 +247,10 @@ def consensus_polygon(polygons: list[np.ndarray], misfits: list[float]) -> np.nd
     union = a.union(b).area
     if union <= 0 or a.intersection(b).area / union >= CONSENSUS_IOU:
         return best
-    pieces = a.intersection(b)
-    pieces = list(getattr(pieces, "geoms", [pieces]))
-    held = [p for p in pieces if isinstance(p, Polygon) and p.contains(Point(0.0, 0.0))]
-    if not held or held[0].area < MIN_AREA:
+    held = piece_holding_camera(a.intersection(b))
+    if held is None or held.area < MIN_AREA:
         return best
-    ring = np.asarray(orient(held[0].simplify(CONSENSUS_SIMPLIFY), 1.0).exterior.coords)[:-1]
+    ring = np.asarray(orient(held.simplify(CONSENSUS_SIMPLIFY), 1.0).exterior.coords)[:-1]
     return ring.astype(np.float64)
 
 
