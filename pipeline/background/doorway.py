@@ -132,7 +132,7 @@ def doorway_room(polygon: np.ndarray, edges: np.ndarray, camera_height: float) -
     room = Polygon(np.asarray(polygon, np.float64)).buffer(0)
     if room.is_empty or len(edges) < 2:
         return None
-    far = 4.0 * math.sqrt(room.area) + 1.0
+    far = 2.0 * float(np.abs(np.asarray(polygon, np.float64)).max()) + 1.0  # the half-planes hold the whole room
     best: Polygon | None = None
     for lon_a, lon_b in itertools.combinations(np.asarray(edges, np.float64), 2):
         separation = abs((lon_a - lon_b + math.pi) % (2.0 * math.pi) - math.pi)
