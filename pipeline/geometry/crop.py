@@ -327,28 +327,30 @@ def crop_for_mask(
             f"objects wider than {max_fov_deg:.0f} deg cannot be cropped - split the mask"
         )
     centre /= np.linalg.norm(centre)
-    half = np.inf
+    # `held`: the last centre every pixel lies in front of. A re-centring step driven by
+    # pixels far off the axis (their tangents are huge) can overshoot; it is then undone.
+    held = None
     for _ in range(4):
-        theta = math.atan2(centre[0], centre[1])
-        phi = math.asin(np.clip(centre[2], -1.0, 1.0))
-        R = look_rotation(theta, phi)
+        R = look_rotation(*_angles(centre))
         p = d @ R
         if np.any(p[:, 2] <= 1e-6):
-            raise Pano3DError(_too_wide(180.0, max_fov_deg))
+            break
+        held = centre
         x = p[:, 0] / p[:, 2]
         y = p[:, 1] / p[:, 2]
         xc, yc = 0.5 * (x.min() + x.max()), 0.5 * (y.min() + y.max())
-        half = max(x.max() - x.min(), y.max() - y.min()) / 2.0
         if abs(xc) < 1e-9 and abs(yc) < 1e-9:
             break
         c = R @ np.array([xc, yc, 1.0])
         centre = c / np.linalg.norm(c)
     # Final extent from the final camera, so coverage holds exactly for what we return.
-    theta = math.atan2(centre[0], centre[1])
-    phi = math.asin(np.clip(centre[2], -1.0, 1.0))
-    p = d @ look_rotation(theta, phi)
+    p = d @ look_rotation(*_angles(centre))
     if np.any(p[:, 2] <= 1e-6):
-        raise Pano3DError(_too_wide(180.0, max_fov_deg))
+        if held is None:
+            raise Pano3DError(_too_wide(_span_about(p), max_fov_deg))
+        centre = held
+        p = d @ look_rotation(*_angles(centre))
+    theta, phi = _angles(centre)
     half = max(np.abs(p[:, 0] / p[:, 2]).max(), np.abs(p[:, 1] / p[:, 2]).max())
     need = math.degrees(2.0 * math.atan(half))
     if need > max_fov_deg:
@@ -356,6 +358,18 @@ def crop_for_mask(
     fov = math.degrees(2.0 * math.atan(half * (1.0 + margin)))
     fov = min(max(fov, min_fov_deg), max_fov_deg)
     return math.degrees(theta), math.degrees(phi), fov
+
+
+def _angles(direction: np.ndarray) -> tuple[float, float]:
+    """(lon, lat) radians of a (3,) unit direction."""
+    return math.atan2(direction[0], direction[1]), math.asin(float(np.clip(direction[2], -1.0, 1.0)))
+
+
+def _span_about(p: np.ndarray) -> float:
+    """Angular width (degrees) about the crop's axis of (N, 3) unit directions in its
+    camera frame (z forward), for a mask no pinhole crop can hold (some direction is 90
+    degrees or more off the axis): twice the largest angle off it."""
+    return 2.0 * math.degrees(math.acos(float(np.clip(p[:, 2].min(), -1.0, 1.0))))
 
 
 def _too_wide(need: float, limit: float) -> str:
