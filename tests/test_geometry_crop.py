@@ -217,9 +217,12 @@ def test_crop_for_mask_errors_are_clear():
         crop_for_mask(np.zeros((H, 2 * H), bool))
     with pytest.raises(Pano3DError, match="split"):
         crop_for_mask(_mask_lonlat(H, -80, 80, -10, 10))
-    # Wider than a half-turn about its centre: the message gives its width, not a placeholder.
+    # Wider than a half-turn about its centre: the message gives its width, not a placeholder;
+    # so it does when re-centring on the tall box's extent overshoots (it is undone).
     with pytest.raises(Pano3DError, match=r"spans 2\d\d deg after centring"):
         crop_for_mask(_mask_lonlat(H, -110, 110, -10, 10))
+    with pytest.raises(Pano3DError, match=r"spans 1[2-7]\d deg after centring"):
+        crop_for_mask(_mask_lonlat(H, -50, 50, -70, 40))
     with pytest.raises(Pano3DError, match="H x 2H"):
         crop_for_mask(np.ones((10, 10), bool))
 
