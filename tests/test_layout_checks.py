@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 from shapely.geometry import Point, Polygon
-from test_background import render_room
+from test_background import polygon_iou, render_room
 
 from pipeline.background import room_layout
 from pipeline.background.doorway import doorway_room
@@ -105,23 +105,18 @@ def closet_rgb():
     return render_room(BEDROOM_AND_CLOSET)
 
 
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    pa, pb = Polygon(a), Polygon(b)
-    return pa.intersection(pb).area / pa.union(pb).area
-
-
 def test_a_camera_in_a_closet_doorway_gets_the_closet_unless_objects_stand_outside_it(closet_rgb):
     rgb = closet_rgb
     # Only the jambs, 0.5 m away on either side, and the closet's back corners are near.
     edges = np.degrees(trace_boundaries(rgb, []).near_edges)
     assert np.sort(np.abs(edges))[-2:] == pytest.approx([90.0, 90.0], abs=6.0)
     found = room_layout(rgb, [], 1.5)
-    assert _iou(found.layout.polygon, CLOSET) > 0.9 and found.layout.source == "estimate"
+    assert polygon_iou(found.layout.polygon, CLOSET) > 0.9 and found.layout.source == "estimate"
     assert "stands in an opening" in found.warnings[0] and "0.8 m^2 of the 14." in found.warnings[0]
     # A bed in the bedroom: the room must hold it, so the union stays; so it does when asked.
     bed = np.array([[0.0, -2.0], [1.0, -2.5]])
     for kept in (room_layout(rgb, [], 1.5, contacts=bed), room_layout(rgb, [], 1.5, doorway=False)):
-        assert _iou(kept.layout.polygon, BEDROOM_AND_CLOSET) > 0.9 and kept.warnings == []
+        assert polygon_iou(kept.layout.polygon, BEDROOM_AND_CLOSET) > 0.9 and kept.warnings == []
 
 
 @pytest.mark.parametrize("doorway", [True, False])
@@ -133,14 +128,14 @@ def test_the_background_stage_takes_the_doorway_setting(closet_rgb, doorway):
     ctx = StageContext("background", config, Path("."), None, lambda *a: None, lambda: None)
     state = PipelineState(inputs=SceneInputs(Panorama(closet_rgb), []), camera_height=1.5)
     polygon = classical(state, ctx)["background"].layout.polygon
-    assert _iou(polygon, CLOSET if doorway else BEDROOM_AND_CLOSET) > 0.9
+    assert polygon_iou(polygon, CLOSET if doorway else BEDROOM_AND_CLOSET) > 0.9
 
 
 def test_the_doorway_cut_needs_two_edges_apart_and_a_small_room_on_one_side():
     def cut(edges_deg, polygon=BEDROOM_AND_CLOSET):
         return doorway_room(polygon, np.radians(edges_deg), 1.5)
 
-    assert _iou(cut([-90.0, 90.0]), CLOSET) > 0.9
+    assert polygon_iou(cut([-90.0, 90.0]), CLOSET) > 0.9
     assert cut([90.0]) is None and cut([60.0, 90.0]) is None  # one edge, or both on one side
     # The side in front is a 4 m^2 alcove of a hall, not a closet: nothing is cut.
     alcove = np.array(

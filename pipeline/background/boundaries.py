@@ -88,7 +88,7 @@ class Boundaries:
     free_ceiling_weight: np.ndarray | None = None
 
 
-def _lab(rgb: np.ndarray) -> np.ndarray:
+def smoothed_lab(rgb: np.ndarray) -> np.ndarray:
     """(h, W, 3) CIELAB of an RGB uint8 image, smoothed by a 1-pixel Gaussian."""
     lab = cv2.cvtColor(rgb.astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
     return cv2.GaussianBlur(lab, (0, 0), 1.0, borderType=cv2.BORDER_REFLECT)
@@ -409,7 +409,7 @@ def detect_boundaries(rgb: np.ndarray, occluded: np.ndarray) -> tuple[Boundaries
     or patched poles of real captures) the first is, and the wall fit decides.
     """
     h = rgb.shape[0]
-    lab = _lab(rgb)
+    lab = smoothed_lab(rgb)
     feat = np.concatenate([lab, _grain(rgb)[..., None]], axis=-1)
     visible = ~occluded
     _, lat = pixel_grid_lonlat(h)

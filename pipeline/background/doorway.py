@@ -24,11 +24,13 @@ from __future__ import annotations
 import itertools
 import math
 
-import cv2
 import numpy as np
 from shapely.geometry import Point, Polygon
 from shapely.geometry.base import BaseGeometry
 from shapely.geometry.polygon import orient
+
+from pipeline.background.boundaries import smoothed_lab
+from pipeline.geometry.equirect import wrap_lon
 
 #: Latitude bands (degrees, above and below the horizon) a near vertical edge covers.
 NEAR_BANDS_DEG = ((40.0, 62.0), (40.0, 65.0))
@@ -65,7 +67,7 @@ def near_edges(rgb: np.ndarray, visible: np.ndarray) -> np.ndarray:
     an upright (h, 2h, 3) uint8 panorama; visible: (h, 2h) bool, False on masked pixels.
     Strongest first."""
     h, w = rgb.shape[:2]
-    lab = cv2.GaussianBlur(cv2.cvtColor(rgb.astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab), (0, 0), 1.0)
+    lab = smoothed_lab(rgb)
     contrast = np.linalg.norm(np.roll(lab, -1, axis=1) - np.roll(lab, 1, axis=1), axis=-1)
     # An edge between two columns shows in both; a one-column slack keeps it whole.
     contrast = np.maximum(contrast, np.maximum(np.roll(contrast, 1, axis=1), np.roll(contrast, -1, axis=1)))
@@ -129,14 +131,14 @@ def doorway_room(polygon: np.ndarray, edges: np.ndarray, camera_height: float) -
     an (M, 2) counter-clockwise world x-y floor polygon (metres, camera at the origin),
     or None when `edges` (`near_edges` longitudes) show no doorway or no side of the
     opening is a small room. polygon: (N, 2) the fitted floor, metres."""
-    room = Polygon(np.asarray(polygon, np.float64)).buffer(0)
+    corners = np.asarray(polygon, np.float64)
+    room = Polygon(corners).buffer(0)
     if room.is_empty or len(edges) < 2:
         return None
-    far = 2.0 * float(np.abs(np.asarray(polygon, np.float64)).max()) + 1.0  # the half-planes hold the whole room
+    far = 2.0 * float(np.abs(corners).max()) + 1.0  # the half-planes hold the whole room
     best: Polygon | None = None
     for lon_a, lon_b in itertools.combinations(np.asarray(edges, np.float64), 2):
-        separation = abs((lon_a - lon_b + math.pi) % (2.0 * math.pi) - math.pi)
-        if separation < math.radians(MIN_JAMB_SEPARATION_DEG):
+        if abs(wrap_lon(lon_a - lon_b)) < math.radians(MIN_JAMB_SEPARATION_DEG):
             continue
         d = _axis(lon_a, lon_b)
         n = np.array([-d[1], d[0]])
