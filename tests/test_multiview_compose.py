@@ -94,6 +94,7 @@ def test_views_and_poses_recorded(pair, composed):
     gt = json.loads((pair / "gt.json").read_text())
     views = doc["views"]
     assert views["reference"] == "view_0" and views["poses"] == "poses.json"
+    assert views["scale"] == {"source": "poses.json"}
     assert [v["name"] for v in views["views"]] == ["view_0", "view_1"]
     for v in views["views"]:
         # heights from gt.json: the floor-levelled pose is poses.json's own

@@ -27,7 +27,12 @@
    objective summed over the targets (`objective.evaluate_views`) ranks them and the
    best `align.keep` are fitted with Adam on it (`align.iterations`). So a view where the
    object is occluded or cut off is helped by one where it is not. The history is the
-   asset view's (mapped to the reference frame) plus a "fuse" step.
+   asset view's (mapped to the reference frame) plus a "fuse" step. When nothing metric
+   was given (registered poses, every height measured by the floor prior, no depth), the
+   fused objects' sizes against their labels' size ranges correct the scale the heights
+   gave (`scale.object_scale`), and every length of the views and objects is multiplied
+   by that factor (`scaled_run`, `scale.scaled_object`: a "scale" step); transforms.json's
+   `views.scale` says where the scale came from.
 4. One room (`merge_backgrounds`): the union of the views' floor polygons in the
    reference frame (the reference's alone, with a warning, when they do not overlap);
    background Gaussians from every view, each kept only when its view's camera is the
@@ -54,6 +59,7 @@ import numpy as np
 from pipeline.config import PipelineConfig
 from pipeline.errors import Pano3DError
 from pipeline.io.boxes import load_view_boxes
+from pipeline.multiview.scale import ScaleEvidence, heights_sigma, object_scale, scaled_background, scaled_object
 from pipeline.multiview.views import MultiViewFolder, ViewFiles, load_poses, scan_views
 from pipeline.progress import ProgressCallback, ProgressEvent
 from pipeline.scene import Asset, Background, CropView, Layout, ObjectResult, SceneInputs, SceneResult, StageStep
@@ -429,12 +435,17 @@ def merge_backgrounds(runs: list[ViewRun], config: PipelineConfig) -> tuple[Back
 
 
 def views_entry(
-    runs: list[ViewRun], reports: dict[str, dict], objects: dict[str, ObjectResult], owners: dict[str, int]
+    runs: list[ViewRun],
+    reports: dict[str, dict],
+    objects: dict[str, ObjectResult],
+    owners: dict[str, int],
+    scale: ScaleEvidence | None = None,
 ) -> dict:
     """transforms.json's `views`: the reference, where the poses came from, each view's
-    c2w (reference frame), camera height and registration report, and per object the
+    c2w (reference frame), camera height and registration report, per object the
     views that saw it and the one its asset came from (`owners`: the index of the view
-    that generated it)."""
+    that generated it), and where the scale came from (`scale`: the object sizes'
+    correction, when nothing metric was given; else the heights or poses.json)."""
     by_object: dict[str, dict] = {}
     for name, obj in objects.items():
         seen = [r.view.name for r in runs if name in r.state.objects]
@@ -454,7 +465,24 @@ def views_entry(
             for r in runs
         ],
         "objects": by_object,
+        "scale": scale.as_dict()
+        if scale is not None
+        else {"source": "poses.json" if not reports else "camera heights"},
     }
+
+
+def scaled_run(run: ViewRun, f: float) -> ViewRun:
+    """The view's run with every length multiplied by f: its position in the reference
+    frame, its camera height, and its background and placements about its own camera."""
+    pose = np.array(run.pose, dtype=np.float64)
+    pose[:3, 3] *= f
+    state = replace(
+        run.state,
+        camera_height=run.state.camera_height * f,
+        background=scaled_background(run.state.background, f),
+        objects={name: scaled_object(o, f) for name, o in run.state.objects.items()},
+    )
+    return replace(run, pose=pose, state=state)
 
 
 def seen_from(objects: list[ObjectResult], world_to_view: np.ndarray, camera_height: float) -> SceneResult:
@@ -604,6 +632,12 @@ def compose_views(
     t_fused = time.perf_counter()
     emit("fuse", "started", 0.0, f"{n} views")
     objects = fuse_objects(runs, owners, config, context("fuse", 0.0, 0.5))
+    scale = None
+    if reports and len(found) == n and all(r.state.depth_source == "floor-prior" for r in runs):
+        # Nothing metric was given: the objects' sizes correct the heights' scale (module docstring, 3).
+        scale = object_scale(list(objects.values()), heights_sigma([r.state.background.layout for r in runs]))
+        runs = [scaled_run(r, scale.factor) for r in runs]
+        objects = {name: scaled_object(o, scale.factor) for name, o in objects.items()}
     background, warnings = merge_backgrounds(runs, config)
     ref = runs[0].state
     ref_inputs = replace(
@@ -622,7 +656,7 @@ def compose_views(
         for key, value in delta.items():
             setattr(state, key, value)
         if stage == "compose" and state.result is not None:
-            state.result.views = views_entry(runs, reports, objects, owners)  # before export writes transforms.json
+            state.result.views = views_entry(runs, reports, objects, owners, scale)  # before export writes it
     if until == "physics":
         return SceneResult(list(state.objects.values()), background, state.camera_height), runs
     result = state.result
