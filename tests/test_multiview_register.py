@@ -103,3 +103,25 @@ def test_unrelated_views_are_refused_with_how_to_give_poses():
     b1 /= np.linalg.norm(b1, axis=1, keepdims=True)
     with pytest.raises(Pano3DError, match="poses.json"):
         register_bearings(b0, b1, 1.5, 1.5, width=1024)
+
+
+def test_matches_do_not_depend_on_what_ran_before():
+    """The approximate matcher's kd-trees draw from OpenCV's per-thread RNG; whatever
+    advanced it before (here cv2.randu, in a worker an earlier job) must not change the
+    matches of the same features."""
+    import cv2
+
+    from pipeline.multiview.features import Features, match_features
+
+    rng = np.random.default_rng(1)
+    n = 3000
+    # Descriptors close enough that an approximate search misses some nearest neighbours.
+    d = rng.random((n, 128)).astype(np.float32)
+    b = rng.normal(size=(n, 3))
+    f0 = Features(b / np.linalg.norm(b, axis=1, keepdims=True), d)
+    f1 = Features(f0.bearings, (d + 0.4 * rng.random((n, 128))).astype(np.float32))
+    first = match_features(f0, f1, 0.95)
+    cv2.randu(np.zeros((64, 64), np.float32), 0.0, 1.0)
+    again = match_features(f0, f1, 0.95)
+    assert len(first[0]) > 100
+    assert np.array_equal(first[0], again[0]) and np.array_equal(first[1], again[1])

@@ -83,13 +83,17 @@ def _root_sift(d: np.ndarray) -> np.ndarray:
     return np.sqrt(d).astype(np.float32)
 
 
-def match_features(f0: Features, f1: Features, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+def match_features(f0: Features, f1: Features, ratio: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Mutual nearest neighbours passing Lowe's ratio test both ways: (M, 3) bearings of
-    view 0 and (M, 3) of view 1, row i a match."""
+    view 0 and (M, 3) of view 1, row i a match; the same for the same inputs and `seed`."""
     if len(f0) < 2 or len(f1) < 2:
         return np.zeros((0, 3)), np.zeros((0, 3))
     d0, d1 = _root_sift(f0.descriptors), _root_sift(f1.descriptors)
     # Randomised kd-trees: exhaustive matching of ~15k x 15k descriptors takes tens of seconds.
+    # Their trees draw from OpenCV's per-thread RNG, which whatever ran before in the process
+    # (an earlier job of a worker, the other stages) has advanced: seeded, the matches depend
+    # on the images alone (a pair registered in a fresh process failed after a fused run).
+    cv2.setRNGSeed(seed)
     matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
     fwd = matcher.knnMatch(d0, d1, k=2)
     bwd = matcher.knnMatch(d1, d0, k=2)

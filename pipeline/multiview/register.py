@@ -302,7 +302,7 @@ def register_pair(
     cfg = config or RegistrationConfig()
     f0 = panorama_features(rgb0, cfg.tile_fov, cfg.oversample, cfg.max_features_per_tile, cfg.contrast)
     f1 = panorama_features(rgb1, cfg.tile_fov, cfg.oversample, cfg.max_features_per_tile, cfg.contrast)
-    b0, b1 = match_features(f0, f1, cfg.ratio)
+    b0, b1 = match_features(f0, f1, cfg.ratio, seed)
     thr = cfg.threshold_px * 2.0 * math.pi / max(rgb0.shape[1], rgb1.shape[1])
     rng = np.random.default_rng(seed)
     R, c, _ = _initial_pose(b0, b1, thr, cfg, rng, names)
