@@ -11,6 +11,10 @@ $(STAMP): pyproject.toml tools/gltf-validate/package-lock.json tools/web/package
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	@# Bytecode of the project's own modules, as `pip install .` writes it for site-packages: an
+	@# editable install leaves it to the first import, which PYTHONDONTWRITEBYTECODE=1 skips,
+	@# so every process would compile them again (0.2 - 0.3 s of each start; stale files are ignored).
+	$(BIN)/python -m compileall -q pipeline models worker api service > /dev/null
 	@# The shipped library's retrieval templates, so no job renders them (50-150 s on 2 cores).
 	$(BIN)/pano3d cache
 	@# The Khronos glTF-Validator for tests/test_export.py (skipped silently without npm).
