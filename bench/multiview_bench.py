@@ -110,8 +110,8 @@ def _table(rows: list[dict], args, load: str) -> str:
     lines += [
         "",
         "The scale is as good as the camera heights: a height off by x % puts the baseline off by about x %. "
-        "Not measured yet: registration with estimated heights, and the fused scene's IoU-B "
-        "(objects are not fused across views yet; docs/multiview.md).",
+        "Registration without any metric input (heights from the floor prior, corrected by the fused objects' "
+        'sizes) and the fused scenes\' IoU-B: "Fused scenes (issue 24)" below.',
     ]
     return "\n".join(lines) + "\n"
 
