@@ -97,8 +97,10 @@ def run(panoramas: Path, out: Path) -> dict:
         for r in runs
     }
     row: dict = {"views": views, "fused_seconds": round(fused_seconds, 1)}
-    reg = next((v.get("registration") for v in _views_entry(out / "fused") if v.get("registration")), None)
-    row["registration"] = reg
+    entry = json.loads((out / "fused" / "transforms.json").read_text())["views"]
+    row["registration"] = next((v.get("registration") for v in entry["views"] if v.get("registration")), None)
+    row["scale"] = entry["scale"]
+    row["baseline_m"] = round(float(np.linalg.norm(np.asarray(entry["views"][1]["c2w"])[:3, 3])), 4)
     row["fused"] = {
         v: silhouette_ious(result.objects, masks[v], np.linalg.inv(poses[v]), result.camera_height) for v in views
     }
@@ -132,8 +134,14 @@ def _boxes_file(boxes: dict, path: Path) -> Path:
     return path
 
 
-def _views_entry(out: Path) -> list[dict]:
-    return json.loads((out / "transforms.json").read_text())["views"]["views"]
+def _scale_words(row: dict) -> str:
+    scale = row.get("scale") or {}
+    if "factor" not in scale:
+        return str(scale.get("source", "-"))
+    return (
+        f"{scale['source']}, factor {scale['factor']:.3f} from {scale['objects']} objects, "
+        f"final baseline {row['baseline_m']:.2f} m"
+    )
 
 
 def _mean(d: dict) -> float:
@@ -155,7 +163,8 @@ def report(row: dict, command: str) -> str:
         f"Registration: yaw {reg.get('yaw_deg', float('nan')):.1f} deg, "
         f"baseline {reg.get('baseline_m', float('nan')):.2f} m "
         f"(scale: {reg.get('scale_source', '-')}), {reg.get('inliers', 0)} inliers of {reg.get('matches', 0)} matches, "
-        f"confidence {reg.get('confidence', float('nan')):.2f}. Fused run {row['fused_seconds']:.0f} s.",
+        f"confidence {reg.get('confidence', float('nan')):.2f}. Scale: {_scale_words(row)}. "
+        f"Fused run {row['fused_seconds']:.0f} s.",
         "",
         "| scene | " + " | ".join(f"IoU seen from {v} (mean)" for v in views) + " |",
         "|---|" + "---|" * len(views),
