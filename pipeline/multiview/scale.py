@@ -95,7 +95,7 @@ def object_log_ratios(objects: list[ObjectResult]) -> tuple[np.ndarray, np.ndarr
         if np.any(placed <= 0):
             continue
         x.append(float(np.log(np.prod(placed) / np.prod(r.typical))) / 3.0)
-        s.append(max(float(np.mean(np.log(r.hi / r.lo))) / 4.0, MIN_OBJECT_SIGMA))
+        s.append(max(float(np.mean(np.log(r.hi / np.maximum(r.lo, 1e-3)))) / 4.0, MIN_OBJECT_SIGMA))
     return np.asarray(x, dtype=np.float64), np.asarray(s, dtype=np.float64)
 
 
