@@ -142,6 +142,16 @@ def camera_height_from_priors(ratio: float) -> float:
     return (mh / sh**2 + k * mc / sc**2) / (1.0 / sh**2 + k * k / sc**2)
 
 
+def camera_height_sigma_from_priors(ratio: float | None) -> float:
+    """Posterior sigma (metres) of `camera_height_from_priors` given the ratio; the
+    camera-height prior's own without one (no ceiling measured)."""
+    (_, sh), (_, sc) = CAMERA_HEIGHT_PRIOR, CEILING_HEIGHT_PRIOR
+    if ratio is None:
+        return sh
+    k = 1.0 + ratio
+    return 1.0 / math.sqrt(1.0 / sh**2 + k * k / sc**2)
+
+
 @dataclass(frozen=True)
 class Traced:
     """The boundary hypotheses of a panorama at the working height: column longitudes

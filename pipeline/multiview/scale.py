@@ -66,14 +66,13 @@ def heights_sigma(layouts: list[Layout | None]) -> float:
     views with these layouts, pooled as independent readings: per view the posterior
     sigma of `camera_height_from_priors` (the camera prior's alone without a ceiling)
     over the height."""
-    from pipeline.background.layout import CAMERA_HEIGHT_PRIOR, CEILING_HEIGHT_PRIOR
+    from pipeline.background.layout import CAMERA_HEIGHT_PRIOR, camera_height_sigma_from_priors
 
-    (_, sh), (_, sc) = CAMERA_HEIGHT_PRIOR, CEILING_HEIGHT_PRIOR
     precision = 0.0
     for layout in layouts:
         h = layout.camera_height if layout is not None else CAMERA_HEIGHT_PRIOR[0]
-        k = layout.ceiling_height / h if layout is not None and layout.ceiling_height else 0.0
-        sigma = 1.0 / math.sqrt(1.0 / sh**2 + k * k / sc**2)
+        ceiling = layout.ceiling_height if layout is not None else None
+        sigma = camera_height_sigma_from_priors(ceiling / h - 1.0 if ceiling else None)
         precision += (h / sigma) ** 2
     return 1.0 / math.sqrt(precision) if precision > 0 else CAMERA_HEIGHT_PRIOR[1] / CAMERA_HEIGHT_PRIOR[0]
 
