@@ -19,7 +19,7 @@ from pipeline.multiview.epipolar import (
     upright_three_point,
     yaw_rotation,
 )
-from pipeline.multiview.register import register_bearings
+from pipeline.multiview.register import floor_point_scales, floor_scale, register_bearings, scale_modes
 
 
 def _bearings(points: np.ndarray, R: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -125,3 +125,29 @@ def test_matches_do_not_depend_on_what_ran_before():
     again = match_features(f0, f1, 0.95)
     assert len(first[0]) > 100
     assert np.array_equal(first[0], again[0]) and np.array_equal(first[1], again[1])
+
+
+def test_a_periodic_floor_gives_the_sweep_more_than_one_scale_to_try():
+    """Tiles along the baseline match one period off: such a match still lies on its
+    epipolar line, so it triangulates on the same ray of view 0 at another depth, and
+    many of them agree on one wrong scale (here twice the depth: half the scale, below
+    the floor's, more of them than the floor's own). The floor's lowest mode is then
+    that alias; the true scale must still be among the modes the sweep searches."""
+    rng = np.random.default_rng(5)
+    h0, h1 = 1.5, 1.5
+    R = yaw_rotation(0.8)
+    c = np.array([1.8, 0.6, 0.0])
+    s = float(np.linalg.norm(c))
+    floor = np.column_stack([rng.uniform(-3, 3, 300), rng.uniform(-2.5, 2.5, 300), np.full(300, -h0)])
+    alias = floor.copy()
+    alias[:180] *= 2.0  # 60 %: the match in view 1 sees the point twice as far along view 0's ray
+    b0 = floor / np.linalg.norm(floor, axis=1, keepdims=True)
+    q = (alias - c) @ R
+    b1 = q / np.linalg.norm(q, axis=1, keepdims=True)
+    ls = floor_point_scales(R, c / s, b0, b1, h0, h1)
+    lowest, n = floor_scale(ls)
+    assert lowest == pytest.approx(s / 2, rel=0.01) and n > 60
+    modes = scale_modes(ls, 12)
+    assert len(modes) == 2 and modes[0][0] == pytest.approx(s / 2, rel=0.01)
+    assert modes[1][0] == pytest.approx(s, rel=0.01) and modes[1][1] >= 12
+    assert scale_modes(ls, 1000) == []

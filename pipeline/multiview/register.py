@@ -16,7 +16,9 @@
    lengths l0, l1 below both cameras satisfies s l0 (-b0z) = h0 and s l1 (-b1z) = h1
    (h the camera heights above the floor). Points on furniture at height p give
    s h / (h - p) > s, so the scale is the lowest well-populated mode of the per-point
-   scales (the floor is the lowest surface), refined as their median. Where view 1's
+   scales (the floor is the lowest surface), refined as their median. The sweep
+   searches near that mode and the other dense ones (a periodic floor's matches one
+   period off agree on a wrong scale) and keeps its best. Where view 1's
    height is not known it is not assumed: both cameras are level, so it follows from
    the pose, h1 = h0 + s cz (c the unit baseline), and the one height h0 sets the scale
    of everything (a wrong h1 would tilt the floor the two views agree on and put view
@@ -135,12 +137,12 @@ def refine_upright(yaw: float, c: np.ndarray, b0: np.ndarray, b1: np.ndarray, sc
     return float(sol.x[0]), sol.x[1:] / np.linalg.norm(sol.x[1:])
 
 
-def floor_scale(
+def floor_point_scales(
     R: np.ndarray, c: np.ndarray, b0: np.ndarray, b1: np.ndarray, h0: float, h1: float | None
-) -> tuple[float | None, int]:
-    """Metric length of the unit baseline c (3,) from floor points among the inlier
-    matches b0, b1 (N, 3); h0, h1 camera heights (m), h1 None: h0 + s cz (module
-    docstring, 5). Returns (scale or None, points)."""
+) -> np.ndarray:
+    """Sorted (K,) log metric lengths of the unit baseline c (3,), one per floor point
+    among the inlier matches b0, b1 (N, 3) whose two views agree on it; h0, h1 camera
+    heights (m), h1 None: h0 + s cz (module docstring, 5)."""
     l0, l1 = triangulate(R, c, b0, b1)
     r1 = b1 @ R.T
     lim = math.sin(math.radians(FLOOR_LAT_DEG))
@@ -150,19 +152,52 @@ def floor_scale(
         below1, h1 = below1 - c[2], h0
     ok = (l0 > 0) & (l1 > 0) & (b0[:, 2] < lim) & (r1[:, 2] < lim) & (parallax > math.radians(MIN_PARALLAX_DEG))
     ok &= below1 > 0
-    if not ok.any():
-        return None, 0
     ls0 = np.log(h0 / (l0[ok] * -b0[ok, 2]))
     ls1 = np.log(h1 / below1[ok])
     agree = np.abs(ls0 - ls1) < SCALE_AGREEMENT
-    ls = np.sort(0.5 * (ls0 + ls1)[agree])
+    return np.sort(0.5 * (ls0 + ls1)[agree])
+
+
+def _window_counts(ls: np.ndarray) -> np.ndarray:
+    """(K,) how many of the sorted log scales ls lie within SCALE_WINDOW of each."""
+    return np.searchsorted(ls, ls + SCALE_WINDOW, "right") - np.searchsorted(ls, ls - SCALE_WINDOW, "left")
+
+
+def _mode(ls: np.ndarray, centre: float) -> tuple[float, int]:
+    """The median of the sorted log scales ls within SCALE_WINDOW of `centre`, refined
+    once about itself: (scale, its points)."""
+    near = ls[np.abs(ls - np.median(ls[np.abs(ls - centre) <= SCALE_WINDOW])) <= SCALE_WINDOW]
+    return float(np.exp(np.median(near))), len(near)
+
+
+def floor_scale(ls: np.ndarray) -> tuple[float | None, int]:
+    """The floor's scale among the sorted log scales ls of `floor_point_scales`: points
+    on furniture at height p give s h / (h - p) > s, so the lowest well-populated mode.
+    Returns (scale or None, its points)."""
     if len(ls) == 0:
         return None, 0
-    counts = np.searchsorted(ls, ls + SCALE_WINDOW, "right") - np.searchsorted(ls, ls - SCALE_WINDOW, "left")
-    floor = int(np.argmax(counts >= SCALE_MODE_SHARE * counts.max()))
-    near = ls[np.abs(ls - ls[floor]) <= SCALE_WINDOW]
-    near = ls[np.abs(ls - np.median(near)) <= SCALE_WINDOW]
-    return float(np.exp(np.median(near))), len(near)
+    counts = _window_counts(ls)
+    return _mode(ls, float(ls[int(np.argmax(counts >= SCALE_MODE_SHARE * counts.max()))]))
+
+
+def scale_modes(ls: np.ndarray, least: int, most: int = 3) -> list[tuple[float, int]]:
+    """Up to `most` clusters of the sorted log scales ls with at least `least` points
+    each, densest first, more than SWEEP_AROUND apart: [(scale, points)]. A periodic
+    floor (tiles, planks along the baseline) gives matches one period off that agree on
+    a wrong scale, often more of them than the floor's own, so each is only a place for
+    the sweep to look."""
+    free = np.ones(len(ls), bool)
+    modes: list[tuple[float, int]] = []
+    while len(modes) < most and free.any():
+        rest = ls[free]
+        counts = _window_counts(rest)
+        if counts.max() < least:
+            break
+        scale, n = _mode(rest, float(rest[int(np.argmax(counts))]))
+        free &= np.abs(ls - math.log(scale)) > SWEEP_AROUND
+        if n >= least:
+            modes.append((scale, n))
+    return modes
 
 
 def _level_pose(
@@ -221,21 +256,34 @@ def _metric(
 ) -> Registration:
     """The Registration of a level pose (R, unit c) with inlier bearings b0, b1 (M, 3).
 
-    sweep: `sweep_scale` on the images when they are at hand, called with the matched
-    floor points' scale when there are enough of them (the sweep then searches only
-    around it: a periodic floor, planks or tiles along the baseline, has other peaks)
-    or None (it searches every baseline); (baseline m, correlation). Its scale is used
-    when the correlation reaches `min_sweep_correlation`, else the floor points'."""
+    sweep: `sweep_scale` on the images when they are at hand, called with a scale the
+    matched floor points agree on when there are enough of them (the sweep then searches
+    only around it: a periodic floor, planks or tiles along the baseline, has other
+    peaks) or None (it searches every baseline); (baseline m, correlation). The floor
+    points' lowest mode and their other dense ones (`scale_modes`: the same periodic
+    floor aliases the matches too) are each searched around, and the best correlation
+    wins. The sweep's scale is used when it reaches `min_sweep_correlation`, else the
+    floor points' lowest mode."""
     n_in = len(b0)
     if n_in < cfg.min_inliers:
         raise _refuse(names, f"{n_in} of {matches} matches fit one level camera pair (need {cfg.min_inliers})")
-    feature_scale, n_floor = floor_scale(R, c, b0, b1, h0, h1)
-    floor_term = min(1.0, n_floor / (4.0 * cfg.min_floor_points))
+    ls = floor_point_scales(R, c, b0, b1, h0, h1)
+    feature_scale, n_floor = floor_scale(ls)
     enough = feature_scale is not None and n_floor >= cfg.min_floor_points
-    swept = None if sweep is None else sweep(feature_scale if enough else None)
+    swept: tuple[float, float] | None = None
+    n_support = n_floor  # floor points near the sweep's scale
+    if sweep is not None and enough and feature_scale is not None:
+        looks = [(feature_scale, n_floor)] + [
+            m for m in scale_modes(ls, cfg.min_floor_points) if abs(math.log(m[0] / feature_scale)) > SWEEP_AROUND
+        ]
+        swept, n_support = max(((sweep(s), n) for s, n in looks), key=lambda t: t[0][1])
+    elif sweep is not None:
+        swept = sweep(None)
+    floor_term = min(1.0, n_floor / (4.0 * cfg.min_floor_points))
     if swept is not None and swept[1] >= cfg.min_sweep_correlation:
         scale, source = swept[0], "floor-sweep"
-        scale_term = max(floor_term, min(1.0, swept[1] / (3.0 * cfg.min_sweep_correlation)))
+        support_term = min(1.0, n_support / (4.0 * cfg.min_floor_points))
+        scale_term = max(support_term, min(1.0, swept[1] / (3.0 * cfg.min_sweep_correlation)))
     elif enough and feature_scale is not None:
         scale, source, scale_term = feature_scale, "floor-points", floor_term
     else:
