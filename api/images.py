@@ -16,7 +16,9 @@ OpenEXR headers, which Pillow does not read, are parsed here for their data wind
 Masks, label maps and depth maps are also decoded here, with Pillow and numpy (the API
 never loads OpenCV or the pipeline's modules), to refuse a mask with nothing inside, a
 label map without ids and depth values the pipeline would refuse; the rules are the
-pipeline's (pipeline.io.masks, pipeline.io.depth), restated for uploads.
+pipeline's (pipeline.io.masks, pipeline.io.depth), restated for uploads. A
+single-channel 16-bit depth PNG is not decoded again: all its rule needs, a non-zero
+pixel, is seen while its completeness is checked.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from api.errors import ApiError
-from pipeline.depth_values import checked_depth, npy_depth
+from pipeline.depth_values import checked_depth, no_valid_value, npy_depth
 from pipeline.errors import Pano3DError
 
 _RASTER = {b"\x89PNG\r\n\x1a\n": "png", b"\xff\xd8\xff": "jpg", b"II*\x00": "tif", b"MM\x00*": "tif"}
@@ -47,10 +49,21 @@ _EXR_HEADER = 1 << 16
 
 
 @dataclass(frozen=True)
+class PngData:
+    """What inflating a PNG's image data found: its IHDR colour type and bit depth, and
+    whether any pixel is non-zero (None for an interlaced PNG, not read off)."""
+
+    colour: int
+    bit_depth: int
+    nonzero: bool | None
+
+
+@dataclass(frozen=True)
 class ImageInfo:
     ext: str
     width: int
     height: int
+    png: PngData | None = None
 
 
 def install_pillow_limits(max_pixels: int) -> None:
@@ -86,7 +99,7 @@ def image_info(what: str, f: IO[bytes], allowed: tuple[str, ...], max_pixels: in
             415, "unsupported_media_type", f"{what} is not an image of a supported format{found}; send {kinds}"
         )
     try:
-        width, height = _exr_size(f) if ext == "exr" else _pillow_check(f, ext)
+        width, height, png = (*_exr_size(f), None) if ext == "exr" else _pillow_check(f, ext)
     except (Image.DecompressionBombWarning, Image.DecompressionBombError):
         raise _too_large(what, None, max_pixels) from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError, struct.error):
@@ -99,7 +112,7 @@ def image_info(what: str, f: IO[bytes], allowed: tuple[str, ...], max_pixels: in
         f.seek(0)
     if width * height > max_pixels:  # EXR, which Pillow does not check, or a cap other than Pillow's
         raise _too_large(what, (width, height), max_pixels)
-    return ImageInfo(ext, width, height)
+    return ImageInfo(ext, width, height, png)
 
 
 def check_two_to_one(what: str, info: ImageInfo, tolerance: float, code: str, rule: str) -> None:
@@ -114,13 +127,15 @@ def check_two_to_one(what: str, info: ImageInfo, tolerance: float, code: str, ru
         )
 
 
-def _pillow_check(f: IO[bytes], ext: str) -> tuple[int, int]:
-    """(width, height) of a complete PNG, JPEG or WebP; raises on a damaged or truncated one."""
+def _pillow_check(f: IO[bytes], ext: str) -> tuple[int, int, PngData | None]:
+    """(width, height, what a PNG's data holds) of a complete PNG, JPEG or WebP; raises on
+    a damaged or truncated one."""
+    png = None
     with Image.open(f, formats=[_PILLOW_FORMATS[ext]]) as im:
         width, height = im.size
         if ext == "png":
             im.verify()
-            _png_data_complete(f)
+            png = _png_data_complete(f)
         elif ext == "jpg":
             im.draft(im.mode, (max(1, width // 8), max(1, height // 8)))
             im.load()
@@ -130,7 +145,7 @@ def _pillow_check(f: IO[bytes], ext: str) -> tuple[int, int]:
         (riff_size,) = struct.unpack("<I", f.read(4))
         if riff_size + 8 > size:
             raise ValueError("truncated WebP")
-    return width, height
+    return width, height, png
 
 
 #: Channels of each PNG colour type (grey, RGB, palette, grey+alpha, RGBA).
@@ -151,11 +166,16 @@ def _png_raw_size(width: int, height: int, depth: int, colour: int, interlace: i
     return total
 
 
-def _png_data_complete(f: IO[bytes]) -> None:
+def _png_data_complete(f: IO[bytes]) -> PngData:
     """ValueError unless the PNG's IDAT stream inflates to exactly the rows its header
-    promises (inflated in bounded pieces, kept nowhere)."""
+    promises (inflated in bounded pieces, kept nowhere).
+
+    On the way it sees whether any pixel is non-zero, without unfiltering: each of PNG's
+    five row filters predicts 0 from zero neighbours, so an image is all zeros exactly
+    when its filtered bytes are, but for each row's filter-type byte."""
     f.seek(8)
-    inflate, produced, expected = zlib.decompressobj(), 0, None
+    inflate, produced, expected, stride, nonzero = zlib.decompressobj(), 0, None, 0, False
+    colour = bit_depth = interlace = 0
     while True:
         head = f.read(8)
         if len(head) < 8:
@@ -164,16 +184,32 @@ def _png_data_complete(f: IO[bytes]) -> None:
         data = f.read(length)
         f.seek(4, 1)  # CRC, verified by Pillow already
         if kind == b"IHDR":
-            width, height, depth, colour, _, _, interlace = struct.unpack(">IIBBBBB", data[:13])
-            expected = _png_raw_size(width, height, depth, colour, interlace)
+            width, height, bit_depth, colour, _, _, interlace = struct.unpack(">IIBBBBB", data[:13])
+            expected = _png_raw_size(width, height, bit_depth, colour, interlace)
+            stride = _png_raw_size(width, 1, bit_depth, colour, 0)
         elif kind == b"IDAT":
             while data:
-                produced += len(inflate.decompress(data, 1 << 20))
+                piece = inflate.decompress(data, 1 << 20)
+                if not nonzero and not interlace and stride:
+                    nonzero = _pixel_byte(piece, produced, stride)
+                produced += len(piece)
                 data = inflate.unconsumed_tail
         elif kind == b"IEND":
             break
     if expected is None or not inflate.eof or produced != expected:
         raise ValueError("PNG image data is incomplete")
+    return PngData(colour, bit_depth, None if interlace else nonzero)
+
+
+def _pixel_byte(piece: bytes, offset: int, stride: int) -> bool:
+    """Whether `piece`, a PNG's filtered rows of `stride` bytes from byte `offset` of them
+    on, holds a non-zero byte that is not a row's filter type."""
+    a = np.frombuffer(piece, np.uint8)
+    if not a.any():
+        return False
+    a = a.copy()
+    a[-offset % stride :: stride] = 0
+    return bool(a.any())
 
 
 def _exr_size(f: IO[bytes]) -> tuple[int, int]:
@@ -236,14 +272,22 @@ class DepthError(ValueError):
     """Depth values the pipeline would refuse; the message says why."""
 
 
-def depth_values(what: str, f: IO[bytes], ext: str) -> np.ndarray | None:
-    """(h, w) float32 metres (NaN unknown) of a depth .npy or 16-bit PNG, checked as the
-    pipeline checks them; None for EXR (Pillow cannot decode it; the worker checks it)."""
-    if ext == "exr":
+def depth_shape(what: str, f: IO[bytes], info: ImageInfo | None) -> tuple[int, int] | None:
+    """(h, w) of a depth .npy (info None) or 16-bit PNG whose values are checked as the
+    pipeline checks them; None for EXR (Pillow cannot decode it; the worker checks it).
+    A single-channel 16-bit PNG's millimetres can be neither negative nor NaN, so it only
+    needs a non-zero pixel, which its completeness check has already seen."""
+    if info is not None and info.ext == "exr":
         return None
+    png = info.png if info is not None else None
+    if info is not None and png is not None and png.colour == 0 and png.bit_depth == 16 and png.nonzero is not None:
+        if not png.nonzero:
+            raise DepthError(no_valid_value(what))
+        return info.height, info.width
     try:
-        arr = npy_depth(io.BytesIO(f.read()), what) if ext == "npy" else _png_depth(what, f)
-        return checked_depth(arr, what)
+        arr = npy_depth(io.BytesIO(f.read()), what) if info is None else _png_depth(what, f)
+        h, w = checked_depth(arr, what).shape
+        return h, w
     except Pano3DError as exc:
         raise DepthError(str(exc)) from None
 

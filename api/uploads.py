@@ -31,7 +31,7 @@ from api.images import (
     PANORAMA_FORMATS,
     DepthError,
     check_two_to_one,
-    depth_values,
+    depth_shape,
     image_info,
     label_ids,
     mask_has_inside,
@@ -160,11 +160,10 @@ class _Checker:
     def depth(self, what: str, f: IO[bytes]) -> str:
         head = f.read(8)
         f.seek(0)
-        if head.startswith(b"\x93NUMPY"):
-            ext = "npy"
-        else:
+        info = None  # a .npy
+        if not head.startswith(b"\x93NUMPY"):
             try:
-                ext = image_info(what, f, ("png", "exr"), self.max_pixels).ext
+                info = image_info(what, f, ("png", "exr"), self.max_pixels)
             except ApiError as exc:
                 if exc.status != 415:
                     raise
@@ -174,14 +173,15 @@ class _Checker:
                     f"{what} must be a 16-bit PNG in millimetres, a .npy or an .exr in metres (ray length)",
                 ) from None
         try:
-            depth = depth_values(what, f, ext)
+            shape = depth_shape(what, f, info)
         except DepthError as exc:
             raise invalid(str(exc), "invalid_depth") from None
         finally:
             f.seek(0)
-        if depth is None:
+        ext = "npy" if info is None else info.ext
+        if shape is None:
             return ext
-        h, w = depth.shape
+        h, w = shape
         if abs(w / (2.0 * h) - 1.0) > self.tolerance:
             raise invalid(
                 f"{what} is {w} x {h} values; depth must be an equirectangular 2:1 map of the panorama's "

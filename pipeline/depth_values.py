@@ -50,8 +50,13 @@ def checked_depth(arr: np.ndarray, what: str) -> np.ndarray:
             "is the ray length in metres, >= 0 - mark unknown pixels with NaN or 0"
         )
     if np.all(np.isnan(depth)):
-        raise Pano3DError(
-            f"{what} has no valid value (every pixel is 0, NaN or infinite); send a depth map with "
-            "measured ray lengths, or leave depth out"
-        )
+        raise Pano3DError(no_valid_value(what))
     return depth
+
+
+def no_valid_value(what: str) -> str:
+    """The refusal of a depth map without any valid value."""
+    return (
+        f"{what} has no valid value (every pixel is 0, NaN or infinite); send a depth map with "
+        "measured ray lengths, or leave depth out"
+    )

@@ -271,6 +271,14 @@ CORPUS = [
         ["d.npy", "no valid value"],
     ),
     (
+        "16-bit PNG depth of zeros only",
+        "/v1/jobs",
+        {**upload(), "files": upload()["files"] + [("depth", ("d.png", image(*DEPTH_SHAPE, mode="I;16")))]},
+        422,
+        "invalid_depth",
+        ["d.png", "no valid value"],
+    ),
+    (
         "depth of another aspect",
         "/v1/jobs",
         {**upload(), "files": upload()["files"] + [("depth", ("d.npy", npy(np.ones((100, 100), np.float32))))]},

@@ -196,3 +196,67 @@ def test_mask_inside_follows_the_pipelines_rule(make, inside):
     data = make().getvalue()
     assert mask_has_inside(io.BytesIO(data)) is inside
     assert bool(read_mask(data).any()) is inside  # the rule the pipeline applies when it runs the job
+
+
+def _filtered_png16(depth_mm: np.ndarray, kind: int) -> bytes:
+    """A single-channel 16-bit PNG of (h, w) uint16 millimetres whose every row is written
+    through PNG row filter `kind` (0 None, 1 Sub, 2 Up, 3 Average, 4 Paeth), as an encoder
+    may choose any of them."""
+    import zlib
+
+    h, w = depth_mm.shape
+    rows = depth_mm.astype(">u2").view(np.uint8).reshape(h, 2 * w).astype(np.int32)
+    bpp, out = 2, bytearray()
+    for y in range(h):
+        x, up = rows[y], rows[y - 1] if y else np.zeros(2 * w, np.int32)
+        left = np.concatenate([np.zeros(bpp, np.int32), x[:-bpp]])
+        corner = np.concatenate([np.zeros(bpp, np.int32), up[:-bpp]])
+        if kind == 4:
+            p = left + up - corner
+            pa, pb, pc = abs(p - left), abs(p - up), abs(p - corner)
+            pred = np.where((pa <= pb) & (pa <= pc), left, np.where(pb <= pc, up, corner))
+        else:
+            pred = [np.zeros_like(x), left, up, (left + up) // 2][kind]
+        out += bytes([kind]) + ((x - pred) % 256).astype(np.uint8).tobytes()
+
+    def chunk(tag: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
+
+    header = struct.pack(">IIBBBBB", w, h, 16, 0, 0, 0, 0)
+    return (
+        b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(bytes(out))) + chunk(b"IEND", b"")
+    )
+
+
+SMALL = [((8, 16), kind, where) for kind in range(5) for where in (None, (0, 0), (0, 15), (5, 7), (7, 15))]
+#: Rows of 2403 bytes inflated in 1 MiB pieces: the second piece starts 868 bytes into a row.
+LARGE = [((600, 1201), kind, where) for kind in (1, 4) for where in (None, (599, 1200))]
+
+
+@pytest.mark.parametrize("shape, kind, where", SMALL + LARGE)
+def test_a_16_bit_depth_png_needs_one_measured_pixel_whatever_its_row_filters(tmp_path, shape, kind, where):
+    """The upload check reads "no valid value" off the filtered rows without decoding them;
+    the pipeline, which decodes them, must agree for every filter, the value 1 mm (a single
+    low byte), pixels at a row's start and end, and rows split between inflated pieces."""
+    from api.images import DepthError, depth_shape, image_info
+    from pipeline.io.depth import load_depth
+
+    mm = np.zeros(shape, np.uint16)
+    if where:
+        mm[where] = 1
+    data = _filtered_png16(mm, kind)
+    assert np.array_equal(np.asarray(Image.open(io.BytesIO(data))), mm)  # the encoder writes what it says
+    f = io.BytesIO(data)
+    info = image_info("depth d.png", f, ("png",), 1 << 22)
+    assert info.png is not None and info.png.nonzero is (where is not None)
+    path = tmp_path / "d.png"
+    path.write_bytes(data)
+    if where:
+        assert depth_shape("depth d.png", f, info) == shape
+        depth, _ = load_depth(path, shape)
+        assert np.nansum(depth) == pytest.approx(0.001)
+    else:
+        with pytest.raises(DepthError, match="no valid value"):
+            depth_shape("depth d.png", f, info)
+        with pytest.raises(Pano3DError, match="no valid value"):
+            load_depth(path, shape)
