@@ -14,6 +14,7 @@ import logging
 from dataclasses import dataclass
 from typing import Any
 
+import anyio
 import redis
 import redis.asyncio as aioredis
 from celery import Celery
@@ -71,6 +72,10 @@ class Services:
     celery: Celery
     keys: KeyRing
     limiter: RateLimiter
+    # Uploads' image checks, one at a time in arrival order: they hold the GIL, so forty of
+    # them in the thread pool at once only traded it back and forth (an upload cost the API
+    # 17 ms of CPU instead of 11) and served whichever thread won it, not the oldest request.
+    checks: anyio.CapacityLimiter
 
     @classmethod
     def create(cls, settings: Settings) -> Services:
@@ -111,6 +116,7 @@ class Services:
             make_celery(settings, results=False),
             KeyRing(settings.keys_file),
             RateLimiter(aclient, settings.rate_limit, settings.rate_burst),
+            anyio.CapacityLimiter(1),
         )
 
     def request_pool(self) -> str:

@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections.abc import AsyncIterator
 from typing import Annotated, Any
 
+import anyio
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from pydantic import BaseModel, WithJsonSchema
@@ -163,7 +164,7 @@ async def create_job(
             f"{', '.join(FIELDS)}; text-to-scene is POST /v1/jobs/text with JSON",
         )
     async with request.form(max_files=MAX_FILES, max_fields=MAX_FILES + len(FIELDS)) as form:
-        upload = await run_in_threadpool(parse_scene_form, form, svc.settings)
+        upload = await anyio.to_thread.run_sync(parse_scene_form, form, svc.settings, limiter=svc.checks)
         job, created = await run_in_threadpool(submit_scene, svc, who, upload, idempotency_key)
     return _accepted(job, created)
 
