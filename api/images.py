@@ -249,16 +249,18 @@ def _pixels(f: IO[bytes]) -> tuple[np.ndarray, str]:
 def mask_has_inside(f: IO[bytes]) -> bool:
     """Whether a mask PNG has a pixel inside: its brightest colour channel > 127 (of 255,
     or the same level of 16 bits), and its alpha > 127 where it has one."""
-    px, mode = _pixels(f)
-    if px.dtype == np.bool_:
-        return bool(px.any())
-    level = 127 if px.dtype == np.uint8 else 127 * 257
-    if px.ndim == 2:
-        return bool((px > level).any())
-    inside = px[..., :-1].max(axis=2) > level if mode in ("LA", "RGBA") else px.max(axis=2) > level
-    if mode in ("LA", "RGBA"):
-        inside &= px[..., -1] > level
-    return bool(inside.any())
+    with Image.open(f) as opened:
+        im = opened.convert("RGBA" if "transparency" in opened.info else "RGB") if opened.mode == "P" else opened
+        if im.mode in ("LA", "RGBA"):  # colour and alpha must be inside at the same pixel
+            px = np.asarray(im)
+            level = 127 if px.dtype == np.uint8 else 127 * 257
+            return bool(((px[..., :-1].max(axis=2) > level) & (px[..., -1] > level)).any())
+        # Some pixel's brightest band is above the level exactly when some band's maximum is:
+        # one pass per band in Pillow, without the array copies (16 MB for a 4096 x 2048 mask).
+        extrema = im.getextrema()
+        bands = extrema if isinstance(extrema[0], tuple) else (extrema,)
+        level = 0 if im.mode == "1" else 127 if im.mode in ("L", "RGB") else 127 * 257
+        return any(high > level for _, high in bands)
 
 
 def label_ids(f: IO[bytes]) -> int:

@@ -176,6 +176,13 @@ def _png(array: np.ndarray, mode: str | None = None, **info) -> io.BytesIO:
     return buf
 
 
+def _saved(image: Image.Image) -> io.BytesIO:
+    buf = io.BytesIO()
+    image.save(buf, "PNG")
+    buf.seek(0)
+    return buf
+
+
 @pytest.mark.parametrize(
     "make, inside",
     [
@@ -187,6 +194,9 @@ def _png(array: np.ndarray, mode: str | None = None, **info) -> io.BytesIO:
         (lambda: _png(np.full((8, 16, 3), (0, 200, 0), np.uint8)), True),  # the brightest channel counts
         (lambda: _png(np.full((8, 16), 127 * 257, np.uint16)), False),
         (lambda: _png(np.full((8, 16), 40000, np.uint16)), True),
+        (lambda: _saved(Image.fromarray(np.full((8, 16, 3), (0, 0, 200), np.uint8)).quantize(4)), True),  # palette
+        (lambda: _png(np.full((8, 16, 2), (255, 100), np.uint8), "LA"), False),  # bright, but alpha 100
+        (lambda: _png(np.pad(np.full((1, 1, 2), 200, np.uint8), ((7, 0), (15, 0), (0, 0))), "LA"), True),
     ],
 )
 def test_mask_inside_follows_the_pipelines_rule(make, inside):
