@@ -306,9 +306,10 @@ def test_serve_restarts_a_killed_worker_or_redis_and_the_job_finishes_once(super
     assert [e.event for e in evs].count("done") == 1 and evs[-1].event == "done"
     if victim == "pool":  # the worker replaced it and the job was recovered, not the worker restarted
         assert _restarts(ready, "worker") == _restarts(before, "worker"), ready
-        # Taken over at once from the gone holder; on a loaded machine this test's 3 s
-        # lease may lapse first, and then the sweeper requeues it: both are recovery.
-        assert "no longer runs; taking the job over" in text or "lost its worker; queued again" in text, text
+        # Taken over at once from the gone holder; on a loaded machine this test's 3 s lease
+        # may lapse first, and then the sweeper requeues it or the broker redelivers it to a
+        # plain start: all are recovery, and each says so as the second attempt starts.
+        assert f"job {job['id']}: attempt 2; the one before ended without finishing" in text, text
     else:
         assert _restarts(ready, victim) == _restarts(before, victim) + 1, ready
         assert "(last: killed by SIGKILL)" in ready["checks"][f"supervised_{victim}"], ready
