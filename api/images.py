@@ -49,21 +49,13 @@ _EXR_HEADER = 1 << 16
 
 
 @dataclass(frozen=True)
-class PngData:
-    """What inflating a PNG's image data found: its IHDR colour type and bit depth, and
-    whether any pixel is non-zero (None for an interlaced PNG, not read off)."""
-
-    colour: int
-    bit_depth: int
-    nonzero: bool | None
-
-
-@dataclass(frozen=True)
 class ImageInfo:
     ext: str
     width: int
     height: int
-    png: PngData | None = None
+    # Whether any pixel is non-zero, read off by the completeness check where the depth check
+    # needs it: a single-channel 16-bit PNG, not interlaced (None for every other image).
+    nonzero: bool | None = None
 
 
 def install_pillow_limits(max_pixels: int) -> None:
@@ -99,7 +91,7 @@ def image_info(what: str, f: IO[bytes], allowed: tuple[str, ...], max_pixels: in
             415, "unsupported_media_type", f"{what} is not an image of a supported format{found}; send {kinds}"
         )
     try:
-        width, height, png = (*_exr_size(f), None) if ext == "exr" else _pillow_check(f, ext)
+        width, height, nonzero = (*_exr_size(f), None) if ext == "exr" else _pillow_check(f, ext)
     except (Image.DecompressionBombWarning, Image.DecompressionBombError):
         raise _too_large(what, None, max_pixels) from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError, struct.error):
@@ -112,7 +104,7 @@ def image_info(what: str, f: IO[bytes], allowed: tuple[str, ...], max_pixels: in
         f.seek(0)
     if width * height > max_pixels:  # EXR, which Pillow does not check, or a cap other than Pillow's
         raise _too_large(what, (width, height), max_pixels)
-    return ImageInfo(ext, width, height, png)
+    return ImageInfo(ext, width, height, nonzero)
 
 
 def check_two_to_one(what: str, info: ImageInfo, tolerance: float, code: str, rule: str) -> None:
@@ -127,15 +119,15 @@ def check_two_to_one(what: str, info: ImageInfo, tolerance: float, code: str, ru
         )
 
 
-def _pillow_check(f: IO[bytes], ext: str) -> tuple[int, int, PngData | None]:
-    """(width, height, what a PNG's data holds) of a complete PNG, JPEG or WebP; raises on
-    a damaged or truncated one."""
-    png = None
+def _pillow_check(f: IO[bytes], ext: str) -> tuple[int, int, bool | None]:
+    """(width, height, ImageInfo.nonzero) of a complete PNG, JPEG or WebP; raises on a
+    damaged or truncated one."""
+    nonzero = None
     with Image.open(f, formats=[_PILLOW_FORMATS[ext]]) as im:
         width, height = im.size
         if ext == "png":
             im.verify()
-            png = _png_data_complete(f)
+            nonzero = _png_data_complete(f)
         elif ext == "jpg":
             im.draft(im.mode, (max(1, width // 8), max(1, height // 8)))
             im.load()
@@ -145,7 +137,7 @@ def _pillow_check(f: IO[bytes], ext: str) -> tuple[int, int, PngData | None]:
         (riff_size,) = struct.unpack("<I", f.read(4))
         if riff_size + 8 > size:
             raise ValueError("truncated WebP")
-    return width, height, png
+    return width, height, nonzero
 
 
 #: Channels of each PNG colour type (grey, RGB, palette, grey+alpha, RGBA).
@@ -166,16 +158,16 @@ def _png_raw_size(width: int, height: int, depth: int, colour: int, interlace: i
     return total
 
 
-def _png_data_complete(f: IO[bytes]) -> PngData:
+def _png_data_complete(f: IO[bytes]) -> bool | None:
     """ValueError unless the PNG's IDAT stream inflates to exactly the rows its header
-    promises (inflated in bounded pieces, kept nowhere).
+    promises (inflated in bounded pieces, kept nowhere). Returns ImageInfo.nonzero.
 
-    On the way it sees whether any pixel is non-zero, without unfiltering: each of PNG's
-    five row filters predicts 0 from zero neighbours, so an image is all zeros exactly
-    when its filtered bytes are, but for each row's filter-type byte."""
+    That is seen on the way, without unfiltering: each of PNG's five row filters predicts
+    0 from zero neighbours, so an image is all zeros exactly when its filtered bytes are,
+    but for each row's filter-type byte."""
     f.seek(8)
     inflate, produced, expected, stride, nonzero = zlib.decompressobj(), 0, None, 0, False
-    colour = bit_depth = interlace = 0
+    wanted = False  # a single-channel 16-bit PNG, not interlaced
     while True:
         head = f.read(8)
         if len(head) < 8:
@@ -187,10 +179,11 @@ def _png_data_complete(f: IO[bytes]) -> PngData:
             width, height, bit_depth, colour, _, _, interlace = struct.unpack(">IIBBBBB", data[:13])
             expected = _png_raw_size(width, height, bit_depth, colour, interlace)
             stride = _png_raw_size(width, 1, bit_depth, colour, 0)
+            wanted = colour == 0 and bit_depth == 16 and not interlace
         elif kind == b"IDAT":
             while data:
                 piece = inflate.decompress(data, 1 << 20)
-                if not nonzero and not interlace and stride:
+                if wanted and not nonzero:
                     nonzero = _pixel_byte(piece, produced, stride)
                 produced += len(piece)
                 data = inflate.unconsumed_tail
@@ -198,7 +191,7 @@ def _png_data_complete(f: IO[bytes]) -> PngData:
             break
     if expected is None or not inflate.eof or produced != expected:
         raise ValueError("PNG image data is incomplete")
-    return PngData(colour, bit_depth, None if interlace else nonzero)
+    return nonzero if wanted else None
 
 
 def _pixel_byte(piece: bytes, offset: int, stride: int) -> bool:
@@ -239,10 +232,15 @@ def _too_large(what: str, size: tuple[int, int] | None, max_pixels: int) -> ApiE
     )
 
 
+def _expanded(im: Image.Image) -> Image.Image:
+    """A palette image as the colours (and transparency) it stands for; others as they are."""
+    return im.convert("RGBA" if "transparency" in im.info else "RGB") if im.mode == "P" else im
+
+
 def _pixels(f: IO[bytes]) -> tuple[np.ndarray, str]:
     """The decoded pixels of a PNG (already checked) and its Pillow mode; palettes expanded."""
     with Image.open(f) as opened:
-        im = opened.convert("RGBA" if "transparency" in opened.info else "RGB") if opened.mode == "P" else opened
+        im = _expanded(opened)
         return np.asarray(im), im.mode
 
 
@@ -250,7 +248,7 @@ def mask_has_inside(f: IO[bytes]) -> bool:
     """Whether a mask PNG has a pixel inside: its brightest colour channel > 127 (of 255,
     or the same level of 16 bits), and its alpha > 127 where it has one."""
     with Image.open(f) as opened:
-        im = opened.convert("RGBA" if "transparency" in opened.info else "RGB") if opened.mode == "P" else opened
+        im = _expanded(opened)
         if im.mode in ("LA", "RGBA"):  # colour and alpha must be inside at the same pixel
             px = np.asarray(im)
             level = 127 if px.dtype == np.uint8 else 127 * 257
@@ -281,9 +279,8 @@ def depth_shape(what: str, f: IO[bytes], info: ImageInfo | None) -> tuple[int, i
     needs a non-zero pixel, which its completeness check has already seen."""
     if info is not None and info.ext == "exr":
         return None
-    png = info.png if info is not None else None
-    if info is not None and png is not None and png.colour == 0 and png.bit_depth == 16 and png.nonzero is not None:
-        if not png.nonzero:
+    if info is not None and info.nonzero is not None:  # read off for this case alone
+        if not info.nonzero:
             raise DepthError(no_valid_value(what))
         return info.height, info.width
     try:

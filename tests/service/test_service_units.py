@@ -258,7 +258,7 @@ def test_a_16_bit_depth_png_needs_one_measured_pixel_whatever_its_row_filters(tm
     assert np.array_equal(np.asarray(Image.open(io.BytesIO(data))), mm)  # the encoder writes what it says
     f = io.BytesIO(data)
     info = image_info("depth d.png", f, ("png",), 1 << 22)
-    assert info.png is not None and info.png.nonzero is (where is not None)
+    assert info.nonzero is (where is not None)
     path = tmp_path / "d.png"
     path.write_bytes(data)
     if where:
