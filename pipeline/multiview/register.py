@@ -279,13 +279,13 @@ def _metric(
         swept, n_support = max(((sweep(s), n) for s, n in looks), key=lambda t: t[0][1])
     elif sweep is not None:
         swept = sweep(None)
-    floor_term = min(1.0, n_floor / (4.0 * cfg.min_floor_points))
     if swept is not None and swept[1] >= cfg.min_sweep_correlation:
         scale, source = swept[0], "floor-sweep"
         support_term = min(1.0, n_support / (4.0 * cfg.min_floor_points))
         scale_term = max(support_term, min(1.0, swept[1] / (3.0 * cfg.min_sweep_correlation)))
     elif enough and feature_scale is not None:
-        scale, source, scale_term = feature_scale, "floor-points", floor_term
+        scale, source = feature_scale, "floor-points"
+        scale_term = min(1.0, n_floor / (4.0 * cfg.min_floor_points))
     else:
         weak = "" if swept is None else f", and the floor sweep correlates only {swept[1]:.2f}"
         raise _refuse(
