@@ -62,15 +62,6 @@ def _execute(job_id: str, ctx: WorkerContext, lease: Lease) -> str:
         return job.status
     attempt = ctx.jobs.add_attempt(job_id)
     area = ctx.settings.work_dir / job_id
-    if attempt > 1:
-        # Said on every way back (a takeover from a gone holder, the sweeper's requeue, or the
-        # broker's redelivery after the lease lapsed), which only this start has in common.
-        log.warning(
-            "job %s: attempt %d; the one before ended without finishing (its worker stopped), "
-            "so this one resumes from its checkpoints",
-            job_id,
-            attempt,
-        )
     if attempt > ctx.settings.max_attempts:
         return _finish(
             ctx,
@@ -86,6 +77,16 @@ def _execute(job_id: str, ctx: WorkerContext, lease: Lease) -> str:
         )
     if ctx.jobs.cancel_requested(job_id):
         return _finish(ctx, job_id, area, "canceled")
+    if attempt > 1:
+        # Said on every way back (a takeover from a gone holder, the sweeper's requeue, or the
+        # broker's redelivery after the lease lapsed), which only this start has in common;
+        # after the checks above, so a job failed for its attempts or canceled is not said to resume.
+        log.warning(
+            "job %s: attempt %d; the one before ended without finishing (its worker stopped), "
+            "so this one resumes from its checkpoints",
+            job_id,
+            attempt,
+        )
     started = ctx.jobs.transition(
         job_id,
         "running",
