@@ -16,9 +16,13 @@ OpenEXR headers, which Pillow does not read, are parsed here for their data wind
 Masks, label maps and depth maps are also decoded here, with Pillow and numpy (the API
 never loads OpenCV or the pipeline's modules), to refuse a mask with nothing inside, a
 label map without ids and depth values the pipeline would refuse; the rules are the
-pipeline's (pipeline.io.masks, pipeline.io.depth), restated for uploads. A
-single-channel 16-bit depth PNG is not decoded again: all its rule needs, a non-zero
-pixel, is seen while its completeness is checked.
+pipeline's (pipeline.io.masks, pipeline.io.depth), restated for uploads. What
+the completeness check sees on the way spares most of those decodes: a single-channel
+16-bit depth PNG needs a non-zero pixel, and most single-channel 8-bit masks show their
+inside pixel in rows that need no unfiltering (ImageInfo).
+
+Image data is inflated with zlib-ng, which inflates a mask's long runs of one value about
+ten times faster than the zlib CPython links (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -27,12 +31,12 @@ import io
 import math
 import struct
 import warnings
-import zlib
 from dataclasses import dataclass
 from typing import IO
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
+from zlib_ng import zlib_ng
 
 from api.errors import ApiError
 from pipeline.depth_values import checked_depth, no_valid_value, npy_depth
@@ -44,6 +48,8 @@ _PILLOW_FORMATS = {"png": "PNG", "jpg": "JPEG", "webp": "WEBP"}
 #: What a panorama may be (the pipeline decodes more; these are the formats served).
 PANORAMA_FORMATS = ("jpg", "png", "webp", "exr")
 _NAMES = {"jpg": "JPEG", "png": "PNG", "webp": "WebP", "exr": "OpenEXR", "tif": "TIFF", "hdr": "Radiance HDR"}
+#: zlib-ng's error class (its stub declares an instance).
+_INFLATE_ERROR: type[Exception] = zlib_ng.error  # type: ignore[assignment]
 #: Bytes of an EXR file searched for its header.
 _EXR_HEADER = 1 << 16
 
@@ -53,9 +59,12 @@ class ImageInfo:
     ext: str
     width: int
     height: int
-    # Whether any pixel is non-zero, read off by the completeness check where the depth check
-    # needs it: a single-channel 16-bit PNG, not interlaced (None for every other image).
+    # Read off by the PNG completeness check for a single-channel image, not interlaced
+    # (None for every other image). 16 bits: whether any pixel is non-zero (the depth rule).
     nonzero: bool | None = None
+    # 8 bits: whether any pixel is above MASK_LEVEL (the mask rule); None also where only a
+    # decode tells (_GreyRows).
+    bright: bool | None = None
 
 
 def install_pillow_limits(max_pixels: int) -> None:
@@ -91,7 +100,7 @@ def image_info(what: str, f: IO[bytes], allowed: tuple[str, ...], max_pixels: in
             415, "unsupported_media_type", f"{what} is not an image of a supported format{found}; send {kinds}"
         )
     try:
-        width, height, nonzero = (*_exr_size(f), None) if ext == "exr" else _pillow_check(f, ext)
+        width, height, nonzero, bright = (*_exr_size(f), None, None) if ext == "exr" else _pillow_check(f, ext)
     except (Image.DecompressionBombWarning, Image.DecompressionBombError):
         raise _too_large(what, None, max_pixels) from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError, struct.error):
@@ -104,7 +113,7 @@ def image_info(what: str, f: IO[bytes], allowed: tuple[str, ...], max_pixels: in
         f.seek(0)
     if width * height > max_pixels:  # EXR, which Pillow does not check, or a cap other than Pillow's
         raise _too_large(what, (width, height), max_pixels)
-    return ImageInfo(ext, width, height, nonzero)
+    return ImageInfo(ext, width, height, nonzero, bright)
 
 
 def check_two_to_one(what: str, info: ImageInfo, tolerance: float, code: str, rule: str) -> None:
@@ -119,15 +128,15 @@ def check_two_to_one(what: str, info: ImageInfo, tolerance: float, code: str, ru
         )
 
 
-def _pillow_check(f: IO[bytes], ext: str) -> tuple[int, int, bool | None]:
-    """(width, height, ImageInfo.nonzero) of a complete PNG, JPEG or WebP; raises on a
-    damaged or truncated one."""
-    nonzero = None
+def _pillow_check(f: IO[bytes], ext: str) -> tuple[int, int, bool | None, bool | None]:
+    """(width, height, ImageInfo.nonzero, ImageInfo.bright) of a complete PNG, JPEG or
+    WebP; raises on a damaged or truncated one."""
+    seen: tuple[bool | None, bool | None] = (None, None)
     with Image.open(f, formats=[_PILLOW_FORMATS[ext]]) as im:
         width, height = im.size
         if ext == "png":
             im.verify()
-            nonzero = _png_data_complete(f)
+            seen = _png_data_complete(f)
         elif ext == "jpg":
             im.draft(im.mode, (max(1, width // 8), max(1, height // 8)))
             im.load()
@@ -137,13 +146,15 @@ def _pillow_check(f: IO[bytes], ext: str) -> tuple[int, int, bool | None]:
         (riff_size,) = struct.unpack("<I", f.read(4))
         if riff_size + 8 > size:
             raise ValueError("truncated WebP")
-    return width, height, nonzero
+    return width, height, *seen
 
 
 #: Channels of each PNG colour type (grey, RGB, palette, grey+alpha, RGBA).
 _PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
 #: Adam7 passes: (x0, y0, dx, dy).
 _ADAM7 = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2), (0, 1, 1, 2))
+#: A mask pixel is inside above this level of 255 (pipeline.io.masks).
+MASK_LEVEL = 127
 
 
 def _png_raw_size(width: int, height: int, depth: int, colour: int, interlace: int) -> int:
@@ -158,16 +169,17 @@ def _png_raw_size(width: int, height: int, depth: int, colour: int, interlace: i
     return total
 
 
-def _png_data_complete(f: IO[bytes]) -> bool | None:
+def _png_data_complete(f: IO[bytes]) -> tuple[bool | None, bool | None]:
     """ValueError unless the PNG's IDAT stream inflates to exactly the rows its header
-    promises (inflated in bounded pieces, kept nowhere). Returns ImageInfo.nonzero.
+    promises (inflated in bounded pieces, kept nowhere). Returns (ImageInfo.nonzero,
+    ImageInfo.bright), read off the filtered rows on the way.
 
-    That is seen on the way, without unfiltering: each of PNG's five row filters predicts
-    0 from zero neighbours, so an image is all zeros exactly when its filtered bytes are,
-    but for each row's filter-type byte."""
+    Non-zero needs no unfiltering: each of PNG's five row filters predicts 0 from zero
+    neighbours, so an image is all zeros exactly when its filtered bytes are, but for
+    each row's filter-type byte."""
     f.seek(8)
-    inflate, produced, expected, stride, nonzero = zlib.decompressobj(), 0, None, 0, False
-    wanted = False  # a single-channel 16-bit PNG, not interlaced
+    inflate, produced, expected, stride = zlib_ng.decompressobj(), 0, None, 0
+    nonzero, grey = None, None
     while True:
         head = f.read(8)
         if len(head) < 8:
@@ -179,19 +191,36 @@ def _png_data_complete(f: IO[bytes]) -> bool | None:
             width, height, bit_depth, colour, _, _, interlace = struct.unpack(">IIBBBBB", data[:13])
             expected = _png_raw_size(width, height, bit_depth, colour, interlace)
             stride = _png_raw_size(width, 1, bit_depth, colour, 0)
-            wanted = colour == 0 and bit_depth == 16 and not interlace
+            single = colour == 0 and not interlace
+            nonzero = False if single and bit_depth == 16 else None
+            grey = _GreyRows(stride) if single and bit_depth == 8 else None
         elif kind == b"IDAT":
             while data:
-                piece = inflate.decompress(data, 1 << 20)
-                if wanted and not nonzero:
+                try:
+                    piece = inflate.decompress(data, 1 << 20)
+                except _INFLATE_ERROR as exc:
+                    raise ValueError(f"PNG image data does not inflate ({exc})") from None
+                if not interlace:
+                    _check_filter_types(piece, produced, stride)
+                if nonzero is False:
                     nonzero = _pixel_byte(piece, produced, stride)
+                if grey is not None:
+                    grey.add(piece)
                 produced += len(piece)
                 data = inflate.unconsumed_tail
         elif kind == b"IEND":
             break
     if expected is None or not inflate.eof or produced != expected:
         raise ValueError("PNG image data is incomplete")
-    return nonzero if wanted else None
+    return nonzero, grey.bright() if grey is not None else None
+
+
+def _check_filter_types(piece: bytes, offset: int, stride: int) -> None:
+    """ValueError unless each row that starts in `piece` (filtered rows of `stride` bytes,
+    from byte `offset` of them on) starts with one of PNG's five filter types."""
+    types = np.frombuffer(piece, np.uint8)[-offset % stride :: stride]
+    if types.size and int(types.max()) > 4:
+        raise ValueError(f"PNG row filter type {int(types.max())} is not one of the five (0-4)")
 
 
 def _pixel_byte(piece: bytes, offset: int, stride: int) -> bool:
@@ -203,6 +232,41 @@ def _pixel_byte(piece: bytes, offset: int, stride: int) -> bool:
     a = a.copy()
     a[-offset % stride :: stride] = 0
     return bool(a.any())
+
+
+class _GreyRows:
+    """Whether a single-channel 8-bit PNG has a pixel above MASK_LEVEL, from its filtered
+    rows fed in pieces, without unfiltering the rows that depend on the row above.
+
+    Rows filtered None or Sub are unfiltered here (a copy; a running sum mod 256). Up,
+    Average and Paeth rows predict from the reconstructed neighbours, so a row of them
+    whose filtered bytes are all zero holds no value above those neighbours' largest; when
+    every such row is all zero, the None and Sub rows hold the image's largest value.
+    Otherwise and with no bright None or Sub row, bright() is None: a decode must tell."""
+
+    def __init__(self, stride: int):
+        self.stride = stride
+        self.carry = b""  # the start of a row cut by the end of a piece
+        self.found = False
+        self.unknown = False  # a non-zero Up, Average or Paeth row
+
+    def add(self, piece: bytes) -> None:
+        if self.found:
+            return
+        buf = self.carry + piece if self.carry else piece
+        n = len(buf) // self.stride
+        self.carry = buf[n * self.stride :]
+        rows = np.frombuffer(buf, np.uint8, n * self.stride).reshape(n, self.stride)
+        filters, values = rows[:, 0], rows[:, 1:]
+        plain = values[filters == 0]
+        sub = values[filters == 1]
+        self.found = bool(plain.size and plain.max() > MASK_LEVEL) or bool(
+            sub.size and np.cumsum(sub, axis=1, dtype=np.uint8).max() > MASK_LEVEL
+        )
+        self.unknown = self.unknown or bool(values[filters > 1].any())
+
+    def bright(self) -> bool | None:
+        return True if self.found else None if self.unknown else False
 
 
 def _exr_size(f: IO[bytes]) -> tuple[int, int]:
@@ -251,13 +315,13 @@ def mask_has_inside(f: IO[bytes]) -> bool:
         im = _expanded(opened)
         if im.mode in ("LA", "RGBA"):  # colour and alpha must be inside at the same pixel
             px = np.asarray(im)
-            level = 127 if px.dtype == np.uint8 else 127 * 257
+            level = MASK_LEVEL if px.dtype == np.uint8 else MASK_LEVEL * 257
             return bool(((px[..., :-1].max(axis=2) > level) & (px[..., -1] > level)).any())
         # Some pixel's brightest band is above the level exactly when some band's maximum is:
         # one pass per band in Pillow, without the array copies (16 MB for a 4096 x 2048 mask).
         extrema = im.getextrema()
         bands = extrema if isinstance(extrema[0], tuple) else (extrema,)
-        level = 0 if im.mode == "1" else 127 if im.mode in ("L", "RGB") else 127 * 257
+        level = 0 if im.mode == "1" else MASK_LEVEL if im.mode in ("L", "RGB") else MASK_LEVEL * 257
         return any(high > level for _, high in bands)
 
 

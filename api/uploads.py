@@ -5,12 +5,13 @@ content type, and gets a server-chosen name in the job's input area; only mask f
 names are kept, as instance names, after checking them against the scene-folder rule.
 Images are checked from their headers (api.images): format, pixel cap, completeness
 and the 2:1 shape of panoramas and masks (masks may be the panorama's size or the
-same shape scaled, as the pipeline resizes them). Masks are decoded once to see that
-each has an inside pixel, and counted against the job's `inputs.max_instances`;
-depth maps are read and checked as the pipeline reads them (pipeline.io.depth); JSON
-fields may hold only finite numbers. Scene zips are checked for unsafe members, their
-bounds while they inflate (worker.scenezip), masks, and the same image checks on the
-panoramas, masks and depth maps inside. A panorama (or scene zip) without any instances
+same shape scaled, as the pipeline resizes them). Each mask must have an inside pixel
+(seen while its completeness is checked, or else decoded to see it), and masks are
+counted against the job's `inputs.max_instances`; depth maps are read and checked as
+the pipeline reads them (pipeline.io.depth); JSON fields may hold only finite numbers.
+Scene zips are checked for unsafe members, their bounds while they inflate
+(worker.scenezip), masks, and the same image checks on the panoramas, masks and depth
+maps inside. A panorama (or scene zip) without any instances
 is refused unless the job's segment backend finds the objects itself and can run here
 (`automatic_segmenter`).
 """
@@ -146,7 +147,7 @@ class _Checker:
         check_two_to_one(what, info, self.tolerance, "mask_size", _MASK_RULE)
         if inside:
             try:
-                empty = not mask_has_inside(f)
+                empty = not (info.bright if info.bright is not None else mask_has_inside(f))
             finally:
                 f.seek(0)
             if empty:

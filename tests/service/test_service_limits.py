@@ -48,15 +48,25 @@ def chunk(kind: bytes, data: bytes) -> bytes:
     return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
 
 
-def short_png(width: int, height: int, rows: int) -> bytes:
-    """A PNG with valid chunks and checksums whose image data holds `rows` of its `height` rows."""
-    raw = b"".join(b"\0" + bytes(3 * width) for _ in range(rows))
+def rgb_png(width: int, height: int, data: bytes) -> bytes:
+    """An 8-bit RGB PNG with valid chunks and checksums around the image data `data`."""
     return (
         b"\x89PNG\r\n\x1a\n"
         + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
-        + chunk(b"IDAT", zlib.compress(raw))
+        + chunk(b"IDAT", data)
         + chunk(b"IEND", b"")
     )
+
+
+def short_png(width: int, height: int, rows: int) -> bytes:
+    """A PNG whose image data holds `rows` of its `height` rows."""
+    return rgb_png(width, height, zlib.compress(b"".join(b"\0" + bytes(3 * width) for _ in range(rows))))
+
+
+def png_with_filter(width: int, height: int, kind: int) -> bytes:
+    """A PNG whose last row says it is filtered by filter type `kind`."""
+    rows = [b"\0" + bytes(3 * width)] * (height - 1) + [bytes([kind]) + bytes(3 * width)]
+    return rgb_png(width, height, zlib.compress(b"".join(rows)))
 
 
 def _deflated_zeros(size: int) -> tuple[bytes, int]:
@@ -225,6 +235,22 @@ CORPUS = [
         415,
         "unsupported_media_type",
         ["PNG", "truncated"],
+    ),
+    (
+        "PNG whose image data does not inflate",
+        "/v1/jobs",
+        upload(rgb_png(512, 256, b"\x78\x9c\xff\xff not a deflate stream")),
+        415,
+        "unsupported_media_type",
+        ["PNG", "damaged"],
+    ),
+    (
+        "PNG row of filter type 7",
+        "/v1/jobs",
+        upload(png_with_filter(512, 256, 7)),
+        415,
+        "unsupported_media_type",
+        ["PNG", "damaged"],
     ),
     ("no instances", "/v1/jobs", upload(masks=()), 422, "no_instances", ["masks", "label_map", "coco", "boxes"]),
     (

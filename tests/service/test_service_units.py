@@ -208,17 +208,19 @@ def test_mask_inside_follows_the_pipelines_rule(make, inside):
     assert bool(read_mask(data).any()) is inside  # the rule the pipeline applies when it runs the job
 
 
-def _filtered_png16(depth_mm: np.ndarray, kind: int) -> bytes:
-    """A single-channel 16-bit PNG of (h, w) uint16 millimetres whose every row is written
-    through PNG row filter `kind` (0 None, 1 Sub, 2 Up, 3 Average, 4 Paeth), as an encoder
-    may choose any of them."""
+def _filtered_png(pixels: np.ndarray, kinds: int | list[int]) -> bytes:
+    """A single-channel 8- or 16-bit PNG of (h, w) uint8 or uint16 pixels whose rows are
+    written through PNG row filters `kinds` (one for all rows, or one per row: 0 None,
+    1 Sub, 2 Up, 3 Average, 4 Paeth), as an encoder may choose any of them."""
     import zlib
 
-    h, w = depth_mm.shape
-    rows = depth_mm.astype(">u2").view(np.uint8).reshape(h, 2 * w).astype(np.int32)
-    bpp, out = 2, bytearray()
+    h, w = pixels.shape
+    bpp = pixels.dtype.itemsize
+    rows = pixels.astype(f">u{bpp}").view(np.uint8).reshape(h, bpp * w).astype(np.int32)
+    out = bytearray()
     for y in range(h):
-        x, up = rows[y], rows[y - 1] if y else np.zeros(2 * w, np.int32)
+        kind = kinds if isinstance(kinds, int) else kinds[y]
+        x, up = rows[y], rows[y - 1] if y else np.zeros(bpp * w, np.int32)
         left = np.concatenate([np.zeros(bpp, np.int32), x[:-bpp]])
         corner = np.concatenate([np.zeros(bpp, np.int32), up[:-bpp]])
         if kind == 4:
@@ -232,10 +234,75 @@ def _filtered_png16(depth_mm: np.ndarray, kind: int) -> bytes:
     def chunk(tag: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
 
-    header = struct.pack(">IIBBBBB", w, h, 16, 0, 0, 0, 0)
+    header = struct.pack(">IIBBBBB", w, h, 8 * bpp, 0, 0, 0, 0)
     return (
         b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(bytes(out))) + chunk(b"IEND", b"")
     )
+
+
+def _mask(shape: tuple[int, int], value: int, where: list[tuple[int, int]]) -> np.ndarray:
+    m = np.zeros(shape, np.uint8)
+    for yx in where:
+        m[yx] = value
+    return m
+
+
+#: Row filters of an 8-row mask: one kind for all, and mixes as encoders write them.
+MASK_FILTERS = [0, 1, 2, 3, 4, [0, 2, 2, 1, 2, 2, 4, 2], [1, 1, 3, 1, 1, 1, 1, 1], [2, 4, 3, 2, 4, 3, 0, 1]]
+MASK_PIXELS = [
+    ("empty", _mask((8, 16), 0, [])),
+    ("dim only", _mask((8, 16), 127, [(2, 3), (7, 15)])),  # 0/127 masks: nothing inside
+    ("one pixel of 128", _mask((8, 16), 128, [(3, 0)])),
+    ("a blob of 255", _mask((8, 16), 255, [(y, x) for y in range(2, 6) for x in range(4, 9)])),
+    ("last pixel", _mask((8, 16), 200, [(7, 15)])),
+    ("dim and bright", _mask((8, 16), 90, [(0, 0), (6, 6)]) | _mask((8, 16), 250, [(5, 9)])),
+]
+
+
+@pytest.mark.parametrize("kinds", MASK_FILTERS, ids=str)
+@pytest.mark.parametrize("name, pixels", MASK_PIXELS, ids=[m[0] for m in MASK_PIXELS])
+def test_an_8_bit_masks_inside_pixel_is_read_off_its_rows_as_the_pipeline_reads_it(name, pixels, kinds):
+    """The upload check decides "inside" from the rows filtered None or Sub when it can,
+    and decodes the mask when only a decode tells; either way as the pipeline's reader."""
+    from api.images import image_info
+    from api.uploads import _Checker
+    from pipeline.config import PipelineConfig
+    from pipeline.io.masks import read_mask
+
+    data = _filtered_png(pixels, kinds)
+    assert np.array_equal(np.asarray(Image.open(io.BytesIO(data))), pixels)  # the encoder writes what it says
+    inside = bool(read_mask(data).any())
+    info = image_info("mask m.png", io.BytesIO(data), ("png",), 1 << 22)
+    plain = all(k in (0, 1) for k in ([kinds] if isinstance(kinds, int) else kinds))
+    if plain or not pixels.any():  # every row unfiltered here, or nothing to see
+        assert info.bright is inside
+    assert info.bright in (inside, None)
+    checker = _Checker(Settings(), 0.5, 64, PipelineConfig())
+    if inside:
+        assert checker.mask("mask m.png", io.BytesIO(data)) == "png"
+    else:
+        with pytest.raises(ApiError, match="no pixel inside") as err:
+            checker.mask("mask m.png", io.BytesIO(data))
+        assert err.value.code == "empty_mask"
+
+
+def test_rows_split_between_inflated_pieces_are_read_whole():
+    """A 3001-byte row cut by the 1 MiB pieces the check inflates: the bright pixel at the
+    end of the row that straddles the first cut is still seen, and one in a Sub row's end
+    (a running sum over the whole row)."""
+    from api.images import image_info
+
+    h, w = 800, 3000
+    cut_row = (1 << 20) // (w + 1)
+    for kinds in (0, 1):
+        pixels = np.full((h, w), 3, np.uint8)
+        pixels[cut_row, -1] = 130
+        info = image_info("mask m.png", io.BytesIO(_filtered_png(pixels, kinds)), ("png",), 1 << 22)
+        assert info.bright is True
+        info = image_info(
+            "mask m.png", io.BytesIO(_filtered_png(np.full((h, w), 3, np.uint8), kinds)), ("png",), 1 << 22
+        )
+        assert info.bright is False
 
 
 SMALL = [((8, 16), kind, where) for kind in range(5) for where in (None, (0, 0), (0, 15), (5, 7), (7, 15))]
@@ -254,7 +321,7 @@ def test_a_16_bit_depth_png_needs_one_measured_pixel_whatever_its_row_filters(tm
     mm = np.zeros(shape, np.uint16)
     if where:
         mm[where] = 1
-    data = _filtered_png16(mm, kind)
+    data = _filtered_png(mm, kind)
     assert np.array_equal(np.asarray(Image.open(io.BytesIO(data))), mm)  # the encoder writes what it says
     f = io.BytesIO(data)
     info = image_info("depth d.png", f, ("png",), 1 << 22)
