@@ -1,17 +1,17 @@
 """Checking uploaded images before anything is queued: the format (by magic number,
 never the name or declared type), the pixel count, the 2:1 shape of panoramas and
-masks, and that the file is complete - cheaply: a PNG's chunks and checksums are
-verified and its image data inflated to nowhere (a zlib stream cut short, or holding
-fewer rows than the header says, is a truncated image even with valid chunks), a
-JPEG is decoded at 1/8 scale (its DCT allows that), a WebP's RIFF size must match
-the file. A truncated upload is refused here
-instead of failing in the worker.
+masks, and that the file is complete - cheaply: a PNG is read here in one pass, its
+chunks and checksums verified and its image data inflated to nowhere (a zlib stream cut
+short, or holding fewer rows than the header says, is a truncated image even with valid
+chunks); a JPEG is decoded at 1/8 scale (its DCT allows that), a WebP's RIFF size must
+match the file. A truncated upload is refused here instead of failing in the worker.
 
-Pillow's decompression-bomb check runs when it opens a header: above
-`Image.MAX_IMAGE_PIXELS` it warns, above twice that it refuses. `install_pillow_limits`
-sets that limit to the service's cap and turns the warning into an error, so an image
-over the cap is refused at its header instead of being decoded later by the worker.
-OpenEXR headers, which Pillow does not read, are parsed here for their data window.
+An image over the pixel cap is refused at its header, before its data is inflated: a
+PNG's IHDR is read here, and for the other formats Pillow's decompression-bomb check
+runs when it opens a header (above `Image.MAX_IMAGE_PIXELS` it warns, above twice that
+it refuses; `install_pillow_limits` sets that limit to the service's cap and turns the
+warning into an error). OpenEXR headers, which Pillow does not read, are parsed here for
+their data window.
 
 Masks, label maps and depth maps are also decoded here, with Pillow and numpy (the API
 never loads OpenCV or the pipeline's modules), to refuse a mask with nothing inside, a
@@ -99,10 +99,16 @@ def image_info(what: str, f: IO[bytes], allowed: tuple[str, ...], max_pixels: in
         raise ApiError(
             415, "unsupported_media_type", f"{what} is not an image of a supported format{found}; send {kinds}"
         )
+    nonzero = bright = None
     try:
-        width, height, nonzero, bright = (*_exr_size(f), None, None) if ext == "exr" else _pillow_check(f, ext)
+        if ext == "png":
+            width, height, nonzero, bright = _png_check(f, max_pixels)
+        else:
+            width, height = _exr_size(f) if ext == "exr" else _pillow_check(f, ext)
     except (Image.DecompressionBombWarning, Image.DecompressionBombError):
         raise _too_large(what, None, max_pixels) from None
+    except _OverCap as over:
+        raise _too_large(what, over.args, max_pixels) from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError, struct.error):
         raise ApiError(
             415,
@@ -128,16 +134,11 @@ def check_two_to_one(what: str, info: ImageInfo, tolerance: float, code: str, ru
         )
 
 
-def _pillow_check(f: IO[bytes], ext: str) -> tuple[int, int, bool | None, bool | None]:
-    """(width, height, ImageInfo.nonzero, ImageInfo.bright) of a complete PNG, JPEG or
-    WebP; raises on a damaged or truncated one."""
-    seen: tuple[bool | None, bool | None] = (None, None)
+def _pillow_check(f: IO[bytes], ext: str) -> tuple[int, int]:
+    """(width, height) of a complete JPEG or WebP; raises on a damaged or truncated one."""
     with Image.open(f, formats=[_PILLOW_FORMATS[ext]]) as im:
         width, height = im.size
-        if ext == "png":
-            im.verify()
-            seen = _png_data_complete(f)
-        elif ext == "jpg":
+        if ext == "jpg":
             im.draft(im.mode, (max(1, width // 8), max(1, height // 8)))
             im.load()
     if ext == "webp":
@@ -146,11 +147,17 @@ def _pillow_check(f: IO[bytes], ext: str) -> tuple[int, int, bool | None, bool |
         (riff_size,) = struct.unpack("<I", f.read(4))
         if riff_size + 8 > size:
             raise ValueError("truncated WebP")
-    return width, height, *seen
+    return width, height
+
+
+class _OverCap(Exception):
+    """A PNG header over the pixel cap: (width, height)."""
 
 
 #: Channels of each PNG colour type (grey, RGB, palette, grey+alpha, RGBA).
 _PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
+#: The bit depths each colour type allows.
+_PNG_DEPTHS = {0: (1, 2, 4, 8, 16), 2: (8, 16), 3: (1, 2, 4, 8), 4: (8, 16), 6: (8, 16)}
 #: Adam7 passes: (x0, y0, dx, dy).
 _ADAM7 = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2), (0, 1, 1, 2))
 #: A mask pixel is inside above this level of 255 (pipeline.io.masks).
@@ -169,16 +176,22 @@ def _png_raw_size(width: int, height: int, depth: int, colour: int, interlace: i
     return total
 
 
-def _png_data_complete(f: IO[bytes]) -> tuple[bool | None, bool | None]:
-    """ValueError unless the PNG's IDAT stream inflates to exactly the rows its header
-    promises (inflated in bounded pieces, kept nowhere). Returns (ImageInfo.nonzero,
-    ImageInfo.bright), read off the filtered rows on the way.
+def _png_check(f: IO[bytes], max_pixels: int) -> tuple[int, int, bool | None, bool | None]:
+    """(width, height, ImageInfo.nonzero, ImageInfo.bright) of a complete PNG; ValueError
+    for a damaged or truncated one, _OverCap for a header over `max_pixels` (before any
+    data is inflated).
+
+    Complete: every chunk's CRC matches, IHDR comes first and is valid, and the IDAT
+    stream inflates (in bounded pieces, kept nowhere) to exactly the rows the header
+    promises, each starting with one of the five filter types. (Pillow's open and verify
+    read the chunks in Python: several times this pass's CPU for a small mask.)
 
     Non-zero needs no unfiltering: each of PNG's five row filters predicts 0 from zero
     neighbours, so an image is all zeros exactly when its filtered bytes are, but for
     each row's filter-type byte."""
     f.seek(8)
-    inflate, produced, expected, stride = zlib_ng.decompressobj(), 0, None, 0
+    inflate, produced, expected, stride, interlace = zlib_ng.decompressobj(), 0, None, 0, 0
+    width = height = 0
     nonzero, grey = None, None
     while True:
         head = f.read(8)
@@ -186,9 +199,27 @@ def _png_data_complete(f: IO[bytes]) -> tuple[bool | None, bool | None]:
             raise ValueError("PNG ends before IEND")
         length, kind = struct.unpack(">I4s", head)
         data = f.read(length)
-        f.seek(4, 1)  # CRC, verified by Pillow already
+        crc = f.read(4)
+        if len(data) < length or len(crc) < 4:
+            raise ValueError("PNG ends inside a chunk")
+        if struct.unpack(">I", crc)[0] != zlib_ng.crc32(data, zlib_ng.crc32(kind)):
+            raise ValueError(f"PNG chunk {kind!r} fails its CRC")
+        if (kind == b"IHDR") != (expected is None):
+            raise ValueError("a PNG starts with its one IHDR chunk")
         if kind == b"IHDR":
-            width, height, bit_depth, colour, _, _, interlace = struct.unpack(">IIBBBBB", data[:13])
+            if length != 13:
+                raise ValueError("PNG IHDR of the wrong size")
+            width, height, bit_depth, colour, compression, filtering, interlace = struct.unpack(">IIBBBBB", data)
+            if not (
+                width
+                and height
+                and bit_depth in _PNG_DEPTHS.get(colour, ())
+                and compression == filtering == 0
+                and interlace in (0, 1)
+            ):
+                raise ValueError("PNG IHDR is not valid")
+            if width * height > max_pixels:
+                raise _OverCap(width, height)
             expected = _png_raw_size(width, height, bit_depth, colour, interlace)
             stride = _png_raw_size(width, 1, bit_depth, colour, 0)
             single = colour == 0 and not interlace
@@ -210,9 +241,9 @@ def _png_data_complete(f: IO[bytes]) -> tuple[bool | None, bool | None]:
                 data = inflate.unconsumed_tail
         elif kind == b"IEND":
             break
-    if expected is None or not inflate.eof or produced != expected:
+    if not inflate.eof or produced != expected:
         raise ValueError("PNG image data is incomplete")
-    return nonzero, grey.bright() if grey is not None else None
+    return width, height, nonzero, grey.bright() if grey is not None else None
 
 
 def _check_filter_types(piece: bytes, offset: int, stride: int) -> None:

@@ -208,6 +208,12 @@ def test_mask_inside_follows_the_pipelines_rule(make, inside):
     assert bool(read_mask(data).any()) is inside  # the rule the pipeline applies when it runs the job
 
 
+def _chunk(tag: bytes, data: bytes) -> bytes:
+    import zlib
+
+    return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
+
+
 def _filtered_png(pixels: np.ndarray, kinds: int | list[int]) -> bytes:
     """A single-channel 8- or 16-bit PNG of (h, w) uint8 or uint16 pixels whose rows are
     written through PNG row filters `kinds` (one for all rows, or one per row: 0 None,
@@ -231,12 +237,12 @@ def _filtered_png(pixels: np.ndarray, kinds: int | list[int]) -> bytes:
             pred = [np.zeros_like(x), left, up, (left + up) // 2][kind]
         out += bytes([kind]) + ((x - pred) % 256).astype(np.uint8).tobytes()
 
-    def chunk(tag: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
-
     header = struct.pack(">IIBBBBB", w, h, 8 * bpp, 0, 0, 0, 0)
     return (
-        b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(bytes(out))) + chunk(b"IEND", b"")
+        b"\x89PNG\r\n\x1a\n"
+        + _chunk(b"IHDR", header)
+        + _chunk(b"IDAT", zlib.compress(bytes(out)))
+        + _chunk(b"IEND", b"")
     )
 
 
@@ -303,6 +309,91 @@ def test_rows_split_between_inflated_pieces_are_read_whole():
             "mask m.png", io.BytesIO(_filtered_png(np.full((h, w), 3, np.uint8), kinds)), ("png",), 1 << 22
         )
         assert info.bright is False
+
+
+def _interlaced_rgb(pixels: np.ndarray) -> bytes:
+    """An Adam7-interlaced 8-bit RGB PNG of (h, w, 3) uint8 pixels (Pillow writes none)."""
+    import zlib
+
+    h, w, _ = pixels.shape
+    raw = b""
+    for x0, y0, dx, dy in (
+        (0, 0, 8, 8),
+        (4, 0, 8, 8),
+        (0, 4, 4, 8),
+        (2, 0, 4, 4),
+        (0, 2, 2, 4),
+        (1, 0, 2, 2),
+        (0, 1, 1, 2),
+    ):
+        sub = pixels[y0::dy, x0::dx]
+        if sub.size:
+            raw += b"".join(b"\0" + row.tobytes() for row in sub)
+    header = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 1)
+    return b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", header) + _chunk(b"IDAT", zlib.compress(raw)) + _chunk(b"IEND", b"")
+
+
+_NOISE = np.random.default_rng(5).integers(0, 256, (300, 600, 3), dtype=np.uint8)
+VALID_PNGS = [
+    ("1-bit", lambda: _png(np.eye(64, 128, dtype=bool)).getvalue()),
+    ("grey", lambda: _png(np.full((64, 128), 9, np.uint8)).getvalue()),
+    ("grey + alpha", lambda: _png(np.full((64, 128, 2), 9, np.uint8), "LA").getvalue()),
+    ("palette", lambda: _saved(Image.fromarray(_NOISE[:64, :128]).quantize(16)).getvalue()),
+    ("RGBA", lambda: _png(np.full((64, 128, 4), 9, np.uint8)).getvalue()),
+    ("16-bit grey", lambda: _png(np.full((64, 128), 999, np.uint16)).getvalue()),
+    ("text chunk, optimized", lambda: _png(_NOISE[:64, :128], optimize=True, dpi=(72, 72)).getvalue()),
+    ("noise in several IDAT chunks", lambda: _png(_NOISE).getvalue()),
+    ("Adam7 interlaced", lambda: _interlaced_rgb(_NOISE[:37, :74])),
+]
+
+
+@pytest.mark.parametrize("name, make", VALID_PNGS, ids=[v[0] for v in VALID_PNGS])
+def test_the_png_check_takes_every_kind_of_png_pillow_reads(name, make):
+    from api.images import image_info
+
+    data = make()
+    with Image.open(io.BytesIO(data)) as im:
+        im.load()
+        size = im.size
+    info = image_info("panorama", io.BytesIO(data), ("png",), 1 << 22)
+    assert (info.width, info.height) == size
+
+
+def _damaged(data: bytes, how: str) -> bytes:
+    """`data`, a PNG, damaged one way: a flipped bit in its image data or in its pHYs chunk
+    (which only the CRC tells), no IEND, an IHDR of bit depth 3 (checksum redone), or a
+    text chunk before its IHDR."""
+    if how.startswith("flipped bit"):
+        at = data.index(b"IDAT" if how.endswith("data") else b"pHYs") + 6
+        return data[:at] + bytes([data[at] ^ 1]) + data[at + 1 :]
+    if how == "no IEND":
+        return data[: data.index(b"IEND") - 4]
+    header = data[16:29]
+    if how == "bit depth 3":
+        return data[:8] + _chunk(b"IHDR", header[:8] + b"\x03" + header[9:]) + data[33:]
+    return data[:8] + _chunk(b"tEXt", b"a\0b") + data[8:]  # text first
+
+
+@pytest.mark.parametrize("how", ["flipped bit in data", "flipped bit in pHYs", "no IEND", "bit depth 3", "text first"])
+def test_a_damaged_png_is_refused_as_damaged(how):
+    from api.images import image_info
+
+    data = _damaged(_png(_NOISE[:64, :128], dpi=(72, 72)).getvalue(), how)
+    with pytest.raises(ApiError, match="damaged or truncated") as err:
+        image_info("panorama", io.BytesIO(data), ("png",), 1 << 22)
+    assert err.value.status == 415
+
+
+def test_a_png_over_the_pixel_cap_is_refused_at_its_header():
+    """The cap is checked before the image data: a 1-bit 8192 x 4096 PNG of 4 kB would
+    inflate to 4 MB, and its IDAT here is not even a deflate stream."""
+    from api.images import image_info
+
+    header = struct.pack(">IIBBBBB", 8192, 4096, 1, 0, 0, 0, 0)
+    data = b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", header) + _chunk(b"IDAT", b"junk") + _chunk(b"IEND", b"")
+    with pytest.raises(ApiError, match="8192 x 4096 pixels") as err:
+        image_info("panorama", io.BytesIO(data), ("png",), 1 << 22)
+    assert err.value.code == "image_too_large"
 
 
 SMALL = [((8, 16), kind, where) for kind in range(5) for where in (None, (0, 0), (0, 15), (5, 7), (7, 15))]
