@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from fastapi import Request
 
 from api.errors import ApiError
-from api.services import services
+from api.services import app_services
 from service.schemas import ANONYMOUS
 
 _CHALLENGE = 'Bearer realm="pano3d"'
@@ -31,7 +31,7 @@ def _unauthorized(message: str, error: str | None = None) -> ApiError:
 
 async def caller(request: Request) -> Caller:
     """FastAPI dependency of every /v1 route (`api.deps.CallerDep`)."""
-    svc = services(request)
+    svc = app_services(request)
     if not svc.keys.enabled:
         who = Caller(ANONYMOUS, ANONYMOUS)
     else:

@@ -130,7 +130,14 @@ class Services:
         self.redis.close()
 
 
-def services(request: Request) -> Services:
-    """FastAPI dependency: the app's Services."""
+def app_services(request: Request) -> Services:
+    """The app's Services, for code that has the request."""
     svc: Services = request.app.state.services
     return svc
+
+
+async def services(request: Request) -> Services:
+    """FastAPI dependency: the app's Services. Async because FastAPI runs a plain `def`
+    dependency in the thread pool: a hop there and back for every request (0.3 - 0.4 ms
+    of API CPU an upload, more than the lookup itself)."""
+    return app_services(request)

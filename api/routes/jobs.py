@@ -227,7 +227,7 @@ def delete_job(response: Response, job: JobDep, svc: ServicesDep) -> Job | Respo
     return current
 
 
-def stream_position(
+async def stream_position(  # async: no trip to the thread pool for a header check
     last_event_id: Annotated[
         str | None,
         Header(description="id of the last event received: the stream continues after it"),
