@@ -32,15 +32,23 @@ class LocalStorage(Storage):
         return self.root / check_key(key)
 
     def put(self, key: str, data: bytes | IO[bytes]) -> ObjectInfo:
-        path = self._path(key)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".put-")
+        # os-level calls on str paths, and the folder made only when the temp file cannot
+        # be: a job's seven inputs paid 0.2 ms each in pathlib, mkdir and a second stat.
+        path = str(self._path(key))
+        folder = os.path.dirname(path)
+        try:
+            fd, tmp = tempfile.mkstemp(dir=folder, prefix=".put-")
+        except FileNotFoundError:
+            os.makedirs(folder, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=folder, prefix=".put-")
         try:
             with os.fdopen(fd, "wb") as f:
                 if isinstance(data, (bytes, bytearray, memoryview)):
                     f.write(data)
                 else:
                     shutil.copyfileobj(data, f, CHUNK)
+                f.flush()
+                written = os.fstat(f.fileno())  # the rename keeps size and mtime
             os.replace(tmp, path)
         except BaseException as exc:
             Path(tmp).unlink(missing_ok=True)
@@ -50,7 +58,7 @@ class LocalStorage(Storage):
                     "stored; try again once space has been freed"
                 ) from None
             raise
-        return self.stat(key)
+        return _info(key, written)
 
     def stat(self, key: str) -> ObjectInfo:
         try:
@@ -59,8 +67,7 @@ class LocalStorage(Storage):
             raise NotFound(key) from None
         if not stat.S_ISREG(st.st_mode):
             raise NotFound(key)
-        # Stored objects are never modified in place, so size + mtime identify a version.
-        return ObjectInfo(key, st.st_size, f'"{st.st_size:x}-{st.st_mtime_ns:x}"', st.st_mtime)
+        return _info(key, st)
 
     def stream(self, key: str, start: int = 0, end: int | None = None) -> Iterator[bytes]:
         path = self._path(key)
@@ -98,6 +105,11 @@ class LocalStorage(Storage):
                 pass
         except OSError as exc:
             raise StorageError(f"storage folder {self.root} is not writable: {exc.strerror}") from None
+
+
+def _info(key: str, st: os.stat_result) -> ObjectInfo:
+    # Stored objects are never modified in place, so size + mtime identify a version.
+    return ObjectInfo(key, st.st_size, f'"{st.st_size:x}-{st.st_mtime_ns:x}"', st.st_mtime)
 
 
 def _read_range(f: BinaryIO, start: int, end: int | None) -> Iterator[bytes]:
