@@ -83,7 +83,8 @@ class Supervisor:
 
     def close(self) -> None:
         self._closed.set()
-        self._thread.join(timeout=5)
+        if self._thread.ident is not None:  # started (a start-up error may come first)
+            self._thread.join(timeout=5)
 
     def status(self) -> dict[str, tuple[bool, str]]:
         return {c.name: c.describe() for c in self.children}
