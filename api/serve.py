@@ -8,11 +8,10 @@ requests, the worker is asked for a warm shutdown (a running job's message goes 
 the queue when it has to be cut short; the job resumes from its checkpoints on the
 next start), then Redis flushes its append-only file and exits.
 
-`--api-workers N` above 1 runs N uvicorn processes, each listening on the port with a
-socket of its own (api.process: the kernel spreads connections over them), started again
-when one dies: the API is stateless (jobs, rate limits, idempotency and streams are in
-Redis), so they share the requests; their `/readyz` reads the worker's and Redis's state
-from a file this process rewrites on every change.
+`--api-workers N` above 1 runs N uvicorn processes on one listening socket (uvicorn's
+own supervisor, which starts a dead one again): the API is stateless (jobs, rate limits,
+idempotency and streams are in Redis), so they share the requests; their `/readyz`
+reads the worker's and Redis's state from a file this process rewrites on every change.
 
 `--api-only` runs uvicorn alone, against a Redis that must be reachable (a deployment
 runs its workers and Redis separately, e.g. docker compose). Without API keys the
@@ -27,18 +26,15 @@ import json
 import logging
 import os
 import signal
-import socket
 import subprocess
-import time
 from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING
 
 import uvicorn
+from uvicorn.supervisors import Multiprocess
 
 from api.keys import KeyRing
-from api.process import command as process_command
-from api.process import reuse_port_socket
 from pipeline.errors import Pano3DError
 from service.env import ENV_PREFIX
 from service.settings import Settings
@@ -52,9 +48,6 @@ if TYPE_CHECKING:
 log = logging.getLogger("pano3d.serve")
 #: Seconds a running job gets to finish when the service stops, before it is requeued.
 WORKER_GRACE = 10.0
-#: Seconds an API process gets to finish its requests when the service stops (uvicorn's
-#: own graceful shutdown is 5 s).
-API_GRACE = 10.0
 #: The supervised children's state for the API processes of `--api-workers` above 1,
 #: in the data directory.
 STATUS_FILE = "serve-status.json"
@@ -93,57 +86,6 @@ def supervised_app() -> FastAPI:
 
     settings = Settings.from_env()
     return create_app(settings, supervision=StatusFile(settings.data_dir / STATUS_FILE).read)
-
-
-class _ApiProcesses:
-    """The API processes of `--api-workers` above 1: each started by `pano3d serve` with its
-    own SO_REUSEPORT socket on the port (api.process), and started again when it dies, by a
-    supervisor of their own that publishes nothing: one down leaves the others serving and
-    ready. `pano3d serve` binds the port itself too (`_claim_port`, never listening), so
-    that a port in use fails at once, with the reason, and stays its while they restart."""
-
-    def __init__(self, children: list[Child]):
-        self.children = children
-        self.supervisor = Supervisor(children)
-
-    def stop(self) -> None:
-        """All asked at once to finish their requests (SIGTERM), killed after API_GRACE."""
-        self.supervisor.stop()
-        procs = [c.proc for c in self.children if c.proc is not None and c.proc.poll() is None]
-        for proc in procs:
-            proc.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + API_GRACE
-        for proc in procs:
-            try:
-                proc.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        self.supervisor.close()
-
-
-def _claim_port(host: str, port: int) -> socket.socket:
-    """A socket bound to the API processes' port that never listens (see _ApiProcesses),
-    made before anything else starts; Pano3DError saying why it cannot be."""
-    if not hasattr(socket, "SO_REUSEPORT"):
-        raise Pano3DError("--api-workers above 1 needs SO_REUSEPORT sockets (Linux, macOS); run one API process")
-    try:
-        return reuse_port_socket(host, port)
-    except OSError as exc:
-        raise Pano3DError(
-            f"cannot listen on {host}:{port} ({exc.strerror}); stop what uses the port or choose another with --port"
-        ) from None
-
-
-def _api_processes(host: str, port: int, n: int, log_level: str, settings: Settings, supervised: bool) -> _ApiProcesses:
-    app = "api.serve:supervised_app" if supervised else "api.app:create_app"
-    args = process_command(host, port, app, log_level)
-    env = {**os.environ, **settings.to_env()}  # the API processes' settings
-
-    def start() -> subprocess.Popen[bytes]:
-        return spawn(args, env=env)
-
-    return _ApiProcesses([Child(f"api-{k + 1}", start, start()) for k in range(n)])
 
 
 class _Stop(Exception):
@@ -218,8 +160,6 @@ def serve(
     embedded: EmbeddedRedis | None = None
     worker: Child | None = None
     supervisor: Supervisor | None = None
-    api: _ApiProcesses | None = None
-    claim = _claim_port(host, port) if api_workers > 1 else None
     try:
         if redis_url and reachable(redis_url):
             url = redis_url
@@ -253,13 +193,21 @@ def serve(
             supervisor.start()
             server.run()  # exits the process with 1 when it cannot bind (it logs why)
         else:
-            api = _api_processes(host, port, api_workers, log_level, settings, supervised=status is not None)
             if status is not None:
                 status.write(supervisor.status())  # before the first API process can ask
+            os.environ.update(settings.to_env())  # the API processes' settings (they are spawned)
+            factory = "api.serve:supervised_app" if status is not None else "api.app:create_app"
+            config = uvicorn.Config(
+                factory,
+                factory=True,
+                host=host,
+                port=port,
+                log_level=log_level,
+                timeout_graceful_shutdown=5,
+                workers=api_workers,
+            )
             supervisor.start()
-            api.supervisor.start()
-            while True:
-                signal.pause()  # until SIGINT or SIGTERM (_raise_stop)
+            Multiprocess(config, sockets=[config.bind_socket()]).run()  # until SIGINT or SIGTERM
     except _Stop:
         pass
     finally:
@@ -267,15 +215,28 @@ def serve(
             signal.signal(sig, signal.SIG_IGN)
         if supervisor is not None:
             supervisor.stop()
-        if api is not None:
-            api.stop()
         if worker is not None and worker.proc is not None:
             stop(worker.proc, [(signal.SIGTERM, WORKER_GRACE), (signal.SIGQUIT, 5.0)])
         if embedded is not None:
             embedded.stop()
         if supervisor is not None:
             supervisor.close()
-        if claim is not None:
-            claim.close()
+        if api_workers > 1:
+            stop_resource_tracker()
         (data_dir / STATUS_FILE).unlink(missing_ok=True)
     return 0
+
+
+def stop_resource_tracker() -> None:
+    """Stop multiprocessing's resource tracker and wait for it. Spawning the API processes
+    (uvicorn's Multiprocess) starts it as a child of this process, and on its own it only
+    exits after noticing that this one has: `pano3d serve` would return with a child still
+    running, which a supervisor (systemd, docker) may count as a process left behind. The
+    tracker has no public stop; its private `_stop` closes the pipe and reaps it, and is
+    skipped where a Python lacks it."""
+    from multiprocessing import resource_tracker
+
+    tracker = getattr(resource_tracker, "_resource_tracker", None)
+    stop_tracker = getattr(tracker, "_stop", None)
+    if stop_tracker is not None:
+        stop_tracker()

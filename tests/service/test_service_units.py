@@ -428,31 +428,3 @@ def test_a_16_bit_depth_png_needs_one_measured_pixel_whatever_its_row_filters(tm
             depth_shape("depth d.png", f, info)
         with pytest.raises(Pano3DError, match="no valid value"):
             load_depth(path, shape)
-
-
-def test_the_api_processes_sockets_answer_without_nagles_delay():
-    """An API process's socket (api.process) hands asyncio connections that it sets
-    TCP_NODELAY on: without it an answer's body waited for the delayed ACK of its headers,
-    40 ms a request on a keep-alive connection."""
-    import asyncio
-    import socket
-
-    from api.process import reuse_port_socket
-
-    async def main() -> int:
-        nodelay = asyncio.get_running_loop().create_future()
-
-        def accepted(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-            sock = writer.get_extra_info("socket")
-            nodelay.set_result(sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY))
-            writer.close()
-
-        sock = reuse_port_socket("127.0.0.1", 0)
-        server = await asyncio.start_server(accepted, sock=sock)
-        _, writer = await asyncio.open_connection(*sock.getsockname())
-        value = await asyncio.wait_for(nodelay, 10)
-        writer.close()
-        server.close()
-        return value
-
-    assert asyncio.run(main()) != 0
