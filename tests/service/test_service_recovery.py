@@ -377,3 +377,15 @@ def test_a_child_that_keeps_dying_is_restarted_with_growing_delays():
     # Each restart waits twice as long as the one before: 1 s, 2 s, 4 s after the exit.
     assert gaps[0] >= sup.FIRST_DELAY and gaps[1] >= 2 * sup.FIRST_DELAY and gaps[2] >= 4 * sup.FIRST_DELAY, gaps
     assert "exited with code 3" in text and child.restarts >= 3
+
+
+def test_a_supervisor_never_started_closes_quietly():
+    """`pano3d serve` closes its supervisor in a finally: a start-up error before the
+    supervisor started (the app failing to build, say) must come out as itself, not as
+    "cannot join thread before it is started"."""
+    from worker import supervisor as sup
+
+    supervisor = sup.Supervisor([])
+    supervisor.stop()
+    supervisor.close()
+    assert supervisor.status() == {}
