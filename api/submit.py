@@ -100,9 +100,9 @@ def submit_scene(svc: Services, who: Caller, upload: SceneUpload, idempotency_ke
         inputs=[InputFile(slot=p.slot, filename=p.filename, stored_as=p.stored_as, size=p.size) for p in upload.parts],
     )
 
-    def store() -> None:
+    def store() -> None:  # the job's record does not exist yet: nothing reads these keys
         for p in upload.parts:
-            svc.storage.put(job_key(job.id, "inputs", p.stored_as), p.data)
+            svc.storage.put_new(job_key(job.id, "inputs", p.stored_as), p.data)
 
     return _submit(
         svc, who, job, "scene:" + upload.fingerprint, idempotency_key, store, need=sum(p.size for p in upload.parts)

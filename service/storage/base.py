@@ -110,6 +110,12 @@ class Storage(ABC):
     def put(self, key: str, data: bytes | IO[bytes]) -> ObjectInfo:
         """Store bytes or the rest of a binary file object under `key` (replacing it)."""
 
+    def put_new(self, key: str, data: bytes | IO[bytes]) -> ObjectInfo:
+        """`put` for a key that holds nothing yet and that nothing reads until the caller
+        says so (a job's inputs, stored before its record exists): a backend may skip what
+        keeps `put` atomic to readers. Every backend's `put` is fine here."""
+        return self.put(key, data)
+
     def put_file(self, key: str, path: str | Path) -> ObjectInfo:
         with open(path, "rb") as f:
             return self.put(key, f)

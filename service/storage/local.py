@@ -42,21 +42,29 @@ class LocalStorage(Storage):
             os.makedirs(folder, exist_ok=True)
             fd, tmp = tempfile.mkstemp(dir=folder, prefix=".put-")
         try:
-            with os.fdopen(fd, "wb") as f:
-                if isinstance(data, (bytes, bytearray, memoryview)):
-                    f.write(data)
-                else:
-                    shutil.copyfileobj(data, f, CHUNK)
-                f.flush()
-                written = os.fstat(f.fileno())  # the rename keeps size and mtime
-            os.replace(tmp, path)
+            written = _write(os.fdopen(fd, "wb"), data)
+            os.replace(tmp, path)  # the rename keeps size and mtime
         except BaseException as exc:
             Path(tmp).unlink(missing_ok=True)
             if is_disk_full(exc):
-                raise InsufficientStorage(
-                    f"the server's disk is full; {key.rsplit('/', 1)[-1]} could not be "
-                    "stored; try again once space has been freed"
-                ) from None
+                raise _disk_full(key) from None
+            raise
+        return _info(key, written)
+
+    def put_new(self, key: str, data: bytes | IO[bytes]) -> ObjectInfo:
+        # Written in place: no temp file and rename (half of put's cost for small files).
+        path = str(self._path(key))
+        try:
+            f = open(path, "xb")
+        except FileNotFoundError:
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            f = open(path, "xb")
+        try:
+            written = _write(f, data)
+        except BaseException as exc:
+            Path(path).unlink(missing_ok=True)
+            if is_disk_full(exc):
+                raise _disk_full(key) from None
             raise
         return _info(key, written)
 
@@ -105,6 +113,23 @@ class LocalStorage(Storage):
                 pass
         except OSError as exc:
             raise StorageError(f"storage folder {self.root} is not writable: {exc.strerror}") from None
+
+
+def _write(f: BinaryIO, data: bytes | IO[bytes]) -> os.stat_result:
+    """Write `data` to `f` and close it; the written file's stat."""
+    with f:
+        if isinstance(data, (bytes, bytearray, memoryview)):
+            f.write(data)
+        else:
+            shutil.copyfileobj(data, f, CHUNK)
+        f.flush()
+        return os.fstat(f.fileno())
+
+
+def _disk_full(key: str) -> InsufficientStorage:
+    return InsufficientStorage(
+        f"the server's disk is full; {key.rsplit('/', 1)[-1]} could not be stored; try again once space has been freed"
+    )
 
 
 def _info(key: str, st: os.stat_result) -> ObjectInfo:

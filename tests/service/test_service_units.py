@@ -36,6 +36,28 @@ def test_local_storage_put_stat_stream_list_delete(tmp_path):
     assert not any(p.name.startswith(".put-") for p in tmp_path.rglob("*"))
 
 
+def test_local_put_new_writes_in_place_once_and_leaves_nothing_when_it_fails(tmp_path):
+    """put_new (a job's inputs): the file at its key, with the info stat gives; never over a
+    file already there; and a source that fails midway leaves no half file behind."""
+    s = LocalStorage(tmp_path)
+    info = s.put_new("jobs/j1/inputs/masks/0.png", io.BytesIO(b"mask"))
+    assert s.get("jobs/j1/inputs/masks/0.png") == b"mask" and s.stat("jobs/j1/inputs/masks/0.png") == info
+    with pytest.raises(FileExistsError):
+        s.put_new("jobs/j1/inputs/masks/0.png", b"other")
+    assert s.get("jobs/j1/inputs/masks/0.png") == b"mask"
+
+    class Broken(io.RawIOBase):
+        def readable(self) -> bool:
+            return True
+
+        def readinto(self, b) -> int:
+            raise OSError("the client went away")
+
+    with pytest.raises(OSError, match="went away"):
+        s.put_new("jobs/j1/inputs/panorama.png", Broken())
+    assert [p.name for p in tmp_path.rglob("*") if p.is_file()] == ["0.png"]
+
+
 @pytest.mark.parametrize(
     "key", ["", "/etc/passwd", "jobs/../x", "jobs/./x", "jobs//x", "jobs/.hidden", "a\\b", "jobs/x/", "jobs/a b"]
 )
