@@ -6,9 +6,9 @@ import os
 import shutil
 import stat
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import IO, BinaryIO
+from typing import IO, BinaryIO, TypeVar
 
 from service.storage.base import (
     CHUNK,
@@ -20,6 +20,8 @@ from service.storage.base import (
     check_key,
     is_disk_full,
 )
+
+T = TypeVar("T")
 
 
 class LocalStorage(Storage):
@@ -35,38 +37,14 @@ class LocalStorage(Storage):
         # os-level calls on str paths, and the folder made only when the temp file cannot
         # be: a job's seven inputs paid 0.2 ms each in pathlib, mkdir and a second stat.
         path = str(self._path(key))
-        folder = os.path.dirname(path)
-        try:
-            fd, tmp = tempfile.mkstemp(dir=folder, prefix=".put-")
-        except FileNotFoundError:
-            os.makedirs(folder, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=folder, prefix=".put-")
-        try:
-            written = _write(os.fdopen(fd, "wb"), data)
-            os.replace(tmp, path)  # the rename keeps size and mtime
-        except BaseException as exc:
-            Path(tmp).unlink(missing_ok=True)
-            if is_disk_full(exc):
-                raise _disk_full(key) from None
-            raise
-        return _info(key, written)
+        fd, tmp = _in_folder(path, lambda: tempfile.mkstemp(dir=os.path.dirname(path), prefix=".put-"))
+        # The rename keeps size and mtime.
+        return _info(key, _write(key, os.fdopen(fd, "wb"), tmp, data, then=lambda: os.replace(tmp, path)))
 
     def put_new(self, key: str, data: bytes | IO[bytes]) -> ObjectInfo:
         # Written in place: no temp file and rename (half of put's cost for small files).
         path = str(self._path(key))
-        try:
-            f = open(path, "xb")
-        except FileNotFoundError:
-            os.makedirs(os.path.dirname(path), exist_ok=True)
-            f = open(path, "xb")
-        try:
-            written = _write(f, data)
-        except BaseException as exc:
-            Path(path).unlink(missing_ok=True)
-            if is_disk_full(exc):
-                raise _disk_full(key) from None
-            raise
-        return _info(key, written)
+        return _info(key, _write(key, _in_folder(path, lambda: open(path, "xb")), path, data))
 
     def stat(self, key: str) -> ObjectInfo:
         try:
@@ -115,15 +93,36 @@ class LocalStorage(Storage):
             raise StorageError(f"storage folder {self.root} is not writable: {exc.strerror}") from None
 
 
-def _write(f: BinaryIO, data: bytes | IO[bytes]) -> os.stat_result:
-    """Write `data` to `f` and close it; the written file's stat."""
-    with f:
-        if isinstance(data, (bytes, bytearray, memoryview)):
-            f.write(data)
-        else:
-            shutil.copyfileobj(data, f, CHUNK)
-        f.flush()
-        return os.fstat(f.fileno())
+def _in_folder(path: str, create: Callable[[], T]) -> T:
+    """create() a file at `path`, making its folder first when that is missing."""
+    try:
+        return create()
+    except FileNotFoundError:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        return create()
+
+
+def _write(
+    key: str, f: BinaryIO, at: str, data: bytes | IO[bytes], then: Callable[[], None] | None = None
+) -> os.stat_result:
+    """Write `data` to `f`, the new file at `at`, close it and run `then`; the written
+    file's stat. Any failure removes the file at `at`; a full disk is InsufficientStorage."""
+    try:
+        with f:
+            if isinstance(data, (bytes, bytearray, memoryview)):
+                f.write(data)
+            else:
+                shutil.copyfileobj(data, f, CHUNK)
+            f.flush()
+            written = os.fstat(f.fileno())
+        if then is not None:
+            then()
+    except BaseException as exc:
+        Path(at).unlink(missing_ok=True)
+        if is_disk_full(exc):
+            raise _disk_full(key) from None
+        raise
+    return written
 
 
 def _disk_full(key: str) -> InsufficientStorage:
