@@ -12,6 +12,7 @@ next start), then Redis flushes its append-only file and exits.
 own supervisor, which starts a dead one again): the API is stateless (jobs, rate limits,
 idempotency and streams are in Redis), so they share the requests; their `/readyz`
 reads the worker's and Redis's state from a file this process rewrites on every change.
+They share the connections evenly too (`BalancedAcceptLoop`).
 
 `--api-only` runs uvicorn alone, against a Redis that must be reachable (a deployment
 runs its workers and Redis separately, e.g. docker compose). Without API keys the
@@ -21,6 +22,7 @@ read every job.
 
 from __future__ import annotations
 
+import asyncio
 import ipaddress
 import json
 import logging
@@ -86,6 +88,45 @@ def supervised_app() -> FastAPI:
 
     settings = Settings.from_env()
     return create_app(settings, supervision=StatusFile(settings.data_dir / STATUS_FILE).read)
+
+
+#: Seconds an API process of several waits, per connection it holds, before it accepts a new one.
+ACCEPT_WAIT_PER_CONNECTION = 1e-4
+#: Connections beyond which that wait grows no longer (10 ms at most).
+ACCEPT_WAIT_CAP = 100
+
+
+class BalancedAcceptLoop(asyncio.SelectorEventLoop):
+    """asyncio's event loop for one of several API processes on a shared listening socket.
+
+    Every process is woken for each new connection, and asyncio's own loop accepts all
+    that are waiting in one go: whichever process the scheduler runs first took them, and
+    50 keep-alive clients were seen split 45 / 5, each request on the busier process
+    waiting behind 45 others (docs/benchmarks.md). Here a process accepts one connection
+    at a time, after waiting `ACCEPT_WAIT_PER_CONNECTION` for each connection it already
+    holds, so the process with the fewest takes the next one and a busy process, which
+    runs its timers late, leaves it to an idle one.
+    """
+
+    def _accept_connection(self, protocol_factory, sock, sslcontext=None, server=None, backlog=100, *args):  # type: ignore[no-untyped-def]
+        # asyncio's private hook (CPython 3.11, which pyproject pins): a server without the
+        # counter it reads falls back to asyncio's own accepting.
+        held = getattr(server, "_active_count", None)
+        if held is None or not hasattr(server, "is_serving"):
+            super()._accept_connection(protocol_factory, sock, sslcontext, server, backlog, *args)  # type: ignore[misc]
+            return
+        fd = sock.fileno()
+        self._remove_reader(fd)  # type: ignore[attr-defined]
+
+        def accept() -> None:
+            if not server.is_serving():  # closed while waiting: the socket is gone
+                return
+            super(BalancedAcceptLoop, self)._accept_connection(  # type: ignore[misc]
+                protocol_factory, sock, sslcontext, server, 1, *args
+            )
+            self._add_reader(fd, self._accept_connection, protocol_factory, sock, sslcontext, server, backlog, *args)  # type: ignore[attr-defined]
+
+        self.call_later(ACCEPT_WAIT_PER_CONNECTION * min(held, ACCEPT_WAIT_CAP), accept)
 
 
 class _Stop(Exception):
@@ -205,6 +246,7 @@ def serve(
                 log_level=log_level,
                 timeout_graceful_shutdown=5,
                 workers=api_workers,
+                loop="api.serve:BalancedAcceptLoop",
             )
             supervisor.start()
             Multiprocess(config, sockets=[config.bind_socket()]).run()  # until SIGINT or SIGTERM

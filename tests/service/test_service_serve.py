@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -95,6 +96,32 @@ def api_processes(pid: int) -> set[int]:
     return found
 
 
+def connections_held(pids: set[int], port: int) -> dict[int, int]:
+    """How many established TCP connections to local `port` each of `pids` holds (Linux /proc)."""
+    inodes = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            fields = line.split()
+            if int(fields[1].rsplit(":", 1)[1], 16) == port and fields[3] == "01":
+                inodes.add(fields[9])
+    held = {}
+    for pid in pids:
+        links = [os.readlink(f) for f in Path(f"/proc/{pid}/fd").iterdir() if f.is_symlink()]
+        held[pid] = sum(link.startswith("socket:[") and link[8:-1] in inodes for link in links)
+    return held
+
+
+def keep_alive_clients(port: int, n: int) -> list[socket.socket]:
+    """`n` connections opened at once (one after another, as fast as the kernel completes
+    them), then each answered once and left open."""
+    clients = [socket.create_connection(("127.0.0.1", port), timeout=10) for _ in range(n)]
+    for c in clients:
+        c.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+    for c in clients:
+        assert c.recv(65536).startswith(b"HTTP/1.1 200")
+    return clients
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the process tree from /proc")
 def test_serve_with_two_api_processes_keeps_both_and_stops_clean(tmp_path):
     data = tmp_path / "data"
@@ -116,6 +143,13 @@ def test_serve_with_two_api_processes_keeps_both_and_stops_clean(tmp_path):
         for _ in range(10):  # fresh connections, spread over both; each sees the supervised worker
             checks = httpx.get(base + "/readyz", timeout=5).json()["checks"]
             assert checks["supervised_worker"].startswith("running")
+        # Keep-alive clients are shared evenly: one process taking most of them would make
+        # each of its clients wait behind the others (api.serve.BalancedAcceptLoop).
+        clients = keep_alive_clients(port, 40)
+        held = connections_held(first, port)
+        for c in clients:
+            c.close()
+        assert sum(held.values()) == 40 and min(held.values()) >= 12, held  # asyncio's own: 39 / 1 seen
         os.kill(min(first), signal.SIGKILL)
         assert httpx.get(base + "/healthz", timeout=5).status_code == 200  # the other one answers
         deadline = time.monotonic() + 60
