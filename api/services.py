@@ -26,9 +26,12 @@ from api.ratelimit import RateLimiter
 from api.streams import StreamGate
 from service.jobs import JobStore
 from service.settings import Settings
-from service.storage import Storage, StorageError, make_storage
+from service.storage import LocalStorage, Storage, StorageError, make_storage
 from worker.events import AsyncEventReader
 from worker.queue import make_celery
+
+#: Upload submissions an API process runs side by side when its storage is S3.
+REMOTE_SUBMISSIONS = 8
 
 log = logging.getLogger("pano3d.api")
 
@@ -72,10 +75,9 @@ class Services:
     celery: Celery
     keys: KeyRing
     limiter: RateLimiter
-    # Uploads' image checks, one at a time in arrival order: they hold the GIL, so forty of
-    # them in the thread pool at once only traded it back and forth (an upload cost the API
-    # 17 ms of CPU instead of 11) and served whichever thread won it, not the oldest request.
-    checks: anyio.CapacityLimiter
+    # Upload submissions (image checks, stored inputs, the job's record and task), in
+    # arrival order and `submissions_at_once(storage)` at a time.
+    submissions: anyio.CapacityLimiter
 
     @classmethod
     def create(cls, settings: Settings) -> Services:
@@ -116,7 +118,7 @@ class Services:
             make_celery(settings, results=False),
             KeyRing(settings.keys_file),
             RateLimiter(aclient, settings.rate_limit, settings.rate_burst),
-            anyio.CapacityLimiter(1),
+            anyio.CapacityLimiter(submissions_at_once(storage)),
         )
 
     def request_pool(self) -> str:
@@ -128,6 +130,17 @@ class Services:
         await self.aredis.aclose()
         await self.stream_redis.aclose()
         self.redis.close()
+
+
+def submissions_at_once(storage: Storage) -> int:
+    """How many upload submissions an API process runs side by side. With local storage,
+    one: every step holds the GIL (checking images, writing to the page cache, packing
+    Redis commands), so forty in the thread pool at once only traded it back and forth
+    (an upload cost the API 17 ms of CPU instead of 11) and served whichever thread won it,
+    not the oldest request; one at a time also left out the thread hop between checking
+    and submitting (docs/benchmarks.md). With S3 the inputs' uploads wait on the network,
+    the GIL released, so several overlap."""
+    return 1 if isinstance(storage, LocalStorage) else REMOTE_SUBMISSIONS
 
 
 def app_services(request: Request) -> Services:

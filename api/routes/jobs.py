@@ -164,8 +164,10 @@ async def create_job(
             f"{', '.join(FIELDS)}; text-to-scene is POST /v1/jobs/text with JSON",
         )
     async with request.form(max_files=MAX_FILES, max_fields=MAX_FILES + len(FIELDS)) as form:
-        upload = await anyio.to_thread.run_sync(parse_scene_form, form, svc.settings, limiter=svc.checks)
-        job, created = await run_in_threadpool(submit_scene, svc, who, upload, idempotency_key)
+        job, created = await anyio.to_thread.run_sync(
+            lambda: submit_scene(svc, who, parse_scene_form(form, svc.settings), idempotency_key),
+            limiter=svc.submissions,
+        )
     return _accepted(job, created)
 
 
