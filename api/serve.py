@@ -12,7 +12,7 @@ next start), then Redis flushes its append-only file and exits.
 own supervisor, which starts a dead one again): the API is stateless (jobs, rate limits,
 idempotency and streams are in Redis), so they share the requests; their `/readyz`
 reads the worker's and Redis's state from a file this process rewrites on every change.
-They share the connections evenly too (`BalancedAcceptLoop`).
+They share new connections evenly too (api.accept).
 
 `--api-only` runs uvicorn alone, against a Redis that must be reachable (a deployment
 runs its workers and Redis separately, e.g. docker compose). Without API keys the
@@ -22,7 +22,6 @@ read every job.
 
 from __future__ import annotations
 
-import asyncio
 import ipaddress
 import json
 import logging
@@ -36,6 +35,7 @@ from typing import TYPE_CHECKING
 import uvicorn
 from uvicorn.supervisors import Multiprocess
 
+from api.accept import BOARD_ENV, ConnectionBoard
 from api.keys import KeyRing
 from pipeline.errors import Pano3DError
 from service.env import ENV_PREFIX
@@ -53,6 +53,8 @@ WORKER_GRACE = 10.0
 #: The supervised children's state for the API processes of `--api-workers` above 1,
 #: in the data directory.
 STATUS_FILE = "serve-status.json"
+#: The API processes' connection counts (api.accept), in the data directory.
+BOARD_FILE = "api-connections.bin"
 #: Most API processes (`--api-workers`).
 MAX_API_WORKERS = 64
 
@@ -88,45 +90,6 @@ def supervised_app() -> FastAPI:
 
     settings = Settings.from_env()
     return create_app(settings, supervision=StatusFile(settings.data_dir / STATUS_FILE).read)
-
-
-#: Seconds an API process of several waits, per connection it holds, before it accepts a new one.
-ACCEPT_WAIT_PER_CONNECTION = 1e-4
-#: Connections beyond which that wait grows no longer (10 ms at most).
-ACCEPT_WAIT_CAP = 100
-
-
-class BalancedAcceptLoop(asyncio.SelectorEventLoop):
-    """asyncio's event loop for one of several API processes on a shared listening socket.
-
-    Every process is woken for each new connection, and asyncio's own loop accepts all
-    that are waiting in one go: whichever process the scheduler runs first took them, and
-    50 keep-alive clients were seen split 45 / 5, each request on the busier process
-    waiting behind 45 others (docs/benchmarks.md). Here a process accepts one connection
-    at a time, after waiting `ACCEPT_WAIT_PER_CONNECTION` for each connection it already
-    holds, so the process with the fewest takes the next one and a busy process, which
-    runs its timers late, leaves it to an idle one.
-    """
-
-    def _accept_connection(self, protocol_factory, sock, sslcontext=None, server=None, backlog=100, *args):  # type: ignore[no-untyped-def]
-        # asyncio's private hook (CPython 3.11, which pyproject pins): a server without the
-        # counter it reads falls back to asyncio's own accepting.
-        held = getattr(server, "_active_count", None)
-        if held is None or not hasattr(server, "is_serving"):
-            super()._accept_connection(protocol_factory, sock, sslcontext, server, backlog, *args)  # type: ignore[misc]
-            return
-        fd = sock.fileno()
-        self._remove_reader(fd)  # type: ignore[attr-defined]
-
-        def accept() -> None:
-            if not server.is_serving():  # closed while waiting: the socket is gone
-                return
-            super(BalancedAcceptLoop, self)._accept_connection(  # type: ignore[misc]
-                protocol_factory, sock, sslcontext, server, 1, *args
-            )
-            self._add_reader(fd, self._accept_connection, protocol_factory, sock, sslcontext, server, backlog, *args)  # type: ignore[attr-defined]
-
-        self.call_later(ACCEPT_WAIT_PER_CONNECTION * min(held, ACCEPT_WAIT_CAP), accept)
 
 
 class _Stop(Exception):
@@ -237,6 +200,13 @@ def serve(
             if status is not None:
                 status.write(supervisor.status())  # before the first API process can ask
             os.environ.update(settings.to_env())  # the API processes' settings (they are spawned)
+            try:
+                ConnectionBoard.create(data_dir / BOARD_FILE, api_workers)
+                os.environ[BOARD_ENV] = str(data_dir / BOARD_FILE)
+            except OSError as exc:
+                log.warning(
+                    "the API processes will not share connections evenly: %s is not writable (%s)", data_dir, exc
+                )
             factory = "api.serve:supervised_app" if status is not None else "api.app:create_app"
             config = uvicorn.Config(
                 factory,
@@ -246,7 +216,7 @@ def serve(
                 log_level=log_level,
                 timeout_graceful_shutdown=5,
                 workers=api_workers,
-                loop="api.serve:BalancedAcceptLoop",
+                loop="api.accept:BalancedAcceptLoop",
             )
             supervisor.start()
             Multiprocess(config, sockets=[config.bind_socket()]).run()  # until SIGINT or SIGTERM
@@ -266,6 +236,7 @@ def serve(
         if api_workers > 1:
             stop_resource_tracker()
         (data_dir / STATUS_FILE).unlink(missing_ok=True)
+        (data_dir / BOARD_FILE).unlink(missing_ok=True)
     return 0
 
 

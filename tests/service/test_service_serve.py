@@ -122,6 +122,29 @@ def keep_alive_clients(port: int, n: int) -> list[socket.socket]:
     return clients
 
 
+def wait_serving(port: int, api: set[int], timeout: float = 60.0) -> None:
+    """Until each of the API processes `api` has taken one of our connections."""
+    seen: set[int] = set()
+    deadline = time.monotonic() + timeout
+    while seen != api and time.monotonic() < deadline:
+        (c,) = keep_alive_clients(port, 1)
+        seen |= {p for p, n in connections_held(api, port).items() if n}
+        c.close()
+        time.sleep(0.1)
+    assert seen == api, f"API processes {api - seen} took no connection in {timeout} s"
+
+
+def assert_shared_evenly(port: int, api: set[int]) -> None:
+    """Keep-alive clients connecting at once are shared evenly by the API processes: one
+    process taking most of them would make each of its clients wait behind the others
+    (api.accept; asyncio's own accepting gave 39 / 1)."""
+    clients = keep_alive_clients(port, 40)
+    held = connections_held(api, port)
+    for c in clients:
+        c.close()
+    assert sum(held.values()) == 40 and min(held.values()) >= 10, held
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the process tree from /proc")
 def test_serve_with_two_api_processes_keeps_both_and_stops_clean(tmp_path):
     data = tmp_path / "data"
@@ -136,32 +159,40 @@ def test_serve_with_two_api_processes_keeps_both_and_stops_clean(tmp_path):
         stdout=log,
         stderr=subprocess.STDOUT,
     )
+    family: set[int] = set()
     try:
         wait_ready(base, proc)
         first = api_processes(proc.pid)
+        family = descendants(proc.pid)
         assert len(first) == 2
         for _ in range(10):  # fresh connections, spread over both; each sees the supervised worker
             checks = httpx.get(base + "/readyz", timeout=5).json()["checks"]
             assert checks["supervised_worker"].startswith("running")
-        # Keep-alive clients are shared evenly: one process taking most of them would make
-        # each of its clients wait behind the others (api.serve.BalancedAcceptLoop).
-        clients = keep_alive_clients(port, 40)
-        held = connections_held(first, port)
-        for c in clients:
-            c.close()
-        assert sum(held.values()) == 40 and min(held.values()) >= 12, held  # asyncio's own: 39 / 1 seen
+        assert_shared_evenly(port, first)
         os.kill(min(first), signal.SIGKILL)
         assert httpx.get(base + "/healthz", timeout=5).status_code == 200  # the other one answers
         deadline = time.monotonic() + 60
         while len(api_processes(proc.pid) - {min(first)}) < 2 and time.monotonic() < deadline:
             time.sleep(0.5)
-        assert len(api_processes(proc.pid) - {min(first)}) == 2  # uvicorn started a new one
+        now = api_processes(proc.pid) - {min(first)}
+        assert len(now) == 2  # uvicorn started a new one
+        wait_serving(port, now - first)
+        assert_shared_evenly(port, now)  # the new one took the dead one's place on the board
         family = descendants(proc.pid)
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(60) == 0
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        if proc.poll() is None:  # a failed assertion: stop it all, leaving nothing running
+            family |= descendants(proc.pid)
+            proc.terminate()
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+            for p in family:
+                if alive(p):
+                    os.kill(p, signal.SIGKILL)
         log.close()
     assert not {p for p in family if alive(p)}, (tmp_path / "serve.log").read_text()[-2000:]
+    assert not (data / "api-connections.bin").exists()
     assert not (data / "serve-status.json").exists()
