@@ -21,8 +21,10 @@ the completeness check sees on the way spares most of those decodes: a single-ch
 16-bit depth PNG needs a non-zero pixel, and most single-channel 8-bit masks show their
 inside pixel in rows that need no unfiltering (ImageInfo).
 
-Image data is inflated with zlib-ng, which inflates a mask's long runs of one value about
-ten times faster than the zlib CPython links (docs/benchmarks.md).
+Image data is inflated by the library fastest for its kind (docs/benchmarks.md): a colour
+image's by ISA-L (python-isal), which inflates a photograph's literals 1.6 times faster
+than zlib-ng; a grey mask's or depth map's by zlib-ng, which inflates long runs of one
+value three times faster than ISA-L and ten times faster than the zlib CPython links.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from dataclasses import dataclass
 from typing import IO
 
 import numpy as np
+from isal import isal_zlib
 from PIL import Image, UnidentifiedImageError
 from zlib_ng import zlib_ng
 
@@ -48,8 +51,10 @@ _PILLOW_FORMATS = {"png": "PNG", "jpg": "JPEG", "webp": "WEBP"}
 #: What a panorama may be (the pipeline decodes more; these are the formats served).
 PANORAMA_FORMATS = ("jpg", "png", "webp", "exr")
 _NAMES = {"jpg": "JPEG", "png": "PNG", "webp": "WebP", "exr": "OpenEXR", "tif": "TIFF", "hdr": "Radiance HDR"}
-#: zlib-ng's error class (its stub declares an instance).
-_INFLATE_ERROR: type[Exception] = zlib_ng.error  # type: ignore[assignment]
+#: The inflaters' error classes (zlib-ng's stub declares an instance).
+_INFLATE_ERRORS: tuple[type[Exception], ...] = (zlib_ng.error, isal_zlib.error)  # type: ignore[assignment]
+#: PNG colour types of colour images (truecolour, with alpha), which ISA-L inflates faster.
+_COLOUR = (2, 6)
 #: Bytes of an EXR file searched for its header.
 _EXR_HEADER = 1 << 16
 
@@ -190,7 +195,7 @@ def _png_check(f: IO[bytes], max_pixels: int) -> tuple[int, int, bool | None, bo
     neighbours, so an image is all zeros exactly when its filtered bytes are, but for
     each row's filter-type byte."""
     f.seek(8)
-    inflate, produced, expected, stride, interlace = zlib_ng.decompressobj(), 0, None, 0, 0
+    inflate, produced, expected, stride, interlace = None, 0, None, 0, 0
     width = height = 0
     nonzero, grey = None, None
     while True:
@@ -225,11 +230,13 @@ def _png_check(f: IO[bytes], max_pixels: int) -> tuple[int, int, bool | None, bo
             single = colour == 0 and not interlace
             nonzero = False if single and bit_depth == 16 else None
             grey = _GreyRows(stride) if single and bit_depth == 8 else None
+            inflate = (isal_zlib if colour in _COLOUR else zlib_ng).decompressobj()
         elif kind == b"IDAT":
+            assert inflate is not None  # made at IHDR, which comes first
             while data:
                 try:
                     piece = inflate.decompress(data, 1 << 20)
-                except _INFLATE_ERROR as exc:
+                except _INFLATE_ERRORS as exc:
                     raise ValueError(f"PNG image data does not inflate ({exc})") from None
                 if not interlace:
                     _check_filter_types(piece, produced, stride)
@@ -241,7 +248,7 @@ def _png_check(f: IO[bytes], max_pixels: int) -> tuple[int, int, bool | None, bo
                 data = inflate.unconsumed_tail
         elif kind == b"IEND":
             break
-    if not inflate.eof or produced != expected:
+    if inflate is None or not inflate.eof or produced != expected:
         raise ValueError("PNG image data is incomplete")
     return width, height, nonzero, grey.bright() if grey is not None else None
 
