@@ -153,12 +153,12 @@ class BalancedAcceptLoop(asyncio.SelectorEventLoop):
         backlog: int = 100,
         *args: Any,
     ) -> None:
-        board, held = self._board, getattr(server, "_active_count", None)
-        if board is None or held is None:
+        board = self._board
+        if board is None or not hasattr(server, "_active_count"):
             super()._accept_connection(protocol_factory, sock, sslcontext, server, backlog, *args)  # type: ignore[misc]
             return
         try:
-            self._take_share(board, held, protocol_factory, sock, sslcontext, server, backlog, *args)
+            self._take_share(board, protocol_factory, sock, sslcontext, server, backlog, *args)
         except Exception:  # the board broken: accepting as asyncio does keeps the API up
             self._give_up_board()
             fd, again = sock.fileno(), self._accept_connection
@@ -167,7 +167,6 @@ class BalancedAcceptLoop(asyncio.SelectorEventLoop):
     def _take_share(
         self,
         board: ConnectionBoard,
-        held: int,
         protocol_factory: Any,
         sock: Any,
         sslcontext: Any,
@@ -179,7 +178,7 @@ class BalancedAcceptLoop(asyncio.SelectorEventLoop):
         if not board.claimed:  # on the first wake-up, once this process is serving
             board.claim(os.getpid())
             self._publish_on_close(server)
-        held += len(self._starting)
+        held = self._held(server)
         board.publish(held)
         waiting = accept_queue_length(sock)
         take = share(held, board.others(), waiting) if waiting is not None else backlog
@@ -191,6 +190,11 @@ class BalancedAcceptLoop(asyncio.SelectorEventLoop):
             self.call_later(ACCEPT_FALLBACK, self._fallback, protocol_factory, sock, sslcontext, server, backlog, *args)
             return
         self._accept(max(take, at_least, 1), protocol_factory, sock, sslcontext, server, backlog, *args)
+
+    def _held(self, server: Any) -> int:
+        """Connections this process holds: `server`'s, and those accepted whose transport
+        is not made yet (asyncio counts a connection only from then)."""
+        return int(server._active_count) + len(self._starting)
 
     def _give_up_board(self) -> None:
         log.exception("sharing connections failed; this API process accepts them as asyncio does from now on")
@@ -206,7 +210,7 @@ class BalancedAcceptLoop(asyncio.SelectorEventLoop):
         def detach_and_publish() -> None:
             detach()
             if self._board is not None:
-                self._board.publish(server._active_count + len(self._starting))
+                self._board.publish(self._held(server))
 
         server._detach = detach_and_publish
 
@@ -219,9 +223,8 @@ class BalancedAcceptLoop(asyncio.SelectorEventLoop):
         self._add_reader(sock.fileno(), again, protocol_factory, sock, sslcontext, server, backlog, *args)  # type: ignore[attr-defined]
         if self._board is None:  # given up meanwhile: asyncio's accepting from the next wake-up
             return
-        held = getattr(server, "_active_count", 0)
         try:
-            self._take_share(self._board, held, protocol_factory, sock, sslcontext, server, backlog, *args, at_least=1)
+            self._take_share(self._board, protocol_factory, sock, sslcontext, server, backlog, *args, at_least=1)
         except Exception:
             self._give_up_board()
 
@@ -242,4 +245,4 @@ class BalancedAcceptLoop(asyncio.SelectorEventLoop):
             self._starting.add(task)
             task.add_done_callback(self._starting.discard)
         if self._board is not None:
-            self._board.publish(getattr(server, "_active_count", 0) + len(self._starting))
+            self._board.publish(self._held(server))
